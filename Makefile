@@ -1,0 +1,25 @@
+# The README's two commands: `make run` (the main job) and `make test`. Each sets up what it needs.
+.PHONY: setup build run test test-rust test-python bench
+
+PY := .venv/bin/python
+
+setup:
+	@scripts/setup
+
+build: setup
+	cargo build --release --workspace
+
+run: build
+	$(PY) scripts/reach_demo.py
+
+test: build test-rust test-python
+
+test-rust:
+	cargo test --release --workspace
+
+test-python:
+	$(PY) -m pytest -q tests/python
+
+bench: build
+	cargo bench --workspace
+	$(PY) scripts/bench_python.py

@@ -1,0 +1,1 @@
+fn main() { println!("{:?}", tch::Device::cuda_if_available()); }

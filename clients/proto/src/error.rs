@@ -1,0 +1,75 @@
+//! Error codes and the error reply: one error type for envs, the server and clients.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// What went wrong, as a stable machine-readable code (snake_case on the wire).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    /// The request could not be decoded, or a field has a wrong type or value.
+    BadRequest,
+    /// The requested task is not registered.
+    UnknownTask,
+    /// No env instance has the given id (it was never made, or was closed).
+    UnknownEnv,
+    /// The action has the wrong length, or holds NaN or infinite values.
+    InvalidAction,
+    /// The env has no episode in progress: call reset first.
+    EpisodeOver,
+    /// The server failed while serving a valid request.
+    Internal,
+    /// Client side only: no reply came within the timeout.
+    Timeout,
+    /// Client side only: the transport failed or no server is reachable.
+    Unavailable,
+}
+
+impl ErrorCode {
+    /// The wire name of the code.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ErrorCode::BadRequest => "bad_request",
+            ErrorCode::UnknownTask => "unknown_task",
+            ErrorCode::UnknownEnv => "unknown_env",
+            ErrorCode::InvalidAction => "invalid_action",
+            ErrorCode::EpisodeOver => "episode_over",
+            ErrorCode::Internal => "internal",
+            ErrorCode::Timeout => "timeout",
+            ErrorCode::Unavailable => "unavailable",
+        }
+    }
+}
+
+impl fmt::Display for ErrorCode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// An error with its code and a message for people; also the body of an error reply.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, thiserror::Error)]
+#[error("{code}: {message}")]
+#[serde(deny_unknown_fields)]
+pub struct Error {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+impl Error {
+    pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
+        Self { code, message: message.into() }
+    }
+
+    pub fn bad_request(message: impl Into<String>) -> Self {
+        Self::new(ErrorCode::BadRequest, message)
+    }
+
+    pub fn invalid_action(message: impl Into<String>) -> Self {
+        Self::new(ErrorCode::InvalidAction, message)
+    }
+
+    pub fn internal(message: impl Into<String>) -> Self {
+        Self::new(ErrorCode::Internal, message)
+    }
+}

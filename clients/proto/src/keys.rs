@@ -1,0 +1,171 @@
+//! Key expressions: where each server, env instance and operation lives in the zenoh key space.
+//!
+//! ```text
+//! {ns}/alive/{server}                     liveliness token of a running server
+//! {ns}/srv/{server}/{server_op}           info, make
+//! {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, close
+//! ```
+//! A server answers everything under `{ns}/srv/{server}/**` with one queryable, so that a request for
+//! an env id it does not host still gets an `unknown_env` error reply instead of silence.
+
+use crate::error::Error;
+
+/// The default namespace prefix.
+pub const DEFAULT_NAMESPACE: &str = "fowm";
+
+/// Operations a server answers itself.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ServerOp {
+    Info,
+    Make,
+}
+
+/// Operations on one env instance.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EnvOp {
+    Reset,
+    Step,
+    Spec,
+    Close,
+}
+
+impl ServerOp {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ServerOp::Info => "info",
+            ServerOp::Make => "make",
+        }
+    }
+}
+
+impl EnvOp {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EnvOp::Reset => "reset",
+            EnvOp::Step => "step",
+            EnvOp::Spec => "spec",
+            EnvOp::Close => "close",
+        }
+    }
+}
+
+/// What a key under a server's prefix addresses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Route {
+    Server(ServerOp),
+    Env(u64, EnvOp),
+}
+
+/// Key expressions of one namespace.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Keys {
+    namespace: String,
+}
+
+impl Keys {
+    /// Keys under `namespace`, which may hold several `/`-separated chunks but no wildcards.
+    pub fn new(namespace: &str) -> Result<Self, Error> {
+        let valid = !namespace.is_empty() && namespace.split('/').all(is_plain_chunk);
+        if !valid {
+            return Err(Error::bad_request(format!(
+                "namespace {namespace:?} must be non-empty '/'-separated chunks without '*', '$', '#' or '?'"
+            )));
+        }
+        Ok(Self { namespace: namespace.to_owned() })
+    }
+
+    pub fn namespace(&self) -> &str {
+        &self.namespace
+    }
+
+    /// The liveliness token a server declares.
+    pub fn alive(&self, server: &str) -> String {
+        format!("{}/alive/{server}", self.namespace)
+    }
+
+    /// Matches every server's liveliness token.
+    pub fn alive_any(&self) -> String {
+        format!("{}/alive/*", self.namespace)
+    }
+
+    /// The server name encoded in a liveliness token key, if the key is one of this namespace.
+    pub fn server_of_alive_key<'a>(&self, key: &'a str) -> Option<&'a str> {
+        key.strip_prefix(&self.namespace)?.strip_prefix("/alive/").filter(|s| is_plain_chunk(s))
+    }
+
+    /// Everything a server answers.
+    pub fn server_prefix_all(&self, server: &str) -> String {
+        format!("{}/srv/{server}/**", self.namespace)
+    }
+
+    pub fn server_op(&self, server: &str, op: ServerOp) -> String {
+        format!("{}/srv/{server}/{}", self.namespace, op.as_str())
+    }
+
+    pub fn env_op(&self, server: &str, env_id: u64, op: EnvOp) -> String {
+        format!("{}/srv/{server}/env/{env_id}/{}", self.namespace, op.as_str())
+    }
+
+    /// Decodes a key under `server`'s prefix into what it addresses.
+    pub fn route(&self, server: &str, key: &str) -> Result<Route, Error> {
+        let bad = || Error::bad_request(format!("no operation at key {key:?}"));
+        let rest = key
+            .strip_prefix(&self.namespace)
+            .and_then(|k| k.strip_prefix("/srv/"))
+            .and_then(|k| k.strip_prefix(server))
+            .and_then(|k| k.strip_prefix('/'))
+            .ok_or_else(bad)?;
+        let chunks: Vec<&str> = rest.split('/').collect();
+        match chunks.as_slice() {
+            ["info"] => Ok(Route::Server(ServerOp::Info)),
+            ["make"] => Ok(Route::Server(ServerOp::Make)),
+            ["env", id, op] => {
+                let id: u64 = id
+                    .parse()
+                    .map_err(|_| Error::bad_request(format!("env id {id:?} in key {key:?} is not an integer")))?;
+                let op = match *op {
+                    "reset" => EnvOp::Reset,
+                    "step" => EnvOp::Step,
+                    "spec" => EnvOp::Spec,
+                    "close" => EnvOp::Close,
+                    other => return Err(Error::bad_request(format!("unknown env operation {other:?}"))),
+                };
+                Ok(Route::Env(id, op))
+            }
+            _ => Err(bad()),
+        }
+    }
+}
+
+/// Whether `chunk` is a non-empty key chunk without wildcard or reserved characters.
+pub fn is_plain_chunk(chunk: &str) -> bool {
+    !chunk.is_empty() && !chunk.contains(['*', '$', '#', '?', '/'])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn routes_round_trip() {
+        let keys = Keys::new("lab/a").unwrap();
+        let k = keys.env_op("s1", 7, EnvOp::Step);
+        assert_eq!(k, "lab/a/srv/s1/env/7/step");
+        assert_eq!(keys.route("s1", &k).unwrap(), Route::Env(7, EnvOp::Step));
+        let k = keys.server_op("s1", ServerOp::Make);
+        assert_eq!(keys.route("s1", &k).unwrap(), Route::Server(ServerOp::Make));
+        assert_eq!(keys.server_of_alive_key(&keys.alive("s1")), Some("s1"));
+    }
+
+    #[test]
+    fn bad_keys_are_bad_requests() {
+        let keys = Keys::new("fowm").unwrap();
+        for key in ["fowm/srv/s/env/x/step", "fowm/srv/s/env/1/jump", "fowm/srv/s/nope", "fowm/srv/s/env/1"] {
+            let err = keys.route("s", key).unwrap_err();
+            assert_eq!(err.code, crate::ErrorCode::BadRequest, "{key}");
+        }
+        assert!(Keys::new("").is_err());
+        assert!(Keys::new("a/*").is_err());
+        assert!(Keys::new("a//b").is_err());
+    }
+}

@@ -1,0 +1,22 @@
+//! fowm-proto: the wire contract between fowm servers, agents and clients.
+//!
+//! Pure data (serde only): key expressions ([`keys`]), request and reply bodies ([`message`]), arrays
+//! ([`array`]), spaces ([`space`]), error codes ([`error`]) and the MessagePack codec ([`codec`]).
+//! docs/protocol.md is the human-readable spec of the same contract.
+
+pub mod array;
+pub mod codec;
+pub mod error;
+pub mod keys;
+pub mod message;
+pub mod space;
+
+pub use array::{Array, ArrayData, ArrayError, DType};
+pub use codec::{decode, encode};
+pub use error::{Error, ErrorCode};
+pub use keys::{EnvOp, Keys, Route, ServerOp, DEFAULT_NAMESPACE};
+pub use message::*;
+pub use space::{BoxSpace, DictSpace, Space};
+
+/// The protocol version servers report in `info`.
+pub const PROTOCOL_VERSION: &str = "1";

@@ -1,0 +1,89 @@
+"""The fowm wire contract in Python: key expressions, MessagePack bodies, arrays and spaces.
+
+Mirrors the Rust crate fowm-proto; docs/protocol.md is the spec of both.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import msgpack
+import numpy as np
+
+DEFAULT_NAMESPACE = "fowm"
+DTYPES = {"uint8": np.dtype("<u1"), "float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
+_RESERVED = set("*$#?/")
+
+
+def encode(body: dict) -> bytes:
+    """Encodes a body as a MessagePack map (bytes as bin, strings as str)."""
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def decode(data: bytes) -> Any:
+    """Decodes a MessagePack body."""
+    return msgpack.unpackb(data, raw=False)
+
+
+def array_to_wire(array: np.ndarray) -> dict:
+    """The wire form {dtype, shape, data} of a numpy array (little-endian, row-major)."""
+    array = np.asarray(array)
+    name = array.dtype.name
+    if name not in DTYPES:
+        raise TypeError(f"arrays of dtype {name} cannot be sent; use one of {', '.join(DTYPES)}")
+    array = np.ascontiguousarray(array, dtype=DTYPES[name])
+    return {"dtype": name, "shape": list(array.shape), "data": array.tobytes()}
+
+
+def array_from_wire(wire: dict) -> np.ndarray:
+    """A read-only numpy view of a wire array's bytes (no copy)."""
+    dtype = DTYPES.get(wire.get("dtype"))
+    if dtype is None:
+        raise ValueError(f"unknown array dtype {wire.get('dtype')!r}")
+    return np.frombuffer(wire["data"], dtype=dtype).reshape(wire["shape"])
+
+
+def space_from_wire(wire: dict) -> gym.Space:
+    """The gymnasium space a wire space describes."""
+    kind = wire.get("type")
+    if kind == "box":
+        dtype = DTYPES[wire["dtype"]]
+        shape = tuple(wire["shape"])
+
+        def bound(values: list) -> np.ndarray:
+            return np.full(shape, values[0], dtype=np.float64) if len(values) == 1 else np.reshape(values, shape)
+
+        low, high = bound(wire["low"]), bound(wire["high"])
+        return gym.spaces.Box(low=low.astype(dtype), high=high.astype(dtype), shape=shape, dtype=dtype)
+    if kind == "dict":
+        return gym.spaces.Dict({name: space_from_wire(s) for name, s in wire["spaces"].items()})
+    raise ValueError(f"unknown space type {kind!r}")
+
+
+def check_chunk(name: str, what: str) -> str:
+    if not name or _RESERVED & set(name):
+        raise ValueError(f"{what} {name!r} must be non-empty and free of '*', '$', '#', '?' and '/'")
+    return name
+
+
+class Keys:
+    """Key expressions of one namespace (see docs/protocol.md)."""
+
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE):
+        for chunk in namespace.split("/"):
+            check_chunk(chunk, "namespace chunk")
+        self.namespace = namespace
+
+    def alive_any(self) -> str:
+        return f"{self.namespace}/alive/*"
+
+    def server_of_alive_key(self, key: str) -> str | None:
+        prefix = f"{self.namespace}/alive/"
+        return key[len(prefix):] if key.startswith(prefix) else None
+
+    def server_op(self, server: str, op: str) -> str:
+        return f"{self.namespace}/srv/{server}/{op}"
+
+    def env_op(self, server: str, env_id: int, op: str) -> str:
+        return f"{self.namespace}/srv/{server}/env/{env_id}/{op}"

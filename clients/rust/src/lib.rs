@@ -1,0 +1,13 @@
+//! fowm-client: talk to fowm servers over zenoh from Rust.
+//!
+//! [`Client`] joins a namespace and finds servers; [`RemoteEnv`] is an env instance on a server and
+//! implements the same [`fowm_envs::Env`] trait as in-process envs; [`session`] holds the zenoh
+//! options servers and clients share.
+
+pub mod client;
+pub mod remote_env;
+pub mod session;
+
+pub use client::{Client, DEFAULT_TIMEOUT};
+pub use remote_env::RemoteEnv;
+pub use session::{Mode, SessionOptions};

@@ -1,0 +1,78 @@
+//! `RemoteEnv`: an env instance hosted by a fowm server, behind the same `Env` trait as local envs.
+
+use crate::client::Client;
+use fowm_envs::Env;
+use fowm_proto::{Array, EnvOp, EnvSpec, Error, ErrorCode, ResetOutcome, ResetRequest, StepOutcome, StepRequest};
+
+/// One env instance on a server. Dropping it closes the instance (best effort).
+pub struct RemoteEnv {
+    client: Client,
+    server: String,
+    env_id: u64,
+    spec: EnvSpec,
+    keys: [String; 4],
+    closed: bool,
+}
+
+impl RemoteEnv {
+    pub(crate) fn new(client: Client, server: String, env_id: u64, spec: EnvSpec) -> Self {
+        let key = |op| client.keys().env_op(&server, env_id, op);
+        let keys = [key(EnvOp::Reset), key(EnvOp::Step), key(EnvOp::Spec), key(EnvOp::Close)];
+        Self { client, server, env_id, spec, keys, closed: false }
+    }
+
+    /// The server hosting this instance.
+    pub fn server(&self) -> &str {
+        &self.server
+    }
+
+    /// The instance's id on its server.
+    pub fn env_id(&self) -> u64 {
+        self.env_id
+    }
+
+    /// Asks the server for the spec again (it is also cached from `make`).
+    pub fn fetch_spec(&self) -> Result<EnvSpec, Error> {
+        self.client.request(&self.keys[2], &fowm_proto::Empty {}, "spec reply")
+    }
+
+    fn ensure_open(&self) -> Result<(), Error> {
+        if self.closed {
+            return Err(Error::new(ErrorCode::UnknownEnv, format!("env {} was closed", self.env_id)));
+        }
+        Ok(())
+    }
+}
+
+impl Env for RemoteEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
+        self.ensure_open()?;
+        self.client.request(&self.keys[0], &ResetRequest { seed }, "reset reply")
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+        self.ensure_open()?;
+        self.client.request(&self.keys[1], &StepRequest { action: Array::from_f32(action.to_vec()) }, "step reply")
+    }
+
+    fn close(&mut self) -> Result<(), Error> {
+        if self.closed {
+            return Ok(());
+        }
+        self.closed = true;
+        self.client.request::<_, fowm_proto::Empty>(&self.keys[3], &fowm_proto::Empty {}, "close reply").map(|_| ())
+    }
+}
+
+impl Drop for RemoteEnv {
+    /// Sends `close` without waiting for the reply, so dropping never blocks on a gone server.
+    fn drop(&mut self) {
+        if !self.closed {
+            self.client.send(&self.keys[3], &fowm_proto::Empty {});
+        }
+    }
+}

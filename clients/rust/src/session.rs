@@ -1,0 +1,131 @@
+//! Opening zenoh sessions: the options servers and clients share (mode, endpoints, scouting).
+
+use fowm_proto::{Error, ErrorCode};
+use std::fmt;
+use std::str::FromStr;
+
+/// The zenoh role of a process.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Mode {
+    #[default]
+    Peer,
+    Client,
+    Router,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+impl fmt::Display for Mode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "peer" => Ok(Mode::Peer),
+            "client" => Ok(Mode::Client),
+            "router" => Ok(Mode::Router),
+            other => Err(format!("unknown zenoh mode {other:?}: expected peer, client or router")),
+        }
+    }
+}
+
+/// How to join the zenoh network.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct SessionOptions {
+    pub mode: Mode,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+    /// Find peers by UDP multicast (off by default: endpoints are explicit).
+    pub multicast_scouting: bool,
+}
+
+impl SessionOptions {
+    /// A client-mode session that connects to `endpoint`.
+    pub fn connect_to(endpoint: &str) -> Self {
+        Self { mode: Mode::Client, connect: vec![endpoint.to_owned()], ..Self::default() }
+    }
+
+    /// The zenoh configuration these options describe.
+    pub fn to_config(&self) -> Result<zenoh::Config, Error> {
+        let mut config = zenoh::Config::default();
+        let set = |config: &mut zenoh::Config, key: &str, value: String| {
+            config.insert_json5(key, &value).map_err(|e| {
+                Error::bad_request(format!("invalid zenoh setting {key} = {value}: {e}"))
+            })
+        };
+        set(&mut config, "mode", json_string(self.mode.as_str()))?;
+        set(&mut config, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
+        for endpoint in self.listen.iter().chain(&self.connect) {
+            if !endpoint.contains('/') {
+                return Err(Error::bad_request(format!(
+                    "endpoint {endpoint:?} must be PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"
+                )));
+            }
+        }
+        if !self.listen.is_empty() {
+            set(&mut config, "listen/endpoints", json_list(&self.listen))?;
+        }
+        if !self.connect.is_empty() {
+            set(&mut config, "connect/endpoints", json_list(&self.connect))?;
+        }
+        Ok(config)
+    }
+
+    /// Opens a session with these options.
+    pub fn open(&self) -> Result<zenoh::Session, Error> {
+        use zenoh::Wait;
+        let config = self.to_config()?;
+        zenoh::open(config)
+            .wait()
+            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("cannot open a zenoh session ({self}): {e}")))
+    }
+}
+
+impl fmt::Display for SessionOptions {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "mode {}", self.mode)?;
+        if !self.listen.is_empty() {
+            write!(f, ", listen {}", self.listen.join(" "))?;
+        }
+        if !self.connect.is_empty() {
+            write!(f, ", connect {}", self.connect.join(" "))?;
+        }
+        Ok(())
+    }
+}
+
+fn json_string(s: &str) -> String {
+    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+}
+
+fn json_list(items: &[String]) -> String {
+    format!("[{}]", items.iter().map(|s| json_string(s)).collect::<Vec<_>>().join(","))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_endpoints_and_modes_are_named() {
+        let opts = SessionOptions { connect: vec!["localhost".into()], ..Default::default() };
+        let err = opts.to_config().unwrap_err();
+        assert!(err.message.contains("\"localhost\""), "{}", err.message);
+        assert!("bridge".parse::<Mode>().unwrap_err().contains("bridge"));
+        assert!(SessionOptions::connect_to("tcp/127.0.0.1:7447").to_config().is_ok());
+    }
+}

@@ -1,0 +1,84 @@
+//! The `Env` trait: the one interface for in-process and remote environments (gymnasium semantics).
+
+use fowm_proto::{BoxSpace, EnvSpec, Error, ResetOutcome, StepOutcome};
+
+/// An environment instance, stepped one action at a time.
+///
+/// Semantics follow gymnasium: `reset` starts an episode (reseeding the env's generator when a seed
+/// is given, continuing its stream otherwise); `step` applies an action and reports the reward,
+/// whether the episode terminated or was truncated, and info (`is_success` among it). Stepping with
+/// no episode in progress is an `episode_over` error.
+pub trait Env: Send {
+    /// What this env observes and accepts.
+    fn spec(&self) -> &EnvSpec;
+
+    /// Starts a new episode.
+    fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error>;
+
+    /// Applies one action (of the action space's length; values outside its bounds are clipped).
+    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error>;
+
+    /// Releases what the env holds (a remote instance, a robot connection). Idempotent.
+    fn close(&mut self) -> Result<(), Error> {
+        Ok(())
+    }
+}
+
+impl<E: Env + ?Sized> Env for Box<E> {
+    fn spec(&self) -> &EnvSpec {
+        (**self).spec()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
+        (**self).reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+        (**self).step(action)
+    }
+    fn close(&mut self) -> Result<(), Error> {
+        (**self).close()
+    }
+}
+
+/// Checks an action against a Box action space and returns it clipped to the bounds.
+///
+/// Errors (`invalid_action`) name what is wrong: a wrong length, or a NaN or infinite element.
+pub fn clip_action(space: &BoxSpace, action: &[f32]) -> Result<Vec<f32>, Error> {
+    let expected = space.element_count();
+    if action.len() != expected {
+        return Err(Error::invalid_action(format!(
+            "action has {} elements, the action space {:?} needs {expected}",
+            action.len(),
+            space.shape
+        )));
+    }
+    action
+        .iter()
+        .enumerate()
+        .map(|(i, &a)| {
+            if !a.is_finite() {
+                return Err(Error::invalid_action(format!("action element {i} is {a}, not a finite number")));
+            }
+            let (lo, hi) = space.bounds(i);
+            Ok((a as f64).clamp(lo, hi) as f32)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fowm_proto::{DType, ErrorCode};
+
+    #[test]
+    fn actions_are_checked_and_clipped() {
+        let space = BoxSpace::uniform(DType::Float32, vec![3], -1.0, 1.0);
+        assert_eq!(clip_action(&space, &[0.5, 2.0, -3.0]).unwrap(), vec![0.5, 1.0, -1.0]);
+        let err = clip_action(&space, &[0.0; 4]).unwrap_err();
+        assert_eq!(err.code, ErrorCode::InvalidAction);
+        assert!(err.message.contains("4 elements"), "{}", err.message);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let err = clip_action(&space, &[0.0, bad, 0.0]).unwrap_err();
+            assert!(err.message.contains("element 1"), "{}", err.message);
+        }
+    }
+}

@@ -1,0 +1,20 @@
+//! fowm-envs: the environment API and the tasks.
+//!
+//! - [`Env`]: the one trait for in-process and remote envs (gymnasium semantics);
+//! - spaces, observations and errors: the wire types of `fowm-proto`, re-exported;
+//! - [`registry`]: task ids and `make`;
+//! - [`sim`] (feature `sim`, on by default): the MuJoCo xArm tasks.
+//!
+//! Without the `sim` feature the crate has no heavy dependency, so clients can use the API alone.
+
+pub mod env;
+pub mod registry;
+#[cfg(feature = "sim")]
+pub mod sim;
+
+pub use env::{clip_action, Env};
+pub use fowm_proto::{
+    Array, ArrayData, BoxSpace, DType, DictSpace, EnvSpec, Error, ErrorCode, Info, InfoValue, Observation,
+    ResetOutcome, Space, StepOutcome,
+};
+pub use registry::{make, task_ids};

@@ -1,0 +1,9 @@
+//! The simulated xArm 7 suite in MuJoCo (REFERENCE.md §1).
+
+pub mod env;
+pub mod robot;
+pub mod scene;
+pub mod tasks;
+
+pub use env::{XarmEnv, EPISODE_STEPS};
+pub use tasks::{Sim, Task};

@@ -1,0 +1,38 @@
+//! The MJCF of the xArm scene, with the task's own bodies spliced in, compiled once per task.
+
+use fowm_proto::Error;
+use mujoco_rs::prelude::MjModel;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+const BASE_XML: &str = include_str!("assets/xarm.xml");
+const ASSETS_MARKER: &str = "<!--TASK_ASSETS-->";
+const WORLDBODY_MARKER: &str = "<!--TASK_WORLDBODY-->";
+
+/// What a task adds to the base scene.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Hash)]
+pub struct SceneParts {
+    /// MJCF elements inside `<asset>` (materials, textures).
+    pub assets: String,
+    /// MJCF elements inside `<worldbody>` (goal markers, objects).
+    pub worldbody: String,
+}
+
+/// The full MJCF of the base scene with `parts` spliced in.
+pub fn scene_xml(parts: &SceneParts) -> String {
+    BASE_XML.replacen(ASSETS_MARKER, &parts.assets, 1).replacen(WORLDBODY_MARKER, &parts.worldbody, 1)
+}
+
+/// The compiled model of a scene, shared by every env of the process that uses the same parts.
+pub fn compiled_model(parts: &SceneParts) -> Result<Arc<MjModel>, Error> {
+    static CACHE: OnceLock<Mutex<HashMap<SceneParts, Arc<MjModel>>>> = OnceLock::new();
+    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(model) = cache.get(parts) {
+        return Ok(model.clone());
+    }
+    let model = MjModel::from_xml_string(&scene_xml(parts))
+        .map_err(|e| Error::internal(format!("the xArm scene failed to compile: {e}")))?;
+    let model = Arc::new(model);
+    cache.insert(parts.clone(), model.clone());
+    Ok(model)
+}

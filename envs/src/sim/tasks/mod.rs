@@ -1,0 +1,62 @@
+//! The xArm tasks: what each adds to the scene, how it resets, observes and rewards.
+
+pub mod reach;
+
+use super::robot::Robot;
+use super::scene::SceneParts;
+use fowm_proto::Error;
+use mujoco_rs::prelude::{MjData, MjModel};
+use nalgebra::Vector3;
+use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
+
+/// The simulation a task works on: physics state and the robot in it.
+pub struct Sim {
+    pub data: MjData<Arc<MjModel>>,
+    pub robot: Robot,
+}
+
+/// One xArm task. The env runs the physics; the task says what the episode is about.
+pub trait Task: Send {
+    /// The registered task id, e.g. `"xarm/reach"`.
+    fn id(&self) -> &'static str;
+
+    /// What the task adds to the base scene.
+    fn scene(&self) -> SceneParts;
+
+    /// Finds the task's bodies in the compiled model.
+    fn bind(&mut self, model: &MjModel) -> Result<(), Error>;
+
+    /// Whether the action carries a gripper component (xyzw); otherwise xyz with w = +1.
+    fn controls_gripper(&self) -> bool;
+
+    /// Length of the state observation vector.
+    fn state_dim(&self) -> usize;
+
+    /// Where the gripper mocap starts, given the sampled noise (the nominal reset by default).
+    fn gripper_start(&self, noise: Vector3<f64>) -> Vector3<f64> {
+        super::robot::RESET_MOCAP + noise
+    }
+
+    /// Samples and places the task's objects and goal for a new episode.
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng);
+
+    /// Writes the state observation (positions relative to the table centre) into `out`.
+    fn observe(&self, sim: &Sim, out: &mut Vec<f32>);
+
+    /// Reward for the state reached after applying the (clipped) action.
+    fn reward(&self, sim: &Sim, action: &[f32]) -> f64;
+
+    /// Whether the task is solved in the current state.
+    fn is_success(&self, sim: &Sim) -> bool;
+}
+
+/// Pushes a vector's components as f32.
+pub(crate) fn push3(out: &mut Vec<f32>, v: &Vector3<f64>) {
+    out.extend(v.iter().map(|&x| x as f32));
+}
+
+/// Squared norm of the xyz part of an action.
+pub(crate) fn xyz_norm_squared(action: &[f32]) -> f64 {
+    action.iter().take(3).map(|&a| (a as f64) * (a as f64)).sum()
+}

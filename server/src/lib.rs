@@ -1,0 +1,12 @@
+//! fowm-server: hosts fowm environments over zenoh.
+//!
+//! - [`host`]: the env instances, one isolated worker thread each;
+//! - [`service`]: the zenoh session, queryable, liveliness token and query routing;
+//! - [`cli`]: the command line of the `fowm-server` binary.
+
+pub mod cli;
+pub mod host;
+pub mod service;
+
+pub use host::Host;
+pub use service::{Server, ServerConfig};

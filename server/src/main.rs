@@ -1,0 +1,41 @@
+//! `fowm-server`: serve environments until SIGINT or SIGTERM.
+
+use clap::Parser;
+use fowm_server::cli::Cli;
+use fowm_server::Server;
+use signal_hook::consts::{SIGINT, SIGTERM};
+use std::io::Write;
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("FOWM_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let config = cli.config();
+    let mut signals = match signal_hook::iterator::Signals::new([SIGINT, SIGTERM]) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("fowm-server: cannot install signal handlers: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let server = match Server::start(&config) {
+        Ok(server) => server,
+        Err(e) => {
+            eprintln!("fowm-server: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    // The ready line: scripts and tests wait for it before connecting.
+    println!("fowm-server {} ready (namespace {}, {})", server.name(), config.namespace, config.session);
+    let _ = std::io::stdout().flush();
+    if let Some(signal) = signals.forever().next() {
+        tracing::info!(signal, "shutting down");
+    }
+    server.shutdown();
+    ExitCode::SUCCESS
+}

@@ -1,0 +1,93 @@
+//! Helpers for cross-process tests: run a real `fowm-server` binary on a free loopback port.
+
+use fowm_client::{Client, SessionOptions};
+use std::io::{BufRead, BufReader};
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::mpsc;
+use std::time::Duration;
+
+/// A binary of this workspace, next to the running test executable (target/<profile>/NAME).
+pub fn workspace_binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>/deps layout");
+    let path = profile_dir.join(name);
+    assert!(path.exists(), "{} is missing: run `cargo build --release --workspace` first", path.display());
+    path
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port()
+}
+
+/// A namespace no other test of this run uses.
+pub fn unique_namespace() -> String {
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+    format!("fowmtest/{}-{}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
+}
+
+/// A `fowm-server` child process, killed on drop.
+pub struct ServerProcess {
+    child: Child,
+    pub endpoint: String,
+    pub namespace: String,
+    pub name: String,
+}
+
+impl ServerProcess {
+    /// Starts a server listening on a fresh loopback port and waits for its ready line.
+    pub fn start() -> Self {
+        Self::start_with(&[])
+    }
+
+    /// Starts a server with extra command-line arguments.
+    pub fn start_with(extra: &[&str]) -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let namespace = unique_namespace();
+        let name = format!("srv{}", free_port());
+        let mut child = Command::new(workspace_binary("fowm-server"))
+            .args(["--listen", &endpoint, "--namespace", &namespace, "--name", &name])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn fowm-server");
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if line.contains(" ready ") {
+                    let _ = tx.send(());
+                }
+            }
+        });
+        rx.recv_timeout(Duration::from_secs(60)).expect("fowm-server printed its ready line");
+        Self { child, endpoint, namespace, name }
+    }
+
+    /// A client connected to this server.
+    pub fn client(&self) -> Client {
+        Client::open(&SessionOptions::connect_to(&self.endpoint), &self.namespace).expect("client session")
+    }
+
+    /// Kills the server now.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Sends SIGTERM and waits for the exit status.
+    pub fn terminate(&mut self) -> std::process::ExitStatus {
+        let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
+        self.child.wait().expect("wait for fowm-server")
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
