@@ -109,6 +109,9 @@ impl Client {
             .session
             .get(key)
             .payload(encode(body))
+            // One queryable answers each key: deliver its reply at once rather than holding it
+            // until the query's final message.
+            .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(self.timeout)
             .wait()
             .map_err(|e| Error::new(ErrorCode::Unavailable, format!("query to {key} failed: {e}")))?;
