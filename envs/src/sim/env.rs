@@ -46,7 +46,7 @@ impl XarmEnv {
             step_seconds: STEP_SECONDS,
         };
         let rng = ChaCha8Rng::seed_from_u64(rand::rng().random());
-        Ok(Self { task, sim: Sim { data, robot }, spec, action_space, rng, steps: 0, in_episode: false })
+        Ok(Self { task, sim: Sim::new(data, robot), spec, action_space, rng, steps: 0, in_episode: false })
     }
 
     /// The simulation (for tests and tools that inspect or construct states).
@@ -92,6 +92,7 @@ impl Env for XarmEnv {
         for _ in 0..SETTLE_STEPS {
             sim.data.step();
         }
+        sim.eef_at_step_start = sim.robot.eef(&sim.data);
         self.steps = 0;
         self.in_episode = true;
         Ok(ResetOutcome { obs: self.observation(), info: self.info() })
@@ -105,6 +106,7 @@ impl Env for XarmEnv {
         let delta = Vector3::new(action[0] as f64, action[1] as f64, action[2] as f64) * MOCAP_STEP;
         let grip = if self.task.controls_gripper() { action[3] as f64 } else { 1.0 };
         let sim = &mut self.sim;
+        sim.eef_at_step_start = sim.robot.eef(&sim.data);
         sim.robot.command(&mut sim.data, &delta, grip);
         for _ in 0..PHYSICS_STEPS_PER_ENV_STEP {
             sim.data.step();

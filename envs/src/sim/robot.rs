@@ -61,6 +61,7 @@ pub struct Robot {
     mocap: usize,
     gripper_qpos: usize,
     arm_dofs: usize,
+    arm_limits: Vec<(f64, f64)>,
     workspace: Workspace,
 }
 
@@ -82,18 +83,25 @@ impl Robot {
         let mocap = usize::try_from(model.body_mocapid()[mocap_body])
             .map_err(|_| Error::internal("the xArm scene's mocap body is not a mocap"))?;
         let gripper_qpos = model.jnt_qposadr()[gripper_joint] as usize;
-        Ok(Self { link7, grasp_site, mocap, gripper_qpos, arm_dofs: 7, workspace: Workspace::xarm() })
+        let arm_dofs = 7;
+        // The arm's joints come first in the scene, joint1..joint7, one dof each.
+        let arm_limits = (0..arm_dofs).map(|j| (model.jnt_range()[j][0], model.jnt_range()[j][1])).collect();
+        Ok(Self { link7, grasp_site, mocap, gripper_qpos, arm_dofs, arm_limits, workspace: Workspace::xarm() })
     }
 
     pub fn workspace(&self) -> &Workspace {
         &self.workspace
     }
 
-    /// Puts the arm at rest with link7 at `flange` pointing down, the mocap there, the gripper open.
+    /// Puts the arm at rest with link7 at `flange` pointing down (or as near as the joint limits
+    /// allow: a few targets close to the base and high are out of reach), the mocap where link7 is,
+    /// and the gripper open.
     pub fn place(&self, data: &mut MjData<Arc<MjModel>>, flange: &Vector3<f64>) {
         self.solve_arm_ik(data, flange);
+        data.kinematics();
+        let reached = data.xpos()[self.link7];
         data.qvel_mut().fill(0.0);
-        data.mocap_pos_mut()[self.mocap] = (*flange).into();
+        data.mocap_pos_mut()[self.mocap] = reached;
         data.mocap_quat_mut()[self.mocap] = DOWN_QUAT;
         data.ctrl_mut().fill(-1.0);
         data.forward();
@@ -114,19 +122,13 @@ impl Robot {
         Vector3::from(data.site_xpos()[self.grasp_site])
     }
 
-    /// End-effector velocity as displacement per env step.
-    pub fn eef_velocity(&self, data: &MjData<Arc<MjModel>>) -> Vector3<f64> {
-        let v = data.object_velocity(MjtObjBase::mjOBJ_SITE, self.grasp_site, false);
-        Vector3::new(v[3], v[4], v[5]) * STEP_SECONDS
-    }
-
     /// The gripper joint angle: 0 open, 0.85 closed.
     pub fn gripper_angle(&self, data: &MjData<Arc<MjModel>>) -> f64 {
         data.qpos()[self.gripper_qpos]
     }
 
     /// Damped least-squares IK of the 7 arm joints for link7 at `flange` pointing down, from the
-    /// zero configuration (deterministic).
+    /// zero configuration and within the joint limits (deterministic).
     fn solve_arm_ik(&self, data: &mut MjData<Arc<MjModel>>, flange: &Vector3<f64>) {
         const ITERATIONS: usize = 100;
         const DAMPING: f64 = 1e-3;
@@ -152,7 +154,8 @@ impl Robot {
             let dq = jac.transpose() * step;
             let qpos = data.qpos_mut();
             for j in 0..self.arm_dofs {
-                qpos[j] += dq[j];
+                let (low, high) = self.arm_limits[j];
+                qpos[j] = (qpos[j] + dq[j]).clamp(low, high);
             }
         }
     }

@@ -10,10 +10,24 @@ use nalgebra::Vector3;
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
 
-/// The simulation a task works on: physics state and the robot in it.
+/// The simulation a task works on: physics state, the robot in it, and the end-effector position
+/// at the start of the current env step (velocities are displacements per env step).
 pub struct Sim {
     pub data: MjData<Arc<MjModel>>,
     pub robot: Robot,
+    pub eef_at_step_start: Vector3<f64>,
+}
+
+impl Sim {
+    pub fn new(data: MjData<Arc<MjModel>>, robot: Robot) -> Self {
+        let eef_at_step_start = robot.eef(&data);
+        Self { data, robot, eef_at_step_start }
+    }
+
+    /// The end effector's displacement over the last env step (zero right after a reset).
+    pub fn eef_velocity(&self) -> Vector3<f64> {
+        self.robot.eef(&self.data) - self.eef_at_step_start
+    }
 }
 
 /// One xArm task. The env runs the physics; the task says what the episode is about.

@@ -1,0 +1,37 @@
+//! The libtorch runtime this build links: version, devices, and a smoke check that it computes.
+
+use tch::{Device, Kind, Tensor};
+
+/// What the linked libtorch offers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RuntimeInfo {
+    pub cuda_devices: usize,
+    pub default_device: Device,
+    pub cpu_threads: i32,
+    /// Whether a small fp32 matmul gave the exact expected result on the default device.
+    pub matmul_ok: bool,
+}
+
+/// Probes libtorch: devices, threads, and one small matmul on the default device.
+pub fn probe() -> RuntimeInfo {
+    let default_device = Device::cuda_if_available();
+    let a = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]).reshape([2, 2]).to_device(default_device);
+    let product = a.matmul(&a).to_device(Device::Cpu).to_kind(Kind::Float);
+    let values: Vec<f32> = Vec::<f32>::try_from(product.reshape([-1])).unwrap_or_default();
+    RuntimeInfo {
+        cuda_devices: tch::Cuda::device_count() as usize,
+        default_device,
+        cpu_threads: tch::get_num_threads(),
+        matmul_ok: values == [7.0, 10.0, 15.0, 22.0],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn libtorch_links_and_computes() {
+        let info = super::probe();
+        assert!(info.matmul_ok, "{info:?}");
+        assert!(info.cpu_threads >= 1);
+    }
+}
