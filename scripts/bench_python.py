@@ -7,14 +7,13 @@ import time
 import numpy as np
 
 import fowm
-from serve_local import start_server
 
 STEPS = 1000
 
 
 def main() -> None:
-    endpoint = start_server(namespace="fowmbench")
-    with fowm.make("xarm/reach", connect=endpoint, namespace="fowmbench") as env:
+    server = fowm.LocalServer()
+    with fowm.make("xarm/reach", connect=server.endpoint, namespace=server.namespace) as env:
         actions = [np.array([np.sin(0.21 * i), np.cos(0.21 * i), 0.3], np.float32) for i in range(STEPS)]
         for rounds in ("warm-up", "measured"):
             env.reset(seed=0)
@@ -25,6 +24,7 @@ def main() -> None:
             elapsed = time.perf_counter() - started
         print(f"xarm/reach from Python (gymnasium env over zenoh), {STEPS} steps:")
         print(f"  {STEPS / elapsed:8.0f} steps/s  {elapsed / STEPS * 1e6:7.1f} us/step")
+    server.stop()
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ import time
 import numpy as np
 
 import fowm
-from serve_local import start_server
 
 
 def scripted_reach(obs: np.ndarray, gain: float = 20.0) -> np.ndarray:
@@ -21,7 +20,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--connect", help="use the server at this endpoint instead of starting one")
     args = parser.parse_args()
-    endpoint = args.connect or start_server()
+    server = None if args.connect else fowm.LocalServer(namespace="fowm")
+    endpoint = args.connect or server.endpoint
+    if server:
+        print(f"started fowm-server {server.name} at {endpoint}")
     with fowm.make("xarm/reach", connect=endpoint) as env:
         for episode in range(args.episodes):
             obs, info = env.reset(seed=episode)
@@ -36,6 +38,8 @@ def main() -> None:
                 f"episode {episode}: return {total:8.3f}  success {bool(info['is_success'])}  "
                 f"final distance {obs[12]:.3f} m  ({steps} steps, {rate:.0f} steps/s)"
             )
+    if server:
+        server.stop()
 
 
 if __name__ == "__main__":

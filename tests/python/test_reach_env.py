@@ -112,7 +112,7 @@ def test_garbage_collected_env_releases_its_instance(server):
 def test_dead_server_raises_within_the_timeout(fresh_server):
     env = fowm.make("xarm/reach", connect=fresh_server.endpoint, namespace=fresh_server.namespace, timeout=3.0)
     env.reset(seed=0)
-    fresh_server.stop()
+    fresh_server.stop(kill=True)
     started = time.monotonic()
     with pytest.raises((fowm.Timeout, fowm.Unavailable)):
         env.step(np.zeros(3, np.float32))
@@ -133,3 +133,19 @@ def test_wire_arrays_decode_without_copy():
     with pytest.raises(TypeError):
         array_to_wire(np.zeros(2, np.int16))
     assert msgpack.unpackb(encode({"k": b"\x00"}))["k"] == b"\x00"
+
+
+def test_local_server_starts_serves_and_stops_cleanly():
+    with fowm.LocalServer() as srv:
+        assert srv.running
+        client = fowm.Client(srv.endpoint, srv.namespace, timeout=5.0)
+        assert client.servers() == [srv.name]
+        assert "xarm/reach" in client.info(srv.name)["tasks"]
+        client.close()
+    assert not srv.running and srv.proc.returncode == 0, "SIGTERM gives a clean exit"
+
+
+def test_missing_server_binary_is_named(monkeypatch, tmp_path):
+    monkeypatch.setenv("FOWM_SERVER_BIN", str(tmp_path / "nope"))
+    with pytest.raises(FileNotFoundError):
+        fowm.LocalServer()

@@ -7,6 +7,7 @@
 
 from .client import DEFAULT_ENDPOINT, Client
 from .env import FowmEnv, make
+from .local_server import LocalServer
 from .errors import (
     BadRequest,
     EpisodeOver,
@@ -22,6 +23,6 @@ from .errors import (
 
 __all__ = [
     "BadRequest", "Client", "DEFAULT_ENDPOINT", "EpisodeOver", "FowmEnv", "FowmError", "InternalError",
-    "InvalidAction", "ServerError", "Timeout", "Unavailable", "UnknownEnv", "UnknownTask", "make",
+    "InvalidAction", "LocalServer", "ServerError", "Timeout", "Unavailable", "UnknownEnv", "UnknownTask", "make",
 ]
 __version__ = "0.1.0"

@@ -1,0 +1,87 @@
+"""`LocalServer`: a fowm-server child process on this machine, started and stopped from Python."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import threading
+import uuid
+from pathlib import Path
+
+READY_TIMEOUT = 60.0
+
+
+def find_server_binary() -> Path:
+    """The fowm-server binary: $FOWM_SERVER_BIN, else the repository's release build, else PATH."""
+    explicit = os.environ.get("FOWM_SERVER_BIN")
+    if explicit:
+        return Path(explicit)
+    repo_build = Path(__file__).resolve().parents[3] / "target" / "release" / "fowm-server"
+    if repo_build.exists():
+        return repo_build
+    on_path = shutil.which("fowm-server")
+    if on_path:
+        return Path(on_path)
+    raise FileNotFoundError(
+        "fowm-server not found: set FOWM_SERVER_BIN, put it on PATH, or build it (`make build` in the repository)"
+    )
+
+
+def free_loopback_endpoint() -> str:
+    """A tcp endpoint on 127.0.0.1 whose port was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class LocalServer:
+    """Runs fowm-server as a child process until `stop()` (or the end of a `with` block).
+
+    With no arguments it listens on a free loopback port in a fresh namespace of its own.
+    """
+
+    def __init__(self, endpoint: str | None = None, namespace: str | None = None, name: str | None = None,
+                 binary: Path | None = None, log: str = "warn"):
+        self.endpoint = endpoint or free_loopback_endpoint()
+        self.namespace = namespace or f"local/{uuid.uuid4().hex[:12]}"
+        self.name = name or f"local-{uuid.uuid4().hex[:8]}"
+        binary = binary or find_server_binary()
+        self.proc = subprocess.Popen(
+            [str(binary), "--listen", self.endpoint, "--namespace", self.namespace, "--name", self.name],
+            stdout=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "FOWM_LOG": os.environ.get("FOWM_LOG", log)},
+        )
+        ready = threading.Event()
+
+        def watch_stdout():
+            for line in self.proc.stdout:
+                if " ready " in line:
+                    ready.set()
+
+        threading.Thread(target=watch_stdout, daemon=True).start()
+        if not ready.wait(READY_TIMEOUT):
+            self.stop()
+            raise RuntimeError(f"fowm-server at {self.endpoint} did not become ready within {READY_TIMEOUT:g} s")
+
+    @property
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, kill: bool = False) -> None:
+        """Stops the server: SIGTERM (a clean shutdown) or, with `kill`, SIGKILL."""
+        if self.running:
+            self.proc.kill() if kill else self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def __enter__(self) -> "LocalServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
