@@ -18,3 +18,5 @@ pub use fowm_proto::{
     ResetOutcome, Space, StepOutcome,
 };
 pub use registry::{make, task_ids};
+#[cfg(feature = "sim")]
+pub use registry::make_xarm;

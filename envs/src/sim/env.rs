@@ -69,6 +69,16 @@ impl XarmEnv {
         Observation::single("state", Array::from_f32(state))
     }
 
+    /// The task's scripted expert action in the current state.
+    pub fn expert_action(&self) -> Vec<f32> {
+        self.task.expert_action(&self.sim)
+    }
+
+    /// The expert noise with which it succeeds in roughly half of the episodes.
+    pub fn mixed_quality_noise(&self) -> f64 {
+        self.task.mixed_quality_noise()
+    }
+
     fn info(&self) -> Info {
         Info::from([("is_success".to_owned(), InfoValue::Bool(self.task.is_success(&self.sim)))])
     }
@@ -93,6 +103,7 @@ impl Env for XarmEnv {
             sim.data.step();
         }
         sim.eef_at_step_start = sim.robot.eef(&sim.data);
+        self.task.mark_step_start(sim);
         self.steps = 0;
         self.in_episode = true;
         Ok(ResetOutcome { obs: self.observation(), info: self.info() })
@@ -107,6 +118,7 @@ impl Env for XarmEnv {
         let grip = if self.task.controls_gripper() { action[3] as f64 } else { 1.0 };
         let sim = &mut self.sim;
         sim.eef_at_step_start = sim.robot.eef(&sim.data);
+        self.task.mark_step_start(sim);
         sim.robot.command(&mut sim.data, &delta, grip);
         for _ in 0..PHYSICS_STEPS_PER_ENV_STEP {
             sim.data.step();

@@ -78,10 +78,8 @@ impl Robot {
         };
         let link7 = find(MjtObjBase::mjOBJ_BODY, "link7")?;
         let grasp_site = find(MjtObjBase::mjOBJ_SITE, "grasp")?;
-        let mocap_body = find(MjtObjBase::mjOBJ_BODY, "mocap")?;
         let gripper_joint = find(MjtObjBase::mjOBJ_JOINT, "left_knuckle_joint")?;
-        let mocap = usize::try_from(model.body_mocapid()[mocap_body])
-            .map_err(|_| Error::internal("the xArm scene's mocap body is not a mocap"))?;
+        let mocap = super::scene::mocap_index(model, "mocap")?;
         let gripper_qpos = model.jnt_qposadr()[gripper_joint] as usize;
         let arm_dofs = 7;
         // The arm's joints come first in the scene, joint1..joint7, one dof each.

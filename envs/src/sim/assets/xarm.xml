@@ -1,6 +1,6 @@
 <!-- The fowm xArm 7 scene (REFERENCE.md §1). Primitives only, no shadows or reflections, so that an
      84x84 frame renders in well under a millisecond on a CPU. Task-specific bodies are spliced in at
-     the TASK_WORLDBODY marker, task-specific assets at TASK_ASSETS. -->
+     the TASK_WORLDBODY marker, task-specific assets at TASK_ASSETS, and what the hand holds at TASK_HAND. -->
 <mujoco model="fowm_xarm7">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" gravity="0 0 -9.81" integrator="implicitfast" cone="elliptic" impratio="10"/>
@@ -74,6 +74,7 @@
                     <geom type="cylinder" fromto="0 0 0 0 0 0.07" size="0.04"/>
                     <geom type="box" pos="0 0 0.08" size="0.02 0.06 0.012" rgba="0.2 0.2 0.22 1"/>
                     <site name="grasp" pos="0 0 0.16" size="0.005" rgba="1 0 0 0" group="3"/>
+                    <!--TASK_HAND-->
                     <!-- Parallel-jaw gripper: per side, a knuckle hinge (the observed gripper angle, 0 open
                          .. 0.85 closed) and a finger hinge coupled to turn back by the same angle, so the
                          pad stays parallel as in the xArm's 4-bar linkage. -->

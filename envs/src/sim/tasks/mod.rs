@@ -1,5 +1,8 @@
 //! The xArm tasks: what each adds to the scene, how it resets, observes and rewards.
 
+pub mod lift;
+pub mod peg_in_box;
+pub mod push;
 pub mod reach;
 
 use super::robot::Robot;
@@ -63,7 +66,41 @@ pub trait Task: Send {
 
     /// Whether the task is solved in the current state.
     fn is_success(&self, sim: &Sim) -> bool;
+
+    /// Called before each env step's physics (and after a reset), so that tasks can measure
+    /// their objects' displacement per step.
+    fn mark_step_start(&mut self, _sim: &Sim) {}
+
+    /// The scripted expert's action in the current state: a controller on privileged state.
+    fn expert_action(&self, sim: &Sim) -> Vec<f32>;
+
+    /// Expert action noise (standard deviation) for mixed-quality data: with it the expert
+    /// succeeds in roughly half of the episodes (measured; see docs/tasks.md).
+    fn mixed_quality_noise(&self) -> f64;
 }
+
+/// The action that moves the end effector towards `target` (world frame) by at most `max_step`
+/// metres (and at most one full step per axis), with gripper command `grip` when the task controls
+/// the gripper.
+///
+/// The target is first brought inside the workspace, so that the clamp never zeroes the move.
+pub(crate) fn move_towards(sim: &Sim, target: &Vector3<f64>, max_step: f64, grip: Option<f64>) -> Vec<f32> {
+    let workspace = sim.robot.workspace();
+    let target = target.sup(&workspace.low).inf(&workspace.high);
+    let mut error = target - sim.robot.eef(&sim.data);
+    if error.norm() > max_step {
+        error *= max_step / error.norm();
+    }
+    let mut action: Vec<f32> =
+        (error / super::robot::MOCAP_STEP).iter().map(|&e| e.clamp(-1.0, 1.0) as f32).collect();
+    if let Some(w) = grip {
+        action.push(w as f32);
+    }
+    action
+}
+
+/// The largest move of one env step.
+pub(crate) const FULL_STEP: f64 = super::robot::MOCAP_STEP * 1.7320508075688772;
 
 /// Pushes a vector's components as f32.
 pub(crate) fn push3(out: &mut Vec<f32>, v: &Vector3<f64>) {

@@ -1,10 +1,10 @@
 //! `xarm/reach`: move the end effector to a goal point above the table.
 
-use super::{push3, xyz_norm_squared, Sim, Task};
+use super::{move_towards, FULL_STEP, push3, xyz_norm_squared, Sim, Task};
 use crate::sim::robot::TABLE_CENTRE;
-use crate::sim::scene::SceneParts;
+use crate::sim::scene::{goal_marker_xml, mocap_index, SceneParts};
 use fowm_proto::Error;
-use mujoco_rs::prelude::{MjModel, MjtObjBase};
+use mujoco_rs::prelude::MjModel;
 use nalgebra::Vector3;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -45,21 +45,11 @@ impl Task for Reach {
     }
 
     fn scene(&self) -> SceneParts {
-        SceneParts {
-            assets: String::new(),
-            worldbody: r#"<body name="goal" mocap="true" pos="1.55 0.287 0.58">
-      <geom type="sphere" size="0.02" rgba="0.9 0.1 0.1 1" contype="0" conaffinity="0"/>
-    </body>"#
-                .into(),
-        }
+        SceneParts { worldbody: goal_marker_xml("goal", r#"type="sphere" size="0.02""#), ..SceneParts::default() }
     }
 
     fn bind(&mut self, model: &MjModel) -> Result<(), Error> {
-        let body = model
-            .name_to_id(MjtObjBase::mjOBJ_BODY, "goal")
-            .ok_or_else(|| Error::internal("reach scene has no goal body"))?;
-        self.goal_mocap = usize::try_from(model.body_mocapid()[body])
-            .map_err(|_| Error::internal("reach goal is not a mocap body"))?;
+        self.goal_mocap = mocap_index(model, "goal")?;
         Ok(())
     }
 
@@ -94,6 +84,14 @@ impl Task for Reach {
 
     fn is_success(&self, sim: &Sim) -> bool {
         (sim.robot.eef(&sim.data) - self.goal(sim)).norm() <= SUCCESS_DISTANCE
+    }
+
+    fn mixed_quality_noise(&self) -> f64 {
+        1.0
+    }
+
+    fn expert_action(&self, sim: &Sim) -> Vec<f32> {
+        move_towards(sim, &self.goal(sim), FULL_STEP, None)
     }
 }
 

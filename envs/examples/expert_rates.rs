@@ -1,0 +1,34 @@
+//! Success rates and returns of the scripted experts, per task.
+//!
+//! `cargo run --release -p fowm-envs --example expert_rates -- [EPISODES] [NOISE] [TASK|all] [SEED_OFFSET]`
+//! NOISE is the action noise's standard deviation (0 for the plain expert). "final" counts episodes
+//! whose last step reports success, "any" those that succeed at some step.
+
+use fowm_envs::sim::ScriptedExpert;
+use fowm_envs::{make_xarm, task_ids, Env, InfoValue};
+fn main() {
+    let episodes: u64 = std::env::args().nth(1).map(|s| s.parse().unwrap()).unwrap_or(20);
+    let noise: f64 = std::env::args().nth(2).map(|s| s.parse().unwrap()).unwrap_or(0.0);
+    let only = std::env::args().nth(3).filter(|s| s != "all");
+    let offset: u64 = std::env::args().nth(4).map(|s| s.parse().unwrap()).unwrap_or(0);
+    for task in task_ids() {
+        if only.as_deref().is_some_and(|o| o != task) { continue; }
+        let mut env = make_xarm(task).unwrap();
+        let mut expert = ScriptedExpert::new(noise, 1);
+        let (mut final_ok, mut any_ok, mut ret) = (0, 0, 0.0);
+        for ep in 0..episodes {
+            env.reset(Some(ep + offset)).unwrap();
+            let mut any = false;
+            loop {
+                let a = expert.act(&env);
+                let s = env.step(&a).unwrap();
+                ret += s.reward;
+                let ok = matches!(s.info.get("is_success"), Some(InfoValue::Bool(true)));
+                any |= ok;
+                if s.truncated { final_ok += ok as u32; break; }
+            }
+            any_ok += any as u32;
+        }
+        println!("{task:28} final {:5.1}%  any {:5.1}%  mean return {:8.2}", 100.0 * final_ok as f64 / episodes as f64, 100.0 * any_ok as f64 / episodes as f64, ret / episodes as f64);
+    }
+}
