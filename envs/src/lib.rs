@@ -3,6 +3,7 @@
 //! - [`Env`]: the one trait for in-process and remote envs (gymnasium semantics);
 //! - spaces, observations and errors: the wire types of `fowm-proto`, re-exported;
 //! - [`registry`]: task ids and `make`;
+//! - [`wrappers`]: action repeat and frame stacking for any env;
 //! - [`sim`] (feature `sim`, on by default): the MuJoCo xArm tasks.
 //!
 //! Without the `sim` feature the crate has no heavy dependency, so clients can use the API alone.
@@ -11,12 +12,13 @@ pub mod env;
 pub mod registry;
 #[cfg(feature = "sim")]
 pub mod sim;
+pub mod wrappers;
 
 pub use env::{clip_action, Env};
 pub use fowm_proto::{
-    Array, ArrayData, BoxSpace, DType, DictSpace, EnvSpec, Error, ErrorCode, Info, InfoValue, Observation,
-    ResetOutcome, Space, StepOutcome,
+    Array, ArrayData, BoxSpace, DType, DictSpace, EnvOptions, EnvSpec, Error, ErrorCode, Info, InfoValue, ObsMode,
+    Observation, ResetOutcome, Space, StepOutcome,
 };
-pub use registry::{make, task_ids};
+pub use registry::{make, make_with, task_ids};
 #[cfg(feature = "sim")]
-pub use registry::make_xarm;
+pub use registry::{make_xarm, make_xarm_with};

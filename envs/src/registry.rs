@@ -1,7 +1,7 @@
 //! The task registry: task ids and how to make an env of each.
 
 use crate::env::Env;
-use fowm_proto::{Error, ErrorCode};
+use fowm_proto::{EnvOptions, Error, ErrorCode};
 
 /// Every registered task id.
 pub fn task_ids() -> Vec<&'static str> {
@@ -17,11 +17,25 @@ pub fn task_ids() -> Vec<&'static str> {
     }
 }
 
-/// Makes an env of a registered task.
+/// Makes an env of a registered task with the default options (state observations).
 pub fn make(task: &str) -> Result<Box<dyn Env>, Error> {
+    make_with(task, &EnvOptions::default())
+}
+
+/// Makes an env of a registered task with `options` (observations, action repeat, frame stack).
+pub fn make_with(task: &str, options: &EnvOptions) -> Result<Box<dyn Env>, Error> {
+    options.validate()?;
     #[cfg(feature = "sim")]
     {
-        Ok(Box::new(make_xarm(task)?))
+        use crate::wrappers::{ActionRepeat, FrameStack};
+        let mut env: Box<dyn Env> = Box::new(make_xarm_with(task, options)?);
+        if options.action_repeat > 1 {
+            env = Box::new(ActionRepeat::new(env, options.action_repeat));
+        }
+        if options.frame_stack > 1 {
+            env = Box::new(FrameStack::new(env, options.frame_stack));
+        }
+        Ok(env)
     }
     #[cfg(not(feature = "sim"))]
     {
@@ -29,9 +43,16 @@ pub fn make(task: &str) -> Result<Box<dyn Env>, Error> {
     }
 }
 
-/// Makes a simulated xArm env of a registered task (with access to its simulation and expert).
+/// Makes a simulated xArm env of a registered task observing its state vector (with access to its
+/// simulation and expert).
 #[cfg(feature = "sim")]
 pub fn make_xarm(task: &str) -> Result<crate::sim::XarmEnv, Error> {
+    make_xarm_with(task, &EnvOptions::default())
+}
+
+/// As [`make_xarm`], observing as `options` say (action repeat and frame stack are not applied).
+#[cfg(feature = "sim")]
+pub fn make_xarm_with(task: &str, options: &EnvOptions) -> Result<crate::sim::XarmEnv, Error> {
     use crate::sim::tasks::{lift::Lift, peg_in_box::PegInBox, push, reach::Reach, Task};
     let task: Box<dyn Task> = match task {
         "xarm/reach" => Box::new(Reach::new()),
@@ -43,7 +64,7 @@ pub fn make_xarm(task: &str) -> Result<crate::sim::XarmEnv, Error> {
             None => return Err(unknown_task(other)),
         },
     };
-    crate::sim::XarmEnv::new(task)
+    crate::sim::XarmEnv::with_observations(task, options.obs, options.image_size as usize)
 }
 
 fn unknown_task(task: &str) -> Error {

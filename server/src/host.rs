@@ -5,7 +5,7 @@
 //! env is caught: that request gets an `internal` error, the instance is marked crashed (every later
 //! request but `close` gets the same error), and every other instance carries on.
 
-use fowm_envs::{ArrayData, Env, EnvSpec, Error, ErrorCode};
+use fowm_envs::{ArrayData, Env, EnvOptions, EnvSpec, Error, ErrorCode};
 use fowm_proto::{decode, encode, EnvOp, Empty, ResetRequest, StepRequest};
 use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -41,9 +41,9 @@ impl Host {
         Self::default()
     }
 
-    /// Makes an instance of `task` and starts its worker; returns its id and spec.
-    pub fn make(&self, task: &str) -> Result<(u64, EnvSpec), Error> {
-        let env = catch_unwind(|| fowm_envs::make(task))
+    /// Makes an instance of `task` with `options` and starts its worker; returns its id and spec.
+    pub fn make(&self, task: &str, options: &EnvOptions) -> Result<(u64, EnvSpec), Error> {
+        let env = catch_unwind(|| fowm_envs::make_with(task, options))
             .map_err(|p| Error::internal(format!("making {task:?} panicked: {}", panic_message(&p))))??;
         let spec = env.spec().clone();
         let id = self.next_id.fetch_add(1, Ordering::Relaxed) + 1;
@@ -201,8 +201,8 @@ mod tests {
     #[test]
     fn instances_step_independently_and_close() {
         let host = Host::new();
-        let (a, spec) = host.make("xarm/reach").unwrap();
-        let (b, _) = host.make("xarm/reach").unwrap();
+        let (a, spec) = host.make("xarm/reach", &EnvOptions::default()).unwrap();
+        let (b, _) = host.make("xarm/reach", &EnvOptions::default()).unwrap();
         assert_ne!(a, b);
         assert_eq!(spec.task, "xarm/reach");
         run(&host, a, EnvOp::Reset, encode(&ResetRequest { seed: Some(1) })).unwrap();
@@ -224,10 +224,10 @@ mod tests {
     #[test]
     fn unknown_tasks_and_bad_action_dtypes_are_named() {
         let host = Host::new();
-        let err = host.make("xarm/dance").unwrap_err();
+        let err = host.make("xarm/dance", &EnvOptions::default()).unwrap_err();
         assert_eq!(err.code, ErrorCode::UnknownTask);
         assert!(err.message.contains("xarm/reach"), "{}", err.message);
-        let (id, _) = host.make("xarm/reach").unwrap();
+        let (id, _) = host.make("xarm/reach", &EnvOptions::default()).unwrap();
         run(&host, id, EnvOp::Reset, vec![]).unwrap();
         let u8_action = Array::from_u8(vec![3], vec![0, 0, 0]).unwrap();
         let err = run(&host, id, EnvOp::Step, encode(&StepRequest { action: u8_action })).unwrap_err();

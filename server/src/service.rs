@@ -143,7 +143,7 @@ impl Router {
             }
             ServerOp::Make => {
                 let request: MakeRequest = decode(body, "make request")?;
-                let (env_id, spec) = self.host.make(&request.task)?;
+                let (env_id, spec) = self.host.make(&request.task, &request.options)?;
                 Ok(encode(&MakeReply { env_id, spec }))
             }
         }

@@ -33,7 +33,7 @@ mod tests {
 
     #[test]
     fn bodies_are_named_maps() {
-        let bytes = encode(&MakeRequest { task: "xarm/reach".into() });
+        let bytes = encode(&MakeRequest { task: "xarm/reach".into(), options: Default::default() });
         // fixmap of 1, fixstr "task"
         assert_eq!(&bytes[..6], &[0x81, 0xa4, b't', b'a', b's', b'k']);
         let back: MakeRequest = decode(&bytes, "make request").unwrap();

@@ -58,11 +58,65 @@ pub struct EnvSpec {
     pub step_seconds: f64,
 }
 
+/// What an env observes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObsMode {
+    /// The task's full state vector (`"state"`, float32).
+    #[default]
+    State,
+    /// The camera image (`"rgb"`, uint8, 3×H×W).
+    Rgb,
+    /// The camera image and the robot's state (`"rgb"` and `"state"`: end-effector xyz, gripper angle).
+    All,
+}
+
+/// Make-time options of an env instance.
+#[derive(Clone, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvOptions {
+    pub obs: ObsMode,
+    /// Side of the square camera image, in pixels.
+    pub image_size: u32,
+    /// Each step applies the action this many times (rewards summed).
+    pub action_repeat: u32,
+    /// Observations stack the last this-many frames along their first axis.
+    pub frame_stack: u32,
+}
+
+impl Default for EnvOptions {
+    fn default() -> Self {
+        Self { obs: ObsMode::State, image_size: 84, action_repeat: 1, frame_stack: 1 }
+    }
+}
+
+impl EnvOptions {
+    pub const MAX_IMAGE_SIZE: u32 = 1024;
+    pub const MAX_ACTION_REPEAT: u32 = 50;
+    pub const MAX_FRAME_STACK: u32 = 16;
+
+    /// Checks every option's range; the error names the option and its allowed range.
+    pub fn validate(&self) -> Result<(), crate::Error> {
+        let check = |name: &str, value: u32, max: u32| {
+            if (1..=max).contains(&value) {
+                Ok(())
+            } else {
+                Err(crate::Error::bad_request(format!("{name} = {value} is out of range 1..={max}")))
+            }
+        };
+        check("image_size", self.image_size, Self::MAX_IMAGE_SIZE)?;
+        check("action_repeat", self.action_repeat, Self::MAX_ACTION_REPEAT)?;
+        check("frame_stack", self.frame_stack, Self::MAX_FRAME_STACK)
+    }
+}
+
 /// `make`: create an env instance of a task.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MakeRequest {
     pub task: String,
+    #[serde(default)]
+    pub options: EnvOptions,
 }
 
 /// Reply to `make`: the new instance's id and spec.

@@ -2,7 +2,9 @@
 
 use crate::remote_env::RemoteEnv;
 use crate::session::SessionOptions;
-use fowm_proto::{decode, encode, Error, ErrorCode, Keys, MakeReply, MakeRequest, ServerInfo, ServerOp, DEFAULT_NAMESPACE};
+use fowm_proto::{
+    decode, encode, EnvOptions, Error, ErrorCode, Keys, MakeReply, MakeRequest, ServerInfo, ServerOp, DEFAULT_NAMESPACE,
+};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use std::time::{Duration, Instant};
@@ -86,14 +88,19 @@ impl Client {
         self.request(&self.keys.server_op(server, ServerOp::Info), &fowm_proto::Empty {}, "info reply")
     }
 
-    /// Makes an env instance of `task` on `server` (or on any server when `None`).
+    /// Makes an env instance of `task` with the default options on `server` (or on any server).
     pub fn make(&self, server: Option<&str>, task: &str) -> Result<RemoteEnv, Error> {
+        self.make_with(server, task, &EnvOptions::default())
+    }
+
+    /// Makes an env instance of `task` with `options` on `server` (or on any server when `None`).
+    pub fn make_with(&self, server: Option<&str>, task: &str, options: &EnvOptions) -> Result<RemoteEnv, Error> {
         let server = match server {
             Some(s) => s.to_owned(),
             None => self.any_server()?,
         };
-        let reply: MakeReply =
-            self.request(&self.keys.server_op(&server, ServerOp::Make), &MakeRequest { task: task.to_owned() }, "make reply")?;
+        let request = MakeRequest { task: task.to_owned(), options: options.clone() };
+        let reply: MakeReply = self.request(&self.keys.server_op(&server, ServerOp::Make), &request, "make reply")?;
         Ok(RemoteEnv::new(self.clone(), server, reply.env_id, reply.spec))
     }
 

@@ -4,10 +4,12 @@ use super::robot::{Robot, MOCAP_STEP, PHYSICS_STEPS_PER_ENV_STEP, RESET_NOISE, S
 use super::scene::compiled_model;
 use super::tasks::{Sim, Task};
 use crate::env::{clip_action, Env};
+use super::render::render_rgb;
 use fowm_proto::{
-    Array, BoxSpace, DType, EnvSpec, Error, ErrorCode, Info, InfoValue, Observation, ResetOutcome, Space,
-    StepOutcome,
+    Array, BoxSpace, DType, DictSpace, EnvSpec, Error, ErrorCode, Info, InfoValue, ObsMode, Observation,
+    ResetOutcome, Space, StepOutcome,
 };
+use std::collections::BTreeMap;
 use mujoco_rs::prelude::MjData;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -22,31 +24,59 @@ pub struct XarmEnv {
     sim: Sim,
     spec: EnvSpec,
     action_space: BoxSpace,
+    obs_mode: ObsMode,
+    image_size: usize,
     rng: ChaCha8Rng,
     steps: u32,
     in_episode: bool,
 }
 
+/// Length of the robot state of `all` observations: end-effector xyz (world) and gripper angle.
+pub const ROBOT_STATE_DIM: usize = 4;
+
 impl XarmEnv {
-    /// Builds the scene of `task` (compiled once per process and shared) and a fresh simulation.
-    pub fn new(mut task: Box<dyn Task>) -> Result<Self, Error> {
+    /// Builds the scene of `task` (compiled once per process and shared) and a fresh simulation,
+    /// observing the task's state vector.
+    pub fn new(task: Box<dyn Task>) -> Result<Self, Error> {
+        Self::with_observations(task, ObsMode::State, 84)
+    }
+
+    /// As [`XarmEnv::new`], observing `obs_mode` with `image_size`² camera images.
+    pub fn with_observations(mut task: Box<dyn Task>, obs_mode: ObsMode, image_size: usize) -> Result<Self, Error> {
         let model = compiled_model(&task.scene())?;
         task.bind(&model)?;
         let robot = Robot::new(&model)?;
         let data = MjData::try_new(model).map_err(|e| Error::internal(format!("MuJoCo data allocation failed: {e}")))?;
         let action_dims = if task.controls_gripper() { 4 } else { 3 };
         let action_space = BoxSpace::uniform(DType::Float32, vec![action_dims], -1.0, 1.0);
-        let observation_space =
-            BoxSpace::uniform(DType::Float32, vec![task.state_dim()], f64::NEG_INFINITY, f64::INFINITY);
+        let state_space = |n| Space::Box(BoxSpace::uniform(DType::Float32, vec![n], f64::NEG_INFINITY, f64::INFINITY));
+        let rgb_space = Space::Box(BoxSpace::uniform(DType::Uint8, vec![3, image_size, image_size], 0.0, 255.0));
+        let observation_space = match obs_mode {
+            ObsMode::State => state_space(task.state_dim()),
+            ObsMode::Rgb => rgb_space,
+            ObsMode::All => Space::Dict(DictSpace {
+                spaces: BTreeMap::from([("rgb".to_owned(), rgb_space), ("state".to_owned(), state_space(ROBOT_STATE_DIM))]),
+            }),
+        };
         let spec = EnvSpec {
             task: task.id().to_owned(),
-            observation_space: Space::Box(observation_space),
+            observation_space,
             action_space: Space::Box(action_space.clone()),
             max_episode_steps: EPISODE_STEPS,
             step_seconds: STEP_SECONDS,
         };
         let rng = ChaCha8Rng::seed_from_u64(rand::rng().random());
-        Ok(Self { task, sim: Sim::new(data, robot), spec, action_space, rng, steps: 0, in_episode: false })
+        Ok(Self {
+            task,
+            sim: Sim::new(data, robot),
+            spec,
+            action_space,
+            obs_mode,
+            image_size,
+            rng,
+            steps: 0,
+            in_episode: false,
+        })
     }
 
     /// The simulation (for tests and tools that inspect or construct states).
@@ -62,11 +92,33 @@ impl XarmEnv {
         self.task.as_ref()
     }
 
-    /// The current state observation.
-    pub fn observation(&self) -> Observation {
+    /// The task's full state vector (privileged in pixel modes).
+    pub fn task_state(&self) -> Vec<f32> {
         let mut state = Vec::with_capacity(self.task.state_dim());
         self.task.observe(&self.sim, &mut state);
-        Observation::single("state", Array::from_f32(state))
+        state
+    }
+
+    /// The camera image of the current state, 3×H×W.
+    pub fn render(&self, size: usize) -> Result<Array, Error> {
+        let pixels = render_rgb(&self.sim.data, size)?;
+        Ok(Array::from_u8(vec![3, size, size], pixels).expect("render_rgb returns 3×size×size bytes"))
+    }
+
+    /// The current observation in this env's mode.
+    pub fn observation(&self) -> Result<Observation, Error> {
+        Ok(match self.obs_mode {
+            ObsMode::State => Observation::single("state", Array::from_f32(self.task_state())),
+            ObsMode::Rgb => Observation::single("rgb", self.render(self.image_size)?),
+            ObsMode::All => {
+                let eef = self.sim.robot.eef(&self.sim.data);
+                let gripper = self.sim.robot.gripper_angle(&self.sim.data);
+                let robot = vec![eef.x as f32, eef.y as f32, eef.z as f32, gripper as f32];
+                let mut obs = Observation::single("rgb", self.render(self.image_size)?);
+                obs.insert("state", Array::from_f32(robot));
+                obs
+            }
+        })
     }
 
     /// The task's scripted expert action in the current state.
@@ -106,7 +158,7 @@ impl Env for XarmEnv {
         self.task.mark_step_start(sim);
         self.steps = 0;
         self.in_episode = true;
-        Ok(ResetOutcome { obs: self.observation(), info: self.info() })
+        Ok(ResetOutcome { obs: self.observation()?, info: self.info() })
     }
 
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
@@ -131,7 +183,7 @@ impl Env for XarmEnv {
         let truncated = self.steps >= EPISODE_STEPS;
         self.in_episode = !truncated;
         Ok(StepOutcome {
-            obs: self.observation(),
+            obs: self.observation()?,
             reward: self.task.reward(&self.sim, &action),
             terminated: false,
             truncated,

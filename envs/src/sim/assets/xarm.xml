@@ -7,8 +7,8 @@
   <size memory="4M"/>
 
   <visual>
-    <headlight ambient="0.1 0.1 0.1" diffuse="0 0 0" specular="0 0 0"/>
-    <quality shadowsize="0"/>
+    <headlight active="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
     <global offwidth="1024" offheight="1024"/>
   </visual>
 
@@ -32,13 +32,13 @@
   </asset>
 
   <worldbody>
-    <light name="key" directional="true" castshadow="false" pos="1.5 0.3 3" dir="0 0 -1" diffuse="0.3 0.3 0.3" specular="0 0 0"/>
+    <light name="key" directional="true" castshadow="false" pos="1.5 0.3 3" dir="0 0 -1" ambient="0.1 0.1 0.1" diffuse="0.3 0.3 0.3" specular="0 0 0"/>
     <light name="fill0" directional="true" castshadow="false" pos="0 -2 2" dir="0.5 1 -1" diffuse="0.15 0.15 0.15" specular="0 0 0"/>
     <light name="fill1" directional="true" castshadow="false" pos="3 2 2" dir="-1 -0.5 -1" diffuse="0.15 0.15 0.15" specular="0 0 0"/>
     <light name="fill2" directional="true" castshadow="false" pos="0 2 2" dir="0.5 -1 -1" diffuse="0.15 0.15 0.15" specular="0 0 0"/>
     <camera name="camera0" pos="0.9559 1.0 1.1" euler="-1.1 -0.6 3.4" fovy="50"/>
 
-    <geom name="floor" type="plane" size="3 3 0.1" material="floor"/>
+    <geom name="floor" type="plane" size="3 3 1" material="floor"/>
     <geom name="table" type="box" pos="1.5 0.075 0.3425" size="0.3 0.6 0.2" material="table"/>
     <geom name="pedestal" type="box" pos="1.09 0.28 0.3275" size="0.12 0.12 0.3275" material="pedestal" contype="0" conaffinity="0"/>
 
