@@ -34,8 +34,8 @@ mod tests {
     #[test]
     fn bodies_are_named_maps() {
         let bytes = encode(&MakeRequest { task: "xarm/reach".into(), options: Default::default() });
-        // fixmap of 1, fixstr "task"
-        assert_eq!(&bytes[..6], &[0x81, 0xa4, b't', b'a', b's', b'k']);
+        // fixmap of 2 (task, options), fixstr "task"
+        assert_eq!(&bytes[..6], &[0x82, 0xa4, b't', b'a', b's', b'k']);
         let back: MakeRequest = decode(&bytes, "make request").unwrap();
         assert_eq!(back.task, "xarm/reach");
     }
