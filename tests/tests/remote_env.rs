@@ -133,3 +133,23 @@ fn sigterm_stops_the_server_cleanly() {
     let status = server.terminate();
     assert!(status.success(), "{status:?}");
 }
+
+#[test]
+fn remote_pixels_match_in_process_bit_for_bit() {
+    use fowm_envs::{EnvOptions, ObsMode};
+    let server = ServerProcess::start();
+    let client = server.client();
+    let options = EnvOptions { obs: ObsMode::All, image_size: 64, action_repeat: 2, frame_stack: 2 };
+    let mut remote = client.make_with(None, "xarm/push-sphere-obstacle", &options).unwrap();
+    let mut local = fowm_envs::make_with("xarm/push-sphere-obstacle", &options).unwrap();
+    assert_eq!(remote.spec(), local.spec());
+    assert_eq!(remote.reset(Some(11)).unwrap(), local.reset(Some(11)).unwrap());
+    for i in 0..5 {
+        let action = [0.3, -0.2 * i as f32, 0.1];
+        assert_eq!(remote.step(&action).unwrap(), local.step(&action).unwrap(), "step {i}");
+    }
+    let bad = EnvOptions { image_size: 5000, ..Default::default() };
+    let err = client.make_with(None, "xarm/reach", &bad).err().unwrap();
+    assert_eq!(err.code, ErrorCode::BadRequest);
+    assert!(err.message.contains("image_size"), "{}", err.message);
+}

@@ -18,11 +18,12 @@ class FowmEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, client: Client, task: str, server: str | None = None, seed: int | None = None):
+    def __init__(self, client: Client, task: str, server: str | None = None, seed: int | None = None,
+                 options: dict | None = None):
         super().__init__()
         self._client = client
         self._server = server or client.any_server()
-        reply = client.request(client.keys.server_op(self._server, "make"), {"task": task})
+        reply = client.request(client.keys.server_op(self._server, "make"), {"task": task, "options": options or {}})
         self.env_id = int(reply["env_id"])
         self._closed = False
         self.spec_wire = reply["spec"]
@@ -90,6 +91,10 @@ def _check_seed(seed: int | None) -> int | None:
 def make(
     task: str,
     *,
+    obs: str = "state",
+    image_size: int = 84,
+    action_repeat: int = 1,
+    frame_stack: int = 1,
     connect: str | None = None,
     seed: int | None = None,
     namespace: str = DEFAULT_NAMESPACE,
@@ -98,8 +103,14 @@ def make(
 ) -> FowmEnv:
     """A gymnasium.Env of `task` (e.g. "xarm/reach") on the fowm server at `connect`.
 
-    `seed` seeds the first reset that is called without one; `server` picks a server by name when
-    several share the namespace; `timeout` (seconds) bounds every request.
+    `obs` is "state" (the task's state vector), "rgb" (a 3×image_size×image_size uint8 image) or
+    "all" (a Dict of both: rgb and the 4-float robot state); `action_repeat` applies each action that
+    many times; `frame_stack` stacks the last frames along the first axis. `seed` seeds the first
+    reset that is called without one; `server` picks a server by name when several share the
+    namespace; `timeout` (seconds) bounds every request.
     """
+    if obs not in ("state", "rgb", "all"):
+        raise ValueError(f"obs must be 'state', 'rgb' or 'all', got {obs!r}")
+    options = {"obs": obs, "image_size": int(image_size), "action_repeat": int(action_repeat), "frame_stack": int(frame_stack)}
     client = shared_client(connect or DEFAULT_ENDPOINT, namespace, timeout)
-    return FowmEnv(client, task, server=server, seed=seed)
+    return FowmEnv(client, task, server=server, seed=seed, options=options)
