@@ -9,8 +9,10 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 
 /// Host fowm environments over zenoh.
 #[derive(Debug, Parser)]
-#[command(name = "fowm-server", version)]
+#[command(name = "fowm-server", version, args_conflicts_with_subcommands = true)]
 pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
     /// Endpoint to listen on (repeatable) [default: tcp/127.0.0.1:7447, unless --mode client]
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
@@ -29,6 +31,13 @@ pub struct Cli {
     /// Find peers by UDP multicast scouting
     #[arg(long)]
     pub multicast_scouting: bool,
+}
+
+/// Subcommands; without one, the server serves.
+#[derive(Debug, clap::Subcommand)]
+pub enum Command {
+    /// Render a task's first frame (.png) or a scripted-expert episode (.gif)
+    Render(crate::snapshot::RenderArgs),
 }
 
 fn parse_mode(s: &str) -> Result<Mode, String> {

@@ -2,11 +2,13 @@
 //!
 //! - [`host`]: the env instances, one isolated worker thread each;
 //! - [`service`]: the zenoh session, queryable, liveliness token and query routing;
-//! - [`cli`]: the command line of the `fowm-server` binary.
+//! - [`cli`]: the command line of the `fowm-server` binary;
+//! - [`snapshot`]: `fowm-server render`, frames and expert episodes as PNG and GIF files.
 
 pub mod cli;
 pub mod host;
 pub mod service;
+pub mod snapshot;
 
 pub use host::Host;
 pub use service::{Server, ServerConfig};

@@ -1,7 +1,7 @@
 //! `fowm-server`: serve environments until SIGINT or SIGTERM.
 
 use clap::Parser;
-use fowm_server::cli::Cli;
+use fowm_server::cli::{Cli, Command};
 use fowm_server::Server;
 use signal_hook::consts::{SIGINT, SIGTERM};
 use std::io::Write;
@@ -15,6 +15,18 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if let Some(Command::Render(args)) = &cli.command {
+        return match fowm_server::snapshot::render(args) {
+            Ok(summary) => {
+                println!("{summary}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("fowm-server render: {e}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     let config = cli.config();
     let mut signals = match signal_hook::iterator::Signals::new([SIGINT, SIGTERM]) {
         Ok(s) => s,

@@ -1,0 +1,63 @@
+"""Every task in every observation mode is a well-formed gymnasium env, served by a real server."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import fowm
+
+TASKS = [
+    "xarm/reach", "xarm/push", "xarm/lift", "xarm/pick", "xarm/peg_in_box",
+    "xarm/push-cube", "xarm/push-cube-bright", "xarm/push-cube-obstacle",
+    "xarm/push-sphere", "xarm/push-sphere-bright", "xarm/push-sphere-obstacle",
+    "xarm/push-cylinder", "xarm/push-cylinder-bright", "xarm/push-cylinder-obstacle",
+]
+STATE_DIMS = {"xarm/reach": 14, "xarm/lift": 28, "xarm/pick": 28}
+
+
+def make(server, task, **kwargs):
+    return fowm.make(task, connect=server.endpoint, namespace=server.namespace, **kwargs)
+
+
+def test_the_server_lists_exactly_these_tasks(server):
+    client = fowm.Client(server.endpoint, server.namespace)
+    assert sorted(client.info(server.name)["tasks"]) == sorted(TASKS)
+    client.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("obs", ["state", "rgb", "all"])
+def test_check_env(server, task, obs):
+    with make(server, task, obs=obs, image_size=32) as env:
+        check_env(env, skip_render_check=True)
+        if obs == "state":
+            assert env.observation_space.shape == (STATE_DIMS.get(task, 35),)
+        elif obs == "rgb":
+            assert env.observation_space == gym.spaces.Box(0, 255, (3, 32, 32), np.uint8)
+        else:
+            assert set(env.observation_space.spaces) == {"rgb", "state"}
+            assert env.observation_space["state"].shape == (4,)
+        action_dims = 4 if task in ("xarm/lift", "xarm/pick") else 3
+        assert env.action_space == gym.spaces.Box(-1.0, 1.0, (action_dims,), np.float32)
+
+
+def test_action_repeat_and_frame_stack(server):
+    with make(server, "xarm/push", obs="rgb", image_size=48, action_repeat=2, frame_stack=3) as env:
+        assert env.max_episode_steps == 25
+        assert env.observation_space.shape == (9, 48, 48)
+        obs, _ = env.reset(seed=0)
+        np.testing.assert_array_equal(obs[0:3], obs[6:9])
+        obs, *_ = env.step(np.array([1.0, 0.0, 0.0], np.float32))
+        assert obs.shape == (9, 48, 48)
+
+
+def test_bad_options_name_the_option(server):
+    with pytest.raises(fowm.BadRequest, match="image_size"):
+        make(server, "xarm/reach", obs="rgb", image_size=0)
+    with pytest.raises(fowm.BadRequest, match="frame_stack"):
+        make(server, "xarm/reach", frame_stack=99)
+    with pytest.raises(ValueError, match="obs"):
+        make(server, "xarm/reach", obs="depth")
