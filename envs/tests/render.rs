@@ -128,3 +128,23 @@ fn bad_image_sizes_are_rejected_by_name() {
         assert!(err.message.contains("image_size"), "{}", err.message);
     }
 }
+
+#[test]
+fn a_batch_renders_exactly_what_single_renders_do() {
+    use fowm_envs::sim::render::{render_rgb, render_rgb_batch};
+    let mut envs: Vec<XarmEnv> = (0..6).map(|_| fowm_envs::make_xarm("xarm/push-sphere").unwrap()).collect();
+    for (seed, env) in envs.iter_mut().enumerate() {
+        env.reset(Some(seed as u64)).unwrap();
+    }
+    let datas: Vec<_> = envs.iter().map(|e| &e.sim().data).collect();
+    let batched = render_rgb_batch(&datas, 84).unwrap();
+    assert_eq!(batched.len(), 6);
+    for (i, data) in datas.iter().enumerate() {
+        assert_eq!(batched[i], render_rgb(data, 84).unwrap(), "env {i}");
+    }
+    assert_ne!(batched[0], batched[1], "different seeds, different images");
+    // More views than one buffer holds (12 × 12 at 84 px) split into several reads.
+    let many: Vec<_> = (0..150).map(|i| datas[i % 6]).collect();
+    let images = render_rgb_batch(&many, 84).unwrap();
+    assert_eq!(images[149], batched[149 % 6]);
+}

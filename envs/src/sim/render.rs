@@ -2,11 +2,12 @@
 //!
 //! Envs send a snapshot of their state (joint positions and mocap poses) to the render thread,
 //! which poses its own copy of the model's data, draws the fixed camera's view and sends back the
-//! pixels. One thread and one GL context serve every env of the process; the thread keeps one
-//! renderer per (model, image size).
+//! pixels. One thread and one GL context serve every env of the process. Requests that queue up
+//! while the thread is busy form a batch: each view is drawn into its own viewport of one offscreen
+//! buffer per model, and the batch's pixels come back with one read.
 
 use fowm_proto::Error;
-use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase, MjvCamera};
+use mujoco_rs::prelude::{MjData, MjModel, MjrContext, MjrRectangle, MjtObjBase, MjvCamera, MjvOption, MjvPerturb, MjvScene};
 use mujoco_rs::renderer::MjRenderer;
 use std::collections::HashMap;
 use std::sync::mpsc;
@@ -32,18 +33,28 @@ impl Snapshot {
 
 struct Request {
     model: Arc<MjModel>,
-    snapshot: Snapshot,
+    snapshots: Vec<Snapshot>,
     size: usize,
-    reply: mpsc::Sender<Result<Vec<u8>, Error>>,
+    reply: mpsc::Sender<Result<Vec<Vec<u8>>, Error>>,
 }
 
 /// Renders `data`'s state from the agent camera as `size`×`size` RGB, channels first (3×H×W).
 pub fn render_rgb(data: &MjData<Arc<MjModel>>, size: usize) -> Result<Vec<u8>, Error> {
+    Ok(render_rgb_batch(&[data], size)?.pop().expect("one image per snapshot"))
+}
+
+/// Renders several states of one model in one batch (one pixel read), each as [`render_rgb`] does.
+pub fn render_rgb_batch(datas: &[&MjData<Arc<MjModel>>], size: usize) -> Result<Vec<Vec<u8>>, Error> {
     if size == 0 || size > MAX_IMAGE_SIZE {
         return Err(Error::bad_request(format!("image size {size} must be in 1..={MAX_IMAGE_SIZE}")));
     }
+    let Some(first) = datas.first() else { return Ok(Vec::new()) };
+    let model = first.model_clone();
+    if datas.iter().any(|d| !Arc::ptr_eq(&d.model_clone(), &model)) {
+        return Err(Error::internal("a render batch must share one model"));
+    }
     let (reply, result) = mpsc::channel();
-    let request = Request { model: data.model_clone(), snapshot: Snapshot::of(data), size, reply };
+    let request = Request { model, snapshots: datas.iter().map(|d| Snapshot::of(d)).collect(), size, reply };
     render_thread()?
         .lock()
         .unwrap_or_else(|p| p.into_inner())
@@ -68,60 +79,140 @@ fn render_thread() -> Result<&'static Mutex<mpsc::Sender<Request>>, Error> {
         .map_err(|e| Error::internal(e.clone()))
 }
 
-/// A renderer and a scratch copy of the data for one model at one size.
-struct View {
-    renderer: MjRenderer,
+/// Side of each model context's offscreen buffer (`<global offwidth offheight>` in the MJCF): a
+/// batch tiles as many views as fit.
+const BUFFER_SIDE: usize = MAX_IMAGE_SIZE;
+
+/// What the render thread keeps per model: its GPU context (in the one GL context), a scene, and
+/// a scratch copy of the data to pose.
+struct ModelView {
+    context: MjrContext,
+    scene: MjvScene,
     data: MjData<Arc<MjModel>>,
+    camera: MjvCamera,
+    option: MjvOption,
 }
 
+/// The render thread: takes every queued request, draws each into its own viewport of one
+/// offscreen buffer per (model, size) group, and reads each group's pixels back at once.
 fn serve(requests: mpsc::Receiver<Request>) {
-    let mut views: HashMap<(usize, usize), View> = HashMap::new();
-    for request in requests {
-        let key = (Arc::as_ptr(&request.model) as usize, request.size);
-        let result = match views.entry(key) {
-            std::collections::hash_map::Entry::Occupied(e) => Ok(e.into_mut()),
-            std::collections::hash_map::Entry::Vacant(e) => new_view(&request.model, request.size).map(|v| e.insert(v)),
+    // The first model's renderer creates the process's GL context and keeps it current on this
+    // thread; it is never dropped, so that the model contexts below stay valid.
+    let mut gl: Option<MjRenderer> = None;
+    let mut views: HashMap<usize, ModelView> = HashMap::new();
+    while let Ok(first) = requests.recv() {
+        let mut batch = vec![first];
+        batch.extend(requests.try_iter());
+        let mut groups: Vec<(usize, usize, Vec<Request>)> = Vec::new();
+        for request in batch {
+            let key = (Arc::as_ptr(&request.model) as usize, request.size);
+            match groups.iter_mut().find(|(m, s, _)| (*m, *s) == key) {
+                Some((_, _, group)) => group.push(request),
+                None => groups.push((key.0, key.1, vec![request])),
+            }
         }
-        .and_then(|view| draw(view, &request.snapshot, request.size));
-        let _ = request.reply.send(result);
-    }
-}
-
-fn new_view(model: &Arc<MjModel>, size: usize) -> Result<View, Error> {
-    let camera = model
-        .name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA)
-        .ok_or_else(|| Error::internal(format!("the scene has no camera {CAMERA:?}")))?;
-    let mut renderer = MjRenderer::builder()
-        .width(size as u32)
-        .height(size as u32)
-        .build(model)
-        .map_err(|e| Error::internal(format!("offscreen rendering is unavailable (EGL): {e}")))?;
-    renderer.set_camera(MjvCamera::new_fixed(camera));
-    Ok(View { renderer, data: MjData::new(model.clone()) })
-}
-
-fn draw(view: &mut View, snapshot: &Snapshot, size: usize) -> Result<Vec<u8>, Error> {
-    let data = &mut view.data;
-    data.qpos_mut().copy_from_slice(&snapshot.qpos);
-    data.mocap_pos_mut().copy_from_slice(&snapshot.mocap_pos);
-    data.mocap_quat_mut().copy_from_slice(&snapshot.mocap_quat);
-    data.kinematics();
-    data.camlight();
-    let failed = |e: mujoco_rs::renderer::RendererError| Error::internal(format!("rendering failed: {e}"));
-    view.renderer.sync_data(data).map_err(failed)?;
-    view.renderer.render().map_err(failed)?;
-    let hwc = view.renderer.rgb_flat().ok_or_else(|| Error::internal("the renderer produced no RGB image"))?;
-    Ok(to_channels_first(hwc, size))
-}
-
-/// Rearranges row-major H×W×3 pixels into 3×H×W.
-fn to_channels_first(hwc: &[u8], size: usize) -> Vec<u8> {
-    let plane = size * size;
-    let mut chw = vec![0u8; 3 * plane];
-    for (i, pixel) in hwc.chunks_exact(3).take(plane).enumerate() {
-        for c in 0..3 {
-            chw[c * plane + i] = pixel[c];
+        for (model_key, size, group) in groups {
+            let result = view_for(&mut gl, &mut views, model_key, &group[0].model).and_then(|view| {
+                let snapshots: Vec<&Snapshot> = group.iter().flat_map(|r| &r.snapshots).collect();
+                let per_batch = (BUFFER_SIDE / size).pow(2);
+                let mut images = Vec::with_capacity(snapshots.len());
+                for chunk in snapshots.chunks(per_batch) {
+                    images.extend(draw_batch(view, chunk, size)?);
+                }
+                Ok(images)
+            });
+            match result {
+                Ok(images) => {
+                    let mut images = images.into_iter();
+                    for request in group {
+                        let mine = images.by_ref().take(request.snapshots.len()).collect();
+                        let _ = request.reply.send(Ok(mine));
+                    }
+                }
+                Err(e) => group.into_iter().for_each(|r| drop(r.reply.send(Err(e.clone())))),
+            }
         }
     }
-    chw
+}
+
+fn view_for<'a>(
+    gl: &mut Option<MjRenderer>,
+    views: &'a mut HashMap<usize, ModelView>,
+    key: usize,
+    model: &Arc<MjModel>,
+) -> Result<&'a mut ModelView, Error> {
+    if gl.is_none() {
+        let mut renderer = MjRenderer::builder()
+            .width(1)
+            .height(1)
+            .build(model)
+            .map_err(|e| Error::internal(format!("offscreen rendering is unavailable (EGL): {e}")))?;
+        // One draw makes the context current on this thread.
+        let mut data = MjData::new(model.clone());
+        data.kinematics();
+        renderer.sync_data(&mut data).and_then(|_| renderer.render()).map_err(|e| Error::internal(format!("rendering failed: {e}")))?;
+        *gl = Some(renderer);
+    }
+    if !views.contains_key(&key) {
+        let camera = model
+            .name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA)
+            .ok_or_else(|| Error::internal(format!("the scene has no camera {CAMERA:?}")))?;
+        // SAFETY: this thread's GL context is current (made so above) and stays current for the
+        // thread's whole life, which outlives every model context.
+        let mut context = unsafe { MjrContext::new(model) };
+        context.offscreen();
+        views.insert(key, ModelView {
+            context,
+            scene: MjvScene::new(model, model.ffi().ngeom as usize + 100),
+            data: MjData::new(model.clone()),
+            camera: MjvCamera::new_fixed(camera),
+            option: MjvOption::default(),
+        });
+    }
+    Ok(views.get_mut(&key).expect("inserted above"))
+}
+
+/// Draws each snapshot into its own `size`² viewport, tiled row by row, reads the tiles back with
+/// one pixel read, and returns each image channels first (3×H×W).
+fn draw_batch(view: &mut ModelView, snapshots: &[&Snapshot], size: usize) -> Result<Vec<Vec<u8>>, Error> {
+    // Each model context has its own offscreen framebuffer: bind this one (another model's batch
+    // may have bound its own since).
+    view.context.offscreen();
+    let per_row = BUFFER_SIDE / size;
+    let columns = snapshots.len().min(per_row);
+    let rows = snapshots.len().div_ceil(per_row);
+    for (i, snapshot) in snapshots.iter().enumerate() {
+        let data = &mut view.data;
+        data.qpos_mut().copy_from_slice(&snapshot.qpos);
+        data.mocap_pos_mut().copy_from_slice(&snapshot.mocap_pos);
+        data.mocap_quat_mut().copy_from_slice(&snapshot.mocap_quat);
+        data.kinematics();
+        data.camlight();
+        view.scene.update(data, &view.option, &MjvPerturb::default(), &mut view.camera);
+        let viewport = MjrRectangle::new(((i % per_row) * size) as i32, ((i / per_row) * size) as i32, size as i32, size as i32);
+        view.scene.render(&viewport, &view.context);
+    }
+    let (width, height) = (columns * size, rows * size);
+    let mut pixels = vec![0u8; width * height * 3];
+    view.context
+        .read_pixels(Some(&mut pixels), None, &MjrRectangle::new(0, 0, width as i32, height as i32))
+        .map_err(|e| Error::internal(format!("reading pixels failed: {e}")))?;
+    Ok((0..snapshots.len())
+        .map(|i| {
+            let (x0, y0) = ((i % per_row) * size, (i / per_row) * size);
+            let plane = size * size;
+            let mut chw = vec![0u8; 3 * plane];
+            for row in 0..size {
+                // OpenGL rows run bottom-up: image row 0 is the viewport's top row.
+                let gl_row = y0 + size - 1 - row;
+                for col in 0..size {
+                    let src = (gl_row * width + x0 + col) * 3;
+                    for c in 0..3 {
+                        chw[c * plane + row * size + col] = pixels[src + c];
+                    }
+                }
+            }
+            chw
+        })
+        .collect())
 }
