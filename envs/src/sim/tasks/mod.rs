@@ -5,6 +5,7 @@ pub mod peg_in_box;
 pub mod push;
 pub mod reach;
 
+use super::object::FreeObject;
 use super::robot::Robot;
 use super::scene::SceneParts;
 use fowm_proto::Error;
@@ -101,6 +102,30 @@ pub(crate) fn move_towards(sim: &Sim, target: &Vector3<f64>, max_step: f64, grip
 
 /// The largest move of one env step.
 pub(crate) const FULL_STEP: f64 = super::robot::MOCAP_STEP * 1.7320508075688772;
+
+/// Length of the state vector of tasks with an object and a goal (push, peg_in_box).
+pub(crate) const OBJECT_GOAL_STATE_DIM: usize = 35;
+
+/// The state vector of tasks with an object and a goal: eef − c, eef velocity, goal − c, obj − c,
+/// obj quaternion, obj velocity, obj angular velocity, eef − goal, eef − obj, obj − goal, the three
+/// distances, gripper angle.
+pub(crate) fn observe_object_and_goal(sim: &Sim, object: &FreeObject, goal: Vector3<f64>, out: &mut Vec<f32>) {
+    let c = super::robot::TABLE_CENTRE;
+    let eef = sim.robot.eef(&sim.data);
+    let obj = object.pos(&sim.data);
+    push3(out, &(eef - c));
+    push3(out, &sim.eef_velocity());
+    push3(out, &(goal - c));
+    push3(out, &(obj - c));
+    out.extend(object.quat(&sim.data).iter().map(|&q| q as f32));
+    push3(out, &object.velocity(&sim.data));
+    push3(out, &object.angular_velocity(&sim.data));
+    push3(out, &(eef - goal));
+    push3(out, &(eef - obj));
+    push3(out, &(obj - goal));
+    out.extend([(eef - goal).norm(), (eef - obj).norm(), (obj - goal).norm()].map(|d| d as f32));
+    out.push(sim.robot.gripper_angle(&sim.data) as f32);
+}
 
 /// Pushes a vector's components as f32.
 pub(crate) fn push3(out: &mut Vec<f32>, v: &Vector3<f64>) {

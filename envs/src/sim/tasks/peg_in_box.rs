@@ -1,9 +1,9 @@
 //! `xarm/peg_in_box`: lower the peg held by the gripper into a box on the table.
 
 use super::push::TABLE_TOP;
-use super::{move_towards, FULL_STEP, push3, xyz_norm_squared, Sim, Task};
+use super::{move_towards, observe_object_and_goal, xyz_norm_squared, Sim, Task, FULL_STEP, OBJECT_GOAL_STATE_DIM};
 use crate::sim::object::FreeObject;
-use crate::sim::robot::{RESET_MOCAP, TABLE_CENTRE};
+use crate::sim::robot::RESET_MOCAP;
 use crate::sim::scene::{mocap_index, SceneParts};
 use fowm_proto::Error;
 use mujoco_rs::prelude::MjModel;
@@ -114,7 +114,7 @@ impl Task for PegInBox {
     }
 
     fn state_dim(&self) -> usize {
-        35
+        OBJECT_GOAL_STATE_DIM
     }
 
     fn gripper_start(&self, noise: Vector3<f64>) -> Vector3<f64> {
@@ -134,22 +134,7 @@ impl Task for PegInBox {
     }
 
     fn observe(&self, sim: &Sim, out: &mut Vec<f32>) {
-        let peg = self.peg();
-        let eef = sim.robot.eef(&sim.data);
-        let goal = self.box_pos(sim);
-        let obj = peg.pos(&sim.data);
-        push3(out, &(eef - TABLE_CENTRE));
-        push3(out, &sim.eef_velocity());
-        push3(out, &(goal - TABLE_CENTRE));
-        push3(out, &(obj - TABLE_CENTRE));
-        out.extend(peg.quat(&sim.data).iter().map(|&q| q as f32));
-        push3(out, &peg.velocity(&sim.data));
-        push3(out, &peg.angular_velocity(&sim.data));
-        push3(out, &(eef - goal));
-        push3(out, &(eef - obj));
-        push3(out, &(obj - goal));
-        out.extend([(eef - goal).norm(), (eef - obj).norm(), (obj - goal).norm()].map(|d| d as f32));
-        out.push(sim.robot.gripper_angle(&sim.data) as f32);
+        observe_object_and_goal(sim, self.peg(), self.box_pos(sim), out);
     }
 
     fn reward(&self, sim: &Sim, action: &[f32]) -> f64 {

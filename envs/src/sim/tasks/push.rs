@@ -4,9 +4,8 @@
 //! obstacle between the object and the goal. The nine named presets are this project's reading of
 //! the paper's transfer settings (seed B.2).
 
-use super::{move_towards, FULL_STEP, push3, xyz_norm_squared, Sim, Task};
+use super::{move_towards, observe_object_and_goal, xyz_norm_squared, Sim, Task, FULL_STEP, OBJECT_GOAL_STATE_DIM};
 use crate::sim::object::{free_body_xml, FreeObject, Shape};
-use crate::sim::robot::TABLE_CENTRE;
 use crate::sim::scene::{goal_marker_xml, mocap_index, SceneParts};
 use fowm_proto::Error;
 use mujoco_rs::prelude::MjModel;
@@ -222,7 +221,7 @@ impl Task for Push {
     }
 
     fn state_dim(&self) -> usize {
-        35
+        OBJECT_GOAL_STATE_DIM
     }
 
     fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
@@ -254,22 +253,7 @@ impl Task for Push {
     }
 
     fn observe(&self, sim: &Sim, out: &mut Vec<f32>) {
-        let object = self.object();
-        let eef = sim.robot.eef(&sim.data);
-        let goal = self.goal(sim);
-        let obj = object.pos(&sim.data);
-        push3(out, &(eef - TABLE_CENTRE));
-        push3(out, &sim.eef_velocity());
-        push3(out, &(goal - TABLE_CENTRE));
-        push3(out, &(obj - TABLE_CENTRE));
-        out.extend(object.quat(&sim.data).iter().map(|&q| q as f32));
-        push3(out, &object.velocity(&sim.data));
-        push3(out, &object.angular_velocity(&sim.data));
-        push3(out, &(eef - goal));
-        push3(out, &(eef - obj));
-        push3(out, &(obj - goal));
-        out.extend([(eef - goal).norm(), (eef - obj).norm(), (obj - goal).norm()].map(|d| d as f32));
-        out.push(sim.robot.gripper_angle(&sim.data) as f32);
+        observe_object_and_goal(sim, self.object(), self.goal(sim), out);
     }
 
     fn reward(&self, sim: &Sim, action: &[f32]) -> f64 {
