@@ -38,8 +38,7 @@
     <light name="fill2" directional="true" castshadow="false" pos="0 2 2" dir="0.5 -1 -1" diffuse="0.15 0.15 0.15" specular="0 0 0"/>
     <camera name="camera0" pos="0.9559 1.0 1.1" euler="-1.1 -0.6 3.4" fovy="50"/>
 
-    <!-- The floor only catches what falls off the table; group 3 is not drawn (it costs a third of a frame). -->
-    <geom name="floor" type="plane" size="3 3 1" material="floor" group="3"/>
+    <geom name="floor" type="plane" size="3 3 1" material="floor"/>
     <geom name="table" type="box" pos="1.5 0.075 0.3425" size="0.3 0.6 0.2" material="table"/>
     <geom name="pedestal" type="box" pos="1.09 0.28 0.3275" size="0.12 0.12 0.3275" material="pedestal" contype="0" conaffinity="0"/>
 
