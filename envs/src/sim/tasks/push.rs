@@ -151,12 +151,13 @@ impl Push {
         })
     }
 
-    /// Where the expert pushes the object next: the goal, or, while the object is still on the
-    /// near side of the obstacle, a waypoint beside the post and just past it.
-    fn push_target(&self, sim: &Sim) -> Vector2<f64> {
+    /// Where the expert pushes the object next, and whether that is the goal itself: the goal, or,
+    /// while the object is still on the near side of the obstacle, a waypoint beside the post and
+    /// just past it.
+    fn push_target(&self, sim: &Sim) -> (Vector2<f64>, bool) {
         let obj = self.object_pos(sim).xy();
         let goal = self.goal(sim).xy();
-        let Some((obstacle, line)) = self.obstacle(sim) else { return goal };
+        let Some((obstacle, line)) = self.obstacle(sim) else { return (goal, true) };
         let obstacle = obstacle.xy();
         let radius = self.variant.object.shape().half_width();
         let before_post = (obj - obstacle).dot(&line) < OBSTACLE_RADIUS + radius;
@@ -166,12 +167,12 @@ impl Push {
         let along = (target - obj).normalize();
         let behind = obj - along * (radius + 0.03);
         if (behind - obstacle).norm() >= OBSTACLE_RADIUS + 0.03 {
-            return target;
+            return (target, !before_post);
         }
         let radial = (obj - obstacle).normalize();
         let tangent = Vector2::new(-radial.y, radial.x);
         let tangent = if tangent.dot(&along) >= 0.0 { tangent } else { -tangent };
-        obj + (tangent + radial * 0.5).normalize() * 0.06
+        (obj + (tangent + radial * 0.5).normalize() * 0.06, false)
     }
 
     /// A waypoint beside the post and just past it, on the side the object is on.
@@ -272,12 +273,11 @@ impl Task for Push {
     fn expert_action(&self, sim: &Sim) -> Vec<f32> {
         let eef = sim.robot.eef(&sim.data);
         let obj = self.object_pos(sim);
-        let target = self.push_target(sim);
+        let (target, at_goal) = self.push_target(sim);
         let radius = self.variant.object.shape().half_width();
         let to_target = target - obj.xy();
         let distance = to_target.norm();
         let safe_z = obj.z + radius + 0.06;
-        let at_goal = (target - self.goal(sim).xy()).norm() < 1e-12;
         if at_goal && distance < 0.025 {
             // On target (well inside the success radius): hands off.
             return move_towards(sim, &Vector3::new(eef.x, eef.y, safe_z), FULL_STEP, None);
