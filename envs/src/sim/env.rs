@@ -131,6 +131,12 @@ impl XarmEnv {
         self.task.mixed_quality_noise()
     }
 
+    /// Remembers the current poses as the start of an env step (velocities are displacements).
+    fn mark_step_start(&mut self) {
+        self.sim.eef_at_step_start = self.sim.robot.eef(&self.sim.data);
+        self.task.mark_step_start(&self.sim);
+    }
+
     fn info(&self) -> Info {
         Info::from([("is_success".to_owned(), InfoValue::Bool(self.task.is_success(&self.sim)))])
     }
@@ -154,8 +160,7 @@ impl Env for XarmEnv {
         for _ in 0..SETTLE_STEPS {
             sim.data.step();
         }
-        sim.eef_at_step_start = sim.robot.eef(&sim.data);
-        self.task.mark_step_start(sim);
+        self.mark_step_start();
         self.steps = 0;
         self.in_episode = true;
         Ok(ResetOutcome { obs: self.observation()?, info: self.info() })
@@ -168,9 +173,8 @@ impl Env for XarmEnv {
         let action = clip_action(&self.action_space, action)?;
         let delta = Vector3::new(action[0] as f64, action[1] as f64, action[2] as f64) * MOCAP_STEP;
         let grip = if self.task.controls_gripper() { action[3] as f64 } else { 1.0 };
+        self.mark_step_start();
         let sim = &mut self.sim;
-        sim.eef_at_step_start = sim.robot.eef(&sim.data);
-        self.task.mark_step_start(sim);
         sim.robot.command(&mut sim.data, &delta, grip);
         for _ in 0..PHYSICS_STEPS_PER_ENV_STEP {
             sim.data.step();

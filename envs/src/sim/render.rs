@@ -15,8 +15,9 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 /// The camera the agent sees through.
 pub const CAMERA: &str = "camera0";
-/// The largest image side the scene's offscreen buffer holds (`<global offwidth>` in the MJCF).
-pub const MAX_IMAGE_SIZE: usize = 1024;
+/// The largest image side: the wire options' bound, which the scene's offscreen buffer
+/// (`<global offwidth offheight>` in the MJCF) is sized to hold.
+pub const MAX_IMAGE_SIZE: usize = fowm_proto::EnvOptions::MAX_IMAGE_SIZE as usize;
 
 /// What the render thread needs to draw one env's state.
 pub struct Snapshot {

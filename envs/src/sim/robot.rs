@@ -60,7 +60,7 @@ pub struct Robot {
     grasp_site: usize,
     mocap: usize,
     gripper_qpos: usize,
-    arm_dofs: usize,
+    /// Limits of the arm's joints, joint1..joint7 (the first dofs of the scene).
     arm_limits: Vec<(f64, f64)>,
     workspace: Workspace,
 }
@@ -81,10 +81,9 @@ impl Robot {
         let gripper_joint = find(MjtObjBase::mjOBJ_JOINT, "left_knuckle_joint")?;
         let mocap = super::scene::mocap_index(model, "mocap")?;
         let gripper_qpos = model.jnt_qposadr()[gripper_joint] as usize;
-        let arm_dofs = 7;
         // The arm's joints come first in the scene, joint1..joint7, one dof each.
-        let arm_limits = (0..arm_dofs).map(|j| (model.jnt_range()[j][0], model.jnt_range()[j][1])).collect();
-        Ok(Self { link7, grasp_site, mocap, gripper_qpos, arm_dofs, arm_limits, workspace: Workspace::xarm() })
+        let arm_limits = (0..7).map(|j| (model.jnt_range()[j][0], model.jnt_range()[j][1])).collect();
+        Ok(Self { link7, grasp_site, mocap, gripper_qpos, arm_limits, workspace: Workspace::xarm() })
     }
 
     pub fn workspace(&self) -> &Workspace {
@@ -151,8 +150,7 @@ impl Robot {
             let Some(step) = jjt.lu().solve(&err) else { break };
             let dq = jac.transpose() * step;
             let qpos = data.qpos_mut();
-            for j in 0..self.arm_dofs {
-                let (low, high) = self.arm_limits[j];
+            for (j, &(low, high)) in self.arm_limits.iter().enumerate() {
                 qpos[j] = (qpos[j] + dq[j]).clamp(low, high);
             }
         }
