@@ -203,14 +203,17 @@ fn draw_batch(view: &mut ModelView, snapshots: &[&Snapshot], size: usize) -> Res
             let (x0, y0) = ((i % per_row) * size, (i / per_row) * size);
             let plane = size * size;
             let mut chw = vec![0u8; 3 * plane];
+            let (red, rest) = chw.split_at_mut(plane);
+            let (green, blue) = rest.split_at_mut(plane);
             for row in 0..size {
                 // OpenGL rows run bottom-up: image row 0 is the viewport's top row.
                 let gl_row = y0 + size - 1 - row;
-                for col in 0..size {
-                    let src = (gl_row * width + x0 + col) * 3;
-                    for c in 0..3 {
-                        chw[c * plane + row * size + col] = pixels[src + c];
-                    }
+                let start = (gl_row * width + x0) * 3;
+                let source = pixels[start..start + 3 * size].chunks_exact(3);
+                let targets = row * size..(row + 1) * size;
+                let (r, g, b) = (&mut red[targets.clone()], &mut green[targets.clone()], &mut blue[targets]);
+                for (col, rgb) in source.enumerate() {
+                    (r[col], g[col], b[col]) = (rgb[0], rgb[1], rgb[2]);
                 }
             }
             chw

@@ -8,7 +8,7 @@
 
   <visual>
     <headlight active="0"/>
-    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
+    <quality shadowsize="0" offsamples="0" numslices="8" numstacks="4" numquads="1"/>
     <global offwidth="1024" offheight="1024"/>
   </visual>
 
