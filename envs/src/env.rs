@@ -18,6 +18,12 @@ pub trait Env: Send {
     /// Applies one action (of the action space's length; values outside its bounds are clipped).
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error>;
 
+    /// The task's scripted expert action in the current state (a controller on privileged state),
+    /// for collecting demonstrations. Envs without an expert answer `bad_request`.
+    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
+        Err(Error::bad_request("this env has no scripted expert"))
+    }
+
     /// Releases what the env holds (a remote instance, a robot connection). Idempotent.
     fn close(&mut self) -> Result<(), Error> {
         Ok(())
@@ -33,6 +39,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         (**self).step(action)
+    }
+    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
+        (**self).expert_action()
     }
     fn close(&mut self) -> Result<(), Error> {
         (**self).close()

@@ -42,6 +42,10 @@ impl<E: Env> Env for ActionRepeat<E> {
         Ok(outcome)
     }
 
+    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
+        self.env.expert_action()
+    }
+
     fn close(&mut self) -> Result<(), Error> {
         self.env.close()
     }
@@ -96,6 +100,10 @@ impl<E: Env> Env for FrameStack<E> {
         }
         self.history.push_back(outcome.obs.clone());
         Ok(StepOutcome { obs: self.stacked(), ..outcome })
+    }
+
+    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
+        self.env.expert_action()
     }
 
     fn close(&mut self) -> Result<(), Error> {

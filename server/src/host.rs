@@ -6,7 +6,7 @@
 //! request but `close` gets the same error), and every other instance carries on.
 
 use fowm_envs::{ArrayData, Env, EnvOptions, EnvSpec, Error, ErrorCode};
-use fowm_proto::{decode, encode, EnvOp, Empty, ResetRequest, StepRequest};
+use fowm_proto::{decode, encode, Array, EnvOp, Empty, ExpertReply, ResetRequest, StepRequest};
 use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -151,6 +151,10 @@ fn handle(env: &mut dyn Env, op: EnvOp, body: &[u8]) -> Result<Vec<u8>, Error> {
         EnvOp::Spec => {
             decode::<Empty>(body, "spec request")?;
             Ok(encode(env.spec()))
+        }
+        EnvOp::Expert => {
+            decode::<Empty>(body, "expert request")?;
+            Ok(encode(&ExpertReply { action: Array::from_f32(env.expert_action()?) }))
         }
         EnvOp::Close => {
             decode::<Empty>(body, "close request")?;

@@ -41,6 +41,23 @@ fn remote_reach_matches_in_process_bit_for_bit() {
     assert_eq!(remote.reset(None).unwrap_err().code, ErrorCode::UnknownEnv);
 }
 
+#[test]
+fn remote_expert_actions_match_in_process() {
+    let server = ServerProcess::start();
+    let client = server.client();
+    let mut remote = client.make(None, "xarm/push").unwrap();
+    let mut local = fowm_envs::make("xarm/push").unwrap();
+    remote.reset(Some(3)).unwrap();
+    local.reset(Some(3)).unwrap();
+    for step in 0..10 {
+        let r = remote.expert_action().unwrap();
+        let l = local.expert_action().unwrap();
+        assert_eq!(r, l, "step {step}");
+        assert_eq!(r.len(), 3);
+        assert_eq!(remote.step(&r).unwrap(), local.step(&l).unwrap());
+    }
+}
+
 /// Sends raw bytes to a key and returns the decoded error reply.
 fn raw_error(session: &zenoh::Session, key: &str, body: Vec<u8>) -> Error {
     let replies = session.get(key).payload(body).timeout(Duration::from_secs(10)).wait().unwrap();

@@ -26,6 +26,7 @@ pub enum EnvOp {
     Reset,
     Step,
     Spec,
+    Expert,
     Close,
 }
 
@@ -44,6 +45,7 @@ impl EnvOp {
             EnvOp::Reset => "reset",
             EnvOp::Step => "step",
             EnvOp::Spec => "spec",
+            EnvOp::Expert => "expert",
             EnvOp::Close => "close",
         }
     }
@@ -127,6 +129,7 @@ impl Keys {
                     "reset" => EnvOp::Reset,
                     "step" => EnvOp::Step,
                     "spec" => EnvOp::Spec,
+                    "expert" => EnvOp::Expert,
                     "close" => EnvOp::Close,
                     other => return Err(Error::bad_request(format!("unknown env operation {other:?}"))),
                 };

@@ -159,6 +159,13 @@ pub struct StepRequest {
     pub action: Array,
 }
 
+/// What `expert` returns: the scripted expert's action in the env's current state.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExpertReply {
+    pub action: Array,
+}
+
 /// What `step` returns, as gymnasium's `step` does.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -147,6 +147,10 @@ impl Env for XarmEnv {
         &self.spec
     }
 
+    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
+        Ok(XarmEnv::expert_action(self))
+    }
+
     fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
         if let Some(seed) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);

@@ -20,7 +20,12 @@ impl ScriptedExpert {
 
     /// The expert's (noisy) action in the env's current state.
     pub fn act(&mut self, env: &XarmEnv) -> Vec<f32> {
-        let mut action = env.expert_action();
+        self.perturb(env.expert_action())
+    }
+
+    /// Adds this expert's noise to an expert `action` (from any env, e.g. a remote one), clipped to
+    /// [−1, 1].
+    pub fn perturb(&mut self, mut action: Vec<f32>) -> Vec<f32> {
         if let Some(noise) = &self.noise {
             for a in &mut action {
                 *a = (*a as f64 + noise.sample(&mut self.rng)).clamp(-1.0, 1.0) as f32;
