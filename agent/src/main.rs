@@ -1,7 +1,12 @@
-//! `fowm-agent`: the learning process. This build offers `info`; `train`, `eval`, `collect`, `dataset`
-//! and `bench` arrive with the agent-core and dataset issues.
+//! `fowm-agent`: the learning process: data collection and dataset tools (`collect`, `dataset`),
+//! and `info`. Training arrives with the agent-core issue.
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use fowm_agent::collect::{self, CollectPlan, EnvSource, Target};
+use fowm_agent::dataset::{check::check, stats::Stats, Dataset};
+use fowm_envs::{EnvOptions, ObsMode};
+use std::io::Write;
+use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
 #[command(name = "fowm-agent", version, about = "Offline-to-online finetuning of TD-MPC world models")]
@@ -14,10 +19,88 @@ struct Cli {
 enum Command {
     /// Print the libtorch runtime this build uses (devices, threads) and check that it computes.
     Info,
+    /// Collect a dataset by running a policy in envs (in-process, or on a server with --connect).
+    Collect(CollectArgs),
+    /// Inspect datasets.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
 }
 
-fn main() -> anyhow::Result<()> {
-    match Cli::parse().command {
+#[derive(Debug, Args)]
+struct CollectArgs {
+    /// Task id, e.g. xarm/reach
+    #[arg(long)]
+    task: String,
+    /// scripted, scripted:noise=X (X ≥ 0 or `mixed`), random, checkpoint:PATH or tdmpc-scratch
+    #[arg(long)]
+    policy: String,
+    /// Dataset folder to write
+    #[arg(long)]
+    out: PathBuf,
+    /// Collect whole episodes until at least this many steps
+    #[arg(long, conflicts_with = "episodes", required_unless_present = "episodes")]
+    steps: Option<usize>,
+    /// Collect this many episodes
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Observations to record
+    #[arg(long, value_enum, default_value = "state")]
+    obs: ObsArg,
+    /// Image side in pixels (rgb and all)
+    #[arg(long, default_value_t = 84)]
+    image_size: u32,
+    /// Env steps per recorded step (the agent's default is 2)
+    #[arg(long, default_value_t = 2)]
+    action_repeat: u32,
+    /// Envs run in parallel
+    #[arg(long, default_value_t = 1)]
+    envs: usize,
+    /// Run the envs on a fowm server reached at this zenoh endpoint (e.g. tcp/127.0.0.1:7447)
+    #[arg(long)]
+    connect: Option<String>,
+    /// Episode i resets with seed + i
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue the interrupted collection in --out (same task, policy, observations and seed)
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum ObsArg {
+    State,
+    Rgb,
+    All,
+}
+
+#[derive(Debug, Subcommand)]
+enum DatasetCommand {
+    /// Report every problem of a dataset (NaN, shapes, dtypes, action bounds, episode boundaries).
+    Check { path: PathBuf },
+    /// Counts, success rate and the episode-return distribution.
+    Stats {
+        path: PathBuf,
+        /// Also write the episode-return histogram as a PNG
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Histogram bins
+        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u16).range(1..=200))]
+        bins: u16,
+    },
+}
+
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse().command) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("fowm-agent: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
+    match command {
         Command::Info => {
             let info = fowm_agent::runtime::probe();
             println!("fowm-agent {}", env!("CARGO_PKG_VERSION"));
@@ -26,6 +109,78 @@ fn main() -> anyhow::Result<()> {
             anyhow::ensure!(info.matmul_ok, "libtorch smoke matmul gave a wrong result");
             println!("libtorch: ok");
         }
+        Command::Collect(args) => run_collect(args)?,
+        Command::Dataset(DatasetCommand::Check { path }) => {
+            let problems = check(&path);
+            for problem in &problems {
+                println!("{problem}");
+            }
+            if !problems.is_empty() {
+                eprintln!("{}: {} problem(s)", path.display(), problems.len());
+                return Ok(std::process::ExitCode::FAILURE);
+            }
+            let dataset = Dataset::open(&path)?;
+            println!("{}: ok ({} episodes, {} steps)", path.display(), dataset.manifest.episodes, dataset.manifest.steps);
+        }
+        Command::Dataset(DatasetCommand::Stats { path, plot, bins }) => {
+            let dataset = Dataset::open(&path)?;
+            let stats = Stats::of(&dataset);
+            println!("dataset: {} ({}, {} observations, policy {})", path.display(), dataset.manifest.task, dataset.manifest.obs_mode, dataset.manifest.source_policy);
+            print!("{}", stats.report(bins as usize));
+            if let Some(plot) = plot {
+                let (edges, counts) = fowm_agent::dataset::stats::histogram(&stats.returns, bins as usize);
+                let width = edges.get(1).map_or(1.0, |e| e - edges[0]);
+                let title = format!("{} episode returns", dataset.manifest.task);
+                fowm_agent::plot::bar_chart(&plot, &title, "episode return", &edges, width, &counts)?;
+                println!("wrote the return histogram to {}", plot.display());
+            }
+        }
     }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
+    let obs = match args.obs {
+        ObsArg::State => ObsMode::State,
+        ObsArg::Rgb => ObsMode::Rgb,
+        ObsArg::All => ObsMode::All,
+    };
+    let target = match (args.episodes, args.steps) {
+        (Some(n), _) => Target::Episodes(n),
+        (None, Some(n)) => Target::Steps(n),
+        (None, None) => anyhow::bail!("pass --episodes N or --steps N"),
+    };
+    let plan = CollectPlan {
+        task: args.task,
+        options: EnvOptions { obs, image_size: args.image_size, action_repeat: args.action_repeat, frame_stack: 1 },
+        policy: args.policy,
+        seed: args.seed,
+        target,
+        envs: args.envs,
+        source: args.connect.map_or(EnvSource::InProcess, EnvSource::Remote),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    let mut last_print = std::time::Instant::now();
+    let manifest = collect::collect(&plan, &args.out, args.resume, |p| {
+        if last_print.elapsed().as_secs_f64() >= 1.0 {
+            last_print = std::time::Instant::now();
+            eprint!(
+                "\rcollect: {} episodes, {} steps, success {:.0} %, {:.0} steps/s   ",
+                p.episodes,
+                p.steps,
+                100.0 * p.successes as f64 / p.episodes.max(1) as f64,
+                p.steps as f64 / p.elapsed_seconds.max(1e-9)
+            );
+            let _ = std::io::stderr().flush();
+        }
+    })?;
+    eprintln!();
+    println!(
+        "wrote {}: {} episodes, {} steps, success rate {}",
+        args.out.display(),
+        manifest.episodes,
+        manifest.steps,
+        manifest.success_rate.map_or("unknown".into(), |r| format!("{:.1} %", 100.0 * r))
+    );
     Ok(())
 }

@@ -28,7 +28,9 @@ pub fn make_with(task: &str, options: &EnvOptions) -> Result<Box<dyn Env>, Error
     #[cfg(feature = "sim")]
     {
         use crate::wrappers::{ActionRepeat, FrameStack};
-        let mut env: Box<dyn Env> = Box::new(make_xarm_with(task, options)?);
+        let mut xarm = make_xarm_with(task, options)?;
+        xarm.sim_mut().expert_hold_steps = options.action_repeat;
+        let mut env: Box<dyn Env> = Box::new(xarm);
         if options.action_repeat > 1 {
             env = Box::new(ActionRepeat::new(env, options.action_repeat));
         }

@@ -6,16 +6,14 @@
 use fowm_envs::sim::ScriptedExpert;
 use fowm_envs::{make_xarm, task_ids, Env, InfoValue};
 
-/// Fraction of seeded episodes whose final step reports success.
-fn success_rate(task: &str, episodes: u64, noise: Option<f64>) -> f64 {
-    let mut env = make_xarm(task).unwrap();
-    let noise = noise.unwrap_or_else(|| env.mixed_quality_noise());
+/// Fraction of `episodes` seeded episodes in which `expert` (noise `noise`) succeeds at the final step.
+fn success_rate(env: &mut dyn Env, episodes: u64, noise: f64) -> f64 {
     let mut expert = ScriptedExpert::new(noise, 7);
     let mut successes = 0;
     for seed in 0..episodes {
         env.reset(Some(seed)).unwrap();
         loop {
-            let action = expert.act(&env);
+            let action = expert.perturb(env.expert_action().unwrap());
             let step = env.step(&action).unwrap();
             if step.truncated {
                 successes += matches!(step.info.get("is_success"), Some(InfoValue::Bool(true))) as u32;
@@ -27,9 +25,11 @@ fn success_rate(task: &str, episodes: u64, noise: Option<f64>) -> f64 {
 }
 
 fn check_expert(task: &str) {
-    let rate = success_rate(task, 100, Some(0.0));
+    let mut env = make_xarm(task).unwrap();
+    let rate = success_rate(&mut env, 100, 0.0);
     assert!(rate >= 0.9, "{task}: expert success {rate:.2} < 0.90 over 100 episodes");
-    let noisy = success_rate(task, 30, None);
+    let noise = env.mixed_quality_noise();
+    let noisy = success_rate(&mut env, 30, noise);
     assert!((0.15..=0.85).contains(&noisy), "{task}: noisy expert success {noisy:.2} outside [0.15, 0.85]");
 }
 
@@ -64,4 +64,22 @@ fn every_registered_task_has_an_expert_test() {
     let mut tested = TESTED.to_vec();
     tested.sort();
     assert_eq!(registered, tested);
+}
+
+/// At the agent's action repeat (2: each action held two env steps) the experts of the four base
+/// tasks still solve them, and the repeat-2 noise level gives mixed-quality data.
+#[test]
+fn experts_plan_for_held_actions() {
+    use fowm_envs::{make_with, EnvOptions};
+    for task in ["xarm/reach", "xarm/push", "xarm/lift", "xarm/peg_in_box"] {
+        let options = EnvOptions { action_repeat: 2, ..Default::default() };
+        let mut probe = make_xarm(task).unwrap();
+        probe.sim_mut().expert_hold_steps = 2;
+        let mixed = probe.mixed_quality_noise();
+        assert!(mixed < make_xarm(task).unwrap().mixed_quality_noise(), "{task}: held actions need less noise");
+        for (noise, band) in [(0.0, 0.9..=1.0), (mixed, 0.15..=0.85)] {
+            let rate = success_rate(make_with(task, &options).unwrap().as_mut(), 30, noise);
+            assert!(band.contains(&rate), "{task}, action repeat 2, noise {noise}: success {rate:.2} outside {band:?}");
+        }
+    }
 }

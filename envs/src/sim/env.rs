@@ -126,9 +126,10 @@ impl XarmEnv {
         self.task.expert_action(&self.sim)
     }
 
-    /// The expert noise with which it succeeds in roughly half of the episodes.
+    /// The expert noise with which it succeeds in roughly half of the episodes, for actions held
+    /// `sim().expert_hold_steps` env steps.
     pub fn mixed_quality_noise(&self) -> f64 {
-        self.task.mixed_quality_noise()
+        self.task.mixed_quality_noise(self.sim.expert_hold_steps)
     }
 
     /// Remembers the current poses as the start of an env step (velocities are displacements).

@@ -155,8 +155,8 @@ impl Task for Lift {
         self.object_pos(sim).z >= self.target_height()
     }
 
-    fn mixed_quality_noise(&self) -> f64 {
-        0.3
+    fn mixed_quality_noise(&self, hold_steps: u32) -> f64 {
+        super::calibrated_noise(0.3, 0.16, hold_steps)
     }
 
     /// Over the cube with the gripper open, down, close, then up past the target height.

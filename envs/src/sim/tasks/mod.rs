@@ -20,12 +20,15 @@ pub struct Sim {
     pub data: MjData<Arc<MjModel>>,
     pub robot: Robot,
     pub eef_at_step_start: Vector3<f64>,
+    /// Env steps each expert action is held for (the action repeat around the env): the experts
+    /// plan their moves over that many steps.
+    pub expert_hold_steps: u32,
 }
 
 impl Sim {
     pub fn new(data: MjData<Arc<MjModel>>, robot: Robot) -> Self {
         let eef_at_step_start = robot.eef(&data);
-        Self { data, robot, eef_at_step_start }
+        Self { data, robot, eef_at_step_start, expert_hold_steps: 1 }
     }
 
     /// The end effector's displacement over the last env step (zero right after a reset).
@@ -75,20 +78,33 @@ pub trait Task: Send {
     /// The scripted expert's action in the current state: a controller on privileged state.
     fn expert_action(&self, sim: &Sim) -> Vec<f32>;
 
-    /// Expert action noise (standard deviation) for mixed-quality data: with it the expert
-    /// succeeds in roughly half of the episodes (measured; see docs/tasks.md).
-    fn mixed_quality_noise(&self) -> f64;
+    /// Expert action noise (standard deviation) for mixed-quality data when each action is held
+    /// `hold_steps` env steps: with it the expert succeeds in roughly half of the episodes
+    /// (measured; see docs/tasks.md).
+    fn mixed_quality_noise(&self, hold_steps: u32) -> f64;
+}
+
+/// A noise level measured for actions held one env step (`one`) and two (`two`, the agent's
+/// action repeat); longer holds scale the two-step value by √(2 / k), as a held noise drifts √k
+/// times as far.
+pub(crate) fn calibrated_noise(one: f64, two: f64, hold_steps: u32) -> f64 {
+    match hold_steps {
+        0 | 1 => one,
+        k => two * (2.0 / k as f64).sqrt(),
+    }
 }
 
 /// The action that moves the end effector towards `target` (world frame) by at most `max_step`
-/// metres (and at most one full step per axis), with gripper command `grip` when the task controls
-/// the gripper.
+/// metres per env step (and at most one full step per axis), with gripper command `grip` when the
+/// task controls the gripper. An action held for `sim.expert_hold_steps` steps covers that many
+/// steps' distance.
 ///
 /// The target is first brought inside the workspace, so that the clamp never zeroes the move.
 pub(crate) fn move_towards(sim: &Sim, target: &Vector3<f64>, max_step: f64, grip: Option<f64>) -> Vec<f32> {
     let workspace = sim.robot.workspace();
     let target = target.sup(&workspace.low).inf(&workspace.high);
-    let mut error = target - sim.robot.eef(&sim.data);
+    let hold = sim.expert_hold_steps.max(1) as f64;
+    let mut error = (target - sim.robot.eef(&sim.data)) / hold;
     if error.norm() > max_step {
         error *= max_step / error.norm();
     }

@@ -148,8 +148,8 @@ impl Task for PegInBox {
         (self.peg_pos(sim) - self.box_pos(sim)).norm() <= SUCCESS_DISTANCE
     }
 
-    fn mixed_quality_noise(&self) -> f64 {
-        0.12
+    fn mixed_quality_noise(&self, hold_steps: u32) -> f64 {
+        super::calibrated_noise(0.12, 0.085, hold_steps)
     }
 
     /// Carries the peg over the box clear of its walls, then lowers it straight in.

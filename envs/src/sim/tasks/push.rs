@@ -265,8 +265,8 @@ impl Task for Push {
         (self.object_pos(sim) - self.goal(sim)).norm() <= SUCCESS_DISTANCE
     }
 
-    fn mixed_quality_noise(&self) -> f64 {
-        0.2
+    fn mixed_quality_noise(&self, hold_steps: u32) -> f64 {
+        super::calibrated_noise(0.2, 0.14, hold_steps)
     }
 
     /// Comes down behind the object (seen from the push target) and pushes it along the line.

@@ -86,8 +86,8 @@ impl Task for Reach {
         (sim.robot.eef(&sim.data) - self.goal(sim)).norm() <= SUCCESS_DISTANCE
     }
 
-    fn mixed_quality_noise(&self) -> f64 {
-        1.0
+    fn mixed_quality_noise(&self, hold_steps: u32) -> f64 {
+        super::calibrated_noise(1.0, 0.4, hold_steps)
     }
 
     fn expert_action(&self, sim: &Sim) -> Vec<f32> {

@@ -1,0 +1,289 @@
+//! Collecting datasets: K envs (in-process or remote) run a policy in parallel, and finished
+//! episodes are appended in episode order, so the data does not depend on K or on timing.
+
+use crate::dataset::{format, DatasetWriter, Episode, Manifest};
+use anyhow::Context;
+use fowm_envs::sim::ScriptedExpert;
+use fowm_envs::{Env, EnvOptions, Space};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::str::FromStr;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc;
+use std::time::Instant;
+
+/// Which policy produces the data (`--policy`).
+#[derive(Clone, Debug, PartialEq)]
+pub enum PolicySpec {
+    /// The task's scripted expert with Gaussian action noise.
+    Scripted { noise: Noise },
+    /// Uniform random actions within the action bounds.
+    Random,
+    /// A trained agent's planner, from a checkpoint.
+    Checkpoint(String),
+    /// The paper's recipe: TD-MPC trained from scratch, keeping its first replay-buffer steps.
+    TdmpcScratch,
+}
+
+/// The scripted expert's noise standard deviation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Noise {
+    Fixed(f64),
+    /// The task's documented σ at which the expert succeeds about half the time (docs/tasks.md).
+    Mixed,
+}
+
+impl FromStr for PolicySpec {
+    type Err = anyhow::Error;
+
+    fn from_str(text: &str) -> anyhow::Result<Self> {
+        let usage = "expected scripted, scripted:noise=X (X a number ≥ 0, or `mixed`), random, checkpoint:PATH or tdmpc-scratch";
+        match text.split_once(':') {
+            None if text == "scripted" => Ok(PolicySpec::Scripted { noise: Noise::Fixed(0.0) }),
+            None if text == "random" => Ok(PolicySpec::Random),
+            None if text == "tdmpc-scratch" => Ok(PolicySpec::TdmpcScratch),
+            Some(("scripted", option)) => {
+                let value = option.strip_prefix("noise=").with_context(|| format!("policy {text:?}: unknown option {option:?}; {usage}"))?;
+                let noise = match value {
+                    "mixed" => Noise::Mixed,
+                    number => match number.parse::<f64>() {
+                        Ok(x) if x.is_finite() && x >= 0.0 => Noise::Fixed(x),
+                        _ => anyhow::bail!("policy {text:?}: noise {number:?} is not a number ≥ 0 or `mixed`"),
+                    },
+                };
+                Ok(PolicySpec::Scripted { noise })
+            }
+            Some(("checkpoint", path)) if !path.is_empty() => Ok(PolicySpec::Checkpoint(path.to_owned())),
+            _ => anyhow::bail!("unknown policy {text:?}; {usage}"),
+        }
+    }
+}
+
+/// How much to collect.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Target {
+    Episodes(usize),
+    /// Whole episodes until at least this many steps.
+    Steps(usize),
+}
+
+/// Where the envs run.
+#[derive(Clone, Debug, PartialEq)]
+pub enum EnvSource {
+    InProcess,
+    /// A fowm server reached through this zenoh endpoint.
+    Remote(String),
+}
+
+/// Everything `fowm-agent collect` needs.
+#[derive(Clone, Debug)]
+pub struct CollectPlan {
+    pub task: String,
+    pub options: EnvOptions,
+    pub policy: String,
+    pub seed: u64,
+    pub target: Target,
+    pub envs: usize,
+    pub source: EnvSource,
+    /// The command line, recorded in the manifest.
+    pub command: String,
+}
+
+/// Makes one env of `task` where `source` says.
+pub fn make_env(task: &str, options: &EnvOptions, source: &EnvSource, client: Option<&fowm_client::Client>) -> anyhow::Result<Box<dyn Env>> {
+    match (source, client) {
+        (EnvSource::Remote(endpoint), Some(client)) => Ok(Box::new(
+            client.make_with(None, task, options).with_context(|| format!("cannot make {task} on the server at {endpoint}"))?,
+        )),
+        _ => fowm_envs::make_with(task, options).with_context(|| format!("cannot make {task}")),
+    }
+}
+
+/// One episode's policy, seeded from the run seed and the episode index.
+enum Policy {
+    Scripted(ScriptedExpert),
+    Random(ChaCha8Rng),
+}
+
+impl Policy {
+    fn new(spec: &PolicySpec, noise: f64, seed: u64) -> anyhow::Result<Self> {
+        match spec {
+            PolicySpec::Scripted { .. } => Ok(Policy::Scripted(ScriptedExpert::new(noise, seed))),
+            PolicySpec::Random => Ok(Policy::Random(ChaCha8Rng::seed_from_u64(seed))),
+            PolicySpec::Checkpoint(_) | PolicySpec::TdmpcScratch => anyhow::bail!(
+                "this policy needs a trained agent (`fowm-agent train`), which this build does not have yet; \
+                 use scripted[:noise=X] or random"
+            ),
+        }
+    }
+
+    fn act(&mut self, env: &mut dyn Env) -> anyhow::Result<Vec<f32>> {
+        match self {
+            Policy::Scripted(expert) => Ok(expert.perturb(env.expert_action()?)),
+            Policy::Random(rng) => {
+                let Space::Box(space) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
+                Ok((0..space.element_count())
+                    .map(|i| {
+                        let (lo, hi) = space.bounds(i);
+                        rng.random_range(lo..=hi) as f32
+                    })
+                    .collect())
+            }
+        }
+    }
+}
+
+/// The env seed of episode `index`: consecutive from the run seed.
+pub fn episode_seed(seed: u64, index: usize) -> u64 {
+    seed.wrapping_add(index as u64)
+}
+
+/// The policy's seed for episode `index`, distinct from the env's.
+fn policy_seed(seed: u64, index: usize) -> u64 {
+    episode_seed(seed, index).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5EED
+}
+
+/// Runs one episode from `reset(seed)` to its end.
+fn run_episode(env: &mut dyn Env, policy: &mut Policy, seed: u64) -> anyhow::Result<Episode> {
+    let reset = env.reset(Some(seed))?;
+    let mut episode = Episode::start(&reset.obs)?;
+    loop {
+        let action = policy.act(env)?;
+        let outcome = env.step(&action)?;
+        episode.push(&action, &outcome)?;
+        if outcome.terminated || outcome.truncated {
+            return Ok(episode);
+        }
+    }
+}
+
+/// What [`collect`] reports as it goes.
+pub struct Progress {
+    pub episodes: usize,
+    pub steps: usize,
+    pub successes: usize,
+    pub elapsed_seconds: f64,
+}
+
+/// Collects into `out` (a new dataset, or with `resume` the one there), reporting after every
+/// appended episode; returns the final manifest.
+pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl FnMut(&Progress)) -> anyhow::Result<Manifest> {
+    let policy: PolicySpec = plan.policy.parse()?;
+    anyhow::ensure!(plan.envs >= 1, "--envs must be at least 1");
+    plan.options.validate().map_err(|e| anyhow::anyhow!("{}", e.message))?;
+    let noise = match policy {
+        PolicySpec::Scripted { noise: Noise::Fixed(x) } => x,
+        PolicySpec::Scripted { noise: Noise::Mixed } => {
+            let mut probe = fowm_envs::make_xarm(&plan.task)?;
+            probe.sim_mut().expert_hold_steps = plan.options.action_repeat;
+            probe.mixed_quality_noise()
+        }
+        _ => 0.0,
+    };
+    Policy::new(&policy, noise, 0)?;
+    let client = match &plan.source {
+        EnvSource::Remote(endpoint) => {
+            Some(fowm_client::Client::connect(endpoint).with_context(|| format!("cannot reach a fowm server at {endpoint}"))?)
+        }
+        EnvSource::InProcess => None,
+    };
+    let mut envs = (0..plan.envs)
+        .map(|_| make_env(&plan.task, &plan.options, &plan.source, client.as_ref()))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut writer = if resume {
+        let writer = DatasetWriter::resume(out)?;
+        same_collection(writer.manifest(), plan)?;
+        writer
+    } else {
+        let first = envs[0].reset(Some(plan.seed))?.obs;
+        let Space::Box(actions) = &envs[0].spec().action_space else { anyhow::bail!("the action space is not a Box") };
+        let bounds = |f: fn((f64, f64)) -> f64| (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect();
+        let manifest = Manifest::new(
+            &plan.task,
+            &plan.options,
+            Episode::field_specs(&first),
+            bounds(|b| b.0),
+            bounds(|b| b.1),
+            &plan.policy,
+            &plan.command,
+            plan.seed,
+        );
+        DatasetWriter::create(out, manifest)?
+    };
+    let done = |m: &Manifest| match plan.target {
+        Target::Episodes(n) => m.episodes >= n,
+        Target::Steps(n) => m.steps >= n,
+    };
+    let started = Instant::now();
+    let first_index = writer.manifest().episodes;
+    let last_index = match plan.target {
+        Target::Episodes(n) => n,
+        Target::Steps(_) => usize::MAX,
+    };
+    let next = AtomicUsize::new(first_index);
+    let stop = AtomicBool::new(done(writer.manifest()));
+    let (send, receive) = mpsc::channel::<(usize, anyhow::Result<Episode>)>();
+    std::thread::scope(|scope| -> anyhow::Result<()> {
+        for env in &mut envs {
+            let (send, next, stop, policy) = (send.clone(), &next, &stop, &policy);
+            scope.spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    let index = next.fetch_add(1, Ordering::Relaxed);
+                    if index >= last_index {
+                        break;
+                    }
+                    let episode = Policy::new(policy, noise, policy_seed(plan.seed, index))
+                        .and_then(|mut p| run_episode(env.as_mut(), &mut p, episode_seed(plan.seed, index)))
+                        .with_context(|| format!("episode {index} (seed {})", episode_seed(plan.seed, index)));
+                    if send.send((index, episode)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(send);
+        let result = (|| {
+            let mut pending = BTreeMap::new();
+            let mut to_write = first_index;
+            while !done(writer.manifest()) {
+                let Ok((index, episode)) = receive.recv() else { break };
+                pending.insert(index, episode?);
+                while let Some(episode) = pending.remove(&to_write) {
+                    writer.append(episode)?;
+                    to_write += 1;
+                    let m = writer.manifest();
+                    report(&Progress { episodes: m.episodes, steps: m.steps, successes: m.successes, elapsed_seconds: started.elapsed().as_secs_f64() });
+                    if done(m) {
+                        break;
+                    }
+                }
+            }
+            Ok(())
+        })();
+        stop.store(true, Ordering::Relaxed);
+        drop(receive);
+        result
+    })?;
+    for env in &mut envs {
+        let _ = env.close();
+    }
+    Ok(writer.manifest().clone())
+}
+
+/// A resumed collection must continue the same recipe: task, observations and policy.
+fn same_collection(manifest: &Manifest, plan: &CollectPlan) -> anyhow::Result<()> {
+    let requested = [
+        ("task", plan.task.clone(), manifest.task.clone()),
+        ("--obs", format::obs_mode_name(plan.options.obs).to_owned(), manifest.obs_mode.clone()),
+        ("--image-size", plan.options.image_size.to_string(), manifest.image_size.to_string()),
+        ("--action-repeat", plan.options.action_repeat.to_string(), manifest.action_repeat.to_string()),
+        ("--policy", plan.policy.clone(), manifest.source_policy.clone()),
+        ("--seed", plan.seed.to_string(), manifest.seed.to_string()),
+    ];
+    for (flag, asked, recorded) in requested {
+        anyhow::ensure!(asked == recorded, "cannot resume: {flag} is {asked:?}, the dataset was collected with {recorded:?}");
+    }
+    Ok(())
+}
