@@ -73,8 +73,8 @@ pub enum Target {
 #[derive(Clone, Debug, PartialEq)]
 pub enum EnvSource {
     InProcess,
-    /// A fowm server reached through this zenoh endpoint.
-    Remote(String),
+    /// A fowm server reached through a zenoh endpoint, in a namespace.
+    Remote { endpoint: String, namespace: String },
 }
 
 /// Everything `fowm-agent collect` needs.
@@ -94,7 +94,7 @@ pub struct CollectPlan {
 /// Makes one env of `task` where `source` says.
 pub fn make_env(task: &str, options: &EnvOptions, source: &EnvSource, client: Option<&fowm_client::Client>) -> anyhow::Result<Box<dyn Env>> {
     match (source, client) {
-        (EnvSource::Remote(endpoint), Some(client)) => Ok(Box::new(
+        (EnvSource::Remote { endpoint, .. }, Some(client)) => Ok(Box::new(
             client.make_with(None, task, options).with_context(|| format!("cannot make {task} on the server at {endpoint}"))?,
         )),
         _ => fowm_envs::make_with(task, options).with_context(|| format!("cannot make {task}")),
@@ -184,9 +184,10 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
     };
     Policy::new(&policy, noise, 0)?;
     let client = match &plan.source {
-        EnvSource::Remote(endpoint) => {
-            Some(fowm_client::Client::connect(endpoint).with_context(|| format!("cannot reach a fowm server at {endpoint}"))?)
-        }
+        EnvSource::Remote { endpoint, namespace } => Some(
+            fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)
+                .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
+        ),
         EnvSource::InProcess => None,
     };
     let mut envs = (0..plan.envs)

@@ -27,6 +27,7 @@ enum Command {
 }
 
 #[derive(Debug, Args)]
+#[command(group(clap::ArgGroup::new("amount").required(true).args(["steps", "episodes"])))]
 struct CollectArgs {
     /// Task id, e.g. xarm/reach
     #[arg(long)]
@@ -38,7 +39,7 @@ struct CollectArgs {
     #[arg(long)]
     out: PathBuf,
     /// Collect whole episodes until at least this many steps
-    #[arg(long, conflicts_with = "episodes", required_unless_present = "episodes")]
+    #[arg(long)]
     steps: Option<usize>,
     /// Collect this many episodes
     #[arg(long)]
@@ -58,6 +59,9 @@ struct CollectArgs {
     /// Run the envs on a fowm server reached at this zenoh endpoint (e.g. tcp/127.0.0.1:7447)
     #[arg(long)]
     connect: Option<String>,
+    /// Key namespace of the server (with --connect)
+    #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
+    namespace: String,
     /// Episode i resets with seed + i
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -157,7 +161,10 @@ fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
         seed: args.seed,
         target,
         envs: args.envs,
-        source: args.connect.map_or(EnvSource::InProcess, EnvSource::Remote),
+        source: match args.connect {
+            Some(endpoint) => EnvSource::Remote { endpoint, namespace: args.namespace },
+            None => EnvSource::InProcess,
+        },
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
     let mut last_print = std::time::Instant::now();

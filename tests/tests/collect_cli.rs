@@ -1,0 +1,104 @@
+//! `fowm-agent collect` and `fowm-agent dataset` as a user runs them: over a real server, killed
+//! with SIGKILL mid-collection and resumed, and with bad arguments.
+
+use fowm_tests::{workspace_binary, ServerProcess};
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn agent(args: &[&str]) -> Output {
+    Command::new(workspace_binary("fowm-agent")).args(args).output().expect("run fowm-agent")
+}
+
+fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+fn manifest(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn remote_collection_writes_what_in_process_collection_writes() {
+    let server = ServerProcess::start();
+    let dir = tempfile::tempdir().unwrap();
+    let (local, remote) = (dir.path().join("local"), dir.path().join("remote"));
+    let common = ["collect", "--task", "xarm/push", "--policy", "scripted:noise=0.2", "--episodes", "4", "--seed", "9"];
+    let out = agent(&[&common[..], &["--out", local.to_str().unwrap()]].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    let remote_args = ["--out", remote.to_str().unwrap(), "--envs", "2", "--connect", &server.endpoint, "--namespace", &server.namespace];
+    let out = agent(&[&common[..], &remote_args].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(text(&out).contains("4 episodes, 100 steps"), "{}", text(&out));
+    let chunk = "chunk-00000.safetensors";
+    assert_eq!(std::fs::read(local.join(chunk)).unwrap(), std::fs::read(remote.join(chunk)).unwrap());
+
+    let out = agent(&["dataset", "check", remote.to_str().unwrap()]);
+    assert!(out.status.success() && text(&out).contains("ok (4 episodes, 100 steps)"), "{}", text(&out));
+    let plot = dir.path().join("returns.png");
+    let out = agent(&["dataset", "stats", remote.to_str().unwrap(), "--plot", plot.to_str().unwrap(), "--bins", "5"]);
+    assert!(out.status.success(), "{}", text(&out));
+    for expected in ["episodes: 4", "steps: 100", "success rate: ", "episode return: mean", "return histogram:"] {
+        assert!(text(&out).contains(expected), "{expected:?} missing from {}", text(&out));
+    }
+    assert_eq!(&std::fs::read(&plot).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+}
+
+#[test]
+fn sigkill_mid_collection_keeps_every_finished_episode_and_resume_completes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("data");
+    let args = ["collect", "--task", "xarm/reach", "--policy", "random", "--episodes", "400", "--out", out.to_str().unwrap(), "--envs", "2"];
+    let mut child = Command::new(workspace_binary("fowm-agent")).args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let started = Instant::now();
+    while !out.join("manifest.json").exists() || manifest(&out)["episodes"].as_u64().unwrap_or(0) < 5 {
+        assert!(started.elapsed() < Duration::from_secs(60), "collection made no progress");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let kept = manifest(&out)["episodes"].as_u64().unwrap();
+    assert!((5..400).contains(&kept), "killed after {kept} episodes");
+    let check = agent(&["dataset", "check", out.to_str().unwrap()]);
+    assert!(check.status.success(), "{}", text(&check));
+
+    // A different recipe cannot resume it; the same one completes it.
+    let mut other = args.to_vec();
+    other[4] = "scripted";
+    let refused = agent(&[&other[..], &["--resume"]].concat());
+    assert!(!refused.status.success());
+    assert!(text(&refused).contains("cannot resume: --policy is \"scripted\", the dataset was collected with \"random\""), "{}", text(&refused));
+    let mut shorter = args.to_vec();
+    shorter[6] = "12";
+    let resumed = agent(&[&shorter[..], &["--resume"]].concat());
+    assert!(resumed.status.success(), "{}", text(&resumed));
+    let m = manifest(&out);
+    assert_eq!(m["episodes"].as_u64().unwrap(), kept.max(12));
+    let check = agent(&["dataset", "check", out.to_str().unwrap()]);
+    assert!(check.status.success(), "{}", text(&check));
+}
+
+#[test]
+fn bad_arguments_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d");
+    let cases: &[(&[&str], &str)] = &[
+        (&["--policy", "greedy", "--episodes", "1"], "unknown policy \"greedy\""),
+        (&["--policy", "scripted:noise=-1", "--episodes", "1"], "noise \"-1\" is not a number"),
+        (&["--policy", "scripted:speed=2", "--episodes", "1"], "unknown option \"speed=2\""),
+        (&["--policy", "random"], "--episodes"),
+        (&["--policy", "random", "--episodes", "1", "--steps", "5"], "cannot be used with"),
+        (&["--policy", "random", "--episodes", "1", "--image-size", "0", "--obs", "rgb"], "image_size"),
+        (&["--policy", "checkpoint:run/model.safetensors", "--episodes", "1"], "needs a trained agent"),
+    ];
+    for (extra, expected) in cases {
+        let args = [&["collect", "--task", "xarm/reach", "--out", out.to_str().unwrap()][..], extra].concat();
+        let result = agent(&args);
+        assert!(!result.status.success(), "{args:?} succeeded");
+        assert!(text(&result).contains(expected), "{args:?}: {expected:?} not in {}", text(&result));
+    }
+    let unknown = agent(&["collect", "--task", "xarm/fly", "--policy", "random", "--episodes", "1", "--out", out.to_str().unwrap()]);
+    assert!(text(&unknown).contains("unknown task \"xarm/fly\""), "{}", text(&unknown));
+    let missing = agent(&["dataset", "stats", dir.path().join("nowhere").to_str().unwrap()]);
+    assert!(!missing.status.success() && text(&missing).contains("manifest.json"), "{}", text(&missing));
+}
