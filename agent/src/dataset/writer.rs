@@ -13,7 +13,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 /// A chunk closes once it holds this many bytes...
-pub const CHUNK_BYTES: usize = 16 << 20;
+pub const CHUNK_BYTES: usize = 4 << 20;
 /// ...or this many episodes.
 pub const CHUNK_EPISODES: usize = 100;
 

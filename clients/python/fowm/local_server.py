@@ -13,20 +13,27 @@ from pathlib import Path
 READY_TIMEOUT = 60.0
 
 
-def find_server_binary() -> Path:
-    """The fowm-server binary: $FOWM_SERVER_BIN, else the repository's release build, else PATH."""
-    explicit = os.environ.get("FOWM_SERVER_BIN")
+def find_binary(name: str) -> Path:
+    """A fowm binary (`fowm-server`, `fowm-agent`): $FOWM_SERVER_BIN / $FOWM_AGENT_BIN, else the
+    repository's release build, else PATH."""
+    variable = name.upper().replace("-", "_") + "_BIN"
+    explicit = os.environ.get(variable)
     if explicit:
         return Path(explicit)
-    repo_build = Path(__file__).resolve().parents[3] / "target" / "release" / "fowm-server"
+    repo_build = Path(__file__).resolve().parents[3] / "target" / "release" / name
     if repo_build.exists():
         return repo_build
-    on_path = shutil.which("fowm-server")
+    on_path = shutil.which(name)
     if on_path:
         return Path(on_path)
     raise FileNotFoundError(
-        "fowm-server not found: set FOWM_SERVER_BIN, put it on PATH, or build it (`make build` in the repository)"
+        f"{name} not found: set {variable}, put it on PATH, or build it (`make build` in the repository)"
     )
+
+
+def find_server_binary() -> Path:
+    """The fowm-server binary (see `find_binary`)."""
+    return find_binary("fowm-server")
 
 
 def free_loopback_endpoint() -> str:

@@ -1,0 +1,106 @@
+"""Datasets across the language boundary: Rust-collected data read with safetensors.numpy, and D4RL
+files (written here with h5py) imported and then checked by the Rust tools."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+import fowm
+from fowm import dataset
+from fowm.local_server import find_binary
+
+
+def agent(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(find_binary("fowm-agent")), *args], capture_output=True, text=True, timeout=300)
+
+
+def test_rust_datasets_load_with_safetensors_numpy(tmp_path, server):
+    out = tmp_path / "reach"
+    result = agent("collect", "--task", "xarm/reach", "--policy", "scripted", "--episodes", "3", "--obs", "all",
+                   "--seed", "4", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    raw = load_file(out / "chunk-00000.safetensors")
+    assert raw["obs.rgb"].dtype == np.uint8 and raw["obs.rgb"].shape == (78, 3, 84, 84)
+    assert raw["obs.state"].dtype == np.float32 and raw["obs.state"].shape == (78, 4)
+    assert raw["action"].shape == (75, 3) and raw["episode_length"].tolist() == [25, 25, 25]
+
+    data = dataset.load(out)
+    assert len(data) == 3 and data.manifest["success_rate"] == 1.0
+    episodes = list(data.episodes())
+    assert episodes[2]["obs"]["rgb"].shape == (26, 3, 84, 84)
+    assert episodes[2]["truncated"][-1] == 1 and episodes[2]["success"][-1] == 1
+    # The stored first frame of episode 2 (seed 4 + 2) is what the env shows after that reset.
+    with fowm.make("xarm/reach", obs="all", action_repeat=2, connect=server.endpoint, namespace=server.namespace) as env:
+        obs, _ = env.reset(seed=6)
+        np.testing.assert_array_equal(episodes[2]["obs"]["rgb"][0], obs["rgb"])
+        np.testing.assert_array_equal(episodes[2]["obs"]["state"][0], obs["state"])
+
+
+def write_d4rl(path, episodes=((5, "terminal"), (4, "timeout"), (3, None)), obs_dim=6, act_dim=3, drop=()):
+    rng = np.random.default_rng(0)
+    n = sum(length for length, _ in episodes)
+    terminals, timeouts = np.zeros(n, bool), np.zeros(n, bool)
+    end = 0
+    for length, kind in episodes:
+        end += length
+        if kind == "terminal":
+            terminals[end - 1] = True
+        elif kind == "timeout":
+            timeouts[end - 1] = True
+    columns = {
+        "observations": rng.normal(size=(n, obs_dim)),
+        "next_observations": rng.normal(size=(n, obs_dim)),
+        "actions": rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
+        "rewards": rng.normal(size=n).astype(np.float32),
+        "terminals": terminals,
+        "timeouts": timeouts,
+    }
+    with h5py.File(path, "w") as handle:
+        for key, value in columns.items():
+            if key not in drop:
+                handle[key] = value
+    return columns
+
+
+def test_d4rl_import_round_trips_and_passes_the_rust_check(tmp_path):
+    source = tmp_path / "small.hdf5"
+    columns = write_d4rl(source)
+    out = tmp_path / "imported"
+    result = subprocess.run([sys.executable, "-m", "fowm.dataset", "import-d4rl", str(source), "--task", "xarm/reach", "--out", str(out)],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "3 episodes, 12 steps" in result.stdout
+
+    check = agent("dataset", "check", str(out))
+    assert check.returncode == 0, check.stdout + check.stderr
+    stats = agent("dataset", "stats", str(out))
+    assert "episodes: 3" in stats.stdout and "success rate: unknown" in stats.stdout, stats.stdout
+
+    data = dataset.load(out)
+    assert data.manifest["source_policy"] == "d4rl:small.hdf5" and data.manifest["success_rate"] is None
+    assert data.episode_length.tolist() == [5, 4, 3]
+    first, second, last = data.episodes()
+    np.testing.assert_array_equal(first["obs"]["state"][:5], columns["observations"][:5].astype(np.float32))
+    np.testing.assert_array_equal(first["obs"]["state"][5], columns["next_observations"][4].astype(np.float32))
+    np.testing.assert_array_equal(second["action"], columns["actions"][5:9])
+    assert first["terminated"].tolist() == [0, 0, 0, 0, 1] and second["truncated"].tolist() == [0, 0, 0, 1]
+    assert last["truncated"].tolist() == [0, 0, 1], "a trailing unfinished episode is kept, truncated"
+
+
+def test_d4rl_import_names_what_is_wrong(tmp_path):
+    source = tmp_path / "partial.hdf5"
+    write_d4rl(source, drop=("timeouts", "next_observations"))
+    with pytest.raises(dataset.DatasetError, match="missing timeouts, next_observations"):
+        dataset.import_d4rl(source, tmp_path / "out", task="xarm/reach")
+    garbage = tmp_path / "garbage.hdf5"
+    garbage.write_bytes(b"not hdf5")
+    with pytest.raises(dataset.DatasetError, match="cannot read as HDF5"):
+        dataset.import_d4rl(garbage, tmp_path / "out", task="xarm/reach")
+    with pytest.raises(dataset.DatasetError, match="manifest.json"):
+        dataset.load(tmp_path / "nothing-here")
