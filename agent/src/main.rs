@@ -24,6 +24,67 @@ enum Command {
     /// Inspect datasets.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Train: offline pretraining on a dataset, then online finetuning by planning.
+    Train(TrainArgs),
+    /// Evaluate a checkpoint: success rate and return over N episodes.
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, Args)]
+struct TrainArgs {
+    /// Task id, e.g. xarm/reach
+    #[arg(long)]
+    task: String,
+    /// fowm, tdmpc (from scratch), tdmpc-offline or iql
+    #[arg(long, default_value = "fowm")]
+    method: String,
+    /// Offline dataset folder (fowm-agent collect); not used by tdmpc
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Run folder for config.toml, metrics.csv, eval.csv, checkpoint.safetensors, curve.png
+    #[arg(long)]
+    out: PathBuf,
+    /// A TOML file of config keys over the task preset
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override one config key (repeatable), e.g. --set offline_steps=2000
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// cpu or cuda
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Run the env on a fowm server reached at this zenoh endpoint
+    #[arg(long)]
+    connect: Option<String>,
+    /// Key namespace of the server (with --connect)
+    #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
+    namespace: String,
+    /// Observations without a dataset (tdmpc from scratch)
+    #[arg(long, value_enum, default_value = "state")]
+    obs: ObsArg,
+    /// Continue the run in --out from its checkpoint
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// RUN/checkpoint.safetensors (its run folder holds config.toml and run.toml)
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Task to evaluate on (default: the run's)
+    #[arg(long)]
+    task: Option<String>,
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    #[arg(long)]
+    connect: Option<String>,
+    #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
+    namespace: String,
 }
 
 #[derive(Debug, Args)]
@@ -114,6 +175,8 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
             println!("libtorch: ok");
         }
         Command::Collect(args) => run_collect(args)?,
+        Command::Train(args) => run_train(args)?,
+        Command::Eval(args) => run_eval(args)?,
         Command::Dataset(DatasetCommand::Check { path }) => {
             let problems = check(&path);
             for problem in &problems {
@@ -143,12 +206,84 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
     Ok(std::process::ExitCode::SUCCESS)
 }
 
-fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
-    let obs = match args.obs {
+fn obs_mode(arg: ObsArg) -> ObsMode {
+    match arg {
         ObsArg::State => ObsMode::State,
         ObsArg::Rgb => ObsMode::Rgb,
         ObsArg::All => ObsMode::All,
+    }
+}
+
+fn env_source(connect: Option<String>, namespace: String) -> EnvSource {
+    match connect {
+        Some(endpoint) => EnvSource::Remote { endpoint, namespace },
+        None => EnvSource::InProcess,
+    }
+}
+
+fn run_train(args: TrainArgs) -> anyhow::Result<()> {
+    use fowm_agent::trainer;
+    let method: fowm_agent::learner::Method = args.method.parse()?;
+    let config = fowm_agent::config::Config::resolve(&args.task, args.config.as_deref(), &args.sets)?;
+    let options = trainer::TrainOptions {
+        task: args.task,
+        method,
+        dataset: args.dataset,
+        out: args.out.clone(),
+        config,
+        seed: args.seed,
+        device: trainer::device(&args.device)?,
+        source: env_source(args.connect, args.namespace),
+        obs: obs_mode(args.obs),
+        resume: args.resume,
+        progress: true,
     };
+    let summary = trainer::train(&options)?;
+    let first = summary.evaluations.first();
+    let last = summary.evaluations.last();
+    if let (Some(first), Some(last)) = (first, last) {
+        println!(
+            "{}: success {:.0} % before training, {:.0} % after ({} evaluations; {})",
+            args.out.display(),
+            100.0 * first.3.success_rate,
+            100.0 * last.3.success_rate,
+            summary.evaluations.len(),
+            args.out.join("eval.csv").display()
+        );
+    }
+    Ok(())
+}
+
+fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
+    use fowm_agent::trainer;
+    let device = trainer::device(&args.device)?;
+    let (info, config, learner) = trainer::load_agent(&args.checkpoint, device)?;
+    let task = args.task.unwrap_or(info.task.clone());
+    let options = EnvOptions {
+        obs: match info.obs_mode.as_str() {
+            "rgb" => ObsMode::Rgb,
+            "all" => ObsMode::All,
+            _ => ObsMode::State,
+        },
+        image_size: config.img_size,
+        action_repeat: config.action_repeat,
+        frame_stack: 1,
+    };
+    let source = env_source(args.connect, args.namespace);
+    let client = match &source {
+        EnvSource::Remote { endpoint, namespace } => Some(fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)?),
+        EnvSource::InProcess => None,
+    };
+    let mut env = collect::make_env(&task, &options, &source, client.as_ref())?;
+    let mut actor = trainer::Actor::new(learner.method, &config);
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(info.seed);
+    let e = trainer::evaluate(env.as_mut(), &learner, &mut actor, args.episodes, &mut rng)?;
+    println!("{task}: success rate {:.1} %, mean episode reward {:.3} over {} episodes", 100.0 * e.success_rate, e.episode_reward, args.episodes);
+    Ok(())
+}
+
+fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
+    let obs = obs_mode(args.obs);
     let target = match (args.episodes, args.steps) {
         (Some(n), _) => Target::Episodes(n),
         (None, Some(n)) => Target::Steps(n),
@@ -161,10 +296,7 @@ fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
         seed: args.seed,
         target,
         envs: args.envs,
-        source: match args.connect {
-            Some(endpoint) => EnvSource::Remote { endpoint, namespace: args.namespace },
-            None => EnvSource::InProcess,
-        },
+        source: env_source(args.connect, args.namespace),
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
     let mut last_print = std::time::Instant::now();

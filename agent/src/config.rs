@@ -1,0 +1,266 @@
+//! The agent's hyperparameters: one typed config whose defaults are the paper's xArm values
+//! (REFERENCE.md §3), layered from a task preset (agent/configs/), a `--config FILE` and
+//! `--set key=value` overrides. Keys use the reference implementation's names; unknown keys and bad
+//! values are errors that name them.
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+/// Every hyperparameter of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    // Budgets and evaluation.
+    /// Gradient updates on the offline dataset before any env step.
+    pub offline_steps: usize,
+    /// Online agent steps (one update per step).
+    pub train_steps: usize,
+    /// Evaluate every this many steps (updates offline, agent steps online).
+    pub eval_freq: usize,
+    pub eval_episodes: usize,
+    /// Save a checkpoint every this many steps (0: only at the end of each phase).
+    pub save_freq: usize,
+    // Env.
+    pub action_repeat: u32,
+    pub img_size: u32,
+    // Optimisation.
+    pub batch_size: usize,
+    pub lr: f64,
+    pub grad_clip_norm: f64,
+    pub discount: f64,
+    /// Temporal weighting ρ of the per-step losses over the horizon.
+    pub rho: f64,
+    pub consistency_coef: f64,
+    pub reward_coef: f64,
+    pub value_coef: f64,
+    /// Polyak step of the target network (0.01: target ← 0.99 target + 0.01 online).
+    pub tau: f64,
+    /// Update the target network every this many updates.
+    pub update_freq: usize,
+    // FOWM and IQL.
+    pub expectile: f64,
+    /// AWR temperature β.
+    #[serde(rename = "A_scaling")]
+    pub a_scaling: f64,
+    /// Clamp of the AWR weights exp(β A).
+    pub awr_clamp: f64,
+    /// Uncertainty coefficient λ of the planner (0 is TD-MPC's planner).
+    pub uncertainty_cost: f64,
+    /// Online steps of uniform random actions before planning starts (TD-MPC from scratch).
+    pub seed_steps: usize,
+    // Planner.
+    pub horizon: usize,
+    pub iterations: usize,
+    pub num_samples: usize,
+    pub num_elites: usize,
+    /// Fraction of the population that follows the policy prior.
+    pub mixture_coef: f64,
+    pub min_std: f64,
+    pub max_std: f64,
+    pub temperature: f64,
+    pub momentum: f64,
+    // Replay.
+    /// Capacity of the online buffer, in agent steps.
+    pub buffer_size: usize,
+    pub per_alpha: f64,
+    pub per_beta: f64,
+    /// Fraction of each online batch drawn from the offline data.
+    pub offline_ratio: f64,
+    /// Random-shift augmentation pad in pixels (image size / 21).
+    pub shift_pad: i64,
+    // Architecture.
+    pub num_q: usize,
+    pub mlp_dim: i64,
+    pub latent_dim: i64,
+    pub enc_dim: i64,
+    pub num_channels: i64,
+}
+
+impl Default for Config {
+    /// The paper's xArm values (REFERENCE.md §3, seed Table 5).
+    fn default() -> Self {
+        Self {
+            offline_steps: 25_000,
+            train_steps: 25_000,
+            eval_freq: 2_500,
+            eval_episodes: 20,
+            save_freq: 0,
+            action_repeat: 2,
+            img_size: 84,
+            batch_size: 256,
+            lr: 3e-4,
+            grad_clip_norm: 10.0,
+            discount: 0.9,
+            rho: 0.5,
+            consistency_coef: 20.0,
+            reward_coef: 0.5,
+            value_coef: 0.1,
+            tau: 0.01,
+            update_freq: 2,
+            expectile: 0.9,
+            a_scaling: 3.0,
+            awr_clamp: 100.0,
+            uncertainty_cost: 1.0,
+            seed_steps: 0,
+            horizon: 5,
+            iterations: 6,
+            num_samples: 512,
+            num_elites: 50,
+            mixture_coef: 0.1,
+            min_std: 0.05,
+            max_std: 2.0,
+            temperature: 0.5,
+            momentum: 0.1,
+            buffer_size: 10_000,
+            per_alpha: 0.6,
+            per_beta: 0.4,
+            offline_ratio: 0.5,
+            shift_pad: 4,
+            num_q: 5,
+            mlp_dim: 512,
+            latent_dim: 50,
+            enc_dim: 256,
+            num_channels: 32,
+        }
+    }
+}
+
+/// The preset shipped for a task (transfer variants use push's), as TOML text.
+pub fn preset(task: &str) -> Option<&'static str> {
+    match task {
+        "xarm/reach" => Some(include_str!("../configs/reach.toml")),
+        "xarm/lift" | "xarm/pick" => Some(include_str!("../configs/lift.toml")),
+        "xarm/peg_in_box" => Some(include_str!("../configs/peg_in_box.toml")),
+        t if t.starts_with("xarm/push") => Some(include_str!("../configs/push.toml")),
+        _ => None,
+    }
+}
+
+impl Config {
+    /// Resolves a run's config: defaults, the task preset, `file`, then each `key=value` of `sets`.
+    pub fn resolve(task: &str, file: Option<&std::path::Path>, sets: &[String]) -> anyhow::Result<Self> {
+        let mut table = toml::Table::try_from(Config::default()).expect("the defaults serialise");
+        if let Some(text) = preset(task) {
+            overlay(&mut table, parse_table(text).with_context(|| format!("the preset of {task}"))?, &format!("the preset of {task}"))?;
+        }
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read --config {}", path.display()))?;
+            let parsed = parse_table(&text).with_context(|| format!("--config {}", path.display()))?;
+            overlay(&mut table, parsed, &format!("--config {}", path.display()))?;
+        }
+        for set in sets {
+            let (key, value) = set.split_once('=').with_context(|| format!("--set {set:?} is not key=value"))?;
+            let (key, value) = (key.trim(), value.trim());
+            let value = parse_table(&format!("v = {value}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.to_owned()));
+            overlay(&mut table, toml::Table::from_iter([(key.to_owned(), value)]), &format!("--set {set}"))?;
+        }
+        let config: Config = toml::Value::Table(table).try_into().context("the resolved config")?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Rejects values the agent cannot run with, naming the key.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let checks: &[(&str, bool, &str)] = &[
+            ("batch_size", self.batch_size >= 2, "at least 2"),
+            ("horizon", self.horizon >= 1, "at least 1"),
+            ("iterations", self.iterations >= 1, "at least 1"),
+            ("num_samples", self.num_samples >= 1, "at least 1"),
+            ("num_elites", self.num_elites >= 1 && self.num_elites <= self.num_samples + self.policy_samples(), "in 1..=population"),
+            ("num_q", self.num_q >= 2, "at least 2 (the Q estimate is the min of two)"),
+            ("discount", (0.0..=1.0).contains(&self.discount), "in [0, 1]"),
+            ("rho", (0.0..=1.0).contains(&self.rho), "in [0, 1]"),
+            ("tau", (0.0..=1.0).contains(&self.tau), "in [0, 1]"),
+            ("expectile", self.expectile > 0.0 && self.expectile < 1.0, "in (0, 1)"),
+            ("offline_ratio", (0.0..=1.0).contains(&self.offline_ratio), "in [0, 1]"),
+            ("mixture_coef", (0.0..=1.0).contains(&self.mixture_coef), "in [0, 1]"),
+            ("momentum", (0.0..1.0).contains(&self.momentum), "in [0, 1)"),
+            ("min_std", self.min_std > 0.0 && self.min_std <= self.max_std, "positive and at most max_std"),
+            ("lr", self.lr > 0.0 && self.lr.is_finite(), "positive"),
+            ("temperature", self.temperature > 0.0, "positive"),
+            ("uncertainty_cost", self.uncertainty_cost >= 0.0, "at least 0"),
+            ("per_alpha", self.per_alpha >= 0.0, "at least 0"),
+            ("per_beta", (0.0..=1.0).contains(&self.per_beta), "in [0, 1]"),
+            ("eval_freq", self.eval_freq >= 1, "at least 1"),
+            ("update_freq", self.update_freq >= 1, "at least 1"),
+            ("buffer_size", self.buffer_size >= 1, "at least 1"),
+            ("action_repeat", (1..=50).contains(&self.action_repeat), "in 1..=50"),
+            ("shift_pad", self.shift_pad >= 0, "at least 0"),
+            ("mlp_dim", self.mlp_dim >= 1, "at least 1"),
+            ("latent_dim", self.latent_dim >= 1, "at least 1"),
+            ("enc_dim", self.enc_dim >= 1, "at least 1"),
+            ("num_channels", self.num_channels >= 1, "at least 1"),
+        ];
+        for (key, ok, expected) in checks {
+            anyhow::ensure!(*ok, "config key {key} must be {expected}");
+        }
+        Ok(())
+    }
+
+    /// Trajectories of the population that follow the policy prior.
+    pub fn policy_samples(&self) -> usize {
+        (self.mixture_coef * self.num_samples as f64) as usize
+    }
+
+    /// The resolved config as TOML (written to RUN/config.toml).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a config serialises")
+    }
+}
+
+fn parse_table(text: &str) -> anyhow::Result<toml::Table> {
+    text.parse::<toml::Table>().map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+/// Sets each key of `over` in `base`; a key `base` lacks is an error naming it and `origin`.
+fn overlay(base: &mut toml::Table, over: toml::Table, origin: &str) -> anyhow::Result<()> {
+    for (key, value) in over {
+        let Some(slot) = base.get_mut(&key) else {
+            let mut known: Vec<&str> = base.keys().map(String::as_str).collect();
+            known.sort();
+            anyhow::bail!("{origin}: unknown config key {key:?}; known keys: {}", known.join(", "));
+        };
+        // Integers may be given where floats are expected (`lr = 1`).
+        *slot = match (&*slot, value) {
+            (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+            (old, new) if std::mem::discriminant(old) != std::mem::discriminant(&new) => {
+                anyhow::bail!("{origin}: config key {key:?} must be a {}, got {new}", old.type_str())
+            }
+            (_, new) => new,
+        };
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_parse_and_overrides_are_checked() {
+        for task in fowm_envs::task_ids() {
+            Config::resolve(task, None, &[]).unwrap_or_else(|e| panic!("{task}: {e:#}"));
+        }
+        let c = Config::resolve("xarm/reach", None, &["horizon=3".into(), "lr = 1".into(), "A_scaling=10".into()]).unwrap();
+        assert_eq!((c.horizon, c.lr, c.a_scaling), (3, 1.0, 10.0));
+        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["horizn=3".into()]).unwrap_err());
+        assert!(err.contains("unknown config key \"horizn\"") && err.contains("horizon"), "{err}");
+        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["horizon=fast".into()]).unwrap_err());
+        assert!(err.contains("\"horizon\" must be a integer"), "{err}");
+        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["expectile=1.5".into()]).unwrap_err());
+        assert!(err.contains("expectile must be in (0, 1)"), "{err}");
+        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["horizon".into()]).unwrap_err());
+        assert!(err.contains("is not key=value"), "{err}");
+    }
+
+    #[test]
+    fn resolved_configs_round_trip_through_toml() {
+        let c = Config::resolve("xarm/push-sphere", None, &["num_samples=64".into()]).unwrap();
+        let file = tempfile::NamedTempFile::new().unwrap();
+        std::fs::write(file.path(), c.to_toml()).unwrap();
+        assert_eq!(Config::resolve("xarm/reach", Some(file.path()), &[]).unwrap(), c);
+    }
+}

@@ -1,0 +1,287 @@
+//! The learners, each a short composition of shared pieces: the world-model rollout with its
+//! consistency, reward and Q losses; FOWM's expectile V and AWR policy; TD-MPC's own Q target and
+//! policy loss; and IQL (no world model: encoder, Q ensemble, V and π on single transitions).
+
+use crate::adam::Adam;
+use crate::config::Config;
+use crate::model::{min_of_two, ObsBatch, Told};
+use crate::replay::{random_shift, Batch};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::str::FromStr;
+use tch::{Kind, Reduction, Tensor};
+
+/// Which algorithm learns (`--method`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Method {
+    /// Offline pretraining then online finetuning: Q ← r + γV(z′), expectile V, AWR π,
+    /// uncertainty-penalised planning, balanced sampling.
+    Fowm,
+    /// TD-MPC from scratch (no offline phase).
+    Tdmpc,
+    /// TD-MPC pretrained naively on the offline data, then finetuned unchanged.
+    TdmpcOffline,
+    /// IQL, model-free: acts with its policy.
+    Iql,
+}
+
+impl FromStr for Method {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        match s {
+            "fowm" => Ok(Method::Fowm),
+            "tdmpc" => Ok(Method::Tdmpc),
+            "tdmpc-offline" => Ok(Method::TdmpcOffline),
+            "iql" => Ok(Method::Iql),
+            other => anyhow::bail!("unknown method {other:?}; expected fowm, tdmpc, tdmpc-offline or iql"),
+        }
+    }
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Fowm => "fowm",
+            Method::Tdmpc => "tdmpc",
+            Method::TdmpcOffline => "tdmpc-offline",
+            Method::Iql => "iql",
+        }
+    }
+
+    /// Whether the method pretrains on, and keeps sampling, offline data.
+    pub fn uses_offline_data(self) -> bool {
+        self != Method::Tdmpc
+    }
+
+    /// Whether it acts by planning (else with its policy).
+    pub fn plans(self) -> bool {
+        self != Method::Iql
+    }
+
+    /// The planner's λ: the config's for FOWM, 0 (TD-MPC's planner) otherwise.
+    pub fn uncertainty_cost(self, config: &Config) -> f64 {
+        if self == Method::Fowm { config.uncertainty_cost } else { 0.0 }
+    }
+}
+
+/// The loss pieces, as the paper writes them.
+pub mod losses {
+    use tch::{Kind, Tensor};
+
+    /// Expectile regression of `diff` = target − prediction: |τ − 1(diff < 0)| · diff².
+    pub fn expectile(diff: &Tensor, tau: f64) -> Tensor {
+        let weight = (diff.lt(0.0).to_kind(Kind::Float) * -1.0 + tau).abs();
+        weight * diff.square()
+    }
+
+    /// AWR weights exp(β (Q − V)), clamped at `clamp`.
+    pub fn awr_weights(q: &Tensor, v: &Tensor, beta: f64, clamp: f64) -> Tensor {
+        ((q - v) * beta).exp().clamp_max(clamp)
+    }
+
+    /// The TD target r + γ (1 − terminal) · next_value.
+    pub fn td_target(reward: &Tensor, terminated: &Tensor, next_value: &Tensor, discount: f64) -> Tensor {
+        reward + (terminated * -1.0 + 1.0) * next_value * discount
+    }
+
+    /// ρ^t for t = 0..horizon.
+    pub fn temporal_weights(rho: f64, horizon: usize) -> Vec<f64> {
+        (0..horizon).map(|t| rho.powi(t as i32)).collect()
+    }
+}
+
+/// Figures of one update.
+#[derive(Clone, Debug, Default)]
+pub struct UpdateMetrics {
+    pub consistency_loss: f64,
+    pub reward_loss: f64,
+    pub value_loss: f64,
+    pub v_loss: f64,
+    pub pi_loss: f64,
+    pub grad_norm: f64,
+}
+
+impl UpdateMetrics {
+    pub const COLUMNS: &'static str = "consistency_loss,reward_loss,value_loss,v_loss,pi_loss,grad_norm";
+    pub fn csv(&self) -> String {
+        format!(
+            "{:.6},{:.6},{:.6},{:.6},{:.6},{:.4}",
+            self.consistency_loss, self.reward_loss, self.value_loss, self.v_loss, self.pi_loss, self.grad_norm
+        )
+    }
+}
+
+/// A learner: the online model, its target, two optimisers (π and the rest), the update count.
+pub struct Learner {
+    pub method: Method,
+    pub config: Config,
+    pub model: Told,
+    pub target: Told,
+    pub model_optim: Adam,
+    pub pi_optim: Adam,
+    pub updates: usize,
+    rng: ChaCha8Rng,
+}
+
+fn scalar(t: &Tensor) -> f64 {
+    t.double_value(&[])
+}
+
+impl Learner {
+    pub fn new(method: Method, config: Config, model: Told, mut target: Told, seed: u64) -> Self {
+        model.polyak_into(&mut target, 1.0);
+        let (pi, rest) = model.split_variables();
+        let model_optim = Adam::new(rest, config.lr);
+        let pi_optim = Adam::new(pi, config.lr);
+        Self { method, model, target, model_optim, pi_optim, updates: 0, rng: ChaCha8Rng::seed_from_u64(seed), config }
+    }
+
+    /// Augments images (random shift) and returns the batch's observations.
+    fn augmented(&mut self, batch: &Batch) -> Vec<ObsBatch> {
+        let pad = self.config.shift_pad;
+        batch
+            .obs
+            .iter()
+            .map(|o| ObsBatch { state: o.state.as_ref().map(|s| s.shallow_clone()), rgb: o.rgb.as_ref().map(|r| random_shift(r, pad, &mut self.rng)) })
+            .collect()
+    }
+
+    /// One gradient update on `batch`; returns its figures and the new priority of each sample.
+    pub fn update(&mut self, batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
+        let obs = self.augmented(batch);
+        let (metrics, priorities) = match self.method {
+            Method::Iql => self.update_iql(&obs, batch),
+            _ => self.update_world_model(&obs, batch),
+        };
+        self.updates += 1;
+        if self.updates % self.config.update_freq == 0 {
+            self.model.polyak_into(&mut self.target, self.config.tau);
+        }
+        (metrics, priorities)
+    }
+
+    fn update_world_model(&mut self, obs: &[ObsBatch], batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
+        let c = self.config.clone();
+        let horizon = c.horizon;
+        let rho = losses::temporal_weights(c.rho, horizon);
+        let fowm = self.method == Method::Fowm;
+        // Targets, without gradients: the target encoder's next latents and the TD targets.
+        let (next_latents, td_targets) = tch::no_grad(|| {
+            let mut latents = Vec::new();
+            let mut targets = Vec::new();
+            for t in 0..horizon {
+                let next_obs = &obs[t + 1];
+                latents.push(self.target.encode(next_obs));
+                let z_next = self.model.encode(next_obs);
+                let next_value = if fowm {
+                    self.model.v(&z_next)
+                } else {
+                    let a = self.model.pi(&z_next);
+                    let a = (&a + a.randn_like() * c.min_std).clamp(-1.0, 1.0);
+                    min_of_two(&self.target.q_all(&z_next, &a), &mut self.rng)
+                };
+                targets.push(losses::td_target(&batch.rewards.get(t as i64), &batch.terminated.get(t as i64), &next_value, c.discount));
+            }
+            (latents, targets)
+        });
+        let mut z = self.model.encode(&obs[0]);
+        let mut latents = vec![z.shallow_clone()];
+        let device = z.device();
+        let zero = || Tensor::zeros([batch.weights.size()[0], 1], (Kind::Float, device));
+        let (mut consistency, mut reward_loss, mut value_loss, mut priority) = (zero(), zero(), zero(), zero());
+        for t in 0..horizon {
+            let a = batch.actions.get(t as i64);
+            let qs = self.model.q_all(&z, &a);
+            let (next, reward) = self.model.next(&z, &a);
+            z = next;
+            let target = &td_targets[t];
+            consistency += z.mse_loss(&next_latents[t], Reduction::None).mean_dim(-1, true, Kind::Float) * rho[t];
+            reward_loss += reward.mse_loss(&batch.rewards.get(t as i64), Reduction::None) * rho[t];
+            value_loss += (&qs - target).square().sum_dim_intlist(0, false, Kind::Float) * rho[t];
+            priority += (&qs - target).abs().mean_dim(0, false, Kind::Float) * rho[t];
+            latents.push(z.shallow_clone());
+        }
+        let mut v_loss = zero();
+        if fowm {
+            for t in 0..horizon {
+                let z_t = latents[t].detach();
+                let a = batch.actions.get(t as i64);
+                let q = tch::no_grad(|| min_of_two(&self.target.q_all(&z_t, &a), &mut self.rng));
+                v_loss += losses::expectile(&(q - self.model.v(&z_t)), c.expectile) * rho[t];
+            }
+        }
+        let total = (&consistency * c.consistency_coef + &reward_loss * c.reward_coef + (&value_loss + &v_loss) * c.value_coef).clamp_max(1e4);
+        let loss = (total * &batch.weights).mean(Kind::Float);
+        self.model_optim.zero_grad();
+        loss.backward();
+        let grad_norm = self.model_optim.step(c.grad_clip_norm);
+
+        // The policy, on the rollout's latents (no gradient into the model).
+        let mut pi_loss = Tensor::zeros([], (Kind::Float, z.device()));
+        for t in 0..horizon {
+            let z_t = latents[t].detach();
+            let a = batch.actions.get(t as i64);
+            pi_loss += if fowm {
+                let weights = tch::no_grad(|| {
+                    let q = min_of_two(&self.target.q_all(&z_t, &a), &mut self.rng);
+                    losses::awr_weights(&q, &self.model.v(&z_t), c.a_scaling, c.awr_clamp)
+                });
+                (weights * (self.model.pi(&z_t) - &a).square().sum_dim_intlist(-1, true, Kind::Float)).mean(Kind::Float) * rho[t]
+            } else {
+                let q = min_of_two(&self.model.q_all(&z_t, &self.model.pi(&z_t)), &mut self.rng);
+                -q.mean(Kind::Float) * rho[t]
+            };
+        }
+        self.pi_optim.zero_grad();
+        pi_loss.backward();
+        self.pi_optim.step(c.grad_clip_norm);
+        self.model_optim.zero_grad();
+
+        let mean = |t: &Tensor| scalar(&t.mean(Kind::Float));
+        let metrics = UpdateMetrics {
+            consistency_loss: mean(&consistency),
+            reward_loss: mean(&reward_loss),
+            value_loss: mean(&value_loss),
+            v_loss: mean(&v_loss),
+            pi_loss: scalar(&pi_loss),
+            grad_norm,
+        };
+        let priorities = Vec::<f64>::try_from(priority.clamp_max(1e4).squeeze_dim(1).to_kind(Kind::Double)).expect("priorities");
+        (metrics, priorities)
+    }
+
+    fn update_iql(&mut self, obs: &[ObsBatch], batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
+        let c = self.config.clone();
+        let (a, r, done) = (batch.actions.get(0), batch.rewards.get(0), batch.terminated.get(0));
+        let td_target = tch::no_grad(|| losses::td_target(&r, &done, &self.model.v(&self.model.encode(&obs[1])), c.discount));
+        let z = self.model.encode(&obs[0]);
+        let qs = self.model.q_all(&z, &a);
+        let value_loss = (&qs - &td_target).square().sum_dim_intlist(0, false, Kind::Float);
+        let priority = (&qs - &td_target).abs().mean_dim(0, false, Kind::Float);
+        let z_detached = z.detach();
+        let q_target = tch::no_grad(|| min_of_two(&self.target.q_all(&z_detached, &a), &mut self.rng));
+        let v_loss = losses::expectile(&(&q_target - self.model.v(&z_detached)), c.expectile);
+        let loss = ((&value_loss + &v_loss) * &batch.weights).mean(Kind::Float);
+        self.model_optim.zero_grad();
+        loss.backward();
+        let grad_norm = self.model_optim.step(c.grad_clip_norm);
+        let weights = tch::no_grad(|| losses::awr_weights(&q_target, &self.model.v(&z_detached), c.a_scaling, c.awr_clamp));
+        let pi_loss = (weights * (self.model.pi(&z_detached) - &a).square().sum_dim_intlist(-1, true, Kind::Float)).mean(Kind::Float);
+        self.pi_optim.zero_grad();
+        pi_loss.backward();
+        self.pi_optim.step(c.grad_clip_norm);
+        let mean = |t: &Tensor| scalar(&t.mean(Kind::Float));
+        let metrics = UpdateMetrics { value_loss: mean(&value_loss), v_loss: mean(&v_loss), pi_loss: scalar(&pi_loss), grad_norm, ..Default::default() };
+        let priorities = Vec::<f64>::try_from(priority.clamp_max(1e4).squeeze_dim(1).to_kind(Kind::Double)).expect("priorities");
+        (metrics, priorities)
+    }
+
+    /// IQL's action: π at the encoded observation, plus `std` Gaussian noise when exploring.
+    pub fn policy_action(&self, obs: &ObsBatch, std: f64) -> Vec<f32> {
+        tch::no_grad(|| {
+            let a = self.model.pi(&self.model.encode(obs)).squeeze_dim(0);
+            let a = if std > 0.0 { (&a + a.randn_like() * std).clamp(-1.0, 1.0) } else { a };
+            Vec::<f32>::try_from(a.to_device(tch::Device::Cpu)).expect("an action")
+        })
+    }
+}

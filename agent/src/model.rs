@@ -1,0 +1,157 @@
+//! TOLD, the TD-MPC world model: encoder h (state MLP, image conv net, or both summed), latent
+//! dynamics d, reward R, policy π, an ensemble of Q heads and a state value V. A run keeps two: the
+//! online model and its Polyak-averaged target.
+
+use crate::config::Config;
+use crate::nets::{ConvEncoder, Ensemble, Mlp};
+use rand::Rng;
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+/// What the model observes: a state vector, an image (channels first), or both.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObsSpec {
+    pub state_dim: Option<i64>,
+    pub rgb_shape: Option<[i64; 3]>,
+}
+
+impl ObsSpec {
+    /// From observation fields (`state` float32 [n], `rgb` uint8 [c, h, w]).
+    pub fn from_fields(fields: &std::collections::BTreeMap<String, crate::dataset::FieldSpec>) -> anyhow::Result<Self> {
+        let state_dim = fields.get("state").map(|f| f.row_len() as i64);
+        let rgb_shape = match fields.get("rgb") {
+            Some(f) => {
+                anyhow::ensure!(f.shape.len() == 3, "observation rgb must be 3×H×W, got {:?}", f.shape);
+                Some([f.shape[0] as i64, f.shape[1] as i64, f.shape[2] as i64])
+            }
+            None => None,
+        };
+        let unknown: Vec<&String> = fields.keys().filter(|k| *k != "state" && *k != "rgb").collect();
+        anyhow::ensure!(unknown.is_empty(), "the agent observes `state` and `rgb`; it cannot use {unknown:?}");
+        anyhow::ensure!(state_dim.is_some() || rgb_shape.is_some(), "no observation to learn from");
+        Ok(Self { state_dim, rgb_shape })
+    }
+}
+
+/// A batch of observations: `state` [B, n] float32 and/or `rgb` [B, c, h, w] uint8.
+pub struct ObsBatch {
+    pub state: Option<Tensor>,
+    pub rgb: Option<Tensor>,
+}
+
+impl ObsBatch {
+    pub fn to_device(&self, device: Device) -> Self {
+        Self { state: self.state.as_ref().map(|t| t.to_device(device)), rgb: self.rgb.as_ref().map(|t| t.to_device(device)) }
+    }
+}
+
+/// The world model.
+pub struct Told {
+    pub vs: nn::VarStore,
+    state_encoder: Option<Mlp>,
+    rgb_encoder: Option<ConvEncoder>,
+    dynamics: Mlp,
+    reward: Mlp,
+    policy: Mlp,
+    q: Ensemble,
+    v: Mlp,
+    pub action_dim: i64,
+    pub num_q: i64,
+}
+
+impl Told {
+    pub fn new(obs: &ObsSpec, action_dim: i64, config: &Config, device: Device) -> anyhow::Result<Self> {
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let (latent, hidden) = (config.latent_dim, config.mlp_dim);
+        let state_encoder = obs.state_dim.map(|n| Mlp::new(&(&root / "encoder_state"), n, &[config.enc_dim], latent, false));
+        let rgb_encoder = match obs.rgb_shape {
+            Some([c, h, w]) => {
+                anyhow::ensure!(h == w, "images must be square, got {h}×{w}");
+                Some(ConvEncoder::new(&(&root / "encoder_rgb"), c, h, config.num_channels, latent)?)
+            }
+            None => None,
+        };
+        let za = latent + action_dim;
+        Ok(Self {
+            state_encoder,
+            rgb_encoder,
+            dynamics: Mlp::new(&(&root / "dynamics"), za, &[hidden, hidden], latent, false),
+            reward: Mlp::new(&(&root / "reward"), za, &[hidden, hidden], 1, true),
+            policy: Mlp::new(&(&root / "pi"), latent, &[hidden, hidden], action_dim, false),
+            q: Ensemble::new(&(&root / "q"), config.num_q as i64, za, &[hidden, hidden], 1, true),
+            v: Mlp::new(&(&root / "v"), latent, &[hidden, hidden], 1, false),
+            action_dim,
+            num_q: config.num_q as i64,
+            vs,
+        })
+    }
+
+    /// h: observations to latents [B, latent] (image and state embeddings summed).
+    pub fn encode(&self, obs: &ObsBatch) -> Tensor {
+        let state = self.state_encoder.as_ref().zip(obs.state.as_ref()).map(|(e, s)| e.forward(s));
+        let rgb = self.rgb_encoder.as_ref().zip(obs.rgb.as_ref()).map(|(e, x)| e.forward(x));
+        match (state, rgb) {
+            (Some(s), Some(r)) => s + r,
+            (Some(z), None) | (None, Some(z)) => z,
+            (None, None) => panic!("an observation batch without the model's inputs"),
+        }
+    }
+
+    /// d and R: the next latent and the predicted reward [B, 1] of taking `a` in `z`.
+    pub fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
+        let za = Tensor::cat(&[z, a], -1);
+        (self.dynamics.forward(&za), self.reward.forward(&za))
+    }
+
+    /// π: the policy's action in [−1, 1].
+    pub fn pi(&self, z: &Tensor) -> Tensor {
+        self.policy.forward(z).tanh()
+    }
+
+    /// Every Q head at (z, a): [heads, B, 1].
+    pub fn q_all(&self, z: &Tensor, a: &Tensor) -> Tensor {
+        self.q.forward(&Tensor::cat(&[z, a], -1))
+    }
+
+    /// V(z): [B, 1].
+    pub fn v(&self, z: &Tensor) -> Tensor {
+        self.v.forward(z)
+    }
+
+    /// The variables of π (its own optimiser) and of everything else.
+    pub fn split_variables(&self) -> (Vec<(String, Tensor)>, Vec<(String, Tensor)>) {
+        let mut all: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        all.sort_by(|a, b| a.0.cmp(&b.0));
+        all.into_iter().partition(|(name, _)| name.starts_with("pi."))
+    }
+
+    /// target ← (1 − τ) target + τ self, for every variable (τ = 1 copies).
+    pub fn polyak_into(&self, target: &mut Told, tau: f64) {
+        let source = self.vs.variables();
+        tch::no_grad(|| {
+            for (name, mut t) in target.vs.variables() {
+                let s = &source[&name];
+                t.copy_(&(&t * (1.0 - tau) + s * tau));
+            }
+        });
+    }
+}
+
+/// Q estimate: the minimum of two distinct heads chosen at random ([heads, B, 1] → [B, 1]).
+pub fn min_of_two(qs: &Tensor, rng: &mut impl Rng) -> Tensor {
+    let heads = qs.size()[0];
+    let i = rng.random_range(0..heads);
+    let j = (i + rng.random_range(1..heads)) % heads;
+    qs.get(i).min_other(&qs.get(j))
+}
+
+/// Uncertainty: the standard deviation over the heads ([heads, B, 1] → [B, 1]).
+pub fn ensemble_std(qs: &Tensor) -> Tensor {
+    qs.std_dim(0, true, false)
+}
+
+/// A float tensor on `device` from a slice, shaped `shape`.
+pub fn tensor_f32(values: &[f32], shape: &[i64], device: Device) -> Tensor {
+    Tensor::from_slice(values).reshape(shape).to_kind(Kind::Float).to_device(device)
+}

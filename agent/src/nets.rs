@@ -1,0 +1,123 @@
+//! Network building blocks: layer-normalised Mish MLPs, a batched ensemble of such MLPs (one
+//! batched matmul per layer for all heads), and the convolutional image encoder. Weights are
+//! orthogonally initialised; a last layer may start at zero.
+
+use tch::nn::{self, Init, Module};
+use tch::{Kind, Tensor};
+
+/// Linear → LayerNorm → Mish for every hidden layer, then a linear output layer.
+#[derive(Debug)]
+pub struct Mlp {
+    hidden: Vec<(nn::Linear, nn::LayerNorm)>,
+    out: nn::Linear,
+}
+
+fn linear(p: nn::Path, input: i64, output: i64, zero: bool) -> nn::Linear {
+    let ws_init = if zero { Init::Const(0.0) } else { Init::Orthogonal { gain: 1.0 } };
+    nn::linear(p, input, output, nn::LinearConfig { ws_init, bs_init: Some(Init::Const(0.0)), bias: true })
+}
+
+impl Mlp {
+    /// An MLP `input → hidden[0] → … → output`; `zero_last` zero-initialises the output layer.
+    pub fn new(p: &nn::Path, input: i64, hidden: &[i64], output: i64, zero_last: bool) -> Self {
+        let mut layers = Vec::new();
+        let mut width = input;
+        for (i, &h) in hidden.iter().enumerate() {
+            layers.push((linear(p / format!("fc{i}"), width, h, false), nn::layer_norm(p / format!("ln{i}"), vec![h], Default::default())));
+            width = h;
+        }
+        Self { hidden: layers, out: linear(p / "out", width, output, zero_last) }
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let hidden = self.hidden.iter().fold(x.shallow_clone(), |x, (fc, ln)| ln.forward(&fc.forward(&x)).mish());
+        self.out.forward(&hidden)
+    }
+}
+
+/// `heads` MLPs of one shape evaluated together: each layer is one batched matmul over the heads.
+pub struct Ensemble {
+    layers: Vec<EnsembleLayer>,
+}
+
+struct EnsembleLayer {
+    weight: Tensor,
+    bias: Tensor,
+    /// LayerNorm gain and shift per head (hidden layers only).
+    norm: Option<(Tensor, Tensor)>,
+}
+
+impl Ensemble {
+    pub fn new(p: &nn::Path, heads: i64, input: i64, hidden: &[i64], output: i64, zero_last: bool) -> Self {
+        let widths: Vec<i64> = std::iter::once(input).chain(hidden.iter().copied()).chain([output]).collect();
+        let layers = widths
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| {
+                let last = i == widths.len() - 2;
+                let init = if last && zero_last {
+                    Tensor::zeros([heads, w[0], w[1]], (Kind::Float, p.device()))
+                } else {
+                    let per_head: Vec<Tensor> =
+                        (0..heads).map(|_| nn::init(Init::Orthogonal { gain: 1.0 }, &[w[1], w[0]], p.device()).tr()).collect();
+                    Tensor::stack(&per_head, 0)
+                };
+                let p = p / format!("layer{i}");
+                EnsembleLayer {
+                    weight: p.var_copy("weight", &init),
+                    bias: p.zeros("bias", &[heads, 1, w[1]]),
+                    norm: (!last).then(|| (p.ones("norm_gain", &[heads, 1, w[1]]), p.zeros("norm_shift", &[heads, 1, w[1]]))),
+                }
+            })
+            .collect();
+        Self { layers }
+    }
+
+    /// All heads on `x` ([B, input], shared by the heads, or [heads, B, input]): [heads, B, output].
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let mut x = if x.dim() == 2 { x.unsqueeze(0) } else { x.shallow_clone() };
+        for layer in &self.layers {
+            x = x.matmul(&layer.weight) + &layer.bias;
+            if let Some((gain, shift)) = &layer.norm {
+                let width = x.size()[2];
+                x = (x.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false) * gain + shift).mish();
+            }
+        }
+        x
+    }
+}
+
+/// TD-MPC's image encoder: four stride-2 convolutions with ReLU, flattened, then a linear layer.
+/// Pixels (uint8) are scaled to [−0.5, 0.5].
+#[derive(Debug)]
+pub struct ConvEncoder {
+    convs: Vec<nn::Conv2D>,
+    out: nn::Linear,
+}
+
+impl ConvEncoder {
+    pub fn new(p: &nn::Path, channels_in: i64, image_size: i64, channels: i64, output: i64) -> anyhow::Result<Self> {
+        let spec = [(channels_in, 7), (channels, 5), (channels, 3), (channels, 3)];
+        let convs = spec
+            .iter()
+            .enumerate()
+            .map(|(i, &(c_in, k))| {
+                let config = nn::ConvConfig { stride: 2, ws_init: Init::Orthogonal { gain: 2f64.sqrt() }, ..Default::default() };
+                nn::conv2d(p / format!("conv{i}"), c_in, channels, k, config)
+            })
+            .collect();
+        let side = spec.iter().fold(image_size, |s, &(_, k)| if s >= k { (s - k) / 2 + 1 } else { 0 });
+        anyhow::ensure!(side >= 1, "images of {image_size} px are too small for the image encoder (at least 37 px)");
+        Ok(Self { convs, out: linear(p / "out", channels * side * side, output, false) })
+    }
+}
+
+impl Module for ConvEncoder {
+    fn forward(&self, pixels: &Tensor) -> Tensor {
+        let x = pixels.to_kind(Kind::Float) / 255.0 - 0.5;
+        let x = self.convs.iter().fold(x, |x, conv| conv.forward(&x).relu());
+        self.out.forward(&x.flatten(1, -1))
+    }
+}

@@ -1,0 +1,140 @@
+//! The planner: MPPI over action sequences in the world model's latent space (TD-MPC's), with a
+//! share of the population following the policy prior, elites, temperature-weighted refits,
+//! momentum, a warm start from the previous plan, and std bounds. The return of a sequence is
+//! Σ_t γ^t (R_t − λ u_t) + γ^H (Q(z_H, π(z_H)) − λ u_H) with u the Q-ensemble's std; λ = 0 is
+//! TD-MPC's planner.
+
+use crate::config::Config;
+use crate::model::{ensemble_std, min_of_two, ObsBatch, Told};
+use rand::Rng;
+use tch::{Kind, Tensor};
+
+/// Planner settings (from the config) and its warm-start memory.
+pub struct Planner {
+    pub horizon: i64,
+    pub iterations: usize,
+    pub num_samples: i64,
+    pub policy_samples: i64,
+    pub num_elites: i64,
+    pub temperature: f64,
+    pub momentum: f64,
+    pub min_std: f64,
+    pub max_std: f64,
+    pub discount: f64,
+    /// λ: the uncertainty coefficient.
+    pub uncertainty_cost: f64,
+    previous_mean: Option<Tensor>,
+}
+
+impl Planner {
+    pub fn new(config: &Config, uncertainty_cost: f64) -> Self {
+        Self {
+            horizon: config.horizon as i64,
+            iterations: config.iterations,
+            num_samples: config.num_samples as i64,
+            policy_samples: config.policy_samples() as i64,
+            num_elites: config.num_elites as i64,
+            temperature: config.temperature,
+            momentum: config.momentum,
+            min_std: config.min_std,
+            max_std: config.max_std,
+            discount: config.discount,
+            uncertainty_cost,
+            previous_mean: None,
+        }
+    }
+
+    /// Forgets the previous plan (call at the start of an episode).
+    pub fn reset(&mut self) {
+        self.previous_mean = None;
+    }
+
+    /// π with Gaussian noise of std `std`, clamped to [−1, 1].
+    fn noisy_pi(model: &Told, z: &Tensor, std: f64) -> Tensor {
+        let a = model.pi(z);
+        (&a + a.randn_like() * std).clamp(-1.0, 1.0)
+    }
+
+    /// The penalised return of each action sequence `actions` [H, N, A] from latents `z` [N, L].
+    pub fn estimate_value(&self, model: &Told, z: &Tensor, actions: &Tensor, rng: &mut impl Rng) -> Tensor {
+        let mut z = z.shallow_clone();
+        let mut value = Tensor::zeros([z.size()[0], 1], (Kind::Float, z.device()));
+        let mut discount = 1.0;
+        for t in 0..self.horizon {
+            let a = actions.get(t);
+            let penalty = if self.uncertainty_cost > 0.0 { ensemble_std(&model.q_all(&z, &a)) * self.uncertainty_cost } else { value.zeros_like() };
+            let (next, reward) = model.next(&z, &a);
+            value += (reward - penalty) * discount;
+            z = next;
+            discount *= self.discount;
+        }
+        let a = Self::noisy_pi(model, &z, self.min_std);
+        let qs = model.q_all(&z, &a);
+        let terminal = min_of_two(&qs, rng) - ensemble_std(&qs) * self.uncertainty_cost;
+        value + terminal * discount
+    }
+
+    /// Plans from one observation and returns the action: the mean of the chosen elite in
+    /// evaluation, plus exploration noise of the elites' std otherwise.
+    pub fn plan(&mut self, model: &Told, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
+        tch::no_grad(|| self.plan_inner(model, obs, explore, rng))
+    }
+
+    fn plan_inner(&mut self, model: &Told, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
+        let (h, n, p, a_dim) = (self.horizon, self.num_samples, self.policy_samples, model.action_dim);
+        let z0 = model.encode(obs);
+        let device = z0.device();
+        let policy_actions = (p > 0).then(|| {
+            let mut z = z0.repeat([p, 1]);
+            let steps: Vec<Tensor> = (0..h)
+                .map(|_| {
+                    let a = Self::noisy_pi(model, &z, self.min_std);
+                    z = model.next(&z, &a).0;
+                    a
+                })
+                .collect();
+            Tensor::stack(&steps, 0)
+        });
+        let z = z0.repeat([n + p, 1]);
+        let mut mean = Tensor::zeros([h, a_dim], (Kind::Float, device));
+        if let Some(previous) = &self.previous_mean {
+            mean.narrow(0, 0, h - 1).copy_(&previous.narrow(0, 1, h - 1));
+        }
+        let mut std = Tensor::full([h, a_dim], self.max_std, (Kind::Float, device));
+        let mut elites = Tensor::zeros([h, self.num_elites, a_dim], (Kind::Float, device));
+        let mut score = Tensor::ones([self.num_elites, 1], (Kind::Float, device));
+        for _ in 0..self.iterations {
+            let noise = Tensor::randn([h, n, a_dim], (Kind::Float, device));
+            let mut actions = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1.0, 1.0);
+            if let Some(pa) = &policy_actions {
+                actions = Tensor::cat(&[actions, pa.shallow_clone()], 1);
+            }
+            let value = self.estimate_value(model, &z, &actions, rng).nan_to_num(0.0, None, None);
+            let (elite_value, elite_index) = value.squeeze_dim(1).topk(self.num_elites, 0, true, true);
+            elites = actions.index_select(1, &elite_index);
+            let best = elite_value.max();
+            score = ((elite_value - best) * self.temperature).exp().unsqueeze(1);
+            score = &score / score.sum(Kind::Float);
+            let weights = score.unsqueeze(0);
+            let new_mean = (&weights * &elites).sum_dim_intlist(1, false, Kind::Float);
+            let new_std = ((&weights * (&elites - new_mean.unsqueeze(1)).square()).sum_dim_intlist(1, false, Kind::Float))
+                .sqrt()
+                .clamp(self.min_std, self.max_std);
+            mean = &mean * self.momentum + new_mean * (1.0 - self.momentum);
+            std = new_std;
+        }
+        let probabilities: Vec<f32> = Vec::<f32>::try_from(score.squeeze_dim(1)).expect("scores");
+        let mut u = rng.random::<f32>() * probabilities.iter().sum::<f32>();
+        let chosen = probabilities.iter().position(|&p| {
+            u -= p;
+            u <= 0.0
+        });
+        let chosen = chosen.unwrap_or(probabilities.len() - 1) as i64;
+        self.previous_mean = Some(mean);
+        let mut action = elites.get(0).get(chosen);
+        if explore {
+            action = (&action + std.get(0) * Tensor::randn([a_dim], (Kind::Float, device))).clamp(-1.0, 1.0);
+        }
+        Vec::<f32>::try_from(action.to_device(tch::Device::Cpu)).expect("an action")
+    }
+}

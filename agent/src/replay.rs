@@ -1,0 +1,310 @@
+//! Replay: episodes stored as they came (images as uint8), sampled as sequences of `horizon` steps
+//! with prioritised replay (α, β), and balanced batches drawn from an offline and an online buffer.
+
+use crate::dataset::{Dataset, ObsSlice};
+use crate::model::ObsBatch;
+use fowm_proto::DType;
+use rand::Rng;
+use std::collections::VecDeque;
+use tch::{Device, Kind, Tensor};
+
+/// One stored episode: `len + 1` observations, `len` actions and rewards, a priority per window.
+pub struct StoredEpisode {
+    pub state: Vec<f32>,
+    pub rgb: Vec<u8>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    /// 1 where the step ended in a terminal state (no bootstrapping past it), else 0.
+    pub terminated: Vec<f32>,
+    /// Priority of the sequence starting at each step (only starts with a full horizon ahead).
+    priorities: Vec<f64>,
+}
+
+impl StoredEpisode {
+    pub fn new(state: Vec<f32>, rgb: Vec<u8>, actions: Vec<f32>, rewards: Vec<f32>, terminated: Vec<f32>) -> Self {
+        Self { state, rgb, actions, rewards, terminated, priorities: Vec::new() }
+    }
+
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+}
+
+/// Per-row sizes of what a buffer stores.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Layout {
+    pub state_dim: usize,
+    pub rgb_shape: Option<[usize; 3]>,
+    pub action_dim: usize,
+}
+
+impl Layout {
+    fn rgb_len(&self) -> usize {
+        self.rgb_shape.map_or(0, |s| s.iter().product())
+    }
+}
+
+/// Where a sampled sequence came from, for priority updates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SampleId {
+    /// The episode's serial number in its buffer (stable while the episode is held).
+    pub episode: u64,
+    pub start: usize,
+}
+
+/// A buffer of episodes, optionally bounded in steps (oldest episodes leave first).
+pub struct ReplayBuffer {
+    pub layout: Layout,
+    episodes: VecDeque<StoredEpisode>,
+    /// Serial number of `episodes[0]`.
+    first_serial: u64,
+    capacity_steps: Option<usize>,
+    steps: usize,
+    horizon: usize,
+    alpha: f64,
+    max_priority: f64,
+}
+
+/// Sequences sampled from a buffer.
+pub struct Sample {
+    /// Observations at t = 0..=horizon, each [B, ...].
+    pub state: Vec<Vec<f32>>,
+    pub rgb: Vec<Vec<u8>>,
+    /// Actions and rewards at t = 0..horizon, flattened [B, ...].
+    pub actions: Vec<Vec<f32>>,
+    pub rewards: Vec<Vec<f32>>,
+    pub terminated: Vec<Vec<f32>>,
+    /// Importance weights (N P(i))^−β normalised by their maximum.
+    pub weights: Vec<f32>,
+    pub ids: Vec<SampleId>,
+}
+
+impl ReplayBuffer {
+    pub fn new(layout: Layout, horizon: usize, alpha: f64, capacity_steps: Option<usize>) -> Self {
+        Self { layout, episodes: VecDeque::new(), first_serial: 0, capacity_steps, steps: 0, horizon, alpha, max_priority: 1.0 }
+    }
+
+    /// A buffer holding every episode of `dataset`.
+    pub fn from_dataset(dataset: &Dataset, layout: Layout, horizon: usize, alpha: f64) -> anyhow::Result<Self> {
+        let mut buffer = Self::new(layout, horizon, alpha, None);
+        for episode in dataset.episodes() {
+            let state = match (layout.state_dim, episode.obs("state", DType::Float32)) {
+                (0, _) => Vec::new(),
+                (_, ObsSlice::F32(s)) => s.into_owned(),
+                (_, ObsSlice::U8(_)) => anyhow::bail!("dataset observation state is not float32"),
+            };
+            let rgb = match (layout.rgb_shape, episode.obs("rgb", DType::Uint8)) {
+                (None, _) => Vec::new(),
+                (Some(_), ObsSlice::U8(r)) => r.to_vec(),
+                (Some(_), ObsSlice::F32(_)) => anyhow::bail!("dataset observation rgb is not uint8"),
+            };
+            let terminated = episode.terminated().iter().map(|&t| t as f32).collect();
+            buffer.push(StoredEpisode::new(state, rgb, episode.actions().into_owned(), episode.rewards().into_owned(), terminated))?;
+        }
+        Ok(buffer)
+    }
+
+    /// Steps held.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    pub fn episodes(&self) -> usize {
+        self.episodes.len()
+    }
+
+    /// Sequences that can be sampled.
+    pub fn windows(&self) -> usize {
+        self.episodes.iter().map(|e| e.priorities.len()).sum()
+    }
+
+    /// Adds an episode (its windows at the highest priority seen so far).
+    pub fn push(&mut self, mut episode: StoredEpisode) -> anyhow::Result<()> {
+        let (l, t) = (self.layout, episode.len());
+        anyhow::ensure!(
+            episode.state.len() == (t + 1) * l.state_dim
+                && episode.rgb.len() == (t + 1) * l.rgb_len()
+                && episode.actions.len() == t * l.action_dim
+                && episode.terminated.len() == t,
+            "an episode's arrays do not match the buffer layout"
+        );
+        episode.priorities = vec![self.max_priority; (t + 1).saturating_sub(self.horizon)];
+        self.steps += t;
+        self.episodes.push_back(episode);
+        while let Some(capacity) = self.capacity_steps {
+            if self.steps <= capacity || self.episodes.len() <= 1 {
+                break;
+            }
+            let old = self.episodes.pop_front().expect("more than one episode");
+            self.steps -= old.len();
+            self.first_serial += 1;
+        }
+        Ok(())
+    }
+
+    /// Samples `n` sequences with probability ∝ priority^α.
+    pub fn sample(&self, n: usize, beta: f64, rng: &mut impl Rng) -> anyhow::Result<Sample> {
+        let mut cumulative = Vec::with_capacity(self.windows());
+        let mut total = 0.0;
+        for e in &self.episodes {
+            for p in &e.priorities {
+                total += p.powf(self.alpha);
+                cumulative.push(total);
+            }
+        }
+        anyhow::ensure!(!cumulative.is_empty(), "no episode of at least {} steps to sample from", self.horizon);
+        let windows = cumulative.len() as f64;
+        let mut sample = Sample {
+            state: vec![Vec::new(); self.horizon + 1],
+            rgb: vec![Vec::new(); self.horizon + 1],
+            actions: vec![Vec::new(); self.horizon],
+            rewards: vec![Vec::new(); self.horizon],
+            terminated: vec![Vec::new(); self.horizon],
+            weights: Vec::with_capacity(n),
+            ids: Vec::with_capacity(n),
+        };
+        let offsets: Vec<usize> = self
+            .episodes
+            .iter()
+            .scan(0, |acc, e| {
+                let start = *acc;
+                *acc += e.priorities.len();
+                Some(start)
+            })
+            .collect();
+        let (l, rgb_len) = (self.layout, self.layout.rgb_len());
+        for _ in 0..n {
+            let u = rng.random::<f64>() * total;
+            let window = cumulative.partition_point(|&c| c <= u).min(cumulative.len() - 1);
+            let e = offsets.partition_point(|&o| o <= window) - 1;
+            let start = window - offsets[e];
+            let episode = &self.episodes[e];
+            let probability = episode.priorities[start].powf(self.alpha) / total;
+            sample.weights.push((windows * probability).powf(-beta) as f32);
+            sample.ids.push(SampleId { episode: self.first_serial + e as u64, start });
+            for t in 0..=self.horizon {
+                let row = start + t;
+                sample.state[t].extend_from_slice(&episode.state[row * l.state_dim..(row + 1) * l.state_dim]);
+                sample.rgb[t].extend_from_slice(&episode.rgb[row * rgb_len..(row + 1) * rgb_len]);
+                if t < self.horizon {
+                    sample.actions[t].extend_from_slice(&episode.actions[row * l.action_dim..(row + 1) * l.action_dim]);
+                    sample.rewards[t].push(episode.rewards[row]);
+                    sample.terminated[t].push(episode.terminated[row]);
+                }
+            }
+        }
+        let max = sample.weights.iter().copied().fold(f32::MIN_POSITIVE, f32::max);
+        sample.weights.iter_mut().for_each(|w| *w /= max);
+        Ok(sample)
+    }
+
+    /// Sets the priorities of sampled sequences (episodes that have left are skipped).
+    pub fn update_priorities(&mut self, ids: &[SampleId], priorities: &[f64]) {
+        for (id, &p) in ids.iter().zip(priorities) {
+            let p = p.max(1e-6);
+            if let Some(episode) = id.episode.checked_sub(self.first_serial).and_then(|i| self.episodes.get_mut(i as usize)) {
+                if let Some(slot) = episode.priorities.get_mut(id.start) {
+                    *slot = p;
+                    self.max_priority = self.max_priority.max(p);
+                }
+            }
+        }
+    }
+}
+
+/// A training batch on the device: observations at t = 0..=horizon, actions, rewards and terminal
+/// flags [horizon, B, ·], importance weights [B, 1], and where each part came from.
+pub struct Batch {
+    pub obs: Vec<ObsBatch>,
+    pub actions: Tensor,
+    pub rewards: Tensor,
+    pub terminated: Tensor,
+    pub weights: Tensor,
+    /// (ids, from the online buffer?) per part, in batch order.
+    pub parts: Vec<(Vec<SampleId>, bool)>,
+}
+
+impl Batch {
+    /// Stacks samples (offline part first) into tensors on `device`.
+    pub fn from_samples(parts: Vec<(Sample, bool)>, layout: Layout, device: Device) -> Self {
+        let horizon = parts[0].0.actions.len();
+        let n: usize = parts.iter().map(|(s, _)| s.ids.len()).sum();
+        let b = n as i64;
+        let mut obs = Vec::with_capacity(horizon + 1);
+        for t in 0..=horizon {
+            let state = (layout.state_dim > 0).then(|| {
+                let values: Vec<f32> = parts.iter().flat_map(|(s, _)| s.state[t].iter().copied()).collect();
+                Tensor::from_slice(&values).reshape([b, layout.state_dim as i64]).to_device(device)
+            });
+            let rgb = layout.rgb_shape.map(|[c, h, w]| {
+                let values: Vec<u8> = parts.iter().flat_map(|(s, _)| s.rgb[t].iter().copied()).collect();
+                Tensor::from_slice(&values).reshape([b, c as i64, h as i64, w as i64]).to_device(device)
+            });
+            obs.push(ObsBatch { state, rgb });
+        }
+        let stack = |f: fn(&Sample) -> &Vec<Vec<f32>>, width: i64| {
+            let values: Vec<f32> =
+                (0..horizon).flat_map(|t| parts.iter().flat_map(move |(s, _)| f(s)[t].iter().copied())).collect();
+            Tensor::from_slice(&values).reshape([horizon as i64, b, width]).to_device(device)
+        };
+        let actions = stack(|s| &s.actions, layout.action_dim as i64);
+        let rewards = stack(|s| &s.rewards, 1);
+        let terminated = stack(|s| &s.terminated, 1);
+        let weights: Vec<f32> = parts.iter().flat_map(|(s, _)| s.weights.iter().copied()).collect();
+        let weights = Tensor::from_slice(&weights).reshape([b, 1]).to_device(device);
+        let parts = parts.into_iter().map(|(s, online)| (s.ids, online)).collect();
+        Self { obs, actions, rewards, terminated, weights, parts }
+    }
+}
+
+/// Draws a batch of `n`: `offline_ratio` of it from `offline`, the rest from `online` (all offline
+/// while the online buffer has nothing to sample; all online without offline data).
+pub fn sample_balanced(
+    offline: Option<&ReplayBuffer>,
+    online: Option<&ReplayBuffer>,
+    n: usize,
+    offline_ratio: f64,
+    beta: f64,
+    device: Device,
+    rng: &mut impl Rng,
+) -> anyhow::Result<Batch> {
+    let online = online.filter(|b| b.windows() > 0);
+    let offline = offline.filter(|b| b.windows() > 0);
+    let from_offline = match (offline, online) {
+        (Some(_), Some(_)) => ((n as f64 * offline_ratio).round() as usize).min(n),
+        (Some(_), None) => n,
+        (None, Some(_)) => 0,
+        (None, None) => anyhow::bail!("no data to sample a batch from"),
+    };
+    let mut parts = Vec::new();
+    let layout = offline.or(online).expect("one buffer").layout;
+    if from_offline > 0 {
+        parts.push((offline.expect("offline data").sample(from_offline, beta, rng)?, false));
+    }
+    if from_offline < n {
+        parts.push((online.expect("online data").sample(n - from_offline, beta, rng)?, true));
+    }
+    Ok(Batch::from_samples(parts, layout, device))
+}
+
+/// Random-shift augmentation: pads each image by `pad` (edge pixels repeated) and crops it back at
+/// a random integer offset per image.
+pub fn random_shift(images: &Tensor, pad: i64, rng: &mut impl Rng) -> Tensor {
+    if pad == 0 {
+        return images.shallow_clone();
+    }
+    let size = images.size();
+    let (h, w) = (size[2], size[3]);
+    let padded = images.to_kind(Kind::Float).pad([pad, pad, pad, pad], "replicate", None);
+    let crops: Vec<Tensor> = (0..size[0])
+        .map(|i| {
+            let (dy, dx) = (rng.random_range(0..=2 * pad), rng.random_range(0..=2 * pad));
+            padded.get(i).narrow(1, dy, h).narrow(2, dx, w)
+        })
+        .collect();
+    Tensor::stack(&crops, 0).to_kind(images.kind())
+}
