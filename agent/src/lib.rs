@@ -19,3 +19,4 @@ pub mod replay;
 pub mod planner;
 pub mod learner;
 pub mod trainer;
+pub mod bench;

@@ -28,6 +28,14 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate a checkpoint: success rate and return over N episodes.
     Eval(EvalArgs),
+    /// Time one update and one planned action against the reference implementation's figures.
+    Bench {
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Timed runs of each case
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+    },
 }
 
 #[derive(Debug, Args)]
@@ -177,6 +185,7 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
         Command::Collect(args) => run_collect(args)?,
         Command::Train(args) => run_train(args)?,
         Command::Eval(args) => run_eval(args)?,
+        Command::Bench { device, runs } => fowm_agent::bench::run(fowm_agent::trainer::device(&device)?, runs.max(1))?,
         Command::Dataset(DatasetCommand::Check { path }) => {
             let problems = check(&path);
             for problem in &problems {

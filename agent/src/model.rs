@@ -45,6 +45,37 @@ impl ObsBatch {
     }
 }
 
+/// What the planner needs of a world model (TOLD, or a toy model in tests).
+pub trait LatentModel {
+    fn action_dim(&self) -> i64;
+    /// h: observations to latents [B, L].
+    fn encode(&self, obs: &ObsBatch) -> Tensor;
+    /// d and R: the next latent and the reward [B, 1].
+    fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor);
+    /// π: actions in [−1, 1].
+    fn pi(&self, z: &Tensor) -> Tensor;
+    /// Every Q head: [heads, B, 1].
+    fn q_all(&self, z: &Tensor, a: &Tensor) -> Tensor;
+}
+
+impl LatentModel for Told {
+    fn action_dim(&self) -> i64 {
+        self.action_dim
+    }
+    fn encode(&self, obs: &ObsBatch) -> Tensor {
+        Told::encode(self, obs)
+    }
+    fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
+        Told::next(self, z, a)
+    }
+    fn pi(&self, z: &Tensor) -> Tensor {
+        Told::pi(self, z)
+    }
+    fn q_all(&self, z: &Tensor, a: &Tensor) -> Tensor {
+        Told::q_all(self, z, a)
+    }
+}
+
 /// The world model.
 pub struct Told {
     pub vs: nn::VarStore,

@@ -104,8 +104,13 @@ impl ConvEncoder {
             .iter()
             .enumerate()
             .map(|(i, &(c_in, k))| {
-                let config = nn::ConvConfig { stride: 2, ws_init: Init::Orthogonal { gain: 2f64.sqrt() }, ..Default::default() };
-                nn::conv2d(p / format!("conv{i}"), c_in, channels, k, config)
+                let config = nn::ConvConfig { stride: 2, bs_init: Init::Const(0.0), ..Default::default() };
+                let mut conv = nn::conv2d(p / format!("conv{i}"), c_in, channels, k, config);
+                // Orthogonal with ReLU gain, drawn on the flattened kernel (tch's own orthogonal
+                // init returns the flattened matrix, not the kernel's shape).
+                let orthogonal = nn::init(Init::Orthogonal { gain: 2f64.sqrt() }, &[channels, c_in * k * k], p.device());
+                tch::no_grad(|| conv.ws.copy_(&orthogonal.reshape([channels, c_in, k, k])));
+                conv
             })
             .collect();
         let side = spec.iter().fold(image_size, |s, &(_, k)| if s >= k { (s - k) / 2 + 1 } else { 0 });

@@ -5,7 +5,7 @@
 //! TD-MPC's planner.
 
 use crate::config::Config;
-use crate::model::{ensemble_std, min_of_two, ObsBatch, Told};
+use crate::model::{ensemble_std, min_of_two, LatentModel, ObsBatch};
 use rand::Rng;
 use tch::{Kind, Tensor};
 
@@ -50,13 +50,13 @@ impl Planner {
     }
 
     /// π with Gaussian noise of std `std`, clamped to [−1, 1].
-    fn noisy_pi(model: &Told, z: &Tensor, std: f64) -> Tensor {
+    fn noisy_pi(model: &impl LatentModel, z: &Tensor, std: f64) -> Tensor {
         let a = model.pi(z);
         (&a + a.randn_like() * std).clamp(-1.0, 1.0)
     }
 
     /// The penalised return of each action sequence `actions` [H, N, A] from latents `z` [N, L].
-    pub fn estimate_value(&self, model: &Told, z: &Tensor, actions: &Tensor, rng: &mut impl Rng) -> Tensor {
+    pub fn estimate_value(&self, model: &impl LatentModel, z: &Tensor, actions: &Tensor, rng: &mut impl Rng) -> Tensor {
         let mut z = z.shallow_clone();
         let mut value = Tensor::zeros([z.size()[0], 1], (Kind::Float, z.device()));
         let mut discount = 1.0;
@@ -76,12 +76,12 @@ impl Planner {
 
     /// Plans from one observation and returns the action: the mean of the chosen elite in
     /// evaluation, plus exploration noise of the elites' std otherwise.
-    pub fn plan(&mut self, model: &Told, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
+    pub fn plan(&mut self, model: &impl LatentModel, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
         tch::no_grad(|| self.plan_inner(model, obs, explore, rng))
     }
 
-    fn plan_inner(&mut self, model: &Told, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
-        let (h, n, p, a_dim) = (self.horizon, self.num_samples, self.policy_samples, model.action_dim);
+    fn plan_inner(&mut self, model: &impl LatentModel, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
+        let (h, n, p, a_dim) = (self.horizon, self.num_samples, self.policy_samples, model.action_dim());
         let z0 = model.encode(obs);
         let device = z0.device();
         let policy_actions = (p > 0).then(|| {

@@ -1,0 +1,116 @@
+//! `fowm-agent bench`: one update (state only, and rgb + state) and one planned action at the
+//! paper's sizes, timed next to the reference PyTorch implementation's figures measured on this
+//! machine (2 cores, fp32), with the planner's achieved GFLOP/s.
+
+use crate::config::Config;
+use crate::learner::{Learner, Method};
+use crate::model::{ObsBatch, ObsSpec, Told};
+use crate::planner::Planner;
+use crate::replay::{sample_balanced, Layout, ReplayBuffer, StoredEpisode};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+use tch::{Device, Tensor};
+
+/// The reference implementation's times on this machine (issue 5), in ms.
+pub const REFERENCE_UPDATE_RGB_MS: f64 = 1987.0;
+pub const REFERENCE_UPDATE_STATE_MS: f64 = 221.0;
+pub const REFERENCE_PLAN_MS: f64 = 546.0;
+
+/// A buffer of random episodes (25 steps, as xArm at action repeat 2).
+fn random_buffer(layout: Layout, horizon: usize, episodes: usize, rng: &mut impl Rng) -> ReplayBuffer {
+    let mut buffer = ReplayBuffer::new(layout, horizon, 0.6, None);
+    let t = 25;
+    let rgb_len = layout.rgb_shape.map_or(0, |s| s.iter().product());
+    for _ in 0..episodes {
+        let episode = StoredEpisode::new(
+            (0..(t + 1) * layout.state_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            (0..(t + 1) * rgb_len).map(|_| rng.random()).collect(),
+            (0..t * layout.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            (0..t).map(|_| rng.random_range(-1.0..0.0)).collect(),
+            vec![0.0; t],
+        );
+        buffer.push(episode).expect("a well-formed episode");
+    }
+    buffer
+}
+
+fn learner(spec: &ObsSpec, config: &Config, device: Device) -> anyhow::Result<Learner> {
+    let model = Told::new(spec, 4, config, device)?;
+    let target = Told::new(spec, 4, config, device)?;
+    Ok(Learner::new(Method::Fowm, config.clone(), model, target, 0))
+}
+
+/// Mean ms of `f` over `runs` runs after `warmup`.
+fn time_ms(warmup: usize, runs: usize, mut f: impl FnMut()) -> f64 {
+    for _ in 0..warmup {
+        f();
+    }
+    let started = Instant::now();
+    for _ in 0..runs {
+        f();
+    }
+    started.elapsed().as_secs_f64() * 1e3 / runs as f64
+}
+
+/// Multiply-adds of one MLP forward of `widths` for `rows` rows, as FLOPs (2 per multiply-add).
+fn mlp_flops(widths: &[i64], rows: f64) -> f64 {
+    widths.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64 * rows).sum()
+}
+
+/// The planner's FLOPs per action: per iteration and horizon step, dynamics, reward and the Q
+/// ensemble over the population, plus π and the Q ensemble at the terminal latent.
+pub fn planner_flops(config: &Config, action_dim: i64) -> f64 {
+    let (l, h, a) = (config.latent_dim, config.mlp_dim, action_dim);
+    let population = (config.num_samples + config.policy_samples()) as f64;
+    let za = [l + a, h, h];
+    let head = |out: i64| -> Vec<i64> { [&za[..], &[out]].concat() };
+    let per_step = mlp_flops(&head(l), population) + mlp_flops(&head(1), population) * (1.0 + config.num_q as f64);
+    let terminal = mlp_flops(&[l, h, h, a], population) + mlp_flops(&head(1), population) * config.num_q as f64;
+    let policy_prior = (mlp_flops(&[l, h, h, a], 1.0) + mlp_flops(&head(l), 1.0)) * config.policy_samples() as f64 * config.horizon as f64;
+    config.iterations as f64 * (per_step * config.horizon as f64 + terminal) + policy_prior
+}
+
+pub fn run(device: Device, runs: usize) -> anyhow::Result<()> {
+    let config = Config::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
+    println!("{:36} {:>10} {:>12} {:>8}", "", "ours ms", "reference ms", "speed-up");
+    let cases = [
+        ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS),
+        ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS),
+    ];
+    for (name, spec, reference) in cases {
+        let layout = Layout {
+            state_dim: spec.state_dim.unwrap_or(0) as usize,
+            rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
+            action_dim: 4,
+        };
+        let buffer = random_buffer(layout, config.horizon, 40, &mut rng);
+        let mut learner = learner(&spec, &config, device)?;
+        let ms = time_ms(1, runs, || {
+            let batch = sample_balanced(Some(&buffer), None, config.batch_size, 1.0, 0.4, device, &mut rng).expect("a batch");
+            learner.update(&batch);
+        });
+        println!("{name:36} {ms:10.1} {reference:12.0} {:7.2}x", reference / ms);
+    }
+    let spec = ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) };
+    let learner = learner(&spec, &config, device)?;
+    let mut planner = Planner::new(&config, config.uncertainty_cost);
+    let obs = ObsBatch {
+        state: Some(Tensor::zeros([1, 4], (tch::Kind::Float, device))),
+        rgb: Some(Tensor::zeros([1, 3, 84, 84], (tch::Kind::Uint8, device))),
+    };
+    let ms = time_ms(1, runs, || {
+        planner.plan(&learner.model, &obs, true, &mut rng);
+    });
+    let gflop = planner_flops(&config, 4) / 1e9;
+    println!(
+        "{:36} {ms:10.1} {REFERENCE_PLAN_MS:12.0} {:7.2}x   ({gflop:.1} GFLOP per action: {:.1} GFLOP/s, reference {:.1})",
+        format!("plan one action ({}+{} samples, {} it.)", config.num_samples, config.policy_samples(), config.iterations),
+        REFERENCE_PLAN_MS / ms,
+        gflop / (ms / 1e3),
+        gflop / (REFERENCE_PLAN_MS / 1e3)
+    );
+    Ok(())
+}

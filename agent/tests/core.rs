@@ -1,0 +1,192 @@
+//! The agent's pieces on tiny tensors: loss formulas against hand-computed values, the planner on
+//! toy models with a known best action (and an ensemble that disagrees), prioritised replay,
+//! balanced sampling, image shifts, and TOLD's shapes.
+
+use fowm_agent::config::Config;
+use fowm_agent::learner::losses;
+use fowm_agent::model::{ensemble_std, LatentModel, ObsBatch, ObsSpec, Told};
+use fowm_agent::planner::Planner;
+use fowm_agent::replay::{random_shift, sample_balanced, Layout, ReplayBuffer, StoredEpisode};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+fn t(values: &[f32]) -> Tensor {
+    Tensor::from_slice(values)
+}
+
+fn values(x: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(x.flatten(0, -1).to_kind(Kind::Float)).unwrap()
+}
+
+fn close(a: &[f32], b: &[f32]) {
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        assert!((x - y).abs() < 1e-5, "{a:?} != {b:?}");
+    }
+}
+
+#[test]
+fn expectile_awr_td_and_temporal_weights_match_hand_computation() {
+    // diff = target − prediction: positive differences weigh τ, negative ones 1 − τ.
+    close(&values(&losses::expectile(&t(&[2.0, -2.0, 0.5]), 0.9)), &[0.9 * 4.0, 0.1 * 4.0, 0.9 * 0.25]);
+    // exp(β (Q − V)), clamped at 100: exp(3·0.5) = 4.4817, exp(3·2) = 403 → 100, exp(−3) = 0.0498.
+    let w = losses::awr_weights(&t(&[1.0, 3.0, 0.0]), &t(&[0.5, 1.0, 1.0]), 3.0, 100.0);
+    close(&values(&w), &[1.5f32.exp(), 100.0, (-3.0f32).exp()]);
+    // r + γ (1 − done) V′.
+    let td = losses::td_target(&t(&[1.0, 1.0]), &t(&[0.0, 1.0]), &t(&[2.0, 2.0]), 0.9);
+    close(&values(&td), &[2.8, 1.0]);
+    assert_eq!(losses::temporal_weights(0.5, 4), vec![1.0, 0.5, 0.25, 0.125]);
+}
+
+#[test]
+fn q_uncertainty_is_the_ensemble_std_and_the_estimate_a_min_of_two() {
+    let qs = t(&[1.0, 2.0, 3.0, 4.0, 5.0]).reshape([5, 1, 1]);
+    close(&values(&ensemble_std(&qs)), &[2.5f32.sqrt()]);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut seen = std::collections::BTreeSet::new();
+    for _ in 0..200 {
+        let q = values(&fowm_agent::model::min_of_two(&qs, &mut rng))[0];
+        assert!(q < 5.0, "the min of two distinct heads is never the largest");
+        seen.insert(q as i32);
+    }
+    assert_eq!(seen.into_iter().collect::<Vec<_>>(), vec![1, 2, 3, 4]);
+}
+
+/// A 1-D toy world: the latent stays 0, reward = a (best action +1), and Q heads k·max(a, 0) with
+/// k = −2..2 (mean 0, std 1.58·max(a, 0)): they disagree only for positive actions. π is 0.
+struct Toy;
+
+impl LatentModel for Toy {
+    fn action_dim(&self) -> i64 {
+        1
+    }
+    fn encode(&self, obs: &ObsBatch) -> Tensor {
+        obs.state.as_ref().unwrap().zeros_like()
+    }
+    fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
+        (z.shallow_clone(), a.shallow_clone())
+    }
+    fn pi(&self, z: &Tensor) -> Tensor {
+        z.zeros_like()
+    }
+    fn q_all(&self, _z: &Tensor, a: &Tensor) -> Tensor {
+        let k = t(&[-2.0, -1.0, 0.0, 1.0, 2.0]).reshape([5, 1, 1]);
+        k * a.clamp_min(0.0).unsqueeze(0)
+    }
+}
+
+fn toy_plan(uncertainty_cost: f64) -> f32 {
+    let config = Config { num_samples: 256, num_elites: 32, iterations: 6, horizon: 3, ..Config::default() };
+    let mut planner = Planner::new(&config, uncertainty_cost);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    tch::manual_seed(1);
+    let obs = ObsBatch { state: Some(Tensor::zeros([1, 1], (Kind::Float, Device::Cpu))), rgb: None };
+    planner.plan(&Toy, &obs, false, &mut rng)[0]
+}
+
+#[test]
+fn the_planner_finds_the_best_action_and_avoids_disagreement_when_penalised() {
+    let greedy = toy_plan(0.0);
+    assert!(greedy > 0.9, "with λ = 0 the planner takes the rewarding action, got {greedy}");
+    let careful = toy_plan(1.0);
+    assert!(careful.abs() < 0.15, "with λ = 1 the penalty 1.58·a outweighs the reward a, got {careful}");
+}
+
+fn episode(steps: usize, marker: f32) -> StoredEpisode {
+    StoredEpisode::new(vec![marker; steps + 1], Vec::new(), vec![marker; steps], vec![marker; steps], vec![0.0; steps])
+}
+
+fn layout() -> Layout {
+    Layout { state_dim: 1, rgb_shape: None, action_dim: 1 }
+}
+
+#[test]
+fn prioritised_replay_samples_by_priority_and_weights_by_importance() {
+    let mut buffer = ReplayBuffer::new(layout(), 2, 1.0, None);
+    buffer.push(episode(2, 0.0)).unwrap(); // one window (start 0)
+    buffer.push(episode(2, 1.0)).unwrap();
+    buffer.push(episode(1, 2.0)).unwrap(); // too short for the horizon: no window
+    assert_eq!(buffer.windows(), 2);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let first = buffer.sample(1, 0.4, &mut rng).unwrap();
+    buffer.update_priorities(&first.ids, &[3.0]); // that window now has 3× the other's priority
+    let sample = buffer.sample(4000, 0.4, &mut rng).unwrap();
+    let hot = first.ids[0].episode;
+    let share = sample.ids.iter().filter(|id| id.episode == hot).count() as f64 / 4000.0;
+    assert!((share - 0.75).abs() < 0.03, "P ∝ p^α: expected 0.75, got {share}");
+    // Weights (N P)^−β normalised by the max: the cold window has the max, the hot one (2·0.75)^−0.4 / (2·0.25)^−0.4.
+    let hot_weight = sample.weights[sample.ids.iter().position(|id| id.episode == hot).unwrap()];
+    let cold_weight = sample.weights[sample.ids.iter().position(|id| id.episode != hot).unwrap()];
+    assert!((cold_weight - 1.0).abs() < 1e-6);
+    assert!((hot_weight as f64 - 3f64.powf(-0.4)).abs() < 1e-5, "{hot_weight}");
+    // A sequence holds consecutive data of one episode.
+    assert_eq!(sample.state.len(), 3);
+    assert_eq!(sample.actions.len(), 2);
+}
+
+#[test]
+fn online_buffers_drop_their_oldest_episodes() {
+    let mut buffer = ReplayBuffer::new(layout(), 1, 0.6, Some(5));
+    for i in 0..4 {
+        buffer.push(episode(2, i as f32)).unwrap();
+    }
+    assert_eq!((buffer.episodes(), buffer.steps()), (2, 4));
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let sample = buffer.sample(50, 0.4, &mut rng).unwrap();
+    assert!(sample.actions[0].iter().all(|&a| a >= 2.0), "only the two newest episodes remain");
+}
+
+#[test]
+fn balanced_batches_mix_offline_and_online_data_by_ratio() {
+    let mut offline = ReplayBuffer::new(layout(), 1, 0.6, None);
+    let mut online = ReplayBuffer::new(layout(), 1, 0.6, None);
+    offline.push(episode(3, 0.0)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let only_offline = sample_balanced(Some(&offline), Some(&online), 8, 0.5, 0.4, Device::Cpu, &mut rng).unwrap();
+    assert_eq!(only_offline.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(), vec![(8, false)]);
+    online.push(episode(3, 1.0)).unwrap();
+    for (ratio, expected) in [(0.5, vec![(128, false), (128, true)]), (0.25, vec![(64, false), (192, true)]), (0.0, vec![(256, true)])] {
+        let batch = sample_balanced(Some(&offline), Some(&online), 256, ratio, 0.4, Device::Cpu, &mut rng).unwrap();
+        assert_eq!(batch.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(), expected);
+        let actions = values(&batch.actions.get(0));
+        let offline_rows = expected.iter().find(|(_, o)| !o).map_or(0, |p| p.0);
+        assert!(actions[..offline_rows].iter().all(|&a| a == 0.0) && actions[offline_rows..].iter().all(|&a| a == 1.0));
+    }
+}
+
+#[test]
+fn random_shifts_move_images_by_whole_pixels_within_the_pad() {
+    let image = Tensor::arange(64, (Kind::Uint8, Device::Cpu)).reshape([1, 1, 8, 8]);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    assert!(random_shift(&image, 0, &mut rng).equal(&image));
+    let shifted = random_shift(&image.repeat([20, 1, 1, 1]), 2, &mut rng);
+    assert_eq!(shifted.size(), vec![20, 1, 8, 8]);
+    assert_eq!(shifted.kind(), Kind::Uint8);
+    for i in 0..20 {
+        let centre = shifted.get(i).get(0).get(4).get(4).int64_value(&[]);
+        let (row, col) = (centre / 8, centre % 8);
+        assert!((2..=6).contains(&row) && (2..=6).contains(&col), "pixel from ({row}, {col})");
+    }
+}
+
+#[test]
+fn told_has_the_papers_shapes() {
+    let config = Config { mlp_dim: 32, ..Config::default() };
+    let spec = ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) };
+    let model = Told::new(&spec, 4, &config, Device::Cpu).unwrap();
+    let obs = ObsBatch { state: Some(Tensor::zeros([7, 4], (Kind::Float, Device::Cpu))), rgb: Some(Tensor::zeros([7, 3, 84, 84], (Kind::Uint8, Device::Cpu))) };
+    let z = model.encode(&obs);
+    assert_eq!(z.size(), vec![7, 50]);
+    let a = Tensor::zeros([7, 4], (Kind::Float, Device::Cpu));
+    let (next, reward) = model.next(&z, &a);
+    assert_eq!((next.size(), reward.size()), (vec![7, 50], vec![7, 1]));
+    assert_eq!(model.q_all(&z, &a).size(), vec![5, 7, 1]);
+    assert_eq!(model.v(&z).size(), vec![7, 1]);
+    let pi = model.pi(&z);
+    assert_eq!(pi.size(), vec![7, 4]);
+    assert!(values(&pi).iter().all(|a| a.abs() <= 1.0));
+    // Reward and Q start at zero (zero-initialised last layers).
+    assert!(values(&reward).iter().all(|&r| r == 0.0));
+    assert!(values(&model.q_all(&z, &a)).iter().all(|&q| q == 0.0));
+}
