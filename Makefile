@@ -10,7 +10,7 @@ build: setup
 	cargo build --release --workspace
 
 run: build
-	$(PY) scripts/reach_demo.py
+	scripts/demo
 
 test: build test-rust test-python
 

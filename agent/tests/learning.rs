@@ -1,0 +1,69 @@
+//! The end-to-end learning test: FOWM on state-based xarm/reach, from a noisy scripted dataset
+//! (about half successful), reaches ≥ 80 % success after a short offline phase and online phase,
+//! at reduced network and planner sizes so that it runs in CI on 2 CPU cores.
+
+use fowm_agent::collect::{collect, CollectPlan, EnvSource, Target};
+use fowm_agent::config::Config;
+use fowm_agent::learner::Method;
+use fowm_agent::trainer::{train, TrainOptions};
+use fowm_envs::{EnvOptions, ObsMode};
+
+/// The small settings the test (and `make run`) use.
+pub const SMALL: &[&str] = &[
+    "mlp_dim=128",
+    "batch_size=64",
+    "num_samples=64",
+    "num_elites=8",
+    "iterations=2",
+    "eval_episodes=20",
+];
+
+#[test]
+fn fowm_learns_reach_from_a_noisy_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let plan = CollectPlan {
+        task: "xarm/reach".into(),
+        options: EnvOptions { obs: ObsMode::State, action_repeat: 2, ..Default::default() },
+        policy: "scripted:noise=mixed".into(),
+        seed: 0,
+        target: Target::Episodes(100),
+        envs: 2,
+        source: EnvSource::InProcess,
+        command: "test".into(),
+    };
+    let manifest = collect(&plan, &data, false, |_| {}).unwrap();
+    let rate = manifest.success_rate.unwrap();
+    assert!((0.3..=0.8).contains(&rate), "the dataset is of mixed quality: {rate}");
+
+    let mut sets: Vec<String> = SMALL.iter().map(|s| s.to_string()).collect();
+    sets.extend(["offline_steps=300", "train_steps=100", "eval_freq=300"].map(String::from));
+    let config = Config::resolve("xarm/reach", None, &sets).unwrap();
+    let out = dir.path().join("run");
+    let options = TrainOptions {
+        task: "xarm/reach".into(),
+        method: Method::Fowm,
+        dataset: Some(data),
+        out: out.clone(),
+        config,
+        seed: 1,
+        device: tch::Device::Cpu,
+        source: EnvSource::InProcess,
+        obs: ObsMode::State,
+        resume: false,
+        progress: false,
+    };
+    let summary = train(&options).unwrap();
+    let phases: Vec<(usize, &str)> = summary.evaluations.iter().map(|(s, _, p, _)| (*s, p.as_str())).collect();
+    assert_eq!(phases, [(0, "offline"), (300, "offline"), (400, "online")]);
+    let last = summary.evaluations.last().unwrap().3;
+    assert!(last.success_rate >= 0.8, "success after offline + online training: {:.2}", last.success_rate);
+    for file in ["config.toml", "run.toml", "metrics.csv", "eval.csv", "checkpoint.safetensors", "curve.png"] {
+        assert!(out.join(file).exists(), "{file} missing");
+    }
+    let eval = std::fs::read_to_string(out.join("eval.csv")).unwrap();
+    assert!(eval.starts_with("step,env_step,phase,episode_reward,episode_success\n"), "{eval}");
+    let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    let online_rows = metrics.lines().filter(|l| l.contains(",online,")).count();
+    assert_eq!(online_rows, 4, "one row per online episode (100 steps = 4 × 25)");
+}
