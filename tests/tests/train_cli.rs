@@ -1,0 +1,110 @@
+//! `fowm-agent train` and `eval` as a user runs them: on a real server's envs, resumed from a
+//! checkpoint, and refusing bad input with messages that name it.
+
+use fowm_tests::{workspace_binary, ServerProcess};
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn agent(args: &[&str]) -> Output {
+    Command::new(workspace_binary("fowm-agent")).args(args).output().expect("run fowm-agent")
+}
+
+fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+const TINY: &[&str] = &[
+    "--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16", "--set", "num_elites=4",
+    "--set", "iterations=1", "--set", "eval_episodes=2", "--set", "offline_steps=20", "--set", "eval_freq=20",
+];
+
+fn collect(dir: &Path, extra: &[&str]) -> String {
+    let data = dir.join("data");
+    let out = agent(&[&["collect", "--task", "xarm/reach", "--policy", "scripted:noise=mixed", "--episodes", "6", "--out", data.to_str().unwrap()][..], extra].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    data.to_str().unwrap().to_owned()
+}
+
+fn lines(path: &Path) -> usize {
+    std::fs::read_to_string(path).unwrap().lines().count()
+}
+
+#[test]
+fn trains_on_remote_envs_evaluates_and_resumes() {
+    let server = ServerProcess::start();
+    let dir = tempfile::tempdir().unwrap();
+    let data = collect(dir.path(), &[]);
+    let run = dir.path().join("run");
+    let remote = ["--connect", server.endpoint.as_str(), "--namespace", server.namespace.as_str()];
+    let train = |extra: &[&str]| {
+        let args = [&["train", "--task", "xarm/reach", "--dataset", &data, "--out", run.to_str().unwrap()][..], TINY, &remote, extra].concat();
+        agent(&args)
+    };
+    let out = train(&["--set", "train_steps=25"]);
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(text(&out).contains("before training") && text(&out).contains("after"), "{}", text(&out));
+    assert_eq!(lines(&run.join("eval.csv")), 1 + 3, "header, before, end of offline, end of online");
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("mlp_dim = 32") && config.contains("expectile = 0.9"), "{config}");
+
+    // Without --resume an existing run is never overwritten.
+    let again = train(&["--set", "train_steps=25"]);
+    assert!(!again.status.success() && text(&again).contains("already holds a run: pass --resume"), "{}", text(&again));
+
+    // Resuming a finished run loads its checkpoint and stops at once; eval reads the checkpoint.
+    let resumed = agent(&[&["train", "--task", "xarm/reach", "--out", run.to_str().unwrap(), "--resume"][..], &remote].concat());
+    assert!(resumed.status.success(), "{}", text(&resumed));
+    let checkpoint = run.join("checkpoint.safetensors");
+    let eval = agent(&["eval", "--checkpoint", checkpoint.to_str().unwrap(), "--episodes", "2"]);
+    assert!(eval.status.success() && text(&eval).contains("xarm/reach: success rate"), "{}", text(&eval));
+    std::fs::write(&checkpoint, b"garbage").unwrap();
+    let broken = agent(&["eval", "--checkpoint", checkpoint.to_str().unwrap()]);
+    assert!(!broken.status.success() && text(&broken).contains("cannot read checkpoint"), "{}", text(&broken));
+}
+
+#[test]
+fn resume_finishes_the_online_budget_it_was_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = collect(dir.path(), &[]);
+    let run = dir.path().join("run");
+    let base = [&["train", "--task", "xarm/reach", "--dataset", &data, "--out", run.to_str().unwrap()][..], TINY].concat();
+    let out = agent(&[&base[..], &["--set", "train_steps=25"]].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    // A longer budget on resume: edit the run's config as a user would.
+    let config = run.join("config.toml");
+    let text_config = std::fs::read_to_string(&config).unwrap().replace("train_steps = 25", "train_steps = 50");
+    std::fs::write(&config, text_config).unwrap();
+    let resumed = agent(&["train", "--task", "xarm/reach", "--out", run.to_str().unwrap(), "--resume"]);
+    assert!(resumed.status.success(), "{}", text(&resumed));
+    let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let online: Vec<&str> = metrics.lines().filter(|l| l.contains(",online,")).collect();
+    assert_eq!(online.len(), 2, "one more online episode after resuming: {metrics}");
+    assert!(online[1].starts_with("70,100,online,"), "step 20 offline + 50 online, env step 100: {}", online[1]);
+}
+
+#[test]
+fn bad_input_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = collect(dir.path(), &["--action-repeat", "1"]);
+    let run = dir.path().join("run");
+    let run = run.to_str().unwrap();
+    let nowhere = dir.path().join("nowhere");
+    let cases: &[(&[&str], &str)] = &[
+        (&["--method", "sac", "--dataset", &data], "unknown method \"sac\""),
+        (&["--method", "fowm"], "--method fowm needs --dataset"),
+        (&["--dataset", &data, "--set", "horizn=3"], "unknown config key \"horizn\""),
+        (&["--dataset", &data, "--set", "discount=2"], "discount must be in [0, 1]"),
+        (&["--dataset", &data], "collected with action repeat 1, the config has action_repeat = 2"),
+        (&["--dataset", &data, "--device", "cuda"], "--device cuda: no CUDA device"),
+        (&["--dataset", &data, "--device", "tpu"], "unknown device \"tpu\""),
+        (&["--dataset", nowhere.to_str().unwrap()], "manifest.json"),
+    ];
+    for (extra, expected) in cases {
+        let args = [&["train", "--task", "xarm/reach", "--out", run][..], extra].concat();
+        let out = agent(&args);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(text(&out).contains(expected), "{args:?}: {expected:?} not in {}", text(&out));
+    }
+    let missing = agent(&["eval", "--checkpoint", dir.path().join("none/checkpoint.safetensors").to_str().unwrap()]);
+    assert!(!missing.status.success() && text(&missing).contains("run.toml"), "{}", text(&missing));
+}
