@@ -29,6 +29,7 @@ fn collection_steps_per_second(obs: ObsMode, envs: usize, episodes: usize) -> f6
         envs,
         source: EnvSource::InProcess,
         command: "bench".into(),
+        sets: Vec::new(),
     };
     let started = Instant::now();
     let manifest = collect(&plan, dir.path(), false, |_| {}).unwrap();

@@ -101,16 +101,20 @@ pub fn run(device: Device, runs: usize) -> anyhow::Result<()> {
         state: Some(Tensor::zeros([1, 4], (tch::Kind::Float, device))),
         rgb: Some(Tensor::zeros([1, 3, 84, 84], (tch::Kind::Uint8, device))),
     };
-    let ms = time_ms(1, runs, || {
-        planner.plan(&learner.model, &obs, true, &mut rng);
-    });
     let gflop = planner_flops(&config, 4) / 1e9;
-    println!(
-        "{:36} {ms:10.1} {REFERENCE_PLAN_MS:12.0} {:7.2}x   ({gflop:.1} GFLOP per action: {:.1} GFLOP/s, reference {:.1})",
-        format!("plan one action ({}+{} samples, {} it.)", config.num_samples, config.policy_samples(), config.iterations),
-        REFERENCE_PLAN_MS / ms,
-        gflop / (ms / 1e3),
-        gflop / (REFERENCE_PLAN_MS / 1e3)
-    );
+    let bf16 = learner.model.copy_in(tch::Kind::BFloat16)?;
+    for (precision, model) in [("fp32", &learner.model), ("bf16", &bf16)] {
+        let ms = time_ms(1, runs, || {
+            planner.plan(model, &obs, true, &mut rng);
+        });
+        println!(
+            "{:36} {ms:10.1} {REFERENCE_PLAN_MS:12.0} {:7.2}x   ({gflop:.1} GFLOP per action: {:.1} GFLOP/s, reference {:.1})",
+            format!("plan one action, {precision}"),
+            REFERENCE_PLAN_MS / ms,
+            gflop / (ms / 1e3),
+            gflop / (REFERENCE_PLAN_MS / 1e3)
+        );
+    }
+    println!("(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)", config.num_samples, config.policy_samples(), config.iterations, config.horizon);
     Ok(())
 }

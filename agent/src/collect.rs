@@ -1,7 +1,10 @@
 //! Collecting datasets: K envs (in-process or remote) run a policy in parallel, and finished
 //! episodes are appended in episode order, so the data does not depend on K or on timing.
 
+use crate::config::Config;
 use crate::dataset::{format, DatasetWriter, Episode, Manifest};
+use crate::learner::Learner;
+use crate::trainer::Actor;
 use anyhow::Context;
 use fowm_envs::sim::ScriptedExpert;
 use fowm_envs::{Env, EnvOptions, Space};
@@ -89,6 +92,8 @@ pub struct CollectPlan {
     pub source: EnvSource,
     /// The command line, recorded in the manifest.
     pub command: String,
+    /// Config overrides (`--set key=value`) for the agent that tdmpc-scratch trains.
+    pub sets: Vec<String>,
 }
 
 /// Makes one env of `task` where `source` says.
@@ -101,27 +106,43 @@ pub fn make_env(task: &str, options: &EnvOptions, source: &EnvSource, client: Op
     }
 }
 
-/// One episode's policy, seeded from the run seed and the episode index.
+/// A worker's policy; reseeded for every episode from the run seed and the episode index.
 enum Policy {
-    Scripted(ScriptedExpert),
+    Scripted { noise: f64, expert: ScriptedExpert },
     Random(ChaCha8Rng),
+    /// A trained agent acting as in training: planning (or its policy) with exploration noise.
+    Agent { learner: Box<Learner>, actor: Actor, rng: ChaCha8Rng },
 }
 
 impl Policy {
-    fn new(spec: &PolicySpec, noise: f64, seed: u64) -> anyhow::Result<Self> {
+    fn new(spec: &PolicySpec, noise: f64) -> anyhow::Result<Self> {
         match spec {
-            PolicySpec::Scripted { .. } => Ok(Policy::Scripted(ScriptedExpert::new(noise, seed))),
-            PolicySpec::Random => Ok(Policy::Random(ChaCha8Rng::seed_from_u64(seed))),
-            PolicySpec::Checkpoint(_) | PolicySpec::TdmpcScratch => anyhow::bail!(
-                "this policy needs a trained agent (`fowm-agent train`), which this build does not have yet; \
-                 use scripted[:noise=X] or random"
-            ),
+            PolicySpec::Scripted { .. } => Ok(Policy::Scripted { noise, expert: ScriptedExpert::new(noise, 0) }),
+            PolicySpec::Random => Ok(Policy::Random(ChaCha8Rng::seed_from_u64(0))),
+            PolicySpec::Checkpoint(path) => {
+                let (_, config, learner) = crate::trainer::load_agent(Path::new(path), tch::Device::Cpu)?;
+                let actor = Actor::new(learner.method, &config);
+                Ok(Policy::Agent { learner: Box::new(learner), actor, rng: ChaCha8Rng::seed_from_u64(0) })
+            }
+            PolicySpec::TdmpcScratch => anyhow::bail!("tdmpc-scratch trains an agent: it is collected by collect_tdmpc_scratch"),
         }
     }
 
-    fn act(&mut self, env: &mut dyn Env) -> anyhow::Result<Vec<f32>> {
+    fn start_episode(&mut self, seed: u64) {
         match self {
-            Policy::Scripted(expert) => Ok(expert.perturb(env.expert_action()?)),
+            Policy::Scripted { noise, expert } => *expert = ScriptedExpert::new(*noise, seed),
+            Policy::Random(rng) => *rng = ChaCha8Rng::seed_from_u64(seed),
+            Policy::Agent { actor, rng, .. } => {
+                *rng = ChaCha8Rng::seed_from_u64(seed);
+                tch::manual_seed(seed as i64);
+                actor.reset();
+            }
+        }
+    }
+
+    fn act(&mut self, env: &mut dyn Env, obs: &fowm_envs::Observation) -> anyhow::Result<Vec<f32>> {
+        match self {
+            Policy::Scripted { expert, .. } => Ok(expert.perturb(env.expert_action()?)),
             Policy::Random(rng) => {
                 let Space::Box(space) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
                 Ok((0..space.element_count())
@@ -131,6 +152,7 @@ impl Policy {
                     })
                     .collect())
             }
+            Policy::Agent { learner, actor, rng } => actor.act(learner, obs, true, rng),
         }
     }
 }
@@ -147,15 +169,16 @@ fn policy_seed(seed: u64, index: usize) -> u64 {
 
 /// Runs one episode from `reset(seed)` to its end.
 fn run_episode(env: &mut dyn Env, policy: &mut Policy, seed: u64) -> anyhow::Result<Episode> {
-    let reset = env.reset(Some(seed))?;
-    let mut episode = Episode::start(&reset.obs)?;
+    let mut obs = env.reset(Some(seed))?.obs;
+    let mut episode = Episode::start(&obs)?;
     loop {
-        let action = policy.act(env)?;
+        let action = policy.act(env, &obs)?;
         let outcome = env.step(&action)?;
         episode.push(&action, &outcome)?;
         if outcome.terminated || outcome.truncated {
             return Ok(episode);
         }
+        obs = outcome.obs;
     }
 }
 
@@ -182,7 +205,12 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
         }
         _ => 0.0,
     };
-    Policy::new(&policy, noise, 0)?;
+    if policy == PolicySpec::TdmpcScratch {
+        return collect_tdmpc_scratch(plan, out, resume, report);
+    }
+    if let PolicySpec::Checkpoint(path) = &policy {
+        same_observations(Path::new(path), plan)?;
+    }
     let client = match &plan.source {
         EnvSource::Remote { endpoint, namespace } => Some(
             fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)
@@ -230,13 +258,20 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
         for env in &mut envs {
             let (send, next, stop, policy) = (send.clone(), &next, &stop, &policy);
             scope.spawn(move || {
+                let mut worker_policy = match Policy::new(policy, noise) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        let _ = send.send((next.load(Ordering::Relaxed), Err(e)));
+                        return;
+                    }
+                };
                 while !stop.load(Ordering::Relaxed) {
                     let index = next.fetch_add(1, Ordering::Relaxed);
                     if index >= last_index {
                         break;
                     }
-                    let episode = Policy::new(policy, noise, policy_seed(plan.seed, index))
-                        .and_then(|mut p| run_episode(env.as_mut(), &mut p, episode_seed(plan.seed, index)))
+                    worker_policy.start_episode(policy_seed(plan.seed, index));
+                    let episode = run_episode(env.as_mut(), &mut worker_policy, episode_seed(plan.seed, index))
                         .with_context(|| format!("episode {index} (seed {})", episode_seed(plan.seed, index)));
                     if send.send((index, episode)).is_err() {
                         break;
@@ -270,6 +305,65 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
     for env in &mut envs {
         let _ = env.close();
     }
+    Ok(writer.manifest().clone())
+}
+
+/// A checkpoint's agent must observe what the collection records.
+fn same_observations(checkpoint: &Path, plan: &CollectPlan) -> anyhow::Result<()> {
+    let (info, config, _) = crate::trainer::load_agent(checkpoint, tch::Device::Cpu)?;
+    let mode = format::obs_mode_name(plan.options.obs);
+    anyhow::ensure!(
+        info.obs_mode == mode && config.action_repeat == plan.options.action_repeat,
+        "the agent in {} observes {} at action repeat {}; this collection asks for {mode} at {} (pass --obs and --action-repeat to match)",
+        checkpoint.display(),
+        info.obs_mode,
+        config.action_repeat,
+        plan.options.action_repeat
+    );
+    Ok(())
+}
+
+/// The paper's recipe: trains TD-MPC from scratch on the task (the run in `out/tdmpc`) and keeps
+/// its first episodes, as its replay buffer received them, until the target is met.
+fn collect_tdmpc_scratch(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl FnMut(&Progress)) -> anyhow::Result<Manifest> {
+    anyhow::ensure!(!resume, "--resume is not supported for tdmpc-scratch (it retrains the agent); collect into a new --out");
+    anyhow::ensure!(plan.envs == 1, "tdmpc-scratch trains one agent on one env: pass --envs 1");
+    let mut config = Config::resolve(&plan.task, None, &plan.sets)?;
+    config.action_repeat = plan.options.action_repeat;
+    config.img_size = plan.options.image_size;
+    let episode_steps = fowm_envs::make_with(&plan.task, &plan.options)?.spec().max_episode_steps as usize;
+    config.train_steps = match plan.target {
+        Target::Episodes(n) => n * episode_steps,
+        Target::Steps(n) => n.div_ceil(episode_steps) * episode_steps,
+    };
+    let mut env = make_env(&plan.task, &plan.options, &EnvSource::InProcess, None)?;
+    let first = env.reset(Some(plan.seed))?.obs;
+    let Space::Box(actions) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
+    let bounds = |f: fn((f64, f64)) -> f64| (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect();
+    let manifest = Manifest::new(&plan.task, &plan.options, Episode::field_specs(&first), bounds(|b| b.0), bounds(|b| b.1), &plan.policy, &plan.command, plan.seed);
+    let mut writer = DatasetWriter::create(out, manifest)?;
+    let options = crate::trainer::TrainOptions {
+        task: plan.task.clone(),
+        method: crate::learner::Method::Tdmpc,
+        dataset: None,
+        out: out.join("tdmpc"),
+        config,
+        seed: plan.seed,
+        device: tch::Device::Cpu,
+        source: plan.source.clone(),
+        obs: plan.options.obs,
+        resume: false,
+        progress: false,
+    };
+    let started = Instant::now();
+    crate::trainer::train_with(&options, &mut |episode| {
+        if episode.is_finished() {
+            writer.append(episode.clone())?;
+            let m = writer.manifest();
+            report(&Progress { episodes: m.episodes, steps: m.steps, successes: m.successes, elapsed_seconds: started.elapsed().as_secs_f64() });
+        }
+        Ok(())
+    })?;
     Ok(writer.manifest().clone())
 }
 

@@ -59,6 +59,8 @@ pub struct Config {
     pub max_std: f64,
     pub temperature: f64,
     pub momentum: f64,
+    /// Plan with a bfloat16 copy of the model (fast on CPUs with AMX; returns stay float32).
+    pub planner_bf16: bool,
     // Replay.
     /// Capacity of the online buffer, in agent steps.
     pub buffer_size: usize,
@@ -111,6 +113,7 @@ impl Default for Config {
             max_std: 2.0,
             temperature: 0.5,
             momentum: 0.1,
+            planner_bf16: true,
             buffer_size: 10_000,
             per_alpha: 0.6,
             per_beta: 0.4,
@@ -158,6 +161,16 @@ impl Config {
             overlay(&mut table, toml::Table::from_iter([(key.to_owned(), value)]), &format!("--set {set}"))?;
         }
         let config: Config = toml::Value::Table(table).try_into().context("the resolved config")?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// A config from TOML text over the defaults (keys it lacks keep their defaults: runs written
+    /// before a key existed still load); unknown keys and bad values are errors naming `origin`.
+    pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
+        let mut table = toml::Table::try_from(Config::default()).expect("the defaults serialise");
+        overlay(&mut table, parse_table(text).with_context(|| origin.to_owned())?, origin)?;
+        let config: Config = toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?;
         config.validate()?;
         Ok(config)
     }

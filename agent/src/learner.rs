@@ -201,13 +201,18 @@ impl Learner {
             priority += (&qs - target).abs().mean_dim(0, false, Kind::Float) * rho[t];
             latents.push(z.shallow_clone());
         }
+        // FOWM: V by expectile regression towards the target's Q estimate at the dataset actions;
+        // the same estimates and V values weight the policy's AWR below.
         let mut v_loss = zero();
+        let mut awr_inputs = Vec::new();
         if fowm {
             for t in 0..horizon {
                 let z_t = latents[t].detach();
                 let a = batch.actions.get(t as i64);
                 let q = tch::no_grad(|| min_of_two(&self.target.q_all(&z_t, &a), &mut self.rng));
-                v_loss += losses::expectile(&(q - self.model.v(&z_t)), c.expectile) * rho[t];
+                let v = self.model.v(&z_t);
+                v_loss += losses::expectile(&(&q - &v), c.expectile) * rho[t];
+                awr_inputs.push((q, v.detach()));
             }
         }
         let total = (&consistency * c.consistency_coef + &reward_loss * c.reward_coef + (&value_loss + &v_loss) * c.value_coef).clamp_max(1e4);
@@ -222,10 +227,8 @@ impl Learner {
             let z_t = latents[t].detach();
             let a = batch.actions.get(t as i64);
             pi_loss += if fowm {
-                let weights = tch::no_grad(|| {
-                    let q = min_of_two(&self.target.q_all(&z_t, &a), &mut self.rng);
-                    losses::awr_weights(&q, &self.model.v(&z_t), c.a_scaling, c.awr_clamp)
-                });
+                let (q, v) = &awr_inputs[t];
+                let weights = losses::awr_weights(q, v, c.a_scaling, c.awr_clamp);
                 (weights * (self.model.pi(&z_t) - &a).square().sum_dim_intlist(-1, true, Kind::Float)).mean(Kind::Float) * rho[t]
             } else {
                 let q = min_of_two(&self.model.q_all(&z_t, &self.model.pi(&z_t)), &mut self.rng);

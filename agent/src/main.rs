@@ -101,7 +101,8 @@ struct CollectArgs {
     /// Task id, e.g. xarm/reach
     #[arg(long)]
     task: String,
-    /// scripted, scripted:noise=X (X ≥ 0 or `mixed`), random, checkpoint:PATH or tdmpc-scratch
+    /// scripted, scripted:noise=X (X ≥ 0 or `mixed`), random, checkpoint:PATH (a trained agent) or
+    /// tdmpc-scratch (train TD-MPC from scratch, keep its first episodes)
     #[arg(long)]
     policy: String,
     /// Dataset folder to write
@@ -137,6 +138,9 @@ struct CollectArgs {
     /// Continue the interrupted collection in --out (same task, policy, observations and seed)
     #[arg(long)]
     resume: bool,
+    /// Config override for the agent tdmpc-scratch trains (repeatable), e.g. --set seed_steps=500
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -307,6 +311,7 @@ fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
         envs: args.envs,
         source: env_source(args.connect, args.namespace),
         command: std::env::args().collect::<Vec<_>>().join(" "),
+        sets: args.sets,
     };
     let mut last_print = std::time::Instant::now();
     let manifest = collect::collect(&plan, &args.out, args.resume, |p| {

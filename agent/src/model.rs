@@ -88,6 +88,8 @@ pub struct Told {
     v: Mlp,
     pub action_dim: i64,
     pub num_q: i64,
+    obs_spec: ObsSpec,
+    config: Config,
 }
 
 impl Told {
@@ -114,8 +116,29 @@ impl Told {
             v: Mlp::new(&(&root / "v"), latent, &[hidden, hidden], 1, false),
             action_dim,
             num_q: config.num_q as i64,
+            obs_spec: obs.clone(),
+            config: config.clone(),
             vs,
         })
+    }
+
+    /// A copy of this model whose weights are stored in `kind` (e.g. bfloat16 for planning on
+    /// CPUs with AMX); keep it current with [`Told::copy_weights_into`].
+    pub fn copy_in(&self, kind: Kind) -> anyhow::Result<Told> {
+        let mut copy = Told::new(&self.obs_spec, self.action_dim, &self.config, self.vs.device())?;
+        copy.vs.set_kind(kind);
+        self.copy_weights_into(&mut copy);
+        Ok(copy)
+    }
+
+    /// Copies every weight into `other` (same structure), converting precision.
+    pub fn copy_weights_into(&self, other: &mut Told) {
+        let source = self.vs.variables();
+        tch::no_grad(|| {
+            for (name, mut t) in other.vs.variables() {
+                t.copy_(&source[&name]);
+            }
+        });
     }
 
     /// h: observations to latents [B, latent] (image and state embeddings summed).
@@ -131,7 +154,7 @@ impl Told {
 
     /// d and R: the next latent and the predicted reward [B, 1] of taking `a` in `z`.
     pub fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
-        let za = Tensor::cat(&[z, a], -1);
+        let za = Tensor::cat(&[z, &a.to_kind(z.kind())], -1);
         (self.dynamics.forward(&za), self.reward.forward(&za))
     }
 
@@ -142,7 +165,7 @@ impl Told {
 
     /// Every Q head at (z, a): [heads, B, 1].
     pub fn q_all(&self, z: &Tensor, a: &Tensor) -> Tensor {
-        self.q.forward(&Tensor::cat(&[z, a], -1))
+        self.q.forward(&Tensor::cat(&[z, &a.to_kind(z.kind())], -1))
     }
 
     /// V(z): [B, 1].

@@ -5,6 +5,14 @@
 use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
 
+/// Mish, x · tanh(softplus(x)), composed of elementwise ops that libtorch vectorises (its fused
+/// CPU kernel is about 3× slower forward and 1.7× slower forward + backward on these shapes).
+/// The exponent is clamped at 20, beyond which tanh(softplus(x)) is 1 in float32, so that large
+/// inputs give no infinities (and no NaN gradients).
+pub fn mish(x: &Tensor) -> Tensor {
+    x * x.clamp_max(20.0).exp().log1p().tanh()
+}
+
 /// Linear → LayerNorm → Mish for every hidden layer, then a linear output layer.
 #[derive(Debug)]
 pub struct Mlp {
@@ -31,8 +39,10 @@ impl Mlp {
 }
 
 impl Module for Mlp {
+    /// Runs in the weights' precision (inputs are cast to it).
     fn forward(&self, x: &Tensor) -> Tensor {
-        let hidden = self.hidden.iter().fold(x.shallow_clone(), |x, (fc, ln)| ln.forward(&fc.forward(&x)).mish());
+        let x = x.to_kind(self.out.ws.kind());
+        let hidden = self.hidden.iter().fold(x, |x, (fc, ln)| mish(&ln.forward(&fc.forward(&x))));
         self.out.forward(&hidden)
     }
 }
@@ -76,13 +86,16 @@ impl Ensemble {
     }
 
     /// All heads on `x` ([B, input], shared by the heads, or [heads, B, input]): [heads, B, output].
+    /// Runs in the weights' precision (inputs are cast to it).
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let mut x = if x.dim() == 2 { x.unsqueeze(0) } else { x.shallow_clone() };
+        let x = x.to_kind(self.layers[0].weight.kind());
+        let mut x = if x.dim() == 2 { x.unsqueeze(0) } else { x };
         for layer in &self.layers {
             x = x.matmul(&layer.weight) + &layer.bias;
             if let Some((gain, shift)) = &layer.norm {
                 let width = x.size()[2];
-                x = (x.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false) * gain + shift).mish();
+                let normalised = x.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false);
+                x = mish(&shift.addcmul(&normalised, gain));
             }
         }
         x
@@ -121,7 +134,7 @@ impl ConvEncoder {
 
 impl Module for ConvEncoder {
     fn forward(&self, pixels: &Tensor) -> Tensor {
-        let x = pixels.to_kind(Kind::Float) / 255.0 - 0.5;
+        let x = pixels.to_kind(self.out.ws.kind()) / 255.0 - 0.5;
         let x = self.convs.iter().fold(x, |x, conv| conv.forward(&x).relu());
         self.out.forward(&x.flatten(1, -1))
     }

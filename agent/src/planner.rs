@@ -51,25 +51,29 @@ impl Planner {
 
     /// π with Gaussian noise of std `std`, clamped to [−1, 1].
     fn noisy_pi(model: &impl LatentModel, z: &Tensor, std: f64) -> Tensor {
-        let a = model.pi(z);
+        let a = model.pi(z).to_kind(Kind::Float);
         (&a + a.randn_like() * std).clamp(-1.0, 1.0)
     }
 
     /// The penalised return of each action sequence `actions` [H, N, A] from latents `z` [N, L].
     pub fn estimate_value(&self, model: &impl LatentModel, z: &Tensor, actions: &Tensor, rng: &mut impl Rng) -> Tensor {
         let mut z = z.shallow_clone();
+        // Returns accumulate in float32 whatever precision the model computes in.
+        let float = |t: Tensor| t.to_kind(Kind::Float);
         let mut value = Tensor::zeros([z.size()[0], 1], (Kind::Float, z.device()));
         let mut discount = 1.0;
         for t in 0..self.horizon {
             let a = actions.get(t);
-            let penalty = if self.uncertainty_cost > 0.0 { ensemble_std(&model.q_all(&z, &a)) * self.uncertainty_cost } else { value.zeros_like() };
             let (next, reward) = model.next(&z, &a);
-            value += (reward - penalty) * discount;
+            value += float(reward) * discount;
+            if self.uncertainty_cost > 0.0 {
+                value -= float(ensemble_std(&model.q_all(&z, &a))) * (self.uncertainty_cost * discount);
+            }
             z = next;
             discount *= self.discount;
         }
         let a = Self::noisy_pi(model, &z, self.min_std);
-        let qs = model.q_all(&z, &a);
+        let qs = float(model.q_all(&z, &a));
         let terminal = min_of_two(&qs, rng) - ensemble_std(&qs) * self.uncertainty_cost;
         value + terminal * discount
     }

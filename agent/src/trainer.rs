@@ -101,15 +101,24 @@ pub fn obs_batch(obs: &Observation, device: Device) -> anyhow::Result<ObsBatch> 
     Ok(ObsBatch { state, rgb })
 }
 
-/// How an agent acts: planning (with the method's λ) or its policy (IQL).
+/// How an agent acts: planning (with the method's λ) or its policy (IQL). With `planner_bf16`
+/// it plans with a bfloat16 copy of the model, refreshed whenever the model has been updated.
 pub struct Actor {
     pub planner: Option<Planner>,
     pub min_std: f64,
+    bf16: bool,
+    /// The bfloat16 copy and the update count it was taken at.
+    planning_copy: Option<(Told, usize)>,
 }
 
 impl Actor {
     pub fn new(method: Method, config: &Config) -> Self {
-        Self { planner: method.plans().then(|| Planner::new(config, method.uncertainty_cost(config))), min_std: config.min_std }
+        Self {
+            planner: method.plans().then(|| Planner::new(config, method.uncertainty_cost(config))),
+            min_std: config.min_std,
+            bf16: config.planner_bf16,
+            planning_copy: None,
+        }
     }
 
     pub fn reset(&mut self) {
@@ -120,9 +129,20 @@ impl Actor {
 
     pub fn act(&mut self, learner: &Learner, obs: &Observation, explore: bool, rng: &mut impl Rng) -> anyhow::Result<Vec<f32>> {
         let batch = obs_batch(obs, learner.model.vs.device())?;
-        Ok(match &mut self.planner {
-            Some(planner) => planner.plan(&learner.model, &batch, explore, rng),
-            None => learner.policy_action(&batch, if explore { self.min_std } else { 0.0 }),
+        if self.bf16 && self.planner.is_some() {
+            match &mut self.planning_copy {
+                Some((copy, at)) if *at == learner.updates => {}
+                Some((copy, at)) => {
+                    learner.model.copy_weights_into(copy);
+                    *at = learner.updates;
+                }
+                None => self.planning_copy = Some((learner.model.copy_in(tch::Kind::BFloat16)?, learner.updates)),
+            }
+        }
+        Ok(match (&mut self.planner, &self.planning_copy) {
+            (Some(planner), Some((copy, _))) => planner.plan(copy, &batch, explore, rng),
+            (Some(planner), None) => planner.plan(&learner.model, &batch, explore, rng),
+            (None, _) => learner.policy_action(&batch, if explore { self.min_std } else { 0.0 }),
         })
     }
 }
@@ -220,8 +240,7 @@ pub fn load_agent(checkpoint: &Path, device: Device) -> anyhow::Result<(RunInfo,
 fn read_run(dir: &Path) -> anyhow::Result<(RunInfo, Config)> {
     let read = |name: &str| std::fs::read_to_string(dir.join(name)).with_context(|| format!("cannot read {}", dir.join(name).display()));
     let info: RunInfo = toml::from_str(&read("run.toml")?).with_context(|| format!("{}/run.toml", dir.display()))?;
-    let config: Config = toml::from_str(&read("config.toml")?).with_context(|| format!("{}/config.toml", dir.display()))?;
-    config.validate()?;
+    let config = Config::from_toml(&read("config.toml")?, &format!("{}/config.toml", dir.display()))?;
     Ok((info, config))
 }
 
@@ -282,6 +301,12 @@ impl ProgressLine {
 
 /// Trains as `options` say; returns the evaluations.
 pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
+    train_with(options, &mut |_| Ok(()))
+}
+
+/// As [`train`], handing every online episode to `on_episode` as it ends (tdmpc-scratch
+/// collection keeps them as a dataset).
+pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -> anyhow::Result<()>) -> anyhow::Result<Summary> {
     let out = &options.out;
     let method = options.method;
     let (info, config) = if options.resume {
@@ -429,6 +454,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
             }
         };
         counters.episodes += 1;
+        on_episode(&episode)?;
         scale(&mut episode_metrics, updates);
         metrics.row(&format!(
             "{},{},online,{:.4},{},{}",

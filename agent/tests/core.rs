@@ -190,3 +190,15 @@ fn told_has_the_papers_shapes() {
     assert!(values(&reward).iter().all(|&r| r == 0.0));
     assert!(values(&model.q_all(&z, &a)).iter().all(|&q| q == 0.0));
 }
+
+#[test]
+fn mish_matches_libtorchs_and_stays_finite() {
+    let x = Tensor::from_slice(&[-30.0f32, -2.0, -0.5, 0.0, 0.5, 2.0, 19.0, 25.0, 100.0]).set_requires_grad(true);
+    let ours = fowm_agent::nets::mish(&x);
+    let reference = x.mish();
+    close(&values(&ours), &values(&reference));
+    ours.sum(Kind::Float).backward();
+    let grad = values(&x.grad());
+    assert!(grad.iter().all(|g| g.is_finite()), "{grad:?}");
+    assert!((grad[8] - 1.0).abs() < 1e-5 && (grad[3] - 0.6).abs() < 1e-5, "{grad:?}");
+}

@@ -17,6 +17,7 @@ fn plan(task: &str, policy: &str, episodes: usize, envs: usize, obs: ObsMode) ->
         envs,
         source: EnvSource::InProcess,
         command: "test".into(),
+        sets: Vec::new(),
     }
 }
 

@@ -31,6 +31,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         envs: 2,
         source: EnvSource::InProcess,
         command: "test".into(),
+        sets: Vec::new(),
     };
     let manifest = collect(&plan, &data, false, |_| {}).unwrap();
     let rate = manifest.success_rate.unwrap();

@@ -89,7 +89,8 @@ fn bad_arguments_are_named() {
         (&["--policy", "random"], "--episodes"),
         (&["--policy", "random", "--episodes", "1", "--steps", "5"], "cannot be used with"),
         (&["--policy", "random", "--episodes", "1", "--image-size", "0", "--obs", "rgb"], "image_size"),
-        (&["--policy", "checkpoint:run/model.safetensors", "--episodes", "1"], "needs a trained agent"),
+        (&["--policy", "checkpoint:run/model.safetensors", "--episodes", "1"], "cannot read run/run.toml"),
+        (&["--policy", "tdmpc-scratch", "--episodes", "1", "--envs", "2"], "pass --envs 1"),
     ];
     for (extra, expected) in cases {
         let args = [&["collect", "--task", "xarm/reach", "--out", out.to_str().unwrap()][..], extra].concat();
@@ -101,4 +102,31 @@ fn bad_arguments_are_named() {
     assert!(text(&unknown).contains("unknown task \"xarm/fly\""), "{}", text(&unknown));
     let missing = agent(&["dataset", "stats", dir.path().join("nowhere").to_str().unwrap()]);
     assert!(!missing.status.success() && text(&missing).contains("manifest.json"), "{}", text(&missing));
+}
+
+#[test]
+fn trained_agents_collect_datasets() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = [
+        "--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16", "--set", "num_elites=4",
+        "--set", "iterations=1", "--set", "eval_episodes=1", "--set", "eval_freq=1000",
+    ];
+    // tdmpc-scratch: TD-MPC trained from scratch; its first episodes are the dataset.
+    let scratch = dir.path().join("scratch");
+    let out = agent(&[&["collect", "--task", "xarm/reach", "--policy", "tdmpc-scratch", "--episodes", "3", "--out", scratch.to_str().unwrap()][..], &tiny].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(manifest(&scratch)["episodes"], 3);
+    assert_eq!(manifest(&scratch)["source_policy"], "tdmpc-scratch");
+    assert!(scratch.join("tdmpc/checkpoint.safetensors").exists(), "the agent's run is kept with the data");
+    let check = agent(&["dataset", "check", scratch.to_str().unwrap()]);
+    assert!(check.status.success(), "{}", text(&check));
+
+    // checkpoint:PATH: that agent, acting as in training, in two parallel envs.
+    let checkpoint = format!("checkpoint:{}", scratch.join("tdmpc/checkpoint.safetensors").display());
+    let from_agent = dir.path().join("agent");
+    let out = agent(&["collect", "--task", "xarm/reach", "--policy", &checkpoint, "--episodes", "2", "--envs", "2", "--out", from_agent.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(manifest(&from_agent)["steps"], 50);
+    let mismatch = agent(&["collect", "--task", "xarm/reach", "--policy", &checkpoint, "--episodes", "1", "--obs", "all", "--out", dir.path().join("x").to_str().unwrap()]);
+    assert!(!mismatch.status.success() && text(&mismatch).contains("observes state at action repeat 2"), "{}", text(&mismatch));
 }
