@@ -96,6 +96,17 @@ pub struct CollectPlan {
     pub sets: Vec<String>,
 }
 
+/// The client session for `source` (none for in-process envs).
+pub fn connect(source: &EnvSource) -> anyhow::Result<Option<fowm_client::Client>> {
+    match source {
+        EnvSource::Remote { endpoint, namespace } => Ok(Some(
+            fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)
+                .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
+        )),
+        EnvSource::InProcess => Ok(None),
+    }
+}
+
 /// Makes one env of `task` where `source` says.
 pub fn make_env(task: &str, options: &EnvOptions, source: &EnvSource, client: Option<&fowm_client::Client>) -> anyhow::Result<Box<dyn Env>> {
     match (source, client) {
@@ -211,13 +222,7 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
     if let PolicySpec::Checkpoint(path) = &policy {
         same_observations(Path::new(path), plan)?;
     }
-    let client = match &plan.source {
-        EnvSource::Remote { endpoint, namespace } => Some(
-            fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)
-                .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
-        ),
-        EnvSource::InProcess => None,
-    };
+    let client = connect(&plan.source)?;
     let mut envs = (0..plan.envs)
         .map(|_| make_env(&plan.task, &plan.options, &plan.source, client.as_ref()))
         .collect::<anyhow::Result<Vec<_>>>()?;

@@ -63,12 +63,8 @@ struct TrainArgs {
     /// cpu or cuda
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// Run the env on a fowm server reached at this zenoh endpoint
-    #[arg(long)]
-    connect: Option<String>,
-    /// Key namespace of the server (with --connect)
-    #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
-    namespace: String,
+    #[command(flatten)]
+    env: EnvArgs,
     /// Observations without a dataset (tdmpc from scratch)
     #[arg(long, value_enum, default_value = "state")]
     obs: ObsArg,
@@ -87,12 +83,31 @@ struct EvalArgs {
     task: Option<String>,
     #[arg(long, default_value_t = 20)]
     episodes: usize,
+    /// cpu or cuda
     #[arg(long, default_value = "cpu")]
     device: String,
+    #[command(flatten)]
+    env: EnvArgs,
+}
+
+/// Where envs run: in-process, or on a fowm server.
+#[derive(Debug, Args)]
+struct EnvArgs {
+    /// Run the envs on a fowm server reached at this zenoh endpoint (e.g. tcp/127.0.0.1:7447)
     #[arg(long)]
     connect: Option<String>,
+    /// Key namespace of the server (with --connect)
     #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
     namespace: String,
+}
+
+impl EnvArgs {
+    fn source(&self) -> EnvSource {
+        match &self.connect {
+            Some(endpoint) => EnvSource::Remote { endpoint: endpoint.clone(), namespace: self.namespace.clone() },
+            None => EnvSource::InProcess,
+        }
+    }
 }
 
 #[derive(Debug, Args)]
@@ -126,12 +141,8 @@ struct CollectArgs {
     /// Envs run in parallel
     #[arg(long, default_value_t = 1)]
     envs: usize,
-    /// Run the envs on a fowm server reached at this zenoh endpoint (e.g. tcp/127.0.0.1:7447)
-    #[arg(long)]
-    connect: Option<String>,
-    /// Key namespace of the server (with --connect)
-    #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
-    namespace: String,
+    #[command(flatten)]
+    env: EnvArgs,
     /// Episode i resets with seed + i
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -227,13 +238,6 @@ fn obs_mode(arg: ObsArg) -> ObsMode {
     }
 }
 
-fn env_source(connect: Option<String>, namespace: String) -> EnvSource {
-    match connect {
-        Some(endpoint) => EnvSource::Remote { endpoint, namespace },
-        None => EnvSource::InProcess,
-    }
-}
-
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     use fowm_agent::trainer;
     let method: fowm_agent::learner::Method = args.method.parse()?;
@@ -246,7 +250,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         config,
         seed: args.seed,
         device: trainer::device(&args.device)?,
-        source: env_source(args.connect, args.namespace),
+        source: args.env.source(),
         obs: obs_mode(args.obs),
         resume: args.resume,
         progress: true,
@@ -272,22 +276,9 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let device = trainer::device(&args.device)?;
     let (info, config, learner) = trainer::load_agent(&args.checkpoint, device)?;
     let task = args.task.unwrap_or(info.task.clone());
-    let options = EnvOptions {
-        obs: match info.obs_mode.as_str() {
-            "rgb" => ObsMode::Rgb,
-            "all" => ObsMode::All,
-            _ => ObsMode::State,
-        },
-        image_size: config.img_size,
-        action_repeat: config.action_repeat,
-        frame_stack: 1,
-    };
-    let source = env_source(args.connect, args.namespace);
-    let client = match &source {
-        EnvSource::Remote { endpoint, namespace } => Some(fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)?),
-        EnvSource::InProcess => None,
-    };
-    let mut env = collect::make_env(&task, &options, &source, client.as_ref())?;
+    let source = args.env.source();
+    let client = collect::connect(&source)?;
+    let mut env = collect::make_env(&task, &trainer::env_options(&info, &config), &source, client.as_ref())?;
     let mut actor = trainer::Actor::new(learner.method, &config);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(info.seed);
     let e = trainer::evaluate(env.as_mut(), &learner, &mut actor, args.episodes, &mut rng)?;
@@ -309,7 +300,7 @@ fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
         seed: args.seed,
         target,
         envs: args.envs,
-        source: env_source(args.connect, args.namespace),
+        source: args.env.source(),
         command: std::env::args().collect::<Vec<_>>().join(" "),
         sets: args.sets,
     };

@@ -101,6 +101,16 @@ pub fn obs_batch(obs: &Observation, device: Device) -> anyhow::Result<ObsBatch> 
     Ok(ObsBatch { state, rgb })
 }
 
+/// The env options a run's agent was trained with.
+pub fn env_options(info: &RunInfo, config: &Config) -> EnvOptions {
+    let obs = match info.obs_mode.as_str() {
+        "rgb" => ObsMode::Rgb,
+        "all" => ObsMode::All,
+        _ => ObsMode::State,
+    };
+    EnvOptions { obs, image_size: config.img_size, action_repeat: config.action_repeat, frame_stack: 1 }
+}
+
 /// How an agent acts: planning (with the method's λ) or its policy (IQL). With `planner_bf16`
 /// it plans with a bfloat16 copy of the model, refreshed whenever the model has been updated.
 pub struct Actor {
@@ -329,24 +339,8 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
         (None, true) => anyhow::bail!("--method {} needs --dataset", method.name()),
         (_, false) => None,
     };
-    let options_env = EnvOptions {
-        obs: match info.obs_mode.as_str() {
-            "rgb" => ObsMode::Rgb,
-            "all" => ObsMode::All,
-            _ => ObsMode::State,
-        },
-        image_size: config.img_size,
-        action_repeat: config.action_repeat,
-        frame_stack: 1,
-    };
-    let client = match &options.source {
-        EnvSource::Remote { endpoint, namespace } => Some(
-            fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)
-                .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
-        ),
-        EnvSource::InProcess => None,
-    };
-    let mut env = make_env(&info.task, &options_env, &options.source, client.as_ref())?;
+    let client = crate::collect::connect(&options.source)?;
+    let mut env = make_env(&info.task, &env_options(&info, &config), &options.source, client.as_ref())?;
     let probe = env.reset(Some(info.seed))?.obs;
     anyhow::ensure!(
         Episode::field_specs(&probe) == info.observations,
