@@ -72,6 +72,7 @@ pub fn planner_flops(config: &Config, action_dim: i64) -> f64 {
 }
 
 pub fn run(device: Device, runs: usize) -> anyhow::Result<()> {
+    crate::runtime::keep_freed_memory();
     let config = Config::default();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());

@@ -178,6 +178,7 @@ enum DatasetCommand {
 }
 
 fn main() -> std::process::ExitCode {
+    fowm_agent::runtime::keep_freed_memory();
     match run(Cli::parse().command) {
         Ok(code) => code,
         Err(e) => {

@@ -2,6 +2,27 @@
 
 use tch::{Device, Kind, Tensor};
 
+/// Makes glibc keep freed memory for reuse instead of handing large blocks back to the kernel.
+///
+/// By default every allocation above a (dynamic) threshold is its own `mmap`, so each fresh
+/// tensor of a few MB page-faults on first touch and is unmapped again when dropped. The planner
+/// and the updates allocate thousands of such tensors per step: measured here, a Mish over
+/// [5, 563, 512] took 9 ms that way and 2.7 ms with this, a batched matmul 13 ms and 7 ms. Called
+/// once per process, before training or benchmarking; later calls do nothing.
+pub fn keep_freed_memory() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        // SAFETY: mallopt only changes allocator parameters; it is called before the heavy
+        // allocations start, and glibc serialises it with allocations.
+        unsafe {
+            // 32 MiB is the largest threshold glibc accepts on 64-bit systems.
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        }
+    });
+}
+
 /// What the linked libtorch offers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RuntimeInfo {

@@ -317,6 +317,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
 /// As [`train`], handing every online episode to `on_episode` as it ends (tdmpc-scratch
 /// collection keeps them as a dataset).
 pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -> anyhow::Result<()>) -> anyhow::Result<Summary> {
+    crate::runtime::keep_freed_memory();
     let out = &options.out;
     let method = options.method;
     let (info, config) = if options.resume {
