@@ -22,4 +22,5 @@ test-python:
 
 bench: build
 	cargo bench --workspace
+	target/release/fowm-agent bench
 	$(PY) scripts/bench_python.py
