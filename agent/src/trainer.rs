@@ -424,23 +424,22 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
             let step = env.step(&action)?;
             episode.push(&action, &step)?;
             counters.online_steps += 1;
-            if counters.online_steps >= config.seed_steps {
-                let batch = sample_balanced(offline.as_ref(), Some(&online), config.batch_size, config.offline_ratio, config.per_beta, options.device, &mut rng);
-                if let Ok(batch) = batch {
-                    let (m, priorities) = learner.update(&batch);
-                    let mut start = 0;
-                    for (ids, from_online) in &batch.parts {
-                        let part = &priorities[start..start + ids.len()];
-                        start += ids.len();
-                        match (from_online, offline.as_mut()) {
-                            (true, _) => online.update_priorities(ids, part),
-                            (false, Some(buffer)) => buffer.update_priorities(ids, part),
-                            (false, None) => {}
-                        }
+            let has_data = offline.as_ref().is_some_and(|b| b.windows() > 0) || online.windows() > 0;
+            if counters.online_steps >= config.seed_steps && has_data {
+                let batch = sample_balanced(offline.as_ref(), Some(&online), config.batch_size, config.offline_ratio, config.per_beta, options.device, &mut rng)?;
+                let (m, priorities) = learner.update(&batch);
+                let mut start = 0;
+                for (ids, from_online) in &batch.parts {
+                    let part = &priorities[start..start + ids.len()];
+                    start += ids.len();
+                    match (from_online, offline.as_mut()) {
+                        (true, _) => online.update_priorities(ids, part),
+                        (false, Some(buffer)) => buffer.update_priorities(ids, part),
+                        (false, None) => {}
                     }
-                    accumulate(&mut episode_metrics, &m);
-                    updates += 1;
                 }
+                accumulate(&mut episode_metrics, &m);
+                updates += 1;
             }
             obs = step.obs;
             progress.show("online", counters.online_steps, total, "steps", &note);
