@@ -1,22 +1,25 @@
 //! fowm-agent: offline-to-online learning of TD-MPC world models (FOWM, TD-MPC, IQL).
 //!
-//! - [`dataset`]: the offline dataset format, its writer, reader, checks and statistics;
-//! - [`collect`]: collecting datasets with a policy in parallel envs, in-process or remote;
+//! - [`config`]: every hyperparameter, the paper's defaults, presets and overrides;
+//! - [`nets`], [`model`]: the networks and TOLD, the world model;
+//! - [`planner`]: MPPI with the ensemble-uncertainty penalty;
+//! - [`learner`]: the FOWM, TD-MPC and IQL updates; [`adam`]: their optimiser;
+//! - [`replay`]: prioritised sequence replay and balanced offline/online batches;
+//! - [`trainer`]: offline then online training, evaluation, run folders and checkpoints;
+//! - [`dataset`], [`collect`]: the offline dataset format and collecting datasets;
 //! - [`plot`]: PNG charts (return histograms, learning curves);
-//! - [`runtime`]: what libtorch this build runs on.
-//!
-//! The world model, planner, learners, buffers and trainer land with the agent-core issue.
+//! - [`bench`]: `fowm-agent bench`; [`runtime`]: the libtorch runtime and allocator settings.
 
+pub mod adam;
+pub mod bench;
 pub mod collect;
-pub mod dataset;
-pub mod plot;
-pub mod runtime;
 pub mod config;
+pub mod dataset;
+pub mod learner;
 pub mod model;
 pub mod nets;
-pub mod adam;
-pub mod replay;
 pub mod planner;
-pub mod learner;
+pub mod plot;
+pub mod replay;
+pub mod runtime;
 pub mod trainer;
-pub mod bench;

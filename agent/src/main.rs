@@ -1,5 +1,5 @@
-//! `fowm-agent`: the learning process: data collection and dataset tools (`collect`, `dataset`),
-//! and `info`. Training arrives with the agent-core issue.
+//! `fowm-agent`: the learning process: `train` and `eval` (FOWM, TD-MPC, IQL), data collection and
+//! dataset tools (`collect`, `dataset`), `bench`, and `info` (the libtorch runtime).
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use fowm_agent::collect::{self, CollectPlan, EnvSource, Target};
