@@ -154,18 +154,39 @@ impl Policy {
     fn act(&mut self, env: &mut dyn Env, obs: &fowm_envs::Observation) -> anyhow::Result<Vec<f32>> {
         match self {
             Policy::Scripted { expert, .. } => Ok(expert.perturb(env.expert_action()?)),
-            Policy::Random(rng) => {
-                let Space::Box(space) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
-                Ok((0..space.element_count())
-                    .map(|i| {
-                        let (lo, hi) = space.bounds(i);
-                        rng.random_range(lo..=hi) as f32
-                    })
-                    .collect())
-            }
+            Policy::Random(rng) => random_action(env.spec(), rng),
             Policy::Agent { learner, actor, rng } => actor.act(learner, obs, true, rng),
         }
     }
+}
+
+/// A uniformly random action within the bounds of `spec`'s (Box) action space.
+pub fn random_action(spec: &fowm_envs::EnvSpec, rng: &mut impl Rng) -> anyhow::Result<Vec<f32>> {
+    let Space::Box(space) = &spec.action_space else { anyhow::bail!("the action space is not a Box") };
+    Ok((0..space.element_count())
+        .map(|i| {
+            let (lo, hi) = space.bounds(i);
+            rng.random_range(lo..=hi) as f32
+        })
+        .collect())
+}
+
+/// A new dataset's manifest for `plan`, from `env`'s first observation (reset with the run seed)
+/// and its action bounds.
+fn new_manifest(env: &mut dyn Env, plan: &CollectPlan) -> anyhow::Result<Manifest> {
+    let first = env.reset(Some(plan.seed))?.obs;
+    let Space::Box(actions) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
+    let bounds = |f: fn((f64, f64)) -> f64| (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect();
+    Ok(Manifest::new(
+        &plan.task,
+        &plan.options,
+        Episode::field_specs(&first),
+        bounds(|b| b.0),
+        bounds(|b| b.1),
+        &plan.policy,
+        &plan.command,
+        plan.seed,
+    ))
 }
 
 /// The env seed of episode `index`: consecutive from the run seed.
@@ -231,20 +252,7 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
         same_collection(writer.manifest(), plan)?;
         writer
     } else {
-        let first = envs[0].reset(Some(plan.seed))?.obs;
-        let Space::Box(actions) = &envs[0].spec().action_space else { anyhow::bail!("the action space is not a Box") };
-        let bounds = |f: fn((f64, f64)) -> f64| (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect();
-        let manifest = Manifest::new(
-            &plan.task,
-            &plan.options,
-            Episode::field_specs(&first),
-            bounds(|b| b.0),
-            bounds(|b| b.1),
-            &plan.policy,
-            &plan.command,
-            plan.seed,
-        );
-        DatasetWriter::create(out, manifest)?
+        DatasetWriter::create(out, new_manifest(envs[0].as_mut(), plan)?)?
     };
     let done = |m: &Manifest| match plan.target {
         Target::Episodes(n) => m.episodes >= n,
@@ -336,17 +344,15 @@ fn collect_tdmpc_scratch(plan: &CollectPlan, out: &Path, resume: bool, mut repor
     let mut config = Config::resolve(&plan.task, None, &plan.sets)?;
     config.action_repeat = plan.options.action_repeat;
     config.img_size = plan.options.image_size;
-    let episode_steps = fowm_envs::make_with(&plan.task, &plan.options)?.spec().max_episode_steps as usize;
+    // An in-process env of the task gives the episode length and the manifest's fields.
+    let mut probe = make_env(&plan.task, &plan.options, &EnvSource::InProcess, None)?;
+    let episode_steps = probe.spec().max_episode_steps as usize;
     config.train_steps = match plan.target {
         Target::Episodes(n) => n * episode_steps,
         Target::Steps(n) => n.div_ceil(episode_steps) * episode_steps,
     };
-    let mut env = make_env(&plan.task, &plan.options, &EnvSource::InProcess, None)?;
-    let first = env.reset(Some(plan.seed))?.obs;
-    let Space::Box(actions) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
-    let bounds = |f: fn((f64, f64)) -> f64| (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect();
-    let manifest = Manifest::new(&plan.task, &plan.options, Episode::field_specs(&first), bounds(|b| b.0), bounds(|b| b.1), &plan.policy, &plan.command, plan.seed);
-    let mut writer = DatasetWriter::create(out, manifest)?;
+    let mut writer = DatasetWriter::create(out, new_manifest(probe.as_mut(), plan)?)?;
+    drop(probe);
     let options = crate::trainer::TrainOptions {
         task: plan.task.clone(),
         method: crate::learner::Method::Tdmpc,

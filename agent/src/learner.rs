@@ -127,6 +127,15 @@ fn scalar(t: &Tensor) -> f64 {
     t.double_value(&[])
 }
 
+fn mean(t: &Tensor) -> f64 {
+    scalar(&t.mean(Kind::Float))
+}
+
+/// Per-sample priorities from a [B, 1] tensor of TD errors, capped at 10⁴ as the losses are.
+fn new_priorities(priority: &Tensor) -> Vec<f64> {
+    Vec::<f64>::try_from(priority.clamp_max(1e4).squeeze_dim(1).to_kind(Kind::Double)).expect("a [B, 1] priority tensor")
+}
+
 impl Learner {
     pub fn new(method: Method, config: Config, model: Told, mut target: Told, seed: u64) -> Self {
         model.polyak_into(&mut target, 1.0);
@@ -240,7 +249,6 @@ impl Learner {
         self.pi_optim.step(c.grad_clip_norm);
         self.model_optim.zero_grad();
 
-        let mean = |t: &Tensor| scalar(&t.mean(Kind::Float));
         let metrics = UpdateMetrics {
             consistency_loss: mean(&consistency),
             reward_loss: mean(&reward_loss),
@@ -249,7 +257,7 @@ impl Learner {
             pi_loss: scalar(&pi_loss),
             grad_norm,
         };
-        let priorities = Vec::<f64>::try_from(priority.clamp_max(1e4).squeeze_dim(1).to_kind(Kind::Double)).expect("priorities");
+        let priorities = new_priorities(&priority);
         (metrics, priorities)
     }
 
@@ -273,9 +281,8 @@ impl Learner {
         self.pi_optim.zero_grad();
         pi_loss.backward();
         self.pi_optim.step(c.grad_clip_norm);
-        let mean = |t: &Tensor| scalar(&t.mean(Kind::Float));
         let metrics = UpdateMetrics { value_loss: mean(&value_loss), v_loss: mean(&v_loss), pi_loss: scalar(&pi_loss), grad_norm, ..Default::default() };
-        let priorities = Vec::<f64>::try_from(priority.clamp_max(1e4).squeeze_dim(1).to_kind(Kind::Double)).expect("priorities");
+        let priorities = new_priorities(&priority);
         (metrics, priorities)
     }
 

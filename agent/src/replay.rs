@@ -25,6 +25,21 @@ impl StoredEpisode {
         Self { state, rgb, actions, rewards, terminated, priorities: Vec::new() }
     }
 
+    /// A recorded episode as stored for replay (observation keys `state` and `rgb`).
+    pub fn from_episode(episode: &crate::dataset::Episode) -> Self {
+        use crate::dataset::Column;
+        let state = match episode.observations.get("state") {
+            Some(Column::F32(v)) => v.clone(),
+            _ => Vec::new(),
+        };
+        let rgb = match episode.observations.get("rgb") {
+            Some(Column::U8(v)) => v.clone(),
+            _ => Vec::new(),
+        };
+        let terminated = episode.terminated.iter().map(|&t| t as f32).collect();
+        Self::new(state, rgb, episode.actions.clone(), episode.rewards.clone(), terminated)
+    }
+
     pub fn len(&self) -> usize {
         self.rewards.len()
     }

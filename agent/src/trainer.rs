@@ -416,8 +416,7 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
         let mut updates = 0usize;
         let success = loop {
             let action = if counters.online_steps < config.seed_steps {
-                let Space::Box(space) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
-                (0..space.element_count()).map(|_| rng.random_range(-1.0f32..=1.0)).collect()
+                crate::collect::random_action(env.spec(), &mut rng)?
             } else {
                 actor.act(&learner, &obs, true, &mut rng)?
             };
@@ -458,15 +457,7 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
             success as u8,
             episode_metrics.csv()
         ))?;
-        let terminated = episode.terminated.iter().map(|&t| t as f32).collect();
-        let stored = StoredEpisode::new(
-            flat_f32(&episode, "state"),
-            flat_u8(&episode, "rgb"),
-            episode.actions.clone(),
-            episode.rewards.clone(),
-            terminated,
-        );
-        online.push(stored)?;
+        online.push(StoredEpisode::from_episode(&episode))?;
         if counters.online_steps >= next_eval || counters.online_steps >= total {
             next_eval += config.eval_freq;
             let e = evaluate(env.as_mut(), &learner, &mut actor, config.eval_episodes, &mut rng)?;
@@ -497,20 +488,6 @@ fn scale(sum: &mut UpdateMetrics, n: usize) {
     let n = n.max(1) as f64;
     for v in [&mut sum.consistency_loss, &mut sum.reward_loss, &mut sum.value_loss, &mut sum.v_loss, &mut sum.pi_loss, &mut sum.grad_norm] {
         *v /= n;
-    }
-}
-
-fn flat_f32(episode: &Episode, key: &str) -> Vec<f32> {
-    match episode.observations.get(key) {
-        Some(crate::dataset::Column::F32(v)) => v.clone(),
-        _ => Vec::new(),
-    }
-}
-
-fn flat_u8(episode: &Episode, key: &str) -> Vec<u8> {
-    match episode.observations.get(key) {
-        Some(crate::dataset::Column::U8(v)) => v.clone(),
-        _ => Vec::new(),
     }
 }
 
