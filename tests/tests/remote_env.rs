@@ -104,6 +104,15 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
         ("make garbage", keys.server_op(&server.name, ServerOp::Make), vec![0xc1, 0x00], ErrorCode::BadRequest, "make request"),
         ("unknown env", keys.env_op(&server.name, 999_999, EnvOp::Step), step(vec![0.0; 3]), ErrorCode::UnknownEnv, "999999"),
         (
+            "expert with a body",
+            keys.env_op(&server.name, victim.env_id(), EnvOp::Expert),
+            encode(&std::collections::BTreeMap::from([("noise", 0.5)])),
+            ErrorCode::BadRequest,
+            "expert request",
+        ),
+        ("expert garbage", keys.env_op(&server.name, victim.env_id(), EnvOp::Expert), vec![0xc1], ErrorCode::BadRequest, "expert request"),
+        ("expert of an unknown env", keys.env_op(&server.name, 999_999, EnvOp::Expert), vec![], ErrorCode::UnknownEnv, "999999"),
+        (
             "unknown operation",
             format!("{}/srv/{}/env/{}/jump", keys.namespace(), server.name, victim.env_id()),
             vec![],
