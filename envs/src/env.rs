@@ -1,6 +1,6 @@
 //! The `Env` trait: the one interface for in-process and remote environments (gymnasium semantics).
 
-use fowm_proto::{BoxSpace, EnvSpec, Error, ResetOutcome, StepOutcome};
+use fowm_proto::{Array, BoxSpace, EnvSpec, Error, ResetOutcome, StepOutcome};
 
 /// An environment instance, stepped one action at a time.
 ///
@@ -24,6 +24,13 @@ pub trait Env: Send {
         Err(Error::bad_request("this env has no scripted expert"))
     }
 
+    /// The camera image of the current state, `size`×`size` uint8 RGB, channels first (3×S×S).
+    /// Envs without a camera answer `bad_request`.
+    fn render(&mut self, size: u32) -> Result<Array, Error> {
+        let _ = size;
+        Err(Error::bad_request("this env has no camera to render"))
+    }
+
     /// Releases what the env holds (a remote instance, a robot connection). Idempotent.
     fn close(&mut self) -> Result<(), Error> {
         Ok(())
@@ -42,6 +49,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
         (**self).expert_action()
+    }
+    fn render(&mut self, size: u32) -> Result<Array, Error> {
+        (**self).render(size)
     }
     fn close(&mut self) -> Result<(), Error> {
         (**self).close()

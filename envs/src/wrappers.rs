@@ -46,6 +46,10 @@ impl<E: Env> Env for ActionRepeat<E> {
         self.env.expert_action()
     }
 
+    fn render(&mut self, size: u32) -> Result<Array, Error> {
+        self.env.render(size)
+    }
+
     fn close(&mut self) -> Result<(), Error> {
         self.env.close()
     }
@@ -104,6 +108,10 @@ impl<E: Env> Env for FrameStack<E> {
 
     fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
         self.env.expert_action()
+    }
+
+    fn render(&mut self, size: u32) -> Result<Array, Error> {
+        self.env.render(size)
     }
 
     fn close(&mut self) -> Result<(), Error> {

@@ -15,19 +15,32 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    if let Some(Command::Render(args)) = &cli.command {
-        return match fowm_server::snapshot::render(args) {
-            Ok(summary) => {
-                println!("{summary}");
-                ExitCode::SUCCESS
-            }
-            Err(e) => {
-                eprintln!("fowm-server render: {e}");
-                ExitCode::FAILURE
-            }
-        };
+    let (verb, result) = match &cli.command {
+        Some(Command::Render(args)) => ("render", fowm_server::snapshot::render(args).map_err(|e| e.to_string())),
+        Some(Command::List(args)) => ("list", fowm_server::cli::list(args)),
+        None => return serve(&cli),
+    };
+    match result {
+        Ok(summary) => {
+            println!("{summary}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("fowm-server {verb}: {e}");
+            ExitCode::FAILURE
+        }
     }
-    let config = cli.config();
+}
+
+/// Serves until SIGINT or SIGTERM, then shuts down gracefully.
+fn serve(cli: &Cli) -> ExitCode {
+    let config = match cli.serve.config() {
+        Ok(config) => config,
+        Err(e) => {
+            eprintln!("fowm-server: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     let mut signals = match signal_hook::iterator::Signals::new([SIGINT, SIGTERM]) {
         Ok(s) => s,
         Err(e) => {

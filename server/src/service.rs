@@ -1,14 +1,19 @@
-//! The zenoh side of a server: its liveliness token, its one queryable, and the dispatcher thread
-//! that routes each query to the server itself (info, make) or to an instance's worker.
+//! The zenoh side of a server: its liveliness token, its one queryable, the dispatcher thread that
+//! routes each query to the server itself (info, status, make, batch) or to an instance's worker,
+//! and the reaper thread that closes instances that are idle or whose client went away.
 
-use crate::host::{Host, Job};
+use crate::host::{Host, HostLimits, Job, ReplyFn};
 use fowm_client::SessionOptions;
-use fowm_proto::{decode, encode, Error, Keys, MakeReply, MakeRequest, Route, ServerInfo, ServerOp, PROTOCOL_VERSION};
-use std::sync::atomic::{AtomicBool, Ordering};
+use fowm_proto::{
+    decode, encode, Error, ErrorCode, Keys, MakeReply, MakeRequest, Route, ServerInfo, ServerOp, ServerStatus,
+    MAX_REQUEST_BYTES, PROTOCOL_VERSION,
+};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use zenoh::query::Query;
+use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 /// What a server needs to start.
@@ -18,6 +23,7 @@ pub struct ServerConfig {
     pub namespace: String,
     /// The server's name in the namespace (a single key chunk).
     pub name: String,
+    pub limits: HostLimits,
 }
 
 /// A running server; [`Server::shutdown`] (or drop) stops it.
@@ -26,8 +32,15 @@ pub struct Server {
     keys: Keys,
     host: Arc<Host>,
     stop: Arc<AtomicBool>,
-    dispatcher: Option<JoinHandle<()>>,
+    threads: Vec<JoinHandle<()>>,
     session: zenoh::Session,
+}
+
+/// Queries answered, and how many with an error.
+#[derive(Default)]
+struct QueryCounters {
+    requests: AtomicU64,
+    errors: AtomicU64,
 }
 
 impl Server {
@@ -40,38 +53,81 @@ impl Server {
                 config.name
             )));
         }
+        if config.limits.max_envs == 0 {
+            return Err(Error::bad_request("max_envs must be at least 1"));
+        }
         let session = config.session.open()?;
         let zenoh_err = |what: &str, e: zenoh::Error| Error::internal(format!("cannot declare the {what}: {e}"));
         let queryable = session
             .declare_queryable(keys.server_prefix_all(&config.name))
             .wait()
             .map_err(|e| zenoh_err("queryable", e))?;
+        let clients = session
+            .liveliness()
+            .declare_subscriber(keys.client_any())
+            .wait()
+            .map_err(|e| zenoh_err("client liveliness subscriber", e))?;
         let token = session
             .liveliness()
             .declare_token(keys.alive(&config.name))
             .wait()
             .map_err(|e| zenoh_err("liveliness token", e))?;
-        let host = Arc::new(Host::new());
+        let host = Arc::new(Host::new(config.limits));
         let stop = Arc::new(AtomicBool::new(false));
-        let dispatcher = {
-            let (keys, name, host, stop) = (keys.clone(), config.name.clone(), host.clone(), stop.clone());
+        let spawn = |name: &str, body: Box<dyn FnOnce() + Send>| {
             std::thread::Builder::new()
-                .name("dispatcher".into())
-                .spawn(move || {
-                    let _token = token;
-                    let router = Router { keys, name, host };
+                .name(name.into())
+                .spawn(body)
+                .map_err(|e| Error::internal(format!("cannot start the {name} thread: {e}")))
+        };
+        let router = Router {
+            keys: keys.clone(),
+            name: config.name.clone(),
+            host: host.clone(),
+            started: Instant::now(),
+            counters: Arc::default(),
+        };
+        let dispatcher = {
+            let stop = stop.clone();
+            spawn(
+                "dispatcher",
+                Box::new(move || {
                     while !stop.load(Ordering::Relaxed) {
                         match queryable.recv_timeout(Duration::from_millis(100)) {
                             Ok(Some(query)) => router.route(query),
                             Ok(None) => {}
-                            Err(_) => break,
+                            Err(_) => return,
                         }
                     }
-                })
-                .map_err(|e| Error::internal(format!("cannot start the dispatcher thread: {e}")))?
+                    // Shutting down: leave the network's server list first, then answer every
+                    // query that already arrived.
+                    drop(token);
+                    while let Ok(Some(query)) = queryable.try_recv() {
+                        router.route(query);
+                    }
+                }),
+            )?
+        };
+        let reaper = {
+            let (keys, host, stop) = (keys.clone(), host.clone(), stop.clone());
+            spawn(
+                "reaper",
+                Box::new(move || {
+                    while !stop.load(Ordering::Relaxed) {
+                        while let Ok(Some(sample)) = clients.recv_timeout(Duration::from_millis(200)) {
+                            if sample.kind() == SampleKind::Delete {
+                                if let Some(client) = keys.client_of_key(sample.key_expr().as_str()) {
+                                    host.reap_owner(client);
+                                }
+                            }
+                        }
+                        host.reap_idle();
+                    }
+                }),
+            )?
         };
         tracing::info!(server = config.name, namespace = config.namespace, "serving ({})", config.session);
-        Ok(Self { name: config.name.clone(), keys, host, stop, dispatcher: Some(dispatcher), session })
+        Ok(Self { name: config.name.clone(), keys, host, stop, threads: vec![dispatcher, reaper], session })
     }
 
     pub fn name(&self) -> &str {
@@ -87,19 +143,23 @@ impl Server {
         &self.host
     }
 
-    /// Stops taking queries, closes every instance and the session.
+    /// Stops taking queries (answering those already received), closes every instance, then the
+    /// session.
     pub fn shutdown(mut self) {
         self.stop_now();
     }
 
     fn stop_now(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        if let Some(dispatcher) = self.dispatcher.take() {
-            let _ = dispatcher.join();
-            self.host.shutdown();
-            let _ = self.session.close().wait();
-            tracing::info!(server = self.name, "stopped");
+        if self.threads.is_empty() {
+            return;
         }
+        for thread in self.threads.drain(..) {
+            let _ = thread.join();
+        }
+        self.host.shutdown();
+        let _ = self.session.close().wait();
+        tracing::info!(server = self.name, "stopped");
     }
 }
 
@@ -114,21 +174,34 @@ struct Router {
     keys: Keys,
     name: String,
     host: Arc<Host>,
+    started: Instant,
+    counters: Arc<QueryCounters>,
 }
 
 impl Router {
     fn route(&self, query: Query) {
-        let body = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-        match self.keys.route(&self.name, query.key_expr().as_str()) {
+        let reply = self.replier(query);
+        let body = reply.query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let route = self.keys.route(&self.name, reply.query.key_expr().as_str());
+        if body.len() > MAX_REQUEST_BYTES {
+            return reply.send(Err(Error::new(
+                ErrorCode::TooLarge,
+                format!("the request body has {} bytes, more than the {MAX_REQUEST_BYTES} this server accepts", body.len()),
+            )));
+        }
+        match route {
+            Ok(Route::Server(ServerOp::Batch)) => self.host.dispatch_batch(&body, reply.boxed()),
             Ok(Route::Server(op)) => {
                 let result = self.serve(op, &body);
-                reply(&query, result);
+                reply.send(result);
             }
-            Ok(Route::Env(id, op)) => {
-                self.host.dispatch(id, Job { op, body, reply: Box::new(move |result| reply(&query, result)) });
-            }
-            Err(e) => reply(&query, Err(e)),
+            Ok(Route::Env(id, op)) => self.host.dispatch(id, Job { op, body, reply: reply.boxed() }),
+            Err(e) => reply.send(Err(e)),
         }
+    }
+
+    fn replier(&self, query: Query) -> Replier {
+        Replier { query, counters: self.counters.clone() }
     }
 
     fn serve(&self, op: ServerOp, body: &[u8]) -> Result<Vec<u8>, Error> {
@@ -141,22 +214,60 @@ impl Router {
                     tasks: fowm_envs::task_ids().into_iter().map(str::to_owned).collect(),
                 }))
             }
+            ServerOp::Status => {
+                decode::<fowm_proto::Empty>(body, "status request")?;
+                let limits = self.host.limits();
+                Ok(encode(&ServerStatus {
+                    server: self.name.clone(),
+                    version: PROTOCOL_VERSION.to_owned(),
+                    uptime_s: self.started.elapsed().as_secs_f64(),
+                    requests: self.counters.requests.load(Ordering::Relaxed),
+                    errors: self.counters.errors.load(Ordering::Relaxed),
+                    steps: self.host.total_steps(),
+                    reaped: self.host.total_reaped(),
+                    max_envs: limits.max_envs as u64,
+                    idle_timeout_s: limits.idle_timeout.map_or(0.0, |t| t.as_secs_f64()),
+                    envs: self.host.status(),
+                }))
+            }
             ServerOp::Make => {
                 let request: MakeRequest = decode(body, "make request")?;
-                let (env_id, spec) = self.host.make(&request.task, &request.options)?;
+                if let Some(owner) = &request.owner {
+                    if !fowm_proto::keys::is_plain_chunk(owner) {
+                        return Err(Error::bad_request(format!("owner {owner:?} must be a plain key chunk")));
+                    }
+                }
+                let (env_id, spec) = self.host.make(&request.task, &request.options, request.owner.as_deref())?;
                 Ok(encode(&MakeReply { env_id, spec }))
             }
+            ServerOp::Batch => unreachable!("batches go to the host"),
         }
     }
 }
 
-/// Sends a reply body, or an error reply with the error's code and message.
-fn reply(query: &Query, result: Result<Vec<u8>, Error>) {
-    let sent = match result {
-        Ok(body) => query.reply(query.key_expr().clone(), body).wait(),
-        Err(error) => query.reply_err(encode(&error)).wait(),
-    };
-    if let Err(e) = sent {
-        tracing::warn!(key = query.key_expr().as_str(), "reply failed: {e}");
+/// Answers one query, once: a reply body, or an error reply with the error's code and message.
+struct Replier {
+    query: Query,
+    counters: Arc<QueryCounters>,
+}
+
+impl Replier {
+    fn send(self, result: Result<Vec<u8>, Error>) {
+        self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        let query = &self.query;
+        let sent = match result {
+            Ok(body) => query.reply(query.key_expr().clone(), body).wait(),
+            Err(error) => {
+                self.counters.errors.fetch_add(1, Ordering::Relaxed);
+                query.reply_err(encode(&error)).wait()
+            }
+        };
+        if let Err(e) = sent {
+            tracing::warn!(key = query.key_expr().as_str(), "reply failed: {e}");
+        }
+    }
+
+    fn boxed(self) -> ReplyFn {
+        Box::new(move |result| self.send(result))
     }
 }

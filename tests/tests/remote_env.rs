@@ -97,7 +97,7 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
         (
             "unknown task",
             keys.server_op(&server.name, ServerOp::Make),
-            encode(&fowm_proto::MakeRequest { task: "xarm/juggle".into(), options: Default::default() }),
+            encode(&fowm_proto::MakeRequest { task: "xarm/juggle".into(), options: Default::default(), owner: None }),
             ErrorCode::UnknownTask,
             "xarm/juggle",
         ),

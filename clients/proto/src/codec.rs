@@ -26,6 +26,48 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T, Error>
     Ok(value)
 }
 
+/// Encodes a `batch` reply from each item's encoded reply body (spliced in as it is) or error,
+/// so that the outcomes the instances encoded are not decoded and encoded again.
+pub fn encode_batch_reply(results: &[Result<Vec<u8>, Error>]) -> Vec<u8> {
+    let bodies: usize = results.iter().map(|r| r.as_ref().map_or(64, Vec::len) + 8).sum();
+    let mut out = Vec::with_capacity(16 + bodies);
+    out.push(0x81); // a map of one entry
+    write_short_str(&mut out, "results");
+    let n = results.len();
+    match n {
+        0..=15 => out.push(0x90 | n as u8),
+        16..=0xffff => {
+            out.push(0xdc);
+            out.extend_from_slice(&(n as u16).to_be_bytes());
+        }
+        _ => {
+            out.push(0xdd);
+            out.extend_from_slice(&(n as u32).to_be_bytes());
+        }
+    }
+    for result in results {
+        out.push(0x81);
+        match result {
+            Ok(body) => {
+                write_short_str(&mut out, "ok");
+                out.extend_from_slice(body);
+            }
+            Err(error) => {
+                write_short_str(&mut out, "error");
+                out.extend_from_slice(&encode(error));
+            }
+        }
+    }
+    out
+}
+
+/// A MessagePack fixstr (at most 31 bytes).
+fn write_short_str(out: &mut Vec<u8>, s: &str) {
+    debug_assert!(s.len() < 32);
+    out.push(0xa0 | s.len() as u8);
+    out.extend_from_slice(s.as_bytes());
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -33,11 +75,47 @@ mod tests {
 
     #[test]
     fn bodies_are_named_maps() {
-        let bytes = encode(&MakeRequest { task: "xarm/reach".into(), options: Default::default() });
+        let bytes = encode(&MakeRequest { task: "xarm/reach".into(), options: Default::default(), owner: None });
         // fixmap of 2 (task, options), fixstr "task"
         assert_eq!(&bytes[..6], &[0x82, 0xa4, b't', b'a', b's', b'k']);
         let back: MakeRequest = decode(&bytes, "make request").unwrap();
         assert_eq!(back.task, "xarm/reach");
+    }
+
+    #[test]
+    fn spliced_batch_replies_decode_as_typed_ones() {
+        use crate::{BatchOutcome, BatchReply, BatchResult, Observation, ResetOutcome, StepOutcome};
+        let obs = Observation::single("state", Array::from_f32(vec![1.0, 2.0]));
+        let info = crate::Info::from([("is_success".to_owned(), crate::InfoValue::Bool(false))]);
+        let step = StepOutcome { obs: obs.clone(), reward: -0.5, terminated: false, truncated: true, info: info.clone() };
+        let reset = ResetOutcome { obs: obs.clone(), info: info.clone() };
+        let error = Error::new(ErrorCode::UnknownEnv, "no env 9");
+        for n in [0, 3, 17] {
+            let results: Vec<Result<Vec<u8>, Error>> = (0..n)
+                .map(|i| match i % 3 {
+                    0 => Ok(encode(&step)),
+                    1 => Ok(encode(&reset)),
+                    _ => Err(error.clone()),
+                })
+                .collect();
+            let bytes = encode_batch_reply(&results);
+            let expected = BatchReply {
+                results: (0..n)
+                    .map(|i| match i % 3 {
+                        0 => BatchResult {
+                            ok: Some(BatchOutcome { obs: obs.clone(), reward: -0.5, terminated: false, truncated: true, info: info.clone() }),
+                            error: None,
+                        },
+                        1 => BatchResult {
+                            ok: Some(BatchOutcome { obs: obs.clone(), reward: 0.0, terminated: false, truncated: false, info: info.clone() }),
+                            error: None,
+                        },
+                        _ => BatchResult { ok: None, error: Some(error.clone()) },
+                    })
+                    .collect(),
+            };
+            assert_eq!(decode::<BatchReply>(&bytes, "batch reply").unwrap(), expected, "n = {n}");
+        }
     }
 
     #[test]

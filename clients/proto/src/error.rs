@@ -17,6 +17,10 @@ pub enum ErrorCode {
     InvalidAction,
     /// The env has no episode in progress: call reset first.
     EpisodeOver,
+    /// The server already hosts its limit of env instances (`--max-envs`).
+    TooManyEnvs,
+    /// The request body is larger than the server accepts.
+    TooLarge,
     /// The server failed while serving a valid request.
     Internal,
     /// Client side only: no reply came within the timeout.
@@ -34,6 +38,8 @@ impl ErrorCode {
             ErrorCode::UnknownEnv => "unknown_env",
             ErrorCode::InvalidAction => "invalid_action",
             ErrorCode::EpisodeOver => "episode_over",
+            ErrorCode::TooManyEnvs => "too_many_envs",
+            ErrorCode::TooLarge => "too_large",
             ErrorCode::Internal => "internal",
             ErrorCode::Timeout => "timeout",
             ErrorCode::Unavailable => "unavailable",

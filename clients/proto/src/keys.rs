@@ -2,8 +2,9 @@
 //!
 //! ```text
 //! {ns}/alive/{server}                     liveliness token of a running server
-//! {ns}/srv/{server}/{server_op}           info, make
-//! {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, close
+//! {ns}/client/{client}                    liveliness token of a client (its envs live as long)
+//! {ns}/srv/{server}/{server_op}           info, status, make, batch
+//! {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, close
 //! ```
 //! A server answers everything under `{ns}/srv/{server}/**` with one queryable, so that a request for
 //! an env id it does not host still gets an `unknown_env` error reply instead of silence.
@@ -17,7 +18,9 @@ pub const DEFAULT_NAMESPACE: &str = "fowm";
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ServerOp {
     Info,
+    Status,
     Make,
+    Batch,
 }
 
 /// Operations on one env instance.
@@ -26,6 +29,7 @@ pub enum EnvOp {
     Reset,
     Step,
     Spec,
+    Render,
     Expert,
     Close,
 }
@@ -34,7 +38,9 @@ impl ServerOp {
     pub fn as_str(self) -> &'static str {
         match self {
             ServerOp::Info => "info",
+            ServerOp::Status => "status",
             ServerOp::Make => "make",
+            ServerOp::Batch => "batch",
         }
     }
 }
@@ -45,6 +51,7 @@ impl EnvOp {
             EnvOp::Reset => "reset",
             EnvOp::Step => "step",
             EnvOp::Spec => "spec",
+            EnvOp::Render => "render",
             EnvOp::Expert => "expert",
             EnvOp::Close => "close",
         }
@@ -95,6 +102,21 @@ impl Keys {
         key.strip_prefix(&self.namespace)?.strip_prefix("/alive/").filter(|s| is_plain_chunk(s))
     }
 
+    /// The liveliness token a client declares; `client` is its zenoh session id.
+    pub fn client(&self, client: &str) -> String {
+        format!("{}/client/{client}", self.namespace)
+    }
+
+    /// Matches every client's liveliness token.
+    pub fn client_any(&self) -> String {
+        format!("{}/client/*", self.namespace)
+    }
+
+    /// The client id encoded in a client liveliness key, if the key is one of this namespace.
+    pub fn client_of_key<'a>(&self, key: &'a str) -> Option<&'a str> {
+        key.strip_prefix(&self.namespace)?.strip_prefix("/client/").filter(|s| is_plain_chunk(s))
+    }
+
     /// Everything a server answers.
     pub fn server_prefix_all(&self, server: &str) -> String {
         format!("{}/srv/{server}/**", self.namespace)
@@ -120,7 +142,9 @@ impl Keys {
         let chunks: Vec<&str> = rest.split('/').collect();
         match chunks.as_slice() {
             ["info"] => Ok(Route::Server(ServerOp::Info)),
+            ["status"] => Ok(Route::Server(ServerOp::Status)),
             ["make"] => Ok(Route::Server(ServerOp::Make)),
+            ["batch"] => Ok(Route::Server(ServerOp::Batch)),
             ["env", id, op] => {
                 let id: u64 = id
                     .parse()
@@ -129,6 +153,7 @@ impl Keys {
                     "reset" => EnvOp::Reset,
                     "step" => EnvOp::Step,
                     "spec" => EnvOp::Spec,
+                    "render" => EnvOp::Render,
                     "expert" => EnvOp::Expert,
                     "close" => EnvOp::Close,
                     other => return Err(Error::bad_request(format!("unknown env operation {other:?}"))),

@@ -12,7 +12,7 @@ pub mod message;
 pub mod space;
 
 pub use array::{Array, ArrayData, ArrayError, DType};
-pub use codec::{decode, encode};
+pub use codec::{decode, encode, encode_batch_reply};
 pub use error::{Error, ErrorCode};
 pub use keys::{EnvOp, Keys, Route, ServerOp, DEFAULT_NAMESPACE};
 pub use message::*;
@@ -20,3 +20,6 @@ pub use space::{BoxSpace, DictSpace, Space};
 
 /// The protocol version servers report in `info`.
 pub const PROTOCOL_VERSION: &str = "1";
+
+/// The largest request body a server accepts, in bytes (a `too_large` error beyond).
+pub const MAX_REQUEST_BYTES: usize = 1 << 20;

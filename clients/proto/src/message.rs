@@ -117,6 +117,10 @@ pub struct MakeRequest {
     pub task: String,
     #[serde(default)]
     pub options: EnvOptions,
+    /// The making client's id (its zenoh session id); the server closes the instance when that
+    /// client's liveliness token (`{ns}/client/{owner}`) disappears.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub owner: Option<String>,
 }
 
 /// Reply to `make`: the new instance's id and spec.
@@ -181,3 +185,155 @@ pub struct StepOutcome {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Empty {}
+
+/// `render`: the camera image of the instance's current state, at any size.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderRequest {
+    /// Side of the square image in pixels (1..=1024).
+    #[serde(default = "RenderRequest::default_size")]
+    pub size: u32,
+}
+
+impl RenderRequest {
+    fn default_size() -> u32 {
+        EnvOptions::default().image_size
+    }
+}
+
+impl Default for RenderRequest {
+    fn default() -> Self {
+        Self { size: Self::default_size() }
+    }
+}
+
+/// What `render` returns: a uint8 3×size×size image.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderReply {
+    pub rgb: Array,
+}
+
+/// One env instance in a `status` reply.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvStatus {
+    pub env_id: u64,
+    pub task: String,
+    /// The client that made it, if it said.
+    pub owner: Option<String>,
+    pub resets: u64,
+    pub steps: u64,
+    /// Requests to this instance answered with an error.
+    pub errors: u64,
+    /// Seconds since its last request.
+    pub idle_s: f64,
+    /// Whether it panicked (it then answers only `close`).
+    pub crashed: bool,
+}
+
+/// Reply to `status`: how the server is doing.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerStatus {
+    pub server: String,
+    pub version: String,
+    pub uptime_s: f64,
+    /// Queries answered so far, and how many of them with an error.
+    pub requests: u64,
+    pub errors: u64,
+    /// Env steps taken on this server so far (closed instances included).
+    pub steps: u64,
+    /// Instances closed by the server: idle too long, or their client went away.
+    pub reaped: u64,
+    /// The instance limit.
+    pub max_envs: u64,
+    /// Instances idle this long are closed (0: never).
+    pub idle_timeout_s: f64,
+    pub envs: Vec<EnvStatus>,
+}
+
+/// What one item of a batch does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BatchOp {
+    Reset,
+    Step,
+}
+
+/// One item of a `batch`: a reset (with an optional seed) or a step (with its action) of one instance.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchItem {
+    pub env_id: u64,
+    pub op: BatchOp,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<Array>,
+}
+
+impl BatchItem {
+    pub fn reset(env_id: u64, seed: Option<u64>) -> Self {
+        Self { env_id, op: BatchOp::Reset, seed, action: None }
+    }
+
+    pub fn step(env_id: u64, action: Array) -> Self {
+        Self { env_id, op: BatchOp::Step, seed: None, action: Some(action) }
+    }
+}
+
+/// `batch`: many resets and steps of distinct instances of one server, in one round trip.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchRequest {
+    pub items: Vec<BatchItem>,
+}
+
+impl BatchRequest {
+    /// The most items one batch may hold.
+    pub const MAX_ITEMS: usize = 1024;
+}
+
+/// The outcome of one batch item: a step's (all fields) or a reset's (`obs` and `info`; the rest
+/// take their defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchOutcome {
+    pub obs: Observation,
+    #[serde(default)]
+    pub reward: f64,
+    #[serde(default)]
+    pub terminated: bool,
+    #[serde(default)]
+    pub truncated: bool,
+    pub info: Info,
+}
+
+/// The result of one batch item: exactly one of `ok` and `error`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchResult {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ok: Option<BatchOutcome>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<crate::Error>,
+}
+
+impl BatchResult {
+    /// The outcome, or the item's error.
+    pub fn into_result(self) -> Result<BatchOutcome, crate::Error> {
+        match (self.ok, self.error) {
+            (Some(ok), None) => Ok(ok),
+            (None, Some(error)) => Err(error),
+            _ => Err(crate::Error::internal("a batch result must hold exactly one of ok and error")),
+        }
+    }
+}
+
+/// Reply to `batch`: one result per item, in the items' order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchReply {
+    pub results: Vec<BatchResult>,
+}

@@ -3,8 +3,10 @@
 use crate::remote_env::RemoteEnv;
 use crate::session::SessionOptions;
 use fowm_proto::{
-    decode, encode, EnvOptions, Error, ErrorCode, Keys, MakeReply, MakeRequest, ServerInfo, ServerOp, DEFAULT_NAMESPACE,
+    decode, encode, BatchItem, BatchOutcome, BatchReply, EnvOptions, Error, ErrorCode, Keys, MakeReply, MakeRequest,
+    ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE,
 };
+use std::sync::Arc;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use std::time::{Duration, Instant};
@@ -14,18 +16,31 @@ use zenoh::Wait;
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// A connection to the fowm servers of one namespace.
+///
+/// It declares a liveliness token `{ns}/client/{id}` for as long as it (or a clone) lives, and the
+/// envs it makes name it as their owner: when the client goes away, even by a crash, the servers
+/// close its envs.
 #[derive(Clone)]
 pub struct Client {
     session: zenoh::Session,
     keys: Keys,
     timeout: Duration,
+    id: String,
+    _token: Arc<zenoh::liveliness::LivelinessToken>,
 }
 
 impl Client {
     /// Opens a session with `options` in `namespace`.
     pub fn open(options: &SessionOptions, namespace: &str) -> Result<Self, Error> {
         let keys = Keys::new(namespace)?;
-        Ok(Self { session: options.open()?, keys, timeout: DEFAULT_TIMEOUT })
+        let session = options.open()?;
+        let id = session.zid().to_string();
+        let token = session
+            .liveliness()
+            .declare_token(keys.client(&id))
+            .wait()
+            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("cannot declare the client's liveliness token: {e}")))?;
+        Ok(Self { session, keys, timeout: DEFAULT_TIMEOUT, id, _token: Arc::new(token) })
     }
 
     /// A client-mode session connected to `endpoint` in the default namespace.
@@ -45,6 +60,11 @@ impl Client {
 
     pub fn keys(&self) -> &Keys {
         &self.keys
+    }
+
+    /// This client's id (its zenoh session id), the owner of the envs it makes.
+    pub fn id(&self) -> &str {
+        &self.id
     }
 
     /// Names of the servers alive in the namespace, sorted.
@@ -88,6 +108,31 @@ impl Client {
         self.request(&self.keys.server_op(server, ServerOp::Info), &fowm_proto::Empty {}, "info reply")
     }
 
+    /// The server's uptime, counters and instances.
+    pub fn status(&self, server: &str) -> Result<ServerStatus, Error> {
+        self.request(&self.keys.server_op(server, ServerOp::Status), &fowm_proto::Empty {}, "status reply")
+    }
+
+    /// Every server alive in the namespace with its info, and its status (or why there is none).
+    pub fn list(&self) -> Result<Vec<(ServerInfo, Result<ServerStatus, Error>)>, Error> {
+        self.servers()?
+            .into_iter()
+            .map(|server| Ok((self.info(&server)?, self.status(&server))))
+            .collect()
+    }
+
+    /// Runs resets and steps of distinct instances of `server` in one round trip; one result per
+    /// item, in order.
+    pub fn batch(&self, server: &str, items: Vec<BatchItem>) -> Result<Vec<Result<BatchOutcome, Error>>, Error> {
+        let n = items.len();
+        let request = fowm_proto::BatchRequest { items };
+        let reply: BatchReply = self.request(&self.keys.server_op(server, ServerOp::Batch), &request, "batch reply")?;
+        if reply.results.len() != n {
+            return Err(Error::internal(format!("the batch reply holds {} results for {n} items", reply.results.len())));
+        }
+        Ok(reply.results.into_iter().map(fowm_proto::BatchResult::into_result).collect())
+    }
+
     /// Makes an env instance of `task` with the default options on `server` (or on any server).
     pub fn make(&self, server: Option<&str>, task: &str) -> Result<RemoteEnv, Error> {
         self.make_with(server, task, &EnvOptions::default())
@@ -99,7 +144,7 @@ impl Client {
             Some(s) => s.to_owned(),
             None => self.any_server()?,
         };
-        let request = MakeRequest { task: task.to_owned(), options: options.clone() };
+        let request = MakeRequest { task: task.to_owned(), options: options.clone(), owner: Some(self.id.clone()) };
         let reply: MakeReply = self.request(&self.keys.server_op(&server, ServerOp::Make), &request, "make reply")?;
         Ok(RemoteEnv::new(self.clone(), server, reply.env_id, reply.spec))
     }

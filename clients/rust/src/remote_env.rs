@@ -2,7 +2,7 @@
 
 use crate::client::Client;
 use fowm_envs::Env;
-use fowm_proto::{Array, EnvOp, EnvSpec, Error, ErrorCode, ExpertReply, ResetOutcome, ResetRequest, StepOutcome, StepRequest};
+use fowm_proto::{Array, EnvOp, EnvSpec, Error, ErrorCode, ExpertReply, RenderReply, RenderRequest, ResetOutcome, ResetRequest, StepOutcome, StepRequest};
 
 /// One env instance on a server. Dropping it closes the instance (best effort).
 pub struct RemoteEnv {
@@ -10,14 +10,14 @@ pub struct RemoteEnv {
     server: String,
     env_id: u64,
     spec: EnvSpec,
-    keys: [String; 5],
+    keys: [String; 6],
     closed: bool,
 }
 
 impl RemoteEnv {
     pub(crate) fn new(client: Client, server: String, env_id: u64, spec: EnvSpec) -> Self {
         let key = |op| client.keys().env_op(&server, env_id, op);
-        let keys = [key(EnvOp::Reset), key(EnvOp::Step), key(EnvOp::Spec), key(EnvOp::Close), key(EnvOp::Expert)];
+        let keys = [key(EnvOp::Reset), key(EnvOp::Step), key(EnvOp::Spec), key(EnvOp::Close), key(EnvOp::Expert), key(EnvOp::Render)];
         Self { client, server, env_id, spec, keys, closed: false }
     }
 
@@ -63,6 +63,12 @@ impl Env for RemoteEnv {
         self.ensure_open()?;
         let reply: ExpertReply = self.client.request(&self.keys[4], &fowm_proto::Empty {}, "expert reply")?;
         reply.action.as_f32().map(<[f32]>::to_vec).ok_or_else(|| Error::internal("the expert action is not float32"))
+    }
+
+    fn render(&mut self, size: u32) -> Result<Array, Error> {
+        self.ensure_open()?;
+        let reply: RenderReply = self.client.request(&self.keys[5], &RenderRequest { size }, "render reply")?;
+        Ok(reply.rgb)
     }
 
     fn close(&mut self) -> Result<(), Error> {

@@ -2,6 +2,7 @@
 
 use fowm_proto::{Error, ErrorCode};
 use std::fmt;
+use std::path::PathBuf;
 use std::str::FromStr;
 
 /// The zenoh role of a process.
@@ -51,6 +52,9 @@ pub struct SessionOptions {
     pub connect: Vec<String>,
     /// Find peers by UDP multicast (off by default: endpoints are explicit).
     pub multicast_scouting: bool,
+    /// A native zenoh configuration file (JSON5) to start from: TLS, user/password authentication,
+    /// access control. Mode, scouting and any endpoints given here are applied over it.
+    pub zenoh_config: Option<PathBuf>,
 }
 
 impl SessionOptions {
@@ -61,7 +65,12 @@ impl SessionOptions {
 
     /// The zenoh configuration these options describe.
     pub fn to_config(&self) -> Result<zenoh::Config, Error> {
-        let mut config = zenoh::Config::default();
+        let mut config = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| {
+                Error::bad_request(format!("cannot use zenoh config file {}: {e}", path.display()))
+            })?,
+            None => zenoh::Config::default(),
+        };
         let set = |config: &mut zenoh::Config, key: &str, value: String| {
             config.insert_json5(key, &value).map_err(|e| {
                 Error::bad_request(format!("invalid zenoh setting {key} = {value}: {e}"))
@@ -104,6 +113,9 @@ impl fmt::Display for SessionOptions {
         if !self.connect.is_empty() {
             write!(f, ", connect {}", self.connect.join(" "))?;
         }
+        if let Some(path) = &self.zenoh_config {
+            write!(f, ", zenoh config {}", path.display())?;
+        }
         Ok(())
     }
 }
@@ -127,5 +139,8 @@ mod tests {
         assert!(err.message.contains("\"localhost\""), "{}", err.message);
         assert!("bridge".parse::<Mode>().unwrap_err().contains("bridge"));
         assert!(SessionOptions::connect_to("tcp/127.0.0.1:7447").to_config().is_ok());
+        let missing = SessionOptions { zenoh_config: Some("/nonexistent/z.json5".into()), ..Default::default() };
+        let err = missing.to_config().unwrap_err();
+        assert!(err.message.contains("/nonexistent/z.json5"), "{}", err.message);
     }
 }

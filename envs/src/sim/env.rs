@@ -152,6 +152,10 @@ impl Env for XarmEnv {
         Ok(XarmEnv::expert_action(self))
     }
 
+    fn render(&mut self, size: u32) -> Result<Array, Error> {
+        XarmEnv::render(self, size as usize)
+    }
+
     fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
         if let Some(seed) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
