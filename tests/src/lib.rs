@@ -46,11 +46,18 @@ impl ServerProcess {
     /// Starts a server with extra command-line arguments.
     pub fn start_with(extra: &[&str]) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let namespace = unique_namespace();
-        let name = format!("srv{}", free_port());
+        let mut args = vec!["--listen", &endpoint];
+        args.extend(extra);
+        Self::spawn(&endpoint, &unique_namespace(), &format!("srv{}", free_port()), &args)
+    }
+
+    /// Starts `fowm-server --namespace NAMESPACE --name NAME ARGS...`, which clients reach at
+    /// `endpoint` (its own listen endpoint, or a router's), and waits for its ready line.
+    pub fn spawn(endpoint: &str, namespace: &str, name: &str, args: &[&str]) -> Self {
+        let (endpoint, namespace, name) = (endpoint.to_owned(), namespace.to_owned(), name.to_owned());
         let mut child = Command::new(workspace_binary("fowm-server"))
-            .args(["--listen", &endpoint, "--namespace", &namespace, "--name", &name])
-            .args(extra)
+            .args(["--namespace", &namespace, "--name", &name])
+            .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
@@ -71,6 +78,11 @@ impl ServerProcess {
     /// A client connected to this server.
     pub fn client(&self) -> Client {
         Client::open(&SessionOptions::connect_to(&self.endpoint), &self.namespace).expect("client session")
+    }
+
+    /// The child's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
     }
 
     /// Kills the server now.
