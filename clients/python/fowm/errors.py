@@ -41,6 +41,14 @@ class EpisodeOver(ServerError):
     code = "episode_over"
 
 
+class TooManyEnvs(ServerError):
+    code = "too_many_envs"
+
+
+class TooLarge(ServerError):
+    code = "too_large"
+
+
 class InternalError(ServerError):
     code = "internal"
 
@@ -53,7 +61,10 @@ class Unavailable(FowmError, ConnectionError):
     """No server is reachable, or the transport failed."""
 
 
-_BY_CODE = {cls.code: cls for cls in (BadRequest, UnknownTask, UnknownEnv, InvalidAction, EpisodeOver, InternalError)}
+_BY_CODE = {
+    cls.code: cls
+    for cls in (BadRequest, UnknownTask, UnknownEnv, InvalidAction, EpisodeOver, TooManyEnvs, TooLarge, InternalError)
+}
 
 
 def error_from_reply(body: object) -> ServerError:

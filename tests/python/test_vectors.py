@@ -1,0 +1,76 @@
+"""The Rust-written wire test vectors (tests/vectors/) decode in Python to the values index.json
+describes, re-encode byte for byte, and the messages among them decode through `fowm.protocol`."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from fowm import errors
+from fowm.protocol import array_from_wire, decode, encode, space_from_wire
+
+VECTORS = Path(__file__).resolve().parents[1] / "vectors"
+INDEX = json.loads((VECTORS / "index.json").read_text())["vectors"]
+
+
+def to_json(value):
+    """The index.json form of a decoded value (see clients/proto/tests/vectors.rs)."""
+    if isinstance(value, dict):
+        return {"$map": [[to_json(k), to_json(v)] for k, v in value.items()]}
+    if isinstance(value, (bytes, bytearray)):
+        return {"$bin": bytes(value).hex()}
+    if isinstance(value, bool) or value is None or isinstance(value, (int, str)):
+        return value
+    if isinstance(value, float):
+        return {"$float": value if math.isfinite(value) else ("NaN" if math.isnan(value) else ("inf" if value > 0 else "-inf"))}
+    if isinstance(value, list):
+        return [to_json(v) for v in value]
+    raise TypeError(type(value))
+
+
+def load(name: str):
+    return decode((VECTORS / f"{name}.msgpack").read_bytes())
+
+
+@pytest.mark.parametrize("vector", INDEX, ids=[v["name"] for v in INDEX])
+def test_decodes_to_the_described_value_and_reencodes_byte_for_byte(vector):
+    raw = (VECTORS / vector["file"]).read_bytes()
+    value = decode(raw)
+    assert to_json(value) == vector["value"]
+    assert encode(value) == raw
+
+
+def test_messages_decode_through_the_protocol_module():
+    spec = load("make_reply_all")["spec"]
+    space = space_from_wire(spec["observation_space"])
+    assert isinstance(space, gym.spaces.Dict)
+    assert space["rgb"].dtype == np.uint8 and space["rgb"].shape == (3, 2, 2)
+    np.testing.assert_array_equal(space["state"].high, np.array([1.0, 2.0, 1.5, 0.85], np.float32))
+    state_space = space_from_wire(load("make_reply_state")["spec"]["observation_space"])
+    assert np.isinf(state_space.low).all() and state_space.dtype == np.float32
+
+    step = load("step_reply_all")
+    rgb = array_from_wire(step["obs"]["rgb"])
+    np.testing.assert_array_equal(rgb, np.arange(12, dtype=np.uint8).reshape(3, 2, 2))
+    assert not rgb.flags.writeable, "decoded without a copy, so read-only"
+    assert step["terminated"] is True and step["info"]["is_success"] is True
+
+    batch = load("batch_reply")["results"]
+    assert [sorted(r) for r in batch] == [["ok"], ["ok"], ["error"]]
+    assert batch[0]["ok"]["reward"] == -0.375 and "reward" not in batch[1]["ok"]
+    np.testing.assert_array_equal(array_from_wire(load("render_reply")["rgb"]).shape, (3, 2, 2))
+    assert load("reset_request")["seed"] == 2**64 - 1
+
+
+@pytest.mark.parametrize("vector", [v for v in INDEX if v["name"].startswith("error_")], ids=lambda v: v["name"])
+def test_every_error_code_maps_to_its_exception(vector):
+    body = load(vector["name"])
+    error = errors.error_from_reply(body)
+    assert error.code == body["code"]
+    assert type(error) is not errors.ServerError, f"no exception class for {body['code']}"
+    assert isinstance(error, errors.ServerError)
