@@ -1,6 +1,6 @@
-//! The zenoh side of a server: its liveliness token, its one queryable, the dispatcher thread that
-//! routes each query to the server itself (info, status, make, batch) or to an instance's worker,
-//! and the reaper thread that closes instances that are idle or whose client went away.
+//! The zenoh side of a server: its liveliness token, its one queryable (whose callback routes each
+//! query to an instance's worker, or to the server-ops thread for info, status and make), and the
+//! reaper thread that closes instances that are idle or whose client went away.
 
 use crate::host::{Host, HostLimits, Job, ReplyFn};
 use fowm_client::SessionOptions;
@@ -9,7 +9,7 @@ use fowm_proto::{
     MAX_REQUEST_BYTES, PROTOCOL_VERSION,
 };
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{mpsc, Arc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use zenoh::query::Query;
@@ -32,6 +32,8 @@ pub struct Server {
     keys: Keys,
     host: Arc<Host>,
     stop: Arc<AtomicBool>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    queryable: Option<zenoh::query::Queryable<()>>,
     threads: Vec<JoinHandle<()>>,
     session: zenoh::Session,
 }
@@ -43,8 +45,19 @@ struct QueryCounters {
     errors: AtomicU64,
 }
 
+/// A query for the server itself (info, status, make), served on the server-ops thread so that a
+/// slow `make` never holds up env queries.
+struct ServerJob {
+    op: ServerOp,
+    body: Vec<u8>,
+    reply: Replier,
+}
+
 impl Server {
     /// Opens the session, declares the queryable and the liveliness token, and starts serving.
+    ///
+    /// Queries are routed in zenoh's callback: env operations go straight to their instance's
+    /// worker (one thread hop, as a raw queryable has), server operations to the server-ops thread.
     pub fn start(config: &ServerConfig) -> Result<Self, Error> {
         let keys = Keys::new(&config.namespace)?;
         if !fowm_proto::keys::is_plain_chunk(&config.name) {
@@ -58,10 +71,50 @@ impl Server {
         }
         let session = config.session.open()?;
         let zenoh_err = |what: &str, e: zenoh::Error| Error::internal(format!("cannot declare the {what}: {e}"));
-        let queryable = session
-            .declare_queryable(keys.server_prefix_all(&config.name))
-            .wait()
-            .map_err(|e| zenoh_err("queryable", e))?;
+        let host = Arc::new(Host::new(config.limits));
+        let stop = Arc::new(AtomicBool::new(false));
+        let spawn = |name: &str, body: Box<dyn FnOnce() + Send>| {
+            std::thread::Builder::new()
+                .name(name.into())
+                .spawn(body)
+                .map_err(|e| Error::internal(format!("cannot start the {name} thread: {e}")))
+        };
+        let (server_ops, server_queue) = mpsc::channel::<ServerJob>();
+        let router = Arc::new(Router {
+            keys: keys.clone(),
+            name: config.name.clone(),
+            host: host.clone(),
+            started: Instant::now(),
+            counters: Arc::default(),
+            server_ops,
+        });
+        let server_thread = {
+            let (router, stop) = (router.clone(), stop.clone());
+            spawn(
+                "server-ops",
+                Box::new(move || {
+                    let serve = |job: ServerJob| {
+                        let result = router.serve(job.op, &job.body);
+                        job.reply.send(result);
+                    };
+                    while !stop.load(Ordering::Relaxed) {
+                        if let Ok(job) = server_queue.recv_timeout(Duration::from_millis(100)) {
+                            serve(job);
+                        }
+                    }
+                    // Shutting down: the queryable is gone; answer what already came.
+                    server_queue.try_iter().for_each(serve);
+                }),
+            )?
+        };
+        let queryable = {
+            let router = router.clone();
+            session
+                .declare_queryable(keys.server_prefix_all(&config.name))
+                .callback(move |query| router.route(query))
+                .wait()
+                .map_err(|e| zenoh_err("queryable", e))?
+        };
         let clients = session
             .liveliness()
             .declare_subscriber(keys.client_any())
@@ -72,42 +125,6 @@ impl Server {
             .declare_token(keys.alive(&config.name))
             .wait()
             .map_err(|e| zenoh_err("liveliness token", e))?;
-        let host = Arc::new(Host::new(config.limits));
-        let stop = Arc::new(AtomicBool::new(false));
-        let spawn = |name: &str, body: Box<dyn FnOnce() + Send>| {
-            std::thread::Builder::new()
-                .name(name.into())
-                .spawn(body)
-                .map_err(|e| Error::internal(format!("cannot start the {name} thread: {e}")))
-        };
-        let router = Router {
-            keys: keys.clone(),
-            name: config.name.clone(),
-            host: host.clone(),
-            started: Instant::now(),
-            counters: Arc::default(),
-        };
-        let dispatcher = {
-            let stop = stop.clone();
-            spawn(
-                "dispatcher",
-                Box::new(move || {
-                    while !stop.load(Ordering::Relaxed) {
-                        match queryable.recv_timeout(Duration::from_millis(100)) {
-                            Ok(Some(query)) => router.route(query),
-                            Ok(None) => {}
-                            Err(_) => return,
-                        }
-                    }
-                    // Shutting down: leave the network's server list first, then answer every
-                    // query that already arrived.
-                    drop(token);
-                    while let Ok(Some(query)) = queryable.try_recv() {
-                        router.route(query);
-                    }
-                }),
-            )?
-        };
         let reaper = {
             let (keys, host, stop) = (keys.clone(), host.clone(), stop.clone());
             spawn(
@@ -127,7 +144,16 @@ impl Server {
             )?
         };
         tracing::info!(server = config.name, namespace = config.namespace, "serving ({})", config.session);
-        Ok(Self { name: config.name.clone(), keys, host, stop, threads: vec![dispatcher, reaper], session })
+        Ok(Self {
+            name: config.name.clone(),
+            keys,
+            host,
+            stop,
+            token: Some(token),
+            queryable: Some(queryable),
+            threads: vec![server_thread, reaper],
+            session,
+        })
     }
 
     pub fn name(&self) -> &str {
@@ -143,17 +169,19 @@ impl Server {
         &self.host
     }
 
-    /// Stops taking queries (answering those already received), closes every instance, then the
-    /// session.
+    /// Leaves the network's server list, stops taking queries, answers every query already
+    /// received, closes every instance, then the session.
     pub fn shutdown(mut self) {
         self.stop_now();
     }
 
     fn stop_now(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if self.threads.is_empty() {
-            return;
+        let Some(queryable) = self.queryable.take() else { return };
+        drop(self.token.take());
+        if let Err(e) = queryable.undeclare().wait() {
+            tracing::warn!("undeclaring the queryable: {e}");
         }
+        self.stop.store(true, Ordering::Relaxed);
         for thread in self.threads.drain(..) {
             let _ = thread.join();
         }
@@ -176,6 +204,7 @@ struct Router {
     host: Arc<Host>,
     started: Instant,
     counters: Arc<QueryCounters>,
+    server_ops: mpsc::Sender<ServerJob>,
 }
 
 impl Router {
@@ -192,8 +221,9 @@ impl Router {
         match route {
             Ok(Route::Server(ServerOp::Batch)) => self.host.dispatch_batch(&body, reply.boxed()),
             Ok(Route::Server(op)) => {
-                let result = self.serve(op, &body);
-                reply.send(result);
+                if let Err(mpsc::SendError(job)) = self.server_ops.send(ServerJob { op, body, reply }) {
+                    job.reply.send(Err(Error::internal("the server is shutting down")));
+                }
             }
             Ok(Route::Env(id, op)) => self.host.dispatch(id, Job { op, body, reply: reply.boxed() }),
             Err(e) => reply.send(Err(e)),

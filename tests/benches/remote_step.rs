@@ -1,37 +1,187 @@
-//! Env steps/s of xarm/reach over zenoh on loopback (a real fowm-server process) vs in-process.
+//! Remote stepping over zenoh on loopback, against a real fowm-server process.
 //!
-//! `cargo bench -p fowm-tests --bench remote_step` (after `cargo build --release --workspace`).
+//! `cargo bench -p fowm-tests --bench remote_step` (after `cargo build --release --workspace`):
+//! - step round trip p50/p99 for state and for all (84² rgb + state) observations, next to a raw
+//!   zenoh query/reply with the same request and reply sizes in the same run, both bare and with
+//!   the replier stepping the same env before it answers (the least any env server must spend);
+//! - batched-step throughput for 1, 8 and 32 envs in one round trip each.
 
-use fowm_envs::Env;
-use fowm_tests::ServerProcess;
-use std::time::Instant;
+use fowm_envs::{Env, EnvOptions, ObsMode};
+use fowm_proto::{encode, Array, BatchItem, StepRequest};
+use fowm_tests::{free_port, ServerProcess};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
 
-const STEPS: usize = 1_000;
+const STEPS: usize = 2_000;
 
-fn steps_per_second(env: &mut dyn Env) -> f64 {
+fn action(t: usize) -> [f32; 3] {
+    let t = t as f32 * 0.21;
+    [t.sin(), t.cos(), 0.3]
+}
+
+/// Latencies of `n` calls of `f`, sorted.
+fn latencies(n: usize, mut f: impl FnMut(usize)) -> Vec<Duration> {
+    let mut all: Vec<Duration> = (0..n)
+        .map(|i| {
+            let started = Instant::now();
+            f(i);
+            started.elapsed()
+        })
+        .collect();
+    all.sort();
+    all
+}
+
+fn pct(sorted: &[Duration], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize].as_secs_f64() * 1e6
+}
+
+/// Steps `env`, resetting at episode ends (the reset is not timed).
+fn step_latencies(env: &mut dyn Env, n: usize) -> Vec<Duration> {
     env.reset(Some(0)).unwrap();
-    let started = Instant::now();
-    for i in 0..STEPS {
-        let t = i as f32 * 0.21;
-        if env.step(&[t.sin(), t.cos(), 0.3]).unwrap().truncated {
+    let mut all = Vec::with_capacity(n);
+    for i in 0..n {
+        let started = Instant::now();
+        let outcome = env.step(&action(i)).unwrap();
+        all.push(started.elapsed());
+        if outcome.truncated || outcome.terminated {
             env.reset(None).unwrap();
         }
     }
-    STEPS as f64 / started.elapsed().as_secs_f64()
+    all.sort();
+    all
+}
+
+/// A raw zenoh queryable in its own session that answers every query with `reply_size` bytes,
+/// after stepping `work` (an in-process env) once when given: the least any zenoh env server does.
+struct RawReplier {
+    endpoint: String,
+    _session: zenoh::Session,
+    _thread: std::thread::JoinHandle<()>,
+}
+
+impl RawReplier {
+    fn start(reply_size: usize, mut work: Option<Box<dyn Env>>) -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let options = fowm_client::SessionOptions { listen: vec![endpoint.clone()], ..Default::default() };
+        let session = options.open().unwrap();
+        let queryable = session.declare_queryable("bench/raw").wait().unwrap();
+        let payload = vec![0x5au8; reply_size];
+        if let Some(env) = work.as_mut() {
+            env.reset(Some(0)).unwrap();
+        }
+        let thread = std::thread::spawn(move || {
+            let mut t = 0;
+            while let Ok(query) = queryable.recv() {
+                if let Some(env) = work.as_mut() {
+                    t += 1;
+                    if env.step(&action(t)).unwrap().truncated {
+                        env.reset(None).unwrap();
+                    }
+                }
+                let _ = query.payload().map(|p| p.to_bytes().len());
+                let _ = query.reply(query.key_expr().clone(), payload.clone()).wait();
+            }
+        });
+        Self { endpoint, _session: session, _thread: thread }
+    }
+}
+
+fn raw_latencies(replier: &RawReplier, request_size: usize, n: usize) -> Vec<Duration> {
+    let session = fowm_client::SessionOptions::connect_to(&replier.endpoint).open().unwrap();
+    let request = vec![0xa5u8; request_size];
+    let get = || {
+        let replies = session
+            .get("bench/raw")
+            .payload(request.clone())
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .wait()
+            .unwrap();
+        let reply = replies.recv().unwrap();
+        std::hint::black_box(reply.result().unwrap().payload().to_bytes().len());
+    };
+    for _ in 0..200 {
+        get();
+    }
+    latencies(n, |_| get())
+}
+
+fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMode) {
+    let options = EnvOptions { obs, ..Default::default() };
+    let mut remote = client.make_with(Some(&server.name), "xarm/push", &options).unwrap();
+    let mut local = fowm_envs::make_with("xarm/push", &options).unwrap();
+    let request_size = encode(&StepRequest { action: Array::from_f32(action(0).to_vec()) }).len();
+    local.reset(Some(0)).unwrap();
+    let reply_size = encode(&local.step(&action(0)).unwrap()).len();
+    let replier = RawReplier::start(reply_size, None);
+    let working = RawReplier::start(reply_size, Some(fowm_envs::make_with("xarm/push", &options).unwrap()));
+    step_latencies(&mut remote, 200); // warm up
+    let ours = step_latencies(&mut remote, STEPS);
+    let raw = raw_latencies(&replier, request_size, STEPS);
+    let raw_working = raw_latencies(&working, request_size, STEPS);
+    let compute = step_latencies(local.as_mut(), STEPS);
+    let spec = latencies(STEPS, |_| {
+        std::hint::black_box(remote.fetch_spec().unwrap());
+    });
+    let name = format!("{obs:?}").to_lowercase();
+    println!("step round trip, xarm/push obs={name} (request {request_size} B, reply {reply_size} B), {STEPS} steps:");
+    println!("                                      p50 us    p99 us");
+    println!("  fowm remote step                  {:8.1}  {:8.1}", pct(&ours, 0.5), pct(&ours, 0.99));
+    println!("  raw zenoh query/reply, same sizes {:8.1}  {:8.1}", pct(&raw, 0.5), pct(&raw, 0.99));
+    println!("  the env's in-process step         {:8.1}  {:8.1}", pct(&compute, 0.5), pct(&compute, 0.99));
+    println!("  raw zenoh, replier steps the env  {:8.1}  {:8.1}", pct(&raw_working, 0.5), pct(&raw_working, 0.99));
+    println!("  fowm spec query (no env work)     {:8.1}  {:8.1}", pct(&spec, 0.5), pct(&spec, 0.99));
+    println!(
+        "  fowm step / raw stepping replier  {:8.2}x {:8.2}x   (target <= 1.2x)",
+        pct(&ours, 0.5) / pct(&raw_working, 0.5),
+        pct(&ours, 0.99) / pct(&raw_working, 0.99)
+    );
+    println!(
+        "  fowm spec / raw replier           {:8.2}x {:8.2}x   (the protocol's own overhead)",
+        pct(&spec, 0.5) / pct(&raw, 0.5),
+        pct(&spec, 0.99) / pct(&raw, 0.99)
+    );
+}
+
+fn batched_throughput(server: &ServerProcess, client: &fowm_client::Client) {
+    println!("batched step throughput, xarm/push obs=state and obs=rgb (84²), one round trip per batch:");
+    println!("  envs   state steps/s   us/batch    rgb steps/s   us/batch");
+    for n in [1usize, 8, 32] {
+        let mut row = format!("  {n:4}");
+        for obs in [ObsMode::State, ObsMode::Rgb] {
+            let options = EnvOptions { obs, ..Default::default() };
+            let envs: Vec<_> = (0..n).map(|_| client.make_with(Some(&server.name), "xarm/push", &options).unwrap()).collect();
+            let ids: Vec<u64> = envs.iter().map(|e| e.env_id()).collect();
+            let resets = ids.iter().map(|&id| BatchItem::reset(id, Some(id))).collect();
+            client.batch(&server.name, resets).unwrap();
+            let rounds = (4000 / n).clamp(40, 1000) / if obs == ObsMode::Rgb { 4 } else { 1 };
+            let started = Instant::now();
+            for t in 0..rounds {
+                let items = ids.iter().map(|&id| BatchItem::step(id, Array::from_f32(action(t).to_vec()))).collect();
+                let results = client.batch(&server.name, items).unwrap();
+                // Episodes are 50 steps: restart the finished ones in the next round's place.
+                let done: Vec<BatchItem> = results
+                    .iter()
+                    .zip(&ids)
+                    .filter(|(r, _)| r.as_ref().map_or(true, |o| o.truncated || o.terminated))
+                    .map(|(_, &id)| BatchItem::reset(id, None))
+                    .collect();
+                if !done.is_empty() {
+                    client.batch(&server.name, done).unwrap();
+                }
+            }
+            let elapsed = started.elapsed().as_secs_f64();
+            row += &format!("   {:12.0}  {:9.0}", (rounds * n) as f64 / elapsed, elapsed / rounds as f64 * 1e6);
+            drop(envs);
+        }
+        println!("{row}");
+    }
 }
 
 fn main() {
-    let server = ServerProcess::start();
+    let server = ServerProcess::start_with(&["--max-envs", "1024"]);
     let client = server.client();
-    let mut remote = client.make(None, "xarm/reach").unwrap();
-    let mut local = fowm_envs::make("xarm/reach").unwrap();
-    // Warm up both paths, then measure side by side.
-    steps_per_second(&mut remote);
-    let local_rate = steps_per_second(local.as_mut());
-    let remote_rate = steps_per_second(&mut remote);
-    println!("xarm/reach, {STEPS} steps each:");
-    println!("  in-process                 {local_rate:8.0} steps/s  {:7.1} us/step", 1e6 / local_rate);
-    println!("  remote (Rust, zenoh tcp)   {remote_rate:8.0} steps/s  {:7.1} us/step", 1e6 / remote_rate);
-    println!("  remote / in-process time   {:8.2}x  (+{:.1} us per step for the round trip)",
-        local_rate / remote_rate, 1e6 / remote_rate - 1e6 / local_rate);
+    round_trips(&server, &client, ObsMode::State);
+    round_trips(&server, &client, ObsMode::All);
+    batched_throughput(&server, &client);
 }
