@@ -56,6 +56,17 @@ pub struct ServeArgs {
     /// Close instances without a request for this many seconds; 0: never [default: 3600]
     #[arg(long, value_name = "SECONDS")]
     pub idle_timeout: Option<f64>,
+    /// Log lines on stderr as text or as one JSON object each (levels: FOWM_LOG, e.g. debug)
+    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+/// How log lines are written.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    #[default]
+    Text,
+    Json,
 }
 
 /// Subcommands; without one, the server serves.

@@ -1,20 +1,20 @@
 //! `fowm-server`: serve environments until SIGINT or SIGTERM.
 
 use clap::Parser;
-use fowm_server::cli::{Cli, Command};
+use fowm_server::cli::{Cli, Command, LogFormat};
 use fowm_server::Server;
 use signal_hook::consts::{SIGINT, SIGTERM};
 use std::io::Write;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("FOWM_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_env("FOWM_LOG").unwrap_or_else(|_| "info,zenoh=warn".into());
+    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match cli.serve.log_format {
+        LogFormat::Text => logs.init(),
+        LogFormat::Json => logs.json().flatten_event(true).init(),
+    }
     let (verb, result) = match &cli.command {
         Some(Command::Render(args)) => ("render", fowm_server::snapshot::render(args).map_err(|e| e.to_string())),
         Some(Command::List(args)) => ("list", fowm_server::cli::list(args)),
