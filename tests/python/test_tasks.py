@@ -9,12 +9,7 @@ from gymnasium.utils.env_checker import check_env
 
 import fowm
 
-TASKS = [
-    "xarm/reach", "xarm/push", "xarm/lift", "xarm/pick", "xarm/peg_in_box",
-    "xarm/push-cube", "xarm/push-cube-bright", "xarm/push-cube-obstacle",
-    "xarm/push-sphere", "xarm/push-sphere-bright", "xarm/push-sphere-obstacle",
-    "xarm/push-cylinder", "xarm/push-cylinder-bright", "xarm/push-cylinder-obstacle",
-]
+TASKS = list(fowm.TASKS)
 STATE_DIMS = {"xarm/reach": 14, "xarm/lift": 28, "xarm/pick": 28}
 
 
@@ -31,8 +26,10 @@ def test_the_server_lists_exactly_these_tasks(server):
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("obs", ["state", "rgb", "all"])
 def test_check_env(server, task, obs):
-    with make(server, task, obs=obs, image_size=32) as env:
-        check_env(env, skip_render_check=True)
+    with make(server, task, obs=obs, image_size=32, render_mode="rgb_array", render_size=48) as env:
+        check_env(env)
+        frame = env.render()
+        assert frame.shape == (48, 48, 3) and frame.dtype == np.uint8 and frame.std() > 0
         if obs == "state":
             assert env.observation_space.shape == (STATE_DIMS.get(task, 35),)
         elif obs == "rgb":

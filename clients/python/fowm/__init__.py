@@ -1,13 +1,14 @@
 """fowm: gymnasium environments served by fowm-server over eclipse-zenoh.
 
     import fowm
-    env = fowm.make("xarm/reach", connect="tcp/127.0.0.1:7447")
+    env = fowm.make("xarm/reach")            # the local server, or one started for this process
     obs, info = env.reset(seed=0)
+    envs = fowm.make_vec("xarm/push", 8)     # 8 instances stepped in one round trip
+    env = gymnasium.make("fowm/XarmPushSphereBright-v0", obs="rgb")
 """
 
-from .client import DEFAULT_ENDPOINT, Client
+from .client import DEFAULT_ENDPOINT, DEFAULT_TIMEOUT, Client
 from .env import FowmEnv, make
-from .local_server import LocalServer
 from .errors import (
     BadRequest,
     EpisodeOver,
@@ -16,13 +17,21 @@ from .errors import (
     InvalidAction,
     ServerError,
     Timeout,
+    TooLarge,
+    TooManyEnvs,
     Unavailable,
     UnknownEnv,
     UnknownTask,
 )
+from .local_server import LocalServer
+from .registration import TASKS, gym_id, register_all
+from .vector import FowmVectorEnv, make_vec
+
+register_all()
 
 __all__ = [
-    "BadRequest", "Client", "DEFAULT_ENDPOINT", "EpisodeOver", "FowmEnv", "FowmError", "InternalError",
-    "InvalidAction", "LocalServer", "ServerError", "Timeout", "Unavailable", "UnknownEnv", "UnknownTask", "make",
+    "BadRequest", "Client", "DEFAULT_ENDPOINT", "DEFAULT_TIMEOUT", "EpisodeOver", "FowmEnv", "FowmError",
+    "FowmVectorEnv", "InternalError", "InvalidAction", "LocalServer", "ServerError", "TASKS", "Timeout", "TooLarge",
+    "TooManyEnvs", "Unavailable", "UnknownEnv", "UnknownTask", "gym_id", "make", "make_vec",
 ]
 __version__ = "0.1.0"

@@ -1,4 +1,4 @@
-"""`FowmEnv`: a gymnasium.Env whose episodes run on a fowm server."""
+"""`FowmEnv`: a gymnasium.Env whose episodes run on a fowm server; `fowm.make` creates one."""
 
 from __future__ import annotations
 
@@ -7,23 +7,34 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .client import DEFAULT_ENDPOINT, DEFAULT_TIMEOUT, Client, shared_client
+from . import errors
+from .client import DEFAULT_TIMEOUT, Client, shared_client
 from .protocol import DEFAULT_NAMESPACE, array_from_wire, array_to_wire, space_from_wire
 
 _MAX_SEED = 2**64
+OBS_MODES = ("state", "rgb", "all")
+RENDER_MODES = ("rgb_array",)
+DEFAULT_RENDER_SIZE = 224
 
 
 class FowmEnv(gym.Env):
-    """An env instance hosted by a fowm server. Use `fowm.make` to create one."""
+    """An env instance hosted by a fowm server. Use `fowm.make` to create one.
 
-    metadata = {"render_modes": []}
+    Observations are read-only numpy views of the received bytes (no copy). `render()` (with
+    `render_mode="rgb_array"`) returns the camera frame as an H×W×3 uint8 array of `render_size`.
+    """
+
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 12.5}
 
     def __init__(self, client: Client, task: str, server: str | None = None, seed: int | None = None,
-                 options: dict | None = None):
+                 options: dict | None = None, render_mode: str | None = None, render_size: int = DEFAULT_RENDER_SIZE):
         super().__init__()
+        self._closed = True
+        self.render_mode = check_render_mode(render_mode)
+        self.render_size = int(render_size)
         self._client = client
         self._server = server or client.any_server()
-        reply = client.request(client.keys.server_op(self._server, "make"), {"task": task, "options": options or {}})
+        reply = client.request(client.keys.server_op(self._server, "make"), make_request(task, options, client))
         self.env_id = int(reply["env_id"])
         self._closed = False
         self.spec_wire = reply["spec"]
@@ -31,36 +42,47 @@ class FowmEnv(gym.Env):
         self.observation_space = space_from_wire(self.spec_wire["observation_space"])
         self.action_space = space_from_wire(self.spec_wire["action_space"])
         self.max_episode_steps = int(self.spec_wire["max_episode_steps"])
-        self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ("reset", "step", "close")}
-        self._pending_seed = _check_seed(seed)
+        self.metadata = {**self.metadata, "render_fps": 1.0 / float(self.spec_wire["step_seconds"])}
+        self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ("reset", "step", "render", "close")}
+        self._pending_seed = check_seed(seed)
 
     @property
     def server(self) -> str:
         return self._server
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
-        seed = _check_seed(seed)
+        seed = check_seed(seed)
         super().reset(seed=seed)
         if seed is None:
             seed, self._pending_seed = self._pending_seed, None
         reply = self._client.request(self._keys["reset"], {"seed": seed})
-        return self._observation(reply["obs"]), dict(reply["info"])
+        return observation(reply["obs"], self.observation_space), dict(reply["info"])
 
     def step(self, action) -> tuple[Any, float, bool, bool, dict]:
         action = np.asarray(action, dtype=np.float32).reshape(-1)
         reply = self._client.request(self._keys["step"], {"action": array_to_wire(action)})
         return (
-            self._observation(reply["obs"]),
+            observation(reply["obs"], self.observation_space),
             float(reply["reward"]),
             bool(reply["terminated"]),
             bool(reply["truncated"]),
             dict(reply["info"]),
         )
 
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("FowmEnv.render() without a render_mode: pass render_mode='rgb_array' to fowm.make")
+            return None
+        reply = self._client.request(self._keys["render"], {"size": self.render_size})
+        return np.moveaxis(array_from_wire(reply["rgb"]), 0, -1)
+
     def close(self) -> None:
         if not getattr(self, "_closed", True):
             self._closed = True
-            self._client.request(self._keys["close"], {})
+            try:
+                self._client.request(self._keys["close"], {})
+            except errors.UnknownEnv:
+                pass  # the server already closed it (idle, or restarted)
 
     def __del__(self):
         # A collected env releases its server instance without waiting for the reply.
@@ -71,21 +93,50 @@ class FowmEnv(gym.Env):
             except Exception:
                 pass
 
-    def _observation(self, wire: dict) -> Any:
-        arrays = {name: array_from_wire(a) for name, a in wire.items()}
-        if isinstance(self.observation_space, gym.spaces.Dict):
-            return arrays
-        (only,) = arrays.values()
-        return only
+
+def make_request(task: str, options: dict | None, client: Client) -> dict:
+    """The body of a `make` query from `client`, which owns the instance."""
+    return {"task": task, "options": options or {}, "owner": client.id}
 
 
-def _check_seed(seed: int | None) -> int | None:
+def observation(wire: dict, space: gym.Space) -> Any:
+    """An observation's arrays (views of the received bytes): a dict for a Dict space, else the one array."""
+    arrays = {name: array_from_wire(a) for name, a in wire.items()}
+    if isinstance(space, gym.spaces.Dict):
+        return arrays
+    (only,) = arrays.values()
+    return only
+
+
+def check_seed(seed: int | None) -> int | None:
     if seed is None:
         return None
     seed = int(seed)
     if not 0 <= seed < _MAX_SEED:
         raise ValueError(f"seed must be in [0, 2**64), got {seed}")
     return seed
+
+
+def check_render_mode(render_mode: str | None) -> str | None:
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
+    return render_mode
+
+
+def env_options(obs: str, image_size: int, action_repeat: int, frame_stack: int) -> dict:
+    """The `make` options, checked for what Python can check (the server checks the ranges)."""
+    if obs not in OBS_MODES:
+        raise ValueError(f"obs must be 'state', 'rgb' or 'all', got {obs!r}")
+    return {"obs": obs, "image_size": int(image_size), "action_repeat": int(action_repeat), "frame_stack": int(frame_stack)}
+
+
+def connect_client(connect: str | None, namespace: str, timeout: float, zenoh_config: str | None = None) -> Client:
+    """The shared client for `connect`; `None` means the default local server (see `fowm.embedded`)."""
+    if connect is None:
+        from .embedded import default_server
+
+        connect, namespace = default_server(namespace, timeout)
+    return shared_client(connect, namespace, timeout, zenoh_config)
 
 
 def make(
@@ -95,22 +146,25 @@ def make(
     image_size: int = 84,
     action_repeat: int = 1,
     frame_stack: int = 1,
-    connect: str | None = None,
     seed: int | None = None,
+    connect: str | None = None,
+    render_mode: str | None = None,
+    render_size: int = DEFAULT_RENDER_SIZE,
     namespace: str = DEFAULT_NAMESPACE,
     server: str | None = None,
     timeout: float = DEFAULT_TIMEOUT,
+    zenoh_config: str | None = None,
 ) -> FowmEnv:
-    """A gymnasium.Env of `task` (e.g. "xarm/reach") on the fowm server at `connect`.
+    """A gymnasium.Env of `task` (e.g. "xarm/reach") on a fowm server.
 
     `obs` is "state" (the task's state vector), "rgb" (a 3×image_size×image_size uint8 image) or
     "all" (a Dict of both: rgb and the 4-float robot state); `action_repeat` applies each action that
     many times; `frame_stack` stacks the last frames along the first axis. `seed` seeds the first
-    reset that is called without one; `server` picks a server by name when several share the
-    namespace; `timeout` (seconds) bounds every request.
+    reset that is called without one. `connect` is the server's (or a router's) endpoint; `None`
+    uses a server on the default local endpoint, or starts one for this process if none answers.
+    `server` picks a server by name when several share the namespace; `timeout` (seconds) bounds
+    every request; `zenoh_config` is a zenoh config file (e.g. with credentials).
     """
-    if obs not in ("state", "rgb", "all"):
-        raise ValueError(f"obs must be 'state', 'rgb' or 'all', got {obs!r}")
-    options = {"obs": obs, "image_size": int(image_size), "action_repeat": int(action_repeat), "frame_stack": int(frame_stack)}
-    client = shared_client(connect or DEFAULT_ENDPOINT, namespace, timeout)
-    return FowmEnv(client, task, server=server, seed=seed, options=options)
+    options = env_options(obs, image_size, action_repeat, frame_stack)
+    client = connect_client(connect, namespace, timeout, zenoh_config)
+    return FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size)

@@ -46,17 +46,18 @@ def free_loopback_endpoint() -> str:
 class LocalServer:
     """Runs fowm-server as a child process until `stop()` (or the end of a `with` block).
 
-    With no arguments it listens on a free loopback port in a fresh namespace of its own.
+    With no arguments it listens on a free loopback port in a fresh namespace of its own; `args`
+    are more fowm-server flags (e.g. `["--max-envs", "4"]`).
     """
 
     def __init__(self, endpoint: str | None = None, namespace: str | None = None, name: str | None = None,
-                 binary: Path | None = None, log: str = "warn"):
+                 binary: Path | None = None, log: str = "warn", args: list[str] | None = None):
         self.endpoint = endpoint or free_loopback_endpoint()
         self.namespace = namespace or f"local/{uuid.uuid4().hex[:12]}"
         self.name = name or f"local-{uuid.uuid4().hex[:8]}"
         binary = binary or find_server_binary()
         self.proc = subprocess.Popen(
-            [str(binary), "--listen", self.endpoint, "--namespace", self.namespace, "--name", self.name],
+            [str(binary), "--listen", self.endpoint, "--namespace", self.namespace, "--name", self.name, *(args or [])],
             stdout=subprocess.PIPE,
             text=True,
             env={**os.environ, "FOWM_LOG": os.environ.get("FOWM_LOG", log)},

@@ -78,6 +78,10 @@ class Keys:
     def alive_any(self) -> str:
         return f"{self.namespace}/alive/*"
 
+    def client(self, client_id: str) -> str:
+        """The liveliness token a client declares; its envs live as long as it does."""
+        return f"{self.namespace}/client/{client_id}"
+
     def server_of_alive_key(self, key: str) -> str | None:
         prefix = f"{self.namespace}/alive/"
         return key[len(prefix):] if key.startswith(prefix) else None

@@ -1,0 +1,33 @@
+"""Every fowm task as a gymnasium id: `gymnasium.make("fowm/XarmPush-v0", obs="rgb")`."""
+
+from __future__ import annotations
+
+import re
+
+import gymnasium as gym
+
+# The tasks every fowm-server hosts (its `info` lists them; a test checks they agree).
+TASKS = (
+    "xarm/reach", "xarm/push", "xarm/lift", "xarm/pick", "xarm/peg_in_box",
+    "xarm/push-cube", "xarm/push-cube-bright", "xarm/push-cube-obstacle",
+    "xarm/push-sphere", "xarm/push-sphere-bright", "xarm/push-sphere-obstacle",
+    "xarm/push-cylinder", "xarm/push-cylinder-bright", "xarm/push-cylinder-obstacle",
+)
+
+
+def gym_id(task: str) -> str:
+    """`xarm/push-sphere-bright` → `fowm/XarmPushSphereBright-v0`."""
+    return "fowm/" + "".join(part.capitalize() for part in re.split(r"[/_-]", task)) + "-v0"
+
+
+def register_all() -> None:
+    """Registers each task (idempotent); kwargs of `gymnasium.make` go to `fowm.make`."""
+    for task in TASKS:
+        if gym_id(task) not in gym.registry:
+            gym.register(
+                id=gym_id(task),
+                entry_point="fowm.env:make",
+                vector_entry_point="fowm.vector:make_vec",
+                kwargs={"task": task},
+                disable_env_checker=False,
+            )
