@@ -76,8 +76,9 @@ pub enum Target {
 #[derive(Clone, Debug, PartialEq)]
 pub enum EnvSource {
     InProcess,
-    /// A fowm server reached through a zenoh endpoint, in a namespace.
-    Remote { endpoint: String, namespace: String },
+    /// A fowm server reached through a zenoh endpoint, in a namespace, optionally with a native
+    /// zenoh config file (credentials, TLS).
+    Remote { endpoint: String, namespace: String, zenoh_config: Option<std::path::PathBuf> },
 }
 
 /// Everything `fowm-agent collect` needs.
@@ -99,10 +100,12 @@ pub struct CollectPlan {
 /// The client session for `source` (none for in-process envs).
 pub fn connect(source: &EnvSource) -> anyhow::Result<Option<fowm_client::Client>> {
     match source {
-        EnvSource::Remote { endpoint, namespace } => Ok(Some(
-            fowm_client::Client::open(&fowm_client::SessionOptions::connect_to(endpoint), namespace)
-                .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
-        )),
+        EnvSource::Remote { endpoint, namespace, zenoh_config } => {
+            let options = fowm_client::SessionOptions { zenoh_config: zenoh_config.clone(), ..fowm_client::SessionOptions::connect_to(endpoint) };
+            Ok(Some(
+                fowm_client::Client::open(&options, namespace).with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
+            ))
+        }
         EnvSource::InProcess => Ok(None),
     }
 }

@@ -99,12 +99,19 @@ struct EnvArgs {
     /// Key namespace of the server (with --connect)
     #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
     namespace: String,
+    /// A native zenoh config file (JSON5) for the connection, e.g. with credentials (with --connect)
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<std::path::PathBuf>,
 }
 
 impl EnvArgs {
     fn source(&self) -> EnvSource {
         match &self.connect {
-            Some(endpoint) => EnvSource::Remote { endpoint: endpoint.clone(), namespace: self.namespace.clone() },
+            Some(endpoint) => EnvSource::Remote {
+                endpoint: endpoint.clone(),
+                namespace: self.namespace.clone(),
+                zenoh_config: self.zenoh_config.clone(),
+            },
             None => EnvSource::InProcess,
         }
     }
