@@ -123,48 +123,49 @@ def check_render_mode(render_mode: str | None) -> str | None:
     return render_mode
 
 
-def env_options(obs: str, image_size: int, action_repeat: int, frame_stack: int) -> dict:
-    """The `make` options, checked for what Python can check (the server checks the ranges)."""
-    if obs not in OBS_MODES:
-        raise ValueError(f"obs must be 'state', 'rgb' or 'all', got {obs!r}")
-    return {"obs": obs, "image_size": int(image_size), "action_repeat": int(action_repeat), "frame_stack": int(frame_stack)}
-
-
-def connect_client(connect: str | None, namespace: str, timeout: float, zenoh_config: str | None = None) -> Client:
-    """The shared client for `connect`; `None` means the default local server (see `fowm.embedded`)."""
-    if connect is None:
-        from .embedded import default_server
-
-        connect, namespace = default_server(namespace, timeout)
-    return shared_client(connect, namespace, timeout, zenoh_config)
-
-
-def make(
-    task: str,
+def prepare(
     *,
     obs: str = "state",
     image_size: int = 84,
     action_repeat: int = 1,
     frame_stack: int = 1,
-    seed: int | None = None,
     connect: str | None = None,
-    render_mode: str | None = None,
-    render_size: int = DEFAULT_RENDER_SIZE,
     namespace: str = DEFAULT_NAMESPACE,
-    server: str | None = None,
     timeout: float = DEFAULT_TIMEOUT,
     zenoh_config: str | None = None,
+) -> tuple[Client, dict]:
+    """The shared client and the `make` options that `fowm.make` and `fowm.make_vec` arguments
+    describe. `connect=None` means the default local server (see `fowm.embedded`)."""
+    if obs not in OBS_MODES:
+        raise ValueError(f"obs must be 'state', 'rgb' or 'all', got {obs!r}")
+    options = {"obs": obs, "image_size": int(image_size), "action_repeat": int(action_repeat), "frame_stack": int(frame_stack)}
+    if connect is None:
+        from .embedded import default_server
+
+        connect, namespace = default_server(namespace, timeout)
+    return shared_client(connect, namespace, timeout, zenoh_config), options
+
+
+def make(
+    task: str,
+    *,
+    seed: int | None = None,
+    render_mode: str | None = None,
+    render_size: int = DEFAULT_RENDER_SIZE,
+    server: str | None = None,
+    **kwargs,
 ) -> FowmEnv:
     """A gymnasium.Env of `task` (e.g. "xarm/reach") on a fowm server.
 
-    `obs` is "state" (the task's state vector), "rgb" (a 3×image_size×image_size uint8 image) or
-    "all" (a Dict of both: rgb and the 4-float robot state); `action_repeat` applies each action that
-    many times; `frame_stack` stacks the last frames along the first axis. `seed` seeds the first
-    reset that is called without one. `connect` is the server's (or a router's) endpoint; `None`
-    uses a server on the default local endpoint, or starts one for this process if none answers.
-    `server` picks a server by name when several share the namespace; `timeout` (seconds) bounds
-    every request; `zenoh_config` is a zenoh config file (e.g. with credentials).
+    Keyword arguments: `obs` is "state" (default; the task's state vector), "rgb" (a
+    3×image_size×image_size uint8 image) or "all" (a Dict of both: rgb and the 4-float robot state);
+    `image_size` (84); `action_repeat` (1) applies each action that many times; `frame_stack` (1)
+    stacks the last frames along the first axis. `seed` seeds the first reset that is called
+    without one. `connect` is the server's (or a router's) endpoint; `None` uses a server on the
+    default local endpoint, or starts one for this process if none answers. `namespace` ("fowm");
+    `server` picks a server by name when several share the namespace; `timeout` (10 s) bounds
+    every request; `zenoh_config` is a zenoh config file (e.g. with credentials). `render_mode`
+    "rgb_array" makes `render()` return frames of `render_size`.
     """
-    options = env_options(obs, image_size, action_repeat, frame_stack)
-    client = connect_client(connect, namespace, timeout, zenoh_config)
+    client, options = prepare(**kwargs)
     return FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size)

@@ -11,12 +11,9 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from . import errors
-from .client import DEFAULT_TIMEOUT, Client
-from .env import (
-    DEFAULT_RENDER_SIZE, RENDER_MODES, check_render_mode, check_seed, connect_client, env_options, make_request,
-    observation,
-)
-from .protocol import DEFAULT_NAMESPACE, array_from_wire, array_to_wire, space_from_wire
+from .client import Client
+from .env import DEFAULT_RENDER_SIZE, RENDER_MODES, check_render_mode, check_seed, make_request, observation, prepare
+from .protocol import array_from_wire, array_to_wire, space_from_wire
 
 
 class FowmVectorEnv(gym.vector.VectorEnv):
@@ -148,22 +145,14 @@ def make_vec(
     task: str,
     num_envs: int,
     *,
-    obs: str = "state",
-    image_size: int = 84,
-    action_repeat: int = 1,
-    frame_stack: int = 1,
     seed: int | None = None,
-    connect: str | None = None,
     render_mode: str | None = None,
     render_size: int = DEFAULT_RENDER_SIZE,
-    namespace: str = DEFAULT_NAMESPACE,
     server: str | None = None,
-    timeout: float = DEFAULT_TIMEOUT,
-    zenoh_config: str | None = None,
+    **kwargs,
 ) -> FowmVectorEnv:
-    """A gymnasium VectorEnv of `num_envs` instances of `task` on one server; the arguments are
-    those of `fowm.make`. `reset(seed=s)` seeds sub-env i with s + i."""
-    options = env_options(obs, image_size, action_repeat, frame_stack)
-    client = connect_client(connect, namespace, timeout, zenoh_config)
+    """A gymnasium VectorEnv of `num_envs` instances of `task` on one server; the keyword arguments
+    are those of `fowm.make`. `reset(seed=s)` seeds sub-env i with s + i."""
+    client, options = prepare(**kwargs)
     return FowmVectorEnv(client, task, num_envs, server=server, options=options, seed=seed, render_mode=render_mode,
                          render_size=render_size)
