@@ -1,6 +1,7 @@
 //! `fowm-agent bench`: one update (state only, and rgb + state) and one planned action at the
-//! paper's sizes, timed next to the reference PyTorch implementation's figures measured on this
-//! machine (2 cores, fp32), with the planner's achieved GFLOP/s.
+//! paper's sizes, timed next to the PyTorch reference (scripts/bench_reference.py: the same
+//! computations written as the original code is, fp32) run in the same run, and next to the
+//! figures issue 5 gives for the reference on this machine; with the planner's achieved GFLOP/s.
 
 use crate::config::Config;
 use crate::learner::{Learner, Method};
@@ -12,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
 use tch::{Device, Tensor};
 
-/// The reference implementation's times on this machine (issue 5), in ms.
+/// The reference implementation's times on this machine as issue 5 gives them, in ms.
 pub const REFERENCE_UPDATE_RGB_MS: f64 = 1987.0;
 pub const REFERENCE_UPDATE_STATE_MS: f64 = 221.0;
 pub const REFERENCE_PLAN_MS: f64 = 546.0;
@@ -71,17 +72,59 @@ pub fn planner_flops(config: &Config, action_dim: i64) -> f64 {
     config.iterations as f64 * (per_step * config.horizon as f64 + terminal) + policy_prior
 }
 
-pub fn run(device: Device, runs: usize) -> anyhow::Result<()> {
+/// The reference's times measured in this run, in ms.
+#[derive(Debug, Clone, serde::Deserialize)]
+pub struct Reference {
+    pub update_rgb_ms: f64,
+    pub update_state_ms: f64,
+    pub plan_ms: f64,
+    pub torch: String,
+    pub threads: i64,
+}
+
+/// Runs scripts/bench_reference.py with `python` (default: the repository's .venv) and reads its
+/// figures.
+pub fn measure_reference(python: Option<std::path::PathBuf>, runs: usize) -> anyhow::Result<Reference> {
+    use anyhow::Context;
+    let root = std::env::current_exe()?
+        .ancestors()
+        .find(|dir| dir.join("scripts/bench_reference.py").exists())
+        .map(std::path::Path::to_path_buf)
+        .context("scripts/bench_reference.py not found above this binary: run from the repository, or pass --no-reference")?;
+    let python = python.unwrap_or_else(|| root.join(".venv/bin/python"));
+    println!("running the PyTorch reference ({} scripts/bench_reference.py) ...", python.display());
+    let out = std::process::Command::new(&python)
+        .arg(root.join("scripts/bench_reference.py"))
+        .args(["--json", "--runs", &runs.to_string()])
+        .output()
+        .with_context(|| format!("cannot run {}", python.display()))?;
+    anyhow::ensure!(out.status.success(), "the reference failed: {}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().last().unwrap_or_default();
+    serde_json::from_str(last).with_context(|| format!("the reference printed {last:?}, not its JSON figures"))
+}
+
+pub fn run(device: Device, runs: usize, reference: Option<&Reference>) -> anyhow::Result<()> {
     crate::runtime::keep_freed_memory();
     let config = Config::default();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
-    println!("{:36} {:>10} {:>12} {:>8}", "", "ours ms", "reference ms", "speed-up");
+    if let Some(r) = reference {
+        println!("reference: scripts/bench_reference.py, torch {}, {} threads, fp32, measured just now", r.torch, r.threads);
+    }
+    println!("{:36} {:>10} {:>12} {:>8} {:>10} {:>8}", "", "ours ms", "reference ms", "speed-up", "issue's ms", "speed-up");
+    let row = |name: &str, ms: f64, measured: Option<f64>, issue: f64| {
+        let (reference_ms, speedup) = match measured {
+            Some(m) => (format!("{m:.0}"), format!("{:.2}x", m / ms)),
+            None => ("-".to_owned(), "-".to_owned()),
+        };
+        format!("{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {issue:10.0} {:7.2}x", issue / ms)
+    };
     let cases = [
-        ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS),
-        ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS),
+        ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS, reference.map(|r| r.update_rgb_ms)),
+        ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS, reference.map(|r| r.update_state_ms)),
     ];
-    for (name, spec, reference) in cases {
+    for (name, spec, issue, measured) in cases {
         let layout = Layout {
             state_dim: spec.state_dim.unwrap_or(0) as usize,
             rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
@@ -93,7 +136,7 @@ pub fn run(device: Device, runs: usize) -> anyhow::Result<()> {
             let batch = sample_balanced(Some(&buffer), None, config.batch_size, 1.0, 0.4, device, &mut rng).expect("a batch");
             learner.update(&batch);
         });
-        println!("{name:36} {ms:10.1} {reference:12.0} {:7.2}x", reference / ms);
+        println!("{}", row(name, ms, measured, issue));
     }
     let spec = ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) };
     let learner = learner(&spec, &config, device)?;
@@ -108,12 +151,12 @@ pub fn run(device: Device, runs: usize) -> anyhow::Result<()> {
         let ms = time_ms(1, runs, || {
             planner.plan(model, &obs, true, &mut rng);
         });
+        let measured = reference.map(|r| r.plan_ms);
         println!(
-            "{:36} {ms:10.1} {REFERENCE_PLAN_MS:12.0} {:7.2}x   ({gflop:.1} GFLOP per action: {:.1} GFLOP/s, reference {:.1})",
-            format!("plan one action, {precision}"),
-            REFERENCE_PLAN_MS / ms,
+            "{}   ({gflop:.1} GFLOP per action: {:.1} GFLOP/s; reference {})",
+            row(&format!("plan one action, {precision}"), ms, measured, REFERENCE_PLAN_MS),
             gflop / (ms / 1e3),
-            gflop / (REFERENCE_PLAN_MS / 1e3)
+            measured.map_or("-".to_owned(), |m| format!("{:.1}", gflop / (m / 1e3)))
         );
     }
     println!("(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)", config.num_samples, config.policy_samples(), config.iterations, config.horizon);

@@ -28,13 +28,20 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate a checkpoint: success rate and return over N episodes.
     Eval(EvalArgs),
-    /// Time one update and one planned action against the reference implementation's figures.
+    /// Time one update and one planned action, next to the PyTorch reference run in the same run.
     Bench {
         #[arg(long, default_value = "cpu")]
         device: String,
         /// Timed runs of each case
         #[arg(long, default_value_t = 5)]
         runs: usize,
+        /// Python with torch for the reference (scripts/bench_reference.py) [default: the
+        /// repository's .venv/bin/python]
+        #[arg(long, value_name = "PATH")]
+        reference_python: Option<std::path::PathBuf>,
+        /// Skip the reference run (the figures are still printed)
+        #[arg(long)]
+        no_reference: bool,
     },
 }
 
@@ -208,7 +215,10 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
         Command::Collect(args) => run_collect(args)?,
         Command::Train(args) => run_train(args)?,
         Command::Eval(args) => run_eval(args)?,
-        Command::Bench { device, runs } => fowm_agent::bench::run(fowm_agent::trainer::device(&device)?, runs.max(1))?,
+        Command::Bench { device, runs, reference_python, no_reference } => {
+            let reference = if no_reference { None } else { Some(fowm_agent::bench::measure_reference(reference_python, runs.max(1))?) };
+            fowm_agent::bench::run(fowm_agent::trainer::device(&device)?, runs.max(1), reference.as_ref())?
+        }
         Command::Dataset(DatasetCommand::Check { path }) => {
             let problems = check(&path);
             for problem in &problems {
