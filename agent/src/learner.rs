@@ -174,24 +174,25 @@ impl Learner {
         let horizon = c.horizon;
         let rho = losses::temporal_weights(c.rho, horizon);
         let fowm = self.method == Method::Fowm;
-        // Targets, without gradients: the target encoder's next latents and the TD targets.
+        // Targets, without gradients: the target encoder's next latents and the TD targets, for
+        // all H steps in one pass each (rows t·B .. (t+1)·B are step t).
+        let b = batch.weights.size()[0];
+        let steps = |t: &Tensor| t.reshape([horizon as i64, b, -1]);
         let (next_latents, td_targets) = tch::no_grad(|| {
-            let mut latents = Vec::new();
-            let mut targets = Vec::new();
-            for t in 0..horizon {
-                let next_obs = &obs[t + 1];
-                latents.push(self.target.encode(next_obs));
-                let z_next = self.model.encode(next_obs);
-                let next_value = if fowm {
-                    self.model.v(&z_next)
-                } else {
-                    let a = self.model.pi(&z_next);
-                    let a = (&a + a.randn_like() * c.min_std).clamp(-1.0, 1.0);
-                    min_of_two(&self.target.q_all(&z_next, &a), &mut self.rng)
-                };
-                targets.push(losses::td_target(&batch.rewards.get(t as i64), &batch.terminated.get(t as i64), &next_value, c.discount));
-            }
-            (latents, targets)
+            let next_obs = concat_obs(&obs[1..=horizon]);
+            let latents = steps(&self.target.encode(&next_obs));
+            let z_next = self.model.encode(&next_obs);
+            let next_value = if fowm {
+                steps(&self.model.v(&z_next))
+            } else {
+                let a = self.model.pi(&z_next);
+                let a = (&a + a.randn_like() * c.min_std).clamp(-1.0, 1.0);
+                let qs = self.target.q_all(&z_next, &a).reshape([c.num_q as i64, horizon as i64, b, 1]);
+                Tensor::stack(&(0..horizon as i64).map(|t| min_of_two(&qs.select(1, t), &mut self.rng)).collect::<Vec<_>>(), 0)
+            };
+            let rewards = batch.rewards.narrow(0, 0, horizon as i64);
+            let terminated = batch.terminated.narrow(0, 0, horizon as i64);
+            (latents, losses::td_target(&rewards, &terminated, &next_value, c.discount))
         });
         let mut z = self.model.encode(&obs[0]);
         let mut latents = vec![z.shallow_clone()];
@@ -203,25 +204,28 @@ impl Learner {
             let qs = self.model.q_all(&z, &a);
             let (next, reward) = self.model.next(&z, &a);
             z = next;
-            let target = &td_targets[t];
-            consistency += z.mse_loss(&next_latents[t], Reduction::None).mean_dim(-1, true, Kind::Float) * rho[t];
+            let target = &td_targets.get(t as i64);
+            consistency += z.mse_loss(&next_latents.get(t as i64), Reduction::None).mean_dim(-1, true, Kind::Float) * rho[t];
             reward_loss += reward.mse_loss(&batch.rewards.get(t as i64), Reduction::None) * rho[t];
             value_loss += (&qs - target).square().sum_dim_intlist(0, false, Kind::Float) * rho[t];
             priority += (&qs - target).abs().mean_dim(0, false, Kind::Float) * rho[t];
             latents.push(z.shallow_clone());
         }
+        // The rollout's latents of steps 0..H, detached, as one batch (for V and π).
+        let z_rollout = Tensor::cat(&latents[..horizon], 0).detach();
+        let a_rollout = batch.actions.narrow(0, 0, horizon as i64).reshape([horizon as i64 * b, -1]);
         // FOWM: V by expectile regression towards the target's Q estimate at the dataset actions;
         // the same estimates and V values weight the policy's AWR below.
         let mut v_loss = zero();
         let mut awr_inputs = Vec::new();
         if fowm {
+            let qs = tch::no_grad(|| self.target.q_all(&z_rollout, &a_rollout)).reshape([c.num_q as i64, horizon as i64, b, 1]);
+            let v = steps(&self.model.v(&z_rollout));
             for t in 0..horizon {
-                let z_t = latents[t].detach();
-                let a = batch.actions.get(t as i64);
-                let q = tch::no_grad(|| min_of_two(&self.target.q_all(&z_t, &a), &mut self.rng));
-                let v = self.model.v(&z_t);
-                v_loss += losses::expectile(&(&q - &v), c.expectile) * rho[t];
-                awr_inputs.push((q, v.detach()));
+                let q = min_of_two(&qs.select(1, t as i64), &mut self.rng);
+                let v_t = v.get(t as i64);
+                v_loss += losses::expectile(&(&q - &v_t), c.expectile) * rho[t];
+                awr_inputs.push((q, v_t.detach()));
             }
         }
         let total = (&consistency * c.consistency_coef + &reward_loss * c.reward_coef + (&value_loss + &v_loss) * c.value_coef).clamp_max(1e4);
@@ -230,18 +234,20 @@ impl Learner {
         loss.backward();
         let grad_norm = self.model_optim.step(c.grad_clip_norm);
 
-        // The policy, on the rollout's latents (no gradient into the model).
+        // The policy, on the rollout's latents (no gradient into the model), all steps at once.
         let mut pi_loss = Tensor::zeros([], (Kind::Float, z.device()));
+        let pi_all = self.model.pi(&z_rollout);
+        let q_pi = (!fowm).then(|| self.model.q_all(&z_rollout, &pi_all).reshape([c.num_q as i64, horizon as i64, b, 1]));
+        let pi_steps = steps(&pi_all);
         for t in 0..horizon {
-            let z_t = latents[t].detach();
             let a = batch.actions.get(t as i64);
-            pi_loss += if fowm {
-                let (q, v) = &awr_inputs[t];
-                let weights = losses::awr_weights(q, v, c.a_scaling, c.awr_clamp);
-                (weights * (self.model.pi(&z_t) - &a).square().sum_dim_intlist(-1, true, Kind::Float)).mean(Kind::Float) * rho[t]
-            } else {
-                let q = min_of_two(&self.model.q_all(&z_t, &self.model.pi(&z_t)), &mut self.rng);
-                -q.mean(Kind::Float) * rho[t]
+            pi_loss += match &q_pi {
+                None => {
+                    let (q, v) = &awr_inputs[t];
+                    let weights = losses::awr_weights(q, v, c.a_scaling, c.awr_clamp);
+                    (weights * (pi_steps.get(t as i64) - &a).square().sum_dim_intlist(-1, true, Kind::Float)).mean(Kind::Float) * rho[t]
+                }
+                Some(qs) => -min_of_two(&qs.select(1, t as i64), &mut self.rng).mean(Kind::Float) * rho[t],
             };
         }
         self.pi_optim.zero_grad();
@@ -294,4 +300,13 @@ impl Learner {
             Vec::<f32>::try_from(a.to_device(tch::Device::Cpu)).expect("an action")
         })
     }
+}
+
+/// The observations of several steps as one batch, rows step by step.
+fn concat_obs(steps: &[ObsBatch]) -> ObsBatch {
+    let cat = |pick: fn(&ObsBatch) -> Option<&Tensor>| -> Option<Tensor> {
+        let parts: Option<Vec<&Tensor>> = steps.iter().map(pick).collect();
+        parts.map(|p| Tensor::cat(&p, 0))
+    };
+    ObsBatch { state: cat(|o| o.state.as_ref()), rgb: cat(|o| o.rgb.as_ref()) }
 }

@@ -9,8 +9,17 @@ use tch::{Kind, Tensor};
 /// CPU kernel is about 3× slower forward and 1.7× slower forward + backward on these shapes).
 /// The exponent is clamped at 20, beyond which tanh(softplus(x)) is 1 in float32, so that large
 /// inputs give no infinities (and no NaN gradients).
+///
+/// In bfloat16 (the planner's copy of the model), where libtorch's CPU transcendentals are slow,
+/// it uses the identity tanh(ln(1 + e^x)) = n / (n + 2) with n = e^x (e^x + 2): one exp instead of
+/// three transcendentals, about 1.5× faster, the same function.
 pub fn mish(x: &Tensor) -> Tensor {
-    x * x.clamp_max(20.0).exp().log1p().tanh()
+    let e = x.clamp_max(20.0).exp();
+    if x.kind() == Kind::BFloat16 {
+        let n = &e * (&e + 2.0);
+        return x - x * 2.0 / (n + 2.0);
+    }
+    x * e.log1p().tanh()
 }
 
 /// Linear → LayerNorm → Mish for every hidden layer, then a linear output layer.
@@ -134,6 +143,10 @@ impl ConvEncoder {
 
 impl Module for ConvEncoder {
     fn forward(&self, pixels: &Tensor) -> Tensor {
+        // Channels-last (NHWC strides, NCHW shape): oneDNN's convolutions then skip their layout
+        // reorders, about 1.5× faster forward + backward here, with the same results. Elementwise
+        // ops keep the layout, so it is set once, on the uint8 pixels.
+        let pixels = pixels.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
         let x = pixels.to_kind(self.out.ws.kind()) / 255.0 - 0.5;
         let x = self.convs.iter().fold(x, |x, conv| conv.forward(&x).relu());
         self.out.forward(&x.flatten(1, -1))

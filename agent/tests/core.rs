@@ -201,4 +201,9 @@ fn mish_matches_libtorchs_and_stays_finite() {
     let grad = values(&x.grad());
     assert!(grad.iter().all(|g| g.is_finite()), "{grad:?}");
     assert!((grad[8] - 1.0).abs() < 1e-5 && (grad[3] - 0.6).abs() < 1e-5, "{grad:?}");
+    // The bfloat16 form (one exp) is the same function, to bfloat16's precision.
+    let bf16 = fowm_agent::nets::mish(&x.detach().to_kind(Kind::BFloat16)).to_kind(Kind::Float);
+    for (b, r) in values(&bf16).iter().zip(values(&reference)) {
+        assert!((b - r).abs() <= 0.01 * r.abs().max(1.0), "bf16 mish {b} vs {r}");
+    }
 }
