@@ -61,6 +61,9 @@ pub struct Config {
     pub momentum: f64,
     /// Plan with a bfloat16 copy of the model (fast on CPUs with AMX; returns stay float32).
     pub planner_bf16: bool,
+    /// Updates run matmuls and convolutions in bfloat16 from the float32 weights (autocast: the
+    /// weights, their gradients and the optimiser stay float32). Used on CPUs with AMX only.
+    pub update_bf16: bool,
     // Replay.
     /// Capacity of the online buffer, in agent steps.
     pub buffer_size: usize,
@@ -114,6 +117,7 @@ impl Default for Config {
             temperature: 0.5,
             momentum: 0.1,
             planner_bf16: true,
+            update_bf16: true,
             buffer_size: 10_000,
             per_alpha: 0.6,
             per_beta: 0.4,

@@ -106,7 +106,7 @@ impl Told {
             None => None,
         };
         let za = latent + action_dim;
-        Ok(Self {
+        let mut model = Self {
             state_encoder,
             rgb_encoder,
             dynamics: Mlp::new(&(&root / "dynamics"), za, &[hidden, hidden], latent, false),
@@ -119,7 +119,20 @@ impl Told {
             obs_spec: obs.clone(),
             config: config.clone(),
             vs,
-        })
+        };
+        model.set_autocast(config.update_bf16 && device == Device::Cpu && crate::runtime::cpu_has_amx_bf16());
+        Ok(model)
+    }
+
+    /// Runs every matmul and convolution of the float32 weights in bfloat16 (autocast), or not.
+    pub fn set_autocast(&mut self, on: bool) {
+        for mlp in [&mut self.dynamics, &mut self.reward, &mut self.policy, &mut self.v].into_iter().chain(self.state_encoder.as_mut()) {
+            mlp.autocast = on;
+        }
+        self.q.autocast = on;
+        if let Some(conv) = self.rgb_encoder.as_mut() {
+            conv.autocast = on;
+        }
     }
 
     /// A copy of this model whose weights are stored in `kind` (e.g. bfloat16 for planning on

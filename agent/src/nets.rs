@@ -22,11 +22,29 @@ pub fn mish(x: &Tensor) -> Tensor {
     x * e.log1p().tanh()
 }
 
+/// bfloat16, the precision of autocast matmuls.
+const BF16: Kind = Kind::BFloat16;
+
+/// `x · Wᵀ + b`; with `autocast`, the product of bfloat16 copies of `x` and float32 `W`, accumulated
+/// in float32 (AMX), then the float32 bias. Gradients reach the float32 weights through the casts.
+fn linear_forward(linear: &nn::Linear, x: &Tensor, autocast: bool) -> Tensor {
+    if !(autocast && linear.ws.kind() == Kind::Float) {
+        return linear.forward(x);
+    }
+    let product = x.to_kind(BF16).matmul(&linear.ws.to_kind(BF16).tr()).to_kind(Kind::Float);
+    match &linear.bs {
+        Some(bias) => product + bias,
+        None => product,
+    }
+}
+
 /// Linear → LayerNorm → Mish for every hidden layer, then a linear output layer.
 #[derive(Debug)]
 pub struct Mlp {
     hidden: Vec<(nn::Linear, nn::LayerNorm)>,
     out: nn::Linear,
+    /// Matmuls in bfloat16 from float32 weights (see [`linear_forward`]).
+    pub autocast: bool,
 }
 
 fn linear(p: nn::Path, input: i64, output: i64, zero: bool) -> nn::Linear {
@@ -43,7 +61,7 @@ impl Mlp {
             layers.push((linear(p / format!("fc{i}"), width, h, false), nn::layer_norm(p / format!("ln{i}"), vec![h], Default::default())));
             width = h;
         }
-        Self { hidden: layers, out: linear(p / "out", width, output, zero_last) }
+        Self { hidden: layers, out: linear(p / "out", width, output, zero_last), autocast: false }
     }
 }
 
@@ -51,14 +69,16 @@ impl Module for Mlp {
     /// Runs in the weights' precision (inputs are cast to it).
     fn forward(&self, x: &Tensor) -> Tensor {
         let x = x.to_kind(self.out.ws.kind());
-        let hidden = self.hidden.iter().fold(x, |x, (fc, ln)| mish(&ln.forward(&fc.forward(&x))));
-        self.out.forward(&hidden)
+        let hidden = self.hidden.iter().fold(x, |x, (fc, ln)| mish(&ln.forward(&linear_forward(fc, &x, self.autocast))));
+        linear_forward(&self.out, &hidden, self.autocast)
     }
 }
 
 /// `heads` MLPs of one shape evaluated together: each layer is one batched matmul over the heads.
 pub struct Ensemble {
     layers: Vec<EnsembleLayer>,
+    /// Matmuls in bfloat16 from float32 weights (see [`linear_forward`]).
+    pub autocast: bool,
 }
 
 struct EnsembleLayer {
@@ -91,7 +111,7 @@ impl Ensemble {
                 }
             })
             .collect();
-        Self { layers }
+        Self { layers, autocast: false }
     }
 
     /// All heads on `x` ([B, input], shared by the heads, or [heads, B, input]): [heads, B, output].
@@ -99,8 +119,13 @@ impl Ensemble {
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let x = x.to_kind(self.layers[0].weight.kind());
         let mut x = if x.dim() == 2 { x.unsqueeze(0) } else { x };
+        let autocast = self.autocast && self.layers[0].weight.kind() == Kind::Float;
         for layer in &self.layers {
-            x = x.matmul(&layer.weight) + &layer.bias;
+            x = if autocast {
+                x.to_kind(BF16).matmul(&layer.weight.to_kind(BF16)).to_kind(Kind::Float) + &layer.bias
+            } else {
+                x.matmul(&layer.weight) + &layer.bias
+            };
             if let Some((gain, shift)) = &layer.norm {
                 let width = x.size()[2];
                 let normalised = x.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false);
@@ -111,12 +136,17 @@ impl Ensemble {
     }
 }
 
+/// The stride of every encoder convolution (no padding, no dilation, no groups).
+const CONV_STRIDE: i64 = 2;
+
 /// TD-MPC's image encoder: four stride-2 convolutions with ReLU, flattened, then a linear layer.
 /// Pixels (uint8) are scaled to [−0.5, 0.5].
 #[derive(Debug)]
 pub struct ConvEncoder {
     convs: Vec<nn::Conv2D>,
     out: nn::Linear,
+    /// Convolutions and the output matmul in bfloat16 from float32 weights.
+    pub autocast: bool,
 }
 
 impl ConvEncoder {
@@ -126,7 +156,7 @@ impl ConvEncoder {
             .iter()
             .enumerate()
             .map(|(i, &(c_in, k))| {
-                let config = nn::ConvConfig { stride: 2, bs_init: Init::Const(0.0), ..Default::default() };
+                let config = nn::ConvConfig { stride: CONV_STRIDE, bs_init: Init::Const(0.0), ..Default::default() };
                 let mut conv = nn::conv2d(p / format!("conv{i}"), c_in, channels, k, config);
                 // Orthogonal with ReLU gain, drawn on the flattened kernel (tch's own orthogonal
                 // init returns the flattened matrix, not the kernel's shape).
@@ -137,7 +167,7 @@ impl ConvEncoder {
             .collect();
         let side = spec.iter().fold(image_size, |s, &(_, k)| if s >= k { (s - k) / 2 + 1 } else { 0 });
         anyhow::ensure!(side >= 1, "images of {image_size} px are too small for the image encoder (at least 37 px)");
-        Ok(Self { convs, out: linear(p / "out", channels * side * side, output, false) })
+        Ok(Self { convs, out: linear(p / "out", channels * side * side, output, false), autocast: false })
     }
 }
 
@@ -147,8 +177,14 @@ impl Module for ConvEncoder {
         // reorders, about 1.5× faster forward + backward here, with the same results. Elementwise
         // ops keep the layout, so it is set once, on the uint8 pixels.
         let pixels = pixels.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
-        let x = pixels.to_kind(self.out.ws.kind()) / 255.0 - 0.5;
-        let x = self.convs.iter().fold(x, |x, conv| conv.forward(&x).relu());
-        self.out.forward(&x.flatten(1, -1))
+        let autocast = self.autocast && self.out.ws.kind() == Kind::Float;
+        let kind = if autocast { BF16 } else { self.out.ws.kind() };
+        let x = pixels.to_kind(kind) / 255.0 - 0.5;
+        let x = self.convs.iter().fold(x, |x, conv| {
+            let ws = conv.ws.to_kind(kind);
+            let bs = conv.bs.as_ref().map(|b| b.to_kind(kind));
+            x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1).relu()
+        });
+        linear_forward(&self.out, &x.flatten(1, -1).to_kind(Kind::Float), autocast)
     }
 }

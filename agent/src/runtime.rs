@@ -23,6 +23,15 @@ pub fn keep_freed_memory() {
     });
 }
 
+/// Whether this CPU has AMX with bfloat16 (Sapphire Rapids and later), where bfloat16 matmuls run
+/// several times faster than float32 ones.
+pub fn cpu_has_amx_bf16() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| {
+        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| info.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16")))
+    })
+}
+
 /// What the linked libtorch offers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RuntimeInfo {

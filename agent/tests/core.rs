@@ -207,3 +207,34 @@ fn mish_matches_libtorchs_and_stays_finite() {
         assert!((b - r).abs() <= 0.01 * r.abs().max(1.0), "bf16 mish {b} vs {r}");
     }
 }
+
+#[test]
+fn autocast_matches_float32_to_bfloat16_precision_and_trains_float32_weights() {
+    tch::manual_seed(3);
+    let spec = ObsSpec { state_dim: Some(6), rgb_shape: Some([3, 40, 40]) };
+    let config = Config { mlp_dim: 64, latent_dim: 16, enc_dim: 32, num_channels: 8, ..Config::default() };
+    let mut exact = Told::new(&spec, 3, &config, Device::Cpu).unwrap();
+    exact.set_autocast(false);
+    let mut mixed = Told::new(&spec, 3, &config, Device::Cpu).unwrap();
+    exact.copy_weights_into(&mut mixed);
+    mixed.set_autocast(true);
+    let obs = ObsBatch {
+        state: Some(Tensor::rand([8, 6], (Kind::Float, Device::Cpu))),
+        rgb: Some(Tensor::randint(256, [8, 3, 40, 40], (Kind::Uint8, Device::Cpu))),
+    };
+    let (z_exact, z_mixed) = (exact.encode(&obs), mixed.encode(&obs));
+    assert_eq!(z_mixed.kind(), Kind::Float);
+    let a = Tensor::rand([8, 3], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+    let (next_exact, next_mixed) = (exact.next(&z_exact, &a).0, mixed.next(&z_exact, &a).0);
+    for (x, y) in [(&z_exact, &z_mixed), (&next_exact, &next_mixed)] {
+        let error = (x - y).abs().max().double_value(&[]);
+        let scale = x.abs().max().double_value(&[]);
+        assert!(error <= 0.03 * scale, "bfloat16 autocast is off by {error} on values up to {scale}");
+    }
+    // Gradients reach the float32 weights through the casts.
+    mixed.pi(&z_mixed).sum(Kind::Float).backward();
+    let (grads, kinds): (Vec<bool>, Vec<Kind>) =
+        mixed.split_variables().0.iter().map(|(_, v)| (v.grad().defined(), v.kind())).unzip();
+    assert!(grads.iter().any(|&g| g), "no gradient reached the weights");
+    assert!(kinds.iter().all(|&k| k == Kind::Float));
+}
