@@ -185,6 +185,7 @@ impl Module for ConvEncoder {
             let bs = conv.bs.as_ref().map(|b| b.to_kind(kind));
             x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1).relu()
         });
-        linear_forward(&self.out, &x.flatten(1, -1).to_kind(Kind::Float), autocast)
+        let x = x.flatten(1, -1);
+        linear_forward(&self.out, &if autocast { x.to_kind(Kind::Float) } else { x }, autocast)
     }
 }

@@ -231,6 +231,11 @@ fn autocast_matches_float32_to_bfloat16_precision_and_trains_float32_weights() {
         let scale = x.abs().max().double_value(&[]);
         assert!(error <= 0.03 * scale, "bfloat16 autocast is off by {error} on values up to {scale}");
     }
+    // The planner's bfloat16 copy computes in bfloat16 throughout, autocast or not.
+    let planner_copy = mixed.copy_in(Kind::BFloat16).unwrap();
+    let z_copy = planner_copy.encode(&obs);
+    assert_eq!(z_copy.kind(), Kind::BFloat16);
+    assert_eq!(planner_copy.q_all(&z_copy, &a).size(), [config.num_q as i64, 8, 1]);
     // Gradients reach the float32 weights through the casts.
     mixed.pi(&z_mixed).sum(Kind::Float).backward();
     let (grads, kinds): (Vec<bool>, Vec<Kind>) =
