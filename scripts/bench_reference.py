@@ -3,8 +3,8 @@ way the original TD-MPC / FOWM code is (nn.Sequential networks, the Q ensemble a
 networks called in a loop, nn.Mish and nn.LayerNorm, grid-sample random shifts, torch.optim.Adam),
 at the paper's sizes, fp32, on the CPU with libtorch's default threads.
 
-`fowm-agent bench` runs it in the same run and prints both; alone:
-`.venv/bin/python scripts/bench_reference.py [--runs N] [--json]`.
+`fowm-agent bench` runs it case by case, each just before its own timing of the same case, and
+prints both; alone: `.venv/bin/python scripts/bench_reference.py [--runs N] [--case C]... [--json]`.
 """
 
 from __future__ import annotations
@@ -157,25 +157,34 @@ def time_ms(runs, f):
     return (time.perf_counter() - started) * 1e3 / runs
 
 
+CASES = ("update_rgb", "update_state", "plan")
+
+
+def measure(case: str, runs: int) -> float:
+    """Mean ms of one `case` over `runs` runs (after one warm-up)."""
+    torch.manual_seed(0)
+    if case == "plan":
+        model = Told(4, True)
+        state, rgb = torch.zeros(1, 4), torch.zeros(1, 3, 84, 84, dtype=torch.uint8)
+        return time_ms(runs, lambda: plan(model, state, rgb))
+    state_dim, rgb = (4, True) if case == "update_rgb" else (35, False)
+    model, target = Told(state_dim, rgb), Told(state_dim, rgb)
+    target.load_state_dict(model.state_dict())
+    model_params = [p for n, p in model.named_parameters() if not n.startswith("pi.")]
+    model_optim, pi_optim = torch.optim.Adam(model_params, lr=3e-4), torch.optim.Adam(model.pi.parameters(), lr=3e-4)
+    batch = (torch.rand(HORIZON + 1, BATCH, state_dim) * 2 - 1,
+             torch.randint(0, 256, (HORIZON + 1, BATCH, 3, 84, 84), dtype=torch.uint8) if rgb else None,
+             torch.rand(HORIZON, BATCH, ACTION) * 2 - 1, -torch.rand(HORIZON, BATCH, 1))
+    return time_ms(runs, lambda: update(model, target, model_optim, pi_optim, batch))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--case", choices=CASES, action="append", help="what to time (repeatable; default: all)")
     parser.add_argument("--json", action="store_true", help="print one JSON object (for fowm-agent bench)")
     args = parser.parse_args()
-    torch.manual_seed(0)
-    figures = {}
-    for name, state_dim, rgb in (("update_rgb_ms", 4, True), ("update_state_ms", 35, False)):
-        model, target = Told(state_dim, rgb), Told(state_dim, rgb)
-        target.load_state_dict(model.state_dict())
-        model_params = [p for n, p in model.named_parameters() if not n.startswith("pi.")]
-        model_optim, pi_optim = torch.optim.Adam(model_params, lr=3e-4), torch.optim.Adam(model.pi.parameters(), lr=3e-4)
-        batch = (torch.rand(HORIZON + 1, BATCH, state_dim) * 2 - 1,
-                 torch.randint(0, 256, (HORIZON + 1, BATCH, 3, 84, 84), dtype=torch.uint8) if rgb else None,
-                 torch.rand(HORIZON, BATCH, ACTION) * 2 - 1, -torch.rand(HORIZON, BATCH, 1))
-        figures[name] = time_ms(args.runs, lambda: update(model, target, model_optim, pi_optim, batch))
-    model = Told(4, True)
-    state, rgb = torch.zeros(1, 4), torch.zeros(1, 3, 84, 84, dtype=torch.uint8)
-    figures["plan_ms"] = time_ms(args.runs, lambda: plan(model, state, rgb))
+    figures = {f"{case}_ms": measure(case, args.runs) for case in args.case or CASES}
     figures["torch"] = torch.__version__
     figures["threads"] = torch.get_num_threads()
     print(json.dumps(figures) if args.json else "\n".join(f"{k}: {v}" for k, v in figures.items()))

@@ -72,36 +72,45 @@ pub fn planner_flops(config: &Config, action_dim: i64) -> f64 {
     config.iterations as f64 * (per_step * config.horizon as f64 + terminal) + policy_prior
 }
 
-/// The reference's times measured in this run, in ms.
-#[derive(Debug, Clone, serde::Deserialize)]
+/// The PyTorch reference, run one case at a time (scripts/bench_reference.py).
 pub struct Reference {
-    pub update_rgb_ms: f64,
-    pub update_state_ms: f64,
-    pub plan_ms: f64,
-    pub torch: String,
-    pub threads: i64,
+    python: std::path::PathBuf,
+    script: std::path::PathBuf,
+    runs: usize,
 }
 
-/// Runs scripts/bench_reference.py with `python` (default: the repository's .venv) and reads its
-/// figures.
-pub fn measure_reference(python: Option<std::path::PathBuf>, runs: usize) -> anyhow::Result<Reference> {
-    use anyhow::Context;
-    let root = std::env::current_exe()?
-        .ancestors()
-        .find(|dir| dir.join("scripts/bench_reference.py").exists())
-        .map(std::path::Path::to_path_buf)
-        .context("scripts/bench_reference.py not found above this binary: run from the repository, or pass --no-reference")?;
-    let python = python.unwrap_or_else(|| root.join(".venv/bin/python"));
-    println!("running the PyTorch reference ({} scripts/bench_reference.py) ...", python.display());
-    let out = std::process::Command::new(&python)
-        .arg(root.join("scripts/bench_reference.py"))
-        .args(["--json", "--runs", &runs.to_string()])
-        .output()
-        .with_context(|| format!("cannot run {}", python.display()))?;
-    anyhow::ensure!(out.status.success(), "the reference failed: {}", String::from_utf8_lossy(&out.stderr));
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let last = stdout.lines().last().unwrap_or_default();
-    serde_json::from_str(last).with_context(|| format!("the reference printed {last:?}, not its JSON figures"))
+impl Reference {
+    /// The script above this binary, run with `python` (default: the repository's .venv).
+    pub fn locate(python: Option<std::path::PathBuf>, runs: usize) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let root = std::env::current_exe()?
+            .ancestors()
+            .find(|dir| dir.join("scripts/bench_reference.py").exists())
+            .map(std::path::Path::to_path_buf)
+            .context("scripts/bench_reference.py not found above this binary: run from the repository, or pass --no-reference")?;
+        let python = python.unwrap_or_else(|| root.join(".venv/bin/python"));
+        Ok(Self { python, script: root.join("scripts/bench_reference.py"), runs })
+    }
+
+    /// Mean ms of `case` (`update_rgb`, `update_state`, `plan`), and which torch ran it with how
+    /// many threads.
+    fn measure(&self, case: &str) -> anyhow::Result<(f64, String)> {
+        use anyhow::Context;
+        let out = std::process::Command::new(&self.python)
+            .arg(&self.script)
+            .args(["--json", "--runs", &self.runs.to_string(), "--case", case])
+            .output()
+            .with_context(|| format!("cannot run {}", self.python.display()))?;
+        anyhow::ensure!(out.status.success(), "the reference failed: {}", String::from_utf8_lossy(&out.stderr));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let last = stdout.lines().last().unwrap_or_default();
+        let figures: std::collections::BTreeMap<String, serde_json::Value> =
+            serde_json::from_str(last).with_context(|| format!("the reference printed {last:?}, not its JSON figures"))?;
+        let ms = figures.get(&format!("{case}_ms")).and_then(|v| v.as_f64()).context("no time in the reference's figures")?;
+        let field = |key: &str| figures.get(key).map_or("?".to_owned(), |v| v.as_str().map_or(v.to_string(), str::to_owned));
+        let about = format!("torch {}, {} threads", field("torch"), field("threads"));
+        Ok((ms, about))
+    }
 }
 
 pub fn run(device: Device, runs: usize, reference: Option<&Reference>) -> anyhow::Result<()> {
@@ -109,9 +118,14 @@ pub fn run(device: Device, runs: usize, reference: Option<&Reference>) -> anyhow
     let config = Config::default();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
-    if let Some(r) = reference {
-        println!("reference: scripts/bench_reference.py, torch {}, {} threads, fp32, measured just now", r.torch, r.threads);
-    }
+    // Each reference case runs just before ours, so that the machine's drift hits both alike.
+    let mut about = None;
+    let mut reference_ms = |case: &str| -> anyhow::Result<Option<f64>> {
+        let Some(r) = reference else { return Ok(None) };
+        let (ms, what) = r.measure(case)?;
+        about.get_or_insert(what);
+        Ok(Some(ms))
+    };
     println!("{:36} {:>10} {:>12} {:>8} {:>10} {:>8}", "", "ours ms", "reference ms", "speed-up", "issue's ms", "speed-up");
     let row = |name: &str, ms: f64, measured: Option<f64>, issue: f64| {
         let (reference_ms, speedup) = match measured {
@@ -121,10 +135,11 @@ pub fn run(device: Device, runs: usize, reference: Option<&Reference>) -> anyhow
         format!("{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {issue:10.0} {:7.2}x", issue / ms)
     };
     let cases = [
-        ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS, reference.map(|r| r.update_rgb_ms)),
-        ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS, reference.map(|r| r.update_state_ms)),
+        ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS, "update_rgb"),
+        ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS, "update_state"),
     ];
-    for (name, spec, issue, measured) in cases {
+    for (name, spec, issue, case) in cases {
+        let measured = reference_ms(case)?;
         let layout = Layout {
             state_dim: spec.state_dim.unwrap_or(0) as usize,
             rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
@@ -147,11 +162,13 @@ pub fn run(device: Device, runs: usize, reference: Option<&Reference>) -> anyhow
     };
     let gflop = planner_flops(&config, 4) / 1e9;
     let bf16 = learner.model.copy_in(tch::Kind::BFloat16)?;
+    let mut plan_reference = None;
     for (precision, model) in [("fp32", &learner.model), ("bf16", &bf16)] {
         let ms = time_ms(1, runs, || {
             planner.plan(model, &obs, true, &mut rng);
         });
-        let measured = reference.map(|r| r.plan_ms);
+        let measured = if precision == "fp32" { reference_ms("plan")? } else { plan_reference };
+        plan_reference = measured;
         println!(
             "{}   ({gflop:.1} GFLOP per action: {:.1} GFLOP/s; reference {})",
             row(&format!("plan one action, {precision}"), ms, measured, REFERENCE_PLAN_MS),
@@ -160,5 +177,8 @@ pub fn run(device: Device, runs: usize, reference: Option<&Reference>) -> anyhow
         );
     }
     println!("(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)", config.num_samples, config.policy_samples(), config.iterations, config.horizon);
+    if let Some(about) = about {
+        println!("(reference: scripts/bench_reference.py, {about}, each case run just before ours)");
+    }
     Ok(())
 }

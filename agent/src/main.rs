@@ -216,7 +216,7 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
         Command::Train(args) => run_train(args)?,
         Command::Eval(args) => run_eval(args)?,
         Command::Bench { device, runs, reference_python, no_reference } => {
-            let reference = if no_reference { None } else { Some(fowm_agent::bench::measure_reference(reference_python, runs.max(1))?) };
+            let reference = if no_reference { None } else { Some(fowm_agent::bench::Reference::locate(reference_python, runs.max(1))?) };
             fowm_agent::bench::run(fowm_agent::trainer::device(&device)?, runs.max(1), reference.as_ref())?
         }
         Command::Dataset(DatasetCommand::Check { path }) => {
