@@ -25,13 +25,19 @@ pub fn mish(x: &Tensor) -> Tensor {
 /// bfloat16, the precision of autocast matmuls.
 const BF16: Kind = Kind::BFloat16;
 
-/// `x · Wᵀ + b`; with `autocast`, the product of bfloat16 copies of `x` and float32 `W`, accumulated
-/// in float32 (AMX), then the float32 bias. Gradients reach the float32 weights through the casts.
+/// `x · w` of bfloat16 copies of `x` and `w`, accumulated in float32 (AMX), as float32. Gradients
+/// reach float32 inputs through the casts.
+fn autocast_matmul(x: &Tensor, w: &Tensor) -> Tensor {
+    x.to_kind(BF16).matmul(&w.to_kind(BF16)).to_kind(Kind::Float)
+}
+
+/// `x · Wᵀ + b`; with `autocast`, the product in bfloat16 ([`autocast_matmul`]) of float32 `W`,
+/// then the float32 bias.
 fn linear_forward(linear: &nn::Linear, x: &Tensor, autocast: bool) -> Tensor {
     if !(autocast && linear.ws.kind() == Kind::Float) {
         return linear.forward(x);
     }
-    let product = x.to_kind(BF16).matmul(&linear.ws.to_kind(BF16).tr()).to_kind(Kind::Float);
+    let product = autocast_matmul(x, &linear.ws.tr());
     match &linear.bs {
         Some(bias) => product + bias,
         None => product,
@@ -121,11 +127,8 @@ impl Ensemble {
         let mut x = if x.dim() == 2 { x.unsqueeze(0) } else { x };
         let autocast = self.autocast && self.layers[0].weight.kind() == Kind::Float;
         for layer in &self.layers {
-            x = if autocast {
-                x.to_kind(BF16).matmul(&layer.weight.to_kind(BF16)).to_kind(Kind::Float) + &layer.bias
-            } else {
-                x.matmul(&layer.weight) + &layer.bias
-            };
+            let product = if autocast { autocast_matmul(&x, &layer.weight) } else { x.matmul(&layer.weight) };
+            x = product + &layer.bias;
             if let Some((gain, shift)) = &layer.norm {
                 let width = x.size()[2];
                 let normalised = x.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false);

@@ -135,7 +135,8 @@ impl Host {
                 .map_err(|e| Error::internal(format!("cannot start a worker thread: {e}")))?
         };
         let mut workers = self.lock();
-        // Checked again under the lock: makes run one at a time on the dispatcher, but be exact.
+        // Checked again under the lock, where it is exact (the check above only spares making an
+        // env that cannot be kept).
         if workers.len() >= self.limits.max_envs {
             drop(jobs);
             return Err(self.too_many());
@@ -218,13 +219,6 @@ impl Host {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
-    }
-
-    /// Ids and tasks of the hosted instances, by id.
-    pub fn instances(&self) -> Vec<(u64, String)> {
-        let mut list: Vec<_> = self.lock().iter().map(|(&id, w)| (id, w.task.clone())).collect();
-        list.sort();
-        list
     }
 
     /// Each instance's counters, by id.
@@ -479,7 +473,7 @@ mod tests {
         assert!(step.reward < 0.0);
         run(&host, a, EnvOp::Close, vec![]).unwrap();
         assert_eq!(run(&host, a, EnvOp::Spec, vec![]).unwrap_err().code, ErrorCode::UnknownEnv);
-        assert_eq!(host.instances().len(), 1);
+        assert_eq!(host.status().iter().map(|e| e.env_id).collect::<Vec<_>>(), [b]);
         host.shutdown();
         assert!(host.is_empty());
     }
