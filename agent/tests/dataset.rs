@@ -124,6 +124,45 @@ fn chunks_close_and_resume_appends_a_new_chunk() {
     assert!(err.contains("already holds a dataset"), "{err}");
 }
 
+#[test]
+fn an_episode_a_crash_left_unlisted_is_ignored_by_readers_and_adopted_by_resume() {
+    // 3: the crash came while the open chunk was rewritten; 100: while a new chunk was started.
+    for listed in [3, 100] {
+        let dir = tempfile::tempdir().unwrap();
+        let manifest_path = dir.path().join("manifest.json");
+        let mut writer = DatasetWriter::create(dir.path(), synthetic_manifest()).unwrap();
+        for i in 0..listed {
+            writer.append(synthetic(2, i as f32, true)).unwrap();
+        }
+        let before = std::fs::read(&manifest_path).unwrap();
+        writer.append(synthetic(4, 9.0, false)).unwrap();
+        drop(writer);
+        std::fs::write(&manifest_path, &before).unwrap(); // the manifest's rename never happened
+        assert!(check(dir.path()).is_empty(), "{listed}: {:?}", check(dir.path()));
+        let dataset = Dataset::open(dir.path()).unwrap();
+        assert_eq!((dataset.len(), Stats::of(&dataset).episodes), (listed, listed));
+        drop(dataset);
+
+        let mut writer = DatasetWriter::resume(dir.path()).unwrap();
+        assert_eq!((writer.manifest().episodes, writer.manifest().steps), (listed + 1, 2 * listed + 4), "{listed}");
+        writer.append(synthetic(3, 1.0, true)).unwrap();
+        let manifest = writer.manifest().clone();
+        assert_eq!((manifest.episodes, manifest.successes), (listed + 2, listed + 1));
+        assert_eq!(Manifest::read(dir.path()).unwrap(), manifest);
+        assert!(check(dir.path()).is_empty(), "{listed}: {:?}", check(dir.path()));
+        let dataset = Dataset::open(dir.path()).unwrap();
+        let returns: Vec<f64> = dataset.episodes().skip(listed).map(|e| e.episode_return()).collect();
+        assert_eq!(returns, [36.0, 3.0]);
+    }
+
+    // A next chunk file that is not a chunk of this dataset stops the resume with its name.
+    let dir = tempfile::tempdir().unwrap();
+    DatasetWriter::create(dir.path(), synthetic_manifest()).unwrap().append(synthetic(2, 0.0, true)).unwrap();
+    std::fs::write(dir.path().join("chunk-00001.safetensors"), b"stray").unwrap();
+    let err = format!("{:#}", DatasetWriter::resume(dir.path()).err().unwrap());
+    assert!(err.contains("chunk-00001.safetensors is not a valid safetensors file"), "{err}");
+}
+
 /// Rewrites tensor `name` of `file` with `edit` applied to its bytes (keeping dtype and shape).
 fn rewrite_tensor(file: &Path, name: &str, edit: impl Fn(&mut Vec<u8>)) {
     let bytes = std::fs::read(file).unwrap();

@@ -72,8 +72,9 @@ fn sigkill_mid_collection_keeps_every_finished_episode_and_resume_completes() {
     shorter[6] = "12";
     let resumed = agent(&[&shorter[..], &["--resume"]].concat());
     assert!(resumed.status.success(), "{}", text(&resumed));
-    let m = manifest(&out);
-    assert_eq!(m["episodes"].as_u64().unwrap(), kept.max(12));
+    // An episode the kill left written but not yet listed is kept too.
+    let episodes = manifest(&out)["episodes"].as_u64().unwrap();
+    assert!([kept.max(12), (kept + 1).max(12)].contains(&episodes), "killed at {kept}, resumed to {episodes}");
     let check = agent(&["dataset", "check", out.to_str().unwrap()]);
     assert!(check.status.success(), "{}", text(&check));
 }

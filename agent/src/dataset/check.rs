@@ -45,10 +45,11 @@ pub fn check(dir: &Path) -> Vec<Problem> {
     let mut problems = Vec::new();
     for entry in &manifest.chunks {
         match Chunk::map(dir, &entry.file) {
-            Ok(chunk) => {
+            Ok(mut chunk) => {
                 let layout = layout(&manifest, entry, &chunk);
                 let sound = layout.is_empty();
                 problems.extend(layout);
+                chunk.keep_first(entry.episodes);
                 if sound {
                     problems.extend(contents(&manifest, &chunk));
                 }
@@ -69,13 +70,15 @@ pub fn check(dir: &Path) -> Vec<Problem> {
     problems
 }
 
-/// Whether `chunk` holds the tensors `manifest` and `entry` promise, with their dtypes and shapes.
+/// Whether `chunk` holds the episodes `entry` lists (first, and possibly more after them that a
+/// crash kept out of the manifest) and the tensors `manifest` promises, with their dtypes and shapes.
 pub(super) fn layout(manifest: &Manifest, entry: &ChunkEntry, chunk: &Chunk) -> Vec<Problem> {
     let file = &entry.file;
     let mut problems = Vec::new();
     let steps = chunk.steps();
     let episodes = chunk.episodes.len();
-    if episodes != entry.episodes || steps != entry.steps {
+    let listed_steps = chunk.episodes.get(..entry.episodes).map(|listed| listed.last().map_or(0, |r| r.end));
+    if listed_steps != Some(entry.steps) {
         problems.push(Problem::new(
             file,
             format::EPISODE_LENGTH,

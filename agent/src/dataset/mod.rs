@@ -2,7 +2,8 @@
 //!
 //! - [`format`]: the manifest, the tensor names and the atomic file writes;
 //! - [`Episode`]: one recorded episode in memory;
-//! - [`DatasetWriter`]: appends episodes crash-safely (chunk, then manifest, each replaced atomically);
+//! - [`DatasetWriter`]: appends episodes crash-safely (chunk, then manifest, each replaced atomically)
+//!   and on resume adopts an episode a crash left unlisted;
 //! - [`Dataset`]: opens a dataset by memory-mapping its chunks;
 //! - [`check`]: every problem of a dataset, with file and index;
 //! - [`stats`]: counts, success rate and the return distribution.

@@ -2,7 +2,7 @@
 //! episode data is borrowed from the maps, never copied as a whole.
 
 use super::check::{self, Problem};
-use super::format::{self, Manifest};
+use super::format::{self, ChunkEntry, Manifest};
 use anyhow::Context;
 use fowm_proto::DType;
 use memmap2::Mmap;
@@ -90,6 +90,23 @@ impl Chunk {
     pub(super) fn steps(&self) -> usize {
         self.episodes.last().map_or(0, |r| r.end)
     }
+
+    /// The manifest entry that lists every episode the chunk holds.
+    pub(super) fn entry(&self) -> ChunkEntry {
+        let success = self.tensor(format::SUCCESS).map(|_| self.data(format::SUCCESS));
+        ChunkEntry {
+            file: self.file.clone(),
+            episodes: self.episodes.len(),
+            steps: self.steps(),
+            successes: success.map_or(0, |flags| self.episodes.iter().filter(|r| flags.get(r.end - 1) == Some(&1)).count()),
+        }
+    }
+
+    /// Forgets the episodes after the first `listed`: a crash between rewriting the chunk and the
+    /// manifest leaves episodes the manifest does not list yet, and the manifest decides.
+    pub(super) fn keep_first(&mut self, listed: usize) {
+        self.episodes.truncate(listed);
+    }
 }
 
 impl Dataset {
@@ -100,8 +117,9 @@ impl Dataset {
         let mut chunks = Vec::with_capacity(manifest.chunks.len());
         let mut problems: Vec<Problem> = Vec::new();
         for entry in &manifest.chunks {
-            let chunk = Chunk::map(dir, &entry.file)?;
+            let mut chunk = Chunk::map(dir, &entry.file)?;
             problems.extend(check::layout(&manifest, entry, &chunk));
+            chunk.keep_first(entry.episodes);
             chunks.push(chunk);
         }
         if let Some(first) = problems.first() {

@@ -1,11 +1,15 @@
 //! Appending episodes to a dataset so that a crash keeps every finished episode.
 //!
 //! Episodes go into the open chunk. After each episode the chunk file is rewritten and then the
-//! manifest, each replaced atomically: at any instant the manifest lists only complete chunk files,
-//! and a chunk file holds only whole episodes. A chunk closes at [`CHUNK_BYTES`] or
-//! [`CHUNK_EPISODES`], so rewriting it stays cheap.
+//! manifest, each replaced atomically: a chunk file holds only whole episodes, and the manifest lists
+//! a prefix of them. A crash between the two renames leaves an episode the manifest does not list
+//! yet (at the end of the last chunk, or in a chunk file after it); readers ignore it and
+//! [`DatasetWriter::resume`] adopts it. A chunk closes at [`CHUNK_BYTES`] or [`CHUNK_EPISODES`], so
+//! rewriting it stays cheap.
 
+use super::check;
 use super::episode::{Column, Episode};
+use super::reader::Chunk;
 use super::format::{self, chunk_file, write_atomically, ChunkEntry, Manifest};
 use anyhow::Context;
 use safetensors::tensor::{Dtype, TensorView};
@@ -40,9 +44,14 @@ impl DatasetWriter {
         Ok(writer)
     }
 
-    /// Continues the dataset in `dir`: new episodes go into a new chunk after the listed ones.
+    /// Continues the dataset in `dir`: episodes written but not yet listed when it was interrupted
+    /// are listed first, and new episodes go into a new chunk after them.
     pub fn resume(dir: &Path) -> anyhow::Result<Self> {
-        let manifest = Manifest::read(dir)?;
+        let mut manifest = Manifest::read(dir)?;
+        if adopt_unlisted(dir, &mut manifest)? {
+            manifest.update_totals();
+            manifest.write(dir)?;
+        }
         Ok(Self { dir: dir.to_owned(), manifest, open: Vec::new(), open_bytes: 0 })
     }
 
@@ -81,6 +90,32 @@ impl DatasetWriter {
         self.manifest.update_totals();
         self.manifest.write(&self.dir)
     }
+}
+
+/// Lists the episodes an interrupted append wrote but did not list: those after the listed ones in
+/// the last chunk, or a whole next chunk file. Returns whether the manifest changed.
+fn adopt_unlisted(dir: &Path, manifest: &mut Manifest) -> anyhow::Result<bool> {
+    if let Some(last) = manifest.chunks.last() {
+        let chunk = Chunk::map(dir, &last.file)?;
+        if chunk.episodes.len() > last.episodes {
+            if let Some(problem) = check::layout(manifest, last, &chunk).first() {
+                anyhow::bail!("cannot resume {}: {problem}", dir.display());
+            }
+            *manifest.chunks.last_mut().expect("checked above") = chunk.entry();
+            return Ok(true);
+        }
+    }
+    let next = chunk_file(manifest.chunks.len());
+    if !dir.join(&next).exists() {
+        return Ok(false);
+    }
+    let chunk = Chunk::map(dir, &next)?;
+    let entry = chunk.entry();
+    if let Some(problem) = check::layout(manifest, &entry, &chunk).first() {
+        anyhow::bail!("cannot resume {}: {next} is not in the manifest and does not fit it ({problem}); move it away", dir.display());
+    }
+    manifest.chunks.push(entry);
+    Ok(true)
 }
 
 /// The safetensors bytes of a chunk holding `episodes`.
