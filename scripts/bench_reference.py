@@ -1,6 +1,8 @@
 """The reference for `fowm-agent bench`: the same update and planned action in PyTorch, written the
 way the original TD-MPC / FOWM code is (nn.Sequential networks, the Q ensemble as five separate
-networks called in a loop, nn.Mish and nn.LayerNorm, grid-sample random shifts, torch.optim.Adam),
+networks called in a loop, the Q estimate computing only its two random heads, the update's
+networks applied to all horizon steps at once, nn.Mish and nn.LayerNorm, grid-sample random
+shifts, torch.optim.Adam),
 at the paper's sizes, fp32, on the CPU with libtorch's default threads.
 
 `fowm-agent bench` runs it case by case, each just before its own timing of the same case, and
@@ -73,36 +75,48 @@ def min_of_two(qs):
     return torch.min(qs[i], qs[j])
 
 
+def q_min(model, z, a):
+    """The original's Q(z, a, 'min'): two random heads, only those computed."""
+    i, j = torch.randperm(NUM_Q)[:2]
+    za = torch.cat([z, a], -1)
+    return torch.min(model.qs[i](za), model.qs[j](za))
+
+
 def update(model, target, model_optim, pi_optim, batch):
+    """As the original: targets of all steps in one pass, then the rollout of d and R step by step,
+    then Q, V and the target's Q estimate of all steps at once ([H, B, ·])."""
     states, rgbs, actions, rewards = batch
     obs = [(states[t], random_shift(rgbs[t].float()) if rgbs is not None else None) for t in range(HORIZON + 1)]
+    next_states = states[1:].flatten(0, 1)
+    next_rgbs = torch.cat([o[1] for o in obs[1:]]) if rgbs is not None else None
     with torch.no_grad():
-        next_z = [target.h(*obs[t + 1]) for t in range(HORIZON)]
-        td = [rewards[t] + DISCOUNT * model.v(model.h(*obs[t + 1])) for t in range(HORIZON)]
+        next_z = target.h(next_states, next_rgbs).view(HORIZON, BATCH, -1)
+        td = rewards + DISCOUNT * model.v(model.h(next_states, next_rgbs)).view(HORIZON, BATCH, 1)
     z = model.h(*obs[0])
-    zs, consistency, reward_loss, value_loss, v_loss = [z.detach()], 0, 0, 0, 0
+    zs, reward_preds = [z], []
     for t in range(HORIZON):
-        qs = model.q_all(z, actions[t])
         z, r = model.next(z, actions[t])
-        consistency = consistency + RHO ** t * F.mse_loss(z, next_z[t], reduction="none").mean(1, keepdim=True)
-        reward_loss = reward_loss + RHO ** t * F.mse_loss(r, rewards[t], reduction="none")
-        value_loss = value_loss + RHO ** t * ((qs - td[t]) ** 2).sum(0)
-        zs.append(z.detach())
-    weights = []
-    for t in range(HORIZON):
-        with torch.no_grad():
-            q = min_of_two(target.q_all(zs[t], actions[t]))
-        v = model.v(zs[t])
-        diff = q - v
-        v_loss = v_loss + RHO ** t * (torch.abs(EXPECTILE - (diff < 0).float()) * diff ** 2)
-        weights.append(torch.exp(BETA * (q - v.detach())).clamp(max=100.0))
+        zs.append(z)
+        reward_preds.append(r)
+    zs = torch.stack(zs)
+    rho = (RHO ** torch.arange(HORIZON, dtype=torch.float32)).view(-1, 1, 1)
+    with torch.no_grad():
+        q_target = q_min(target, zs[:-1].detach(), actions)
+    qs = model.q_all(zs[:-1], actions)
+    v = model.v(zs[:-1].detach())
+    consistency = (rho * F.mse_loss(zs[1:], next_z, reduction="none").mean(2, keepdim=True)).sum(0)
+    reward_loss = (rho * F.mse_loss(torch.stack(reward_preds), rewards, reduction="none")).sum(0)
+    value_loss = sum((rho * (qs[q] - td) ** 2).sum(0) for q in range(NUM_Q))
+    diff = q_target - v
+    v_loss = (rho * torch.abs(EXPECTILE - (diff < 0).float()) * diff ** 2).sum(0)
     loss = (20 * consistency + 0.5 * reward_loss + 0.1 * (value_loss + v_loss)).clamp(max=1e4).mean()
     model_optim.zero_grad(set_to_none=True)
     loss.backward()
     nn.utils.clip_grad_norm_(model.parameters(), 10.0)
     model_optim.step()
-    pi_loss = sum(RHO ** t * (weights[t] * ((model.policy(zs[t]) - actions[t]) ** 2).sum(-1, keepdim=True)).mean()
-                  for t in range(HORIZON))
+    z_detached = zs[:-1].detach()
+    weights = torch.exp(BETA * (q_target - v.detach())).clamp(max=100.0)
+    pi_loss = (rho.view(-1) * (weights * ((model.policy(z_detached) - actions) ** 2).sum(-1, keepdim=True)).mean((1, 2))).sum()
     pi_optim.zero_grad(set_to_none=True)
     pi_loss.backward()
     nn.utils.clip_grad_norm_(model.pi.parameters(), 10.0)

@@ -4,7 +4,7 @@
 
 use crate::adam::Adam;
 use crate::config::Config;
-use crate::model::{min_of_two, ObsBatch, Told};
+use crate::model::{ObsBatch, Told};
 use crate::replay::{random_shift, Batch};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -171,85 +171,80 @@ impl Learner {
 
     fn update_world_model(&mut self, obs: &[ObsBatch], batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
         let c = self.config.clone();
-        let horizon = c.horizon;
-        let rho = losses::temporal_weights(c.rho, horizon);
+        let horizon = c.horizon as i64;
         let fowm = self.method == Method::Fowm;
-        // Targets, without gradients: the target encoder's next latents and the TD targets, for
-        // all H steps in one pass each (rows t·B .. (t+1)·B are step t).
         let b = batch.weights.size()[0];
-        let steps = |t: &Tensor| t.reshape([horizon as i64, b, -1]);
+        let device = batch.weights.device();
+        // ρ^t as [H, 1, 1]; tensors of all steps are [H, B, ·], and [H·B, ·] when they go through
+        // a network (rows t·B .. (t+1)·B are step t).
+        let rho = Tensor::from_slice(&losses::temporal_weights(c.rho, c.horizon)).to_kind(Kind::Float).to_device(device).view([horizon, 1, 1]);
+        let steps = |t: &Tensor| t.reshape([horizon, b, -1]);
+        // Over steps, weighted by ρ^t: [H, B, k] → [B, k].
+        let over_steps = |t: &Tensor| (t * &rho).sum_dim_intlist(0, false, Kind::Float);
+        let actions = batch.actions.narrow(0, 0, horizon);
+        let rewards = batch.rewards.narrow(0, 0, horizon);
+
+        // Targets, without gradients: the target encoder's next latents and the TD targets.
         let (next_latents, td_targets) = tch::no_grad(|| {
-            let next_obs = concat_obs(&obs[1..=horizon]);
+            let next_obs = concat_obs(&obs[1..=c.horizon]);
             let latents = steps(&self.target.encode(&next_obs));
             let z_next = self.model.encode(&next_obs);
             let next_value = if fowm {
-                steps(&self.model.v(&z_next))
+                self.model.v(&z_next)
             } else {
                 let a = self.model.pi(&z_next);
                 let a = (&a + a.randn_like() * c.min_std).clamp(-1.0, 1.0);
-                let qs = self.target.q_all(&z_next, &a).reshape([c.num_q as i64, horizon as i64, b, 1]);
-                Tensor::stack(&(0..horizon as i64).map(|t| min_of_two(&qs.select(1, t), &mut self.rng)).collect::<Vec<_>>(), 0)
+                self.target.q_min(&z_next, &a, &mut self.rng)
             };
-            let rewards = batch.rewards.narrow(0, 0, horizon as i64);
-            let terminated = batch.terminated.narrow(0, 0, horizon as i64);
-            (latents, losses::td_target(&rewards, &terminated, &next_value, c.discount))
+            let terminated = batch.terminated.narrow(0, 0, horizon);
+            (latents, losses::td_target(&rewards, &terminated, &steps(&next_value), c.discount))
         });
+
+        // The latent rollout: d and R step by step; then Q of every step in one pass.
         let mut z = self.model.encode(&obs[0]);
         let mut latents = vec![z.shallow_clone()];
-        let device = z.device();
-        let zero = || Tensor::zeros([batch.weights.size()[0], 1], (Kind::Float, device));
-        let (mut consistency, mut reward_loss, mut value_loss, mut priority) = (zero(), zero(), zero(), zero());
+        let mut predicted_rewards = Vec::with_capacity(c.horizon);
         for t in 0..horizon {
-            let a = batch.actions.get(t as i64);
-            let qs = self.model.q_all(&z, &a);
-            let (next, reward) = self.model.next(&z, &a);
+            let (next, reward) = self.model.next(&z, &actions.get(t));
             z = next;
-            let target = &td_targets.get(t as i64);
-            consistency += z.mse_loss(&next_latents.get(t as i64), Reduction::None).mean_dim(-1, true, Kind::Float) * rho[t];
-            reward_loss += reward.mse_loss(&batch.rewards.get(t as i64), Reduction::None) * rho[t];
-            value_loss += (&qs - target).square().sum_dim_intlist(0, false, Kind::Float) * rho[t];
-            priority += (&qs - target).abs().mean_dim(0, false, Kind::Float) * rho[t];
             latents.push(z.shallow_clone());
+            predicted_rewards.push(reward);
         }
-        // The rollout's latents of steps 0..H, detached, as one batch (for V and π).
-        let z_rollout = Tensor::cat(&latents[..horizon], 0).detach();
-        let a_rollout = batch.actions.narrow(0, 0, horizon as i64).reshape([horizon as i64 * b, -1]);
+        let z_rollout = Tensor::cat(&latents[..c.horizon], 0);
+        let a_rollout = actions.reshape([horizon * b, -1]);
+        let qs = self.model.q_all(&z_rollout, &a_rollout).reshape([c.num_q as i64, horizon, b, 1]);
+        let td_error = &qs - &td_targets;
+        let consistency = over_steps(&Tensor::stack(&latents[1..], 0).mse_loss(&next_latents, Reduction::None).mean_dim(-1, true, Kind::Float));
+        let reward_loss = over_steps(&Tensor::stack(&predicted_rewards, 0).mse_loss(&rewards, Reduction::None));
+        let value_loss = over_steps(&td_error.square().sum_dim_intlist(0, false, Kind::Float));
+        let priority = over_steps(&td_error.abs().mean_dim(0, false, Kind::Float));
+
+        // V and π learn on the rollout's latents, detached.
+        let z_rollout = z_rollout.detach();
         // FOWM: V by expectile regression towards the target's Q estimate at the dataset actions;
-        // the same estimates and V values weight the policy's AWR below.
-        let mut v_loss = zero();
-        let mut awr_inputs = Vec::new();
-        if fowm {
-            let qs = tch::no_grad(|| self.target.q_all(&z_rollout, &a_rollout)).reshape([c.num_q as i64, horizon as i64, b, 1]);
+        // the same estimate and V weight the policy's AWR below.
+        let (v_loss, awr_weights) = if fowm {
+            let q = steps(&tch::no_grad(|| self.target.q_min(&z_rollout, &a_rollout, &mut self.rng)));
             let v = steps(&self.model.v(&z_rollout));
-            for t in 0..horizon {
-                let q = min_of_two(&qs.select(1, t as i64), &mut self.rng);
-                let v_t = v.get(t as i64);
-                v_loss += losses::expectile(&(&q - &v_t), c.expectile) * rho[t];
-                awr_inputs.push((q, v_t.detach()));
-            }
-        }
+            let weights = losses::awr_weights(&q, &v.detach(), c.a_scaling, c.awr_clamp);
+            (over_steps(&losses::expectile(&(&q - &v), c.expectile)), Some(weights))
+        } else {
+            (Tensor::zeros([b, 1], (Kind::Float, device)), None)
+        };
         let total = (&consistency * c.consistency_coef + &reward_loss * c.reward_coef + (&value_loss + &v_loss) * c.value_coef).clamp_max(1e4);
         let loss = (total * &batch.weights).mean(Kind::Float);
         self.model_optim.zero_grad();
         loss.backward();
         let grad_norm = self.model_optim.step(c.grad_clip_norm);
 
-        // The policy, on the rollout's latents (no gradient into the model), all steps at once.
-        let mut pi_loss = Tensor::zeros([], (Kind::Float, z.device()));
+        // The policy, on the rollout's latents (no gradient into the model), all steps at once:
+        // FOWM's AWR, or TD-MPC's −Q(z, π(z)). Each step's batch mean, weighted by ρ^t.
         let pi_all = self.model.pi(&z_rollout);
-        let q_pi = (!fowm).then(|| self.model.q_all(&z_rollout, &pi_all).reshape([c.num_q as i64, horizon as i64, b, 1]));
-        let pi_steps = steps(&pi_all);
-        for t in 0..horizon {
-            let a = batch.actions.get(t as i64);
-            pi_loss += match &q_pi {
-                None => {
-                    let (q, v) = &awr_inputs[t];
-                    let weights = losses::awr_weights(q, v, c.a_scaling, c.awr_clamp);
-                    (weights * (pi_steps.get(t as i64) - &a).square().sum_dim_intlist(-1, true, Kind::Float)).mean(Kind::Float) * rho[t]
-                }
-                Some(qs) => -min_of_two(&qs.select(1, t as i64), &mut self.rng).mean(Kind::Float) * rho[t],
-            };
-        }
+        let per_sample = match &awr_weights {
+            Some(weights) => weights * (steps(&pi_all) - &actions).square().sum_dim_intlist(-1, true, Kind::Float),
+            None => -steps(&self.model.q_min(&z_rollout, &pi_all, &mut self.rng)),
+        };
+        let pi_loss = over_steps(&per_sample.mean_dim(&[1i64, 2][..], true, Kind::Float)).sum(Kind::Float);
         self.pi_optim.zero_grad();
         pi_loss.backward();
         self.pi_optim.step(c.grad_clip_norm);
@@ -276,7 +271,7 @@ impl Learner {
         let value_loss = (&qs - &td_target).square().sum_dim_intlist(0, false, Kind::Float);
         let priority = (&qs - &td_target).abs().mean_dim(0, false, Kind::Float);
         let z_detached = z.detach();
-        let q_target = tch::no_grad(|| min_of_two(&self.target.q_all(&z_detached, &a), &mut self.rng));
+        let q_target = tch::no_grad(|| self.target.q_min(&z_detached, &a, &mut self.rng));
         let v_loss = losses::expectile(&(&q_target - self.model.v(&z_detached)), c.expectile);
         let loss = ((&value_loss + &v_loss) * &batch.weights).mean(Kind::Float);
         self.model_optim.zero_grad();

@@ -181,6 +181,18 @@ impl Told {
         self.q.forward(&Tensor::cat(&[z, &a.to_kind(z.kind())], -1))
     }
 
+    /// The Q heads `heads` at (z, a), computing only those: [heads.len(), B, 1].
+    pub fn q_heads(&self, z: &Tensor, a: &Tensor, heads: &[i64]) -> Tensor {
+        self.q.forward_heads(&Tensor::cat(&[z, &a.to_kind(z.kind())], -1), Some(heads))
+    }
+
+    /// The paper's Q estimate: the minimum of two distinct heads chosen at random, computing only
+    /// those two ([B, 1]).
+    pub fn q_min(&self, z: &Tensor, a: &Tensor, rng: &mut impl Rng) -> Tensor {
+        let qs = self.q_heads(z, a, &random_pair(self.num_q, rng));
+        qs.get(0).min_other(&qs.get(1))
+    }
+
     /// V(z): [B, 1].
     pub fn v(&self, z: &Tensor) -> Tensor {
         self.v.forward(z)
@@ -207,10 +219,14 @@ impl Told {
 
 /// Q estimate: the minimum of two distinct heads chosen at random ([heads, B, 1] → [B, 1]).
 pub fn min_of_two(qs: &Tensor, rng: &mut impl Rng) -> Tensor {
-    let heads = qs.size()[0];
-    let i = rng.random_range(0..heads);
-    let j = (i + rng.random_range(1..heads)) % heads;
+    let [i, j] = random_pair(qs.size()[0], rng);
     qs.get(i).min_other(&qs.get(j))
+}
+
+/// Two distinct head indices of `heads`, uniformly at random.
+pub fn random_pair(heads: i64, rng: &mut impl Rng) -> [i64; 2] {
+    let i = rng.random_range(0..heads);
+    [i, (i + rng.random_range(1..heads)) % heads]
 }
 
 /// Uncertainty: the standard deviation over the heads ([heads, B, 1] → [B, 1]).

@@ -123,16 +123,28 @@ impl Ensemble {
     /// All heads on `x` ([B, input], shared by the heads, or [heads, B, input]): [heads, B, output].
     /// Runs in the weights' precision (inputs are cast to it).
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.forward_heads(x, None)
+    }
+
+    /// The heads `heads` (indices, in that order; all when `None`) on `x` ([B, input], or
+    /// [heads, B, input]): [heads, B, output]. Only the chosen heads are computed.
+    pub fn forward_heads(&self, x: &Tensor, heads: Option<&[i64]>) -> Tensor {
         let x = x.to_kind(self.layers[0].weight.kind());
         let mut x = if x.dim() == 2 { x.unsqueeze(0) } else { x };
         let autocast = self.autocast && self.layers[0].weight.kind() == Kind::Float;
+        let index = heads.map(|h| Tensor::from_slice(h).to_device(x.device()));
+        let pick = |t: &Tensor| match &index {
+            Some(index) => t.index_select(0, index),
+            None => t.shallow_clone(),
+        };
         for layer in &self.layers {
-            let product = if autocast { autocast_matmul(&x, &layer.weight) } else { x.matmul(&layer.weight) };
-            x = product + &layer.bias;
+            let weight = pick(&layer.weight);
+            let product = if autocast { autocast_matmul(&x, &weight) } else { x.matmul(&weight) };
+            x = product + pick(&layer.bias);
             if let Some((gain, shift)) = &layer.norm {
                 let width = x.size()[2];
                 let normalised = x.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false);
-                x = mish(&shift.addcmul(&normalised, gain));
+                x = mish(&pick(shift).addcmul(&normalised, &pick(gain)));
             }
         }
         x

@@ -192,6 +192,33 @@ fn told_has_the_papers_shapes() {
 }
 
 #[test]
+fn chosen_q_heads_are_those_of_the_whole_ensemble() {
+    let config = Config { mlp_dim: 32, ..Config::default() };
+    let model = Told::new(&ObsSpec { state_dim: Some(4), rgb_shape: None }, 4, &config, Device::Cpu).unwrap();
+    tch::no_grad(|| {
+        for (name, mut v) in model.vs.variables() {
+            if name.starts_with("q.") {
+                v.copy_(&(v.randn_like() * 0.3));
+            }
+        }
+    });
+    let z = Tensor::randn([64, 50], (Kind::Float, Device::Cpu));
+    let a = Tensor::rand([64, 4], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+    let all = model.q_all(&z, &a);
+    close(&values(&model.q_heads(&z, &a, &[3, 1])), &values(&Tensor::stack(&[all.get(3), all.get(1)], 0)));
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut pairs = std::collections::BTreeSet::new();
+    for _ in 0..100 {
+        let q = values(&model.q_min(&z, &a, &mut rng));
+        let pair = (0..5)
+            .flat_map(|i| (0..5).map(move |j| (i, j)))
+            .find(|&(i, j)| i < j && values(&all.get(i).min_other(&all.get(j))).iter().zip(&q).all(|(x, y)| (x - y).abs() < 1e-5));
+        pairs.insert(pair.expect("the estimate is the min of two distinct heads"));
+    }
+    assert_eq!(pairs.len(), 10, "every pair of heads gets chosen");
+}
+
+#[test]
 fn mish_matches_libtorchs_and_stays_finite() {
     let x = Tensor::from_slice(&[-30.0f32, -2.0, -0.5, 0.0, 0.5, 2.0, 19.0, 25.0, 100.0]).set_requires_grad(true);
     let ours = fowm_agent::nets::mish(&x);
