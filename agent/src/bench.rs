@@ -113,72 +113,123 @@ impl Reference {
     }
 }
 
-pub fn run(device: Device, runs: usize, reference: Option<&Reference>) -> anyhow::Result<()> {
+/// The cases, by the reference script's names.
+pub const CASES: [&str; 3] = ["update_rgb", "update_state", "plan"];
+
+/// What `fowm-agent bench` times.
+pub struct BenchPlan<'a> {
+    /// Timed runs per case and round (after one warm-up).
+    pub runs: usize,
+    /// Rounds of reference-then-ours per case.
+    pub rounds: usize,
+    /// Names from [`CASES`].
+    pub cases: Vec<&'a str>,
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 { values[n / 2] } else { (values[n / 2 - 1] + values[n / 2]) / 2.0 }
+}
+
+/// One timed case over the rounds: ours, and the reference run just before ours in each round.
+struct Timings {
+    ours: Vec<f64>,
+    reference: Vec<f64>,
+}
+
+impl Timings {
+    /// The table row: medians of ours and of the reference, the median of the rounds' ratios (each
+    /// listed when there are several), and the ratio to the issue's figure.
+    fn row(&self, name: &str, issue: f64) -> String {
+        let ms = median(self.ours.clone());
+        let (reference_ms, speedup, rounds) = if self.reference.is_empty() {
+            ("-".to_owned(), "-".to_owned(), String::new())
+        } else {
+            let ratios: Vec<f64> = self.reference.iter().zip(&self.ours).map(|(r, o)| r / o).collect();
+            let listed = ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" ");
+            let rounds = if ratios.len() > 1 { format!("   (rounds: {listed})") } else { String::new() };
+            (format!("{:.0}", median(self.reference.clone())), format!("{:.2}x", median(ratios)), rounds)
+        };
+        format!("{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {issue:10.0} {:7.2}x{rounds}", issue / ms)
+    }
+}
+
+pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> anyhow::Result<()> {
     crate::runtime::keep_freed_memory();
     let config = Config::default();
+    let runs = plan.runs;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
-    // Each reference case runs just before ours, so that the machine's drift hits both alike.
+    // In each round the reference case runs just before ours, so that the machine's drift hits
+    // both alike.
     let mut about = None;
-    let mut reference_ms = |case: &str| -> anyhow::Result<Option<f64>> {
-        let Some(r) = reference else { return Ok(None) };
-        let (ms, what) = r.measure(case)?;
-        about.get_or_insert(what);
-        Ok(Some(ms))
+    let mut reference_ms = |case: &str, into: &mut Vec<f64>| -> anyhow::Result<()> {
+        if let Some(r) = reference {
+            let (ms, what) = r.measure(case)?;
+            about.get_or_insert(what);
+            into.push(ms);
+        }
+        Ok(())
     };
     println!("{:36} {:>10} {:>12} {:>8} {:>10} {:>8}", "", "ours ms", "reference ms", "speed-up", "issue's ms", "speed-up");
-    let row = |name: &str, ms: f64, measured: Option<f64>, issue: f64| {
-        let (reference_ms, speedup) = match measured {
-            Some(m) => (format!("{m:.0}"), format!("{:.2}x", m / ms)),
-            None => ("-".to_owned(), "-".to_owned()),
+    for &case in &plan.cases {
+        let (name, spec, issue) = match case {
+            "update_rgb" => ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS),
+            "update_state" => ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS),
+            "plan" => ("plan one action", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_PLAN_MS),
+            other => anyhow::bail!("unknown bench case {other:?}; expected one of {CASES:?}"),
         };
-        format!("{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {issue:10.0} {:7.2}x", issue / ms)
-    };
-    let cases = [
-        ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS, "update_rgb"),
-        ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS, "update_state"),
-    ];
-    for (name, spec, issue, case) in cases {
-        let measured = reference_ms(case)?;
-        let layout = Layout {
-            state_dim: spec.state_dim.unwrap_or(0) as usize,
-            rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
-            action_dim: 4,
-        };
-        let buffer = random_buffer(layout, config.horizon, 40, &mut rng);
         let mut learner = learner(&spec, &config, device)?;
-        let ms = time_ms(1, runs, || {
-            let batch = sample_balanced(Some(&buffer), None, config.batch_size, 1.0, 0.4, device, &mut rng).expect("a batch");
-            learner.update(&batch);
-        });
-        println!("{}", row(name, ms, measured, issue));
+        if case != "plan" {
+            let layout = Layout {
+                state_dim: spec.state_dim.unwrap_or(0) as usize,
+                rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
+                action_dim: 4,
+            };
+            let buffer = random_buffer(layout, config.horizon, 40, &mut rng);
+            let mut timings = Timings { ours: Vec::new(), reference: Vec::new() };
+            for _ in 0..plan.rounds {
+                reference_ms(case, &mut timings.reference)?;
+                timings.ours.push(time_ms(1, runs, || {
+                    let batch = sample_balanced(Some(&buffer), None, config.batch_size, 1.0, 0.4, device, &mut rng).expect("a batch");
+                    learner.update(&batch);
+                }));
+            }
+            println!("{}", timings.row(name, issue));
+            continue;
+        }
+        let mut planner = Planner::new(&config, config.uncertainty_cost);
+        let obs = ObsBatch {
+            state: Some(Tensor::zeros([1, 4], (tch::Kind::Float, device))),
+            rgb: Some(Tensor::zeros([1, 3, 84, 84], (tch::Kind::Uint8, device))),
+        };
+        let bf16 = learner.model.copy_in(tch::Kind::BFloat16)?;
+        let mut reference = Vec::new();
+        let (mut fp32_ms, mut bf16_ms) = (Vec::new(), Vec::new());
+        for _ in 0..plan.rounds {
+            reference_ms(case, &mut reference)?;
+            for (model, into) in [(&learner.model, &mut fp32_ms), (&bf16, &mut bf16_ms)] {
+                into.push(time_ms(1, runs, || {
+                    planner.plan(model, &obs, true, &mut rng);
+                }));
+            }
+        }
+        let gflop = planner_flops(&config, 4) / 1e9;
+        for (precision, ours) in [("fp32", fp32_ms), ("bf16", bf16_ms)] {
+            let timings = Timings { ours, reference: reference.clone() };
+            println!("{}", timings.row(&format!("{name}, {precision}"), issue));
+            println!(
+                "{:36} ({gflop:.1} GFLOP per action: {:.1} GFLOP/s; reference {})",
+                "",
+                gflop / (median(timings.ours.clone()) / 1e3),
+                if reference.is_empty() { "-".to_owned() } else { format!("{:.1}", gflop / (median(reference.clone()) / 1e3)) }
+            );
+        }
+        println!("(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)", config.num_samples, config.policy_samples(), config.iterations, config.horizon);
     }
-    let spec = ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) };
-    let learner = learner(&spec, &config, device)?;
-    let mut planner = Planner::new(&config, config.uncertainty_cost);
-    let obs = ObsBatch {
-        state: Some(Tensor::zeros([1, 4], (tch::Kind::Float, device))),
-        rgb: Some(Tensor::zeros([1, 3, 84, 84], (tch::Kind::Uint8, device))),
-    };
-    let gflop = planner_flops(&config, 4) / 1e9;
-    let bf16 = learner.model.copy_in(tch::Kind::BFloat16)?;
-    let mut plan_reference = None;
-    for (precision, model) in [("fp32", &learner.model), ("bf16", &bf16)] {
-        let ms = time_ms(1, runs, || {
-            planner.plan(model, &obs, true, &mut rng);
-        });
-        let measured = if precision == "fp32" { reference_ms("plan")? } else { plan_reference };
-        plan_reference = measured;
-        println!(
-            "{}   ({gflop:.1} GFLOP per action: {:.1} GFLOP/s; reference {})",
-            row(&format!("plan one action, {precision}"), ms, measured, REFERENCE_PLAN_MS),
-            gflop / (ms / 1e3),
-            measured.map_or("-".to_owned(), |m| format!("{:.1}", gflop / (m / 1e3)))
-        );
-    }
-    println!("(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)", config.num_samples, config.policy_samples(), config.iterations, config.horizon);
     if let Some(about) = about {
-        println!("(reference: scripts/bench_reference.py, {about}, each case run just before ours)");
+        println!("(reference: scripts/bench_reference.py, {about}; in each of {} round(s) it ran just before ours)", plan.rounds);
     }
     Ok(())
 }

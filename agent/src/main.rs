@@ -42,6 +42,12 @@ enum Command {
         /// Skip the reference run (the figures are still printed)
         #[arg(long)]
         no_reference: bool,
+        /// What to time: update_rgb, update_state, plan (repeatable) [default: all]
+        #[arg(long, value_name = "CASE", value_parser = ["update_rgb", "update_state", "plan"])]
+        case: Vec<String>,
+        /// Rounds of reference-then-ours per case; the ratio printed is the median of the rounds'
+        #[arg(long, default_value_t = 1)]
+        rounds: usize,
     },
 }
 
@@ -215,9 +221,11 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
         Command::Collect(args) => run_collect(args)?,
         Command::Train(args) => run_train(args)?,
         Command::Eval(args) => run_eval(args)?,
-        Command::Bench { device, runs, reference_python, no_reference } => {
+        Command::Bench { device, runs, reference_python, no_reference, case, rounds } => {
             let reference = if no_reference { None } else { Some(fowm_agent::bench::Reference::locate(reference_python, runs.max(1))?) };
-            fowm_agent::bench::run(fowm_agent::trainer::device(&device)?, runs.max(1), reference.as_ref())?
+            let cases: Vec<&str> = if case.is_empty() { fowm_agent::bench::CASES.to_vec() } else { case.iter().map(String::as_str).collect() };
+            let plan = fowm_agent::bench::BenchPlan { runs: runs.max(1), rounds: rounds.max(1), cases };
+            fowm_agent::bench::run(fowm_agent::trainer::device(&device)?, &plan, reference.as_ref())?
         }
         Command::Dataset(DatasetCommand::Check { path }) => {
             let problems = check(&path);
