@@ -1,7 +1,7 @@
 //! fowm-agent: offline-to-online learning of TD-MPC world models (FOWM, TD-MPC, IQL).
 //!
 //! - [`config`]: every hyperparameter, the paper's defaults, presets and overrides;
-//! - [`nets`], [`model`]: the networks and TOLD, the world model;
+//! - [`nets`], [`model`]: the networks and TOLD, the world model; [`fused`]: one-pass Mish;
 //! - [`planner`]: MPPI with the ensemble-uncertainty penalty;
 //! - [`learner`]: the FOWM, TD-MPC and IQL updates; [`adam`]: their optimiser;
 //! - [`replay`]: prioritised sequence replay and balanced offline/online batches;
@@ -15,6 +15,7 @@ pub mod bench;
 pub mod collect;
 pub mod config;
 pub mod dataset;
+pub mod fused;
 pub mod learner;
 pub mod model;
 pub mod nets;

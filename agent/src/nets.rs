@@ -5,15 +5,16 @@
 use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
 
-/// Mish, x · tanh(softplus(x)), composed of elementwise ops that libtorch vectorises (its fused
-/// CPU kernel is about 3× slower forward and 1.7× slower forward + backward on these shapes).
-/// The exponent is clamped at 20, beyond which tanh(softplus(x)) is 1 in float32, so that large
-/// inputs give no infinities (and no NaN gradients).
-///
-/// In bfloat16 (the planner's copy of the model), where libtorch's CPU transcendentals are slow,
-/// it uses the identity tanh(ln(1 + e^x)) = n / (n + 2) with n = e^x (e^x + 2): one exp instead of
-/// three transcendentals, about 1.5× faster, the same function.
+/// Mish, x · tanh(softplus(x)). On the CPU it is the one-pass kernel of [`crate::fused`];
+/// elsewhere it is composed of elementwise ops (libtorch's own fused kernel is slower). The
+/// exponent is clamped at 20, beyond which tanh(softplus(x)) is 1 in float32, so that large inputs
+/// give no infinities (and no NaN gradients). In bfloat16 it uses the identity
+/// tanh(ln(1 + e^x)) = n / (n + 2) with n = e^x (e^x + 2): one exp instead of three
+/// transcendentals, the same function.
 pub fn mish(x: &Tensor) -> Tensor {
+    if let Some(y) = crate::fused::mish(x) {
+        return y;
+    }
     let e = x.clamp_max(20.0).exp();
     if x.kind() == Kind::BFloat16 {
         let n = &e * (&e + 2.0);

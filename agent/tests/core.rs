@@ -206,14 +206,14 @@ fn chosen_q_heads_are_those_of_the_whole_ensemble() {
     let a = Tensor::rand([64, 4], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
     let all = model.q_all(&z, &a);
     close(&values(&model.q_heads(&z, &a, &[3, 1])), &values(&Tensor::stack(&[all.get(3), all.get(1)], 0)));
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    // q_min draws its pair as random_pair does: the same draws from the same seed.
+    let (mut rng, mut same_draws) = (ChaCha8Rng::seed_from_u64(1), ChaCha8Rng::seed_from_u64(1));
     let mut pairs = std::collections::BTreeSet::new();
     for _ in 0..100 {
-        let q = values(&model.q_min(&z, &a, &mut rng));
-        let pair = (0..5)
-            .flat_map(|i| (0..5).map(move |j| (i, j)))
-            .find(|&(i, j)| i < j && values(&all.get(i).min_other(&all.get(j))).iter().zip(&q).all(|(x, y)| (x - y).abs() < 1e-5));
-        pairs.insert(pair.expect("the estimate is the min of two distinct heads"));
+        let [i, j] = fowm_agent::model::random_pair(5, &mut same_draws);
+        assert_ne!(i, j);
+        close(&values(&model.q_min(&z, &a, &mut rng)), &values(&all.get(i).min_other(&all.get(j))));
+        pairs.insert((i.min(j), i.max(j)));
     }
     assert_eq!(pairs.len(), 10, "every pair of heads gets chosen");
 }
@@ -233,6 +233,38 @@ fn mish_matches_libtorchs_and_stays_finite() {
     for (b, r) in values(&bf16).iter().zip(values(&reference)) {
         assert!((b - r).abs() <= 0.01 * r.abs().max(1.0), "bf16 mish {b} vs {r}");
     }
+}
+
+#[test]
+fn one_pass_mish_and_its_gradient_match_libtorch_everywhere() {
+    // 200 001 points over [−100, 100].
+    let x = Tensor::linspace(-100.0, 100.0, 200_001, (Kind::Float, Device::Cpu)).set_requires_grad(true);
+    let ours = fowm_agent::fused::mish(&x).unwrap();
+    ours.sum(Kind::Float).backward();
+    let (ours, our_grad) = (values(&ours), values(&x.grad()));
+    let exact = x.detach().to_kind(Kind::Double).set_requires_grad(true);
+    let reference = exact.mish();
+    reference.sum(Kind::Double).backward();
+    let (reference, reference_grad) = (values(&reference), values(&exact.grad()));
+    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(a, b)| (a - b).abs() / b.abs().max(1.0)).fold(0f32, f32::max);
+    assert!(worst(&ours, &reference) < 2e-6, "mish is off by {} (relative)", worst(&ours, &reference));
+    assert!(worst(&our_grad, &reference_grad) < 2e-6, "mish' is off by {} (relative)", worst(&our_grad, &reference_grad));
+    // Without gradients, the same values; a small tensor agrees with a large one.
+    let plain = values(&tch::no_grad(|| fowm_agent::fused::mish(&x).unwrap()));
+    assert!(worst(&plain, &reference) < 2e-6);
+    let few = values(&fowm_agent::fused::mish(&x.detach().narrow(0, 150_000, 100)).unwrap());
+    assert_eq!(few, plain[150_000..150_100].to_vec());
+    let extremes = Tensor::from_slice(&[f32::MAX, -f32::MAX, 1e30, -1e30]).set_requires_grad(true);
+    let y = fowm_agent::fused::mish(&extremes).unwrap();
+    y.sum(Kind::Float).backward();
+    assert_eq!(values(&y)[2..], [1e30, -0.0]);
+    assert!(values(&extremes.grad()).iter().all(|g| g.is_finite()), "{:?}", values(&extremes.grad()));
+    // bfloat16: the float32 result rounded to nearest even, as libtorch rounds.
+    let half = x.detach().to_kind(Kind::BFloat16);
+    let via_float = fowm_agent::fused::mish(&half.to_kind(Kind::Float)).unwrap().to_kind(Kind::BFloat16);
+    assert!(fowm_agent::fused::mish(&half).unwrap().equal(&via_float));
+    assert!(fowm_agent::fused::mish(&half.set_requires_grad(true)).is_none(), "bfloat16 with gradients is left to libtorch");
+    assert_eq!(fowm_agent::fused::mish(&Tensor::zeros([0, 3], (Kind::Float, Device::Cpu))).unwrap().size(), [0, 3]);
 }
 
 #[test]
