@@ -1,12 +1,15 @@
 //! Adam (β₁ 0.9, β₂ 0.999) with global gradient-norm clipping, whose state (moments and step) can be
 //! saved in checkpoints and restored.
 
-use tch::Tensor;
+use crate::fused;
+use tch::{Kind, Tensor};
 
 pub struct Adam {
     params: Vec<(String, Tensor)>,
     first: Vec<Tensor>,
     second: Vec<Tensor>,
+    /// Each parameter's change in a step, for the one-pass CPU kernel.
+    deltas: Vec<Tensor>,
     steps: i64,
     pub lr: f64,
 }
@@ -18,7 +21,7 @@ const EPSILON: f64 = 1e-8;
 impl Adam {
     pub fn new(params: Vec<(String, Tensor)>, lr: f64) -> Self {
         let zeros = |p: &Vec<(String, Tensor)>| p.iter().map(|(_, t)| t.zeros_like()).collect();
-        Self { first: zeros(&params), second: zeros(&params), params, steps: 0, lr }
+        Self { first: zeros(&params), second: zeros(&params), deltas: zeros(&params), params, steps: 0, lr }
     }
 
     pub fn zero_grad(&mut self) {
@@ -28,18 +31,40 @@ impl Adam {
     }
 
     /// Clips the gradients to total norm `max_norm`, takes one Adam step and returns the norm
-    /// before clipping.
+    /// before clipping. Float32 CPU parameters take one pass of [`fused::adam_step`] (moments and
+    /// change) and one subtraction each; others take libtorch's elementwise ops.
     pub fn step(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
             let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).collect();
-            let defined: Vec<&Tensor> = grads.iter().filter(|g| g.defined()).collect();
-            let norm = defined.iter().map(|g| g.square().sum(tch::Kind::Float).double_value(&[])).sum::<f64>().sqrt();
+            let squares = |g: &Tensor| fused::floats(g).map_or_else(|| g.square().sum(Kind::Double).double_value(&[]), fused::sum_of_squares);
+            let norm = grads.iter().filter(|g| g.defined()).map(squares).sum::<f64>().sqrt();
             let scale = if norm > max_norm { max_norm / (norm + 1e-6) } else { 1.0 };
             self.steps += 1;
             let correction1 = 1.0 - BETA1.powi(self.steps as i32);
             let correction2 = 1.0 - BETA2.powi(self.steps as i32);
+            let constants = fused::AdamStep {
+                scale: scale as f32,
+                beta1: BETA1 as f32,
+                beta2: BETA2 as f32,
+                correction1: correction1 as f32,
+                correction2: correction2 as f32,
+                lr: self.lr as f32,
+                epsilon: EPSILON as f32,
+            };
             for (i, grad) in grads.iter().enumerate() {
                 if !grad.defined() {
+                    continue;
+                }
+                let mut param = self.params[i].1.shallow_clone();
+                // SAFETY: the moments and deltas are this optimiser's own tensors; checkpoints read
+                // them only between steps.
+                let fused_step = unsafe {
+                    (fused::floats(grad), fused::floats_mut(&self.first[i]), fused::floats_mut(&self.second[i]), fused::floats_mut(&self.deltas[i]))
+                };
+                if let (Some(g), Some(m), Some(v), Some(delta)) = fused_step {
+                    fused::adam_step(g, m, v, delta, constants);
+                    // A libtorch subtraction, so that autograd sees the parameter change.
+                    param -= &self.deltas[i];
                     continue;
                 }
                 let grad = grad * scale;
@@ -47,9 +72,7 @@ impl Adam {
                 self.first[i] += &grad * (1.0 - BETA1);
                 self.second[i] *= BETA2;
                 self.second[i] += grad.square() * (1.0 - BETA2);
-                let update = (&self.first[i] / correction1) / ((&self.second[i] / correction2).sqrt() + EPSILON) * self.lr;
-                let mut param = self.params[i].1.shallow_clone();
-                param -= update;
+                param -= (&self.first[i] / correction1) / ((&self.second[i] / correction2).sqrt() + EPSILON) * self.lr;
             }
             norm
         })

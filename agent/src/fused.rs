@@ -1,4 +1,5 @@
-//! Mish for CPU tensors in one pass over memory, with its derivative in the same pass.
+//! One-pass CPU kernels for elementwise work that libtorch spreads over many passes: Mish with
+//! its derivative, and the Adam step ([`adam_step`], [`sum_of_squares`] for the gradient norm).
 //!
 //! libtorch composes Mish of several elementwise kernels (or runs a slower fused one), each a full
 //! pass over the activations, and its backward of as many again. Here one vectorised loop reads x
@@ -85,27 +86,82 @@ fn exp_clamped(x: f32) -> f32 {
     if underflow { 0.0 } else { e }
 }
 
-#[inline(always)]
-fn mish_values_portable(xs: &[f32], ys: &mut [f32]) {
-    for (y, &x) in ys.iter_mut().zip(xs) {
-        let e = exp_clamped(x);
-        let n = e * (e + 2.0);
-        *y = x * (n / (n + 2.0));
+/// The elements of a contiguous float32 CPU tensor (`None` for any other).
+pub(crate) fn floats(t: &Tensor) -> Option<&[f32]> {
+    let plain = t.defined() && t.kind() == Kind::Float && t.device() == Device::Cpu && t.is_contiguous() && t.numel() > 0;
+    // SAFETY: checked above: numel() contiguous float32 values in CPU memory, kept alive by `t`.
+    plain.then(|| unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, t.numel()) })
+}
+
+/// The elements of a contiguous float32 CPU tensor, writable (`None` for any other).
+///
+/// # Safety
+/// Nothing else may read or write the tensor's data while the slice lives.
+pub(crate) unsafe fn floats_mut(t: &Tensor) -> Option<&mut [f32]> {
+    // SAFETY: as in `floats`; the caller guarantees exclusive access.
+    floats(t).map(|xs| unsafe { std::slice::from_raw_parts_mut(xs.as_ptr() as *mut f32, xs.len()) })
+}
+
+/// Defines `fn NAME(ARGS)` running the loop BODY, compiled for AVX-512 (and chosen at run time)
+/// where the CPU has it, else for the baseline target: the loops are written so that they vectorise.
+macro_rules! kernel {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
+        $(#[$doc])*
+        pub(crate) fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn portable($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f")]
+            unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
+                portable($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F.
+                return unsafe { avx512($($arg),*) };
+            }
+            portable($($arg),*)
+        }
+    };
+}
+
+kernel! {
+    /// mish(x) into `ys`.
+    fn mish_values(xs: &[f32], ys: &mut [f32]) {
+        for (y, &x) in ys.iter_mut().zip(xs) {
+            let e = exp_clamped(x);
+            let n = e * (e + 2.0);
+            *y = x * (n / (n + 2.0));
+        }
     }
 }
 
-#[inline(always)]
-fn mish_with_slope_portable(xs: &[f32], cs: &mut [f32], ds: &mut [f32]) {
-    for ((c, d), &x) in cs.iter_mut().zip(ds.iter_mut()).zip(xs) {
-        let e = exp_clamped(x);
-        let n = e * (e + 2.0);
-        let m = n + 2.0;
-        let t = n / m;
-        // The second term is below 1e-15 outside [−87, 20]: x is clamped there so that it
-        // cannot overflow.
-        let slope = t + x.clamp(-87.0, 20.0) * (4.0 * e * (e + 1.0) / (m * m));
-        *d = slope;
-        *c = x * t - x * slope;
+kernel! {
+    /// mish(x) − x·mish′(x) into `cs` and mish′(x) into `ds`.
+    fn mish_with_slope(xs: &[f32], cs: &mut [f32], ds: &mut [f32]) {
+        for ((c, d), &x) in cs.iter_mut().zip(ds.iter_mut()).zip(xs) {
+            let e = exp_clamped(x);
+            let n = e * (e + 2.0);
+            let m = n + 2.0;
+            let t = n / m;
+            // The second term is below 1e-15 outside [−87, 20]: x is clamped there so that it
+            // cannot overflow.
+            let slope = t + x.clamp(-87.0, 20.0) * (4.0 * e * (e + 1.0) / (m * m));
+            *d = slope;
+            *c = x * t - x * slope;
+        }
+    }
+}
+
+kernel! {
+    /// mish(x) into `ys`, both bfloat16 bits.
+    fn mish_bf16(xs: &[u16], ys: &mut [u16]) {
+        for (y, &x) in ys.iter_mut().zip(xs) {
+            let x = from_bf16(x);
+            let e = exp_clamped(x);
+            let n = e * (e + 2.0);
+            *y = to_bf16(x * (n / (n + 2.0)));
+        }
     }
 }
 
@@ -123,60 +179,44 @@ fn to_bf16(x: f32) -> u16 {
     if x.is_nan() { 0x7FC0 } else { rounded }
 }
 
-#[inline(always)]
-fn mish_bf16_portable(xs: &[u16], ys: &mut [u16]) {
-    for (y, &x) in ys.iter_mut().zip(xs) {
-        let x = from_bf16(x);
-        let e = exp_clamped(x);
-        let n = e * (e + 2.0);
-        *y = to_bf16(x * (n / (n + 2.0)));
+/// The constants of one Adam step.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct AdamStep {
+    /// The gradients' clipping factor.
+    pub scale: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    /// The bias corrections 1 − β₁ᵗ and 1 − β₂ᵗ.
+    pub correction1: f32,
+    pub correction2: f32,
+    pub lr: f32,
+    pub epsilon: f32,
+}
+
+kernel! {
+    /// Σ x², accumulated in float64 (sixteen running sums, so that it vectorises).
+    fn sum_of_squares(xs: &[f32]) -> f64 {
+        let mut sums = [0f64; 16];
+        let chunks = xs.chunks_exact(16);
+        let rest: f64 = chunks.remainder().iter().map(|&x| x as f64 * x as f64).sum();
+        for chunk in chunks {
+            for (sum, &x) in sums.iter_mut().zip(chunk) {
+                *sum += x as f64 * x as f64;
+            }
+        }
+        sums.iter().sum::<f64>() + rest
     }
 }
 
-/// mish(x) into `ys`, both bfloat16 bits.
-fn mish_bf16(xs: &[u16], ys: &mut [u16]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F.
-        return unsafe { mish_bf16_avx512(xs, ys) };
+kernel! {
+    /// One Adam step of the moments `first` and `second` from `grads` (clipped by `k.scale`); the
+    /// parameters' change goes to `deltas`, to be subtracted by the caller.
+    fn adam_step(grads: &[f32], first: &mut [f32], second: &mut [f32], deltas: &mut [f32], k: AdamStep) {
+        for (((&g, m), v), delta) in grads.iter().zip(first.iter_mut()).zip(second.iter_mut()).zip(deltas.iter_mut()) {
+            let g = g * k.scale;
+            *m = k.beta1 * *m + (1.0 - k.beta1) * g;
+            *v = k.beta2 * *v + (1.0 - k.beta2) * g * g;
+            *delta = k.lr * (*m / k.correction1) / ((*v / k.correction2).sqrt() + k.epsilon);
+        }
     }
-    mish_bf16_portable(xs, ys)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn mish_bf16_avx512(xs: &[u16], ys: &mut [u16]) {
-    mish_bf16_portable(xs, ys)
-}
-
-/// mish(x) into `ys`.
-fn mish_values(xs: &[f32], ys: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F.
-        return unsafe { mish_values_avx512(xs, ys) };
-    }
-    mish_values_portable(xs, ys)
-}
-
-/// mish(x) − x·mish′(x) into `c` and mish′(x) into `d`.
-fn mish_with_slope(xs: &[f32], cs: &mut [f32], ds: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F.
-        return unsafe { mish_with_slope_avx512(xs, cs, ds) };
-    }
-    mish_with_slope_portable(xs, cs, ds)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn mish_values_avx512(xs: &[f32], ys: &mut [f32]) {
-    mish_values_portable(xs, ys)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn mish_with_slope_avx512(xs: &[f32], cs: &mut [f32], ds: &mut [f32]) {
-    mish_with_slope_portable(xs, cs, ds)
 }

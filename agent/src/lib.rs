@@ -1,7 +1,7 @@
 //! fowm-agent: offline-to-online learning of TD-MPC world models (FOWM, TD-MPC, IQL).
 //!
 //! - [`config`]: every hyperparameter, the paper's defaults, presets and overrides;
-//! - [`nets`], [`model`]: the networks and TOLD, the world model; [`fused`]: one-pass Mish;
+//! - [`nets`], [`model`]: the networks and TOLD, the world model; [`fused`]: one-pass Mish and Adam;
 //! - [`planner`]: MPPI with the ensemble-uncertainty penalty;
 //! - [`learner`]: the FOWM, TD-MPC and IQL updates; [`adam`]: their optimiser;
 //! - [`replay`]: prioritised sequence replay and balanced offline/online batches;

@@ -302,3 +302,44 @@ fn autocast_matches_float32_to_bfloat16_precision_and_trains_float32_weights() {
     assert!(grads.iter().any(|&g| g), "no gradient reached the weights");
     assert!(kinds.iter().all(|&k| k == Kind::Float));
 }
+
+#[test]
+fn adam_steps_as_the_formula_on_both_paths() {
+    // Contiguous float32 takes the one-pass kernel; a transposed (strided) parameter the
+    // libtorch ops. Both must follow Adam with clipping, computed here in float64.
+    let start = [0.5f64, -1.0, 2.0, 0.25, -0.75, 1.5];
+    let grads = [[3.0f64, -4.0, 0.5, 1.0, -2.0, 0.0], [0.1, 0.2, -0.3, 0.4, -0.5, 0.6], [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0]];
+    let (lr, max_norm) = (0.01, 2.0);
+    let mut expected = start.to_vec();
+    let (mut m, mut v) = (vec![0.0; 6], vec![0.0; 6]);
+    for (t, g) in grads.iter().enumerate() {
+        let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let scale = if norm > max_norm { max_norm / (norm + 1e-6) } else { 1.0 };
+        let step = t as i32 + 1;
+        for j in 0..6 {
+            let g = g[j] * scale;
+            m[j] = 0.9 * m[j] + 0.1 * g;
+            v[j] = 0.999 * v[j] + 0.001 * g * g;
+            expected[j] -= lr * (m[j] / (1.0 - 0.9f64.powi(step))) / ((v[j] / (1.0 - 0.999f64.powi(step))).sqrt() + 1e-8);
+        }
+    }
+    let floats = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<_>>();
+    for strided in [false, true] {
+        // Strided: the transposed view of [3, 2] storage; element (i, j) is start[2j + i].
+        let storage = |x: &[f64]| Tensor::from_slice(&floats(x)).reshape([3, 2]);
+        let param = if strided { storage(&start).tr() } else { storage(&start) }.set_requires_grad(true);
+        assert_eq!(param.is_contiguous(), !strided);
+        let mut adam = fowm_agent::adam::Adam::new(vec![("p".into(), param.shallow_clone())], lr);
+        for g in &grads {
+            adam.zero_grad();
+            let g_tensor = if strided { storage(g).tr() } else { storage(g) };
+            (&param * &g_tensor).sum(Kind::Float).backward();
+            let norm = adam.step(max_norm);
+            assert!((norm - g.iter().map(|x| x * x).sum::<f64>().sqrt()).abs() < 1e-5, "{norm}");
+        }
+        let got = values(&if strided { param.tr() } else { param.shallow_clone() });
+        let want = floats(&expected);
+        close(&got, &want);
+    }
+}
+
