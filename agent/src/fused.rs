@@ -6,13 +6,15 @@
 //! and writes, when gradients are needed, d = mish′(x) and c = mish(x) − x·d; the result is
 //! `c + x·d` (one `addcmul`, whose value is mish(x) to float32 rounding and whose gradient is
 //! exactly `d`), so the backward is one multiply. Without gradients the loop writes mish(x) alone.
-//! The loop runs on the calling thread: a second thread would compete with libtorch's OpenMP
-//! workers, which spin between operations (measured slower on 2 cores).
+//! Large loops are split over libtorch's own OpenMP threads ([`parallel_for`]): threads of our
+//! own would compete with its workers, which spin between operations (measured slower on 2 cores).
 //!
 //! With n = eˣ(eˣ + 2): tanh(softplus(x)) = n / (n + 2), and
 //! mish′(x) = tanh(softplus(x)) + 4·x·eˣ(eˣ + 1) / (n + 2)²; eˣ is clamped at e²⁰ (beyond which
 //! mish(x) = x and mish′(x) = 1 in float32) and taken as 0 below e⁻⁸⁷, so that nothing overflows.
 
+use std::ffi::{c_int, c_uint, c_void};
+use std::ops::Range;
 use tch::{Device, Kind, Tensor};
 
 /// Mish of `x` (see the module's doc), or `None` for tensors this does not handle (other devices
@@ -40,7 +42,9 @@ pub fn mish(x: &Tensor) -> Option<Tensor> {
                 std::slice::from_raw_parts_mut(y.data_ptr() as *mut u16, input.numel()),
             )
         };
-        mish_bf16(xs, ys);
+        let ys = Shared::new(ys);
+        // SAFETY: the parts' ranges are disjoint.
+        parallel_for(xs.len(), &|r| mish_bf16(&xs[r.clone()], unsafe { ys.part(r) }));
         return Some(y);
     }
     // SAFETY: `input` is a contiguous float32 CPU tensor of numel() elements, alive for this
@@ -48,13 +52,17 @@ pub fn mish(x: &Tensor) -> Option<Tensor> {
     let xs = unsafe { std::slice::from_raw_parts(input.data_ptr() as *const f32, input.numel()) };
     let ys = unsafe { std::slice::from_raw_parts_mut(y.data_ptr() as *mut f32, xs.len()) };
     if !track {
-        mish_values(xs, ys);
+        let ys = Shared::new(ys);
+        // SAFETY: the parts' ranges are disjoint.
+        parallel_for(xs.len(), &|r| mish_values(&xs[r.clone()], unsafe { ys.part(r) }));
         return Some(y);
     }
     let slope = input.empty_like();
     // SAFETY: as above.
     let ds = unsafe { std::slice::from_raw_parts_mut(slope.data_ptr() as *mut f32, xs.len()) };
-    mish_with_slope(xs, ys, ds);
+    let (cs, ds) = (Shared::new(ys), Shared::new(ds));
+    // SAFETY: the parts' ranges are disjoint.
+    parallel_for(xs.len(), &|r| unsafe { mish_with_slope(&xs[r.clone()], cs.part(r.clone()), ds.part(r)) });
     // `y` holds the offset c = mish(x) − x·d.
     Some(y.addcmul(&x, &slope))
 }
@@ -84,6 +92,92 @@ fn exp_clamped(x: f32) -> f32 {
     let biased = (k + (8_388_608.0 + 127.0)).to_bits() - 0x4B00_0000;
     let e = p * f32::from_bits(biased << 23);
     if underflow { 0.0 } else { e }
+}
+
+/// Loops shorter than this run on the calling thread alone (libtorch's grain size).
+const PARALLEL_MIN: usize = 32_768;
+
+/// libtorch's OpenMP runtime (libgomp), looked up in the process: `None` if it has none.
+struct OpenMp {
+    parallel: unsafe extern "C" fn(extern "C" fn(*mut c_void), *mut c_void, c_uint, c_uint),
+    thread_num: unsafe extern "C" fn() -> c_int,
+    num_threads: unsafe extern "C" fn() -> c_int,
+}
+
+fn openmp() -> Option<&'static OpenMp> {
+    static RUNTIME: std::sync::OnceLock<Option<OpenMp>> = std::sync::OnceLock::new();
+    RUNTIME
+        .get_or_init(|| {
+            // SAFETY: dlsym only looks names up; each found symbol is libgomp's function of that
+            // name, whose C signature the field's type states.
+            unsafe {
+                let find = |name: &std::ffi::CStr| libc::dlsym(libc::RTLD_DEFAULT, name.as_ptr());
+                let (parallel, thread_num, num_threads) = (find(c"GOMP_parallel"), find(c"omp_get_thread_num"), find(c"omp_get_num_threads"));
+                (!parallel.is_null() && !thread_num.is_null() && !num_threads.is_null()).then(|| OpenMp {
+                    parallel: std::mem::transmute::<*mut c_void, unsafe extern "C" fn(extern "C" fn(*mut c_void), *mut c_void, c_uint, c_uint)>(parallel),
+                    thread_num: std::mem::transmute::<*mut c_void, unsafe extern "C" fn() -> c_int>(thread_num),
+                    num_threads: std::mem::transmute::<*mut c_void, unsafe extern "C" fn() -> c_int>(num_threads),
+                })
+            }
+        })
+        .as_ref()
+}
+
+/// One parallel loop: its length and body, shared by the OpenMP threads.
+struct Loop<'a> {
+    len: usize,
+    body: &'a (dyn Fn(Range<usize>) + Sync),
+    openmp: &'static OpenMp,
+}
+
+/// Each OpenMP thread's part of a [`Loop`]: equal ranges, multiples of 16 elements.
+extern "C" fn run_part(data: *mut c_void) {
+    // SAFETY: `data` is the `Loop` that `parallel_for` keeps alive until every thread returns.
+    let job = unsafe { &*(data as *const Loop) };
+    // SAFETY: called inside the parallel region, as OpenMP allows.
+    let (thread, threads) = unsafe { ((job.openmp.thread_num)() as usize, ((job.openmp.num_threads)() as usize).max(1)) };
+    let part = job.len.div_ceil(threads).next_multiple_of(16);
+    let start = (thread * part).min(job.len);
+    let end = (start + part).min(job.len);
+    if start < end {
+        (job.body)(start..end);
+    }
+}
+
+/// Runs `body` over `0..len` in disjoint parts, on libtorch's OpenMP threads (the calling thread
+/// among them) when the loop is long, else on the calling thread.
+fn parallel_for(len: usize, body: &(dyn Fn(Range<usize>) + Sync)) {
+    let threads = tch::get_num_threads().max(1) as c_uint;
+    match openmp() {
+        Some(openmp) if len >= PARALLEL_MIN && threads > 1 => {
+            let job = Loop { len, body, openmp };
+            // SAFETY: GOMP_parallel runs run_part on `threads` threads and returns when all have
+            // finished, so `job` outlives every use.
+            unsafe { (openmp.parallel)(run_part, &job as *const Loop as *mut c_void, threads, 0) };
+        }
+        _ => body(0..len),
+    }
+}
+
+/// A mutable slice that the parts of one parallel loop write disjoint ranges of.
+struct Shared<T>(*mut T, usize);
+
+// SAFETY: parts only touch disjoint ranges (the `part` contract).
+unsafe impl<T: Send> Sync for Shared<T> {}
+
+impl<T> Shared<T> {
+    fn new(slice: &mut [T]) -> Self {
+        Self(slice.as_mut_ptr(), slice.len())
+    }
+
+    /// # Safety
+    /// Ranges used at the same time must be disjoint, and the slice `new` took must outlive them.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn part(&self, range: Range<usize>) -> &mut [T] {
+        assert!(range.start <= range.end && range.end <= self.1, "part {range:?} of {}", self.1);
+        // SAFETY: in bounds (checked), disjoint from other live parts (the caller's contract).
+        unsafe { std::slice::from_raw_parts_mut(self.0.add(range.start), range.len()) }
+    }
 }
 
 /// The elements of a contiguous float32 CPU tensor (`None` for any other).
@@ -208,10 +302,18 @@ kernel! {
     }
 }
 
+/// One Adam step of the moments `first` and `second` from `grads` (clipped by `k.scale`); the
+/// parameters' change goes to `deltas`, to be subtracted by the caller. All four are equally long.
+pub(crate) fn adam_step(grads: &[f32], first: &mut [f32], second: &mut [f32], deltas: &mut [f32], k: AdamStep) {
+    assert!(first.len() == grads.len() && second.len() == grads.len() && deltas.len() == grads.len(), "adam_step: slices of unequal length");
+    let (first, second, deltas) = (Shared::new(first), Shared::new(second), Shared::new(deltas));
+    // SAFETY: the parts' ranges are disjoint.
+    parallel_for(grads.len(), &|r| unsafe { adam_step_part(&grads[r.clone()], first.part(r.clone()), second.part(r.clone()), deltas.part(r), k) });
+}
+
 kernel! {
-    /// One Adam step of the moments `first` and `second` from `grads` (clipped by `k.scale`); the
-    /// parameters' change goes to `deltas`, to be subtracted by the caller.
-    fn adam_step(grads: &[f32], first: &mut [f32], second: &mut [f32], deltas: &mut [f32], k: AdamStep) {
+    /// [`adam_step`] of one part.
+    fn adam_step_part(grads: &[f32], first: &mut [f32], second: &mut [f32], deltas: &mut [f32], k: AdamStep) {
         for (((&g, m), v), delta) in grads.iter().zip(first.iter_mut()).zip(second.iter_mut()).zip(deltas.iter_mut()) {
             let g = g * k.scale;
             *m = k.beta1 * *m + (1.0 - k.beta1) * g;
