@@ -47,10 +47,9 @@ pub fn mish(x: &Tensor) -> Option<Tensor> {
         parallel_for(xs.len(), &|r| mish_bf16(&xs[r.clone()], unsafe { ys.part(r) }));
         return Some(y);
     }
-    // SAFETY: `input` is a contiguous float32 CPU tensor of numel() elements, alive for this
-    // function; `y` (and `slope` below) are freshly allocated alike, distinct from it.
-    let xs = unsafe { std::slice::from_raw_parts(input.data_ptr() as *const f32, input.numel()) };
-    let ys = unsafe { std::slice::from_raw_parts_mut(y.data_ptr() as *mut f32, xs.len()) };
+    let xs = floats(&input).expect("a contiguous float32 CPU tensor");
+    // SAFETY: `y` (and `slope` below) are freshly allocated here; nothing else sees them yet.
+    let ys = unsafe { floats_mut(&y) }.expect("a contiguous float32 CPU tensor");
     if !track {
         let ys = Shared::new(ys);
         // SAFETY: the parts' ranges are disjoint.
@@ -59,7 +58,7 @@ pub fn mish(x: &Tensor) -> Option<Tensor> {
     }
     let slope = input.empty_like();
     // SAFETY: as above.
-    let ds = unsafe { std::slice::from_raw_parts_mut(slope.data_ptr() as *mut f32, xs.len()) };
+    let ds = unsafe { floats_mut(&slope) }.expect("a contiguous float32 CPU tensor");
     let (cs, ds) = (Shared::new(ys), Shared::new(ds));
     // SAFETY: the parts' ranges are disjoint.
     parallel_for(xs.len(), &|r| unsafe { mish_with_slope(&xs[r.clone()], cs.part(r.clone()), ds.part(r)) });
