@@ -28,8 +28,11 @@ pub fn mish(x: &Tensor) -> Option<Tensor> {
     let x = x.contiguous();
     // A view requires gradients exactly when x does and gradient mode is on.
     let track = x.view([-1]).requires_grad();
-    if x.numel() == 0 || (track && x.kind() == Kind::BFloat16) {
-        return (x.numel() == 0).then(|| x.detach());
+    if x.numel() == 0 {
+        return Some(x.detach());
+    }
+    if track && x.kind() == Kind::BFloat16 {
+        return None;
     }
     let input = x.detach();
     let y = input.empty_like();

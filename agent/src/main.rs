@@ -43,7 +43,7 @@ enum Command {
         #[arg(long)]
         no_reference: bool,
         /// What to time: update_rgb, update_state, plan (repeatable) [default: all]
-        #[arg(long, value_name = "CASE", value_parser = ["update_rgb", "update_state", "plan"])]
+        #[arg(long, value_name = "CASE", value_parser = clap::builder::PossibleValuesParser::new(fowm_agent::bench::CASES))]
         case: Vec<String>,
         /// Rounds of reference-then-ours per case; the ratio printed is the median of the rounds'
         #[arg(long, default_value_t = 1)]

@@ -167,7 +167,7 @@ impl Told {
 
     /// d and R: the next latent and the predicted reward [B, 1] of taking `a` in `z`.
     pub fn next(&self, z: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
-        let za = Tensor::cat(&[z, &a.to_kind(z.kind())], -1);
+        let za = latent_action(z, a);
         (self.dynamics.forward(&za), self.reward.forward(&za))
     }
 
@@ -178,12 +178,12 @@ impl Told {
 
     /// Every Q head at (z, a): [heads, B, 1].
     pub fn q_all(&self, z: &Tensor, a: &Tensor) -> Tensor {
-        self.q.forward(&Tensor::cat(&[z, &a.to_kind(z.kind())], -1))
+        self.q.forward(&latent_action(z, a))
     }
 
     /// The Q heads `heads` at (z, a), computing only those: [heads.len(), B, 1].
     pub fn q_heads(&self, z: &Tensor, a: &Tensor, heads: &[i64]) -> Tensor {
-        self.q.forward_heads(&Tensor::cat(&[z, &a.to_kind(z.kind())], -1), Some(heads))
+        self.q.forward_heads(&latent_action(z, a), Some(heads))
     }
 
     /// The paper's Q estimate: the minimum of two distinct heads chosen at random, computing only
@@ -215,6 +215,11 @@ impl Told {
             }
         });
     }
+}
+
+/// The input of d, R and Q: [z, a] along the last axis, in z's precision.
+fn latent_action(z: &Tensor, a: &Tensor) -> Tensor {
+    Tensor::cat(&[z, &a.to_kind(z.kind())], -1)
 }
 
 /// Q estimate: the minimum of two distinct heads chosen at random ([heads, B, 1] → [B, 1]).
