@@ -5,7 +5,9 @@
 //! is private memory (copies), RssFile the page cache mapped in (shared, not a copy).
 
 use fowm_agent::collect::{collect, CollectPlan, EnvSource, Target};
-use fowm_agent::dataset::{format::FieldSpec, Column, Dataset, DatasetWriter, Episode, Manifest, ObsSlice};
+use fowm_agent::dataset::{
+    format::FieldSpec, Column, Dataset, DatasetWriter, Episode, Manifest, ObsSlice,
+};
 use fowm_envs::{DType, EnvOptions, ObsMode};
 use std::time::Instant;
 
@@ -38,7 +40,9 @@ fn collection_steps_per_second(obs: ObsMode, envs: usize, episodes: usize) -> f6
 
 fn main() {
     println!("collection, xarm/reach, scripted expert, action repeat 2 (agent steps/s):");
-    for (obs, name, episodes) in [(ObsMode::State, "state", 80), (ObsMode::All, "all (84² rgb)", 24)] {
+    for (obs, name, episodes) in
+        [(ObsMode::State, "state", 80), (ObsMode::All, "all (84² rgb)", 24)]
+    {
         let one = collection_steps_per_second(obs, 1, episodes);
         let four = collection_steps_per_second(obs, 4, episodes);
         println!("  {name:14}  1 env {one:7.0}   4 envs {four:7.0}   ({:.2}x)", four / one);
@@ -54,7 +58,16 @@ fn main() {
     ]
     .into();
     let options = EnvOptions { obs: ObsMode::All, ..Default::default() };
-    let manifest = Manifest::new("xarm/reach", &options, observations, vec![-1.0; 3], vec![1.0; 3], "synthetic", "bench", 0);
+    let manifest = Manifest::new(
+        "xarm/reach",
+        &options,
+        observations,
+        vec![-1.0; 3],
+        vec![1.0; 3],
+        "synthetic",
+        "bench",
+        0,
+    );
     let mut writer = DatasetWriter::create(dir.path(), manifest).unwrap();
     let started = Instant::now();
     for e in 0..EPISODES {
@@ -62,7 +75,10 @@ fn main() {
         truncated[STEPS - 1] = 1;
         let episode = Episode {
             observations: [
-                ("rgb".to_owned(), Column::U8((0..(STEPS + 1) * frame).map(|i| (i + e) as u8).collect())),
+                (
+                    "rgb".to_owned(),
+                    Column::U8((0..(STEPS + 1) * frame).map(|i| (i + e) as u8).collect()),
+                ),
                 ("state".to_owned(), Column::F32(vec![e as f32; (STEPS + 1) * 4])),
             ]
             .into(),
@@ -75,11 +91,18 @@ fn main() {
         writer.append(episode).unwrap();
     }
     let write_seconds = started.elapsed().as_secs_f64();
-    let bytes: u64 = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
+    let bytes: u64 =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
     let mib = bytes as f64 / (1 << 20) as f64;
     println!();
-    println!("40k-step rgb dataset ({EPISODES} episodes × {STEPS} steps, {mib:.0} MiB in {} chunks):", writer.manifest().chunks.len());
-    println!("  write (crash-safe appends)   {write_seconds:7.2} s   {:6.0} MiB/s", mib / write_seconds);
+    println!(
+        "40k-step rgb dataset ({EPISODES} episodes × {STEPS} steps, {mib:.0} MiB in {} chunks):",
+        writer.manifest().chunks.len()
+    );
+    println!(
+        "  write (crash-safe appends)   {write_seconds:7.2} s   {:6.0} MiB/s",
+        mib / write_seconds
+    );
     drop(writer);
 
     let anon_before = status_mib("RssAnon:");
@@ -102,10 +125,16 @@ fn main() {
 
     let anon_before = status_mib("RssAnon:");
     let started = Instant::now();
-    let copies: Vec<Vec<u8>> = std::fs::read_dir(dir.path()).unwrap().map(|e| std::fs::read(e.unwrap().path()).unwrap()).collect();
+    let copies: Vec<Vec<u8>> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| std::fs::read(e.unwrap().path()).unwrap())
+        .collect();
     let read_seconds = started.elapsed().as_secs_f64();
     let anon_read = status_mib("RssAnon:") - anon_before;
-    println!("  reference: read files whole  {:7.2} ms   private memory +{anon_read:.1} MiB", read_seconds * 1e3);
+    println!(
+        "  reference: read files whole  {:7.2} ms   private memory +{anon_read:.1} MiB",
+        read_seconds * 1e3
+    );
     println!("  open is {:.0}x faster; mmap private memory is {:.1}% of a full copy  (checksum {checksum})", read_seconds * 1e3 / open_ms, 100.0 * anon_mmap / anon_read);
     drop(copies);
 }

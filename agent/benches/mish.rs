@@ -27,11 +27,25 @@ fn composed(x: &Tensor) -> Tensor {
 
 fn main() {
     fowm_agent::runtime::keep_freed_memory();
-    println!("mish, float32, {} libtorch threads: median ms (speed-up of the one-pass kernel)", tch::get_num_threads());
+    println!(
+        "mish, float32, {} libtorch threads: median ms (speed-up of the one-pass kernel)",
+        tch::get_num_threads()
+    );
     for rows in [256i64, 1280, 5 * 1280] {
         let x = Tensor::randn([rows, 512], (Kind::Float, Device::Cpu)) * 2.0;
-        let ways: [(&str, fn(&Tensor) -> Tensor); 3] = [("one pass", |x| fowm_agent::fused::mish(x).expect("a float32 CPU tensor")), ("composed", composed), ("aten mish", |x| x.mish())];
-        let forward: Vec<f64> = ways.iter().map(|(_, f)| median_ms(|| { tch::no_grad(|| f(&x)); })).collect();
+        let ways: [(&str, fn(&Tensor) -> Tensor); 3] = [
+            ("one pass", |x| fowm_agent::fused::mish(x).expect("a float32 CPU tensor")),
+            ("composed", composed),
+            ("aten mish", |x| x.mish()),
+        ];
+        let forward: Vec<f64> = ways
+            .iter()
+            .map(|(_, f)| {
+                median_ms(|| {
+                    tch::no_grad(|| f(&x));
+                })
+            })
+            .collect();
         let backward: Vec<f64> = ways
             .iter()
             .map(|(_, f)| {
@@ -42,8 +56,17 @@ fn main() {
             })
             .collect();
         for (name, times) in [("forward", &forward), ("forward + backward", &backward)] {
-            let cells: Vec<String> = ways.iter().zip(times.iter()).map(|((way, _), ms)| format!("{way} {ms:.3}")).collect();
-            println!("[{rows:5}, 512] {name:18} {}   ({:.2}x composed, {:.2}x aten)", cells.join(", "), times[1] / times[0], times[2] / times[0]);
+            let cells: Vec<String> = ways
+                .iter()
+                .zip(times.iter())
+                .map(|((way, _), ms)| format!("{way} {ms:.3}"))
+                .collect();
+            println!(
+                "[{rows:5}, 512] {name:18} {}   ({:.2}x composed, {:.2}x aten)",
+                cells.join(", "),
+                times[1] / times[0],
+                times[2] / times[0]
+            );
         }
     }
 }

@@ -21,7 +21,14 @@ const EPSILON: f64 = 1e-8;
 impl Adam {
     pub fn new(params: Vec<(String, Tensor)>, lr: f64) -> Self {
         let zeros = |p: &Vec<(String, Tensor)>| p.iter().map(|(_, t)| t.zeros_like()).collect();
-        Self { first: zeros(&params), second: zeros(&params), deltas: zeros(&params), params, steps: 0, lr }
+        Self {
+            first: zeros(&params),
+            second: zeros(&params),
+            deltas: zeros(&params),
+            params,
+            steps: 0,
+            lr,
+        }
     }
 
     pub fn zero_grad(&mut self) {
@@ -36,7 +43,12 @@ impl Adam {
     pub fn step(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
             let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).collect();
-            let squares = |g: &Tensor| fused::floats(g).map_or_else(|| g.square().sum(Kind::Double).double_value(&[]), fused::sum_of_squares);
+            let squares = |g: &Tensor| {
+                fused::floats(g).map_or_else(
+                    || g.square().sum(Kind::Double).double_value(&[]),
+                    fused::sum_of_squares,
+                )
+            };
             let norm = grads.iter().filter(|g| g.defined()).map(squares).sum::<f64>().sqrt();
             let scale = if norm > max_norm { max_norm / (norm + 1e-6) } else { 1.0 };
             self.steps += 1;
@@ -59,7 +71,12 @@ impl Adam {
                 // SAFETY: the moments and deltas are this optimiser's own tensors; checkpoints read
                 // them only between steps.
                 let fused_step = unsafe {
-                    (fused::floats(grad), fused::floats_mut(&self.first[i]), fused::floats_mut(&self.second[i]), fused::floats_mut(&self.deltas[i]))
+                    (
+                        fused::floats(grad),
+                        fused::floats_mut(&self.first[i]),
+                        fused::floats_mut(&self.second[i]),
+                        fused::floats_mut(&self.deltas[i]),
+                    )
                 };
                 if let (Some(g), Some(m), Some(v), Some(delta)) = fused_step {
                     fused::adam_step(g, m, v, delta, constants);
@@ -72,7 +89,9 @@ impl Adam {
                 self.first[i] += &grad * (1.0 - BETA1);
                 self.second[i] *= BETA2;
                 self.second[i] += grad.square() * (1.0 - BETA2);
-                param -= (&self.first[i] / correction1) / ((&self.second[i] / correction2).sqrt() + EPSILON) * self.lr;
+                param -= (&self.first[i] / correction1)
+                    / ((&self.second[i] / correction2).sqrt() + EPSILON)
+                    * self.lr;
             }
             norm
         })
@@ -90,8 +109,14 @@ impl Adam {
     }
 
     /// Restores the state saved by [`Adam::state`].
-    pub fn load_state(&mut self, prefix: &str, saved: &std::collections::HashMap<String, Tensor>) -> anyhow::Result<()> {
-        let get = |key: String| saved.get(&key).ok_or_else(|| anyhow::anyhow!("the checkpoint lacks {key}"));
+    pub fn load_state(
+        &mut self,
+        prefix: &str,
+        saved: &std::collections::HashMap<String, Tensor>,
+    ) -> anyhow::Result<()> {
+        let get = |key: String| {
+            saved.get(&key).ok_or_else(|| anyhow::anyhow!("the checkpoint lacks {key}"))
+        };
         tch::no_grad(|| -> anyhow::Result<()> {
             for (i, (name, _)) in self.params.iter().enumerate() {
                 self.first[i].copy_(get(format!("{prefix}.m.{name}"))?);

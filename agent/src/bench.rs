@@ -19,7 +19,12 @@ pub const REFERENCE_UPDATE_STATE_MS: f64 = 221.0;
 pub const REFERENCE_PLAN_MS: f64 = 546.0;
 
 /// A buffer of random episodes (25 steps, as xArm at action repeat 2).
-fn random_buffer(layout: Layout, horizon: usize, episodes: usize, rng: &mut impl Rng) -> ReplayBuffer {
+fn random_buffer(
+    layout: Layout,
+    horizon: usize,
+    episodes: usize,
+    rng: &mut impl Rng,
+) -> ReplayBuffer {
     let mut buffer = ReplayBuffer::new(layout, horizon, 0.6, None);
     let t = 25;
     let rgb_len = layout.rgb_shape.map_or(0, |s| s.iter().product());
@@ -66,9 +71,13 @@ pub fn planner_flops(config: &Config, action_dim: i64) -> f64 {
     let population = (config.num_samples + config.policy_samples()) as f64;
     let za = [l + a, h, h];
     let head = |out: i64| -> Vec<i64> { [&za[..], &[out]].concat() };
-    let per_step = mlp_flops(&head(l), population) + mlp_flops(&head(1), population) * (1.0 + config.num_q as f64);
-    let terminal = mlp_flops(&[l, h, h, a], population) + mlp_flops(&head(1), population) * config.num_q as f64;
-    let policy_prior = (mlp_flops(&[l, h, h, a], 1.0) + mlp_flops(&head(l), 1.0)) * config.policy_samples() as f64 * config.horizon as f64;
+    let per_step = mlp_flops(&head(l), population)
+        + mlp_flops(&head(1), population) * (1.0 + config.num_q as f64);
+    let terminal = mlp_flops(&[l, h, h, a], population)
+        + mlp_flops(&head(1), population) * config.num_q as f64;
+    let policy_prior = (mlp_flops(&[l, h, h, a], 1.0) + mlp_flops(&head(l), 1.0))
+        * config.policy_samples() as f64
+        * config.horizon as f64;
     config.iterations as f64 * (per_step * config.horizon as f64 + terminal) + policy_prior
 }
 
@@ -101,13 +110,25 @@ impl Reference {
             .args(["--json", "--runs", &self.runs.to_string(), "--case", case])
             .output()
             .with_context(|| format!("cannot run {}", self.python.display()))?;
-        anyhow::ensure!(out.status.success(), "the reference failed: {}", String::from_utf8_lossy(&out.stderr));
+        anyhow::ensure!(
+            out.status.success(),
+            "the reference failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let stdout = String::from_utf8_lossy(&out.stdout);
         let last = stdout.lines().last().unwrap_or_default();
         let figures: std::collections::BTreeMap<String, serde_json::Value> =
-            serde_json::from_str(last).with_context(|| format!("the reference printed {last:?}, not its JSON figures"))?;
-        let ms = figures.get(&format!("{case}_ms")).and_then(|v| v.as_f64()).context("no time in the reference's figures")?;
-        let field = |key: &str| figures.get(key).map_or("?".to_owned(), |v| v.as_str().map_or(v.to_string(), str::to_owned));
+            serde_json::from_str(last)
+                .with_context(|| format!("the reference printed {last:?}, not its JSON figures"))?;
+        let ms = figures
+            .get(&format!("{case}_ms"))
+            .and_then(|v| v.as_f64())
+            .context("no time in the reference's figures")?;
+        let field = |key: &str| {
+            figures
+                .get(key)
+                .map_or("?".to_owned(), |v| v.as_str().map_or(v.to_string(), str::to_owned))
+        };
         let about = format!("torch {}, {} threads", field("torch"), field("threads"));
         Ok((ms, about))
     }
@@ -129,7 +150,11 @@ pub struct BenchPlan<'a> {
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     let n = values.len();
-    if n % 2 == 1 { values[n / 2] } else { (values[n / 2 - 1] + values[n / 2]) / 2.0 }
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        (values[n / 2 - 1] + values[n / 2]) / 2.0
+    }
 }
 
 /// One timed case over the rounds: ours, and the reference run just before ours in each round.
@@ -146,12 +171,21 @@ impl Timings {
         let (reference_ms, speedup, rounds) = if self.reference.is_empty() {
             ("-".to_owned(), "-".to_owned(), String::new())
         } else {
-            let ratios: Vec<f64> = self.reference.iter().zip(&self.ours).map(|(r, o)| r / o).collect();
+            let ratios: Vec<f64> =
+                self.reference.iter().zip(&self.ours).map(|(r, o)| r / o).collect();
             let listed = ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" ");
-            let rounds = if ratios.len() > 1 { format!("   (rounds: {listed})") } else { String::new() };
-            (format!("{:.0}", median(self.reference.clone())), format!("{:.2}x", median(ratios)), rounds)
+            let rounds =
+                if ratios.len() > 1 { format!("   (rounds: {listed})") } else { String::new() };
+            (
+                format!("{:.0}", median(self.reference.clone())),
+                format!("{:.2}x", median(ratios)),
+                rounds,
+            )
         };
-        format!("{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {issue:10.0} {:7.2}x{rounds}", issue / ms)
+        format!(
+            "{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {issue:10.0} {:7.2}x{rounds}",
+            issue / ms
+        )
     }
 }
 
@@ -172,12 +206,27 @@ pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> a
         }
         Ok(())
     };
-    println!("{:36} {:>10} {:>12} {:>8} {:>10} {:>8}", "", "ours ms", "reference ms", "speed-up", "issue's ms", "speed-up");
+    println!(
+        "{:36} {:>10} {:>12} {:>8} {:>10} {:>8}",
+        "", "ours ms", "reference ms", "speed-up", "issue's ms", "speed-up"
+    );
     for &case in &plan.cases {
         let (name, spec, issue) = match case {
-            "update_rgb" => ("update, rgb 84² + state (4)", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_UPDATE_RGB_MS),
-            "update_state" => ("update, state only (35)", ObsSpec { state_dim: Some(35), rgb_shape: None }, REFERENCE_UPDATE_STATE_MS),
-            "plan" => ("plan one action", ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) }, REFERENCE_PLAN_MS),
+            "update_rgb" => (
+                "update, rgb 84² + state (4)",
+                ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) },
+                REFERENCE_UPDATE_RGB_MS,
+            ),
+            "update_state" => (
+                "update, state only (35)",
+                ObsSpec { state_dim: Some(35), rgb_shape: None },
+                REFERENCE_UPDATE_STATE_MS,
+            ),
+            "plan" => (
+                "plan one action",
+                ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) },
+                REFERENCE_PLAN_MS,
+            ),
             other => anyhow::bail!("unknown bench case {other:?}; expected one of {CASES:?}"),
         };
         let mut learner = learner(&spec, &config, device)?;
@@ -192,7 +241,16 @@ pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> a
             for _ in 0..plan.rounds {
                 reference_ms(case, &mut timings.reference)?;
                 timings.ours.push(time_ms(1, runs, || {
-                    let batch = sample_balanced(Some(&buffer), None, config.batch_size, 1.0, 0.4, device, &mut rng).expect("a batch");
+                    let batch = sample_balanced(
+                        Some(&buffer),
+                        None,
+                        config.batch_size,
+                        1.0,
+                        0.4,
+                        device,
+                        &mut rng,
+                    )
+                    .expect("a batch");
                     learner.update(&batch);
                 }));
             }
@@ -223,10 +281,20 @@ pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> a
                 "{:36} ({gflop:.1} GFLOP per action: {:.1} GFLOP/s; reference {})",
                 "",
                 gflop / (median(timings.ours.clone()) / 1e3),
-                if reference.is_empty() { "-".to_owned() } else { format!("{:.1}", gflop / (median(reference.clone()) / 1e3)) }
+                if reference.is_empty() {
+                    "-".to_owned()
+                } else {
+                    format!("{:.1}", gflop / (median(reference.clone()) / 1e3))
+                }
             );
         }
-        println!("(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)", config.num_samples, config.policy_samples(), config.iterations, config.horizon);
+        println!(
+            "(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)",
+            config.num_samples,
+            config.policy_samples(),
+            config.iterations,
+            config.horizon
+        );
     }
     if let Some(about) = about {
         println!("(reference: scripts/bench_reference.py, {about}; in each of {} round(s) it ran just before ours)", plan.rounds);

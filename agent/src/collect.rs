@@ -48,17 +48,23 @@ impl FromStr for PolicySpec {
             None if text == "random" => Ok(PolicySpec::Random),
             None if text == "tdmpc-scratch" => Ok(PolicySpec::TdmpcScratch),
             Some(("scripted", option)) => {
-                let value = option.strip_prefix("noise=").with_context(|| format!("policy {text:?}: unknown option {option:?}; {usage}"))?;
+                let value = option.strip_prefix("noise=").with_context(|| {
+                    format!("policy {text:?}: unknown option {option:?}; {usage}")
+                })?;
                 let noise = match value {
                     "mixed" => Noise::Mixed,
                     number => match number.parse::<f64>() {
                         Ok(x) if x.is_finite() && x >= 0.0 => Noise::Fixed(x),
-                        _ => anyhow::bail!("policy {text:?}: noise {number:?} is not a number ≥ 0 or `mixed`"),
+                        _ => anyhow::bail!(
+                            "policy {text:?}: noise {number:?} is not a number ≥ 0 or `mixed`"
+                        ),
                     },
                 };
                 Ok(PolicySpec::Scripted { noise })
             }
-            Some(("checkpoint", path)) if !path.is_empty() => Ok(PolicySpec::Checkpoint(path.to_owned())),
+            Some(("checkpoint", path)) if !path.is_empty() => {
+                Ok(PolicySpec::Checkpoint(path.to_owned()))
+            }
             _ => anyhow::bail!("unknown policy {text:?}; {usage}"),
         }
     }
@@ -78,7 +84,11 @@ pub enum EnvSource {
     InProcess,
     /// A fowm server reached through a zenoh endpoint, in a namespace, optionally with a native
     /// zenoh config file (credentials, TLS).
-    Remote { endpoint: String, namespace: String, zenoh_config: Option<std::path::PathBuf> },
+    Remote {
+        endpoint: String,
+        namespace: String,
+        zenoh_config: Option<std::path::PathBuf>,
+    },
 }
 
 /// Everything `fowm-agent collect` needs.
@@ -101,9 +111,13 @@ pub struct CollectPlan {
 pub fn connect(source: &EnvSource) -> anyhow::Result<Option<fowm_client::Client>> {
     match source {
         EnvSource::Remote { endpoint, namespace, zenoh_config } => {
-            let options = fowm_client::SessionOptions { zenoh_config: zenoh_config.clone(), ..fowm_client::SessionOptions::connect_to(endpoint) };
+            let options = fowm_client::SessionOptions {
+                zenoh_config: zenoh_config.clone(),
+                ..fowm_client::SessionOptions::connect_to(endpoint)
+            };
             Ok(Some(
-                fowm_client::Client::open(&options, namespace).with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
+                fowm_client::Client::open(&options, namespace)
+                    .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
             ))
         }
         EnvSource::InProcess => Ok(None),
@@ -111,10 +125,17 @@ pub fn connect(source: &EnvSource) -> anyhow::Result<Option<fowm_client::Client>
 }
 
 /// Makes one env of `task` where `source` says.
-pub fn make_env(task: &str, options: &EnvOptions, source: &EnvSource, client: Option<&fowm_client::Client>) -> anyhow::Result<Box<dyn Env>> {
+pub fn make_env(
+    task: &str,
+    options: &EnvOptions,
+    source: &EnvSource,
+    client: Option<&fowm_client::Client>,
+) -> anyhow::Result<Box<dyn Env>> {
     match (source, client) {
         (EnvSource::Remote { endpoint, .. }, Some(client)) => Ok(Box::new(
-            client.make_with(None, task, options).with_context(|| format!("cannot make {task} on the server at {endpoint}"))?,
+            client
+                .make_with(None, task, options)
+                .with_context(|| format!("cannot make {task} on the server at {endpoint}"))?,
         )),
         _ => fowm_envs::make_with(task, options).with_context(|| format!("cannot make {task}")),
     }
@@ -122,23 +143,39 @@ pub fn make_env(task: &str, options: &EnvOptions, source: &EnvSource, client: Op
 
 /// A worker's policy; reseeded for every episode from the run seed and the episode index.
 enum Policy {
-    Scripted { noise: f64, expert: ScriptedExpert },
+    Scripted {
+        noise: f64,
+        expert: ScriptedExpert,
+    },
     Random(ChaCha8Rng),
     /// A trained agent acting as in training: planning (or its policy) with exploration noise.
-    Agent { learner: Box<Learner>, actor: Actor, rng: ChaCha8Rng },
+    Agent {
+        learner: Box<Learner>,
+        actor: Actor,
+        rng: ChaCha8Rng,
+    },
 }
 
 impl Policy {
     fn new(spec: &PolicySpec, noise: f64) -> anyhow::Result<Self> {
         match spec {
-            PolicySpec::Scripted { .. } => Ok(Policy::Scripted { noise, expert: ScriptedExpert::new(noise, 0) }),
+            PolicySpec::Scripted { .. } => {
+                Ok(Policy::Scripted { noise, expert: ScriptedExpert::new(noise, 0) })
+            }
             PolicySpec::Random => Ok(Policy::Random(ChaCha8Rng::seed_from_u64(0))),
             PolicySpec::Checkpoint(path) => {
-                let (_, config, learner) = crate::trainer::load_agent(Path::new(path), tch::Device::Cpu)?;
+                let (_, config, learner) =
+                    crate::trainer::load_agent(Path::new(path), tch::Device::Cpu)?;
                 let actor = Actor::new(learner.method, &config);
-                Ok(Policy::Agent { learner: Box::new(learner), actor, rng: ChaCha8Rng::seed_from_u64(0) })
+                Ok(Policy::Agent {
+                    learner: Box::new(learner),
+                    actor,
+                    rng: ChaCha8Rng::seed_from_u64(0),
+                })
             }
-            PolicySpec::TdmpcScratch => anyhow::bail!("tdmpc-scratch trains an agent: it is collected by collect_tdmpc_scratch"),
+            PolicySpec::TdmpcScratch => anyhow::bail!(
+                "tdmpc-scratch trains an agent: it is collected by collect_tdmpc_scratch"
+            ),
         }
     }
 
@@ -165,7 +202,9 @@ impl Policy {
 
 /// A uniformly random action within the bounds of `spec`'s (Box) action space.
 pub fn random_action(spec: &fowm_envs::EnvSpec, rng: &mut impl Rng) -> anyhow::Result<Vec<f32>> {
-    let Space::Box(space) = &spec.action_space else { anyhow::bail!("the action space is not a Box") };
+    let Space::Box(space) = &spec.action_space else {
+        anyhow::bail!("the action space is not a Box")
+    };
     Ok((0..space.element_count())
         .map(|i| {
             let (lo, hi) = space.bounds(i);
@@ -178,8 +217,12 @@ pub fn random_action(spec: &fowm_envs::EnvSpec, rng: &mut impl Rng) -> anyhow::R
 /// and its action bounds.
 fn new_manifest(env: &mut dyn Env, plan: &CollectPlan) -> anyhow::Result<Manifest> {
     let first = env.reset(Some(plan.seed))?.obs;
-    let Space::Box(actions) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
-    let bounds = |f: fn((f64, f64)) -> f64| (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect();
+    let Space::Box(actions) = &env.spec().action_space else {
+        anyhow::bail!("the action space is not a Box")
+    };
+    let bounds = |f: fn((f64, f64)) -> f64| {
+        (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect()
+    };
     Ok(Manifest::new(
         &plan.task,
         &plan.options,
@@ -227,7 +270,12 @@ pub struct Progress {
 
 /// Collects into `out` (a new dataset, or with `resume` the one there), reporting after every
 /// appended episode; returns the final manifest.
-pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl FnMut(&Progress)) -> anyhow::Result<Manifest> {
+pub fn collect(
+    plan: &CollectPlan,
+    out: &Path,
+    resume: bool,
+    mut report: impl FnMut(&Progress),
+) -> anyhow::Result<Manifest> {
     let policy: PolicySpec = plan.policy.parse()?;
     anyhow::ensure!(plan.envs >= 1, "--envs must be at least 1");
     plan.options.validate().map_err(|e| anyhow::anyhow!("{}", e.message))?;
@@ -287,8 +335,14 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
                         break;
                     }
                     worker_policy.start_episode(policy_seed(plan.seed, index));
-                    let episode = run_episode(env.as_mut(), &mut worker_policy, episode_seed(plan.seed, index))
-                        .with_context(|| format!("episode {index} (seed {})", episode_seed(plan.seed, index)));
+                    let episode = run_episode(
+                        env.as_mut(),
+                        &mut worker_policy,
+                        episode_seed(plan.seed, index),
+                    )
+                    .with_context(|| {
+                        format!("episode {index} (seed {})", episode_seed(plan.seed, index))
+                    });
                     if send.send((index, episode)).is_err() {
                         break;
                     }
@@ -306,7 +360,12 @@ pub fn collect(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl Fn
                     writer.append(episode)?;
                     to_write += 1;
                     let m = writer.manifest();
-                    report(&Progress { episodes: m.episodes, steps: m.steps, successes: m.successes, elapsed_seconds: started.elapsed().as_secs_f64() });
+                    report(&Progress {
+                        episodes: m.episodes,
+                        steps: m.steps,
+                        successes: m.successes,
+                        elapsed_seconds: started.elapsed().as_secs_f64(),
+                    });
                     if done(m) {
                         break;
                     }
@@ -341,7 +400,12 @@ fn same_observations(checkpoint: &Path, plan: &CollectPlan) -> anyhow::Result<()
 
 /// The paper's recipe: trains TD-MPC from scratch on the task (the run in `out/tdmpc`) and keeps
 /// its first episodes, as its replay buffer received them, until the target is met.
-fn collect_tdmpc_scratch(plan: &CollectPlan, out: &Path, resume: bool, mut report: impl FnMut(&Progress)) -> anyhow::Result<Manifest> {
+fn collect_tdmpc_scratch(
+    plan: &CollectPlan,
+    out: &Path,
+    resume: bool,
+    mut report: impl FnMut(&Progress),
+) -> anyhow::Result<Manifest> {
     anyhow::ensure!(!resume, "--resume is not supported for tdmpc-scratch (it retrains the agent); collect into a new --out");
     anyhow::ensure!(plan.envs == 1, "tdmpc-scratch trains one agent on one env: pass --envs 1");
     let mut config = Config::resolve(&plan.task, None, &plan.sets)?;
@@ -374,7 +438,12 @@ fn collect_tdmpc_scratch(plan: &CollectPlan, out: &Path, resume: bool, mut repor
         if episode.is_finished() {
             writer.append(episode.clone())?;
             let m = writer.manifest();
-            report(&Progress { episodes: m.episodes, steps: m.steps, successes: m.successes, elapsed_seconds: started.elapsed().as_secs_f64() });
+            report(&Progress {
+                episodes: m.episodes,
+                steps: m.steps,
+                successes: m.successes,
+                elapsed_seconds: started.elapsed().as_secs_f64(),
+            });
         }
         Ok(())
     })?;
@@ -387,12 +456,19 @@ fn same_collection(manifest: &Manifest, plan: &CollectPlan) -> anyhow::Result<()
         ("task", plan.task.clone(), manifest.task.clone()),
         ("--obs", format::obs_mode_name(plan.options.obs).to_owned(), manifest.obs_mode.clone()),
         ("--image-size", plan.options.image_size.to_string(), manifest.image_size.to_string()),
-        ("--action-repeat", plan.options.action_repeat.to_string(), manifest.action_repeat.to_string()),
+        (
+            "--action-repeat",
+            plan.options.action_repeat.to_string(),
+            manifest.action_repeat.to_string(),
+        ),
         ("--policy", plan.policy.clone(), manifest.source_policy.clone()),
         ("--seed", plan.seed.to_string(), manifest.seed.to_string()),
     ];
     for (flag, asked, recorded) in requested {
-        anyhow::ensure!(asked == recorded, "cannot resume: {flag} is {asked:?}, the dataset was collected with {recorded:?}");
+        anyhow::ensure!(
+            asked == recorded,
+            "cannot resume: {flag} is {asked:?}, the dataset was collected with {recorded:?}"
+        );
     }
     Ok(())
 }

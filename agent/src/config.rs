@@ -145,24 +145,39 @@ pub fn preset(task: &str) -> Option<&'static str> {
 
 impl Config {
     /// Resolves a run's config: defaults, the task preset, `file`, then each `key=value` of `sets`.
-    pub fn resolve(task: &str, file: Option<&std::path::Path>, sets: &[String]) -> anyhow::Result<Self> {
+    pub fn resolve(
+        task: &str,
+        file: Option<&std::path::Path>,
+        sets: &[String],
+    ) -> anyhow::Result<Self> {
         let mut table = toml::Table::try_from(Config::default()).expect("the defaults serialise");
         if let Some(text) = preset(task) {
-            overlay(&mut table, parse_table(text).with_context(|| format!("the preset of {task}"))?, &format!("the preset of {task}"))?;
+            overlay(
+                &mut table,
+                parse_table(text).with_context(|| format!("the preset of {task}"))?,
+                &format!("the preset of {task}"),
+            )?;
         }
         if let Some(path) = file {
-            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read --config {}", path.display()))?;
-            let parsed = parse_table(&text).with_context(|| format!("--config {}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read --config {}", path.display()))?;
+            let parsed =
+                parse_table(&text).with_context(|| format!("--config {}", path.display()))?;
             overlay(&mut table, parsed, &format!("--config {}", path.display()))?;
         }
         for set in sets {
-            let (key, value) = set.split_once('=').with_context(|| format!("--set {set:?} is not key=value"))?;
+            let (key, value) =
+                set.split_once('=').with_context(|| format!("--set {set:?} is not key=value"))?;
             let (key, value) = (key.trim(), value.trim());
             let value = parse_table(&format!("v = {value}"))
                 .ok()
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or_else(|| toml::Value::String(value.to_owned()));
-            overlay(&mut table, toml::Table::from_iter([(key.to_owned(), value)]), &format!("--set {set}"))?;
+            overlay(
+                &mut table,
+                toml::Table::from_iter([(key.to_owned(), value)]),
+                &format!("--set {set}"),
+            )?;
         }
         let config: Config = toml::Value::Table(table).try_into().context("the resolved config")?;
         config.validate()?;
@@ -174,7 +189,8 @@ impl Config {
     pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
         let mut table = toml::Table::try_from(Config::default()).expect("the defaults serialise");
         overlay(&mut table, parse_table(text).with_context(|| origin.to_owned())?, origin)?;
-        let config: Config = toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?;
+        let config: Config =
+            toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?;
         config.validate()?;
         Ok(config)
     }
@@ -186,7 +202,11 @@ impl Config {
             ("horizon", self.horizon >= 1, "at least 1"),
             ("iterations", self.iterations >= 1, "at least 1"),
             ("num_samples", self.num_samples >= 1, "at least 1"),
-            ("num_elites", self.num_elites >= 1 && self.num_elites <= self.num_samples + self.policy_samples(), "in 1..=population"),
+            (
+                "num_elites",
+                self.num_elites >= 1 && self.num_elites <= self.num_samples + self.policy_samples(),
+                "in 1..=population",
+            ),
             ("num_q", self.num_q >= 2, "at least 2 (the Q estimate is the min of two)"),
             ("discount", (0.0..=1.0).contains(&self.discount), "in [0, 1]"),
             ("rho", (0.0..=1.0).contains(&self.rho), "in [0, 1]"),
@@ -195,7 +215,11 @@ impl Config {
             ("offline_ratio", (0.0..=1.0).contains(&self.offline_ratio), "in [0, 1]"),
             ("mixture_coef", (0.0..=1.0).contains(&self.mixture_coef), "in [0, 1]"),
             ("momentum", (0.0..1.0).contains(&self.momentum), "in [0, 1)"),
-            ("min_std", self.min_std > 0.0 && self.min_std <= self.max_std, "positive and at most max_std"),
+            (
+                "min_std",
+                self.min_std > 0.0 && self.min_std <= self.max_std,
+                "positive and at most max_std",
+            ),
             ("lr", self.lr > 0.0 && self.lr.is_finite(), "positive"),
             ("temperature", self.temperature > 0.0, "positive"),
             ("uncertainty_cost", self.uncertainty_cost >= 0.0, "at least 0"),
@@ -244,7 +268,10 @@ fn overlay(base: &mut toml::Table, over: toml::Table, origin: &str) -> anyhow::R
         *slot = match (&*slot, value) {
             (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
             (old, new) if std::mem::discriminant(old) != std::mem::discriminant(&new) => {
-                anyhow::bail!("{origin}: config key {key:?} must be a {}, got {new}", old.type_str())
+                anyhow::bail!(
+                    "{origin}: config key {key:?} must be a {}, got {new}",
+                    old.type_str()
+                )
             }
             (_, new) => new,
         };
@@ -261,15 +288,28 @@ mod tests {
         for task in fowm_envs::task_ids() {
             Config::resolve(task, None, &[]).unwrap_or_else(|e| panic!("{task}: {e:#}"));
         }
-        let c = Config::resolve("xarm/reach", None, &["horizon=3".into(), "lr = 1".into(), "A_scaling=10".into()]).unwrap();
+        let c = Config::resolve(
+            "xarm/reach",
+            None,
+            &["horizon=3".into(), "lr = 1".into(), "A_scaling=10".into()],
+        )
+        .unwrap();
         assert_eq!((c.horizon, c.lr, c.a_scaling), (3, 1.0, 10.0));
-        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["horizn=3".into()]).unwrap_err());
+        let err =
+            format!("{:#}", Config::resolve("xarm/reach", None, &["horizn=3".into()]).unwrap_err());
         assert!(err.contains("unknown config key \"horizn\"") && err.contains("horizon"), "{err}");
-        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["horizon=fast".into()]).unwrap_err());
+        let err = format!(
+            "{:#}",
+            Config::resolve("xarm/reach", None, &["horizon=fast".into()]).unwrap_err()
+        );
         assert!(err.contains("\"horizon\" must be a integer"), "{err}");
-        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["expectile=1.5".into()]).unwrap_err());
+        let err = format!(
+            "{:#}",
+            Config::resolve("xarm/reach", None, &["expectile=1.5".into()]).unwrap_err()
+        );
         assert!(err.contains("expectile must be in (0, 1)"), "{err}");
-        let err = format!("{:#}", Config::resolve("xarm/reach", None, &["horizon".into()]).unwrap_err());
+        let err =
+            format!("{:#}", Config::resolve("xarm/reach", None, &["horizon".into()]).unwrap_err());
         assert!(err.contains("is not key=value"), "{err}");
     }
 

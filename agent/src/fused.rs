@@ -64,7 +64,9 @@ pub fn mish(x: &Tensor) -> Option<Tensor> {
     let ds = unsafe { floats_mut(&slope) }.expect("a contiguous float32 CPU tensor");
     let (cs, ds) = (Shared::new(ys), Shared::new(ds));
     // SAFETY: the parts' ranges are disjoint.
-    parallel_for(xs.len(), &|r| unsafe { mish_with_slope(&xs[r.clone()], cs.part(r.clone()), ds.part(r)) });
+    parallel_for(xs.len(), &|r| unsafe {
+        mish_with_slope(&xs[r.clone()], cs.part(r.clone()), ds.part(r))
+    });
     // `y` holds the offset c = mish(x) − x·d.
     Some(y.addcmul(&x, &slope))
 }
@@ -93,7 +95,11 @@ fn exp_clamped(x: f32) -> f32 {
     // [2²³, 2²⁴), where the float's low mantissa bits are the integer 127 + k.
     let biased = (k + (8_388_608.0 + 127.0)).to_bits() - 0x4B00_0000;
     let e = p * f32::from_bits(biased << 23);
-    if underflow { 0.0 } else { e }
+    if underflow {
+        0.0
+    } else {
+        e
+    }
 }
 
 /// Loops shorter than this run on the calling thread alone (libtorch's grain size).
@@ -114,12 +120,32 @@ fn openmp() -> Option<&'static OpenMp> {
             // name, whose C signature the field's type states.
             unsafe {
                 let find = |name: &std::ffi::CStr| libc::dlsym(libc::RTLD_DEFAULT, name.as_ptr());
-                let (parallel, thread_num, num_threads) = (find(c"GOMP_parallel"), find(c"omp_get_thread_num"), find(c"omp_get_num_threads"));
-                (!parallel.is_null() && !thread_num.is_null() && !num_threads.is_null()).then(|| OpenMp {
-                    parallel: std::mem::transmute::<*mut c_void, unsafe extern "C" fn(extern "C" fn(*mut c_void), *mut c_void, c_uint, c_uint)>(parallel),
-                    thread_num: std::mem::transmute::<*mut c_void, unsafe extern "C" fn() -> c_int>(thread_num),
-                    num_threads: std::mem::transmute::<*mut c_void, unsafe extern "C" fn() -> c_int>(num_threads),
-                })
+                let (parallel, thread_num, num_threads) = (
+                    find(c"GOMP_parallel"),
+                    find(c"omp_get_thread_num"),
+                    find(c"omp_get_num_threads"),
+                );
+                (!parallel.is_null() && !thread_num.is_null() && !num_threads.is_null()).then(
+                    || OpenMp {
+                        parallel: std::mem::transmute::<
+                            *mut c_void,
+                            unsafe extern "C" fn(
+                                extern "C" fn(*mut c_void),
+                                *mut c_void,
+                                c_uint,
+                                c_uint,
+                            ),
+                        >(parallel),
+                        thread_num: std::mem::transmute::<
+                            *mut c_void,
+                            unsafe extern "C" fn() -> c_int,
+                        >(thread_num),
+                        num_threads: std::mem::transmute::<
+                            *mut c_void,
+                            unsafe extern "C" fn() -> c_int,
+                        >(num_threads),
+                    },
+                )
             }
         })
         .as_ref()
@@ -137,7 +163,9 @@ extern "C" fn run_part(data: *mut c_void) {
     // SAFETY: `data` is the `Loop` that `parallel_for` keeps alive until every thread returns.
     let job = unsafe { &*(data as *const Loop) };
     // SAFETY: called inside the parallel region, as OpenMP allows.
-    let (thread, threads) = unsafe { ((job.openmp.thread_num)() as usize, ((job.openmp.num_threads)() as usize).max(1)) };
+    let (thread, threads) = unsafe {
+        ((job.openmp.thread_num)() as usize, ((job.openmp.num_threads)() as usize).max(1))
+    };
     let part = job.len.div_ceil(threads).next_multiple_of(16);
     let start = (thread * part).min(job.len);
     let end = (start + part).min(job.len);
@@ -184,7 +212,11 @@ impl<T> Shared<T> {
 
 /// The elements of a contiguous float32 CPU tensor (`None` for any other).
 pub(crate) fn floats(t: &Tensor) -> Option<&[f32]> {
-    let plain = t.defined() && t.kind() == Kind::Float && t.device() == Device::Cpu && t.is_contiguous() && t.numel() > 0;
+    let plain = t.defined()
+        && t.kind() == Kind::Float
+        && t.device() == Device::Cpu
+        && t.is_contiguous()
+        && t.numel() > 0;
     // SAFETY: checked above: numel() contiguous float32 values in CPU memory, kept alive by `t`.
     plain.then(|| unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, t.numel()) })
 }
@@ -272,7 +304,11 @@ fn from_bf16(bits: u16) -> f32 {
 fn to_bf16(x: f32) -> u16 {
     let bits = x.to_bits();
     let rounded = (bits.wrapping_add(0x7FFF + ((bits >> 16) & 1)) >> 16) as u16;
-    if x.is_nan() { 0x7FC0 } else { rounded }
+    if x.is_nan() {
+        0x7FC0
+    } else {
+        rounded
+    }
 }
 
 /// The constants of one Adam step.
@@ -306,11 +342,28 @@ kernel! {
 
 /// One Adam step of the moments `first` and `second` from `grads` (clipped by `k.scale`); the
 /// parameters' change goes to `deltas`, to be subtracted by the caller. All four are equally long.
-pub(crate) fn adam_step(grads: &[f32], first: &mut [f32], second: &mut [f32], deltas: &mut [f32], k: AdamStep) {
-    assert!(first.len() == grads.len() && second.len() == grads.len() && deltas.len() == grads.len(), "adam_step: slices of unequal length");
+pub(crate) fn adam_step(
+    grads: &[f32],
+    first: &mut [f32],
+    second: &mut [f32],
+    deltas: &mut [f32],
+    k: AdamStep,
+) {
+    assert!(
+        first.len() == grads.len() && second.len() == grads.len() && deltas.len() == grads.len(),
+        "adam_step: slices of unequal length"
+    );
     let (first, second, deltas) = (Shared::new(first), Shared::new(second), Shared::new(deltas));
     // SAFETY: the parts' ranges are disjoint.
-    parallel_for(grads.len(), &|r| unsafe { adam_step_part(&grads[r.clone()], first.part(r.clone()), second.part(r.clone()), deltas.part(r), k) });
+    parallel_for(grads.len(), &|r| unsafe {
+        adam_step_part(
+            &grads[r.clone()],
+            first.part(r.clone()),
+            second.part(r.clone()),
+            deltas.part(r),
+            k,
+        )
+    });
 }
 
 kernel! {

@@ -33,7 +33,9 @@ impl FromStr for Method {
             "tdmpc" => Ok(Method::Tdmpc),
             "tdmpc-offline" => Ok(Method::TdmpcOffline),
             "iql" => Ok(Method::Iql),
-            other => anyhow::bail!("unknown method {other:?}; expected fowm, tdmpc, tdmpc-offline or iql"),
+            other => anyhow::bail!(
+                "unknown method {other:?}; expected fowm, tdmpc, tdmpc-offline or iql"
+            ),
         }
     }
 }
@@ -60,7 +62,11 @@ impl Method {
 
     /// The planner's λ: the config's for FOWM, 0 (TD-MPC's planner) otherwise.
     pub fn uncertainty_cost(self, config: &Config) -> f64 {
-        if self == Method::Fowm { config.uncertainty_cost } else { 0.0 }
+        if self == Method::Fowm {
+            config.uncertainty_cost
+        } else {
+            0.0
+        }
     }
 }
 
@@ -80,7 +86,12 @@ pub mod losses {
     }
 
     /// The TD target r + γ (1 − terminal) · next_value.
-    pub fn td_target(reward: &Tensor, terminated: &Tensor, next_value: &Tensor, discount: f64) -> Tensor {
+    pub fn td_target(
+        reward: &Tensor,
+        terminated: &Tensor,
+        next_value: &Tensor,
+        discount: f64,
+    ) -> Tensor {
         reward + (terminated * -1.0 + 1.0) * next_value * discount
     }
 
@@ -102,11 +113,17 @@ pub struct UpdateMetrics {
 }
 
 impl UpdateMetrics {
-    pub const COLUMNS: &'static str = "consistency_loss,reward_loss,value_loss,v_loss,pi_loss,grad_norm";
+    pub const COLUMNS: &'static str =
+        "consistency_loss,reward_loss,value_loss,v_loss,pi_loss,grad_norm";
     pub fn csv(&self) -> String {
         format!(
             "{:.6},{:.6},{:.6},{:.6},{:.6},{:.4}",
-            self.consistency_loss, self.reward_loss, self.value_loss, self.v_loss, self.pi_loss, self.grad_norm
+            self.consistency_loss,
+            self.reward_loss,
+            self.value_loss,
+            self.v_loss,
+            self.pi_loss,
+            self.grad_norm
         )
     }
 }
@@ -133,7 +150,8 @@ fn mean(t: &Tensor) -> f64 {
 
 /// Per-sample priorities from a [B, 1] tensor of TD errors, capped at 10⁴ as the losses are.
 fn new_priorities(priority: &Tensor) -> Vec<f64> {
-    Vec::<f64>::try_from(priority.clamp_max(1e4).squeeze_dim(1).to_kind(Kind::Double)).expect("a [B, 1] priority tensor")
+    Vec::<f64>::try_from(priority.clamp_max(1e4).squeeze_dim(1).to_kind(Kind::Double))
+        .expect("a [B, 1] priority tensor")
 }
 
 impl Learner {
@@ -142,7 +160,16 @@ impl Learner {
         let (pi, rest) = model.split_variables();
         let model_optim = Adam::new(rest, config.lr);
         let pi_optim = Adam::new(pi, config.lr);
-        Self { method, model, target, model_optim, pi_optim, updates: 0, rng: ChaCha8Rng::seed_from_u64(seed), config }
+        Self {
+            method,
+            model,
+            target,
+            model_optim,
+            pi_optim,
+            updates: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            config,
+        }
     }
 
     /// Augments images (random shift) and returns the batch's observations.
@@ -151,7 +178,10 @@ impl Learner {
         batch
             .obs
             .iter()
-            .map(|o| ObsBatch { state: o.state.as_ref().map(|s| s.shallow_clone()), rgb: o.rgb.as_ref().map(|r| random_shift(r, pad, &mut self.rng)) })
+            .map(|o| ObsBatch {
+                state: o.state.as_ref().map(|s| s.shallow_clone()),
+                rgb: o.rgb.as_ref().map(|r| random_shift(r, pad, &mut self.rng)),
+            })
             .collect()
     }
 
@@ -177,7 +207,10 @@ impl Learner {
         let device = batch.weights.device();
         // ρ^t as [H, 1, 1]; tensors of all steps are [H, B, ·], and [H·B, ·] when they go through
         // a network (rows t·B .. (t+1)·B are step t).
-        let rho = Tensor::from_slice(&losses::temporal_weights(c.rho, c.horizon)).to_kind(Kind::Float).to_device(device).view([horizon, 1, 1]);
+        let rho = Tensor::from_slice(&losses::temporal_weights(c.rho, c.horizon))
+            .to_kind(Kind::Float)
+            .to_device(device)
+            .view([horizon, 1, 1]);
         let steps = |t: &Tensor| t.reshape([horizon, b, -1]);
         // Over steps, weighted by ρ^t: [H, B, k] → [B, k].
         let over_steps = |t: &Tensor| (t * &rho).sum_dim_intlist(0, false, Kind::Float);
@@ -214,8 +247,15 @@ impl Learner {
         let a_rollout = actions.reshape([horizon * b, -1]);
         let qs = self.model.q_all(&z_rollout, &a_rollout).reshape([c.num_q as i64, horizon, b, 1]);
         let td_error = &qs - &td_targets;
-        let consistency = over_steps(&Tensor::stack(&latents[1..], 0).mse_loss(&next_latents, Reduction::None).mean_dim(-1, true, Kind::Float));
-        let reward_loss = over_steps(&Tensor::stack(&predicted_rewards, 0).mse_loss(&rewards, Reduction::None));
+        let consistency = over_steps(
+            &Tensor::stack(&latents[1..], 0).mse_loss(&next_latents, Reduction::None).mean_dim(
+                -1,
+                true,
+                Kind::Float,
+            ),
+        );
+        let reward_loss =
+            over_steps(&Tensor::stack(&predicted_rewards, 0).mse_loss(&rewards, Reduction::None));
         let value_loss = over_steps(&td_error.square().sum_dim_intlist(0, false, Kind::Float));
         let priority = over_steps(&td_error.abs().mean_dim(0, false, Kind::Float));
 
@@ -224,14 +264,18 @@ impl Learner {
         // FOWM: V by expectile regression towards the target's Q estimate at the dataset actions;
         // the same estimate and V weight the policy's AWR below.
         let (v_loss, awr_weights) = if fowm {
-            let q = steps(&tch::no_grad(|| self.target.q_min(&z_rollout, &a_rollout, &mut self.rng)));
+            let q =
+                steps(&tch::no_grad(|| self.target.q_min(&z_rollout, &a_rollout, &mut self.rng)));
             let v = steps(&self.model.v(&z_rollout));
             let weights = losses::awr_weights(&q, &v.detach(), c.a_scaling, c.awr_clamp);
             (over_steps(&losses::expectile(&(&q - &v), c.expectile)), Some(weights))
         } else {
             (Tensor::zeros([b, 1], (Kind::Float, device)), None)
         };
-        let total = (&consistency * c.consistency_coef + &reward_loss * c.reward_coef + (&value_loss + &v_loss) * c.value_coef).clamp_max(1e4);
+        let total = (&consistency * c.consistency_coef
+            + &reward_loss * c.reward_coef
+            + (&value_loss + &v_loss) * c.value_coef)
+            .clamp_max(1e4);
         let loss = (total * &batch.weights).mean(Kind::Float);
         self.model_optim.zero_grad();
         loss.backward();
@@ -241,10 +285,14 @@ impl Learner {
         // FOWM's AWR, or TD-MPC's −Q(z, π(z)). Each step's batch mean, weighted by ρ^t.
         let pi_all = self.model.pi(&z_rollout);
         let per_sample = match &awr_weights {
-            Some(weights) => weights * (steps(&pi_all) - &actions).square().sum_dim_intlist(-1, true, Kind::Float),
+            Some(weights) => {
+                weights
+                    * (steps(&pi_all) - &actions).square().sum_dim_intlist(-1, true, Kind::Float)
+            }
             None => -steps(&self.model.q_min(&z_rollout, &pi_all, &mut self.rng)),
         };
-        let pi_loss = over_steps(&per_sample.mean_dim(&[1i64, 2][..], true, Kind::Float)).sum(Kind::Float);
+        let pi_loss =
+            over_steps(&per_sample.mean_dim(&[1i64, 2][..], true, Kind::Float)).sum(Kind::Float);
         self.pi_optim.zero_grad();
         pi_loss.backward();
         self.pi_optim.step(c.grad_clip_norm);
@@ -265,7 +313,9 @@ impl Learner {
     fn update_iql(&mut self, obs: &[ObsBatch], batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
         let c = self.config.clone();
         let (a, r, done) = (batch.actions.get(0), batch.rewards.get(0), batch.terminated.get(0));
-        let td_target = tch::no_grad(|| losses::td_target(&r, &done, &self.model.v(&self.model.encode(&obs[1])), c.discount));
+        let td_target = tch::no_grad(|| {
+            losses::td_target(&r, &done, &self.model.v(&self.model.encode(&obs[1])), c.discount)
+        });
         let z = self.model.encode(&obs[0]);
         let qs = self.model.q_all(&z, &a);
         let value_loss = (&qs - &td_target).square().sum_dim_intlist(0, false, Kind::Float);
@@ -277,12 +327,22 @@ impl Learner {
         self.model_optim.zero_grad();
         loss.backward();
         let grad_norm = self.model_optim.step(c.grad_clip_norm);
-        let weights = tch::no_grad(|| losses::awr_weights(&q_target, &self.model.v(&z_detached), c.a_scaling, c.awr_clamp));
-        let pi_loss = (weights * (self.model.pi(&z_detached) - &a).square().sum_dim_intlist(-1, true, Kind::Float)).mean(Kind::Float);
+        let weights = tch::no_grad(|| {
+            losses::awr_weights(&q_target, &self.model.v(&z_detached), c.a_scaling, c.awr_clamp)
+        });
+        let pi_loss = (weights
+            * (self.model.pi(&z_detached) - &a).square().sum_dim_intlist(-1, true, Kind::Float))
+        .mean(Kind::Float);
         self.pi_optim.zero_grad();
         pi_loss.backward();
         self.pi_optim.step(c.grad_clip_norm);
-        let metrics = UpdateMetrics { value_loss: mean(&value_loss), v_loss: mean(&v_loss), pi_loss: scalar(&pi_loss), grad_norm, ..Default::default() };
+        let metrics = UpdateMetrics {
+            value_loss: mean(&value_loss),
+            v_loss: mean(&v_loss),
+            pi_loss: scalar(&pi_loss),
+            grad_norm,
+            ..Default::default()
+        };
         let priorities = new_priorities(&priority);
         (metrics, priorities)
     }

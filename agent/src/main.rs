@@ -9,7 +9,11 @@ use std::io::Write;
 use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
-#[command(name = "fowm-agent", version, about = "Offline-to-online finetuning of TD-MPC world models")]
+#[command(
+    name = "fowm-agent",
+    version,
+    about = "Offline-to-online finetuning of TD-MPC world models"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -222,10 +226,23 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
         Command::Train(args) => run_train(args)?,
         Command::Eval(args) => run_eval(args)?,
         Command::Bench { device, runs, reference_python, no_reference, case, rounds } => {
-            let reference = if no_reference { None } else { Some(fowm_agent::bench::Reference::locate(reference_python, runs.max(1))?) };
-            let cases: Vec<&str> = if case.is_empty() { fowm_agent::bench::CASES.to_vec() } else { case.iter().map(String::as_str).collect() };
-            let plan = fowm_agent::bench::BenchPlan { runs: runs.max(1), rounds: rounds.max(1), cases };
-            fowm_agent::bench::run(fowm_agent::trainer::device(&device)?, &plan, reference.as_ref())?
+            let reference = if no_reference {
+                None
+            } else {
+                Some(fowm_agent::bench::Reference::locate(reference_python, runs.max(1))?)
+            };
+            let cases: Vec<&str> = if case.is_empty() {
+                fowm_agent::bench::CASES.to_vec()
+            } else {
+                case.iter().map(String::as_str).collect()
+            };
+            let plan =
+                fowm_agent::bench::BenchPlan { runs: runs.max(1), rounds: rounds.max(1), cases };
+            fowm_agent::bench::run(
+                fowm_agent::trainer::device(&device)?,
+                &plan,
+                reference.as_ref(),
+            )?
         }
         Command::Dataset(DatasetCommand::Check { path }) => {
             let problems = check(&path);
@@ -237,18 +254,37 @@ fn run(command: Command) -> anyhow::Result<std::process::ExitCode> {
                 return Ok(std::process::ExitCode::FAILURE);
             }
             let dataset = Dataset::open(&path)?;
-            println!("{}: ok ({} episodes, {} steps)", path.display(), dataset.manifest.episodes, dataset.manifest.steps);
+            println!(
+                "{}: ok ({} episodes, {} steps)",
+                path.display(),
+                dataset.manifest.episodes,
+                dataset.manifest.steps
+            );
         }
         Command::Dataset(DatasetCommand::Stats { path, plot, bins }) => {
             let dataset = Dataset::open(&path)?;
             let stats = Stats::of(&dataset);
-            println!("dataset: {} ({}, {} observations, policy {})", path.display(), dataset.manifest.task, dataset.manifest.obs_mode, dataset.manifest.source_policy);
+            println!(
+                "dataset: {} ({}, {} observations, policy {})",
+                path.display(),
+                dataset.manifest.task,
+                dataset.manifest.obs_mode,
+                dataset.manifest.source_policy
+            );
             print!("{}", stats.report(bins as usize));
             if let Some(plot) = plot {
-                let (edges, counts) = fowm_agent::dataset::stats::histogram(&stats.returns, bins as usize);
+                let (edges, counts) =
+                    fowm_agent::dataset::stats::histogram(&stats.returns, bins as usize);
                 let width = edges.get(1).map_or(1.0, |e| e - edges[0]);
                 let title = format!("{} episode returns", dataset.manifest.task);
-                fowm_agent::plot::bar_chart(&plot, &title, "episode return", &edges, width, &counts)?;
+                fowm_agent::plot::bar_chart(
+                    &plot,
+                    &title,
+                    "episode return",
+                    &edges,
+                    width,
+                    &counts,
+                )?;
                 println!("wrote the return histogram to {}", plot.display());
             }
         }
@@ -267,7 +303,8 @@ fn obs_mode(arg: ObsArg) -> ObsMode {
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     use fowm_agent::trainer;
     let method: fowm_agent::learner::Method = args.method.parse()?;
-    let config = fowm_agent::config::Config::resolve(&args.task, args.config.as_deref(), &args.sets)?;
+    let config =
+        fowm_agent::config::Config::resolve(&args.task, args.config.as_deref(), &args.sets)?;
     let options = trainer::TrainOptions {
         task: args.task,
         method,
@@ -304,11 +341,17 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let task = args.task.unwrap_or(info.task.clone());
     let source = args.env.source();
     let client = collect::connect(&source)?;
-    let mut env = collect::make_env(&task, &trainer::env_options(&info, &config), &source, client.as_ref())?;
+    let mut env =
+        collect::make_env(&task, &trainer::env_options(&info, &config), &source, client.as_ref())?;
     let mut actor = trainer::Actor::new(learner.method, &config);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(info.seed);
     let e = trainer::evaluate(env.as_mut(), &learner, &mut actor, args.episodes, &mut rng)?;
-    println!("{task}: success rate {:.1} %, mean episode reward {:.3} over {} episodes", 100.0 * e.success_rate, e.episode_reward, args.episodes);
+    println!(
+        "{task}: success rate {:.1} %, mean episode reward {:.3} over {} episodes",
+        100.0 * e.success_rate,
+        e.episode_reward,
+        args.episodes
+    );
     Ok(())
 }
 
@@ -321,7 +364,12 @@ fn run_collect(args: CollectArgs) -> anyhow::Result<()> {
     };
     let plan = CollectPlan {
         task: args.task,
-        options: EnvOptions { obs, image_size: args.image_size, action_repeat: args.action_repeat, frame_stack: 1 },
+        options: EnvOptions {
+            obs,
+            image_size: args.image_size,
+            action_repeat: args.action_repeat,
+            frame_stack: 1,
+        },
         policy: args.policy,
         seed: args.seed,
         target,

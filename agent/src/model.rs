@@ -17,17 +17,27 @@ pub struct ObsSpec {
 
 impl ObsSpec {
     /// From observation fields (`state` float32 [n], `rgb` uint8 [c, h, w]).
-    pub fn from_fields(fields: &std::collections::BTreeMap<String, crate::dataset::FieldSpec>) -> anyhow::Result<Self> {
+    pub fn from_fields(
+        fields: &std::collections::BTreeMap<String, crate::dataset::FieldSpec>,
+    ) -> anyhow::Result<Self> {
         let state_dim = fields.get("state").map(|f| f.row_len() as i64);
         let rgb_shape = match fields.get("rgb") {
             Some(f) => {
-                anyhow::ensure!(f.shape.len() == 3, "observation rgb must be 3×H×W, got {:?}", f.shape);
+                anyhow::ensure!(
+                    f.shape.len() == 3,
+                    "observation rgb must be 3×H×W, got {:?}",
+                    f.shape
+                );
                 Some([f.shape[0] as i64, f.shape[1] as i64, f.shape[2] as i64])
             }
             None => None,
         };
-        let unknown: Vec<&String> = fields.keys().filter(|k| *k != "state" && *k != "rgb").collect();
-        anyhow::ensure!(unknown.is_empty(), "the agent observes `state` and `rgb`; it cannot use {unknown:?}");
+        let unknown: Vec<&String> =
+            fields.keys().filter(|k| *k != "state" && *k != "rgb").collect();
+        anyhow::ensure!(
+            unknown.is_empty(),
+            "the agent observes `state` and `rgb`; it cannot use {unknown:?}"
+        );
         anyhow::ensure!(state_dim.is_some() || rgb_shape.is_some(), "no observation to learn from");
         Ok(Self { state_dim, rgb_shape })
     }
@@ -41,7 +51,10 @@ pub struct ObsBatch {
 
 impl ObsBatch {
     pub fn to_device(&self, device: Device) -> Self {
-        Self { state: self.state.as_ref().map(|t| t.to_device(device)), rgb: self.rgb.as_ref().map(|t| t.to_device(device)) }
+        Self {
+            state: self.state.as_ref().map(|t| t.to_device(device)),
+            rgb: self.rgb.as_ref().map(|t| t.to_device(device)),
+        }
     }
 }
 
@@ -93,11 +106,18 @@ pub struct Told {
 }
 
 impl Told {
-    pub fn new(obs: &ObsSpec, action_dim: i64, config: &Config, device: Device) -> anyhow::Result<Self> {
+    pub fn new(
+        obs: &ObsSpec,
+        action_dim: i64,
+        config: &Config,
+        device: Device,
+    ) -> anyhow::Result<Self> {
         let vs = nn::VarStore::new(device);
         let root = vs.root();
         let (latent, hidden) = (config.latent_dim, config.mlp_dim);
-        let state_encoder = obs.state_dim.map(|n| Mlp::new(&(&root / "encoder_state"), n, &[config.enc_dim], latent, false));
+        let state_encoder = obs
+            .state_dim
+            .map(|n| Mlp::new(&(&root / "encoder_state"), n, &[config.enc_dim], latent, false));
         let rgb_encoder = match obs.rgb_shape {
             Some([c, h, w]) => {
                 anyhow::ensure!(h == w, "images must be square, got {h}×{w}");
@@ -120,13 +140,18 @@ impl Told {
             config: config.clone(),
             vs,
         };
-        model.set_autocast(config.update_bf16 && device == Device::Cpu && crate::runtime::cpu_has_amx_bf16());
+        model.set_autocast(
+            config.update_bf16 && device == Device::Cpu && crate::runtime::cpu_has_amx_bf16(),
+        );
         Ok(model)
     }
 
     /// Runs every matmul and convolution of the float32 weights in bfloat16 (autocast), or not.
     pub fn set_autocast(&mut self, on: bool) {
-        for mlp in [&mut self.dynamics, &mut self.reward, &mut self.policy, &mut self.v].into_iter().chain(self.state_encoder.as_mut()) {
+        for mlp in [&mut self.dynamics, &mut self.reward, &mut self.policy, &mut self.v]
+            .into_iter()
+            .chain(self.state_encoder.as_mut())
+        {
             mlp.autocast = on;
         }
         self.q.autocast = on;

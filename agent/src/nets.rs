@@ -56,7 +56,12 @@ pub struct Mlp {
 
 fn linear(p: nn::Path, input: i64, output: i64, zero: bool) -> nn::Linear {
     let ws_init = if zero { Init::Const(0.0) } else { Init::Orthogonal { gain: 1.0 } };
-    nn::linear(p, input, output, nn::LinearConfig { ws_init, bs_init: Some(Init::Const(0.0)), bias: true })
+    nn::linear(
+        p,
+        input,
+        output,
+        nn::LinearConfig { ws_init, bs_init: Some(Init::Const(0.0)), bias: true },
+    )
 }
 
 impl Mlp {
@@ -65,7 +70,10 @@ impl Mlp {
         let mut layers = Vec::new();
         let mut width = input;
         for (i, &h) in hidden.iter().enumerate() {
-            layers.push((linear(p / format!("fc{i}"), width, h, false), nn::layer_norm(p / format!("ln{i}"), vec![h], Default::default())));
+            layers.push((
+                linear(p / format!("fc{i}"), width, h, false),
+                nn::layer_norm(p / format!("ln{i}"), vec![h], Default::default()),
+            ));
             width = h;
         }
         Self { hidden: layers, out: linear(p / "out", width, output, zero_last), autocast: false }
@@ -76,7 +84,10 @@ impl Module for Mlp {
     /// Runs in the weights' precision (inputs are cast to it).
     fn forward(&self, x: &Tensor) -> Tensor {
         let x = x.to_kind(self.out.ws.kind());
-        let hidden = self.hidden.iter().fold(x, |x, (fc, ln)| mish(&ln.forward(&linear_forward(fc, &x, self.autocast))));
+        let hidden = self
+            .hidden
+            .iter()
+            .fold(x, |x, (fc, ln)| mish(&ln.forward(&linear_forward(fc, &x, self.autocast))));
         linear_forward(&self.out, &hidden, self.autocast)
     }
 }
@@ -96,8 +107,16 @@ struct EnsembleLayer {
 }
 
 impl Ensemble {
-    pub fn new(p: &nn::Path, heads: i64, input: i64, hidden: &[i64], output: i64, zero_last: bool) -> Self {
-        let widths: Vec<i64> = std::iter::once(input).chain(hidden.iter().copied()).chain([output]).collect();
+    pub fn new(
+        p: &nn::Path,
+        heads: i64,
+        input: i64,
+        hidden: &[i64],
+        output: i64,
+        zero_last: bool,
+    ) -> Self {
+        let widths: Vec<i64> =
+            std::iter::once(input).chain(hidden.iter().copied()).chain([output]).collect();
         let layers = widths
             .windows(2)
             .enumerate()
@@ -106,15 +125,23 @@ impl Ensemble {
                 let init = if last && zero_last {
                     Tensor::zeros([heads, w[0], w[1]], (Kind::Float, p.device()))
                 } else {
-                    let per_head: Vec<Tensor> =
-                        (0..heads).map(|_| nn::init(Init::Orthogonal { gain: 1.0 }, &[w[1], w[0]], p.device()).tr()).collect();
+                    let per_head: Vec<Tensor> = (0..heads)
+                        .map(|_| {
+                            nn::init(Init::Orthogonal { gain: 1.0 }, &[w[1], w[0]], p.device()).tr()
+                        })
+                        .collect();
                     Tensor::stack(&per_head, 0)
                 };
                 let p = p / format!("layer{i}");
                 EnsembleLayer {
                     weight: p.var_copy("weight", &init),
                     bias: p.zeros("bias", &[heads, 1, w[1]]),
-                    norm: (!last).then(|| (p.ones("norm_gain", &[heads, 1, w[1]]), p.zeros("norm_shift", &[heads, 1, w[1]]))),
+                    norm: (!last).then(|| {
+                        (
+                            p.ones("norm_gain", &[heads, 1, w[1]]),
+                            p.zeros("norm_shift", &[heads, 1, w[1]]),
+                        )
+                    }),
                 }
             })
             .collect();
@@ -166,24 +193,46 @@ pub struct ConvEncoder {
 }
 
 impl ConvEncoder {
-    pub fn new(p: &nn::Path, channels_in: i64, image_size: i64, channels: i64, output: i64) -> anyhow::Result<Self> {
+    pub fn new(
+        p: &nn::Path,
+        channels_in: i64,
+        image_size: i64,
+        channels: i64,
+        output: i64,
+    ) -> anyhow::Result<Self> {
         let spec = [(channels_in, 7), (channels, 5), (channels, 3), (channels, 3)];
         let convs = spec
             .iter()
             .enumerate()
             .map(|(i, &(c_in, k))| {
-                let config = nn::ConvConfig { stride: CONV_STRIDE, bs_init: Init::Const(0.0), ..Default::default() };
+                let config = nn::ConvConfig {
+                    stride: CONV_STRIDE,
+                    bs_init: Init::Const(0.0),
+                    ..Default::default()
+                };
                 let mut conv = nn::conv2d(p / format!("conv{i}"), c_in, channels, k, config);
                 // Orthogonal with ReLU gain, drawn on the flattened kernel (tch's own orthogonal
                 // init returns the flattened matrix, not the kernel's shape).
-                let orthogonal = nn::init(Init::Orthogonal { gain: 2f64.sqrt() }, &[channels, c_in * k * k], p.device());
+                let orthogonal = nn::init(
+                    Init::Orthogonal { gain: 2f64.sqrt() },
+                    &[channels, c_in * k * k],
+                    p.device(),
+                );
                 tch::no_grad(|| conv.ws.copy_(&orthogonal.reshape([channels, c_in, k, k])));
                 conv
             })
             .collect();
-        let side = spec.iter().fold(image_size, |s, &(_, k)| if s >= k { (s - k) / 2 + 1 } else { 0 });
-        anyhow::ensure!(side >= 1, "images of {image_size} px are too small for the image encoder (at least 37 px)");
-        Ok(Self { convs, out: linear(p / "out", channels * side * side, output, false), autocast: false })
+        let side =
+            spec.iter().fold(image_size, |s, &(_, k)| if s >= k { (s - k) / 2 + 1 } else { 0 });
+        anyhow::ensure!(
+            side >= 1,
+            "images of {image_size} px are too small for the image encoder (at least 37 px)"
+        );
+        Ok(Self {
+            convs,
+            out: linear(p / "out", channels * side * side, output, false),
+            autocast: false,
+        })
     }
 }
 

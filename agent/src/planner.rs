@@ -56,7 +56,13 @@ impl Planner {
     }
 
     /// The penalised return of each action sequence `actions` [H, N, A] from latents `z` [N, L].
-    pub fn estimate_value(&self, model: &impl LatentModel, z: &Tensor, actions: &Tensor, rng: &mut impl Rng) -> Tensor {
+    pub fn estimate_value(
+        &self,
+        model: &impl LatentModel,
+        z: &Tensor,
+        actions: &Tensor,
+        rng: &mut impl Rng,
+    ) -> Tensor {
         let mut z = z.shallow_clone();
         // Returns accumulate in float32 whatever precision the model computes in.
         let float = |t: Tensor| t.to_kind(Kind::Float);
@@ -67,7 +73,8 @@ impl Planner {
             let (next, reward) = model.next(&z, &a);
             value += float(reward) * discount;
             if self.uncertainty_cost > 0.0 {
-                value -= float(ensemble_std(&model.q_all(&z, &a))) * (self.uncertainty_cost * discount);
+                value -=
+                    float(ensemble_std(&model.q_all(&z, &a))) * (self.uncertainty_cost * discount);
             }
             z = next;
             discount *= self.discount;
@@ -80,12 +87,25 @@ impl Planner {
 
     /// Plans from one observation and returns the action: the mean of the chosen elite in
     /// evaluation, plus exploration noise of the elites' std otherwise.
-    pub fn plan(&mut self, model: &impl LatentModel, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
+    pub fn plan(
+        &mut self,
+        model: &impl LatentModel,
+        obs: &ObsBatch,
+        explore: bool,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
         tch::no_grad(|| self.plan_inner(model, obs, explore, rng))
     }
 
-    fn plan_inner(&mut self, model: &impl LatentModel, obs: &ObsBatch, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
-        let (h, n, p, a_dim) = (self.horizon, self.num_samples, self.policy_samples, model.action_dim());
+    fn plan_inner(
+        &mut self,
+        model: &impl LatentModel,
+        obs: &ObsBatch,
+        explore: bool,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
+        let (h, n, p, a_dim) =
+            (self.horizon, self.num_samples, self.policy_samples, model.action_dim());
         let z0 = model.encode(obs);
         let device = z0.device();
         let policy_actions = (p > 0).then(|| {
@@ -114,16 +134,18 @@ impl Planner {
                 actions = Tensor::cat(&[actions, pa.shallow_clone()], 1);
             }
             let value = self.estimate_value(model, &z, &actions, rng).nan_to_num(0.0, None, None);
-            let (elite_value, elite_index) = value.squeeze_dim(1).topk(self.num_elites, 0, true, true);
+            let (elite_value, elite_index) =
+                value.squeeze_dim(1).topk(self.num_elites, 0, true, true);
             elites = actions.index_select(1, &elite_index);
             let best = elite_value.max();
             score = ((elite_value - best) * self.temperature).exp().unsqueeze(1);
             score = &score / score.sum(Kind::Float);
             let weights = score.unsqueeze(0);
             let new_mean = (&weights * &elites).sum_dim_intlist(1, false, Kind::Float);
-            let new_std = ((&weights * (&elites - new_mean.unsqueeze(1)).square()).sum_dim_intlist(1, false, Kind::Float))
-                .sqrt()
-                .clamp(self.min_std, self.max_std);
+            let new_std = ((&weights * (&elites - new_mean.unsqueeze(1)).square())
+                .sum_dim_intlist(1, false, Kind::Float))
+            .sqrt()
+            .clamp(self.min_std, self.max_std);
             mean = &mean * self.momentum + new_mean * (1.0 - self.momentum);
             std = new_std;
         }
@@ -137,7 +159,8 @@ impl Planner {
         self.previous_mean = Some(mean);
         let mut action = elites.get(0).get(chosen);
         if explore {
-            action = (&action + std.get(0) * Tensor::randn([a_dim], (Kind::Float, device))).clamp(-1.0, 1.0);
+            action = (&action + std.get(0) * Tensor::randn([a_dim], (Kind::Float, device)))
+                .clamp(-1.0, 1.0);
         }
         Vec::<f32>::try_from(action.to_device(tch::Device::Cpu)).expect("an action")
     }

@@ -22,9 +22,19 @@ struct Canvas {
 }
 
 impl Canvas {
-    fn new(title: &str, x_label: &str, y_label: &str, x_range: (f64, f64), y_range: (f64, f64)) -> Self {
+    fn new(
+        title: &str,
+        x_label: &str,
+        y_label: &str,
+        x_range: (f64, f64),
+        y_range: (f64, f64),
+    ) -> Self {
         let widen = |(lo, hi): (f64, f64)| if hi > lo { (lo, hi) } else { (lo - 0.5, hi + 0.5) };
-        let mut canvas = Canvas { pixels: BACKGROUND.repeat(WIDTH * HEIGHT), x_range: widen(x_range), y_range: widen(y_range) };
+        let mut canvas = Canvas {
+            pixels: BACKGROUND.repeat(WIDTH * HEIGHT),
+            x_range: widen(x_range),
+            y_range: widen(y_range),
+        };
         let (left, right, top, bottom) = MARGIN;
         let (x0, x1, y0, y1) = (left, WIDTH - right, top, HEIGHT - bottom);
         for i in 0..=4 {
@@ -68,7 +78,11 @@ impl Canvas {
         let steps = dx.abs().max(dy.abs()).max(1.0) as usize;
         for i in 0..=steps {
             let t = i as f64 / steps as f64;
-            self.set((from.0 as f64 + dx * t).round() as usize, (from.1 as f64 + dy * t).round() as usize, colour);
+            self.set(
+                (from.0 as f64 + dx * t).round() as usize,
+                (from.1 as f64 + dy * t).round() as usize,
+                colour,
+            );
         }
     }
 
@@ -118,7 +132,14 @@ fn tick(value: f64) -> String {
 }
 
 /// Writes a bar chart: bar `i` spans [edges[i], edges[i] + width) with height counts[i].
-pub fn bar_chart(path: &Path, title: &str, x_label: &str, edges: &[f64], width: f64, counts: &[usize]) -> anyhow::Result<()> {
+pub fn bar_chart(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    edges: &[f64],
+    width: f64,
+    counts: &[usize],
+) -> anyhow::Result<()> {
     let x_range = (edges.first().copied().unwrap_or(0.0), edges.last().map_or(1.0, |e| e + width));
     let most = counts.iter().copied().max().unwrap_or(0).max(1);
     let mut canvas = Canvas::new(title, x_label, "episodes", x_range, (0.0, most as f64));
@@ -133,10 +154,18 @@ pub fn bar_chart(path: &Path, title: &str, x_label: &str, edges: &[f64], width: 
 }
 
 /// Writes a line chart of named series of (x, y) points, with a legend.
-pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)]) -> anyhow::Result<()> {
+pub fn line_chart(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> anyhow::Result<()> {
     let points = || series.iter().flat_map(|(_, p)| p.iter());
     let range = |f: fn(&(f64, f64)) -> f64| {
-        points().map(f).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
+        points()
+            .map(f)
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
     };
     let (x_range, y_range) = match points().next() {
         Some(_) => (range(|p| p.0), range(|p| p.1)),
@@ -146,7 +175,11 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
     for (i, (name, points)) in series.iter().enumerate() {
         let colour = PALETTE[i % PALETTE.len()];
         for pair in points.windows(2) {
-            canvas.line(canvas.to_pixel(pair[0].0, pair[0].1), canvas.to_pixel(pair[1].0, pair[1].1), colour);
+            canvas.line(
+                canvas.to_pixel(pair[0].0, pair[0].1),
+                canvas.to_pixel(pair[1].0, pair[1].1),
+                colour,
+            );
         }
         for &(x, y) in points {
             let (px, py) = canvas.to_pixel(x, y);

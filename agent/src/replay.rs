@@ -21,7 +21,13 @@ pub struct StoredEpisode {
 }
 
 impl StoredEpisode {
-    pub fn new(state: Vec<f32>, rgb: Vec<u8>, actions: Vec<f32>, rewards: Vec<f32>, terminated: Vec<f32>) -> Self {
+    pub fn new(
+        state: Vec<f32>,
+        rgb: Vec<u8>,
+        actions: Vec<f32>,
+        rewards: Vec<f32>,
+        terminated: Vec<f32>,
+    ) -> Self {
         Self { state, rgb, actions, rewards, terminated, priorities: Vec::new() }
     }
 
@@ -100,11 +106,25 @@ pub struct Sample {
 
 impl ReplayBuffer {
     pub fn new(layout: Layout, horizon: usize, alpha: f64, capacity_steps: Option<usize>) -> Self {
-        Self { layout, episodes: VecDeque::new(), first_serial: 0, capacity_steps, steps: 0, horizon, alpha, max_priority: 1.0 }
+        Self {
+            layout,
+            episodes: VecDeque::new(),
+            first_serial: 0,
+            capacity_steps,
+            steps: 0,
+            horizon,
+            alpha,
+            max_priority: 1.0,
+        }
     }
 
     /// A buffer holding every episode of `dataset`.
-    pub fn from_dataset(dataset: &Dataset, layout: Layout, horizon: usize, alpha: f64) -> anyhow::Result<Self> {
+    pub fn from_dataset(
+        dataset: &Dataset,
+        layout: Layout,
+        horizon: usize,
+        alpha: f64,
+    ) -> anyhow::Result<Self> {
         let mut buffer = Self::new(layout, horizon, alpha, None);
         for episode in dataset.episodes() {
             let state = match (layout.state_dim, episode.obs("state", DType::Float32)) {
@@ -115,10 +135,18 @@ impl ReplayBuffer {
             let rgb = match (layout.rgb_shape, episode.obs("rgb", DType::Uint8)) {
                 (None, _) => Vec::new(),
                 (Some(_), ObsSlice::U8(r)) => r.to_vec(),
-                (Some(_), ObsSlice::F32(_)) => anyhow::bail!("dataset observation rgb is not uint8"),
+                (Some(_), ObsSlice::F32(_)) => {
+                    anyhow::bail!("dataset observation rgb is not uint8")
+                }
             };
             let terminated = episode.terminated().iter().map(|&t| t as f32).collect();
-            buffer.push(StoredEpisode::new(state, rgb, episode.actions().into_owned(), episode.rewards().into_owned(), terminated))?;
+            buffer.push(StoredEpisode::new(
+                state,
+                rgb,
+                episode.actions().into_owned(),
+                episode.rewards().into_owned(),
+                terminated,
+            ))?;
         }
         Ok(buffer)
     }
@@ -171,7 +199,11 @@ impl ReplayBuffer {
                 cumulative.push(total);
             }
         }
-        anyhow::ensure!(!cumulative.is_empty(), "no episode of at least {} steps to sample from", self.horizon);
+        anyhow::ensure!(
+            !cumulative.is_empty(),
+            "no episode of at least {} steps to sample from",
+            self.horizon
+        );
         let windows = cumulative.len() as f64;
         let mut sample = Sample {
             state: vec![Vec::new(); self.horizon + 1],
@@ -203,10 +235,13 @@ impl ReplayBuffer {
             sample.ids.push(SampleId { episode: self.first_serial + e as u64, start });
             for t in 0..=self.horizon {
                 let row = start + t;
-                sample.state[t].extend_from_slice(&episode.state[row * l.state_dim..(row + 1) * l.state_dim]);
+                sample.state[t]
+                    .extend_from_slice(&episode.state[row * l.state_dim..(row + 1) * l.state_dim]);
                 sample.rgb[t].extend_from_slice(&episode.rgb[row * rgb_len..(row + 1) * rgb_len]);
                 if t < self.horizon {
-                    sample.actions[t].extend_from_slice(&episode.actions[row * l.action_dim..(row + 1) * l.action_dim]);
+                    sample.actions[t].extend_from_slice(
+                        &episode.actions[row * l.action_dim..(row + 1) * l.action_dim],
+                    );
                     sample.rewards[t].push(episode.rewards[row]);
                     sample.terminated[t].push(episode.terminated[row]);
                 }
@@ -221,7 +256,11 @@ impl ReplayBuffer {
     pub fn update_priorities(&mut self, ids: &[SampleId], priorities: &[f64]) {
         for (id, &p) in ids.iter().zip(priorities) {
             let p = p.max(1e-6);
-            if let Some(episode) = id.episode.checked_sub(self.first_serial).and_then(|i| self.episodes.get_mut(i as usize)) {
+            if let Some(episode) = id
+                .episode
+                .checked_sub(self.first_serial)
+                .and_then(|i| self.episodes.get_mut(i as usize))
+            {
                 if let Some(slot) = episode.priorities.get_mut(id.start) {
                     *slot = p;
                     self.max_priority = self.max_priority.max(p);
@@ -252,18 +291,23 @@ impl Batch {
         let mut obs = Vec::with_capacity(horizon + 1);
         for t in 0..=horizon {
             let state = (layout.state_dim > 0).then(|| {
-                let values: Vec<f32> = parts.iter().flat_map(|(s, _)| s.state[t].iter().copied()).collect();
+                let values: Vec<f32> =
+                    parts.iter().flat_map(|(s, _)| s.state[t].iter().copied()).collect();
                 Tensor::from_slice(&values).reshape([b, layout.state_dim as i64]).to_device(device)
             });
             let rgb = layout.rgb_shape.map(|[c, h, w]| {
-                let values: Vec<u8> = parts.iter().flat_map(|(s, _)| s.rgb[t].iter().copied()).collect();
-                Tensor::from_slice(&values).reshape([b, c as i64, h as i64, w as i64]).to_device(device)
+                let values: Vec<u8> =
+                    parts.iter().flat_map(|(s, _)| s.rgb[t].iter().copied()).collect();
+                Tensor::from_slice(&values)
+                    .reshape([b, c as i64, h as i64, w as i64])
+                    .to_device(device)
             });
             obs.push(ObsBatch { state, rgb });
         }
         let stack = |f: fn(&Sample) -> &Vec<Vec<f32>>, width: i64| {
-            let values: Vec<f32> =
-                (0..horizon).flat_map(|t| parts.iter().flat_map(move |(s, _)| f(s)[t].iter().copied())).collect();
+            let values: Vec<f32> = (0..horizon)
+                .flat_map(|t| parts.iter().flat_map(move |(s, _)| f(s)[t].iter().copied()))
+                .collect();
             Tensor::from_slice(&values).reshape([horizon as i64, b, width]).to_device(device)
         };
         let actions = stack(|s| &s.actions, layout.action_dim as i64);

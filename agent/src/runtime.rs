@@ -28,7 +28,10 @@ pub fn keep_freed_memory() {
 pub fn cpu_has_amx_bf16() -> bool {
     static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *HAS.get_or_init(|| {
-        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| info.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16")))
+        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+            info.lines()
+                .any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16"))
+        })
     })
 }
 

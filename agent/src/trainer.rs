@@ -78,7 +78,10 @@ pub fn device(name: &str) -> anyhow::Result<Device> {
     match name {
         "cpu" => Ok(Device::Cpu),
         "cuda" => {
-            anyhow::ensure!(tch::Cuda::is_available(), "--device cuda: no CUDA device is available to libtorch");
+            anyhow::ensure!(
+                tch::Cuda::is_available(),
+                "--device cuda: no CUDA device is available to libtorch"
+            );
             Ok(Device::Cuda(0))
         }
         other => anyhow::bail!("unknown device {other:?}; expected cpu or cuda"),
@@ -93,8 +96,13 @@ pub fn obs_batch(obs: &Observation, device: Device) -> anyhow::Result<ObsBatch> 
     };
     let rgb = match obs.get("rgb") {
         Some(a) => {
-            let shape: Vec<i64> = std::iter::once(1).chain(a.shape().iter().map(|&s| s as i64)).collect();
-            Some(Tensor::from_slice(a.as_u8().context("rgb observations must be uint8")?).reshape(shape).to_device(device))
+            let shape: Vec<i64> =
+                std::iter::once(1).chain(a.shape().iter().map(|&s| s as i64)).collect();
+            Some(
+                Tensor::from_slice(a.as_u8().context("rgb observations must be uint8")?)
+                    .reshape(shape)
+                    .to_device(device),
+            )
         }
         None => None,
     };
@@ -108,7 +116,12 @@ pub fn env_options(info: &RunInfo, config: &Config) -> EnvOptions {
         "all" => ObsMode::All,
         _ => ObsMode::State,
     };
-    EnvOptions { obs, image_size: config.img_size, action_repeat: config.action_repeat, frame_stack: 1 }
+    EnvOptions {
+        obs,
+        image_size: config.img_size,
+        action_repeat: config.action_repeat,
+        frame_stack: 1,
+    }
 }
 
 /// How an agent acts: planning (with the method's λ) or its policy (IQL). With `planner_bf16`
@@ -137,7 +150,13 @@ impl Actor {
         }
     }
 
-    pub fn act(&mut self, learner: &Learner, obs: &Observation, explore: bool, rng: &mut impl Rng) -> anyhow::Result<Vec<f32>> {
+    pub fn act(
+        &mut self,
+        learner: &Learner,
+        obs: &Observation,
+        explore: bool,
+        rng: &mut impl Rng,
+    ) -> anyhow::Result<Vec<f32>> {
         let batch = obs_batch(obs, learner.model.vs.device())?;
         if self.bf16 && self.planner.is_some() {
             match &mut self.planning_copy {
@@ -146,7 +165,10 @@ impl Actor {
                     learner.model.copy_weights_into(copy);
                     *at = learner.updates;
                 }
-                None => self.planning_copy = Some((learner.model.copy_in(tch::Kind::BFloat16)?, learner.updates)),
+                None => {
+                    self.planning_copy =
+                        Some((learner.model.copy_in(tch::Kind::BFloat16)?, learner.updates))
+                }
             }
         }
         Ok(match (&mut self.planner, &self.planning_copy) {
@@ -158,7 +180,13 @@ impl Actor {
 }
 
 /// Runs `episodes` evaluation episodes (seeds 1 000 000 + i, no exploration).
-pub fn evaluate(env: &mut dyn Env, learner: &Learner, actor: &mut Actor, episodes: usize, rng: &mut impl Rng) -> anyhow::Result<Evaluation> {
+pub fn evaluate(
+    env: &mut dyn Env,
+    learner: &Learner,
+    actor: &mut Actor,
+    episodes: usize,
+    rng: &mut impl Rng,
+) -> anyhow::Result<Evaluation> {
     let (mut total_reward, mut successes) = (0.0, 0);
     for i in 0..episodes {
         let mut obs = env.reset(Some(1_000_000 + i as u64))?.obs;
@@ -169,7 +197,8 @@ pub fn evaluate(env: &mut dyn Env, learner: &Learner, actor: &mut Actor, episode
             total_reward += step.reward;
             obs = step.obs;
             if step.terminated || step.truncated {
-                successes += matches!(step.info.get("is_success"), Some(InfoValue::Bool(true))) as usize;
+                successes +=
+                    matches!(step.info.get("is_success"), Some(InfoValue::Bool(true))) as usize;
                 break;
             }
         }
@@ -188,7 +217,12 @@ fn layout(fields: &BTreeMap<String, FieldSpec>, action_dim: usize) -> Layout {
 }
 
 /// Builds a learner (online model and target) for `info` and `config`.
-pub fn build_learner(info: &RunInfo, method: Method, config: &Config, device: Device) -> anyhow::Result<Learner> {
+pub fn build_learner(
+    info: &RunInfo,
+    method: Method,
+    config: &Config,
+    device: Device,
+) -> anyhow::Result<Learner> {
     let spec = ObsSpec::from_fields(&info.observations)?;
     tch::manual_seed(info.seed as i64);
     let model = Told::new(&spec, info.action_dim, config, device)?;
@@ -204,25 +238,38 @@ fn save_checkpoint(dir: &Path, learner: &Learner, counters: Counters) -> anyhow:
     }
     named.extend(learner.model_optim.state("optim.model"));
     named.extend(learner.pi_optim.state("optim.pi"));
-    let values = [counters.offline_updates, counters.online_steps, counters.episodes, learner.updates].map(|v| v as i64);
+    let values =
+        [counters.offline_updates, counters.online_steps, counters.episodes, learner.updates]
+            .map(|v| v as i64);
     named.push(("counters".into(), Tensor::from_slice(&values)));
     let temporary = dir.join(".checkpoint.safetensors.tmp");
     let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
     Tensor::write_safetensors(&refs, &temporary).context("cannot write the checkpoint")?;
-    std::fs::rename(&temporary, dir.join("checkpoint.safetensors")).context("cannot replace the checkpoint")?;
+    std::fs::rename(&temporary, dir.join("checkpoint.safetensors"))
+        .context("cannot replace the checkpoint")?;
     Ok(())
 }
 
 /// Loads a checkpoint into `learner`; returns its counters.
 fn load_checkpoint(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
-    let saved: HashMap<String, Tensor> =
-        Tensor::read_safetensors(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?.into_iter().collect();
+    let saved: HashMap<String, Tensor> = Tensor::read_safetensors(path)
+        .with_context(|| format!("cannot read checkpoint {}", path.display()))?
+        .into_iter()
+        .collect();
     for (prefix, model) in [("model", &mut learner.model), ("target", &mut learner.target)] {
         tch::no_grad(|| -> anyhow::Result<()> {
             for (name, mut t) in model.vs.variables() {
                 let key = format!("{prefix}.{name}");
-                let value = saved.get(&key).with_context(|| format!("{}: lacks {key} (another model shape?)", path.display()))?;
-                anyhow::ensure!(value.size() == t.size(), "{}: {key} has shape {:?}, the model {:?}", path.display(), value.size(), t.size());
+                let value = saved.get(&key).with_context(|| {
+                    format!("{}: lacks {key} (another model shape?)", path.display())
+                })?;
+                anyhow::ensure!(
+                    value.size() == t.size(),
+                    "{}: {key} has shape {:?}, the model {:?}",
+                    path.display(),
+                    value.size(),
+                    t.size()
+                );
                 t.copy_(value);
             }
             Ok(())
@@ -234,7 +281,11 @@ fn load_checkpoint(path: &Path, learner: &mut Learner) -> anyhow::Result<Counter
     let c: Vec<i64> = Vec::<i64>::try_from(counters).context("counters")?;
     anyhow::ensure!(c.len() == 4, "the checkpoint's counters are malformed");
     learner.updates = c[3] as usize;
-    Ok(Counters { offline_updates: c[0] as usize, online_steps: c[1] as usize, episodes: c[2] as usize })
+    Ok(Counters {
+        offline_updates: c[0] as usize,
+        online_steps: c[1] as usize,
+        episodes: c[2] as usize,
+    })
 }
 
 /// Loads a trained agent from a checkpoint in a run folder (with its config.toml and run.toml).
@@ -248,9 +299,14 @@ pub fn load_agent(checkpoint: &Path, device: Device) -> anyhow::Result<(RunInfo,
 }
 
 fn read_run(dir: &Path) -> anyhow::Result<(RunInfo, Config)> {
-    let read = |name: &str| std::fs::read_to_string(dir.join(name)).with_context(|| format!("cannot read {}", dir.join(name).display()));
-    let info: RunInfo = toml::from_str(&read("run.toml")?).with_context(|| format!("{}/run.toml", dir.display()))?;
-    let config = Config::from_toml(&read("config.toml")?, &format!("{}/config.toml", dir.display()))?;
+    let read = |name: &str| {
+        std::fs::read_to_string(dir.join(name))
+            .with_context(|| format!("cannot read {}", dir.join(name).display()))
+    };
+    let info: RunInfo = toml::from_str(&read("run.toml")?)
+        .with_context(|| format!("{}/run.toml", dir.display()))?;
+    let config =
+        Config::from_toml(&read("config.toml")?, &format!("{}/config.toml", dir.display()))?;
     Ok((info, config))
 }
 
@@ -260,7 +316,11 @@ struct Csv(std::fs::File);
 impl Csv {
     fn open(path: &Path, header: &str) -> anyhow::Result<Self> {
         let new = !path.exists();
-        let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("cannot open {}", path.display()))?;
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
         if new {
             writeln!(file, "{header}")?;
         }
@@ -316,7 +376,10 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
 
 /// As [`train`], handing every online episode to `on_episode` as it ends (tdmpc-scratch
 /// collection keeps them as a dataset).
-pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -> anyhow::Result<()>) -> anyhow::Result<Summary> {
+pub fn train_with(
+    options: &TrainOptions,
+    on_episode: &mut dyn FnMut(&Episode) -> anyhow::Result<()>,
+) -> anyhow::Result<Summary> {
     crate::runtime::keep_freed_memory();
     let out = &options.out;
     let method = options.method;
@@ -330,10 +393,19 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
         );
         (run_info(options)?, options.config.clone())
     };
-    anyhow::ensure!(info.method == method.name() && info.task == options.task, "cannot resume: the run in {} is {} on {}", out.display(), info.method, info.task);
+    anyhow::ensure!(
+        info.method == method.name() && info.task == options.task,
+        "cannot resume: the run in {} is {} on {}",
+        out.display(),
+        info.method,
+        info.task
+    );
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     write_atomically(&out.join("config.toml"), config.to_toml().as_bytes())?;
-    write_atomically(&out.join("run.toml"), toml::to_string(&info).expect("run info serialises").as_bytes())?;
+    write_atomically(
+        &out.join("run.toml"),
+        toml::to_string(&info).expect("run info serialises").as_bytes(),
+    )?;
 
     let dataset = match (&info.dataset, method.uses_offline_data()) {
         (Some(path), true) => Some(Dataset::open(path)?),
@@ -341,7 +413,8 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
         (_, false) => None,
     };
     let client = crate::collect::connect(&options.source)?;
-    let mut env = make_env(&info.task, &env_options(&info, &config), &options.source, client.as_ref())?;
+    let mut env =
+        make_env(&info.task, &env_options(&info, &config), &options.source, client.as_ref())?;
     let probe = env.reset(Some(info.seed))?.obs;
     anyhow::ensure!(
         Episode::field_specs(&probe) == info.observations,
@@ -361,16 +434,30 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
         Some(d) => Some(ReplayBuffer::from_dataset(d, layout, config.horizon, config.per_alpha)?),
         None => None,
     };
-    let mut online = ReplayBuffer::new(layout, config.horizon, config.per_alpha, Some(config.buffer_size));
+    let mut online =
+        ReplayBuffer::new(layout, config.horizon, config.per_alpha, Some(config.buffer_size));
     let mut rng = ChaCha8Rng::seed_from_u64(info.seed ^ 0xF0F0);
     let mut actor = Actor::new(method, &config);
-    let mut metrics = Csv::open(&out.join("metrics.csv"), &format!("step,env_step,phase,episode_reward,episode_success,{}", UpdateMetrics::COLUMNS))?;
-    let mut evals = Csv::open(&out.join("eval.csv"), "step,env_step,phase,episode_reward,episode_success")?;
+    let mut metrics = Csv::open(
+        &out.join("metrics.csv"),
+        &format!("step,env_step,phase,episode_reward,episode_success,{}", UpdateMetrics::COLUMNS),
+    )?;
+    let mut evals =
+        Csv::open(&out.join("eval.csv"), "step,env_step,phase,episode_reward,episode_success")?;
     let mut summary = Summary::default();
-    let mut progress = ProgressLine { enabled: options.progress, started: Instant::now(), last: Instant::now() };
+    let mut progress =
+        ProgressLine { enabled: options.progress, started: Instant::now(), last: Instant::now() };
     let env_steps = |c: &Counters| c.online_steps * config.action_repeat as usize;
-    let mut record_eval = |step: usize, env_step: usize, phase: &str, e: Evaluation, summary: &mut Summary| -> anyhow::Result<()> {
-        evals.row(&format!("{step},{env_step},{phase},{:.4},{:.4}", e.episode_reward, e.success_rate))?;
+    let mut record_eval = |step: usize,
+                           env_step: usize,
+                           phase: &str,
+                           e: Evaluation,
+                           summary: &mut Summary|
+     -> anyhow::Result<()> {
+        evals.row(&format!(
+            "{step},{env_step},{phase},{:.4},{:.4}",
+            e.episode_reward, e.success_rate
+        ))?;
         summary.evaluations.push((step, env_step, phase.to_owned(), e));
         Ok(())
     };
@@ -383,7 +470,15 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
     }
     let mut note = String::new();
     while counters.offline_updates < offline_steps {
-        let batch = sample_balanced(offline.as_ref(), None, config.batch_size, 1.0, config.per_beta, options.device, &mut rng)?;
+        let batch = sample_balanced(
+            offline.as_ref(),
+            None,
+            config.batch_size,
+            1.0,
+            config.per_beta,
+            options.device,
+            &mut rng,
+        )?;
         let (m, priorities) = learner.update(&batch);
         if let Some(buffer) = offline.as_mut() {
             buffer.update_priorities(&batch.parts[0].0, &priorities);
@@ -409,7 +504,9 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
     let total = config.train_steps;
     let mut next_eval = (counters.online_steps / config.eval_freq + 1) * config.eval_freq;
     while counters.online_steps < total {
-        let mut obs = env.reset(Some(info.seed.wrapping_mul(1_000_003).wrapping_add(counters.episodes as u64)))?.obs;
+        let mut obs = env
+            .reset(Some(info.seed.wrapping_mul(1_000_003).wrapping_add(counters.episodes as u64)))?
+            .obs;
         actor.reset();
         let mut episode = Episode::start(&obs)?;
         let mut episode_metrics = UpdateMetrics::default();
@@ -423,9 +520,18 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
             let step = env.step(&action)?;
             episode.push(&action, &step)?;
             counters.online_steps += 1;
-            let has_data = offline.as_ref().is_some_and(|b| b.windows() > 0) || online.windows() > 0;
+            let has_data =
+                offline.as_ref().is_some_and(|b| b.windows() > 0) || online.windows() > 0;
             if counters.online_steps >= config.seed_steps && has_data {
-                let batch = sample_balanced(offline.as_ref(), Some(&online), config.batch_size, config.offline_ratio, config.per_beta, options.device, &mut rng)?;
+                let batch = sample_balanced(
+                    offline.as_ref(),
+                    Some(&online),
+                    config.batch_size,
+                    config.offline_ratio,
+                    config.per_beta,
+                    options.device,
+                    &mut rng,
+                )?;
                 let (m, priorities) = learner.update(&batch);
                 let mut start = 0;
                 for (ids, from_online) in &batch.parts {
@@ -461,10 +567,18 @@ pub fn train_with(options: &TrainOptions, on_episode: &mut dyn FnMut(&Episode) -
         if counters.online_steps >= next_eval || counters.online_steps >= total {
             next_eval += config.eval_freq;
             let e = evaluate(env.as_mut(), &learner, &mut actor, config.eval_episodes, &mut rng)?;
-            record_eval(counters.offline_updates + counters.online_steps, env_steps(&counters), "online", e, &mut summary)?;
+            record_eval(
+                counters.offline_updates + counters.online_steps,
+                env_steps(&counters),
+                "online",
+                e,
+                &mut summary,
+            )?;
             note = format!("success {:.0} %", 100.0 * e.success_rate);
             save_checkpoint(out, &learner, counters)?;
-        } else if config.save_freq > 0 && counters.online_steps % config.save_freq < config.action_repeat as usize {
+        } else if config.save_freq > 0
+            && counters.online_steps % config.save_freq < config.action_repeat as usize
+        {
             save_checkpoint(out, &learner, counters)?;
         }
     }
@@ -486,7 +600,14 @@ fn accumulate(sum: &mut UpdateMetrics, m: &UpdateMetrics) {
 
 fn scale(sum: &mut UpdateMetrics, n: usize) {
     let n = n.max(1) as f64;
-    for v in [&mut sum.consistency_loss, &mut sum.reward_loss, &mut sum.value_loss, &mut sum.v_loss, &mut sum.pi_loss, &mut sum.grad_norm] {
+    for v in [
+        &mut sum.consistency_loss,
+        &mut sum.reward_loss,
+        &mut sum.value_loss,
+        &mut sum.v_loss,
+        &mut sum.pi_loss,
+        &mut sum.grad_norm,
+    ] {
         *v /= n;
     }
 }
@@ -517,10 +638,19 @@ fn run_info(options: &TrainOptions) -> anyhow::Result<RunInfo> {
             (m.obs_mode.clone(), m.observations.clone(), m.action_dim() as i64)
         }
         None => {
-            let mut env = fowm_envs::make_with(&options.task, &EnvOptions { obs: options.obs, image_size: config.img_size, ..Default::default() })?;
+            let mut env = fowm_envs::make_with(
+                &options.task,
+                &EnvOptions { obs: options.obs, image_size: config.img_size, ..Default::default() },
+            )?;
             let obs = env.reset(Some(0))?.obs;
-            let Space::Box(space) = &env.spec().action_space else { anyhow::bail!("the action space is not a Box") };
-            (crate::dataset::format::obs_mode_name(options.obs).to_owned(), Episode::field_specs(&obs), space.element_count() as i64)
+            let Space::Box(space) = &env.spec().action_space else {
+                anyhow::bail!("the action space is not a Box")
+            };
+            (
+                crate::dataset::format::obs_mode_name(options.obs).to_owned(),
+                Episode::field_specs(&obs),
+                space.element_count() as i64,
+            )
         }
     };
     Ok(RunInfo {
@@ -536,8 +666,17 @@ fn run_info(options: &TrainOptions) -> anyhow::Result<RunInfo> {
 
 /// RUN/curve.png: evaluation success rate against steps, offline and online.
 fn plot_curve(out: &Path, info: &RunInfo, summary: &Summary) -> anyhow::Result<()> {
-    let points: Vec<(f64, f64)> = summary.evaluations.iter().map(|(step, _, _, e)| (*step as f64, 100.0 * e.success_rate)).collect();
+    let points: Vec<(f64, f64)> = summary
+        .evaluations
+        .iter()
+        .map(|(step, _, _, e)| (*step as f64, 100.0 * e.success_rate))
+        .collect();
     let title = format!("{} {}", info.method, info.task);
-    crate::plot::line_chart(&out.join("curve.png"), &title, "update step (offline, then online)", "success %", &[("eval success", points)])
+    crate::plot::line_chart(
+        &out.join("curve.png"),
+        &title,
+        "update step (offline, then online)",
+        "success %",
+        &[("eval success", points)],
+    )
 }
-

@@ -29,7 +29,10 @@ fn close(a: &[f32], b: &[f32]) {
 #[test]
 fn expectile_awr_td_and_temporal_weights_match_hand_computation() {
     // diff = target − prediction: positive differences weigh τ, negative ones 1 − τ.
-    close(&values(&losses::expectile(&t(&[2.0, -2.0, 0.5]), 0.9)), &[0.9 * 4.0, 0.1 * 4.0, 0.9 * 0.25]);
+    close(
+        &values(&losses::expectile(&t(&[2.0, -2.0, 0.5]), 0.9)),
+        &[0.9 * 4.0, 0.1 * 4.0, 0.9 * 0.25],
+    );
     // exp(β (Q − V)), clamped at 100: exp(3·0.5) = 4.4817, exp(3·2) = 403 → 100, exp(−3) = 0.0498.
     let w = losses::awr_weights(&t(&[1.0, 3.0, 0.0]), &t(&[0.5, 1.0, 1.0]), 3.0, 100.0);
     close(&values(&w), &[1.5f32.exp(), 100.0, (-3.0f32).exp()]);
@@ -77,11 +80,13 @@ impl LatentModel for Toy {
 }
 
 fn toy_plan(uncertainty_cost: f64) -> f32 {
-    let config = Config { num_samples: 256, num_elites: 32, iterations: 6, horizon: 3, ..Config::default() };
+    let config =
+        Config { num_samples: 256, num_elites: 32, iterations: 6, horizon: 3, ..Config::default() };
     let mut planner = Planner::new(&config, uncertainty_cost);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     tch::manual_seed(1);
-    let obs = ObsBatch { state: Some(Tensor::zeros([1, 1], (Kind::Float, Device::Cpu))), rgb: None };
+    let obs =
+        ObsBatch { state: Some(Tensor::zeros([1, 1], (Kind::Float, Device::Cpu))), rgb: None };
     planner.plan(&Toy, &obs, false, &mut rng)[0]
 }
 
@@ -90,11 +95,20 @@ fn the_planner_finds_the_best_action_and_avoids_disagreement_when_penalised() {
     let greedy = toy_plan(0.0);
     assert!(greedy > 0.9, "with λ = 0 the planner takes the rewarding action, got {greedy}");
     let careful = toy_plan(1.0);
-    assert!(careful.abs() < 0.15, "with λ = 1 the penalty 1.58·a outweighs the reward a, got {careful}");
+    assert!(
+        careful.abs() < 0.15,
+        "with λ = 1 the penalty 1.58·a outweighs the reward a, got {careful}"
+    );
 }
 
 fn episode(steps: usize, marker: f32) -> StoredEpisode {
-    StoredEpisode::new(vec![marker; steps + 1], Vec::new(), vec![marker; steps], vec![marker; steps], vec![0.0; steps])
+    StoredEpisode::new(
+        vec![marker; steps + 1],
+        Vec::new(),
+        vec![marker; steps],
+        vec![marker; steps],
+        vec![0.0; steps],
+    )
 }
 
 fn layout() -> Layout {
@@ -143,15 +157,31 @@ fn balanced_batches_mix_offline_and_online_data_by_ratio() {
     let mut online = ReplayBuffer::new(layout(), 1, 0.6, None);
     offline.push(episode(3, 0.0)).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let only_offline = sample_balanced(Some(&offline), Some(&online), 8, 0.5, 0.4, Device::Cpu, &mut rng).unwrap();
-    assert_eq!(only_offline.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(), vec![(8, false)]);
+    let only_offline =
+        sample_balanced(Some(&offline), Some(&online), 8, 0.5, 0.4, Device::Cpu, &mut rng).unwrap();
+    assert_eq!(
+        only_offline.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(),
+        vec![(8, false)]
+    );
     online.push(episode(3, 1.0)).unwrap();
-    for (ratio, expected) in [(0.5, vec![(128, false), (128, true)]), (0.25, vec![(64, false), (192, true)]), (0.0, vec![(256, true)])] {
-        let batch = sample_balanced(Some(&offline), Some(&online), 256, ratio, 0.4, Device::Cpu, &mut rng).unwrap();
-        assert_eq!(batch.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(), expected);
+    for (ratio, expected) in [
+        (0.5, vec![(128, false), (128, true)]),
+        (0.25, vec![(64, false), (192, true)]),
+        (0.0, vec![(256, true)]),
+    ] {
+        let batch =
+            sample_balanced(Some(&offline), Some(&online), 256, ratio, 0.4, Device::Cpu, &mut rng)
+                .unwrap();
+        assert_eq!(
+            batch.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(),
+            expected
+        );
         let actions = values(&batch.actions.get(0));
         let offline_rows = expected.iter().find(|(_, o)| !o).map_or(0, |p| p.0);
-        assert!(actions[..offline_rows].iter().all(|&a| a == 0.0) && actions[offline_rows..].iter().all(|&a| a == 1.0));
+        assert!(
+            actions[..offline_rows].iter().all(|&a| a == 0.0)
+                && actions[offline_rows..].iter().all(|&a| a == 1.0)
+        );
     }
 }
 
@@ -175,7 +205,10 @@ fn told_has_the_papers_shapes() {
     let config = Config { mlp_dim: 32, ..Config::default() };
     let spec = ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) };
     let model = Told::new(&spec, 4, &config, Device::Cpu).unwrap();
-    let obs = ObsBatch { state: Some(Tensor::zeros([7, 4], (Kind::Float, Device::Cpu))), rgb: Some(Tensor::zeros([7, 3, 84, 84], (Kind::Uint8, Device::Cpu))) };
+    let obs = ObsBatch {
+        state: Some(Tensor::zeros([7, 4], (Kind::Float, Device::Cpu))),
+        rgb: Some(Tensor::zeros([7, 3, 84, 84], (Kind::Uint8, Device::Cpu))),
+    };
     let z = model.encode(&obs);
     assert_eq!(z.size(), vec![7, 50]);
     let a = Tensor::zeros([7, 4], (Kind::Float, Device::Cpu));
@@ -194,7 +227,9 @@ fn told_has_the_papers_shapes() {
 #[test]
 fn chosen_q_heads_are_those_of_the_whole_ensemble() {
     let config = Config { mlp_dim: 32, ..Config::default() };
-    let model = Told::new(&ObsSpec { state_dim: Some(4), rgb_shape: None }, 4, &config, Device::Cpu).unwrap();
+    let model =
+        Told::new(&ObsSpec { state_dim: Some(4), rgb_shape: None }, 4, &config, Device::Cpu)
+            .unwrap();
     tch::no_grad(|| {
         for (name, mut v) in model.vs.variables() {
             if name.starts_with("q.") {
@@ -205,7 +240,10 @@ fn chosen_q_heads_are_those_of_the_whole_ensemble() {
     let z = Tensor::randn([64, 50], (Kind::Float, Device::Cpu));
     let a = Tensor::rand([64, 4], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
     let all = model.q_all(&z, &a);
-    close(&values(&model.q_heads(&z, &a, &[3, 1])), &values(&Tensor::stack(&[all.get(3), all.get(1)], 0)));
+    close(
+        &values(&model.q_heads(&z, &a, &[3, 1])),
+        &values(&Tensor::stack(&[all.get(3), all.get(1)], 0)),
+    );
     // q_min draws its pair as random_pair does: the same draws from the same seed.
     let (mut rng, mut same_draws) = (ChaCha8Rng::seed_from_u64(1), ChaCha8Rng::seed_from_u64(1));
     let mut pairs = std::collections::BTreeSet::new();
@@ -220,7 +258,8 @@ fn chosen_q_heads_are_those_of_the_whole_ensemble() {
 
 #[test]
 fn mish_matches_libtorchs_and_stays_finite() {
-    let x = Tensor::from_slice(&[-30.0f32, -2.0, -0.5, 0.0, 0.5, 2.0, 19.0, 25.0, 100.0]).set_requires_grad(true);
+    let x = Tensor::from_slice(&[-30.0f32, -2.0, -0.5, 0.0, 0.5, 2.0, 19.0, 25.0, 100.0])
+        .set_requires_grad(true);
     let ours = fowm_agent::nets::mish(&x);
     let reference = x.mish();
     close(&values(&ours), &values(&reference));
@@ -238,7 +277,8 @@ fn mish_matches_libtorchs_and_stays_finite() {
 #[test]
 fn one_pass_mish_and_its_gradient_match_libtorch_everywhere() {
     // 200 001 points over [−100, 100].
-    let x = Tensor::linspace(-100.0, 100.0, 200_001, (Kind::Float, Device::Cpu)).set_requires_grad(true);
+    let x = Tensor::linspace(-100.0, 100.0, 200_001, (Kind::Float, Device::Cpu))
+        .set_requires_grad(true);
     let ours = fowm_agent::fused::mish(&x).unwrap();
     ours.sum(Kind::Float).backward();
     let (ours, our_grad) = (values(&ours), values(&x.grad()));
@@ -246,9 +286,19 @@ fn one_pass_mish_and_its_gradient_match_libtorch_everywhere() {
     let reference = exact.mish();
     reference.sum(Kind::Double).backward();
     let (reference, reference_grad) = (values(&reference), values(&exact.grad()));
-    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(a, b)| (a - b).abs() / b.abs().max(1.0)).fold(0f32, f32::max);
-    assert!(worst(&ours, &reference) < 2e-6, "mish is off by {} (relative)", worst(&ours, &reference));
-    assert!(worst(&our_grad, &reference_grad) < 2e-6, "mish' is off by {} (relative)", worst(&our_grad, &reference_grad));
+    let worst = |a: &[f32], b: &[f32]| {
+        a.iter().zip(b).map(|(a, b)| (a - b).abs() / b.abs().max(1.0)).fold(0f32, f32::max)
+    };
+    assert!(
+        worst(&ours, &reference) < 2e-6,
+        "mish is off by {} (relative)",
+        worst(&ours, &reference)
+    );
+    assert!(
+        worst(&our_grad, &reference_grad) < 2e-6,
+        "mish' is off by {} (relative)",
+        worst(&our_grad, &reference_grad)
+    );
     // Without gradients, the same values; a small tensor agrees with a large one.
     let plain = values(&tch::no_grad(|| fowm_agent::fused::mish(&x).unwrap()));
     assert!(worst(&plain, &reference) < 2e-6);
@@ -258,20 +308,32 @@ fn one_pass_mish_and_its_gradient_match_libtorch_everywhere() {
     let y = fowm_agent::fused::mish(&extremes).unwrap();
     y.sum(Kind::Float).backward();
     assert_eq!(values(&y)[2..], [1e30, -0.0]);
-    assert!(values(&extremes.grad()).iter().all(|g| g.is_finite()), "{:?}", values(&extremes.grad()));
+    assert!(
+        values(&extremes.grad()).iter().all(|g| g.is_finite()),
+        "{:?}",
+        values(&extremes.grad())
+    );
     // bfloat16: the float32 result rounded to nearest even, as libtorch rounds.
     let half = x.detach().to_kind(Kind::BFloat16);
-    let via_float = fowm_agent::fused::mish(&half.to_kind(Kind::Float)).unwrap().to_kind(Kind::BFloat16);
+    let via_float =
+        fowm_agent::fused::mish(&half.to_kind(Kind::Float)).unwrap().to_kind(Kind::BFloat16);
     assert!(fowm_agent::fused::mish(&half).unwrap().equal(&via_float));
-    assert!(fowm_agent::fused::mish(&half.set_requires_grad(true)).is_none(), "bfloat16 with gradients is left to libtorch");
-    assert_eq!(fowm_agent::fused::mish(&Tensor::zeros([0, 3], (Kind::Float, Device::Cpu))).unwrap().size(), [0, 3]);
+    assert!(
+        fowm_agent::fused::mish(&half.set_requires_grad(true)).is_none(),
+        "bfloat16 with gradients is left to libtorch"
+    );
+    assert_eq!(
+        fowm_agent::fused::mish(&Tensor::zeros([0, 3], (Kind::Float, Device::Cpu))).unwrap().size(),
+        [0, 3]
+    );
 }
 
 #[test]
 fn autocast_matches_float32_to_bfloat16_precision_and_trains_float32_weights() {
     tch::manual_seed(3);
     let spec = ObsSpec { state_dim: Some(6), rgb_shape: Some([3, 40, 40]) };
-    let config = Config { mlp_dim: 64, latent_dim: 16, enc_dim: 32, num_channels: 8, ..Config::default() };
+    let config =
+        Config { mlp_dim: 64, latent_dim: 16, enc_dim: 32, num_channels: 8, ..Config::default() };
     let mut exact = Told::new(&spec, 3, &config, Device::Cpu).unwrap();
     exact.set_autocast(false);
     let mut mixed = Told::new(&spec, 3, &config, Device::Cpu).unwrap();
@@ -288,7 +350,10 @@ fn autocast_matches_float32_to_bfloat16_precision_and_trains_float32_weights() {
     for (x, y) in [(&z_exact, &z_mixed), (&next_exact, &next_mixed)] {
         let error = (x - y).abs().max().double_value(&[]);
         let scale = x.abs().max().double_value(&[]);
-        assert!(error <= 0.03 * scale, "bfloat16 autocast is off by {error} on values up to {scale}");
+        assert!(
+            error <= 0.03 * scale,
+            "bfloat16 autocast is off by {error} on values up to {scale}"
+        );
     }
     // The planner's bfloat16 copy computes in bfloat16 throughout, autocast or not.
     let planner_copy = mixed.copy_in(Kind::BFloat16).unwrap();
@@ -308,7 +373,11 @@ fn adam_steps_as_the_formula_on_both_paths() {
     // Contiguous float32 takes the one-pass kernel; a transposed (strided) parameter the
     // libtorch ops. Both must follow Adam with clipping, computed here in float64.
     let start = [0.5f64, -1.0, 2.0, 0.25, -0.75, 1.5];
-    let grads = [[3.0f64, -4.0, 0.5, 1.0, -2.0, 0.0], [0.1, 0.2, -0.3, 0.4, -0.5, 0.6], [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0]];
+    let grads = [
+        [3.0f64, -4.0, 0.5, 1.0, -2.0, 0.0],
+        [0.1, 0.2, -0.3, 0.4, -0.5, 0.6],
+        [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0],
+    ];
     let (lr, max_norm) = (0.01, 2.0);
     let mut expected = start.to_vec();
     let (mut m, mut v) = (vec![0.0; 6], vec![0.0; 6]);
@@ -320,14 +389,16 @@ fn adam_steps_as_the_formula_on_both_paths() {
             let g = g[j] * scale;
             m[j] = 0.9 * m[j] + 0.1 * g;
             v[j] = 0.999 * v[j] + 0.001 * g * g;
-            expected[j] -= lr * (m[j] / (1.0 - 0.9f64.powi(step))) / ((v[j] / (1.0 - 0.999f64.powi(step))).sqrt() + 1e-8);
+            expected[j] -= lr * (m[j] / (1.0 - 0.9f64.powi(step)))
+                / ((v[j] / (1.0 - 0.999f64.powi(step))).sqrt() + 1e-8);
         }
     }
     let floats = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<_>>();
     for strided in [false, true] {
         // Strided: the transposed view of [3, 2] storage; element (i, j) is start[2j + i].
         let storage = |x: &[f64]| Tensor::from_slice(&floats(x)).reshape([3, 2]);
-        let param = if strided { storage(&start).tr() } else { storage(&start) }.set_requires_grad(true);
+        let param =
+            if strided { storage(&start).tr() } else { storage(&start) }.set_requires_grad(true);
         assert_eq!(param.is_contiguous(), !strided);
         let mut adam = fowm_agent::adam::Adam::new(vec![("p".into(), param.shallow_clone())], lr);
         for g in &grads {
@@ -342,4 +413,3 @@ fn adam_steps_as_the_formula_on_both_paths() {
         close(&got, &want);
     }
 }
-

@@ -2,7 +2,9 @@
 //! collection, and every kind of damage reported by `check` (never a panic).
 
 use fowm_agent::collect::{collect, CollectPlan, EnvSource, Target};
-use fowm_agent::dataset::{check::check, format, stats::Stats, Dataset, DatasetWriter, Episode, Manifest, ObsSlice};
+use fowm_agent::dataset::{
+    check::check, format, stats::Stats, Dataset, DatasetWriter, Episode, Manifest, ObsSlice,
+};
 use fowm_envs::{DType, EnvOptions, ObsMode};
 use safetensors::{Dtype, SafeTensors};
 use std::path::Path;
@@ -32,23 +34,36 @@ fn collected_data_reads_back_as_the_env_produced_it() {
     assert_eq!((manifest.episodes, manifest.steps, manifest.successes), (3, 75, 3));
     let dataset = Dataset::open(dir.path()).unwrap();
     assert_eq!(dataset.manifest, manifest);
-    assert_eq!(manifest.observations["rgb"], format::FieldSpec { dtype: DType::Uint8, shape: vec![3, 84, 84] });
+    assert_eq!(
+        manifest.observations["rgb"],
+        format::FieldSpec { dtype: DType::Uint8, shape: vec![3, 84, 84] }
+    );
     assert_eq!(manifest.observations["state"].shape, vec![4]);
 
     // Replay episode 1 by hand: the same seed and actions give the same observations and rewards.
     let episode = dataset.episodes().nth(1).unwrap();
     assert_eq!(episode.len(), 25);
-    let mut env = fowm_envs::make_with("xarm/reach", &EnvOptions { obs: ObsMode::All, action_repeat: 2, ..Default::default() }).unwrap();
+    let mut env = fowm_envs::make_with(
+        "xarm/reach",
+        &EnvOptions { obs: ObsMode::All, action_repeat: 2, ..Default::default() },
+    )
+    .unwrap();
     let first = env.reset(Some(fowm_agent::collect::episode_seed(5, 1))).unwrap().obs;
     let ObsSlice::U8(rgb) = episode.obs("rgb", DType::Uint8) else { panic!("rgb is uint8") };
-    let ObsSlice::F32(state) = episode.obs("state", DType::Float32) else { panic!("state is float32") };
+    let ObsSlice::F32(state) = episode.obs("state", DType::Float32) else {
+        panic!("state is float32")
+    };
     assert_eq!(rgb.len(), 26 * 3 * 84 * 84);
     assert_eq!(&rgb[..3 * 84 * 84], first.get("rgb").unwrap().as_u8().unwrap());
     let actions = episode.actions();
     let rewards = episode.rewards();
     for t in 0..25 {
         let step = env.step(&actions[3 * t..3 * t + 3]).unwrap();
-        assert_eq!(&state[4 * (t + 1)..4 * (t + 2)], step.obs.get("state").unwrap().as_f32().unwrap(), "step {t}");
+        assert_eq!(
+            &state[4 * (t + 1)..4 * (t + 2)],
+            step.obs.get("state").unwrap().as_f32().unwrap(),
+            "step {t}"
+        );
         assert_eq!(rewards[t], step.reward as f32);
         assert_eq!(episode.truncated()[t], step.truncated as u8);
     }
@@ -63,7 +78,10 @@ fn parallel_collection_writes_the_same_bytes_as_one_env() {
     collected(one.path(), &plan("xarm/push", "scripted:noise=0.3", 7, 1, ObsMode::State));
     collected(three.path(), &plan("xarm/push", "scripted:noise=0.3", 7, 3, ObsMode::State));
     let chunk = format::chunk_file(0);
-    assert_eq!(std::fs::read(one.path().join(&chunk)).unwrap(), std::fs::read(three.path().join(&chunk)).unwrap());
+    assert_eq!(
+        std::fs::read(one.path().join(&chunk)).unwrap(),
+        std::fs::read(three.path().join(&chunk)).unwrap()
+    );
 }
 
 #[test]
@@ -81,17 +99,37 @@ fn steps_targets_keep_whole_episodes_and_random_actions_stay_in_bounds() {
 /// A synthetic episode of `steps` steps with a 2-float state and 2-float actions.
 fn synthetic(steps: usize, reward: f32, success: bool) -> Episode {
     let mut observations = std::collections::BTreeMap::new();
-    observations.insert("state".to_owned(), fowm_agent::dataset::Column::F32((0..2 * (steps + 1)).map(|i| i as f32).collect()));
+    observations.insert(
+        "state".to_owned(),
+        fowm_agent::dataset::Column::F32((0..2 * (steps + 1)).map(|i| i as f32).collect()),
+    );
     let mut truncated = vec![0; steps];
     truncated[steps - 1] = 1;
     let mut flags = vec![0; steps];
     flags[steps - 1] = success as u8;
-    Episode { observations, actions: vec![0.5; 2 * steps], rewards: vec![reward; steps], terminated: vec![0; steps], truncated, success: flags }
+    Episode {
+        observations,
+        actions: vec![0.5; 2 * steps],
+        rewards: vec![reward; steps],
+        terminated: vec![0; steps],
+        truncated,
+        success: flags,
+    }
 }
 
 fn synthetic_manifest() -> Manifest {
-    let observations = [("state".to_owned(), format::FieldSpec { dtype: DType::Float32, shape: vec![2] })].into();
-    Manifest::new("test/synthetic", &EnvOptions::default(), observations, vec![-1.0; 2], vec![1.0; 2], "synthetic", "test", 0)
+    let observations =
+        [("state".to_owned(), format::FieldSpec { dtype: DType::Float32, shape: vec![2] })].into();
+    Manifest::new(
+        "test/synthetic",
+        &EnvOptions::default(),
+        observations,
+        vec![-1.0; 2],
+        vec![1.0; 2],
+        "synthetic",
+        "test",
+        0,
+    )
 }
 
 #[test]
@@ -106,7 +144,10 @@ fn chunks_close_and_resume_appends_a_new_chunk() {
     writer.append(synthetic(3, -1.0, true)).unwrap();
     let manifest = writer.manifest().clone();
     let files: Vec<&str> = manifest.chunks.iter().map(|c| c.file.as_str()).collect();
-    assert_eq!(files, ["chunk-00000.safetensors", "chunk-00001.safetensors", "chunk-00002.safetensors"]);
+    assert_eq!(
+        files,
+        ["chunk-00000.safetensors", "chunk-00001.safetensors", "chunk-00002.safetensors"]
+    );
     assert_eq!(manifest.chunks.iter().map(|c| c.episodes).collect::<Vec<_>>(), [100, 5, 1]);
     assert_eq!(manifest.episodes, 106);
     assert_eq!(manifest.successes, 54);
@@ -144,20 +185,28 @@ fn an_episode_a_crash_left_unlisted_is_ignored_by_readers_and_adopted_by_resume(
         drop(dataset);
 
         let mut writer = DatasetWriter::resume(dir.path()).unwrap();
-        assert_eq!((writer.manifest().episodes, writer.manifest().steps), (listed + 1, 2 * listed + 4), "{listed}");
+        assert_eq!(
+            (writer.manifest().episodes, writer.manifest().steps),
+            (listed + 1, 2 * listed + 4),
+            "{listed}"
+        );
         writer.append(synthetic(3, 1.0, true)).unwrap();
         let manifest = writer.manifest().clone();
         assert_eq!((manifest.episodes, manifest.successes), (listed + 2, listed + 1));
         assert_eq!(Manifest::read(dir.path()).unwrap(), manifest);
         assert!(check(dir.path()).is_empty(), "{listed}: {:?}", check(dir.path()));
         let dataset = Dataset::open(dir.path()).unwrap();
-        let returns: Vec<f64> = dataset.episodes().skip(listed).map(|e| e.episode_return()).collect();
+        let returns: Vec<f64> =
+            dataset.episodes().skip(listed).map(|e| e.episode_return()).collect();
         assert_eq!(returns, [36.0, 3.0]);
     }
 
     // A next chunk file that is not a chunk of this dataset stops the resume with its name.
     let dir = tempfile::tempdir().unwrap();
-    DatasetWriter::create(dir.path(), synthetic_manifest()).unwrap().append(synthetic(2, 0.0, true)).unwrap();
+    DatasetWriter::create(dir.path(), synthetic_manifest())
+        .unwrap()
+        .append(synthetic(2, 0.0, true))
+        .unwrap();
     std::fs::write(dir.path().join("chunk-00001.safetensors"), b"stray").unwrap();
     let err = format!("{:#}", DatasetWriter::resume(dir.path()).err().unwrap());
     assert!(err.contains("chunk-00001.safetensors is not a valid safetensors file"), "{err}");
@@ -167,14 +216,21 @@ fn an_episode_a_crash_left_unlisted_is_ignored_by_readers_and_adopted_by_resume(
 fn rewrite_tensor(file: &Path, name: &str, edit: impl Fn(&mut Vec<u8>)) {
     let bytes = std::fs::read(file).unwrap();
     let tensors = SafeTensors::deserialize(&bytes).unwrap();
-    let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> =
-        tensors.iter().map(|(n, v)| (n.to_owned(), v.dtype(), v.shape().to_vec(), v.data().to_vec())).collect();
+    let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, v)| (n.to_owned(), v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .collect();
     for t in &mut owned {
         if t.0 == name {
             edit(&mut t.3);
         }
     }
-    let views: Vec<_> = owned.iter().map(|(n, d, s, b)| (n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap())).collect();
+    let views: Vec<_> = owned
+        .iter()
+        .map(|(n, d, s, b)| {
+            (n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap())
+        })
+        .collect();
     std::fs::write(file, safetensors::serialize(views, None).unwrap()).unwrap();
 }
 
@@ -192,16 +248,25 @@ fn damaged(edit: impl Fn(&Path)) -> (tempfile::TempDir, Vec<String>) {
 #[test]
 fn check_names_every_problem_with_file_and_index() {
     let chunk = |d: &Path| d.join("chunk-00000.safetensors");
-    let set_f32 = |bytes: &mut Vec<u8>, index: usize, value: f32| bytes[4 * index..4 * index + 4].copy_from_slice(&value.to_le_bytes());
+    let set_f32 = |bytes: &mut Vec<u8>, index: usize, value: f32| {
+        bytes[4 * index..4 * index + 4].copy_from_slice(&value.to_le_bytes())
+    };
 
-    let (dir, problems) = damaged(|d| rewrite_tensor(&chunk(d), "obs.state", |b| set_f32(b, 13, f32::NAN)));
-    assert_eq!(problems, ["chunk-00000.safetensors obs.state[6]: not a finite number (NaN or infinite)"]);
+    let (dir, problems) =
+        damaged(|d| rewrite_tensor(&chunk(d), "obs.state", |b| set_f32(b, 13, f32::NAN)));
+    assert_eq!(
+        problems,
+        ["chunk-00000.safetensors obs.state[6]: not a finite number (NaN or infinite)"]
+    );
     let err = Dataset::open(dir.path()).err();
     assert!(err.is_none(), "NaN is a content problem: the dataset still opens");
 
     let (_, problems) = damaged(|d| rewrite_tensor(&chunk(d), "action", |b| set_f32(b, 9, 3.0)));
     assert_eq!(problems.len(), 1);
-    assert!(problems[0].starts_with("chunk-00000.safetensors action[4]: outside the action bounds"), "{problems:?}");
+    assert!(
+        problems[0].starts_with("chunk-00000.safetensors action[4]: outside the action bounds"),
+        "{problems:?}"
+    );
 
     let (_, problems) = damaged(|d| rewrite_tensor(&chunk(d), "truncated", |b| b[2] = 1));
     assert_eq!(problems, ["chunk-00000.safetensors terminated/truncated[2]: an episode ends before its last step (broken episode boundaries)"]);
@@ -215,7 +280,12 @@ fn check_names_every_problem_with_file_and_index() {
         std::fs::write(chunk(d), &bytes[..bytes.len() / 2]).unwrap();
     });
     assert_eq!(problems.len(), 1);
-    assert!(problems[0].starts_with("chunk-00000.safetensors: chunk-00000.safetensors is not a valid safetensors file"), "{problems:?}");
+    assert!(
+        problems[0].starts_with(
+            "chunk-00000.safetensors: chunk-00000.safetensors is not a valid safetensors file"
+        ),
+        "{problems:?}"
+    );
     let err = format!("{:#}", Dataset::open(dir.path()).err().unwrap());
     assert!(err.contains("chunk-00000.safetensors is not a valid safetensors file"), "{err}");
 
@@ -225,16 +295,28 @@ fn check_names_every_problem_with_file_and_index() {
     let (_, problems) = damaged(|d| std::fs::remove_file(chunk(d)).unwrap());
     assert!(problems[0].starts_with("chunk-00000.safetensors: cannot open"), "{problems:?}");
     let (dir, problems) = damaged(|d| {
-        let text = std::fs::read_to_string(d.join("manifest.json")).unwrap().replace("\"float32\"", "\"uint8\"");
+        let text = std::fs::read_to_string(d.join("manifest.json"))
+            .unwrap()
+            .replace("\"float32\"", "\"uint8\"");
         std::fs::write(d.join("manifest.json"), text).unwrap();
     });
-    assert_eq!(problems, ["chunk-00000.safetensors obs.state: is F32 [24, 2], expected U8 [24, 2]"]);
+    assert_eq!(
+        problems,
+        ["chunk-00000.safetensors obs.state: is F32 [24, 2], expected U8 [24, 2]"]
+    );
     assert!(format!("{:#}", Dataset::open(dir.path()).err().unwrap()).contains("obs.state: is F32"));
-    let (_, problems) = damaged(|d| std::fs::write(d.join("manifest.json"), "{\"format\": 3}").unwrap());
+    let (_, problems) =
+        damaged(|d| std::fs::write(d.join("manifest.json"), "{\"format\": 3}").unwrap());
     assert_eq!(problems.len(), 1);
-    assert!(problems[0].starts_with("manifest.json: ") && problems[0].contains("is not a valid manifest"), "{problems:?}");
+    assert!(
+        problems[0].starts_with("manifest.json: ")
+            && problems[0].contains("is not a valid manifest"),
+        "{problems:?}"
+    );
     let (_, problems) = damaged(|d| {
-        let text = std::fs::read_to_string(d.join("manifest.json")).unwrap().replace("\"episodes\": 4,\n  \"steps\"", "\"episodes\": 5,\n  \"steps\"");
+        let text = std::fs::read_to_string(d.join("manifest.json"))
+            .unwrap()
+            .replace("\"episodes\": 4,\n  \"steps\"", "\"episodes\": 5,\n  \"steps\"");
         std::fs::write(d.join("manifest.json"), text).unwrap();
     });
     assert_eq!(problems, ["manifest.json episodes: says 5, its chunks add up to 4"]);

@@ -55,11 +55,23 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         progress: false,
     };
     let summary = train(&options).unwrap();
-    let phases: Vec<(usize, &str)> = summary.evaluations.iter().map(|(s, _, p, _)| (*s, p.as_str())).collect();
+    let phases: Vec<(usize, &str)> =
+        summary.evaluations.iter().map(|(s, _, p, _)| (*s, p.as_str())).collect();
     assert_eq!(phases, [(0, "offline"), (300, "offline"), (400, "online")]);
     let last = summary.evaluations.last().unwrap().3;
-    assert!(last.success_rate >= 0.8, "success after offline + online training: {:.2}", last.success_rate);
-    for file in ["config.toml", "run.toml", "metrics.csv", "eval.csv", "checkpoint.safetensors", "curve.png"] {
+    assert!(
+        last.success_rate >= 0.8,
+        "success after offline + online training: {:.2}",
+        last.success_rate
+    );
+    for file in [
+        "config.toml",
+        "run.toml",
+        "metrics.csv",
+        "eval.csv",
+        "checkpoint.safetensors",
+        "curve.png",
+    ] {
         assert!(out.join(file).exists(), "{file} missing");
     }
     let eval = std::fs::read_to_string(out.join("eval.csv")).unwrap();

@@ -71,7 +71,9 @@ fn main() {
         raw_times.push(time_raw_physics(&mut env, &commands).as_secs_f64() / steps);
     }
     let (env_s, raw_s) = (median(env_times), median(raw_times));
-    println!("xarm/reach in-process, state observations ({steps} steps x {ROUNDS} rounds, median):");
+    println!(
+        "xarm/reach in-process, state observations ({steps} steps x {ROUNDS} rounds, median):"
+    );
     println!("  env step            {:8.1} us  {:8.0} steps/s", env_s * 1e6, 1.0 / env_s);
     println!("  40 raw mj_step      {:8.1} us  {:8.0} steps/s", raw_s * 1e6, 1.0 / raw_s);
     println!(

@@ -36,12 +36,21 @@ fn raw_physics_seconds(task: &str) -> f64 {
 }
 
 fn main() {
-    println!("{:28} {:>12} {:>12} {:>10} {:>10}", "task", "state st/s", "all st/s", "state/raw", "all/raw");
-    for task in ["xarm/reach", "xarm/push", "xarm/lift", "xarm/peg_in_box", "xarm/push-cylinder-obstacle"] {
+    println!(
+        "{:28} {:>12} {:>12} {:>10} {:>10}",
+        "task", "state st/s", "all st/s", "state/raw", "all/raw"
+    );
+    for task in
+        ["xarm/reach", "xarm/push", "xarm/lift", "xarm/peg_in_box", "xarm/push-cylinder-obstacle"]
+    {
         let raw = raw_physics_seconds(task);
         let state = steps_per_second(task, ObsMode::State);
         let all = steps_per_second(task, ObsMode::All);
-        println!("{task:28} {state:12.0} {all:12.0} {:10.2} {:10.2}", 1.0 / state / raw, 1.0 / all / raw);
+        println!(
+            "{task:28} {state:12.0} {all:12.0} {:10.2} {:10.2}",
+            1.0 / state / raw,
+            1.0 / all / raw
+        );
     }
     println!();
     println!("84x84 frames (ms per frame):      one at a time    batched    ratio");

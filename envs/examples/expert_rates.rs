@@ -12,7 +12,9 @@ fn main() {
     let only = std::env::args().nth(3).filter(|s| s != "all");
     let offset: u64 = std::env::args().nth(4).map(|s| s.parse().unwrap()).unwrap_or(0);
     for task in task_ids() {
-        if only.as_deref().is_some_and(|o| o != task) { continue; }
+        if only.as_deref().is_some_and(|o| o != task) {
+            continue;
+        }
         let mut env = make_xarm(task).unwrap();
         let mut expert = ScriptedExpert::new(noise, 1);
         let (mut final_ok, mut any_ok, mut ret) = (0, 0, 0.0);
@@ -25,10 +27,18 @@ fn main() {
                 ret += s.reward;
                 let ok = matches!(s.info.get("is_success"), Some(InfoValue::Bool(true)));
                 any |= ok;
-                if s.truncated { final_ok += ok as u32; break; }
+                if s.truncated {
+                    final_ok += ok as u32;
+                    break;
+                }
             }
             any_ok += any as u32;
         }
-        println!("{task:28} final {:5.1}%  any {:5.1}%  mean return {:8.2}", 100.0 * final_ok as f64 / episodes as f64, 100.0 * any_ok as f64 / episodes as f64, ret / episodes as f64);
+        println!(
+            "{task:28} final {:5.1}%  any {:5.1}%  mean return {:8.2}",
+            100.0 * final_ok as f64 / episodes as f64,
+            100.0 * any_ok as f64 / episodes as f64,
+            ret / episodes as f64
+        );
     }
 }

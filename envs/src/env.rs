@@ -75,7 +75,9 @@ pub fn clip_action(space: &BoxSpace, action: &[f32]) -> Result<Vec<f32>, Error> 
         .enumerate()
         .map(|(i, &a)| {
             if !a.is_finite() {
-                return Err(Error::invalid_action(format!("action element {i} is {a}, not a finite number")));
+                return Err(Error::invalid_action(format!(
+                    "action element {i} is {a}, not a finite number"
+                )));
             }
             let (lo, hi) = space.bounds(i);
             Ok((a as f64).clamp(lo, hi) as f32)

@@ -70,5 +70,8 @@ pub fn make_xarm_with(task: &str, options: &EnvOptions) -> Result<crate::sim::Xa
 }
 
 fn unknown_task(task: &str) -> Error {
-    Error::new(ErrorCode::UnknownTask, format!("unknown task {task:?}; registered tasks: {}", task_ids().join(", ")))
+    Error::new(
+        ErrorCode::UnknownTask,
+        format!("unknown task {task:?}; registered tasks: {}", task_ids().join(", ")),
+    )
 }

@@ -1,7 +1,10 @@
 //! Env wrappers for any [`Env`]: action repeat and frame stacking.
 
 use crate::env::Env;
-use fowm_proto::{Array, ArrayData, BoxSpace, DictSpace, EnvSpec, Error, Observation, ResetOutcome, Space, StepOutcome};
+use fowm_proto::{
+    Array, ArrayData, BoxSpace, DictSpace, EnvSpec, Error, Observation, ResetOutcome, Space,
+    StepOutcome,
+};
 use std::collections::VecDeque;
 
 /// Applies each action `repeat` times, summing the rewards; stops early when the episode ends.
@@ -76,7 +79,11 @@ impl<E: Env> FrameStack<E> {
         let newest = self.history.back().expect("a reset fills the history");
         let mut out = Observation::default();
         for key in newest.keys() {
-            let parts: Vec<&Array> = self.history.iter().map(|o| o.get(key).expect("every frame has every key")).collect();
+            let parts: Vec<&Array> = self
+                .history
+                .iter()
+                .map(|o| o.get(key).expect("every frame has every key"))
+                .collect();
             out.insert(key, concat_first_axis(&parts));
         }
         out
@@ -127,7 +134,12 @@ fn stacked_space(space: &Space, frames: usize) -> Space {
                 *first *= frames;
             }
             let repeat = |v: &Vec<f64>| if v.len() == 1 { v.clone() } else { v.repeat(frames) };
-            Space::Box(BoxSpace { dtype: b.dtype, shape, low: repeat(&b.low), high: repeat(&b.high) })
+            Space::Box(BoxSpace {
+                dtype: b.dtype,
+                shape,
+                low: repeat(&b.low),
+                high: repeat(&b.high),
+            })
         }
         Space::Dict(d) => Space::Dict(DictSpace {
             spaces: d.spaces.iter().map(|(k, s)| (k.clone(), stacked_space(s, frames))).collect(),
@@ -140,12 +152,17 @@ fn concat_first_axis(parts: &[&Array]) -> Array {
     let mut shape = parts[0].shape().to_vec();
     shape[0] *= parts.len();
     let data = match parts[0].data() {
-        ArrayData::Uint8(_) => ArrayData::Uint8(parts.iter().flat_map(|a| a.as_u8().unwrap().iter().copied()).collect()),
-        ArrayData::Float32(_) => {
-            ArrayData::Float32(parts.iter().flat_map(|a| a.as_f32().unwrap().iter().copied()).collect())
-        }
+        ArrayData::Uint8(_) => ArrayData::Uint8(
+            parts.iter().flat_map(|a| a.as_u8().unwrap().iter().copied()).collect(),
+        ),
+        ArrayData::Float32(_) => ArrayData::Float32(
+            parts.iter().flat_map(|a| a.as_f32().unwrap().iter().copied()).collect(),
+        ),
         ArrayData::Float64(_) => ArrayData::Float64(
-            parts.iter().flat_map(|a| if let ArrayData::Float64(v) = a.data() { v.clone() } else { vec![] }).collect(),
+            parts
+                .iter()
+                .flat_map(|a| if let ArrayData::Float64(v) = a.data() { v.clone() } else { vec![] })
+                .collect(),
         ),
     };
     Array::new(shape, data).expect("stacked frames fill the stacked shape")

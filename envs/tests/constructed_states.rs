@@ -22,10 +22,23 @@ fn push_resets_in_range_and_rewards_object_distance() {
         let s = state(&mut env);
         let goal = v3(&s[6..9]) + TABLE_CENTRE;
         let obj = v3(&s[9..12]) + TABLE_CENTRE;
-        assert!((obj.x - push::OBJECT_START.x).abs() <= push::OBJECT_NOISE + 1e-3, "seed {seed} obj {obj}");
-        assert!((obj.y - push::OBJECT_START.y).abs() <= push::OBJECT_NOISE + 1e-3, "seed {seed} obj {obj}");
-        assert!((obj.z - (push::TABLE_TOP + push::OBJECT_HALF_SIZE)).abs() < 2e-3, "seed {seed}: on the table, z {}", obj.z);
-        assert!((goal.x - push::GOAL_CENTRE.x).abs() <= push::GOAL_NOISE && (goal.y - push::GOAL_CENTRE.y).abs() <= push::GOAL_NOISE);
+        assert!(
+            (obj.x - push::OBJECT_START.x).abs() <= push::OBJECT_NOISE + 1e-3,
+            "seed {seed} obj {obj}"
+        );
+        assert!(
+            (obj.y - push::OBJECT_START.y).abs() <= push::OBJECT_NOISE + 1e-3,
+            "seed {seed} obj {obj}"
+        );
+        assert!(
+            (obj.z - (push::TABLE_TOP + push::OBJECT_HALF_SIZE)).abs() < 2e-3,
+            "seed {seed}: on the table, z {}",
+            obj.z
+        );
+        assert!(
+            (goal.x - push::GOAL_CENTRE.x).abs() <= push::GOAL_NOISE
+                && (goal.y - push::GOAL_CENTRE.y).abs() <= push::GOAL_NOISE
+        );
         assert!((goal.z - push::GOAL_CENTRE.z).abs() < 1e-6);
         assert!(((s[33] as f64) - (obj - goal).norm()).abs() < 1e-5);
     }
@@ -63,7 +76,11 @@ fn lift_gripper_follows_w_and_the_pick_term_pays_height() {
     // eef − obj 19..22, ‖eef − obj‖ 22, ‖eef_xy − obj_xy‖ 23, z_t − c_z 24, z_t − obj_z 25, z_t − eef_z 26, gripper 27.
     let (d, d_xy, dz) = (s[22] as f64, s[23] as f64, s[21] as f64);
     let expected = if d_xy < 0.05 { -d } else { -d - 2.0 * dz.abs() } / 100.0;
-    assert!(d >= 0.05 && (step.reward - expected).abs() < 1e-5, "reward {} expected {expected}", step.reward);
+    assert!(
+        d >= 0.05 && (step.reward - expected).abs() < 1e-5,
+        "reward {} expected {expected}",
+        step.reward
+    );
     // z_t is 15 cm above the start height, in the table-centre frame like the other heights.
     let obj_z = s[8] as f64 + TABLE_CENTRE.z;
     let z_t = s[24] as f64 + TABLE_CENTRE.z;
@@ -100,8 +117,14 @@ fn peg_starts_high_carrying_the_peg_and_rewards_being_over_the_box() {
         let eef = v3(&s[0..3]) + TABLE_CENTRE;
         let peg = v3(&s[9..12]) + TABLE_CENTRE;
         let target = v3(&s[6..9]) + TABLE_CENTRE;
-        assert!((eef.z - (peg_in_box::START_HEIGHT - GRASP_OFFSET)).abs() < 0.055, "seed {seed} eef {eef}");
-        assert!((eef - peg - Vector3::new(0.0, 0.0, peg_in_box::PEG_DROP)).norm() < 2e-3, "seed {seed}: peg below the grasp site");
+        assert!(
+            (eef.z - (peg_in_box::START_HEIGHT - GRASP_OFFSET)).abs() < 0.055,
+            "seed {seed} eef {eef}"
+        );
+        assert!(
+            (eef - peg - Vector3::new(0.0, 0.0, peg_in_box::PEG_DROP)).norm() < 2e-3,
+            "seed {seed}: peg below the grasp site"
+        );
         assert!((target.x - peg_in_box::BOX_CENTRE.x).abs() <= peg_in_box::BOX_NOISE);
         assert!((target.y - peg_in_box::BOX_CENTRE.y).abs() <= peg_in_box::BOX_NOISE);
     }

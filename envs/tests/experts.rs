@@ -16,7 +16,8 @@ fn success_rate(env: &mut dyn Env, episodes: u64, noise: f64) -> f64 {
             let action = expert.perturb(env.expert_action().unwrap());
             let step = env.step(&action).unwrap();
             if step.truncated {
-                successes += matches!(step.info.get("is_success"), Some(InfoValue::Bool(true))) as u32;
+                successes +=
+                    matches!(step.info.get("is_success"), Some(InfoValue::Bool(true))) as u32;
                 break;
             }
         }
@@ -30,7 +31,10 @@ fn check_expert(task: &str) {
     assert!(rate >= 0.9, "{task}: expert success {rate:.2} < 0.90 over 100 episodes");
     let noise = env.mixed_quality_noise();
     let noisy = success_rate(&mut env, 30, noise);
-    assert!((0.15..=0.85).contains(&noisy), "{task}: noisy expert success {noisy:.2} outside [0.15, 0.85]");
+    assert!(
+        (0.15..=0.85).contains(&noisy),
+        "{task}: noisy expert success {noisy:.2} outside [0.15, 0.85]"
+    );
 }
 
 macro_rules! expert_tests {
@@ -76,10 +80,16 @@ fn experts_plan_for_held_actions() {
         let mut probe = make_xarm(task).unwrap();
         probe.sim_mut().expert_hold_steps = 2;
         let mixed = probe.mixed_quality_noise();
-        assert!(mixed < make_xarm(task).unwrap().mixed_quality_noise(), "{task}: held actions need less noise");
+        assert!(
+            mixed < make_xarm(task).unwrap().mixed_quality_noise(),
+            "{task}: held actions need less noise"
+        );
         for (noise, band) in [(0.0, 0.9..=1.0), (mixed, 0.15..=0.85)] {
             let rate = success_rate(make_with(task, &options).unwrap().as_mut(), 30, noise);
-            assert!(band.contains(&rate), "{task}, action repeat 2, noise {noise}: success {rate:.2} outside {band:?}");
+            assert!(
+                band.contains(&rate),
+                "{task}, action repeat 2, noise {noise}: success {rate:.2} outside {band:?}"
+            );
         }
     }
 }

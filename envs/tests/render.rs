@@ -7,7 +7,8 @@ use mujoco_rs::prelude::MjtObjBase;
 use nalgebra::{Matrix3, Vector3};
 
 fn rgb_env(task: &str, size: u32) -> XarmEnv {
-    make_xarm_with(task, &EnvOptions { obs: ObsMode::Rgb, image_size: size, ..Default::default() }).unwrap()
+    make_xarm_with(task, &EnvOptions { obs: ObsMode::Rgb, image_size: size, ..Default::default() })
+        .unwrap()
 }
 
 /// The pixel (column, row) where the agent camera sees world point `p`.
@@ -24,14 +25,22 @@ fn project(env: &XarmEnv, p: Vector3<f64>, size: usize) -> (usize, usize) {
 }
 
 /// Whether some pixel within `radius` of (u, v) satisfies `colour`.
-fn colour_near(chw: &[u8], size: usize, (u, v): (usize, usize), radius: usize, colour: impl Fn(u8, u8, u8) -> bool) -> bool {
+fn colour_near(
+    chw: &[u8],
+    size: usize,
+    (u, v): (usize, usize),
+    radius: usize,
+    colour: impl Fn(u8, u8, u8) -> bool,
+) -> bool {
     let plane = size * size;
     let lo = |x: usize| x.saturating_sub(radius);
     let hi = |x: usize| (x + radius).min(size - 1);
-    (lo(v)..=hi(v)).any(|y| (lo(u)..=hi(u)).any(|x| {
-        let i = y * size + x;
-        colour(chw[i], chw[plane + i], chw[2 * plane + i])
-    }))
+    (lo(v)..=hi(v)).any(|y| {
+        (lo(u)..=hi(u)).any(|x| {
+            let i = y * size + x;
+            colour(chw[i], chw[plane + i], chw[2 * plane + i])
+        })
+    })
 }
 
 fn green(r: u8, g: u8, b: u8) -> bool {
@@ -62,8 +71,14 @@ fn push_object_and_goal_appear_where_projected() {
             let c = fowm_envs::sim::robot::TABLE_CENTRE;
             let goal = Vector3::new(state[6] as f64, state[7] as f64, state[8] as f64) + c;
             let object = Vector3::new(state[9] as f64, state[10] as f64, state[11] as f64) + c;
-            assert!(colour_near(&pixels, size, project(&env, object, size), 2, green), "{task} seed {seed}: no green object where projected");
-            assert!(colour_near(&pixels, size, project(&env, goal, size), 2, red), "{task} seed {seed}: no red goal where projected");
+            assert!(
+                colour_near(&pixels, size, project(&env, object, size), 2, green),
+                "{task} seed {seed}: no green object where projected"
+            );
+            assert!(
+                colour_near(&pixels, size, project(&env, goal, size), 2, red),
+                "{task} seed {seed}: no red goal where projected"
+            );
         }
     }
 }
@@ -75,11 +90,20 @@ fn reach_goal_appears_and_images_are_not_blank() {
     for seed in 0..5 {
         let pixels = image(&mut env, seed);
         let state = env.task_state();
-        let goal = Vector3::new(state[6] as f64, state[7] as f64, state[8] as f64) + fowm_envs::sim::robot::TABLE_CENTRE;
-        assert!(colour_near(&pixels, size, project(&env, goal, size), 2, red), "seed {seed}: no red goal where projected");
+        let goal = Vector3::new(state[6] as f64, state[7] as f64, state[8] as f64)
+            + fowm_envs::sim::robot::TABLE_CENTRE;
+        assert!(
+            colour_near(&pixels, size, project(&env, goal, size), 2, red),
+            "seed {seed}: no red goal where projected"
+        );
         let m = mean(&pixels);
-        let spread = pixels.iter().map(|&p| (p as f64 - m).powi(2)).sum::<f64>() / pixels.len() as f64;
-        assert!(m > 10.0 && spread.sqrt() > 10.0, "seed {seed}: blank-looking image (mean {m}, std {})", spread.sqrt());
+        let spread =
+            pixels.iter().map(|&p| (p as f64 - m).powi(2)).sum::<f64>() / pixels.len() as f64;
+        assert!(
+            m > 10.0 && spread.sqrt() > 10.0,
+            "seed {seed}: blank-looking image (mean {m}, std {})",
+            spread.sqrt()
+        );
     }
 }
 
@@ -107,14 +131,20 @@ fn images_are_deterministic_and_sized() {
 
 #[test]
 fn all_mode_has_rgb_and_robot_state() {
-    let mut env = make_xarm_with("xarm/peg_in_box", &EnvOptions { obs: ObsMode::All, ..Default::default() }).unwrap();
+    let mut env =
+        make_xarm_with("xarm/peg_in_box", &EnvOptions { obs: ObsMode::All, ..Default::default() })
+            .unwrap();
     let Space::Dict(dict) = &env.spec().observation_space else { panic!("all is a Dict space") };
     assert_eq!(dict.spaces["rgb"].as_box().unwrap().shape, vec![3, 84, 84]);
     assert_eq!(dict.spaces["state"].as_box().unwrap().shape, vec![4]);
     let obs = env.reset(Some(1)).unwrap().obs;
     let robot = obs.get("state").unwrap().as_f32().unwrap().to_vec();
     let eef = env.sim().robot.eef(&env.sim().data);
-    assert_eq!(&robot[..3], &[eef.x as f32, eef.y as f32, eef.z as f32], "world-frame end effector");
+    assert_eq!(
+        &robot[..3],
+        &[eef.x as f32, eef.y as f32, eef.z as f32],
+        "world-frame end effector"
+    );
     assert_eq!(robot[3], env.task_state()[34], "gripper angle");
     assert_eq!(obs.get("rgb").unwrap().len(), 3 * 84 * 84);
 }
@@ -122,9 +152,12 @@ fn all_mode_has_rgb_and_robot_state() {
 #[test]
 fn bad_image_sizes_are_rejected_by_name() {
     for size in [0, 4096] {
-        let err = fowm_envs::make_with("xarm/reach", &EnvOptions { obs: ObsMode::Rgb, image_size: size, ..Default::default() })
-            .err()
-            .unwrap();
+        let err = fowm_envs::make_with(
+            "xarm/reach",
+            &EnvOptions { obs: ObsMode::Rgb, image_size: size, ..Default::default() },
+        )
+        .err()
+        .unwrap();
         assert!(err.message.contains("image_size"), "{}", err.message);
     }
 }
@@ -132,7 +165,8 @@ fn bad_image_sizes_are_rejected_by_name() {
 #[test]
 fn a_batch_renders_exactly_what_single_renders_do() {
     use fowm_envs::sim::render::{render_rgb, render_rgb_batch};
-    let mut envs: Vec<XarmEnv> = (0..6).map(|_| fowm_envs::make_xarm("xarm/push-sphere").unwrap()).collect();
+    let mut envs: Vec<XarmEnv> =
+        (0..6).map(|_| fowm_envs::make_xarm("xarm/push-sphere").unwrap()).collect();
     for (seed, env) in envs.iter_mut().enumerate() {
         env.reset(Some(seed as u64)).unwrap();
     }

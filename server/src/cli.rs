@@ -136,7 +136,11 @@ impl ServeArgs {
             file.zenoh_config.as_ref().map(|p| base.join(p))
         });
         let pick = |flags: &Vec<String>, from_file: &Option<Vec<String>>| {
-            if flags.is_empty() { from_file.clone().unwrap_or_default() } else { flags.clone() }
+            if flags.is_empty() {
+                from_file.clone().unwrap_or_default()
+            } else {
+                flags.clone()
+            }
         };
         let mut listen = pick(&self.listen, &file.listen);
         if listen.is_empty() && mode != Mode::Client && zenoh_config.is_none() {
@@ -144,7 +148,10 @@ impl ServeArgs {
         }
         let idle_timeout_s = self.idle_timeout.or(file.idle_timeout_s).unwrap_or(3600.0);
         if !(idle_timeout_s.is_finite() && idle_timeout_s >= 0.0) {
-            return Err(format!("{} = {idle_timeout_s} must be a number of seconds >= 0", in_file("idle timeout")));
+            return Err(format!(
+                "{} = {idle_timeout_s} must be a number of seconds >= 0",
+                in_file("idle timeout")
+            ));
         }
         let max_envs = self.max_envs.or(file.max_envs).unwrap_or(HostLimits::default().max_envs);
         if max_envs == 0 {
@@ -155,21 +162,28 @@ impl ServeArgs {
                 mode,
                 listen,
                 connect: pick(&self.connect, &file.connect),
-                multicast_scouting: self.multicast_scouting || file.multicast_scouting.unwrap_or(false),
+                multicast_scouting: self.multicast_scouting
+                    || file.multicast_scouting.unwrap_or(false),
                 zenoh_config,
             },
-            namespace: self.namespace.clone().or(file.namespace).unwrap_or_else(|| fowm_proto::DEFAULT_NAMESPACE.to_owned()),
+            namespace: self
+                .namespace
+                .clone()
+                .or(file.namespace)
+                .unwrap_or_else(|| fowm_proto::DEFAULT_NAMESPACE.to_owned()),
             name: self.name.clone().or(file.name).unwrap_or_else(default_name),
             limits: HostLimits {
                 max_envs,
-                idle_timeout: (idle_timeout_s > 0.0).then(|| Duration::from_secs_f64(idle_timeout_s)),
+                idle_timeout: (idle_timeout_s > 0.0)
+                    .then(|| Duration::from_secs_f64(idle_timeout_s)),
             },
         })
     }
 }
 
 fn read_file_config(path: &Path) -> Result<FileConfig, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read --config {}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read --config {}: {e}", path.display()))?;
     toml::from_str(&text).map_err(|e| format!("--config {}: {e}", path.display()))
 }
 
@@ -179,8 +193,11 @@ pub fn default_name() -> String {
         .ok()
         .or_else(|| std::env::var("HOSTNAME").ok())
         .unwrap_or_else(|| "fowm".to_owned());
-    let host: String =
-        host.trim().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' }).collect();
+    let host: String = host
+        .trim()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' })
+        .collect();
     format!("{host}-{}", std::process::id())
 }
 
@@ -189,8 +206,17 @@ pub fn list(args: &ListArgs) -> Result<String, String> {
     if !(args.timeout.is_finite() && args.timeout > 0.0) {
         return Err(format!("--timeout {} must be a positive number of seconds", args.timeout));
     }
-    let connect = if args.connect.is_empty() { vec![DEFAULT_LISTEN.to_owned()] } else { args.connect.clone() };
-    let options = SessionOptions { mode: Mode::Client, connect, zenoh_config: args.zenoh_config.clone(), ..Default::default() };
+    let connect = if args.connect.is_empty() {
+        vec![DEFAULT_LISTEN.to_owned()]
+    } else {
+        args.connect.clone()
+    };
+    let options = SessionOptions {
+        mode: Mode::Client,
+        connect,
+        zenoh_config: args.zenoh_config.clone(),
+        ..Default::default()
+    };
     let client = fowm_client::Client::open(&options, &args.namespace)
         .map_err(|e| e.to_string())?
         .with_timeout(Duration::from_secs_f64(args.timeout));
@@ -201,10 +227,21 @@ pub fn list(args: &ListArgs) -> Result<String, String> {
     let mut out = String::new();
     for (info, status) in servers {
         let load = match status {
-            Ok(s) => format!("{} envs (max {}), {} steps, up {:.0} s", s.envs.len(), s.max_envs, s.steps, s.uptime_s),
+            Ok(s) => format!(
+                "{} envs (max {}), {} steps, up {:.0} s",
+                s.envs.len(),
+                s.max_envs,
+                s.steps,
+                s.uptime_s
+            ),
             Err(e) => format!("status unavailable: {e}"),
         };
-        out += &format!("{}  protocol {}  {load}\n  tasks: {}\n", info.server, info.version, info.tasks.join(" "));
+        out += &format!(
+            "{}  protocol {}  {load}\n  tasks: {}\n",
+            info.server,
+            info.version,
+            info.tasks.join(" ")
+        );
     }
     Ok(out.trim_end().to_owned())
 }
@@ -223,12 +260,20 @@ mod tests {
     fn flags_override_the_file_which_overrides_defaults() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("server.toml");
-        std::fs::write(&path, "namespace = \"lab\"\nmax_envs = 4\nidle_timeout_s = 0\nzenoh_config = \"z.json5\"\n").unwrap();
-        let config = parse(&["--config", path.to_str().unwrap(), "--max-envs", "8"]).config().unwrap();
+        std::fs::write(
+            &path,
+            "namespace = \"lab\"\nmax_envs = 4\nidle_timeout_s = 0\nzenoh_config = \"z.json5\"\n",
+        )
+        .unwrap();
+        let config =
+            parse(&["--config", path.to_str().unwrap(), "--max-envs", "8"]).config().unwrap();
         assert_eq!(config.namespace, "lab");
         assert_eq!(config.limits.max_envs, 8);
         assert_eq!(config.limits.idle_timeout, None);
-        assert_eq!(config.session.zenoh_config.as_deref(), Some(dir.path().join("z.json5").as_path()));
+        assert_eq!(
+            config.session.zenoh_config.as_deref(),
+            Some(dir.path().join("z.json5").as_path())
+        );
         assert!(config.session.listen.is_empty(), "a zenoh config file brings its own endpoints");
         let defaults = parse(&[]).config().unwrap();
         assert_eq!(defaults.session.listen, vec![DEFAULT_LISTEN.to_owned()]);

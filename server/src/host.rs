@@ -11,8 +11,8 @@
 
 use fowm_envs::{ArrayData, Env, EnvOptions, EnvSpec, Error, ErrorCode};
 use fowm_proto::{
-    decode, encode, encode_batch_reply, Array, BatchItem, BatchOp, BatchRequest, EnvOp, EnvStatus, Empty, ExpertReply,
-    RenderReply, RenderRequest, ResetRequest, StepRequest,
+    decode, encode, encode_batch_reply, Array, BatchItem, BatchOp, BatchRequest, Empty, EnvOp,
+    EnvStatus, ExpertReply, RenderReply, RenderRequest, ResetRequest, StepRequest,
 };
 use std::collections::{HashMap, HashSet};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -113,10 +113,16 @@ impl Host {
 
     /// Makes an instance of `task` with `options` for `owner` and starts its worker; returns its
     /// id and spec. Refused with `too_many_envs` at the instance limit.
-    pub fn make(&self, task: &str, options: &EnvOptions, owner: Option<&str>) -> Result<(u64, EnvSpec), Error> {
+    pub fn make(
+        &self,
+        task: &str,
+        options: &EnvOptions,
+        owner: Option<&str>,
+    ) -> Result<(u64, EnvSpec), Error> {
         self.check_room()?;
-        let env = catch_unwind(|| fowm_envs::make_with(task, options))
-            .map_err(|p| Error::internal(format!("making {task:?} panicked: {}", panic_message(&p))))??;
+        let env = catch_unwind(|| fowm_envs::make_with(task, options)).map_err(|p| {
+            Error::internal(format!("making {task:?} panicked: {}", panic_message(&p)))
+        })??;
         let spec = env.spec().clone();
         let id = self.next_id.fetch_add(1, Ordering::Relaxed) + 1;
         let counters = Arc::new(Counters {
@@ -142,7 +148,10 @@ impl Host {
             return Err(self.too_many());
         }
         let owner = owner.map(str::to_owned);
-        workers.insert(id, Worker { task: task.to_owned(), owner: owner.clone(), jobs, thread, counters });
+        workers.insert(
+            id,
+            Worker { task: task.to_owned(), owner: owner.clone(), jobs, thread, counters },
+        );
         drop(workers);
         tracing::info!(env_id = id, task, owner, "made env");
         Ok((id, spec))
@@ -158,7 +167,10 @@ impl Host {
     fn too_many(&self) -> Error {
         Error::new(
             ErrorCode::TooManyEnvs,
-            format!("this server already hosts its limit of {} envs (--max-envs); close some first", self.limits.max_envs),
+            format!(
+                "this server already hosts its limit of {} envs (--max-envs); close some first",
+                self.limits.max_envs
+            ),
         )
     }
 
@@ -198,7 +210,11 @@ impl Host {
         if n == 0 {
             return reply(Ok(encode_batch_reply(&[])));
         }
-        let gather = Arc::new(Gather { results: Mutex::new(vec![None; n]), left: AtomicU64::new(n as u64), reply: Mutex::new(Some(reply)) });
+        let gather = Arc::new(Gather {
+            results: Mutex::new(vec![None; n]),
+            left: AtomicU64::new(n as u64),
+            reply: Mutex::new(Some(reply)),
+        });
         for (index, item) in request.items.into_iter().enumerate() {
             let (op, body) = match item.op {
                 BatchOp::Reset => (EnvOp::Reset, encode(&ResetRequest { seed: item.seed })),
@@ -208,7 +224,10 @@ impl Host {
                 }
             };
             let gather = gather.clone();
-            self.dispatch(item.env_id, Job { op, body, reply: Box::new(move |result| gather.put(index, result)) });
+            self.dispatch(
+                item.env_id,
+                Job { op, body, reply: Box::new(move |result| gather.put(index, result)) },
+            );
         }
     }
 
@@ -250,7 +269,10 @@ impl Host {
         let Some(timeout) = self.limits.idle_timeout else { return Vec::new() };
         let now = self.now_ms();
         let limit = timeout.as_millis() as u64;
-        self.reap(|_, w| now.saturating_sub(w.counters.last_used_ms.load(Ordering::Relaxed)) > limit, "idle")
+        self.reap(
+            |_, w| now.saturating_sub(w.counters.last_used_ms.load(Ordering::Relaxed)) > limit,
+            "idle",
+        )
     }
 
     /// Closes the instances `owner` made; returns their ids.
@@ -260,12 +282,17 @@ impl Host {
 
     fn reap(&self, doomed: impl Fn(u64, &Worker) -> bool, why: &str) -> Vec<u64> {
         let mut workers = self.lock();
-        let ids: Vec<u64> = workers.iter().filter(|(&id, w)| doomed(id, w)).map(|(&id, _)| id).collect();
+        let ids: Vec<u64> =
+            workers.iter().filter(|(&id, w)| doomed(id, w)).map(|(&id, _)| id).collect();
         let reaped: Vec<Worker> = ids.iter().filter_map(|id| workers.remove(id)).collect();
         drop(workers);
         for (id, worker) in ids.iter().zip(reaped) {
             tracing::info!(env_id = id, task = worker.task, "closing env: {why}");
-            let _ = worker.jobs.send(Job { op: EnvOp::Close, body: Vec::new(), reply: Box::new(|_| {}) });
+            let _ = worker.jobs.send(Job {
+                op: EnvOp::Close,
+                body: Vec::new(),
+                reply: Box::new(|_| {}),
+            });
         }
         self.totals.reaped.fetch_add(ids.len() as u64, Ordering::Relaxed);
         ids
@@ -306,12 +333,21 @@ fn check_batch(items: &[BatchItem]) -> Result<(), Error> {
     let mut seen = HashSet::with_capacity(items.len());
     for (index, item) in items.iter().enumerate() {
         if !seen.insert(item.env_id) {
-            return Err(Error::bad_request(format!("batch item {index}: env {} appears twice", item.env_id)));
+            return Err(Error::bad_request(format!(
+                "batch item {index}: env {} appears twice",
+                item.env_id
+            )));
         }
         match (item.op, &item.action) {
-            (BatchOp::Step, None) => return Err(Error::bad_request(format!("batch item {index}: a step needs an action"))),
+            (BatchOp::Step, None) => {
+                return Err(Error::bad_request(format!(
+                    "batch item {index}: a step needs an action"
+                )))
+            }
             (BatchOp::Reset, Some(_)) => {
-                return Err(Error::bad_request(format!("batch item {index}: a reset takes no action")))
+                return Err(Error::bad_request(format!(
+                    "batch item {index}: a reset takes no action"
+                )))
             }
             _ => {}
         }
@@ -331,7 +367,10 @@ impl Gather {
         self.results.lock().unwrap_or_else(|p| p.into_inner())[index] = Some(result);
         if self.left.fetch_sub(1, Ordering::AcqRel) == 1 {
             let results: Vec<_> =
-                std::mem::take(&mut *self.results.lock().unwrap_or_else(|p| p.into_inner())).into_iter().flatten().collect();
+                std::mem::take(&mut *self.results.lock().unwrap_or_else(|p| p.into_inner()))
+                    .into_iter()
+                    .flatten()
+                    .collect();
             if let Some(reply) = self.reply.lock().unwrap_or_else(|p| p.into_inner()).take() {
                 reply(Ok(encode_batch_reply(&results)));
             }
@@ -340,14 +379,20 @@ impl Gather {
 }
 
 /// The worker loop of one instance.
-fn serve_instance(id: u64, mut env: Box<dyn Env>, queue: mpsc::Receiver<Job>, counters: &Counters, totals: &Totals) {
+fn serve_instance(
+    id: u64,
+    mut env: Box<dyn Env>,
+    queue: mpsc::Receiver<Job>,
+    counters: &Counters,
+    totals: &Totals,
+) {
     let mut crashed: Option<String> = None;
     for job in queue {
         let op = job.op;
         let result = match (&crashed, op) {
-            (Some(why), op) if op != EnvOp::Close => {
-                Err(Error::internal(format!("env {id} crashed earlier ({why}); close it and make a new one")))
-            }
+            (Some(why), op) if op != EnvOp::Close => Err(Error::internal(format!(
+                "env {id} crashed earlier ({why}); close it and make a new one"
+            ))),
             _ => match catch_unwind(AssertUnwindSafe(|| handle(env.as_mut(), op, &job.body))) {
                 Ok(result) => result,
                 Err(panic) => {
@@ -401,7 +446,10 @@ fn handle(env: &mut dyn Env, op: EnvOp, body: &[u8]) -> Result<Vec<u8>, Error> {
             let request: RenderRequest = decode(body, "render request")?;
             let max = EnvOptions::MAX_IMAGE_SIZE;
             if !(1..=max).contains(&request.size) {
-                return Err(Error::bad_request(format!("size = {} is out of range 1..={max}", request.size)));
+                return Err(Error::bad_request(format!(
+                    "size = {} is out of range 1..={max}",
+                    request.size
+                )));
             }
             Ok(encode(&RenderReply { rgb: env.render(request.size)? }))
         }
@@ -421,12 +469,17 @@ fn handle(env: &mut dyn Env, op: EnvOp, body: &[u8]) -> Result<Vec<u8>, Error> {
 fn action_values(request: &StepRequest) -> Result<Vec<f32>, Error> {
     let action = &request.action;
     if action.shape().len() != 1 {
-        return Err(Error::invalid_action(format!("action must be 1-D, got shape {:?}", action.shape())));
+        return Err(Error::invalid_action(format!(
+            "action must be 1-D, got shape {:?}",
+            action.shape()
+        )));
     }
     match action.data() {
         ArrayData::Float32(v) => Ok(v.clone()),
         ArrayData::Float64(v) => Ok(v.iter().map(|&x| x as f32).collect()),
-        ArrayData::Uint8(_) => Err(Error::invalid_action("action must be float32 or float64, got uint8")),
+        ArrayData::Uint8(_) => {
+            Err(Error::invalid_action("action must be float32 or float64, got uint8"))
+        }
     }
 }
 
@@ -464,11 +517,23 @@ mod tests {
         assert_eq!(spec.task, "xarm/reach");
         run(&host, a, EnvOp::Reset, encode(&ResetRequest { seed: Some(1) })).unwrap();
         // Errors on one instance leave the other untouched.
-        let err = run(&host, b, EnvOp::Step, encode(&StepRequest { action: Array::from_f32(vec![0.0; 3]) })).unwrap_err();
+        let err = run(
+            &host,
+            b,
+            EnvOp::Step,
+            encode(&StepRequest { action: Array::from_f32(vec![0.0; 3]) }),
+        )
+        .unwrap_err();
         assert_eq!(err.code, ErrorCode::EpisodeOver);
         let err = run(&host, a, EnvOp::Step, b"\xc1garbage".to_vec()).unwrap_err();
         assert_eq!(err.code, ErrorCode::BadRequest);
-        let reply = run(&host, a, EnvOp::Step, encode(&StepRequest { action: Array::from_f32(vec![0.1, 0.0, 0.0]) })).unwrap();
+        let reply = run(
+            &host,
+            a,
+            EnvOp::Step,
+            encode(&StepRequest { action: Array::from_f32(vec![0.1, 0.0, 0.0]) }),
+        )
+        .unwrap();
         let step: StepOutcome = decode(&reply, "step").unwrap();
         assert!(step.reward < 0.0);
         run(&host, a, EnvOp::Close, vec![]).unwrap();
@@ -487,14 +552,18 @@ mod tests {
         let (id, _) = host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
         run(&host, id, EnvOp::Reset, vec![]).unwrap();
         let u8_action = Array::from_u8(vec![3], vec![0, 0, 0]).unwrap();
-        let err = run(&host, id, EnvOp::Step, encode(&StepRequest { action: u8_action })).unwrap_err();
+        let err =
+            run(&host, id, EnvOp::Step, encode(&StepRequest { action: u8_action })).unwrap_err();
         assert_eq!(err.code, ErrorCode::InvalidAction);
         assert!(err.message.contains("uint8"), "{}", err.message);
     }
 
     fn batch(host: &Host, items: Vec<BatchItem>) -> Result<fowm_proto::BatchReply, Error> {
         let (tx, rx) = mpsc::channel();
-        host.dispatch_batch(&encode(&BatchRequest { items }), Box::new(move |r| tx.send(r).unwrap()));
+        host.dispatch_batch(
+            &encode(&BatchRequest { items }),
+            Box::new(move |r| tx.send(r).unwrap()),
+        );
         rx.recv().unwrap().and_then(|bytes| decode(&bytes, "batch reply"))
     }
 
@@ -513,21 +582,36 @@ mod tests {
     #[test]
     fn batches_match_single_requests_and_report_errors_per_item() {
         let host = Host::default();
-        let ids: Vec<u64> = (0..3).map(|_| host.make("xarm/reach", &EnvOptions::default(), None).unwrap().0).collect();
+        let ids: Vec<u64> = (0..3)
+            .map(|_| host.make("xarm/reach", &EnvOptions::default(), None).unwrap().0)
+            .collect();
         let (single, _) = host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
-        let reply = batch(&host, ids.iter().map(|&id| BatchItem::reset(id, Some(5))).collect()).unwrap();
-        let first: fowm_proto::ResetOutcome = decode(&run(&host, single, EnvOp::Reset, encode(&ResetRequest { seed: Some(5) })).unwrap(), "reset").unwrap();
+        let reply =
+            batch(&host, ids.iter().map(|&id| BatchItem::reset(id, Some(5))).collect()).unwrap();
+        let first: fowm_proto::ResetOutcome = decode(
+            &run(&host, single, EnvOp::Reset, encode(&ResetRequest { seed: Some(5) })).unwrap(),
+            "reset",
+        )
+        .unwrap();
         for result in &reply.results {
             assert_eq!(result.ok.as_ref().unwrap().obs, first.obs);
         }
         let action = Array::from_f32(vec![0.3, -0.2, 0.1]);
-        let mut items: Vec<BatchItem> = ids.iter().map(|&id| BatchItem::step(id, action.clone())).collect();
+        let mut items: Vec<BatchItem> =
+            ids.iter().map(|&id| BatchItem::step(id, action.clone())).collect();
         items.push(BatchItem::step(999, action.clone()));
         let reply = batch(&host, items).unwrap();
-        let expected: StepOutcome = decode(&run(&host, single, EnvOp::Step, encode(&StepRequest { action })).unwrap(), "step").unwrap();
+        let expected: StepOutcome = decode(
+            &run(&host, single, EnvOp::Step, encode(&StepRequest { action })).unwrap(),
+            "step",
+        )
+        .unwrap();
         for result in &reply.results[..3] {
             let ok = result.ok.as_ref().unwrap();
-            assert_eq!((&ok.obs, ok.reward, &ok.info), (&expected.obs, expected.reward, &expected.info));
+            assert_eq!(
+                (&ok.obs, ok.reward, &ok.info),
+                (&expected.obs, expected.reward, &expected.info)
+            );
         }
         assert_eq!(reply.results[3].error.as_ref().unwrap().code, ErrorCode::UnknownEnv);
         assert!(batch(&host, vec![]).unwrap().results.is_empty());
@@ -542,7 +626,8 @@ mod tests {
 
     #[test]
     fn idle_and_orphaned_instances_are_reaped() {
-        let host = Host::new(HostLimits { max_envs: 8, idle_timeout: Some(Duration::from_millis(300)) });
+        let host =
+            Host::new(HostLimits { max_envs: 8, idle_timeout: Some(Duration::from_millis(300)) });
         let (mine, _) = host.make("xarm/reach", &EnvOptions::default(), Some("me")).unwrap();
         let (theirs, _) = host.make("xarm/reach", &EnvOptions::default(), Some("them")).unwrap();
         assert_eq!(host.reap_owner("me"), vec![mine]);

@@ -9,14 +9,17 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let filter = tracing_subscriber::EnvFilter::try_from_env("FOWM_LOG").unwrap_or_else(|_| "info,zenoh=warn".into());
+    let filter = tracing_subscriber::EnvFilter::try_from_env("FOWM_LOG")
+        .unwrap_or_else(|_| "info,zenoh=warn".into());
     let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
     match cli.serve.log_format {
         LogFormat::Text => logs.init(),
         LogFormat::Json => logs.json().flatten_event(true).init(),
     }
     let (verb, result) = match &cli.command {
-        Some(Command::Render(args)) => ("render", fowm_server::snapshot::render(args).map_err(|e| e.to_string())),
+        Some(Command::Render(args)) => {
+            ("render", fowm_server::snapshot::render(args).map_err(|e| e.to_string()))
+        }
         Some(Command::List(args)) => ("list", fowm_server::cli::list(args)),
         None => return serve(&cli),
     };
@@ -56,7 +59,12 @@ fn serve(cli: &Cli) -> ExitCode {
         }
     };
     // The ready line: scripts and tests wait for it before connecting.
-    println!("fowm-server {} ready (namespace {}, {})", server.name(), config.namespace, config.session);
+    println!(
+        "fowm-server {} ready (namespace {}, {})",
+        server.name(),
+        config.namespace,
+        config.session
+    );
     let _ = std::io::stdout().flush();
     if let Some(signal) = signals.forever().next() {
         tracing::info!(signal, "shutting down");

@@ -5,8 +5,8 @@
 use crate::host::{Host, HostLimits, Job, ReplyFn};
 use fowm_client::SessionOptions;
 use fowm_proto::{
-    decode, encode, Error, ErrorCode, Keys, MakeReply, MakeRequest, Route, ServerInfo, ServerOp, ServerStatus,
-    MAX_REQUEST_BYTES, PROTOCOL_VERSION,
+    decode, encode, Error, ErrorCode, Keys, MakeReply, MakeRequest, Route, ServerInfo, ServerOp,
+    ServerStatus, MAX_REQUEST_BYTES, PROTOCOL_VERSION,
 };
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc};
@@ -70,7 +70,9 @@ impl Server {
             return Err(Error::bad_request("max_envs must be at least 1"));
         }
         let session = config.session.open()?;
-        let zenoh_err = |what: &str, e: zenoh::Error| Error::internal(format!("cannot declare the {what}: {e}"));
+        let zenoh_err = |what: &str, e: zenoh::Error| {
+            Error::internal(format!("cannot declare the {what}: {e}"))
+        };
         let host = Arc::new(Host::new(config.limits));
         let stop = Arc::new(AtomicBool::new(false));
         let spawn = |name: &str, body: Box<dyn FnOnce() + Send>| {
@@ -131,9 +133,12 @@ impl Server {
                 "reaper",
                 Box::new(move || {
                     while !stop.load(Ordering::Relaxed) {
-                        while let Ok(Some(sample)) = clients.recv_timeout(Duration::from_millis(200)) {
+                        while let Ok(Some(sample)) =
+                            clients.recv_timeout(Duration::from_millis(200))
+                        {
                             if sample.kind() == SampleKind::Delete {
-                                if let Some(client) = keys.client_of_key(sample.key_expr().as_str()) {
+                                if let Some(client) = keys.client_of_key(sample.key_expr().as_str())
+                                {
                                     host.reap_owner(client);
                                 }
                             }
@@ -143,7 +148,12 @@ impl Server {
                 }),
             )?
         };
-        tracing::info!(server = config.name, namespace = config.namespace, "serving ({})", config.session);
+        tracing::info!(
+            server = config.name,
+            namespace = config.namespace,
+            "serving ({})",
+            config.session
+        );
         Ok(Self {
             name: config.name.clone(),
             keys,
@@ -221,11 +231,15 @@ impl Router {
         match route {
             Ok(Route::Server(ServerOp::Batch)) => self.host.dispatch_batch(&body, reply.boxed()),
             Ok(Route::Server(op)) => {
-                if let Err(mpsc::SendError(job)) = self.server_ops.send(ServerJob { op, body, reply }) {
+                if let Err(mpsc::SendError(job)) =
+                    self.server_ops.send(ServerJob { op, body, reply })
+                {
                     job.reply.send(Err(Error::internal("the server is shutting down")));
                 }
             }
-            Ok(Route::Env(id, op)) => self.host.dispatch(id, Job { op, body, reply: reply.boxed() }),
+            Ok(Route::Env(id, op)) => {
+                self.host.dispatch(id, Job { op, body, reply: reply.boxed() })
+            }
             Err(e) => reply.send(Err(e)),
         }
     }
@@ -264,10 +278,13 @@ impl Router {
                 let request: MakeRequest = decode(body, "make request")?;
                 if let Some(owner) = &request.owner {
                     if !fowm_proto::keys::is_plain_chunk(owner) {
-                        return Err(Error::bad_request(format!("owner {owner:?} must be a plain key chunk")));
+                        return Err(Error::bad_request(format!(
+                            "owner {owner:?} must be a plain key chunk"
+                        )));
                     }
                 }
-                let (env_id, spec) = self.host.make(&request.task, &request.options, request.owner.as_deref())?;
+                let (env_id, spec) =
+                    self.host.make(&request.task, &request.options, request.owner.as_deref())?;
                 Ok(encode(&MakeReply { env_id, spec }))
             }
             ServerOp::Batch => unreachable!("batches go to the host"),

@@ -29,7 +29,8 @@ pub struct RenderArgs {
 
 /// Renders as `args` say; returns a one-line summary.
 pub fn render(args: &RenderArgs) -> anyhow::Result<String> {
-    let extension = args.out.extension().and_then(|e| e.to_str()).unwrap_or_default().to_ascii_lowercase();
+    let extension =
+        args.out.extension().and_then(|e| e.to_str()).unwrap_or_default().to_ascii_lowercase();
     if extension != "png" && extension != "gif" {
         anyhow::bail!("--out {} must end in .png or .gif", args.out.display());
     }
@@ -39,8 +40,17 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<String> {
     let size = args.size as usize;
     match extension.as_str() {
         "png" => {
-            write_png(&args.out, &interleave(first.get("rgb").unwrap().as_u8().unwrap(), size), size)?;
-            Ok(format!("wrote the first frame of {} (seed {}) to {}", args.task, args.seed, args.out.display()))
+            write_png(
+                &args.out,
+                &interleave(first.get("rgb").unwrap().as_u8().unwrap(), size),
+                size,
+            )?;
+            Ok(format!(
+                "wrote the first frame of {} (seed {}) to {}",
+                args.task,
+                args.seed,
+                args.out.display()
+            ))
         }
         "gif" => {
             let mut frames = vec![interleave(first.get("rgb").unwrap().as_u8().unwrap(), size)];
@@ -52,7 +62,10 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<String> {
                 total += step.reward;
                 frames.push(interleave(step.obs.get("rgb").unwrap().as_u8().unwrap(), size));
                 if step.terminated || step.truncated {
-                    break matches!(step.info.get("is_success"), Some(fowm_envs::InfoValue::Bool(true)));
+                    break matches!(
+                        step.info.get("is_success"),
+                        Some(fowm_envs::InfoValue::Bool(true))
+                    );
                 }
             };
             write_gif(&args.out, &frames, size)?;
@@ -75,7 +88,10 @@ fn interleave(chw: &[u8], size: usize) -> Vec<u8> {
 }
 
 /// Writes via a temporary file renamed into place, so a failed write leaves no partial image.
-fn write_atomically(path: &Path, write: impl FnOnce(BufWriter<File>) -> anyhow::Result<()>) -> anyhow::Result<()> {
+fn write_atomically(
+    path: &Path,
+    write: impl FnOnce(BufWriter<File>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let tmp = path.with_extension("partial");
     write(BufWriter::new(File::create(&tmp)?))?;
     std::fs::rename(&tmp, path)?;

@@ -63,7 +63,8 @@ struct RawReplier {
 impl RawReplier {
     fn start(reply_size: usize, mut work: Option<Box<dyn Env>>) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let options = fowm_client::SessionOptions { listen: vec![endpoint.clone()], ..Default::default() };
+        let options =
+            fowm_client::SessionOptions { listen: vec![endpoint.clone()], ..Default::default() };
         let session = options.open().unwrap();
         let queryable = session.declare_queryable("bench/raw").wait().unwrap();
         let payload = vec![0x5au8; reply_size];
@@ -114,7 +115,8 @@ fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMod
     local.reset(Some(0)).unwrap();
     let reply_size = encode(&local.step(&action(0)).unwrap()).len();
     let replier = RawReplier::start(reply_size, None);
-    let working = RawReplier::start(reply_size, Some(fowm_envs::make_with("xarm/push", &options).unwrap()));
+    let working =
+        RawReplier::start(reply_size, Some(fowm_envs::make_with("xarm/push", &options).unwrap()));
     step_latencies(&mut remote, 200); // warm up
     let ours = step_latencies(&mut remote, STEPS);
     let raw = raw_latencies(&replier, request_size, STEPS);
@@ -126,11 +128,27 @@ fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMod
     let name = format!("{obs:?}").to_lowercase();
     println!("step round trip, xarm/push obs={name} (request {request_size} B, reply {reply_size} B), {STEPS} steps:");
     println!("                                      p50 us    p99 us");
-    println!("  fowm remote step                  {:8.1}  {:8.1}", pct(&ours, 0.5), pct(&ours, 0.99));
+    println!(
+        "  fowm remote step                  {:8.1}  {:8.1}",
+        pct(&ours, 0.5),
+        pct(&ours, 0.99)
+    );
     println!("  raw zenoh query/reply, same sizes {:8.1}  {:8.1}", pct(&raw, 0.5), pct(&raw, 0.99));
-    println!("  the env's in-process step         {:8.1}  {:8.1}", pct(&compute, 0.5), pct(&compute, 0.99));
-    println!("  raw zenoh, replier steps the env  {:8.1}  {:8.1}", pct(&raw_working, 0.5), pct(&raw_working, 0.99));
-    println!("  fowm spec query (no env work)     {:8.1}  {:8.1}", pct(&spec, 0.5), pct(&spec, 0.99));
+    println!(
+        "  the env's in-process step         {:8.1}  {:8.1}",
+        pct(&compute, 0.5),
+        pct(&compute, 0.99)
+    );
+    println!(
+        "  raw zenoh, replier steps the env  {:8.1}  {:8.1}",
+        pct(&raw_working, 0.5),
+        pct(&raw_working, 0.99)
+    );
+    println!(
+        "  fowm spec query (no env work)     {:8.1}  {:8.1}",
+        pct(&spec, 0.5),
+        pct(&spec, 0.99)
+    );
     println!(
         "  fowm step / raw stepping replier  {:8.2}x {:8.2}x   (target <= 1.2x)",
         pct(&ours, 0.5) / pct(&raw_working, 0.5),
@@ -144,20 +162,27 @@ fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMod
 }
 
 fn batched_throughput(server: &ServerProcess, client: &fowm_client::Client) {
-    println!("batched step throughput, xarm/push obs=state and obs=rgb (84²), one round trip per batch:");
+    println!(
+        "batched step throughput, xarm/push obs=state and obs=rgb (84²), one round trip per batch:"
+    );
     println!("  envs   state steps/s   us/batch    rgb steps/s   us/batch");
     for n in [1usize, 8, 32] {
         let mut row = format!("  {n:4}");
         for obs in [ObsMode::State, ObsMode::Rgb] {
             let options = EnvOptions { obs, ..Default::default() };
-            let envs: Vec<_> = (0..n).map(|_| client.make_with(Some(&server.name), "xarm/push", &options).unwrap()).collect();
+            let envs: Vec<_> = (0..n)
+                .map(|_| client.make_with(Some(&server.name), "xarm/push", &options).unwrap())
+                .collect();
             let ids: Vec<u64> = envs.iter().map(|e| e.env_id()).collect();
             let resets = ids.iter().map(|&id| BatchItem::reset(id, Some(id))).collect();
             client.batch(&server.name, resets).unwrap();
             let rounds = (4000 / n).clamp(40, 1000) / if obs == ObsMode::Rgb { 4 } else { 1 };
             let started = Instant::now();
             for t in 0..rounds {
-                let items = ids.iter().map(|&id| BatchItem::step(id, Array::from_f32(action(t).to_vec()))).collect();
+                let items = ids
+                    .iter()
+                    .map(|&id| BatchItem::step(id, Array::from_f32(action(t).to_vec())))
+                    .collect();
                 let results = client.batch(&server.name, items).unwrap();
                 // Episodes are 50 steps: restart the finished ones in the next round's place.
                 let done: Vec<BatchItem> = results
@@ -171,7 +196,11 @@ fn batched_throughput(server: &ServerProcess, client: &fowm_client::Client) {
                 }
             }
             let elapsed = started.elapsed().as_secs_f64();
-            row += &format!("   {:12.0}  {:9.0}", (rounds * n) as f64 / elapsed, elapsed / rounds as f64 * 1e6);
+            row += &format!(
+                "   {:12.0}  {:9.0}",
+                (rounds * n) as f64 / elapsed,
+                elapsed / rounds as f64 * 1e6
+            );
             drop(envs);
         }
         println!("{row}");

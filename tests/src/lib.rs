@@ -12,9 +12,14 @@ use std::time::Duration;
 /// A binary of this workspace, next to the running test executable (target/<profile>/NAME).
 pub fn workspace_binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>/deps layout");
+    let profile_dir =
+        exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>/deps layout");
     let path = profile_dir.join(name);
-    assert!(path.exists(), "{} is missing: run `cargo build --release --workspace` first", path.display());
+    assert!(
+        path.exists(),
+        "{} is missing: run `cargo build --release --workspace` first",
+        path.display()
+    );
     path
 }
 
@@ -54,7 +59,8 @@ impl ServerProcess {
     /// Starts `fowm-server --namespace NAMESPACE --name NAME ARGS...`, which clients reach at
     /// `endpoint` (its own listen endpoint, or a router's), and waits for its ready line.
     pub fn spawn(endpoint: &str, namespace: &str, name: &str, args: &[&str]) -> Self {
-        let (endpoint, namespace, name) = (endpoint.to_owned(), namespace.to_owned(), name.to_owned());
+        let (endpoint, namespace, name) =
+            (endpoint.to_owned(), namespace.to_owned(), name.to_owned());
         let mut child = Command::new(workspace_binary("fowm-server"))
             .args(["--namespace", &namespace, "--name", &name])
             .args(args)
@@ -77,7 +83,8 @@ impl ServerProcess {
 
     /// A client connected to this server.
     pub fn client(&self) -> Client {
-        Client::open(&SessionOptions::connect_to(&self.endpoint), &self.namespace).expect("client session")
+        Client::open(&SessionOptions::connect_to(&self.endpoint), &self.namespace)
+            .expect("client session")
     }
 
     /// The child's process id.

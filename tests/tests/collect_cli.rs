@@ -23,22 +23,58 @@ fn remote_collection_writes_what_in_process_collection_writes() {
     let server = ServerProcess::start();
     let dir = tempfile::tempdir().unwrap();
     let (local, remote) = (dir.path().join("local"), dir.path().join("remote"));
-    let common = ["collect", "--task", "xarm/push", "--policy", "scripted:noise=0.2", "--episodes", "4", "--seed", "9"];
+    let common = [
+        "collect",
+        "--task",
+        "xarm/push",
+        "--policy",
+        "scripted:noise=0.2",
+        "--episodes",
+        "4",
+        "--seed",
+        "9",
+    ];
     let out = agent(&[&common[..], &["--out", local.to_str().unwrap()]].concat());
     assert!(out.status.success(), "{}", text(&out));
-    let remote_args = ["--out", remote.to_str().unwrap(), "--envs", "2", "--connect", &server.endpoint, "--namespace", &server.namespace];
+    let remote_args = [
+        "--out",
+        remote.to_str().unwrap(),
+        "--envs",
+        "2",
+        "--connect",
+        &server.endpoint,
+        "--namespace",
+        &server.namespace,
+    ];
     let out = agent(&[&common[..], &remote_args].concat());
     assert!(out.status.success(), "{}", text(&out));
     assert!(text(&out).contains("4 episodes, 100 steps"), "{}", text(&out));
     let chunk = "chunk-00000.safetensors";
-    assert_eq!(std::fs::read(local.join(chunk)).unwrap(), std::fs::read(remote.join(chunk)).unwrap());
+    assert_eq!(
+        std::fs::read(local.join(chunk)).unwrap(),
+        std::fs::read(remote.join(chunk)).unwrap()
+    );
 
     let out = agent(&["dataset", "check", remote.to_str().unwrap()]);
-    assert!(out.status.success() && text(&out).contains("ok (4 episodes, 100 steps)"), "{}", text(&out));
+    assert!(
+        out.status.success() && text(&out).contains("ok (4 episodes, 100 steps)"),
+        "{}",
+        text(&out)
+    );
     let plot = dir.path().join("returns.png");
-    let out = agent(&["dataset", "stats", remote.to_str().unwrap(), "--plot", plot.to_str().unwrap(), "--bins", "5"]);
+    let out = agent(&[
+        "dataset",
+        "stats",
+        remote.to_str().unwrap(),
+        "--plot",
+        plot.to_str().unwrap(),
+        "--bins",
+        "5",
+    ]);
     assert!(out.status.success(), "{}", text(&out));
-    for expected in ["episodes: 4", "steps: 100", "success rate: ", "episode return: mean", "return histogram:"] {
+    for expected in
+        ["episodes: 4", "steps: 100", "success rate: ", "episode return: mean", "return histogram:"]
+    {
         assert!(text(&out).contains(expected), "{expected:?} missing from {}", text(&out));
     }
     assert_eq!(&std::fs::read(&plot).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
@@ -48,10 +84,29 @@ fn remote_collection_writes_what_in_process_collection_writes() {
 fn sigkill_mid_collection_keeps_every_finished_episode_and_resume_completes() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("data");
-    let args = ["collect", "--task", "xarm/reach", "--policy", "random", "--episodes", "400", "--out", out.to_str().unwrap(), "--envs", "2"];
-    let mut child = Command::new(workspace_binary("fowm-agent")).args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let args = [
+        "collect",
+        "--task",
+        "xarm/reach",
+        "--policy",
+        "random",
+        "--episodes",
+        "400",
+        "--out",
+        out.to_str().unwrap(),
+        "--envs",
+        "2",
+    ];
+    let mut child = Command::new(workspace_binary("fowm-agent"))
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     let started = Instant::now();
-    while !out.join("manifest.json").exists() || manifest(&out)["episodes"].as_u64().unwrap_or(0) < 5 {
+    while !out.join("manifest.json").exists()
+        || manifest(&out)["episodes"].as_u64().unwrap_or(0) < 5
+    {
         assert!(started.elapsed() < Duration::from_secs(60), "collection made no progress");
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -67,14 +122,23 @@ fn sigkill_mid_collection_keeps_every_finished_episode_and_resume_completes() {
     other[4] = "scripted";
     let refused = agent(&[&other[..], &["--resume"]].concat());
     assert!(!refused.status.success());
-    assert!(text(&refused).contains("cannot resume: --policy is \"scripted\", the dataset was collected with \"random\""), "{}", text(&refused));
+    assert!(
+        text(&refused).contains(
+            "cannot resume: --policy is \"scripted\", the dataset was collected with \"random\""
+        ),
+        "{}",
+        text(&refused)
+    );
     let mut shorter = args.to_vec();
     shorter[6] = "12";
     let resumed = agent(&[&shorter[..], &["--resume"]].concat());
     assert!(resumed.status.success(), "{}", text(&resumed));
     // An episode the kill left written but not yet listed is kept too.
     let episodes = manifest(&out)["episodes"].as_u64().unwrap();
-    assert!([kept.max(12), (kept + 1).max(12)].contains(&episodes), "killed at {kept}, resumed to {episodes}");
+    assert!(
+        [kept.max(12), (kept + 1).max(12)].contains(&episodes),
+        "killed at {kept}, resumed to {episodes}"
+    );
     let check = agent(&["dataset", "check", out.to_str().unwrap()]);
     assert!(check.status.success(), "{}", text(&check));
 }
@@ -89,45 +153,131 @@ fn bad_arguments_are_named() {
         (&["--policy", "scripted:speed=2", "--episodes", "1"], "unknown option \"speed=2\""),
         (&["--policy", "random"], "--episodes"),
         (&["--policy", "random", "--episodes", "1", "--steps", "5"], "cannot be used with"),
-        (&["--policy", "random", "--episodes", "1", "--image-size", "0", "--obs", "rgb"], "image_size"),
-        (&["--policy", "checkpoint:run/model.safetensors", "--episodes", "1"], "cannot read run/run.toml"),
+        (
+            &["--policy", "random", "--episodes", "1", "--image-size", "0", "--obs", "rgb"],
+            "image_size",
+        ),
+        (
+            &["--policy", "checkpoint:run/model.safetensors", "--episodes", "1"],
+            "cannot read run/run.toml",
+        ),
         (&["--policy", "tdmpc-scratch", "--episodes", "1", "--envs", "2"], "pass --envs 1"),
     ];
     for (extra, expected) in cases {
-        let args = [&["collect", "--task", "xarm/reach", "--out", out.to_str().unwrap()][..], extra].concat();
+        let args =
+            [&["collect", "--task", "xarm/reach", "--out", out.to_str().unwrap()][..], extra]
+                .concat();
         let result = agent(&args);
         assert!(!result.status.success(), "{args:?} succeeded");
-        assert!(text(&result).contains(expected), "{args:?}: {expected:?} not in {}", text(&result));
+        assert!(
+            text(&result).contains(expected),
+            "{args:?}: {expected:?} not in {}",
+            text(&result)
+        );
     }
-    let unknown = agent(&["collect", "--task", "xarm/fly", "--policy", "random", "--episodes", "1", "--out", out.to_str().unwrap()]);
+    let unknown = agent(&[
+        "collect",
+        "--task",
+        "xarm/fly",
+        "--policy",
+        "random",
+        "--episodes",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(text(&unknown).contains("unknown task \"xarm/fly\""), "{}", text(&unknown));
     let missing = agent(&["dataset", "stats", dir.path().join("nowhere").to_str().unwrap()]);
-    assert!(!missing.status.success() && text(&missing).contains("manifest.json"), "{}", text(&missing));
+    assert!(
+        !missing.status.success() && text(&missing).contains("manifest.json"),
+        "{}",
+        text(&missing)
+    );
 }
 
 #[test]
 fn trained_agents_collect_datasets() {
     let dir = tempfile::tempdir().unwrap();
     let tiny = [
-        "--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16", "--set", "num_elites=4",
-        "--set", "iterations=1", "--set", "eval_episodes=1", "--set", "eval_freq=1000",
+        "--set",
+        "mlp_dim=32",
+        "--set",
+        "batch_size=16",
+        "--set",
+        "num_samples=16",
+        "--set",
+        "num_elites=4",
+        "--set",
+        "iterations=1",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "eval_freq=1000",
     ];
     // tdmpc-scratch: TD-MPC trained from scratch; its first episodes are the dataset.
     let scratch = dir.path().join("scratch");
-    let out = agent(&[&["collect", "--task", "xarm/reach", "--policy", "tdmpc-scratch", "--episodes", "3", "--out", scratch.to_str().unwrap()][..], &tiny].concat());
+    let out = agent(
+        &[
+            &[
+                "collect",
+                "--task",
+                "xarm/reach",
+                "--policy",
+                "tdmpc-scratch",
+                "--episodes",
+                "3",
+                "--out",
+                scratch.to_str().unwrap(),
+            ][..],
+            &tiny,
+        ]
+        .concat(),
+    );
     assert!(out.status.success(), "{}", text(&out));
     assert_eq!(manifest(&scratch)["episodes"], 3);
     assert_eq!(manifest(&scratch)["source_policy"], "tdmpc-scratch");
-    assert!(scratch.join("tdmpc/checkpoint.safetensors").exists(), "the agent's run is kept with the data");
+    assert!(
+        scratch.join("tdmpc/checkpoint.safetensors").exists(),
+        "the agent's run is kept with the data"
+    );
     let check = agent(&["dataset", "check", scratch.to_str().unwrap()]);
     assert!(check.status.success(), "{}", text(&check));
 
     // checkpoint:PATH: that agent, acting as in training, in two parallel envs.
-    let checkpoint = format!("checkpoint:{}", scratch.join("tdmpc/checkpoint.safetensors").display());
+    let checkpoint =
+        format!("checkpoint:{}", scratch.join("tdmpc/checkpoint.safetensors").display());
     let from_agent = dir.path().join("agent");
-    let out = agent(&["collect", "--task", "xarm/reach", "--policy", &checkpoint, "--episodes", "2", "--envs", "2", "--out", from_agent.to_str().unwrap()]);
+    let out = agent(&[
+        "collect",
+        "--task",
+        "xarm/reach",
+        "--policy",
+        &checkpoint,
+        "--episodes",
+        "2",
+        "--envs",
+        "2",
+        "--out",
+        from_agent.to_str().unwrap(),
+    ]);
     assert!(out.status.success(), "{}", text(&out));
     assert_eq!(manifest(&from_agent)["steps"], 50);
-    let mismatch = agent(&["collect", "--task", "xarm/reach", "--policy", &checkpoint, "--episodes", "1", "--obs", "all", "--out", dir.path().join("x").to_str().unwrap()]);
-    assert!(!mismatch.status.success() && text(&mismatch).contains("observes state at action repeat 2"), "{}", text(&mismatch));
+    let mismatch = agent(&[
+        "collect",
+        "--task",
+        "xarm/reach",
+        "--policy",
+        &checkpoint,
+        "--episodes",
+        "1",
+        "--obs",
+        "all",
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
+    assert!(
+        !mismatch.status.success() && text(&mismatch).contains("observes state at action repeat 2"),
+        "{}",
+        text(&mismatch)
+    );
 }

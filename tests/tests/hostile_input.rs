@@ -3,7 +3,9 @@
 //! step exactly as in-process envs do.
 
 use fowm_envs::Env;
-use fowm_proto::{decode, encode, Array, EnvOp, Error, ErrorCode, Keys, ServerOp, StepRequest, MAX_REQUEST_BYTES};
+use fowm_proto::{
+    decode, encode, Array, EnvOp, Error, ErrorCode, Keys, ServerOp, StepRequest, MAX_REQUEST_BYTES,
+};
 use fowm_tests::ServerProcess;
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -41,7 +43,9 @@ fn random_value(rng: &mut Rng, depth: u32) -> rmpv::Value {
         1 => Value::Boolean(rng.below(2) == 1),
         2 => Value::from(rng.next() as i64),
         3 => Value::from(f64::from_bits(rng.next())),
-        4 => Value::from(["step", "reset", "xarm/reach", "float32", "uint8", "", "state"][rng.below(7)]),
+        4 => Value::from(
+            ["step", "reset", "xarm/reach", "float32", "uint8", "", "state"][rng.below(7)],
+        ),
         5 => {
             let n = rng.below(40);
             Value::Binary(rng.bytes(n))
@@ -51,7 +55,10 @@ fn random_value(rng: &mut Rng, depth: u32) -> rmpv::Value {
         _ => Value::Map(
             (0..rng.below(5))
                 .map(|_| {
-                    let keys = ["task", "options", "seed", "action", "items", "env_id", "op", "size", "dtype", "shape", "data", "obs", "owner", "x"];
+                    let keys = [
+                        "task", "options", "seed", "action", "items", "env_id", "op", "size",
+                        "dtype", "shape", "data", "obs", "owner", "x",
+                    ];
                     (Value::from(keys[rng.below(keys.len())]), random_value(rng, depth - 1))
                 })
                 .collect(),
@@ -100,8 +107,15 @@ fn ten_thousand_random_bodies_leave_the_server_serving_correctly() {
     let keys = Keys::new(&server.namespace).unwrap();
     let id = victim.env_id();
     let mut targets: Vec<String> =
-        [ServerOp::Info, ServerOp::Status, ServerOp::Make, ServerOp::Batch].iter().map(|&op| keys.server_op(&server.name, op)).collect();
-    targets.extend([EnvOp::Reset, EnvOp::Step, EnvOp::Spec, EnvOp::Render, EnvOp::Expert].iter().map(|&op| keys.env_op(&server.name, id, op)));
+        [ServerOp::Info, ServerOp::Status, ServerOp::Make, ServerOp::Batch]
+            .iter()
+            .map(|&op| keys.server_op(&server.name, op))
+            .collect();
+    targets.extend(
+        [EnvOp::Reset, EnvOp::Step, EnvOp::Spec, EnvOp::Render, EnvOp::Expert]
+            .iter()
+            .map(|&op| keys.env_op(&server.name, id, op)),
+    );
     // Closes go to an env of their own (a random body may well be a valid close), so that the
     // victim keeps taking hostile requests throughout.
     let closable = client.make(None, "xarm/reach").unwrap();
@@ -109,8 +123,14 @@ fn ten_thousand_random_bodies_leave_the_server_serving_correctly() {
     let valid = vec![
         encode(&StepRequest { action: Array::from_f32(vec![0.1, 0.2, 0.3]) }),
         encode(&fowm_proto::ResetRequest { seed: Some(9) }),
-        encode(&fowm_proto::MakeRequest { task: "xarm/reach".into(), options: Default::default(), owner: None }),
-        encode(&fowm_proto::BatchRequest { items: vec![fowm_proto::BatchItem::step(id, Array::from_f32(vec![0.0; 3]))] }),
+        encode(&fowm_proto::MakeRequest {
+            task: "xarm/reach".into(),
+            options: Default::default(),
+            owner: None,
+        }),
+        encode(&fowm_proto::BatchRequest {
+            items: vec![fowm_proto::BatchItem::step(id, Array::from_f32(vec![0.0; 3]))],
+        }),
         encode(&fowm_proto::RenderRequest { size: 8 }),
     ];
     let session = fowm_client::SessionOptions::connect_to(&server.endpoint).open().unwrap();
@@ -122,7 +142,15 @@ fn ten_thousand_random_bodies_leave_the_server_serving_correctly() {
             .map(|i| {
                 let key = &targets[(sent + i) % targets.len()];
                 let body = random_body(&mut rng, &valid);
-                (key.clone(), session.get(key.as_str()).payload(body).timeout(Duration::from_secs(30)).wait().unwrap())
+                (
+                    key.clone(),
+                    session
+                        .get(key.as_str())
+                        .payload(body)
+                        .timeout(Duration::from_secs(30))
+                        .wait()
+                        .unwrap(),
+                )
             })
             .collect();
         for (key, replies) in window {
@@ -139,9 +167,15 @@ fn ten_thousand_random_bodies_leave_the_server_serving_correctly() {
         sent += WINDOW;
     }
     println!("replies by code: {codes:?}");
-    assert!(!codes.contains_key(&ErrorCode::Internal.to_string()), "no request may crash an env: {codes:?}");
+    assert!(
+        !codes.contains_key(&ErrorCode::Internal.to_string()),
+        "no request may crash an env: {codes:?}"
+    );
     assert!(codes[&ErrorCode::BadRequest.to_string()] > BODIES / 2, "{codes:?}");
-    assert!(codes.get(&ErrorCode::UnknownEnv.to_string()).copied().unwrap_or(0) < BODIES / 5, "{codes:?}");
+    assert!(
+        codes.get(&ErrorCode::UnknownEnv.to_string()).copied().unwrap_or(0) < BODIES / 5,
+        "{codes:?}"
+    );
     assert!(codes.contains_key(&ErrorCode::TooLarge.to_string()), "{codes:?}");
 
     // The server still makes envs that step exactly as in-process ones.

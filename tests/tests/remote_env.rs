@@ -81,11 +81,41 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
     let step = |a: Vec<f32>| encode(&StepRequest { action: Array::from_f32(a) });
 
     let cases: Vec<(&str, String, Vec<u8>, ErrorCode, &str)> = vec![
-        ("short action", step_key.clone(), step(vec![0.0; 2]), ErrorCode::InvalidAction, "2 elements"),
-        ("long action", step_key.clone(), step(vec![0.0; 4]), ErrorCode::InvalidAction, "4 elements"),
-        ("NaN action", step_key.clone(), step(vec![0.0, f32::NAN, 0.0]), ErrorCode::InvalidAction, "NaN"),
-        ("infinite action", step_key.clone(), step(vec![f32::INFINITY, 0.0, 0.0]), ErrorCode::InvalidAction, "inf"),
-        ("not msgpack", step_key.clone(), b"this is not msgpack".to_vec(), ErrorCode::BadRequest, "step request"),
+        (
+            "short action",
+            step_key.clone(),
+            step(vec![0.0; 2]),
+            ErrorCode::InvalidAction,
+            "2 elements",
+        ),
+        (
+            "long action",
+            step_key.clone(),
+            step(vec![0.0; 4]),
+            ErrorCode::InvalidAction,
+            "4 elements",
+        ),
+        (
+            "NaN action",
+            step_key.clone(),
+            step(vec![0.0, f32::NAN, 0.0]),
+            ErrorCode::InvalidAction,
+            "NaN",
+        ),
+        (
+            "infinite action",
+            step_key.clone(),
+            step(vec![f32::INFINITY, 0.0, 0.0]),
+            ErrorCode::InvalidAction,
+            "inf",
+        ),
+        (
+            "not msgpack",
+            step_key.clone(),
+            b"this is not msgpack".to_vec(),
+            ErrorCode::BadRequest,
+            "step request",
+        ),
         ("empty step", step_key.clone(), vec![], ErrorCode::BadRequest, "action"),
         (
             "reset with a string seed",
@@ -97,12 +127,28 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
         (
             "unknown task",
             keys.server_op(&server.name, ServerOp::Make),
-            encode(&fowm_proto::MakeRequest { task: "xarm/juggle".into(), options: Default::default(), owner: None }),
+            encode(&fowm_proto::MakeRequest {
+                task: "xarm/juggle".into(),
+                options: Default::default(),
+                owner: None,
+            }),
             ErrorCode::UnknownTask,
             "xarm/juggle",
         ),
-        ("make garbage", keys.server_op(&server.name, ServerOp::Make), vec![0xc1, 0x00], ErrorCode::BadRequest, "make request"),
-        ("unknown env", keys.env_op(&server.name, 999_999, EnvOp::Step), step(vec![0.0; 3]), ErrorCode::UnknownEnv, "999999"),
+        (
+            "make garbage",
+            keys.server_op(&server.name, ServerOp::Make),
+            vec![0xc1, 0x00],
+            ErrorCode::BadRequest,
+            "make request",
+        ),
+        (
+            "unknown env",
+            keys.env_op(&server.name, 999_999, EnvOp::Step),
+            step(vec![0.0; 3]),
+            ErrorCode::UnknownEnv,
+            "999999",
+        ),
         (
             "expert with a body",
             keys.env_op(&server.name, victim.env_id(), EnvOp::Expert),
@@ -110,8 +156,20 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
             ErrorCode::BadRequest,
             "expert request",
         ),
-        ("expert garbage", keys.env_op(&server.name, victim.env_id(), EnvOp::Expert), vec![0xc1], ErrorCode::BadRequest, "expert request"),
-        ("expert of an unknown env", keys.env_op(&server.name, 999_999, EnvOp::Expert), vec![], ErrorCode::UnknownEnv, "999999"),
+        (
+            "expert garbage",
+            keys.env_op(&server.name, victim.env_id(), EnvOp::Expert),
+            vec![0xc1],
+            ErrorCode::BadRequest,
+            "expert request",
+        ),
+        (
+            "expert of an unknown env",
+            keys.env_op(&server.name, 999_999, EnvOp::Expert),
+            vec![],
+            ErrorCode::UnknownEnv,
+            "999999",
+        ),
         (
             "unknown operation",
             format!("{}/srv/{}/env/{}/jump", keys.namespace(), server.name, victim.env_id()),
@@ -123,7 +181,11 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
     for (what, key, body, code, needle) in cases {
         let err = raw_error(&session, &key, body);
         assert_eq!(err.code, code, "{what}: {err}");
-        assert!(err.message.contains(needle), "{what}: {:?} should mention {needle:?}", err.message);
+        assert!(
+            err.message.contains(needle),
+            "{what}: {:?} should mention {needle:?}",
+            err.message
+        );
         // The bystander keeps stepping, and so does the victim itself.
         bystander.step(&[0.1, 0.0, 0.0]).unwrap_or_else(|e| panic!("bystander after {what}: {e}"));
     }
@@ -165,7 +227,8 @@ fn remote_pixels_match_in_process_bit_for_bit() {
     use fowm_envs::{EnvOptions, ObsMode};
     let server = ServerProcess::start();
     let client = server.client();
-    let options = EnvOptions { obs: ObsMode::All, image_size: 64, action_repeat: 2, frame_stack: 2 };
+    let options =
+        EnvOptions { obs: ObsMode::All, image_size: 64, action_repeat: 2, frame_stack: 2 };
     let mut remote = client.make_with(None, "xarm/push-sphere-obstacle", &options).unwrap();
     let mut local = fowm_envs::make_with("xarm/push-sphere-obstacle", &options).unwrap();
     assert_eq!(remote.spec(), local.spec());

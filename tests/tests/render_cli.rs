@@ -4,7 +4,11 @@ use fowm_tests::workspace_binary;
 use std::process::Command;
 
 fn render(args: &[&str]) -> std::process::Output {
-    Command::new(workspace_binary("fowm-server")).arg("render").args(args).output().expect("run fowm-server render")
+    Command::new(workspace_binary("fowm-server"))
+        .arg("render")
+        .args(args)
+        .output()
+        .expect("run fowm-server render")
 }
 
 #[test]
@@ -12,7 +16,16 @@ fn writes_a_png_frame_and_a_gif_episode() {
     let dir = std::env::temp_dir().join(format!("fowm-render-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let png = dir.join("frame.png");
-    let out = render(&["--task", "xarm/push-cylinder-bright", "--seed", "2", "--out", png.to_str().unwrap(), "--size", "96"]);
+    let out = render(&[
+        "--task",
+        "xarm/push-cylinder-bright",
+        "--seed",
+        "2",
+        "--out",
+        png.to_str().unwrap(),
+        "--size",
+        "96",
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(&std::fs::read(&png).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
 

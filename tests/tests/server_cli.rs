@@ -4,7 +4,8 @@ use fowm_tests::workspace_binary;
 use std::process::Command;
 
 fn server(args: &[&str]) -> (bool, String) {
-    let out = Command::new(workspace_binary("fowm-server")).args(args).output().expect("run fowm-server");
+    let out =
+        Command::new(workspace_binary("fowm-server")).args(args).output().expect("run fowm-server");
     (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
@@ -29,7 +30,16 @@ fn json_logs_are_one_object_per_line_with_fields() {
     use std::io::{BufRead, BufReader};
     let endpoint = format!("tcp/127.0.0.1:{}", fowm_tests::free_port());
     let mut child = Command::new(workspace_binary("fowm-server"))
-        .args(["--listen", &endpoint, "--name", "jsonlogs", "--namespace", &fowm_tests::unique_namespace(), "--log-format", "json"])
+        .args([
+            "--listen",
+            &endpoint,
+            "--name",
+            "jsonlogs",
+            "--namespace",
+            &fowm_tests::unique_namespace(),
+            "--log-format",
+            "json",
+        ])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -44,7 +54,10 @@ fn json_logs_are_one_object_per_line_with_fields() {
         .lines()
         .map(|l| serde_json::from_str(&l.unwrap()).expect("each log line is JSON"))
         .collect();
-    let serving = lines.iter().find(|l| l["message"].as_str().is_some_and(|m| m.starts_with("serving"))).expect("a serving line");
+    let serving = lines
+        .iter()
+        .find(|l| l["message"].as_str().is_some_and(|m| m.starts_with("serving")))
+        .expect("a serving line");
     assert_eq!(serving["server"], "jsonlogs");
     assert!(lines.iter().any(|l| l["message"] == "stopped"), "{lines:?}");
 }

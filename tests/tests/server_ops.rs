@@ -3,7 +3,9 @@
 
 use fowm_client::{Client, Mode, SessionOptions};
 use fowm_envs::{Env, EnvOptions, ObsMode};
-use fowm_proto::{decode, encode, Array, BatchItem, ErrorCode, Keys, MakeReply, MakeRequest, ServerOp};
+use fowm_proto::{
+    decode, encode, Array, BatchItem, ErrorCode, Keys, MakeReply, MakeRequest, ServerOp,
+};
 use fowm_tests::{free_port, unique_namespace, workspace_binary, ServerProcess};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -49,17 +51,32 @@ fn envs_of_a_client_that_goes_away_are_closed() {
     // A raw client: its liveliness token, and a make that names it as the owner.
     let session = SessionOptions::connect_to(&server.endpoint).open().unwrap();
     let token = session.liveliness().declare_token(keys.client("crashy")).wait().unwrap();
-    let make = MakeRequest { task: "xarm/reach".into(), options: EnvOptions::default(), owner: Some("crashy".into()) };
-    let replies = session.get(keys.server_op(&server.name, ServerOp::Make)).payload(encode(&make)).wait().unwrap();
+    let make = MakeRequest {
+        task: "xarm/reach".into(),
+        options: EnvOptions::default(),
+        owner: Some("crashy".into()),
+    };
+    let replies = session
+        .get(keys.server_op(&server.name, ServerOp::Make))
+        .payload(encode(&make))
+        .wait()
+        .unwrap();
     let sample = replies.recv().unwrap().into_result().unwrap();
     let made: MakeReply = decode(&sample.payload().to_bytes(), "make reply").unwrap();
     let status = observer.status(&server.name).unwrap();
-    assert_eq!(status.envs.iter().map(|e| (e.env_id, e.owner.as_deref())).collect::<Vec<_>>(), [(made.env_id, Some("crashy"))]);
+    assert_eq!(
+        status.envs.iter().map(|e| (e.env_id, e.owner.as_deref())).collect::<Vec<_>>(),
+        [(made.env_id, Some("crashy"))]
+    );
     // The client vanishes without closing its env (as a crashed process would).
     drop(token);
     session.close().wait().unwrap();
     assert!(
-        eventually(Duration::from_secs(5), || observer.status(&server.name).unwrap().envs.is_empty()),
+        eventually(Duration::from_secs(5), || observer
+            .status(&server.name)
+            .unwrap()
+            .envs
+            .is_empty()),
         "the orphaned env was not closed"
     );
     // A typed client's envs carry its id as owner.
@@ -82,7 +99,10 @@ fn status_counts_steps_and_errors() {
     env.step(&[0.0; 2]).unwrap_err();
     let status = client.status(&server.name).unwrap();
     let mine = &status.envs[0];
-    assert_eq!((mine.task.as_str(), mine.resets, mine.steps, mine.errors, mine.crashed), ("xarm/reach", 1, 5, 1, false));
+    assert_eq!(
+        (mine.task.as_str(), mine.resets, mine.steps, mine.errors, mine.crashed),
+        ("xarm/reach", 1, 5, 1, false)
+    );
     assert_eq!(status.steps, 5);
     assert!(status.requests >= 8 && status.errors >= 1, "{status:?}");
     assert!(status.uptime_s > 0.0);
@@ -93,21 +113,33 @@ fn batches_step_many_envs_in_one_round_trip_exactly_as_single_envs() {
     let server = ServerProcess::start();
     let client = server.client();
     let options = EnvOptions { obs: ObsMode::All, image_size: 32, ..Default::default() };
-    let remote: Vec<_> = (0..4).map(|_| client.make_with(None, "xarm/push", &options).unwrap()).collect();
-    let mut local: Vec<_> = (0..4).map(|_| fowm_envs::make_with("xarm/push", &options).unwrap()).collect();
+    let remote: Vec<_> =
+        (0..4).map(|_| client.make_with(None, "xarm/push", &options).unwrap()).collect();
+    let mut local: Vec<_> =
+        (0..4).map(|_| fowm_envs::make_with("xarm/push", &options).unwrap()).collect();
     let ids: Vec<u64> = remote.iter().map(|e| e.env_id()).collect();
-    let resets = client.batch(&server.name, ids.iter().map(|&id| BatchItem::reset(id, Some(id * 7))).collect()).unwrap();
+    let resets = client
+        .batch(&server.name, ids.iter().map(|&id| BatchItem::reset(id, Some(id * 7))).collect())
+        .unwrap();
     for ((result, env), &id) in resets.into_iter().zip(&mut local).zip(&ids) {
         assert_eq!(result.unwrap().obs, env.reset(Some(id * 7)).unwrap().obs);
     }
     for t in 0..3 {
-        let actions: Vec<Vec<f32>> = (0..4).map(|i| vec![0.2 * i as f32 - 0.3, 0.1 * t as f32, -0.2]).collect();
-        let items = ids.iter().zip(&actions).map(|(&id, a)| BatchItem::step(id, Array::from_f32(a.clone()))).collect();
+        let actions: Vec<Vec<f32>> =
+            (0..4).map(|i| vec![0.2 * i as f32 - 0.3, 0.1 * t as f32, -0.2]).collect();
+        let items = ids
+            .iter()
+            .zip(&actions)
+            .map(|(&id, a)| BatchItem::step(id, Array::from_f32(a.clone())))
+            .collect();
         let steps = client.batch(&server.name, items).unwrap();
         for ((result, env), action) in steps.into_iter().zip(&mut local).zip(&actions) {
             let got = result.unwrap();
             let want = env.step(action).unwrap();
-            assert_eq!((got.obs, got.reward, got.terminated, got.truncated, got.info), (want.obs, want.reward, want.terminated, want.truncated, want.info));
+            assert_eq!(
+                (got.obs, got.reward, got.terminated, got.truncated, got.info),
+                (want.obs, want.reward, want.terminated, want.truncated, want.info)
+            );
         }
     }
     // Errors are per item: a bad action and an unknown env leave the other items' steps done.
@@ -144,14 +176,27 @@ fn render_returns_a_frame_at_the_requested_size() {
 fn two_servers_and_a_client_meet_through_a_router() {
     let router_endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
-    let _router = ServerProcess::spawn(&router_endpoint, &namespace, "router", &["--mode", "router", "--listen", &router_endpoint]);
+    let _router = ServerProcess::spawn(
+        &router_endpoint,
+        &namespace,
+        "router",
+        &["--mode", "router", "--listen", &router_endpoint],
+    );
     let servers: Vec<_> = ["left", "right"]
         .iter()
-        .map(|name| ServerProcess::spawn(&router_endpoint, &namespace, name, &["--mode", "client", "--connect", &router_endpoint]))
+        .map(|name| {
+            ServerProcess::spawn(
+                &router_endpoint,
+                &namespace,
+                name,
+                &["--mode", "client", "--connect", &router_endpoint],
+            )
+        })
         .collect();
     let client = Client::open(&SessionOptions::connect_to(&router_endpoint), &namespace).unwrap();
     assert!(eventually(Duration::from_secs(10), || client.servers().unwrap().len() == 3));
-    let listed: Vec<String> = client.list().unwrap().into_iter().map(|(info, _)| info.server).collect();
+    let listed: Vec<String> =
+        client.list().unwrap().into_iter().map(|(info, _)| info.server).collect();
     assert_eq!(listed, ["left", "right", "router"]);
     for server in &servers {
         let mut env = client.make(Some(&server.name), "xarm/reach").unwrap();
@@ -197,7 +242,12 @@ fn with_user_password_auth_only_clients_with_credentials_get_envs() {
     let wrong = auth_config(dir.path(), "mallory.json5", &format!("{{ {scouting_off}, transport: {{ auth: {{ usrpwd: {{ user: \"alice\", password: \"guess\" }} }} }} }}"));
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
-    let server = ServerProcess::spawn(&endpoint, &namespace, "guarded", &["--zenoh-config", &server_config, "--listen", &endpoint]);
+    let server = ServerProcess::spawn(
+        &endpoint,
+        &namespace,
+        "guarded",
+        &["--zenoh-config", &server_config, "--listen", &endpoint],
+    );
 
     let options = |config: Option<&str>| SessionOptions {
         mode: Mode::Client,
@@ -225,10 +275,14 @@ fn sigterm_answers_the_queries_in_flight_then_exits() {
     let mut server = ServerProcess::start();
     let client = server.client().with_timeout(Duration::from_secs(20));
     let options = EnvOptions { action_repeat: 50, ..Default::default() };
-    let envs: Vec<_> = (0..16).map(|_| client.make_with(None, "xarm/push", &options).unwrap()).collect();
+    let envs: Vec<_> =
+        (0..16).map(|_| client.make_with(None, "xarm/push", &options).unwrap()).collect();
     let ids: Vec<u64> = envs.iter().map(|e| e.env_id()).collect();
-    client.batch(&server.name, ids.iter().map(|&id| BatchItem::reset(id, Some(id))).collect()).unwrap();
-    let items: Vec<BatchItem> = ids.iter().map(|&id| BatchItem::step(id, Array::from_f32(vec![0.5, 0.5, 0.0]))).collect();
+    client
+        .batch(&server.name, ids.iter().map(|&id| BatchItem::reset(id, Some(id))).collect())
+        .unwrap();
+    let items: Vec<BatchItem> =
+        ids.iter().map(|&id| BatchItem::step(id, Array::from_f32(vec![0.5, 0.5, 0.0]))).collect();
     let started = Instant::now();
     let (batch_client, name) = (client.clone(), server.name.clone());
     let in_flight = std::thread::spawn(move || batch_client.batch(&name, items));
@@ -238,6 +292,9 @@ fn sigterm_answers_the_queries_in_flight_then_exits() {
     assert!(status.success(), "{status:?}");
     assert_eq!(results.len(), 16);
     assert!(results.iter().all(Result::is_ok), "{results:?}");
-    assert!(started.elapsed() > Duration::from_millis(40), "the batch should still have been running");
+    assert!(
+        started.elapsed() > Duration::from_millis(40),
+        "the batch should still have been running"
+    );
     std::mem::forget(envs); // their server is gone; do not send closes
 }

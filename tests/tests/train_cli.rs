@@ -14,13 +14,43 @@ fn text(out: &Output) -> String {
 }
 
 const TINY: &[&str] = &[
-    "--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16", "--set", "num_elites=4",
-    "--set", "iterations=1", "--set", "eval_episodes=2", "--set", "offline_steps=20", "--set", "eval_freq=20",
+    "--set",
+    "mlp_dim=32",
+    "--set",
+    "batch_size=16",
+    "--set",
+    "num_samples=16",
+    "--set",
+    "num_elites=4",
+    "--set",
+    "iterations=1",
+    "--set",
+    "eval_episodes=2",
+    "--set",
+    "offline_steps=20",
+    "--set",
+    "eval_freq=20",
 ];
 
 fn collect(dir: &Path, extra: &[&str]) -> String {
     let data = dir.join("data");
-    let out = agent(&[&["collect", "--task", "xarm/reach", "--policy", "scripted:noise=mixed", "--episodes", "6", "--out", data.to_str().unwrap()][..], extra].concat());
+    let out = agent(
+        &[
+            &[
+                "collect",
+                "--task",
+                "xarm/reach",
+                "--policy",
+                "scripted:noise=mixed",
+                "--episodes",
+                "6",
+                "--out",
+                data.to_str().unwrap(),
+            ][..],
+            extra,
+        ]
+        .concat(),
+    );
     assert!(out.status.success(), "{}", text(&out));
     data.to_str().unwrap().to_owned()
 }
@@ -37,29 +67,62 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
     let run = dir.path().join("run");
     let remote = ["--connect", server.endpoint.as_str(), "--namespace", server.namespace.as_str()];
     let train = |extra: &[&str]| {
-        let args = [&["train", "--task", "xarm/reach", "--dataset", &data, "--out", run.to_str().unwrap()][..], TINY, &remote, extra].concat();
+        let args = [
+            &["train", "--task", "xarm/reach", "--dataset", &data, "--out", run.to_str().unwrap()]
+                [..],
+            TINY,
+            &remote,
+            extra,
+        ]
+        .concat();
         agent(&args)
     };
     let out = train(&["--set", "train_steps=25"]);
     assert!(out.status.success(), "{}", text(&out));
-    assert!(text(&out).contains("before training") && text(&out).contains("after"), "{}", text(&out));
-    assert_eq!(lines(&run.join("eval.csv")), 1 + 3, "header, before, end of offline, end of online");
+    assert!(
+        text(&out).contains("before training") && text(&out).contains("after"),
+        "{}",
+        text(&out)
+    );
+    assert_eq!(
+        lines(&run.join("eval.csv")),
+        1 + 3,
+        "header, before, end of offline, end of online"
+    );
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(config.contains("mlp_dim = 32") && config.contains("expectile = 0.9"), "{config}");
 
     // Without --resume an existing run is never overwritten.
     let again = train(&["--set", "train_steps=25"]);
-    assert!(!again.status.success() && text(&again).contains("already holds a run: pass --resume"), "{}", text(&again));
+    assert!(
+        !again.status.success() && text(&again).contains("already holds a run: pass --resume"),
+        "{}",
+        text(&again)
+    );
 
     // Resuming a finished run loads its checkpoint and stops at once; eval reads the checkpoint.
-    let resumed = agent(&[&["train", "--task", "xarm/reach", "--out", run.to_str().unwrap(), "--resume"][..], &remote].concat());
+    let resumed = agent(
+        &[
+            &["train", "--task", "xarm/reach", "--out", run.to_str().unwrap(), "--resume"][..],
+            &remote,
+        ]
+        .concat(),
+    );
     assert!(resumed.status.success(), "{}", text(&resumed));
     let checkpoint = run.join("checkpoint.safetensors");
     let eval = agent(&["eval", "--checkpoint", checkpoint.to_str().unwrap(), "--episodes", "2"]);
-    assert!(eval.status.success() && text(&eval).contains("xarm/reach: success rate"), "{}", text(&eval));
+    assert!(
+        eval.status.success() && text(&eval).contains("xarm/reach: success rate"),
+        "{}",
+        text(&eval)
+    );
     std::fs::write(&checkpoint, b"garbage").unwrap();
     let broken = agent(&["eval", "--checkpoint", checkpoint.to_str().unwrap()]);
-    assert!(!broken.status.success() && text(&broken).contains("cannot read checkpoint"), "{}", text(&broken));
+    assert!(
+        !broken.status.success() && text(&broken).contains("cannot read checkpoint"),
+        "{}",
+        text(&broken)
+    );
 }
 
 #[test]
@@ -67,19 +130,29 @@ fn resume_finishes_the_online_budget_it_was_given() {
     let dir = tempfile::tempdir().unwrap();
     let data = collect(dir.path(), &[]);
     let run = dir.path().join("run");
-    let base = [&["train", "--task", "xarm/reach", "--dataset", &data, "--out", run.to_str().unwrap()][..], TINY].concat();
+    let base = [
+        &["train", "--task", "xarm/reach", "--dataset", &data, "--out", run.to_str().unwrap()][..],
+        TINY,
+    ]
+    .concat();
     let out = agent(&[&base[..], &["--set", "train_steps=25"]].concat());
     assert!(out.status.success(), "{}", text(&out));
     // A longer budget on resume: edit the run's config as a user would.
     let config = run.join("config.toml");
-    let text_config = std::fs::read_to_string(&config).unwrap().replace("train_steps = 25", "train_steps = 50");
+    let text_config =
+        std::fs::read_to_string(&config).unwrap().replace("train_steps = 25", "train_steps = 50");
     std::fs::write(&config, text_config).unwrap();
-    let resumed = agent(&["train", "--task", "xarm/reach", "--out", run.to_str().unwrap(), "--resume"]);
+    let resumed =
+        agent(&["train", "--task", "xarm/reach", "--out", run.to_str().unwrap(), "--resume"]);
     assert!(resumed.status.success(), "{}", text(&resumed));
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let online: Vec<&str> = metrics.lines().filter(|l| l.contains(",online,")).collect();
     assert_eq!(online.len(), 2, "one more online episode after resuming: {metrics}");
-    assert!(online[1].starts_with("70,100,online,"), "step 20 offline + 50 online, env step 100: {}", online[1]);
+    assert!(
+        online[1].starts_with("70,100,online,"),
+        "step 20 offline + 50 online, env step 100: {}",
+        online[1]
+    );
 }
 
 #[test]
@@ -105,7 +178,11 @@ fn bad_input_is_named() {
         assert!(!out.status.success(), "{args:?} succeeded");
         assert!(text(&out).contains(expected), "{args:?}: {expected:?} not in {}", text(&out));
     }
-    let missing = agent(&["eval", "--checkpoint", dir.path().join("none/checkpoint.safetensors").to_str().unwrap()]);
+    let missing = agent(&[
+        "eval",
+        "--checkpoint",
+        dir.path().join("none/checkpoint.safetensors").to_str().unwrap(),
+    ]);
     assert!(!missing.status.success() && text(&missing).contains("run.toml"), "{}", text(&missing));
 }
 
@@ -120,5 +197,11 @@ fn bench_times_a_case_next_to_the_reference() {
     assert!(fields.len() == 8 && fields[2].ends_with('x') && fields[5] == "(rounds:", "{row}");
     assert!(!text(&out).contains("update, rgb"), "only the case asked for runs: {}", text(&out));
     let bad = agent(&["bench", "--case", "update_all"]);
-    assert!(!bad.status.success() && text(&bad).contains("update_all") && text(&bad).contains("update_state"), "{}", text(&bad));
+    assert!(
+        !bad.status.success()
+            && text(&bad).contains("update_all")
+            && text(&bad).contains("update_state"),
+        "{}",
+        text(&bad)
+    );
 }

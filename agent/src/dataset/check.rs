@@ -64,7 +64,11 @@ pub fn check(dir: &Path) -> Vec<Problem> {
         ("successes", manifest.successes, sum(|c| c.successes)),
     ] {
         if total != listed {
-            problems.push(Problem::new(format::MANIFEST, name, format!("says {total}, its chunks add up to {listed}")));
+            problems.push(Problem::new(
+                format::MANIFEST,
+                name,
+                format!("says {total}, its chunks add up to {listed}"),
+            ));
         }
     }
     problems
@@ -77,12 +81,16 @@ pub(super) fn layout(manifest: &Manifest, entry: &ChunkEntry, chunk: &Chunk) -> 
     let mut problems = Vec::new();
     let steps = chunk.steps();
     let episodes = chunk.episodes.len();
-    let listed_steps = chunk.episodes.get(..entry.episodes).map(|listed| listed.last().map_or(0, |r| r.end));
+    let listed_steps =
+        chunk.episodes.get(..entry.episodes).map(|listed| listed.last().map_or(0, |r| r.end));
     if listed_steps != Some(entry.steps) {
         problems.push(Problem::new(
             file,
             format::EPISODE_LENGTH,
-            format!("holds {episodes} episodes of {steps} steps, the manifest says {} of {}", entry.episodes, entry.steps),
+            format!(
+                "holds {episodes} episodes of {steps} steps, the manifest says {} of {}",
+                entry.episodes, entry.steps
+            ),
         ));
     }
     let mut expect = |name: &str, dtype: Dtype, shape: Vec<usize>| match chunk.tensor(name) {
@@ -116,8 +124,16 @@ fn contents(manifest: &Manifest, chunk: &Chunk) -> Vec<Problem> {
     let mut report = |name: &str, what: &str, indices: Vec<usize>| {
         if !indices.is_empty() {
             let listed: Vec<String> = indices.iter().take(LISTED).map(|i| i.to_string()).collect();
-            let more = if indices.len() > LISTED { format!(" (and {} more)", indices.len() - LISTED) } else { String::new() };
-            problems.push(Problem::new(file, format!("{name}[{}]{more}", listed.join(", ")), what.to_owned()));
+            let more = if indices.len() > LISTED {
+                format!(" (and {} more)", indices.len() - LISTED)
+            } else {
+                String::new()
+            };
+            problems.push(Problem::new(
+                file,
+                format!("{name}[{}]{more}", listed.join(", ")),
+                what.to_owned(),
+            ));
         }
     };
     let float_tensors = manifest
@@ -125,7 +141,10 @@ fn contents(manifest: &Manifest, chunk: &Chunk) -> Vec<Problem> {
         .iter()
         .filter(|(_, spec)| spec.dtype != fowm_proto::DType::Uint8)
         .map(|(key, spec)| (format::obs_tensor(key), spec.row_len()))
-        .chain([(format::ACTION.to_owned(), manifest.action_dim()), (format::REWARD.to_owned(), 1)]);
+        .chain([
+            (format::ACTION.to_owned(), manifest.action_dim()),
+            (format::REWARD.to_owned(), 1),
+        ]);
     for (name, row_len) in float_tensors {
         let values = f32s(chunk.data(&name));
         let rows: Vec<usize> = (0..values.len() / row_len.max(1))
@@ -143,10 +162,18 @@ fn contents(manifest: &Manifest, chunk: &Chunk) -> Vec<Problem> {
             })
         })
         .collect();
-    report(format::ACTION, &format!("outside the action bounds [{:?}, {:?}]", manifest.action_low, manifest.action_high), outside);
+    report(
+        format::ACTION,
+        &format!(
+            "outside the action bounds [{:?}, {:?}]",
+            manifest.action_low, manifest.action_high
+        ),
+        outside,
+    );
     let terminated = chunk.data(format::TERMINATED);
     let truncated = chunk.data(format::TRUNCATED);
-    let flags: Vec<usize> = (0..chunk.steps()).filter(|&s| terminated[s] > 1 || truncated[s] > 1).collect();
+    let flags: Vec<usize> =
+        (0..chunk.steps()).filter(|&s| terminated[s] > 1 || truncated[s] > 1).collect();
     report("terminated/truncated", "flags must be 0 or 1", flags);
     let mut early = Vec::new();
     let mut unfinished = Vec::new();
@@ -157,7 +184,15 @@ fn contents(manifest: &Manifest, chunk: &Chunk) -> Vec<Problem> {
             unfinished.push(e);
         }
     }
-    report("terminated/truncated", "an episode ends before its last step (broken episode boundaries)", early);
-    report(format::EPISODE_LENGTH, "episode's last step is neither terminated nor truncated", unfinished);
+    report(
+        "terminated/truncated",
+        "an episode ends before its last step (broken episode boundaries)",
+        early,
+    );
+    report(
+        format::EPISODE_LENGTH,
+        "episode's last step is neither terminated nor truncated",
+        unfinished,
+    );
     problems
 }

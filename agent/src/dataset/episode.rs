@@ -18,7 +18,9 @@ impl Column {
             (Column::F32(rows), ArrayData::Float32(v)) => rows.extend_from_slice(v),
             (Column::U8(rows), ArrayData::Uint8(v)) => rows.extend_from_slice(v),
             (Column::F32(rows), ArrayData::Float64(v)) => rows.extend(v.iter().map(|&x| x as f32)),
-            (_, other) => anyhow::bail!("observation dtype changed to {} within an episode", other.dtype()),
+            (_, other) => {
+                anyhow::bail!("observation dtype changed to {} within an episode", other.dtype())
+            }
         }
         Ok(())
     }
@@ -81,14 +83,18 @@ impl Episode {
             "the observation keys changed within an episode"
         );
         for (key, column) in &mut self.observations {
-            let array = outcome.obs.get(key).with_context(|| format!("observation key {key:?} is missing"))?;
+            let array = outcome
+                .obs
+                .get(key)
+                .with_context(|| format!("observation key {key:?} is missing"))?;
             column.push(array.data())?;
         }
         self.actions.extend_from_slice(action);
         self.rewards.push(outcome.reward as f32);
         self.terminated.push(outcome.terminated as u8);
         self.truncated.push(outcome.truncated as u8);
-        self.success.push(matches!(outcome.info.get("is_success"), Some(InfoValue::Bool(true))) as u8);
+        self.success
+            .push(matches!(outcome.info.get("is_success"), Some(InfoValue::Bool(true))) as u8);
         Ok(())
     }
 
@@ -118,7 +124,9 @@ impl Episode {
 
     /// Bytes this episode takes in a chunk.
     pub fn byte_len(&self) -> usize {
-        self.observations.values().map(Column::byte_len).sum::<usize>() + 4 * self.actions.len() + 7 * self.len()
+        self.observations.values().map(Column::byte_len).sum::<usize>()
+            + 4 * self.actions.len()
+            + 7 * self.len()
     }
 
     /// The per-row dtype and shape of each observation key, from `observation` (a reset's).
@@ -127,7 +135,8 @@ impl Episode {
             .0
             .iter()
             .map(|(key, array)| {
-                let dtype = if array.dtype() == DType::Uint8 { DType::Uint8 } else { DType::Float32 };
+                let dtype =
+                    if array.dtype() == DType::Uint8 { DType::Uint8 } else { DType::Float32 };
                 (key.clone(), FieldSpec { dtype, shape: array.shape().to_vec() })
             })
             .collect()

@@ -138,16 +138,17 @@ impl Manifest {
         self.episodes = self.chunks.iter().map(|c| c.episodes).sum();
         self.steps = self.chunks.iter().map(|c| c.steps).sum();
         self.successes = self.chunks.iter().map(|c| c.successes).sum();
-        self.success_rate =
-            (self.has_success && self.episodes > 0).then(|| self.successes as f64 / self.episodes as f64);
+        self.success_rate = (self.has_success && self.episodes > 0)
+            .then(|| self.successes as f64 / self.episodes as f64);
     }
 
     /// Reads and checks `dir/manifest.json`.
     pub fn read(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join(MANIFEST);
-        let text = fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let manifest: Manifest =
-            serde_json::from_str(&text).with_context(|| format!("{} is not a valid manifest", path.display()))?;
+        let text =
+            fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let manifest: Manifest = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a valid manifest", path.display()))?;
         anyhow::ensure!(
             manifest.format == FORMAT && manifest.version == VERSION,
             "{}: format {:?} version {} is not {FORMAT:?} version {VERSION}",
@@ -187,9 +188,14 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().context("a file path")?.to_string_lossy();
     let temporary = dir.join(format!(".{name}.tmp"));
-    let mut file = File::create(&temporary).with_context(|| format!("cannot create {}", temporary.display()))?;
-    file.write_all(bytes).and_then(|_| file.sync_all()).with_context(|| format!("cannot write {}", temporary.display()))?;
+    let mut file = File::create(&temporary)
+        .with_context(|| format!("cannot create {}", temporary.display()))?;
+    file.write_all(bytes)
+        .and_then(|_| file.sync_all())
+        .with_context(|| format!("cannot write {}", temporary.display()))?;
     fs::rename(&temporary, path).with_context(|| format!("cannot replace {}", path.display()))?;
-    File::open(dir).and_then(|d| d.sync_all()).with_context(|| format!("cannot sync {}", dir.display()))?;
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .with_context(|| format!("cannot sync {}", dir.display()))?;
     Ok(())
 }

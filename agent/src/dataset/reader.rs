@@ -7,8 +7,8 @@ use anyhow::Context;
 use fowm_proto::DType;
 use memmap2::Mmap;
 use safetensors::{Dtype, SafeTensors};
-use std::collections::BTreeMap;
 use std::borrow::Cow;
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -41,26 +41,35 @@ impl Chunk {
     /// file's name on any error (missing, truncated, not safetensors, bad lengths).
     pub(super) fn map(dir: &Path, file: &str) -> anyhow::Result<Self> {
         let path = dir.join(file);
-        let handle = File::open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let handle =
+            File::open(&path).with_context(|| format!("cannot open {}", path.display()))?;
         // SAFETY: the dataset's files are replaced by rename, never written in place, so the
         // mapped bytes do not change under us.
-        let map = unsafe { Mmap::map(&handle) }.with_context(|| format!("cannot map {}", path.display()))?;
-        let parsed = SafeTensors::deserialize(&map).map_err(|e| anyhow::anyhow!("{file} is not a valid safetensors file: {e}"))?;
+        let map = unsafe { Mmap::map(&handle) }
+            .with_context(|| format!("cannot map {}", path.display()))?;
+        let parsed = SafeTensors::deserialize(&map)
+            .map_err(|e| anyhow::anyhow!("{file} is not a valid safetensors file: {e}"))?;
         let base = map.as_ptr() as usize;
         let tensors = parsed
             .iter()
             .map(|(name, view)| {
                 let start = view.data().as_ptr() as usize - base;
-                let place = TensorPlace { dtype: view.dtype(), shape: view.shape().to_vec(), bytes: start..start + view.data().len() };
+                let place = TensorPlace {
+                    dtype: view.dtype(),
+                    shape: view.shape().to_vec(),
+                    bytes: start..start + view.data().len(),
+                };
                 (name.to_owned(), place)
             })
             .collect();
         drop(parsed);
         let mut chunk = Chunk { file: file.to_owned(), map, tensors, episodes: Vec::new() };
         let lengths: Vec<i64> = match chunk.tensor(format::EPISODE_LENGTH) {
-            Some(place) if place.dtype == Dtype::I64 && place.shape.len() == 1 => {
-                chunk.data(format::EPISODE_LENGTH).chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
-            }
+            Some(place) if place.dtype == Dtype::I64 && place.shape.len() == 1 => chunk
+                .data(format::EPISODE_LENGTH)
+                .chunks_exact(8)
+                .map(|b| i64::from_le_bytes(b.try_into().unwrap()))
+                .collect(),
             Some(place) => anyhow::bail!(
                 "{file}: {} must be a 1-D int64 tensor, got {:?} {:?}",
                 format::EPISODE_LENGTH,
@@ -71,7 +80,11 @@ impl Chunk {
         };
         let mut start = 0usize;
         for (i, &length) in lengths.iter().enumerate() {
-            anyhow::ensure!(length > 0, "{file}: {}[{i}] = {length}, episodes need at least one step", format::EPISODE_LENGTH);
+            anyhow::ensure!(
+                length > 0,
+                "{file}: {}[{i}] = {length}, episodes need at least one step",
+                format::EPISODE_LENGTH
+            );
             chunk.episodes.push(start..start + length as usize);
             start += length as usize;
         }
@@ -98,7 +111,9 @@ impl Chunk {
             file: self.file.clone(),
             episodes: self.episodes.len(),
             steps: self.steps(),
-            successes: success.map_or(0, |flags| self.episodes.iter().filter(|r| flags.get(r.end - 1) == Some(&1)).count()),
+            successes: success.map_or(0, |flags| {
+                self.episodes.iter().filter(|r| flags.get(r.end - 1) == Some(&1)).count()
+            }),
         }
     }
 
@@ -123,19 +138,27 @@ impl Dataset {
             chunks.push(chunk);
         }
         if let Some(first) = problems.first() {
-            anyhow::bail!("{}: {first}{}", dir.display(), match problems.len() {
-                1 => String::new(),
-                n => format!(" (and {} more problems: run `fowm-agent dataset check`)", n - 1),
-            });
+            anyhow::bail!(
+                "{}: {first}{}",
+                dir.display(),
+                match problems.len() {
+                    1 => String::new(),
+                    n => format!(" (and {} more problems: run `fowm-agent dataset check`)", n - 1),
+                }
+            );
         }
         Ok(Self { dir: dir.to_owned(), manifest, chunks })
     }
 
     /// Every episode, in order.
     pub fn episodes(&self) -> impl Iterator<Item = EpisodeView<'_>> {
-        self.chunks
-            .iter()
-            .flat_map(|chunk| (0..chunk.episodes.len()).map(move |index| EpisodeView { chunk, steps: chunk.episodes[index].clone(), index }))
+        self.chunks.iter().flat_map(|chunk| {
+            (0..chunk.episodes.len()).map(move |index| EpisodeView {
+                chunk,
+                steps: chunk.episodes[index].clone(),
+                index,
+            })
+        })
     }
 
     /// Number of episodes.
@@ -174,7 +197,8 @@ impl<'a> EpisodeView<'a> {
 
     fn rows(&self, name: &str, rows: Range<usize>) -> &'a [u8] {
         let data = self.chunk.data(name);
-        let row_bytes = self.chunk.tensor(name).map_or(0, |place| data.len() / place.shape[0].max(1));
+        let row_bytes =
+            self.chunk.tensor(name).map_or(0, |place| data.len() / place.shape[0].max(1));
         &data[rows.start * row_bytes..rows.end * row_bytes]
     }
 
@@ -206,7 +230,10 @@ impl<'a> EpisodeView<'a> {
 
     /// Per-step success, when the dataset records it.
     pub fn success(&self) -> Option<&'a [u8]> {
-        self.chunk.tensor(format::SUCCESS).is_some().then(|| self.rows(format::SUCCESS, self.steps.clone()))
+        self.chunk
+            .tensor(format::SUCCESS)
+            .is_some()
+            .then(|| self.rows(format::SUCCESS, self.steps.clone()))
     }
 
     /// The sum of the rewards.
@@ -227,6 +254,8 @@ pub(super) fn f32s(bytes: &[u8]) -> Cow<'_, [f32]> {
     if head.is_empty() && tail.is_empty() && cfg!(target_endian = "little") {
         Cow::Borrowed(floats)
     } else {
-        Cow::Owned(bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect())
+        Cow::Owned(
+            bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
+        )
     }
 }

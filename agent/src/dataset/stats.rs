@@ -40,8 +40,17 @@ impl Distribution {
             sorted[low] + (sorted[high] - sorted[low]) * (position - low as f64)
         };
         let mean = values.iter().sum::<f64>() / values.len() as f64;
-        let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
-        Some(Self { min: sorted[0], p25: quantile(0.25), median: quantile(0.5), p75: quantile(0.75), max: *sorted.last().unwrap(), mean, std })
+        let std =
+            (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
+        Some(Self {
+            min: sorted[0],
+            p25: quantile(0.25),
+            median: quantile(0.5),
+            p75: quantile(0.75),
+            max: *sorted.last().unwrap(),
+            mean,
+            std,
+        })
     }
 }
 
@@ -81,7 +90,12 @@ impl Stats {
         let _ = writeln!(out, "episodes: {}", self.episodes);
         let _ = writeln!(out, "steps: {}", self.steps);
         match (self.successes, self.success_rate()) {
-            (Some(s), Some(rate)) => drop(writeln!(out, "success rate: {:.1} % ({s} of {})", 100.0 * rate, self.episodes)),
+            (Some(s), Some(rate)) => drop(writeln!(
+                out,
+                "success rate: {:.1} % ({s} of {})",
+                100.0 * rate,
+                self.episodes
+            )),
             _ => drop(writeln!(out, "success rate: unknown (the dataset does not record success)")),
         }
         if let Some(d) = Distribution::of(&self.returns) {

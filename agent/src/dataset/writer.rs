@@ -9,8 +9,8 @@
 
 use super::check;
 use super::episode::{Column, Episode};
-use super::reader::Chunk;
 use super::format::{self, chunk_file, write_atomically, ChunkEntry, Manifest};
+use super::reader::Chunk;
 use anyhow::Context;
 use safetensors::tensor::{Dtype, TensorView};
 use std::fs;
@@ -76,7 +76,11 @@ impl DatasetWriter {
         self.open_bytes += episode.byte_len();
         self.open.push(episode);
         let entry = ChunkEntry {
-            file: chunk_file(if self.open.len() == 1 { self.manifest.chunks.len() } else { self.manifest.chunks.len() - 1 }),
+            file: chunk_file(if self.open.len() == 1 {
+                self.manifest.chunks.len()
+            } else {
+                self.manifest.chunks.len() - 1
+            }),
             episodes: self.open.len(),
             steps: self.open.iter().map(Episode::len).sum(),
             successes: self.open.iter().filter(|e| e.succeeded()).count(),
@@ -126,7 +130,10 @@ fn encode_chunk(episodes: &[Episode], manifest: &Manifest) -> anyhow::Result<Vec
     for (key, spec) in &manifest.observations {
         let mut bytes = Vec::new();
         for episode in episodes {
-            let column = episode.observations.get(key).with_context(|| format!("episode lacks observation {key:?}"))?;
+            let column = episode
+                .observations
+                .get(key)
+                .with_context(|| format!("episode lacks observation {key:?}"))?;
             let expected = (episode.len() + 1) * spec.row_len();
             let (got, dtype) = match column {
                 Column::F32(v) => (v.len(), fowm_proto::DType::Float32),
@@ -143,9 +150,17 @@ fn encode_chunk(episodes: &[Episode], manifest: &Manifest) -> anyhow::Result<Vec
         shape.extend(&spec.shape);
         tensors.push((format::obs_tensor(key), dtype_of(spec.dtype), shape, bytes));
     }
-    let floats = |f: fn(&Episode) -> &[f32]| episodes.iter().flat_map(f).flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let flags = |f: fn(&Episode) -> &[u8]| episodes.iter().flat_map(f).copied().collect::<Vec<u8>>();
-    tensors.push((format::ACTION.into(), Dtype::F32, vec![steps, manifest.action_dim()], floats(|e| &e.actions)));
+    let floats = |f: fn(&Episode) -> &[f32]| {
+        episodes.iter().flat_map(f).flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()
+    };
+    let flags =
+        |f: fn(&Episode) -> &[u8]| episodes.iter().flat_map(f).copied().collect::<Vec<u8>>();
+    tensors.push((
+        format::ACTION.into(),
+        Dtype::F32,
+        vec![steps, manifest.action_dim()],
+        floats(|e| &e.actions),
+    ));
     tensors.push((format::REWARD.into(), Dtype::F32, vec![steps], floats(|e| &e.rewards)));
     tensors.push((format::TERMINATED.into(), Dtype::U8, vec![steps], flags(|e| &e.terminated)));
     tensors.push((format::TRUNCATED.into(), Dtype::U8, vec![steps], flags(|e| &e.truncated)));
@@ -156,7 +171,9 @@ fn encode_chunk(episodes: &[Episode], manifest: &Manifest) -> anyhow::Result<Vec
     tensors.push((format::EPISODE_LENGTH.into(), Dtype::I64, vec![episodes.len()], lengths));
     let views = tensors
         .iter()
-        .map(|(name, dtype, shape, bytes)| Ok((name.clone(), TensorView::new(*dtype, shape.clone(), bytes)?)))
+        .map(|(name, dtype, shape, bytes)| {
+            Ok((name.clone(), TensorView::new(*dtype, shape.clone(), bytes)?))
+        })
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
         .context("cannot lay out the chunk's tensors")?;
     safetensors::serialize(views, None).context("cannot serialise the chunk")

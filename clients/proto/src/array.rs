@@ -111,7 +111,11 @@ impl Array {
     }
 
     /// Decodes little-endian element bytes of `dtype` into an array of `shape`.
-    pub fn from_le_bytes(dtype: DType, shape: Vec<usize>, bytes: &[u8]) -> Result<Self, ArrayError> {
+    pub fn from_le_bytes(
+        dtype: DType,
+        shape: Vec<usize>,
+        bytes: &[u8],
+    ) -> Result<Self, ArrayError> {
         let item_size = dtype.item_size();
         if bytes.len() % item_size != 0 {
             return Err(ArrayError::RaggedBytes { dtype, bytes: bytes.len(), item_size });
@@ -225,7 +229,8 @@ mod tests {
 
     #[test]
     fn float32_round_trips_through_le_bytes() {
-        let a = Array::new(vec![2, 2], ArrayData::Float32(vec![1.0, -2.5, f32::INFINITY, 0.0])).unwrap();
+        let a = Array::new(vec![2, 2], ArrayData::Float32(vec![1.0, -2.5, f32::INFINITY, 0.0]))
+            .unwrap();
         let b = Array::from_le_bytes(DType::Float32, vec![2, 2], &a.to_le_bytes()).unwrap();
         assert_eq!(a, b);
         assert_eq!(&a.to_le_bytes()[..4], &1.0f32.to_le_bytes());

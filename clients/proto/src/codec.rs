@@ -18,7 +18,8 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T, Error>
     const EMPTY_MAP: &[u8] = &[0x80];
     let bytes = if bytes.is_empty() { EMPTY_MAP } else { bytes };
     let mut de = rmp_serde::Deserializer::new(bytes);
-    let value = T::deserialize(&mut de).map_err(|e| Error::bad_request(format!("invalid {what} body: {e}")))?;
+    let value = T::deserialize(&mut de)
+        .map_err(|e| Error::bad_request(format!("invalid {what} body: {e}")))?;
     let consumed = de.get_ref().len();
     if consumed != 0 {
         return Err(Error::bad_request(format!("invalid {what} body: {consumed} trailing bytes")));
@@ -75,7 +76,11 @@ mod tests {
 
     #[test]
     fn bodies_are_named_maps() {
-        let bytes = encode(&MakeRequest { task: "xarm/reach".into(), options: Default::default(), owner: None });
+        let bytes = encode(&MakeRequest {
+            task: "xarm/reach".into(),
+            options: Default::default(),
+            owner: None,
+        });
         // fixmap of 2 (task, options), fixstr "task"
         assert_eq!(&bytes[..6], &[0x82, 0xa4, b't', b'a', b's', b'k']);
         let back: MakeRequest = decode(&bytes, "make request").unwrap();
@@ -84,10 +89,18 @@ mod tests {
 
     #[test]
     fn spliced_batch_replies_decode_as_typed_ones() {
-        use crate::{BatchOutcome, BatchReply, BatchResult, Observation, ResetOutcome, StepOutcome};
+        use crate::{
+            BatchOutcome, BatchReply, BatchResult, Observation, ResetOutcome, StepOutcome,
+        };
         let obs = Observation::single("state", Array::from_f32(vec![1.0, 2.0]));
         let info = crate::Info::from([("is_success".to_owned(), crate::InfoValue::Bool(false))]);
-        let step = StepOutcome { obs: obs.clone(), reward: -0.5, terminated: false, truncated: true, info: info.clone() };
+        let step = StepOutcome {
+            obs: obs.clone(),
+            reward: -0.5,
+            terminated: false,
+            truncated: true,
+            info: info.clone(),
+        };
         let reset = ResetOutcome { obs: obs.clone(), info: info.clone() };
         let error = Error::new(ErrorCode::UnknownEnv, "no env 9");
         for n in [0, 3, 17] {
@@ -103,11 +116,23 @@ mod tests {
                 results: (0..n)
                     .map(|i| match i % 3 {
                         0 => BatchResult {
-                            ok: Some(BatchOutcome { obs: obs.clone(), reward: -0.5, terminated: false, truncated: true, info: info.clone() }),
+                            ok: Some(BatchOutcome {
+                                obs: obs.clone(),
+                                reward: -0.5,
+                                terminated: false,
+                                truncated: true,
+                                info: info.clone(),
+                            }),
                             error: None,
                         },
                         1 => BatchResult {
-                            ok: Some(BatchOutcome { obs: obs.clone(), reward: 0.0, terminated: false, truncated: false, info: info.clone() }),
+                            ok: Some(BatchOutcome {
+                                obs: obs.clone(),
+                                reward: 0.0,
+                                terminated: false,
+                                truncated: false,
+                                info: info.clone(),
+                            }),
                             error: None,
                         },
                         _ => BatchResult { ok: None, error: Some(error.clone()) },
@@ -132,7 +157,8 @@ mod tests {
             assert_eq!(err.code, ErrorCode::BadRequest);
             assert!(err.message.starts_with("invalid step request body"), "{}", err.message);
         }
-        let unknown_field = encode(&std::collections::BTreeMap::from([("task", "a"), ("colour", "b")]));
+        let unknown_field =
+            encode(&std::collections::BTreeMap::from([("task", "a"), ("colour", "b")]));
         let err = decode::<MakeRequest>(&unknown_field, "make request").unwrap_err();
         assert!(err.message.contains("colour"), "{}", err.message);
         let mut trailing = encode(&StepRequest { action: Array::from_f32(vec![0.0; 3]) });

@@ -146,9 +146,9 @@ impl Keys {
             ["make"] => Ok(Route::Server(ServerOp::Make)),
             ["batch"] => Ok(Route::Server(ServerOp::Batch)),
             ["env", id, op] => {
-                let id: u64 = id
-                    .parse()
-                    .map_err(|_| Error::bad_request(format!("env id {id:?} in key {key:?} is not an integer")))?;
+                let id: u64 = id.parse().map_err(|_| {
+                    Error::bad_request(format!("env id {id:?} in key {key:?} is not an integer"))
+                })?;
                 let op = match *op {
                     "reset" => EnvOp::Reset,
                     "step" => EnvOp::Step,
@@ -156,7 +156,9 @@ impl Keys {
                     "render" => EnvOp::Render,
                     "expert" => EnvOp::Expert,
                     "close" => EnvOp::Close,
-                    other => return Err(Error::bad_request(format!("unknown env operation {other:?}"))),
+                    other => {
+                        return Err(Error::bad_request(format!("unknown env operation {other:?}")))
+                    }
                 };
                 Ok(Route::Env(id, op))
             }
@@ -188,7 +190,12 @@ mod tests {
     #[test]
     fn bad_keys_are_bad_requests() {
         let keys = Keys::new("fowm").unwrap();
-        for key in ["fowm/srv/s/env/x/step", "fowm/srv/s/env/1/jump", "fowm/srv/s/nope", "fowm/srv/s/env/1"] {
+        for key in [
+            "fowm/srv/s/env/x/step",
+            "fowm/srv/s/env/1/jump",
+            "fowm/srv/s/nope",
+            "fowm/srv/s/env/1",
+        ] {
             let err = keys.route("s", key).unwrap_err();
             assert_eq!(err.code, crate::ErrorCode::BadRequest, "{key}");
         }

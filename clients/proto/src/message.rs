@@ -101,7 +101,9 @@ impl EnvOptions {
             if (1..=max).contains(&value) {
                 Ok(())
             } else {
-                Err(crate::Error::bad_request(format!("{name} = {value} is out of range 1..={max}")))
+                Err(crate::Error::bad_request(format!(
+                    "{name} = {value} is out of range 1..={max}"
+                )))
             }
         };
         check("image_size", self.image_size, Self::MAX_IMAGE_SIZE)?;
@@ -326,7 +328,9 @@ impl BatchResult {
         match (self.ok, self.error) {
             (Some(ok), None) => Ok(ok),
             (None, Some(error)) => Err(error),
-            _ => Err(crate::Error::internal("a batch result must hold exactly one of ok and error")),
+            _ => {
+                Err(crate::Error::internal("a batch result must hold exactly one of ok and error"))
+            }
         }
     }
 }

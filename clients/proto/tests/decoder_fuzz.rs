@@ -3,8 +3,8 @@
 //! request with one byte changed or cut short still never panics.
 
 use fowm_proto::{
-    decode, encode, Array, BatchItem, BatchRequest, EnvOptions, ErrorCode, MakeRequest, ObsMode, RenderRequest,
-    ResetRequest, StepRequest,
+    decode, encode, Array, BatchItem, BatchRequest, EnvOptions, ErrorCode, MakeRequest, ObsMode,
+    RenderRequest, ResetRequest, StepRequest,
 };
 use proptest::prelude::*;
 
@@ -36,13 +36,24 @@ fn batch_item() -> impl Strategy<Value = BatchItem> {
 }
 
 fn make_request() -> impl Strategy<Value = MakeRequest> {
-    ("[a-z/_-]{0,24}", 0u32..2000, 0u32..100, 0u32..40, 0usize..3, prop::option::of("[0-9a-f]{1,32}")).prop_map(
-        |(task, image_size, action_repeat, frame_stack, obs, owner)| MakeRequest {
-            task,
-            options: EnvOptions { obs: [ObsMode::State, ObsMode::Rgb, ObsMode::All][obs], image_size, action_repeat, frame_stack },
-            owner,
-        },
+    (
+        "[a-z/_-]{0,24}",
+        0u32..2000,
+        0u32..100,
+        0u32..40,
+        0usize..3,
+        prop::option::of("[0-9a-f]{1,32}"),
     )
+        .prop_map(|(task, image_size, action_repeat, frame_stack, obs, owner)| MakeRequest {
+            task,
+            options: EnvOptions {
+                obs: [ObsMode::State, ObsMode::Rgb, ObsMode::All][obs],
+                image_size,
+                action_repeat,
+                frame_stack,
+            },
+            owner,
+        })
 }
 
 proptest! {

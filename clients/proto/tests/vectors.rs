@@ -22,12 +22,16 @@ fn to_json(value: &rmpv::Value) -> Json {
     match value {
         Value::Nil => Json::Null,
         Value::Boolean(b) => json!(b),
-        Value::Integer(i) => i.as_u64().map(Json::from).or_else(|| i.as_i64().map(Json::from)).unwrap(),
+        Value::Integer(i) => {
+            i.as_u64().map(Json::from).or_else(|| i.as_i64().map(Json::from)).unwrap()
+        }
         Value::F32(f) => json!({ "$f32": f }),
         Value::F64(f) if f.is_finite() => json!({ "$float": f }),
         Value::F64(f) => json!({ "$float": f.to_string() }),
         Value::String(s) => json!(s.as_str().unwrap()),
-        Value::Binary(b) => json!({ "$bin": b.iter().map(|x| format!("{x:02x}")).collect::<String>() }),
+        Value::Binary(b) => {
+            json!({ "$bin": b.iter().map(|x| format!("{x:02x}")).collect::<String>() })
+        }
         Value::Array(items) => Json::Array(items.iter().map(to_json).collect()),
         Value::Map(entries) => {
             // A list of [key, value] pairs keeps the order, which the byte-for-byte check depends on.
@@ -55,7 +59,10 @@ fn info(success: bool) -> Info {
 fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     let state = Array::from_f32(vec![0.5, -1.25, 3.0]);
     let rgb = Array::from_u8(vec![3, 2, 2], (0..12).collect()).unwrap();
-    let all = Observation(BTreeMap::from([("rgb".to_owned(), rgb.clone()), ("state".to_owned(), Array::from_f32(vec![0.1, 0.2, 0.3, 0.0]))]));
+    let all = Observation(BTreeMap::from([
+        ("rgb".to_owned(), rgb.clone()),
+        ("state".to_owned(), Array::from_f32(vec![0.1, 0.2, 0.3, 0.0])),
+    ]));
     let state_space = Space::Box(BoxSpace {
         dtype: DType::Float32,
         shape: vec![3],
@@ -64,15 +71,41 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     });
     let dict_space = Space::Dict(DictSpace {
         spaces: BTreeMap::from([
-            ("rgb".to_owned(), Space::Box(BoxSpace::uniform(DType::Uint8, vec![3, 2, 2], 0.0, 255.0))),
-            ("state".to_owned(), Space::Box(BoxSpace { dtype: DType::Float32, shape: vec![4], low: vec![-1.0, -2.0, 0.0, 0.0], high: vec![1.0, 2.0, 1.5, 0.85] })),
+            (
+                "rgb".to_owned(),
+                Space::Box(BoxSpace::uniform(DType::Uint8, vec![3, 2, 2], 0.0, 255.0)),
+            ),
+            (
+                "state".to_owned(),
+                Space::Box(BoxSpace {
+                    dtype: DType::Float32,
+                    shape: vec![4],
+                    low: vec![-1.0, -2.0, 0.0, 0.0],
+                    high: vec![1.0, 2.0, 1.5, 0.85],
+                }),
+            ),
         ]),
     });
-    let step = StepOutcome { obs: Observation::single("state", state.clone()), reward: -0.375, terminated: false, truncated: true, info: info(false) };
-    let reset = ResetOutcome { obs: Observation::single("state", state.clone()), info: info(false) };
+    let step = StepOutcome {
+        obs: Observation::single("state", state.clone()),
+        reward: -0.375,
+        terminated: false,
+        truncated: true,
+        info: info(false),
+    };
+    let reset =
+        ResetOutcome { obs: Observation::single("state", state.clone()), info: info(false) };
     let mut vectors = vec![
         ("empty", "ns/srv/S/info", encode(&Empty {})),
-        ("info_reply", "ns/srv/S/info", encode(&ServerInfo { server: "lab-pc-4242".into(), version: PROTOCOL_VERSION.into(), tasks: vec!["xarm/reach".into(), "xarm/push".into()] })),
+        (
+            "info_reply",
+            "ns/srv/S/info",
+            encode(&ServerInfo {
+                server: "lab-pc-4242".into(),
+                version: PROTOCOL_VERSION.into(),
+                tasks: vec!["xarm/reach".into(), "xarm/push".into()],
+            }),
+        ),
         (
             "status_reply",
             "ns/srv/S/status",
@@ -86,32 +119,98 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 reaped: 1,
                 max_envs: 256,
                 idle_timeout_s: 3600.0,
-                envs: vec![EnvStatus { env_id: 7, task: "xarm/lift".into(), owner: Some("a1b2".into()), resets: 3, steps: 150, errors: 0, idle_s: 0.25, crashed: false }],
+                envs: vec![EnvStatus {
+                    env_id: 7,
+                    task: "xarm/lift".into(),
+                    owner: Some("a1b2".into()),
+                    resets: 3,
+                    steps: 150,
+                    errors: 0,
+                    idle_s: 0.25,
+                    crashed: false,
+                }],
             }),
         ),
-        ("make_request", "ns/srv/S/make", encode(&MakeRequest { task: "xarm/push".into(), options: EnvOptions { obs: ObsMode::All, image_size: 2, action_repeat: 2, frame_stack: 1 }, owner: Some("a1b2".into()) })),
-        ("make_request_minimal", "ns/srv/S/make", encode(&BTreeMap::from([("task", "xarm/reach")]))),
-        ("make_reply_state", "ns/srv/S/make", encode(&MakeReply { env_id: 1, spec: spec(state_space) })),
-        ("make_reply_all", "ns/srv/S/make", encode(&MakeReply { env_id: 70_000, spec: spec(dict_space) })),
+        (
+            "make_request",
+            "ns/srv/S/make",
+            encode(&MakeRequest {
+                task: "xarm/push".into(),
+                options: EnvOptions {
+                    obs: ObsMode::All,
+                    image_size: 2,
+                    action_repeat: 2,
+                    frame_stack: 1,
+                },
+                owner: Some("a1b2".into()),
+            }),
+        ),
+        (
+            "make_request_minimal",
+            "ns/srv/S/make",
+            encode(&BTreeMap::from([("task", "xarm/reach")])),
+        ),
+        (
+            "make_reply_state",
+            "ns/srv/S/make",
+            encode(&MakeReply { env_id: 1, spec: spec(state_space) }),
+        ),
+        (
+            "make_reply_all",
+            "ns/srv/S/make",
+            encode(&MakeReply { env_id: 70_000, spec: spec(dict_space) }),
+        ),
         ("reset_request", "ns/srv/S/env/1/reset", encode(&ResetRequest { seed: Some(u64::MAX) })),
         ("reset_request_no_seed", "ns/srv/S/env/1/reset", encode(&ResetRequest { seed: None })),
         ("reset_reply", "ns/srv/S/env/1/reset", encode(&reset)),
-        ("step_request", "ns/srv/S/env/1/step", encode(&StepRequest { action: Array::from_f32(vec![1.0, -2.0, 0.5]) })),
+        (
+            "step_request",
+            "ns/srv/S/env/1/step",
+            encode(&StepRequest { action: Array::from_f32(vec![1.0, -2.0, 0.5]) }),
+        ),
         ("step_reply_state", "ns/srv/S/env/1/step", encode(&step)),
-        ("step_reply_all", "ns/srv/S/env/1/step", encode(&StepOutcome { obs: all, reward: 1.0, terminated: true, truncated: false, info: info(true) })),
-        ("spec_reply", "ns/srv/S/env/1/spec", encode(&spec(Space::Box(BoxSpace::uniform(DType::Uint8, vec![3, 2, 2], 0.0, 255.0))))),
+        (
+            "step_reply_all",
+            "ns/srv/S/env/1/step",
+            encode(&StepOutcome {
+                obs: all,
+                reward: 1.0,
+                terminated: true,
+                truncated: false,
+                info: info(true),
+            }),
+        ),
+        (
+            "spec_reply",
+            "ns/srv/S/env/1/spec",
+            encode(&spec(Space::Box(BoxSpace::uniform(DType::Uint8, vec![3, 2, 2], 0.0, 255.0)))),
+        ),
         ("render_request", "ns/srv/S/env/1/render", encode(&RenderRequest { size: 224 })),
         ("render_reply", "ns/srv/S/env/1/render", encode(&RenderReply { rgb })),
-        ("expert_reply", "ns/srv/S/env/1/expert", encode(&ExpertReply { action: Array::from_f32(vec![0.25, 0.0, -1.0]) })),
+        (
+            "expert_reply",
+            "ns/srv/S/env/1/expert",
+            encode(&ExpertReply { action: Array::from_f32(vec![0.25, 0.0, -1.0]) }),
+        ),
         (
             "batch_request",
             "ns/srv/S/batch",
-            encode(&BatchRequest { items: vec![BatchItem::reset(1, Some(3)), BatchItem::reset(2, None), BatchItem::step(3, Array::from_f32(vec![0.0, 0.5, -0.5]))] }),
+            encode(&BatchRequest {
+                items: vec![
+                    BatchItem::reset(1, Some(3)),
+                    BatchItem::reset(2, None),
+                    BatchItem::step(3, Array::from_f32(vec![0.0, 0.5, -0.5])),
+                ],
+            }),
         ),
         (
             "batch_reply",
             "ns/srv/S/batch",
-            encode_batch_reply(&[Ok(encode(&step)), Ok(encode(&reset)), Err(Error::new(ErrorCode::UnknownEnv, "no env with id 3 on this server"))]),
+            encode_batch_reply(&[
+                Ok(encode(&step)),
+                Ok(encode(&reset)),
+                Err(Error::new(ErrorCode::UnknownEnv, "no env with id 3 on this server")),
+            ]),
         ),
     ];
     for code in [
@@ -125,7 +224,11 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         ErrorCode::Internal,
     ] {
         let name: &'static str = Box::leak(format!("error_{}", code.as_str()).into_boxed_str());
-        vectors.push((name, "(any error reply)", encode(&Error::new(code, format!("what went wrong ({code})")))));
+        vectors.push((
+            name,
+            "(any error reply)",
+            encode(&Error::new(code, format!("what went wrong ({code})"))),
+        ));
     }
     vectors
 }
@@ -133,7 +236,8 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
 #[test]
 fn test_vectors_match_the_committed_files() {
     let dir = vectors_dir();
-    let write = std::env::var_os("FOWM_WRITE_VECTORS").is_some() || !dir.join("index.json").exists();
+    let write =
+        std::env::var_os("FOWM_WRITE_VECTORS").is_some() || !dir.join("index.json").exists();
     let mut index = Vec::new();
     for (name, key, bytes) in vectors() {
         let value = rmpv::decode::read_value(&mut bytes.as_slice()).unwrap();
@@ -143,11 +247,15 @@ fn test_vectors_match_the_committed_files() {
             std::fs::create_dir_all(&dir).unwrap();
             std::fs::write(&path, &bytes).unwrap();
         } else {
-            let committed = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let committed =
+                std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             assert_eq!(committed, bytes, "{name}: the encoding changed; rerun with FOWM_WRITE_VECTORS=1 if that is deliberate");
         }
     }
-    let index = serde_json::to_string_pretty(&json!({ "protocol": PROTOCOL_VERSION, "vectors": index })).unwrap() + "\n";
+    let index =
+        serde_json::to_string_pretty(&json!({ "protocol": PROTOCOL_VERSION, "vectors": index }))
+            .unwrap()
+            + "\n";
     let index_path = dir.join("index.json");
     if write {
         std::fs::write(&index_path, index).unwrap();

@@ -3,12 +3,12 @@
 use crate::remote_env::RemoteEnv;
 use crate::session::SessionOptions;
 use fowm_proto::{
-    decode, encode, BatchItem, BatchOutcome, BatchReply, EnvOptions, Error, ErrorCode, Keys, MakeReply, MakeRequest,
-    ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE,
+    decode, encode, BatchItem, BatchOutcome, BatchReply, EnvOptions, Error, ErrorCode, Keys,
+    MakeReply, MakeRequest, ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE,
 };
-use std::sync::Arc;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -35,11 +35,12 @@ impl Client {
         let keys = Keys::new(namespace)?;
         let session = options.open()?;
         let id = session.zid().to_string();
-        let token = session
-            .liveliness()
-            .declare_token(keys.client(&id))
-            .wait()
-            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("cannot declare the client's liveliness token: {e}")))?;
+        let token = session.liveliness().declare_token(keys.client(&id)).wait().map_err(|e| {
+            Error::new(
+                ErrorCode::Unavailable,
+                format!("cannot declare the client's liveliness token: {e}"),
+            )
+        })?;
         Ok(Self { session, keys, timeout: DEFAULT_TIMEOUT, id, _token: Arc::new(token) })
     }
 
@@ -75,11 +76,15 @@ impl Client {
             .get(self.keys.alive_any())
             .timeout(self.timeout)
             .wait()
-            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("liveliness query failed: {e}")))?;
+            .map_err(|e| {
+                Error::new(ErrorCode::Unavailable, format!("liveliness query failed: {e}"))
+            })?;
         let mut servers: Vec<String> = replies
             .iter()
             .filter_map(|reply| reply.into_result().ok())
-            .filter_map(|sample| self.keys.server_of_alive_key(sample.key_expr().as_str()).map(str::to_owned))
+            .filter_map(|sample| {
+                self.keys.server_of_alive_key(sample.key_expr().as_str()).map(str::to_owned)
+            })
             .collect();
         servers.sort();
         servers.dedup();
@@ -96,7 +101,11 @@ impl Client {
             if Instant::now() >= deadline {
                 return Err(Error::new(
                     ErrorCode::Unavailable,
-                    format!("no fowm server in namespace {:?} answered within {:?}", self.keys.namespace(), self.timeout),
+                    format!(
+                        "no fowm server in namespace {:?} answered within {:?}",
+                        self.keys.namespace(),
+                        self.timeout
+                    ),
                 ));
             }
             std::thread::sleep(Duration::from_millis(50));
@@ -105,12 +114,20 @@ impl Client {
 
     /// The server's name, version and tasks.
     pub fn info(&self, server: &str) -> Result<ServerInfo, Error> {
-        self.request(&self.keys.server_op(server, ServerOp::Info), &fowm_proto::Empty {}, "info reply")
+        self.request(
+            &self.keys.server_op(server, ServerOp::Info),
+            &fowm_proto::Empty {},
+            "info reply",
+        )
     }
 
     /// The server's uptime, counters and instances.
     pub fn status(&self, server: &str) -> Result<ServerStatus, Error> {
-        self.request(&self.keys.server_op(server, ServerOp::Status), &fowm_proto::Empty {}, "status reply")
+        self.request(
+            &self.keys.server_op(server, ServerOp::Status),
+            &fowm_proto::Empty {},
+            "status reply",
+        )
     }
 
     /// Every server alive in the namespace with its info, and its status (or why there is none).
@@ -123,12 +140,20 @@ impl Client {
 
     /// Runs resets and steps of distinct instances of `server` in one round trip; one result per
     /// item, in order.
-    pub fn batch(&self, server: &str, items: Vec<BatchItem>) -> Result<Vec<Result<BatchOutcome, Error>>, Error> {
+    pub fn batch(
+        &self,
+        server: &str,
+        items: Vec<BatchItem>,
+    ) -> Result<Vec<Result<BatchOutcome, Error>>, Error> {
         let n = items.len();
         let request = fowm_proto::BatchRequest { items };
-        let reply: BatchReply = self.request(&self.keys.server_op(server, ServerOp::Batch), &request, "batch reply")?;
+        let reply: BatchReply =
+            self.request(&self.keys.server_op(server, ServerOp::Batch), &request, "batch reply")?;
         if reply.results.len() != n {
-            return Err(Error::internal(format!("the batch reply holds {} results for {n} items", reply.results.len())));
+            return Err(Error::internal(format!(
+                "the batch reply holds {} results for {n} items",
+                reply.results.len()
+            )));
         }
         Ok(reply.results.into_iter().map(fowm_proto::BatchResult::into_result).collect())
     }
@@ -139,13 +164,23 @@ impl Client {
     }
 
     /// Makes an env instance of `task` with `options` on `server` (or on any server when `None`).
-    pub fn make_with(&self, server: Option<&str>, task: &str, options: &EnvOptions) -> Result<RemoteEnv, Error> {
+    pub fn make_with(
+        &self,
+        server: Option<&str>,
+        task: &str,
+        options: &EnvOptions,
+    ) -> Result<RemoteEnv, Error> {
         let server = match server {
             Some(s) => s.to_owned(),
             None => self.any_server()?,
         };
-        let request = MakeRequest { task: task.to_owned(), options: options.clone(), owner: Some(self.id.clone()) };
-        let reply: MakeReply = self.request(&self.keys.server_op(&server, ServerOp::Make), &request, "make reply")?;
+        let request = MakeRequest {
+            task: task.to_owned(),
+            options: options.clone(),
+            owner: Some(self.id.clone()),
+        };
+        let reply: MakeReply =
+            self.request(&self.keys.server_op(&server, ServerOp::Make), &request, "make reply")?;
         Ok(RemoteEnv::new(self.clone(), server, reply.env_id, reply.spec))
     }
 
@@ -155,7 +190,12 @@ impl Client {
     }
 
     /// Sends one request to `key` and decodes its reply; error replies become `Err`.
-    pub(crate) fn request<Req: Serialize, Rep: DeserializeOwned>(&self, key: &str, body: &Req, what: &str) -> Result<Rep, Error> {
+    pub(crate) fn request<Req: Serialize, Rep: DeserializeOwned>(
+        &self,
+        key: &str,
+        body: &Req,
+        what: &str,
+    ) -> Result<Rep, Error> {
         let started = Instant::now();
         let replies = self
             .session
@@ -166,19 +206,29 @@ impl Client {
             .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(self.timeout)
             .wait()
-            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("query to {key} failed: {e}")))?;
+            .map_err(|e| {
+                Error::new(ErrorCode::Unavailable, format!("query to {key} failed: {e}"))
+            })?;
         match replies.recv() {
             Ok(reply) => match reply.result() {
                 Ok(sample) => decode(&sample.payload().to_bytes(), what).map_err(|e| {
-                    Error::internal(format!("the server's {what} could not be decoded: {}", e.message))
+                    Error::internal(format!(
+                        "the server's {what} could not be decoded: {}",
+                        e.message
+                    ))
                 }),
-                Err(err) => Err(decode::<Error>(&err.payload().to_bytes(), "error reply").unwrap_or_else(|e| {
-                    Error::internal(format!("the server's error reply could not be decoded: {}", e.message))
-                })),
+                Err(err) => Err(decode::<Error>(&err.payload().to_bytes(), "error reply")
+                    .unwrap_or_else(|e| {
+                        Error::internal(format!(
+                            "the server's error reply could not be decoded: {}",
+                            e.message
+                        ))
+                    })),
             },
-            Err(_) if started.elapsed() >= self.timeout => {
-                Err(Error::new(ErrorCode::Timeout, format!("no reply from {key} within {:?}", self.timeout)))
-            }
+            Err(_) if started.elapsed() >= self.timeout => Err(Error::new(
+                ErrorCode::Timeout,
+                format!("no reply from {key} within {:?}", self.timeout),
+            )),
             Err(_) => Err(Error::new(ErrorCode::Unavailable, format!("no server answers {key}"))),
         }
     }

@@ -2,7 +2,10 @@
 
 use crate::client::Client;
 use fowm_envs::Env;
-use fowm_proto::{Array, EnvOp, EnvSpec, Error, ErrorCode, ExpertReply, RenderReply, RenderRequest, ResetOutcome, ResetRequest, StepOutcome, StepRequest};
+use fowm_proto::{
+    Array, EnvOp, EnvSpec, Error, ErrorCode, ExpertReply, RenderReply, RenderRequest, ResetOutcome,
+    ResetRequest, StepOutcome, StepRequest,
+};
 
 /// One env instance on a server. Dropping it closes the instance (best effort).
 pub struct RemoteEnv {
@@ -17,7 +20,14 @@ pub struct RemoteEnv {
 impl RemoteEnv {
     pub(crate) fn new(client: Client, server: String, env_id: u64, spec: EnvSpec) -> Self {
         let key = |op| client.keys().env_op(&server, env_id, op);
-        let keys = [key(EnvOp::Reset), key(EnvOp::Step), key(EnvOp::Spec), key(EnvOp::Close), key(EnvOp::Expert), key(EnvOp::Render)];
+        let keys = [
+            key(EnvOp::Reset),
+            key(EnvOp::Step),
+            key(EnvOp::Spec),
+            key(EnvOp::Close),
+            key(EnvOp::Expert),
+            key(EnvOp::Render),
+        ];
         Self { client, server, env_id, spec, keys, closed: false }
     }
 
@@ -38,7 +48,10 @@ impl RemoteEnv {
 
     fn ensure_open(&self) -> Result<(), Error> {
         if self.closed {
-            return Err(Error::new(ErrorCode::UnknownEnv, format!("env {} was closed", self.env_id)));
+            return Err(Error::new(
+                ErrorCode::UnknownEnv,
+                format!("env {} was closed", self.env_id),
+            ));
         }
         Ok(())
     }
@@ -56,18 +69,28 @@ impl Env for RemoteEnv {
 
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         self.ensure_open()?;
-        self.client.request(&self.keys[1], &StepRequest { action: Array::from_f32(action.to_vec()) }, "step reply")
+        self.client.request(
+            &self.keys[1],
+            &StepRequest { action: Array::from_f32(action.to_vec()) },
+            "step reply",
+        )
     }
 
     fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
         self.ensure_open()?;
-        let reply: ExpertReply = self.client.request(&self.keys[4], &fowm_proto::Empty {}, "expert reply")?;
-        reply.action.as_f32().map(<[f32]>::to_vec).ok_or_else(|| Error::internal("the expert action is not float32"))
+        let reply: ExpertReply =
+            self.client.request(&self.keys[4], &fowm_proto::Empty {}, "expert reply")?;
+        reply
+            .action
+            .as_f32()
+            .map(<[f32]>::to_vec)
+            .ok_or_else(|| Error::internal("the expert action is not float32"))
     }
 
     fn render(&mut self, size: u32) -> Result<Array, Error> {
         self.ensure_open()?;
-        let reply: RenderReply = self.client.request(&self.keys[5], &RenderRequest { size }, "render reply")?;
+        let reply: RenderReply =
+            self.client.request(&self.keys[5], &RenderRequest { size }, "render reply")?;
         Ok(reply.rgb)
     }
 
@@ -76,7 +99,9 @@ impl Env for RemoteEnv {
             return Ok(());
         }
         self.closed = true;
-        self.client.request::<_, fowm_proto::Empty>(&self.keys[3], &fowm_proto::Empty {}, "close reply").map(|_| ())
+        self.client
+            .request::<_, fowm_proto::Empty>(&self.keys[3], &fowm_proto::Empty {}, "close reply")
+            .map(|_| ())
     }
 }
 

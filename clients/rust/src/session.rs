@@ -98,9 +98,9 @@ impl SessionOptions {
     pub fn open(&self) -> Result<zenoh::Session, Error> {
         use zenoh::Wait;
         let config = self.to_config()?;
-        zenoh::open(config)
-            .wait()
-            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("cannot open a zenoh session ({self}): {e}")))
+        zenoh::open(config).wait().map_err(|e| {
+            Error::new(ErrorCode::Unavailable, format!("cannot open a zenoh session ({self}): {e}"))
+        })
     }
 }
 
@@ -139,7 +139,10 @@ mod tests {
         assert!(err.message.contains("\"localhost\""), "{}", err.message);
         assert!("bridge".parse::<Mode>().unwrap_err().contains("bridge"));
         assert!(SessionOptions::connect_to("tcp/127.0.0.1:7447").to_config().is_ok());
-        let missing = SessionOptions { zenoh_config: Some("/nonexistent/z.json5".into()), ..Default::default() };
+        let missing = SessionOptions {
+            zenoh_config: Some("/nonexistent/z.json5".into()),
+            ..Default::default()
+        };
         let err = missing.to_config().unwrap_err();
         assert!(err.message.contains("/nonexistent/z.json5"), "{}", err.message);
     }

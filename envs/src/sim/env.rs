@@ -1,19 +1,21 @@
 //! `XarmEnv`: runs an xArm [`Task`] in MuJoCo behind the [`Env`] trait.
 
-use super::robot::{Robot, MOCAP_STEP, PHYSICS_STEPS_PER_ENV_STEP, RESET_NOISE, SETTLE_STEPS, STEP_SECONDS};
+use super::render::render_rgb;
+use super::robot::{
+    Robot, MOCAP_STEP, PHYSICS_STEPS_PER_ENV_STEP, RESET_NOISE, SETTLE_STEPS, STEP_SECONDS,
+};
 use super::scene::compiled_model;
 use super::tasks::{Sim, Task};
 use crate::env::{clip_action, Env};
-use super::render::render_rgb;
 use fowm_proto::{
-    Array, BoxSpace, DType, DictSpace, EnvSpec, Error, ErrorCode, Info, InfoValue, ObsMode, Observation,
-    ResetOutcome, Space, StepOutcome,
+    Array, BoxSpace, DType, DictSpace, EnvSpec, Error, ErrorCode, Info, InfoValue, ObsMode,
+    Observation, ResetOutcome, Space, StepOutcome,
 };
-use std::collections::BTreeMap;
 use mujoco_rs::prelude::MjData;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
 
 /// Env steps per episode; episodes end by this time limit only.
 pub const EPISODE_STEPS: u32 = 50;
@@ -42,20 +44,35 @@ impl XarmEnv {
     }
 
     /// As [`XarmEnv::new`], observing `obs_mode` with `image_size`² camera images.
-    pub fn with_observations(mut task: Box<dyn Task>, obs_mode: ObsMode, image_size: usize) -> Result<Self, Error> {
+    pub fn with_observations(
+        mut task: Box<dyn Task>,
+        obs_mode: ObsMode,
+        image_size: usize,
+    ) -> Result<Self, Error> {
         let model = compiled_model(&task.scene())?;
         task.bind(&model)?;
         let robot = Robot::new(&model)?;
-        let data = MjData::try_new(model).map_err(|e| Error::internal(format!("MuJoCo data allocation failed: {e}")))?;
+        let data = MjData::try_new(model)
+            .map_err(|e| Error::internal(format!("MuJoCo data allocation failed: {e}")))?;
         let action_dims = if task.controls_gripper() { 4 } else { 3 };
         let action_space = BoxSpace::uniform(DType::Float32, vec![action_dims], -1.0, 1.0);
-        let state_space = |n| Space::Box(BoxSpace::uniform(DType::Float32, vec![n], f64::NEG_INFINITY, f64::INFINITY));
-        let rgb_space = Space::Box(BoxSpace::uniform(DType::Uint8, vec![3, image_size, image_size], 0.0, 255.0));
+        let state_space = |n| {
+            Space::Box(BoxSpace::uniform(DType::Float32, vec![n], f64::NEG_INFINITY, f64::INFINITY))
+        };
+        let rgb_space = Space::Box(BoxSpace::uniform(
+            DType::Uint8,
+            vec![3, image_size, image_size],
+            0.0,
+            255.0,
+        ));
         let observation_space = match obs_mode {
             ObsMode::State => state_space(task.state_dim()),
             ObsMode::Rgb => rgb_space,
             ObsMode::All => Space::Dict(DictSpace {
-                spaces: BTreeMap::from([("rgb".to_owned(), rgb_space), ("state".to_owned(), state_space(ROBOT_STATE_DIM))]),
+                spaces: BTreeMap::from([
+                    ("rgb".to_owned(), rgb_space),
+                    ("state".to_owned(), state_space(ROBOT_STATE_DIM)),
+                ]),
             }),
         };
         let spec = EnvSpec {
@@ -102,7 +119,8 @@ impl XarmEnv {
     /// The camera image of the current state, 3×H×W.
     pub fn render(&self, size: usize) -> Result<Array, Error> {
         let pixels = render_rgb(&self.sim.data, size)?;
-        Ok(Array::from_u8(vec![3, size, size], pixels).expect("render_rgb returns 3×size×size bytes"))
+        Ok(Array::from_u8(vec![3, size, size], pixels)
+            .expect("render_rgb returns 3×size×size bytes"))
     }
 
     /// The current observation in this env's mode.
@@ -177,7 +195,10 @@ impl Env for XarmEnv {
 
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         if !self.in_episode {
-            return Err(Error::new(ErrorCode::EpisodeOver, "no episode in progress: call reset first"));
+            return Err(Error::new(
+                ErrorCode::EpisodeOver,
+                "no episode in progress: call reset first",
+            ));
         }
         let action = clip_action(&self.action_space, action)?;
         let delta = Vector3::new(action[0] as f64, action[1] as f64, action[2] as f64) * MOCAP_STEP;
@@ -190,7 +211,9 @@ impl Env for XarmEnv {
         }
         if !sim.data.qpos().iter().chain(sim.data.qvel()).all(|x| x.is_finite()) {
             self.in_episode = false;
-            return Err(Error::internal("the simulation became unstable (non-finite state); call reset"));
+            return Err(Error::internal(
+                "the simulation became unstable (non-finite state); call reset",
+            ));
         }
         self.steps += 1;
         let truncated = self.steps >= EPISODE_STEPS;

@@ -14,7 +14,8 @@ pub struct ScriptedExpert {
 impl ScriptedExpert {
     /// An expert with noise standard deviation `noise` (0 for the plain expert), seeded.
     pub fn new(noise: f64, seed: u64) -> Self {
-        let noise = (noise > 0.0).then(|| Normal::new(0.0, noise).expect("a finite positive noise"));
+        let noise =
+            (noise > 0.0).then(|| Normal::new(0.0, noise).expect("a finite positive noise"));
         Self { noise, rng: ChaCha8Rng::seed_from_u64(seed) }
     }
 

@@ -50,7 +50,13 @@ impl Shape {
 /// parameters govern its contacts: sliding friction 0.6, so that an object pushed at pad height
 /// slides rather than tips (with friction 1 it tips: μ × push height > half width), and rolling
 /// friction (condim 6), so that a pushed sphere comes to rest.
-pub fn free_body_xml(name: &str, shape: Shape, pos: Vector3<f64>, density: f64, rgba: &str) -> String {
+pub fn free_body_xml(
+    name: &str,
+    shape: Shape,
+    pos: Vector3<f64>,
+    density: f64,
+    rgba: &str,
+) -> String {
     format!(
         r#"<body name="{name}" pos="{} {} {}">
       <freejoint name="{name}_joint"/>
@@ -84,7 +90,12 @@ impl FreeObject {
             .name_to_id(MjtObjBase::mjOBJ_JOINT, &format!("{name}_joint"))
             .ok_or_else(|| Error::internal(format!("body {name:?} has no free joint")))?;
         let joint = Some((model.jnt_qposadr()[joint] as usize, model.jnt_dofadr()[joint] as usize));
-        Ok(Self { body, joint, start_pos: Vector3::zeros(), start_quat: UnitQuaternion::identity() })
+        Ok(Self {
+            body,
+            joint,
+            start_pos: Vector3::zeros(),
+            start_quat: UnitQuaternion::identity(),
+        })
     }
 
     /// Tracks the body `name`, which has no joint of its own (e.g. a peg carried by the hand).
@@ -92,7 +103,12 @@ impl FreeObject {
         let body = model
             .name_to_id(MjtObjBase::mjOBJ_BODY, name)
             .ok_or_else(|| Error::internal(format!("the scene has no body {name:?}")))?;
-        Ok(Self { body, joint: None, start_pos: Vector3::zeros(), start_quat: UnitQuaternion::identity() })
+        Ok(Self {
+            body,
+            joint: None,
+            start_pos: Vector3::zeros(),
+            start_quat: UnitQuaternion::identity(),
+        })
     }
 
     /// World position of the body.

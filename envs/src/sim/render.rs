@@ -7,7 +7,10 @@
 //! buffer per model, and the batch's pixels come back with one read.
 
 use fowm_proto::Error;
-use mujoco_rs::prelude::{MjData, MjModel, MjrContext, MjrRectangle, MjtObjBase, MjvCamera, MjvOption, MjvPerturb, MjvScene};
+use mujoco_rs::prelude::{
+    MjData, MjModel, MjrContext, MjrRectangle, MjtObjBase, MjvCamera, MjvOption, MjvPerturb,
+    MjvScene,
+};
 use mujoco_rs::renderer::MjRenderer;
 use std::collections::HashMap;
 use std::sync::mpsc;
@@ -28,7 +31,11 @@ pub struct Snapshot {
 
 impl Snapshot {
     pub fn of(data: &MjData<Arc<MjModel>>) -> Self {
-        Self { qpos: data.qpos().to_vec(), mocap_pos: data.mocap_pos().to_vec(), mocap_quat: data.mocap_quat().to_vec() }
+        Self {
+            qpos: data.qpos().to_vec(),
+            mocap_pos: data.mocap_pos().to_vec(),
+            mocap_quat: data.mocap_quat().to_vec(),
+        }
     }
 }
 
@@ -45,9 +52,14 @@ pub fn render_rgb(data: &MjData<Arc<MjModel>>, size: usize) -> Result<Vec<u8>, E
 }
 
 /// Renders several states of one model in one batch (one pixel read), each as [`render_rgb`] does.
-pub fn render_rgb_batch(datas: &[&MjData<Arc<MjModel>>], size: usize) -> Result<Vec<Vec<u8>>, Error> {
+pub fn render_rgb_batch(
+    datas: &[&MjData<Arc<MjModel>>],
+    size: usize,
+) -> Result<Vec<Vec<u8>>, Error> {
     if size == 0 || size > MAX_IMAGE_SIZE {
-        return Err(Error::bad_request(format!("image size {size} must be in 1..={MAX_IMAGE_SIZE}")));
+        return Err(Error::bad_request(format!(
+            "image size {size} must be in 1..={MAX_IMAGE_SIZE}"
+        )));
     }
     let Some(first) = datas.first() else { return Ok(Vec::new()) };
     let model = first.model_clone();
@@ -55,7 +67,8 @@ pub fn render_rgb_batch(datas: &[&MjData<Arc<MjModel>>], size: usize) -> Result<
         return Err(Error::internal("a render batch must share one model"));
     }
     let (reply, result) = mpsc::channel();
-    let request = Request { model, snapshots: datas.iter().map(|d| Snapshot::of(d)).collect(), size, reply };
+    let request =
+        Request { model, snapshots: datas.iter().map(|d| Snapshot::of(d)).collect(), size, reply };
     render_thread()?
         .lock()
         .unwrap_or_else(|p| p.into_inner())
@@ -113,15 +126,17 @@ fn serve(requests: mpsc::Receiver<Request>) {
             }
         }
         for (model_key, size, group) in groups {
-            let result = view_for(&mut gl, &mut views, model_key, &group[0].model).and_then(|view| {
-                let snapshots: Vec<&Snapshot> = group.iter().flat_map(|r| &r.snapshots).collect();
-                let per_batch = (BUFFER_SIDE / size).pow(2);
-                let mut images = Vec::with_capacity(snapshots.len());
-                for chunk in snapshots.chunks(per_batch) {
-                    images.extend(draw_batch(view, chunk, size)?);
-                }
-                Ok(images)
-            });
+            let result =
+                view_for(&mut gl, &mut views, model_key, &group[0].model).and_then(|view| {
+                    let snapshots: Vec<&Snapshot> =
+                        group.iter().flat_map(|r| &r.snapshots).collect();
+                    let per_batch = (BUFFER_SIDE / size).pow(2);
+                    let mut images = Vec::with_capacity(snapshots.len());
+                    for chunk in snapshots.chunks(per_batch) {
+                        images.extend(draw_batch(view, chunk, size)?);
+                    }
+                    Ok(images)
+                });
             match result {
                 Ok(images) => {
                     let mut images = images.into_iter();
@@ -143,15 +158,16 @@ fn view_for<'a>(
     model: &Arc<MjModel>,
 ) -> Result<&'a mut ModelView, Error> {
     if gl.is_none() {
-        let mut renderer = MjRenderer::builder()
-            .width(1)
-            .height(1)
-            .build(model)
-            .map_err(|e| Error::internal(format!("offscreen rendering is unavailable (EGL): {e}")))?;
+        let mut renderer = MjRenderer::builder().width(1).height(1).build(model).map_err(|e| {
+            Error::internal(format!("offscreen rendering is unavailable (EGL): {e}"))
+        })?;
         // One draw makes the context current on this thread.
         let mut data = MjData::new(model.clone());
         data.kinematics();
-        renderer.sync_data(&mut data).and_then(|_| renderer.render()).map_err(|e| Error::internal(format!("rendering failed: {e}")))?;
+        renderer
+            .sync_data(&mut data)
+            .and_then(|_| renderer.render())
+            .map_err(|e| Error::internal(format!("rendering failed: {e}")))?;
         *gl = Some(renderer);
     }
     if !views.contains_key(&key) {
@@ -162,20 +178,27 @@ fn view_for<'a>(
         // thread's whole life, which outlives every model context.
         let mut context = unsafe { MjrContext::new(model) };
         context.offscreen();
-        views.insert(key, ModelView {
-            context,
-            scene: MjvScene::new(model, model.ffi().ngeom as usize + 100),
-            data: MjData::new(model.clone()),
-            camera: MjvCamera::new_fixed(camera),
-            option: MjvOption::default(),
-        });
+        views.insert(
+            key,
+            ModelView {
+                context,
+                scene: MjvScene::new(model, model.ffi().ngeom as usize + 100),
+                data: MjData::new(model.clone()),
+                camera: MjvCamera::new_fixed(camera),
+                option: MjvOption::default(),
+            },
+        );
     }
     Ok(views.get_mut(&key).expect("inserted above"))
 }
 
 /// Draws each snapshot into its own `size`² viewport, tiled row by row, reads the tiles back with
 /// one pixel read, and returns each image channels first (3×H×W).
-fn draw_batch(view: &mut ModelView, snapshots: &[&Snapshot], size: usize) -> Result<Vec<Vec<u8>>, Error> {
+fn draw_batch(
+    view: &mut ModelView,
+    snapshots: &[&Snapshot],
+    size: usize,
+) -> Result<Vec<Vec<u8>>, Error> {
     // Each model context has its own offscreen framebuffer: bind this one (another model's batch
     // may have bound its own since).
     view.context.offscreen();
@@ -190,7 +213,12 @@ fn draw_batch(view: &mut ModelView, snapshots: &[&Snapshot], size: usize) -> Res
         data.kinematics();
         data.camlight();
         view.scene.update(data, &view.option, &MjvPerturb::default(), &mut view.camera);
-        let viewport = MjrRectangle::new(((i % per_row) * size) as i32, ((i / per_row) * size) as i32, size as i32, size as i32);
+        let viewport = MjrRectangle::new(
+            ((i % per_row) * size) as i32,
+            ((i / per_row) * size) as i32,
+            size as i32,
+            size as i32,
+        );
         view.scene.render(&viewport, &view.context);
     }
     let (width, height) = (columns * size, rows * size);
@@ -211,7 +239,8 @@ fn draw_batch(view: &mut ModelView, snapshots: &[&Snapshot], size: usize) -> Res
                 let start = (gl_row * width + x0) * 3;
                 let source = pixels[start..start + 3 * size].chunks_exact(3);
                 let targets = row * size..(row + 1) * size;
-                let (r, g, b) = (&mut red[targets.clone()], &mut green[targets.clone()], &mut blue[targets]);
+                let (r, g, b) =
+                    (&mut red[targets.clone()], &mut green[targets.clone()], &mut blue[targets]);
                 for (col, rgb) in source.enumerate() {
                     (r[col], g[col], b[col]) = (rgb[0], rgb[1], rgb[2]);
                 }

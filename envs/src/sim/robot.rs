@@ -34,7 +34,10 @@ impl Workspace {
     /// The xArm tasks' workspace: x ∈ [c_x − 0.405, c_x + 0.045], y ∈ [c_y ± 0.3], z ∈ [0.2, 1.2].
     pub fn xarm() -> Self {
         let c = TABLE_CENTRE;
-        Self { low: Vector3::new(c.x - 0.405, c.y - 0.3, 0.2), high: Vector3::new(c.x + 0.045, c.y + 0.3, 1.2) }
+        Self {
+            low: Vector3::new(c.x - 0.405, c.y - 0.3, 0.2),
+            high: Vector3::new(c.x + 0.045, c.y + 0.3, 1.2),
+        }
     }
 
     /// `delta` with each axis zeroed where moving from `position` by it would leave the workspace
@@ -82,8 +85,16 @@ impl Robot {
         let mocap = super::scene::mocap_index(model, "mocap")?;
         let gripper_qpos = model.jnt_qposadr()[gripper_joint] as usize;
         // The arm's joints come first in the scene, joint1..joint7, one dof each.
-        let arm_limits = (0..7).map(|j| (model.jnt_range()[j][0], model.jnt_range()[j][1])).collect();
-        Ok(Self { link7, grasp_site, mocap, gripper_qpos, arm_limits, workspace: Workspace::xarm() })
+        let arm_limits =
+            (0..7).map(|j| (model.jnt_range()[j][0], model.jnt_range()[j][1])).collect();
+        Ok(Self {
+            link7,
+            grasp_site,
+            mocap,
+            gripper_qpos,
+            arm_limits,
+            workspace: Workspace::xarm(),
+        })
     }
 
     pub fn workspace(&self) -> &Workspace {
@@ -139,13 +150,21 @@ impl Robot {
             let m = data.xmat()[self.link7];
             let rot = Matrix3::from_row_slice(&m);
             let pos_err = flange - pos;
-            let rot_err = 0.5 * (0..3).map(|i| rot.column(i).cross(&target_rot.column(i))).sum::<Vector3<f64>>();
-            let err = SVector::<f64, 6>::from_iterator(pos_err.iter().chain(rot_err.iter()).copied());
+            let rot_err = 0.5
+                * (0..3).map(|i| rot.column(i).cross(&target_rot.column(i))).sum::<Vector3<f64>>();
+            let err =
+                SVector::<f64, 6>::from_iterator(pos_err.iter().chain(rot_err.iter()).copied());
             if err.norm() < 1e-9 {
                 break;
             }
             let (jacp, jacr) = data.jac_body(true, true, self.link7);
-            let jac = SMatrix::<f64, 6, 7>::from_fn(|r, c| if r < 3 { jacp[r * nv + c] } else { jacr[(r - 3) * nv + c] });
+            let jac = SMatrix::<f64, 6, 7>::from_fn(|r, c| {
+                if r < 3 {
+                    jacp[r * nv + c]
+                } else {
+                    jacr[(r - 3) * nv + c]
+                }
+            });
             let jjt = jac * jac.transpose() + SMatrix::<f64, 6, 6>::identity() * DAMPING;
             let Some(step) = jjt.lu().solve(&err) else { break };
             let dq = jac.transpose() * step;
@@ -173,6 +192,9 @@ mod tests {
         assert_eq!(ws.clamp_motion(&at_low_z, &Vector3::new(0.0, 0.0, -0.05)), Vector3::zeros());
         let outside_y = Vector3::new(1.5, ws.high.y + 0.1, 0.6);
         assert_eq!(ws.clamp_motion(&outside_y, &Vector3::new(0.0, 0.01, 0.0)), Vector3::zeros());
-        assert_eq!(ws.clamp_motion(&outside_y, &Vector3::new(0.0, -0.01, 0.0)), Vector3::new(0.0, -0.01, 0.0));
+        assert_eq!(
+            ws.clamp_motion(&outside_y, &Vector3::new(0.0, -0.01, 0.0)),
+            Vector3::new(0.0, -0.01, 0.0)
+        );
     }
 }

@@ -48,7 +48,8 @@ pub fn mocap_index(model: &MjModel, name: &str) -> Result<usize, Error> {
     let body = model
         .name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_BODY, name)
         .ok_or_else(|| Error::internal(format!("the scene has no body {name:?}")))?;
-    usize::try_from(model.body_mocapid()[body]).map_err(|_| Error::internal(format!("body {name:?} is not a mocap body")))
+    usize::try_from(model.body_mocapid()[body])
+        .map_err(|_| Error::internal(format!("body {name:?} is not a mocap body")))
 }
 
 /// A mocap goal marker: a red shape without collision, moved by each env.

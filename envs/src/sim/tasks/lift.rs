@@ -4,7 +4,7 @@
 //! its lift success never fires).
 
 use super::push::TABLE_TOP;
-use super::{move_towards, FULL_STEP, push3, Sim, Task};
+use super::{move_towards, push3, Sim, Task, FULL_STEP};
 use crate::sim::object::{free_body_xml, FreeObject, Shape};
 use crate::sim::robot::TABLE_CENTRE;
 use crate::sim::scene::SceneParts;
@@ -93,7 +93,13 @@ impl Task for Lift {
 
     fn scene(&self) -> SceneParts {
         SceneParts {
-            worldbody: free_body_xml("object", Shape::Cube(CUBE_HALF_SIZE), OBJECT_START, 1000.0, "0.1 0.75 0.2 1"),
+            worldbody: free_body_xml(
+                "object",
+                Shape::Cube(CUBE_HALF_SIZE),
+                OBJECT_START,
+                1000.0,
+                "0.1 0.75 0.2 1",
+            ),
             ..SceneParts::default()
         }
     }
@@ -180,7 +186,12 @@ impl Task for Lift {
         }
         if angle > 0.1 {
             // Closed on nothing (or still closing from an earlier attempt): open first.
-            return move_towards(sim, &Vector3::new(eef.x, eef.y, eef.z.max(obj.z + 0.02)), FULL_STEP, Some(OPEN));
+            return move_towards(
+                sim,
+                &Vector3::new(eef.x, eef.y, eef.z.max(obj.z + 0.02)),
+                FULL_STEP,
+                Some(OPEN),
+            );
         }
         let hover = Vector3::new(obj.x, obj.y, obj.z + 0.08);
         if aligned || (eef.xy() - obj.xy()).norm() < 0.012 {

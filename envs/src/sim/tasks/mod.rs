@@ -100,7 +100,12 @@ pub(crate) fn calibrated_noise(one: f64, two: f64, hold_steps: u32) -> f64 {
 /// steps' distance.
 ///
 /// The target is first brought inside the workspace, so that the clamp never zeroes the move.
-pub(crate) fn move_towards(sim: &Sim, target: &Vector3<f64>, max_step: f64, grip: Option<f64>) -> Vec<f32> {
+pub(crate) fn move_towards(
+    sim: &Sim,
+    target: &Vector3<f64>,
+    max_step: f64,
+    grip: Option<f64>,
+) -> Vec<f32> {
     let workspace = sim.robot.workspace();
     let target = target.sup(&workspace.low).inf(&workspace.high);
     let hold = sim.expert_hold_steps.max(1) as f64;
@@ -125,7 +130,12 @@ pub(crate) const OBJECT_GOAL_STATE_DIM: usize = 35;
 /// The state vector of tasks with an object and a goal: eef − c, eef velocity, goal − c, obj − c,
 /// obj quaternion, obj velocity, obj angular velocity, eef − goal, eef − obj, obj − goal, the three
 /// distances, gripper angle.
-pub(crate) fn observe_object_and_goal(sim: &Sim, object: &FreeObject, goal: Vector3<f64>, out: &mut Vec<f32>) {
+pub(crate) fn observe_object_and_goal(
+    sim: &Sim,
+    object: &FreeObject,
+    goal: Vector3<f64>,
+    out: &mut Vec<f32>,
+) {
     let c = super::robot::TABLE_CENTRE;
     let eef = sim.robot.eef(&sim.data);
     let obj = object.pos(&sim.data);

@@ -1,7 +1,10 @@
 //! `xarm/peg_in_box`: lower the peg held by the gripper into a box on the table.
 
 use super::push::TABLE_TOP;
-use super::{move_towards, observe_object_and_goal, xyz_norm_squared, Sim, Task, FULL_STEP, OBJECT_GOAL_STATE_DIM};
+use super::{
+    move_towards, observe_object_and_goal, xyz_norm_squared, Sim, Task, FULL_STEP,
+    OBJECT_GOAL_STATE_DIM,
+};
 use crate::sim::object::FreeObject;
 use crate::sim::robot::RESET_MOCAP;
 use crate::sim::scene::{mocap_index, SceneParts};
@@ -65,7 +68,9 @@ impl PegInBox {
         let offset = inner + t;
         let long = inner + 2.0 * t;
         let wall = |x: f64, y: f64, sx: f64, sy: f64| {
-            format!(r#"<geom type="box" pos="{x} {y} {z}" size="{sx} {sy} {half_height}" rgba="0.55 0.35 0.2 1" condim="3"/>"#)
+            format!(
+                r#"<geom type="box" pos="{x} {y} {z}" size="{sx} {sy} {half_height}" rgba="0.55 0.35 0.2 1" condim="3"/>"#
+            )
         };
         format!(
             r#"<body name="box" mocap="true" pos="{} {} {}">
@@ -165,7 +170,12 @@ impl Task for PegInBox {
             return move_towards(sim, &inside, FULL_STEP, None);
         }
         if peg.z < clear_z - 0.01 && xy_error > 0.02 {
-            return move_towards(sim, &Vector3::new(eef.x, eef.y, clear_z + peg_to_eef.z), FULL_STEP, None);
+            return move_towards(
+                sim,
+                &Vector3::new(eef.x, eef.y, clear_z + peg_to_eef.z),
+                FULL_STEP,
+                None,
+            );
         }
         let above = Vector3::new(target.x, target.y, clear_z.max(peg.z)) + peg_to_eef;
         move_towards(sim, &above, FULL_STEP, None)

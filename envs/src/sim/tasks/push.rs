@@ -4,7 +4,10 @@
 //! obstacle between the object and the goal. The nine named presets are this project's reading of
 //! the paper's transfer settings (seed B.2).
 
-use super::{move_towards, observe_object_and_goal, xyz_norm_squared, Sim, Task, FULL_STEP, OBJECT_GOAL_STATE_DIM};
+use super::{
+    move_towards, observe_object_and_goal, xyz_norm_squared, Sim, Task, FULL_STEP,
+    OBJECT_GOAL_STATE_DIM,
+};
 use crate::sim::object::{free_body_xml, FreeObject, Shape};
 use crate::sim::scene::{goal_marker_xml, mocap_index, SceneParts};
 use fowm_proto::Error;
@@ -85,9 +88,18 @@ impl PushVariant {
     pub fn presets() -> Vec<(&'static str, PushVariant)> {
         let mut presets = Vec::new();
         for (object, ids) in [
-            (PushObject::Cube, ["xarm/push-cube", "xarm/push-cube-bright", "xarm/push-cube-obstacle"]),
-            (PushObject::Sphere, ["xarm/push-sphere", "xarm/push-sphere-bright", "xarm/push-sphere-obstacle"]),
-            (PushObject::Cylinder, ["xarm/push-cylinder", "xarm/push-cylinder-bright", "xarm/push-cylinder-obstacle"]),
+            (
+                PushObject::Cube,
+                ["xarm/push-cube", "xarm/push-cube-bright", "xarm/push-cube-obstacle"],
+            ),
+            (
+                PushObject::Sphere,
+                ["xarm/push-sphere", "xarm/push-sphere-bright", "xarm/push-sphere-obstacle"],
+            ),
+            (
+                PushObject::Cylinder,
+                ["xarm/push-cylinder", "xarm/push-cylinder-bright", "xarm/push-cylinder-obstacle"],
+            ),
         ] {
             presets.push((ids[0], PushVariant { object, bright: false, obstacle: false }));
             presets.push((ids[1], PushVariant { object, bright: true, obstacle: false }));
@@ -176,7 +188,13 @@ impl Push {
     }
 
     /// A waypoint beside the post and just past it, on the side the object is on.
-    fn waypoint(&self, obj: Vector2<f64>, obstacle: Vector2<f64>, line: Vector2<f64>, radius: f64) -> Vector2<f64> {
+    fn waypoint(
+        &self,
+        obj: Vector2<f64>,
+        obstacle: Vector2<f64>,
+        line: Vector2<f64>,
+        radius: f64,
+    ) -> Vector2<f64> {
         let across = Vector2::new(-line.y, line.x);
         let side = if (obj - obstacle).dot(&across) >= 0.0 { 1.0 } else { -1.0 };
         let beside = OBSTACLE_RADIUS + radius + self.variant.object.detour_margin();
@@ -192,7 +210,13 @@ impl Task for Push {
     fn scene(&self) -> SceneParts {
         let shape = self.variant.object.shape();
         let mut worldbody = goal_marker_xml("goal", r#"type="cylinder" size="0.045 0.001""#);
-        worldbody.push_str(&free_body_xml("object", shape, OBJECT_START, OBJECT_DENSITY, "0.1 0.75 0.2 1"));
+        worldbody.push_str(&free_body_xml(
+            "object",
+            shape,
+            OBJECT_START,
+            OBJECT_DENSITY,
+            "0.1 0.75 0.2 1",
+        ));
         if self.variant.obstacle {
             worldbody.push_str(&format!(
                 r#"<body name="obstacle" mocap="true" pos="1.5 0.25 {z}">
@@ -213,7 +237,8 @@ impl Task for Push {
     fn bind(&mut self, model: &MjModel) -> Result<(), Error> {
         self.object = Some(FreeObject::bind(model, "object")?);
         self.goal_mocap = mocap_index(model, "goal")?;
-        self.obstacle_mocap = if self.variant.obstacle { Some(mocap_index(model, "obstacle")?) } else { None };
+        self.obstacle_mocap =
+            if self.variant.obstacle { Some(mocap_index(model, "obstacle")?) } else { None };
         Ok(())
     }
 
@@ -240,7 +265,8 @@ impl Task for Push {
             let middle = (obj + goal.xy()) / 2.0;
             let along = (goal.xy() - obj).normalize();
             let yaw = along.y.atan2(along.x);
-            sim.data.mocap_pos_mut()[obstacle] = [middle.x, middle.y, TABLE_TOP + OBSTACLE_HALF_HEIGHT];
+            sim.data.mocap_pos_mut()[obstacle] =
+                [middle.x, middle.y, TABLE_TOP + OBSTACLE_HALF_HEIGHT];
             sim.data.mocap_quat_mut()[obstacle] = [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()];
         }
         self.place_object(sim, obj);
@@ -258,7 +284,8 @@ impl Task for Push {
     }
 
     fn reward(&self, sim: &Sim, action: &[f32]) -> f64 {
-        -((self.object_pos(sim) - self.goal(sim)).norm() + ACTION_PENALTY * xyz_norm_squared(action))
+        -((self.object_pos(sim) - self.goal(sim)).norm()
+            + ACTION_PENALTY * xyz_norm_squared(action))
     }
 
     fn is_success(&self, sim: &Sim) -> bool {
@@ -309,8 +336,14 @@ impl Task for Push {
         }
         if eef.z < safe_z - 0.01 {
             // Too low to travel: rise first, backing away from the object.
-            let away = if relative.norm() > 1e-6 { relative.normalize() * 0.02 } else { Vector2::zeros() };
-            return move_towards(sim, &Vector3::new(eef.x + away.x, eef.y + away.y, safe_z), FULL_STEP, None);
+            let away =
+                if relative.norm() > 1e-6 { relative.normalize() * 0.02 } else { Vector2::zeros() };
+            return move_towards(
+                sim,
+                &Vector3::new(eef.x + away.x, eef.y + away.y, safe_z),
+                FULL_STEP,
+                None,
+            );
         }
         move_towards(sim, &Vector3::new(behind.x, behind.y, safe_z), FULL_STEP, None)
     }

@@ -1,6 +1,6 @@
 //! `xarm/reach`: move the end effector to a goal point above the table.
 
-use super::{move_towards, FULL_STEP, push3, xyz_norm_squared, Sim, Task};
+use super::{move_towards, push3, xyz_norm_squared, Sim, Task, FULL_STEP};
 use crate::sim::robot::TABLE_CENTRE;
 use crate::sim::scene::{goal_marker_xml, mocap_index, SceneParts};
 use fowm_proto::Error;
@@ -45,7 +45,10 @@ impl Task for Reach {
     }
 
     fn scene(&self) -> SceneParts {
-        SceneParts { worldbody: goal_marker_xml("goal", r#"type="sphere" size="0.02""#), ..SceneParts::default() }
+        SceneParts {
+            worldbody: goal_marker_xml("goal", r#"type="sphere" size="0.02""#),
+            ..SceneParts::default()
+        }
     }
 
     fn bind(&mut self, model: &MjModel) -> Result<(), Error> {
@@ -62,7 +65,11 @@ impl Task for Reach {
     }
 
     fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
-        let offset = Vector3::new(rng.random_range(-GOAL_NOISE..=GOAL_NOISE), rng.random_range(-GOAL_NOISE..=GOAL_NOISE), 0.0);
+        let offset = Vector3::new(
+            rng.random_range(-GOAL_NOISE..=GOAL_NOISE),
+            rng.random_range(-GOAL_NOISE..=GOAL_NOISE),
+            0.0,
+        );
         self.set_goal(sim, GOAL_CENTRE + offset);
     }
 
@@ -153,15 +160,22 @@ mod tests {
         for seed in 0..100 {
             let first = env.reset(Some(seed)).unwrap();
             let state = first.obs.get("state").unwrap().as_f32().unwrap().to_vec();
-            let eef = Vector3::new(state[0] as f64, state[1] as f64, state[2] as f64) + TABLE_CENTRE;
+            let eef =
+                Vector3::new(state[0] as f64, state[1] as f64, state[2] as f64) + TABLE_CENTRE;
             let start = RESET_MOCAP - Vector3::new(0.0, 0.0, GRASP_OFFSET);
             // A few starts close to the base and high are out of the arm's reach: it starts as near
             // as its joint limits allow.
-            let excess = (0..3).map(|axis| (eef[axis] - start[axis]).abs() - RESET_NOISE).fold(f64::MIN, f64::max);
+            let excess = (0..3)
+                .map(|axis| (eef[axis] - start[axis]).abs() - RESET_NOISE)
+                .fold(f64::MIN, f64::max);
             assert!(excess <= 0.04, "seed {seed} eef {eef}");
             off_target += (excess > 0.003) as usize;
-            let goal = Vector3::new(state[6] as f64, state[7] as f64, state[8] as f64) + TABLE_CENTRE;
-            assert!((goal.x - GOAL_CENTRE.x).abs() <= GOAL_NOISE + 1e-6 && (goal.y - GOAL_CENTRE.y).abs() <= GOAL_NOISE + 1e-6);
+            let goal =
+                Vector3::new(state[6] as f64, state[7] as f64, state[8] as f64) + TABLE_CENTRE;
+            assert!(
+                (goal.x - GOAL_CENTRE.x).abs() <= GOAL_NOISE + 1e-6
+                    && (goal.y - GOAL_CENTRE.y).abs() <= GOAL_NOISE + 1e-6
+            );
             assert!((goal.z - GOAL_CENTRE.z).abs() < 1e-6);
             // No displacement yet; the gripper open, or pushed a little by the table: the reset range
             // reaches 1.75 cm below the table top (REFERENCE.md §1), so low starts rest the fingers on it.
@@ -179,7 +193,8 @@ mod tests {
     #[test]
     fn actions_move_the_end_effector_by_a_twentieth() {
         let mut env = XarmEnv::new(Box::new(Reach::new())).unwrap();
-        let state = |o: &fowm_proto::Observation| o.get("state").unwrap().as_f32().unwrap().to_vec();
+        let state =
+            |o: &fowm_proto::Observation| o.get("state").unwrap().as_f32().unwrap().to_vec();
         let before = state(&env.reset(Some(5)).unwrap().obs);
         let mut after = before.clone();
         for _ in 0..3 {
@@ -208,14 +223,20 @@ mod tests {
         for episode in 0..6 {
             env.reset(Some(episode)).unwrap();
             // Push hard towards one corner, then random actions, for the whole episode.
-            let corner: [f32; 3] = [1.0 - 2.0 * (episode % 2) as f32, 1.0 - 2.0 * (episode / 2 % 2) as f32, 1.0];
+            let corner: [f32; 3] =
+                [1.0 - 2.0 * (episode % 2) as f32, 1.0 - 2.0 * (episode / 2 % 2) as f32, 1.0];
             for step in 0..50 {
-                let action: Vec<f32> = if step < 30 { corner.to_vec() } else { (0..3).map(|_| rng.random_range(-1.0..=1.0)).collect() };
+                let action: Vec<f32> = if step < 30 {
+                    corner.to_vec()
+                } else {
+                    (0..3).map(|_| rng.random_range(-1.0..=1.0)).collect()
+                };
                 env.step(&action).unwrap();
                 let eef = env.sim().robot.eef(&env.sim().data);
                 for axis in 0..3 {
                     assert!(
-                        eef[axis] >= ws.low[axis] - tolerance && eef[axis] <= ws.high[axis] + tolerance,
+                        eef[axis] >= ws.low[axis] - tolerance
+                            && eef[axis] <= ws.high[axis] + tolerance,
                         "episode {episode} step {step}: eef {eef} outside the workspace"
                     );
                 }
