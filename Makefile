@@ -1,5 +1,5 @@
 # The README's two commands: `make run` (the main job) and `make test`. Each sets up what it needs.
-.PHONY: setup build run test test-rust test-python bench
+.PHONY: setup build lint run test test-rust test-python bench
 
 PY := .venv/bin/python
 
@@ -8,6 +8,12 @@ setup:
 
 build: setup
 	cargo build --release --workspace
+
+# Style: rustfmt (rustfmt.toml) and clippy with warnings as errors; the release profile reuses the
+# build's compiled build scripts.
+lint: build
+	cargo fmt --all --check
+	cargo clippy --release --workspace --all-targets -- -D warnings
 
 run: build
 	scripts/demo

@@ -25,16 +25,19 @@ fn composed(x: &Tensor) -> Tensor {
     x * x.clamp_max(20.0).exp().log1p().tanh()
 }
 
+/// One way of computing Mish.
+type Activation = fn(&Tensor) -> Tensor;
+
 fn main() {
-    fowm_agent::runtime::keep_freed_memory();
+    fowm_agent::keep_freed_memory();
     println!(
         "mish, float32, {} libtorch threads: median ms (speed-up of the one-pass kernel)",
         tch::get_num_threads()
     );
     for rows in [256i64, 1280, 5 * 1280] {
         let x = Tensor::randn([rows, 512], (Kind::Float, Device::Cpu)) * 2.0;
-        let ways: [(&str, fn(&Tensor) -> Tensor); 3] = [
-            ("one pass", |x| fowm_agent::fused::mish(x).expect("a float32 CPU tensor")),
+        let ways: [(&str, Activation); 3] = [
+            ("one pass", |x| fowm_agent::kernels::mish(x).expect("a float32 CPU tensor")),
             ("composed", composed),
             ("aten mish", |x| x.mish()),
         ];
@@ -42,7 +45,7 @@ fn main() {
             .iter()
             .map(|(_, f)| {
                 median_ms(|| {
-                    tch::no_grad(|| f(&x));
+                    let _ = tch::no_grad(|| f(&x));
                 })
             })
             .collect();

@@ -225,6 +225,7 @@ pub(crate) fn floats(t: &Tensor) -> Option<&[f32]> {
 ///
 /// # Safety
 /// Nothing else may read or write the tensor's data while the slice lives.
+#[allow(clippy::mut_from_ref)] // a Tensor is a shared handle: exclusivity is the caller's contract
 pub(crate) unsafe fn floats_mut(t: &Tensor) -> Option<&mut [f32]> {
     // SAFETY: as in `floats`; the caller guarantees exclusive access.
     floats(t).map(|xs| unsafe { std::slice::from_raw_parts_mut(xs.as_ptr() as *mut f32, xs.len()) })

@@ -8,11 +8,13 @@ use crate::model::{ObsBatch, Told};
 use crate::replay::{random_shift, Batch};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::str::FromStr;
 use tch::{Kind, Reduction, Tensor};
 
-/// Which algorithm learns (`--method`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which algorithm learns (`--method`; recorded in the run's run.toml).
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// Offline pretraining then online finetuning: Q ← r + γV(z′), expectile V, AWR π,
     /// uncertainty-penalised planning, balanced sampling.
@@ -25,18 +27,9 @@ pub enum Method {
     Iql,
 }
 
-impl FromStr for Method {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Self> {
-        match s {
-            "fowm" => Ok(Method::Fowm),
-            "tdmpc" => Ok(Method::Tdmpc),
-            "tdmpc-offline" => Ok(Method::TdmpcOffline),
-            "iql" => Ok(Method::Iql),
-            other => anyhow::bail!(
-                "unknown method {other:?}; expected fowm, tdmpc, tdmpc-offline or iql"
-            ),
-        }
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -101,30 +94,53 @@ pub mod losses {
     }
 }
 
-/// Figures of one update.
-#[derive(Clone, Debug, Default)]
-pub struct UpdateMetrics {
-    pub consistency_loss: f64,
-    pub reward_loss: f64,
-    pub value_loss: f64,
-    pub v_loss: f64,
-    pub pi_loss: f64,
-    pub grad_norm: f64,
+/// Declares [`UpdateMetrics`] from its list of figures: each becomes a field and a CSV column,
+/// and takes part in sums and means, so adding a figure is one line here.
+macro_rules! update_metrics {
+    ($($(#[$doc:meta])* $name:ident),* $(,)?) => {
+        /// Figures of one update (or their mean over several); one metrics.csv column each.
+        #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+        pub struct UpdateMetrics {
+            $($(#[$doc])* pub $name: f64,)*
+        }
+
+        impl UpdateMetrics {
+            /// The figures' names, in column order.
+            pub const NAMES: &'static [&'static str] = &[$(stringify!($name)),*];
+
+            fn values_mut(&mut self) -> impl Iterator<Item = &mut f64> {
+                [$(&mut self.$name),*].into_iter()
+            }
+
+            fn values(&self) -> impl Iterator<Item = f64> {
+                [$(self.$name),*].into_iter()
+            }
+        }
+    };
+}
+
+update_metrics! {
+    consistency_loss,
+    reward_loss,
+    /// The Q ensemble's TD loss.
+    value_loss,
+    /// The V (expectile) loss.
+    v_loss,
+    pi_loss,
+    /// The gradient norm before clipping.
+    grad_norm,
 }
 
 impl UpdateMetrics {
-    pub const COLUMNS: &'static str =
-        "consistency_loss,reward_loss,value_loss,v_loss,pi_loss,grad_norm";
-    pub fn csv(&self) -> String {
-        format!(
-            "{:.6},{:.6},{:.6},{:.6},{:.6},{:.4}",
-            self.consistency_loss,
-            self.reward_loss,
-            self.value_loss,
-            self.v_loss,
-            self.pi_loss,
-            self.grad_norm
-        )
+    /// Adds `other`'s figures to these.
+    pub fn add(&mut self, other: &Self) {
+        self.values_mut().zip(other.values()).for_each(|(sum, value)| *sum += value);
+    }
+
+    /// These figures divided by `n` (a mean of `n` updates; none when `n` is 0).
+    pub fn mean_of(mut self, n: usize) -> Self {
+        self.values_mut().for_each(|value| *value /= n.max(1) as f64);
+        self
     }
 }
 
@@ -193,7 +209,7 @@ impl Learner {
             _ => self.update_world_model(&obs, batch),
         };
         self.updates += 1;
-        if self.updates % self.config.update_freq == 0 {
+        if self.updates.is_multiple_of(self.config.update_freq) {
             self.model.polyak_into(&mut self.target, self.config.tau);
         }
         (metrics, priorities)

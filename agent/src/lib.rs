@@ -1,26 +1,64 @@
-//! fowm-agent: offline-to-online learning of TD-MPC world models (FOWM, TD-MPC, IQL).
+//! fowm-agent: offline-to-online learning of TD-MPC world models (FOWM, TD-MPC, IQL), on top of
+//! fowm-data's datasets and env sources.
 //!
+//! The method's components (public modules):
 //! - [`config`]: every hyperparameter, the paper's defaults, presets and overrides;
-//! - [`nets`], [`model`]: the networks and TOLD, the world model; [`fused`]: one-pass Mish and Adam;
+//! - [`model`]: TOLD, the world model (encoder, latent dynamics, reward, Q ensemble, V, π);
 //! - [`planner`]: MPPI with the ensemble-uncertainty penalty;
-//! - [`learner`]: the FOWM, TD-MPC and IQL updates; [`adam`]: their optimiser;
-//! - [`replay`]: prioritised sequence replay and balanced offline/online batches;
-//! - [`trainer`]: offline then online training, evaluation, run folders and checkpoints;
-//! - [`dataset`], [`collect`]: the offline dataset format and collecting datasets;
-//! - [`plot`]: PNG charts (return histograms, learning curves);
-//! - [`bench`]: `fowm-agent bench`; [`runtime`]: the libtorch runtime and allocator settings.
+//! - [`learner`]: the FOWM, TD-MPC and IQL updates and their losses;
+//! - [`replay`]: prioritised sequence replay and balanced offline/online batches.
+//!
+//! Running them (private modules; their types are exported below):
+//! - `train`: the composition root and the training loop; `logger`: its CSV files and curve;
+//! - `run`: the run folder's description; `checkpoint`: weights, optimisers and counters;
+//! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes;
+//! - `policies`: trained agents as collection policies;
+//! - `nets`, `fused`, `adam`: layers, one-pass kernels and the optimiser;
+//! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`.
 
-pub mod adam;
-pub mod bench;
-pub mod collect;
+mod actor;
+mod adam;
+mod bench;
+mod checkpoint;
 pub mod config;
-pub mod dataset;
-pub mod fused;
+mod evaluate;
+mod fused;
 pub mod learner;
+mod logger;
 pub mod model;
-pub mod nets;
+mod nets;
 pub mod planner;
-pub mod plot;
+mod policies;
 pub mod replay;
-pub mod runtime;
-pub mod trainer;
+mod run;
+mod runtime;
+mod train;
+
+pub use actor::Actor;
+pub use adam::Adam;
+pub use bench::{BenchPlan, Reference, CASES as BENCH_CASES};
+pub use checkpoint::{load_agent, Counters};
+pub use config::Config;
+pub use evaluate::{evaluate, Evaluation};
+pub use learner::{Learner, Method, UpdateMetrics};
+pub use logger::{At, Phase, Summary};
+pub use policies::Checkpoints;
+pub use run::RunInfo;
+pub use runtime::{keep_freed_memory, probe as probe_runtime, DeviceChoice, RuntimeInfo};
+pub use train::{train, TrainOptions, Trainer};
+
+/// The benchmark (`fowm-agent bench`): one update and one planned action against the reference.
+pub fn bench(
+    device: tch::Device,
+    plan: &BenchPlan,
+    reference: Option<&Reference>,
+) -> anyhow::Result<()> {
+    bench::run(device, plan, reference)
+}
+
+/// The one-pass kernels, for benchmarks against libtorch's own ops.
+pub mod kernels {
+    pub use crate::fused::mish;
+    /// Mish composed of libtorch ops (what the one-pass kernel replaces).
+    pub use crate::nets::mish as composed_mish;
+}

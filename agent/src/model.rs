@@ -8,6 +8,9 @@ use rand::Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
+/// Named parameter tensors (what an optimiser steps).
+pub type Variables = Vec<(String, Tensor)>;
+
 /// What the model observes: a state vector, an image (channels first), or both.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ObsSpec {
@@ -18,7 +21,7 @@ pub struct ObsSpec {
 impl ObsSpec {
     /// From observation fields (`state` float32 [n], `rgb` uint8 [c, h, w]).
     pub fn from_fields(
-        fields: &std::collections::BTreeMap<String, crate::dataset::FieldSpec>,
+        fields: &std::collections::BTreeMap<String, fowm_data::FieldSpec>,
     ) -> anyhow::Result<Self> {
         let state_dim = fields.get("state").map(|f| f.row_len() as i64);
         let rgb_shape = match fields.get("rgb") {
@@ -224,7 +227,7 @@ impl Told {
     }
 
     /// The variables of π (its own optimiser) and of everything else.
-    pub fn split_variables(&self) -> (Vec<(String, Tensor)>, Vec<(String, Tensor)>) {
+    pub fn split_variables(&self) -> (Variables, Variables) {
         let mut all: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
         all.sort_by(|a, b| a.0.cmp(&b.0));
         all.into_iter().partition(|(name, _)| name.starts_with("pi."))

@@ -1,8 +1,8 @@
 //! Replay: episodes stored as they came (images as uint8), sampled as sequences of `horizon` steps
 //! with prioritised replay (α, β), and balanced batches drawn from an offline and an online buffer.
 
-use crate::dataset::{Dataset, ObsSlice};
 use crate::model::ObsBatch;
+use fowm_data::{Dataset, FieldSpec, ObsSlice};
 use fowm_proto::DType;
 use rand::Rng;
 use std::collections::VecDeque;
@@ -32,8 +32,8 @@ impl StoredEpisode {
     }
 
     /// A recorded episode as stored for replay (observation keys `state` and `rgb`).
-    pub fn from_episode(episode: &crate::dataset::Episode) -> Self {
-        use crate::dataset::Column;
+    pub fn from_episode(episode: &fowm_data::Episode) -> Self {
+        use fowm_data::Column;
         let state = match episode.observations.get("state") {
             Some(Column::F32(v)) => v.clone(),
             _ => Vec::new(),
@@ -64,6 +64,18 @@ pub struct Layout {
 }
 
 impl Layout {
+    /// The layout of a dataset's (or env's) observation fields and an action size.
+    pub fn of_fields(
+        fields: &std::collections::BTreeMap<String, FieldSpec>,
+        action_dim: usize,
+    ) -> Self {
+        Self {
+            state_dim: fields.get("state").map_or(0, FieldSpec::row_len),
+            rgb_shape: fields.get("rgb").map(|f| [f.shape[0], f.shape[1], f.shape[2]]),
+            action_dim,
+        }
+    }
+
     fn rgb_len(&self) -> usize {
         self.rgb_shape.map_or(0, |s| s.iter().product())
     }
@@ -348,6 +360,49 @@ pub fn sample_balanced(
         parts.push((online.expect("online data").sample(n - from_offline, beta, rng)?, true));
     }
     Ok(Batch::from_samples(parts, layout, device))
+}
+
+/// The offline buffer (the dataset, if the method uses one) and the online buffer (episodes
+/// collected while finetuning), sampled together and re-prioritised together.
+pub struct Buffers {
+    pub offline: Option<ReplayBuffer>,
+    pub online: ReplayBuffer,
+}
+
+impl Buffers {
+    /// Whether either buffer has a window to sample.
+    pub fn has_data(&self) -> bool {
+        self.offline.as_ref().is_some_and(|b| b.windows() > 0) || self.online.windows() > 0
+    }
+
+    /// A batch of `n`, `offline_ratio` of it offline ([`sample_balanced`]); `online: false`
+    /// samples the offline buffer alone.
+    pub fn sample(
+        &self,
+        n: usize,
+        offline_ratio: f64,
+        online: bool,
+        beta: f64,
+        device: Device,
+        rng: &mut impl Rng,
+    ) -> anyhow::Result<Batch> {
+        let online = online.then_some(&self.online);
+        sample_balanced(self.offline.as_ref(), online, n, offline_ratio, beta, device, rng)
+    }
+
+    /// Gives each sample of `batch` its new priority, in the buffer it came from.
+    pub fn update_priorities(&mut self, batch: &Batch, priorities: &[f64]) {
+        let mut start = 0;
+        for (ids, from_online) in &batch.parts {
+            let part = &priorities[start..start + ids.len()];
+            start += ids.len();
+            match (from_online, self.offline.as_mut()) {
+                (true, _) => self.online.update_priorities(ids, part),
+                (false, Some(buffer)) => buffer.update_priorities(ids, part),
+                (false, None) => {}
+            }
+        }
+    }
 }
 
 /// Random-shift augmentation: pads each image by `pad` (edge pixels repeated) and crops it back at

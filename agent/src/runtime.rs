@@ -59,6 +59,30 @@ pub fn probe() -> RuntimeInfo {
     }
 }
 
+/// Where tensors live (`--device`): `cuda` needs a CUDA build of libtorch and a GPU.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceChoice {
+    #[default]
+    Cpu,
+    Cuda,
+}
+
+impl DeviceChoice {
+    /// The libtorch device; fails when CUDA is asked for and libtorch has none.
+    pub fn device(self) -> anyhow::Result<Device> {
+        match self {
+            DeviceChoice::Cpu => Ok(Device::Cpu),
+            DeviceChoice::Cuda => {
+                anyhow::ensure!(
+                    tch::Cuda::is_available(),
+                    "--device cuda: no CUDA device is available to libtorch"
+                );
+                Ok(Device::Cuda(0))
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

@@ -260,7 +260,7 @@ fn chosen_q_heads_are_those_of_the_whole_ensemble() {
 fn mish_matches_libtorchs_and_stays_finite() {
     let x = Tensor::from_slice(&[-30.0f32, -2.0, -0.5, 0.0, 0.5, 2.0, 19.0, 25.0, 100.0])
         .set_requires_grad(true);
-    let ours = fowm_agent::nets::mish(&x);
+    let ours = fowm_agent::kernels::composed_mish(&x);
     let reference = x.mish();
     close(&values(&ours), &values(&reference));
     ours.sum(Kind::Float).backward();
@@ -268,7 +268,8 @@ fn mish_matches_libtorchs_and_stays_finite() {
     assert!(grad.iter().all(|g| g.is_finite()), "{grad:?}");
     assert!((grad[8] - 1.0).abs() < 1e-5 && (grad[3] - 0.6).abs() < 1e-5, "{grad:?}");
     // The bfloat16 form (one exp) is the same function, to bfloat16's precision.
-    let bf16 = fowm_agent::nets::mish(&x.detach().to_kind(Kind::BFloat16)).to_kind(Kind::Float);
+    let bf16 = fowm_agent::kernels::composed_mish(&x.detach().to_kind(Kind::BFloat16))
+        .to_kind(Kind::Float);
     for (b, r) in values(&bf16).iter().zip(values(&reference)) {
         assert!((b - r).abs() <= 0.01 * r.abs().max(1.0), "bf16 mish {b} vs {r}");
     }
@@ -279,7 +280,7 @@ fn one_pass_mish_and_its_gradient_match_libtorch_everywhere() {
     // 200 001 points over [−100, 100].
     let x = Tensor::linspace(-100.0, 100.0, 200_001, (Kind::Float, Device::Cpu))
         .set_requires_grad(true);
-    let ours = fowm_agent::fused::mish(&x).unwrap();
+    let ours = fowm_agent::kernels::mish(&x).unwrap();
     ours.sum(Kind::Float).backward();
     let (ours, our_grad) = (values(&ours), values(&x.grad()));
     let exact = x.detach().to_kind(Kind::Double).set_requires_grad(true);
@@ -300,12 +301,12 @@ fn one_pass_mish_and_its_gradient_match_libtorch_everywhere() {
         worst(&our_grad, &reference_grad)
     );
     // Without gradients, the same values; a small tensor agrees with a large one.
-    let plain = values(&tch::no_grad(|| fowm_agent::fused::mish(&x).unwrap()));
+    let plain = values(&tch::no_grad(|| fowm_agent::kernels::mish(&x).unwrap()));
     assert!(worst(&plain, &reference) < 2e-6);
-    let few = values(&fowm_agent::fused::mish(&x.detach().narrow(0, 150_000, 100)).unwrap());
+    let few = values(&fowm_agent::kernels::mish(&x.detach().narrow(0, 150_000, 100)).unwrap());
     assert_eq!(few, plain[150_000..150_100].to_vec());
     let extremes = Tensor::from_slice(&[f32::MAX, -f32::MAX, 1e30, -1e30]).set_requires_grad(true);
-    let y = fowm_agent::fused::mish(&extremes).unwrap();
+    let y = fowm_agent::kernels::mish(&extremes).unwrap();
     y.sum(Kind::Float).backward();
     assert_eq!(values(&y)[2..], [1e30, -0.0]);
     assert!(
@@ -316,14 +317,16 @@ fn one_pass_mish_and_its_gradient_match_libtorch_everywhere() {
     // bfloat16: the float32 result rounded to nearest even, as libtorch rounds.
     let half = x.detach().to_kind(Kind::BFloat16);
     let via_float =
-        fowm_agent::fused::mish(&half.to_kind(Kind::Float)).unwrap().to_kind(Kind::BFloat16);
-    assert!(fowm_agent::fused::mish(&half).unwrap().equal(&via_float));
+        fowm_agent::kernels::mish(&half.to_kind(Kind::Float)).unwrap().to_kind(Kind::BFloat16);
+    assert!(fowm_agent::kernels::mish(&half).unwrap().equal(&via_float));
     assert!(
-        fowm_agent::fused::mish(&half.set_requires_grad(true)).is_none(),
+        fowm_agent::kernels::mish(&half.set_requires_grad(true)).is_none(),
         "bfloat16 with gradients is left to libtorch"
     );
     assert_eq!(
-        fowm_agent::fused::mish(&Tensor::zeros([0, 3], (Kind::Float, Device::Cpu))).unwrap().size(),
+        fowm_agent::kernels::mish(&Tensor::zeros([0, 3], (Kind::Float, Device::Cpu)))
+            .unwrap()
+            .size(),
         [0, 3]
     );
 }
@@ -400,7 +403,7 @@ fn adam_steps_as_the_formula_on_both_paths() {
         let param =
             if strided { storage(&start).tr() } else { storage(&start) }.set_requires_grad(true);
         assert_eq!(param.is_contiguous(), !strided);
-        let mut adam = fowm_agent::adam::Adam::new(vec![("p".into(), param.shallow_clone())], lr);
+        let mut adam = fowm_agent::Adam::new(vec![("p".into(), param.shallow_clone())], lr);
         for g in &grads {
             adam.zero_grad();
             let g_tensor = if strided { storage(g).tr() } else { storage(g) };

@@ -2,10 +2,10 @@
 //! (about half successful), reaches ≥ 80 % success after a short offline phase and online phase,
 //! at reduced network and planner sizes so that it runs in CI on 2 CPU cores.
 
-use fowm_agent::collect::{collect, CollectPlan, EnvSource, Target};
-use fowm_agent::config::Config;
-use fowm_agent::learner::Method;
-use fowm_agent::trainer::{train, TrainOptions};
+use fowm_agent::{train, Config, Method, Phase, TrainOptions};
+use fowm_data::collect::{collect, CollectPlan, Target};
+use fowm_data::progress::Display;
+use fowm_data::source::EnvSource;
 use fowm_envs::{EnvOptions, ObsMode};
 
 /// The small settings the test (and `make run`) use.
@@ -31,9 +31,8 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         envs: 2,
         source: EnvSource::InProcess,
         command: "test".into(),
-        sets: Vec::new(),
     };
-    let manifest = collect(&plan, &data, false, |_| {}).unwrap();
+    let manifest = collect(&plan, &data, false, None, |_| {}).unwrap();
     let rate = manifest.success_rate.unwrap();
     assert!((0.3..=0.8).contains(&rate), "the dataset is of mixed quality: {rate}");
 
@@ -52,13 +51,14 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         source: EnvSource::InProcess,
         obs: ObsMode::State,
         resume: false,
-        progress: false,
+        progress: Display::Hidden,
+        keep_episodes: None,
     };
     let summary = train(&options).unwrap();
-    let phases: Vec<(usize, &str)> =
-        summary.evaluations.iter().map(|(s, _, p, _)| (*s, p.as_str())).collect();
-    assert_eq!(phases, [(0, "offline"), (300, "offline"), (400, "online")]);
-    let last = summary.evaluations.last().unwrap().3;
+    let phases: Vec<(usize, Phase)> =
+        summary.evaluations.iter().map(|(at, _)| (at.step, at.phase)).collect();
+    assert_eq!(phases, [(0, Phase::Offline), (300, Phase::Offline), (400, Phase::Online)]);
+    let last = summary.evaluations.last().unwrap().1;
     assert!(
         last.success_rate >= 0.8,
         "success after offline + online training: {:.2}",

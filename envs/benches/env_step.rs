@@ -18,8 +18,11 @@ fn action(i: usize) -> [f32; 3] {
     [t.sin(), (1.3 * t).cos(), (0.7 * t).sin()]
 }
 
+/// What one env step commanded the physics: the mocap targets and the actuator controls.
+type Command = (Vec<[f64; 3]>, Vec<f64>);
+
 /// Time spent in `step` over `EPISODES` seeded episodes, and the commands the env gave the physics.
-fn time_env_steps(env: &mut XarmEnv) -> (Duration, Vec<(Vec<[f64; 3]>, Vec<f64>)>) {
+fn time_env_steps(env: &mut XarmEnv) -> (Duration, Vec<Command>) {
     let (mut spent, mut commands) = (Duration::ZERO, Vec::new());
     for episode in 0..EPISODES {
         env.reset(Some(episode as u64)).unwrap();
@@ -36,7 +39,7 @@ fn time_env_steps(env: &mut XarmEnv) -> (Duration, Vec<(Vec<[f64; 3]>, Vec<f64>)
 }
 
 /// Time spent in the raw physics of the same episodes, replaying the recorded commands.
-fn time_raw_physics(env: &mut XarmEnv, commands: &[(Vec<[f64; 3]>, Vec<f64>)]) -> Duration {
+fn time_raw_physics(env: &mut XarmEnv, commands: &[Command]) -> Duration {
     let mut spent = Duration::ZERO;
     let mut commands = commands.iter();
     for episode in 0..EPISODES {

@@ -37,26 +37,9 @@ pub trait Env: Send {
     }
 }
 
-impl<E: Env + ?Sized> Env for Box<E> {
-    fn spec(&self) -> &EnvSpec {
-        (**self).spec()
-    }
-    fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
-        (**self).reset(seed)
-    }
-    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
-        (**self).step(action)
-    }
-    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
-        (**self).expert_action()
-    }
-    fn render(&mut self, size: u32) -> Result<Array, Error> {
-        (**self).render(size)
-    }
-    fn close(&mut self) -> Result<(), Error> {
-        (**self).close()
-    }
-}
+// `Box<E>` is an `Env` through the blanket impl over `crate::wrappers::Wrapper` (a box is the
+// wrapper that changes nothing), which forwards every method above: a method added here needs its
+// forward there too.
 
 /// Checks an action against a Box action space and returns it clipped to the bounds.
 ///

@@ -1,15 +1,65 @@
 //! The task registry: task ids and how to make an env of each.
+//!
+//! [`registered`] is the one table of tasks; [`task_ids`] lists its ids and the `make` functions
+//! look ids up in it.
 
 use crate::env::Env;
 use fowm_proto::{EnvOptions, Error, ErrorCode};
+
+/// One registered task: its id and how to make the task of that id.
+#[cfg(feature = "sim")]
+#[derive(Clone, Copy, Debug)]
+struct Registered {
+    id: &'static str,
+    make: MakeTask,
+}
+
+/// How a registered task is made.
+#[cfg(feature = "sim")]
+#[derive(Clone, Copy, Debug)]
+enum MakeTask {
+    Reach,
+    Lift,
+    PegInBox,
+    /// Push with this variant (object × condition).
+    Push(crate::sim::tasks::push::PushVariant),
+}
+
+#[cfg(feature = "sim")]
+impl MakeTask {
+    fn task(self, id: &'static str) -> Box<dyn crate::sim::Task> {
+        use crate::sim::tasks::{lift::Lift, peg_in_box::PegInBox, push::Push, reach::Reach};
+        match self {
+            Self::Reach => Box::new(Reach::new()),
+            Self::Lift => Box::new(Lift::new()),
+            Self::PegInBox => Box::new(PegInBox::new()),
+            Self::Push(variant) => Box::new(Push::new(id, variant)),
+        }
+    }
+}
+
+/// The registered tasks, in the order [`task_ids`] lists them: the base tasks (with `xarm/pick`
+/// an alias of `xarm/lift`), then the nine push presets.
+#[cfg(feature = "sim")]
+fn registered() -> Vec<Registered> {
+    use crate::sim::tasks::push::PushVariant;
+    let base = [
+        ("xarm/reach", MakeTask::Reach),
+        ("xarm/push", MakeTask::Push(PushVariant::DEFAULT)),
+        ("xarm/lift", MakeTask::Lift),
+        ("xarm/pick", MakeTask::Lift),
+        ("xarm/peg_in_box", MakeTask::PegInBox),
+    ];
+    let presets =
+        PushVariant::presets().into_iter().map(|(id, variant)| (id, MakeTask::Push(variant)));
+    base.into_iter().chain(presets).map(|(id, make)| Registered { id, make }).collect()
+}
 
 /// Every registered task id.
 pub fn task_ids() -> Vec<&'static str> {
     #[cfg(feature = "sim")]
     {
-        let mut ids = vec!["xarm/reach", "xarm/push", "xarm/lift", "xarm/pick", "xarm/peg_in_box"];
-        ids.extend(crate::sim::tasks::push::PushVariant::presets().into_iter().map(|(id, _)| id));
-        ids
+        registered().into_iter().map(|r| r.id).collect()
     }
     #[cfg(not(feature = "sim"))]
     {
@@ -55,18 +105,13 @@ pub fn make_xarm(task: &str) -> Result<crate::sim::XarmEnv, Error> {
 /// As [`make_xarm`], observing as `options` say (action repeat and frame stack are not applied).
 #[cfg(feature = "sim")]
 pub fn make_xarm_with(task: &str, options: &EnvOptions) -> Result<crate::sim::XarmEnv, Error> {
-    use crate::sim::tasks::{lift::Lift, peg_in_box::PegInBox, push, reach::Reach, Task};
-    let task: Box<dyn Task> = match task {
-        "xarm/reach" => Box::new(Reach::new()),
-        "xarm/push" => Box::new(push::Push::new("xarm/push", push::PushVariant::DEFAULT)),
-        "xarm/lift" | "xarm/pick" => Box::new(Lift::new()),
-        "xarm/peg_in_box" => Box::new(PegInBox::new()),
-        other => match push::PushVariant::presets().into_iter().find(|(id, _)| *id == other) {
-            Some((id, variant)) => Box::new(push::Push::new(id, variant)),
-            None => return Err(unknown_task(other)),
-        },
-    };
-    crate::sim::XarmEnv::with_observations(task, options.obs, options.image_size as usize)
+    let registered =
+        registered().into_iter().find(|r| r.id == task).ok_or_else(|| unknown_task(task))?;
+    crate::sim::XarmEnv::with_observations(
+        registered.make.task(registered.id),
+        options.obs,
+        options.image_size as usize,
+    )
 }
 
 fn unknown_task(task: &str) -> Error {
@@ -74,4 +119,35 @@ fn unknown_task(task: &str) -> Error {
         ErrorCode::UnknownTask,
         format!("unknown task {task:?}; registered tasks: {}", task_ids().join(", ")),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_tasks_are_refused_with_the_registered_ids() {
+        let err = make("xarm/fly").err().expect("xarm/fly is not registered");
+        assert_eq!(err.code, ErrorCode::UnknownTask);
+        let expected =
+            format!("unknown task \"xarm/fly\"; registered tasks: {}", task_ids().join(", "));
+        assert_eq!(err.message, expected);
+    }
+
+    #[cfg(feature = "sim")]
+    #[test]
+    fn the_table_lists_each_id_once_in_order() {
+        let ids = task_ids();
+        assert_eq!(
+            ids[..5],
+            ["xarm/reach", "xarm/push", "xarm/lift", "xarm/pick", "xarm/peg_in_box"]
+        );
+        let presets: Vec<_> =
+            crate::sim::tasks::push::PushVariant::presets().into_iter().map(|(id, _)| id).collect();
+        assert_eq!(ids[5..], presets[..]);
+        let mut unique = ids.clone();
+        unique.sort();
+        unique.dedup();
+        assert_eq!(unique.len(), ids.len(), "{ids:?}");
+    }
 }

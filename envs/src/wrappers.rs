@@ -1,4 +1,4 @@
-//! Env wrappers for any [`Env`]: action repeat and frame stacking.
+//! Env wrappers for any [`Env`]: the [`Wrapper`] trait, action repeat and frame stacking.
 
 use crate::env::Env;
 use fowm_proto::{
@@ -6,6 +6,86 @@ use fowm_proto::{
     StepOutcome,
 };
 use std::collections::VecDeque;
+
+/// An env around an inner env, changing some of what it does. Every `Wrapper` is an [`Env`]
+/// (through the blanket impl below): a wrapper overrides the methods it changes, and the rest
+/// are forwarded to the inner env by this trait's default methods, in this one place.
+///
+/// The methods mirror [`Env`]'s, with a `wrapper_` prefix so that calls stay unambiguous where
+/// both traits are in scope. A method added to [`Env`] needs its forward here and in the blanket
+/// impl, or wrappers would silently answer `Env`'s default instead of the inner env's.
+pub trait Wrapper: Send {
+    /// The wrapped env.
+    type Inner: Env + ?Sized;
+
+    fn inner(&self) -> &Self::Inner;
+
+    fn inner_mut(&mut self) -> &mut Self::Inner;
+
+    /// [`Env::spec`].
+    fn wrapper_spec(&self) -> &EnvSpec {
+        self.inner().spec()
+    }
+
+    /// [`Env::reset`].
+    fn wrapper_reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
+        self.inner_mut().reset(seed)
+    }
+
+    /// [`Env::step`].
+    fn wrapper_step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+        self.inner_mut().step(action)
+    }
+
+    /// [`Env::expert_action`].
+    fn wrapper_expert_action(&mut self) -> Result<Vec<f32>, Error> {
+        self.inner_mut().expert_action()
+    }
+
+    /// [`Env::render`].
+    fn wrapper_render(&mut self, size: u32) -> Result<Array, Error> {
+        self.inner_mut().render(size)
+    }
+
+    /// [`Env::close`].
+    fn wrapper_close(&mut self) -> Result<(), Error> {
+        self.inner_mut().close()
+    }
+}
+
+impl<W: Wrapper> Env for W {
+    fn spec(&self) -> &EnvSpec {
+        self.wrapper_spec()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
+        self.wrapper_reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+        self.wrapper_step(action)
+    }
+    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
+        self.wrapper_expert_action()
+    }
+    fn render(&mut self, size: u32) -> Result<Array, Error> {
+        self.wrapper_render(size)
+    }
+    fn close(&mut self) -> Result<(), Error> {
+        self.wrapper_close()
+    }
+}
+
+/// A boxed env is the wrapper that changes nothing (`Box<dyn Env>` is an [`Env`] through this).
+impl<E: Env + ?Sized> Wrapper for Box<E> {
+    type Inner = E;
+
+    fn inner(&self) -> &E {
+        self
+    }
+
+    fn inner_mut(&mut self) -> &mut E {
+        self
+    }
+}
 
 /// Applies each action `repeat` times, summing the rewards; stops early when the episode ends.
 pub struct ActionRepeat<E> {
@@ -24,16 +104,22 @@ impl<E: Env> ActionRepeat<E> {
     }
 }
 
-impl<E: Env> Env for ActionRepeat<E> {
-    fn spec(&self) -> &EnvSpec {
+impl<E: Env> Wrapper for ActionRepeat<E> {
+    type Inner = E;
+
+    fn inner(&self) -> &E {
+        &self.env
+    }
+
+    fn inner_mut(&mut self) -> &mut E {
+        &mut self.env
+    }
+
+    fn wrapper_spec(&self) -> &EnvSpec {
         &self.spec
     }
 
-    fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
-        self.env.reset(seed)
-    }
-
-    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+    fn wrapper_step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         let mut outcome = self.env.step(action)?;
         for _ in 1..self.repeat {
             if outcome.terminated || outcome.truncated {
@@ -43,18 +129,6 @@ impl<E: Env> Env for ActionRepeat<E> {
             outcome = StepOutcome { reward: outcome.reward + next.reward, ..next };
         }
         Ok(outcome)
-    }
-
-    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
-        self.env.expert_action()
-    }
-
-    fn render(&mut self, size: u32) -> Result<Array, Error> {
-        self.env.render(size)
-    }
-
-    fn close(&mut self) -> Result<(), Error> {
-        self.env.close()
     }
 }
 
@@ -90,12 +164,22 @@ impl<E: Env> FrameStack<E> {
     }
 }
 
-impl<E: Env> Env for FrameStack<E> {
-    fn spec(&self) -> &EnvSpec {
+impl<E: Env> Wrapper for FrameStack<E> {
+    type Inner = E;
+
+    fn inner(&self) -> &E {
+        &self.env
+    }
+
+    fn inner_mut(&mut self) -> &mut E {
+        &mut self.env
+    }
+
+    fn wrapper_spec(&self) -> &EnvSpec {
         &self.spec
     }
 
-    fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
+    fn wrapper_reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
         let outcome = self.env.reset(seed)?;
         self.history.clear();
         for _ in 0..self.frames {
@@ -104,25 +188,13 @@ impl<E: Env> Env for FrameStack<E> {
         Ok(ResetOutcome { obs: self.stacked(), info: outcome.info })
     }
 
-    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+    fn wrapper_step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         let outcome = self.env.step(action)?;
         if self.history.len() == self.frames {
             self.history.pop_front();
         }
         self.history.push_back(outcome.obs.clone());
         Ok(StepOutcome { obs: self.stacked(), ..outcome })
-    }
-
-    fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
-        self.env.expert_action()
-    }
-
-    fn render(&mut self, size: u32) -> Result<Array, Error> {
-        self.env.render(size)
-    }
-
-    fn close(&mut self) -> Result<(), Error> {
-        self.env.close()
     }
 }
 
@@ -204,5 +276,112 @@ mod tests {
         let n = next.get("state").unwrap().as_f32().unwrap().to_vec();
         assert_eq!(&n[..28], &s[14..42], "older frames shift towards the front");
         assert_ne!(&n[28..], &s[28..]);
+    }
+}
+
+#[cfg(test)]
+mod forwarding_tests {
+    use super::*;
+    use fowm_proto::{DType, Info};
+    use std::sync::{Arc, Mutex};
+
+    type Log = Arc<Mutex<Vec<String>>>;
+
+    /// An env that logs the calls that reach it.
+    struct Recorder {
+        spec: EnvSpec,
+        log: Log,
+    }
+
+    fn recorder() -> (Recorder, Log) {
+        let space = Space::Box(BoxSpace::uniform(DType::Float32, vec![2], -1.0, 1.0));
+        let spec = EnvSpec {
+            task: "test/recorder".to_owned(),
+            observation_space: space.clone(),
+            action_space: space,
+            max_episode_steps: 10,
+            step_seconds: 0.5,
+        };
+        let log = Log::default();
+        (Recorder { spec, log: log.clone() }, log)
+    }
+
+    impl Recorder {
+        fn record(&self, call: String) {
+            self.log.lock().unwrap().push(call);
+        }
+    }
+
+    fn obs() -> Observation {
+        Observation::single("state", Array::from_f32(vec![1.0, 2.0]))
+    }
+
+    impl Env for Recorder {
+        fn spec(&self) -> &EnvSpec {
+            &self.spec
+        }
+        fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
+            self.record(format!("reset {seed:?}"));
+            Ok(ResetOutcome { obs: obs(), info: Info::new() })
+        }
+        fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+            self.record(format!("step {action:?}"));
+            Ok(StepOutcome {
+                obs: obs(),
+                reward: 1.0,
+                terminated: false,
+                truncated: false,
+                info: Info::new(),
+            })
+        }
+        fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
+            self.record("expert_action".to_owned());
+            Ok(vec![0.25, -0.5])
+        }
+        fn render(&mut self, size: u32) -> Result<Array, Error> {
+            self.record(format!("render {size}"));
+            Ok(Array::from_u8(vec![3, 1, 1], vec![1, 2, 3]).unwrap())
+        }
+        fn close(&mut self) -> Result<(), Error> {
+            self.record("close".to_owned());
+            Ok(())
+        }
+    }
+
+    /// Calls the methods no wrapper changes and returns the calls that reached the recorder.
+    fn unchanged_calls(mut env: impl Env, log: &Log) -> Vec<String> {
+        log.lock().unwrap().clear();
+        assert_eq!(env.expert_action().unwrap(), vec![0.25, -0.5]);
+        assert_eq!(env.render(7).unwrap().as_u8(), Some(&[1, 2, 3][..]));
+        env.close().unwrap();
+        std::mem::take(&mut *log.lock().unwrap())
+    }
+
+    #[test]
+    fn wrappers_forward_what_they_do_not_change() {
+        let expected = ["expert_action", "render 7", "close"];
+        let (env, log) = recorder();
+        assert_eq!(unchanged_calls(ActionRepeat::new(env, 2), &log), expected);
+        let (env, log) = recorder();
+        assert_eq!(unchanged_calls(FrameStack::new(env, 3), &log), expected);
+        let (env, log) = recorder();
+        assert_eq!(unchanged_calls(Box::new(env) as Box<dyn Env>, &log), expected);
+        let (env, log) = recorder();
+        let nested = FrameStack::new(ActionRepeat::new(Box::new(env) as Box<dyn Env>, 2), 2);
+        assert_eq!(unchanged_calls(Box::new(nested) as Box<dyn Env>, &log), expected);
+    }
+
+    #[test]
+    fn wrappers_change_what_they_override() {
+        let (env, log) = recorder();
+        let mut env = FrameStack::new(ActionRepeat::new(env, 2), 2);
+        assert_eq!(env.spec().max_episode_steps, 5);
+        assert_eq!(env.spec().observation_space.as_box().unwrap().shape, vec![4]);
+        let reset = env.reset(Some(5)).unwrap();
+        assert_eq!(reset.obs.get("state").unwrap().as_f32(), Some(&[1.0, 2.0, 1.0, 2.0][..]));
+        assert_eq!(env.step(&[0.5, 0.0]).unwrap().reward, 2.0);
+        assert_eq!(*log.lock().unwrap(), ["reset Some(5)", "step [0.5, 0.0]", "step [0.5, 0.0]"]);
+        assert_eq!(Wrapper::inner(&env).spec().max_episode_steps, 5);
+        assert_eq!(Wrapper::inner(Wrapper::inner(&env)).spec().max_episode_steps, 10);
     }
 }

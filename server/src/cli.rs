@@ -3,6 +3,7 @@
 use crate::host::HostLimits;
 use crate::service::ServerConfig;
 use clap::Parser;
+pub use fowm_client::logging::LogFormat;
 use fowm_client::{Mode, SessionOptions};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -59,14 +60,6 @@ pub struct ServeArgs {
     /// Log lines on stderr as text or as one JSON object each (levels: FOWM_LOG, e.g. debug)
     #[arg(long, value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
-}
-
-/// How log lines are written.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum LogFormat {
-    #[default]
-    Text,
-    Json,
 }
 
 /// Subcommands; without one, the server serves.

@@ -355,15 +355,18 @@ fn check_batch(items: &[BatchItem]) -> Result<(), Error> {
     Ok(())
 }
 
+/// One batch item's encoded result, or its error.
+type ItemResult = Result<Vec<u8>, Error>;
+
 /// Collects a batch's results as its items finish, and replies once all have.
 struct Gather {
-    results: Mutex<Vec<Option<Result<Vec<u8>, Error>>>>,
+    results: Mutex<Vec<Option<ItemResult>>>,
     left: AtomicU64,
     reply: Mutex<Option<ReplyFn>>,
 }
 
 impl Gather {
-    fn put(&self, index: usize, result: Result<Vec<u8>, Error>) {
+    fn put(&self, index: usize, result: ItemResult) {
         self.results.lock().unwrap_or_else(|p| p.into_inner())[index] = Some(result);
         if self.left.fetch_sub(1, Ordering::AcqRel) == 1 {
             let results: Vec<_> =

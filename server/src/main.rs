@@ -1,7 +1,7 @@
 //! `fowm-server`: serve environments until SIGINT or SIGTERM.
 
 use clap::Parser;
-use fowm_server::cli::{Cli, Command, LogFormat};
+use fowm_server::cli::{Cli, Command};
 use fowm_server::Server;
 use signal_hook::consts::{SIGINT, SIGTERM};
 use std::io::Write;
@@ -9,13 +9,7 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let filter = tracing_subscriber::EnvFilter::try_from_env("FOWM_LOG")
-        .unwrap_or_else(|_| "info,zenoh=warn".into());
-    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    match cli.serve.log_format {
-        LogFormat::Text => logs.init(),
-        LogFormat::Json => logs.json().flatten_event(true).init(),
-    }
+    fowm_client::logging::init_logging(cli.serve.log_format);
     let (verb, result) = match &cli.command {
         Some(Command::Render(args)) => {
             ("render", fowm_server::snapshot::render(args).map_err(|e| e.to_string()))

@@ -80,6 +80,59 @@ fn remote_collection_writes_what_in_process_collection_writes() {
     assert_eq!(&std::fs::read(&plot).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
 }
 
+/// `fowm-data`, the torch-free binary: the same collection as `fowm-agent collect` (same bytes),
+/// SVG histograms, plain progress lines when stderr is not a terminal, and no trained agents.
+#[test]
+fn fowm_data_collects_and_describes_datasets_without_libtorch() {
+    let data_tool = |args: &[&str]| {
+        Command::new(workspace_binary("fowm-data")).args(args).output().expect("run fowm-data")
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (ours, agents) = (dir.path().join("ours"), dir.path().join("agents"));
+    let common = ["collect", "--task", "xarm/reach", "--policy", "random", "--episodes", "3"];
+    let out = data_tool(&[&common[..], &["--out", ours.to_str().unwrap()]].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(!text(&out).contains('\r'), "plain lines when not on a terminal: {}", text(&out));
+    assert!(text(&out).contains("collect 3/3 episodes"), "a final progress line: {}", text(&out));
+    let out = agent(&[&common[..], &["--out", agents.to_str().unwrap()]].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    let chunk = "chunk-00000.safetensors";
+    assert_eq!(
+        std::fs::read(ours.join(chunk)).unwrap(),
+        std::fs::read(agents.join(chunk)).unwrap()
+    );
+
+    let svg = dir.path().join("returns.svg");
+    let out =
+        data_tool(&["dataset", "stats", ours.to_str().unwrap(), "--plot", svg.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out));
+    let drawn = std::fs::read_to_string(&svg).unwrap();
+    assert!(drawn.starts_with("<svg") && drawn.contains("episode return"), "{drawn}");
+    let out = data_tool(&["dataset", "check", ours.to_str().unwrap()]);
+    assert!(out.status.success() && text(&out).contains("ok (3 episodes"), "{}", text(&out));
+
+    let json = data_tool(&[
+        "--log-format",
+        "json",
+        "collect",
+        "--task",
+        "xarm/reach",
+        "--policy",
+        "checkpoint:run/checkpoint.safetensors",
+        "--episodes",
+        "1",
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
+    assert!(
+        !json.status.success() && text(&json).contains("use `fowm-agent collect`"),
+        "{}",
+        text(&json)
+    );
+    let bad_plot = data_tool(&["dataset", "stats", ours.to_str().unwrap(), "--plot", "r.jpg"]);
+    assert!(!bad_plot.status.success() && text(&bad_plot).contains(".jpg"), "{}", text(&bad_plot));
+}
+
 #[test]
 fn sigkill_mid_collection_keeps_every_finished_episode_and_resume_completes() {
     let dir = tempfile::tempdir().unwrap();
@@ -161,7 +214,7 @@ fn bad_arguments_are_named() {
             &["--policy", "checkpoint:run/model.safetensors", "--episodes", "1"],
             "cannot read run/run.toml",
         ),
-        (&["--policy", "tdmpc-scratch", "--episodes", "1", "--envs", "2"], "pass --envs 1"),
+        (&["--policy", "tdmpc-scratch", "--episodes", "1"], "--keep-episodes DIR"),
     ];
     for (extra, expected) in cases {
         let args =
@@ -214,20 +267,23 @@ fn trained_agents_collect_datasets() {
         "--set",
         "eval_freq=1000",
     ];
-    // tdmpc-scratch: TD-MPC trained from scratch; its first episodes are the dataset.
+    // tdmpc-scratch: TD-MPC trained from scratch, keeping its episodes as the dataset.
     let scratch = dir.path().join("scratch");
+    let run = dir.path().join("tdmpc");
     let out = agent(
         &[
             &[
-                "collect",
+                "train",
+                "--method",
+                "tdmpc",
                 "--task",
                 "xarm/reach",
-                "--policy",
-                "tdmpc-scratch",
-                "--episodes",
-                "3",
                 "--out",
+                run.to_str().unwrap(),
+                "--keep-episodes",
                 scratch.to_str().unwrap(),
+                "--set",
+                "train_steps=75",
             ][..],
             &tiny,
         ]
@@ -235,17 +291,14 @@ fn trained_agents_collect_datasets() {
     );
     assert!(out.status.success(), "{}", text(&out));
     assert_eq!(manifest(&scratch)["episodes"], 3);
-    assert_eq!(manifest(&scratch)["source_policy"], "tdmpc-scratch");
-    assert!(
-        scratch.join("tdmpc/checkpoint.safetensors").exists(),
-        "the agent's run is kept with the data"
-    );
+    assert_eq!(manifest(&scratch)["source_policy"], "train:tdmpc");
+    assert!(text(&out).contains("kept 3 episodes"), "{}", text(&out));
+    assert!(run.join("checkpoint.safetensors").exists(), "the agent's run is kept");
     let check = agent(&["dataset", "check", scratch.to_str().unwrap()]);
     assert!(check.status.success(), "{}", text(&check));
 
     // checkpoint:PATH: that agent, acting as in training, in two parallel envs.
-    let checkpoint =
-        format!("checkpoint:{}", scratch.join("tdmpc/checkpoint.safetensors").display());
+    let checkpoint = format!("checkpoint:{}", run.join("checkpoint.safetensors").display());
     let from_agent = dir.path().join("agent");
     let out = agent(&[
         "collect",

@@ -77,8 +77,16 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
         .concat();
         agent(&args)
     };
-    let out = train(&["--set", "train_steps=25"]);
+    let out = train(&["--set", "train_steps=25", "--log-format", "json"]);
     assert!(out.status.success(), "{}", text(&out));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains('\r'), "no carriage returns off a terminal: {stderr}");
+    for phase in ["offline 20/20 updates", "online 25/25 steps", "eval 2/2 episodes"] {
+        let line = stderr.lines().find(|l| l.contains(phase));
+        let line = line.unwrap_or_else(|| panic!("no {phase:?} progress line in {stderr}"));
+        let parsed: serde_json::Value = serde_json::from_str(line).expect("a JSON log line");
+        assert_eq!(parsed["level"], "INFO", "{line}");
+    }
     assert!(
         text(&out).contains("before training") && text(&out).contains("after"),
         "{}",

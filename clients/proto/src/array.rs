@@ -117,7 +117,7 @@ impl Array {
         bytes: &[u8],
     ) -> Result<Self, ArrayError> {
         let item_size = dtype.item_size();
-        if bytes.len() % item_size != 0 {
+        if !bytes.len().is_multiple_of(item_size) {
             return Err(ArrayError::RaggedBytes { dtype, bytes: bytes.len(), item_size });
         }
         let expected = element_count(&shape)?;

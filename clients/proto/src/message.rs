@@ -60,6 +60,7 @@ pub struct EnvSpec {
 
 /// What an env observes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum ObsMode {
     /// The task's full state vector (`"state"`, float32).
@@ -69,6 +70,23 @@ pub enum ObsMode {
     Rgb,
     /// The camera image and the robot's state (`"rgb"` and `"state"`: end-effector xyz, gripper angle).
     All,
+}
+
+impl ObsMode {
+    /// The name used on the wire, in manifests and on command lines.
+    pub fn name(self) -> &'static str {
+        match self {
+            ObsMode::State => "state",
+            ObsMode::Rgb => "rgb",
+            ObsMode::All => "all",
+        }
+    }
+}
+
+impl std::fmt::Display for ObsMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// Make-time options of an env instance.

@@ -15,6 +15,9 @@ use zenoh::Wait;
 /// The default time a request waits for its reply.
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// A server found by [`Client::list`]: its info, and its status or why there is none.
+pub type ServerListing = (ServerInfo, Result<ServerStatus, Error>);
+
 /// A connection to the fowm servers of one namespace.
 ///
 /// It declares a liveliness token `{ns}/client/{id}` for as long as it (or a clone) lives, and the
@@ -131,7 +134,7 @@ impl Client {
     }
 
     /// Every server alive in the namespace with its info, and its status (or why there is none).
-    pub fn list(&self) -> Result<Vec<(ServerInfo, Result<ServerStatus, Error>)>, Error> {
+    pub fn list(&self) -> Result<Vec<ServerListing>, Error> {
         self.servers()?
             .into_iter()
             .map(|server| Ok((self.info(&server)?, self.status(&server))))

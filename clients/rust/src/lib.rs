@@ -2,12 +2,14 @@
 //!
 //! [`Client`] joins a namespace and finds servers; [`RemoteEnv`] is an env instance on a server and
 //! implements the same [`fowm_envs::Env`] trait as in-process envs; [`session`] holds the zenoh
-//! options servers and clients share.
+//! options servers and clients share; [`logging`] is the `tracing` setup of the fowm binaries.
 
 pub mod client;
+pub mod logging;
 pub mod remote_env;
 pub mod session;
 
-pub use client::{Client, DEFAULT_TIMEOUT};
+pub use client::{Client, ServerListing, DEFAULT_TIMEOUT};
+pub use logging::{init_logging, LogFormat};
 pub use remote_env::RemoteEnv;
 pub use session::{Mode, SessionOptions};

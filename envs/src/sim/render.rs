@@ -12,6 +12,7 @@ use mujoco_rs::prelude::{
     MjvScene,
 };
 use mujoco_rs::renderer::MjRenderer;
+use std::collections::hash_map::Entry;
 use std::collections::HashMap;
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -170,26 +171,24 @@ fn view_for<'a>(
             .map_err(|e| Error::internal(format!("rendering failed: {e}")))?;
         *gl = Some(renderer);
     }
-    if !views.contains_key(&key) {
-        let camera = model
-            .name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA)
-            .ok_or_else(|| Error::internal(format!("the scene has no camera {CAMERA:?}")))?;
-        // SAFETY: this thread's GL context is current (made so above) and stays current for the
-        // thread's whole life, which outlives every model context.
-        let mut context = unsafe { MjrContext::new(model) };
-        context.offscreen();
-        views.insert(
-            key,
-            ModelView {
-                context,
-                scene: MjvScene::new(model, model.ffi().ngeom as usize + 100),
-                data: MjData::new(model.clone()),
-                camera: MjvCamera::new_fixed(camera),
-                option: MjvOption::default(),
-            },
-        );
-    }
-    Ok(views.get_mut(&key).expect("inserted above"))
+    let slot = match views.entry(key) {
+        Entry::Occupied(view) => return Ok(view.into_mut()),
+        Entry::Vacant(slot) => slot,
+    };
+    let camera = model
+        .name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA)
+        .ok_or_else(|| Error::internal(format!("the scene has no camera {CAMERA:?}")))?;
+    // SAFETY: this thread's GL context is current (made so above) and stays current for the
+    // thread's whole life, which outlives every model context.
+    let mut context = unsafe { MjrContext::new(model) };
+    context.offscreen();
+    Ok(slot.insert(ModelView {
+        context,
+        scene: MjvScene::new(model, model.ffi().ngeom as usize + 100),
+        data: MjData::new(model.clone()),
+        camera: MjvCamera::new_fixed(camera),
+        option: MjvOption::default(),
+    }))
 }
 
 /// Draws each snapshot into its own `size`² viewport, tiled row by row, reads the tiles back with

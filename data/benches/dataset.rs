@@ -4,10 +4,9 @@
 //! `cargo bench --workspace --bench dataset`. Memory figures come from /proc/self/status: RssAnon
 //! is private memory (copies), RssFile the page cache mapped in (shared, not a copy).
 
-use fowm_agent::collect::{collect, CollectPlan, EnvSource, Target};
-use fowm_agent::dataset::{
-    format::FieldSpec, Column, Dataset, DatasetWriter, Episode, Manifest, ObsSlice,
-};
+use fowm_data::collect::{collect, CollectPlan, Target};
+use fowm_data::source::EnvSource;
+use fowm_data::{format::FieldSpec, Column, Dataset, DatasetWriter, Episode, Manifest, ObsSlice};
 use fowm_envs::{DType, EnvOptions, ObsMode};
 use std::time::Instant;
 
@@ -31,10 +30,9 @@ fn collection_steps_per_second(obs: ObsMode, envs: usize, episodes: usize) -> f6
         envs,
         source: EnvSource::InProcess,
         command: "bench".into(),
-        sets: Vec::new(),
     };
     let started = Instant::now();
-    let manifest = collect(&plan, dir.path(), false, |_| {}).unwrap();
+    let manifest = collect(&plan, dir.path(), false, None, |_| {}).unwrap();
     manifest.steps as f64 / started.elapsed().as_secs_f64()
 }
 

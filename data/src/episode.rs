@@ -1,6 +1,6 @@
 //! One episode as it is recorded: T+1 observations per key, and T actions, rewards and flags.
 
-use super::format::FieldSpec;
+use crate::format::FieldSpec;
 use anyhow::Context;
 use fowm_proto::{ArrayData, DType, InfoValue, Observation, StepOutcome};
 use std::collections::BTreeMap;

@@ -1,6 +1,6 @@
 //! Dataset statistics: counts, success rate, and the distribution of episode returns.
 
-use super::Dataset;
+use crate::reader::Dataset;
 use std::fmt::Write;
 
 /// Summary figures of a dataset.
@@ -54,7 +54,8 @@ impl Distribution {
     }
 }
 
-/// A histogram of `values` in `bins` equal-width bins over [min, max]: (bin lower edges, counts).
+/// A histogram of `values` in `bins` equal-width bins over [min, max]: (the bins' `bins + 1`
+/// edges, counts).
 pub fn histogram(values: &[f64], bins: usize) -> (Vec<f64>, Vec<usize>) {
     let Some(d) = Distribution::of(values) else { return (Vec::new(), Vec::new()) };
     let width = if d.max > d.min { (d.max - d.min) / bins as f64 } else { 1.0 };
@@ -62,7 +63,7 @@ pub fn histogram(values: &[f64], bins: usize) -> (Vec<f64>, Vec<usize>) {
     for v in values {
         counts[(((v - d.min) / width) as usize).min(bins - 1)] += 1;
     }
-    ((0..bins).map(|i| d.min + i as f64 * width).collect(), counts)
+    ((0..=bins).map(|i| d.min + i as f64 * width).collect(), counts)
 }
 
 impl Stats {
@@ -106,11 +107,10 @@ impl Stats {
             );
             let (edges, counts) = histogram(&self.returns, bins);
             let most = counts.iter().copied().max().unwrap_or(1).max(1);
-            let width = edges.get(1).map_or(1.0, |e| e - edges[0]);
             let _ = writeln!(out, "return histogram:");
-            for (edge, count) in edges.iter().zip(&counts) {
+            for (bin, count) in edges.windows(2).zip(&counts) {
                 let bar = "#".repeat((40 * count).div_ceil(most));
-                let _ = writeln!(out, "  [{:8.2}, {:8.2})  {count:6}  {bar}", edge, edge + width);
+                let _ = writeln!(out, "  [{:8.2}, {:8.2})  {count:6}  {bar}", bin[0], bin[1]);
             }
         }
         out
@@ -127,7 +127,7 @@ mod tests {
         assert_eq!((d.min, d.p25, d.median, d.p75, d.max, d.mean), (1.0, 2.0, 3.0, 4.0, 5.0, 3.0));
         assert!((d.std - 2f64.sqrt()).abs() < 1e-12);
         let (edges, counts) = histogram(&[0.0, 0.5, 1.0, 9.9, 10.0], 5);
-        assert_eq!(edges, vec![0.0, 2.0, 4.0, 6.0, 8.0]);
+        assert_eq!(edges, vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
         assert_eq!(counts, vec![3, 0, 0, 0, 2]);
         assert_eq!(histogram(&[2.0, 2.0], 3).1, vec![2, 0, 0]);
         assert!(Distribution::of(&[]).is_none());

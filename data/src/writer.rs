@@ -7,10 +7,11 @@
 //! [`DatasetWriter::resume`] adopts it. A chunk closes at [`CHUNK_BYTES`] or [`CHUNK_EPISODES`], so
 //! rewriting it stays cheap.
 
-use super::check;
-use super::episode::{Column, Episode};
-use super::format::{self, chunk_file, write_atomically, ChunkEntry, Manifest};
-use super::reader::Chunk;
+use crate::atomic::write_atomically;
+use crate::check;
+use crate::chunk::Chunk;
+use crate::episode::{Column, Episode};
+use crate::format::{self, chunk_file, ChunkEntry, Manifest};
 use anyhow::Context;
 use safetensors::tensor::{Dtype, TensorView};
 use std::fs;
@@ -148,7 +149,7 @@ fn encode_chunk(episodes: &[Episode], manifest: &Manifest) -> anyhow::Result<Vec
         }
         let mut shape = vec![rows];
         shape.extend(&spec.shape);
-        tensors.push((format::obs_tensor(key), dtype_of(spec.dtype), shape, bytes));
+        tensors.push((format::obs_tensor(key), format::dtype_of(spec.dtype), shape, bytes));
     }
     let floats = |f: fn(&Episode) -> &[f32]| {
         episodes.iter().flat_map(f).flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()
@@ -177,12 +178,4 @@ fn encode_chunk(episodes: &[Episode], manifest: &Manifest) -> anyhow::Result<Vec
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
         .context("cannot lay out the chunk's tensors")?;
     safetensors::serialize(views, None).context("cannot serialise the chunk")
-}
-
-/// The safetensors dtype of a wire dtype (datasets store float observations as float32).
-pub fn dtype_of(dtype: fowm_proto::DType) -> Dtype {
-    match dtype {
-        fowm_proto::DType::Uint8 => Dtype::U8,
-        fowm_proto::DType::Float32 | fowm_proto::DType::Float64 => Dtype::F32,
-    }
 }

@@ -1,8 +1,9 @@
 //! The dataset format end to end in-process: write, read back, chunking, deterministic parallel
 //! collection, and every kind of damage reported by `check` (never a panic).
 
-use fowm_agent::collect::{collect, CollectPlan, EnvSource, Target};
-use fowm_agent::dataset::{
+use fowm_data::collect::{collect, CollectPlan, Target};
+use fowm_data::source::EnvSource;
+use fowm_data::{
     check::check, format, stats::Stats, Dataset, DatasetWriter, Episode, Manifest, ObsSlice,
 };
 use fowm_envs::{DType, EnvOptions, ObsMode};
@@ -19,12 +20,11 @@ fn plan(task: &str, policy: &str, episodes: usize, envs: usize, obs: ObsMode) ->
         envs,
         source: EnvSource::InProcess,
         command: "test".into(),
-        sets: Vec::new(),
     }
 }
 
 fn collected(dir: &Path, plan: &CollectPlan) -> Manifest {
-    collect(plan, dir, false, |_| {}).unwrap()
+    collect(plan, dir, false, None, |_| {}).unwrap()
 }
 
 #[test]
@@ -48,7 +48,7 @@ fn collected_data_reads_back_as_the_env_produced_it() {
         &EnvOptions { obs: ObsMode::All, action_repeat: 2, ..Default::default() },
     )
     .unwrap();
-    let first = env.reset(Some(fowm_agent::collect::episode_seed(5, 1))).unwrap().obs;
+    let first = env.reset(Some(fowm_data::collect::episode_seed(5, 1))).unwrap().obs;
     let ObsSlice::U8(rgb) = episode.obs("rgb", DType::Uint8) else { panic!("rgb is uint8") };
     let ObsSlice::F32(state) = episode.obs("state", DType::Float32) else {
         panic!("state is float32")
@@ -101,7 +101,7 @@ fn synthetic(steps: usize, reward: f32, success: bool) -> Episode {
     let mut observations = std::collections::BTreeMap::new();
     observations.insert(
         "state".to_owned(),
-        fowm_agent::dataset::Column::F32((0..2 * (steps + 1)).map(|i| i as f32).collect()),
+        fowm_data::Column::F32((0..2 * (steps + 1)).map(|i| i as f32).collect()),
     );
     let mut truncated = vec![0; steps];
     truncated[steps - 1] = 1;

@@ -1,11 +1,11 @@
 //! The on-disk format: `manifest.json` and `chunk-NNNNN.safetensors` files (docs/datasets.md).
 
+use crate::atomic::write_atomically;
 use anyhow::Context;
 use fowm_proto::DType;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::fs::{self, File};
-use std::io::Write;
+use std::fs;
 use std::path::Path;
 
 /// `format` of every manifest.
@@ -68,7 +68,7 @@ pub struct Manifest {
     pub version: u32,
     pub task: String,
     /// `state`, `rgb` or `all` (the env's observation mode), or `state` for imports.
-    pub obs_mode: String,
+    pub obs_mode: fowm_proto::ObsMode,
     pub image_size: u32,
     pub action_repeat: u32,
     pub frame_stack: u32,
@@ -109,7 +109,7 @@ impl Manifest {
             format: FORMAT.into(),
             version: VERSION,
             task: task.into(),
-            obs_mode: obs_mode_name(options.obs).into(),
+            obs_mode: options.obs,
             image_size: options.image_size,
             action_repeat: options.action_repeat,
             frame_stack: options.frame_stack,
@@ -173,29 +173,10 @@ impl Manifest {
     }
 }
 
-/// The wire name of an observation mode.
-pub fn obs_mode_name(mode: fowm_proto::ObsMode) -> &'static str {
-    match mode {
-        fowm_proto::ObsMode::State => "state",
-        fowm_proto::ObsMode::Rgb => "rgb",
-        fowm_proto::ObsMode::All => "all",
+/// The safetensors dtype of a wire dtype (datasets store float observations as float32).
+pub fn dtype_of(dtype: fowm_proto::DType) -> safetensors::Dtype {
+    match dtype {
+        fowm_proto::DType::Uint8 => safetensors::Dtype::U8,
+        fowm_proto::DType::Float32 | fowm_proto::DType::Float64 => safetensors::Dtype::F32,
     }
-}
-
-/// Writes `bytes` to `path` so that a crash leaves either the old file or the new one: a temporary
-/// file in the same folder, flushed to disk, renamed over `path`, and the folder synced.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().context("a file path")?.to_string_lossy();
-    let temporary = dir.join(format!(".{name}.tmp"));
-    let mut file = File::create(&temporary)
-        .with_context(|| format!("cannot create {}", temporary.display()))?;
-    file.write_all(bytes)
-        .and_then(|_| file.sync_all())
-        .with_context(|| format!("cannot write {}", temporary.display()))?;
-    fs::rename(&temporary, path).with_context(|| format!("cannot replace {}", path.display()))?;
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .with_context(|| format!("cannot sync {}", dir.display()))?;
-    Ok(())
 }

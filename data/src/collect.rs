@@ -1,13 +1,15 @@
 //! Collecting datasets: K envs (in-process or remote) run a policy in parallel, and finished
 //! episodes are appended in episode order, so the data does not depend on K or on timing.
+//!
+//! The policies that act without learning live here (the scripted expert, random actions); a
+//! trained agent (`checkpoint:PATH`) comes from fowm-agent through [`AgentPolicies`].
 
-use crate::config::Config;
-use crate::dataset::{format, DatasetWriter, Episode, Manifest};
-use crate::learner::Learner;
-use crate::trainer::Actor;
+use crate::format::Manifest;
+use crate::source::{EnvMaker, EnvSource};
+use crate::{DatasetWriter, Episode};
 use anyhow::Context;
 use fowm_envs::sim::ScriptedExpert;
-use fowm_envs::{Env, EnvOptions, Space};
+use fowm_envs::{Env, EnvOptions, Observation, Space};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
@@ -24,10 +26,8 @@ pub enum PolicySpec {
     Scripted { noise: Noise },
     /// Uniform random actions within the action bounds.
     Random,
-    /// A trained agent's planner, from a checkpoint.
+    /// A trained agent acting as in training, from a checkpoint (needs fowm-agent).
     Checkpoint(String),
-    /// The paper's recipe: TD-MPC trained from scratch, keeping its first replay-buffer steps.
-    TdmpcScratch,
 }
 
 /// The scripted expert's noise standard deviation.
@@ -42,11 +42,12 @@ impl FromStr for PolicySpec {
     type Err = anyhow::Error;
 
     fn from_str(text: &str) -> anyhow::Result<Self> {
-        let usage = "expected scripted, scripted:noise=X (X a number ≥ 0, or `mixed`), random, checkpoint:PATH or tdmpc-scratch";
+        let usage = "expected scripted, scripted:noise=X (X a number ≥ 0, or `mixed`), random or \
+                     checkpoint:PATH (TD-MPC from scratch: `fowm-agent train --method tdmpc \
+                     --keep-episodes DIR`)";
         match text.split_once(':') {
             None if text == "scripted" => Ok(PolicySpec::Scripted { noise: Noise::Fixed(0.0) }),
             None if text == "random" => Ok(PolicySpec::Random),
-            None if text == "tdmpc-scratch" => Ok(PolicySpec::TdmpcScratch),
             Some(("scripted", option)) => {
                 let value = option.strip_prefix("noise=").with_context(|| {
                     format!("policy {text:?}: unknown option {option:?}; {usage}")
@@ -78,20 +79,7 @@ pub enum Target {
     Steps(usize),
 }
 
-/// Where the envs run.
-#[derive(Clone, Debug, PartialEq)]
-pub enum EnvSource {
-    InProcess,
-    /// A fowm server reached through a zenoh endpoint, in a namespace, optionally with a native
-    /// zenoh config file (credentials, TLS).
-    Remote {
-        endpoint: String,
-        namespace: String,
-        zenoh_config: Option<std::path::PathBuf>,
-    },
-}
-
-/// Everything `fowm-agent collect` needs.
+/// Everything a collection needs.
 #[derive(Clone, Debug)]
 pub struct CollectPlan {
     pub task: String,
@@ -103,101 +91,74 @@ pub struct CollectPlan {
     pub source: EnvSource,
     /// The command line, recorded in the manifest.
     pub command: String,
-    /// Config overrides (`--set key=value`) for the agent that tdmpc-scratch trains.
-    pub sets: Vec<String>,
 }
 
-/// The client session for `source` (none for in-process envs).
-pub fn connect(source: &EnvSource) -> anyhow::Result<Option<fowm_client::Client>> {
-    match source {
-        EnvSource::Remote { endpoint, namespace, zenoh_config } => {
-            let options = fowm_client::SessionOptions {
-                zenoh_config: zenoh_config.clone(),
-                ..fowm_client::SessionOptions::connect_to(endpoint)
-            };
-            Ok(Some(
-                fowm_client::Client::open(&options, namespace)
-                    .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
-            ))
-        }
-        EnvSource::InProcess => Ok(None),
-    }
+/// A policy that acts in an env; reseeded for every episode from the run seed and the episode
+/// index, so the data does not depend on which worker ran which episode.
+pub trait Policy: Send {
+    /// Resets the policy for a new episode.
+    fn start_episode(&mut self, seed: u64);
+    /// The action for `obs`, the env's latest observation.
+    fn act(&mut self, env: &mut dyn Env, obs: &Observation) -> anyhow::Result<Vec<f32>>;
 }
 
-/// Makes one env of `task` where `source` says.
-pub fn make_env(
-    task: &str,
-    options: &EnvOptions,
-    source: &EnvSource,
-    client: Option<&fowm_client::Client>,
-) -> anyhow::Result<Box<dyn Env>> {
-    match (source, client) {
-        (EnvSource::Remote { endpoint, .. }, Some(client)) => Ok(Box::new(
-            client
-                .make_with(None, task, options)
-                .with_context(|| format!("cannot make {task} on the server at {endpoint}"))?,
-        )),
-        _ => fowm_envs::make_with(task, options).with_context(|| format!("cannot make {task}")),
-    }
+/// Trained agents as collection policies (`checkpoint:PATH`), provided by fowm-agent.
+pub trait AgentPolicies: Sync {
+    /// Fails unless the agent at `checkpoint` observes what `plan` records.
+    fn check(&self, checkpoint: &Path, plan: &CollectPlan) -> anyhow::Result<()>;
+    /// One worker's copy of the agent, acting as in training (with exploration noise).
+    fn load(&self, checkpoint: &Path) -> anyhow::Result<Box<dyn Policy>>;
 }
 
-/// A worker's policy; reseeded for every episode from the run seed and the episode index.
-enum Policy {
-    Scripted {
-        noise: f64,
-        expert: ScriptedExpert,
-    },
-    Random(ChaCha8Rng),
-    /// A trained agent acting as in training: planning (or its policy) with exploration noise.
-    Agent {
-        learner: Box<Learner>,
-        actor: Actor,
-        rng: ChaCha8Rng,
-    },
+/// The task's scripted expert with Gaussian action noise.
+struct Scripted {
+    noise: f64,
+    expert: ScriptedExpert,
 }
 
-impl Policy {
-    fn new(spec: &PolicySpec, noise: f64) -> anyhow::Result<Self> {
-        match spec {
-            PolicySpec::Scripted { .. } => {
-                Ok(Policy::Scripted { noise, expert: ScriptedExpert::new(noise, 0) })
-            }
-            PolicySpec::Random => Ok(Policy::Random(ChaCha8Rng::seed_from_u64(0))),
-            PolicySpec::Checkpoint(path) => {
-                let (_, config, learner) =
-                    crate::trainer::load_agent(Path::new(path), tch::Device::Cpu)?;
-                let actor = Actor::new(learner.method, &config);
-                Ok(Policy::Agent {
-                    learner: Box::new(learner),
-                    actor,
-                    rng: ChaCha8Rng::seed_from_u64(0),
-                })
-            }
-            PolicySpec::TdmpcScratch => anyhow::bail!(
-                "tdmpc-scratch trains an agent: it is collected by collect_tdmpc_scratch"
-            ),
-        }
-    }
-
+impl Policy for Scripted {
     fn start_episode(&mut self, seed: u64) {
-        match self {
-            Policy::Scripted { noise, expert } => *expert = ScriptedExpert::new(*noise, seed),
-            Policy::Random(rng) => *rng = ChaCha8Rng::seed_from_u64(seed),
-            Policy::Agent { actor, rng, .. } => {
-                *rng = ChaCha8Rng::seed_from_u64(seed);
-                tch::manual_seed(seed as i64);
-                actor.reset();
-            }
-        }
+        self.expert = ScriptedExpert::new(self.noise, seed);
     }
 
-    fn act(&mut self, env: &mut dyn Env, obs: &fowm_envs::Observation) -> anyhow::Result<Vec<f32>> {
-        match self {
-            Policy::Scripted { expert, .. } => Ok(expert.perturb(env.expert_action()?)),
-            Policy::Random(rng) => random_action(env.spec(), rng),
-            Policy::Agent { learner, actor, rng } => actor.act(learner, obs, true, rng),
-        }
+    fn act(&mut self, env: &mut dyn Env, _obs: &Observation) -> anyhow::Result<Vec<f32>> {
+        Ok(self.expert.perturb(env.expert_action()?))
     }
+}
+
+/// Uniform random actions within the action bounds.
+struct Random(ChaCha8Rng);
+
+impl Policy for Random {
+    fn start_episode(&mut self, seed: u64) {
+        self.0 = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    fn act(&mut self, env: &mut dyn Env, _obs: &Observation) -> anyhow::Result<Vec<f32>> {
+        random_action(env.spec(), &mut self.0)
+    }
+}
+
+/// One worker's policy for `spec` (`noise`: the scripted expert's resolved σ).
+fn worker_policy(
+    spec: &PolicySpec,
+    noise: f64,
+    agents: Option<&dyn AgentPolicies>,
+) -> anyhow::Result<Box<dyn Policy>> {
+    Ok(match spec {
+        PolicySpec::Scripted { .. } => {
+            Box::new(Scripted { noise, expert: ScriptedExpert::new(noise, 0) })
+        }
+        PolicySpec::Random => Box::new(Random(ChaCha8Rng::seed_from_u64(0))),
+        PolicySpec::Checkpoint(path) => agents_for(agents)?.load(Path::new(path))?,
+    })
+}
+
+fn agents_for(agents: Option<&dyn AgentPolicies>) -> anyhow::Result<&dyn AgentPolicies> {
+    agents.context(
+        "checkpoint policies run a trained agent: use `fowm-agent collect` (fowm-data has no \
+         libtorch)",
+    )
 }
 
 /// A uniformly random action within the bounds of `spec`'s (Box) action space.
@@ -213,9 +174,19 @@ pub fn random_action(spec: &fowm_envs::EnvSpec, rng: &mut impl Rng) -> anyhow::R
         .collect())
 }
 
-/// A new dataset's manifest for `plan`, from `env`'s first observation (reset with the run seed)
-/// and its action bounds.
-fn new_manifest(env: &mut dyn Env, plan: &CollectPlan) -> anyhow::Result<Manifest> {
+/// What a new dataset records about how it was made.
+pub struct Provenance<'a> {
+    pub task: &'a str,
+    pub options: &'a EnvOptions,
+    pub policy: &'a str,
+    /// The command line.
+    pub command: &'a str,
+    pub seed: u64,
+}
+
+/// A new dataset's manifest, from `env`'s first observation (reset with the run seed) and its
+/// action bounds.
+pub fn new_manifest(env: &mut dyn Env, plan: &Provenance) -> anyhow::Result<Manifest> {
     let first = env.reset(Some(plan.seed))?.obs;
     let Space::Box(actions) = &env.spec().action_space else {
         anyhow::bail!("the action space is not a Box")
@@ -224,13 +195,13 @@ fn new_manifest(env: &mut dyn Env, plan: &CollectPlan) -> anyhow::Result<Manifes
         (0..actions.element_count()).map(|i| f(actions.bounds(i)) as f32).collect()
     };
     Ok(Manifest::new(
-        &plan.task,
-        &plan.options,
+        plan.task,
+        plan.options,
         Episode::field_specs(&first),
         bounds(|b| b.0),
         bounds(|b| b.1),
-        &plan.policy,
-        &plan.command,
+        plan.policy,
+        plan.command,
         plan.seed,
     ))
 }
@@ -246,7 +217,7 @@ fn policy_seed(seed: u64, index: usize) -> u64 {
 }
 
 /// Runs one episode from `reset(seed)` to its end.
-fn run_episode(env: &mut dyn Env, policy: &mut Policy, seed: u64) -> anyhow::Result<Episode> {
+fn run_episode(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> anyhow::Result<Episode> {
     let mut obs = env.reset(Some(seed))?.obs;
     let mut episode = Episode::start(&obs)?;
     loop {
@@ -270,10 +241,13 @@ pub struct Progress {
 
 /// Collects into `out` (a new dataset, or with `resume` the one there), reporting after every
 /// appended episode; returns the final manifest.
+///
+/// `agents` runs `checkpoint:PATH` policies; without it they are refused.
 pub fn collect(
     plan: &CollectPlan,
     out: &Path,
     resume: bool,
+    agents: Option<&dyn AgentPolicies>,
     mut report: impl FnMut(&Progress),
 ) -> anyhow::Result<Manifest> {
     let policy: PolicySpec = plan.policy.parse()?;
@@ -288,22 +262,26 @@ pub fn collect(
         }
         _ => 0.0,
     };
-    if policy == PolicySpec::TdmpcScratch {
-        return collect_tdmpc_scratch(plan, out, resume, report);
-    }
     if let PolicySpec::Checkpoint(path) = &policy {
-        same_observations(Path::new(path), plan)?;
+        agents_for(agents)?.check(Path::new(path), plan)?;
     }
-    let client = connect(&plan.source)?;
+    let maker = EnvMaker::connect(&plan.source)?;
     let mut envs = (0..plan.envs)
-        .map(|_| make_env(&plan.task, &plan.options, &plan.source, client.as_ref()))
+        .map(|_| maker.make(&plan.task, &plan.options))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let mut writer = if resume {
         let writer = DatasetWriter::resume(out)?;
         same_collection(writer.manifest(), plan)?;
         writer
     } else {
-        DatasetWriter::create(out, new_manifest(envs[0].as_mut(), plan)?)?
+        let provenance = Provenance {
+            task: &plan.task,
+            options: &plan.options,
+            policy: &plan.policy,
+            command: &plan.command,
+            seed: plan.seed,
+        };
+        DatasetWriter::create(out, new_manifest(envs[0].as_mut(), &provenance)?)?
     };
     let done = |m: &Manifest| match plan.target {
         Target::Episodes(n) => m.episodes >= n,
@@ -322,7 +300,7 @@ pub fn collect(
         for env in &mut envs {
             let (send, next, stop, policy) = (send.clone(), &next, &stop, &policy);
             scope.spawn(move || {
-                let mut worker_policy = match Policy::new(policy, noise) {
+                let mut worker_policy = match worker_policy(policy, noise, agents) {
                     Ok(p) => p,
                     Err(e) => {
                         let _ = send.send((next.load(Ordering::Relaxed), Err(e)));
@@ -337,7 +315,7 @@ pub fn collect(
                     worker_policy.start_episode(policy_seed(plan.seed, index));
                     let episode = run_episode(
                         env.as_mut(),
-                        &mut worker_policy,
+                        worker_policy.as_mut(),
                         episode_seed(plan.seed, index),
                     )
                     .with_context(|| {
@@ -383,78 +361,11 @@ pub fn collect(
     Ok(writer.manifest().clone())
 }
 
-/// A checkpoint's agent must observe what the collection records.
-fn same_observations(checkpoint: &Path, plan: &CollectPlan) -> anyhow::Result<()> {
-    let (info, config, _) = crate::trainer::load_agent(checkpoint, tch::Device::Cpu)?;
-    let mode = format::obs_mode_name(plan.options.obs);
-    anyhow::ensure!(
-        info.obs_mode == mode && config.action_repeat == plan.options.action_repeat,
-        "the agent in {} observes {} at action repeat {}; this collection asks for {mode} at {} (pass --obs and --action-repeat to match)",
-        checkpoint.display(),
-        info.obs_mode,
-        config.action_repeat,
-        plan.options.action_repeat
-    );
-    Ok(())
-}
-
-/// The paper's recipe: trains TD-MPC from scratch on the task (the run in `out/tdmpc`) and keeps
-/// its first episodes, as its replay buffer received them, until the target is met.
-fn collect_tdmpc_scratch(
-    plan: &CollectPlan,
-    out: &Path,
-    resume: bool,
-    mut report: impl FnMut(&Progress),
-) -> anyhow::Result<Manifest> {
-    anyhow::ensure!(!resume, "--resume is not supported for tdmpc-scratch (it retrains the agent); collect into a new --out");
-    anyhow::ensure!(plan.envs == 1, "tdmpc-scratch trains one agent on one env: pass --envs 1");
-    let mut config = Config::resolve(&plan.task, None, &plan.sets)?;
-    config.action_repeat = plan.options.action_repeat;
-    config.img_size = plan.options.image_size;
-    // An in-process env of the task gives the episode length and the manifest's fields.
-    let mut probe = make_env(&plan.task, &plan.options, &EnvSource::InProcess, None)?;
-    let episode_steps = probe.spec().max_episode_steps as usize;
-    config.train_steps = match plan.target {
-        Target::Episodes(n) => n * episode_steps,
-        Target::Steps(n) => n.div_ceil(episode_steps) * episode_steps,
-    };
-    let mut writer = DatasetWriter::create(out, new_manifest(probe.as_mut(), plan)?)?;
-    drop(probe);
-    let options = crate::trainer::TrainOptions {
-        task: plan.task.clone(),
-        method: crate::learner::Method::Tdmpc,
-        dataset: None,
-        out: out.join("tdmpc"),
-        config,
-        seed: plan.seed,
-        device: tch::Device::Cpu,
-        source: plan.source.clone(),
-        obs: plan.options.obs,
-        resume: false,
-        progress: false,
-    };
-    let started = Instant::now();
-    crate::trainer::train_with(&options, &mut |episode| {
-        if episode.is_finished() {
-            writer.append(episode.clone())?;
-            let m = writer.manifest();
-            report(&Progress {
-                episodes: m.episodes,
-                steps: m.steps,
-                successes: m.successes,
-                elapsed_seconds: started.elapsed().as_secs_f64(),
-            });
-        }
-        Ok(())
-    })?;
-    Ok(writer.manifest().clone())
-}
-
 /// A resumed collection must continue the same recipe: task, observations and policy.
 fn same_collection(manifest: &Manifest, plan: &CollectPlan) -> anyhow::Result<()> {
     let requested = [
         ("task", plan.task.clone(), manifest.task.clone()),
-        ("--obs", format::obs_mode_name(plan.options.obs).to_owned(), manifest.obs_mode.clone()),
+        ("--obs", plan.options.obs.name().to_owned(), manifest.obs_mode.name().to_owned()),
         ("--image-size", plan.options.image_size.to_string(), manifest.image_size.to_string()),
         (
             "--action-repeat",

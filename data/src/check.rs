@@ -1,7 +1,7 @@
 //! Validation of a dataset: every problem, with the file and the index where it is.
 
-use super::format::{self, ChunkEntry, Manifest};
-use super::reader::{f32s, Chunk};
+use crate::chunk::{f32s, Chunk};
+use crate::format::{self, ChunkEntry, Manifest};
 use safetensors::Dtype;
 use std::fmt;
 use std::path::Path;
@@ -105,7 +105,7 @@ pub(super) fn layout(manifest: &Manifest, entry: &ChunkEntry, chunk: &Chunk) -> 
     for (key, spec) in &manifest.observations {
         let mut shape = vec![steps + episodes];
         shape.extend(&spec.shape);
-        expect(&format::obs_tensor(key), super::writer::dtype_of(spec.dtype), shape);
+        expect(&format::obs_tensor(key), format::dtype_of(spec.dtype), shape);
     }
     expect(format::ACTION, Dtype::F32, vec![steps, manifest.action_dim()]);
     expect(format::REWARD, Dtype::F32, vec![steps]);

@@ -1,0 +1,86 @@
+//! How a trained agent acts on one observation: planning with its model (FOWM, TD-MPC) or with
+//! its policy (IQL).
+
+use crate::config::Config;
+use crate::learner::{Learner, Method};
+use crate::model::{ObsBatch, Told};
+use crate::planner::Planner;
+use anyhow::Context;
+use fowm_envs::Observation;
+use rand::Rng;
+use tch::{Device, Tensor};
+
+/// Observations of one env step as a batch of one.
+pub fn obs_batch(obs: &Observation, device: Device) -> anyhow::Result<ObsBatch> {
+    let state = obs
+        .get("state")
+        .map(|a| Tensor::from_slice(&a.to_f32_vec()).unsqueeze(0).to_device(device));
+    let rgb = match obs.get("rgb") {
+        Some(a) => {
+            let shape: Vec<i64> =
+                std::iter::once(1).chain(a.shape().iter().map(|&s| s as i64)).collect();
+            Some(
+                Tensor::from_slice(a.as_u8().context("rgb observations must be uint8")?)
+                    .reshape(shape)
+                    .to_device(device),
+            )
+        }
+        None => None,
+    };
+    Ok(ObsBatch { state, rgb })
+}
+
+/// How an agent acts: planning (with the method's λ) or its policy (IQL). With `planner_bf16`
+/// it plans with a bfloat16 copy of the model, refreshed whenever the model has been updated.
+pub struct Actor {
+    pub planner: Option<Planner>,
+    pub min_std: f64,
+    bf16: bool,
+    /// The bfloat16 copy and the update count it was taken at.
+    planning_copy: Option<(Told, usize)>,
+}
+
+impl Actor {
+    pub fn new(method: Method, config: &Config) -> Self {
+        Self {
+            planner: method.plans().then(|| Planner::new(config, method.uncertainty_cost(config))),
+            min_std: config.min_std,
+            bf16: config.planner_bf16,
+            planning_copy: None,
+        }
+    }
+
+    pub fn reset(&mut self) {
+        if let Some(p) = &mut self.planner {
+            p.reset();
+        }
+    }
+
+    pub fn act(
+        &mut self,
+        learner: &Learner,
+        obs: &Observation,
+        explore: bool,
+        rng: &mut impl Rng,
+    ) -> anyhow::Result<Vec<f32>> {
+        let batch = obs_batch(obs, learner.model.vs.device())?;
+        if self.bf16 && self.planner.is_some() {
+            match &mut self.planning_copy {
+                Some((copy, at)) if *at == learner.updates => {}
+                Some((copy, at)) => {
+                    learner.model.copy_weights_into(copy);
+                    *at = learner.updates;
+                }
+                None => {
+                    self.planning_copy =
+                        Some((learner.model.copy_in(tch::Kind::BFloat16)?, learner.updates))
+                }
+            }
+        }
+        Ok(match (&mut self.planner, &self.planning_copy) {
+            (Some(planner), Some((copy, _))) => planner.plan(copy, &batch, explore, rng),
+            (Some(planner), None) => planner.plan(&learner.model, &batch, explore, rng),
+            (None, _) => learner.policy_action(&batch, if explore { self.min_std } else { 0.0 }),
+        })
+    }
+}

@@ -1,0 +1,86 @@
+//! RUN/checkpoint.safetensors: model, target, both optimisers and the loop's counters, written
+//! atomically (temporary file, fsync, rename, folder fsync); and loading a trained agent from it.
+
+use crate::config::Config;
+use crate::learner::Learner;
+use crate::run::{read_run, RunInfo};
+use anyhow::Context;
+use std::collections::HashMap;
+use std::path::Path;
+use tch::{Device, Tensor};
+
+/// Progress counters of the training loop, saved with the weights.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Counters {
+    pub offline_updates: usize,
+    pub online_steps: usize,
+    pub episodes: usize,
+}
+
+/// The checkpoint's file name in a run folder.
+pub const CHECKPOINT: &str = "checkpoint.safetensors";
+
+/// Writes `dir`'s checkpoint.
+pub fn save(dir: &Path, learner: &Learner, counters: Counters) -> anyhow::Result<()> {
+    let mut named: Vec<(String, Tensor)> = Vec::new();
+    for (prefix, model) in [("model", &learner.model), ("target", &learner.target)] {
+        named.extend(model.vs.variables().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
+    }
+    named.extend(learner.model_optim.state("optim.model"));
+    named.extend(learner.pi_optim.state("optim.pi"));
+    let values =
+        [counters.offline_updates, counters.online_steps, counters.episodes, learner.updates]
+            .map(|v| v as i64);
+    named.push(("counters".into(), Tensor::from_slice(&values)));
+    let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    fowm_data::write_atomically_with(&dir.join(CHECKPOINT), |temporary| {
+        Tensor::write_safetensors(&refs, temporary).context("cannot write the checkpoint")
+    })
+}
+
+/// Loads a checkpoint into `learner`; returns its counters.
+pub fn load(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
+    let saved: HashMap<String, Tensor> = Tensor::read_safetensors(path)
+        .with_context(|| format!("cannot read checkpoint {}", path.display()))?
+        .into_iter()
+        .collect();
+    for (prefix, model) in [("model", &mut learner.model), ("target", &mut learner.target)] {
+        tch::no_grad(|| -> anyhow::Result<()> {
+            for (name, mut t) in model.vs.variables() {
+                let key = format!("{prefix}.{name}");
+                let value = saved.get(&key).with_context(|| {
+                    format!("{}: lacks {key} (another model shape?)", path.display())
+                })?;
+                anyhow::ensure!(
+                    value.size() == t.size(),
+                    "{}: {key} has shape {:?}, the model {:?}",
+                    path.display(),
+                    value.size(),
+                    t.size()
+                );
+                t.copy_(value);
+            }
+            Ok(())
+        })?;
+    }
+    learner.model_optim.load_state("optim.model", &saved)?;
+    learner.pi_optim.load_state("optim.pi", &saved)?;
+    let counters = saved.get("counters").context("the checkpoint lacks counters")?;
+    let c: Vec<i64> = Vec::<i64>::try_from(counters).context("counters")?;
+    anyhow::ensure!(c.len() == 4, "the checkpoint's counters are malformed");
+    learner.updates = c[3] as usize;
+    Ok(Counters {
+        offline_updates: c[0] as usize,
+        online_steps: c[1] as usize,
+        episodes: c[2] as usize,
+    })
+}
+
+/// Loads a trained agent from a checkpoint in a run folder (with its config.toml and run.toml).
+pub fn load_agent(checkpoint: &Path, device: Device) -> anyhow::Result<(RunInfo, Config, Learner)> {
+    let dir = checkpoint.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let (info, config) = read_run(dir)?;
+    let mut learner = info.learner(&config, device)?;
+    load(checkpoint, &mut learner)?;
+    Ok((info, config, learner))
+}

@@ -1,0 +1,140 @@
+//! The run's records: RUN/metrics.csv (update figures, per 100 offline updates and per online
+//! episode), RUN/eval.csv (every evaluation), and RUN/curve.png (success against steps, the
+//! offline phase shaded) drawn from them at the end.
+
+use crate::evaluate::Evaluation;
+use crate::learner::UpdateMetrics;
+use anyhow::Context;
+use fowm_data::chart::{self, LineChart, Series};
+use serde::Serialize;
+use std::fs::{File, OpenOptions};
+use std::path::{Path, PathBuf};
+
+/// The training phase a record belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Phase {
+    Offline,
+    Online,
+}
+
+/// Where in the run a record was taken.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct At {
+    /// Updates and agent steps so far (offline updates, then online agent steps).
+    pub step: usize,
+    /// Env steps so far (online agent steps × action repeat).
+    pub env_step: usize,
+    pub phase: Phase,
+}
+
+/// The run's evaluations, as in RUN/eval.csv.
+#[derive(Clone, Debug, Default)]
+pub struct Summary {
+    pub evaluations: Vec<(At, Evaluation)>,
+}
+
+/// Appends the run's CSV files (headers only when new, so a resumed run continues them).
+pub struct Logger {
+    dir: PathBuf,
+    metrics: csv::Writer<File>,
+    evals: csv::Writer<File>,
+    pub summary: Summary,
+}
+
+/// A CSV file opened for appending, with `header` written first when it is new.
+fn append_csv(path: &Path, header: &[&str]) -> anyhow::Result<csv::Writer<File>> {
+    let new = !path.exists();
+    let file = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    let mut writer = csv::WriterBuilder::new().has_headers(false).from_writer(file);
+    if new {
+        writer.write_record(header)?;
+        writer.flush()?;
+    }
+    Ok(writer)
+}
+
+/// The column names of [`At`]'s fields, which lead every row.
+const AT: [&str; 3] = ["step", "env_step", "phase"];
+
+impl Logger {
+    pub fn open(dir: &Path) -> anyhow::Result<Self> {
+        let metrics_header: Vec<&str> = AT
+            .into_iter()
+            .chain(["episode_reward", "episode_success"])
+            .chain(UpdateMetrics::NAMES.iter().copied())
+            .collect();
+        let eval_header: Vec<&str> =
+            AT.into_iter().chain(["episode_reward", "episode_success"]).collect();
+        Ok(Self {
+            dir: dir.to_owned(),
+            metrics: append_csv(&dir.join("metrics.csv"), &metrics_header)?,
+            evals: append_csv(&dir.join("eval.csv"), &eval_header)?,
+            summary: Summary::default(),
+        })
+    }
+
+    /// A metrics.csv row: the figures of updates, with the episode they came with (online).
+    pub fn update(
+        &mut self,
+        at: At,
+        episode: Option<(f64, bool)>,
+        metrics: &UpdateMetrics,
+    ) -> anyhow::Result<()> {
+        let reward = episode.map(|(reward, _)| reward);
+        let success = episode.map(|(_, success)| success as u8);
+        write_row(&mut self.metrics, (at, reward, success, metrics), "metrics.csv")
+    }
+
+    /// An eval.csv row, also kept in the summary.
+    pub fn evaluation(&mut self, at: At, e: Evaluation) -> anyhow::Result<()> {
+        write_row(&mut self.evals, (at, e.episode_reward, e.success_rate), "eval.csv")?;
+        self.summary.evaluations.push((at, e));
+        Ok(())
+    }
+
+    /// Draws RUN/curve.png from this run's evaluations; returns the summary.
+    pub fn finish(self, title: &str) -> anyhow::Result<Summary> {
+        let points = |phase: Phase| -> Vec<(f64, f64)> {
+            let evaluations = self.summary.evaluations.iter();
+            evaluations
+                .filter(|(at, _)| at.phase == phase)
+                .map(|(at, e)| (at.step as f64, 100.0 * e.success_rate))
+                .collect()
+        };
+        let (offline, mut online) = (points(Phase::Offline), points(Phase::Online));
+        let boundary = offline.last().copied();
+        if let (Some(last), false) = (boundary, online.is_empty()) {
+            online.insert(0, last);
+        }
+        let series: Vec<Series> = [("offline pretraining", offline), ("online finetuning", online)]
+            .into_iter()
+            .filter(|(_, points)| !points.is_empty())
+            .map(|(label, points)| Series { label: label.to_owned(), points })
+            .collect();
+        let chart = LineChart {
+            title,
+            x_label: "step (offline updates, then online agent steps)",
+            y_label: "evaluation success (%)",
+            series: &series,
+            y_range: Some((0.0, 100.0)),
+            phase_boundary: boundary.map(|(step, _)| (step, "online finetuning starts")),
+        };
+        chart::line_chart(&self.dir.join("curve.png"), &chart)?;
+        Ok(self.summary)
+    }
+}
+
+/// Writes one serialised row and flushes it, so a crash keeps every finished row.
+fn write_row(
+    writer: &mut csv::Writer<File>,
+    row: impl Serialize,
+    file: &str,
+) -> anyhow::Result<()> {
+    writer.serialize(row).with_context(|| format!("cannot write a {file} row"))?;
+    writer.flush().with_context(|| format!("cannot write {file}"))
+}

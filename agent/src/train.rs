@@ -1,0 +1,366 @@
+//! Training: [`train`] is the composition root (run folder, dataset, env, learner, buffers, logger)
+//! and [`Trainer`] the loop: an offline phase of updates on the dataset, then an online phase of
+//! episodes collected by acting, one update per agent step on balanced batches, with periodic
+//! evaluations and checkpoints.
+
+use crate::actor::Actor;
+use crate::checkpoint::{self, Counters};
+use crate::config::Config;
+use crate::evaluate::evaluate;
+use crate::learner::{Learner, Method, UpdateMetrics};
+use crate::logger::{At, Logger, Phase, Summary};
+use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
+use crate::run::{read_run, write_run, RunInfo};
+use anyhow::Context;
+use fowm_data::collect::{new_manifest, random_action, Provenance};
+use fowm_data::progress::{Display, Progress};
+use fowm_data::source::{EnvMaker, EnvSource};
+use fowm_data::{Dataset, DatasetWriter, Episode, Manifest};
+use fowm_envs::{Env, EnvOptions, InfoValue, ObsMode, Space};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::PathBuf;
+use tch::Device;
+
+/// `fowm-agent train`'s inputs.
+pub struct TrainOptions {
+    pub task: String,
+    pub method: Method,
+    pub dataset: Option<PathBuf>,
+    pub out: PathBuf,
+    pub config: Config,
+    pub seed: u64,
+    pub device: Device,
+    pub source: EnvSource,
+    /// Observations when there is no dataset to take them from (TD-MPC from scratch).
+    pub obs: ObsMode,
+    pub resume: bool,
+    /// Where progress goes.
+    pub progress: Display,
+    /// Also write every finished online episode into a new dataset here (the paper's
+    /// `tdmpc-scratch` data: TD-MPC trained from scratch, its episodes as it received them).
+    pub keep_episodes: Option<PathBuf>,
+}
+
+/// Trains as `options` say; returns the evaluations.
+pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
+    crate::runtime::keep_freed_memory();
+    let (info, config) = prepare_run(options)?;
+    let dataset = match (&info.dataset, info.method.uses_offline_data()) {
+        (Some(path), true) => Some(Dataset::open(path)?),
+        (None, true) => anyhow::bail!("--method {} needs --dataset", info.method),
+        (_, false) => None,
+    };
+    let maker = EnvMaker::connect(&options.source)?;
+    let mut env = maker.make(&info.task, &info.env_options(&config))?;
+    let observed = Episode::field_specs(&env.reset(Some(info.seed))?.obs);
+    anyhow::ensure!(
+        observed == info.observations,
+        "the env's observations {observed:?} differ from the run's {:?}",
+        info.observations
+    );
+    let mut learner = info.learner(&config, options.device)?;
+    let checkpoint = options.out.join(checkpoint::CHECKPOINT);
+    let counters = match options.resume && checkpoint.exists() {
+        true => checkpoint::load(&checkpoint, &mut learner)?,
+        false => Counters::default(),
+    };
+    let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
+    let (horizon, alpha) = (config.horizon, config.per_alpha);
+    let buffers = Buffers {
+        offline: match &dataset {
+            Some(d) => Some(ReplayBuffer::from_dataset(d, layout, horizon, alpha)?),
+            None => None,
+        },
+        online: ReplayBuffer::new(layout, horizon, alpha, Some(config.buffer_size)),
+    };
+    let kept = match &options.keep_episodes {
+        Some(dir) => Some(keep_episodes(dir, env.as_mut(), &info, &config, options)?),
+        None => None,
+    };
+    let trainer = Trainer {
+        rng: ChaCha8Rng::seed_from_u64(info.seed ^ 0xF0F0),
+        actor: Actor::new(info.method, &config),
+        logger: Logger::open(&options.out)?,
+        out: options.out.clone(),
+        device: options.device,
+        display: options.progress,
+        env,
+        learner,
+        buffers,
+        counters,
+        kept,
+        info,
+        config,
+    };
+    trainer.run()
+}
+
+/// The loop's state: everything [`train`] built.
+pub struct Trainer {
+    info: RunInfo,
+    config: Config,
+    env: Box<dyn Env>,
+    learner: Learner,
+    actor: Actor,
+    buffers: Buffers,
+    logger: Logger,
+    counters: Counters,
+    kept: Option<DatasetWriter>,
+    rng: ChaCha8Rng,
+    out: PathBuf,
+    device: Device,
+    display: Display,
+}
+
+impl Trainer {
+    /// Both phases, then the final checkpoint and the learning curve.
+    pub fn run(mut self) -> anyhow::Result<Summary> {
+        self.offline()?;
+        self.online()?;
+        checkpoint::save(&self.out, &self.learner, self.counters)?;
+        let _ = self.env.close();
+        self.logger.finish(&format!("{} on {}", self.info.method, self.info.task))
+    }
+
+    /// Updates on the offline data alone, evaluating before the first and every `eval_freq`.
+    fn offline(&mut self) -> anyhow::Result<()> {
+        let total = if self.buffers.offline.is_some() { self.config.offline_steps } else { 0 };
+        if total == 0 {
+            return Ok(());
+        }
+        if self.counters.offline_updates == 0 && self.counters.online_steps == 0 {
+            self.evaluate(self.at(Phase::Offline))?;
+        }
+        let mut progress = Progress::new(self.display, "offline", total as u64, "updates");
+        while self.counters.offline_updates < total {
+            let metrics = self.update(false)?;
+            self.counters.offline_updates += 1;
+            let step = self.counters.offline_updates;
+            if step.is_multiple_of(100) || step == total {
+                self.logger.update(self.at(Phase::Offline), None, &metrics)?;
+            }
+            if step.is_multiple_of(self.config.eval_freq) || step == total {
+                let success = self.evaluate(self.at(Phase::Offline))?;
+                progress.note(format!("success {:.0} %", 100.0 * success));
+            } else if self.config.save_freq > 0 && step.is_multiple_of(self.config.save_freq) {
+                checkpoint::save(&self.out, &self.learner, self.counters)?;
+            }
+            progress.set(step as u64);
+        }
+        progress.finish();
+        Ok(())
+    }
+
+    /// Episodes collected by acting (random actions for the first `seed_steps`), one update per
+    /// agent step, evaluating every `eval_freq` agent steps and at the end.
+    fn online(&mut self) -> anyhow::Result<()> {
+        let total = self.config.train_steps;
+        let mut progress = Progress::new(self.display, "online", total as u64, "steps");
+        let mut next_eval =
+            (self.counters.online_steps / self.config.eval_freq + 1) * self.config.eval_freq;
+        while self.counters.online_steps < total {
+            let (episode, success, metrics) = self.episode(&mut progress)?;
+            self.counters.episodes += 1;
+            let reward = episode.episode_return();
+            self.logger.update(self.at(Phase::Online), Some((reward, success)), &metrics)?;
+            if let (Some(writer), true) = (self.kept.as_mut(), episode.is_finished()) {
+                writer.append(episode.clone())?;
+            }
+            self.buffers.online.push(StoredEpisode::from_episode(&episode))?;
+            let steps = self.counters.online_steps;
+            if steps >= next_eval || steps >= total {
+                next_eval += self.config.eval_freq;
+                let success = self.evaluate(self.at(Phase::Online))?;
+                progress.note(format!("success {:.0} %", 100.0 * success));
+            } else if self.config.save_freq > 0
+                && steps % self.config.save_freq < self.config.action_repeat as usize
+            {
+                checkpoint::save(&self.out, &self.learner, self.counters)?;
+            }
+        }
+        progress.finish();
+        Ok(())
+    }
+
+    /// One online episode, updating after every agent step once past the seed steps; returns it,
+    /// whether it succeeded, and the mean figures of its updates.
+    fn episode(
+        &mut self,
+        progress: &mut Progress,
+    ) -> anyhow::Result<(Episode, bool, UpdateMetrics)> {
+        let seed =
+            self.info.seed.wrapping_mul(1_000_003).wrapping_add(self.counters.episodes as u64);
+        let mut obs = self.env.reset(Some(seed))?.obs;
+        self.actor.reset();
+        let mut episode = Episode::start(&obs)?;
+        let (mut sum, mut updates) = (UpdateMetrics::default(), 0);
+        loop {
+            let action = if self.counters.online_steps < self.config.seed_steps {
+                random_action(self.env.spec(), &mut self.rng)?
+            } else {
+                self.actor.act(&self.learner, &obs, true, &mut self.rng)?
+            };
+            let step = self.env.step(&action)?;
+            episode.push(&action, &step)?;
+            self.counters.online_steps += 1;
+            if self.counters.online_steps >= self.config.seed_steps && self.buffers.has_data() {
+                sum.add(&self.update(true)?);
+                updates += 1;
+            }
+            progress.set(self.counters.online_steps as u64);
+            let end = step.terminated || step.truncated;
+            if end || self.counters.online_steps >= self.config.train_steps {
+                let success = matches!(step.info.get("is_success"), Some(InfoValue::Bool(true)));
+                return Ok((episode, success, sum.mean_of(updates)));
+            }
+            obs = step.obs;
+        }
+    }
+
+    /// One update on a batch (balanced with the online buffer when `online`).
+    fn update(&mut self, online: bool) -> anyhow::Result<UpdateMetrics> {
+        let c = &self.config;
+        let ratio = if online { c.offline_ratio } else { 1.0 };
+        let batch = self.buffers.sample(
+            c.batch_size,
+            ratio,
+            online,
+            c.per_beta,
+            self.device,
+            &mut self.rng,
+        )?;
+        let (metrics, priorities) = self.learner.update(&batch);
+        self.buffers.update_priorities(&batch, &priorities);
+        Ok(metrics)
+    }
+
+    /// Evaluates, logs it and saves a checkpoint; returns the success rate.
+    fn evaluate(&mut self, at: At) -> anyhow::Result<f64> {
+        let episodes = self.config.eval_episodes;
+        let e = evaluate(
+            self.env.as_mut(),
+            &self.learner,
+            &mut self.actor,
+            episodes,
+            self.display,
+            &mut self.rng,
+        )?;
+        self.logger.evaluation(at, e)?;
+        checkpoint::save(&self.out, &self.learner, self.counters)?;
+        Ok(e.success_rate)
+    }
+
+    fn at(&self, phase: Phase) -> At {
+        let c = &self.counters;
+        At {
+            step: c.offline_updates + c.online_steps,
+            env_step: c.online_steps * self.config.action_repeat as usize,
+            phase,
+        }
+    }
+}
+
+/// The run's description and config: a new run's (written to its folder), or with `resume` the
+/// run's own, which must be of the same method and task.
+fn prepare_run(options: &TrainOptions) -> anyhow::Result<(RunInfo, Config)> {
+    let out = &options.out;
+    let (info, config) = if options.resume {
+        read_run(out).context("cannot resume")?
+    } else {
+        anyhow::ensure!(
+            !out.join("run.toml").exists(),
+            "{} already holds a run: pass --resume to continue it, or choose another --out",
+            out.display()
+        );
+        (new_run_info(options)?, options.config.clone())
+    };
+    anyhow::ensure!(
+        info.method == options.method && info.task == options.task,
+        "cannot resume: the run in {} is {} on {}",
+        out.display(),
+        info.method,
+        info.task
+    );
+    write_run(out, &info, &config)?;
+    Ok((info, config))
+}
+
+/// A new run's description: observations from the dataset (or `options.obs` without one).
+fn new_run_info(options: &TrainOptions) -> anyhow::Result<RunInfo> {
+    let config = &options.config;
+    let manifest = match (&options.dataset, options.method.uses_offline_data()) {
+        (Some(path), true) => Some(Manifest::read(path)?),
+        (None, true) => anyhow::bail!("--method {} needs --dataset", options.method),
+        _ => None,
+    };
+    let (obs_mode, observations, action_dim) = match &manifest {
+        Some(m) => {
+            same_env_options(m, config)?;
+            (m.obs_mode, m.observations.clone(), m.action_dim() as i64)
+        }
+        None => {
+            let options_here =
+                EnvOptions { obs: options.obs, image_size: config.img_size, ..Default::default() };
+            let mut env = fowm_envs::make_with(&options.task, &options_here)?;
+            let obs = env.reset(Some(0))?.obs;
+            let Space::Box(space) = &env.spec().action_space else {
+                anyhow::bail!("the action space is not a Box")
+            };
+            (options.obs, Episode::field_specs(&obs), space.element_count() as i64)
+        }
+    };
+    Ok(RunInfo {
+        task: options.task.clone(),
+        method: options.method,
+        dataset: options.dataset.clone().filter(|_| options.method.uses_offline_data()),
+        seed: options.seed,
+        obs_mode,
+        observations,
+        action_dim,
+    })
+}
+
+/// The dataset must have been recorded as the config acts: action repeat and image size.
+fn same_env_options(m: &Manifest, config: &Config) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        m.action_repeat == config.action_repeat,
+        "the dataset was collected with action repeat {}, the config has action_repeat = {} \
+         (pass --set action_repeat={})",
+        m.action_repeat,
+        config.action_repeat,
+        m.action_repeat
+    );
+    anyhow::ensure!(
+        !m.observations.contains_key("rgb") || m.image_size == config.img_size,
+        "the dataset's images are {} px, the config has img_size = {}",
+        m.image_size,
+        config.img_size
+    );
+    Ok(())
+}
+
+/// A new dataset in `dir` for the run's online episodes (`--keep-episodes`).
+fn keep_episodes(
+    dir: &std::path::Path,
+    env: &mut dyn Env,
+    info: &RunInfo,
+    config: &Config,
+    options: &TrainOptions,
+) -> anyhow::Result<DatasetWriter> {
+    anyhow::ensure!(
+        !options.resume,
+        "--keep-episodes starts a new dataset: it cannot be combined with --resume"
+    );
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let policy = format!("train:{}", info.method);
+    let provenance = Provenance {
+        task: &info.task,
+        options: &info.env_options(config),
+        policy: &policy,
+        command: &command,
+        seed: info.seed,
+    };
+    DatasetWriter::create(dir, new_manifest(env, &provenance)?)
+        .with_context(|| format!("--keep-episodes {}", dir.display()))
+}

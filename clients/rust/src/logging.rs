@@ -1,0 +1,47 @@
+//! Logging setup shared by the fowm binaries (`fowm-server`, `fowm-agent`): one `tracing` subscriber
+//! that writes to stderr, filtered by `FOWM_LOG`, as text or as one JSON object per line.
+
+/// The environment variable that holds the log filter (`tracing_subscriber::EnvFilter` syntax).
+pub const LOG_ENV: &str = "FOWM_LOG";
+
+/// The filter used when [`LOG_ENV`] is unset or does not parse.
+pub const DEFAULT_FILTER: &str = "info,zenoh=warn";
+
+/// How log lines are written (the `--log-format` flag of the fowm binaries).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    // No doc comments on the variants: clap would print them in `--help`.
+    #[default]
+    Text,
+    Json,
+}
+
+/// Installs the global `tracing` subscriber: stderr, filter from [`LOG_ENV`] (default
+/// [`DEFAULT_FILTER`]), text or JSON with the event's fields flattened into the object.
+///
+/// # Panics
+///
+/// If a global subscriber is already set; call it once, first thing in `main`.
+pub fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env(LOG_ENV)
+        .unwrap_or_else(|_| DEFAULT_FILTER.into());
+    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => logs.init(),
+        LogFormat::Json => logs.json().flatten_event(true).init(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::ValueEnum;
+
+    #[test]
+    fn formats_have_their_command_line_names() {
+        assert_eq!(LogFormat::from_str("text", false), Ok(LogFormat::Text));
+        assert_eq!(LogFormat::from_str("json", false), Ok(LogFormat::Json));
+        assert!(LogFormat::from_str("yaml", false).is_err());
+        assert_eq!(LogFormat::default(), LogFormat::Text);
+    }
+}

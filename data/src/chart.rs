@@ -1,0 +1,485 @@
+//! Charts as PNG or SVG, drawn with plotters in the embedded DejaVu Sans font: line charts
+//! (learning curves) and histograms (return distributions). Each chart is drawn once, generic over
+//! the plotters backend, and written crash-safely.
+
+use crate::write_atomically;
+use anyhow::Context;
+use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::{register_font, FontStyle};
+use std::path::Path;
+use std::sync::OnceLock;
+
+/// Image size in pixels (the SVG's too).
+const SIZE: (u32, u32) = (800, 500);
+/// The font family every text uses: DejaVu Sans, registered under this name.
+const FONT: &str = "sans-serif";
+const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+const INK: RGBColor = RGBColor(40, 40, 40);
+/// Series colours, in order (Tableau 10).
+const PALETTE: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// One named line of a line chart.
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// A line chart: learning curves.
+pub struct LineChart<'a> {
+    pub title: &'a str,
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    pub series: &'a [Series],
+    /// Fixed y range (e.g. 0..=100 for success %; points beyond it are drawn at its edge), else
+    /// fitted to the data.
+    pub y_range: Option<(f64, f64)>,
+    /// A vertical line with a label, e.g. where offline pretraining ends and online finetuning
+    /// begins; the region left of it is lightly shaded.
+    pub phase_boundary: Option<(f64, &'a str)>,
+}
+
+/// Writes `chart` to `path` (`.png` or `.svg`), skipping non-finite points.
+pub fn line_chart(path: &Path, chart: &LineChart) -> anyhow::Result<()> {
+    save(path, chart)
+}
+
+/// A histogram from bin edges (len = counts.len() + 1) and counts.
+pub fn histogram(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    edges: &[f64],
+    counts: &[usize],
+) -> anyhow::Result<()> {
+    save(path, &Histogram { title, x_label, edges, counts })
+}
+
+/// The arguments of [`histogram`].
+struct Histogram<'a> {
+    title: &'a str,
+    x_label: &'a str,
+    edges: &'a [f64],
+    counts: &'a [usize],
+}
+
+/// A chart drawn on any plotters backend.
+trait Draw {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static;
+}
+
+/// Draws `chart` and writes it atomically in the format named by `path`'s extension.
+fn save(path: &Path, chart: &impl Draw) -> anyhow::Result<()> {
+    let write = || {
+        let extension = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
+        match extension.as_deref() {
+            Some("png") => {
+                let mut rgb = vec![0u8; 3 * SIZE.0 as usize * SIZE.1 as usize];
+                draw_on(BitMapBackend::with_buffer(&mut rgb, SIZE), chart)?;
+                write_atomically(path, &encode_png(&rgb, SIZE)?)
+            }
+            Some("svg") => {
+                let mut svg = String::new();
+                draw_on(SVGBackend::with_string(&mut svg, SIZE), chart)?;
+                write_atomically(path, svg.as_bytes())
+            }
+            other => anyhow::bail!(
+                "unsupported chart format {}: use .png or .svg",
+                other.map_or("(no extension)".into(), |e| format!("`.{e}`"))
+            ),
+        }
+    };
+    write().with_context(|| format!("cannot write the chart {}", path.display()))
+}
+
+/// `rgb` (8-bit RGB rows) as PNG bytes.
+fn encode_png(rgb: &[u8], (width, height): (u32, u32)) -> anyhow::Result<Vec<u8>> {
+    let mut bytes = Vec::new();
+    let mut encoder = png::Encoder::new(&mut bytes, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().context("cannot encode the PNG")?;
+    writer.write_image_data(rgb).context("cannot encode the PNG")?;
+    writer.finish().context("cannot encode the PNG")?;
+    Ok(bytes)
+}
+
+/// Draws `chart` on a white `backend` and presents it.
+fn draw_on<DB: DrawingBackend>(backend: DB, chart: &impl Draw) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    register_font_once()?;
+    let root = backend.into_drawing_area();
+    root.fill(&WHITE)?;
+    chart.draw(&root)?;
+    root.present()?;
+    Ok(())
+}
+
+/// Registers the embedded DejaVu Sans as [`FONT`], once per process.
+fn register_font_once() -> anyhow::Result<()> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let registered =
+        REGISTERED.get_or_init(|| register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok());
+    anyhow::ensure!(*registered, "the embedded font DejaVuSans.ttf is invalid");
+    Ok(())
+}
+
+impl Draw for LineChart<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let lines: Vec<Vec<(f64, f64)>> = self
+            .series
+            .iter()
+            .map(|s| s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()))
+            .map(Iterator::collect)
+            .collect();
+        let boundary = self.phase_boundary.filter(|(x, _)| x.is_finite());
+        let xs = lines.iter().flatten().map(|p| p.0).chain(boundary.map(|b| b.0));
+        let x = fit(xs, 0.03);
+        // Points stay within a fixed y range; a little room around it keeps markers off the axes.
+        let fixed = self.y_range.filter(|&(lo, hi)| lo.is_finite() && hi.is_finite() && lo < hi);
+        let (clip, y) = match fixed {
+            Some(range) => (range, widen(range, 0.02)),
+            None => {
+                let y = fit(lines.iter().flatten().map(|p| p.1), 0.05);
+                (y, y)
+            }
+        };
+        let mut chart = axes(root, self.title, self.x_label, self.y_label, x, y)?;
+
+        if let Some((at, label)) = boundary {
+            let shaded = [(x.0, y.0), (at, y.1)];
+            chart.draw_series([Rectangle::new(shaded, BLACK.mix(0.06).filled())])?;
+            chart.draw_series(LineSeries::new([(at, y.0), (at, y.1)], INK.stroke_width(1)))?;
+            // The label sits right of the line, or left of it near the right edge.
+            let near_right = at > x.0 + 0.7 * (x.1 - x.0);
+            let (side, dx) = if near_right { (HPos::Right, -6) } else { (HPos::Left, 6) };
+            let style = (FONT, 14).into_font().color(&INK).pos(Pos::new(side, VPos::Top));
+            chart.draw_series([
+                EmptyElement::at((at, y.1)) + Text::new(label.to_string(), (dx, 6), style)
+            ])?;
+        }
+
+        for (i, (series, points)) in self.series.iter().zip(&lines).enumerate() {
+            let colour = PALETTE[i % PALETTE.len()];
+            let drawn = chart.draw_series(
+                LineSeries::new(
+                    points.iter().map(|&(px, py)| (px, py.clamp(clip.0, clip.1))),
+                    colour.stroke_width(2),
+                )
+                .point_size(3),
+            )?;
+            if !series.label.is_empty() {
+                drawn.label(&series.label).legend(move |(x, y)| {
+                    EmptyElement::at((x, y))
+                        + PathElement::new([(0, 0), (20, 0)], colour.stroke_width(2))
+                        + Circle::new((10, 0), 3, colour.filled())
+                });
+            }
+        }
+        if self.series.iter().any(|s| !s.label.is_empty()) {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .margin(12)
+                .legend_area_size(28)
+                .label_font((FONT, 14).into_font().color(&INK))
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK.mix(0.3))
+                .draw()?;
+        }
+        Ok(())
+    }
+}
+
+impl Draw for Histogram<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let (edges, counts) = (self.edges, self.counts);
+        anyhow::ensure!(
+            edges.len() == counts.len() + 1 || counts.is_empty() && edges.len() <= 1,
+            "a histogram of {} bins needs {} edges, not {}",
+            counts.len(),
+            counts.len() + 1,
+            edges.len()
+        );
+        let bins: Vec<(f64, f64, usize)> = edges
+            .windows(2)
+            .zip(counts)
+            .filter(|(edge, _)| edge[0].is_finite() && edge[1].is_finite())
+            .map(|(edge, &count)| (edge[0], edge[1], count))
+            .collect();
+        let x = fit(bins.iter().flat_map(|&(lo, hi, _)| [lo, hi]), 0.02);
+        let most = bins.iter().map(|b| b.2).max().unwrap_or(0).max(1);
+        let y = (0.0, most as f64 * 1.08);
+        let mut chart = axes(root, self.title, self.x_label, "count", x, y)?;
+        let fill = PALETTE[0].mix(0.8).filled();
+        let outline = PALETTE[0].stroke_width(1);
+        let bars = bins.iter().filter(|b| b.2 > 0);
+        chart.draw_series(
+            bars.clone().map(|&(lo, hi, n)| Rectangle::new([(lo, 0.0), (hi, n as f64)], fill)),
+        )?;
+        chart.draw_series(
+            bars.map(|&(lo, hi, n)| Rectangle::new([(lo, 0.0), (hi, n as f64)], outline)),
+        )?;
+        Ok(())
+    }
+}
+
+/// The chart's coordinates over `x` × `y`, with title, axis labels, round ticks and a light grid.
+fn axes<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    x: (f64, f64),
+    y: (f64, f64),
+) -> anyhow::Result<ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>>
+where
+    DB::ErrorType: 'static,
+{
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, (FONT, 22).into_font().color(&INK))
+        .margin(16)
+        .x_label_area_size(52)
+        .y_label_area_size(72)
+        .build_cartesian_2d(x.0..x.1, y.0..y.1)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .axis_desc_style((FONT, 16).into_font().color(&INK))
+        .label_style((FONT, 14).into_font().color(&INK))
+        .axis_style(INK.mix(0.8))
+        .bold_line_style(BLACK.mix(0.08))
+        .light_line_style(TRANSPARENT)
+        .x_labels(8)
+        .y_labels(6)
+        .x_label_formatter(&|v| tick(*v))
+        .y_label_formatter(&|v| tick(*v))
+        .draw()?;
+    Ok(chart)
+}
+
+/// The range of `values` widened by `pad` of its span on each side; a sensible range when there
+/// are no values or all are equal.
+fn fit(values: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
+    let (lo, hi) =
+        values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if lo > hi {
+        return (0.0, 1.0);
+    }
+    if lo == hi {
+        let half = if lo == 0.0 { 1.0 } else { lo.abs() * 0.1 };
+        return (lo - half, hi + half);
+    }
+    widen((lo, hi), pad)
+}
+
+/// `range` widened by `pad` of its span on each side.
+fn widen((lo, hi): (f64, f64), pad: f64) -> (f64, f64) {
+    let pad = (hi - lo) * pad;
+    (lo - pad, hi + pad)
+}
+
+/// A tick label: at most four decimals, large values with a k/M/G suffix (`12.5k`), tiny ones in
+/// scientific notation.
+fn tick(value: f64) -> String {
+    let (scaled, decimals, suffix) = match value.abs() {
+        v if v >= 1e9 => (value / 1e9, 2, "G"),
+        v if v >= 1e6 => (value / 1e6, 2, "M"),
+        v if v >= 1e4 => (value / 1e3, 2, "k"),
+        v if v > 0.0 && v < 1e-3 => return format!("{value:.1e}"),
+        _ => (value, 4, ""),
+    };
+    let text = format!("{scaled:.decimals$}");
+    let text = text.trim_end_matches('0').trim_end_matches('.');
+    format!("{}{suffix}", if text == "-0" { "0" } else { text })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::fs;
+
+    fn curves() -> Vec<Series> {
+        let curve = |label: &str, scale: f64| Series {
+            label: label.into(),
+            points: (0..=10).map(|i| (i as f64 * 10_000.0, scale * (i * i) as f64)).collect(),
+        };
+        vec![curve("TD-MPC", 1.0), curve("TD-MPC + data", 0.9)]
+    }
+
+    fn learning_curve(series: &[Series]) -> LineChart<'_> {
+        LineChart {
+            title: "reach success",
+            x_label: "update step",
+            y_label: "success %",
+            series,
+            y_range: Some((0.0, 100.0)),
+            phase_boundary: Some((40_000.0, "online finetuning")),
+        }
+    }
+
+    /// Checks that `path` decodes as an 800×500 PNG with axes and text drawn on it.
+    fn assert_png(path: &Path) {
+        let bytes = fs::read(path).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{} is a PNG", path.display());
+        assert_eq!(&bytes[12..16], b"IHDR");
+        let width = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
+        let height = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
+        assert_eq!((width, height), SIZE);
+        let mut reader = png::Decoder::new(std::io::Cursor::new(&bytes)).read_info().unwrap();
+        let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
+        reader.next_frame(&mut rgb).unwrap();
+        let inked = rgb.chunks_exact(3).filter(|p| p != &[255, 255, 255]).count();
+        assert!(inked > 2_000, "{} has only {inked} non-white pixels", path.display());
+    }
+
+    /// The texts of an SVG's `<text>` elements.
+    fn svg_texts(path: &Path) -> Vec<String> {
+        let svg = fs::read_to_string(path).unwrap();
+        let text = |t: &str| t[t.find('>').unwrap() + 1..t.find("</text>").unwrap()].trim().into();
+        svg.split("<text").skip(1).map(text).collect()
+    }
+
+    /// Writes a chart as PNG and as SVG with `write`, checks both and returns the SVG's texts.
+    fn write_both(write: impl Fn(&Path) -> anyhow::Result<()>) -> Vec<String> {
+        let dir = tempfile::tempdir().unwrap();
+        let (png, svg) = (dir.path().join("chart.png"), dir.path().join("chart.svg"));
+        write(&png).unwrap();
+        write(&svg).unwrap();
+        assert_png(&png);
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 2, "no temporary is left");
+        svg_texts(&svg)
+    }
+
+    #[test]
+    fn line_chart_has_title_legend_and_phase_label() {
+        let series = curves();
+        let texts = write_both(|path| line_chart(path, &learning_curve(&series)));
+        for text in ["reach success", "update step", "success %", "TD-MPC", "TD-MPC + data"] {
+            assert!(texts.iter().any(|t| t == text), "no text {text:?} in {texts:?}");
+        }
+        assert!(texts.iter().any(|t| t == "online finetuning"), "{texts:?}");
+        assert!(texts.iter().any(|t| t == "40k"), "round ticks with a suffix: {texts:?}");
+    }
+
+    #[test]
+    fn histogram_has_title_and_axis_labels() {
+        let edges: Vec<f64> = (0..=10).map(|i| -50.0 + 15.0 * i as f64).collect();
+        let counts = [1, 3, 7, 12, 20, 18, 11, 6, 2, 1];
+        let texts = write_both(|path| histogram(path, "reach returns", "return", &edges, &counts));
+        for text in ["reach returns", "return", "count"] {
+            assert!(texts.iter().any(|t| t == text), "no text {text:?} in {texts:?}");
+        }
+    }
+
+    #[test]
+    fn ticks_are_short() {
+        let cases = [(0.0, "0"), (-0.0, "0"), (0.25, "0.25"), (0.1 + 0.2, "0.3"), (-2.0, "-2")];
+        let more = [(2500.0, "2500"), (12_500.0, "12.5k"), (3e6, "3M"), (2e-5, "2.0e-5")];
+        for (value, text) in cases.into_iter().chain(more) {
+            assert_eq!(tick(value), text);
+        }
+    }
+
+    #[test]
+    fn overwrites_an_existing_chart() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("curve.png");
+        fs::write(&path, b"old").unwrap();
+        line_chart(&path, &learning_curve(&curves())).unwrap();
+        assert_png(&path);
+    }
+
+    #[test]
+    fn other_extensions_are_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, named) in [("chart.jpg", "`.jpg`"), ("chart", "no extension")] {
+            let path = dir.path().join(name);
+            let error = histogram(&path, "t", "x", &[0.0, 1.0], &[1]).unwrap_err();
+            let message = format!("{error:#}");
+            for part in [named, ".png", ".svg", &path.display().to_string()] {
+                assert!(message.contains(part), "{part:?} not in {message:?}");
+            }
+        }
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 0, "nothing is written");
+    }
+
+    #[test]
+    fn degenerate_line_charts_are_drawn() {
+        let series =
+            |points: &[(f64, f64)]| vec![Series { label: "s".into(), points: points.into() }];
+        let nan = f64::NAN;
+        let cases = [
+            vec![],
+            series(&[]),
+            series(&[(3.0, 7.0)]),
+            series(&[(1.0, 5.0), (2.0, 5.0), (3.0, 5.0)]),
+            series(&[(0.0, 0.0), (0.0, 0.0)]),
+            series(&[(nan, 1.0), (1.0, f64::INFINITY), (2.0, nan), (f64::NEG_INFINITY, 0.0)]),
+            series(&[(nan, nan), (1.0, 2.0), (2.0, 150.0), (3.0, -20.0)]),
+            series(&[(-1e300, 1e300), (1e300, -1e300)]),
+            vec![Series { label: String::new(), points: vec![(0.0, 1.0), (1.0, 2.0)] }],
+        ];
+        for series in &cases {
+            for (y_range, phase_boundary) in [
+                (None, None),
+                (Some((0.0, 100.0)), Some((nan, "nan"))),
+                (Some((5.0, 5.0)), Some((-10.0, "far left"))),
+                (Some((nan, 1.0)), Some((1e9, "far right"))),
+            ] {
+                let chart = LineChart {
+                    title: "",
+                    x_label: "",
+                    y_label: "",
+                    series,
+                    y_range,
+                    phase_boundary,
+                };
+                write_both(|path| line_chart(path, &chart));
+            }
+        }
+    }
+
+    #[test]
+    fn degenerate_histograms_are_drawn_or_refused() {
+        let nan = f64::NAN;
+        let cases: [(&[f64], &[usize]); 6] = [
+            (&[], &[]),
+            (&[0.0], &[]),
+            (&[2.0, 2.0], &[5]),
+            (&[0.0, 1.0, 2.0], &[0, 0]),
+            (&[nan, 1.0, 2.0, f64::INFINITY], &[4, 5, 6]),
+            (&[-1e300, 1e300], &[usize::MAX]),
+        ];
+        for (edges, counts) in cases {
+            write_both(|path| histogram(path, "returns", "return", edges, counts));
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let error = histogram(&dir.path().join("h.svg"), "t", "x", &[0.0, 1.0], &[1, 2]);
+        assert!(format!("{:#}", error.unwrap_err()).contains("needs 3 edges, not 2"));
+    }
+}

@@ -1,0 +1,39 @@
+//! `fowm-data`: collect datasets with scripted or random policies and inspect them, without
+//! libtorch (`fowm-agent collect` adds trained agents as policies).
+
+use clap::{Parser, Subcommand};
+use fowm_client::logging::{init_logging, LogFormat};
+use fowm_data::cli::{self, CollectArgs, DatasetCommand};
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(name = "fowm-data", version, about = "Collect and inspect fowm offline datasets")]
+struct Cli {
+    /// Log lines as text or JSON (filter with FOWM_LOG, e.g. FOWM_LOG=debug)
+    #[arg(long, value_enum, default_value_t = LogFormat::Text, global = true)]
+    log_format: LogFormat,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Collect a dataset by running a policy in envs (in-process, or on a server with --connect).
+    Collect(CollectArgs),
+    /// Inspect datasets.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.log_format);
+    let result = match cli.command {
+        Command::Collect(args) => cli::run_collect(args, None).map(|()| ExitCode::SUCCESS),
+        Command::Dataset(command) => cli::run_dataset(command),
+    };
+    result.unwrap_or_else(|e| {
+        eprintln!("fowm-data: error: {e:#}");
+        ExitCode::FAILURE
+    })
+}
