@@ -4,7 +4,7 @@
 
 use clap::{Args, Parser, Subcommand};
 use fowm_agent::{Checkpoints, Config, DeviceChoice, Method, TrainOptions};
-use fowm_client::logging::{init_logging, LogFormat};
+use fowm_client::logging::LogArgs;
 use fowm_data::cli::{CollectArgs, DatasetCommand};
 use fowm_data::progress::Display;
 use fowm_data::source::{EnvArgs, EnvMaker};
@@ -19,9 +19,8 @@ use std::process::ExitCode;
     about = "Offline-to-online finetuning of TD-MPC world models"
 )]
 struct Cli {
-    /// Log lines as text or JSON (filter with FOWM_LOG, e.g. FOWM_LOG=debug)
-    #[arg(long, value_enum, default_value_t = LogFormat::Text, global = true)]
-    log_format: LogFormat,
+    #[command(flatten)]
+    log: LogArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -122,7 +121,7 @@ struct EvalArgs {
 fn main() -> ExitCode {
     fowm_agent::keep_freed_memory();
     let cli = Cli::parse();
-    init_logging(cli.log_format);
+    cli.log.init();
     run(cli.command).unwrap_or_else(|e| {
         eprintln!("fowm-agent: error: {e:#}");
         ExitCode::FAILURE

@@ -2,16 +2,15 @@
 //! libtorch (`fowm-agent collect` adds trained agents as policies).
 
 use clap::{Parser, Subcommand};
-use fowm_client::logging::{init_logging, LogFormat};
+use fowm_client::logging::LogArgs;
 use fowm_data::cli::{self, CollectArgs, DatasetCommand};
 use std::process::ExitCode;
 
 #[derive(Debug, Parser)]
 #[command(name = "fowm-data", version, about = "Collect and inspect fowm offline datasets")]
 struct Cli {
-    /// Log lines as text or JSON (filter with FOWM_LOG, e.g. FOWM_LOG=debug)
-    #[arg(long, value_enum, default_value_t = LogFormat::Text, global = true)]
-    log_format: LogFormat,
+    #[command(flatten)]
+    log: LogArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -27,7 +26,7 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_logging(cli.log_format);
+    cli.log.init();
     let result = match cli.command {
         Command::Collect(args) => cli::run_collect(args, None).map(|()| ExitCode::SUCCESS),
         Command::Dataset(command) => cli::run_dataset(command),

@@ -1,10 +1,9 @@
 //! `Client`: a zenoh session in a namespace that finds servers and makes remote envs.
 
-use crate::remote_env::RemoteEnv;
 use crate::session::SessionOptions;
 use fowm_proto::{
-    decode, encode, BatchItem, BatchOutcome, BatchReply, EnvOptions, Error, ErrorCode, Keys,
-    MakeReply, MakeRequest, ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE,
+    decode, encode, BatchItem, BatchOutcome, BatchReply, Error, ErrorCode, Keys, ServerInfo,
+    ServerOp, ServerStatus, DEFAULT_NAMESPACE,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -159,32 +158,6 @@ impl Client {
             )));
         }
         Ok(reply.results.into_iter().map(fowm_proto::BatchResult::into_result).collect())
-    }
-
-    /// Makes an env instance of `task` with the default options on `server` (or on any server).
-    pub fn make(&self, server: Option<&str>, task: &str) -> Result<RemoteEnv, Error> {
-        self.make_with(server, task, &EnvOptions::default())
-    }
-
-    /// Makes an env instance of `task` with `options` on `server` (or on any server when `None`).
-    pub fn make_with(
-        &self,
-        server: Option<&str>,
-        task: &str,
-        options: &EnvOptions,
-    ) -> Result<RemoteEnv, Error> {
-        let server = match server {
-            Some(s) => s.to_owned(),
-            None => self.any_server()?,
-        };
-        let request = MakeRequest {
-            task: task.to_owned(),
-            options: options.clone(),
-            owner: Some(self.id.clone()),
-        };
-        let reply: MakeReply =
-            self.request(&self.keys.server_op(&server, ServerOp::Make), &request, "make reply")?;
-        Ok(RemoteEnv::new(self.clone(), server, reply.env_id, reply.spec))
     }
 
     /// Sends a request to `key` and ignores any reply.

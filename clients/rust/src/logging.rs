@@ -16,6 +16,21 @@ pub enum LogFormat {
     Json,
 }
 
+/// The `--log-format` flag, global to every subcommand; flatten it into a binary's command line.
+#[derive(Clone, Copy, Debug, Default, clap::Args)]
+pub struct LogArgs {
+    /// Log lines on stderr as text or as one JSON object each (levels: FOWM_LOG, e.g. debug)
+    #[arg(long, value_enum, default_value_t = LogFormat::Text, global = true)]
+    pub log_format: LogFormat,
+}
+
+impl LogArgs {
+    /// Installs the global subscriber in this format ([`init_logging`]).
+    pub fn init(self) {
+        init_logging(self.log_format)
+    }
+}
+
 /// Installs the global `tracing` subscriber: stderr, filter from [`LOG_ENV`] (default
 /// [`DEFAULT_FILTER`]), text or JSON with the event's fields flattened into the object.
 ///

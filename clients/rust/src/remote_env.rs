@@ -3,9 +3,38 @@
 use crate::client::Client;
 use fowm_envs::Env;
 use fowm_proto::{
-    Array, EnvOp, EnvSpec, Error, ErrorCode, ExpertReply, RenderReply, RenderRequest, ResetOutcome,
-    ResetRequest, StepOutcome, StepRequest,
+    Array, EnvOp, EnvOptions, EnvSpec, Error, ErrorCode, ExpertReply, MakeReply, MakeRequest,
+    RenderReply, RenderRequest, ResetOutcome, ResetRequest, ServerOp, StepOutcome, StepRequest,
 };
+
+/// Making remote envs (here rather than in `client`, which knows nothing of envs).
+impl Client {
+    /// Makes an env instance of `task` with the default options on `server` (or on any server).
+    pub fn make(&self, server: Option<&str>, task: &str) -> Result<RemoteEnv, Error> {
+        self.make_with(server, task, &EnvOptions::default())
+    }
+
+    /// Makes an env instance of `task` with `options` on `server` (or on any server when `None`).
+    pub fn make_with(
+        &self,
+        server: Option<&str>,
+        task: &str,
+        options: &EnvOptions,
+    ) -> Result<RemoteEnv, Error> {
+        let server = match server {
+            Some(s) => s.to_owned(),
+            None => self.any_server()?,
+        };
+        let request = MakeRequest {
+            task: task.to_owned(),
+            options: options.clone(),
+            owner: Some(self.id().to_owned()),
+        };
+        let reply: MakeReply =
+            self.request(&self.keys().server_op(&server, ServerOp::Make), &request, "make reply")?;
+        Ok(RemoteEnv::new(self.clone(), server, reply.env_id, reply.spec))
+    }
+}
 
 /// One env instance on a server. Dropping it closes the instance (best effort).
 pub struct RemoteEnv {
