@@ -171,13 +171,17 @@ fn bad_input_is_named() {
     let run = run.to_str().unwrap();
     let nowhere = dir.path().join("nowhere");
     let cases: &[(&[&str], &str)] = &[
-        (&["--method", "sac", "--dataset", &data], "unknown method \"sac\""),
+        (&["--method", "sac", "--dataset", &data], "invalid value 'sac' for '--method <METHOD>'"),
+        (
+            &["--method", "sac", "--dataset", &data],
+            "[possible values: fowm, tdmpc, tdmpc-offline, iql]",
+        ),
         (&["--method", "fowm"], "--method fowm needs --dataset"),
         (&["--dataset", &data, "--set", "horizn=3"], "unknown config key \"horizn\""),
         (&["--dataset", &data, "--set", "discount=2"], "discount must be in [0, 1]"),
         (&["--dataset", &data], "collected with action repeat 1, the config has action_repeat = 2"),
         (&["--dataset", &data, "--device", "cuda"], "--device cuda: no CUDA device"),
-        (&["--dataset", &data, "--device", "tpu"], "unknown device \"tpu\""),
+        (&["--dataset", &data, "--device", "tpu"], "invalid value 'tpu' for '--device <DEVICE>'"),
         (&["--dataset", nowhere.to_str().unwrap()], "manifest.json"),
     ];
     for (extra, expected) in cases {
