@@ -1,5 +1,5 @@
 # The README's two commands: `make run` (the main job) and `make test`. Each sets up what it needs.
-.PHONY: setup build lint run test test-rust test-python bench
+.PHONY: setup build lint run test test-rust test-python bench parity
 
 PY := .venv/bin/python
 
@@ -30,3 +30,8 @@ bench: build
 	cargo bench --workspace
 	target/release/fowm-agent bench
 	$(PY) scripts/bench_python.py
+
+# Regenerates tests/fixtures/parity.* from the authors' code: make parity REF=../shared/reference/fowm
+parity: setup
+	@test -n "$(REF)" || { echo "usage: make parity REF=PATH (the authors' fowm source tree)"; exit 2; }
+	$(PY) scripts/parity/make_fixture.py --reference $(REF)

@@ -4,7 +4,7 @@
 
 use crate::adam::Adam;
 use crate::config::Config;
-use crate::model::{ObsBatch, Told};
+use crate::model::{HeadPairs, ObsBatch, Told};
 use crate::replay::{random_shift, Batch};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -86,6 +86,14 @@ pub mod losses {
         discount: f64,
     ) -> Tensor {
         reward + (terminated * -1.0 + 1.0) * next_value * discount
+    }
+
+    /// The log-likelihood of `eps` = π(z) − a under a unit Gaussian, summed over the last axis
+    /// (the original's `h.gaussian_logprob(eps, 0)`): −½ Σ eps² − ½ log(2π) · dim.
+    pub fn gaussian_log_prob(eps: &Tensor) -> Tensor {
+        let dim = *eps.size().last().expect("a non-scalar") as f64;
+        eps.square().sum_dim_intlist(-1, true, Kind::Float) * -0.5
+            - 0.5 * (2.0 * std::f64::consts::PI).ln() * dim
     }
 
     /// ρ^t for t = 0..horizon.
@@ -203,19 +211,41 @@ impl Learner {
 
     /// One gradient update on `batch`; returns its figures and the new priority of each sample.
     pub fn update(&mut self, batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
+        let mut pairs = ChaCha8Rng::from_rng(&mut self.rng);
+        self.update_with(batch, &mut pairs)
+    }
+
+    /// As [`Learner::update`], drawing the heads of every min-of-two Q estimate from `pairs`.
+    /// As in the original, the target's encoders and Q ensemble move towards the model's at
+    /// updates 0, `update_freq`, 2 `update_freq`, ...
+    pub fn update_with(
+        &mut self,
+        batch: &Batch,
+        pairs: &mut impl HeadPairs,
+    ) -> (UpdateMetrics, Vec<f64>) {
         let obs = self.augmented(batch);
         let (metrics, priorities) = match self.method {
-            Method::Iql => self.update_iql(&obs, batch),
-            _ => self.update_world_model(&obs, batch),
+            Method::Iql => self.update_iql(&obs, batch, pairs),
+            _ => self.update_world_model(&obs, batch, pairs),
         };
-        self.updates += 1;
         if self.updates.is_multiple_of(self.config.update_freq) {
-            self.model.polyak_into(&mut self.target, self.config.tau);
+            self.model.ema_into(&mut self.target, self.config.tau);
         }
+        self.updates += 1;
         (metrics, priorities)
     }
 
-    fn update_world_model(&mut self, obs: &[ObsBatch], batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
+    /// The world-model update of the original `TDMPC.update` (FOWM; TD-MPC with its own target
+    /// and policy loss): the latent rollout's consistency, reward and Q losses and V's expectile
+    /// loss (V trains the model too), each step weighted by ρ^t and masked after an episode ends,
+    /// the importance-weighted mean scaled by 1/H for the gradient; then π on the detached
+    /// rollout.
+    fn update_world_model(
+        &mut self,
+        obs: &[ObsBatch],
+        batch: &Batch,
+        pairs: &mut impl HeadPairs,
+    ) -> (UpdateMetrics, Vec<f64>) {
         let c = self.config.clone();
         let horizon = c.horizon as i64;
         let fowm = self.method == Method::Fowm;
@@ -227,9 +257,11 @@ impl Learner {
             .to_kind(Kind::Float)
             .to_device(device)
             .view([horizon, 1, 1]);
+        let loss_mask = batch.loss_mask();
         let steps = |t: &Tensor| t.reshape([horizon, b, -1]);
-        // Over steps, weighted by ρ^t: [H, B, k] → [B, k].
-        let over_steps = |t: &Tensor| (t * &rho).sum_dim_intlist(0, false, Kind::Float);
+        // Over steps, weighted by ρ^t and masked: [H, B, k] → [B, k].
+        let over_steps =
+            |t: &Tensor| (t * &rho * &loss_mask).sum_dim_intlist(0, false, Kind::Float);
         let actions = batch.actions.narrow(0, 0, horizon);
         let rewards = batch.rewards.narrow(0, 0, horizon);
 
@@ -243,7 +275,7 @@ impl Learner {
             } else {
                 let a = self.model.pi(&z_next);
                 let a = (&a + a.randn_like() * c.min_std).clamp(-1.0, 1.0);
-                self.target.q_min(&z_next, &a, &mut self.rng)
+                self.target.q_min(&z_next, &a, pairs)
             };
             let terminated = batch.terminated.narrow(0, 0, horizon);
             (latents, losses::td_target(&rewards, &terminated, &steps(&next_value), c.discount))
@@ -273,60 +305,81 @@ impl Learner {
         let reward_loss =
             over_steps(&Tensor::stack(&predicted_rewards, 0).mse_loss(&rewards, Reduction::None));
         let value_loss = over_steps(&td_error.square().sum_dim_intlist(0, false, Kind::Float));
-        let priority = over_steps(&td_error.abs().mean_dim(0, false, Kind::Float));
+        let priority = over_steps(&td_error.abs().sum_dim_intlist(0, false, Kind::Float));
 
-        // V and π learn on the rollout's latents, detached.
-        let z_rollout = z_rollout.detach();
-        // FOWM: V by expectile regression towards the target's Q estimate at the dataset actions;
-        // the same estimate and V weight the policy's AWR below.
-        let (v_loss, awr_weights) = if fowm {
-            let q =
-                steps(&tch::no_grad(|| self.target.q_min(&z_rollout, &a_rollout, &mut self.rng)));
+        // FOWM: V by expectile regression towards the target's Q estimate at the dataset actions,
+        // through the rollout's latents (V's loss trains the encoder and dynamics too).
+        let v_loss = if fowm {
+            let detached = z_rollout.detach();
+            let q = steps(&tch::no_grad(|| self.target.q_min(&detached, &a_rollout, pairs)));
             let v = steps(&self.model.v(&z_rollout));
-            let weights = losses::awr_weights(&q, &v.detach(), c.a_scaling, c.awr_clamp);
-            (over_steps(&losses::expectile(&(&q - &v), c.expectile)), Some(weights))
+            over_steps(&losses::expectile(&(&q - &v), c.expectile))
         } else {
-            (Tensor::zeros([b, 1], (Kind::Float, device)), None)
+            Tensor::zeros([b, 1], (Kind::Float, device))
         };
-        let total = (&consistency * c.consistency_coef
+        let total = &consistency * c.consistency_coef
             + &reward_loss * c.reward_coef
-            + (&value_loss + &v_loss) * c.value_coef)
-            .clamp_max(1e4);
-        let loss = (total * &batch.weights).mean(Kind::Float);
+            + (&value_loss + &v_loss) * c.value_coef;
+        let weighted = (total.squeeze_dim(1) * batch.weights.view([-1])).mean(Kind::Float);
         self.model_optim.zero_grad();
-        loss.backward();
+        // The original scales this gradient by 1/H (a hook on the weighted loss).
+        (&weighted / c.horizon as f64).backward();
         let grad_norm = self.model_optim.step(c.grad_clip_norm);
 
-        // The policy, on the rollout's latents (no gradient into the model), all steps at once:
-        // FOWM's AWR, or TD-MPC's −Q(z, π(z)). Each step's batch mean, weighted by ρ^t.
-        let pi_all = self.model.pi(&z_rollout);
-        let per_sample = match &awr_weights {
-            Some(weights) => {
-                weights
-                    * (steps(&pi_all) - &actions).square().sum_dim_intlist(-1, true, Kind::Float)
-            }
-            None => -steps(&self.model.q_min(&z_rollout, &pi_all, &mut self.rng)),
-        };
-        let pi_loss =
-            over_steps(&per_sample.mean_dim(&[1i64, 2][..], true, Kind::Float)).sum(Kind::Float);
-        self.pi_optim.zero_grad();
-        pi_loss.backward();
-        self.pi_optim.step(c.grad_clip_norm);
-        self.model_optim.zero_grad();
-
+        let pi_loss = self.update_policy(&z_rollout.detach(), &actions, &rho, pairs);
         let metrics = UpdateMetrics {
             consistency_loss: mean(&consistency),
             reward_loss: mean(&reward_loss),
             value_loss: mean(&value_loss),
             v_loss: mean(&v_loss),
-            pi_loss: scalar(&pi_loss),
+            pi_loss,
             grad_norm,
         };
-        let priorities = new_priorities(&priority);
-        (metrics, priorities)
+        (metrics, new_priorities(&priority))
     }
 
-    fn update_iql(&mut self, obs: &[ObsBatch], batch: &Batch) -> (UpdateMetrics, Vec<f64>) {
+    /// The policy update on the rollout's latents `z` [H·B, L] (no gradient into the model):
+    /// FOWM's advantage-weighted regression (`TDMPC.update_pi` of the original: the mean over
+    /// steps of ρ^t · the batch mean of exp(β (Q − V)) clamped, times the Gaussian log-likelihood
+    /// of the dataset action) or TD-MPC's Σ_t ρ^t · the batch mean of −Q(z, π(z)). Returns the loss.
+    fn update_policy(
+        &mut self,
+        z: &Tensor,
+        actions: &Tensor,
+        rho: &Tensor,
+        pairs: &mut impl HeadPairs,
+    ) -> f64 {
+        let c = &self.config;
+        let (horizon, b) = (actions.size()[0], actions.size()[1]);
+        let steps = |t: &Tensor| t.reshape([horizon, b, -1]);
+        let pi = steps(&self.model.pi(z));
+        let pi_loss = if self.method == Method::Fowm {
+            let flat_actions = actions.reshape([horizon * b, -1]);
+            let weights = tch::no_grad(|| {
+                let q = self.target.q_min(z, &flat_actions, pairs);
+                losses::awr_weights(&q, &self.model.v(z), c.a_scaling, c.awr_clamp)
+            });
+            let log_probs = losses::gaussian_log_prob(&(&pi - actions));
+            let per_step =
+                (steps(&weights) * log_probs).mean_dim(&[1i64, 2][..], true, Kind::Float);
+            -(per_step * rho).mean(Kind::Float)
+        } else {
+            let q = steps(&self.model.q_min(z, &pi.reshape([horizon * b, -1]), pairs));
+            (-q.mean_dim(&[1i64, 2][..], true, Kind::Float) * rho).sum(Kind::Float)
+        };
+        self.pi_optim.zero_grad();
+        pi_loss.backward();
+        self.pi_optim.step(c.grad_clip_norm);
+        self.model_optim.zero_grad();
+        scalar(&pi_loss)
+    }
+
+    fn update_iql(
+        &mut self,
+        obs: &[ObsBatch],
+        batch: &Batch,
+        pairs: &mut impl HeadPairs,
+    ) -> (UpdateMetrics, Vec<f64>) {
         let c = self.config.clone();
         let (a, r, done) = (batch.actions.get(0), batch.rewards.get(0), batch.terminated.get(0));
         let td_target = tch::no_grad(|| {
@@ -335,9 +388,9 @@ impl Learner {
         let z = self.model.encode(&obs[0]);
         let qs = self.model.q_all(&z, &a);
         let value_loss = (&qs - &td_target).square().sum_dim_intlist(0, false, Kind::Float);
-        let priority = (&qs - &td_target).abs().mean_dim(0, false, Kind::Float);
+        let priority = (&qs - &td_target).abs().sum_dim_intlist(0, false, Kind::Float);
         let z_detached = z.detach();
-        let q_target = tch::no_grad(|| self.target.q_min(&z_detached, &a, &mut self.rng));
+        let q_target = tch::no_grad(|| self.target.q_min(&z_detached, &a, pairs));
         let v_loss = losses::expectile(&(&q_target - self.model.v(&z_detached)), c.expectile);
         let loss = ((&value_loss + &v_loss) * &batch.weights).mean(Kind::Float);
         self.model_optim.zero_grad();

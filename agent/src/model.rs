@@ -3,7 +3,7 @@
 //! online model and its Polyak-averaged target.
 
 use crate::config::Config;
-use crate::nets::{ConvEncoder, Ensemble, Mlp};
+use crate::nets::{self, ConvEncoder, Ensemble, Mlp};
 use rand::Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
@@ -118,9 +118,14 @@ impl Told {
         let vs = nn::VarStore::new(device);
         let root = vs.root();
         let (latent, hidden) = (config.latent_dim, config.mlp_dim);
-        let state_encoder = obs
-            .state_dim
-            .map(|n| Mlp::new(&(&root / "encoder_state"), n, &[config.enc_dim], latent, false));
+        let state_encoder = obs.state_dim.map(|n| {
+            Mlp::new(
+                &(&root / "encoder_state"),
+                n,
+                &nets::state_encoder(config.enc_dim, latent),
+                false,
+            )
+        });
         let rgb_encoder = match obs.rgb_shape {
             Some([c, h, w]) => {
                 anyhow::ensure!(h == w, "images must be square, got {h}×{w}");
@@ -129,14 +134,20 @@ impl Told {
             None => None,
         };
         let za = latent + action_dim;
+        let value_head = nets::value_head(hidden);
         let mut model = Self {
             state_encoder,
             rgb_encoder,
-            dynamics: Mlp::new(&(&root / "dynamics"), za, &[hidden, hidden], latent, false),
-            reward: Mlp::new(&(&root / "reward"), za, &[hidden, hidden], 1, true),
-            policy: Mlp::new(&(&root / "pi"), latent, &[hidden, hidden], action_dim, false),
-            q: Ensemble::new(&(&root / "q"), config.num_q as i64, za, &[hidden, hidden], 1, true),
-            v: Mlp::new(&(&root / "v"), latent, &[hidden, hidden], 1, false),
+            dynamics: Mlp::new(
+                &(&root / "dynamics"),
+                za,
+                &nets::normalised(nets::mish_mlp(hidden, latent)),
+                false,
+            ),
+            reward: Mlp::new(&(&root / "reward"), za, &nets::mish_mlp(hidden, 1), true),
+            policy: Mlp::new(&(&root / "pi"), latent, &nets::mish_mlp(hidden, action_dim), false),
+            q: Ensemble::new(&(&root / "q"), config.num_q as i64, za, &value_head, true),
+            v: Mlp::new(&(&root / "v"), latent, &value_head, false),
             action_dim,
             num_q: config.num_q as i64,
             obs_spec: obs.clone(),
@@ -182,12 +193,13 @@ impl Told {
         });
     }
 
-    /// h: observations to latents [B, latent] (image and state embeddings summed).
+    /// h: observations to latents [B, latent] (the mean of the image and state embeddings, as the
+    /// original's `TOLD.encode`).
     pub fn encode(&self, obs: &ObsBatch) -> Tensor {
         let state = self.state_encoder.as_ref().zip(obs.state.as_ref()).map(|(e, s)| e.forward(s));
         let rgb = self.rgb_encoder.as_ref().zip(obs.rgb.as_ref()).map(|(e, x)| e.forward(x));
         match (state, rgb) {
-            (Some(s), Some(r)) => s + r,
+            (Some(s), Some(r)) => (s + r) * 0.5,
             (Some(z), None) | (None, Some(z)) => z,
             (None, None) => panic!("an observation batch without the model's inputs"),
         }
@@ -216,8 +228,8 @@ impl Told {
 
     /// The paper's Q estimate: the minimum of two distinct heads chosen at random, computing only
     /// those two ([B, 1]).
-    pub fn q_min(&self, z: &Tensor, a: &Tensor, rng: &mut impl Rng) -> Tensor {
-        let qs = self.q_heads(z, a, &random_pair(self.num_q, rng));
+    pub fn q_min(&self, z: &Tensor, a: &Tensor, pairs: &mut impl HeadPairs) -> Tensor {
+        let qs = self.q_heads(z, a, &pairs.next_pair(self.num_q));
         qs.get(0).min_other(&qs.get(1))
     }
 
@@ -235,11 +247,23 @@ impl Told {
 
     /// target ← (1 − τ) target + τ self, for every variable (τ = 1 copies).
     pub fn polyak_into(&self, target: &mut Told, tau: f64) {
+        self.lerp_into(target, tau, |_| true);
+    }
+
+    /// The target update of the original (`h.ema` of `_encoder` and `_Qs`): target ← (1 − τ)
+    /// target + τ self for the encoders and the Q ensemble only; the target's other networks keep
+    /// their initial weights (the targets use only its encoders and Qs).
+    pub fn ema_into(&self, target: &mut Told, tau: f64) {
+        self.lerp_into(target, tau, |name| name.starts_with("encoder_") || name.starts_with("q."));
+    }
+
+    fn lerp_into(&self, target: &mut Told, tau: f64, chosen: impl Fn(&str) -> bool) {
         let source = self.vs.variables();
         tch::no_grad(|| {
             for (name, mut t) in target.vs.variables() {
-                let s = &source[&name];
-                t.copy_(&(&t * (1.0 - tau) + s * tau));
+                if chosen(&name) {
+                    let _ = t.lerp_(&source[&name], tau);
+                }
             }
         });
     }
@@ -251,9 +275,34 @@ fn latent_action(z: &Tensor, a: &Tensor) -> Tensor {
 }
 
 /// Q estimate: the minimum of two distinct heads chosen at random ([heads, B, 1] → [B, 1]).
-pub fn min_of_two(qs: &Tensor, rng: &mut impl Rng) -> Tensor {
-    let [i, j] = random_pair(qs.size()[0], rng);
+pub fn min_of_two(qs: &Tensor, pairs: &mut impl HeadPairs) -> Tensor {
+    let [i, j] = pairs.next_pair(qs.size()[0]);
     qs.get(i).min_other(&qs.get(j))
+}
+
+/// Where the two heads of each min-of-two Q estimate come from: any random generator (training),
+/// or [`RecordedPairs`] (replaying the pairs another implementation drew, in parity tests).
+pub trait HeadPairs {
+    /// Two distinct heads of `heads`.
+    fn next_pair(&mut self, heads: i64) -> [i64; 2];
+}
+
+impl<R: Rng> HeadPairs for R {
+    fn next_pair(&mut self, heads: i64) -> [i64; 2] {
+        random_pair(heads, self)
+    }
+}
+
+/// Head pairs given in advance, handed out in order.
+#[derive(Clone, Debug, Default)]
+pub struct RecordedPairs(pub std::collections::VecDeque<[i64; 2]>);
+
+impl HeadPairs for RecordedPairs {
+    fn next_pair(&mut self, heads: i64) -> [i64; 2] {
+        let pair = self.0.pop_front().expect("a recorded head pair for every Q estimate");
+        assert!(pair[0] != pair[1] && pair.iter().all(|h| (0..heads).contains(h)), "{pair:?}");
+        pair
+    }
 }
 
 /// Two distinct head indices of `heads`, uniformly at random.

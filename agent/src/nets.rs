@@ -1,6 +1,8 @@
-//! Network building blocks: layer-normalised Mish MLPs, a batched ensemble of such MLPs (one
-//! batched matmul per layer for all heads), and the convolutional image encoder. Weights are
-//! orthogonally initialised; a last layer may start at zero.
+//! Network building blocks: MLPs described layer by layer (Linear, then optionally LayerNorm and an
+//! activation), a batched ensemble of such MLPs (one batched matmul per layer for all heads), and
+//! the convolutional image encoder. Weights are orthogonally initialised, biases zero; a last layer
+//! may start at zero. The shapes of the authors' networks (helper.py) are [`mish_mlp`],
+//! [`value_head`], [`state_encoder`] and [`ConvEncoder`].
 
 use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
@@ -45,11 +47,74 @@ fn linear_forward(linear: &nn::Linear, x: &Tensor, autocast: bool) -> Tensor {
     }
 }
 
-/// Linear → LayerNorm → Mish for every hidden layer, then a linear output layer.
+/// An activation after a layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    Mish,
+    Tanh,
+    Elu,
+    Sigmoid,
+}
+
+impl Activation {
+    pub fn apply(self, x: &Tensor) -> Tensor {
+        match self {
+            Activation::Mish => mish(x),
+            Activation::Tanh => x.tanh(),
+            Activation::Elu => x.elu(),
+            Activation::Sigmoid => x.sigmoid(),
+        }
+    }
+}
+
+/// One layer: Linear to `width`, then LayerNorm if `norm`, then `activation`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LayerSpec {
+    pub width: i64,
+    pub norm: bool,
+    pub activation: Option<Activation>,
+}
+
+impl LayerSpec {
+    pub const fn new(width: i64, norm: bool, activation: Option<Activation>) -> Self {
+        Self { width, norm, activation }
+    }
+}
+
+/// TD-MPC's MLP (helper.mlp): Linear → LayerNorm → Mish twice, then a linear output.
+pub fn mish_mlp(hidden: i64, output: i64) -> Vec<LayerSpec> {
+    let hidden_layer = LayerSpec::new(hidden, true, Some(Activation::Mish));
+    vec![hidden_layer, hidden_layer, LayerSpec::new(output, false, None)]
+}
+
+/// The Q and V networks (helper.q, helper.v): Linear → LayerNorm → Tanh, Linear → ELU, Linear.
+pub fn value_head(hidden: i64) -> Vec<LayerSpec> {
+    vec![
+        LayerSpec::new(hidden, true, Some(Activation::Tanh)),
+        LayerSpec::new(hidden, false, Some(Activation::Elu)),
+        LayerSpec::new(1, false, None),
+    ]
+}
+
+/// The state encoder (helper.enc): Linear → ELU, Linear → LayerNorm → Sigmoid.
+pub fn state_encoder(hidden: i64, latent: i64) -> Vec<LayerSpec> {
+    vec![
+        LayerSpec::new(hidden, false, Some(Activation::Elu)),
+        LayerSpec::new(latent, true, Some(Activation::Sigmoid)),
+    ]
+}
+
+/// A normalised latent (the end of the encoders and of the dynamics): LayerNorm → Sigmoid.
+pub fn normalised(mut layers: Vec<LayerSpec>) -> Vec<LayerSpec> {
+    let last = layers.last_mut().expect("a network has layers");
+    (last.norm, last.activation) = (true, Some(Activation::Sigmoid));
+    layers
+}
+
+/// An MLP of [`LayerSpec`]s.
 #[derive(Debug)]
 pub struct Mlp {
-    hidden: Vec<(nn::Linear, nn::LayerNorm)>,
-    out: nn::Linear,
+    layers: Vec<(nn::Linear, Option<nn::LayerNorm>, Option<Activation>)>,
     /// Matmuls in bfloat16 from float32 weights (see [`linear_forward`]).
     pub autocast: bool,
 }
@@ -65,30 +130,41 @@ fn linear(p: nn::Path, input: i64, output: i64, zero: bool) -> nn::Linear {
 }
 
 impl Mlp {
-    /// An MLP `input → hidden[0] → … → output`; `zero_last` zero-initialises the output layer.
-    pub fn new(p: &nn::Path, input: i64, hidden: &[i64], output: i64, zero_last: bool) -> Self {
-        let mut layers = Vec::new();
+    /// Layer i is `fc{i}` (and `ln{i}`); `zero_last` zero-initialises the last Linear.
+    pub fn new(p: &nn::Path, input: i64, layers: &[LayerSpec], zero_last: bool) -> Self {
         let mut width = input;
-        for (i, &h) in hidden.iter().enumerate() {
-            layers.push((
-                linear(p / format!("fc{i}"), width, h, false),
-                nn::layer_norm(p / format!("ln{i}"), vec![h], Default::default()),
-            ));
-            width = h;
-        }
-        Self { hidden: layers, out: linear(p / "out", width, output, zero_last), autocast: false }
+        let layers = layers
+            .iter()
+            .enumerate()
+            .map(|(i, spec)| {
+                let zero = zero_last && i + 1 == layers.len();
+                let fc = linear(p / format!("fc{i}"), width, spec.width, zero);
+                let norm = spec.norm.then(|| {
+                    nn::layer_norm(p / format!("ln{i}"), vec![spec.width], Default::default())
+                });
+                width = spec.width;
+                (fc, norm, spec.activation)
+            })
+            .collect();
+        Self { layers, autocast: false }
     }
 }
 
 impl Module for Mlp {
     /// Runs in the weights' precision (inputs are cast to it).
     fn forward(&self, x: &Tensor) -> Tensor {
-        let x = x.to_kind(self.out.ws.kind());
-        let hidden = self
-            .hidden
-            .iter()
-            .fold(x, |x, (fc, ln)| mish(&ln.forward(&linear_forward(fc, &x, self.autocast))));
-        linear_forward(&self.out, &hidden, self.autocast)
+        let x = x.to_kind(self.layers[0].0.ws.kind());
+        self.layers.iter().fold(x, |x, (fc, norm, activation)| {
+            let x = linear_forward(fc, &x, self.autocast);
+            let x = match norm {
+                Some(norm) => norm.forward(&x),
+                None => x,
+            };
+            match activation {
+                Some(activation) => activation.apply(&x),
+                None => x,
+            }
+        })
     }
 }
 
@@ -102,25 +178,27 @@ pub struct Ensemble {
 struct EnsembleLayer {
     weight: Tensor,
     bias: Tensor,
-    /// LayerNorm gain and shift per head (hidden layers only).
+    /// LayerNorm gain and shift per head.
     norm: Option<(Tensor, Tensor)>,
+    activation: Option<Activation>,
 }
 
 impl Ensemble {
+    /// `heads` MLPs of `layers` (layer i is `layer{i}`); `zero_last` zero-initialises the last.
     pub fn new(
         p: &nn::Path,
         heads: i64,
         input: i64,
-        hidden: &[i64],
-        output: i64,
+        layers: &[LayerSpec],
         zero_last: bool,
     ) -> Self {
         let widths: Vec<i64> =
-            std::iter::once(input).chain(hidden.iter().copied()).chain([output]).collect();
+            std::iter::once(input).chain(layers.iter().map(|l| l.width)).collect();
         let layers = widths
             .windows(2)
+            .zip(layers)
             .enumerate()
-            .map(|(i, w)| {
+            .map(|(i, (w, spec))| {
                 let last = i == widths.len() - 2;
                 let init = if last && zero_last {
                     Tensor::zeros([heads, w[0], w[1]], (Kind::Float, p.device()))
@@ -136,12 +214,13 @@ impl Ensemble {
                 EnsembleLayer {
                     weight: p.var_copy("weight", &init),
                     bias: p.zeros("bias", &[heads, 1, w[1]]),
-                    norm: (!last).then(|| {
+                    norm: spec.norm.then(|| {
                         (
                             p.ones("norm_gain", &[heads, 1, w[1]]),
                             p.zeros("norm_shift", &[heads, 1, w[1]]),
                         )
                     }),
+                    activation: spec.activation,
                 }
             })
             .collect();
@@ -172,7 +251,10 @@ impl Ensemble {
             if let Some((gain, shift)) = &layer.norm {
                 let width = x.size()[2];
                 let normalised = x.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false);
-                x = mish(&pick(shift).addcmul(&normalised, &pick(gain)));
+                x = pick(shift).addcmul(&normalised, &pick(gain));
+            }
+            if let Some(activation) = layer.activation {
+                x = activation.apply(&x);
             }
         }
         x
@@ -182,12 +264,13 @@ impl Ensemble {
 /// The stride of every encoder convolution (no padding, no dilation, no groups).
 const CONV_STRIDE: i64 = 2;
 
-/// TD-MPC's image encoder: four stride-2 convolutions with ReLU, flattened, then a linear layer.
-/// Pixels (uint8) are scaled to [−0.5, 0.5].
+/// TD-MPC's image encoder (helper.enc): pixels (uint8) scaled to [0, 1), four stride-2
+/// convolutions with ReLU, flattened, then Linear → LayerNorm → Sigmoid.
 #[derive(Debug)]
 pub struct ConvEncoder {
     convs: Vec<nn::Conv2D>,
     out: nn::Linear,
+    norm: nn::LayerNorm,
     /// Convolutions and the output matmul in bfloat16 from float32 weights.
     pub autocast: bool,
 }
@@ -231,6 +314,7 @@ impl ConvEncoder {
         Ok(Self {
             convs,
             out: linear(p / "out", channels * side * side, output, false),
+            norm: nn::layer_norm(p / "ln", vec![output], Default::default()),
             autocast: false,
         })
     }
@@ -244,13 +328,15 @@ impl Module for ConvEncoder {
         let pixels = pixels.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
         let autocast = self.autocast && self.out.ws.kind() == Kind::Float;
         let kind = if autocast { BF16 } else { self.out.ws.kind() };
-        let x = pixels.to_kind(kind) / 255.0 - 0.5;
+        let x = pixels.to_kind(kind) / 255.0;
         let x = self.convs.iter().fold(x, |x, conv| {
             let ws = conv.ws.to_kind(kind);
             let bs = conv.bs.as_ref().map(|b| b.to_kind(kind));
             x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1).relu()
         });
         let x = x.flatten(1, -1);
-        linear_forward(&self.out, &if autocast { x.to_kind(Kind::Float) } else { x }, autocast)
+        let x =
+            linear_forward(&self.out, &if autocast { x.to_kind(Kind::Float) } else { x }, autocast);
+        self.norm.forward(&x).sigmoid()
     }
 }

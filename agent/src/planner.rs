@@ -5,9 +5,23 @@
 //! TD-MPC's planner.
 
 use crate::config::Config;
-use crate::model::{ensemble_std, min_of_two, LatentModel, ObsBatch};
+use crate::model::{ensemble_std, min_of_two, HeadPairs, LatentModel, ObsBatch};
 use rand::Rng;
 use tch::{Kind, Tensor};
+
+/// What one planner iteration computes.
+pub struct Refit {
+    /// [H, A]
+    pub mean: Tensor,
+    /// [H, A]
+    pub std: Tensor,
+    /// [H, elites, A]
+    pub elites: Tensor,
+    /// [elites]
+    pub elite_index: Tensor,
+    /// [elites, 1]
+    pub score: Tensor,
+}
 
 /// Planner settings (from the config) and its warm-start memory.
 pub struct Planner {
@@ -49,10 +63,15 @@ impl Planner {
         self.previous_mean = None;
     }
 
-    /// π with Gaussian noise of std `std`, clamped to [−1, 1].
+    /// π's action with exploration noise of std `std` as the original's `TOLD.pi(z, std)`: the
+    /// noise clipped to ±0.3, the action to ±(1 − 10⁻⁶) (a truncated normal); no noise at 0.
     fn noisy_pi(model: &impl LatentModel, z: &Tensor, std: f64) -> Tensor {
         let a = model.pi(z).to_kind(Kind::Float);
-        (&a + a.randn_like() * std).clamp(-1.0, 1.0)
+        if std <= 0.0 {
+            return a;
+        }
+        let eps = 1e-6;
+        (&a + (a.randn_like() * std).clamp(-0.3, 0.3)).clamp(-1.0 + eps, 1.0 - eps)
     }
 
     /// The penalised return of each action sequence `actions` [H, N, A] from latents `z` [N, L].
@@ -61,7 +80,7 @@ impl Planner {
         model: &impl LatentModel,
         z: &Tensor,
         actions: &Tensor,
-        rng: &mut impl Rng,
+        pairs: &mut impl HeadPairs,
     ) -> Tensor {
         let mut z = z.shallow_clone();
         // Returns accumulate in float32 whatever precision the model computes in.
@@ -81,8 +100,31 @@ impl Planner {
         }
         let a = Self::noisy_pi(model, &z, self.min_std);
         let qs = float(model.q_all(&z, &a));
-        let terminal = min_of_two(&qs, rng) - ensemble_std(&qs) * self.uncertainty_cost;
+        let terminal = min_of_two(&qs, pairs) - ensemble_std(&qs) * self.uncertainty_cost;
         value + terminal * discount
+    }
+
+    /// One iteration's refit from the sampled `actions` [H, N, A] and their `value` [N, 1]: the
+    /// elites, their softmax scores (temperature), and the new mean (with momentum from `mean`)
+    /// and std (clamped to [min_std, max_std]), as in the original's `TDMPC.plan`.
+    pub fn refit(&self, actions: &Tensor, value: &Tensor, mean: &Tensor) -> Refit {
+        let (elite_value, elite_index) = value.squeeze_dim(1).topk(self.num_elites, 0, true, true);
+        let elites = actions.index_select(1, &elite_index);
+        let best = elite_value.max();
+        let score = ((elite_value - best) * self.temperature).exp().unsqueeze(1);
+        let score = &score / score.sum(Kind::Float);
+        let weights = score.unsqueeze(0);
+        let total = score.sum(Kind::Float) + 1e-9;
+        let new_mean = (&weights * &elites).sum_dim_intlist(1, false, Kind::Float) / &total;
+        let new_std = ((&weights * (&elites - new_mean.unsqueeze(1)).square()).sum_dim_intlist(
+            1,
+            false,
+            Kind::Float,
+        ) / &total)
+            .sqrt()
+            .clamp(self.min_std, self.max_std);
+        let mean = mean * self.momentum + new_mean * (1.0 - self.momentum);
+        Refit { mean, std: new_std, elites, elite_index, score }
     }
 
     /// Plans from one observation and returns the action: the mean of the chosen elite in
@@ -134,20 +176,8 @@ impl Planner {
                 actions = Tensor::cat(&[actions, pa.shallow_clone()], 1);
             }
             let value = self.estimate_value(model, &z, &actions, rng).nan_to_num(0.0, None, None);
-            let (elite_value, elite_index) =
-                value.squeeze_dim(1).topk(self.num_elites, 0, true, true);
-            elites = actions.index_select(1, &elite_index);
-            let best = elite_value.max();
-            score = ((elite_value - best) * self.temperature).exp().unsqueeze(1);
-            score = &score / score.sum(Kind::Float);
-            let weights = score.unsqueeze(0);
-            let new_mean = (&weights * &elites).sum_dim_intlist(1, false, Kind::Float);
-            let new_std = ((&weights * (&elites - new_mean.unsqueeze(1)).square())
-                .sum_dim_intlist(1, false, Kind::Float))
-            .sqrt()
-            .clamp(self.min_std, self.max_std);
-            mean = &mean * self.momentum + new_mean * (1.0 - self.momentum);
-            std = new_std;
+            let refit = self.refit(&actions, &value, &mean);
+            (mean, std, elites, score) = (refit.mean, refit.std, refit.elites, refit.score);
         }
         let probabilities: Vec<f32> = Vec::<f32>::try_from(score.squeeze_dim(1)).expect("scores");
         let mut u = rng.random::<f32>() * probabilities.iter().sum::<f32>();

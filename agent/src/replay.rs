@@ -99,7 +99,6 @@ pub struct ReplayBuffer {
     steps: usize,
     horizon: usize,
     alpha: f64,
-    max_priority: f64,
 }
 
 /// Sequences sampled from a buffer.
@@ -111,10 +110,16 @@ pub struct Sample {
     pub actions: Vec<Vec<f32>>,
     pub rewards: Vec<Vec<f32>>,
     pub terminated: Vec<Vec<f32>>,
+    /// 1 where the step is its episode's last, or past it (the window runs over the end).
+    pub done: Vec<Vec<f32>>,
     /// Importance weights (N P(i))^−β normalised by their maximum.
     pub weights: Vec<f32>,
     pub ids: Vec<SampleId>,
 }
+
+/// Dataset actions are clipped to ±(1 − 10⁻⁵) when loaded (the original's `is_data_clip`), so
+/// that no action sits on the bounds of π's tanh.
+pub const DATA_CLIP: f32 = 1.0 - 1e-5;
 
 impl ReplayBuffer {
     pub fn new(layout: Layout, horizon: usize, alpha: f64, capacity_steps: Option<usize>) -> Self {
@@ -126,7 +131,6 @@ impl ReplayBuffer {
             steps: 0,
             horizon,
             alpha,
-            max_priority: 1.0,
         }
     }
 
@@ -155,7 +159,7 @@ impl ReplayBuffer {
             buffer.push(StoredEpisode::new(
                 state,
                 rgb,
-                episode.actions().into_owned(),
+                episode.actions().iter().map(|a| a.clamp(-DATA_CLIP, DATA_CLIP)).collect(),
                 episode.rewards().into_owned(),
                 terminated,
             ))?;
@@ -187,7 +191,11 @@ impl ReplayBuffer {
                 && episode.terminated.len() == t,
             "an episode's arrays do not match the buffer layout"
         );
-        episode.priorities = vec![self.max_priority; (t + 1).saturating_sub(self.horizon)];
+        // Every step can start a window (the loss is masked after the episode ends); new windows
+        // get the highest priority the buffer holds now, as the original's ReplayBuffer.add.
+        let priorities = self.episodes.iter().flat_map(|e| e.priorities.iter().copied());
+        let current_max = priorities.reduce(f64::max).unwrap_or(1.0);
+        episode.priorities = vec![current_max; t];
         self.steps += t;
         self.episodes.push_back(episode);
         while let Some(capacity) = self.capacity_steps {
@@ -223,6 +231,7 @@ impl ReplayBuffer {
             actions: vec![Vec::new(); self.horizon],
             rewards: vec![Vec::new(); self.horizon],
             terminated: vec![Vec::new(); self.horizon],
+            done: vec![Vec::new(); self.horizon],
             weights: Vec::with_capacity(n),
             ids: Vec::with_capacity(n),
         };
@@ -245,17 +254,30 @@ impl ReplayBuffer {
             let probability = episode.priorities[start].powf(self.alpha) / total;
             sample.weights.push((windows * probability).powf(-beta) as f32);
             sample.ids.push(SampleId { episode: self.first_serial + e as u64, start });
+            // Past the episode's end the window repeats its last observation, with zero actions
+            // and rewards and `done` set: those steps are masked out of the loss.
+            let len = episode.len();
             for t in 0..=self.horizon {
-                let row = start + t;
+                let row = (start + t).min(len);
                 sample.state[t]
                     .extend_from_slice(&episode.state[row * l.state_dim..(row + 1) * l.state_dim]);
                 sample.rgb[t].extend_from_slice(&episode.rgb[row * rgb_len..(row + 1) * rgb_len]);
-                if t < self.horizon {
+                if t == self.horizon {
+                    continue;
+                }
+                let step = start + t;
+                if step < len {
                     sample.actions[t].extend_from_slice(
-                        &episode.actions[row * l.action_dim..(row + 1) * l.action_dim],
+                        &episode.actions[step * l.action_dim..(step + 1) * l.action_dim],
                     );
-                    sample.rewards[t].push(episode.rewards[row]);
-                    sample.terminated[t].push(episode.terminated[row]);
+                    sample.rewards[t].push(episode.rewards[step]);
+                    sample.terminated[t].push(episode.terminated[step]);
+                    sample.done[t].push((step + 1 == len) as u8 as f32);
+                } else {
+                    sample.actions[t].extend(std::iter::repeat_n(0.0, l.action_dim));
+                    sample.rewards[t].push(0.0);
+                    sample.terminated[t].push(0.0);
+                    sample.done[t].push(1.0);
                 }
             }
         }
@@ -267,7 +289,8 @@ impl ReplayBuffer {
     /// Sets the priorities of sampled sequences (episodes that have left are skipped).
     pub fn update_priorities(&mut self, ids: &[SampleId], priorities: &[f64]) {
         for (id, &p) in ids.iter().zip(priorities) {
-            let p = p.max(1e-6);
+            // As the original: the new priority plus 10⁻⁶, so no window becomes unsampleable.
+            let p = p + 1e-6;
             if let Some(episode) = id
                 .episode
                 .checked_sub(self.first_serial)
@@ -275,7 +298,6 @@ impl ReplayBuffer {
             {
                 if let Some(slot) = episode.priorities.get_mut(id.start) {
                     *slot = p;
-                    self.max_priority = self.max_priority.max(p);
                 }
             }
         }
@@ -289,12 +311,23 @@ pub struct Batch {
     pub actions: Tensor,
     pub rewards: Tensor,
     pub terminated: Tensor,
+    /// 1 where a step ends its episode or lies past its end [horizon, B, 1].
+    pub done: Tensor,
     pub weights: Tensor,
     /// (ids, from the online buffer?) per part, in batch order.
     pub parts: Vec<(Vec<SampleId>, bool)>,
 }
 
 impl Batch {
+    /// The original's loss mask [horizon, B, 1]: 1 up to and including each window's first
+    /// `done` step, 0 after it.
+    pub fn loss_mask(&self) -> Tensor {
+        let keep = (&self.done * -1.0 + 1.0).to_kind(Kind::Float);
+        let horizon = keep.size()[0];
+        let first = keep.narrow(0, 0, 1).ones_like();
+        Tensor::cat(&[first, keep.narrow(0, 0, horizon - 1).cumprod(0, Kind::Float)], 0)
+    }
+
     /// Stacks samples (offline part first) into tensors on `device`.
     pub fn from_samples(parts: Vec<(Sample, bool)>, layout: Layout, device: Device) -> Self {
         let horizon = parts[0].0.actions.len();
@@ -325,10 +358,11 @@ impl Batch {
         let actions = stack(|s| &s.actions, layout.action_dim as i64);
         let rewards = stack(|s| &s.rewards, 1);
         let terminated = stack(|s| &s.terminated, 1);
+        let done = stack(|s| &s.done, 1);
         let weights: Vec<f32> = parts.iter().flat_map(|(s, _)| s.weights.iter().copied()).collect();
         let weights = Tensor::from_slice(&weights).reshape([b, 1]).to_device(device);
         let parts = parts.into_iter().map(|(s, online)| (s.ids, online)).collect();
-        Self { obs, actions, rewards, terminated, weights, parts }
+        Self { obs, actions, rewards, terminated, done, weights, parts }
     }
 }
 

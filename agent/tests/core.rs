@@ -118,25 +118,52 @@ fn layout() -> Layout {
 #[test]
 fn prioritised_replay_samples_by_priority_and_weights_by_importance() {
     let mut buffer = ReplayBuffer::new(layout(), 2, 1.0, None);
-    buffer.push(episode(2, 0.0)).unwrap(); // one window (start 0)
-    buffer.push(episode(2, 1.0)).unwrap();
-    buffer.push(episode(1, 2.0)).unwrap(); // too short for the horizon: no window
-    assert_eq!(buffer.windows(), 2);
+    buffer.push(episode(2, 0.0)).unwrap(); // every step starts a window: starts 0 and 1
+    buffer.push(episode(1, 1.0)).unwrap(); // one window, running past the episode's end
+    assert_eq!(buffer.windows(), 3);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let first = buffer.sample(1, 0.4, &mut rng).unwrap();
-    buffer.update_priorities(&first.ids, &[3.0]); // that window now has 3× the other's priority
-    let sample = buffer.sample(4000, 0.4, &mut rng).unwrap();
-    let hot = first.ids[0].episode;
-    let share = sample.ids.iter().filter(|id| id.episode == hot).count() as f64 / 4000.0;
-    assert!((share - 0.75).abs() < 0.03, "P ∝ p^α: expected 0.75, got {share}");
-    // Weights (N P)^−β normalised by the max: the cold window has the max, the hot one (2·0.75)^−0.4 / (2·0.25)^−0.4.
-    let hot_weight = sample.weights[sample.ids.iter().position(|id| id.episode == hot).unwrap()];
-    let cold_weight = sample.weights[sample.ids.iter().position(|id| id.episode != hot).unwrap()];
-    assert!((cold_weight - 1.0).abs() < 1e-6);
-    assert!((hot_weight as f64 - 3f64.powf(-0.4)).abs() < 1e-5, "{hot_weight}");
-    // A sequence holds consecutive data of one episode.
+    // Priorities are stored as given + 10⁻⁶ (the original's eps): that window now has 2× the others'.
+    buffer.update_priorities(&first.ids, &[2.0 - 1e-6]);
+    let sample = buffer.sample(6000, 0.4, &mut rng).unwrap();
+    let hot = first.ids[0];
+    let share = sample.ids.iter().filter(|id| **id == hot).count() as f64 / 6000.0;
+    assert!((share - 0.5).abs() < 0.03, "P ∝ p^α: expected 2/4, got {share}");
+    // Weights (N P)^−β normalised by the max: a cold window (P = 1/4) has the max, the hot one
+    // (3 · 0.5)^−0.4 / (3 · 0.25)^−0.4 = 2^−0.4.
+    let weight_of = |hot_one: bool| {
+        sample.weights[sample.ids.iter().position(|id| (*id == hot) == hot_one).unwrap()] as f64
+    };
+    assert!((weight_of(false) - 1.0).abs() < 1e-6);
+    assert!((weight_of(true) - 2f64.powf(-0.4)).abs() < 1e-5, "{}", weight_of(true));
+    // A new episode's windows start at the highest priority the buffer holds (2).
+    buffer.push(episode(1, 3.0)).unwrap();
+    let sample = buffer.sample(8000, 0.4, &mut rng).unwrap();
+    let newest = sample.ids.iter().filter(|id| id.episode == 2).count() as f64 / 8000.0;
+    assert!((newest - 2.0 / 6.0).abs() < 0.03, "the new window's share: {newest}");
     assert_eq!(sample.state.len(), 3);
     assert_eq!(sample.actions.len(), 2);
+}
+
+#[test]
+fn windows_past_an_episodes_end_are_done_and_masked() {
+    let mut buffer = ReplayBuffer::new(layout(), 3, 1.0, None);
+    buffer.push(episode(2, 5.0)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let sample = buffer.sample(200, 0.4, &mut rng).unwrap();
+    let from_start = |start| sample.ids.iter().position(|id| id.start == start).unwrap() as i64;
+    let (from_start_0, from_start_1) = (from_start(0), from_start(1) as usize);
+    // Start 1 of a 2-step episode: step 1 is its last, steps 2 and 3 lie past its end.
+    let done: Vec<f32> = sample.done.iter().map(|d| d[from_start_1]).collect();
+    assert_eq!(done, [1.0, 1.0, 1.0]);
+    assert_eq!(sample.actions[1][from_start_1], 0.0, "no action past the end");
+    assert_eq!(sample.state[3][from_start_1], 5.0, "the last observation is repeated");
+    let batch =
+        fowm_agent::replay::Batch::from_samples(vec![(sample, false)], layout(), Device::Cpu);
+    // The loss mask keeps every step up to the first done step, as the original's.
+    let mask = |row| values(&batch.loss_mask().select(1, row).reshape([-1]));
+    assert_eq!(mask(from_start_0), [1.0, 1.0, 0.0]);
+    assert_eq!(mask(from_start_1 as i64), [1.0, 0.0, 0.0]);
 }
 
 #[test]

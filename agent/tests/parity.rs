@@ -1,0 +1,400 @@
+//! Parity with the authors' code (fyhMer/fowm `TOLD`/`TDMPC`), term by term, in float32.
+//!
+//! `tests/fixtures/parity.safetensors` holds what the original computes (made by
+//! `scripts/parity/make_fixture.py --reference PATH`, see scripts/parity/README.md): its initial
+//! weights, one fixed batch, every loss term, the gradient norm, the priorities and the weights
+//! of model and target after 1 and 3 updates, the value estimates of fixed action sequences with
+//! λ = 0 and λ = 1, and one planner iteration from fixed samples. The original's Q-head draws are
+//! recorded and replayed here ([`RecordedPairs`]). Both cases: rgb + state, and state only.
+
+use fowm_agent::learner::{Learner, Method};
+use fowm_agent::model::{ensemble_std, ObsBatch, ObsSpec, RecordedPairs, Told};
+use fowm_agent::planner::Planner;
+use fowm_agent::replay::Batch;
+use fowm_agent::Config;
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use tch::{Device, Kind, Tensor};
+
+/// Relative tolerance of every comparison: |ours − original| ≤ TOLERANCE · max(|original|, 1).
+const TOLERANCE: f64 = 1e-5;
+
+struct Fixture {
+    tensors: HashMap<String, Tensor>,
+    config: serde_json::Value,
+}
+
+fn fixture() -> Fixture {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures");
+    let tensors = Tensor::read_safetensors(dir.join("parity.safetensors"))
+        .expect("tests/fixtures/parity.safetensors (make parity REF=... writes it)")
+        .into_iter()
+        .collect();
+    let text =
+        std::fs::read_to_string(dir.join("parity.json")).expect("tests/fixtures/parity.json");
+    let json: serde_json::Value = serde_json::from_str(&text).expect("parity.json parses");
+    Fixture { tensors, config: json["config"].clone() }
+}
+
+impl Fixture {
+    fn get(&self, name: &str) -> &Tensor {
+        self.tensors.get(name).unwrap_or_else(|| panic!("the fixture lacks {name}"))
+    }
+
+    fn pairs(&self, name: &str) -> RecordedPairs {
+        let rows = Vec::<i64>::try_from(self.get(name).reshape([-1])).unwrap();
+        RecordedPairs(rows.chunks(2).map(|p| [p[0], p[1]]).collect())
+    }
+
+    /// Our config with the fixture's values (float32, no bf16, no random shift).
+    fn agent_config(&self) -> Config {
+        let c = &self.config;
+        let keys = [
+            "latent_dim",
+            "mlp_dim",
+            "enc_dim",
+            "num_channels",
+            "img_size",
+            "num_q",
+            "horizon",
+            "batch_size",
+            "rho",
+            "discount",
+            "consistency_coef",
+            "reward_coef",
+            "value_coef",
+            "lr",
+            "grad_clip_norm",
+            "tau",
+            "update_freq",
+            "expectile",
+            "A_scaling",
+            "uncertainty_cost",
+            "min_std",
+            "max_std",
+            "temperature",
+            "momentum",
+            "num_samples",
+            "num_elites",
+            "mixture_coef",
+            "iterations",
+        ];
+        let mut sets: Vec<String> = keys.iter().map(|k| format!("{k}={}", c[k])).collect();
+        sets.extend(["update_bf16=false", "planner_bf16=false", "shift_pad=0"].map(String::from));
+        Config::resolve("xarm/reach", None, &sets).expect("the fixture's config")
+    }
+}
+
+/// Where an original parameter lives in ours: a variable, or one head of an ensemble variable
+/// (stored [heads, in, out], so a Linear weight is transposed).
+enum Place {
+    Whole(String),
+    Head { name: String, head: i64, transpose: bool },
+}
+
+/// Our place of the original's parameter `name` (a `state_dict` key).
+fn place(name: &str) -> Place {
+    let (module, leaf) = name.rsplit_once('.').unwrap();
+    let linear_or_norm = |prefix: &str, index: &str, table: &[(&str, &str)]| {
+        let (_, ours) = table.iter().find(|(i, _)| *i == index).unwrap_or_else(|| panic!("{name}"));
+        Place::Whole(format!("{prefix}.{ours}.{leaf}"))
+    };
+    let mish_mlp = [("0", "fc0"), ("1", "ln0"), ("3", "fc1"), ("4", "ln1"), ("6", "fc2")];
+    let value_head = [("0", "fc0"), ("1", "ln0"), ("3", "fc1"), ("5", "fc2")];
+    let state_encoder = [("0", "fc0"), ("2", "fc1"), ("3", "ln1")];
+    let parts: Vec<&str> = module.split('.').collect();
+    match parts.as_slice() {
+        ["_encoder", i] | ["_encoder", "choices", "state", i] => {
+            linear_or_norm("encoder_state", i, &state_encoder)
+        }
+        ["_encoder", "choices", "rgb", "conv", i] => linear_or_norm(
+            "encoder_rgb",
+            i,
+            &[
+                ("1", "conv0"),
+                ("3", "conv1"),
+                ("5", "conv2"),
+                ("7", "conv3"),
+                ("10", "out"),
+                ("11", "ln"),
+            ],
+        ),
+        ["_dynamics", "0", i] => linear_or_norm("dynamics", i, &mish_mlp),
+        ["_dynamics", "1"] => Place::Whole(format!("dynamics.ln2.{leaf}")),
+        ["_reward", i] => linear_or_norm("reward", i, &mish_mlp),
+        ["_pi", i] => linear_or_norm("pi", i, &mish_mlp),
+        ["_V", i] => linear_or_norm("v", i, &value_head),
+        ["_Qs", head, i] => {
+            let head = head.parse().unwrap();
+            let (layer, norm) = match *i {
+                "0" => (0, false),
+                "1" => (0, true),
+                "3" => (1, false),
+                "5" => (2, false),
+                other => panic!("{name}: layer {other}"),
+            };
+            let part = match (norm, leaf) {
+                (false, "weight") => "weight",
+                (false, _) => "bias",
+                (true, "weight") => "norm_gain",
+                (true, _) => "norm_shift",
+            };
+            Place::Head {
+                name: format!("q.layer{layer}.{part}"),
+                head,
+                transpose: !norm && leaf == "weight",
+            }
+        }
+        _ => panic!("no place for the original's {name}"),
+    }
+}
+
+/// The original parameters in the fixture under `prefix` (e.g. `state/init/model/`).
+fn originals<'a>(f: &'a Fixture, prefix: &'a str) -> BTreeMap<&'a str, &'a Tensor> {
+    f.tensors.iter().filter_map(|(k, t)| k.strip_prefix(prefix).map(|name| (name, t))).collect()
+}
+
+/// Our value of the original's parameter `name`, in the original's shape.
+fn ours(model: &Told, name: &str) -> Tensor {
+    let variables = model.vs.variables();
+    match place(name) {
+        Place::Whole(n) => variables[&n].shallow_clone(),
+        Place::Head { name: n, head, transpose } => {
+            let t = variables[&n].get(head);
+            if transpose {
+                t.tr()
+            } else {
+                t.reshape([-1])
+            }
+        }
+    }
+}
+
+/// Loads the original parameters under `prefix` into `model`; every variable must be covered.
+fn load(model: &mut Told, f: &Fixture, prefix: &str) {
+    let variables = model.vs.variables();
+    let mut covered = 0;
+    tch::no_grad(|| {
+        for (name, value) in originals(f, prefix) {
+            let mut target = match place(name) {
+                Place::Whole(n) => variables[&n].shallow_clone(),
+                Place::Head { name: n, head, .. } => variables[&n].get(head),
+            };
+            let value = match place(name) {
+                Place::Head { transpose: true, .. } => value.tr(),
+                _ => value.shallow_clone(),
+            };
+            target.copy_(&value.reshape(target.size()));
+            covered += value.numel();
+        }
+    });
+    let total: usize = variables.values().map(Tensor::numel).sum();
+    assert_eq!(covered, total, "the original's parameters cover all of ours");
+}
+
+/// max |ours − original| / max(|original|, 1), elementwise.
+fn relative_error(ours: &Tensor, original: &Tensor) -> f64 {
+    let (a, b) = (ours.to_kind(Kind::Double), original.to_kind(Kind::Double).reshape(ours.size()));
+    ((&a - &b).abs() / b.abs().clamp_min(1.0)).max().double_value(&[])
+}
+
+thread_local! {
+    /// The largest relative error this test has seen, and where.
+    static WORST: std::cell::RefCell<(f64, String)> = const { std::cell::RefCell::new((0.0, String::new())) };
+}
+
+fn assert_close(what: &str, ours: &Tensor, original: &Tensor) {
+    let error = relative_error(ours, original);
+    assert!(error <= TOLERANCE, "{what}: relative error {error:.3e} > {TOLERANCE:e}");
+    WORST.with_borrow_mut(|worst| {
+        if error >= worst.0 {
+            *worst = (error, what.to_owned());
+        }
+    });
+}
+
+/// Prints the largest relative error of the test (run with --nocapture to see it).
+fn report(test: &str) {
+    WORST.with_borrow(|(error, what)| {
+        eprintln!("{test}: largest relative error {error:.2e} ({what})")
+    });
+}
+
+/// The fixture's batch as ours: observations at t = 0..=H, the original's `mask` as terminal
+/// flags (1 − mask) and its `done` as episode ends.
+fn batch(f: &Fixture, case: &str) -> Batch {
+    let b = |name: &str| f.get(&format!("{case}/batch/{name}")).shallow_clone();
+    let has_rgb = case == "all";
+    let next_state = b("next_obs/state");
+    let next_rgb = has_rgb.then(|| b("next_obs/rgb"));
+    let mut obs =
+        vec![ObsBatch { state: Some(b("obs/state")), rgb: has_rgb.then(|| b("obs/rgb")) }];
+    for t in 0..next_state.size()[0] {
+        obs.push(ObsBatch {
+            state: Some(next_state.get(t)),
+            rgb: next_rgb.as_ref().map(|r| r.get(t)),
+        });
+    }
+    Batch {
+        obs,
+        actions: b("action"),
+        rewards: b("reward"),
+        terminated: b("mask") * -1.0 + 1.0,
+        done: b("done"),
+        weights: b("weights").view([-1, 1]),
+        parts: Vec::new(),
+    }
+}
+
+/// A learner with the original's initial weights in model and target.
+fn learner(f: &Fixture, case: &str) -> Learner {
+    let config = f.agent_config();
+    let rgb = (case == "all").then(|| {
+        let side = f.config["img_size"].as_i64().unwrap();
+        [3, side, side]
+    });
+    let spec = ObsSpec { state_dim: Some(6), rgb_shape: rgb };
+    let action_dim = f.config["action_dim"].as_i64().unwrap();
+    let mut model = Told::new(&spec, action_dim, &config, Device::Cpu).unwrap();
+    let mut target = Told::new(&spec, action_dim, &config, Device::Cpu).unwrap();
+    let prefix = format!("{case}/init/model/");
+    load(&mut model, f, &prefix);
+    load(&mut target, f, &prefix);
+    Learner::new(Method::Fowm, config, model, target, 0)
+}
+
+fn scalar(t: &Tensor) -> Tensor {
+    t.reshape([1]).to_kind(Kind::Double)
+}
+
+fn updates_match(case: &str) {
+    let f = fixture();
+    let mut learner = learner(&f, case);
+    let batch = batch(&f, case);
+    for u in 1..=3 {
+        let at = format!("{case}/update{u}");
+        let mut pairs = f.pairs(&format!("{at}/q_pairs"));
+        let (metrics, priorities) = learner.update_with(&batch, &mut pairs);
+        assert!(pairs.0.is_empty(), "{at}: every recorded head pair is used");
+        let metric = |name: &str| scalar(f.get(&format!("{at}/metrics/{name}")));
+        for (name, ours) in [
+            ("consistency_loss", metrics.consistency_loss),
+            ("reward_loss", metrics.reward_loss),
+            ("Q_value_loss", metrics.value_loss),
+            ("V_value_loss", metrics.v_loss),
+            ("pi_loss", metrics.pi_loss),
+            ("grad_norm", metrics.grad_norm),
+        ] {
+            assert_close(&format!("{at} {name}"), &Tensor::from_slice(&[ours]), &metric(name));
+        }
+        assert_close(
+            &format!("{at} priorities"),
+            &Tensor::from_slice(&priorities),
+            f.get(&format!("{at}/priorities")),
+        );
+        if u == 1 || u == 3 {
+            for (role, model) in [("model", &learner.model), ("target", &learner.target)] {
+                let prefix = format!("{case}/after{u}/{role}/");
+                for (name, original) in originals(&f, &prefix) {
+                    assert_close(&format!("{prefix}{name}"), &ours(model, name), original);
+                }
+            }
+        }
+    }
+}
+
+/// The model with the weights the value and planner parts of the fixture use.
+fn trained_model(f: &Fixture, case: &str) -> Told {
+    let mut learner = learner(f, case);
+    load(&mut learner.model, f, &format!("{case}/after3/model/"));
+    learner.model
+}
+
+fn planner(f: &Fixture, uncertainty_cost: f64, min_std: f64) -> Planner {
+    let mut planner = Planner::new(&f.agent_config(), uncertainty_cost);
+    planner.min_std = min_std;
+    planner
+}
+
+fn values_match(case: &str) {
+    let f = fixture();
+    let model = trained_model(&f, case);
+    let (z, actions) = (f.get(&format!("{case}/value/z")), f.get(&format!("{case}/value/actions")));
+    let obs = batch(&f, case).obs.swap_remove(0);
+    assert_close(&format!("{case} z = h(obs)"), &model.encode(&obs), z);
+    // The ensemble's std at each step of the fixed sequences, and at π's action after them.
+    let mut latent = z.shallow_clone();
+    for t in 0..=actions.size()[0] {
+        let a = if t < actions.size()[0] { actions.get(t) } else { model.pi(&latent) };
+        let expected = f.get(&format!("{case}/value/uncertainty")).get(t);
+        assert_close(&format!("{case} u_{t}"), &ensemble_std(&model.q_all(&latent, &a)), &expected);
+        latent = model.next(&latent, &a).0;
+    }
+    for lambda in [0, 1] {
+        // The fixture's terminal action is π's without noise (min_std = 0 there).
+        let planner = planner(&f, lambda as f64, 0.0);
+        let mut pairs = f.pairs(&format!("{case}/value/lambda{lambda}/q_pairs"));
+        let value = tch::no_grad(|| planner.estimate_value(&model, z, actions, &mut pairs));
+        assert_close(
+            &format!("{case} G, λ = {lambda}"),
+            &value,
+            f.get(&format!("{case}/value/lambda{lambda}")),
+        );
+    }
+}
+
+fn plan_iteration_matches(case: &str) {
+    let f = fixture();
+    let model = trained_model(&f, case);
+    let p = |name: &str| f.get(&format!("{case}/plan/{name}"));
+    let samples = p("noise").size()[1];
+    let actions =
+        (p("mean_in").unsqueeze(1) + p("std_in").unsqueeze(1) * p("noise")).clamp(-1.0, 1.0);
+    assert_close(&format!("{case} plan actions"), &actions, p("actions"));
+    let value_planner = planner(&f, 1.0, 0.0);
+    let mut pairs = f.pairs(&format!("{case}/plan/q_pairs"));
+    let z = p("z").repeat([samples, 1]);
+    let value = tch::no_grad(|| value_planner.estimate_value(&model, &z, &actions, &mut pairs))
+        .nan_to_num(0.0, None, None);
+    assert_close(&format!("{case} plan value"), &value, p("value"));
+    // The refit clamps the std at the std schedule's value (min_std = 0.05).
+    let refit = planner(&f, 1.0, f.config["min_std"].as_f64().unwrap()).refit(
+        &actions,
+        &value,
+        p("mean_in"),
+    );
+    assert_eq!(
+        Vec::<i64>::try_from(&refit.elite_index).unwrap(),
+        Vec::<i64>::try_from(p("elite_idxs")).unwrap(),
+        "{case}: the same elites"
+    );
+    assert_close(&format!("{case} plan score"), &refit.score, p("score"));
+    assert_close(&format!("{case} plan mean"), &refit.mean, p("mean"));
+    assert_close(&format!("{case} plan std"), &refit.std, p("std"));
+}
+
+#[test]
+fn updates_match_the_original_with_rgb_and_state() {
+    updates_match("all");
+    report("updates, rgb + state");
+}
+
+#[test]
+fn updates_match_the_original_with_state_only() {
+    updates_match("state");
+    report("updates, state");
+}
+
+#[test]
+fn value_estimates_match_the_original() {
+    values_match("all");
+    values_match("state");
+    report("value estimates");
+}
+
+#[test]
+fn a_planner_iteration_matches_the_original() {
+    plan_iteration_matches("all");
+    plan_iteration_matches("state");
+    report("planner iteration");
+}

@@ -1,0 +1,431 @@
+"""Builds the parity fixture: what the authors' own FOWM / TD-MPC code computes, for the Rust tests.
+
+    .venv/bin/python scripts/parity/make_fixture.py --reference ../shared/reference/fowm \
+        [--out tests/fixtures/parity.safetensors]
+
+The reference tree (https://github.com/fyhMer/fowm, MIT) is not part of this project and is not
+copied into it: this script copies the reference's `src/` to a temporary directory, rewrites its
+hard-coded CUDA device to the CPU there, imports `algorithm.tdmpc` / `algorithm.helper` from that
+copy and records the numbers it produces. Everything runs in fp32 on one CPU thread with fixed
+seeds, so two runs write byte-identical files.
+
+For each case ("all": rgb + state observations, "state": state only) it writes the TOLD model's
+initial weights, a fixed batch, three `TDMPC.update` calls on that batch (metrics, PER priorities,
+the Q-head pairs drawn, the weights after updates 1 and 3), value estimates of fixed action
+sequences and one planner (CEM) iteration with fixed noise. `parity.json` next to the fixture holds
+the configuration and the notes the Rust side needs; scripts/parity/README.md describes the names.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import re
+import shlex
+import shutil
+import sys
+import tempfile
+import types
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+# --------------------------------------------------------------------------------------------------
+# Configuration
+
+SEED = 1
+BATCH, HORIZON, STATE_DIM, ACTION_DIM, IMG_SIZE = 4, 5, 6, 3, 64
+NUM_UPDATES = 3
+SNAPSHOT_AFTER = (1, 3)  # updates after which model and target weights are stored
+DONE_SAMPLE, DONE_STEP = 2, 1  # done[DONE_STEP, DONE_SAMPLE] = 1: the loss mask cuts steps > 1
+TERMINAL_SAMPLE, TERMINAL_STEP = 1, 3  # mask[TERMINAL_STEP, TERMINAL_SAMPLE] = 0 (no done flag)
+
+# Every field that tdmpc.py and helper.py read for these cases (modality / obs_shape are per case).
+BASE_CONFIG = dict(
+    latent_dim=16, mlp_dim=32, enc_dim=32, num_channels=8, img_size=IMG_SIZE, frame_stack=1,
+    action_dim=ACTION_DIM, num_q=5, horizon=HORIZON, batch_size=BATCH, rho=0.5, discount=0.9,
+    consistency_coef=20, reward_coef=0.5, value_coef=0.1, lr=3e-4, grad_clip_norm=10, tau=0.01,
+    update_freq=2, expectile=0.9, A_scaling=3.0, per=True, per_alpha=0.6, per_beta=0.4,
+    uncertainty_cost=1, min_std=0.05, max_std=2.0, std_schedule="0.05", horizon_schedule="5",
+    temperature=0.5, momentum=0.1, num_samples=16, num_elites=4, mixture_coef=0.0, iterations=1,
+    seed_steps=0, mpc=True, utd=1, demo_schedule=0.5,
+)
+
+CASES = {
+    "all": dict(modality="all", obs_shape={"rgb": (3, IMG_SIZE, IMG_SIZE), "state": (STATE_DIM,)}),
+    "state": dict(modality="state", obs_shape=(STATE_DIM,)),
+}
+
+# Which weights the value-estimate and planner parts use (see make_value / make_plan): at
+# initialisation the reward head and every Q head end in a zeroed layer, so rewards, Q values and
+# the ensemble std are all exactly 0 and every trajectory would have value 0 (top-k of ties).
+VALUE_WEIGHTS = "after3/model"
+
+
+def make_config(case: str) -> types.SimpleNamespace:
+    """The plain attribute config the reference reads (it normally gets an OmegaConf object)."""
+    return types.SimpleNamespace(**BASE_CONFIG, **CASES[case])
+
+
+# --------------------------------------------------------------------------------------------------
+# Loading the reference on the CPU
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def load_reference(reference: Path, workdir: Path):
+    """Copy `reference/src` into workdir, point its CUDA devices at the CPU, import it from there.
+
+    Returns (tdmpc module, helper module, list of rewrites made)."""
+    src = reference / "src"
+    for name in ("tdmpc.py", "helper.py"):
+        if not (src / "algorithm" / name).is_file():
+            sys.exit(f"{src / 'algorithm' / name} not found: --reference must be the fowm tree")
+    dst = workdir / "src"
+    shutil.copytree(src, dst)
+    rewrites = []
+    for path in sorted((dst / "algorithm").glob("*.py")):
+        path.chmod(0o644)
+        text = path.read_text()
+        new = text.replace("torch.device('cuda')", "torch.device('cpu')").replace(".cuda()", ".cpu()")
+        if new != text:
+            rewrites.append(f"{path.name}: torch.device('cuda') -> torch.device('cpu'), .cuda() -> .cpu()")
+            path.write_text(new)
+        leftover = [m.group(0) for m in re.finditer(r".{0,20}cuda.{0,20}", new) if "is_cuda" not in m.group(0)]
+        if leftover:
+            sys.exit(f"unhandled CUDA use left in {path.name}: {leftover}")
+
+    try:  # tdmpc.py imports tqdm at the top but never calls it in the parts used here
+        import tqdm  # noqa: F401
+    except ImportError:
+        stub = types.ModuleType("tqdm")
+        stub.tqdm = lambda iterable=None, *args, **kwargs: iterable
+        sys.modules["tqdm"] = stub
+
+    sys.path.insert(0, str(dst))
+    import algorithm.helper as helper
+    import algorithm.tdmpc as tdmpc
+    for module in (tdmpc, helper):
+        if not Path(module.__file__).resolve().is_relative_to(dst.resolve()):
+            sys.exit(f"imported {module.__name__} from {module.__file__}, not from the CPU copy")
+    return tdmpc, helper, rewrites
+
+
+class PairRecorder:
+    """Stands in for `numpy` inside the tdmpc module so that `np.random.choice` draws are recorded.
+
+    `TOLD.Q(z, a, 'min' | 'avg')` picks its two heads with `np.random.choice(num_q, 2,
+    replace=False)`; this proxy draws them from its own seeded RandomState and keeps every draw in
+    call order. Everything else is forwarded to numpy."""
+
+    def __init__(self, seed: int):
+        self._rng = np.random.RandomState(seed)
+        self.draws: list[list[int]] = []
+        recorder = self
+
+        class _Random:
+            def __getattr__(self, name):
+                return getattr(np.random, name)
+
+            @staticmethod
+            def choice(*args, **kwargs):
+                out = recorder._rng.choice(*args, **kwargs)
+                recorder.draws.append([int(i) for i in np.atleast_1d(out)])
+                return out
+
+        self.random = _Random()
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    def take(self) -> torch.Tensor:
+        """The draws since the last take(), as an int64 [k, 2] tensor."""
+        draws, self.draws = self.draws, []
+        return torch.tensor(draws, dtype=torch.int64).reshape(-1, 2)
+
+
+def seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+
+
+# --------------------------------------------------------------------------------------------------
+# Fixed batch and fake replay buffer
+
+def make_batch(case: str, seed: int) -> dict[str, torch.Tensor]:
+    """A fixed PER batch (B=4, H=5) from a seeded generator, in the replay buffer's layout."""
+    g = torch.Generator().manual_seed(seed)
+    B, H = BATCH, HORIZON
+    batch = {
+        "obs/state": torch.randn(B, STATE_DIM, generator=g),
+        "next_obs/state": torch.randn(H, B, STATE_DIM, generator=g),
+        "obs/rgb": torch.randint(0, 256, (B, 3, IMG_SIZE, IMG_SIZE), generator=g, dtype=torch.uint8),
+        "next_obs/rgb": torch.randint(0, 256, (H, B, 3, IMG_SIZE, IMG_SIZE), generator=g, dtype=torch.uint8),
+        "action": torch.rand(H, B, ACTION_DIM, generator=g) * 1.98 - 0.99,
+        "reward": torch.randn(H, B, 1, generator=g),
+        "weights": torch.rand(B, generator=g) * 0.5 + 0.5,
+    }
+    batch["weights"] /= batch["weights"].max()  # PER normalises by the largest weight
+    mask = torch.ones(H, B, 1)
+    mask[TERMINAL_STEP, TERMINAL_SAMPLE] = 0.0
+    done = torch.zeros(H, B, 1)
+    done[DONE_STEP, DONE_SAMPLE] = 1.0
+    batch["mask"], batch["done"] = mask, done
+    if CASES[case]["modality"] == "state":
+        del batch["obs/rgb"], batch["next_obs/rgb"]
+    return batch
+
+
+def model_obs(batch: dict[str, torch.Tensor], key: str, case: str):
+    """Observations as the reference's ReplayBuffer hands them over: float tensors, a dict for 'all'."""
+    if CASES[case]["modality"] == "state":
+        return batch[f"{key}/state"].clone()
+    return {k: batch[f"{key}/{k}"].float() for k in CASES[case]["obs_shape"]}
+
+
+class FakeReplayBuffer:
+    """Returns the fixed batch from sample() and records what update_priorities() receives."""
+
+    def __init__(self, cfg, batch: dict[str, torch.Tensor], case: str):
+        self.cfg = types.SimpleNamespace(batch_size=cfg.batch_size)  # update() slices by it
+        self.batch, self.case = batch, case
+        self.priorities: list[torch.Tensor] = []
+
+    def sample(self):
+        b = self.batch
+        return (model_obs(b, "obs", self.case), model_obs(b, "next_obs", self.case), b["action"].clone(),
+                b["reward"].clone(), b["mask"].clone(), b["done"].bool(), torch.arange(BATCH),
+                b["weights"].clone())
+
+    def update_priorities(self, idxs, priorities):
+        assert torch.equal(idxs, torch.arange(BATCH))
+        self.priorities.append(priorities.detach().clone().squeeze(1))
+
+
+# --------------------------------------------------------------------------------------------------
+# Parts of the fixture
+
+def state_tensors(prefix: str, module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {f"{prefix}/{k}": v.detach().clone().contiguous() for k, v in module.state_dict().items()}
+
+
+def run_updates(agent, buffer: FakeReplayBuffer, recorder: PairRecorder, c: str, out: dict) -> dict:
+    """Three agent.update() calls (steps 0, 1, 2) on the fixed batch; returns update 1's metrics."""
+    recorder.take()
+    first = None
+    for u in range(1, NUM_UPDATES + 1):
+        metrics = agent.update(buffer, step=u - 1)
+        out[f"{c}/update{u}/q_pairs"] = recorder.take()
+        for key, value in sorted(metrics.items()):
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                out[f"{c}/update{u}/metrics/{key}"] = torch.tensor(value, dtype=torch.float32)
+        out[f"{c}/update{u}/adv"] = metrics["adv"].detach().clone()  # update_pi's adv[0], [B, 1]
+        out[f"{c}/update{u}/priorities"] = buffer.priorities[-1]
+        if u in SNAPSHOT_AFTER:
+            out.update(state_tensors(f"{c}/after{u}/model", agent.model))
+            out.update(state_tensors(f"{c}/after{u}/target", agent.model_target))
+        if u == 1:
+            first = {k: v for k, v in metrics.items() if isinstance(v, (int, float))}
+    return first
+
+
+@torch.no_grad()
+def make_value(agent, batch, recorder: PairRecorder, c: str, out: dict, seed: int) -> torch.Tensor:
+    """estimate_value of fixed action sequences from the batch's latents, for λ = 0 and 1.
+
+    cfg.min_std = 0 so that the terminal action π(z_H) is the deterministic tanh mean."""
+    cfg = agent.cfg
+    g = torch.Generator().manual_seed(seed)
+    z = agent.model.encode(model_obs(batch, "obs", c))
+    actions = torch.rand(HORIZON, BATCH, ACTION_DIM, generator=g) * 2 - 1
+    out[f"{c}/value/z"], out[f"{c}/value/actions"] = z.clone(), actions
+    saved = cfg.uncertainty_cost, cfg.min_std
+    cfg.min_std = 0.0
+    recorder.take()
+    for lam in (0, 1):
+        cfg.uncertainty_cost = lam
+        out[f"{c}/value/lambda{lam}"] = agent.estimate_value(z, actions, HORIZON).clone()
+        out[f"{c}/value/lambda{lam}/q_pairs"] = recorder.take()
+    cfg.uncertainty_cost, cfg.min_std = saved
+
+    # Per-step ensemble std (torch's default unbiased std over the 5 heads) along the same rollout.
+    stds, zt = [], z
+    for t in range(HORIZON):
+        stds.append(agent.model.Q(zt, actions[t], return_type="all").std(dim=0))
+        zt, _ = agent.model.next(zt, actions[t])
+    stds.append(agent.model.Q(zt, agent.model.pi(zt, 0), return_type="all").std(dim=0))
+    out[f"{c}/value/uncertainty"] = torch.stack(stds)
+    return z
+
+
+@torch.no_grad()
+def make_plan(agent, helper, z: torch.Tensor, recorder: PairRecorder, c: str, out: dict, seed: int) -> float:
+    """One CEM iteration with fixed noise, from the first sample's latent.
+
+    plan() draws its own noise, so the iteration is spelled out here: the trajectory values come
+    from the reference's estimate_value (λ = 1, deterministic terminal π as in make_value); the
+    elite / score / mean / std / momentum lines below replicate plan()'s arithmetic, in its order.
+    Returns the value gap between the last elite and the best non-elite (how robust top-k is)."""
+    cfg = agent.cfg
+    g = torch.Generator().manual_seed(seed)
+    n, H = cfg.num_samples, HORIZON
+    z = z[:1].clone()
+    mean = torch.zeros(H, ACTION_DIM)
+    std = cfg.max_std * torch.ones(H, ACTION_DIM)
+    noise = torch.randn(H, n, ACTION_DIM, generator=g)
+    actions = torch.clamp(mean.unsqueeze(1) + std.unsqueeze(1) * noise, -1, 1)
+    out.update({f"{c}/plan/z": z, f"{c}/plan/mean_in": mean.clone(), f"{c}/plan/std_in": std.clone(),
+                f"{c}/plan/noise": noise, f"{c}/plan/actions": actions})
+
+    saved = cfg.uncertainty_cost, cfg.min_std
+    cfg.uncertainty_cost, cfg.min_std = 1, 0.0
+    recorder.take()
+    value = agent.estimate_value(z.repeat(n, 1), actions, H).nan_to_num_(0)
+    out[f"{c}/plan/q_pairs"] = recorder.take()
+    cfg.uncertainty_cost, cfg.min_std = saved
+
+    # --- replica of TDMPC.plan()'s update lines (num_pi_trajs = 0, iterations = 1) ---
+    elite_idxs = torch.topk(value.squeeze(1), cfg.num_elites, dim=0).indices
+    elite_value, elite_actions = value[elite_idxs], actions[:, elite_idxs]
+    max_value = elite_value.max(0)[0]
+    score = torch.exp(cfg.temperature * (elite_value - max_value))
+    score /= score.sum(0)
+    _mean = torch.sum(score.unsqueeze(0) * elite_actions, dim=1) / (score.sum(0) + 1e-9)
+    _std = torch.sqrt(torch.sum(score.unsqueeze(0) * (elite_actions - _mean.unsqueeze(1)) ** 2, dim=1)
+                      / (score.sum(0) + 1e-9))
+    _std = _std.clamp_(helper.linear_schedule(cfg.std_schedule, 0), cfg.max_std)  # plan() uses self.std
+    mean, std = cfg.momentum * mean + (1 - cfg.momentum) * _mean, _std
+    # --- end of replica ---
+
+    sorted_values = value.squeeze(1).sort(descending=True).values
+    out.update({f"{c}/plan/value": value, f"{c}/plan/elite_idxs": elite_idxs.to(torch.int64),
+                f"{c}/plan/score": score, f"{c}/plan/mean": mean, f"{c}/plan/std": std})
+    return float(sorted_values[cfg.num_elites - 1] - sorted_values[cfg.num_elites])
+
+
+def make_case(tdmpc, helper, recorder: PairRecorder, c: str, out: dict) -> dict:
+    """All parts for one case; returns a summary for parity.json and the console."""
+    seed_everything(SEED)
+    cfg = make_config(c)
+    agent = tdmpc.TDMPC(cfg)
+    out.update(state_tensors(f"{c}/init/model", agent.model))
+    for name, p in agent.model_target.state_dict().items():  # the target starts as a deepcopy
+        assert torch.equal(p, agent.model.state_dict()[name])
+
+    batch = make_batch(c, SEED + 1)
+    out.update({f"{c}/batch/{k}": v for k, v in batch.items()})
+    buffer = FakeReplayBuffer(cfg, batch, c)
+    metrics = run_updates(agent, buffer, recorder, c, out)
+
+    # Value estimates and planning use the weights after update 3 (see VALUE_WEIGHTS).
+    value_agent = tdmpc.TDMPC(make_config(c))
+    value_agent.model.load_state_dict({k[len(f"{c}/{VALUE_WEIGHTS}/"):]: v for k, v in out.items()
+                                       if k.startswith(f"{c}/{VALUE_WEIGHTS}/")})
+    z = make_value(value_agent, batch, recorder, c, out, SEED + 2)
+    gap = make_plan(value_agent, helper, z, recorder, c, out, SEED + 3)
+    return {"update1_metrics": metrics, "plan_elite_gap": gap}
+
+
+# --------------------------------------------------------------------------------------------------
+
+NOTES = {
+    "q_pairs": (
+        "TOLD.Q(z, a, 'min') draws np.random.choice(num_q, 2, replace=False); each row is one draw "
+        "(head i, head j) in call order, and Q_min = min(Q_i, Q_j). The draws come from the "
+        "script's own seeded RandomState: the Rust test must use these rows, not its own RNG."),
+    "update_q_pairs": [
+        "row 0: update(): v_target = model_target.Q(zs[:-1].detach(), action, 'min') (expectile target of V)",
+        "row 1: update_pi(): qs = model_target.Q(zs[:-1].detach(), action, 'min') (advantage qs - model.V(zs))",
+    ],
+    "value_q_pairs": "one row: estimate_value's model.Q(z_H, pi(z_H), 'min') (the 'all' calls draw nothing)",
+    "plan_q_pairs": "one row, as value_q_pairs, for the 16 planner trajectories",
+    "updates": ("agent.update(buffer, step) with step = 0, 1, 2 on the same batch; no augmentation "
+                "(the fake buffer returns the batch as is); EMA of the target runs at steps 0 and 2 "
+                "(step % update_freq == 0)"),
+    "value": ("estimate_value with cfg.min_std = 0 (terminal pi action deterministic: tanh of the "
+              "mean), cfg.uncertainty_cost = lambda in {0, 1}; uncertainty[t] = model.Q(z_t, a_t, "
+              "'all').std(0) (unbiased) for t < H and at (z_H, pi(z_H)) for t = H"),
+    "plan": ("one CEM iteration without plan(): actions = clamp(mean_in + std_in * noise, -1, 1); "
+             "value = estimate_value(z.repeat(16, 1), actions, H).nan_to_num(0) with lambda = 1 and "
+             "min_std = 0; then plan()'s elite/score/mean/std/momentum lines; std clamped to "
+             "[linear_schedule(std_schedule) = 0.05, max_std]; mean = momentum * mean_in + "
+             "(1 - momentum) * elite mean"),
+    "value_weights": (
+        f"value/* and plan/* use the weights stored as {{case}}/{VALUE_WEIGHTS}/*, not the initial "
+        "ones: at initialisation the reward head's and every Q head's last Linear are zero, so all "
+        "rewards, Q values and ensemble stds are exactly 0 and every trajectory's value is 0"),
+    "batch": (
+        "obs/rgb and next_obs/rgb are uint8 and reach the model as .float() (0..255; the encoder "
+        "divides by 255); done is stored as float 0/1 and passed as bool; "
+        f"done[{DONE_STEP}, {DONE_SAMPLE}] = 1 (loss mask 0 for that sample at t > {DONE_STEP}); "
+        f"mask[{TERMINAL_STEP}, {TERMINAL_SAMPLE}] = 0 (terminal: no bootstrap in its TD target); "
+        "idxs = arange(B); weights are the PER importance weights"),
+    "metrics": ("0-dim float32 tensors of every numeric metric update() returns (demo_batch_size "
+                "and expectile included); update{u}/adv is update_pi's info['adv'] = adv[0], [B, 1]"),
+    "priorities": "what update() passes to update_priorities: priority_loss.clamp(max=1e4), squeezed to [B]",
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--reference", required=True, type=Path, help="the fowm tree (holds src/algorithm)")
+    parser.add_argument("--out", type=Path, default=Path("tests/fixtures/parity.safetensors"),
+                        help="fixture path; parity.json is written next to it")
+    args = parser.parse_args()
+
+    torch.set_default_dtype(torch.float32)
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+
+    out: dict[str, torch.Tensor] = {}
+    summary = {}
+    with tempfile.TemporaryDirectory(prefix="fowm-ref-") as tmp:
+        tdmpc, helper, rewrites = load_reference(args.reference, Path(tmp))
+        recorder = PairRecorder(SEED)
+        tdmpc.np = recorder  # only the tdmpc module sees the recorder
+        for c in CASES:
+            summary[c] = make_case(tdmpc, helper, recorder, c, out)
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in sorted(out.items())}, str(args.out))
+    args.out.chmod(0o644)
+
+    ref_src = args.reference / "src" / "algorithm"
+    meta = {
+        "config": BASE_CONFIG,
+        "cases": {c: {"modality": v["modality"], "obs_shape": v["obs_shape"]} for c, v in CASES.items()},
+        "seed": SEED,
+        "num_updates": NUM_UPDATES,
+        "update_steps": list(range(NUM_UPDATES)),
+        "snapshots_after": list(SNAPSHOT_AFTER),
+        "value_weights": VALUE_WEIGHTS,
+        "notes": NOTES,
+        "reference": {
+            "sha256": {"src/algorithm/tdmpc.py": sha256(ref_src / "tdmpc.py"),
+                       "src/algorithm/helper.py": sha256(ref_src / "helper.py")},
+            "cpu_rewrites": rewrites,
+        },
+        "versions": {"torch": torch.__version__, "numpy": np.__version__,
+                     "python": ".".join(map(str, sys.version_info[:3]))},
+        "command": shlex.join([".venv/bin/python", "scripts/parity/make_fixture.py",
+                               "--reference", str(args.reference), "--out", str(args.out)]),
+        "summary": summary,
+        "tensor_count": len(out),
+    }
+    args.out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+
+    print(f"wrote {args.out} ({os.path.getsize(args.out)} bytes, {len(out)} tensors) and "
+          f"{args.out.with_suffix('.json')}")
+    for c, s in summary.items():
+        print(f"[{c}] update 1: " + ", ".join(f"{k}={v:.7g}" for k, v in s["update1_metrics"].items()))
+        print(f"[{c}] planner: value gap between elite {BASE_CONFIG['num_elites']} and the next: "
+              f"{s['plan_elite_gap']:.3g}")
+
+
+if __name__ == "__main__":
+    main()
