@@ -77,6 +77,10 @@ impl Actor {
                 }
             }
         }
+        if let Some(planner) = &mut self.planner {
+            // The schedules (std floor, horizon) follow the updates made so far.
+            planner.at_step(learner.updates);
+        }
         Ok(match (&mut self.planner, &self.planning_copy) {
             (Some(planner), Some((copy, _))) => planner.plan(copy, &batch, explore, rng),
             (Some(planner), None) => planner.plan(&learner.model, &batch, explore, rng),

@@ -3,6 +3,7 @@
 //! `--set key=value` overrides. Keys use the reference implementation's names; unknown keys and bad
 //! values are errors that name them.
 
+use crate::method::Method;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +49,12 @@ pub struct Config {
     pub uncertainty_cost: f64,
     /// Online steps of uniform random actions before planning starts (TD-MPC from scratch).
     pub seed_steps: usize,
+    /// The planner's std floor against the step: a number, `linear(from, to, steps)`, or empty
+    /// for `min_std` (the original's `std_schedule`).
+    pub std_schedule: String,
+    /// The planning horizon against the step (at most `horizon`): a number,
+    /// `linear(from, to, steps)`, or empty for `horizon` (the original's `horizon_schedule`).
+    pub horizon_schedule: String,
     // Planner.
     pub horizon: usize,
     pub iterations: usize,
@@ -87,7 +94,7 @@ impl Default for Config {
         Self {
             offline_steps: 25_000,
             train_steps: 25_000,
-            eval_freq: 2_500,
+            eval_freq: 500,
             eval_episodes: 20,
             save_freq: 0,
             action_repeat: 2,
@@ -107,6 +114,8 @@ impl Default for Config {
             awr_clamp: 100.0,
             uncertainty_cost: 1.0,
             seed_steps: 0,
+            std_schedule: String::new(),
+            horizon_schedule: String::new(),
             horizon: 5,
             iterations: 6,
             num_samples: 512,
@@ -144,9 +153,11 @@ pub fn preset(task: &str) -> Option<&'static str> {
 }
 
 impl Config {
-    /// Resolves a run's config: defaults, the task preset, `file`, then each `key=value` of `sets`.
+    /// Resolves a run's config: defaults, the task preset, the method preset, `file`, then each
+    /// `key=value` of `sets`.
     pub fn resolve(
         task: &str,
+        method: Method,
         file: Option<&std::path::Path>,
         sets: &[String],
     ) -> anyhow::Result<Self> {
@@ -158,6 +169,12 @@ impl Config {
                 &format!("the preset of {task}"),
             )?;
         }
+        let origin = format!("the preset of --method {method}");
+        overlay(
+            &mut table,
+            parse_table(method.preset()).with_context(|| origin.clone())?,
+            &origin,
+        )?;
         if let Some(path) = file {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read --config {}", path.display()))?;
@@ -238,7 +255,24 @@ impl Config {
         for (key, ok, expected) in checks {
             anyhow::ensure!(*ok, "config key {key} must be {expected}");
         }
+        for (key, text) in
+            [("std_schedule", &self.std_schedule), ("horizon_schedule", &self.horizon_schedule)]
+        {
+            Schedule::parse(text).with_context(|| format!("config key {key}"))?;
+        }
         Ok(())
+    }
+
+    /// The planner's std floor at `step` (`std_schedule`, else `min_std`).
+    pub fn std_at(&self, step: usize) -> f64 {
+        Schedule::parse(&self.std_schedule).ok().flatten().map_or(self.min_std, |s| s.at(step))
+    }
+
+    /// The planning horizon at `step` (`horizon_schedule`, at most `horizon`; at least 1).
+    pub fn horizon_at(&self, step: usize) -> usize {
+        let scheduled = Schedule::parse(&self.horizon_schedule).ok().flatten();
+        let h = scheduled.map_or(self.horizon as f64, |s| s.at(step));
+        (h as usize).clamp(1, self.horizon)
     }
 
     /// Trajectories of the population that follow the policy prior.
@@ -249,6 +283,50 @@ impl Config {
     /// The resolved config as TOML (written to RUN/config.toml).
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("a config serialises")
+    }
+}
+
+/// A value against the step: constant, or linear from `from` to `to` over `steps` then constant
+/// (the original's `linear_schedule`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Schedule {
+    Constant(f64),
+    Linear { from: f64, to: f64, steps: f64 },
+}
+
+impl Schedule {
+    /// `""` (no schedule), a number, or `linear(from, to, steps)`.
+    pub fn parse(text: &str) -> anyhow::Result<Option<Self>> {
+        let text = text.trim();
+        if text.is_empty() {
+            return Ok(None);
+        }
+        if let Ok(value) = text.parse::<f64>() {
+            return Ok(Some(Schedule::Constant(value)));
+        }
+        let usage = || format!("{text:?} is not a number or linear(from, to, steps)");
+        let inner =
+            text.strip_prefix("linear(").and_then(|t| t.strip_suffix(')')).with_context(usage)?;
+        let numbers: Vec<f64> = inner
+            .split(',')
+            .map(|n| n.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .ok()
+            .with_context(usage)?;
+        match numbers[..] {
+            [from, to, steps] if steps > 0.0 => Ok(Some(Schedule::Linear { from, to, steps })),
+            _ => Err(anyhow::anyhow!(usage())),
+        }
+    }
+
+    pub fn at(self, step: usize) -> f64 {
+        match self {
+            Schedule::Constant(value) => value,
+            Schedule::Linear { from, to, steps } => {
+                let mix = (step as f64 / steps).clamp(0.0, 1.0);
+                (1.0 - mix) * from + mix * to
+            }
+        }
     }
 }
 
@@ -286,38 +364,64 @@ mod tests {
     #[test]
     fn presets_parse_and_overrides_are_checked() {
         for task in fowm_envs::task_ids() {
-            Config::resolve(task, None, &[]).unwrap_or_else(|e| panic!("{task}: {e:#}"));
+            Config::resolve(task, Method::Fowm, None, &[])
+                .unwrap_or_else(|e| panic!("{task}: {e:#}"));
         }
         let c = Config::resolve(
             "xarm/reach",
+            Method::Fowm,
             None,
             &["horizon=3".into(), "lr = 1".into(), "A_scaling=10".into()],
         )
         .unwrap();
         assert_eq!((c.horizon, c.lr, c.a_scaling), (3, 1.0, 10.0));
-        let err =
-            format!("{:#}", Config::resolve("xarm/reach", None, &["horizn=3".into()]).unwrap_err());
+        let err = format!(
+            "{:#}",
+            Config::resolve("xarm/reach", Method::Fowm, None, &["horizn=3".into()]).unwrap_err()
+        );
         assert!(err.contains("unknown config key \"horizn\"") && err.contains("horizon"), "{err}");
         let err = format!(
             "{:#}",
-            Config::resolve("xarm/reach", None, &["horizon=fast".into()]).unwrap_err()
+            Config::resolve("xarm/reach", Method::Fowm, None, &["horizon=fast".into()])
+                .unwrap_err()
         );
         assert!(err.contains("\"horizon\" must be a integer"), "{err}");
         let err = format!(
             "{:#}",
-            Config::resolve("xarm/reach", None, &["expectile=1.5".into()]).unwrap_err()
+            Config::resolve("xarm/reach", Method::Fowm, None, &["expectile=1.5".into()])
+                .unwrap_err()
         );
         assert!(err.contains("expectile must be in (0, 1)"), "{err}");
-        let err =
-            format!("{:#}", Config::resolve("xarm/reach", None, &["horizon".into()]).unwrap_err());
+        let err = format!(
+            "{:#}",
+            Config::resolve("xarm/reach", Method::Fowm, None, &["horizon".into()]).unwrap_err()
+        );
         assert!(err.contains("is not key=value"), "{err}");
     }
 
     #[test]
+    fn method_presets_and_schedules() {
+        let tdmpc = Config::resolve("xarm/push", Method::Tdmpc, None, &[]).unwrap();
+        assert_eq!((tdmpc.seed_steps, tdmpc.std_at(0), tdmpc.std_at(12_500)), (5000, 0.5, 0.275));
+        assert_eq!(
+            (tdmpc.horizon_at(0), tdmpc.horizon_at(12_500), tdmpc.horizon_at(99_999)),
+            (1, 3, 5)
+        );
+        let iql = Config::resolve("xarm/lift", Method::Iql, None, &[]).unwrap();
+        assert_eq!((iql.expectile, iql.a_scaling), (0.95, 10.0));
+        let fowm = Config::resolve("xarm/lift", Method::Fowm, None, &[]).unwrap();
+        assert_eq!((fowm.std_at(0), fowm.horizon_at(0), fowm.seed_steps), (0.05, 5, 0));
+        let bad =
+            Config::resolve("xarm/lift", Method::Fowm, None, &["std_schedule=linear(1, 2)".into()]);
+        assert!(format!("{:#}", bad.unwrap_err()).contains("config key std_schedule"));
+    }
+
+    #[test]
     fn resolved_configs_round_trip_through_toml() {
-        let c = Config::resolve("xarm/push-sphere", None, &["num_samples=64".into()]).unwrap();
+        let c = Config::resolve("xarm/push-sphere", Method::Fowm, None, &["num_samples=64".into()])
+            .unwrap();
         let file = tempfile::NamedTempFile::new().unwrap();
         std::fs::write(file.path(), c.to_toml()).unwrap();
-        assert_eq!(Config::resolve("xarm/reach", Some(file.path()), &[]).unwrap(), c);
+        assert_eq!(Config::resolve("xarm/reach", Method::Fowm, Some(file.path()), &[]).unwrap(), c);
     }
 }

@@ -1,5 +1,6 @@
 //! Evaluation: episodes from fixed seeds without exploration noise; their mean return and
-//! success rate.
+//! success rate (an episode succeeds if success held at any of its steps, as the original's
+//! `evaluate`).
 
 use crate::actor::Actor;
 use crate::learner::Learner;
@@ -34,14 +35,15 @@ pub fn evaluate(
     for i in 0..episodes {
         let mut obs = env.reset(Some(evaluation_seed(i)))?.obs;
         actor.reset();
+        let mut succeeded = false;
         loop {
             let action = actor.act(learner, &obs, false, rng)?;
             let step = env.step(&action)?;
             total_reward += step.reward;
+            succeeded |= matches!(step.info.get("is_success"), Some(InfoValue::Bool(true)));
             obs = step.obs;
             if step.terminated || step.truncated {
-                successes +=
-                    matches!(step.info.get("is_success"), Some(InfoValue::Bool(true))) as usize;
+                successes += succeeded as usize;
                 break;
             }
         }

@@ -10,58 +10,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Reduction, Tensor};
 
-/// Which algorithm learns (`--method`; recorded in the run's run.toml).
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
-)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    /// Offline pretraining then online finetuning: Q ← r + γV(z′), expectile V, AWR π,
-    /// uncertainty-penalised planning, balanced sampling.
-    Fowm,
-    /// TD-MPC from scratch (no offline phase).
-    Tdmpc,
-    /// TD-MPC pretrained naively on the offline data, then finetuned unchanged.
-    TdmpcOffline,
-    /// IQL, model-free: acts with its policy.
-    Iql,
-}
-
-impl std::fmt::Display for Method {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl Method {
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Fowm => "fowm",
-            Method::Tdmpc => "tdmpc",
-            Method::TdmpcOffline => "tdmpc-offline",
-            Method::Iql => "iql",
-        }
-    }
-
-    /// Whether the method pretrains on, and keeps sampling, offline data.
-    pub fn uses_offline_data(self) -> bool {
-        self != Method::Tdmpc
-    }
-
-    /// Whether it acts by planning (else with its policy).
-    pub fn plans(self) -> bool {
-        self != Method::Iql
-    }
-
-    /// The planner's λ: the config's for FOWM, 0 (TD-MPC's planner) otherwise.
-    pub fn uncertainty_cost(self, config: &Config) -> f64 {
-        if self == Method::Fowm {
-            config.uncertainty_cost
-        } else {
-            0.0
-        }
-    }
-}
+pub use crate::method::Method;
 
 /// The loss pieces, as the paper writes them.
 pub mod losses {

@@ -25,6 +25,7 @@ mod evaluate;
 mod fused;
 pub mod learner;
 mod logger;
+mod method;
 pub mod model;
 mod nets;
 pub mod planner;

@@ -148,7 +148,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
 }
 
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
-    let config = Config::resolve(&args.task, args.config.as_deref(), &args.sets)?;
+    let config = Config::resolve(&args.task, args.method, args.config.as_deref(), &args.sets)?;
     let options = TrainOptions {
         task: args.task,
         method: args.method,

@@ -32,12 +32,17 @@ pub struct Planner {
     pub num_elites: i64,
     pub temperature: f64,
     pub momentum: f64,
+    /// The std of π's exploration noise.
     pub min_std: f64,
+    /// The lower bound of the refit std (`std_schedule` at the current step).
+    pub std_floor: f64,
     pub max_std: f64,
     pub discount: f64,
     /// λ: the uncertainty coefficient.
     pub uncertainty_cost: f64,
     previous_mean: Option<Tensor>,
+    /// The config the schedules come from.
+    schedules: Config,
 }
 
 impl Planner {
@@ -51,11 +56,19 @@ impl Planner {
             temperature: config.temperature,
             momentum: config.momentum,
             min_std: config.min_std,
+            std_floor: config.std_at(0),
             max_std: config.max_std,
             discount: config.discount,
             uncertainty_cost,
             previous_mean: None,
+            schedules: config.clone(),
         }
+    }
+
+    /// Follows the config's schedules to `step` (updates so far): the std floor and the horizon.
+    pub fn at_step(&mut self, step: usize) {
+        self.std_floor = self.schedules.std_at(step);
+        self.horizon = self.schedules.horizon_at(step) as i64;
     }
 
     /// Forgets the previous plan (call at the start of an episode).
@@ -106,7 +119,7 @@ impl Planner {
 
     /// One iteration's refit from the sampled `actions` [H, N, A] and their `value` [N, 1]: the
     /// elites, their softmax scores (temperature), and the new mean (with momentum from `mean`)
-    /// and std (clamped to [min_std, max_std]), as in the original's `TDMPC.plan`.
+    /// and std (clamped to [std_floor, max_std]), as in the original's `TDMPC.plan`.
     pub fn refit(&self, actions: &Tensor, value: &Tensor, mean: &Tensor) -> Refit {
         let (elite_value, elite_index) = value.squeeze_dim(1).topk(self.num_elites, 0, true, true);
         let elites = actions.index_select(1, &elite_index);
@@ -122,7 +135,7 @@ impl Planner {
             Kind::Float,
         ) / &total)
             .sqrt()
-            .clamp(self.min_std, self.max_std);
+            .clamp(self.std_floor, self.max_std);
         let mean = mean * self.momentum + new_mean * (1.0 - self.momentum);
         Refit { mean, std: new_std, elites, elite_index, score }
     }
@@ -164,7 +177,9 @@ impl Planner {
         let z = z0.repeat([n + p, 1]);
         let mut mean = Tensor::zeros([h, a_dim], (Kind::Float, device));
         if let Some(previous) = &self.previous_mean {
-            mean.narrow(0, 0, h - 1).copy_(&previous.narrow(0, 1, h - 1));
+            // The previous plan shifted by one step (the horizon may have grown since).
+            let kept = (h - 1).min(previous.size()[0] - 1);
+            mean.narrow(0, 0, kept).copy_(&previous.narrow(0, 1, kept));
         }
         let mut std = Tensor::full([h, a_dim], self.max_std, (Kind::Float, device));
         let mut elites = Tensor::zeros([h, self.num_elites, a_dim], (Kind::Float, device));

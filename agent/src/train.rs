@@ -152,22 +152,28 @@ impl Trainer {
         Ok(())
     }
 
-    /// Episodes collected by acting (random actions for the first `seed_steps`), one update per
-    /// agent step, evaluating every `eval_freq` agent steps and at the end.
+    /// As the original's `train_off2on`: an episode collected by acting (random actions for the
+    /// first `seed_steps`), then as many updates as it had steps, on balanced batches; an
+    /// evaluation every `eval_freq` steps and at the end.
     fn online(&mut self) -> anyhow::Result<()> {
         let total = self.config.train_steps;
         let mut progress = Progress::new(self.display, "online", total as u64, "steps");
         let mut next_eval =
             (self.counters.online_steps / self.config.eval_freq + 1) * self.config.eval_freq;
         while self.counters.online_steps < total {
-            let (episode, success, metrics) = self.episode(&mut progress)?;
+            let (episode, success) = self.episode(&mut progress)?;
             self.counters.episodes += 1;
-            let reward = episode.episode_return();
-            self.logger.update(self.at(Phase::Online), Some((reward, success)), &metrics)?;
             if let (Some(writer), true) = (self.kept.as_mut(), episode.is_finished()) {
                 writer.append(episode.clone())?;
             }
             self.buffers.online.push(StoredEpisode::from_episode(&episode))?;
+            let mut sum = UpdateMetrics::default();
+            for _ in 0..episode.len() {
+                sum.add(&self.update(true)?);
+            }
+            let reward = episode.episode_return();
+            let metrics = sum.mean_of(episode.len());
+            self.logger.update(self.at(Phase::Online), Some((reward, success)), &metrics)?;
             let steps = self.counters.online_steps;
             if steps >= next_eval || steps >= total {
                 next_eval += self.config.eval_freq;
@@ -183,18 +189,14 @@ impl Trainer {
         Ok(())
     }
 
-    /// One online episode, updating after every agent step once past the seed steps; returns it,
-    /// whether it succeeded, and the mean figures of its updates.
-    fn episode(
-        &mut self,
-        progress: &mut Progress,
-    ) -> anyhow::Result<(Episode, bool, UpdateMetrics)> {
+    /// One online episode (cut at the step budget); returns it and whether its last step
+    /// succeeded.
+    fn episode(&mut self, progress: &mut Progress) -> anyhow::Result<(Episode, bool)> {
         let seed =
             self.info.seed.wrapping_mul(1_000_003).wrapping_add(self.counters.episodes as u64);
         let mut obs = self.env.reset(Some(seed))?.obs;
         self.actor.reset();
         let mut episode = Episode::start(&obs)?;
-        let (mut sum, mut updates) = (UpdateMetrics::default(), 0);
         loop {
             let action = if self.counters.online_steps < self.config.seed_steps {
                 random_action(self.env.spec(), &mut self.rng)?
@@ -204,15 +206,11 @@ impl Trainer {
             let step = self.env.step(&action)?;
             episode.push(&action, &step)?;
             self.counters.online_steps += 1;
-            if self.counters.online_steps >= self.config.seed_steps && self.buffers.has_data() {
-                sum.add(&self.update(true)?);
-                updates += 1;
-            }
             progress.set(self.counters.online_steps as u64);
             let end = step.terminated || step.truncated;
             if end || self.counters.online_steps >= self.config.train_steps {
                 let success = matches!(step.info.get("is_success"), Some(InfoValue::Bool(true)));
-                return Ok((episode, success, sum.mean_of(updates)));
+                return Ok((episode, success));
             }
             obs = step.obs;
         }

@@ -38,7 +38,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
 
     let mut sets: Vec<String> = SMALL.iter().map(|s| s.to_string()).collect();
     sets.extend(["offline_steps=300", "train_steps=100", "eval_freq=300"].map(String::from));
-    let config = Config::resolve("xarm/reach", None, &sets).unwrap();
+    let config = Config::resolve("xarm/reach", Method::Fowm, None, &sets).unwrap();
     let out = dir.path().join("run");
     let options = TrainOptions {
         task: "xarm/reach".into(),

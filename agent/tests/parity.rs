@@ -81,7 +81,7 @@ impl Fixture {
         ];
         let mut sets: Vec<String> = keys.iter().map(|k| format!("{k}={}", c[k])).collect();
         sets.extend(["update_bf16=false", "planner_bf16=false", "shift_pad=0"].map(String::from));
-        Config::resolve("xarm/reach", None, &sets).expect("the fixture's config")
+        Config::resolve("xarm/reach", Method::Fowm, None, &sets).expect("the fixture's config")
     }
 }
 
@@ -310,6 +310,7 @@ fn trained_model(f: &Fixture, case: &str) -> Told {
     learner.model
 }
 
+/// A planner with λ = `uncertainty_cost` and π noise of std `min_std`.
 fn planner(f: &Fixture, uncertainty_cost: f64, min_std: f64) -> Planner {
     let mut planner = Planner::new(&f.agent_config(), uncertainty_cost);
     planner.min_std = min_std;
