@@ -14,7 +14,8 @@
 //! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes;
 //! - `policies`: trained agents as collection policies;
 //! - `nets`, `fused`, `adam`: layers, one-pass kernels and the optimiser;
-//! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`.
+//! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`;
+//! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`).
 
 mod actor;
 mod adam;
@@ -30,6 +31,7 @@ pub mod model;
 mod nets;
 pub mod planner;
 mod policies;
+mod precision;
 pub mod replay;
 mod run;
 mod runtime;
@@ -44,6 +46,7 @@ pub use evaluate::{evaluate, Evaluation};
 pub use learner::{Learner, Method, UpdateMetrics};
 pub use logger::{At, Phase, Summary};
 pub use policies::Checkpoints;
+pub use precision::{compare as compare_precision, PrecisionReport};
 pub use run::RunInfo;
 pub use runtime::{keep_freed_memory, probe as probe_runtime, DeviceChoice, RuntimeInfo};
 pub use train::{train, TrainOptions, Trainer};

@@ -40,6 +40,23 @@ enum Command {
     Eval(EvalArgs),
     /// Time one update and one planned action, next to the PyTorch reference run in the same run.
     Bench(BenchArgs),
+    /// The bfloat16 A/B: a trained agent planning in float32 against its bfloat16 planner copy.
+    ComparePrecision(CompareArgs),
+}
+
+#[derive(Debug, Args)]
+struct CompareArgs {
+    /// RUN/checkpoint.safetensors of a planning method (its run's dataset gives the states)
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Dataset observations to plan from with both precisions
+    #[arg(long, default_value_t = 500)]
+    states: usize,
+    /// Evaluation episodes per precision
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    #[command(flatten)]
+    env: EnvArgs,
 }
 
 #[derive(Debug, Args)]
@@ -143,6 +160,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Train(args) => run_train(args)?,
         Command::Eval(args) => run_eval(args)?,
         Command::Bench(args) => run_bench(args)?,
+        Command::ComparePrecision(args) => run_compare(args)?,
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -225,4 +243,28 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
     };
     let plan = fowm_agent::BenchPlan { runs, rounds: args.rounds.max(1), cases };
     fowm_agent::bench(args.device.device()?, &plan, reference.as_ref())
+}
+
+fn run_compare(args: CompareArgs) -> anyhow::Result<()> {
+    let maker = EnvMaker::connect(&args.env.source())?;
+    let r = fowm_agent::compare_precision(&args.checkpoint, args.states, args.episodes, &maker)?;
+    println!("{}: float32 model against the bfloat16 planner copy", args.checkpoint.display());
+    println!(
+        "  final elites shared, mean over {} states: {:.1} %",
+        r.states,
+        100.0 * r.elite_overlap
+    );
+    println!(
+        "  chosen action distance: mean {:.4}, max {:.4} (actions in [-1, 1])",
+        r.action_distance.0, r.action_distance.1
+    );
+    for (name, e) in [("float32", r.float32), ("bfloat16", r.bfloat16)] {
+        println!(
+            "  {name:8} success {:5.1} %, mean episode reward {:.3} over {} episodes",
+            100.0 * e.success_rate,
+            e.episode_reward,
+            r.episodes
+        );
+    }
+    Ok(())
 }

@@ -41,6 +41,8 @@ pub struct Planner {
     /// λ: the uncertainty coefficient.
     pub uncertainty_cost: f64,
     previous_mean: Option<Tensor>,
+    /// The last plan's final elites (indices into its population), for comparisons.
+    pub last_elites: Option<Tensor>,
     /// The config the schedules come from.
     schedules: Config,
 }
@@ -61,6 +63,7 @@ impl Planner {
             discount: config.discount,
             uncertainty_cost,
             previous_mean: None,
+            last_elites: None,
             schedules: config.clone(),
         }
     }
@@ -193,6 +196,7 @@ impl Planner {
             let value = self.estimate_value(model, &z, &actions, rng).nan_to_num(0.0, None, None);
             let refit = self.refit(&actions, &value, &mean);
             (mean, std, elites, score) = (refit.mean, refit.std, refit.elites, refit.score);
+            self.last_elites = Some(refit.elite_index);
         }
         let probabilities: Vec<f32> = Vec::<f32>::try_from(score.squeeze_dim(1)).expect("scores");
         let mut u = rng.random::<f32>() * probabilities.iter().sum::<f32>();

@@ -118,6 +118,18 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
     );
     assert!(resumed.status.success(), "{}", text(&resumed));
     let checkpoint = run.join("checkpoint.safetensors");
+    let ab = agent(&[
+        "compare-precision",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--states",
+        "4",
+        "--episodes",
+        "1",
+    ]);
+    let ab_text = text(&ab);
+    assert!(ab.status.success() && ab_text.contains("final elites shared"), "{ab_text}");
+    assert!(ab_text.contains("float32 ") && ab_text.contains("bfloat16"), "{ab_text}");
     let eval = agent(&["eval", "--checkpoint", checkpoint.to_str().unwrap(), "--episodes", "2"]);
     assert!(
         eval.status.success() && text(&eval).contains("xarm/reach: success rate"),
