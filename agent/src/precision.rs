@@ -31,16 +31,13 @@ pub struct PrecisionReport {
     pub episodes: usize,
 }
 
-/// Observations spread evenly over `dataset`, each as a batch of one.
+/// Observations spread evenly over `dataset` (every `total / count`-th step), each as a batch of
+/// one; each episode's observations are read once.
 fn fixed_observations(dataset: &Dataset, count: usize) -> anyhow::Result<Vec<ObsBatch>> {
     let m = &dataset.manifest;
-    let mut all = Vec::new();
-    for episode in dataset.episodes() {
-        for t in 0..episode.len() {
-            all.push((episode.obs("state", DType::Float32), episode.obs("rgb", DType::Uint8), t));
-        }
-    }
-    anyhow::ensure!(!all.is_empty(), "the run's dataset holds no steps");
+    let total: usize = dataset.episodes().map(|e| e.len()).sum();
+    anyhow::ensure!(total > 0, "the run's dataset holds no steps");
+    let stride = (total / count.max(1)).max(1);
     let row = |slice: &ObsSlice, key: &str, t: usize| -> Option<Tensor> {
         let spec = m.observations.get(key)?;
         let len = spec.row_len();
@@ -51,16 +48,17 @@ fn fixed_observations(dataset: &Dataset, count: usize) -> anyhow::Result<Vec<Obs
             ObsSlice::U8(v) => Tensor::from_slice(&v[t * len..(t + 1) * len]).reshape(&shape),
         })
     };
-    let step = (all.len() / count.max(1)).max(1);
-    Ok(all
-        .iter()
-        .step_by(step)
-        .take(count)
-        .map(|(state, rgb, t)| ObsBatch {
-            state: row(state, "state", *t),
-            rgb: row(rgb, "rgb", *t),
-        })
-        .collect())
+    let (mut picked, mut index) = (Vec::with_capacity(count), 0);
+    for episode in dataset.episodes() {
+        let (state, rgb) = (episode.obs("state", DType::Float32), episode.obs("rgb", DType::Uint8));
+        for t in 0..episode.len() {
+            if index % stride == 0 && picked.len() < count {
+                picked.push(ObsBatch { state: row(&state, "state", t), rgb: row(&rgb, "rgb", t) });
+            }
+            index += 1;
+        }
+    }
+    Ok(picked)
 }
 
 /// Runs the comparison for the agent at `checkpoint` on `states` dataset observations and
