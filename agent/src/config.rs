@@ -263,16 +263,15 @@ impl Config {
         Ok(())
     }
 
-    /// The planner's std floor at `step` (`std_schedule`, else `min_std`).
-    pub fn std_at(&self, step: usize) -> f64 {
-        Schedule::parse(&self.std_schedule).ok().flatten().map_or(self.min_std, |s| s.at(step))
-    }
-
-    /// The planning horizon at `step` (`horizon_schedule`, at most `horizon`; at least 1).
-    pub fn horizon_at(&self, step: usize) -> usize {
-        let scheduled = Schedule::parse(&self.horizon_schedule).ok().flatten();
-        let h = scheduled.map_or(self.horizon as f64, |s| s.at(step));
-        (h as usize).clamp(1, self.horizon)
+    /// The planner's schedules, parsed (the config was validated, so both parse).
+    pub fn schedules(&self) -> Schedules {
+        let parse = |text: &str| Schedule::parse(text).ok().flatten();
+        Schedules {
+            std: parse(&self.std_schedule),
+            horizon: parse(&self.horizon_schedule),
+            min_std: self.min_std,
+            max_horizon: self.horizon,
+        }
     }
 
     /// Trajectories of the population that follow the policy prior.
@@ -327,6 +326,28 @@ impl Schedule {
                 (1.0 - mix) * from + mix * to
             }
         }
+    }
+}
+
+/// The planner's std floor and horizon against the step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Schedules {
+    std: Option<Schedule>,
+    horizon: Option<Schedule>,
+    min_std: f64,
+    max_horizon: usize,
+}
+
+impl Schedules {
+    /// The std floor at `step` (`std_schedule`, else `min_std`).
+    pub fn std_at(&self, step: usize) -> f64 {
+        self.std.map_or(self.min_std, |s| s.at(step))
+    }
+
+    /// The planning horizon at `step` (`horizon_schedule`, at most `horizon`; at least 1).
+    pub fn horizon_at(&self, step: usize) -> usize {
+        let h = self.horizon.map_or(self.max_horizon as f64, |s| s.at(step));
+        (h as usize).clamp(1, self.max_horizon)
     }
 }
 
@@ -402,15 +423,14 @@ mod tests {
     #[test]
     fn method_presets_and_schedules() {
         let tdmpc = Config::resolve("xarm/push", Method::Tdmpc, None, &[]).unwrap();
-        assert_eq!((tdmpc.seed_steps, tdmpc.std_at(0), tdmpc.std_at(12_500)), (5000, 0.5, 0.275));
-        assert_eq!(
-            (tdmpc.horizon_at(0), tdmpc.horizon_at(12_500), tdmpc.horizon_at(99_999)),
-            (1, 3, 5)
-        );
+        let s = tdmpc.schedules();
+        assert_eq!((tdmpc.seed_steps, s.std_at(0), s.std_at(12_500)), (5000, 0.5, 0.275));
+        assert_eq!((s.horizon_at(0), s.horizon_at(12_500), s.horizon_at(99_999)), (1, 3, 5));
         let iql = Config::resolve("xarm/lift", Method::Iql, None, &[]).unwrap();
         assert_eq!((iql.expectile, iql.a_scaling), (0.95, 10.0));
         let fowm = Config::resolve("xarm/lift", Method::Fowm, None, &[]).unwrap();
-        assert_eq!((fowm.std_at(0), fowm.horizon_at(0), fowm.seed_steps), (0.05, 5, 0));
+        let s = fowm.schedules();
+        assert_eq!((s.std_at(0), s.horizon_at(0), fowm.seed_steps), (0.05, 5, 0));
         let bad =
             Config::resolve("xarm/lift", Method::Fowm, None, &["std_schedule=linear(1, 2)".into()]);
         assert!(format!("{:#}", bad.unwrap_err()).contains("config key std_schedule"));

@@ -28,6 +28,11 @@ pub struct At {
     pub phase: Phase,
 }
 
+impl At {
+    /// The column names of the fields, which lead every row (a test checks them against serde).
+    const COLUMNS: [&str; 3] = ["step", "env_step", "phase"];
+}
+
 /// The run's evaluations, as in RUN/eval.csv.
 #[derive(Clone, Debug, Default)]
 pub struct Summary {
@@ -58,18 +63,15 @@ fn append_csv(path: &Path, header: &[&str]) -> anyhow::Result<csv::Writer<File>>
     Ok(writer)
 }
 
-/// The column names of [`At`]'s fields, which lead every row.
-const AT: [&str; 3] = ["step", "env_step", "phase"];
-
 impl Logger {
     pub fn open(dir: &Path) -> anyhow::Result<Self> {
-        let metrics_header: Vec<&str> = AT
+        let metrics_header: Vec<&str> = At::COLUMNS
             .into_iter()
             .chain(["episode_reward", "episode_success"])
             .chain(UpdateMetrics::NAMES.iter().copied())
             .collect();
         let eval_header: Vec<&str> =
-            AT.into_iter().chain(["episode_reward", "episode_success"]).collect();
+            At::COLUMNS.into_iter().chain(["episode_reward", "episode_success"]).collect();
         Ok(Self {
             dir: dir.to_owned(),
             metrics: append_csv(&dir.join("metrics.csv"), &metrics_header)?,
@@ -137,4 +139,17 @@ fn write_row(
 ) -> anyhow::Result<()> {
     writer.serialize(row).with_context(|| format!("cannot write a {file} row"))?;
     writer.flush().with_context(|| format!("cannot write {file}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn at_columns_are_its_serialised_field_names() {
+        let mut writer = csv::Writer::from_writer(vec![]);
+        writer.serialize(At { step: 1, env_step: 2, phase: Phase::Online }).unwrap();
+        let text = String::from_utf8(writer.into_inner().unwrap()).unwrap();
+        assert_eq!(text.lines().next().unwrap(), At::COLUMNS.join(","));
+    }
 }

@@ -55,6 +55,9 @@ struct CompareArgs {
     /// Evaluation episodes per precision
     #[arg(long, default_value_t = 100)]
     episodes: usize,
+    /// Updates from the checkpoint per precision (and once more with other batches)
+    #[arg(long, default_value_t = 100)]
+    updates: usize,
     #[command(flatten)]
     env: EnvArgs,
 }
@@ -213,15 +216,7 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let maker = EnvMaker::connect(&args.env.source())?;
     let mut env = maker.make(&task, &info.env_options(&config))?;
     let mut actor = fowm_agent::Actor::new(learner.method, &config);
-    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(info.seed);
-    let e = fowm_agent::evaluate(
-        env.as_mut(),
-        &learner,
-        &mut actor,
-        args.episodes,
-        Display::Auto,
-        &mut rng,
-    )?;
+    let e = fowm_agent::evaluate(env.as_mut(), &learner, &mut actor, args.episodes, Display::Auto)?;
     println!(
         "{task}: success rate {:.1} %, mean episode reward {:.3} over {} episodes",
         100.0 * e.success_rate,
@@ -247,7 +242,13 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
 
 fn run_compare(args: CompareArgs) -> anyhow::Result<()> {
     let maker = EnvMaker::connect(&args.env.source())?;
-    let r = fowm_agent::compare_precision(&args.checkpoint, args.states, args.episodes, &maker)?;
+    let r = fowm_agent::compare_precision(
+        &args.checkpoint,
+        args.states,
+        args.episodes,
+        args.updates,
+        &maker,
+    )?;
     println!("{}: float32 model against the bfloat16 planner copy", args.checkpoint.display());
     println!(
         "  final elites shared, mean over {} states: {:.1} %",
@@ -265,6 +266,17 @@ fn run_compare(args: CompareArgs) -> anyhow::Result<()> {
             e.episode_reward,
             r.episodes
         );
+    }
+    let u = &r.updates;
+    match u.bfloat16_vs_float32 {
+        Some(d) => println!(
+            "  after {} updates: bfloat16 autocast ends {:.2} % of the float32 updates' own \
+             distance from float32's weights; another batch order ends {:.2} %",
+            u.count,
+            100.0 * d,
+            100.0 * u.other_batches_vs_float32
+        ),
+        None => println!("  updates: this CPU has no AMX-BF16, so updates run in float32"),
     }
     Ok(())
 }

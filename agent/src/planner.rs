@@ -4,7 +4,7 @@
 //! Σ_t γ^t (R_t − λ u_t) + γ^H (Q(z_H, π(z_H)) − λ u_H) with u the Q-ensemble's std; λ = 0 is
 //! TD-MPC's planner.
 
-use crate::config::Config;
+use crate::config::{Config, Schedules};
 use crate::model::{ensemble_std, min_of_two, HeadPairs, LatentModel, ObsBatch};
 use rand::Rng;
 use tch::{Kind, Tensor};
@@ -43,8 +43,7 @@ pub struct Planner {
     previous_mean: Option<Tensor>,
     /// The last plan's final elites (indices into its population), for comparisons.
     pub last_elites: Option<Tensor>,
-    /// The config the schedules come from.
-    schedules: Config,
+    schedules: Schedules,
 }
 
 impl Planner {
@@ -58,13 +57,13 @@ impl Planner {
             temperature: config.temperature,
             momentum: config.momentum,
             min_std: config.min_std,
-            std_floor: config.std_at(0),
+            std_floor: config.schedules().std_at(0),
             max_std: config.max_std,
             discount: config.discount,
             uncertainty_cost,
             previous_mean: None,
             last_elites: None,
-            schedules: config.clone(),
+            schedules: config.schedules(),
         }
     }
 

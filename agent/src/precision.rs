@@ -1,13 +1,16 @@
 //! The bfloat16 A/B (`fowm-agent compare-precision`): a trained agent planning with its float32
-//! model against the bfloat16 planner copy training uses — the overlap of the final elites and
-//! the distance of the chosen actions on fixed observations from the run's dataset (the same
-//! seeds for both), and evaluation success over the same episodes.
+//! model (autocast off) against the bfloat16 planner copy training uses — the overlap of the final
+//! elites and the distance of the chosen actions on fixed observations from the run's dataset (the
+//! same seeds for both), and evaluation success over the same episodes; then updates with bfloat16
+//! autocast against float32 ones from the same checkpoint and batches, measured against the spread
+//! that another batch order alone gives.
 
 use crate::actor::Actor;
 use crate::checkpoint::load_agent;
 use crate::evaluate::{evaluate, Evaluation};
 use crate::model::ObsBatch;
 use crate::planner::Planner;
+use crate::replay::{Buffers, Layout, ReplayBuffer};
 use anyhow::Context;
 use fowm_data::progress::{Display, Progress};
 use fowm_data::source::EnvMaker;
@@ -29,6 +32,18 @@ pub struct PrecisionReport {
     pub float32: Evaluation,
     pub bfloat16: Evaluation,
     pub episodes: usize,
+    pub updates: UpdateDrift,
+}
+
+/// Where `count` updates from the checkpoint take the weights: ‖w_bf16 − w_fp32‖ (bfloat16
+/// autocast against float32, same batches) and ‖w_fp32 − w'_fp32‖ (float32 with another batch
+/// order), each relative to ‖w_fp32 − w_0‖, the distance the float32 updates moved.
+#[derive(Debug)]
+pub struct UpdateDrift {
+    pub count: usize,
+    /// None where the CPU has no AMX-BF16 (autocast is off there anyway).
+    pub bfloat16_vs_float32: Option<f64>,
+    pub other_batches_vs_float32: f64,
 }
 
 /// Observations spread evenly over `dataset` (every `total / count`-th step), each as a batch of
@@ -61,16 +76,18 @@ fn fixed_observations(dataset: &Dataset, count: usize) -> anyhow::Result<Vec<Obs
     Ok(picked)
 }
 
-/// Runs the comparison for the agent at `checkpoint` on `states` dataset observations and
-/// `episodes` evaluation episodes per precision.
+/// Runs the comparison for the agent at `checkpoint` on `states` dataset observations,
+/// `episodes` evaluation episodes per precision and `updates` updates per precision.
 pub fn compare(
     checkpoint: &Path,
     states: usize,
     episodes: usize,
+    updates: usize,
     maker: &EnvMaker,
 ) -> anyhow::Result<PrecisionReport> {
-    let (info, config, learner) = load_agent(checkpoint, Device::Cpu)?;
+    let (info, config, mut learner) = load_agent(checkpoint, Device::Cpu)?;
     anyhow::ensure!(learner.method.plans(), "--method {} does not plan", learner.method);
+    learner.model.set_autocast(false);
     let dataset_path =
         info.dataset.as_ref().context("the run has no dataset to take states from")?;
     let observations = fixed_observations(&Dataset::open(dataset_path)?, states)?;
@@ -100,11 +117,9 @@ pub fn compare(
     progress.finish();
     let evaluation = |bf16: bool| -> anyhow::Result<Evaluation> {
         let mut env = maker.make(&info.task, &info.env_options(&config))?;
-        let config = crate::Config { planner_bf16: bf16, ..config.clone() };
+        let config = crate::Config { planner_bf16: bf16, update_bf16: false, ..config.clone() };
         let mut actor = Actor::new(learner.method, &config);
-        let mut rng = ChaCha8Rng::seed_from_u64(info.seed);
-        tch::manual_seed(info.seed as i64);
-        evaluate(env.as_mut(), &learner, &mut actor, episodes, Display::Auto, &mut rng)
+        evaluate(env.as_mut(), &learner, &mut actor, episodes, Display::Auto)
     };
     let n = observations.len().max(1) as f64;
     Ok(PrecisionReport {
@@ -117,5 +132,69 @@ pub fn compare(
         float32: evaluation(false)?,
         bfloat16: evaluation(true)?,
         episodes,
+        updates: update_drift(checkpoint, updates)?,
+    })
+}
+
+/// The flattened weights of the model and π after `count` updates from `checkpoint` on batches of
+/// its run's dataset drawn with `batch_seed`, with bfloat16 autocast or without.
+fn weights_after_updates(
+    checkpoint: &Path,
+    count: usize,
+    autocast: bool,
+    batch_seed: u64,
+) -> anyhow::Result<(Tensor, Tensor)> {
+    let (info, config, mut learner) = load_agent(checkpoint, Device::Cpu)?;
+    learner.model.set_autocast(autocast);
+    let flat = |learner: &crate::learner::Learner| {
+        let (pi, rest) = learner.model.split_variables();
+        let all: Vec<Tensor> =
+            pi.iter().chain(&rest).map(|(_, t)| t.detach().flatten(0, -1)).collect();
+        Tensor::cat(&all, 0)
+    };
+    let start = flat(&learner);
+    let dataset = Dataset::open(info.dataset.as_ref().context("the run has no dataset")?)?;
+    let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
+    let buffers = Buffers {
+        offline: Some(ReplayBuffer::from_dataset(
+            &dataset,
+            layout,
+            config.horizon,
+            config.per_alpha,
+        )?),
+        online: ReplayBuffer::new(layout, config.horizon, config.per_alpha, Some(1)),
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(batch_seed);
+    for k in 0..count {
+        tch::manual_seed((batch_seed * 1_000_000 + k as u64) as i64);
+        let batch = buffers.sample(
+            config.batch_size,
+            1.0,
+            false,
+            config.per_beta,
+            Device::Cpu,
+            &mut rng,
+        )?;
+        learner.update(&batch);
+    }
+    Ok((start, flat(&learner)))
+}
+
+/// [`UpdateDrift`] over `count` updates.
+fn update_drift(checkpoint: &Path, count: usize) -> anyhow::Result<UpdateDrift> {
+    let norm = |t: Tensor| t.norm().double_value(&[]);
+    let (start, float32) = weights_after_updates(checkpoint, count, false, 1)?;
+    let moved = norm(&float32 - &start).max(f64::MIN_POSITIVE);
+    let (_, other) = weights_after_updates(checkpoint, count, false, 2)?;
+    let bfloat16 = match crate::runtime::cpu_has_amx_bf16() {
+        true => {
+            Some(norm(&weights_after_updates(checkpoint, count, true, 1)?.1 - &float32) / moved)
+        }
+        false => None,
+    };
+    Ok(UpdateDrift {
+        count,
+        bfloat16_vs_float32: bfloat16,
+        other_batches_vs_float32: norm(&other - &float32) / moved,
     })
 }

@@ -16,7 +16,7 @@ use fowm_data::collect::{new_manifest, random_action, Provenance};
 use fowm_data::progress::{Display, Progress};
 use fowm_data::source::{EnvMaker, EnvSource};
 use fowm_data::{Dataset, DatasetWriter, Episode, Manifest};
-use fowm_envs::{Env, EnvOptions, InfoValue, ObsMode, Space};
+use fowm_envs::{Env, EnvOptions, EnvSpec, InfoValue, ObsMode, Observation, Space};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::PathBuf;
@@ -53,7 +53,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     };
     let maker = EnvMaker::connect(&options.source)?;
     let mut env = maker.make(&info.task, &info.env_options(&config))?;
-    let observed = Episode::field_specs(&env.reset(Some(info.seed))?.obs);
+    let first = env.reset(Some(info.seed))?.obs;
+    let observed = Episode::field_specs(&first);
     anyhow::ensure!(
         observed == info.observations,
         "the env's observations {observed:?} differ from the run's {:?}",
@@ -75,7 +76,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         online: ReplayBuffer::new(layout, horizon, alpha, Some(config.buffer_size)),
     };
     let kept = match &options.keep_episodes {
-        Some(dir) => Some(keep_episodes(dir, env.as_mut(), &info, &config, options)?),
+        Some(dir) => Some(keep_episodes(dir, env.spec(), &first, &info, &config, options)?),
         None => None,
     };
     let trainer = Trainer {
@@ -195,6 +196,7 @@ impl Trainer {
         let seed =
             self.info.seed.wrapping_mul(1_000_003).wrapping_add(self.counters.episodes as u64);
         let mut obs = self.env.reset(Some(seed))?.obs;
+        seed_torch(self.info.seed, Stream::Episode, self.counters.episodes);
         self.actor.reset();
         let mut episode = Episode::start(&obs)?;
         loop {
@@ -218,6 +220,7 @@ impl Trainer {
 
     /// One update on a batch (balanced with the online buffer when `online`).
     fn update(&mut self, online: bool) -> anyhow::Result<UpdateMetrics> {
+        seed_torch(self.info.seed, Stream::Update, self.learner.updates);
         let c = &self.config;
         let ratio = if online { c.offline_ratio } else { 1.0 };
         let batch = self.buffers.sample(
@@ -236,14 +239,8 @@ impl Trainer {
     /// Evaluates, logs it and saves a checkpoint; returns the success rate.
     fn evaluate(&mut self, at: At) -> anyhow::Result<f64> {
         let episodes = self.config.eval_episodes;
-        let e = evaluate(
-            self.env.as_mut(),
-            &self.learner,
-            &mut self.actor,
-            episodes,
-            self.display,
-            &mut self.rng,
-        )?;
+        let e =
+            evaluate(self.env.as_mut(), &self.learner, &mut self.actor, episodes, self.display)?;
         self.logger.evaluation(at, e)?;
         checkpoint::save(&self.out, &self.learner, self.counters)?;
         Ok(e.success_rate)
@@ -257,6 +254,23 @@ impl Trainer {
             phase,
         }
     }
+}
+
+/// The kinds of work that draw from libtorch's generator in training.
+#[derive(Clone, Copy)]
+enum Stream {
+    Update = 1,
+    Episode = 2,
+}
+
+/// Seeds libtorch's generator for update or episode `index` from the run seed, so that each
+/// one's draws (augmentation, planning noise) are the same whatever ran before it: evaluations,
+/// which seed it themselves, change nothing in training.
+fn seed_torch(run_seed: u64, stream: Stream, index: usize) {
+    let mixed = run_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (stream as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9)
+        ^ index as u64;
+    tch::manual_seed((mixed >> 1) as i64);
 }
 
 /// The run's description and config: a new run's (written to its folder), or with `resume` the
@@ -341,7 +355,8 @@ fn same_env_options(m: &Manifest, config: &Config) -> anyhow::Result<()> {
 /// A new dataset in `dir` for the run's online episodes (`--keep-episodes`).
 fn keep_episodes(
     dir: &std::path::Path,
-    env: &mut dyn Env,
+    spec: &EnvSpec,
+    first: &Observation,
     info: &RunInfo,
     config: &Config,
     options: &TrainOptions,
@@ -359,6 +374,6 @@ fn keep_episodes(
         command: &command,
         seed: info.seed,
     };
-    DatasetWriter::create(dir, new_manifest(env, &provenance)?)
+    DatasetWriter::create(dir, new_manifest(spec, first, &provenance)?)
         .with_context(|| format!("--keep-episodes {}", dir.display()))
 }

@@ -9,7 +9,7 @@ use crate::source::{EnvMaker, EnvSource};
 use crate::{DatasetWriter, Episode};
 use anyhow::Context;
 use fowm_envs::sim::ScriptedExpert;
-use fowm_envs::{Env, EnvOptions, Observation, Space};
+use fowm_envs::{Env, EnvOptions, EnvSpec, Observation, Space};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
@@ -184,11 +184,13 @@ pub struct Provenance<'a> {
     pub seed: u64,
 }
 
-/// A new dataset's manifest, from `env`'s first observation (reset with the run seed) and its
-/// action bounds.
-pub fn new_manifest(env: &mut dyn Env, plan: &Provenance) -> anyhow::Result<Manifest> {
-    let first = env.reset(Some(plan.seed))?.obs;
-    let Space::Box(actions) = &env.spec().action_space else {
+/// A new dataset's manifest, from an env's `first` observation and its action bounds.
+pub fn new_manifest(
+    spec: &EnvSpec,
+    first: &Observation,
+    plan: &Provenance,
+) -> anyhow::Result<Manifest> {
+    let Space::Box(actions) = &spec.action_space else {
         anyhow::bail!("the action space is not a Box")
     };
     let bounds = |f: fn((f64, f64)) -> f64| {
@@ -197,7 +199,7 @@ pub fn new_manifest(env: &mut dyn Env, plan: &Provenance) -> anyhow::Result<Mani
     Ok(Manifest::new(
         plan.task,
         plan.options,
-        Episode::field_specs(&first),
+        Episode::field_specs(first),
         bounds(|b| b.0),
         bounds(|b| b.1),
         plan.policy,
@@ -281,7 +283,8 @@ pub fn collect(
             command: &plan.command,
             seed: plan.seed,
         };
-        DatasetWriter::create(out, new_manifest(envs[0].as_mut(), &provenance)?)?
+        let first = envs[0].reset(Some(plan.seed))?.obs;
+        DatasetWriter::create(out, new_manifest(envs[0].spec(), &first, &provenance)?)?
     };
     let done = |m: &Manifest| match plan.target {
         Target::Episodes(n) => m.episodes >= n,

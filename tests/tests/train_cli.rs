@@ -126,9 +126,12 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
         "4",
         "--episodes",
         "1",
+        "--updates",
+        "2",
     ]);
     let ab_text = text(&ab);
     assert!(ab.status.success() && ab_text.contains("final elites shared"), "{ab_text}");
+    assert!(ab_text.contains("after 2 updates") || ab_text.contains("no AMX-BF16"), "{ab_text}");
     assert!(ab_text.contains("float32 ") && ab_text.contains("bfloat16"), "{ab_text}");
     let eval = agent(&["eval", "--checkpoint", checkpoint.to_str().unwrap(), "--episodes", "2"]);
     assert!(
