@@ -1,5 +1,6 @@
 //! `XarmEnv`: runs an xArm [`Task`] in MuJoCo behind the [`Env`] trait.
 
+use super::physics;
 use super::render::render_rgb;
 use super::robot::{
     Robot, MOCAP_STEP, PHYSICS_STEPS_PER_ENV_STEP, RESET_NOISE, SETTLE_STEPS, STEP_SECONDS,
@@ -17,7 +18,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
 
-/// Env steps per episode; episodes end by this time limit only.
+/// Env steps per episode; episodes end by this time limit only (or a `simulation_unstable` error).
 pub const EPISODE_STEPS: u32 = 50;
 
 /// A simulated xArm task.
@@ -179,14 +180,13 @@ impl Env for XarmEnv {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
         }
         let noise = Vector3::from_fn(|_, _| self.rng.random_range(-RESET_NOISE..=RESET_NOISE));
+        self.in_episode = false;
         let sim = &mut self.sim;
         sim.data.reset();
         sim.robot.place(&mut sim.data, &self.task.gripper_start(noise));
         self.task.reset(sim, &mut self.rng);
-        sim.data.forward();
-        for _ in 0..SETTLE_STEPS {
-            sim.data.step();
-        }
+        physics::forward(&mut sim.data);
+        physics::step_checked(&mut sim.data, SETTLE_STEPS)?;
         self.mark_step_start();
         self.steps = 0;
         self.in_episode = true;
@@ -206,15 +206,8 @@ impl Env for XarmEnv {
         self.mark_step_start();
         let sim = &mut self.sim;
         sim.robot.command(&mut sim.data, &delta, grip);
-        for _ in 0..PHYSICS_STEPS_PER_ENV_STEP {
-            sim.data.step();
-        }
-        if !sim.data.qpos().iter().chain(sim.data.qvel()).all(|x| x.is_finite()) {
-            self.in_episode = false;
-            return Err(Error::internal(
-                "the simulation became unstable (non-finite state); call reset",
-            ));
-        }
+        self.in_episode = false;
+        physics::step_checked(&mut sim.data, PHYSICS_STEPS_PER_ENV_STEP)?;
         self.steps += 1;
         let truncated = self.steps >= EPISODE_STEPS;
         self.in_episode = !truncated;

@@ -3,6 +3,7 @@
 pub mod env;
 pub mod expert;
 pub mod object;
+pub mod physics;
 pub mod render;
 pub mod robot;
 pub mod scene;

@@ -112,7 +112,7 @@ impl Robot {
         data.mocap_pos_mut()[self.mocap] = reached;
         data.mocap_quat_mut()[self.mocap] = DOWN_QUAT;
         data.ctrl_mut().fill(-1.0);
-        data.forward();
+        super::physics::forward(data);
     }
 
     /// Sets the mocap target for one env step: link7's current position plus `delta`, clamped to the

@@ -30,7 +30,9 @@ pub fn scene_xml(parts: &SceneParts) -> String {
 }
 
 /// The compiled model of a scene, shared by every env of the process that uses the same parts.
+/// Installs MuJoCo's error handler first ([`super::physics::install_error_handler`]).
 pub fn compiled_model(parts: &SceneParts) -> Result<Arc<MjModel>, Error> {
+    super::physics::install_error_handler();
     static CACHE: OnceLock<Mutex<HashMap<SceneParts, Arc<MjModel>>>> = OnceLock::new();
     let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
     if let Some(model) = cache.get(parts) {
