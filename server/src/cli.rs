@@ -26,7 +26,8 @@ pub struct Cli {
 #[derive(Debug, Default, clap::Args)]
 pub struct ServeArgs {
     /// TOML file with any of: mode, listen, connect, namespace, name, multicast_scouting,
-    /// zenoh_config, max_envs, idle_timeout_s
+    /// zenoh_config, max_envs, max_envs_per_client, memory_budget_mib, client_memory_mib,
+    /// idle_timeout_s, reap_grace_s, admin_key_file, shutdown_deadline_s
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Endpoint to listen on (repeatable) [default: tcp/127.0.0.1:7447, unless --mode client or
@@ -54,9 +55,28 @@ pub struct ServeArgs {
     /// The most env instances this server hosts at once [default: 256]
     #[arg(long, value_name = "N")]
     pub max_envs: Option<usize>,
+    /// The most env instances one client holds at once [default: 64]
+    #[arg(long, value_name = "N")]
+    pub max_envs_per_client: Option<usize>,
+    /// The memory all env instances may take, as estimated from their make options
+    /// (about 8 MiB + 3 × image_size² × (frame_stack + 2) bytes each) [default: 8192]
+    #[arg(long, value_name = "MIB")]
+    pub memory_budget_mib: Option<u64>,
+    /// The memory one client's env instances may take [default: 2048]
+    #[arg(long, value_name = "MIB")]
+    pub client_memory_mib: Option<u64>,
     /// Close instances without a request for this many seconds; 0: never [default: 3600]
     #[arg(long, value_name = "SECONDS")]
     pub idle_timeout: Option<f64>,
+    /// Close a client's instances once its liveliness token has been gone this long [default: 5]
+    #[arg(long, value_name = "SECONDS")]
+    pub reap_grace: Option<f64>,
+    /// A file holding the admin key (32 hex digits): its holder sees every client's envs in status
+    #[arg(long, value_name = "FILE")]
+    pub admin_key_file: Option<PathBuf>,
+    /// Seconds shutdown waits for running env work; a second signal exits at once [default: 10]
+    #[arg(long, value_name = "SECONDS")]
+    pub shutdown_deadline: Option<f64>,
     /// Log lines on stderr as text or as one JSON object each (levels: FOWM_LOG, e.g. debug)
     #[arg(long, value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -86,6 +106,9 @@ pub struct ListArgs {
     /// Seconds to wait for answers
     #[arg(long, default_value_t = 2.0)]
     pub timeout: f64,
+    /// A file holding the server's admin key: status then counts every client's envs
+    #[arg(long, value_name = "FILE")]
+    pub admin_key_file: Option<PathBuf>,
 }
 
 /// The `--config` file: the same settings as the flags.
@@ -100,7 +123,13 @@ struct FileConfig {
     multicast_scouting: Option<bool>,
     zenoh_config: Option<PathBuf>,
     max_envs: Option<usize>,
+    max_envs_per_client: Option<usize>,
+    memory_budget_mib: Option<u64>,
+    client_memory_mib: Option<u64>,
     idle_timeout_s: Option<f64>,
+    reap_grace_s: Option<f64>,
+    admin_key_file: Option<PathBuf>,
+    shutdown_deadline_s: Option<f64>,
 }
 
 fn parse_mode(s: &str) -> Result<Mode, String> {
@@ -139,17 +168,51 @@ impl ServeArgs {
         if listen.is_empty() && mode != Mode::Client && zenoh_config.is_none() {
             listen = vec![DEFAULT_LISTEN.to_owned()];
         }
-        let idle_timeout_s = self.idle_timeout.or(file.idle_timeout_s).unwrap_or(3600.0);
-        if !(idle_timeout_s.is_finite() && idle_timeout_s >= 0.0) {
-            return Err(format!(
-                "{} = {idle_timeout_s} must be a number of seconds >= 0",
-                in_file("idle timeout")
-            ));
-        }
-        let max_envs = self.max_envs.or(file.max_envs).unwrap_or(HostLimits::default().max_envs);
-        if max_envs == 0 {
-            return Err(format!("{} must be at least 1", in_file("max_envs")));
-        }
+        let seconds = |flag: Option<f64>, in_file_value: Option<f64>, default: f64, name: &str| {
+            let value = flag.or(in_file_value).unwrap_or(default);
+            match value.is_finite() && value >= 0.0 {
+                true => Ok(value),
+                false => {
+                    Err(format!("{} = {value} must be a number of seconds >= 0", in_file(name)))
+                }
+            }
+        };
+        let idle_timeout_s =
+            seconds(self.idle_timeout, file.idle_timeout_s, 3600.0, "idle timeout")?;
+        let reap_grace_s = seconds(self.reap_grace, file.reap_grace_s, 5.0, "reap grace")?;
+        let deadline_s =
+            seconds(self.shutdown_deadline, file.shutdown_deadline_s, 10.0, "shutdown deadline")?;
+        let defaults = HostLimits::default();
+        let mib = |flag: Option<u64>, in_file_value: Option<u64>, default: u64| {
+            flag.or(in_file_value).map_or(default, |m| m.saturating_mul(1 << 20))
+        };
+        let limits = HostLimits {
+            max_envs: self.max_envs.or(file.max_envs).unwrap_or(defaults.max_envs),
+            max_envs_per_client: self
+                .max_envs_per_client
+                .or(file.max_envs_per_client)
+                .unwrap_or(defaults.max_envs_per_client),
+            memory_budget: mib(
+                self.memory_budget_mib,
+                file.memory_budget_mib,
+                defaults.memory_budget,
+            ),
+            client_memory_budget: mib(
+                self.client_memory_mib,
+                file.client_memory_mib,
+                defaults.client_memory_budget,
+            ),
+            idle_timeout: (idle_timeout_s > 0.0).then(|| Duration::from_secs_f64(idle_timeout_s)),
+            reap_grace: Duration::from_secs_f64(reap_grace_s),
+            ..defaults
+        };
+        limits.validate().map_err(|e| in_file(&e.message))?;
+        let base = self.config.as_deref().and_then(Path::parent).unwrap_or(Path::new(""));
+        let admin_key_file = self
+            .admin_key_file
+            .clone()
+            .or_else(|| file.admin_key_file.as_ref().map(|p| base.join(p)));
+        let admin_key = admin_key_file.as_deref().map(read_admin_key).transpose()?;
         Ok(ServerConfig {
             session: SessionOptions {
                 mode,
@@ -158,6 +221,7 @@ impl ServeArgs {
                 multicast_scouting: self.multicast_scouting
                     || file.multicast_scouting.unwrap_or(false),
                 zenoh_config,
+                settings: Vec::new(),
             },
             namespace: self
                 .namespace
@@ -165,13 +229,20 @@ impl ServeArgs {
                 .or(file.namespace)
                 .unwrap_or_else(|| fowm_proto::DEFAULT_NAMESPACE.to_owned()),
             name: self.name.clone().or(file.name).unwrap_or_else(default_name),
-            limits: HostLimits {
-                max_envs,
-                idle_timeout: (idle_timeout_s > 0.0)
-                    .then(|| Duration::from_secs_f64(idle_timeout_s)),
-            },
+            limits,
+            admin_key,
+            shutdown_deadline: Duration::from_secs_f64(deadline_s),
         })
     }
+}
+
+/// The admin key in `path`: 32 hex digits (surrounding whitespace allowed).
+pub fn read_admin_key(path: &Path) -> Result<fowm_proto::ClientKey, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read the admin key file {}: {e}", path.display()))?;
+    text.trim().parse().map_err(|e: fowm_proto::Error| {
+        format!("the admin key file {}: {}", path.display(), e.message.replace(text.trim(), "…"))
+    })
 }
 
 fn read_file_config(path: &Path) -> Result<FileConfig, String> {
@@ -213,8 +284,12 @@ pub fn list(args: &ListArgs) -> Result<String, String> {
     let client = fowm_client::Client::open(&options, &args.namespace)
         .map_err(|e| e.to_string())?
         .with_timeout(Duration::from_secs_f64(args.timeout));
-    let servers = client.list().map_err(|e| e.to_string())?;
-    if servers.is_empty() {
+    let client = match &args.admin_key_file {
+        Some(path) => client.with_key(read_admin_key(path)?),
+        None => client,
+    };
+    let (servers, silent) = client.list().map_err(|e| e.to_string())?;
+    if servers.is_empty() && silent.is_empty() {
         return Ok(format!("no fowm servers in namespace {:?}", args.namespace));
     }
     let mut out = String::new();
@@ -222,10 +297,7 @@ pub fn list(args: &ListArgs) -> Result<String, String> {
         let load = match status {
             Ok(s) => format!(
                 "{} envs (max {}), {} steps, up {:.0} s",
-                s.envs.len(),
-                s.max_envs,
-                s.steps,
-                s.uptime_s
+                s.hosted, s.max_envs, s.steps, s.uptime_s
             ),
             Err(e) => format!("status unavailable: {e}"),
         };
@@ -235,6 +307,9 @@ pub fn list(args: &ListArgs) -> Result<String, String> {
             info.version,
             info.tasks.join(" ")
         );
+    }
+    for (server, e) in silent {
+        out += &format!("{server}  not answering: {e}\n");
     }
     Ok(out.trim_end().to_owned())
 }
@@ -287,6 +362,11 @@ mod tests {
         assert!(err.contains("idle timeout"), "{err}");
         let err = parse(&["--max-envs", "0"]).config().unwrap_err();
         assert!(err.contains("max_envs"), "{err}");
+        let err = parse(&["--reap-grace", "nan"]).config().unwrap_err();
+        assert!(err.contains("reap grace"), "{err}");
+        std::fs::write(&path, "not-a-key\n").unwrap();
+        let err = parse(&["--admin-key-file", path.to_str().unwrap()]).config().unwrap_err();
+        assert!(err.contains("admin key file") && !err.contains("not-a-key"), "{err}");
         let err = parse(&["--config", "/nonexistent.toml"]).config().unwrap_err();
         assert!(err.contains("/nonexistent.toml"), "{err}");
     }

@@ -1,23 +1,28 @@
 //! The env instances a server hosts: one worker thread per instance, each isolated from the others.
 //!
-//! A request for an instance becomes a [`Job`] on that instance's queue; its worker decodes the body,
-//! runs the env and hands the encoded reply (or error) to the job's reply function. A panic inside an
-//! env is caught: that request gets an `internal` error, the instance is marked crashed (every later
-//! request but `close` gets the same error), and every other instance carries on.
+//! An instance's id is a random 128-bit handle bound to the client key that made it: a request
+//! with another key gets `unknown_env`, exactly as for an id that does not exist. A request for an
+//! instance becomes a [`Job`] on that instance's bounded queue; its worker decodes the body, runs
+//! the env and hands the encoded reply (or error) to the job's reply function. A panic inside an
+//! env is caught: that request gets an `internal` error, the instance is marked crashed (every
+//! later request but `close` gets the same error), and every other instance carries on.
 //!
-//! The host also keeps each instance's counters, enforces the instance limit, fans a batch out to
-//! its instances' workers (their renders then meet in one render batch), and reaps instances that
-//! are idle too long or whose client went away.
+//! The host also enforces the limits ([`HostLimits`]: instances, memory, queued work, globally and
+//! per client), fans a batch out to its instances' workers, gives renders out fairly between
+//! clients ([`RenderGate`]), and reaps instances that are idle too long or whose client is gone.
 
-use fowm_envs::{ArrayData, Env, EnvOptions, EnvSpec, Error, ErrorCode};
+use crate::gate::RenderGate;
+pub use crate::limits::HostLimits;
+use crate::limits::{env_memory, observation_bytes, over_budget};
+use fowm_envs::{ArrayData, Env, EnvOptions, EnvSpec, Error, ErrorCode, ObsMode};
 use fowm_proto::{
-    decode, encode, encode_batch_reply, Array, BatchItem, BatchOp, BatchRequest, Empty, EnvOp,
-    EnvStatus, ExpertReply, RenderReply, RenderRequest, ResetRequest, StepRequest,
+    decode, encode, encode_batch_reply, Array, BatchItem, BatchOp, BatchRequest, ClientKey, Empty,
+    EnvId, EnvOp, EnvStatus, ExpertReply, RenderReply, RenderRequest, ResetRequest, StepRequest,
 };
 use std::collections::{HashMap, HashSet};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{mpsc, Arc, Mutex};
+use std::sync::{mpsc, Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -29,24 +34,12 @@ pub struct Job {
     pub op: EnvOp,
     pub body: Vec<u8>,
     pub reply: ReplyFn,
-}
-
-/// How many instances a host keeps, and for how long.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct HostLimits {
-    /// `make` beyond this many live instances is refused with `too_many_envs`.
-    pub max_envs: usize,
-    /// Instances without a request for this long are closed; `None`: never.
-    pub idle_timeout: Option<Duration>,
-}
-
-impl Default for HostLimits {
-    fn default() -> Self {
-        Self { max_envs: 256, idle_timeout: Some(Duration::from_secs(3600)) }
-    }
+    /// When the client stops waiting: a job still queued then is answered `timeout`, not run.
+    pub deadline: Option<Instant>,
 }
 
 /// What an instance's worker counts; shared with the host for `status`.
+#[derive(Default)]
 struct Counters {
     resets: AtomicU64,
     steps: AtomicU64,
@@ -54,14 +47,24 @@ struct Counters {
     /// Milliseconds since the host started, at the instance's last request.
     last_used_ms: AtomicU64,
     crashed: AtomicBool,
+    /// Set by close, reaping and shutdown: queued jobs are answered, not run.
+    closing: AtomicBool,
+    /// Who asked to close the instance: answered once the env is closed.
+    closer: Mutex<Option<ReplyFn>>,
 }
 
 struct Worker {
     task: String,
     owner: Option<String>,
-    jobs: mpsc::Sender<Job>,
+    key: ClientKey,
+    jobs: mpsc::SyncSender<Job>,
     thread: JoinHandle<()>,
     counters: Arc<Counters>,
+    /// The memory [`env_memory`] estimates for it, and its observation's size.
+    memory: u64,
+    observation_bytes: u64,
+    /// When its owner's liveliness token was last seen (made counts as seen).
+    owner_seen: Instant,
 }
 
 /// Counters of the whole host, closed instances included.
@@ -71,13 +74,55 @@ struct Totals {
     reaped: AtomicU64,
 }
 
+/// The instances, and the work queued for them.
+#[derive(Default)]
+struct Table {
+    workers: HashMap<EnvId, Worker>,
+    /// Jobs queued or running, per client key.
+    queued: HashMap<ClientKey, usize>,
+    /// Request bytes held by queued jobs.
+    queued_bytes: usize,
+}
+
+impl Table {
+    /// The instances of `key`: how many, and their memory.
+    fn load_of(&self, key: &ClientKey) -> (usize, u64) {
+        let mine = self.workers.values().filter(|w| w.key.matches(key));
+        mine.fold((0, 0), |(n, memory), w| (n + 1, memory + w.memory))
+    }
+
+    fn memory(&self) -> u64 {
+        self.workers.values().map(|w| w.memory).sum()
+    }
+}
+
+/// A job's share of the queue limits, given back when the job is answered or dropped.
+struct Ticket {
+    table: Arc<Mutex<Table>>,
+    key: ClientKey,
+    bytes: usize,
+}
+
+impl Drop for Ticket {
+    fn drop(&mut self) {
+        let mut table = lock(&self.table);
+        table.queued_bytes -= self.bytes;
+        if let Some(n) = table.queued.get_mut(&self.key) {
+            *n -= 1;
+            if *n == 0 {
+                table.queued.remove(&self.key);
+            }
+        }
+    }
+}
+
 /// The table of hosted env instances.
 pub struct Host {
-    workers: Mutex<HashMap<u64, Worker>>,
-    next_id: AtomicU64,
+    table: Arc<Mutex<Table>>,
     limits: HostLimits,
     started: Instant,
     totals: Arc<Totals>,
+    gate: Arc<RenderGate>,
 }
 
 impl Default for Host {
@@ -86,14 +131,18 @@ impl Default for Host {
     }
 }
 
+fn lock(table: &Mutex<Table>) -> MutexGuard<'_, Table> {
+    table.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 impl Host {
     pub fn new(limits: HostLimits) -> Self {
         Self {
-            workers: Mutex::default(),
-            next_id: AtomicU64::new(0),
+            table: Arc::default(),
             limits,
             started: Instant::now(),
             totals: Arc::default(),
+            gate: Arc::new(RenderGate::new(limits.render_slots)),
         }
     }
 
@@ -111,100 +160,210 @@ impl Host {
         self.totals.reaped.load(Ordering::Relaxed)
     }
 
-    /// Makes an instance of `task` with `options` for `owner` and starts its worker; returns its
-    /// id and spec. Refused with `too_many_envs` at the instance limit.
+    /// Makes an instance of `task` with `options` for the client with `key` (and liveliness id
+    /// `owner`) and starts its worker; returns its handle and spec. Refused with `too_many_envs`
+    /// at the instance limits and `too_large` beyond the memory and message limits.
     pub fn make(
         &self,
         task: &str,
         options: &EnvOptions,
         owner: Option<&str>,
-    ) -> Result<(u64, EnvSpec), Error> {
-        self.check_room()?;
+        key: ClientKey,
+    ) -> Result<(EnvId, EnvSpec), Error> {
+        options.validate()?;
+        let memory = env_memory(options);
+        let observation_bytes = observation_bytes(options);
+        if observation_bytes > self.limits.max_message_bytes as u64 {
+            return Err(Error::new(
+                ErrorCode::TooLarge,
+                format!(
+                    "an observation of {} MiB would not fit in this server's {} MiB messages: \
+                     use smaller images or stacks",
+                    observation_bytes >> 20,
+                    self.limits.max_message_bytes >> 20
+                ),
+            ));
+        }
+        // Checked before making (to spare making an env that cannot be kept) and again under the
+        // lock at insertion, where it is exact.
+        self.check_room(&lock(&self.table), options, memory, &key)?;
         let env = catch_unwind(|| fowm_envs::make_with(task, options)).map_err(|p| {
             Error::internal(format!("making {task:?} panicked: {}", panic_message(&p)))
         })??;
         let spec = env.spec().clone();
-        let id = self.next_id.fetch_add(1, Ordering::Relaxed) + 1;
-        let counters = Arc::new(Counters {
-            resets: AtomicU64::new(0),
-            steps: AtomicU64::new(0),
-            errors: AtomicU64::new(0),
-            last_used_ms: AtomicU64::new(self.now_ms()),
-            crashed: AtomicBool::new(false),
-        });
-        let (jobs, queue) = mpsc::channel();
+        let id = EnvId::random();
+        let counters = Arc::new(Counters::default());
+        counters.last_used_ms.store(self.now_ms(), Ordering::Relaxed);
+        let (jobs, queue) = mpsc::sync_channel(self.limits.queue_per_env);
+        let renders = options.obs != ObsMode::State;
         let thread = {
-            let (counters, totals) = (counters.clone(), self.totals.clone());
+            let (counters, totals, gate) =
+                (counters.clone(), self.totals.clone(), self.gate.clone());
             std::thread::Builder::new()
-                .name(format!("env-{id}"))
-                .spawn(move || serve_instance(id, env, queue, &counters, &totals))
+                .name(format!("env-{}", &id.to_string()[..8]))
+                .spawn(move || {
+                    let gate = Gate { gate: &gate, turn: key, renders };
+                    serve_instance(id, env, queue, &counters, &totals, gate)
+                })
                 .map_err(|e| Error::internal(format!("cannot start a worker thread: {e}")))?
         };
-        let mut workers = self.lock();
-        // Checked again under the lock, where it is exact (the check above only spares making an
-        // env that cannot be kept).
-        if workers.len() >= self.limits.max_envs {
+        let mut table = lock(&self.table);
+        if let Err(e) = self.check_room(&table, options, memory, &key) {
+            counters.closing.store(true, Ordering::Relaxed);
             drop(jobs);
-            return Err(self.too_many());
+            return Err(e);
         }
         let owner = owner.map(str::to_owned);
-        workers.insert(
-            id,
-            Worker { task: task.to_owned(), owner: owner.clone(), jobs, thread, counters },
-        );
-        drop(workers);
-        tracing::info!(env_id = id, task, owner, "made env");
+        let worker = Worker {
+            task: task.to_owned(),
+            owner: owner.clone(),
+            key,
+            jobs,
+            thread,
+            counters,
+            memory,
+            observation_bytes,
+            owner_seen: Instant::now(),
+        };
+        table.workers.insert(id, worker);
+        drop(table);
+        tracing::info!(env_id = %id, task, owner, memory_mib = memory >> 20, "made env");
         Ok((id, spec))
     }
 
-    fn check_room(&self) -> Result<(), Error> {
-        if self.len() >= self.limits.max_envs {
-            return Err(self.too_many());
+    /// Whether one more instance costing `memory` fits the global and the client's limits.
+    fn check_room(
+        &self,
+        table: &Table,
+        options: &EnvOptions,
+        memory: u64,
+        key: &ClientKey,
+    ) -> Result<(), Error> {
+        let l = &self.limits;
+        if table.workers.len() >= l.max_envs {
+            return Err(Error::new(
+                ErrorCode::TooManyEnvs,
+                format!(
+                    "this server already hosts its limit of {} envs (--max-envs); close some \
+                     first",
+                    l.max_envs
+                ),
+            ));
+        }
+        let (mine, my_memory) = table.load_of(key);
+        if mine >= l.max_envs_per_client {
+            return Err(Error::new(
+                ErrorCode::TooManyEnvs,
+                format!(
+                    "this client already holds its limit of {} envs on this server \
+                     (--max-envs-per-client); close some first",
+                    l.max_envs_per_client
+                ),
+            ));
+        }
+        let used = table.memory();
+        if used + memory > l.memory_budget {
+            let left = l.memory_budget.saturating_sub(used);
+            return Err(over_budget("the server", options, memory, left, l.memory_budget));
+        }
+        if my_memory + memory > l.client_memory_budget {
+            let (left, budget) =
+                (l.client_memory_budget.saturating_sub(my_memory), l.client_memory_budget);
+            return Err(over_budget("this client", options, memory, left, budget));
         }
         Ok(())
     }
 
-    fn too_many(&self) -> Error {
-        Error::new(
-            ErrorCode::TooManyEnvs,
-            format!(
-                "this server already hosts its limit of {} envs (--max-envs); close some first",
-                self.limits.max_envs
-            ),
-        )
-    }
-
-    /// Queues `job` for instance `id`; an unknown id is answered at once with `unknown_env`.
-    pub fn dispatch(&self, id: u64, job: Job) {
-        let mut workers = self.lock();
-        let jobs = match job.op {
-            // A close takes the instance out of the table; its worker ends after replying.
-            EnvOp::Close => workers.remove(&id).map(|w| w.jobs),
-            _ => workers.get(&id).map(|w| {
-                w.counters.last_used_ms.store(self.now_ms(), Ordering::Relaxed);
-                w.jobs.clone()
-            }),
-        };
-        drop(workers);
-        match jobs {
-            Some(jobs) => {
-                if let Err(mpsc::SendError(job)) = jobs.send(job) {
-                    (job.reply)(Err(Error::internal(format!("env {id}'s worker has stopped"))));
-                }
+    /// Queues `job` for instance `id` if `caller` made it; any other id is answered at once with
+    /// `unknown_env`, a full queue or the client's full share with `busy`.
+    pub fn dispatch(&self, caller: &ClientKey, id: EnvId, job: Job) {
+        let mut table = lock(&self.table);
+        let mine = table.workers.get(&id).is_some_and(|w| w.key.matches(caller));
+        if !mine {
+            drop(table);
+            return (job.reply)(Err(unknown_env(id)));
+        }
+        if job.op == EnvOp::Close {
+            if let Err(e) = decode::<Empty>(&job.body, "close request") {
+                drop(table);
+                return (job.reply)(Err(e));
             }
-            None => (job.reply)(Err(unknown_env(id))),
+            // Out of the table now: queued jobs are answered, the closer once the env is closed.
+            let worker = table.workers.remove(&id).expect("checked");
+            drop(table);
+            *worker.counters.closer.lock().unwrap_or_else(|p| p.into_inner()) = Some(job.reply);
+            worker.counters.closing.store(true, Ordering::Relaxed);
+            return;
+        }
+        let queued = table.queued.get(caller).copied().unwrap_or(0);
+        if queued >= self.limits.queued_per_client {
+            drop(table);
+            return (job.reply)(Err(busy(format!(
+                "this client already has {queued} requests queued on this server; wait for \
+                 their replies"
+            ))));
+        }
+        if table.queued_bytes + job.body.len() > self.limits.queued_bytes {
+            drop(table);
+            return (job.reply)(Err(busy("the server's queues are full; retry shortly".into())));
+        }
+        *table.queued.entry(*caller).or_default() += 1;
+        table.queued_bytes += job.body.len();
+        let worker = &table.workers[&id];
+        worker.counters.last_used_ms.store(self.now_ms(), Ordering::Relaxed);
+        let jobs = worker.jobs.clone();
+        drop(table);
+        let ticket = Ticket { table: self.table.clone(), key: *caller, bytes: job.body.len() };
+        let reply = job.reply;
+        let job = Job {
+            reply: Box::new(move |result| {
+                drop(ticket);
+                reply(result)
+            }),
+            ..job
+        };
+        match jobs.try_send(job) {
+            Ok(()) => {}
+            Err(mpsc::TrySendError::Full(job)) => (job.reply)(Err(busy(format!(
+                "env {id} already has {} requests queued; wait for their replies",
+                self.limits.queue_per_env
+            )))),
+            Err(mpsc::TrySendError::Disconnected(job)) => (job.reply)(Err(unknown_env(id))),
         }
     }
 
     /// Runs a batch: each item goes to its instance's worker at once, so that the instances step
-    /// in parallel; `reply` gets the encoded `batch` reply when the last item is done.
-    pub fn dispatch_batch(&self, body: &[u8], reply: ReplyFn) {
+    /// in parallel; `reply` gets the encoded `batch` reply when the last item is done. A batch
+    /// whose reply would exceed the message limit is refused whole with `too_large`.
+    pub fn dispatch_batch(
+        &self,
+        caller: &ClientKey,
+        body: &[u8],
+        reply: ReplyFn,
+        deadline: Option<Instant>,
+    ) {
         let request: BatchRequest = match decode(body, "batch request") {
             Ok(request) => request,
             Err(e) => return reply(Err(e)),
         };
         if let Err(e) = check_batch(&request.items) {
             return reply(Err(e));
+        }
+        let reply_bytes: u64 = {
+            let table = lock(&self.table);
+            let bytes = |id| table.workers.get(id).map_or(0, |w| w.observation_bytes);
+            request.items.iter().map(|item| bytes(&item.env_id)).sum()
+        };
+        if reply_bytes > self.limits.max_message_bytes as u64 {
+            return reply(Err(Error::new(
+                ErrorCode::TooLarge,
+                format!(
+                    "the reply to this batch would hold about {} MiB of observations, more than \
+                     this server's {} MiB messages: split it",
+                    reply_bytes >> 20,
+                    self.limits.max_message_bytes >> 20
+                ),
+            )));
         }
         let n = request.items.len();
         if n == 0 {
@@ -224,28 +383,29 @@ impl Host {
                 }
             };
             let gather = gather.clone();
-            self.dispatch(
-                item.env_id,
-                Job { op, body, reply: Box::new(move |result| gather.put(index, result)) },
-            );
+            let reply = Box::new(move |result| gather.put(index, result));
+            self.dispatch(caller, item.env_id, Job { op, body, reply, deadline });
         }
     }
 
     /// Number of hosted instances.
     pub fn len(&self) -> usize {
-        self.lock().len()
+        lock(&self.table).workers.len()
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
 
-    /// Each instance's counters, by id.
-    pub fn status(&self) -> Vec<EnvStatus> {
+    /// The counters of `caller`'s instances (of every instance with `all`), by id.
+    pub fn status(&self, caller: Option<&ClientKey>, all: bool) -> Vec<EnvStatus> {
         let now = self.now_ms();
-        let mut list: Vec<EnvStatus> = self
-            .lock()
+        let table = lock(&self.table);
+        let visible = |w: &Worker| all || caller.is_some_and(|key| w.key.matches(key));
+        let mut list: Vec<EnvStatus> = table
+            .workers
             .iter()
+            .filter(|(_, w)| visible(w))
             .map(|(&env_id, w)| {
                 let c = &w.counters;
                 EnvStatus {
@@ -265,59 +425,107 @@ impl Host {
     }
 
     /// Closes the instances idle longer than the idle timeout; returns their ids.
-    pub fn reap_idle(&self) -> Vec<u64> {
+    pub fn reap_idle(&self) -> Vec<EnvId> {
         let Some(timeout) = self.limits.idle_timeout else { return Vec::new() };
         let now = self.now_ms();
         let limit = timeout.as_millis() as u64;
         self.reap(
-            |_, w| now.saturating_sub(w.counters.last_used_ms.load(Ordering::Relaxed)) > limit,
+            |w| now.saturating_sub(w.counters.last_used_ms.load(Ordering::Relaxed)) > limit,
             "idle",
         )
     }
 
-    /// Closes the instances `owner` made; returns their ids.
-    pub fn reap_owner(&self, owner: &str) -> Vec<u64> {
-        self.reap(|_, w| w.owner.as_deref() == Some(owner), "its client went away")
+    /// Notes which clients are alive (`alive`: the ids of the client liveliness tokens seen just
+    /// now) and closes the instances whose owner has been gone for longer than the grace period
+    /// (gone away, never existed, or cut off by an outage that outlasted the grace); returns
+    /// their ids.
+    pub fn reap_absent_owners(&self, alive: &HashSet<String>) -> Vec<EnvId> {
+        let now = Instant::now();
+        {
+            let mut table = lock(&self.table);
+            for worker in table.workers.values_mut() {
+                if worker.owner.as_ref().is_some_and(|o| alive.contains(o)) {
+                    worker.owner_seen = now;
+                }
+            }
+        }
+        let grace = self.limits.reap_grace;
+        self.reap(
+            |w| w.owner.is_some() && now.duration_since(w.owner_seen) > grace,
+            "its client went away",
+        )
     }
 
-    fn reap(&self, doomed: impl Fn(u64, &Worker) -> bool, why: &str) -> Vec<u64> {
-        let mut workers = self.lock();
-        let ids: Vec<u64> =
-            workers.iter().filter(|(&id, w)| doomed(id, w)).map(|(&id, _)| id).collect();
-        let reaped: Vec<Worker> = ids.iter().filter_map(|id| workers.remove(id)).collect();
-        drop(workers);
+    fn reap(&self, doomed: impl Fn(&Worker) -> bool, why: &str) -> Vec<EnvId> {
+        let mut table = lock(&self.table);
+        let ids: Vec<EnvId> =
+            table.workers.iter().filter(|(_, w)| doomed(w)).map(|(&id, _)| id).collect();
+        let reaped: Vec<Worker> = ids.iter().filter_map(|id| table.workers.remove(id)).collect();
+        drop(table);
         for (id, worker) in ids.iter().zip(reaped) {
-            tracing::info!(env_id = id, task = worker.task, "closing env: {why}");
-            let _ = worker.jobs.send(Job {
-                op: EnvOp::Close,
-                body: Vec::new(),
-                reply: Box::new(|_| {}),
-            });
+            tracing::info!(env_id = %id, task = worker.task, "closing env: {why}");
+            worker.counters.closing.store(true, Ordering::Relaxed);
         }
         self.totals.reaped.fetch_add(ids.len() as u64, Ordering::Relaxed);
         ids
     }
 
-    /// Stops every worker after the jobs already queued, and waits for them.
-    pub fn shutdown(&self) {
-        let workers: Vec<Worker> = self.lock().drain().map(|(_, w)| w).collect();
-        for worker in workers {
-            drop(worker.jobs);
-            let _ = worker.thread.join();
+    /// Closes every instance: queued jobs are answered (`unknown_env`: the env is closing), each
+    /// worker ends after its current job; waits for them until `deadline`, then leaves the rest.
+    /// Returns how many workers were still running at the deadline.
+    pub fn shutdown(&self, deadline: Duration) -> usize {
+        let workers: Vec<Worker> = lock(&self.table).workers.drain().map(|(_, w)| w).collect();
+        let threads: Vec<JoinHandle<()>> = workers
+            .into_iter()
+            .map(|w| {
+                w.counters.closing.store(true, Ordering::Relaxed);
+                w.thread
+            })
+            .collect();
+        let until = Instant::now() + deadline;
+        while threads.iter().any(|t| !t.is_finished()) && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(10));
         }
+        let (done, stuck): (Vec<_>, Vec<_>) = threads.into_iter().partition(|t| t.is_finished());
+        for thread in done {
+            let _ = thread.join();
+        }
+        if !stuck.is_empty() {
+            tracing::warn!(workers = stuck.len(), "shutdown deadline passed: leaving them");
+        }
+        stuck.len()
     }
 
     fn now_ms(&self) -> u64 {
         self.started.elapsed().as_millis() as u64
     }
+}
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<u64, Worker>> {
-        self.workers.lock().unwrap_or_else(|p| p.into_inner())
+/// What a worker needs to take a render slot.
+struct Gate<'a> {
+    gate: &'a RenderGate,
+    turn: ClientKey,
+    /// Whether resets and steps render (rgb observations); renders always do.
+    renders: bool,
+}
+
+impl Gate<'_> {
+    fn enter(&self, op: EnvOp) -> Option<crate::gate::Slot<'_>> {
+        let renders = match op {
+            EnvOp::Render => true,
+            EnvOp::Reset | EnvOp::Step => self.renders,
+            _ => false,
+        };
+        renders.then(|| self.gate.enter(self.turn))
     }
 }
 
-fn unknown_env(id: u64) -> Error {
-    Error::new(ErrorCode::UnknownEnv, format!("no env with id {id} on this server"))
+fn unknown_env(id: EnvId) -> Error {
+    Error::new(ErrorCode::UnknownEnv, format!("no env with id {id} of yours on this server"))
+}
+
+fn busy(message: String) -> Error {
+    Error::new(ErrorCode::Busy, message)
 }
 
 /// A batch is at most `BatchRequest::MAX_ITEMS` items of distinct instances; a step carries an
@@ -381,36 +589,63 @@ impl Gather {
     }
 }
 
-/// The worker loop of one instance.
+/// The worker loop of one instance: runs its jobs in order until every sender is gone (closed,
+/// reaped or shut down), then closes the env and answers the closer.
 fn serve_instance(
-    id: u64,
+    id: EnvId,
     mut env: Box<dyn Env>,
     queue: mpsc::Receiver<Job>,
     counters: &Counters,
     totals: &Totals,
+    gate: Gate,
 ) {
     let mut crashed: Option<String> = None;
-    for job in queue {
+    loop {
+        if counters.closing.load(Ordering::Relaxed) {
+            // Answer what is still queued, without running it.
+            for job in queue.try_iter() {
+                (job.reply)(Err(unknown_env(id)));
+            }
+            break;
+        }
+        let job = match queue.recv_timeout(Duration::from_millis(50)) {
+            Ok(job) => job,
+            Err(mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        };
         let op = job.op;
-        let result = match (&crashed, op) {
-            (Some(why), op) if op != EnvOp::Close => Err(Error::internal(format!(
+        if job.deadline.is_some_and(|d| Instant::now() > d) {
+            (job.reply)(Err(Error::new(
+                ErrorCode::Timeout,
+                format!("dropped {} for env {id}: its client stopped waiting", op.as_str()),
+            )));
+            continue;
+        }
+        let result = match &crashed {
+            Some(why) => Err(Error::internal(format!(
                 "env {id} crashed earlier ({why}); close it and make a new one"
             ))),
-            _ => match catch_unwind(AssertUnwindSafe(|| handle(env.as_mut(), op, &job.body))) {
-                Ok(result) => result,
-                Err(panic) => {
-                    let why = panic_message(&panic);
-                    tracing::error!(env_id = id, op = op.as_str(), "env panicked: {why}");
-                    crashed = Some(why.clone());
-                    counters.crashed.store(true, Ordering::Relaxed);
-                    Err(Error::internal(format!("env {id} panicked during {}: {why}", op.as_str())))
+            None => {
+                let _slot = gate.enter(op);
+                match catch_unwind(AssertUnwindSafe(|| handle(env.as_mut(), op, &job.body))) {
+                    Ok(result) => result,
+                    Err(panic) => {
+                        let why = panic_message(&panic);
+                        tracing::error!(env_id = %id, op = op.as_str(), "env panicked: {why}");
+                        crashed = Some(why.clone());
+                        counters.crashed.store(true, Ordering::Relaxed);
+                        Err(Error::internal(format!(
+                            "env {id} panicked during {}: {why}",
+                            op.as_str()
+                        )))
+                    }
                 }
-            },
+            }
         };
         match (&result, op) {
             (Err(e), _) => {
                 counters.errors.fetch_add(1, Ordering::Relaxed);
-                tracing::debug!(env_id = id, op = op.as_str(), "error reply: {e}");
+                tracing::debug!(env_id = %id, op = op.as_str(), "error reply: {e}");
             }
             (Ok(_), EnvOp::Step) => {
                 counters.steps.fetch_add(1, Ordering::Relaxed);
@@ -422,11 +657,15 @@ fn serve_instance(
             _ => {}
         }
         (job.reply)(result);
-        if op == EnvOp::Close {
-            break;
-        }
     }
-    tracing::info!(env_id = id, "closed env");
+    let closed = match catch_unwind(AssertUnwindSafe(|| env.close())) {
+        Ok(result) => result.map(|()| encode(&Empty {})),
+        Err(panic) => Err(Error::internal(format!("closing panicked: {}", panic_message(&panic)))),
+    };
+    if let Some(reply) = counters.closer.lock().unwrap_or_else(|p| p.into_inner()).take() {
+        reply(closed);
+    }
+    tracing::info!(env_id = %id, "closed env");
 }
 
 /// Decodes one request body, runs it on `env` and encodes the reply.
@@ -460,11 +699,7 @@ fn handle(env: &mut dyn Env, op: EnvOp, body: &[u8]) -> Result<Vec<u8>, Error> {
             decode::<Empty>(body, "expert request")?;
             Ok(encode(&ExpertReply { action: Array::from_f32(env.expert_action()?) }))
         }
-        EnvOp::Close => {
-            decode::<Empty>(body, "close request")?;
-            env.close()?;
-            Ok(encode(&Empty {}))
-        }
+        EnvOp::Close => unreachable!("close is not a queued job"),
     }
 }
 
@@ -500,99 +735,179 @@ mod tests {
     use fowm_proto::{Array, StepOutcome};
     use std::sync::mpsc::Receiver;
 
-    fn job(op: EnvOp, body: Vec<u8>) -> (Job, Receiver<Result<Vec<u8>, Error>>) {
+    type Reply = Receiver<Result<Vec<u8>, Error>>;
+
+    fn job(op: EnvOp, body: Vec<u8>) -> (Job, Reply) {
         let (tx, rx) = mpsc::channel();
-        (Job { op, body, reply: Box::new(move |r| tx.send(r).unwrap()) }, rx)
+        (Job { op, body, reply: Box::new(move |r| tx.send(r).unwrap()), deadline: None }, rx)
     }
 
-    fn run(host: &Host, id: u64, op: EnvOp, body: Vec<u8>) -> Result<Vec<u8>, Error> {
+    fn run(
+        host: &Host,
+        key: &ClientKey,
+        id: EnvId,
+        op: EnvOp,
+        body: Vec<u8>,
+    ) -> Result<Vec<u8>, Error> {
         let (job, rx) = job(op, body);
-        host.dispatch(id, job);
+        host.dispatch(key, id, job);
         rx.recv().unwrap()
+    }
+
+    fn make(host: &Host, key: ClientKey) -> EnvId {
+        host.make("xarm/reach", &EnvOptions::default(), None, key).unwrap().0
+    }
+
+    fn step_body(action: Vec<f32>) -> Vec<u8> {
+        encode(&StepRequest { action: Array::from_f32(action) })
     }
 
     #[test]
     fn instances_step_independently_and_close() {
-        let host = Host::default();
-        let (a, spec) = host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
-        let (b, _) = host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
+        let (host, key) = (Host::default(), ClientKey::random());
+        let (a, spec) = host.make("xarm/reach", &EnvOptions::default(), None, key).unwrap();
+        let b = make(&host, key);
         assert_ne!(a, b);
         assert_eq!(spec.task, "xarm/reach");
-        run(&host, a, EnvOp::Reset, encode(&ResetRequest { seed: Some(1) })).unwrap();
+        run(&host, &key, a, EnvOp::Reset, encode(&ResetRequest { seed: Some(1) })).unwrap();
         // Errors on one instance leave the other untouched.
-        let err = run(
-            &host,
-            b,
-            EnvOp::Step,
-            encode(&StepRequest { action: Array::from_f32(vec![0.0; 3]) }),
-        )
-        .unwrap_err();
+        let err = run(&host, &key, b, EnvOp::Step, step_body(vec![0.0; 3])).unwrap_err();
         assert_eq!(err.code, ErrorCode::EpisodeOver);
-        let err = run(&host, a, EnvOp::Step, b"\xc1garbage".to_vec()).unwrap_err();
+        let err = run(&host, &key, a, EnvOp::Step, b"\xc1garbage".to_vec()).unwrap_err();
         assert_eq!(err.code, ErrorCode::BadRequest);
-        let reply = run(
-            &host,
-            a,
-            EnvOp::Step,
-            encode(&StepRequest { action: Array::from_f32(vec![0.1, 0.0, 0.0]) }),
-        )
-        .unwrap();
+        let reply = run(&host, &key, a, EnvOp::Step, step_body(vec![0.1, 0.0, 0.0])).unwrap();
         let step: StepOutcome = decode(&reply, "step").unwrap();
         assert!(step.reward < 0.0);
-        run(&host, a, EnvOp::Close, vec![]).unwrap();
-        assert_eq!(run(&host, a, EnvOp::Spec, vec![]).unwrap_err().code, ErrorCode::UnknownEnv);
-        assert_eq!(host.status().iter().map(|e| e.env_id).collect::<Vec<_>>(), [b]);
-        host.shutdown();
+        run(&host, &key, a, EnvOp::Close, vec![]).unwrap();
+        let err = run(&host, &key, a, EnvOp::Spec, vec![]).unwrap_err();
+        assert_eq!(err.code, ErrorCode::UnknownEnv);
+        assert_eq!(
+            host.status(Some(&key), false).iter().map(|e| e.env_id).collect::<Vec<_>>(),
+            [b]
+        );
+        assert_eq!(host.shutdown(Duration::from_secs(5)), 0);
         assert!(host.is_empty());
     }
 
     #[test]
-    fn unknown_tasks_and_bad_action_dtypes_are_named() {
+    fn an_env_answers_only_the_key_that_made_it() {
         let host = Host::default();
-        let err = host.make("xarm/dance", &EnvOptions::default(), None).unwrap_err();
+        let (victim, attacker) = (ClientKey::random(), ClientKey::random());
+        let id = make(&host, victim);
+        run(&host, &victim, id, EnvOp::Reset, encode(&ResetRequest { seed: Some(3) })).unwrap();
+        for op in
+            [EnvOp::Reset, EnvOp::Step, EnvOp::Spec, EnvOp::Render, EnvOp::Expert, EnvOp::Close]
+        {
+            let body = match op {
+                EnvOp::Step => step_body(vec![1.0; 3]),
+                _ => encode(&Empty {}),
+            };
+            let err = run(&host, &attacker, id, op, body).unwrap_err();
+            assert_eq!(err.code, ErrorCode::UnknownEnv, "{op:?}");
+        }
+        // Batches check every item; status shows only the caller's envs.
+        let reply = batch(&host, &attacker, vec![BatchItem::reset(id, None)]).unwrap();
+        assert_eq!(reply.results[0].error.as_ref().unwrap().code, ErrorCode::UnknownEnv);
+        assert!(host.status(Some(&attacker), false).is_empty());
+        assert_eq!(host.status(Some(&victim), false).len(), 1);
+        assert_eq!(host.status(None, true).len(), 1);
+        // The victim's episode is untouched: still at its first step.
+        let status = &host.status(Some(&victim), false)[0];
+        assert_eq!((status.resets, status.steps), (1, 0));
+        run(&host, &victim, id, EnvOp::Step, step_body(vec![0.0; 3])).unwrap();
+    }
+
+    #[test]
+    fn unknown_tasks_and_bad_action_dtypes_are_named() {
+        let (host, key) = (Host::default(), ClientKey::random());
+        let err = host.make("xarm/dance", &EnvOptions::default(), None, key).unwrap_err();
         assert_eq!(err.code, ErrorCode::UnknownTask);
         assert!(err.message.contains("xarm/reach"), "{}", err.message);
-        let (id, _) = host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
-        run(&host, id, EnvOp::Reset, vec![]).unwrap();
+        let id = make(&host, key);
+        run(&host, &key, id, EnvOp::Reset, vec![]).unwrap();
         let u8_action = Array::from_u8(vec![3], vec![0, 0, 0]).unwrap();
-        let err =
-            run(&host, id, EnvOp::Step, encode(&StepRequest { action: u8_action })).unwrap_err();
+        let err = run(&host, &key, id, EnvOp::Step, encode(&StepRequest { action: u8_action }))
+            .unwrap_err();
         assert_eq!(err.code, ErrorCode::InvalidAction);
         assert!(err.message.contains("uint8"), "{}", err.message);
     }
 
-    fn batch(host: &Host, items: Vec<BatchItem>) -> Result<fowm_proto::BatchReply, Error> {
+    fn batch(
+        host: &Host,
+        key: &ClientKey,
+        items: Vec<BatchItem>,
+    ) -> Result<fowm_proto::BatchReply, Error> {
         let (tx, rx) = mpsc::channel();
-        host.dispatch_batch(
-            &encode(&BatchRequest { items }),
-            Box::new(move |r| tx.send(r).unwrap()),
-        );
+        let reply = Box::new(move |r| tx.send(r).unwrap());
+        host.dispatch_batch(key, &encode(&BatchRequest { items }), reply, None);
         rx.recv().unwrap().and_then(|bytes| decode(&bytes, "batch reply"))
     }
 
     #[test]
-    fn the_instance_limit_is_enforced_and_closing_makes_room() {
-        let host = Host::new(HostLimits { max_envs: 2, idle_timeout: None });
-        let (a, _) = host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
-        host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
-        let err = host.make("xarm/reach", &EnvOptions::default(), None).unwrap_err();
+    fn instance_limits_are_enforced_and_closing_makes_room() {
+        let limits = HostLimits { max_envs: 3, max_envs_per_client: 2, ..HostLimits::default() };
+        let host = Host::new(limits);
+        let (me, other) = (ClientKey::random(), ClientKey::random());
+        let a = make(&host, me);
+        make(&host, me);
+        let err = host.make("xarm/reach", &EnvOptions::default(), None, me).unwrap_err();
         assert_eq!(err.code, ErrorCode::TooManyEnvs);
-        assert!(err.message.contains("limit of 2"), "{}", err.message);
-        run(&host, a, EnvOp::Close, vec![]).unwrap();
-        host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
+        assert!(err.message.contains("--max-envs-per-client"), "{}", err.message);
+        make(&host, other);
+        let err = host.make("xarm/reach", &EnvOptions::default(), None, other).unwrap_err();
+        assert!(err.message.contains("limit of 3 envs"), "{}", err.message);
+        run(&host, &me, a, EnvOp::Close, vec![]).unwrap();
+        make(&host, other);
+    }
+
+    #[test]
+    fn make_options_are_priced_against_the_memory_budgets() {
+        let limits = HostLimits {
+            memory_budget: 512 << 20,
+            client_memory_budget: 200 << 20,
+            max_message_bytes: 32 << 20,
+            ..HostLimits::default()
+        };
+        let host = Host::new(limits);
+        let key = ClientKey::random();
+        let big = EnvOptions {
+            obs: ObsMode::Rgb,
+            image_size: 1024,
+            frame_stack: 16,
+            ..EnvOptions::default()
+        };
+        let err = host.make("xarm/reach", &big, None, key).unwrap_err();
+        assert_eq!(err.code, ErrorCode::TooLarge);
+        assert!(err.message.contains("32 MiB messages"), "{}", err.message);
+        let medium = EnvOptions {
+            obs: ObsMode::Rgb,
+            image_size: 1024,
+            frame_stack: 4,
+            ..EnvOptions::default()
+        };
+        let made: Vec<_> = (0..8).map(|_| host.make("xarm/reach", &medium, None, key)).collect();
+        let refused = made.iter().position(|m| m.is_err()).expect("the client's budget ends");
+        let err = made[refused].as_ref().unwrap_err();
+        assert_eq!(err.code, ErrorCode::TooLarge);
+        assert!(
+            err.message.contains("this client has") && err.message.contains("200 MiB"),
+            "{}",
+            err.message
+        );
+        assert!((2..=8).contains(&refused), "{refused}");
     }
 
     #[test]
     fn batches_match_single_requests_and_report_errors_per_item() {
-        let host = Host::default();
-        let ids: Vec<u64> = (0..3)
-            .map(|_| host.make("xarm/reach", &EnvOptions::default(), None).unwrap().0)
-            .collect();
-        let (single, _) = host.make("xarm/reach", &EnvOptions::default(), None).unwrap();
+        let (host, key) = (Host::default(), ClientKey::random());
+        let ids: Vec<EnvId> = (0..3).map(|_| make(&host, key)).collect();
+        let single = make(&host, key);
         let reply =
-            batch(&host, ids.iter().map(|&id| BatchItem::reset(id, Some(5))).collect()).unwrap();
+            batch(&host, &key, ids.iter().map(|&id| BatchItem::reset(id, Some(5))).collect())
+                .unwrap();
         let first: fowm_proto::ResetOutcome = decode(
-            &run(&host, single, EnvOp::Reset, encode(&ResetRequest { seed: Some(5) })).unwrap(),
+            &run(&host, &key, single, EnvOp::Reset, encode(&ResetRequest { seed: Some(5) }))
+                .unwrap(),
             "reset",
         )
         .unwrap();
@@ -602,10 +917,10 @@ mod tests {
         let action = Array::from_f32(vec![0.3, -0.2, 0.1]);
         let mut items: Vec<BatchItem> =
             ids.iter().map(|&id| BatchItem::step(id, action.clone())).collect();
-        items.push(BatchItem::step(999, action.clone()));
-        let reply = batch(&host, items).unwrap();
+        items.push(BatchItem::step(EnvId::random(), action.clone()));
+        let reply = batch(&host, &key, items).unwrap();
         let expected: StepOutcome = decode(
-            &run(&host, single, EnvOp::Step, encode(&StepRequest { action })).unwrap(),
+            &run(&host, &key, single, EnvOp::Step, encode(&StepRequest { action })).unwrap(),
             "step",
         )
         .unwrap();
@@ -617,28 +932,127 @@ mod tests {
             );
         }
         assert_eq!(reply.results[3].error.as_ref().unwrap().code, ErrorCode::UnknownEnv);
-        assert!(batch(&host, vec![]).unwrap().results.is_empty());
+        assert!(batch(&host, &key, vec![]).unwrap().results.is_empty());
         let twice = vec![BatchItem::reset(ids[0], None), BatchItem::reset(ids[0], None)];
-        assert!(batch(&host, twice).unwrap_err().message.contains("twice"));
+        assert!(batch(&host, &key, twice).unwrap_err().message.contains("twice"));
         let no_action = BatchItem { env_id: ids[0], op: BatchOp::Step, seed: None, action: None };
-        assert!(batch(&host, vec![no_action]).unwrap_err().message.contains("needs an action"));
-        let status = host.status();
+        assert!(batch(&host, &key, vec![no_action])
+            .unwrap_err()
+            .message
+            .contains("needs an action"));
+        let status = host.status(Some(&key), false);
         assert_eq!(status.iter().map(|e| e.steps).sum::<u64>(), 4);
         assert_eq!(host.total_steps(), 4);
     }
 
     #[test]
-    fn idle_and_orphaned_instances_are_reaped() {
-        let host =
-            Host::new(HostLimits { max_envs: 8, idle_timeout: Some(Duration::from_millis(300)) });
-        let (mine, _) = host.make("xarm/reach", &EnvOptions::default(), Some("me")).unwrap();
-        let (theirs, _) = host.make("xarm/reach", &EnvOptions::default(), Some("them")).unwrap();
-        assert_eq!(host.reap_owner("me"), vec![mine]);
-        assert_eq!(run(&host, mine, EnvOp::Spec, vec![]).unwrap_err().code, ErrorCode::UnknownEnv);
-        assert!(host.reap_idle().is_empty(), "just made");
-        std::thread::sleep(Duration::from_millis(400));
+    fn queues_are_bounded_and_cancelled_on_close() {
+        let limits = HostLimits { queue_per_env: 2, queued_per_client: 5, ..HostLimits::default() };
+        let host = Host::new(limits);
+        let key = ClientKey::random();
+        let id = host
+            .make(
+                "xarm/reach",
+                &EnvOptions { obs: ObsMode::Rgb, ..EnvOptions::default() },
+                None,
+                key,
+            )
+            .unwrap()
+            .0;
+        // Slow work: large renders; the first runs, two wait, the rest are refused.
+        let render = encode(&RenderRequest { size: 1024 });
+        let replies: Vec<Reply> = (0..6)
+            .map(|_| {
+                let (job, rx) = job(EnvOp::Render, render.clone());
+                host.dispatch(&key, id, job);
+                rx
+            })
+            .collect();
+        let (close, closed) = job(EnvOp::Close, vec![]);
+        host.dispatch(&key, id, close);
+        let results: Vec<Result<Vec<u8>, Error>> =
+            replies.iter().map(|r| r.recv().unwrap()).collect();
+        let codes: Vec<Option<ErrorCode>> =
+            results.iter().map(|r| r.as_ref().err().map(|e| e.code)).collect();
+        let busy = codes.iter().filter(|c| **c == Some(ErrorCode::Busy)).count();
+        let cancelled = codes.iter().filter(|c| **c == Some(ErrorCode::UnknownEnv)).count();
+        assert!(busy >= 2, "{codes:?}");
+        assert!(cancelled >= 1, "queued work after close is answered, not run: {codes:?}");
+        closed.recv().unwrap().unwrap();
+        assert!(host.is_empty());
+        // Every ticket was given back.
+        let table = lock(&host.table);
+        assert!(table.queued.is_empty() && table.queued_bytes == 0);
+    }
+
+    #[test]
+    fn shutdown_answers_queued_work_and_leaves_a_stuck_worker_at_its_deadline() {
+        let host = Host::new(HostLimits::default());
+        let key = ClientKey::random();
+        let id = make(&host, key);
+        // A job whose reply blocks its worker until released: a stuck env.
+        let (release, held) = mpsc::channel::<()>();
+        let (began, running) = mpsc::channel();
+        let stuck = Job {
+            op: EnvOp::Reset,
+            body: encode(&ResetRequest { seed: Some(0) }),
+            reply: Box::new(move |_| {
+                began.send(()).unwrap();
+                let _ = held.recv();
+            }),
+            deadline: None,
+        };
+        host.dispatch(&key, id, stuck);
+        running.recv().unwrap();
+        let (queued, queued_reply) = job(EnvOp::Step, step_body(vec![0.0; 3]));
+        host.dispatch(&key, id, queued);
+        // Without the deadline this would wait for the stuck worker forever.
+        assert_eq!(host.shutdown(Duration::from_millis(100)), 1);
+        release.send(()).unwrap();
+        let answer = queued_reply.recv_timeout(Duration::from_secs(10)).unwrap();
+        assert_eq!(answer.unwrap_err().code, ErrorCode::UnknownEnv);
+    }
+
+    #[test]
+    fn work_past_its_clients_deadline_is_dropped() {
+        let (host, key) = (Host::default(), ClientKey::random());
+        let id = make(&host, key);
+        let (mut late, rx) = job(EnvOp::Reset, encode(&ResetRequest { seed: None }));
+        late.deadline = Some(Instant::now() - Duration::from_millis(1));
+        host.dispatch(&key, id, late);
+        assert_eq!(rx.recv().unwrap().unwrap_err().code, ErrorCode::Timeout);
+        assert_eq!(host.status(Some(&key), false)[0].resets, 0);
+    }
+
+    #[test]
+    fn idle_and_orphaned_instances_are_reaped_after_the_grace() {
+        let limits = HostLimits {
+            idle_timeout: Some(Duration::from_millis(600)),
+            reap_grace: Duration::from_millis(200),
+            ..HostLimits::default()
+        };
+        let host = Host::new(limits);
+        let key = ClientKey::random();
+        let make_for =
+            |owner| host.make("xarm/reach", &EnvOptions::default(), Some(owner), key).unwrap().0;
+        let (mine, ghost, theirs) = (make_for("me"), make_for("never-existed"), make_for("them"));
+        let alive = |ids: &[&str]| ids.iter().map(|s| s.to_string()).collect::<HashSet<_>>();
+        // Within the grace nothing is reaped, even for owners not seen.
+        assert!(host.reap_absent_owners(&alive(&["them"])).is_empty());
+        std::thread::sleep(Duration::from_millis(300));
+        let mut reaped = host.reap_absent_owners(&alive(&["them"]));
+        reaped.sort();
+        let mut expected = vec![mine, ghost];
+        expected.sort();
+        assert_eq!(reaped, expected);
+        assert_eq!(
+            run(&host, &key, mine, EnvOp::Spec, vec![]).unwrap_err().code,
+            ErrorCode::UnknownEnv
+        );
+        assert!(host.reap_idle().is_empty(), "used recently");
+        std::thread::sleep(Duration::from_millis(700));
         assert_eq!(host.reap_idle(), vec![theirs]);
         assert!(host.is_empty());
-        assert_eq!(host.total_reaped(), 2);
+        assert_eq!(host.total_reaped(), 3);
     }
 }

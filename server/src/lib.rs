@@ -1,12 +1,16 @@
 //! fowm-server: hosts fowm environments over zenoh.
 //!
 //! - [`host`]: the env instances, one isolated worker thread each;
+//! - [`limits`]: what a server allows, globally and per client, and what make options cost;
+//! - [`gate`]: fair turns between clients for renders;
 //! - [`service`]: the zenoh session, queryable, liveliness token and query routing;
 //! - [`cli`]: the command line of the `fowm-server` binary;
 //! - [`snapshot`]: `fowm-server render`, frames and expert episodes as PNG and GIF files.
 
 pub mod cli;
+pub mod gate;
 pub mod host;
+pub mod limits;
 pub mod service;
 pub mod snapshot;
 

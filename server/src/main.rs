@@ -61,8 +61,15 @@ fn serve(cli: &Cli) -> ExitCode {
     );
     let _ = std::io::stdout().flush();
     if let Some(signal) = signals.forever().next() {
-        tracing::info!(signal, "shutting down");
+        tracing::info!(signal, "shutting down (a second signal exits at once)");
     }
+    // A second signal exits at once, whatever shutdown is waiting for.
+    std::thread::spawn(move || {
+        if let Some(signal) = signals.forever().next() {
+            tracing::warn!(signal, "second signal: exiting now");
+            std::process::exit(130);
+        }
+    });
     server.shutdown();
     ExitCode::SUCCESS
 }

@@ -1,20 +1,28 @@
-//! The zenoh side of a server: its liveliness token, its one queryable (whose callback routes each
-//! query to an instance's worker, or to the server-ops thread for info, status and make), and the
-//! reaper thread that closes instances that are idle or whose client went away.
+//! The zenoh side of a server: its liveliness token (which names its session id, the only replier
+//! clients accept), its one complete queryable (whose callback routes each query to an instance's
+//! worker, or to the server-ops thread for info, status and make), and the reaper thread that
+//! closes instances that are idle or whose client is gone.
+//!
+//! Env operations, `batch` and `make` need a [`Caller`] in their zenoh attachment: the client's
+//! key, which owns the envs it makes, and its timeout, after which queued work for it is dropped.
+//! `status` without one lists no envs; `info` needs none.
 
 use crate::host::{Host, HostLimits, Job, ReplyFn};
 use fowm_client::SessionOptions;
 use fowm_proto::{
-    decode, encode, Error, ErrorCode, Keys, MakeReply, MakeRequest, Route, ServerInfo, ServerOp,
-    ServerStatus, MAX_REQUEST_BYTES, PROTOCOL_VERSION,
+    decode, encode, Caller, ClientKey, Error, ErrorCode, Keys, MakeReply, MakeRequest, Route,
+    ServerInfo, ServerOp, ServerStatus, MAX_REQUEST_BYTES, PROTOCOL_VERSION,
 };
+use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use zenoh::query::Query;
-use zenoh::sample::SampleKind;
 use zenoh::Wait;
+
+/// The largest attachment a request may carry.
+const MAX_ATTACHMENT_BYTES: usize = 1024;
 
 /// What a server needs to start.
 #[derive(Clone, Debug)]
@@ -24,6 +32,36 @@ pub struct ServerConfig {
     /// The server's name in the namespace (a single key chunk).
     pub name: String,
     pub limits: HostLimits,
+    /// The key that sees every client's envs in `status` (the operator's view).
+    pub admin_key: Option<ClientKey>,
+    /// How long shutdown waits for running env work before it leaves it.
+    pub shutdown_deadline: Duration,
+}
+
+impl ServerConfig {
+    /// A server named `name` in `namespace` with the default limits.
+    pub fn new(session: SessionOptions, namespace: &str, name: &str) -> Self {
+        Self {
+            session,
+            namespace: namespace.to_owned(),
+            name: name.to_owned(),
+            limits: HostLimits::default(),
+            admin_key: None,
+            shutdown_deadline: Duration::from_secs(10),
+        }
+    }
+
+    /// The session options with the server's zenoh limits: the largest message it receives
+    /// (requests are small) and the sessions it accepts.
+    fn session(&self) -> SessionOptions {
+        let mut session = self.session.clone();
+        let received = 2 * MAX_REQUEST_BYTES + 64 * 1024;
+        session.settings.extend([
+            ("transport/link/rx/max_message_size".to_owned(), received.to_string()),
+            ("transport/unicast/max_sessions".to_owned(), self.limits.max_sessions.to_string()),
+        ]);
+        session
+    }
 }
 
 /// A running server; [`Server::shutdown`] (or drop) stops it.
@@ -36,6 +74,7 @@ pub struct Server {
     queryable: Option<zenoh::query::Queryable<()>>,
     threads: Vec<JoinHandle<()>>,
     session: zenoh::Session,
+    shutdown_deadline: Duration,
 }
 
 /// Queries answered, and how many with an error.
@@ -50,6 +89,7 @@ struct QueryCounters {
 struct ServerJob {
     op: ServerOp,
     body: Vec<u8>,
+    caller: Option<Caller>,
     reply: Replier,
 }
 
@@ -66,10 +106,8 @@ impl Server {
                 config.name
             )));
         }
-        if config.limits.max_envs == 0 {
-            return Err(Error::bad_request("max_envs must be at least 1"));
-        }
-        let session = config.session.open()?;
+        config.limits.validate()?;
+        let session = config.session().open()?;
         let zenoh_err = |what: &str, e: zenoh::Error| {
             Error::internal(format!("cannot declare the {what}: {e}"))
         };
@@ -89,6 +127,8 @@ impl Server {
             started: Instant::now(),
             counters: Arc::default(),
             server_ops,
+            admin_key: config.admin_key,
+            max_reply_bytes: config.limits.max_message_bytes,
         });
         let server_thread = {
             let (router, stop) = (router.clone(), stop.clone());
@@ -96,7 +136,7 @@ impl Server {
                 "server-ops",
                 Box::new(move || {
                     let serve = |job: ServerJob| {
-                        let result = router.serve(job.op, &job.body);
+                        let result = router.serve(job.op, &job.body, job.caller.as_ref());
                         job.reply.send(result);
                     };
                     while !stop.load(Ordering::Relaxed) {
@@ -113,40 +153,22 @@ impl Server {
             let router = router.clone();
             session
                 .declare_queryable(keys.server_prefix_all(&config.name))
+                .complete(true)
                 .callback(move |query| router.route(query))
                 .wait()
                 .map_err(|e| zenoh_err("queryable", e))?
         };
-        let clients = session
-            .liveliness()
-            .declare_subscriber(keys.client_any())
-            .wait()
-            .map_err(|e| zenoh_err("client liveliness subscriber", e))?;
         let token = session
             .liveliness()
-            .declare_token(keys.alive(&config.name))
+            .declare_token(keys.alive(&config.name, &session.zid().to_string()))
             .wait()
             .map_err(|e| zenoh_err("liveliness token", e))?;
         let reaper = {
-            let (keys, host, stop) = (keys.clone(), host.clone(), stop.clone());
-            spawn(
-                "reaper",
-                Box::new(move || {
-                    while !stop.load(Ordering::Relaxed) {
-                        while let Ok(Some(sample)) =
-                            clients.recv_timeout(Duration::from_millis(200))
-                        {
-                            if sample.kind() == SampleKind::Delete {
-                                if let Some(client) = keys.client_of_key(sample.key_expr().as_str())
-                                {
-                                    host.reap_owner(client);
-                                }
-                            }
-                        }
-                        host.reap_idle();
-                    }
-                }),
-            )?
+            let (session, keys, host, stop) =
+                (session.clone(), keys.clone(), host.clone(), stop.clone());
+            let every = (config.limits.reap_grace / 4)
+                .clamp(Duration::from_millis(50), Duration::from_secs(1));
+            spawn("reaper", Box::new(move || reap_until(&stop, &session, &keys, &host, every)))?
         };
         tracing::info!(
             server = config.name,
@@ -163,6 +185,7 @@ impl Server {
             queryable: Some(queryable),
             threads: vec![server_thread, reaper],
             session,
+            shutdown_deadline: config.shutdown_deadline,
         })
     }
 
@@ -180,7 +203,8 @@ impl Server {
     }
 
     /// Leaves the network's server list, stops taking queries, answers every query already
-    /// received, closes every instance, then the session.
+    /// received, closes every instance (waiting for running env work up to the shutdown
+    /// deadline), then the session.
     pub fn shutdown(mut self) {
         self.stop_now();
     }
@@ -195,7 +219,7 @@ impl Server {
         for thread in self.threads.drain(..) {
             let _ = thread.join();
         }
-        self.host.shutdown();
+        self.host.shutdown(self.shutdown_deadline);
         let _ = self.session.close().wait();
         tracing::info!(server = self.name, "stopped");
     }
@@ -215,40 +239,86 @@ struct Router {
     started: Instant,
     counters: Arc<QueryCounters>,
     server_ops: mpsc::Sender<ServerJob>,
+    admin_key: Option<ClientKey>,
+    max_reply_bytes: usize,
+}
+
+/// The caller a request's attachment names, if it carries one; sizes are checked first.
+fn caller_of(query: &Query) -> Result<Option<Caller>, Error> {
+    let Some(attachment) = query.attachment() else { return Ok(None) };
+    if attachment.len() > MAX_ATTACHMENT_BYTES {
+        return Err(Error::new(
+            ErrorCode::TooLarge,
+            format!(
+                "the attachment has {} bytes, more than {MAX_ATTACHMENT_BYTES}",
+                attachment.len()
+            ),
+        ));
+    }
+    decode::<Caller>(&attachment.to_bytes(), "caller attachment").map(Some)
 }
 
 impl Router {
     fn route(&self, query: Query) {
         let reply = self.replier(query);
-        let body = reply.query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-        let route = self.keys.route(&self.name, reply.query.key_expr().as_str());
-        if body.len() > MAX_REQUEST_BYTES {
+        let size = reply.query.payload().map_or(0, |p| p.len());
+        if size > MAX_REQUEST_BYTES {
             return reply.send(Err(Error::new(
                 ErrorCode::TooLarge,
-                format!("the request body has {} bytes, more than the {MAX_REQUEST_BYTES} this server accepts", body.len()),
+                format!(
+                    "the request body has {size} bytes, more than the {MAX_REQUEST_BYTES} this \
+                     server accepts"
+                ),
             )));
         }
+        let caller = match caller_of(&reply.query) {
+            Ok(caller) => caller,
+            Err(e) => return reply.send(Err(e)),
+        };
+        let body = reply.query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let route = self.keys.route(&self.name, reply.query.key_expr().as_str());
+        let needs_caller = |caller: Option<Caller>| {
+            caller.ok_or_else(|| {
+                Error::bad_request(
+                    "the request carries no caller attachment {key, timeout_ms}: see \
+                     docs/protocol.md",
+                )
+            })
+        };
+        let deadline = |caller: &Caller| {
+            Instant::now().checked_add(Duration::from_millis(caller.timeout_ms.min(3_600_000)))
+        };
         match route {
-            Ok(Route::Server(ServerOp::Batch)) => self.host.dispatch_batch(&body, reply.boxed()),
+            Ok(Route::Server(ServerOp::Batch)) => match needs_caller(caller) {
+                Ok(c) => self.host.dispatch_batch(&c.key, &body, reply.boxed(), deadline(&c)),
+                Err(e) => reply.send(Err(e)),
+            },
             Ok(Route::Server(op)) => {
                 if let Err(mpsc::SendError(job)) =
-                    self.server_ops.send(ServerJob { op, body, reply })
+                    self.server_ops.send(ServerJob { op, body, caller, reply })
                 {
-                    job.reply.send(Err(Error::internal("the server is shutting down")));
+                    job.reply.send(Err(Error::new(
+                        ErrorCode::Unavailable,
+                        "the server is shutting down",
+                    )));
                 }
             }
-            Ok(Route::Env(id, op)) => {
-                self.host.dispatch(id, Job { op, body, reply: reply.boxed() })
-            }
+            Ok(Route::Env(id, op)) => match needs_caller(caller) {
+                Ok(c) => {
+                    let job = Job { op, body, reply: reply.boxed(), deadline: deadline(&c) };
+                    self.host.dispatch(&c.key, id, job)
+                }
+                Err(e) => reply.send(Err(e)),
+            },
             Err(e) => reply.send(Err(e)),
         }
     }
 
     fn replier(&self, query: Query) -> Replier {
-        Replier { query, counters: self.counters.clone() }
+        Replier { query, counters: self.counters.clone(), max_bytes: self.max_reply_bytes }
     }
 
-    fn serve(&self, op: ServerOp, body: &[u8]) -> Result<Vec<u8>, Error> {
+    fn serve(&self, op: ServerOp, body: &[u8], caller: Option<&Caller>) -> Result<Vec<u8>, Error> {
         match op {
             ServerOp::Info => {
                 decode::<fowm_proto::Empty>(body, "info request")?;
@@ -261,6 +331,8 @@ impl Router {
             ServerOp::Status => {
                 decode::<fowm_proto::Empty>(body, "status request")?;
                 let limits = self.host.limits();
+                let key = caller.map(|c| &c.key);
+                let admin = matches!((key, &self.admin_key), (Some(k), Some(a)) if k.matches(a));
                 Ok(encode(&ServerStatus {
                     server: self.name.clone(),
                     version: PROTOCOL_VERSION.to_owned(),
@@ -269,13 +341,17 @@ impl Router {
                     errors: self.counters.errors.load(Ordering::Relaxed),
                     steps: self.host.total_steps(),
                     reaped: self.host.total_reaped(),
+                    hosted: self.host.len() as u64,
                     max_envs: limits.max_envs as u64,
                     idle_timeout_s: limits.idle_timeout.map_or(0.0, |t| t.as_secs_f64()),
-                    envs: self.host.status(),
+                    envs: self.host.status(key, admin),
                 }))
             }
             ServerOp::Make => {
                 let request: MakeRequest = decode(body, "make request")?;
+                let caller = caller.ok_or_else(|| {
+                    Error::bad_request("make needs a caller attachment {key, timeout_ms}")
+                })?;
                 if let Some(owner) = &request.owner {
                     if !fowm_proto::keys::is_plain_chunk(owner) {
                         return Err(Error::bad_request(format!(
@@ -283,8 +359,9 @@ impl Router {
                         )));
                     }
                 }
+                let owner = request.owner.as_deref();
                 let (env_id, spec) =
-                    self.host.make(&request.task, &request.options, request.owner.as_deref())?;
+                    self.host.make(&request.task, &request.options, owner, caller.key)?;
                 Ok(encode(&MakeReply { env_id, spec }))
             }
             ServerOp::Batch => unreachable!("batches go to the host"),
@@ -292,15 +369,72 @@ impl Router {
     }
 }
 
+/// Until `stop`: every `every`, notes which clients hold a liveliness token and closes the
+/// instances of clients gone longer than the grace, then the idle ones. A failed liveliness
+/// query closes nothing.
+fn reap_until(
+    stop: &AtomicBool,
+    session: &zenoh::Session,
+    keys: &Keys,
+    host: &Host,
+    every: Duration,
+) {
+    while !stop.load(Ordering::Relaxed) {
+        let started = Instant::now();
+        if let Some(alive) = alive_clients(session, keys, every.max(Duration::from_millis(500))) {
+            host.reap_absent_owners(&alive);
+        }
+        host.reap_idle();
+        while started.elapsed() < every && !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// The ids of the clients whose liveliness tokens answer within `timeout`; `None` if the query
+/// fails.
+fn alive_clients(
+    session: &zenoh::Session,
+    keys: &Keys,
+    timeout: Duration,
+) -> Option<HashSet<String>> {
+    let replies = session.liveliness().get(keys.client_any()).timeout(timeout).wait().ok()?;
+    let mut alive = HashSet::new();
+    let until = Instant::now() + timeout;
+    while let Ok(Some(reply)) =
+        replies.recv_timeout(until.saturating_duration_since(Instant::now()))
+    {
+        if let Ok(sample) = reply.result() {
+            if let Some(client) = keys.client_of_key(sample.key_expr().as_str()) {
+                alive.insert(client.to_owned());
+            }
+        }
+    }
+    Some(alive)
+}
+
 /// Answers one query, once: a reply body, or an error reply with the error's code and message.
 struct Replier {
     query: Query,
     counters: Arc<QueryCounters>,
+    /// A larger reply is answered `too_large` instead (zenoh would drop it silently).
+    max_bytes: usize,
 }
 
 impl Replier {
     fn send(self, result: Result<Vec<u8>, Error>) {
         self.counters.requests.fetch_add(1, Ordering::Relaxed);
+        let result = match result {
+            Ok(body) if body.len() > self.max_bytes => Err(Error::new(
+                ErrorCode::TooLarge,
+                format!(
+                    "the reply would have {} MiB, more than this server's {} MiB messages",
+                    body.len() >> 20,
+                    self.max_bytes >> 20
+                ),
+            )),
+            other => other,
+        };
         let query = &self.query;
         let sent = match result {
             Ok(body) => query.reply(query.key_expr().clone(), body).wait(),

@@ -7,7 +7,7 @@
 //! - batched-step throughput for 1, 8 and 32 envs in one round trip each.
 
 use fowm_envs::{Env, EnvOptions, ObsMode};
-use fowm_proto::{encode, Array, BatchItem, StepRequest};
+use fowm_proto::{encode, Array, BatchItem, EnvId, StepRequest};
 use fowm_tests::{free_port, ServerProcess};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -173,8 +173,9 @@ fn batched_throughput(server: &ServerProcess, client: &fowm_client::Client) {
             let envs: Vec<_> = (0..n)
                 .map(|_| client.make_with(Some(&server.name), "xarm/push", &options).unwrap())
                 .collect();
-            let ids: Vec<u64> = envs.iter().map(|e| e.env_id()).collect();
-            let resets = ids.iter().map(|&id| BatchItem::reset(id, Some(id))).collect();
+            let ids: Vec<EnvId> = envs.iter().map(|e| e.env_id()).collect();
+            let resets =
+                ids.iter().zip(0..).map(|(&id, seed)| BatchItem::reset(id, Some(seed))).collect();
             client.batch(&server.name, resets).unwrap();
             let rounds = (4000 / n).clamp(40, 1000) / if obs == ObsMode::Rgb { 4 } else { 1 };
             let started = Instant::now();

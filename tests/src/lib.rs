@@ -6,7 +6,7 @@ use std::net::TcpListener;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::mpsc;
+use std::sync::{mpsc, Arc, Mutex};
 use std::time::Duration;
 
 /// A binary of this workspace, next to the running test executable (target/<profile>/NAME).
@@ -40,6 +40,8 @@ pub struct ServerProcess {
     pub endpoint: String,
     pub namespace: String,
     pub name: String,
+    /// Everything it wrote on stderr so far (also passed on to the test's stderr).
+    log: Arc<Mutex<String>>,
 }
 
 impl ServerProcess {
@@ -59,13 +61,25 @@ impl ServerProcess {
     /// Starts `fowm-server --namespace NAMESPACE --name NAME ARGS...`, which clients reach at
     /// `endpoint` (its own listen endpoint, or a router's), and waits for its ready line.
     pub fn spawn(endpoint: &str, namespace: &str, name: &str, args: &[&str]) -> Self {
+        Self::spawn_with_env(endpoint, namespace, name, args, &[])
+    }
+
+    /// [`ServerProcess::spawn`] with extra environment variables.
+    pub fn spawn_with_env(
+        endpoint: &str,
+        namespace: &str,
+        name: &str,
+        args: &[&str],
+        vars: &[(&str, &str)],
+    ) -> Self {
         let (endpoint, namespace, name) =
             (endpoint.to_owned(), namespace.to_owned(), name.to_owned());
         let mut child = Command::new(workspace_binary("fowm-server"))
             .args(["--namespace", &namespace, "--name", &name])
             .args(args)
+            .envs(vars.iter().copied())
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(Stdio::piped())
             .spawn()
             .expect("spawn fowm-server");
         let stdout = child.stdout.take().unwrap();
@@ -77,8 +91,24 @@ impl ServerProcess {
                 }
             }
         });
+        let log = Arc::new(Mutex::new(String::new()));
+        let stderr = child.stderr.take().unwrap();
+        let sink = log.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                eprintln!("{line}");
+                let mut log = sink.lock().unwrap();
+                log.push_str(&line);
+                log.push('\n');
+            }
+        });
         rx.recv_timeout(Duration::from_secs(60)).expect("fowm-server printed its ready line");
-        Self { child, endpoint, namespace, name }
+        Self { child, endpoint, namespace, name, log }
+    }
+
+    /// What the server wrote on stderr so far.
+    pub fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
     }
 
     /// A client connected to this server.

@@ -59,8 +59,12 @@ fn remote_expert_actions_match_in_process() {
 }
 
 /// Sends raw bytes to a key and returns the decoded error reply.
-fn raw_error(session: &zenoh::Session, key: &str, body: Vec<u8>) -> Error {
-    let replies = session.get(key).payload(body).timeout(Duration::from_secs(10)).wait().unwrap();
+fn raw_error(session: &zenoh::Session, key: &str, body: Vec<u8>, caller: Option<&[u8]>) -> Error {
+    let get = session.get(key).payload(body).timeout(Duration::from_secs(10));
+    let replies = match caller {
+        Some(attachment) => get.attachment(attachment.to_vec()).wait().unwrap(),
+        None => get.wait().unwrap(),
+    };
     let reply = replies.recv().expect("a reply");
     let err = reply.result().expect_err("an error reply");
     decode(&err.payload().to_bytes(), "error reply").expect("error replies decode")
@@ -79,6 +83,8 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
     let keys = client.keys().clone();
     let step_key = keys.env_op(&server.name, victim.env_id(), EnvOp::Step);
     let step = |a: Vec<f32>| encode(&StepRequest { action: Array::from_f32(a) });
+    let unknown = fowm_proto::EnvId::random();
+    let caller = encode(&fowm_proto::Caller { key: client.key(), timeout_ms: 10_000 });
 
     let cases: Vec<(&str, String, Vec<u8>, ErrorCode, &str)> = vec![
         (
@@ -144,10 +150,10 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
         ),
         (
             "unknown env",
-            keys.env_op(&server.name, 999_999, EnvOp::Step),
+            keys.env_op(&server.name, unknown, EnvOp::Step),
             step(vec![0.0; 3]),
             ErrorCode::UnknownEnv,
-            "999999",
+            "no env with id",
         ),
         (
             "expert with a body",
@@ -165,10 +171,10 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
         ),
         (
             "expert of an unknown env",
-            keys.env_op(&server.name, 999_999, EnvOp::Expert),
+            keys.env_op(&server.name, unknown, EnvOp::Expert),
             vec![],
             ErrorCode::UnknownEnv,
-            "999999",
+            "no env with id",
         ),
         (
             "unknown operation",
@@ -178,8 +184,13 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
             "jump",
         ),
     ];
+    let err = raw_error(&session, &step_key, step(vec![0.0; 3]), None);
+    assert_eq!(err.code, ErrorCode::BadRequest);
+    assert!(err.message.contains("caller attachment"), "{}", err.message);
+    let err = raw_error(&session, &step_key, step(vec![0.0; 3]), Some(b"\xc1junk"));
+    assert!(err.message.contains("caller attachment"), "{}", err.message);
     for (what, key, body, code, needle) in cases {
-        let err = raw_error(&session, &key, body);
+        let err = raw_error(&session, &key, body, Some(&caller));
         assert_eq!(err.code, code, "{what}: {err}");
         assert!(
             err.message.contains(needle),

@@ -4,7 +4,8 @@
 use fowm_client::{Client, Mode, SessionOptions};
 use fowm_envs::{Env, EnvOptions, ObsMode};
 use fowm_proto::{
-    decode, encode, Array, BatchItem, ErrorCode, Keys, MakeReply, MakeRequest, ServerOp,
+    decode, encode, Array, BatchItem, Caller, ClientKey, EnvId, ErrorCode, Keys, MakeReply,
+    MakeRequest, ServerOp,
 };
 use fowm_tests::{free_port, unique_namespace, workspace_binary, ServerProcess};
 use std::process::Command;
@@ -43,47 +44,62 @@ fn the_instance_limit_and_the_idle_timeout_hold_over_the_wire() {
     assert_eq!((status.max_envs, status.idle_timeout_s), (2, 1.0));
 }
 
-#[test]
-fn envs_of_a_client_that_goes_away_are_closed() {
-    let server = ServerProcess::start();
+/// Makes an env on `server` through a raw session, as the client `owner` with `key`.
+fn raw_make(
+    session: &zenoh::Session,
+    server: &ServerProcess,
+    owner: &str,
+    key: ClientKey,
+) -> EnvId {
     let keys = Keys::new(&server.namespace).unwrap();
-    let observer = server.client();
-    // A raw client: its liveliness token, and a make that names it as the owner.
-    let session = SessionOptions::connect_to(&server.endpoint).open().unwrap();
-    let token = session.liveliness().declare_token(keys.client("crashy")).wait().unwrap();
     let make = MakeRequest {
         task: "xarm/reach".into(),
         options: EnvOptions::default(),
-        owner: Some("crashy".into()),
+        owner: Some(owner.into()),
     };
     let replies = session
         .get(keys.server_op(&server.name, ServerOp::Make))
         .payload(encode(&make))
+        .attachment(encode(&Caller { key, timeout_ms: 10_000 }))
         .wait()
         .unwrap();
     let sample = replies.recv().unwrap().into_result().unwrap();
-    let made: MakeReply = decode(&sample.payload().to_bytes(), "make reply").unwrap();
-    let status = observer.status(&server.name).unwrap();
-    assert_eq!(
-        status.envs.iter().map(|e| (e.env_id, e.owner.as_deref())).collect::<Vec<_>>(),
-        [(made.env_id, Some("crashy"))]
-    );
+    decode::<MakeReply>(&sample.payload().to_bytes(), "make reply").unwrap().env_id
+}
+
+#[test]
+fn envs_of_a_client_gone_longer_than_the_grace_are_closed() {
+    let server = ServerProcess::start_with(&["--reap-grace", "1"]);
+    let keys = Keys::new(&server.namespace).unwrap();
+    let observer = server.client();
+    let hosted = || observer.status(&server.name).unwrap().hosted;
+    // A raw client: its liveliness token, and makes that name it (or nobody) as the owner.
+    let session = SessionOptions::connect_to(&server.endpoint).open().unwrap();
+    let token = session.liveliness().declare_token(keys.client("crashy")).wait().unwrap();
+    let key = ClientKey::random();
+    raw_make(&session, &server, "crashy", key);
+    raw_make(&session, &server, "never-existed", key);
+    assert_eq!(hosted(), 2);
+    // An owner that never held a token is closed after the grace, a live one is kept.
+    assert!(eventually(Duration::from_secs(5), || hosted() == 1), "the ghost's env outlived it");
+    // A blink shorter than the grace (a router hiccup) closes nothing.
+    drop(token);
+    std::thread::sleep(Duration::from_millis(300));
+    let token = session.liveliness().declare_token(keys.client("crashy")).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(hosted(), 1, "a short absence closed the env");
     // The client vanishes without closing its env (as a crashed process would).
     drop(token);
     session.close().wait().unwrap();
     assert!(
-        eventually(Duration::from_secs(5), || observer
-            .status(&server.name)
-            .unwrap()
-            .envs
-            .is_empty()),
+        eventually(Duration::from_secs(5), || hosted() == 0),
         "the orphaned env was not closed"
     );
     // A typed client's envs carry its id as owner.
     let env = observer.make(None, "xarm/reach").unwrap();
     let status = observer.status(&server.name).unwrap();
     assert_eq!(status.envs[0].owner.as_deref(), Some(observer.id()));
-    assert_eq!(status.reaped, 1);
+    assert_eq!(status.reaped, 2);
     drop(env);
 }
 
@@ -117,12 +133,16 @@ fn batches_step_many_envs_in_one_round_trip_exactly_as_single_envs() {
         (0..4).map(|_| client.make_with(None, "xarm/push", &options).unwrap()).collect();
     let mut local: Vec<_> =
         (0..4).map(|_| fowm_envs::make_with("xarm/push", &options).unwrap()).collect();
-    let ids: Vec<u64> = remote.iter().map(|e| e.env_id()).collect();
+    let ids: Vec<EnvId> = remote.iter().map(|e| e.env_id()).collect();
+    let seeds = [7, 14, 21, 28];
     let resets = client
-        .batch(&server.name, ids.iter().map(|&id| BatchItem::reset(id, Some(id * 7))).collect())
+        .batch(
+            &server.name,
+            ids.iter().zip(seeds).map(|(&id, s)| BatchItem::reset(id, Some(s))).collect(),
+        )
         .unwrap();
-    for ((result, env), &id) in resets.into_iter().zip(&mut local).zip(&ids) {
-        assert_eq!(result.unwrap().obs, env.reset(Some(id * 7)).unwrap().obs);
+    for ((result, env), seed) in resets.into_iter().zip(&mut local).zip(seeds) {
+        assert_eq!(result.unwrap().obs, env.reset(Some(seed)).unwrap().obs);
     }
     for t in 0..3 {
         let actions: Vec<Vec<f32>> =
@@ -146,7 +166,7 @@ fn batches_step_many_envs_in_one_round_trip_exactly_as_single_envs() {
     let items = vec![
         BatchItem::step(ids[0], Array::from_f32(vec![0.0; 2])),
         BatchItem::step(ids[1], Array::from_f32(vec![0.0; 3])),
-        BatchItem::step(424242, Array::from_f32(vec![0.0; 3])),
+        BatchItem::step(EnvId::random(), Array::from_f32(vec![0.0; 3])),
     ];
     let results = client.batch(&server.name, items).unwrap();
     assert_eq!(results[0].as_ref().unwrap_err().code, ErrorCode::InvalidAction);
@@ -196,7 +216,7 @@ fn two_servers_and_a_client_meet_through_a_router() {
     let client = Client::open(&SessionOptions::connect_to(&router_endpoint), &namespace).unwrap();
     assert!(eventually(Duration::from_secs(10), || client.servers().unwrap().len() == 3));
     let listed: Vec<String> =
-        client.list().unwrap().into_iter().map(|(info, _)| info.server).collect();
+        client.list().unwrap().0.into_iter().map(|(info, _)| info.server).collect();
     assert_eq!(listed, ["left", "right", "router"]);
     for server in &servers {
         let mut env = client.make(Some(&server.name), "xarm/reach").unwrap();
@@ -212,7 +232,7 @@ fn two_servers_and_a_client_meet_through_a_router() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout} {}", String::from_utf8_lossy(&out.stderr));
     for name in ["left", "right", "router"] {
-        assert!(stdout.contains(&format!("{name}  protocol 1")), "{stdout}");
+        assert!(stdout.contains(&format!("{name}  protocol 2")), "{stdout}");
     }
     assert!(stdout.contains("xarm/peg_in_box"), "{stdout}");
 }
@@ -242,11 +262,23 @@ fn with_user_password_auth_only_clients_with_credentials_get_envs() {
     let wrong = auth_config(dir.path(), "mallory.json5", &format!("{{ {scouting_off}, transport: {{ auth: {{ usrpwd: {{ user: \"alice\", password: \"guess\" }} }} }} }}"));
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
-    let server = ServerProcess::spawn(
+    let admin_text = EnvId::random().to_string(); // any 32 hex digits
+    let admin: ClientKey = admin_text.parse().unwrap();
+    let admin_file = dir.path().join("admin.key");
+    std::fs::write(&admin_file, format!("{admin_text}\n")).unwrap();
+    let server = ServerProcess::spawn_with_env(
         &endpoint,
         &namespace,
         "guarded",
-        &["--zenoh-config", &server_config, "--listen", &endpoint],
+        &[
+            "--zenoh-config",
+            &server_config,
+            "--listen",
+            &endpoint,
+            "--admin-key-file",
+            admin_file.to_str().unwrap(),
+        ],
+        &[("FOWM_LOG", "trace")],
     );
 
     let options = |config: Option<&str>| SessionOptions {
@@ -268,6 +300,15 @@ fn with_user_password_auth_only_clients_with_credentials_get_envs() {
     env.reset(Some(0)).unwrap();
     env.step(&[0.0, 0.1, 0.0]).unwrap();
     assert_eq!(client.status(&server.name).unwrap().envs.len(), 1, "only alice's env exists");
+    // The admin key sees every client's envs.
+    let admin_view = Client::open(&options(Some(&good)), &namespace).unwrap().with_key(admin);
+    assert_eq!(admin_view.status(&server.name).unwrap().envs.len(), 1);
+    // Even at trace level, no password and no key reaches the log.
+    let log = server.log();
+    assert!(log.contains("TRACE") || log.contains("DEBUG"), "the server logged at trace level");
+    for secret in ["s3rver", "wonderland", &admin_text] {
+        assert!(!log.contains(secret), "the server's log shows a secret: {secret}");
+    }
 }
 
 #[test]
@@ -277,9 +318,9 @@ fn sigterm_answers_the_queries_in_flight_then_exits() {
     let options = EnvOptions { action_repeat: 50, ..Default::default() };
     let envs: Vec<_> =
         (0..16).map(|_| client.make_with(None, "xarm/push", &options).unwrap()).collect();
-    let ids: Vec<u64> = envs.iter().map(|e| e.env_id()).collect();
+    let ids: Vec<EnvId> = envs.iter().map(|e| e.env_id()).collect();
     client
-        .batch(&server.name, ids.iter().map(|&id| BatchItem::reset(id, Some(id))).collect())
+        .batch(&server.name, ids.iter().map(|&id| BatchItem::reset(id, Some(1))).collect())
         .unwrap();
     let items: Vec<BatchItem> =
         ids.iter().map(|&id| BatchItem::step(id, Array::from_f32(vec![0.5, 0.5, 0.0]))).collect();

@@ -19,8 +19,13 @@ pub enum ErrorCode {
     EpisodeOver,
     /// The server already hosts its limit of env instances (`--max-envs`).
     TooManyEnvs,
-    /// The request body is larger than the server accepts.
+    /// The request body, the reply, or the memory the make options need is larger than the
+    /// server accepts.
     TooLarge,
+    /// The env's queue, or the client's share of the server's queued work, is full: retry later.
+    Busy,
+    /// The physics diverged (MuJoCo flagged a bad state or control): the episode ended; reset.
+    SimulationUnstable,
     /// The server failed while serving a valid request.
     Internal,
     /// Client side only: no reply came within the timeout.
@@ -40,6 +45,8 @@ impl ErrorCode {
             ErrorCode::EpisodeOver => "episode_over",
             ErrorCode::TooManyEnvs => "too_many_envs",
             ErrorCode::TooLarge => "too_large",
+            ErrorCode::Busy => "busy",
+            ErrorCode::SimulationUnstable => "simulation_unstable",
             ErrorCode::Internal => "internal",
             ErrorCode::Timeout => "timeout",
             ErrorCode::Unavailable => "unavailable",

@@ -1,15 +1,18 @@
 //! Key expressions: where each server, env instance and operation lives in the zenoh key space.
 //!
 //! ```text
-//! {ns}/alive/{server}                     liveliness token of a running server
+//! {ns}/alive/{server}/{zid}               liveliness token of a running server (zid: its session)
 //! {ns}/client/{client}                    liveliness token of a client (its envs live as long)
 //! {ns}/srv/{server}/{server_op}           info, status, make, batch
 //! {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, close
 //! ```
-//! A server answers everything under `{ns}/srv/{server}/**` with one queryable, so that a request for
-//! an env id it does not host still gets an `unknown_env` error reply instead of silence.
+//! A server answers everything under `{ns}/srv/{server}/**` with one complete queryable, so that a
+//! request for an env id it does not host still gets an `unknown_env` error reply instead of
+//! silence. Its token names its zenoh session id, and clients accept replies from that session
+//! only. Env ids are 128-bit random handles ([`EnvId`]).
 
 use crate::error::Error;
+use crate::ids::EnvId;
 
 /// The default namespace prefix.
 pub const DEFAULT_NAMESPACE: &str = "fowm";
@@ -62,7 +65,7 @@ impl EnvOp {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Route {
     Server(ServerOp),
-    Env(u64, EnvOp),
+    Env(EnvId, EnvOp),
 }
 
 /// Key expressions of one namespace.
@@ -87,19 +90,26 @@ impl Keys {
         &self.namespace
     }
 
-    /// The liveliness token a server declares.
-    pub fn alive(&self, server: &str) -> String {
-        format!("{}/alive/{server}", self.namespace)
+    /// The liveliness token a server declares; `zid` is its zenoh session id.
+    pub fn alive(&self, server: &str, zid: &str) -> String {
+        format!("{}/alive/{server}/{zid}", self.namespace)
     }
 
     /// Matches every server's liveliness token.
     pub fn alive_any(&self) -> String {
-        format!("{}/alive/*", self.namespace)
+        format!("{}/alive/*/*", self.namespace)
     }
 
-    /// The server name encoded in a liveliness token key, if the key is one of this namespace.
-    pub fn server_of_alive_key<'a>(&self, key: &'a str) -> Option<&'a str> {
-        key.strip_prefix(&self.namespace)?.strip_prefix("/alive/").filter(|s| is_plain_chunk(s))
+    /// Matches the liveliness tokens that claim the name `server`.
+    pub fn alive_of(&self, server: &str) -> String {
+        format!("{}/alive/{server}/*", self.namespace)
+    }
+
+    /// The server name and session id in a liveliness token key of this namespace.
+    pub fn server_of_alive_key<'a>(&self, key: &'a str) -> Option<(&'a str, &'a str)> {
+        let rest = key.strip_prefix(&self.namespace)?.strip_prefix("/alive/")?;
+        let (server, zid) = rest.split_once('/')?;
+        (is_plain_chunk(server) && is_plain_chunk(zid)).then_some((server, zid))
     }
 
     /// The liveliness token a client declares; `client` is its zenoh session id.
@@ -126,7 +136,7 @@ impl Keys {
         format!("{}/srv/{server}/{}", self.namespace, op.as_str())
     }
 
-    pub fn env_op(&self, server: &str, env_id: u64, op: EnvOp) -> String {
+    pub fn env_op(&self, server: &str, env_id: EnvId, op: EnvOp) -> String {
         format!("{}/srv/{server}/env/{env_id}/{}", self.namespace, op.as_str())
     }
 
@@ -146,9 +156,7 @@ impl Keys {
             ["make"] => Ok(Route::Server(ServerOp::Make)),
             ["batch"] => Ok(Route::Server(ServerOp::Batch)),
             ["env", id, op] => {
-                let id: u64 = id.parse().map_err(|_| {
-                    Error::bad_request(format!("env id {id:?} in key {key:?} is not an integer"))
-                })?;
+                let id: EnvId = id.parse()?;
                 let op = match *op {
                     "reset" => EnvOp::Reset,
                     "step" => EnvOp::Step,
@@ -179,12 +187,14 @@ mod tests {
     #[test]
     fn routes_round_trip() {
         let keys = Keys::new("lab/a").unwrap();
-        let k = keys.env_op("s1", 7, EnvOp::Step);
-        assert_eq!(k, "lab/a/srv/s1/env/7/step");
-        assert_eq!(keys.route("s1", &k).unwrap(), Route::Env(7, EnvOp::Step));
+        let id: EnvId = "000000000000000000000000000000a7".parse().unwrap();
+        let k = keys.env_op("s1", id, EnvOp::Step);
+        assert_eq!(k, "lab/a/srv/s1/env/000000000000000000000000000000a7/step");
+        assert_eq!(keys.route("s1", &k).unwrap(), Route::Env(id, EnvOp::Step));
         let k = keys.server_op("s1", ServerOp::Make);
         assert_eq!(keys.route("s1", &k).unwrap(), Route::Server(ServerOp::Make));
-        assert_eq!(keys.server_of_alive_key(&keys.alive("s1")), Some("s1"));
+        assert_eq!(keys.server_of_alive_key(&keys.alive("s1", "ab12")), Some(("s1", "ab12")));
+        assert_eq!(keys.server_of_alive_key("lab/a/alive/s1"), None);
     }
 
     #[test]
@@ -192,7 +202,8 @@ mod tests {
         let keys = Keys::new("fowm").unwrap();
         for key in [
             "fowm/srv/s/env/x/step",
-            "fowm/srv/s/env/1/jump",
+            "fowm/srv/s/env/7/step",
+            "fowm/srv/s/env/000000000000000000000000000000a7/jump",
             "fowm/srv/s/nope",
             "fowm/srv/s/env/1",
         ] {

@@ -7,6 +7,7 @@
 pub mod array;
 pub mod codec;
 pub mod error;
+pub mod ids;
 pub mod keys;
 pub mod message;
 pub mod space;
@@ -14,12 +15,13 @@ pub mod space;
 pub use array::{Array, ArrayData, ArrayError, DType};
 pub use codec::{decode, encode, encode_batch_reply};
 pub use error::{Error, ErrorCode};
+pub use ids::{ClientKey, EnvId};
 pub use keys::{EnvOp, Keys, Route, ServerOp, DEFAULT_NAMESPACE};
 pub use message::*;
 pub use space::{BoxSpace, DictSpace, Space};
 
 /// The protocol version servers report in `info`.
-pub const PROTOCOL_VERSION: &str = "1";
+pub const PROTOCOL_VERSION: &str = "2";
 
 /// The largest request body a server accepts, in bytes (a `too_large` error beyond).
 pub const MAX_REQUEST_BYTES: usize = 1 << 20;

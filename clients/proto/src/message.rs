@@ -1,6 +1,7 @@
 //! Request and reply bodies. Each is a MessagePack map with named fields; see docs/protocol.md.
 
 use crate::array::Array;
+use crate::ids::{ClientKey, EnvId};
 use crate::space::Space;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -130,6 +131,16 @@ impl EnvOptions {
     }
 }
 
+/// The zenoh attachment of every request: who asks, and how long it waits.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Caller {
+    /// The client's secret; an env answers only to the key that made it.
+    pub key: ClientKey,
+    /// How long the client waits for the reply: work still queued after that is dropped.
+    pub timeout_ms: u64,
+}
+
 /// `make`: create an env instance of a task.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -147,7 +158,7 @@ pub struct MakeRequest {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MakeReply {
-    pub env_id: u64,
+    pub env_id: EnvId,
     pub spec: EnvSpec,
 }
 
@@ -238,9 +249,9 @@ pub struct RenderReply {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvStatus {
-    pub env_id: u64,
+    pub env_id: EnvId,
     pub task: String,
-    /// The client that made it, if it said.
+    /// The id of the client that made it, if it said (shown to that client and to the admin).
     pub owner: Option<String>,
     pub resets: u64,
     pub steps: u64,
@@ -266,10 +277,13 @@ pub struct ServerStatus {
     pub steps: u64,
     /// Instances closed by the server: idle too long, or their client went away.
     pub reaped: u64,
+    /// Instances hosted, of every client.
+    pub hosted: u64,
     /// The instance limit.
     pub max_envs: u64,
     /// Instances idle this long are closed (0: never).
     pub idle_timeout_s: f64,
+    /// The caller's own instances (every instance for the server's admin key).
     pub envs: Vec<EnvStatus>,
 }
 
@@ -285,7 +299,7 @@ pub enum BatchOp {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BatchItem {
-    pub env_id: u64,
+    pub env_id: EnvId,
     pub op: BatchOp,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
@@ -294,11 +308,11 @@ pub struct BatchItem {
 }
 
 impl BatchItem {
-    pub fn reset(env_id: u64, seed: Option<u64>) -> Self {
+    pub fn reset(env_id: EnvId, seed: Option<u64>) -> Self {
         Self { env_id, op: BatchOp::Reset, seed, action: None }
     }
 
-    pub fn step(env_id: u64, action: Array) -> Self {
+    pub fn step(env_id: EnvId, action: Array) -> Self {
         Self { env_id, op: BatchOp::Step, seed: None, action: Some(action) }
     }
 }

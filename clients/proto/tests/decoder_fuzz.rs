@@ -3,8 +3,8 @@
 //! request with one byte changed or cut short still never panics.
 
 use fowm_proto::{
-    decode, encode, Array, BatchItem, BatchRequest, EnvOptions, ErrorCode, MakeRequest, ObsMode,
-    RenderRequest, ResetRequest, StepRequest,
+    decode, encode, Array, BatchItem, BatchRequest, EnvId, EnvOptions, ErrorCode, MakeRequest,
+    ObsMode, RenderRequest, ResetRequest, StepRequest,
 };
 use proptest::prelude::*;
 
@@ -22,16 +22,21 @@ fn decode_as_every_request(bytes: &[u8]) {
     check::<RenderRequest>(bytes, "render request");
     check::<BatchRequest>(bytes, "batch request");
     check::<fowm_proto::Empty>(bytes, "spec request");
+    check::<fowm_proto::Caller>(bytes, "caller");
 }
 
 fn action() -> impl Strategy<Value = Array> {
     prop::collection::vec(any::<f32>(), 0..8).prop_map(Array::from_f32)
 }
 
+fn env_id() -> impl Strategy<Value = EnvId> {
+    any::<u128>().prop_map(|n| format!("{n:032x}").parse().unwrap())
+}
+
 fn batch_item() -> impl Strategy<Value = BatchItem> {
     prop_oneof![
-        (any::<u64>(), any::<Option<u64>>()).prop_map(|(id, seed)| BatchItem::reset(id, seed)),
-        (any::<u64>(), action()).prop_map(|(id, a)| BatchItem::step(id, a)),
+        (env_id(), any::<Option<u64>>()).prop_map(|(id, seed)| BatchItem::reset(id, seed)),
+        (env_id(), action()).prop_map(|(id, a)| BatchItem::step(id, a)),
     ]
 }
 

@@ -56,6 +56,11 @@ fn info(success: bool) -> Info {
 }
 
 /// Every message kind, with the key it goes to (`S` = server name, `1` = env id).
+/// The env id written as the 32 hex digits of `n`.
+fn id(n: u128) -> EnvId {
+    format!("{n:032x}").parse().unwrap()
+}
+
 fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     let state = Array::from_f32(vec![0.5, -1.25, 3.0]);
     let rgb = Array::from_u8(vec![3, 2, 2], (0..12).collect()).unwrap();
@@ -117,10 +122,11 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 errors: 2,
                 steps: 70_000,
                 reaped: 1,
+                hosted: 3,
                 max_envs: 256,
                 idle_timeout_s: 3600.0,
                 envs: vec![EnvStatus {
-                    env_id: 7,
+                    env_id: id(7),
                     task: "xarm/lift".into(),
                     owner: Some("a1b2".into()),
                     resets: 3,
@@ -129,6 +135,14 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                     idle_s: 0.25,
                     crashed: false,
                 }],
+            }),
+        ),
+        (
+            "caller_attachment",
+            "(the attachment of every request)",
+            encode(&Caller {
+                key: "0123456789abcdef0123456789abcdef".parse().unwrap(),
+                timeout_ms: 10_000,
             }),
         ),
         (
@@ -153,25 +167,33 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         (
             "make_reply_state",
             "ns/srv/S/make",
-            encode(&MakeReply { env_id: 1, spec: spec(state_space) }),
+            encode(&MakeReply { env_id: id(1), spec: spec(state_space) }),
         ),
         (
             "make_reply_all",
             "ns/srv/S/make",
-            encode(&MakeReply { env_id: 70_000, spec: spec(dict_space) }),
+            encode(&MakeReply { env_id: id(70_000), spec: spec(dict_space) }),
         ),
-        ("reset_request", "ns/srv/S/env/1/reset", encode(&ResetRequest { seed: Some(u64::MAX) })),
-        ("reset_request_no_seed", "ns/srv/S/env/1/reset", encode(&ResetRequest { seed: None })),
-        ("reset_reply", "ns/srv/S/env/1/reset", encode(&reset)),
+        (
+            "reset_request",
+            "ns/srv/S/env/00000000000000000000000000000001/reset",
+            encode(&ResetRequest { seed: Some(u64::MAX) }),
+        ),
+        (
+            "reset_request_no_seed",
+            "ns/srv/S/env/00000000000000000000000000000001/reset",
+            encode(&ResetRequest { seed: None }),
+        ),
+        ("reset_reply", "ns/srv/S/env/00000000000000000000000000000001/reset", encode(&reset)),
         (
             "step_request",
-            "ns/srv/S/env/1/step",
+            "ns/srv/S/env/00000000000000000000000000000001/step",
             encode(&StepRequest { action: Array::from_f32(vec![1.0, -2.0, 0.5]) }),
         ),
-        ("step_reply_state", "ns/srv/S/env/1/step", encode(&step)),
+        ("step_reply_state", "ns/srv/S/env/00000000000000000000000000000001/step", encode(&step)),
         (
             "step_reply_all",
-            "ns/srv/S/env/1/step",
+            "ns/srv/S/env/00000000000000000000000000000001/step",
             encode(&StepOutcome {
                 obs: all,
                 reward: 1.0,
@@ -182,14 +204,22 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         ),
         (
             "spec_reply",
-            "ns/srv/S/env/1/spec",
+            "ns/srv/S/env/00000000000000000000000000000001/spec",
             encode(&spec(Space::Box(BoxSpace::uniform(DType::Uint8, vec![3, 2, 2], 0.0, 255.0)))),
         ),
-        ("render_request", "ns/srv/S/env/1/render", encode(&RenderRequest { size: 224 })),
-        ("render_reply", "ns/srv/S/env/1/render", encode(&RenderReply { rgb })),
+        (
+            "render_request",
+            "ns/srv/S/env/00000000000000000000000000000001/render",
+            encode(&RenderRequest { size: 224 }),
+        ),
+        (
+            "render_reply",
+            "ns/srv/S/env/00000000000000000000000000000001/render",
+            encode(&RenderReply { rgb }),
+        ),
         (
             "expert_reply",
-            "ns/srv/S/env/1/expert",
+            "ns/srv/S/env/00000000000000000000000000000001/expert",
             encode(&ExpertReply { action: Array::from_f32(vec![0.25, 0.0, -1.0]) }),
         ),
         (
@@ -197,9 +227,9 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             "ns/srv/S/batch",
             encode(&BatchRequest {
                 items: vec![
-                    BatchItem::reset(1, Some(3)),
-                    BatchItem::reset(2, None),
-                    BatchItem::step(3, Array::from_f32(vec![0.0, 0.5, -0.5])),
+                    BatchItem::reset(id(1), Some(3)),
+                    BatchItem::reset(id(2), None),
+                    BatchItem::step(id(3), Array::from_f32(vec![0.0, 0.5, -0.5])),
                 ],
             }),
         ),
@@ -209,7 +239,10 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             encode_batch_reply(&[
                 Ok(encode(&step)),
                 Ok(encode(&reset)),
-                Err(Error::new(ErrorCode::UnknownEnv, "no env with id 3 on this server")),
+                Err(Error::new(
+                    ErrorCode::UnknownEnv,
+                    "no env with id 00000000000000000000000000000003 of yours on this server",
+                )),
             ]),
         ),
     ];
@@ -221,6 +254,8 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         ErrorCode::EpisodeOver,
         ErrorCode::TooManyEnvs,
         ErrorCode::TooLarge,
+        ErrorCode::Busy,
+        ErrorCode::SimulationUnstable,
         ErrorCode::Internal,
     ] {
         let name: &'static str = Box::leak(format!("error_{}", code.as_str()).into_boxed_str());

@@ -1,33 +1,48 @@
 //! `Client`: a zenoh session in a namespace that finds servers and makes remote envs.
+//!
+//! Replies are trusted only from the session a server's liveliness token names
+//! (`{ns}/alive/{server}/{zid}`): a reply from any other session (a rogue queryable on the same
+//! keys) is dropped and logged. Every request carries the client's secret key and its timeout in
+//! the zenoh attachment ([`Caller`]); the envs a client makes answer only to its key.
 
 use crate::session::SessionOptions;
 use fowm_proto::{
-    decode, encode, BatchItem, BatchOutcome, BatchReply, Error, ErrorCode, Keys, ServerInfo,
-    ServerOp, ServerStatus, DEFAULT_NAMESPACE,
+    decode, encode, BatchItem, BatchOutcome, BatchReply, Caller, ClientKey, Error, ErrorCode, Keys,
+    ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE, MAX_REQUEST_BYTES,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
 /// The default time a request waits for its reply.
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// How long [`Client::any_server`] waits for each candidate's `info`.
+const PROBE_TIMEOUT: Duration = Duration::from_secs(1);
+
 /// A server found by [`Client::list`]: its info, and its status or why there is none.
 pub type ServerListing = (ServerInfo, Result<ServerStatus, Error>);
+
+/// A server whose token [`Client::list`] found but that did not answer `info`, and why.
+pub type SilentServer = (String, Error);
 
 /// A connection to the fowm servers of one namespace.
 ///
 /// It declares a liveliness token `{ns}/client/{id}` for as long as it (or a clone) lives, and the
 /// envs it makes name it as their owner: when the client goes away, even by a crash, the servers
-/// close its envs.
+/// close its envs (after their grace period).
 #[derive(Clone)]
 pub struct Client {
     session: zenoh::Session,
     keys: Keys,
     timeout: Duration,
     id: String,
+    key: ClientKey,
+    /// The session id each server name resolved to.
+    server_sessions: Arc<Mutex<HashMap<String, String>>>,
     _token: Arc<zenoh::liveliness::LivelinessToken>,
 }
 
@@ -43,7 +58,15 @@ impl Client {
                 format!("cannot declare the client's liveliness token: {e}"),
             )
         })?;
-        Ok(Self { session, keys, timeout: DEFAULT_TIMEOUT, id, _token: Arc::new(token) })
+        Ok(Self {
+            session,
+            keys,
+            timeout: DEFAULT_TIMEOUT,
+            id,
+            key: ClientKey::random(),
+            server_sessions: Arc::default(),
+            _token: Arc::new(token),
+        })
     }
 
     /// A client-mode session connected to `endpoint` in the default namespace.
@@ -54,6 +77,18 @@ impl Client {
     /// The same client with another request timeout.
     pub fn with_timeout(mut self, timeout: Duration) -> Self {
         self.timeout = timeout;
+        self
+    }
+
+    /// This client's secret key (the owner of the envs it makes; never log it).
+    pub fn key(&self) -> ClientKey {
+        self.key
+    }
+
+    /// The same client acting with `key` (e.g. the server's admin key, to see every env in
+    /// `status`); envs made before answer only to the key they were made with.
+    pub fn with_key(mut self, key: ClientKey) -> Self {
+        self.key = key;
         self
     }
 
@@ -70,46 +105,106 @@ impl Client {
         &self.id
     }
 
-    /// Names of the servers alive in the namespace, sorted.
-    pub fn servers(&self) -> Result<Vec<String>, Error> {
-        let replies = self
-            .session
-            .liveliness()
-            .get(self.keys.alive_any())
-            .timeout(self.timeout)
-            .wait()
-            .map_err(|e| {
+    /// The (name, session id) of every server liveliness token in the namespace.
+    fn server_tokens(&self, key: &str) -> Result<Vec<(String, String)>, Error> {
+        let replies =
+            self.session.liveliness().get(key).timeout(self.timeout).wait().map_err(|e| {
                 Error::new(ErrorCode::Unavailable, format!("liveliness query failed: {e}"))
             })?;
-        let mut servers: Vec<String> = replies
+        let mut tokens: Vec<(String, String)> = replies
             .iter()
             .filter_map(|reply| reply.into_result().ok())
             .filter_map(|sample| {
-                self.keys.server_of_alive_key(sample.key_expr().as_str()).map(str::to_owned)
+                let (name, zid) = self.keys.server_of_alive_key(sample.key_expr().as_str())?;
+                Some((name.to_owned(), zid.to_owned()))
             })
             .collect();
-        servers.sort();
-        servers.dedup();
-        Ok(servers)
+        tokens.sort();
+        tokens.dedup();
+        Ok(tokens)
     }
 
-    /// Waits up to the timeout for at least one server and returns the first by name.
-    pub fn any_server(&self) -> Result<String, Error> {
-        let deadline = Instant::now() + self.timeout;
-        loop {
-            if let Some(first) = self.servers()?.into_iter().next() {
-                return Ok(first);
-            }
-            if Instant::now() >= deadline {
+    /// Names of the servers alive in the namespace, sorted.
+    pub fn servers(&self) -> Result<Vec<String>, Error> {
+        let mut names: Vec<String> =
+            self.server_tokens(&self.keys.alive_any())?.into_iter().map(|(name, _)| name).collect();
+        names.dedup();
+        Ok(names)
+    }
+
+    /// The session id that `server`'s liveliness token names, looked up now; an error if there
+    /// is none, or if several sessions claim the name.
+    fn resolve(&self, server: &str) -> Result<String, Error> {
+        let tokens = self.server_tokens(&self.keys.alive_of(server))?;
+        let zid = match tokens.as_slice() {
+            [] => {
                 return Err(Error::new(
                     ErrorCode::Unavailable,
                     format!(
-                        "no fowm server in namespace {:?} answered within {:?}",
+                        "no fowm server named {server:?} in namespace {:?}",
+                        self.keys.namespace()
+                    ),
+                ))
+            }
+            [(_, zid)] => zid.clone(),
+            claims => {
+                let zids: Vec<&str> = claims.iter().map(|(_, z)| z.as_str()).collect();
+                return Err(Error::new(
+                    ErrorCode::Unavailable,
+                    format!(
+                        "{} sessions claim the server name {server:?} ({}): another process is \
+                         posing as the server; configure access control (docs/server.md)",
+                        zids.len(),
+                        zids.join(", ")
+                    ),
+                ));
+            }
+        };
+        self.lock_sessions().insert(server.to_owned(), zid.clone());
+        Ok(zid)
+    }
+
+    /// The session id `server` resolved to (looked up on first use).
+    fn session_of(&self, server: &str) -> Result<String, Error> {
+        let cached = self.lock_sessions().get(server).cloned();
+        match cached {
+            Some(zid) => Ok(zid),
+            None => self.resolve(server),
+        }
+    }
+
+    fn lock_sessions(&self) -> std::sync::MutexGuard<'_, HashMap<String, String>> {
+        self.server_sessions.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The first server by name that answers `info` within a second: tokens that do not answer
+    /// (or whose name several sessions claim) are passed over. Waits up to the timeout for one.
+    pub fn any_server(&self) -> Result<String, Error> {
+        let deadline = Instant::now() + self.timeout;
+        let probe = self.clone().with_timeout(PROBE_TIMEOUT.min(self.timeout));
+        let mut passed_over = Vec::new();
+        loop {
+            for server in self.servers()? {
+                match probe.info(&server) {
+                    Ok(_) => return Ok(server),
+                    Err(e) => passed_over.push(format!("{server}: {}", e.message)),
+                }
+            }
+            if Instant::now() >= deadline {
+                let tried = match passed_over.is_empty() {
+                    true => String::new(),
+                    false => format!(" (passed over: {})", passed_over.join("; ")),
+                };
+                return Err(Error::new(
+                    ErrorCode::Unavailable,
+                    format!(
+                        "no fowm server in namespace {:?} answered within {:?}{tried}",
                         self.keys.namespace(),
                         self.timeout
                     ),
                 ));
             }
+            passed_over.clear();
             std::thread::sleep(Duration::from_millis(50));
         }
     }
@@ -117,27 +212,30 @@ impl Client {
     /// The server's name, version and tasks.
     pub fn info(&self, server: &str) -> Result<ServerInfo, Error> {
         self.request(
+            server,
             &self.keys.server_op(server, ServerOp::Info),
             &fowm_proto::Empty {},
             "info reply",
         )
     }
 
-    /// The server's uptime, counters and instances.
+    /// The server's uptime and counters, and this client's instances on it.
     pub fn status(&self, server: &str) -> Result<ServerStatus, Error> {
-        self.request(
-            &self.keys.server_op(server, ServerOp::Status),
-            &fowm_proto::Empty {},
-            "status reply",
-        )
+        let key = self.keys.server_op(server, ServerOp::Status);
+        self.request(server, &key, &fowm_proto::Empty {}, "status reply")
     }
 
-    /// Every server alive in the namespace with its info, and its status (or why there is none).
-    pub fn list(&self) -> Result<Vec<ServerListing>, Error> {
-        self.servers()?
-            .into_iter()
-            .map(|server| Ok((self.info(&server)?, self.status(&server))))
-            .collect()
+    /// Every server alive in the namespace that answers `info`, with its status (or why there
+    /// is none); a server that does not answer is left out, with the reason in the second list.
+    pub fn list(&self) -> Result<(Vec<ServerListing>, Vec<SilentServer>), Error> {
+        let (mut listed, mut silent) = (Vec::new(), Vec::new());
+        for server in self.servers()? {
+            match self.info(&server) {
+                Ok(info) => listed.push((info, self.status(&server))),
+                Err(e) => silent.push((server, e)),
+            }
+        }
+        Ok((listed, silent))
     }
 
     /// Runs resets and steps of distinct instances of `server` in one round trip; one result per
@@ -149,8 +247,8 @@ impl Client {
     ) -> Result<Vec<Result<BatchOutcome, Error>>, Error> {
         let n = items.len();
         let request = fowm_proto::BatchRequest { items };
-        let reply: BatchReply =
-            self.request(&self.keys.server_op(server, ServerOp::Batch), &request, "batch reply")?;
+        let key = self.keys.server_op(server, ServerOp::Batch);
+        let reply: BatchReply = self.request(server, &key, &request, "batch reply")?;
         if reply.results.len() != n {
             return Err(Error::internal(format!(
                 "the batch reply holds {} results for {n} items",
@@ -160,52 +258,138 @@ impl Client {
         Ok(reply.results.into_iter().map(fowm_proto::BatchResult::into_result).collect())
     }
 
-    /// Sends a request to `key` and ignores any reply.
-    pub(crate) fn send<Req: Serialize>(&self, key: &str, body: &Req) {
-        let _ = self.session.get(key).payload(encode(body)).timeout(self.timeout).wait();
+    /// The attachment of this client's requests.
+    fn caller(&self) -> Vec<u8> {
+        encode(&Caller { key: self.key, timeout_ms: (self.timeout.as_millis() as u64).max(1) })
     }
 
-    /// Sends one request to `key` and decodes its reply; error replies become `Err`.
+    /// The encoded `body`, or `too_large` beyond what servers accept.
+    fn encode_request<Req: Serialize>(key: &str, body: &Req) -> Result<Vec<u8>, Error> {
+        let bytes = encode(body);
+        if bytes.len() > MAX_REQUEST_BYTES {
+            return Err(Error::new(
+                ErrorCode::TooLarge,
+                format!(
+                    "the request to {key} has {} bytes, more than the {MAX_REQUEST_BYTES} servers \
+                     accept",
+                    bytes.len()
+                ),
+            ));
+        }
+        Ok(bytes)
+    }
+
+    /// Sends a request to `key` and ignores any reply.
+    pub(crate) fn send<Req: Serialize>(&self, key: &str, body: &Req) {
+        let Ok(body) = Self::encode_request(key, body) else { return };
+        let _ = self
+            .session
+            .get(key)
+            .payload(body)
+            .attachment(self.caller())
+            .target(zenoh::query::QueryTarget::All)
+            .timeout(self.timeout)
+            .wait();
+    }
+
+    /// Sends one request to `key` of `server` and decodes its reply; error replies become `Err`.
+    /// Replies from other sessions than the server's are dropped; if a server of that name
+    /// restarted (a new session id on its token), its replies are accepted from then on.
     pub(crate) fn request<Req: Serialize, Rep: DeserializeOwned>(
         &self,
+        server: &str,
         key: &str,
         body: &Req,
         what: &str,
     ) -> Result<Rep, Error> {
+        let expected = self.session_of(server)?;
         let started = Instant::now();
         let replies = self
             .session
             .get(key)
-            .payload(encode(body))
-            // One queryable answers each key: deliver its reply at once rather than holding it
-            // until the query's final message.
+            .payload(Self::encode_request(key, body)?)
+            .attachment(self.caller())
+            // Every queryable on the key gets it, so that a rogue's nearer one cannot hide the
+            // server's; only the server's reply is taken.
+            .target(zenoh::query::QueryTarget::All)
+            // Deliver the reply at once rather than at the query's final message.
             .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(self.timeout)
             .wait()
             .map_err(|e| {
                 Error::new(ErrorCode::Unavailable, format!("query to {key} failed: {e}"))
             })?;
-        match replies.recv() {
-            Ok(reply) => match reply.result() {
-                Ok(sample) => decode(&sample.payload().to_bytes(), what).map_err(|e| {
-                    Error::internal(format!(
-                        "the server's {what} could not be decoded: {}",
-                        e.message
-                    ))
-                }),
-                Err(err) => Err(decode::<Error>(&err.payload().to_bytes(), "error reply")
-                    .unwrap_or_else(|e| {
-                        Error::internal(format!(
-                            "the server's error reply could not be decoded: {}",
-                            e.message
-                        ))
-                    })),
-            },
-            Err(_) if started.elapsed() >= self.timeout => Err(Error::new(
-                ErrorCode::Timeout,
-                format!("no reply from {key} within {:?}", self.timeout),
-            )),
-            Err(_) => Err(Error::new(ErrorCode::Unavailable, format!("no server answers {key}"))),
+        let mut ignored = 0;
+        while let Ok(reply) = replies.recv() {
+            let replier = reply.replier_id().map(|id| id.zid().to_string());
+            // zenoh ends a query that ran out of time with an error reply "Timeout", which may
+            // name the server's session or a silent one as its replier.
+            if let Err(err) = reply.result() {
+                if &*err.payload().to_bytes() == b"Timeout" {
+                    if replier.is_none() || replier.as_deref() == Some(expected.as_str()) {
+                        return Err(timeout(key, self.timeout));
+                    }
+                    continue;
+                }
+            }
+            match (reply.result(), replier) {
+                // A session other than the cached one is the server only if its token says so
+                // now (the server restarted).
+                (result, Some(zid))
+                    if zid == expected || self.resolve(server).ok().as_ref() == Some(&zid) =>
+                {
+                    return match result {
+                        Ok(sample) => decode(&sample.payload().to_bytes(), what).map_err(|e| {
+                            Error::internal(format!(
+                                "the server's {what} could not be decoded: {}",
+                                e.message
+                            ))
+                        }),
+                        Err(err) => Err(decode::<Error>(&err.payload().to_bytes(), "error reply")
+                            .unwrap_or_else(|e| {
+                                Error::internal(format!(
+                                    "the server's error reply could not be decoded: {}",
+                                    e.message
+                                ))
+                            })),
+                    };
+                }
+                (Err(err), None) => {
+                    return Err(local_failure(key, &err.payload().to_bytes(), self.timeout))
+                }
+                (_, replier) => {
+                    ignored += 1;
+                    tracing::warn!(
+                        key,
+                        ?replier,
+                        server_session = expected,
+                        "ignored a reply from another session than the server's"
+                    );
+                }
+            }
         }
+        Err(match (started.elapsed() >= self.timeout, ignored) {
+            (true, _) => timeout(key, self.timeout),
+            (false, 0) => Error::new(ErrorCode::Unavailable, format!("no server answers {key}")),
+            (false, n) => Error::new(
+                ErrorCode::Unavailable,
+                format!("{n} replies to {key} came from other sessions than {server:?}'s and were ignored"),
+            ),
+        })
+    }
+}
+
+fn timeout(key: &str, after: Duration) -> Error {
+    Error::new(ErrorCode::Timeout, format!("no reply from {key} within {after:?}"))
+}
+
+/// The error of a reply zenoh made locally (no replier): its timeout, or another failure.
+fn local_failure(key: &str, payload: &[u8], after: Duration) -> Error {
+    match payload {
+        b"Timeout" => timeout(key, after),
+        other => Error::new(
+            ErrorCode::Unavailable,
+            format!("the query to {key} failed: {}", String::from_utf8_lossy(other)),
+        ),
     }
 }

@@ -9,7 +9,7 @@ pub mod logging;
 pub mod remote_env;
 pub mod session;
 
-pub use client::{Client, ServerListing, DEFAULT_TIMEOUT};
+pub use client::{Client, ServerListing, SilentServer, DEFAULT_TIMEOUT};
 pub use logging::{init_logging, LogFormat};
 pub use remote_env::RemoteEnv;
 pub use session::{Mode, SessionOptions};

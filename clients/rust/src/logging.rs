@@ -38,13 +38,24 @@ impl LogArgs {
 ///
 /// If a global subscriber is already set; call it once, first thing in `main`.
 pub fn init_logging(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_env(LOG_ENV)
-        .unwrap_or_else(|_| DEFAULT_FILTER.into());
-    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let logs = tracing_subscriber::fmt().with_env_filter(filter()).with_writer(std::io::stderr);
     match format {
         LogFormat::Text => logs.init(),
         LogFormat::Json => logs.json().flatten_event(true).init(),
     }
+}
+
+/// zenoh's targets that print the whole session config (its user/password among it) at debug
+/// and trace: held at info whatever [`LOG_ENV`] asks for.
+pub const SECRET_LOGGING_TARGETS: [&str; 2] = ["zenoh::api::session", "zenoh::api::scouting"];
+
+/// The filter from [`LOG_ENV`] (or [`DEFAULT_FILTER`]), with [`SECRET_LOGGING_TARGETS`] capped.
+fn filter() -> tracing_subscriber::EnvFilter {
+    let filter = tracing_subscriber::EnvFilter::try_from_env(LOG_ENV)
+        .unwrap_or_else(|_| DEFAULT_FILTER.into());
+    SECRET_LOGGING_TARGETS.iter().fold(filter, |filter, target| {
+        filter.add_directive(format!("{target}=info").parse().expect("a valid directive"))
+    })
 }
 
 #[cfg(test)]

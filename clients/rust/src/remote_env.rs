@@ -3,8 +3,9 @@
 use crate::client::Client;
 use fowm_envs::Env;
 use fowm_proto::{
-    Array, EnvOp, EnvOptions, EnvSpec, Error, ErrorCode, ExpertReply, MakeReply, MakeRequest,
-    RenderReply, RenderRequest, ResetOutcome, ResetRequest, ServerOp, StepOutcome, StepRequest,
+    Array, EnvId, EnvOp, EnvOptions, EnvSpec, Error, ErrorCode, ExpertReply, MakeReply,
+    MakeRequest, RenderReply, RenderRequest, ResetOutcome, ResetRequest, ServerOp, StepOutcome,
+    StepRequest,
 };
 
 /// Making remote envs (here rather than in `client`, which knows nothing of envs).
@@ -30,8 +31,8 @@ impl Client {
             options: options.clone(),
             owner: Some(self.id().to_owned()),
         };
-        let reply: MakeReply =
-            self.request(&self.keys().server_op(&server, ServerOp::Make), &request, "make reply")?;
+        let key = self.keys().server_op(&server, ServerOp::Make);
+        let reply: MakeReply = self.request(&server, &key, &request, "make reply")?;
         Ok(RemoteEnv::new(self.clone(), server, reply.env_id, reply.spec))
     }
 }
@@ -40,14 +41,14 @@ impl Client {
 pub struct RemoteEnv {
     client: Client,
     server: String,
-    env_id: u64,
+    env_id: EnvId,
     spec: EnvSpec,
     keys: [String; 6],
     closed: bool,
 }
 
 impl RemoteEnv {
-    pub(crate) fn new(client: Client, server: String, env_id: u64, spec: EnvSpec) -> Self {
+    pub(crate) fn new(client: Client, server: String, env_id: EnvId, spec: EnvSpec) -> Self {
         let key = |op| client.keys().env_op(&server, env_id, op);
         let keys = [
             key(EnvOp::Reset),
@@ -66,13 +67,13 @@ impl RemoteEnv {
     }
 
     /// The instance's id on its server.
-    pub fn env_id(&self) -> u64 {
+    pub fn env_id(&self) -> EnvId {
         self.env_id
     }
 
     /// Asks the server for the spec again (it is also cached from `make`).
     pub fn fetch_spec(&self) -> Result<EnvSpec, Error> {
-        self.client.request(&self.keys[2], &fowm_proto::Empty {}, "spec reply")
+        self.client.request(&self.server, &self.keys[2], &fowm_proto::Empty {}, "spec reply")
     }
 
     fn ensure_open(&self) -> Result<(), Error> {
@@ -93,12 +94,13 @@ impl Env for RemoteEnv {
 
     fn reset(&mut self, seed: Option<u64>) -> Result<ResetOutcome, Error> {
         self.ensure_open()?;
-        self.client.request(&self.keys[0], &ResetRequest { seed }, "reset reply")
+        self.client.request(&self.server, &self.keys[0], &ResetRequest { seed }, "reset reply")
     }
 
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         self.ensure_open()?;
         self.client.request(
+            &self.server,
             &self.keys[1],
             &StepRequest { action: Array::from_f32(action.to_vec()) },
             "step reply",
@@ -107,8 +109,12 @@ impl Env for RemoteEnv {
 
     fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
         self.ensure_open()?;
-        let reply: ExpertReply =
-            self.client.request(&self.keys[4], &fowm_proto::Empty {}, "expert reply")?;
+        let reply: ExpertReply = self.client.request(
+            &self.server,
+            &self.keys[4],
+            &fowm_proto::Empty {},
+            "expert reply",
+        )?;
         reply
             .action
             .as_f32()
@@ -118,8 +124,12 @@ impl Env for RemoteEnv {
 
     fn render(&mut self, size: u32) -> Result<Array, Error> {
         self.ensure_open()?;
-        let reply: RenderReply =
-            self.client.request(&self.keys[5], &RenderRequest { size }, "render reply")?;
+        let reply: RenderReply = self.client.request(
+            &self.server,
+            &self.keys[5],
+            &RenderRequest { size },
+            "render reply",
+        )?;
         Ok(reply.rgb)
     }
 
@@ -129,7 +139,12 @@ impl Env for RemoteEnv {
         }
         self.closed = true;
         self.client
-            .request::<_, fowm_proto::Empty>(&self.keys[3], &fowm_proto::Empty {}, "close reply")
+            .request::<_, fowm_proto::Empty>(
+                &self.server,
+                &self.keys[3],
+                &fowm_proto::Empty {},
+                "close reply",
+            )
             .map(|_| ())
     }
 }

@@ -55,6 +55,8 @@ pub struct SessionOptions {
     /// A native zenoh configuration file (JSON5) to start from: TLS, user/password authentication,
     /// access control. Mode, scouting and any endpoints given here are applied over it.
     pub zenoh_config: Option<PathBuf>,
+    /// zenoh settings applied last, as (key, JSON5 value): the server's transport limits.
+    pub settings: Vec<(String, String)>,
 }
 
 impl SessionOptions {
@@ -90,6 +92,9 @@ impl SessionOptions {
         }
         if !self.connect.is_empty() {
             set(&mut config, "connect/endpoints", json_list(&self.connect))?;
+        }
+        for (key, value) in &self.settings {
+            set(&mut config, key, value.clone())?;
         }
         Ok(config)
     }
