@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import secrets
 import time
 
 import gymnasium as gym
@@ -80,8 +81,11 @@ def test_server_errors_carry_code_and_message(server):
         fowm.make("xarm/nope", connect=server.endpoint, namespace=server.namespace)
     assert "xarm/reach" in e.value.message
     client = env._client
+    assert len(env.env_id) == 32 and int(env.env_id, 16) >= 0, "env ids are 128-bit handles in hex"
     with pytest.raises(fowm.UnknownEnv):
-        client.request(client.keys.env_op(env.server, 424242, "step"), {})
+        client.request(client.keys.env_op(env.server, secrets.token_hex(16), "step"), {})
+    with pytest.raises(fowm.BadRequest, match="32 lowercase hex"):
+        client.request(client.keys.env_op(env.server, "7", "step"), {})
     with pytest.raises(fowm.BadRequest):
         client.request(client.keys.env_op(env.server, env.env_id, "reset"), {"seed": "x"})
     with pytest.raises(ValueError):
@@ -140,6 +144,7 @@ def test_local_server_starts_serves_and_stops_cleanly():
         assert srv.running
         client = fowm.Client(srv.endpoint, srv.namespace, timeout=5.0)
         assert client.servers() == [srv.name]
+        assert client.any_server() == srv.name
         assert "xarm/reach" in client.info(srv.name)["tasks"]
         client.close()
     assert not srv.running and srv.proc.returncode == 0, "SIGTERM gives a clean exit"

@@ -114,7 +114,7 @@ def test_errors_are_per_sub_env_and_instances_are_released():
     with fowm.LocalServer(args=["--max-envs", "3"]) as server:
         with pytest.raises(fowm.TooManyEnvs, match="limit of 3"):
             fowm.make_vec("xarm/reach", 4, **connect(server))
-        assert status(server)["envs"] == [], "the envs made before the error are closed again"
+        assert status(server)["hosted"] == 0, "the envs made before the error are closed again"
         envs = fowm.make_vec("xarm/reach", 2, **connect(server))
         with pytest.raises(fowm.EpisodeOver, match="sub-env 0"):
             envs.step(np.zeros((2, 3), np.float32))
@@ -122,13 +122,14 @@ def test_errors_are_per_sub_env_and_instances_are_released():
         with pytest.raises(fowm.InvalidAction):
             envs.step(np.full((2, 3), np.nan, np.float32))
         ids = envs.env_ids
+        assert status(server)["hosted"] == 2
         del envs
         gc.collect()
         deadline = time.monotonic() + 5
-        while status(server)["envs"]:
+        while status(server)["hosted"]:
             assert time.monotonic() < deadline, "a collected vector env releases its instances"
             time.sleep(0.05)
-        assert ids
+        assert len(ids) == 2 and all(len(i) == 32 for i in ids)
 
 
 def test_a_server_killed_mid_episode_raises_within_the_timeout(fresh_server):
@@ -143,10 +144,15 @@ def test_a_server_killed_mid_episode_raises_within_the_timeout(fresh_server):
 
 def test_the_client_lists_servers_with_their_status(server):
     client = fowm.Client(server.endpoint, server.namespace)
-    with fowm.make("xarm/reach", **connect(server)):
-        (info, stat), = client.list()
+    with fowm.make("xarm/reach", **connect(server)) as env:
+        listed, silent = client.list()
+        (info, stat), = listed
+        assert silent == []
         assert info["server"] == server.name and "xarm/reach" in info["tasks"]
-        assert stat["server"] == server.name and any(e["task"] == "xarm/reach" for e in stat["envs"])
+        assert stat["server"] == server.name and stat["hosted"] >= 1
+        assert stat["envs"] == [], "another client's envs are not shown"
+        mine = env._client.status(server.name)["envs"]
+        assert any(e["env_id"] == env.env_id and e["task"] == "xarm/reach" for e in mine)
     client.close()
 
 
@@ -166,15 +172,16 @@ EMBEDDED_SCRIPT = textwrap.dedent("""
     env.step(np.zeros(3, np.float32))
     again = fowm.make("xarm/reach")
     server = fowm.embedded.embedded_server()
-    print("EMBEDDED", server.proc.pid if server else "none", flush=True)
+    print("EMBEDDED", server.proc.pid if server else "none", server.socket_dir if server else "none", flush=True)
 """)
 
 
-@pytest.mark.skipif(not _port_free(7447), reason="a server already listens on the default endpoint")
 def test_the_embedded_default_starts_a_server_and_stops_it_at_exit():
     out = subprocess.run([sys.executable, "-c", EMBEDDED_SCRIPT], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    pid = int(out.stdout.split("EMBEDDED")[1].split()[0])
+    pid, socket_dir = out.stdout.split("EMBEDDED")[1].split()[:2]
+    pid = int(pid)
+    assert not os.path.exists(socket_dir), "the socket directory is deleted at exit"
     with pytest.raises(ProcessLookupError):
         for _ in range(50):
             os.kill(pid, 0)
@@ -182,9 +189,11 @@ def test_the_embedded_default_starts_a_server_and_stops_it_at_exit():
 
 
 @pytest.mark.skipif(not _port_free(7447), reason="a server already listens on the default endpoint")
-def test_the_embedded_default_uses_a_server_on_the_default_endpoint():
-    with fowm.LocalServer(endpoint=fowm.DEFAULT_ENDPOINT, namespace="fowm") as server:
+def test_the_embedded_default_ignores_a_server_on_the_default_endpoint():
+    # Any local user could squat the well-known endpoint: the embedded default never uses it.
+    with fowm.LocalServer(endpoint=fowm.DEFAULT_ENDPOINT, namespace="fowm") as squatter:
         out = subprocess.run([sys.executable, "-c", EMBEDDED_SCRIPT], capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
-        assert "EMBEDDED none" in out.stdout
-        assert status(server)["steps"] == 1
+        assert "EMBEDDED none" not in out.stdout
+        stat = status(squatter)
+        assert stat["steps"] == 0 and stat["hosted"] == 0

@@ -74,3 +74,38 @@ def test_every_error_code_maps_to_its_exception(vector):
     assert error.code == body["code"]
     assert type(error) is not errors.ServerError, f"no exception class for {body['code']}"
     assert isinstance(error, errors.ServerError)
+
+
+def test_the_caller_attachment_encodes_as_the_vector():
+    from fowm.client import _Secret
+
+    secret = _Secret("0123456789abcdef0123456789abcdef")
+    assert secret.attachment(10.0) == (VECTORS / "caller_attachment.msgpack").read_bytes()
+    assert "0123" not in repr(secret) and "0123" not in str(secret)
+
+
+def test_ids_in_messages_are_32_hex_digits():
+    from fowm.protocol import Keys, check_env_id
+
+    env_id = load("make_reply_state")["env_id"]
+    assert check_env_id(env_id) == env_id and len(env_id) == 32
+    assert [item["env_id"] for item in load("batch_request")["items"]] == [f"{i:032x}" for i in (1, 2, 3)]
+    assert all(check_env_id(e["env_id"]) for e in load("status_reply")["envs"])
+    assert "hosted" in load("status_reply")
+    for bad in (7, "7", "ABCDEF00000000000000000000000000", "0000000000000000000000000000000g"):
+        with pytest.raises(ValueError):
+            check_env_id(bad)
+    keys = Keys("ns")
+    assert keys.env_op("S", env_id, "step") == f"ns/srv/S/env/{env_id}/step"
+    assert keys.alive_any() == "ns/alive/*/*" and keys.alive_of("S") == "ns/alive/S/*"
+    assert keys.server_of_alive_key(keys.alive("S", "ab12")) == ("S", "ab12")
+    assert keys.server_of_alive_key("ns/alive/S") is None
+    assert keys.server_of_key(keys.env_op("S", env_id, "step")) == "S"
+    assert keys.server_of_key("ns/srv/S") is None and keys.server_of_key("other/srv/S/info") is None
+
+
+@pytest.mark.parametrize("code,cls", [("timeout", errors.Timeout), ("unavailable", errors.Unavailable)])
+def test_a_servers_timeout_and_unavailable_replies_are_the_client_side_classes_too(code, cls):
+    error = errors.error_from_reply({"code": code, "message": "queued work dropped"})
+    assert isinstance(error, cls) and isinstance(error, errors.ServerError)
+    assert error.code == code and "queued work dropped" in str(error)

@@ -1,7 +1,7 @@
 """fowm: gymnasium environments served by fowm-server over eclipse-zenoh.
 
     import fowm
-    env = fowm.make("xarm/reach")            # the local server, or one started for this process
+    env = fowm.make("xarm/reach")            # on a server started for this process (a private Unix socket)
     obs, info = env.reset(seed=0)
     envs = fowm.make_vec("xarm/push", 8)     # 8 instances stepped in one round trip
     env = gymnasium.make("fowm/XarmPushSphereBright-v0", obs="rgb")
@@ -11,11 +11,13 @@ from .client import DEFAULT_ENDPOINT, DEFAULT_TIMEOUT, Client
 from .env import FowmEnv, make
 from .errors import (
     BadRequest,
+    Busy,
     EpisodeOver,
     FowmError,
     InternalError,
     InvalidAction,
     ServerError,
+    SimulationUnstable,
     Timeout,
     TooLarge,
     TooManyEnvs,
@@ -30,8 +32,8 @@ from .vector import FowmVectorEnv, make_vec
 register_all()
 
 __all__ = [
-    "BadRequest", "Client", "DEFAULT_ENDPOINT", "DEFAULT_TIMEOUT", "EpisodeOver", "FowmEnv", "FowmError",
-    "FowmVectorEnv", "InternalError", "InvalidAction", "LocalServer", "ServerError", "TASKS", "Timeout", "TooLarge",
+    "BadRequest", "Busy", "Client", "DEFAULT_ENDPOINT", "DEFAULT_TIMEOUT", "EpisodeOver", "FowmEnv", "FowmError",
+    "FowmVectorEnv", "InternalError", "InvalidAction", "LocalServer", "ServerError", "SimulationUnstable", "TASKS", "Timeout", "TooLarge",
     "TooManyEnvs", "Unavailable", "UnknownEnv", "UnknownTask", "gym_id", "make", "make_vec",
 ]
 __version__ = "0.1.0"

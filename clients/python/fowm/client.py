@@ -1,19 +1,53 @@
-"""`Client`: a zenoh session in a namespace that finds fowm servers and sends them requests."""
+"""`Client`: a zenoh session in a namespace that finds fowm servers and sends them requests.
+
+Replies are trusted only from the zenoh session a server's liveliness token names
+(`{ns}/alive/{server}/{zid}`): a reply from any other session (a rogue queryable on the same keys)
+is dropped and logged. Every request carries the client's secret key and its timeout in the zenoh
+attachment (a MessagePack map `{"key", "timeout_ms"}`); the envs a client makes answer only to its
+key.
+"""
 
 from __future__ import annotations
 
 import json
+import logging
+import secrets
 import threading
 import time
 from typing import Any
 
+import msgpack
 import zenoh
 
 from . import errors
-from .protocol import DEFAULT_NAMESPACE, Keys, decode, encode
+from .protocol import DEFAULT_NAMESPACE, MAX_REQUEST_BYTES, Keys, decode, encode, is_hex_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_TIMEOUT = 10.0
+# How long `any_server` waits for each candidate's `info`.
+PROBE_TIMEOUT = 1.0
+# The payload of the error reply zenoh makes when a query times out.
+_ZENOH_TIMEOUT = b"Timeout"
+
+_log = logging.getLogger("fowm")
+
+
+class _Secret:
+    """A client key (32 lowercase hex digits) that never shows in a repr, str or log line."""
+
+    __slots__ = ("_hex",)
+
+    def __init__(self, hex_key: str):
+        self._hex = hex_key
+
+    def attachment(self, timeout: float) -> bytes:
+        """The attachment of a request that waits `timeout` seconds: {"key", "timeout_ms"}, in that order."""
+        return msgpack.packb({"key": self._hex, "timeout_ms": max(1, round(timeout * 1000))}, use_bin_type=True)
+
+    def __repr__(self) -> str:
+        return "<secret>"
+
+    __str__ = __repr__
 
 
 class Client:
@@ -22,17 +56,28 @@ class Client:
     It declares a liveliness token `{namespace}/client/{id}` while open, and the envs it makes name
     it as their owner, so servers close them if this process goes away without closing them.
     `zenoh_config` is a native zenoh config file (JSON5) to start from, e.g. with credentials.
+
+    Each client has a secret key (random, or `key`: 32 lowercase hex digits, e.g. a server's admin
+    key, which sees every client's envs in `status`). The envs it makes answer only to that key:
+    another client gets `UnknownEnv` for them, and `status` lists only the caller's own envs (with
+    `hosted`, the count of every client's). The key never appears in a repr or a log.
     """
 
     def __init__(self, connect: str = DEFAULT_ENDPOINT, namespace: str = DEFAULT_NAMESPACE, timeout: float = DEFAULT_TIMEOUT,
-                 zenoh_config: str | None = None):
+                 zenoh_config: str | None = None, key: str | None = None):
         if "/" not in connect:
             raise ValueError(f"endpoint {connect!r} must be PROTOCOL/ADDRESS, e.g. {DEFAULT_ENDPOINT}")
         if not timeout > 0:
             raise ValueError(f"timeout must be positive, got {timeout!r}")
+        if key is not None and not is_hex_id(key):
+            raise ValueError("key must be 32 lowercase hex digits (e.g. secrets.token_hex(16))")
         self.keys = Keys(namespace)
         self.endpoint = connect
         self.timeout = float(timeout)
+        self._secret = _Secret(key if key is not None else secrets.token_hex(16))
+        # The zenoh session id each server name resolved to.
+        self._server_zids: dict[str, str] = {}
+        self._zids_lock = threading.Lock()
         try:
             config = zenoh.Config.from_file(str(zenoh_config)) if zenoh_config else zenoh.Config()
         except Exception as e:
@@ -47,51 +92,104 @@ class Client:
         self.id = str(self.session.zid())
         self._token = self.session.liveliness().declare_token(self.keys.client(self.id))
 
+    def __repr__(self) -> str:
+        return (f"fowm.Client(connect={self.endpoint!r}, namespace={self.keys.namespace!r}, timeout={self.timeout:g}, "
+                f"id={self.id!r})")
+
     def close(self) -> None:
         self._token.undeclare()
         self.session.close()
 
-    def servers(self) -> list[str]:
-        """Names of the servers alive in the namespace, sorted."""
-        names = set()
-        for reply in self.session.liveliness().get(self.keys.alive_any(), timeout=self.timeout):
+    # --- finding servers -------------------------------------------------------------------------
+
+    def _server_tokens(self, key_expr: str, timeout: float) -> list[tuple[str, str]]:
+        """The (name, session id) of every server liveliness token matching `key_expr`, sorted."""
+        try:
+            replies = self.session.liveliness().get(key_expr, timeout=timeout)
+        except Exception as e:
+            raise errors.Unavailable(f"liveliness query failed: {e}") from e
+        tokens = set()
+        for reply in replies:
             if reply.ok is not None:
-                name = self.keys.server_of_alive_key(str(reply.ok.key_expr))
-                if name:
-                    names.add(name)
-        return sorted(names)
+                parsed = self.keys.server_of_alive_key(str(reply.ok.key_expr))
+                if parsed:
+                    tokens.add(parsed)
+        return sorted(tokens)
+
+    def servers(self) -> list[str]:
+        """Names of the servers alive in the namespace (their liveliness tokens), sorted."""
+        return sorted({name for name, _ in self._server_tokens(self.keys.alive_any(), self.timeout)})
+
+    def resolve(self, server: str, timeout: float | None = None) -> str:
+        """The zenoh session id that `server`'s liveliness token names, looked up now (and cached):
+        `Unavailable` if there is none, or if several sessions claim the name."""
+        timeout = self.timeout if timeout is None else float(timeout)
+        zids = sorted({zid for name, zid in self._server_tokens(self.keys.alive_of(server), timeout) if name == server})
+        if not zids:
+            raise errors.Unavailable(f"no fowm server named {server!r} in namespace {self.keys.namespace!r}")
+        if len(zids) > 1:
+            raise errors.Unavailable(
+                f"{len(zids)} sessions claim the server name {server!r} ({', '.join(zids)}): another process is posing "
+                "as the server; configure access control (docs/server.md)"
+            )
+        with self._zids_lock:
+            self._server_zids[server] = zids[0]
+        return zids[0]
+
+    def _session_of(self, server: str, timeout: float) -> str:
+        with self._zids_lock:
+            zid = self._server_zids.get(server)
+        return zid if zid is not None else self.resolve(server, timeout)
 
     def any_server(self) -> str:
-        """The first server by name, waiting up to the timeout for one to appear."""
+        """The first server by name that answers `info` within min(1 s, timeout): tokens that do not
+        answer (or whose name several sessions claim) are passed over. Waits up to the timeout."""
         deadline = time.monotonic() + self.timeout
+        probe = min(PROBE_TIMEOUT, self.timeout)
         while True:
-            found = self.servers()
-            if found:
-                return found[0]
+            passed_over = []
+            for server in self.servers():
+                try:
+                    self.info(server, timeout=probe)
+                    return server
+                except errors.FowmError as e:
+                    passed_over.append(f"{server}: {e}")
             if time.monotonic() >= deadline:
+                tried = f" (passed over: {'; '.join(passed_over)})" if passed_over else ""
                 raise errors.Unavailable(
-                    f"no fowm server in namespace {self.keys.namespace!r} answered at {self.endpoint} within {self.timeout:g} s"
+                    f"no fowm server in namespace {self.keys.namespace!r} answered at {self.endpoint} within "
+                    f"{self.timeout:g} s{tried}"
                 )
             time.sleep(0.05)
 
-    def info(self, server: str) -> dict:
+    # --- server operations -----------------------------------------------------------------------
+
+    def info(self, server: str, timeout: float | None = None) -> dict:
         """The server's name, protocol version and tasks."""
-        return self.request(self.keys.server_op(server, "info"), {})
+        return self.request(self.keys.server_op(server, "info"), {}, timeout=timeout)
 
-    def status(self, server: str) -> dict:
-        """The server's uptime, counters and instances."""
-        return self.request(self.keys.server_op(server, "status"), {})
+    def status(self, server: str, timeout: float | None = None) -> dict:
+        """The server's uptime and counters, `hosted` (every client's instances) and `envs` (this
+        client's instances; every instance for the server's admin key)."""
+        return self.request(self.keys.server_op(server, "status"), {}, timeout=timeout)
 
-    def list(self) -> list[tuple[dict, dict | Exception]]:
-        """Every server alive in the namespace: its info, and its status (or the error getting it)."""
-        found = []
+    def list(self) -> tuple[list[tuple[dict, dict | Exception]], list[tuple[str, Exception]]]:
+        """Every server alive in the namespace that answers `info`: `(listed, silent)`, where
+        `listed` holds (info, status or the error getting it) and `silent` (name, error) for each
+        announced server that did not answer."""
+        listed, silent = [], []
         for server in self.servers():
             try:
-                status = self.status(server)
+                info = self.info(server)
+            except errors.FowmError as e:
+                silent.append((server, e))
+                continue
+            try:
+                status: dict | Exception = self.status(server)
             except errors.FowmError as e:
                 status = e
-            found.append((self.info(server), status))
-        return found
+            listed.append((info, status))
+        return listed, silent
 
     def batch(self, server: str, items: list[dict]) -> list[dict | errors.ServerError]:
         """Resets (`{"env_id", "op": "reset", "seed"}`) and steps (`{"env_id", "op": "step",
@@ -101,25 +199,112 @@ class Client:
             raise errors.InternalError(f"the batch reply holds {len(results)} results for {len(items)} items")
         return [r["ok"] if "ok" in r else errors.error_from_reply(r.get("error")) for r in results]
 
-    def request(self, key: str, body: dict) -> Any:
-        """Sends one request and returns the decoded reply; error replies raise ServerError subclasses."""
+    # --- requests --------------------------------------------------------------------------------
+
+    def _payload(self, key: str, body: dict) -> bytes:
+        payload = encode(body)
+        if len(payload) > MAX_REQUEST_BYTES:
+            raise errors.TooLarge(
+                f"the request to {key} has {len(payload)} bytes, more than the {MAX_REQUEST_BYTES} servers accept"
+            )
+        return payload
+
+    def _server_of(self, key: str) -> str:
+        server = self.keys.server_of_key(key)
+        if server is None:
+            raise ValueError(f"{key!r} is not a key under a server's prefix {self.keys.namespace}/srv/SERVER/")
+        return server
+
+    def request(self, key: str, body: dict, *, timeout: float | None = None) -> Any:
+        """Sends one request to `key` (under `{ns}/srv/{server}/`) and returns the decoded reply;
+        error replies raise ServerError subclasses, no reply within the timeout `Timeout`.
+
+        Only the server's own session may answer: replies from other sessions are ignored (and
+        logged); if the server's token names a new session (it restarted), that one is accepted."""
+        timeout = self.timeout if timeout is None else float(timeout)
+        server = self._server_of(key)
+        payload = self._payload(key, body)
+        expected = self._session_of(server, timeout)
         started = time.monotonic()
-        replies = self.session.get(key, payload=encode(body), timeout=self.timeout)
         try:
-            reply = replies.recv()
-        except Exception:
-            reply = None
-        if reply is None:
-            if time.monotonic() - started >= self.timeout * 0.99:
-                raise errors.Timeout(f"no reply from {key} within {self.timeout:g} s")
-            raise errors.Unavailable(f"no server answers {key}")
-        if reply.ok is not None:
-            return decode(reply.ok.payload.to_bytes())
-        raise errors.error_from_reply(decode(reply.err.payload.to_bytes()))
+            replies = self.session.get(
+                key,
+                payload=payload,
+                attachment=self._secret.attachment(timeout),
+                # Every queryable on the key gets it, so that a rogue's nearer one cannot hide the
+                # server's; only the server's reply is taken.
+                target=zenoh.QueryTarget.ALL,
+                # Deliver each reply at once rather than at the query's end.
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout,
+            )
+        except Exception as e:  # zenoh's ZError: the session is closed, or the query cannot go
+            raise errors.Unavailable(f"the query to {key} failed: {e}") from e
+        ignored, re_resolved = 0, False
+        for reply in replies:
+            replier = reply.replier_id
+            zid = None if replier is None else str(replier.zid)
+            if zid is None:
+                if reply.err is not None:
+                    raise _local_failure(key, reply.err.payload.to_bytes(), timeout)
+                ignored += 1
+                _log.warning("ignored a reply to %s without a replier id (the server %r is session %s)", key, server,
+                             expected)
+                continue
+            if zid != expected and reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT:
+                # A router timed the query out toward another session's queryable: not an answer.
+                _log.debug("a router timed out %s toward session %s", key, zid)
+                continue
+            if zid != expected and not re_resolved:
+                # A server of that name may have restarted: its token then names the new session.
+                re_resolved = True
+                try:
+                    expected = self.resolve(server, timeout)
+                except errors.FowmError:
+                    pass
+            if zid == expected:
+                return _outcome(key, reply, timeout)
+            ignored += 1
+            _log.warning("ignored a reply to %s from session %s, which is not the server %r's (%s)", key, zid, server,
+                         expected)
+        if time.monotonic() - started >= timeout * 0.99:
+            raise errors.Timeout(f"no reply from {key} within {timeout:g} s")
+        if ignored:
+            raise errors.Unavailable(
+                f"{ignored} replies to {key} came from other sessions than {server!r}'s and were ignored"
+            )
+        raise errors.Unavailable(f"no server answers {key}")
 
     def send(self, key: str, body: dict) -> None:
         """Sends a request without waiting for its reply."""
-        self.session.get(key, payload=encode(body), timeout=self.timeout)
+        self.session.get(key, payload=self._payload(key, body), attachment=self._secret.attachment(self.timeout),
+                         target=zenoh.QueryTarget.ALL, timeout=self.timeout)
+
+
+def _outcome(key: str, reply, timeout: float) -> Any:
+    """The decoded reply of the server, or the exception its error reply stands for."""
+    if reply.ok is not None:
+        try:
+            return decode(reply.ok.payload.to_bytes())
+        except Exception as e:
+            raise errors.InternalError(f"the server's reply to {key} could not be decoded: {e}") from e
+    payload = reply.err.payload.to_bytes()
+    if payload == _ZENOH_TIMEOUT:
+        # zenoh's routing timed the query out on its way to the server's queryable, and stamped the
+        # server's session id on that error reply (the server's own error replies are maps).
+        raise errors.Timeout(f"no reply from {key} within {timeout:g} s")
+    try:
+        body = decode(payload)
+    except Exception as e:
+        raise errors.InternalError(f"the server's error reply to {key} could not be decoded: {e}") from e
+    raise errors.error_from_reply(body)
+
+
+def _local_failure(key: str, payload: bytes, timeout: float) -> errors.FowmError:
+    """The error of a reply zenoh made locally (no replier): its timeout, or another failure."""
+    if payload == _ZENOH_TIMEOUT:
+        return errors.Timeout(f"no reply from {key} within {timeout:g} s")
+    return errors.Unavailable(f"the query to {key} failed: {payload.decode('utf-8', 'replace')}")
 
 
 _shared: dict[tuple[str, str, float, str | None], Client] = {}
@@ -128,7 +313,7 @@ _shared_lock = threading.Lock()
 
 def shared_client(connect: str, namespace: str, timeout: float, zenoh_config: str | None = None) -> Client:
     """One client per (endpoint, namespace, timeout, zenoh config) per process, so many envs share
-    one session."""
+    one session (and one key)."""
     key = (connect, namespace, float(timeout), None if zenoh_config is None else str(zenoh_config))
     with _shared_lock:
         client = _shared.get(key)

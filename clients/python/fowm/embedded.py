@@ -1,35 +1,51 @@
 """The embedded default server: what `connect=None` means.
 
-`fowm.make(task)` without `connect` uses a fowm-server on the default local endpoint
-(tcp/127.0.0.1:7447, namespace `fowm`) when one answers there. Otherwise it starts a fowm-server
-for this process, on a free loopback port in a namespace of its own, shares it among every env
-made this way, and stops it when the process exits.
+`fowm.make(task)` without `connect` always starts a fowm-server of this process's own (once, shared
+by every env made this way) and stops it when the process exits. It never uses whatever answers on
+the shared well-known endpoint tcp/127.0.0.1:7447: any local user could listen there first and pose
+as the server.
+
+The embedded server listens on a Unix socket (zenoh endpoint `unixsock-stream/DIR/fowm.sock`) in a
+fresh private directory made by `tempfile.mkdtemp()` (mode 0700: only this user can reach the
+socket), in a random namespace of its own; stopping it deletes that directory. On a platform
+without Unix sockets it falls back to a random free loopback tcp port (which other local users
+can reach) and warns so.
 """
 
 from __future__ import annotations
 
 import atexit
+import secrets
 import threading
+import warnings
 
-from . import errors
-from .client import DEFAULT_ENDPOINT, Client
-from .local_server import LocalServer
-from .protocol import DEFAULT_NAMESPACE
+from .local_server import LocalServer, unix_sockets_supported
 
 _lock = threading.Lock()
 _embedded: LocalServer | None = None
+_atexit_registered = False
 
 
-def default_server(namespace: str = DEFAULT_NAMESPACE, timeout: float = 1.0) -> tuple[str, str]:
-    """The (endpoint, namespace) of the default server, starting the embedded one if needed."""
-    global _embedded
+def default_server() -> tuple[str, str]:
+    """The (endpoint, namespace) of this process's embedded server, starting it if needed."""
+    global _embedded, _atexit_registered
     with _lock:
         if _embedded is not None and _embedded.running:
             return _embedded.endpoint, _embedded.namespace
-        if _answers(DEFAULT_ENDPOINT, namespace, min(timeout, 1.0)):
-            return DEFAULT_ENDPOINT, namespace
-        _embedded = LocalServer()
-        atexit.register(stop_embedded)
+        if _embedded is not None:
+            _embedded.stop()  # it died: remove its socket directory before starting another
+        namespace = f"embedded/{secrets.token_hex(8)}"
+        if unix_sockets_supported():
+            _embedded = LocalServer(namespace=namespace, unix_socket=True)
+        else:
+            warnings.warn(
+                "this platform has no Unix sockets: the embedded fowm-server listens on a random loopback tcp port, "
+                "which other local users can reach", RuntimeWarning, stacklevel=3,
+            )
+            _embedded = LocalServer(namespace=namespace)
+        if not _atexit_registered:
+            atexit.register(stop_embedded)
+            _atexit_registered = True
         return _embedded.endpoint, _embedded.namespace
 
 
@@ -39,20 +55,9 @@ def embedded_server() -> LocalServer | None:
 
 
 def stop_embedded() -> None:
-    """Stops the embedded server now (it is also stopped at exit)."""
+    """Stops the embedded server now and deletes its socket directory (it is also stopped at exit)."""
     global _embedded
     with _lock:
         if _embedded is not None:
             _embedded.stop()
             _embedded = None
-
-
-def _answers(endpoint: str, namespace: str, timeout: float) -> bool:
-    try:
-        probe = Client(endpoint, namespace, timeout)
-    except errors.Unavailable:
-        return False
-    try:
-        return bool(probe.servers())
-    finally:
-        probe.close()

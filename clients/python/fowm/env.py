@@ -9,7 +9,7 @@ import numpy as np
 
 from . import errors
 from .client import DEFAULT_TIMEOUT, Client, shared_client
-from .protocol import DEFAULT_NAMESPACE, array_from_wire, array_to_wire, space_from_wire
+from .protocol import DEFAULT_NAMESPACE, array_from_wire, array_to_wire, check_env_id, space_from_wire
 
 _MAX_SEED = 2**64
 OBS_MODES = ("state", "rgb", "all")
@@ -35,7 +35,7 @@ class FowmEnv(gym.Env):
         self._client = client
         self._server = server or client.any_server()
         reply = client.request(client.keys.server_op(self._server, "make"), make_request(task, options, client))
-        self.env_id = int(reply["env_id"])
+        self.env_id = check_env_id(reply["env_id"])  # a 128-bit random handle, 32 hex digits
         self._closed = False
         self.spec_wire = reply["spec"]
         self.task = self.spec_wire["task"]
@@ -142,7 +142,7 @@ def prepare(
     if connect is None:
         from .embedded import default_server
 
-        connect, namespace = default_server(namespace, timeout)
+        connect, namespace = default_server()
     return shared_client(connect, namespace, timeout, zenoh_config), options
 
 
@@ -161,8 +161,9 @@ def make(
     3×image_size×image_size uint8 image) or "all" (a Dict of both: rgb and the 4-float robot state);
     `image_size` (84); `action_repeat` (1) applies each action that many times; `frame_stack` (1)
     stacks the last frames along the first axis. `seed` seeds the first reset that is called
-    without one. `connect` is the server's (or a router's) endpoint; `None` uses a server on the
-    default local endpoint, or starts one for this process if none answers. `namespace` ("fowm");
+    without one. `connect` is the server's (or a router's) endpoint; `None` uses the server this
+    process starts for itself (on a private Unix socket, in a namespace of its own; see
+    `fowm.embedded`). `namespace` ("fowm"; ignored with `connect=None`);
     `server` picks a server by name when several share the namespace; `timeout` (10 s) bounds
     every request; `zenoh_config` is a zenoh config file (e.g. with credentials). `render_mode`
     "rgb_array" makes `render()` return frames of `render_size`.

@@ -49,6 +49,18 @@ class TooLarge(ServerError):
     code = "too_large"
 
 
+class Busy(ServerError):
+    """The env's queue, or this client's share of the server's queued work, is full: retry later."""
+
+    code = "busy"
+
+
+class SimulationUnstable(ServerError):
+    """The physics diverged: the episode ended; reset the env."""
+
+    code = "simulation_unstable"
+
+
 class InternalError(ServerError):
     code = "internal"
 
@@ -61,9 +73,24 @@ class Unavailable(FowmError, ConnectionError):
     """No server is reachable, or the transport failed."""
 
 
+class ServerTimeout(ServerError, Timeout):
+    """The server dropped work still queued when the request's timeout had passed."""
+
+    code = "timeout"
+
+
+class ServerUnavailable(ServerError, Unavailable):
+    """The server is shutting down."""
+
+    code = "unavailable"
+
+
 _BY_CODE = {
     cls.code: cls
-    for cls in (BadRequest, UnknownTask, UnknownEnv, InvalidAction, EpisodeOver, TooManyEnvs, TooLarge, InternalError)
+    for cls in (
+        BadRequest, UnknownTask, UnknownEnv, InvalidAction, EpisodeOver, TooManyEnvs, TooLarge, Busy, SimulationUnstable,
+        InternalError, ServerTimeout, ServerUnavailable,
+    )
 }
 
 

@@ -6,6 +6,7 @@ import os
 import shutil
 import socket
 import subprocess
+import tempfile
 import threading
 import uuid
 from pathlib import Path
@@ -43,25 +44,51 @@ def free_loopback_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+def unix_sockets_supported() -> bool:
+    """Whether this platform has Unix domain sockets (zenoh's `unixsock-stream` transport)."""
+    return hasattr(socket, "AF_UNIX") and os.name == "posix"
+
+
+def private_socket_dir() -> str:
+    """A fresh directory only this user can enter (mode 0700), for a server's Unix socket."""
+    path = tempfile.mkdtemp(prefix="fowm-")
+    if len(path) > 80:  # a socket path must fit sun_path (about 104 bytes)
+        os.rmdir(path)
+        path = tempfile.mkdtemp(prefix="fowm-", dir="/tmp")
+    os.chmod(path, 0o700)
+    return path
+
+
 class LocalServer:
     """Runs fowm-server as a child process until `stop()` (or the end of a `with` block).
 
-    With no arguments it listens on a free loopback port in a fresh namespace of its own; `args`
-    are more fowm-server flags (e.g. `["--max-envs", "4"]`).
+    With no arguments it listens on a free loopback port in a fresh namespace of its own; with
+    `unix_socket=True` (and no `endpoint`) it listens instead on a Unix socket
+    (`unixsock-stream/DIR/fowm.sock`) in a fresh private directory (mode 0700, so only this user can
+    connect), which `stop()` deletes. `args` are more fowm-server flags (e.g. `["--max-envs", "4"]`).
     """
 
     def __init__(self, endpoint: str | None = None, namespace: str | None = None, name: str | None = None,
-                 binary: Path | None = None, log: str = "warn", args: list[str] | None = None):
+                 binary: Path | None = None, log: str = "warn", args: list[str] | None = None,
+                 unix_socket: bool = False):
+        binary = binary or find_server_binary()
+        self.socket_dir: str | None = None
+        if endpoint is None and unix_socket:
+            self.socket_dir = private_socket_dir()
+            endpoint = f"unixsock-stream/{os.path.join(self.socket_dir, 'fowm.sock')}"
         self.endpoint = endpoint or free_loopback_endpoint()
         self.namespace = namespace or f"local/{uuid.uuid4().hex[:12]}"
         self.name = name or f"local-{uuid.uuid4().hex[:8]}"
-        binary = binary or find_server_binary()
-        self.proc = subprocess.Popen(
-            [str(binary), "--listen", self.endpoint, "--namespace", self.namespace, "--name", self.name, *(args or [])],
-            stdout=subprocess.PIPE,
-            text=True,
-            env={**os.environ, "FOWM_LOG": os.environ.get("FOWM_LOG", log)},
-        )
+        try:
+            self.proc = subprocess.Popen(
+                [str(binary), "--listen", self.endpoint, "--namespace", self.namespace, "--name", self.name, *(args or [])],
+                stdout=subprocess.PIPE,
+                text=True,
+                env={**os.environ, "FOWM_LOG": os.environ.get("FOWM_LOG", log)},
+            )
+        except BaseException:
+            self._remove_socket_dir()
+            raise
         ready = threading.Event()
 
         def watch_stdout():
@@ -87,6 +114,11 @@ class LocalServer:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        self._remove_socket_dir()
+
+    def _remove_socket_dir(self) -> None:
+        if self.socket_dir is not None:
+            shutil.rmtree(self.socket_dir, ignore_errors=True)
 
     def __enter__(self) -> "LocalServer":
         return self

@@ -12,6 +12,8 @@ import msgpack
 import numpy as np
 
 DEFAULT_NAMESPACE = "fowm"
+# The largest request body a server accepts (fowm_proto::MAX_REQUEST_BYTES).
+MAX_REQUEST_BYTES = 1 << 20
 DTYPES = {"uint8": np.dtype("<u1"), "float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
 _RESERVED = set("*$#?/")
 
@@ -68,26 +70,71 @@ def check_chunk(name: str, what: str) -> str:
 
 
 class Keys:
-    """Key expressions of one namespace (see docs/protocol.md)."""
+    """Key expressions of one namespace (see docs/protocol.md).
+
+    ```text
+    {ns}/alive/{server}/{zid}               liveliness token of a running server (zid: its session)
+    {ns}/client/{client}                    liveliness token of a client (its envs live as long)
+    {ns}/srv/{server}/{server_op}           info, status, make, batch
+    {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, close
+    ```
+    """
 
     def __init__(self, namespace: str = DEFAULT_NAMESPACE):
         for chunk in namespace.split("/"):
             check_chunk(chunk, "namespace chunk")
         self.namespace = namespace
 
+    def alive(self, server: str, zid: str) -> str:
+        """The liveliness token a server declares; `zid` is its zenoh session id."""
+        return f"{self.namespace}/alive/{server}/{zid}"
+
     def alive_any(self) -> str:
-        return f"{self.namespace}/alive/*"
+        """Matches every server's liveliness token."""
+        return f"{self.namespace}/alive/*/*"
+
+    def alive_of(self, server: str) -> str:
+        """Matches the liveliness tokens that claim the name `server`."""
+        return f"{self.namespace}/alive/{server}/*"
 
     def client(self, client_id: str) -> str:
         """The liveliness token a client declares; its envs live as long as it does."""
         return f"{self.namespace}/client/{client_id}"
 
-    def server_of_alive_key(self, key: str) -> str | None:
+    def server_of_alive_key(self, key: str) -> tuple[str, str] | None:
+        """The (server name, session id) of a server liveliness token key of this namespace."""
         prefix = f"{self.namespace}/alive/"
-        return key[len(prefix):] if key.startswith(prefix) else None
+        if not key.startswith(prefix):
+            return None
+        server, _, zid = key[len(prefix):].partition("/")
+        return (server, zid) if _is_plain(server) and _is_plain(zid) else None
+
+    def server_of_key(self, key: str) -> str | None:
+        """The server whose prefix `key` lies under (`{ns}/srv/{server}/...`), if any."""
+        prefix = f"{self.namespace}/srv/"
+        if not key.startswith(prefix):
+            return None
+        server, sep, rest = key[len(prefix):].partition("/")
+        return server if sep and rest and _is_plain(server) else None
 
     def server_op(self, server: str, op: str) -> str:
         return f"{self.namespace}/srv/{server}/{op}"
 
-    def env_op(self, server: str, env_id: int, op: str) -> str:
-        return f"{self.namespace}/srv/{server}/env/{env_id}/{op}"
+    def env_op(self, server: str, env_id: str, op: str) -> str:
+        return f"{self.namespace}/srv/{server}/env/{check_chunk(str(env_id), 'env id')}/{op}"
+
+
+def _is_plain(chunk: str) -> bool:
+    return bool(chunk) and not _RESERVED & set(chunk)
+
+
+def is_hex_id(text: object) -> bool:
+    """Whether `text` is an env id or client key: 32 lowercase hex digits."""
+    return isinstance(text, str) and len(text) == 32 and all(c in "0123456789abcdef" for c in text)
+
+
+def check_env_id(env_id: object) -> str:
+    """An env id from a reply: 32 lowercase hex digits (a 128-bit random handle)."""
+    if not is_hex_id(env_id):
+        raise ValueError(f"env id {env_id!r} is not 32 lowercase hex digits")
+    return env_id

@@ -13,7 +13,7 @@ from gymnasium.vector.utils import batch_space
 from . import errors
 from .client import Client
 from .env import DEFAULT_RENDER_SIZE, RENDER_MODES, check_render_mode, check_seed, make_request, observation, prepare
-from .protocol import array_from_wire, array_to_wire, space_from_wire
+from .protocol import array_from_wire, array_to_wire, check_env_id, space_from_wire
 
 
 class FowmVectorEnv(gym.vector.VectorEnv):
@@ -27,7 +27,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
                  seed: int | None = None, render_mode: str | None = None, render_size: int = DEFAULT_RENDER_SIZE):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs!r}")
-        self._env_ids: list[int] = []
+        self._env_ids: list[str] = []
         self.render_mode = check_render_mode(render_mode)
         self.render_size = int(render_size)
         self._client = client
@@ -36,7 +36,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         try:
             for _ in range(int(num_envs)):
                 reply = client.request(make_key, make_request(task, options, client))
-                self._env_ids.append(int(reply["env_id"]))
+                self._env_ids.append(check_env_id(reply["env_id"]))
         except BaseException:
             self.close()
             raise
@@ -53,7 +53,8 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         self._closed_ids = False
 
     @property
-    def env_ids(self) -> list[int]:
+    def env_ids(self) -> list[str]:
+        """The instances' ids on the server (128-bit random handles, 32 hex digits each)."""
         return list(self._env_ids)
 
     @property
