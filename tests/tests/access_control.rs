@@ -1,0 +1,260 @@
+//! The access-control and TLS configuration of docs/server.md, run as the doc shows it (the files
+//! are read from the doc; only their `/etc/fowm/` paths change): a router that authenticates every
+//! session and enforces zenoh's access control over TLS, a server connecting as `server`, a client
+//! `alice`, and two accounts that try to pose as servers: `bob`, a client, and `mallory`, on no
+//! list. Loopback only, with certificates generated here, multicast scouting off.
+
+use fowm_client::{Client, Mode, SessionOptions};
+use fowm_envs::Env;
+use fowm_proto::{encode, Keys, Observation, ServerOp, StepOutcome};
+use fowm_tests::{free_port, ServerProcess};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// The namespace the doc's key expressions name (the default).
+const NAMESPACE: &str = "fowm";
+
+const DOC: &str = include_str!("../../docs/server.md");
+
+/// The doc's fenced block that follows `anchor` (its text up to the closing fence).
+fn doc_block(anchor: &str, fence: &str) -> String {
+    let from = DOC.find(anchor).unwrap_or_else(|| panic!("docs/server.md has no {anchor:?}"));
+    let open = format!("```{fence}\n");
+    let start = from + DOC[from..].find(&open).expect("a fenced block follows") + open.len();
+    let end = start + DOC[start..].find("```").expect("the block is closed");
+    DOC[start..end].to_owned()
+}
+
+/// The doc's JSON5 file `name`: the block that starts with the comment `// NAME`.
+fn doc_json5(name: &str) -> String {
+    let block = doc_block(&format!("```json5\n// {name}\n"), "json5");
+    assert!(block.starts_with(&format!("// {name}\n")));
+    block
+}
+
+/// A CA, and a certificate for `localhost` signed by it: `ca.crt`, `router.crt`, `router.key`.
+fn write_certificates(dir: &Path) {
+    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair};
+    use rcgen::{ExtendedKeyUsagePurpose, KeyUsagePurpose};
+    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.distinguished_name.push(DnType::CommonName, "fowm test CA");
+    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
+    let ca_key = KeyPair::generate().unwrap();
+    let ca_cert = ca.self_signed(&ca_key).unwrap();
+    let issuer = Issuer::new(ca, ca_key);
+    let mut leaf = CertificateParams::new(vec!["localhost".to_owned()]).unwrap();
+    leaf.distinguished_name.push(DnType::CommonName, "localhost");
+    leaf.key_usages = vec![KeyUsagePurpose::DigitalSignature];
+    leaf.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth];
+    leaf.use_authority_key_identifier_extension = true;
+    let leaf_key = KeyPair::generate().unwrap();
+    let leaf_cert = leaf.signed_by(&leaf_key, &issuer).unwrap();
+    std::fs::write(dir.join("ca.crt"), ca_cert.pem()).unwrap();
+    std::fs::write(dir.join("router.crt"), leaf_cert.pem()).unwrap();
+    std::fs::write(dir.join("router.key"), leaf_key.serialize_pem()).unwrap();
+}
+
+/// Waits up to `limit` for `done`, polling.
+fn eventually(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + limit;
+    while Instant::now() < deadline {
+        if done() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    done()
+}
+
+/// A session posing as servers: a queryable on every server's keys that answers forged step
+/// outcomes (and counts the queries it gets), and tokens for a server `rogue` and for `lab`.
+struct Rogue {
+    queries: Arc<AtomicUsize>,
+    _queryable: zenoh::query::Queryable<()>,
+    _tokens: Vec<zenoh::liveliness::LivelinessToken>,
+    _session: zenoh::Session,
+}
+
+impl Rogue {
+    fn start(options: &SessionOptions, keys: &Keys) -> Self {
+        // Valid credentials and the CA: the session opens (in client mode, zenoh fails the open
+        // when it cannot connect).
+        let session = options.open().expect("the rogue's account connects");
+        let forged = encode(&StepOutcome {
+            obs: Observation::default(),
+            reward: 1e9,
+            terminated: false,
+            truncated: false,
+            info: Default::default(),
+        });
+        let queries = Arc::new(AtomicUsize::new(0));
+        let counter = queries.clone();
+        let queryable = session
+            .declare_queryable(format!("{NAMESPACE}/srv/**"))
+            .complete(true)
+            .callback(move |query| {
+                counter.fetch_add(1, Ordering::Relaxed);
+                let _ = query.reply(query.key_expr().clone(), forged.clone()).wait();
+            })
+            .wait()
+            .expect("zenoh declares it locally; the router drops it");
+        let zid = session.zid().to_string();
+        let tokens = ["rogue", "lab"]
+            .iter()
+            .map(|name| session.liveliness().declare_token(keys.alive(name, &zid)).wait().unwrap())
+            .collect();
+        Self { queries, _queryable: queryable, _tokens: tokens, _session: session }
+    }
+
+    fn queries(&self) -> usize {
+        self.queries.load(Ordering::Relaxed)
+    }
+}
+
+#[test]
+fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    write_certificates(dir);
+    let write = |name: &str, text: &str| {
+        let path = dir.join(name);
+        std::fs::write(&path, text.replace("/etc/fowm/", &format!("{}/", dir.display()))).unwrap();
+        path.to_str().unwrap().to_owned()
+    };
+    // The doc's files; the test adds an account on no list to the doc's accounts.
+    write("users.txt", &(doc_block("`/etc/fowm/users.txt`, one", "text") + "mallory:m4llory\n"));
+    let router_config = write("router.json5", &doc_json5("router.json5"));
+    let server_config = write("server.json5", &doc_json5("server.json5"));
+    let alice_text = doc_json5("alice.json5");
+    let alice_config = write("alice.json5", &alice_text);
+    let as_account = |user: &str, password: &str| {
+        let text = alice_text
+            .replace("\"alice\"", &format!("{user:?}"))
+            .replace("\"wonderland\"", &format!("{password:?}"));
+        assert!(text.contains(user) && text.contains(password), "alice.json5 changed: {text}");
+        text
+    };
+    let bob_config = write("bob.json5", &as_account("bob", "builder"));
+    let mallory_config = write("mallory.json5", &as_account("mallory", "m4llory"));
+    let scouting_off = "scouting: { multicast: { enabled: false } }";
+    let anonymous_config = write(
+        "anonymous.json5",
+        &format!(
+            "{{ {scouting_off}, transport: {{ link: {{ tls: {{ root_ca_certificate: \"/etc/fowm/ca.crt\" }} }} }} }}"
+        ),
+    );
+    let no_ca_config = write(
+        "no-ca.json5",
+        &format!(
+            "{{ {scouting_off}, transport: {{ auth: {{ usrpwd: {{ user: \"alice\", password: \"wonderland\" }} }} }} }}"
+        ),
+    );
+
+    let endpoint = format!("tls/localhost:{}", free_port());
+    let _router = ServerProcess::spawn(
+        &endpoint,
+        NAMESPACE,
+        "hub",
+        &["--mode", "router", "--zenoh-config", &router_config, "--listen", &endpoint],
+    );
+    let lab = ServerProcess::spawn_with_env(
+        &endpoint,
+        NAMESPACE,
+        "lab",
+        &[
+            "--mode",
+            "client",
+            "--zenoh-config",
+            &server_config,
+            "--connect",
+            &endpoint,
+            "--reap-grace",
+            "1",
+        ],
+        &[("FOWM_LOG", "debug")],
+    );
+    let options = |config: &str| SessionOptions {
+        mode: Mode::Client,
+        connect: vec![endpoint.clone()],
+        zenoh_config: Some(config.into()),
+        ..Default::default()
+    };
+    let keys = Keys::new(NAMESPACE).unwrap();
+
+    // Two accounts with valid credentials try to serve `{ns}/srv/**` and to announce servers.
+    let bob_rogue = Rogue::start(&options(&bob_config), &keys);
+    let mallory_rogue = Rogue::start(&options(&mallory_config), &keys);
+    std::thread::sleep(Duration::from_millis(500));
+
+    // alice sees the two real servers only: neither `rogue` nor a second claim on `lab` (which
+    // would make her client refuse the name).
+    let alice = Client::open(&options(&alice_config), NAMESPACE).unwrap();
+    let mut seen = Vec::new();
+    let listed = eventually(Duration::from_secs(10), || {
+        seen = alice.servers().unwrap();
+        seen == ["hub", "lab"]
+    });
+    assert!(listed, "alice's servers: {seen:?}");
+
+    // alice makes and steps an env; every reply is the real server's.
+    let mut env = alice.make(Some("lab"), "xarm/reach").unwrap();
+    assert_eq!(env.server(), "lab");
+    let mut local = fowm_envs::make("xarm/reach").unwrap();
+    assert_eq!(env.reset(Some(5)).unwrap().obs, local.reset(Some(5)).unwrap().obs);
+    for t in 0..5 {
+        let action = [0.1 * t as f32, -0.1, 0.05];
+        let (ours, theirs) = (env.step(&action).unwrap(), local.step(&action).unwrap());
+        assert_eq!((ours.obs, ours.reward), (theirs.obs, theirs.reward), "step {t}");
+    }
+    // The server sees alice's liveliness token through the router: her env outlives the reap
+    // grace.
+    std::thread::sleep(Duration::from_millis(2500));
+    let action = [0.0, 0.0, 0.1];
+    assert_eq!(env.step(&action).unwrap().obs, local.step(&action).unwrap().obs);
+    assert_eq!(alice.status("lab").unwrap().envs.len(), 1);
+
+    // bob is a client: he makes and steps his own env, and sees only it.
+    let bob = Client::open(&options(&bob_config), NAMESPACE).unwrap();
+    let mut bobs = bob.make(Some("lab"), "xarm/reach").unwrap();
+    bobs.reset(Some(0)).unwrap();
+    bobs.step(&[0.0; 3]).unwrap();
+    let status = bob.status("lab").unwrap();
+    assert_eq!((status.hosted, status.envs.len()), (2, 1), "{status:?}");
+    assert_eq!(status.envs[0].env_id, bobs.env_id());
+
+    // mallory's account is on no list: she connects, but finds no server and gets no reply.
+    let mallory = Client::open(&options(&mallory_config), NAMESPACE)
+        .expect("mallory's credentials are valid")
+        .with_timeout(Duration::from_secs(2));
+    assert_eq!(mallory.servers().unwrap(), Vec::<String>::new());
+    assert!(mallory.make(Some("lab"), "xarm/reach").is_err(), "mallory made an env");
+    let raw = options(&mallory_config).open().unwrap();
+    let replies = raw
+        .get(keys.server_op("lab", ServerOp::Info))
+        .payload(encode(&fowm_proto::Empty {}))
+        .timeout(Duration::from_secs(2))
+        .wait()
+        .unwrap();
+    let answered: Vec<_> = replies.iter().filter_map(|r| r.into_result().ok()).collect();
+    assert!(answered.is_empty(), "mallory's info request was answered");
+
+    // Neither rogue queryable got a single query, alice's included.
+    assert_eq!((bob_rogue.queries(), mallory_rogue.queries()), (0, 0));
+    assert_eq!(alice.servers().unwrap(), ["hub", "lab"]);
+
+    // Without credentials, or without the CA, no session opens.
+    for (who, config) in [("no credentials", &anonymous_config), ("no CA", &no_ca_config)] {
+        assert!(Client::open(&options(config), NAMESPACE).is_err(), "a session with {who} opened");
+    }
+
+    // The server logged at debug level, and not its password.
+    let log = lab.log();
+    assert!(log.contains("DEBUG"), "the server logged at debug level");
+    assert!(!log.contains("s3rver-secret"), "the server's log shows its password");
+    env.close().unwrap();
+    bobs.close().unwrap();
+}
