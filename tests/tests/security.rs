@@ -162,6 +162,31 @@ fn rogue_tokens_neither_capture_nor_break_make_without_a_server_name() {
 }
 
 #[test]
+fn a_server_that_never_answers_times_out_and_is_listed_as_silent() {
+    let server = ServerProcess::start();
+    let keys = Keys::new(&server.namespace).unwrap();
+    // "mute": a token and a queryable that holds every query without answering.
+    let mute = SessionOptions::connect_to(&server.endpoint).open().unwrap();
+    let zid = mute.zid().to_string();
+    let _token = mute.liveliness().declare_token(keys.alive_of("mute").replace("*", &zid)).wait();
+    let held = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let keep = held.clone();
+    let _queryable = mute
+        .declare_queryable(format!("{}/srv/mute/**", server.namespace))
+        .complete(true)
+        .callback(move |query| keep.lock().unwrap().push(query))
+        .wait()
+        .unwrap();
+    let client = server.client().with_timeout(Duration::from_millis(800));
+    let err = client.status("mute").unwrap_err();
+    assert_eq!(err.code, ErrorCode::Timeout, "{err}");
+    let (listed, silent) = client.list().unwrap();
+    assert_eq!(listed.len(), 1, "the real server is listed");
+    assert_eq!(silent.len(), 1, "{silent:?}");
+    assert_eq!((silent[0].0.as_str(), silent[0].1.code), ("mute", ErrorCode::Timeout));
+}
+
+#[test]
 fn a_handle_from_before_a_server_restart_reaches_no_env_of_the_new_one() {
     let router = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
