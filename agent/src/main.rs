@@ -259,6 +259,12 @@ fn run_compare(args: CompareArgs) -> anyhow::Result<()> {
         "  chosen action distance: mean {:.4}, max {:.4} (actions in [-1, 1])",
         r.action_distance.0, r.action_distance.1
     );
+    println!(
+        "  float32 against float32 with other seeds (planning's own noise): elites shared {:.1} %, \
+         action distance mean {:.4}",
+        100.0 * r.seed_elite_overlap,
+        r.seed_action_distance
+    );
     for (name, e) in [("float32", r.float32), ("bfloat16", r.bfloat16)] {
         println!(
             "  {name:8} success {:5.1} %, mean episode reward {:.3} over {} episodes",

@@ -29,6 +29,9 @@ pub struct PrecisionReport {
     pub elite_overlap: f64,
     /// Mean and largest Euclidean distance of the chosen actions.
     pub action_distance: (f64, f64),
+    /// The same two figures for float32 against float32 with other seeds: planning's own noise.
+    pub seed_elite_overlap: f64,
+    pub seed_action_distance: f64,
     pub float32: Evaluation,
     pub bfloat16: Evaluation,
     pub episodes: usize,
@@ -94,11 +97,17 @@ pub fn compare(
     let copy = learner.model.copy_in(Kind::BFloat16)?;
     let mut planner = Planner::new(&config, learner.method.uncertainty_cost(&config));
     let (mut overlap, mut distances) = (0.0, Vec::new());
+    let (mut seed_overlap, mut seed_distances) = (0.0, Vec::new());
+    let shared =
+        |a: &[i64], b: &[i64]| b.iter().filter(|e| a.contains(e)).count() as f64 / a.len() as f64;
+    let distance = |a: &[f32], b: &[f32]| {
+        a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt()
+    };
     let mut progress = Progress::new(Display::Auto, "states", observations.len() as u64, "states");
     for (i, obs) in observations.iter().enumerate() {
-        let mut plan = |bf16: bool| {
-            tch::manual_seed(i as i64);
-            let mut rng = ChaCha8Rng::seed_from_u64(i as u64);
+        let mut plan = |bf16: bool, seed: u64| {
+            tch::manual_seed(seed as i64);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
             planner.reset();
             let action = match bf16 {
                 true => planner.plan(&copy, obs, false, &mut rng),
@@ -108,10 +117,13 @@ pub fn compare(
                 Vec::<i64>::try_from(planner.last_elites.as_ref().expect("elites")).unwrap();
             (action, elites)
         };
-        let ((a32, e32), (a16, e16)) = (plan(false), plan(true));
-        overlap += e16.iter().filter(|e| e32.contains(e)).count() as f64 / e32.len() as f64;
-        distances
-            .push(a32.iter().zip(&a16).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt());
+        let seed = i as u64;
+        let ((a32, e32), (a16, e16)) = (plan(false, seed), plan(true, seed));
+        let (other, other_elites) = plan(false, seed + 1_000_000);
+        overlap += shared(&e32, &e16);
+        seed_overlap += shared(&e32, &other_elites);
+        distances.push(distance(&a32, &a16));
+        seed_distances.push(distance(&a32, &other));
         progress.set(i as u64 + 1);
     }
     progress.finish();
@@ -129,6 +141,8 @@ pub fn compare(
             distances.iter().sum::<f64>() / n,
             distances.iter().copied().fold(0.0, f64::max),
         ),
+        seed_elite_overlap: seed_overlap / n,
+        seed_action_distance: seed_distances.iter().sum::<f64>() / n,
         float32: evaluation(false)?,
         bfloat16: evaluation(true)?,
         episodes,
