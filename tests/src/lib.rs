@@ -28,6 +28,18 @@ pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port()
 }
 
+/// Waits up to `limit` for `done`, polling every 50 ms; whether it came true.
+pub fn eventually(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
+    let deadline = std::time::Instant::now() + limit;
+    while std::time::Instant::now() < deadline {
+        if done() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    done()
+}
+
 /// A namespace no other test of this run uses.
 pub fn unique_namespace() -> String {
     static COUNTER: AtomicU32 = AtomicU32::new(0);

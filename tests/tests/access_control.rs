@@ -7,11 +7,11 @@
 use fowm_client::{Client, Mode, SessionOptions};
 use fowm_envs::Env;
 use fowm_proto::{encode, Keys, Observation, ServerOp, StepOutcome};
-use fowm_tests::{free_port, ServerProcess};
+use fowm_tests::{eventually, free_port, ServerProcess};
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use zenoh::Wait;
 
 /// The namespace the doc's key expressions name (the default).
@@ -56,18 +56,6 @@ fn write_certificates(dir: &Path) {
     std::fs::write(dir.join("ca.crt"), ca_cert.pem()).unwrap();
     std::fs::write(dir.join("router.crt"), leaf_cert.pem()).unwrap();
     std::fs::write(dir.join("router.key"), leaf_key.serialize_pem()).unwrap();
-}
-
-/// Waits up to `limit` for `done`, polling.
-fn eventually(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
-    let deadline = Instant::now() + limit;
-    while Instant::now() < deadline {
-        if done() {
-            return true;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    done()
 }
 
 /// A session posing as servers: a queryable on every server's keys that answers forged step

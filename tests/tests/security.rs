@@ -144,8 +144,7 @@ fn rogue_tokens_neither_capture_nor_break_make_without_a_server_name() {
     let rogue = SessionOptions::connect_to(&server.endpoint).open().unwrap();
     let zid = rogue.zid().to_string();
     // Named to sort first, and silent: make with no server name passes over it.
-    let _silent =
-        rogue.liveliness().declare_token(keys.alive_of("!rogue").replace("*", &zid)).wait();
+    let _silent = rogue.liveliness().declare_token(keys.alive("!rogue", &zid)).wait();
     let client = server.client();
     for _ in 0..3 {
         let env = client.make(None, "xarm/reach").unwrap();
@@ -153,8 +152,7 @@ fn rogue_tokens_neither_capture_nor_break_make_without_a_server_name() {
     }
     // A token claiming the server's own name from another session: the name is contested, and
     // the client says so instead of sending it work.
-    let _posing =
-        rogue.liveliness().declare_token(keys.alive_of(&server.name).replace("*", &zid)).wait();
+    let _posing = rogue.liveliness().declare_token(keys.alive(&server.name, &zid)).wait();
     let fresh = server.client();
     let err = fresh.make(Some(&server.name), "xarm/reach").err().unwrap();
     assert_eq!(err.code, ErrorCode::Unavailable, "{err}");
@@ -168,7 +166,7 @@ fn a_server_that_never_answers_times_out_and_is_listed_as_silent() {
     // "mute": a token and a queryable that holds every query without answering.
     let mute = SessionOptions::connect_to(&server.endpoint).open().unwrap();
     let zid = mute.zid().to_string();
-    let _token = mute.liveliness().declare_token(keys.alive_of("mute").replace("*", &zid)).wait();
+    let _token = mute.liveliness().declare_token(keys.alive("mute", &zid)).wait();
     let held = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
     let keep = held.clone();
     let _queryable = mute

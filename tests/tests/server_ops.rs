@@ -7,22 +7,10 @@ use fowm_proto::{
     decode, encode, Array, BatchItem, Caller, ClientKey, EnvId, ErrorCode, Keys, MakeReply,
     MakeRequest, ServerOp,
 };
-use fowm_tests::{free_port, unique_namespace, workspace_binary, ServerProcess};
+use fowm_tests::{eventually, free_port, unique_namespace, workspace_binary, ServerProcess};
 use std::process::Command;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
-
-/// Waits up to `limit` for `done`, polling.
-fn eventually(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
-    let deadline = Instant::now() + limit;
-    while Instant::now() < deadline {
-        if done() {
-            return true;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    done()
-}
 
 #[test]
 fn the_instance_limit_and_the_idle_timeout_hold_over_the_wire() {

@@ -354,9 +354,7 @@ impl Client {
                             })),
                     };
                 }
-                (Err(err), None) => {
-                    return Err(local_failure(key, &err.payload().to_bytes(), self.timeout))
-                }
+                (Err(err), None) => return Err(local_failure(key, &err.payload().to_bytes())),
                 (_, replier) => {
                     ignored += 1;
                     tracing::warn!(
@@ -383,13 +381,10 @@ fn timeout(key: &str, after: Duration) -> Error {
     Error::new(ErrorCode::Timeout, format!("no reply from {key} within {after:?}"))
 }
 
-/// The error of a reply zenoh made locally (no replier): its timeout, or another failure.
-fn local_failure(key: &str, payload: &[u8], after: Duration) -> Error {
-    match payload {
-        b"Timeout" => timeout(key, after),
-        other => Error::new(
-            ErrorCode::Unavailable,
-            format!("the query to {key} failed: {}", String::from_utf8_lossy(other)),
-        ),
-    }
+/// The error of a reply zenoh made locally (no replier) other than its timeout.
+fn local_failure(key: &str, payload: &[u8]) -> Error {
+    Error::new(
+        ErrorCode::Unavailable,
+        format!("the query to {key} failed: {}", String::from_utf8_lossy(payload)),
+    )
 }
