@@ -4,11 +4,14 @@
 //! - spaces, observations and errors: the wire types of `fowm-proto`, re-exported;
 //! - [`registry`]: task ids and `make`;
 //! - [`wrappers`]: action repeat and frame stacking for any env;
-//! - [`sim`] (feature `sim`, on by default): the MuJoCo xArm tasks.
+//! - [`sim`] (feature `sim`, on by default): the MuJoCo xArm tasks;
+//! - [`real`] (feature `real`): the real xArm 7 adapter, with its controller twin (feature `twin`).
 //!
 //! Without the `sim` feature the crate has no heavy dependency, so clients can use the API alone.
 
 pub mod env;
+#[cfg(feature = "real")]
+pub mod real;
 pub mod registry;
 #[cfg(feature = "sim")]
 pub mod sim;

@@ -89,6 +89,8 @@ pub enum Command {
     Render(crate::snapshot::RenderArgs),
     /// List the fowm servers on the network, with their tasks and load
     List(ListArgs),
+    /// Serve the xArm controller twin (commands, report streams, side channel) on loopback
+    Twin(crate::twin::TwinArgs),
 }
 
 /// Where to look for servers.

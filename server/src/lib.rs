@@ -5,7 +5,8 @@
 //! - [`gate`]: fair turns between clients for renders;
 //! - [`service`]: the zenoh session, queryable, liveliness token and query routing;
 //! - [`cli`]: the command line of the `fowm-server` binary;
-//! - [`snapshot`]: `fowm-server render`, frames and expert episodes as PNG and GIF files.
+//! - [`snapshot`]: `fowm-server render`, frames and expert episodes as PNG and GIF files;
+//! - [`twin`]: `fowm-server twin`, the xArm controller twin.
 
 pub mod cli;
 pub mod gate;
@@ -13,6 +14,7 @@ pub mod host;
 pub mod limits;
 pub mod service;
 pub mod snapshot;
+pub mod twin;
 
 pub use host::Host;
 pub use service::{Server, ServerConfig};

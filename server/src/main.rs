@@ -15,6 +15,7 @@ fn main() -> ExitCode {
             ("render", fowm_server::snapshot::render(args).map_err(|e| e.to_string()))
         }
         Some(Command::List(args)) => ("list", fowm_server::cli::list(args)),
+        Some(Command::Twin(args)) => ("twin", fowm_server::twin::run(args)),
         None => return serve(&cli),
     };
     match result {

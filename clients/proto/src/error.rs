@@ -26,6 +26,9 @@ pub enum ErrorCode {
     Busy,
     /// The physics diverged (MuJoCo flagged a bad state or control): the episode ended; reset.
     SimulationUnstable,
+    /// The robot's controller reported an error, its connection failed, or a safety stop (e-stop,
+    /// watchdog) ended the episode: the arm is stopped; reset to go on.
+    RobotError,
     /// The server failed while serving a valid request.
     Internal,
     /// Client side only: no reply came within the timeout.
@@ -47,6 +50,7 @@ impl ErrorCode {
             ErrorCode::TooLarge => "too_large",
             ErrorCode::Busy => "busy",
             ErrorCode::SimulationUnstable => "simulation_unstable",
+            ErrorCode::RobotError => "robot_error",
             ErrorCode::Internal => "internal",
             ErrorCode::Timeout => "timeout",
             ErrorCode::Unavailable => "unavailable",

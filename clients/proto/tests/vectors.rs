@@ -256,6 +256,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         ErrorCode::TooLarge,
         ErrorCode::Busy,
         ErrorCode::SimulationUnstable,
+        ErrorCode::RobotError,
         ErrorCode::Internal,
     ] {
         let name: &'static str = Box::leak(format!("error_{}", code.as_str()).into_boxed_str());

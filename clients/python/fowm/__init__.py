@@ -18,6 +18,7 @@ from .errors import (
     InvalidAction,
     ServerError,
     SimulationUnstable,
+    RobotError,
     Timeout,
     TooLarge,
     TooManyEnvs,
@@ -25,7 +26,7 @@ from .errors import (
     UnknownEnv,
     UnknownTask,
 )
-from .local_server import LocalServer
+from .local_server import LocalServer, LocalTwin
 from .registration import TASKS, gym_id, register_all
 from .vector import FowmVectorEnv, make_vec
 
@@ -33,7 +34,7 @@ register_all()
 
 __all__ = [
     "BadRequest", "Busy", "Client", "DEFAULT_ENDPOINT", "DEFAULT_TIMEOUT", "EpisodeOver", "FowmEnv", "FowmError",
-    "FowmVectorEnv", "InternalError", "InvalidAction", "LocalServer", "ServerError", "SimulationUnstable", "TASKS", "Timeout", "TooLarge",
+    "FowmVectorEnv", "InternalError", "InvalidAction", "LocalServer", "LocalTwin", "RobotError", "ServerError", "SimulationUnstable", "TASKS", "Timeout", "TooLarge",
     "TooManyEnvs", "Unavailable", "UnknownEnv", "UnknownTask", "gym_id", "make", "make_vec",
 ]
 __version__ = "0.1.0"

@@ -61,6 +61,13 @@ class SimulationUnstable(ServerError):
     code = "simulation_unstable"
 
 
+class RobotError(ServerError):
+    """The robot's controller failed, its connection broke, or a safety stop ended the episode: the
+    arm is stopped; reset the env."""
+
+    code = "robot_error"
+
+
 class InternalError(ServerError):
     code = "internal"
 
@@ -89,7 +96,7 @@ _BY_CODE = {
     cls.code: cls
     for cls in (
         BadRequest, UnknownTask, UnknownEnv, InvalidAction, EpisodeOver, TooManyEnvs, TooLarge, Busy, SimulationUnstable,
-        InternalError, ServerTimeout, ServerUnavailable,
+        RobotError, InternalError, ServerTimeout, ServerUnavailable,
     )
 }
 

@@ -125,3 +125,50 @@ class LocalServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class LocalTwin:
+    """Runs `fowm-server twin` (the xArm controller twin) as a child process until `stop()`.
+
+    With `free_ports=True` (the default) every port is a free one, read back from the twin's ready
+    line into `command_port`, `report_port`, `rich_port` and `side_port`; with `free_ports=False`
+    the twin takes the controller's own ports (502, 30001, 30002) and the side channel's 30010, where
+    the `real/xarm7-*` tasks look for it by default. `args` are more `fowm-server twin` flags.
+    """
+
+    def __init__(self, scene: str = "reach", speed: float = 1.0, free_ports: bool = True,
+                 binary: Path | None = None, args: list[str] | None = None):
+        import re
+
+        binary = binary or find_server_binary()
+        ports = ["--port", "0", "--report-port", "0", "--rich-port", "0", "--side-port", "0"] if free_ports else []
+        self.proc = subprocess.Popen(
+            [str(binary), "twin", "--scene", scene, "--speed", str(speed), *ports, *(args or [])],
+            stdout=subprocess.PIPE, text=True,
+        )
+        line = self.proc.stdout.readline()
+        found = re.findall(r":(\d+)", line)
+        if " ready " not in line or len(found) != 4:
+            self.stop()
+            raise RuntimeError(f"fowm-server twin did not start: {line.strip() or 'no output'}")
+        self.command_port, self.report_port, self.rich_port, self.side_port = map(int, found)
+
+    @property
+    def controller(self) -> str:
+        """The `controller` make option that reaches this twin."""
+        return f"127.0.0.1:{self.command_port}"
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def __enter__(self) -> "LocalTwin":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -125,6 +125,17 @@ impl Robot {
         data.ctrl_mut().fill(grip.clamp(-1.0, 1.0));
     }
 
+    /// Drives the mocap (link7's flange) to `flange`, pointing down; the gripper is left as it is.
+    pub fn hold_at(&self, data: &mut MjData<Arc<MjModel>>, flange: &Vector3<f64>) {
+        data.mocap_pos_mut()[self.mocap] = (*flange).into();
+        data.mocap_quat_mut()[self.mocap] = DOWN_QUAT;
+    }
+
+    /// The body index of link7 (the flange).
+    pub fn link7(&self) -> usize {
+        self.link7
+    }
+
     /// World position of the grasp site (the end effector).
     pub fn eef(&self, data: &MjData<Arc<MjModel>>) -> Vector3<f64> {
         Vector3::from(data.site_xpos()[self.grasp_site])

@@ -1,0 +1,14 @@
+//! The real xArm 7 adapter (seed B.1, REFERENCE.md §2 and §4): the controller [`driver`], cameras,
+//! reward providers, the safety limits below the wire, the `real/xarm7-*` tasks, and the
+//! controller [`twin`] (feature `twin`) that lets all of it run without hardware.
+
+pub mod camera;
+pub mod driver;
+pub mod protocol;
+pub mod safety;
+pub mod sidecar;
+#[cfg(feature = "twin")]
+pub mod twin;
+
+pub use driver::{DriverError, XarmDriver};
+pub use safety::{SafetyLimits, Watchdog};

@@ -1,0 +1,66 @@
+//! `fowm-server twin`: the xArm controller twin (see `fowm_envs::real::twin`) on loopback, until
+//! SIGINT or SIGTERM.
+
+use fowm_envs::real::twin::{Twin, TwinConfig, TwinScene};
+use signal_hook::consts::{SIGINT, SIGTERM};
+use std::io::Write;
+
+/// Where the twin listens and what it simulates.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TwinArgs {
+    /// Address to listen on (loopback by default: the twin has no authentication, like the
+    /// controller it stands in for)
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    /// Command port (the controller's is 502; 0 picks a free port)
+    #[arg(long, default_value_t = 502)]
+    pub port: u16,
+    /// Normal report stream port
+    #[arg(long, default_value_t = 30001)]
+    pub report_port: u16,
+    /// Rich report stream port (the official SDK's default report)
+    #[arg(long, default_value_t = 30002)]
+    pub rich_port: u16,
+    /// Side channel: camera frames, ground truth, arranging objects
+    #[arg(long, default_value_t = fowm_envs::real::sidecar::DEFAULT_PORT)]
+    pub side_port: u16,
+    /// Scene: reach, reach-two-prisms, reach-ketchup, pick, pick-distractors, pick-octagon
+    #[arg(long, default_value = "reach", value_parser = TwinScene::parse)]
+    pub scene: TwinScene,
+    /// Simulated seconds per wall-clock second
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Seed of the first arrangement of the objects
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Runs the twin until a signal; prints a ready line with the ports it listens on.
+pub fn run(args: &TwinArgs) -> Result<String, String> {
+    let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])
+        .map_err(|e| format!("cannot install signal handlers: {e}"))?;
+    let twin = Twin::start(&TwinConfig {
+        host: args.host.clone(),
+        command_port: args.port,
+        report_port: args.report_port,
+        rich_port: args.rich_port,
+        side_port: args.side_port,
+        scene: args.scene,
+        speed: args.speed,
+        seed: args.seed,
+        ..TwinConfig::default()
+    })
+    .map_err(|e| e.message)?;
+    println!(
+        "fowm-server twin ready (scene {}, commands {}, reports {} normal {} rich, side channel {})",
+        args.scene.name(),
+        twin.command_address(),
+        twin.report_address(),
+        twin.rich_report_address(),
+        twin.side_address()
+    );
+    let _ = std::io::stdout().flush();
+    signals.forever().next();
+    twin.shutdown();
+    Ok("fowm-server twin stopped".into())
+}
