@@ -33,6 +33,7 @@ impl RunInfo {
             image_size: config.img_size,
             action_repeat: config.action_repeat,
             frame_stack: 1,
+            robot: Default::default(),
         }
     }
 

@@ -31,6 +31,12 @@ pub trait Env: Send {
         Err(Error::bad_request("this env has no camera to render"))
     }
 
+    /// Stops a robot's arm at once and ends the episode (reset runs it again). Envs without an
+    /// actuator answer `bad_request`.
+    fn emergency_stop(&mut self) -> Result<(), Error> {
+        Err(Error::bad_request("this env has no arm to stop"))
+    }
+
     /// Releases what the env holds (a remote instance, a robot connection). Idempotent.
     fn close(&mut self) -> Result<(), Error> {
         Ok(())

@@ -20,7 +20,7 @@ pub mod wrappers;
 pub use env::{clip_action, Env};
 pub use fowm_proto::{
     Array, ArrayData, BoxSpace, DType, DictSpace, EnvOptions, EnvSpec, Error, ErrorCode, Info,
-    InfoValue, ObsMode, Observation, ResetOutcome, Space, StepOutcome,
+    InfoValue, ObsMode, Observation, ResetOutcome, RobotOptions, Space, StepOutcome,
 };
 pub use registry::{make, make_with, task_ids};
 #[cfg(feature = "sim")]

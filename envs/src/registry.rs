@@ -55,16 +55,15 @@ fn registered() -> Vec<Registered> {
     base.into_iter().chain(presets).map(|(id, make)| Registered { id, make }).collect()
 }
 
-/// Every registered task id.
+/// Every registered task id: the simulated tasks (feature `sim`), then the real ones (`real`).
 pub fn task_ids() -> Vec<&'static str> {
+    #[allow(unused_mut)]
+    let mut ids: Vec<&'static str> = Vec::new();
     #[cfg(feature = "sim")]
-    {
-        registered().into_iter().map(|r| r.id).collect()
-    }
-    #[cfg(not(feature = "sim"))]
-    {
-        Vec::new()
-    }
+    ids.extend(registered().into_iter().map(|r| r.id));
+    #[cfg(feature = "real")]
+    ids.extend([crate::real::env::REACH, crate::real::env::PICK]);
+    ids
 }
 
 /// Makes an env of a registered task with the default options (state observations).
@@ -75,24 +74,43 @@ pub fn make(task: &str) -> Result<Box<dyn Env>, Error> {
 /// Makes an env of a registered task with `options` (observations, action repeat, frame stack).
 pub fn make_with(task: &str, options: &EnvOptions) -> Result<Box<dyn Env>, Error> {
     options.validate()?;
+    let env = make_unwrapped(task, options)?;
+    Ok(wrap(env, options))
+}
+
+/// The env of `task` before action repeat and frame stacking.
+fn make_unwrapped(task: &str, options: &EnvOptions) -> Result<Box<dyn Env>, Error> {
+    #[cfg(feature = "real")]
+    if crate::real::env::task_kind(task).is_some() {
+        return Ok(Box::new(crate::real::RealXarmEnv::new(task, options)?));
+    }
+    if !options.robot.is_empty() {
+        return Err(Error::bad_request(format!(
+            "robot options apply to the real tasks only, not to {task:?}"
+        )));
+    }
     #[cfg(feature = "sim")]
     {
-        use crate::wrappers::{ActionRepeat, FrameStack};
         let mut xarm = make_xarm_with(task, options)?;
         xarm.sim_mut().expert_hold_steps = options.action_repeat;
-        let mut env: Box<dyn Env> = Box::new(xarm);
-        if options.action_repeat > 1 {
-            env = Box::new(ActionRepeat::new(env, options.action_repeat));
-        }
-        if options.frame_stack > 1 {
-            env = Box::new(FrameStack::new(env, options.frame_stack));
-        }
-        Ok(env)
+        Ok(Box::new(xarm))
     }
     #[cfg(not(feature = "sim"))]
     {
         Err(unknown_task(task))
     }
+}
+
+/// `env` with the action repeat and frame stacking that `options` ask for.
+fn wrap(mut env: Box<dyn Env>, options: &EnvOptions) -> Box<dyn Env> {
+    use crate::wrappers::{ActionRepeat, FrameStack};
+    if options.action_repeat > 1 {
+        env = Box::new(ActionRepeat::new(env, options.action_repeat));
+    }
+    if options.frame_stack > 1 {
+        env = Box::new(FrameStack::new(env, options.frame_stack));
+    }
+    env
 }
 
 /// Makes a simulated xArm env of a registered task observing its state vector (with access to its

@@ -47,6 +47,11 @@ pub trait Wrapper: Send {
         self.inner_mut().render(size)
     }
 
+    /// [`Env::emergency_stop`].
+    fn wrapper_emergency_stop(&mut self) -> Result<(), Error> {
+        self.inner_mut().emergency_stop()
+    }
+
     /// [`Env::close`].
     fn wrapper_close(&mut self) -> Result<(), Error> {
         self.inner_mut().close()
@@ -68,6 +73,9 @@ impl<W: Wrapper> Env for W {
     }
     fn render(&mut self, size: u32) -> Result<Array, Error> {
         self.wrapper_render(size)
+    }
+    fn emergency_stop(&mut self) -> Result<(), Error> {
+        self.wrapper_emergency_stop()
     }
     fn close(&mut self) -> Result<(), Error> {
         self.wrapper_close()
@@ -342,6 +350,10 @@ mod forwarding_tests {
             self.record(format!("render {size}"));
             Ok(Array::from_u8(vec![3, 1, 1], vec![1, 2, 3]).unwrap())
         }
+        fn emergency_stop(&mut self) -> Result<(), Error> {
+            self.record("emergency_stop".to_owned());
+            Ok(())
+        }
         fn close(&mut self) -> Result<(), Error> {
             self.record("close".to_owned());
             Ok(())
@@ -353,13 +365,14 @@ mod forwarding_tests {
         log.lock().unwrap().clear();
         assert_eq!(env.expert_action().unwrap(), vec![0.25, -0.5]);
         assert_eq!(env.render(7).unwrap().as_u8(), Some(&[1, 2, 3][..]));
+        env.emergency_stop().unwrap();
         env.close().unwrap();
         std::mem::take(&mut *log.lock().unwrap())
     }
 
     #[test]
     fn wrappers_forward_what_they_do_not_change() {
-        let expected = ["expert_action", "render 7", "close"];
+        let expected = ["expert_action", "render 7", "emergency_stop", "close"];
         let (env, log) = recorder();
         assert_eq!(unchanged_calls(ActionRepeat::new(env, 2), &log), expected);
         let (env, log) = recorder();

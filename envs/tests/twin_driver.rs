@@ -4,6 +4,7 @@
 use fowm_envs::real::protocol::{robot_state, set_state, Report};
 use fowm_envs::real::twin::{Twin, TwinConfig, TwinScene};
 use fowm_envs::real::{DriverError, XarmDriver};
+use std::f32::consts::PI;
 use std::time::Duration;
 
 /// A twin on free loopback ports, running `speed` times faster than real time.
@@ -29,11 +30,11 @@ fn the_driver_moves_the_twin_and_reads_back_the_pose_it_reached() {
     let twin = twin(TwinScene::Pick, 5.0);
     let mut arm = driver(&twin);
     assert!(arm.version().unwrap().ends_with("v2.0.0"));
-    let refused = arm.move_line([450.0, 20.0, 100.0, 3.14159, 0.0, 0.0], 100.0, 1000.0);
+    let refused = arm.move_line([450.0, 20.0, 100.0, PI, 0.0, 0.0], 100.0, 1000.0);
     assert!(matches!(refused, Err(DriverError::NotReady { .. })), "{refused:?}");
     arm.arm().unwrap();
     assert_eq!(arm.state().unwrap(), robot_state::SLEEPING);
-    arm.move_line([480.0, -30.0, 80.0, 3.14159, 0.0, 0.0], 200.0, 1000.0).unwrap();
+    arm.move_line([480.0, -30.0, 80.0, PI, 0.0, 0.0], 200.0, 1000.0).unwrap();
     assert_eq!(arm.state().unwrap(), robot_state::MOVING);
     arm.wait_until_still(Duration::from_secs(10)).unwrap();
     std::thread::sleep(Duration::from_millis(300));
@@ -66,7 +67,7 @@ fn controller_errors_come_back_with_their_codes_and_clear() {
     let mut arm = driver(&twin);
     arm.arm().unwrap();
     twin.with_arm(|a| a.fault(22));
-    let err = arm.move_line([450.0, 0.0, 100.0, 3.14, 0.0, 0.0], 100.0, 100.0).unwrap_err();
+    let err = arm.move_line([450.0, 0.0, 100.0, PI, 0.0, 0.0], 100.0, 100.0).unwrap_err();
     assert!(matches!(err, DriverError::Controller { error_code: 22, .. }), "{err:?}");
     assert!(err.to_string().contains("error code 22"), "{err}");
     arm.arm().unwrap();

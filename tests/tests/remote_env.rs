@@ -238,8 +238,13 @@ fn remote_pixels_match_in_process_bit_for_bit() {
     use fowm_envs::{EnvOptions, ObsMode};
     let server = ServerProcess::start();
     let client = server.client();
-    let options =
-        EnvOptions { obs: ObsMode::All, image_size: 64, action_repeat: 2, frame_stack: 2 };
+    let options = EnvOptions {
+        obs: ObsMode::All,
+        image_size: 64,
+        action_repeat: 2,
+        frame_stack: 2,
+        ..Default::default()
+    };
     let mut remote = client.make_with(None, "xarm/push-sphere-obstacle", &options).unwrap();
     let mut local = fowm_envs::make_with("xarm/push-sphere-obstacle", &options).unwrap();
     assert_eq!(remote.spec(), local.spec());

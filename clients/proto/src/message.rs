@@ -101,11 +101,48 @@ pub struct EnvOptions {
     pub action_repeat: u32,
     /// Observations stack the last this-many frames along their first axis.
     pub frame_stack: u32,
+    /// Options of the real robot tasks (`real/…`); empty for simulated ones.
+    #[serde(skip_serializing_if = "RobotOptions::is_empty")]
+    pub robot: RobotOptions,
 }
 
 impl Default for EnvOptions {
     fn default() -> Self {
-        Self { obs: ObsMode::State, image_size: 84, action_repeat: 1, frame_stack: 1 }
+        Self {
+            obs: ObsMode::State,
+            image_size: 84,
+            action_repeat: 1,
+            frame_stack: 1,
+            robot: RobotOptions::default(),
+        }
+    }
+}
+
+/// Make-time options of a real robot env: which controller, camera and reward provider it uses.
+/// Unset fields take the deployment's defaults (a controller twin on this machine); the server
+/// accepts only controllers and cameras its robot configuration allows.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotOptions {
+    /// The controller, `host` or `host:port` (default `127.0.0.1:502`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller: Option<String>,
+    /// `twin` (the twin's external camera, the default) or a V4L2 device such as `/dev/video4`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<String>,
+    /// The reward provider: `twin` (the twin's ground truth, the default), `vision` (colour
+    /// segmentation of the camera image) or `operator` (a person's labels).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward: Option<String>,
+    /// The twin's side channel, `host:port` (default: the controller's host, port 30010).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub side_channel: Option<String>,
+}
+
+impl RobotOptions {
+    /// Whether no field is set.
+    pub fn is_empty(&self) -> bool {
+        *self == Self::default()
     }
 }
 

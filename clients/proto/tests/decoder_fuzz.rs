@@ -56,6 +56,7 @@ fn make_request() -> impl Strategy<Value = MakeRequest> {
                 image_size,
                 action_repeat,
                 frame_stack,
+                robot: Default::default(),
             },
             owner,
         })

@@ -155,6 +155,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                     image_size: 2,
                     action_repeat: 2,
                     frame_stack: 1,
+                    robot: Default::default(),
                 },
                 owner: Some("a1b2".into()),
             }),

@@ -3,12 +3,17 @@
 //! controller [`twin`] (feature `twin`) that lets all of it run without hardware.
 
 pub mod camera;
+pub mod config;
 pub mod driver;
+pub mod env;
 pub mod protocol;
+pub mod reward;
 pub mod safety;
 pub mod sidecar;
 #[cfg(feature = "twin")]
 pub mod twin;
 
+pub use config::{configure, RobotConfig};
 pub use driver::{DriverError, XarmDriver};
+pub use env::RealXarmEnv;
 pub use safety::{SafetyLimits, Watchdog};

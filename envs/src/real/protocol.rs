@@ -240,7 +240,7 @@ impl Report {
                                          // TCP jerk, min/max acceleration (mm/s², mm/s³), min/max speed (mm/s).
         out.extend(f32s_to_bytes(&[10000.0, 1.0, 50000.0, 0.1, 1000.0]));
         // Joint jerk, min/max acceleration, min/max speed (rad).
-        out.extend(f32s_to_bytes(&[20.0, 0.01, 20.0, 0.01, 3.14]));
+        out.extend(f32s_to_bytes(&[20.0, 0.01, 20.0, 0.01, std::f32::consts::PI]));
         out.extend(f32s_to_bytes(&[2.3, 2.7])); // rotation jerk, max rotation acceleration
         out.extend_from_slice(&[0; 16]); // servo error codes
         debug_assert_eq!(out.len(), REPORT_RICH_LEN);
@@ -406,7 +406,7 @@ mod tests {
             mode: 1,
             cmdnum: 3,
             joints: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7],
-            pose: [450.0, 20.0, 150.0, 3.14, 0.0, 0.0],
+            pose: [450.0, 20.0, 150.0, std::f32::consts::PI, 0.0, 0.0],
             brakes: 0xFF,
             enabled: 0xFF,
             error_code: 0,

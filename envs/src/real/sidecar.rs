@@ -176,6 +176,29 @@ impl SideChannel {
     }
 }
 
+/// The twin's external camera, as a [`Camera`](super::camera::Camera): frames of `native`² pixels.
+pub struct TwinCamera {
+    side: SideChannel,
+    native: u32,
+}
+
+impl TwinCamera {
+    pub fn new(side: SideChannel, native: u32) -> Self {
+        Self { side, native }
+    }
+}
+
+impl super::camera::Camera for TwinCamera {
+    fn frame(&mut self) -> Result<super::camera::RgbFrame, Error> {
+        let size = self.native as usize;
+        super::camera::RgbFrame::new(size, size, self.side.frame(self.native)?)
+    }
+
+    fn describe(&self) -> String {
+        format!("the twin's camera at {} ({}²)", self.side.address(), self.native)
+    }
+}
+
 fn unexpected(address: &str, reply: &SideReply) -> Error {
     match reply {
         SideReply::Error { message } => {

@@ -289,6 +289,14 @@ impl TwinArm {
         }
     }
 
+    /// Moves the task object up by `height` (a hand lifting it; tests of the vision reward).
+    pub fn lift_object_by(&mut self, height: f64) {
+        let pos = self.objects.object.pos(&self.data) + Vector3::new(0.0, 0.0, height);
+        let quat = self.objects.object.quat(&self.data);
+        self.objects.object.set_pose(&mut self.data, pos, quat);
+        physics::forward(&mut self.data);
+    }
+
     /// The external camera's view, `size`² RGB interleaved (top row first).
     pub fn frame(&self, size: usize) -> Result<Vec<u8>, Error> {
         let chw = crate::sim::render::render_rgb(&self.data, size)?;
