@@ -77,6 +77,13 @@ pub struct ServeArgs {
     /// Seconds shutdown waits for running env work; a second signal exits at once [default: 10]
     #[arg(long, value_name = "SECONDS")]
     pub shutdown_deadline: Option<f64>,
+    /// The robot deployment (TOML): allowed controllers and cameras, safety limits, start
+    /// positions, vision calibration (docs/real-robot.md) [default: a twin on this machine]
+    #[arg(long, value_name = "FILE")]
+    pub robot_config: Option<PathBuf>,
+    /// Read operator reward labels from this terminal (1/success, 0.5/grasped, 0/fail per line)
+    #[arg(long)]
+    pub operator_terminal: bool,
     /// Log lines on stderr as text or as one JSON object each (levels: FOWM_LOG, e.g. debug)
     #[arg(long, value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -91,6 +98,20 @@ pub enum Command {
     List(ListArgs),
     /// Serve the xArm controller twin (commands, report streams, side channel) on loopback
     Twin(crate::twin::TwinArgs),
+    /// Send the operator's reward label to a server's `operator`-rewarded envs
+    Label(LabelArgs),
+}
+
+/// `fowm-server label`: one operator label.
+#[derive(Debug, Clone, clap::Args)]
+pub struct LabelArgs {
+    /// 1 (or success), 0.5 (grasped), 0 (fail)
+    pub label: String,
+    /// The server to label for
+    #[arg(long)]
+    pub server: String,
+    #[command(flatten)]
+    pub network: ListArgs,
 }
 
 /// Where to look for servers.
@@ -132,6 +153,7 @@ struct FileConfig {
     reap_grace_s: Option<f64>,
     admin_key_file: Option<PathBuf>,
     shutdown_deadline_s: Option<f64>,
+    robot_config: Option<PathBuf>,
 }
 
 fn parse_mode(s: &str) -> Result<Mode, String> {
@@ -215,6 +237,15 @@ impl ServeArgs {
             .clone()
             .or_else(|| file.admin_key_file.as_ref().map(|p| base.join(p)));
         let admin_key = admin_key_file.as_deref().map(read_admin_key).transpose()?;
+        let robot_config =
+            self.robot_config.clone().or_else(|| file.robot_config.as_ref().map(|p| base.join(p)));
+        if let Some(path) = &robot_config {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| format!("cannot read the robot config {}: {e}", path.display()))?;
+            let robot = fowm_envs::real::RobotConfig::from_toml(&text)
+                .map_err(|e| format!("{}: {}", path.display(), e.message))?;
+            fowm_envs::real::configure(robot).map_err(|e| e.message)?;
+        }
         Ok(ServerConfig {
             session: SessionOptions {
                 mode,
@@ -314,6 +345,34 @@ pub fn list(args: &ListArgs) -> Result<String, String> {
         out += &format!("{server}  not answering: {e}\n");
     }
     Ok(out.trim_end().to_owned())
+}
+
+/// `fowm-server label`: sends one label with the admin key.
+pub fn label(args: &LabelArgs) -> Result<String, String> {
+    let label =
+        fowm_envs::real::reward::OperatorBoard::parse(&args.label).map_err(|e| e.message)?;
+    let network = &args.network;
+    let path = network
+        .admin_key_file
+        .as_ref()
+        .ok_or("labels need the server's admin key: pass --admin-key-file")?;
+    let connect = if network.connect.is_empty() {
+        vec![DEFAULT_LISTEN.to_owned()]
+    } else {
+        network.connect.clone()
+    };
+    let options = SessionOptions {
+        mode: Mode::Client,
+        connect,
+        zenoh_config: network.zenoh_config.clone(),
+        ..Default::default()
+    };
+    let client = fowm_client::Client::open(&options, &network.namespace)
+        .map_err(|e| e.to_string())?
+        .with_timeout(Duration::from_secs_f64(network.timeout))
+        .with_key(read_admin_key(path)?);
+    client.label(&args.server, label).map_err(|e| e.to_string())?;
+    Ok(format!("label {label} sent to {}", args.server))
 }
 
 #[cfg(test)]

@@ -699,6 +699,11 @@ fn handle(env: &mut dyn Env, op: EnvOp, body: &[u8]) -> Result<Vec<u8>, Error> {
             decode::<Empty>(body, "expert request")?;
             Ok(encode(&ExpertReply { action: Array::from_f32(env.expert_action()?) }))
         }
+        EnvOp::Estop => {
+            decode::<Empty>(body, "estop request")?;
+            env.emergency_stop()?;
+            Ok(encode(&Empty {}))
+        }
         EnvOp::Close => unreachable!("close is not a queued job"),
     }
 }
@@ -795,9 +800,15 @@ mod tests {
         let (victim, attacker) = (ClientKey::random(), ClientKey::random());
         let id = make(&host, victim);
         run(&host, &victim, id, EnvOp::Reset, encode(&ResetRequest { seed: Some(3) })).unwrap();
-        for op in
-            [EnvOp::Reset, EnvOp::Step, EnvOp::Spec, EnvOp::Render, EnvOp::Expert, EnvOp::Close]
-        {
+        for op in [
+            EnvOp::Reset,
+            EnvOp::Step,
+            EnvOp::Spec,
+            EnvOp::Render,
+            EnvOp::Expert,
+            EnvOp::Estop,
+            EnvOp::Close,
+        ] {
             let body = match op {
                 EnvOp::Step => step_body(vec![1.0; 3]),
                 _ => encode(&Empty {}),

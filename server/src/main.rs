@@ -16,6 +16,7 @@ fn main() -> ExitCode {
         }
         Some(Command::List(args)) => ("list", fowm_server::cli::list(args)),
         Some(Command::Twin(args)) => ("twin", fowm_server::twin::run(args)),
+        Some(Command::Label(args)) => ("label", fowm_server::cli::label(args)),
         None => return serve(&cli),
     };
     match result {
@@ -46,6 +47,9 @@ fn serve(cli: &Cli) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
+    if cli.serve.operator_terminal {
+        fowm_server::twin::read_operator_labels(std::io::BufReader::new(std::io::stdin()));
+    }
     let server = match Server::start(&config) {
         Ok(server) => server,
         Err(e) => {

@@ -347,6 +347,18 @@ impl Router {
                     envs: self.host.status(key, admin),
                 }))
             }
+            ServerOp::Label => {
+                let request: fowm_proto::LabelRequest = decode(body, "label request")?;
+                let key = caller.map(|c| &c.key);
+                if !matches!((key, &self.admin_key), (Some(k), Some(a)) if k.matches(a)) {
+                    return Err(Error::bad_request(
+                        "labels need the server's admin key (--admin-key-file)",
+                    ));
+                }
+                fowm_envs::real::reward::OperatorBoard::global().set(request.label)?;
+                tracing::info!(label = request.label, "operator label");
+                Ok(encode(&fowm_proto::Empty {}))
+            }
             ServerOp::Make => {
                 let request: MakeRequest = decode(body, "make request")?;
                 let caller = caller.ok_or_else(|| {

@@ -1,5 +1,5 @@
 //! `fowm-server twin`: the xArm controller twin (see `fowm_envs::real::twin`) on loopback, until
-//! SIGINT or SIGTERM.
+//! SIGINT or SIGTERM; and the operator's terminal labels of `fowm-server --operator-terminal`.
 
 use fowm_envs::real::twin::{Twin, TwinConfig, TwinScene};
 use signal_hook::consts::{SIGINT, SIGTERM};
@@ -63,4 +63,23 @@ pub fn run(args: &TwinArgs) -> Result<String, String> {
     signals.forever().next();
     twin.shutdown();
     Ok("fowm-server twin stopped".into())
+}
+
+/// Reads operator labels, one per line, on a thread of their own; a bad line is answered on stderr
+/// and reading goes on.
+pub fn read_operator_labels(input: impl std::io::BufRead + Send + 'static) {
+    use fowm_envs::real::reward::OperatorBoard;
+    std::thread::spawn(move || {
+        for line in input.lines().map_while(Result::ok) {
+            if line.trim().is_empty() {
+                continue;
+            }
+            match OperatorBoard::parse(&line)
+                .and_then(|l| OperatorBoard::global().set(l).map(|()| l))
+            {
+                Ok(label) => eprintln!("operator label {label}"),
+                Err(e) => eprintln!("{}", e.message),
+            }
+        }
+    });
 }

@@ -4,7 +4,7 @@
 //! {ns}/alive/{server}/{zid}               liveliness token of a running server (zid: its session)
 //! {ns}/client/{client}                    liveliness token of a client (its envs live as long)
 //! {ns}/srv/{server}/{server_op}           info, status, make, batch
-//! {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, close
+//! {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, estop, close
 //! ```
 //! A server answers everything under `{ns}/srv/{server}/**` with one complete queryable, so that a
 //! request for an env id it does not host still gets an `unknown_env` error reply instead of
@@ -24,6 +24,8 @@ pub enum ServerOp {
     Status,
     Make,
     Batch,
+    /// The operator's reward label (admin key only).
+    Label,
 }
 
 /// Operations on one env instance.
@@ -34,6 +36,8 @@ pub enum EnvOp {
     Spec,
     Render,
     Expert,
+    /// Stops a robot's arm and ends its episode.
+    Estop,
     Close,
 }
 
@@ -44,6 +48,7 @@ impl ServerOp {
             ServerOp::Status => "status",
             ServerOp::Make => "make",
             ServerOp::Batch => "batch",
+            ServerOp::Label => "label",
         }
     }
 }
@@ -56,6 +61,7 @@ impl EnvOp {
             EnvOp::Spec => "spec",
             EnvOp::Render => "render",
             EnvOp::Expert => "expert",
+            EnvOp::Estop => "estop",
             EnvOp::Close => "close",
         }
     }
@@ -155,6 +161,7 @@ impl Keys {
             ["status"] => Ok(Route::Server(ServerOp::Status)),
             ["make"] => Ok(Route::Server(ServerOp::Make)),
             ["batch"] => Ok(Route::Server(ServerOp::Batch)),
+            ["label"] => Ok(Route::Server(ServerOp::Label)),
             ["env", id, op] => {
                 let id: EnvId = id.parse()?;
                 let op = match *op {
@@ -163,6 +170,7 @@ impl Keys {
                     "spec" => EnvOp::Spec,
                     "render" => EnvOp::Render,
                     "expert" => EnvOp::Expert,
+                    "estop" => EnvOp::Estop,
                     "close" => EnvOp::Close,
                     other => {
                         return Err(Error::bad_request(format!("unknown env operation {other:?}")))

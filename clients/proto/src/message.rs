@@ -208,6 +208,13 @@ pub struct ServerInfo {
     pub tasks: Vec<String>,
 }
 
+/// `label`: the operator's reward label for the server's `operator`-rewarded envs (0, 0.5, 1).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelRequest {
+    pub label: f64,
+}
+
 /// `reset`: start a new episode, optionally reseeding the env's random generator.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -43,7 +43,7 @@ class FowmEnv(gym.Env):
         self.action_space = space_from_wire(self.spec_wire["action_space"])
         self.max_episode_steps = int(self.spec_wire["max_episode_steps"])
         self.metadata = {**self.metadata, "render_fps": 1.0 / float(self.spec_wire["step_seconds"])}
-        self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ("reset", "step", "render", "close")}
+        self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ("reset", "step", "render", "estop", "close")}
         self._pending_seed = check_seed(seed)
 
     @property
@@ -76,6 +76,11 @@ class FowmEnv(gym.Env):
         reply = self._client.request(self._keys["render"], {"size": self.render_size})
         return np.moveaxis(array_from_wire(reply["rgb"]), 0, -1)
 
+    def emergency_stop(self) -> None:
+        """Stops a robot's arm at once and ends the episode (`reset` runs it again); envs without an
+        arm raise `BadRequest`."""
+        self._client.request(self._keys["estop"], {})
+
     def close(self) -> None:
         if not getattr(self, "_closed", True):
             self._closed = True
@@ -92,6 +97,15 @@ class FowmEnv(gym.Env):
                 self._client.send(self._keys["close"], {})
             except Exception:
                 pass
+
+
+# The make options of the real robot tasks (`options.robot` on the wire).
+ROBOT_OPTIONS = {"controller", "camera", "reward", "side_channel"}
+
+
+def native_image_size(task: str) -> int:
+    """The image side a task observes by default: 224 for the real robot, 84 in simulation."""
+    return 224 if task.startswith("real/") else 84
 
 
 def make_request(task: str, options: dict | None, client: Client) -> dict:
@@ -127,6 +141,7 @@ def prepare(
     *,
     obs: str = "state",
     image_size: int = 84,
+    robot: dict | None = None,
     action_repeat: int = 1,
     frame_stack: int = 1,
     connect: str | None = None,
@@ -139,6 +154,11 @@ def prepare(
     if obs not in OBS_MODES:
         raise ValueError(f"obs must be 'state', 'rgb' or 'all', got {obs!r}")
     options = {"obs": obs, "image_size": int(image_size), "action_repeat": int(action_repeat), "frame_stack": int(frame_stack)}
+    if robot:
+        unknown = set(robot) - ROBOT_OPTIONS
+        if unknown:
+            raise ValueError(f"unknown robot options {sorted(unknown)}; robot options are {sorted(ROBOT_OPTIONS)}")
+        options["robot"] = {k: str(v) for k, v in robot.items() if v is not None}
     if connect is None:
         from .embedded import default_server
 
@@ -159,7 +179,9 @@ def make(
 
     Keyword arguments: `obs` is "state" (default; the task's state vector), "rgb" (a
     3×image_size×image_size uint8 image) or "all" (a Dict of both: rgb and the 4-float robot state);
-    `image_size` (84); `action_repeat` (1) applies each action that many times; `frame_stack` (1)
+    `image_size` (84; 224 for the `real/` tasks, the paper's real-robot images); `robot` (the
+    `real/` tasks: a dict of `controller`, `camera`, `reward`, `side_channel`, see
+    docs/real-robot.md); `action_repeat` (1) applies each action that many times; `frame_stack` (1)
     stacks the last frames along the first axis. `seed` seeds the first reset that is called
     without one. `connect` is the server's (or a router's) endpoint; `None` uses the server this
     process starts for itself (on a private Unix socket, in a namespace of its own; see
@@ -168,5 +190,6 @@ def make(
     every request; `zenoh_config` is a zenoh config file (e.g. with credentials). `render_mode`
     "rgb_array" makes `render()` return frames of `render_size`.
     """
+    kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
     return FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size)

@@ -76,7 +76,7 @@ class Keys:
     {ns}/alive/{server}/{zid}               liveliness token of a running server (zid: its session)
     {ns}/client/{client}                    liveliness token of a client (its envs live as long)
     {ns}/srv/{server}/{server_op}           info, status, make, batch
-    {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, close
+    {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, estop, close
     ```
     """
 

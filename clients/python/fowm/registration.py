@@ -12,6 +12,7 @@ TASKS = (
     "xarm/push-cube", "xarm/push-cube-bright", "xarm/push-cube-obstacle",
     "xarm/push-sphere", "xarm/push-sphere-bright", "xarm/push-sphere-obstacle",
     "xarm/push-cylinder", "xarm/push-cylinder-bright", "xarm/push-cylinder-obstacle",
+    "real/xarm7-reach", "real/xarm7-pick",
 )
 
 

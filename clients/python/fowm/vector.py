@@ -12,7 +12,9 @@ from gymnasium.vector.utils import batch_space
 
 from . import errors
 from .client import Client
-from .env import DEFAULT_RENDER_SIZE, RENDER_MODES, check_render_mode, check_seed, make_request, observation, prepare
+from .env import (
+    DEFAULT_RENDER_SIZE, RENDER_MODES, check_render_mode, check_seed, make_request, native_image_size, observation, prepare,
+)
 from .protocol import array_from_wire, array_to_wire, check_env_id, space_from_wire
 
 
@@ -154,6 +156,7 @@ def make_vec(
 ) -> FowmVectorEnv:
     """A gymnasium VectorEnv of `num_envs` instances of `task` on one server; the keyword arguments
     are those of `fowm.make`. `reset(seed=s)` seeds sub-env i with s + i."""
+    kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
     return FowmVectorEnv(client, task, num_envs, server=server, options=options, seed=seed, render_mode=render_mode,
                          render_size=render_size)

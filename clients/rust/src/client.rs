@@ -225,6 +225,19 @@ impl Client {
         self.request(server, &key, &fowm_proto::Empty {}, "status reply")
     }
 
+    /// Sets the operator's reward label (0, 0.5 or 1) on `server`; needs the server's admin key
+    /// ([`Client::with_key`]).
+    pub fn label(&self, server: &str, label: f64) -> Result<(), Error> {
+        let key = self.keys.server_op(server, ServerOp::Label);
+        self.request::<_, fowm_proto::Empty>(
+            server,
+            &key,
+            &fowm_proto::LabelRequest { label },
+            "label reply",
+        )
+        .map(drop)
+    }
+
     /// Every server alive in the namespace that answers `info`, with its status (or why there
     /// is none); a server that does not answer is left out, with the reason in the second list.
     pub fn list(&self) -> Result<(Vec<ServerListing>, Vec<SilentServer>), Error> {

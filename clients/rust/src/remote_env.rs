@@ -43,7 +43,7 @@ pub struct RemoteEnv {
     server: String,
     env_id: EnvId,
     spec: EnvSpec,
-    keys: [String; 6],
+    keys: [String; 7],
     closed: bool,
 }
 
@@ -57,6 +57,7 @@ impl RemoteEnv {
             key(EnvOp::Close),
             key(EnvOp::Expert),
             key(EnvOp::Render),
+            key(EnvOp::Estop),
         ];
         Self { client, server, env_id, spec, keys, closed: false }
     }
@@ -131,6 +132,18 @@ impl Env for RemoteEnv {
             "render reply",
         )?;
         Ok(reply.rgb)
+    }
+
+    fn emergency_stop(&mut self) -> Result<(), Error> {
+        self.ensure_open()?;
+        self.client
+            .request::<_, fowm_proto::Empty>(
+                &self.server,
+                &self.keys[6],
+                &fowm_proto::Empty {},
+                "estop reply",
+            )
+            .map(|_| ())
     }
 
     fn close(&mut self) -> Result<(), Error> {
