@@ -162,7 +162,7 @@ mod tests {
         );
         let presets: Vec<_> =
             crate::sim::tasks::push::PushVariant::presets().into_iter().map(|(id, _)| id).collect();
-        assert_eq!(ids[5..], presets[..]);
+        assert_eq!(ids[5..5 + presets.len()], presets[..]);
         let mut unique = ids.clone();
         unique.sort();
         unique.dedup();

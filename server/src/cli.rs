@@ -100,6 +100,8 @@ pub enum Command {
     Twin(crate::twin::TwinArgs),
     /// Send the operator's reward label to a server's `operator`-rewarded envs
     Label(LabelArgs),
+    /// Look through a robot camera with the vision reward's eyes (frame, masks, decision)
+    Calibrate(crate::calibrate::CalibrateArgs),
 }
 
 /// `fowm-server label`: one operator label.

@@ -17,6 +17,9 @@ fn main() -> ExitCode {
         Some(Command::List(args)) => ("list", fowm_server::cli::list(args)),
         Some(Command::Twin(args)) => ("twin", fowm_server::twin::run(args)),
         Some(Command::Label(args)) => ("label", fowm_server::cli::label(args)),
+        Some(Command::Calibrate(args)) => {
+            ("calibrate", fowm_server::calibrate::calibrate(args).map_err(|e| format!("{e:#}")))
+        }
         None => return serve(&cli),
     };
     match result {

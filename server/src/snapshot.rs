@@ -82,7 +82,7 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<String> {
 }
 
 /// 3×H×W channel planes to row-major RGB triples.
-fn interleave(chw: &[u8], size: usize) -> Vec<u8> {
+pub fn interleave(chw: &[u8], size: usize) -> Vec<u8> {
     let plane = size * size;
     (0..plane).flat_map(|i| [chw[i], chw[plane + i], chw[2 * plane + i]]).collect()
 }
@@ -98,7 +98,7 @@ fn write_atomically(
     Ok(())
 }
 
-fn write_png(path: &Path, rgb: &[u8], size: usize) -> anyhow::Result<()> {
+pub fn write_png(path: &Path, rgb: &[u8], size: usize) -> anyhow::Result<()> {
     use mujoco_rs::renderer::png;
     write_atomically(path, |file| {
         let mut encoder = png::Encoder::new(file, size as u32, size as u32);

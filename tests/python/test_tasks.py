@@ -10,6 +10,8 @@ from gymnasium.utils.env_checker import check_env
 import fowm
 
 TASKS = list(fowm.TASKS)
+# The simulated tasks; the real ones need a controller (tests/python/test_real_robot.py).
+SIM_TASKS = [task for task in TASKS if task.startswith("xarm/")]
 STATE_DIMS = {"xarm/reach": 14, "xarm/lift": 28, "xarm/pick": 28}
 
 
@@ -23,7 +25,7 @@ def test_the_server_lists_exactly_these_tasks(server):
     client.close()
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", SIM_TASKS)
 @pytest.mark.parametrize("obs", ["state", "rgb", "all"])
 def test_check_env(server, task, obs):
     with make(server, task, obs=obs, image_size=32, render_mode="rgb_array", render_size=48) as env:

@@ -143,3 +143,28 @@ fn a_bad_robot_config_stops_the_server_with_the_reason() {
     assert_eq!(err.code, ErrorCode::BadRequest);
     assert!(err.message.contains("not one this server allows (192.168.1.207)"), "{err}");
 }
+
+#[test]
+fn calibrate_shows_what_the_vision_reward_sees() {
+    let (_twin, _command, side) = twin_process("reach");
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(workspace_binary("fowm-server"))
+        .args(["calibrate", "--task", "reach", "--side-channel", &format!("127.0.0.1:{side}")])
+        .args(["--out", dir.path().to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("object (Red):") && stdout.contains("target (Blue):"), "{stdout}");
+    assert!(stdout.contains("vision reward 0"), "the prism starts away from the target: {stdout}");
+    for file in ["frame.png", "mask.png"] {
+        let png = std::fs::read(dir.path().join(file)).unwrap();
+        assert!(png.starts_with(b"\x89PNG") && png.len() > 100, "{file}");
+    }
+    let bad = Command::new(workspace_binary("fowm-server"))
+        .args(["calibrate", "--camera", "/dev/sda", "--out", dir.path().to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("/dev/sda"));
+}

@@ -95,7 +95,8 @@ pub struct RealXarmEnv {
     rng: rand_chacha::ChaCha8Rng,
     steps: u32,
     in_episode: bool,
-    _lease: Lease,
+    /// The arm's lease, released by `close` (or drop).
+    lease: Option<Lease>,
 }
 
 impl RealXarmEnv {
@@ -203,7 +204,7 @@ impl RealXarmEnv {
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(rand::rng().random()),
             steps: 0,
             in_episode: false,
-            _lease: lease,
+            lease: Some(lease),
         })
     }
 
@@ -510,6 +511,7 @@ impl Env for RealXarmEnv {
         self.in_episode = false;
         self.watchdog.disarm();
         let _ = self.driver.set_state(set_state::STOP);
+        self.lease = None;
         Ok(())
     }
 }

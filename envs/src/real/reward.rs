@@ -158,19 +158,27 @@ pub struct Blob {
 }
 
 impl VisionCalibration {
+    /// Which pixels of a 3×size×size image are of `colour`.
+    pub fn mask(&self, image: &[u8], size: usize, colour: Colour) -> Vec<bool> {
+        let plane = size * size;
+        let c = colour.channel();
+        (0..plane)
+            .map(|i| {
+                let v = image[c * plane + i] as f64;
+                let mut others = (0..3).filter(|&k| k != c).map(|k| image[k * plane + i] as f64);
+                v >= self.min_value as f64 && others.all(|o| v >= self.dominance * o)
+            })
+            .collect()
+    }
+
     /// The blob of `colour` in a 3×size×size image, if it is large enough.
     pub fn blob(&self, image: &[u8], size: usize, colour: Colour) -> Option<Blob> {
         let plane = size * size;
         let (mut count, mut sx, mut sy) = (0usize, 0usize, 0usize);
-        let c = colour.channel();
-        for i in 0..plane {
-            let v = image[c * plane + i] as f64;
-            let others = (0..3).filter(|&k| k != c).map(|k| image[k * plane + i] as f64);
-            if v >= self.min_value as f64 && others.into_iter().all(|o| v >= self.dominance * o) {
-                count += 1;
-                sx += i % size;
-                sy += i / size;
-            }
+        for (i, _) in self.mask(image, size, colour).iter().enumerate().filter(|(_, &on)| on) {
+            count += 1;
+            sx += i % size;
+            sy += i / size;
         }
         let area = count as f64 / plane as f64;
         (count > 0 && area >= self.min_area).then(|| Blob {
@@ -346,8 +354,10 @@ mod tests {
             };
             vision.reward(&input).unwrap().reward
         };
-        assert_eq!(reward(&[(Colour::Blue, 40, 60, 10), (Colour::Red, 41, 45, 8)]), 1.0);
-        assert_eq!(reward(&[(Colour::Blue, 40, 60, 10), (Colour::Red, 70, 45, 8)]), 0.0);
+        // Red centred 8 rows above blue's centre: above it; 30 columns off, or 20 rows up: not.
+        assert_eq!(reward(&[(Colour::Blue, 40, 60, 10), (Colour::Red, 41, 53, 8)]), 1.0);
+        assert_eq!(reward(&[(Colour::Blue, 40, 60, 10), (Colour::Red, 70, 53, 8)]), 0.0);
+        assert_eq!(reward(&[(Colour::Blue, 40, 60, 10), (Colour::Red, 41, 41, 8)]), 0.0);
         assert_eq!(reward(&[(Colour::Blue, 40, 60, 10)]), 0.0);
     }
 
