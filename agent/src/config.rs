@@ -148,6 +148,7 @@ pub fn preset(task: &str) -> Option<&'static str> {
         "xarm/lift" | "xarm/pick" => Some(include_str!("../configs/lift.toml")),
         "xarm/peg_in_box" => Some(include_str!("../configs/peg_in_box.toml")),
         t if t.starts_with("xarm/push") => Some(include_str!("../configs/push.toml")),
+        "real/xarm7-reach" | "real/xarm7-pick" => Some(include_str!("../configs/real.toml")),
         _ => None,
     }
 }

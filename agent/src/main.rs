@@ -183,6 +183,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         resume: args.resume,
         progress: Display::Auto,
         keep_episodes: args.keep_episodes.clone(),
+        robot: args.env.robot_options(),
     };
     let summary = fowm_agent::train(&options)?;
     let first = summary.evaluations.first();
@@ -213,7 +214,7 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let device = args.device.device()?;
     let (info, config, learner) = fowm_agent::load_agent(&args.checkpoint, device)?;
     let task = args.task.unwrap_or(info.task.clone());
-    let maker = EnvMaker::connect(&args.env.source())?;
+    let maker = EnvMaker::connect(&args.env.source())?.with_robot(args.env.robot_options());
     let mut env = maker.make(&task, &info.env_options(&config))?;
     let mut actor = fowm_agent::Actor::new(learner.method, &config);
     let e = fowm_agent::evaluate(env.as_mut(), &learner, &mut actor, args.episodes, Display::Auto)?;
@@ -241,7 +242,7 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
 }
 
 fn run_compare(args: CompareArgs) -> anyhow::Result<()> {
-    let maker = EnvMaker::connect(&args.env.source())?;
+    let maker = EnvMaker::connect(&args.env.source())?.with_robot(args.env.robot_options());
     let r = fowm_agent::compare_precision(
         &args.checkpoint,
         args.states,

@@ -40,18 +40,20 @@ pub struct TrainOptions {
     /// Also write every finished online episode into a new dataset here (the paper's
     /// `tdmpc-scratch` data: TD-MPC trained from scratch, its episodes as it received them).
     pub keep_episodes: Option<PathBuf>,
+    /// Options of the `real/` tasks' envs (controller, camera, reward provider).
+    pub robot: fowm_envs::RobotOptions,
 }
 
 /// Trains as `options` say; returns the evaluations.
 pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     crate::runtime::keep_freed_memory();
-    let (info, config) = prepare_run(options)?;
+    let maker = EnvMaker::connect(&options.source)?.with_robot(options.robot.clone());
+    let (info, config) = prepare_run(options, &maker)?;
     let dataset = match (&info.dataset, info.method.uses_offline_data()) {
         (Some(path), true) => Some(Dataset::open(path)?),
         (None, true) => anyhow::bail!("--method {} needs --dataset", info.method),
         (_, false) => None,
     };
-    let maker = EnvMaker::connect(&options.source)?;
     let mut env = maker.make(&info.task, &info.env_options(&config))?;
     let first = env.reset(Some(info.seed))?.obs;
     let observed = Episode::field_specs(&first);
@@ -275,7 +277,7 @@ fn seed_torch(run_seed: u64, stream: Stream, index: usize) {
 
 /// The run's description and config: a new run's (written to its folder), or with `resume` the
 /// run's own, which must be of the same method and task.
-fn prepare_run(options: &TrainOptions) -> anyhow::Result<(RunInfo, Config)> {
+fn prepare_run(options: &TrainOptions, maker: &EnvMaker) -> anyhow::Result<(RunInfo, Config)> {
     let out = &options.out;
     let (info, config) = if options.resume {
         read_run(out).context("cannot resume")?
@@ -285,7 +287,7 @@ fn prepare_run(options: &TrainOptions) -> anyhow::Result<(RunInfo, Config)> {
             "{} already holds a run: pass --resume to continue it, or choose another --out",
             out.display()
         );
-        (new_run_info(options)?, options.config.clone())
+        (new_run_info(options, maker)?, options.config.clone())
     };
     anyhow::ensure!(
         info.method == options.method && info.task == options.task,
@@ -299,7 +301,7 @@ fn prepare_run(options: &TrainOptions) -> anyhow::Result<(RunInfo, Config)> {
 }
 
 /// A new run's description: observations from the dataset (or `options.obs` without one).
-fn new_run_info(options: &TrainOptions) -> anyhow::Result<RunInfo> {
+fn new_run_info(options: &TrainOptions, maker: &EnvMaker) -> anyhow::Result<RunInfo> {
     let config = &options.config;
     let manifest = match (&options.dataset, options.method.uses_offline_data()) {
         (Some(path), true) => Some(Manifest::read(path)?),
@@ -314,12 +316,16 @@ fn new_run_info(options: &TrainOptions) -> anyhow::Result<RunInfo> {
         None => {
             let options_here =
                 EnvOptions { obs: options.obs, image_size: config.img_size, ..Default::default() };
-            let mut env = fowm_envs::make_with(&options.task, &options_here)?;
+            // Where the run's envs run (a robot's env on its server, not here), closed before
+            // the run makes its own (a robot has one env at a time).
+            let mut env = maker.make(&options.task, &options_here)?;
             let obs = env.reset(Some(0))?.obs;
             let Space::Box(space) = &env.spec().action_space else {
                 anyhow::bail!("the action space is not a Box")
             };
-            (options.obs, Episode::field_specs(&obs), space.element_count() as i64)
+            let action_dim = space.element_count() as i64;
+            env.close()?;
+            (options.obs, Episode::field_specs(&obs), action_dim)
         }
     };
     Ok(RunInfo {

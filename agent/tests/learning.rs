@@ -53,6 +53,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         resume: false,
         progress: Display::Hidden,
         keep_episodes: None,
+        robot: Default::default(),
     };
     let summary = train(&options).unwrap();
     let phases: Vec<(usize, Phase)> =

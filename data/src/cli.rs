@@ -83,7 +83,7 @@ pub fn run_collect(args: CollectArgs, agents: Option<&dyn AgentPolicies>) -> any
             image_size: args.image_size,
             action_repeat: args.action_repeat,
             frame_stack: 1,
-            robot: Default::default(),
+            robot: args.env.robot_options(),
         },
         policy: args.policy,
         seed: args.seed,

@@ -2,7 +2,7 @@
 //! and holds the server connection they share.
 
 use anyhow::Context;
-use fowm_envs::{Env, EnvOptions};
+use fowm_envs::{Env, EnvOptions, RobotOptions};
 use std::path::PathBuf;
 
 /// Where the envs run.
@@ -30,9 +30,40 @@ pub struct EnvArgs {
     /// A native zenoh config file (JSON5) for the connection, e.g. with credentials (with --connect)
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// A robot option of the `real/` tasks (repeatable): controller=HOST:PORT, camera=DEVICE|twin,
+    /// reward=twin|vision|operator, side_channel=HOST:PORT
+    #[arg(long = "robot", value_name = "KEY=VALUE", value_parser = parse_robot_option)]
+    pub robot: Vec<(String, String)>,
+}
+
+fn parse_robot_option(text: &str) -> Result<(String, String), String> {
+    let (key, value) = text.split_once('=').ok_or_else(|| format!("{text:?} is not KEY=VALUE"))?;
+    match key {
+        "controller" | "camera" | "reward" | "side_channel" => {
+            Ok((key.to_owned(), value.to_owned()))
+        }
+        other => {
+            Err(format!("unknown robot option {other:?}: controller, camera, reward, side_channel"))
+        }
+    }
 }
 
 impl EnvArgs {
+    /// The robot options the `--robot` flags give.
+    pub fn robot_options(&self) -> RobotOptions {
+        let mut robot = RobotOptions::default();
+        for (key, value) in &self.robot {
+            let field = match key.as_str() {
+                "controller" => &mut robot.controller,
+                "camera" => &mut robot.camera,
+                "reward" => &mut robot.reward,
+                _ => &mut robot.side_channel,
+            };
+            *field = Some(value.clone());
+        }
+        robot
+    }
+
     pub fn source(&self) -> EnvSource {
         match &self.connect {
             Some(endpoint) => EnvSource::Remote {
@@ -49,6 +80,8 @@ impl EnvArgs {
 pub struct EnvMaker {
     source: EnvSource,
     client: Option<fowm_client::Client>,
+    /// Options for the `real/` tasks' envs whose make options name none.
+    robot: RobotOptions,
 }
 
 impl EnvMaker {
@@ -67,11 +100,22 @@ impl EnvMaker {
             }
             EnvSource::InProcess => None,
         };
-        Ok(Self { source: source.clone(), client })
+        Ok(Self { source: source.clone(), client, robot: RobotOptions::default() })
+    }
+
+    /// Makes the `real/` tasks' envs with `robot` (where the make options name none).
+    pub fn with_robot(mut self, robot: RobotOptions) -> Self {
+        self.robot = robot;
+        self
     }
 
     /// Makes one env of `task`.
     pub fn make(&self, task: &str, options: &EnvOptions) -> anyhow::Result<Box<dyn Env>> {
+        let mut options = options.clone();
+        if task.starts_with("real/") && options.robot.is_empty() {
+            options.robot = self.robot.clone();
+        }
+        let options = &options;
         match (&self.source, &self.client) {
             (EnvSource::Remote { endpoint, .. }, Some(client)) => Ok(Box::new(
                 client

@@ -63,7 +63,9 @@ expert_tests! {
 
 #[test]
 fn every_registered_task_has_an_expert_test() {
-    let mut registered = task_ids();
+    // The real tasks' expert runs on the twin (tests/twin_tasks.rs).
+    let mut registered: Vec<_> =
+        task_ids().into_iter().filter(|t| !t.starts_with("real/")).collect();
     registered.sort();
     let mut tested = TESTED.to_vec();
     tested.sort();

@@ -3,7 +3,7 @@
 
 use fowm_envs::real::protocol::{robot_state, set_state, Report};
 use fowm_envs::real::twin::{Twin, TwinConfig, TwinScene};
-use fowm_envs::real::{DriverError, XarmDriver};
+use fowm_envs::real::{DriverError, ReportStream, XarmDriver};
 use std::f32::consts::PI;
 use std::time::Duration;
 
@@ -99,4 +99,27 @@ fn both_report_streams_carry_the_state_and_pose() {
         assert_eq!(report.state, robot_state::STOPPING);
         assert!((report.pose[2] - 150.0).abs() < 5.0, "{report:?}");
     }
+}
+
+#[test]
+fn the_report_stream_follows_a_move_and_ends_with_the_controller() {
+    let twin = twin(TwinScene::Reach, 5.0);
+    let reports =
+        ReportStream::connect(&twin.report_address().to_string(), Duration::from_secs(2)).unwrap();
+    let mut arm = driver(&twin);
+    arm.arm().unwrap();
+    arm.move_line([500.0, 60.0, 120.0, PI, 0.0, 0.0], 200.0, 1000.0).unwrap();
+    arm.wait_until_still(Duration::from_secs(10)).unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    let report = reports.latest().expect("a report arrived");
+    assert_eq!(report.state, robot_state::SLEEPING);
+    assert!(
+        (report.pose[0] - 500.0).abs() < 5.0 && (report.pose[1] - 60.0).abs() < 5.0,
+        "{report:?}"
+    );
+    assert_eq!(report.enabled, 0xFF);
+    assert!(reports.is_open());
+    twin.shutdown();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(!reports.is_open(), "the stream ends when the controller goes away");
 }

@@ -249,3 +249,34 @@ fn vision_and_operator_rewards_follow_the_rendered_scene() {
     env.reset(Some(0)).unwrap();
     assert_eq!(env.step(&[0.0, 0.0]).unwrap().reward, 0.0);
 }
+
+#[test]
+fn every_twin_scene_shows_its_object_to_the_camera() {
+    use fowm_envs::real::reward::Colour;
+    let calibration = VisionCalibration::default();
+    for scene in TwinScene::ALL {
+        let twin = twin_on(scene, 1.0, 0, 0);
+        let mut side = fowm_envs::real::sidecar::SideChannel::new(twin.side_address().to_string());
+        side.arrange(5).unwrap();
+        let truth = side.truth().unwrap();
+        assert_eq!(truth.scene, scene.name());
+        let rgb = side.frame(224).unwrap();
+        let chw: Vec<u8> = (0..3).flat_map(|c| rgb.iter().skip(c).step_by(3).copied()).collect();
+        let colour = if scene == TwinScene::PickOctagon { Colour::Green } else { Colour::Red };
+        let object = calibration.blob(&chw, 224, colour);
+        assert!(object.is_some(), "{}: no {colour:?} object in view", scene.name());
+        let target = calibration.blob(&chw, 224, Colour::Blue);
+        assert_eq!(target.is_some(), scene.holds_object(), "{}: the blue target", scene.name());
+        if scene == TwinScene::ReachTwoPrisms {
+            let plain = twin_on(TwinScene::Reach, 1.0, 0, 0);
+            let mut side =
+                fowm_envs::real::sidecar::SideChannel::new(plain.side_address().to_string());
+            side.arrange(5).unwrap();
+            let rgb = side.frame(224).unwrap();
+            let chw: Vec<u8> =
+                (0..3).flat_map(|c| rgb.iter().skip(c).step_by(3).copied()).collect();
+            let one = calibration.blob(&chw, 224, Colour::Red).unwrap();
+            assert!(object.unwrap().area > 1.5 * one.area, "a second red prism in view");
+        }
+    }
+}

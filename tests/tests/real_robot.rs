@@ -168,3 +168,63 @@ fn calibrate_shows_what_the_vision_reward_sees() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("/dev/sda"));
 }
+
+#[test]
+fn the_agent_collects_on_the_twin_and_finetunes_on_it() {
+    let (_twin, command, side) = twin_process("reach");
+    let server = ServerProcess::start();
+    let dir = tempfile::tempdir().unwrap();
+    let robot = [
+        "--robot".to_owned(),
+        format!("controller=127.0.0.1:{command}"),
+        "--robot".to_owned(),
+        format!("side_channel=127.0.0.1:{side}"),
+    ];
+    let remote = ["--connect", server.endpoint.as_str(), "--namespace", server.namespace.as_str()];
+    let small = ["--set", "img_size=64"];
+    let agent = |args: &[&str]| {
+        let out = Command::new(workspace_binary("fowm-agent")).args(args).output().unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        (out.status.success(), text)
+    };
+    let robot: Vec<&str> = robot.iter().map(String::as_str).collect();
+    let data = dir.path().join("data");
+    let collect = [
+        &[
+            "collect",
+            "--task",
+            "real/xarm7-reach",
+            "--obs",
+            "all",
+            "--policy",
+            "scripted:noise=0.3",
+        ][..],
+        &["--episodes", "3", "--out", data.to_str().unwrap()],
+        &remote,
+        &robot,
+        &["--image-size", "64", "--action-repeat", "1"],
+    ]
+    .concat();
+    let (ok, text) = agent(&collect);
+    assert!(ok, "{text}");
+    let run = dir.path().join("run");
+    let train = [
+        &["train", "--task", "real/xarm7-reach", "--dataset", data.to_str().unwrap()][..],
+        &["--out", run.to_str().unwrap()],
+        &remote,
+        &robot,
+        &small,
+        &["--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16"],
+        &["--set", "num_elites=4", "--set", "iterations=1", "--set", "eval_episodes=1"],
+        &["--set", "offline_steps=10", "--set", "eval_freq=10", "--set", "train_steps=10"],
+    ]
+    .concat();
+    let (ok, text) = agent(&train);
+    assert!(ok, "{text}");
+    assert!(text.contains("before training") && text.contains("after"), "{text}");
+    assert!(run.join("checkpoint.safetensors").exists());
+}

@@ -1,11 +1,12 @@
 //! `XarmDriver`: a client of the xArm controller's command port (REFERENCE.md §4): connect, version,
 //! motion enable, mode and state, error and warning codes, linear and servo moves, the TCP pose and
-//! joints, and the gripper through the RS-485 pass-through. Every failure is a [`DriverError`]
+//! joints, and the gripper through the RS-485 pass-through; [`ReportStream`] follows the report
+//! stream. Every failure is a [`DriverError`]
 //! naming the register and, for controller errors, the controller's own codes.
 
 use super::protocol::{
     f32s_from_bytes, f32s_to_bytes, gripper, register, robot_state, state_bits, Frame, Reply,
-    PROTOCOL_ID,
+    Report, PROTOCOL_ID,
 };
 use fowm_proto::{Error, ErrorCode};
 use std::io::BufReader;
@@ -402,6 +403,57 @@ impl XarmDriver {
                 register: register::TGPIO_COM,
                 reason: format!("a gripper position reply of {} bytes", other.len()),
             }),
+        }
+    }
+}
+
+/// The controller's report stream (TCP 30001 normal, 30002 rich): a thread reads every frame and
+/// keeps the latest, so the state, pose and codes are at hand without a command round trip.
+pub struct ReportStream {
+    latest: std::sync::Arc<std::sync::Mutex<Option<Report>>>,
+    stream: TcpStream,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl ReportStream {
+    /// Connects to the report stream at `address` (`host:port`).
+    pub fn connect(address: &str, timeout: Duration) -> Result<Self, DriverError> {
+        let failed =
+            |reason: String| DriverError::Connection { address: address.to_owned(), reason };
+        let socket = address
+            .to_socket_addrs()
+            .map_err(|e| failed(e.to_string()))?
+            .next()
+            .ok_or_else(|| failed("the address resolves to nothing".into()))?;
+        let stream =
+            TcpStream::connect_timeout(&socket, timeout).map_err(|e| failed(e.to_string()))?;
+        let mut reader = stream.try_clone().map_err(|e| failed(e.to_string()))?;
+        let latest = std::sync::Arc::new(std::sync::Mutex::new(None));
+        let sink = latest.clone();
+        let thread = std::thread::spawn(move || {
+            while let Ok(Some(report)) = Report::read(&mut reader) {
+                *sink.lock().unwrap_or_else(|p| p.into_inner()) = Some(report);
+            }
+        });
+        Ok(Self { latest, stream, thread: Some(thread) })
+    }
+
+    /// The latest report frame, once one has arrived.
+    pub fn latest(&self) -> Option<Report> {
+        self.latest.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Whether the stream still delivers (the reading thread has not ended).
+    pub fn is_open(&self) -> bool {
+        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+    }
+}
+
+impl Drop for ReportStream {
+    fn drop(&mut self) {
+        let _ = self.stream.shutdown(std::net::Shutdown::Both);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
         }
     }
 }

@@ -14,6 +14,6 @@ pub mod sidecar;
 pub mod twin;
 
 pub use config::{configure, RobotConfig};
-pub use driver::{DriverError, XarmDriver};
+pub use driver::{DriverError, ReportStream, XarmDriver};
 pub use env::RealXarmEnv;
 pub use safety::{SafetyLimits, Watchdog};
