@@ -34,7 +34,7 @@ fn the_driver_moves_the_twin_and_reads_back_the_pose_it_reached() {
     assert!(matches!(refused, Err(DriverError::NotReady { .. })), "{refused:?}");
     arm.arm().unwrap();
     assert_eq!(arm.state().unwrap(), robot_state::SLEEPING);
-    arm.move_line([480.0, -30.0, 80.0, PI, 0.0, 0.0], 200.0, 1000.0).unwrap();
+    arm.move_line([480.0, -30.0, 80.0, PI, 0.0, 0.0], 50.0, 1000.0).unwrap();
     assert_eq!(arm.state().unwrap(), robot_state::MOVING);
     arm.wait_until_still(Duration::from_secs(10)).unwrap();
     std::thread::sleep(Duration::from_millis(300));

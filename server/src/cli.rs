@@ -300,29 +300,36 @@ pub fn default_name() -> String {
     format!("{host}-{}", std::process::id())
 }
 
+impl ListArgs {
+    /// A client session as these flags say (with the admin key when one is given).
+    fn client(&self) -> Result<fowm_client::Client, String> {
+        let connect = if self.connect.is_empty() {
+            vec![DEFAULT_LISTEN.to_owned()]
+        } else {
+            self.connect.clone()
+        };
+        let options = SessionOptions {
+            mode: Mode::Client,
+            connect,
+            zenoh_config: self.zenoh_config.clone(),
+            ..Default::default()
+        };
+        let client = fowm_client::Client::open(&options, &self.namespace)
+            .map_err(|e| e.to_string())?
+            .with_timeout(Duration::from_secs_f64(self.timeout));
+        Ok(match &self.admin_key_file {
+            Some(path) => client.with_key(read_admin_key(path)?),
+            None => client,
+        })
+    }
+}
+
 /// `fowm-server list`: one line per server, its tasks and its load.
 pub fn list(args: &ListArgs) -> Result<String, String> {
     if !(args.timeout.is_finite() && args.timeout > 0.0) {
         return Err(format!("--timeout {} must be a positive number of seconds", args.timeout));
     }
-    let connect = if args.connect.is_empty() {
-        vec![DEFAULT_LISTEN.to_owned()]
-    } else {
-        args.connect.clone()
-    };
-    let options = SessionOptions {
-        mode: Mode::Client,
-        connect,
-        zenoh_config: args.zenoh_config.clone(),
-        ..Default::default()
-    };
-    let client = fowm_client::Client::open(&options, &args.namespace)
-        .map_err(|e| e.to_string())?
-        .with_timeout(Duration::from_secs_f64(args.timeout));
-    let client = match &args.admin_key_file {
-        Some(path) => client.with_key(read_admin_key(path)?),
-        None => client,
-    };
+    let client = args.client()?;
     let (servers, silent) = client.list().map_err(|e| e.to_string())?;
     if servers.is_empty() && silent.is_empty() {
         return Ok(format!("no fowm servers in namespace {:?}", args.namespace));
@@ -353,26 +360,10 @@ pub fn list(args: &ListArgs) -> Result<String, String> {
 pub fn label(args: &LabelArgs) -> Result<String, String> {
     let label =
         fowm_envs::real::reward::OperatorBoard::parse(&args.label).map_err(|e| e.message)?;
-    let network = &args.network;
-    let path = network
-        .admin_key_file
-        .as_ref()
-        .ok_or("labels need the server's admin key: pass --admin-key-file")?;
-    let connect = if network.connect.is_empty() {
-        vec![DEFAULT_LISTEN.to_owned()]
-    } else {
-        network.connect.clone()
-    };
-    let options = SessionOptions {
-        mode: Mode::Client,
-        connect,
-        zenoh_config: network.zenoh_config.clone(),
-        ..Default::default()
-    };
-    let client = fowm_client::Client::open(&options, &network.namespace)
-        .map_err(|e| e.to_string())?
-        .with_timeout(Duration::from_secs_f64(network.timeout))
-        .with_key(read_admin_key(path)?);
+    if args.network.admin_key_file.is_none() {
+        return Err("labels need the server's admin key: pass --admin-key-file".into());
+    }
+    let client = args.network.client()?;
     client.label(&args.server, label).map_err(|e| e.to_string())?;
     Ok(format!("label {label} sent to {}", args.server))
 }

@@ -66,13 +66,7 @@ impl XarmDriver {
         let address =
             if address.contains(':') { address.to_owned() } else { format!("{address}:502") };
         let failed = |reason: String| DriverError::Connection { address: address.clone(), reason };
-        let socket = address
-            .to_socket_addrs()
-            .map_err(|e| failed(e.to_string()))?
-            .next()
-            .ok_or_else(|| failed("the address resolves to nothing".into()))?;
-        let stream =
-            TcpStream::connect_timeout(&socket, timeout).map_err(|e| failed(e.to_string()))?;
+        let stream = open_tcp(&address, timeout)?;
         stream.set_nodelay(true).map_err(|e| failed(e.to_string()))?;
         stream.set_read_timeout(Some(timeout)).map_err(|e| failed(e.to_string()))?;
         stream.set_write_timeout(Some(timeout)).map_err(|e| failed(e.to_string()))?;
@@ -407,6 +401,17 @@ impl XarmDriver {
     }
 }
 
+/// A TCP connection to `address` (`host:port`) within `timeout`.
+fn open_tcp(address: &str, timeout: Duration) -> Result<TcpStream, DriverError> {
+    let failed = |reason: String| DriverError::Connection { address: address.to_owned(), reason };
+    let socket = address
+        .to_socket_addrs()
+        .map_err(|e| failed(e.to_string()))?
+        .next()
+        .ok_or_else(|| failed("the address resolves to nothing".into()))?;
+    TcpStream::connect_timeout(&socket, timeout).map_err(|e| failed(e.to_string()))
+}
+
 /// The controller's report stream (TCP 30001 normal, 30002 rich): a thread reads every frame and
 /// keeps the latest, so the state, pose and codes are at hand without a command round trip.
 pub struct ReportStream {
@@ -420,13 +425,7 @@ impl ReportStream {
     pub fn connect(address: &str, timeout: Duration) -> Result<Self, DriverError> {
         let failed =
             |reason: String| DriverError::Connection { address: address.to_owned(), reason };
-        let socket = address
-            .to_socket_addrs()
-            .map_err(|e| failed(e.to_string()))?
-            .next()
-            .ok_or_else(|| failed("the address resolves to nothing".into()))?;
-        let stream =
-            TcpStream::connect_timeout(&socket, timeout).map_err(|e| failed(e.to_string()))?;
+        let stream = open_tcp(address, timeout)?;
         let mut reader = stream.try_clone().map_err(|e| failed(e.to_string()))?;
         let latest = std::sync::Arc::new(std::sync::Mutex::new(None));
         let sink = latest.clone();
