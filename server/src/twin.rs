@@ -83,3 +83,21 @@ pub fn read_operator_labels(input: impl std::io::BufRead + Send + 'static) {
         }
     });
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fowm_envs::real::reward::OperatorBoard;
+
+    #[test]
+    fn terminal_labels_set_the_operator_board_and_bad_lines_are_skipped() {
+        let board = OperatorBoard::global();
+        board.set(0.0).unwrap();
+        read_operator_labels(std::io::Cursor::new("maybe\n\n0.5\nsuccess\n"));
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+        while board.get() != 1.0 && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        assert_eq!(board.get(), 1.0, "the last good line wins");
+    }
+}
