@@ -123,3 +123,56 @@ fn the_report_stream_follows_a_move_and_ends_with_the_controller() {
     std::thread::sleep(Duration::from_millis(300));
     assert!(!reports.is_open(), "the stream ends when the controller goes away");
 }
+
+#[test]
+fn garbage_frames_close_only_their_connection_and_the_twin_serves_on() {
+    use std::io::{Read, Write};
+    let twin = twin(TwinScene::Reach, 1.0);
+    let mut healthy = driver(&twin);
+    for garbage in
+        [&[0u8, 1, 0, 2, 0, 0][..], &[0, 1, 0, 2, 0xFF, 0xFF, 1], b"GET / HTTP/1.1\r\n\r\n"]
+    {
+        let mut stream = std::net::TcpStream::connect(twin.command_address()).unwrap();
+        stream.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        stream.write_all(garbage).unwrap();
+        let mut rest = Vec::new();
+        // The twin closes the connection (end of stream, or a reset), rather than waiting on it.
+        let closed = match stream.read_to_end(&mut rest) {
+            Ok(_) => true,
+            Err(e) => e.kind() == std::io::ErrorKind::ConnectionReset,
+        };
+        assert!(closed && rest.is_empty(), "{garbage:?}: closed {closed}, reply {rest:?}");
+    }
+    // An unknown register is answered with the invalid bit, not dropped.
+    let err = healthy.call(200, &[]).unwrap_err();
+    assert!(matches!(err, DriverError::Controller { invalid: true, .. }), "{err:?}");
+    assert!(healthy.version().unwrap().contains("v2.0.0"));
+}
+
+#[test]
+fn a_controller_speaking_garbage_is_a_protocol_error_not_a_hang() {
+    use std::io::{Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = listener.local_addr().unwrap().to_string();
+    std::thread::spawn(move || {
+        for (i, stream) in listener.incoming().enumerate() {
+            let mut stream = stream.unwrap();
+            let mut request = [0u8; 7];
+            let _ = stream.read(&mut request);
+            let reply: &[u8] = match i {
+                0 => &[0, 1, 0, 2, 0, 2, 99, 0], // the wrong register
+                1 => &[0, 1, 0, 2, 0xFF, 0xFF],  // an impossible length
+                _ => &[0, 1, 0, 2, 0, 2, 41, 0], // a pose reply without its 24 bytes
+            };
+            let _ = stream.write_all(reply);
+        }
+    });
+    let mut arm = XarmDriver::connect(&address, Duration::from_millis(500)).unwrap();
+    assert!(matches!(arm.version(), Err(DriverError::Protocol { .. })));
+    let mut arm = XarmDriver::connect(&address, Duration::from_millis(500)).unwrap();
+    assert!(matches!(arm.version(), Err(DriverError::Protocol { .. })));
+    let mut arm = XarmDriver::connect(&address, Duration::from_millis(500)).unwrap();
+    let err = arm.tcp_pose().unwrap_err();
+    assert!(matches!(err, DriverError::Protocol { .. }), "{err:?}");
+    assert!(err.to_string().contains("6 floats"), "{err}");
+}

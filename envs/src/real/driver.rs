@@ -79,6 +79,12 @@ impl XarmDriver {
         &self.address
     }
 
+    /// Replaces a broken connection with a new one to the same controller.
+    pub fn reconnect(&mut self) -> Result<(), DriverError> {
+        *self = Self::connect(&self.address, self.timeout)?;
+        Ok(())
+    }
+
     /// Sends one command and returns its reply's parameters; a reply with the error, warning or
     /// invalid bit set becomes [`DriverError::Controller`] with the controller's codes.
     pub fn call(&mut self, register: u8, params: &[u8]) -> Result<Vec<u8>, DriverError> {

@@ -269,7 +269,7 @@ impl RealXarmEnv {
     fn reset_routine(&mut self, start: [f64; 2]) -> Result<(), Error> {
         if self.driver.version().is_err() {
             // The connection broke (a controller restart, a cable): make a new one.
-            self.driver = XarmDriver::connect(self.driver.address(), COMMAND_TIMEOUT)?;
+            self.driver.reconnect()?;
         }
         self.driver.arm()?;
         self.driver.gripper_enable(true)?;

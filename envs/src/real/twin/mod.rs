@@ -59,11 +59,18 @@ impl Default for TwinConfig {
     }
 }
 
+/// The open connections of every port, to close them when the twin stops.
+#[derive(Default)]
+struct Connections {
+    next: u64,
+    open: std::collections::HashMap<u64, TcpStream>,
+}
+
 /// A running twin; dropping it stops it.
 pub struct Twin {
     arm: Arc<Mutex<TwinArm>>,
     stop: Arc<AtomicBool>,
-    streams: Arc<Mutex<Vec<TcpStream>>>,
+    streams: Arc<Mutex<Connections>>,
     threads: Vec<JoinHandle<()>>,
     addresses: [SocketAddr; 4],
 }
@@ -103,7 +110,7 @@ impl Twin {
             listener.set_nonblocking(true).map_err(|e| Error::internal(e.to_string()))?;
         }
         let stop = Arc::new(AtomicBool::new(false));
-        let streams = Arc::new(Mutex::new(Vec::new()));
+        let streams = Arc::new(Mutex::new(Connections::default()));
         let mut threads = Vec::new();
         {
             let (arm, stop, speed) = (arm.clone(), stop.clone(), config.speed);
@@ -154,7 +161,7 @@ impl Twin {
 
     fn stop_all(&mut self) {
         self.stop.store(true, Ordering::SeqCst);
-        for stream in self.streams.lock().unwrap_or_else(|p| p.into_inner()).drain(..) {
+        for (_, stream) in self.streams.lock().unwrap_or_else(|p| p.into_inner()).open.drain() {
             let _ = stream.shutdown(Shutdown::Both);
         }
         for thread in self.threads.drain(..) {
@@ -182,11 +189,12 @@ fn run_physics(arm: &Mutex<TwinArm>, stop: &AtomicBool, speed: f64) {
 }
 
 /// Accepts connections until stopped, each served on its own thread, at most
-/// [`MAX_CONNECTIONS`] at once (more are closed at once).
+/// [`MAX_CONNECTIONS`] at once (more are closed at once); a connection is closed when its
+/// serving ends (a client gone, a malformed frame) or the twin stops.
 fn accept(
     listener: TcpListener,
     stop: &Arc<AtomicBool>,
-    streams: &Arc<Mutex<Vec<TcpStream>>>,
+    streams: &Arc<Mutex<Connections>>,
     serve: impl Fn(TcpStream) + Send + Sync + Clone + 'static,
 ) {
     let open = Arc::new(AtomicUsize::new(0));
@@ -200,15 +208,22 @@ fn accept(
                     continue;
                 }
                 let _ = stream.set_nodelay(true);
-                if let Ok(clone) = stream.try_clone() {
+                let Ok(clone) = stream.try_clone() else { continue };
+                let id = {
                     let mut all = streams.lock().unwrap_or_else(|p| p.into_inner());
-                    all.retain(|s| s.peer_addr().is_ok());
-                    all.push(clone);
-                }
+                    all.next += 1;
+                    let id = all.next;
+                    all.open.insert(id, clone);
+                    id
+                };
                 open.fetch_add(1, Ordering::SeqCst);
-                let (serve, open) = (serve.clone(), open.clone());
+                let (serve, open, streams) = (serve.clone(), open.clone(), streams.clone());
                 std::thread::spawn(move || {
                     serve(stream);
+                    let closed = streams.lock().unwrap_or_else(|p| p.into_inner()).open.remove(&id);
+                    if let Some(stream) = closed {
+                        let _ = stream.shutdown(Shutdown::Both);
+                    }
                     open.fetch_sub(1, Ordering::SeqCst);
                 });
             }
