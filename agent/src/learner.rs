@@ -89,6 +89,11 @@ update_metrics! {
 }
 
 impl UpdateMetrics {
+    /// Each figure with its name.
+    pub fn named(&self) -> Vec<(&'static str, f64)> {
+        Self::NAMES.iter().copied().zip(self.values()).collect()
+    }
+
     /// Adds `other`'s figures to these.
     pub fn add(&mut self, other: &Self) {
         self.values_mut().zip(other.values()).for_each(|(sum, value)| *sum += value);

@@ -35,6 +35,7 @@ mod precision;
 pub mod replay;
 mod run;
 mod runtime;
+pub mod service;
 mod train;
 
 pub use actor::Actor;

@@ -42,6 +42,41 @@ enum Command {
     Bench(BenchArgs),
     /// The bfloat16 A/B: a trained agent planning in float32 against its bfloat16 planner copy.
     ComparePrecision(CompareArgs),
+    /// Serve a trained agent over zenoh: act, observe (and learn with --learn), status, save.
+    Serve(ServeArgs),
+}
+
+#[derive(Debug, Args)]
+struct ServeArgs {
+    /// The task the agent was trained on (checked against its run)
+    #[arg(long)]
+    task: String,
+    /// RUN/checkpoint.safetensors to serve; `save` writes there
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Offline data to balance online batches with [default: the run's dataset]
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Learn from observed transitions (in the background; act never waits for an update)
+    #[arg(long)]
+    learn: bool,
+    /// The agent's name in the namespace
+    #[arg(long, default_value = "agent")]
+    name: String,
+    /// Key namespace
+    #[arg(long, default_value = fowm_proto::DEFAULT_NAMESPACE)]
+    namespace: String,
+    /// Endpoint to listen on (repeatable) [default: tcp/127.0.0.1:7448]
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
+    /// Endpoint to connect to (a router, repeatable)
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// A native zenoh config file (JSON5), e.g. with credentials
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
+    device: DeviceChoice,
 }
 
 #[derive(Debug, Args)]
@@ -164,8 +199,56 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Eval(args) => run_eval(args)?,
         Command::Bench(args) => run_bench(args)?,
         Command::ComparePrecision(args) => run_compare(args)?,
+        Command::Serve(args) => run_serve(args)?,
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Serves until SIGINT or SIGTERM, then saves a checkpoint.
+fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])?;
+    let listen = if args.listen.is_empty() && args.connect.is_empty() && args.zenoh_config.is_none()
+    {
+        vec!["tcp/127.0.0.1:7448".to_owned()]
+    } else {
+        args.listen.clone()
+    };
+    let options = fowm_agent::service::ServeOptions {
+        name: args.name.clone(),
+        namespace: args.namespace.clone(),
+        session: fowm_client::SessionOptions {
+            listen: listen.clone(),
+            connect: args.connect.clone(),
+            zenoh_config: args.zenoh_config.clone(),
+            ..Default::default()
+        },
+        checkpoint: args.checkpoint.clone(),
+        dataset: args.dataset.clone(),
+        learn: args.learn,
+        device: args.device.device()?,
+    };
+    let service = fowm_agent::service::AgentService::start(&options)?;
+    anyhow::ensure!(
+        service.task() == args.task,
+        "{} holds an agent for {}, not {}",
+        args.checkpoint.display(),
+        service.task(),
+        args.task
+    );
+    println!(
+        "fowm-agent serve {} ready (namespace {}, listen {}{})",
+        service.name(),
+        args.namespace,
+        listen.join(" "),
+        if args.learn { ", learning" } else { "" }
+    );
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    signals.forever().next();
+    let saved = service.shutdown()?;
+    println!("saved {}", saved.display());
+    Ok(())
 }
 
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {

@@ -133,6 +133,34 @@ impl Keys {
         key.strip_prefix(&self.namespace)?.strip_prefix("/client/").filter(|s| is_plain_chunk(s))
     }
 
+    /// An agent service's operation.
+    pub fn agent_op(&self, agent: &str, op: crate::AgentOp) -> String {
+        format!("{}/agent/{agent}/{}", self.namespace, op.as_str())
+    }
+
+    /// Everything an agent service answers.
+    pub fn agent_all(&self, agent: &str) -> String {
+        format!("{}/agent/{agent}/*", self.namespace)
+    }
+
+    /// The liveliness token an agent service declares; `zid` is its zenoh session id.
+    pub fn agent_alive(&self, agent: &str, zid: &str) -> String {
+        format!("{}/agent-alive/{agent}/{zid}", self.namespace)
+    }
+
+    /// The agent operation a key of `agent` names.
+    pub fn agent_route(&self, agent: &str, key: &str) -> Result<crate::AgentOp, Error> {
+        let prefix = format!("{}/agent/{agent}/", self.namespace);
+        let op = key.strip_prefix(&prefix).ok_or_else(|| {
+            Error::bad_request(format!("{key:?} is not a key of agent {agent:?}"))
+        })?;
+        crate::AgentOp::parse(op).ok_or_else(|| {
+            Error::bad_request(format!(
+                "unknown agent operation {op:?}: act, observe, status, save"
+            ))
+        })
+    }
+
     /// Everything a server answers.
     pub fn server_prefix_all(&self, server: &str) -> String {
         format!("{}/srv/{server}/**", self.namespace)

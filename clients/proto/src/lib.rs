@@ -4,6 +4,7 @@
 //! ([`array`]), spaces ([`space`]), error codes ([`error`]) and the MessagePack codec ([`codec`]).
 //! docs/protocol.md is the human-readable spec of the same contract.
 
+pub mod agent;
 pub mod array;
 pub mod codec;
 pub mod error;
@@ -12,6 +13,9 @@ pub mod keys;
 pub mod message;
 pub mod space;
 
+pub use agent::{
+    ActReply, ActRequest, AgentOp, AgentStatus, ObserveReply, ObserveRequest, SaveReply,
+};
 pub use array::{Array, ArrayData, ArrayError, DType};
 pub use codec::{decode, encode, encode_batch_reply};
 pub use error::{Error, ErrorCode};

@@ -247,6 +247,75 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             ]),
         ),
     ];
+    let state = || Observation::single("state", Array::from_f32(vec![0.5, -1.0]));
+    vectors.extend([
+        (
+            "make_request_robot",
+            "ns/srv/S/make",
+            encode(&MakeRequest {
+                task: "real/xarm7-reach".into(),
+                options: EnvOptions {
+                    obs: ObsMode::All,
+                    image_size: 224,
+                    robot: RobotOptions {
+                        controller: Some("192.168.1.207:502".into()),
+                        camera: Some("/dev/video4".into()),
+                        reward: Some("vision".into()),
+                        side_channel: None,
+                    },
+                    ..EnvOptions::default()
+                },
+                owner: None,
+            }),
+        ),
+        ("estop_request", "ns/srv/S/env/{id}/estop", encode(&Empty {})),
+        ("label_request", "ns/srv/S/label", encode(&LabelRequest { label: 0.5 })),
+        (
+            "act_request",
+            "ns/agent/A/act",
+            encode(&ActRequest { obs: state(), t0: true, eval: false }),
+        ),
+        (
+            "act_reply",
+            "ns/agent/A/act",
+            encode(&ActReply { action: Array::from_f32(vec![0.25, -0.75]), updates: 1200 }),
+        ),
+        (
+            "observe_request",
+            "ns/agent/A/observe",
+            encode(&ObserveRequest {
+                obs: state(),
+                action: Array::from_f32(vec![0.25, -0.75]),
+                reward: -0.5,
+                next_obs: state(),
+                terminated: false,
+                truncated: true,
+                success: false,
+            }),
+        ),
+        ("observe_reply", "ns/agent/A/observe", encode(&ObserveReply { steps: 50, episodes: 1 })),
+        (
+            "agent_status",
+            "ns/agent/A/status",
+            encode(&AgentStatus {
+                agent: "A".into(),
+                task: "xarm/reach".into(),
+                method: "fowm".into(),
+                steps: 50,
+                episodes: 1,
+                updates: 1250,
+                learning: true,
+                pending_updates: 12,
+                success_rate: Some(0.0),
+                losses: BTreeMap::from([("value_loss".to_owned(), 0.125)]),
+            }),
+        ),
+        (
+            "save_reply",
+            "ns/agent/A/save",
+            encode(&SaveReply { path: "run/checkpoint.safetensors".into(), updates: 1250 }),
+        ),
+    ]);
     for code in [
         ErrorCode::BadRequest,
         ErrorCode::UnknownTask,

@@ -7,6 +7,7 @@
     env = gymnasium.make("fowm/XarmPushSphereBright-v0", obs="rgb")
 """
 
+from .agent import AgentClient
 from .client import DEFAULT_ENDPOINT, DEFAULT_TIMEOUT, Client
 from .env import FowmEnv, make
 from .errors import (
@@ -33,7 +34,7 @@ from .vector import FowmVectorEnv, make_vec
 register_all()
 
 __all__ = [
-    "BadRequest", "Busy", "Client", "DEFAULT_ENDPOINT", "DEFAULT_TIMEOUT", "EpisodeOver", "FowmEnv", "FowmError",
+    "AgentClient", "BadRequest", "Busy", "Client", "DEFAULT_ENDPOINT", "DEFAULT_TIMEOUT", "EpisodeOver", "FowmEnv", "FowmError",
     "FowmVectorEnv", "InternalError", "InvalidAction", "LocalServer", "LocalTwin", "RobotError", "ServerError", "SimulationUnstable", "TASKS", "Timeout", "TooLarge",
     "TooManyEnvs", "Unavailable", "UnknownEnv", "UnknownTask", "gym_id", "make", "make_vec",
 ]

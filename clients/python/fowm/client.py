@@ -76,7 +76,7 @@ class Client:
         self.timeout = float(timeout)
         self._secret = _Secret(key if key is not None else secrets.token_hex(16))
         # The zenoh session id each server name resolved to.
-        self._server_zids: dict[str, str] = {}
+        self._server_zids: dict[tuple[str, str], str] = {}
         self._zids_lock = threading.Lock()
         try:
             config = zenoh.Config.from_file(str(zenoh_config)) if zenoh_config else zenoh.Config()
@@ -102,8 +102,9 @@ class Client:
 
     # --- finding servers -------------------------------------------------------------------------
 
-    def _server_tokens(self, key_expr: str, timeout: float) -> list[tuple[str, str]]:
-        """The (name, session id) of every server liveliness token matching `key_expr`, sorted."""
+    def _server_tokens(self, key_expr: str, timeout: float, root: str = "alive") -> list[tuple[str, str]]:
+        """The (name, session id) of every liveliness token under `root` ("alive": servers,
+        "agent-alive": agent services) matching `key_expr`, sorted."""
         try:
             replies = self.session.liveliness().get(key_expr, timeout=timeout)
         except Exception as e:
@@ -111,7 +112,7 @@ class Client:
         tokens = set()
         for reply in replies:
             if reply.ok is not None:
-                parsed = self.keys.server_of_alive_key(str(reply.ok.key_expr))
+                parsed = self.keys.server_of_alive_key(str(reply.ok.key_expr), root)
                 if parsed:
                     tokens.add(parsed)
         return sorted(tokens)
@@ -120,26 +121,29 @@ class Client:
         """Names of the servers alive in the namespace (their liveliness tokens), sorted."""
         return sorted({name for name, _ in self._server_tokens(self.keys.alive_any(), self.timeout)})
 
-    def resolve(self, server: str, timeout: float | None = None) -> str:
+    def resolve(self, server: str, timeout: float | None = None, root: str = "alive") -> str:
         """The zenoh session id that `server`'s liveliness token names, looked up now (and cached):
-        `Unavailable` if there is none, or if several sessions claim the name."""
+        `Unavailable` if there is none, or if several sessions claim the name. `root` "agent-alive"
+        resolves an agent service instead of a server."""
         timeout = self.timeout if timeout is None else float(timeout)
-        zids = sorted({zid for name, zid in self._server_tokens(self.keys.alive_of(server), timeout) if name == server})
+        pattern = f"{self.keys.namespace}/{root}/{server}/*"
+        zids = sorted({zid for name, zid in self._server_tokens(pattern, timeout, root) if name == server})
         if not zids:
-            raise errors.Unavailable(f"no fowm server named {server!r} in namespace {self.keys.namespace!r}")
+            what = "fowm server" if root == "alive" else "fowm agent"
+            raise errors.Unavailable(f"no {what} named {server!r} in namespace {self.keys.namespace!r}")
         if len(zids) > 1:
             raise errors.Unavailable(
                 f"{len(zids)} sessions claim the server name {server!r} ({', '.join(zids)}): another process is posing "
                 "as the server; configure access control (docs/server.md)"
             )
         with self._zids_lock:
-            self._server_zids[server] = zids[0]
+            self._server_zids[(root, server)] = zids[0]
         return zids[0]
 
-    def _session_of(self, server: str, timeout: float) -> str:
+    def _session_of(self, server: str, timeout: float, root: str = "alive") -> str:
         with self._zids_lock:
-            zid = self._server_zids.get(server)
-        return zid if zid is not None else self.resolve(server, timeout)
+            zid = self._server_zids.get((root, server))
+        return zid if zid is not None else self.resolve(server, timeout, root)
 
     def any_server(self) -> str:
         """The first server by name that answers `info` within min(1 s, timeout): tokens that do not
@@ -209,11 +213,14 @@ class Client:
             )
         return payload
 
-    def _server_of(self, key: str) -> str:
-        server = self.keys.server_of_key(key)
-        if server is None:
-            raise ValueError(f"{key!r} is not a key under a server's prefix {self.keys.namespace}/srv/SERVER/")
-        return server
+    def _service_of(self, key: str) -> tuple[str, str]:
+        service = self.keys.service_of_key(key)
+        if service is None:
+            raise ValueError(
+                f"{key!r} is not a key under a server's prefix {self.keys.namespace}/srv/SERVER/ "
+                f"or an agent's {self.keys.namespace}/agent/AGENT/"
+            )
+        return service
 
     def request(self, key: str, body: dict, *, timeout: float | None = None) -> Any:
         """Sends one request to `key` (under `{ns}/srv/{server}/`) and returns the decoded reply;
@@ -222,9 +229,9 @@ class Client:
         Only the server's own session may answer: replies from other sessions are ignored (and
         logged); if the server's token names a new session (it restarted), that one is accepted."""
         timeout = self.timeout if timeout is None else float(timeout)
-        server = self._server_of(key)
+        root, server = self._service_of(key)
         payload = self._payload(key, body)
-        expected = self._session_of(server, timeout)
+        expected = self._session_of(server, timeout, root)
         started = time.monotonic()
         try:
             replies = self.session.get(
@@ -259,7 +266,7 @@ class Client:
                 # A server of that name may have restarted: its token then names the new session.
                 re_resolved = True
                 try:
-                    expected = self.resolve(server, timeout)
+                    expected = self.resolve(server, timeout, root)
                 except errors.FowmError:
                     pass
             if zid == expected:

@@ -101,13 +101,31 @@ class Keys:
         """The liveliness token a client declares; its envs live as long as it does."""
         return f"{self.namespace}/client/{client_id}"
 
-    def server_of_alive_key(self, key: str) -> tuple[str, str] | None:
-        """The (server name, session id) of a server liveliness token key of this namespace."""
-        prefix = f"{self.namespace}/alive/"
+    def server_of_alive_key(self, key: str, root: str = "alive") -> tuple[str, str] | None:
+        """The (name, session id) of a liveliness token key of this namespace: a server's
+        (`root` "alive") or an agent service's ("agent-alive")."""
+        prefix = f"{self.namespace}/{root}/"
         if not key.startswith(prefix):
             return None
         server, _, zid = key[len(prefix):].partition("/")
         return (server, zid) if _is_plain(server) and _is_plain(zid) else None
+
+    def agent_op(self, agent: str, op: str) -> str:
+        """An agent service's operation (`fowm-agent serve`)."""
+        return f"{self.namespace}/agent/{check_chunk(agent, 'agent name')}/{op}"
+
+    def service_of_key(self, key: str) -> tuple[str, str] | None:
+        """(token root, name) of the server (`alive`) or agent service (`agent-alive`) that
+        answers `key`, if it lies under either's prefix."""
+        server = self.server_of_key(key)
+        if server is not None:
+            return "alive", server
+        prefix = f"{self.namespace}/agent/"
+        if key.startswith(prefix):
+            agent, sep, rest = key[len(prefix):].partition("/")
+            if sep and rest and _is_plain(agent):
+                return "agent-alive", agent
+        return None
 
     def server_of_key(self, key: str) -> str | None:
         """The server whose prefix `key` lies under (`{ns}/srv/{server}/...`), if any."""

@@ -1,0 +1,511 @@
+//! `fowm-agent serve`: the agent as a zenoh service. A program that owns the robot loop asks for
+//! actions (`act`), reports transitions (`observe`), reads progress (`status`) and asks for a
+//! checkpoint (`save`), in fowm-proto messages on `{ns}/agent/{name}/{op}`.
+//!
+//! Acting and learning run side by side: the service thread acts with its own copy of the model;
+//! with `learn`, a learner thread turns each finished episode into as many updates (balanced with
+//! the offline data, as in training) and copies the new weights into the acting model after each
+//! update. `act` waits at most for that copy, never for an update.
+
+use crate::actor::Actor;
+use crate::checkpoint::{self, Counters};
+use crate::config::Config;
+use crate::learner::{Learner, UpdateMetrics};
+use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
+use crate::run::RunInfo;
+use anyhow::Context;
+use fowm_data::{Dataset, Episode};
+use fowm_proto::{
+    decode, encode, ActReply, ActRequest, AgentOp, AgentStatus, Array, Caller, ClientKey, Error,
+    ErrorCode, InfoValue, Keys, ObserveReply, ObserveRequest, SaveReply, StepOutcome,
+};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::Wait;
+
+/// How many clients may hold episodes and planner state at once.
+pub const MAX_CALLERS: usize = 64;
+
+/// What `fowm-agent serve` runs.
+pub struct ServeOptions {
+    /// The agent's name in the namespace (a plain key chunk).
+    pub name: String,
+    pub namespace: String,
+    pub session: fowm_client::SessionOptions,
+    /// A run folder's checkpoint: the agent to serve (and where `save` writes).
+    pub checkpoint: PathBuf,
+    /// The offline data to balance online batches with (default: the run's own dataset).
+    pub dataset: Option<PathBuf>,
+    /// Learn from observed transitions.
+    pub learn: bool,
+    pub device: tch::Device,
+}
+
+/// One caller's episode in progress and its planner state.
+struct CallerState {
+    actor: Actor,
+    episode: Option<Episode>,
+}
+
+/// What the service thread and the learner thread share.
+struct Shared {
+    /// The model `act` uses.
+    acting: Mutex<Learner>,
+    progress: Mutex<Progress>,
+}
+
+#[derive(Default)]
+struct Progress {
+    steps: u64,
+    episodes: u64,
+    pending_updates: u64,
+    successes: VecDeque<bool>,
+    losses: BTreeMap<String, f64>,
+}
+
+/// Work for the learner thread.
+enum LearnerJob {
+    Episode(StoredEpisode),
+    Save(mpsc::Sender<Result<SaveReply, Error>>),
+}
+
+/// A running agent service; [`AgentService::shutdown`] saves a checkpoint and stops it.
+pub struct AgentService {
+    name: String,
+    task: String,
+    stop: Arc<AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+    learner_jobs: Option<mpsc::Sender<LearnerJob>>,
+    shared: Arc<Shared>,
+    run_dir: PathBuf,
+    _queryable: zenoh::query::Queryable<()>,
+    _token: zenoh::liveliness::LivelinessToken,
+    _session: zenoh::Session,
+}
+
+impl AgentService {
+    /// Loads the agent, opens the session, declares the queryable and the liveliness token.
+    pub fn start(options: &ServeOptions) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            fowm_proto::keys::is_plain_chunk(&options.name),
+            "agent name {:?} must be a plain key chunk",
+            options.name
+        );
+        let keys = Keys::new(&options.namespace)?;
+        let (info, config, acting) = checkpoint::load_agent(&options.checkpoint, options.device)
+            .with_context(|| format!("cannot load {}", options.checkpoint.display()))?;
+        let run_dir = options
+            .checkpoint
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."))
+            .to_path_buf();
+        let shared = Arc::new(Shared { acting: Mutex::new(acting), progress: Mutex::default() });
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut threads = Vec::new();
+        let learner_jobs = if options.learn {
+            // The learner's own copy: model, target and optimisers, as the run left them.
+            let mut learning = info.learner(&config, options.device)?;
+            let counters = checkpoint::load(&options.checkpoint, &mut learning)?;
+            let config_here = config.clone();
+            let buffers = buffers_for(&info, &config_here, options.dataset.as_ref())?;
+            let (send, receive) = mpsc::channel();
+            let learner = LearnerThread {
+                learner: learning,
+                buffers,
+                config: config_here,
+                counters,
+                shared: shared.clone(),
+                run_dir: run_dir.clone(),
+                rng: ChaCha8Rng::seed_from_u64(info.seed ^ 0x5EED),
+                device: options.device,
+            };
+            let stop = stop.clone();
+            threads.push(std::thread::spawn(move || learner.run(&receive, &stop)));
+            Some(send)
+        } else {
+            None
+        };
+        let session = options.session.open()?;
+        let (jobs, queue) = mpsc::channel::<zenoh::query::Query>();
+        let queryable = session
+            .declare_queryable(keys.agent_all(&options.name))
+            .callback(move |query| drop(jobs.send(query)))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare the agent's queryable: {e}"))?;
+        let token = session
+            .liveliness()
+            .declare_token(keys.agent_alive(&options.name, &session.zid().to_string()))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare the agent's liveliness token: {e}"))?;
+        let task = info.task.clone();
+        let mut service = Service {
+            name: options.name.clone(),
+            keys,
+            info,
+            config,
+            callers: HashMap::new(),
+            shared: shared.clone(),
+            learner_jobs: learner_jobs.clone(),
+            run_dir: run_dir.clone(),
+            rng: ChaCha8Rng::seed_from_u64(0xAC7),
+        };
+        {
+            let stop = stop.clone();
+            threads.push(std::thread::spawn(move || {
+                while !stop.load(Ordering::SeqCst) {
+                    if let Ok(query) = queue.recv_timeout(Duration::from_millis(100)) {
+                        service.answer(&query);
+                    }
+                }
+            }));
+        }
+        Ok(Self {
+            name: options.name.clone(),
+            task: task.clone(),
+            stop,
+            threads,
+            learner_jobs,
+            shared,
+            run_dir,
+            _queryable: queryable,
+            _token: token,
+            _session: session,
+        })
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The task the agent was trained on.
+    pub fn task(&self) -> &str {
+        &self.task
+    }
+
+    /// Saves a checkpoint (the learner's, when learning) and stops both threads.
+    pub fn shutdown(mut self) -> anyhow::Result<PathBuf> {
+        let saved = match &self.learner_jobs {
+            Some(jobs) => request_save(jobs).map(|r| PathBuf::from(r.path)),
+            None => save_acting(&self.shared, &self.run_dir).map(|r| PathBuf::from(r.path)),
+        };
+        self.stop.store(true, Ordering::SeqCst);
+        self.learner_jobs = None;
+        for thread in self.threads.drain(..) {
+            let _ = thread.join();
+        }
+        saved.map_err(|e| anyhow::anyhow!("{e}"))
+    }
+}
+
+/// The offline buffer (the dataset) and an empty online buffer.
+fn buffers_for(
+    info: &RunInfo,
+    config: &Config,
+    dataset: Option<&PathBuf>,
+) -> anyhow::Result<Buffers> {
+    let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
+    let (horizon, alpha) = (config.horizon, config.per_alpha);
+    let path = dataset.cloned().or_else(|| info.dataset.clone());
+    let offline = match path {
+        Some(path) => {
+            Some(ReplayBuffer::from_dataset(&Dataset::open(&path)?, layout, horizon, alpha)?)
+        }
+        None => None,
+    };
+    Ok(Buffers {
+        offline,
+        online: ReplayBuffer::new(layout, horizon, alpha, Some(config.buffer_size)),
+    })
+}
+
+fn request_save(jobs: &mpsc::Sender<LearnerJob>) -> Result<SaveReply, Error> {
+    let (reply, result) = mpsc::channel();
+    jobs.send(LearnerJob::Save(reply)).map_err(|_| Error::internal("the learner has stopped"))?;
+    result.recv().map_err(|_| Error::internal("the learner stopped while saving"))?
+}
+
+fn save_acting(shared: &Shared, run_dir: &std::path::Path) -> Result<SaveReply, Error> {
+    let acting = shared.acting.lock().unwrap_or_else(|p| p.into_inner());
+    let progress = shared.progress.lock().unwrap_or_else(|p| p.into_inner());
+    let counters = Counters {
+        offline_updates: acting.updates,
+        online_steps: progress.steps as usize,
+        episodes: progress.episodes as usize,
+    };
+    checkpoint::save(run_dir, &acting, counters).map_err(|e| Error::internal(format!("{e:#}")))?;
+    Ok(SaveReply {
+        path: run_dir.join(checkpoint::CHECKPOINT).display().to_string(),
+        updates: acting.updates as u64,
+    })
+}
+
+/// The service thread: answers queries one at a time.
+struct Service {
+    name: String,
+    keys: Keys,
+    info: RunInfo,
+    config: Config,
+    callers: HashMap<ClientKey, CallerState>,
+    shared: Arc<Shared>,
+    learner_jobs: Option<mpsc::Sender<LearnerJob>>,
+    run_dir: PathBuf,
+    rng: ChaCha8Rng,
+}
+
+impl Service {
+    fn answer(&mut self, query: &zenoh::query::Query) {
+        let key = query.key_expr().as_str().to_owned();
+        let result = self.handle(query);
+        let sent = match result {
+            Ok(body) => query.reply(key.as_str(), body).wait(),
+            Err(error) => query.reply_err(encode(&error)).wait(),
+        };
+        if let Err(e) = sent {
+            tracing::warn!(key, "reply failed: {e}");
+        }
+    }
+
+    fn handle(&mut self, query: &zenoh::query::Query) -> Result<Vec<u8>, Error> {
+        let op = self.keys.agent_route(&self.name, query.key_expr().as_str())?;
+        let body = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+        if body.len() > fowm_proto::MAX_REQUEST_BYTES {
+            return Err(Error::new(ErrorCode::TooLarge, "the request body is over 1 MiB"));
+        }
+        let caller = match query.attachment() {
+            Some(a) if a.len() <= 1024 => {
+                Some(decode::<Caller>(&a.to_bytes(), "caller attachment")?)
+            }
+            Some(_) => {
+                return Err(Error::new(ErrorCode::TooLarge, "the attachment is over 1024 bytes"))
+            }
+            None => None,
+        };
+        match op {
+            AgentOp::Status => {
+                decode::<fowm_proto::Empty>(&body, "status request")?;
+                Ok(encode(&self.status()))
+            }
+            AgentOp::Act => {
+                let request: ActRequest = decode(&body, "act request")?;
+                Ok(encode(&self.act(needs_caller(caller)?, &request)?))
+            }
+            AgentOp::Observe => {
+                let request: ObserveRequest = decode(&body, "observe request")?;
+                Ok(encode(&self.observe(needs_caller(caller)?, &request)?))
+            }
+            AgentOp::Save => {
+                decode::<fowm_proto::Empty>(&body, "save request")?;
+                needs_caller(caller)?;
+                let reply = match &self.learner_jobs {
+                    Some(jobs) => request_save(jobs)?,
+                    None => save_acting(&self.shared, &self.run_dir)?,
+                };
+                Ok(encode(&reply))
+            }
+        }
+    }
+
+    /// Checks an observation against the run's fields; the error names the difference.
+    fn check_obs(&self, obs: &fowm_proto::Observation, what: &str) -> Result<(), Error> {
+        let fields = Episode::field_specs(obs);
+        if fields != self.info.observations {
+            return Err(Error::bad_request(format!(
+                "{what} has fields {fields:?}; this agent observes {:?}",
+                self.info.observations
+            )));
+        }
+        Ok(())
+    }
+
+    fn caller(&mut self, key: ClientKey) -> Result<&mut CallerState, Error> {
+        if !self.callers.contains_key(&key) && self.callers.len() >= MAX_CALLERS {
+            return Err(Error::new(
+                ErrorCode::Busy,
+                format!("the agent serves {MAX_CALLERS} clients already"),
+            ));
+        }
+        let (method, config) = (self.info.method, &self.config);
+        Ok(self
+            .callers
+            .entry(key)
+            .or_insert_with(|| CallerState { actor: Actor::new(method, config), episode: None }))
+    }
+
+    fn act(&mut self, key: ClientKey, request: &ActRequest) -> Result<ActReply, Error> {
+        self.check_obs(&request.obs, "the observation")?;
+        let shared = self.shared.clone();
+        let mut rng = ChaCha8Rng::from_rng(&mut self.rng);
+        let state = self.caller(key)?;
+        if request.t0 {
+            state.actor.reset();
+        }
+        let acting = shared.acting.lock().unwrap_or_else(|p| p.into_inner());
+        let action = state
+            .actor
+            .act(&acting, &request.obs, !request.eval, &mut rng)
+            .map_err(|e| Error::internal(format!("acting failed: {e:#}")))?;
+        Ok(ActReply { action: Array::from_f32(action), updates: acting.updates as u64 })
+    }
+
+    fn observe(&mut self, key: ClientKey, request: &ObserveRequest) -> Result<ObserveReply, Error> {
+        self.check_obs(&request.obs, "obs")?;
+        self.check_obs(&request.next_obs, "next_obs")?;
+        let action = request.action.to_f32_vec();
+        if action.len() != self.info.action_dim as usize || action.iter().any(|a| !a.is_finite()) {
+            return Err(Error::invalid_action(format!(
+                "the action must be {} finite numbers, got {:?}",
+                self.info.action_dim,
+                request.action.shape()
+            )));
+        }
+        if !request.reward.is_finite() {
+            return Err(Error::bad_request(format!("reward {} is not finite", request.reward)));
+        }
+        let state = self.caller(key)?;
+        let episode = match &mut state.episode {
+            Some(episode) => episode,
+            None => state.episode.insert(
+                Episode::start(&request.obs).map_err(|e| Error::bad_request(format!("{e:#}")))?,
+            ),
+        };
+        let outcome = StepOutcome {
+            obs: request.next_obs.clone(),
+            reward: request.reward,
+            terminated: request.terminated,
+            truncated: request.truncated,
+            info: BTreeMap::from([("is_success".to_owned(), InfoValue::Bool(request.success))]),
+        };
+        episode.push(&action, &outcome).map_err(|e| Error::bad_request(format!("{e:#}")))?;
+        let finished =
+            (request.terminated || request.truncated).then(|| state.episode.take()).flatten();
+        let mut progress = self.shared.progress.lock().unwrap_or_else(|p| p.into_inner());
+        progress.steps += 1;
+        if let Some(episode) = finished {
+            progress.episodes += 1;
+            progress.successes.push_back(request.success);
+            if progress.successes.len() > 20 {
+                progress.successes.pop_front();
+            }
+            if let Some(jobs) = &self.learner_jobs {
+                progress.pending_updates += episode.len() as u64;
+                let _ = jobs.send(LearnerJob::Episode(StoredEpisode::from_episode(&episode)));
+            }
+        }
+        Ok(ObserveReply { steps: progress.steps, episodes: progress.episodes })
+    }
+
+    fn status(&self) -> AgentStatus {
+        let updates = self.shared.acting.lock().unwrap_or_else(|p| p.into_inner()).updates as u64;
+        let progress = self.shared.progress.lock().unwrap_or_else(|p| p.into_inner());
+        let n = progress.successes.len();
+        AgentStatus {
+            agent: self.name.clone(),
+            task: self.info.task.clone(),
+            method: self.info.method.to_string(),
+            steps: progress.steps,
+            episodes: progress.episodes,
+            updates,
+            learning: self.learner_jobs.is_some(),
+            pending_updates: progress.pending_updates,
+            success_rate: (n > 0)
+                .then(|| progress.successes.iter().filter(|&&s| s).count() as f64 / n as f64),
+            losses: progress.losses.clone(),
+        }
+    }
+}
+
+fn needs_caller(caller: Option<Caller>) -> Result<ClientKey, Error> {
+    caller.map(|c| c.key).ok_or_else(|| {
+        Error::bad_request("the request carries no caller attachment {key, timeout_ms}")
+    })
+}
+
+/// The learner thread: updates on what was observed, publishes the weights after each update.
+struct LearnerThread {
+    learner: Learner,
+    buffers: Buffers,
+    config: Config,
+    counters: Counters,
+    shared: Arc<Shared>,
+    run_dir: PathBuf,
+    rng: ChaCha8Rng,
+    device: tch::Device,
+}
+
+impl LearnerThread {
+    fn run(mut self, jobs: &mpsc::Receiver<LearnerJob>, stop: &AtomicBool) {
+        let mut owed = 0u64;
+        while !stop.load(Ordering::SeqCst) {
+            let job = if owed > 0 {
+                jobs.try_recv().ok()
+            } else {
+                jobs.recv_timeout(Duration::from_millis(100)).ok()
+            };
+            match job {
+                Some(LearnerJob::Episode(episode)) => {
+                    owed += episode.len() as u64;
+                    self.counters.online_steps += episode.len();
+                    self.counters.episodes += 1;
+                    if let Err(e) = self.buffers.online.push(episode) {
+                        tracing::error!("an observed episode could not be stored: {e:#}");
+                    }
+                }
+                Some(LearnerJob::Save(reply)) => {
+                    let _ = reply.send(self.save());
+                }
+                None => {}
+            }
+            if owed > 0 && self.buffers.has_data() {
+                match self.update() {
+                    Ok(metrics) => self.publish(&metrics),
+                    Err(e) => tracing::error!("an update failed: {e:#}"),
+                }
+                owed -= 1;
+                let mut progress = self.shared.progress.lock().unwrap_or_else(|p| p.into_inner());
+                progress.pending_updates = progress.pending_updates.saturating_sub(1);
+            }
+        }
+    }
+
+    fn update(&mut self) -> anyhow::Result<UpdateMetrics> {
+        let c = &self.config;
+        let batch = self.buffers.sample(
+            c.batch_size,
+            c.offline_ratio,
+            true,
+            c.per_beta,
+            self.device,
+            &mut self.rng,
+        )?;
+        let (metrics, priorities) = self.learner.update(&batch);
+        self.buffers.update_priorities(&batch, &priorities);
+        Ok(metrics)
+    }
+
+    /// Copies the new weights into the acting model and records the losses.
+    fn publish(&self, metrics: &UpdateMetrics) {
+        {
+            let mut acting = self.shared.acting.lock().unwrap_or_else(|p| p.into_inner());
+            self.learner.model.copy_weights_into(&mut acting.model);
+            acting.updates = self.learner.updates;
+        }
+        let mut progress = self.shared.progress.lock().unwrap_or_else(|p| p.into_inner());
+        progress.losses = metrics.named().into_iter().map(|(k, v)| (k.to_owned(), v)).collect();
+    }
+
+    fn save(&self) -> Result<SaveReply, Error> {
+        checkpoint::save(&self.run_dir, &self.learner, self.counters)
+            .map_err(|e| Error::internal(format!("{e:#}")))?;
+        Ok(SaveReply {
+            path: self.run_dir.join(checkpoint::CHECKPOINT).display().to_string(),
+            updates: self.learner.updates as u64,
+        })
+    }
+}

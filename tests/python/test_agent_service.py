@@ -1,0 +1,110 @@
+"""A Python loop drives an env and the agent service (`fowm-agent serve --learn`) through whole
+online episodes: the agent acts, learns from what it is told, and answers bad requests with errors."""
+
+from __future__ import annotations
+
+import subprocess
+import uuid
+
+import numpy as np
+import pytest
+
+import fowm
+from fowm.local_server import find_binary, free_loopback_endpoint
+
+TINY = ["--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16", "--set", "num_elites=4",
+        "--set", "iterations=1", "--set", "eval_episodes=1", "--set", "offline_steps=20", "--set", "eval_freq=20",
+        "--set", "train_steps=0"]
+
+
+def agent_cli(*args: str) -> str:
+    out = subprocess.run([str(find_binary("fowm-agent")), *args], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return out.stdout
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    """A reach agent pretrained offline for a few updates on scripted data."""
+    root = tmp_path_factory.mktemp("agent")
+    agent_cli("collect", "--task", "xarm/reach", "--policy", "scripted:noise=mixed", "--episodes", "4",
+              "--action-repeat", "1", "--out", str(root / "data"))
+    agent_cli("train", "--task", "xarm/reach", "--dataset", str(root / "data"), "--out", str(root / "run"),
+              "--set", "action_repeat=1", *TINY)
+    return root / "run" / "checkpoint.safetensors"
+
+
+@pytest.fixture
+def service(pretrained):
+    endpoint, namespace, name = free_loopback_endpoint(), f"agenttest/{uuid.uuid4().hex[:8]}", "lab-agent"
+    proc = subprocess.Popen(
+        [str(find_binary("fowm-agent")), "serve", "--task", "xarm/reach", "--checkpoint", str(pretrained), "--learn",
+         "--listen", endpoint, "--namespace", namespace, "--name", name],
+        stdout=subprocess.PIPE, text=True,
+    )
+    line = proc.stdout.readline()
+    assert " ready " in line, line
+    client = fowm.AgentClient(endpoint, name=name, namespace=namespace)
+    yield proc, client
+    client.close()
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def test_python_drives_an_online_episode_loop_and_the_agent_learns_from_it(service):
+    proc, agent = service
+    env = fowm.make("xarm/reach")
+    try:
+        before = agent.status()
+        assert before["task"] == "xarm/reach" and before["learning"] and before["steps"] == 0
+        probe, _ = env.reset(seed=7)
+        first_action = agent.act(probe, eval=True)
+        for episode in range(2):
+            obs, _ = env.reset(seed=episode)
+            t0 = True
+            while True:
+                action = agent.act(obs, t0=t0)
+                t0 = False
+                assert action.shape == (3,) and np.all(np.abs(action) <= 1.0)
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                agent.observe(obs=obs, action=action, reward=reward, next_obs=next_obs, terminated=terminated,
+                              truncated=truncated, success=info["is_success"])
+                obs = next_obs
+                if terminated or truncated:
+                    break
+        status = agent.status()
+        assert status["steps"] == 2 * env.unwrapped.max_episode_steps and status["episodes"] == 2
+        # Learning runs beside acting: wait until it has caught up with the data.
+        import time
+        deadline = time.monotonic() + 120
+        while agent.status()["pending_updates"] > 0 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        status = agent.status()
+        assert status["pending_updates"] == 0
+        assert status["updates"] >= before["updates"] + status["steps"], status
+        assert set(status["losses"]) >= {"consistency_loss", "value_loss", "pi_loss"}
+        assert status["success_rate"] is not None
+        assert not np.allclose(agent.act(probe, eval=True), first_action), "the model changed"
+        path = agent.save()
+        assert path.endswith("checkpoint.safetensors")
+    finally:
+        env.close()
+    proc.terminate()
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and "saved" in out
+
+
+def test_bad_requests_get_error_replies_and_the_agent_keeps_serving(service):
+    _, agent = service
+    with pytest.raises(fowm.BadRequest, match="observes"):
+        agent.act(np.zeros(5, np.float32))
+    good = np.zeros(14, np.float32)
+    with pytest.raises(fowm.InvalidAction, match="3 finite numbers"):
+        agent.observe(obs=good, action=[0.0, np.nan, 0.0], reward=0.0, next_obs=good, terminated=False, truncated=False)
+    with pytest.raises(fowm.BadRequest, match="unknown agent operation"):
+        agent._request("fly", {})
+    with pytest.raises(fowm.BadRequest, match="act request"):
+        agent._request("act", {"obs": {}, "speed": 3})
+    assert agent.act(good).shape == (3,)
+    assert agent.status()["steps"] == 0
