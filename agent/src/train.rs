@@ -54,7 +54,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         (None, true) => anyhow::bail!("--method {} needs --dataset", info.method),
         (_, false) => None,
     };
-    let mut env = maker.make(&info.task, &info.env_options(&config))?;
+    let env_options = info.env_options(&config);
+    let mut env = maker.make(&info.task, &env_options)?;
     let first = env.reset(Some(info.seed))?.obs;
     let observed = Episode::field_specs(&first);
     anyhow::ensure!(
@@ -89,6 +90,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         device: options.device,
         display: options.progress,
         env,
+        maker,
+        env_options,
         learner,
         buffers,
         counters,
@@ -104,6 +107,9 @@ pub struct Trainer {
     info: RunInfo,
     config: Config,
     env: Box<dyn Env>,
+    /// Makes the env again (on another server) when its server goes away.
+    maker: EnvMaker,
+    env_options: EnvOptions,
     learner: Learner,
     actor: Actor,
     buffers: Buffers,
@@ -192,9 +198,33 @@ impl Trainer {
         Ok(())
     }
 
+    /// One online episode; an episode whose server went away is dropped and run again on the env
+    /// made again elsewhere (its steps are not counted twice).
+    fn episode(&mut self, progress: &mut Progress) -> anyhow::Result<(Episode, bool)> {
+        let mut attempts = 0;
+        loop {
+            let steps_before = self.counters.online_steps;
+            match self.try_episode(progress) {
+                Err(e) if attempts < 3 && EnvMaker::server_gone(&e) => {
+                    attempts += 1;
+                    self.counters.online_steps = steps_before;
+                    self.remake_env(&e)?;
+                }
+                other => return other,
+            }
+        }
+    }
+
+    /// Replaces the env after its server went away.
+    fn remake_env(&mut self, why: &anyhow::Error) -> anyhow::Result<()> {
+        tracing::warn!("the env's server is gone ({why:#}): making it again elsewhere");
+        self.env = self.maker.make(&self.info.task, &self.env_options)?;
+        Ok(())
+    }
+
     /// One online episode (cut at the step budget); returns it and whether its last step
     /// succeeded.
-    fn episode(&mut self, progress: &mut Progress) -> anyhow::Result<(Episode, bool)> {
+    fn try_episode(&mut self, progress: &mut Progress) -> anyhow::Result<(Episode, bool)> {
         let seed =
             self.info.seed.wrapping_mul(1_000_003).wrapping_add(self.counters.episodes as u64);
         let mut obs = self.env.reset(Some(seed))?.obs;
@@ -241,8 +271,18 @@ impl Trainer {
     /// Evaluates, logs it and saves a checkpoint; returns the success rate.
     fn evaluate(&mut self, at: At) -> anyhow::Result<f64> {
         let episodes = self.config.eval_episodes;
-        let e =
-            evaluate(self.env.as_mut(), &self.learner, &mut self.actor, episodes, self.display)?;
+        let mut attempts = 0;
+        let e = loop {
+            let e =
+                evaluate(self.env.as_mut(), &self.learner, &mut self.actor, episodes, self.display);
+            match e {
+                Err(e) if attempts < 3 && EnvMaker::server_gone(&e) => {
+                    attempts += 1;
+                    self.remake_env(&e)?;
+                }
+                other => break other?,
+            }
+        };
         self.logger.evaluation(at, e)?;
         checkpoint::save(&self.out, &self.learner, self.counters)?;
         Ok(e.success_rate)

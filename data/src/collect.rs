@@ -268,9 +268,7 @@ pub fn collect(
         agents_for(agents)?.check(Path::new(path), plan)?;
     }
     let maker = EnvMaker::connect(&plan.source)?;
-    let mut envs = (0..plan.envs)
-        .map(|_| maker.make(&plan.task, &plan.options))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut envs = maker.make_spread(&plan.task, &plan.options, plan.envs)?;
     let mut writer = if resume {
         let writer = DatasetWriter::resume(out)?;
         same_collection(writer.manifest(), plan)?;
@@ -301,7 +299,7 @@ pub fn collect(
     let (send, receive) = mpsc::channel::<(usize, anyhow::Result<Episode>)>();
     std::thread::scope(|scope| -> anyhow::Result<()> {
         for env in &mut envs {
-            let (send, next, stop, policy) = (send.clone(), &next, &stop, &policy);
+            let (send, next, stop, policy, maker) = (send.clone(), &next, &stop, &policy, &maker);
             scope.spawn(move || {
                 let mut worker_policy = match worker_policy(policy, noise, agents) {
                     Ok(p) => p,
@@ -315,12 +313,31 @@ pub fn collect(
                     if index >= last_index {
                         break;
                     }
-                    worker_policy.start_episode(policy_seed(plan.seed, index));
-                    let episode = run_episode(
-                        env.as_mut(),
-                        worker_policy.as_mut(),
-                        episode_seed(plan.seed, index),
-                    )
+                    // An episode whose server went away is run again, from its seed, on an env
+                    // made again on another server: only unfinished episodes are lost.
+                    let mut attempts = 0;
+                    let episode = loop {
+                        worker_policy.start_episode(policy_seed(plan.seed, index));
+                        let episode = run_episode(
+                            env.as_mut(),
+                            worker_policy.as_mut(),
+                            episode_seed(plan.seed, index),
+                        );
+                        match episode {
+                            Err(e) if attempts < 3 && EnvMaker::server_gone(&e) => {
+                                attempts += 1;
+                                tracing::warn!(
+                                    episode = index,
+                                    "the env's server is gone ({e:#}): making it again elsewhere"
+                                );
+                                match maker.make(&plan.task, &plan.options) {
+                                    Ok(new) => *env = new,
+                                    Err(e) => break Err(e),
+                                }
+                            }
+                            other => break other,
+                        }
+                    }
                     .with_context(|| {
                         format!("episode {index} (seed {})", episode_seed(plan.seed, index))
                     });

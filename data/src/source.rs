@@ -109,13 +109,53 @@ impl EnvMaker {
         self
     }
 
-    /// Makes one env of `task`.
-    pub fn make(&self, task: &str, options: &EnvOptions) -> anyhow::Result<Box<dyn Env>> {
+    /// `options` with this maker's robot options for a `real/` task that names none.
+    fn options_for(&self, task: &str, options: &EnvOptions) -> EnvOptions {
         let mut options = options.clone();
         if task.starts_with("real/") && options.robot.is_empty() {
             options.robot = self.robot.clone();
         }
-        let options = &options;
+        options
+    }
+
+    /// `n` envs of `task`: remote ones spread round-robin over every server alive in the
+    /// namespace (by name), in-process ones here.
+    pub fn make_spread(
+        &self,
+        task: &str,
+        options: &EnvOptions,
+        n: usize,
+    ) -> anyhow::Result<Vec<Box<dyn Env>>> {
+        let Some(client) = &self.client else {
+            return (0..n).map(|_| self.make(task, options)).collect();
+        };
+        let servers = client.servers().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let options = self.options_for(task, options);
+        (0..n)
+            .map(|i| match servers.get(i % servers.len().max(1)) {
+                Some(server) => match client.make_with(Some(server), task, &options) {
+                    Ok(env) => Ok(Box::new(env) as Box<dyn Env>),
+                    // A server that is listed but does not make it: any other will do.
+                    Err(_) => self.make(task, &options),
+                },
+                None => self.make(task, &options),
+            })
+            .collect()
+    }
+
+    /// Whether an env's error says its server is gone (unreachable, timed out, or restarted and
+    /// without the instance), so that the env may be made again on another server.
+    pub fn server_gone(error: &anyhow::Error) -> bool {
+        use fowm_envs::ErrorCode::{Timeout, Unavailable, UnknownEnv};
+        error
+            .chain()
+            .filter_map(|cause| cause.downcast_ref::<fowm_envs::Error>())
+            .any(|e| matches!(e.code, Unavailable | Timeout | UnknownEnv))
+    }
+
+    /// Makes one env of `task`.
+    pub fn make(&self, task: &str, options: &EnvOptions) -> anyhow::Result<Box<dyn Env>> {
+        let options = &self.options_for(task, options);
         match (&self.source, &self.client) {
             (EnvSource::Remote { endpoint, .. }, Some(client)) => Ok(Box::new(
                 client
