@@ -20,6 +20,7 @@
 mod actor;
 mod adam;
 mod bench;
+pub mod bench_service;
 mod checkpoint;
 pub mod config;
 mod evaluate;

@@ -44,6 +44,18 @@ enum Command {
     ComparePrecision(CompareArgs),
     /// Serve a trained agent over zenoh: act, observe (and learn with --learn), status, save.
     Serve(ServeArgs),
+    /// Time act in-process against act over zenoh, and collection over 1 and 2 servers.
+    BenchService(BenchServiceArgs),
+}
+
+#[derive(Debug, Args)]
+struct BenchServiceArgs {
+    /// Timed actions per side
+    #[arg(long, default_value_t = 20)]
+    acts: usize,
+    /// Episodes per collection run
+    #[arg(long, default_value_t = 16)]
+    episodes: usize,
 }
 
 #[derive(Debug, Args)]
@@ -200,6 +212,13 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Bench(args) => run_bench(args)?,
         Command::ComparePrecision(args) => run_compare(args)?,
         Command::Serve(args) => run_serve(args)?,
+        Command::BenchService(args) => {
+            let plan = fowm_agent::bench_service::ServiceBench {
+                acts: args.acts,
+                episodes: args.episodes,
+            };
+            println!("{}", fowm_agent::bench_service::run(&plan)?);
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

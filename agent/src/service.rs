@@ -346,11 +346,13 @@ impl Service {
         if request.t0 {
             state.actor.reset();
         }
+        let started = std::time::Instant::now();
         let acting = shared.acting.lock().unwrap_or_else(|p| p.into_inner());
         let action = state
             .actor
             .act(&acting, &request.obs, !request.eval, &mut rng)
             .map_err(|e| Error::internal(format!("acting failed: {e:#}")))?;
+        tracing::debug!(ms = started.elapsed().as_secs_f64() * 1e3, "act");
         Ok(ActReply { action: Array::from_f32(action), updates: acting.updates as u64 })
     }
 

@@ -15,6 +15,8 @@ pub enum EnvSource {
         endpoint: String,
         namespace: String,
         zenoh_config: Option<PathBuf>,
+        /// The servers to use, by name; empty: every server alive in the namespace.
+        servers: Vec<String>,
     },
 }
 
@@ -34,6 +36,9 @@ pub struct EnvArgs {
     /// reward=twin|vision|operator, side_channel=HOST:PORT
     #[arg(long = "robot", value_name = "KEY=VALUE", value_parser = parse_robot_option)]
     pub robot: Vec<(String, String)>,
+    /// Use this server (repeatable; with --connect) [default: every server in the namespace]
+    #[arg(long = "server", value_name = "NAME")]
+    pub servers: Vec<String>,
 }
 
 fn parse_robot_option(text: &str) -> Result<(String, String), String> {
@@ -70,6 +75,7 @@ impl EnvArgs {
                 endpoint: endpoint.clone(),
                 namespace: self.namespace.clone(),
                 zenoh_config: self.zenoh_config.clone(),
+                servers: self.servers.clone(),
             },
             None => EnvSource::InProcess,
         }
@@ -88,7 +94,7 @@ impl EnvMaker {
     /// Opens the client session a remote source needs (none for in-process envs).
     pub fn connect(source: &EnvSource) -> anyhow::Result<Self> {
         let client = match source {
-            EnvSource::Remote { endpoint, namespace, zenoh_config } => {
+            EnvSource::Remote { endpoint, namespace, zenoh_config, .. } => {
                 let options = fowm_client::SessionOptions {
                     zenoh_config: zenoh_config.clone(),
                     ..fowm_client::SessionOptions::connect_to(endpoint)
@@ -129,7 +135,10 @@ impl EnvMaker {
         let Some(client) = &self.client else {
             return (0..n).map(|_| self.make(task, options)).collect();
         };
-        let servers = client.servers().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let servers = match self.listed_servers() {
+            [] => client.servers().map_err(|e| anyhow::anyhow!("{e}"))?,
+            listed => listed.to_vec(),
+        };
         let options = self.options_for(task, options);
         (0..n)
             .map(|i| match servers.get(i % servers.len().max(1)) {
@@ -153,15 +162,35 @@ impl EnvMaker {
             .any(|e| matches!(e.code, Unavailable | Timeout | UnknownEnv))
     }
 
-    /// Makes one env of `task`.
+    /// The servers the source names (empty: any).
+    fn listed_servers(&self) -> &[String] {
+        match &self.source {
+            EnvSource::Remote { servers, .. } => servers,
+            EnvSource::InProcess => &[],
+        }
+    }
+
+    /// Makes one env of `task`: remote, on the first listed server that makes it (any server
+    /// when none is listed).
     pub fn make(&self, task: &str, options: &EnvOptions) -> anyhow::Result<Box<dyn Env>> {
         let options = &self.options_for(task, options);
         match (&self.source, &self.client) {
-            (EnvSource::Remote { endpoint, .. }, Some(client)) => Ok(Box::new(
-                client
-                    .make_with(None, task, options)
-                    .with_context(|| format!("cannot make {task} on the server at {endpoint}"))?,
-            )),
+            (EnvSource::Remote { endpoint, .. }, Some(client)) => {
+                let listed = self.listed_servers();
+                if listed.is_empty() {
+                    return Ok(Box::new(client.make_with(None, task, options).with_context(
+                        || format!("cannot make {task} on the server at {endpoint}"),
+                    )?));
+                }
+                let mut failures = Vec::new();
+                for server in listed {
+                    match client.make_with(Some(server), task, options) {
+                        Ok(env) => return Ok(Box::new(env)),
+                        Err(e) => failures.push(format!("{server}: {e}")),
+                    }
+                }
+                anyhow::bail!("cannot make {task} on any listed server ({})", failures.join("; "))
+            }
             _ => fowm_envs::make_with(task, options).with_context(|| format!("cannot make {task}")),
         }
     }

@@ -148,6 +148,18 @@ impl Keys {
         format!("{}/agent-alive/{agent}/{zid}", self.namespace)
     }
 
+    /// Matches the liveliness tokens that claim the agent name `agent`.
+    pub fn agent_alive_of(&self, agent: &str) -> String {
+        format!("{}/agent-alive/{agent}/*", self.namespace)
+    }
+
+    /// The agent name and session id in an agent liveliness token key of this namespace.
+    pub fn agent_of_alive_key<'a>(&self, key: &'a str) -> Option<(&'a str, &'a str)> {
+        let rest = key.strip_prefix(&self.namespace)?.strip_prefix("/agent-alive/")?;
+        let (agent, zid) = rest.split_once('/')?;
+        (is_plain_chunk(agent) && is_plain_chunk(zid)).then_some((agent, zid))
+    }
+
     /// The agent operation a key of `agent` names.
     pub fn agent_route(&self, agent: &str, key: &str) -> Result<crate::AgentOp, Error> {
         let prefix = format!("{}/agent/{agent}/", self.namespace);

@@ -23,6 +23,9 @@ pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
 /// How long [`Client::any_server`] waits for each candidate's `info`.
 const PROBE_TIMEOUT: Duration = Duration::from_secs(1);
 
+/// Marks an agent service's name where the client keeps servers' (no server name has a `/`).
+const AGENT_PREFIX: &str = "agent/";
+
 /// A server found by [`Client::list`]: its info, and its status or why there is none.
 pub type ServerListing = (ServerInfo, Result<ServerStatus, Error>);
 
@@ -105,8 +108,10 @@ impl Client {
         &self.id
     }
 
-    /// The (name, session id) of every server liveliness token in the namespace.
+    /// The (name, session id) of every server liveliness token matching `key` (agent services'
+    /// tokens for an [`AGENT_PREFIX`]ed key).
     fn server_tokens(&self, key: &str) -> Result<Vec<(String, String)>, Error> {
+        let agents = key.starts_with(&format!("{}/agent-alive/", self.keys.namespace()));
         let replies =
             self.session.liveliness().get(key).timeout(self.timeout).wait().map_err(|e| {
                 Error::new(ErrorCode::Unavailable, format!("liveliness query failed: {e}"))
@@ -115,7 +120,12 @@ impl Client {
             .iter()
             .filter_map(|reply| reply.into_result().ok())
             .filter_map(|sample| {
-                let (name, zid) = self.keys.server_of_alive_key(sample.key_expr().as_str())?;
+                let key = sample.key_expr().as_str();
+                let (name, zid) = if agents {
+                    self.keys.agent_of_alive_key(key)?
+                } else {
+                    self.keys.server_of_alive_key(key)?
+                };
                 Some((name.to_owned(), zid.to_owned()))
             })
             .collect();
@@ -135,13 +145,18 @@ impl Client {
     /// The session id that `server`'s liveliness token names, looked up now; an error if there
     /// is none, or if several sessions claim the name.
     fn resolve(&self, server: &str) -> Result<String, Error> {
-        let tokens = self.server_tokens(&self.keys.alive_of(server))?;
+        let tokens = match server.strip_prefix(AGENT_PREFIX) {
+            Some(agent) => self.server_tokens(&self.keys.agent_alive_of(agent))?,
+            None => self.server_tokens(&self.keys.alive_of(server))?,
+        };
         let zid = match tokens.as_slice() {
             [] => {
                 return Err(Error::new(
                     ErrorCode::Unavailable,
                     format!(
-                        "no fowm server named {server:?} in namespace {:?}",
+                        "no fowm {} named {:?} in namespace {:?}",
+                        if server.starts_with(AGENT_PREFIX) { "agent" } else { "server" },
+                        server.strip_prefix(AGENT_PREFIX).unwrap_or(server),
                         self.keys.namespace()
                     ),
                 ))
@@ -175,6 +190,18 @@ impl Client {
 
     fn lock_sessions(&self) -> std::sync::MutexGuard<'_, HashMap<String, String>> {
         self.server_sessions.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Sends one request to an agent service's `key` (see [`crate::AgentClient`]), trusting only
+    /// the session its liveliness token names.
+    pub(crate) fn request_agent<Req: Serialize, Rep: DeserializeOwned>(
+        &self,
+        agent: &str,
+        key: &str,
+        body: &Req,
+        what: &str,
+    ) -> Result<Rep, Error> {
+        self.request(&format!("{AGENT_PREFIX}{agent}"), key, body, what)
     }
 
     /// The first server by name that answers `info` within a second: tokens that do not answer
