@@ -104,6 +104,7 @@ fn full_size_agent(dir: &Path) -> anyhow::Result<PathBuf> {
         progress: Display::Hidden,
         keep_episodes: None,
         robot: Default::default(),
+        envs: 1,
     })?;
     Ok(run.join(crate::checkpoint::CHECKPOINT))
 }

@@ -167,6 +167,9 @@ struct TrainArgs {
     /// --method tdmpc: the paper's tdmpc-scratch data)
     #[arg(long, value_name = "DIR")]
     keep_episodes: Option<PathBuf>,
+    /// Envs collecting online episodes side by side (spread over the servers with --connect)
+    #[arg(long, default_value_t = 1)]
+    envs: usize,
 }
 
 #[derive(Debug, Args)]
@@ -286,6 +289,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         progress: Display::Auto,
         keep_episodes: args.keep_episodes.clone(),
         robot: args.env.robot_options(),
+        envs: args.envs,
     };
     let summary = fowm_agent::train(&options)?;
     let first = summary.evaluations.first();

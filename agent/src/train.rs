@@ -42,6 +42,8 @@ pub struct TrainOptions {
     pub keep_episodes: Option<PathBuf>,
     /// Options of the `real/` tasks' envs (controller, camera, reward provider).
     pub robot: fowm_envs::RobotOptions,
+    /// Envs collecting online episodes side by side (1: the paper's loop).
+    pub envs: usize,
 }
 
 /// Trains as `options` say; returns the evaluations.
@@ -55,7 +57,12 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         (_, false) => None,
     };
     let env_options = info.env_options(&config);
-    let mut env = maker.make(&info.task, &env_options)?;
+    anyhow::ensure!(options.envs >= 1, "--envs must be at least 1");
+    let mut envs = match options.envs {
+        1 => vec![maker.make(&info.task, &env_options)?],
+        n => maker.make_spread(&info.task, &env_options, n)?,
+    };
+    let mut env = envs.remove(0);
     let first = env.reset(Some(info.seed))?.obs;
     let observed = Episode::field_specs(&first);
     anyhow::ensure!(
@@ -90,6 +97,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         device: options.device,
         display: options.progress,
         env,
+        extra: envs.into_iter().map(|e| (e, Actor::new(info.method, &config))).collect(),
         maker,
         env_options,
         learner,
@@ -107,6 +115,8 @@ pub struct Trainer {
     info: RunInfo,
     config: Config,
     env: Box<dyn Env>,
+    /// More envs (with their actors) collecting online episodes beside `env` (`--envs`).
+    extra: Vec<(Box<dyn Env>, Actor)>,
     /// Makes the env again (on another server) when its server goes away.
     maker: EnvMaker,
     env_options: EnvOptions,
@@ -170,19 +180,25 @@ impl Trainer {
         let mut next_eval =
             (self.counters.online_steps / self.config.eval_freq + 1) * self.config.eval_freq;
         while self.counters.online_steps < total {
-            let (episode, success) = self.episode(&mut progress)?;
-            self.counters.episodes += 1;
-            if let (Some(writer), true) = (self.kept.as_mut(), episode.is_finished()) {
-                writer.append(episode.clone())?;
+            let finished = match self.extra.is_empty() {
+                true => vec![self.episode(&mut progress)?],
+                false => self.side_by_side(&mut progress)?,
+            };
+            for (episode, success) in finished {
+                self.counters.episodes += 1;
+                if let (Some(writer), true) = (self.kept.as_mut(), episode.is_finished()) {
+                    writer.append(episode.clone())?;
+                }
+                self.buffers.online.push(StoredEpisode::from_episode(&episode))?;
+                let mut sum = UpdateMetrics::default();
+                for _ in 0..episode.len() {
+                    sum.add(&self.update(true)?);
+                }
+                let reward = episode.episode_return();
+                let metrics = sum.mean_of(episode.len());
+                self.logger.update(self.at(Phase::Online), Some((reward, success)), &metrics)?;
             }
-            self.buffers.online.push(StoredEpisode::from_episode(&episode))?;
-            let mut sum = UpdateMetrics::default();
-            for _ in 0..episode.len() {
-                sum.add(&self.update(true)?);
-            }
-            let reward = episode.episode_return();
-            let metrics = sum.mean_of(episode.len());
-            self.logger.update(self.at(Phase::Online), Some((reward, success)), &metrics)?;
+            // Once per round of episodes (one episode per env).
             let steps = self.counters.online_steps;
             if steps >= next_eval || steps >= total {
                 next_eval += self.config.eval_freq;
@@ -196,6 +212,80 @@ impl Trainer {
         }
         progress.finish();
         Ok(())
+    }
+
+    /// One episode in each env, stepped side by side (each env acting with its own planner
+    /// state), cut at the step budget; an env whose server went away is made again and its
+    /// episode started over (its steps are not counted twice). Episodes cut before their first
+    /// step are left out.
+    fn side_by_side(&mut self, progress: &mut Progress) -> anyhow::Result<Vec<(Episode, bool)>> {
+        let Trainer {
+            env,
+            actor,
+            extra,
+            learner,
+            rng,
+            counters,
+            config,
+            info,
+            maker,
+            env_options,
+            ..
+        } = self;
+        let mut slots: Vec<(&mut Box<dyn Env>, &mut Actor)> =
+            std::iter::once((env, actor)).chain(extra.iter_mut().map(|(e, a)| (e, a))).collect();
+        let base = counters.episodes;
+        seed_torch(info.seed, Stream::Episode, base);
+        let seed_of = |i: usize| info.seed.wrapping_mul(1_000_003).wrapping_add((base + i) as u64);
+        let mut obs = Vec::with_capacity(slots.len());
+        let mut episodes = Vec::with_capacity(slots.len());
+        for (i, (env, actor)) in slots.iter_mut().enumerate() {
+            let first = env.reset(Some(seed_of(i)))?.obs;
+            actor.reset();
+            episodes.push(Episode::start(&first)?);
+            obs.push(first);
+        }
+        let mut done = vec![false; slots.len()];
+        let mut success = vec![false; slots.len()];
+        while done.iter().any(|d| !d) {
+            for (i, (env, actor)) in slots.iter_mut().enumerate() {
+                if done[i] {
+                    continue;
+                }
+                let action = if counters.online_steps < config.seed_steps {
+                    random_action(env.spec(), rng)?
+                } else {
+                    actor.act(learner, &obs[i], true, rng)?
+                };
+                let step = match env.step(&action) {
+                    Ok(step) => step,
+                    Err(e) if EnvMaker::server_gone(&anyhow::Error::from(e.clone())) => {
+                        tracing::warn!("the env's server is gone ({e}): making it again elsewhere");
+                        **env = maker.make(&info.task, env_options)?;
+                        counters.online_steps -= episodes[i].len();
+                        let first = env.reset(Some(seed_of(i)))?.obs;
+                        actor.reset();
+                        episodes[i] = Episode::start(&first)?;
+                        obs[i] = first;
+                        continue;
+                    }
+                    Err(e) => return Err(e.into()),
+                };
+                episodes[i].push(&action, &step)?;
+                counters.online_steps += 1;
+                progress.set(counters.online_steps as u64);
+                if step.terminated || step.truncated {
+                    done[i] = true;
+                    success[i] = matches!(step.info.get("is_success"), Some(InfoValue::Bool(true)));
+                }
+                obs[i] = step.obs;
+                if counters.online_steps >= config.train_steps {
+                    done.iter_mut().for_each(|d| *d = true);
+                    break;
+                }
+            }
+        }
+        Ok(episodes.into_iter().zip(success).filter(|(e, _)| !e.is_empty()).collect())
     }
 
     /// One online episode; an episode whose server went away is dropped and run again on the env

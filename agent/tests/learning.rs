@@ -54,6 +54,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         progress: Display::Hidden,
         keep_episodes: None,
         robot: Default::default(),
+        envs: 1,
     };
     let summary = train(&options).unwrap();
     let phases: Vec<(usize, Phase)> =

@@ -91,7 +91,7 @@ fn collection_spreads_over_the_servers_and_survives_losing_one() {
 }
 
 #[test]
-fn training_goes_on_when_its_envs_server_disappears() {
+fn training_with_envs_on_every_server_goes_on_when_one_disappears() {
     let (endpoint, namespace, _router, mut servers) = network();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
@@ -117,12 +117,14 @@ fn training_goes_on_when_its_envs_server_disappears() {
     let child = Command::new(workspace_binary("fowm-agent"))
         .args(["train", "--task", "xarm/reach", "--dataset", data.to_str().unwrap()])
         .args(["--out", run.to_str().unwrap(), "--connect", &endpoint, "--namespace", &namespace])
+        .args(["--envs", "3"])
         .args(&sets)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Its env is on `left` (the first server by name); `left` dies once online steps run there.
+    // Its three envs are spread over `left`, `right` and `router`; `left` dies once online steps
+    // run there.
     let client = Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
     assert!(eventually(Duration::from_secs(120), || steps_of(&servers[0], &client) > 100));
     servers[0].kill();
@@ -132,5 +134,9 @@ fn training_goes_on_when_its_envs_server_disappears() {
     assert!(out.status.success(), "{text}");
     assert!(text.contains("making it again elsewhere"), "{text}");
     assert!(text.contains("after"), "{text}");
-    assert!(steps_of(&servers[1], &client) > 0, "the env went on on `right`");
+    assert!(steps_of(&servers[1], &client) > 0, "`right` stepped envs of the run");
+    // Every online step counted once (none of the lost episode's): the final evaluation is at
+    // 20 offline updates + 400 online steps (800 env steps at action repeat 2).
+    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    assert!(eval.lines().last().unwrap().starts_with("420,800,online,"), "{eval}");
 }
