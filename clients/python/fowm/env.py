@@ -17,10 +17,10 @@ RENDER_MODES = ("rgb_array",)
 DEFAULT_RENDER_SIZE = 224
 
 
-class FowmEnv(gym.Env):
+class FowmEnv(gym.Env[Any, np.ndarray]):
     """An env instance hosted by a fowm server. Use `fowm.make` to create one.
 
-    Observations are read-only numpy views of the received bytes (no copy). `render()` (with
+    Observations are writable numpy arrays (copies of the received bytes). `render()` (with
     `render_mode="rgb_array"`) returns the camera frame as an H×W×3 uint8 array of `render_size`.
     """
 
@@ -51,6 +51,9 @@ class FowmEnv(gym.Env):
         return self._server
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
+        """Starts an episode (gymnasium semantics). fowm envs take no reset options: a non-empty
+        `options` raises ValueError naming them, rather than being ignored."""
+        check_no_options(options)
         seed = check_seed(seed)
         super().reset(seed=seed)
         if seed is None:
@@ -114,12 +117,18 @@ def make_request(task: str, options: dict | None, client: Client) -> dict:
 
 
 def observation(wire: dict, space: gym.Space) -> Any:
-    """An observation's arrays (views of the received bytes): a dict for a Dict space, else the one array."""
-    arrays = {name: array_from_wire(a) for name, a in wire.items()}
+    """An observation's arrays, writable copies of the received bytes (wrappers and agents may
+    write into them): a dict for a Dict space, else the one array."""
+    arrays = {name: np.array(array_from_wire(a)) for name, a in wire.items()}
     if isinstance(space, gym.spaces.Dict):
         return arrays
     (only,) = arrays.values()
     return only
+
+
+def check_no_options(options: dict | None) -> None:
+    if options:
+        raise ValueError(f"fowm envs take no reset options, got {sorted(options)}")
 
 
 def check_seed(seed: int | None) -> int | None:

@@ -21,6 +21,11 @@ def gym_id(task: str) -> str:
     return "fowm/" + "".join(part.capitalize() for part in re.split(r"[/_-]", task)) + "-v0"
 
 
+# Env steps per episode of every task with the default options (the xArm tasks' 50; the real
+# tasks' default robot config): the registration's limit, so `env.spec.max_episode_steps` is right.
+EPISODE_STEPS = 50
+
+
 def register_all() -> None:
     """Registers each task (idempotent); kwargs of `gymnasium.make` go to `fowm.make`."""
     for task in TASKS:
@@ -30,5 +35,6 @@ def register_all() -> None:
                 entry_point="fowm.env:make",
                 vector_entry_point="fowm.vector:make_vec",
                 kwargs={"task": task},
+                max_episode_steps=EPISODE_STEPS,
                 disable_env_checker=False,
             )

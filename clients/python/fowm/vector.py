@@ -13,7 +13,8 @@ from gymnasium.vector.utils import batch_space
 from . import errors
 from .client import Client
 from .env import (
-    DEFAULT_RENDER_SIZE, RENDER_MODES, check_render_mode, check_seed, make_request, native_image_size, observation, prepare,
+    DEFAULT_RENDER_SIZE, RENDER_MODES, check_no_options, check_render_mode, check_seed, make_request, native_image_size,
+    observation, prepare,
 )
 from .protocol import array_from_wire, array_to_wire, check_env_id, space_from_wire
 
@@ -50,6 +51,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.metadata = {**self.metadata, "render_fps": 1.0 / float(spec["step_seconds"])}
+        self.max_episode_steps = int(spec["max_episode_steps"])
         self._pending_seed = check_seed(seed)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._closed_ids = False
@@ -64,6 +66,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         return self._server
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None) -> tuple[Any, dict]:
+        check_no_options(options)
         if seed is None and self._pending_seed is not None:
             seed, self._pending_seed = self._pending_seed, None
         if seed is None or isinstance(seed, (int, np.integer)):
@@ -152,11 +155,22 @@ def make_vec(
     render_mode: str | None = None,
     render_size: int = DEFAULT_RENDER_SIZE,
     server: str | None = None,
+    max_episode_steps: int | None = None,
     **kwargs,
 ) -> FowmVectorEnv:
     """A gymnasium VectorEnv of `num_envs` instances of `task` on one server; the keyword arguments
-    are those of `fowm.make`. `reset(seed=s)` seeds sub-env i with s + i."""
+    are those of `fowm.make`. `reset(seed=s)` seeds sub-env i with s + i. `max_episode_steps`
+    (what `gymnasium.make_vec` passes from the registration) may not be below the envs' own limit:
+    the sub-envs truncate their episodes themselves."""
     kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
-    return FowmVectorEnv(client, task, num_envs, server=server, options=options, seed=seed, render_mode=render_mode,
+    envs = FowmVectorEnv(client, task, num_envs, server=server, options=options, seed=seed, render_mode=render_mode,
                          render_size=render_size)
+    own = envs.max_episode_steps
+    if max_episode_steps is not None and int(max_episode_steps) < own:
+        envs.close()
+        raise ValueError(
+            f"max_episode_steps={max_episode_steps} is below {task}'s own limit of {own}: vector envs truncate at the "
+            "envs' limit; use gymnasium.make (its TimeLimit) for shorter episodes"
+        )
+    return envs

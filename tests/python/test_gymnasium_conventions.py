@@ -1,0 +1,85 @@
+"""gymnasium's conventions on fowm envs: the registration's episode limit, gym.make(...,
+max_episode_steps=N) and gym.make_vec, reset options, writable observations, type information."""
+
+from __future__ import annotations
+
+import importlib.resources
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fowm
+
+
+def make(server, env_id, **kwargs):
+    return gym.make(env_id, connect=server.endpoint, namespace=server.namespace, **kwargs)
+
+
+def test_the_registration_carries_the_episode_limit_and_gym_make_can_shorten_it(server):
+    env = make(server, "fowm/XarmReach-v0")
+    try:
+        assert env.spec.max_episode_steps == 50
+        assert gym.spec("fowm/RealXarm7Pick-v0").max_episode_steps == 50
+    finally:
+        env.close()
+    env = make(server, "fowm/XarmPush-v0", max_episode_steps=7)
+    try:
+        env.reset(seed=0)
+        steps, truncated = 0, False
+        while not truncated:
+            _, _, _, truncated, _ = env.step(env.action_space.sample())
+            steps += 1
+        assert steps == 7
+    finally:
+        env.close()
+
+
+def test_gym_make_vec_builds_fowm_vector_envs(server):
+    envs = gym.make_vec("fowm/XarmReach-v0", num_envs=3, connect=server.endpoint, namespace=server.namespace)
+    try:
+        obs, _ = envs.reset(seed=0)
+        assert obs.shape == (3, 14) and obs.flags.writeable
+        obs, *_ = envs.step(envs.action_space.sample())
+        assert obs.shape == (3, 14)
+    finally:
+        envs.close()
+    with pytest.raises(ValueError, match="below"):
+        fowm.make_vec("xarm/reach", 2, connect=server.endpoint, namespace=server.namespace, max_episode_steps=10)
+
+
+def test_reset_options_are_refused_by_name_not_ignored(server):
+    env = fowm.make("xarm/reach", connect=server.endpoint, namespace=server.namespace)
+    try:
+        env.reset(seed=0, options={})
+        with pytest.raises(ValueError, match="start_position"):
+            env.reset(options={"start_position": 3})
+    finally:
+        env.close()
+    envs = fowm.make_vec("xarm/reach", 2, connect=server.endpoint, namespace=server.namespace)
+    try:
+        with pytest.raises(ValueError, match="no reset options"):
+            envs.reset(options={"mode": 1})
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("obs_mode", ["state", "all"])
+def test_observations_are_writable_arrays(server, obs_mode):
+    env = fowm.make("xarm/push", obs=obs_mode, image_size=32, connect=server.endpoint, namespace=server.namespace)
+    try:
+        obs, _ = env.reset(seed=0)
+        arrays = obs.values() if isinstance(obs, dict) else [obs]
+        for array in arrays:
+            assert array.flags.writeable
+            array[...] = 0  # a wrapper normalising in place
+        obs, *_ = env.step(env.action_space.sample())
+        assert all(a.flags.writeable for a in (obs.values() if isinstance(obs, dict) else [obs]))
+    finally:
+        env.close()
+
+
+def test_the_package_ships_type_information():
+    assert importlib.resources.files("fowm").joinpath("py.typed").is_file()
+    assert gym.Env in fowm.FowmEnv.__mro__
+    assert getattr(fowm.FowmEnv, "__orig_bases__", None), "FowmEnv subclasses gym.Env[ObsType, ActType]"
