@@ -83,3 +83,32 @@ def test_the_package_ships_type_information():
     assert importlib.resources.files("fowm").joinpath("py.typed").is_file()
     assert gym.Env in fowm.FowmEnv.__mro__
     assert getattr(fowm.FowmEnv, "__orig_bases__", None), "FowmEnv subclasses gym.Env[ObsType, ActType]"
+
+
+def test_render_mode_lists_and_gymnasium_wrappers_work_on_fowm_envs(server):
+    from gymnasium.wrappers import FrameStackObservation, NormalizeObservation
+
+    env = make(server, "fowm/XarmReach-v0", render_mode="rgb_array_list", render_size=32)
+    try:
+        env.reset(seed=0)
+        for _ in range(3):
+            env.step(env.action_space.sample())
+        frames = env.render()
+        assert len(frames) == 4 and frames[0].shape == (32, 32, 3)
+    finally:
+        env.close()
+    env = FrameStackObservation(make(server, "fowm/XarmReach-v0"), 3)
+    try:
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (3, 14)
+        obs, *_ = env.step(env.action_space.sample())
+        assert obs.shape == (3, 14) and not np.array_equal(obs[1], obs[2])
+    finally:
+        env.close()
+    env = NormalizeObservation(make(server, "fowm/XarmPush-v0", obs="rgb", image_size=16))
+    try:
+        obs, _ = env.reset(seed=0)
+        obs, *_ = env.step(env.action_space.sample())
+        assert obs.dtype == np.float32 and obs.shape == (3, 16, 16)
+    finally:
+        env.close()

@@ -202,3 +202,8 @@ def make(
     kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
     return FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size)
+
+
+# gymnasium.make reads the entry point's metadata to wrap render modes it lacks (rgb_array_list
+# through RenderCollection, human through HumanRendering).
+make.metadata = FowmEnv.metadata
