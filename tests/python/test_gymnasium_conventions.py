@@ -112,3 +112,38 @@ def test_render_mode_lists_and_gymnasium_wrappers_work_on_fowm_envs(server):
         assert obs.dtype == np.float32 and obs.shape == (3, 16, 16)
     finally:
         env.close()
+
+
+def test_vector_reset_mask_resets_only_the_masked_sub_envs(server):
+    envs = fowm.make_vec("xarm/reach", 3, connect=server.endpoint, namespace=server.namespace)
+    try:
+        first, _ = envs.reset(seed=0)
+        moved, *_ = envs.step(np.ones((3, 3), np.float32))
+        obs, info = envs.reset(seed=10, options={"reset_mask": np.array([False, True, False])})
+        np.testing.assert_array_equal(obs[[0, 2]], moved[[0, 2]])
+        assert not np.array_equal(obs[1], moved[1])
+        assert list(info["_is_success"]) == [False, True, False]
+        with pytest.raises(ValueError, match="reset_mask must be a bool array"):
+            envs.reset(options={"reset_mask": [1, 0, 1]})
+    finally:
+        envs.close()
+
+
+def test_same_step_autoreset_returns_the_reset_observation_and_the_final_one_in_info(server):
+    from gymnasium.vector import AutoresetMode
+
+    envs = fowm.make_vec("xarm/reach", 2, connect=server.endpoint, namespace=server.namespace,
+                         autoreset_mode="same_step", action_repeat=25)
+    try:
+        assert envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+        envs.reset(seed=0)
+        obs, _, terminated, truncated, info = envs.step(np.zeros((2, 3), np.float32))
+        assert not truncated.any()
+        obs, _, terminated, truncated, info = envs.step(np.zeros((2, 3), np.float32))
+        assert truncated.all(), "two steps of 25 end the 50-step episodes"
+        assert info["_final_obs"].all() and info["final_obs"][0].shape == (14,)
+        assert not np.array_equal(info["final_obs"][0], obs[0]), "obs is the reset's, not the last"
+        obs, reward, terminated, truncated, _ = envs.step(np.zeros((2, 3), np.float32))
+        assert not truncated.any() and (reward != 0).all(), "a real step, not a reset step"
+    finally:
+        envs.close()

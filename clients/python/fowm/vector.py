@@ -20,16 +20,19 @@ from .protocol import array_from_wire, array_to_wire, check_env_id, space_from_w
 
 
 class FowmVectorEnv(gym.vector.VectorEnv):
-    """`num_envs` instances of one task on one server, with gymnasium 1.x next-step autoreset: the
-    step after an episode ends resets that sub-env (its action is ignored) and reports reward 0,
-    not terminated, not truncated, and the reset's observation and info."""
+    """`num_envs` instances of one task on one server, with gymnasium 1.x autoreset: next-step (the
+    default: the step after an episode ends resets that sub-env, its action ignored, and reports
+    reward 0, not terminated, not truncated, and the reset's observation and info) or same-step
+    (`autoreset_mode="same_step"`: the ended sub-env resets within the step that ended it)."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": list(RENDER_MODES), "render_fps": 12.5}
 
     def __init__(self, client: Client, task: str, num_envs: int, server: str | None = None, options: dict | None = None,
-                 seed: int | None = None, render_mode: str | None = None, render_size: int = DEFAULT_RENDER_SIZE):
+                 seed: int | None = None, render_mode: str | None = None, render_size: int = DEFAULT_RENDER_SIZE,
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs!r}")
+        autoreset_mode = _autoreset_mode(autoreset_mode)
         self._env_ids: list[str] = []
         self.render_mode = check_render_mode(render_mode)
         self.render_size = int(render_size)
@@ -50,10 +53,13 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         self.single_action_space = space_from_wire(spec["action_space"])
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.metadata = {**self.metadata, "render_fps": 1.0 / float(spec["step_seconds"])}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / float(spec["step_seconds"]),
+                         "autoreset_mode": autoreset_mode}
         self.max_episode_steps = int(spec["max_episode_steps"])
         self._pending_seed = check_seed(seed)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        # Each sub-env's latest observation (wire form), for resets of some sub-envs only.
+        self._last_obs: list[dict | None] = [None] * self.num_envs
         self._closed_ids = False
 
     @property
@@ -66,7 +72,20 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         return self._server
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None) -> tuple[Any, dict]:
+        """Resets every sub-env, or with `options={"reset_mask": mask}` (a bool array of num_envs)
+        only the masked ones; the others keep their current observation. No other option exists:
+        any other key raises ValueError."""
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
         check_no_options(options)
+        if mask is None:
+            mask = np.ones(self.num_envs, dtype=bool)
+        else:
+            mask = np.asarray(mask)
+            if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
+                raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},), got {mask.dtype} {mask.shape}")
+            if not mask.all() and any(self._last_obs[i] is None for i in np.flatnonzero(~mask)):
+                raise ValueError("reset_mask leaves out sub-envs that were never reset: reset them all first")
         if seed is None and self._pending_seed is not None:
             seed, self._pending_seed = self._pending_seed, None
         if seed is None or isinstance(seed, (int, np.integer)):
@@ -76,13 +95,15 @@ class FowmVectorEnv(gym.vector.VectorEnv):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} envs")
-        items = [{"env_id": env_id, "op": "reset", "seed": check_seed(s)} for env_id, s in zip(self._env_ids, seeds)]
-        results = self._batch(items)
-        self._autoreset[:] = False
+        chosen = [i for i in range(self.num_envs) if mask[i]]
+        items = [{"env_id": self._env_ids[i], "op": "reset", "seed": check_seed(seeds[i])} for i in chosen]
+        results = self._batch(items) if items else []
         infos: dict[str, Any] = {}
-        for i, result in enumerate(results):
+        for i, result in zip(chosen, results):
+            self._autoreset[i] = False
+            self._last_obs[i] = result["obs"]
             infos = self._add_info(infos, dict(result["info"]), i)
-        return self._stack([result["obs"] for result in results]), infos
+        return self._stack(self._last_obs), infos
 
     def step(self, actions) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
@@ -97,8 +118,25 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         infos: dict[str, Any] = {}
         for i, result in enumerate(results):
             infos = self._add_info(infos, dict(result["info"]), i)
-        self._autoreset = terminated | truncated
-        return self._stack([r["obs"] for r in results]), rewards, terminated, truncated, infos
+        ended = terminated | truncated
+        self._last_obs = [r["obs"] for r in results]
+        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and ended.any():
+            # Same-step autoreset: the ended sub-envs reset now; their last observations and infos
+            # move to info["final_obs"] / info["final_info"].
+            finals = np.flatnonzero(ended)
+            resets = self._batch([{"env_id": self._env_ids[i], "op": "reset"} for i in finals])
+            final_obs = np.empty(self.num_envs, dtype=object)
+            final_info = np.empty(self.num_envs, dtype=object)
+            for i, reset in zip(finals, resets):
+                final_obs[i] = observation(self._last_obs[i], self.single_observation_space)
+                final_info[i] = dict(results[i]["info"])
+                self._last_obs[i] = reset["obs"]
+            infos["final_obs"], infos["final_info"] = final_obs, final_info
+            infos["_final_obs"] = infos["_final_info"] = ended.copy()
+            self._autoreset[:] = False
+        else:
+            self._autoreset = ended
+        return self._stack(self._last_obs), rewards, terminated, truncated, infos
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
@@ -147,6 +185,18 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         return np.stack(singles)
 
 
+def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
+    """gymnasium's AutoresetMode from itself, its value ("SameStep") or its name ("same_step")."""
+    if isinstance(mode, AutoresetMode):
+        chosen = mode
+    else:
+        by_name = {m.name.lower(): m for m in AutoresetMode}
+        chosen = by_name.get(str(mode).lower()) or next((m for m in AutoresetMode if m.value == mode), None)
+    if chosen not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+        raise ValueError(f"autoreset_mode must be next_step or same_step, got {mode!r}")
+    return chosen
+
+
 def make_vec(
     task: str,
     num_envs: int,
@@ -156,16 +206,19 @@ def make_vec(
     render_size: int = DEFAULT_RENDER_SIZE,
     server: str | None = None,
     max_episode_steps: int | None = None,
+    autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     **kwargs,
 ) -> FowmVectorEnv:
     """A gymnasium VectorEnv of `num_envs` instances of `task` on one server; the keyword arguments
     are those of `fowm.make`. `reset(seed=s)` seeds sub-env i with s + i. `max_episode_steps`
     (what `gymnasium.make_vec` passes from the registration) may not be below the envs' own limit:
-    the sub-envs truncate their episodes themselves."""
+    the sub-envs truncate their episodes themselves. `autoreset_mode` is gymnasium's: next_step
+    (the default) or same_step (ended sub-envs reset in the same step, their last observations in
+    info["final_obs"])."""
     kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
     envs = FowmVectorEnv(client, task, num_envs, server=server, options=options, seed=seed, render_mode=render_mode,
-                         render_size=render_size)
+                         render_size=render_size, autoreset_mode=autoreset_mode)
     own = envs.max_episode_steps
     if max_episode_steps is not None and int(max_episode_steps) < own:
         envs.close()
