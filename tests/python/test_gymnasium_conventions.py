@@ -4,6 +4,7 @@ max_episode_steps=N) and gym.make_vec, reset options, writable observations, typ
 from __future__ import annotations
 
 import importlib.resources
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -147,3 +148,45 @@ def test_same_step_autoreset_returns_the_reset_observation_and_the_final_one_in_
         assert not truncated.any() and (reward != 0).all(), "a real step, not a reset step"
     finally:
         envs.close()
+
+
+def test_async_vector_envs_run_fowm_envs_in_spawned_workers_and_refuse_forked_ones_clearly():
+    """zenoh's runtime does not survive a fork: AsyncVectorEnv workers started with 'spawn' work
+    (each with its own session and embedded server) and the parent's env carries on; 'fork'
+    workers of a process that used zenoh fail at once with a message saying so, not hang."""
+    import functools
+
+    parent = fowm.make("xarm/reach")
+    try:
+        parent.reset(seed=0)
+        make_reach = functools.partial(fowm.make, "xarm/reach")
+        envs = gym.vector.AsyncVectorEnv([make_reach] * 2, context="spawn")
+        try:
+            obs, _ = envs.reset(seed=1)
+            assert obs.shape == (2, 14)
+            obs, reward, *_ = envs.step(envs.action_space.sample())
+            assert obs.shape == (2, 14) and reward.shape == (2,)
+        finally:
+            envs.close()
+        # A forked worker's env fails (its error goes to the worker's stderr), it does not hang.
+        with pytest.raises(Exception):
+            gym.vector.AsyncVectorEnv([make_reach], context="fork", daemon=True)
+        read, write = os.pipe()
+        child = os.fork()
+        if child == 0:  # the forked child: what does it get for an env?
+            try:
+                fowm.make("xarm/reach")
+                message = "made an env"
+            except Exception as e:
+                message = f"{type(e).__name__}: {e}"
+            os.write(write, message.encode())
+            os._exit(0)
+        os.close(write)
+        os.waitpid(child, 0)
+        message = os.read(read, 4096).decode()
+        assert "Unavailable" in message and "'spawn'" in message, message
+        obs, *_ = parent.step(parent.action_space.sample())
+        assert obs.shape == (14,)
+        assert fowm.embedded.embedded_server().running
+    finally:
+        parent.close()

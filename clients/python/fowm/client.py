@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import secrets
 import threading
 import time
@@ -85,6 +86,13 @@ class Client:
         config.insert_json5("mode", '"client"')
         config.insert_json5("connect/endpoints", json.dumps([connect]))
         config.insert_json5("scouting/multicast/enabled", "false")
+        global _zenoh_pid
+        if _zenoh_pid is not None and _zenoh_pid != os.getpid():
+            raise errors.Unavailable(
+                "this process was forked from one that already used zenoh, whose runtime does not survive a fork: "
+                "start workers with the 'spawn' or 'forkserver' method (e.g. AsyncVectorEnv(..., context='spawn'))"
+            )
+        _zenoh_pid = os.getpid()
         try:
             self.session = zenoh.open(config)
         except Exception as e:  # zenoh raises its own ZError
@@ -318,9 +326,26 @@ _shared: dict[tuple[str, str, float, str | None], Client] = {}
 _shared_lock = threading.Lock()
 
 
+def _after_fork_in_child() -> None:
+    """zenoh does not survive a fork: its runtime's threads stay in the parent, so a forked child
+    can neither use the inherited sessions nor open new ones (zenoh.open would wait forever).
+    The inherited clients are kept referenced but unused (closing them would close the parent's
+    links), and a new Client refuses with a clear error instead of hanging."""
+    global _shared_lock
+    _shared_lock = threading.Lock()
+    _inherited.extend(_shared.values())
+    _shared.clear()
+
+
+_inherited: list[Client] = []
+# The process whose zenoh runtime is running (set by the first Client).
+_zenoh_pid: int | None = None
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 def shared_client(connect: str, namespace: str, timeout: float, zenoh_config: str | None = None) -> Client:
     """One client per (endpoint, namespace, timeout, zenoh config) per process, so many envs share
-    one session (and one key)."""
+    one session (and one key); a forked child gets clients of its own."""
     key = (connect, namespace, float(timeout), None if zenoh_config is None else str(zenoh_config))
     with _shared_lock:
         client = _shared.get(key)

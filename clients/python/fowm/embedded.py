@@ -10,11 +10,15 @@ fresh private directory made by `tempfile.mkdtemp()` (mode 0700: only this user 
 socket), in a random namespace of its own; stopping it deletes that directory. On a platform
 without Unix sockets it falls back to a random free loopback tcp port (which other local users
 can reach) and warns so.
+
+Fork-safe: a forked child (e.g. a `gymnasium.vector.AsyncVectorEnv` worker) uses its parent's
+embedded server, which stays the parent's: the child never stops it or deletes its directory.
 """
 
 from __future__ import annotations
 
 import atexit
+import os
 import secrets
 import threading
 import warnings
@@ -23,13 +27,25 @@ from .local_server import LocalServer, unix_sockets_supported
 
 _lock = threading.Lock()
 _embedded: LocalServer | None = None
+# The process that started `_embedded` (a forked child only borrows it).
+_embedded_pid: int | None = None
 _atexit_registered = False
+
+
+def _after_fork_in_child() -> None:
+    global _lock
+    _lock = threading.Lock()  # the parent may have held it while forking
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def default_server() -> tuple[str, str]:
     """The (endpoint, namespace) of this process's embedded server, starting it if needed."""
-    global _embedded, _atexit_registered
+    global _embedded, _embedded_pid, _atexit_registered
     with _lock:
+        if _embedded is not None and _embedded_pid != os.getpid():
+            return _embedded.endpoint, _embedded.namespace  # the parent's, still serving it
         if _embedded is not None and _embedded.running:
             return _embedded.endpoint, _embedded.namespace
         if _embedded is not None:
@@ -43,6 +59,7 @@ def default_server() -> tuple[str, str]:
                 "which other local users can reach", RuntimeWarning, stacklevel=3,
             )
             _embedded = LocalServer(namespace=namespace)
+        _embedded_pid = os.getpid()
         if not _atexit_registered:
             atexit.register(stop_embedded)
             _atexit_registered = True
@@ -58,6 +75,6 @@ def stop_embedded() -> None:
     """Stops the embedded server now and deletes its socket directory (it is also stopped at exit)."""
     global _embedded
     with _lock:
-        if _embedded is not None:
+        if _embedded is not None and _embedded_pid == os.getpid():
             _embedded.stop()
             _embedded = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -45,6 +46,7 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": 1.0 / float(self.spec_wire["step_seconds"])}
         self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ("reset", "step", "render", "estop", "close")}
         self._pending_seed = check_seed(seed)
+        self._pid = os.getpid()
 
     @property
     def server(self) -> str:
@@ -93,8 +95,9 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
                 pass  # the server already closed it (idle, or restarted)
 
     def __del__(self):
-        # A collected env releases its server instance without waiting for the reply.
-        if not getattr(self, "_closed", True):
+        # A collected env releases its server instance without waiting for the reply (not from a
+        # forked child, which inherited the object but not its session).
+        if not getattr(self, "_closed", True) and getattr(self, "_pid", None) == os.getpid():
             self._closed = True
             try:
                 self._client.send(self._keys["close"], {})

@@ -3,6 +3,7 @@ per call (the server's `batch` query); `fowm.make_vec` creates one."""
 
 from __future__ import annotations
 
+import os
 from typing import Any, Sequence
 
 import gymnasium as gym
@@ -61,6 +62,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         # Each sub-env's latest observation (wire form), for resets of some sub-envs only.
         self._last_obs: list[dict | None] = [None] * self.num_envs
         self._closed_ids = False
+        self._pid = os.getpid()
 
     @property
     def env_ids(self) -> list[str]:
@@ -164,6 +166,8 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         self.close()
 
     def __del__(self):
+        if getattr(self, "_pid", None) != os.getpid():
+            return  # a forked child's copy: the instances are the parent's
         for env_id in getattr(self, "_env_ids", []):
             try:
                 self._client.send(self._client.keys.env_op(self._server, env_id, "close"), {})
