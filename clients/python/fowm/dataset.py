@@ -7,6 +7,10 @@ HDF5 files into the format.
         episode["obs"]["state"]   # (T + 1, 14) float32
         episode["action"]         # (T, 3) float32
 
+    data = dataset.lazy("data/reach")      # nothing read yet: chunks are opened (safe_open) on use
+    data.episode(7)["action"]              # reads just those rows
+    windows = dataset.Windows("data/reach", horizon=5)   # a torch Dataset of training windows
+
     python -m fowm.dataset import-d4rl FILE.hdf5 --task xarm/reach --out data/reach-d4rl
 
 Needs the `datasets` extra (`pip install fowm[datasets]`: safetensors, h5py).
@@ -91,6 +95,104 @@ def load(path: str | os.PathLike) -> Dataset:
     if not tensors:
         tensors = _empty_tensors(manifest)
     return Dataset(manifest, tensors)
+
+
+class LazyDataset:
+    """A dataset read on demand: each chunk is opened with safetensors' `safe_open` (which maps the
+    file) and only the rows an episode needs are read, so memory stays at what is asked for.
+    `episodes()` streams them in order; `episode(i)` reads one."""
+
+    def __init__(self, path: Path, manifest: dict):
+        self.path = path
+        self.manifest = manifest
+        # (chunk index, episode index within it, first step, steps) per episode; filled per chunk.
+        self._index: list[tuple[int, int, int, int]] = []
+        for number, chunk in enumerate(manifest["chunks"]):
+            lengths = self._tensor(number, "episode_length")
+            step = 0
+            for within, length in enumerate(int(n) for n in lengths):
+                self._index.append((number, within, step, length))
+                step += length
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def _open(self, number: int):
+        from safetensors import safe_open
+
+        file = self.path / self.manifest["chunks"][number]["file"]
+        try:
+            return safe_open(str(file), framework="numpy")
+        except Exception as error:  # safetensors raises its own error types
+            raise DatasetError(f"{file}: cannot open: {error}") from error
+
+    def _tensor(self, number: int, name: str, rows: slice | None = None) -> np.ndarray:
+        with self._open(number) as chunk:
+            if rows is None:
+                return chunk.get_tensor(name)
+            return chunk.get_slice(name)[rows]
+
+    def episode(self, index: int) -> dict:
+        """Episode `index` as a dict of arrays, as `Dataset.episodes` yields them."""
+        number, within, step, length = self._index[index]
+        obs_rows = slice(step + within, step + within + length + 1)
+        steps = slice(step, step + length)
+        with self._open(number) as chunk:
+            names = set(chunk.keys())
+            read = lambda name, rows: chunk.get_slice(name)[rows]  # noqa: E731
+            return {
+                "obs": {name[len(OBS_PREFIX):]: read(name, obs_rows) for name in sorted(names) if name.startswith(OBS_PREFIX)},
+                "action": read("action", steps),
+                "reward": read("reward", steps),
+                "terminated": read("terminated", steps),
+                "truncated": read("truncated", steps),
+                "success": read("success", steps) if "success" in names else None,
+            }
+
+    def episodes(self):
+        for index in range(len(self)):
+            yield self.episode(index)
+
+
+def lazy(path: str | os.PathLike) -> LazyDataset:
+    """The dataset in folder `path`, opened without reading it (see `LazyDataset`)."""
+    path = Path(path)
+    return LazyDataset(path, _read_manifest(path))
+
+
+class Windows:
+    """A `torch.utils.data.Dataset` of the training windows of a dataset: item `i` is `horizon`
+    consecutive steps of one episode, a dict of tensors `obs` (each key: horizon + 1 rows, the
+    window's observations and the one after), `action`, `reward` (horizon rows). Items are read
+    on demand (see `LazyDataset`), so a DataLoader with workers streams a dataset of any size."""
+
+    def __init__(self, path: str | os.PathLike, horizon: int = 5):
+        if int(horizon) < 1:
+            raise ValueError(f"horizon must be at least 1, got {horizon!r}")
+        self.horizon = int(horizon)
+        self.data = lazy(path)
+        self._starts = [(e, t) for e, (_, _, _, length) in enumerate(self.data._index)
+                        for t in range(length - self.horizon + 1)]
+
+    def __len__(self) -> int:
+        return len(self._starts)
+
+    def __getitem__(self, index: int) -> dict:
+        import torch
+
+        episode_index, t = self._starts[index]
+        number, within, step, _ = self.data._index[episode_index]
+        h = self.horizon
+        obs_rows = slice(step + within + t, step + within + t + h + 1)
+        steps = slice(step + t, step + t + h)
+        with self.data._open(number) as chunk:
+            obs = {name[len(OBS_PREFIX):]: torch.from_numpy(np.array(chunk.get_slice(name)[obs_rows]))
+                   for name in chunk.keys() if name.startswith(OBS_PREFIX)}
+            return {
+                "obs": obs,
+                "action": torch.from_numpy(np.array(chunk.get_slice("action")[steps])),
+                "reward": torch.from_numpy(np.array(chunk.get_slice("reward")[steps])),
+            }
 
 
 def _read_manifest(path: Path) -> dict:

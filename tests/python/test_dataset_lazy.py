@@ -1,0 +1,55 @@
+"""Reading datasets on demand: `fowm.dataset.lazy` reads only the rows asked for, episode by episode
+the same arrays as `load`, and `fowm.dataset.Windows` is a torch Dataset of training windows."""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+import pytest
+
+from fowm import dataset
+from fowm.local_server import find_binary
+
+torch = pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def reach_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lazy") / "reach"
+    result = subprocess.run([str(find_binary("fowm-agent")), "collect", "--task", "xarm/reach", "--policy",
+                             "scripted:noise=0.2", "--episodes", "5", "--obs", "all", "--image-size", "16",
+                             "--out", str(out)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_lazy_episodes_equal_the_loaded_ones(reach_data):
+    loaded = dataset.load(reach_data)
+    lazy = dataset.lazy(reach_data)
+    assert len(lazy) == len(loaded) == 5
+    for eager, on_demand in zip(loaded.episodes(), lazy.episodes()):
+        for key in ("action", "reward", "terminated", "truncated", "success"):
+            np.testing.assert_array_equal(eager[key], on_demand[key])
+        assert set(eager["obs"]) == set(on_demand["obs"]) == {"rgb", "state"}
+        for key in eager["obs"]:
+            np.testing.assert_array_equal(eager["obs"][key], on_demand["obs"][key])
+    third = lazy.episode(3)
+    assert third["obs"]["rgb"].shape == (third["action"].shape[0] + 1, 3, 16, 16)
+
+
+def test_windows_is_a_torch_dataset_of_horizon_windows(reach_data):
+    windows = dataset.Windows(reach_data, horizon=5)
+    loaded = dataset.load(reach_data)
+    lengths = loaded.episode_length.tolist()
+    assert len(windows) == sum(n - 4 for n in lengths)
+    item = windows[len(windows) - 1]  # the last window of the last episode
+    assert item["action"].shape == (5, 3) and item["obs"]["state"].shape == (6, 4)
+    last = list(loaded.episodes())[-1]
+    np.testing.assert_array_equal(item["action"].numpy(), last["action"][-5:])
+    np.testing.assert_array_equal(item["obs"]["state"].numpy(), last["obs"]["state"][-6:])
+    loader = torch.utils.data.DataLoader(windows, batch_size=8, shuffle=True)
+    batch = next(iter(loader))
+    assert batch["action"].shape == (8, 5, 3) and batch["obs"]["rgb"].shape == (8, 6, 3, 16, 16)
+    with pytest.raises(ValueError, match="horizon"):
+        dataset.Windows(reach_data, horizon=0)
