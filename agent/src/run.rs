@@ -55,6 +55,65 @@ pub fn write_run(dir: &Path, info: &RunInfo, config: &Config) -> anyhow::Result<
     fowm_data::write_atomically(&dir.join("run.toml"), info.as_bytes())
 }
 
+/// One invocation on a run folder: what made it, where and when.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Invocation {
+    /// fowm's version.
+    pub version: String,
+    /// The git commit of the build's source tree (`unknown` outside a repository).
+    pub commit: String,
+    /// The full command line.
+    pub command: String,
+    pub device: String,
+    /// Start time, RFC 3339 (UTC).
+    pub started: String,
+}
+
+impl Invocation {
+    /// This process's invocation, now.
+    pub fn now(device: tch::Device) -> Self {
+        Self {
+            version: env!("CARGO_PKG_VERSION").to_owned(),
+            commit: source_commit(),
+            command: std::env::args().collect::<Vec<_>>().join(" "),
+            device: format!("{device:?}"),
+            started: humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string(),
+        }
+    }
+}
+
+/// The commit of the repository this binary was built in (binaries live in its target/ folder).
+fn source_commit() -> String {
+    let dir = std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_path_buf));
+    dir.and_then(|dir| {
+        let out = std::process::Command::new("git")
+            .args(["rev-parse", "HEAD"])
+            .current_dir(dir)
+            .stderr(std::process::Stdio::null())
+            .output()
+            .ok()?;
+        out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_owned())
+    })
+    .unwrap_or_else(|| "unknown".to_owned())
+}
+
+/// Appends `invocation` to RUN/provenance.toml (one `[[invocation]]` per train or resume).
+pub fn record_invocation(dir: &Path, invocation: Invocation) -> anyhow::Result<()> {
+    #[derive(serde::Serialize, serde::Deserialize, Default)]
+    struct Provenance {
+        #[serde(default)]
+        invocation: Vec<Invocation>,
+    }
+    let path = dir.join("provenance.toml");
+    let mut provenance: Provenance = match std::fs::read_to_string(&path) {
+        Ok(text) => toml::from_str(&text).with_context(|| format!("{}", path.display()))?,
+        Err(_) => Provenance::default(),
+    };
+    provenance.invocation.push(invocation);
+    let text = toml::to_string(&provenance).context("cannot describe the run's provenance")?;
+    fowm_data::write_atomically(&path, text.as_bytes())
+}
+
 /// Reads RUN/run.toml and RUN/config.toml.
 pub fn read_run(dir: &Path) -> anyhow::Result<(RunInfo, Config)> {
     let read = |name: &str| {

@@ -51,6 +51,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     crate::runtime::keep_freed_memory();
     let maker = EnvMaker::connect(&options.source)?.with_robot(options.robot.clone());
     let (info, config) = prepare_run(options, &maker)?;
+    crate::run::record_invocation(&options.out, crate::run::Invocation::now(options.device))?;
     let dataset = match (&info.dataset, info.method.uses_offline_data()) {
         (Some(path), true) => Some(Dataset::open(path)?),
         (None, true) => anyhow::bail!("--method {} needs --dataset", info.method),

@@ -97,6 +97,18 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
         1 + 3,
         "header, before, end of offline, end of online"
     );
+    let provenance = std::fs::read_to_string(run.join("provenance.toml")).unwrap();
+    for field in [
+        "version = \"0.1.0\"",
+        "command = ",
+        "fowm-agent train --task xarm/reach",
+        "device = \"Cpu\"",
+        "started = \"20",
+    ] {
+        assert!(provenance.contains(field), "{field} in {provenance}");
+    }
+    let commit = provenance.lines().find(|l| l.starts_with("commit = ")).unwrap();
+    assert!(commit.len() == "commit = \"\"".len() + 40 || commit.contains("unknown"), "{commit}");
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(config.contains("mlp_dim = 32") && config.contains("expectile = 0.9"), "{config}");
 
@@ -117,6 +129,12 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
         .concat(),
     );
     assert!(resumed.status.success(), "{}", text(&resumed));
+    let provenance = std::fs::read_to_string(run.join("provenance.toml")).unwrap();
+    assert_eq!(
+        provenance.matches("[[invocation]]").count(),
+        2,
+        "the first run and the resume: {provenance}"
+    );
     let checkpoint = run.join("checkpoint.safetensors");
     let ab = agent(&[
         "compare-precision",
