@@ -204,6 +204,13 @@ impl AgentService {
     }
 }
 
+impl Drop for AgentService {
+    /// Stops the service and learner threads (without saving: [`AgentService::shutdown`] saves).
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
 /// The offline buffer (the dataset) and an empty online buffer.
 fn buffers_for(
     info: &RunInfo,
@@ -477,18 +484,14 @@ impl LearnerThread {
     }
 
     fn update(&mut self) -> anyhow::Result<UpdateMetrics> {
-        let c = &self.config;
-        let batch = self.buffers.sample(
-            c.batch_size,
-            c.offline_ratio,
+        crate::train::update_on_buffers(
+            &mut self.learner,
+            &mut self.buffers,
+            &self.config,
             true,
-            c.per_beta,
             self.device,
             &mut self.rng,
-        )?;
-        let (metrics, priorities) = self.learner.update(&batch);
-        self.buffers.update_priorities(&batch, &priorities);
-        Ok(metrics)
+        )
     }
 
     /// Copies the new weights into the acting model and records the losses.

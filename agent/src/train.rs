@@ -344,19 +344,14 @@ impl Trainer {
     /// One update on a batch (balanced with the online buffer when `online`).
     fn update(&mut self, online: bool) -> anyhow::Result<UpdateMetrics> {
         seed_torch(self.info.seed, Stream::Update, self.learner.updates);
-        let c = &self.config;
-        let ratio = if online { c.offline_ratio } else { 1.0 };
-        let batch = self.buffers.sample(
-            c.batch_size,
-            ratio,
+        update_on_buffers(
+            &mut self.learner,
+            &mut self.buffers,
+            &self.config,
             online,
-            c.per_beta,
             self.device,
             &mut self.rng,
-        )?;
-        let (metrics, priorities) = self.learner.update(&batch);
-        self.buffers.update_priorities(&batch, &priorities);
-        Ok(metrics)
+        )
     }
 
     /// Evaluates, logs it and saves a checkpoint; returns the success rate.
@@ -387,6 +382,23 @@ impl Trainer {
             phase,
         }
     }
+}
+
+/// One update on a batch sampled from `buffers` (balanced with the online buffer when `online`,
+/// the offline data alone otherwise), and the sampled windows' new priorities.
+pub(crate) fn update_on_buffers(
+    learner: &mut Learner,
+    buffers: &mut Buffers,
+    config: &Config,
+    online: bool,
+    device: Device,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<UpdateMetrics> {
+    let ratio = if online { config.offline_ratio } else { 1.0 };
+    let batch = buffers.sample(config.batch_size, ratio, online, config.per_beta, device, rng)?;
+    let (metrics, priorities) = learner.update(&batch);
+    buffers.update_priorities(&batch, &priorities);
+    Ok(metrics)
 }
 
 /// The kinds of work that draw from libtorch's generator in training.

@@ -152,3 +152,36 @@ impl Drop for ServerProcess {
         self.kill();
     }
 }
+
+/// A router (`fowm-server --mode router`, which hosts envs too) and servers named `names`
+/// connected to it as clients, in a fresh namespace; returns once a client through the router sees
+/// all of them: (router endpoint, namespace, router, servers).
+pub fn router_and_servers(names: &[&str]) -> (String, String, ServerProcess, Vec<ServerProcess>) {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let namespace = unique_namespace();
+    let router = ServerProcess::spawn(
+        &endpoint,
+        &namespace,
+        "router",
+        &["--mode", "router", "--listen", &endpoint],
+    );
+    let servers: Vec<_> = names
+        .iter()
+        .map(|name| {
+            ServerProcess::spawn(
+                &endpoint,
+                &namespace,
+                name,
+                &["--mode", "client", "--connect", &endpoint],
+            )
+        })
+        .collect();
+    let client =
+        Client::open(&SessionOptions::connect_to(&endpoint), &namespace).expect("a client");
+    let all = names.len() + 1;
+    assert!(
+        eventually(Duration::from_secs(10), || client.servers().is_ok_and(|s| s.len() == all)),
+        "the router and {names:?} meet"
+    );
+    (endpoint, namespace, router, servers)
+}

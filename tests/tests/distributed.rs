@@ -3,35 +3,14 @@
 //! on the others, and collection and training finish with nothing lost.
 
 use fowm_client::{Client, SessionOptions};
-use fowm_tests::{eventually, free_port, unique_namespace, workspace_binary, ServerProcess};
+use fowm_tests::{eventually, router_and_servers, workspace_binary, ServerProcess};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 /// A router and two servers (`left`, `right`) connected to it; the router serves envs too.
 fn network() -> (String, String, ServerProcess, Vec<ServerProcess>) {
-    let router_endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let namespace = unique_namespace();
-    let router = ServerProcess::spawn(
-        &router_endpoint,
-        &namespace,
-        "router",
-        &["--mode", "router", "--listen", &router_endpoint],
-    );
-    let servers: Vec<_> = ["left", "right"]
-        .iter()
-        .map(|name| {
-            ServerProcess::spawn(
-                &router_endpoint,
-                &namespace,
-                name,
-                &["--mode", "client", "--connect", &router_endpoint],
-            )
-        })
-        .collect();
-    let client = Client::open(&SessionOptions::connect_to(&router_endpoint), &namespace).unwrap();
-    assert!(eventually(Duration::from_secs(10), || client.servers().unwrap().len() == 3));
-    (router_endpoint, namespace, router, servers)
+    router_and_servers(&["left", "right"])
 }
 
 fn episodes(dir: &Path) -> u64 {

@@ -7,7 +7,9 @@ use fowm_proto::{
     decode, encode, Array, BatchItem, Caller, ClientKey, EnvId, ErrorCode, Keys, MakeReply,
     MakeRequest, ServerOp,
 };
-use fowm_tests::{eventually, free_port, unique_namespace, workspace_binary, ServerProcess};
+use fowm_tests::{
+    eventually, free_port, router_and_servers, unique_namespace, workspace_binary, ServerProcess,
+};
 use std::process::Command;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -182,25 +184,7 @@ fn render_returns_a_frame_at_the_requested_size() {
 
 #[test]
 fn two_servers_and_a_client_meet_through_a_router() {
-    let router_endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let namespace = unique_namespace();
-    let _router = ServerProcess::spawn(
-        &router_endpoint,
-        &namespace,
-        "router",
-        &["--mode", "router", "--listen", &router_endpoint],
-    );
-    let servers: Vec<_> = ["left", "right"]
-        .iter()
-        .map(|name| {
-            ServerProcess::spawn(
-                &router_endpoint,
-                &namespace,
-                name,
-                &["--mode", "client", "--connect", &router_endpoint],
-            )
-        })
-        .collect();
+    let (router_endpoint, namespace, _router, servers) = router_and_servers(&["left", "right"]);
     let client = Client::open(&SessionOptions::connect_to(&router_endpoint), &namespace).unwrap();
     assert!(eventually(Duration::from_secs(10), || client.servers().unwrap().len() == 3));
     let listed: Vec<String> =

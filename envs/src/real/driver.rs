@@ -91,16 +91,22 @@ impl XarmDriver {
         let reply = self.exchange(register, params)?;
         let flagged = reply.state & (state_bits::ERROR | state_bits::WARNING | state_bits::INVALID);
         if flagged != 0 && register != register::GET_ERROR {
-            let (error_code, warn_code) = self.error_codes().unwrap_or((0, 0));
-            return Err(DriverError::Controller {
-                address: self.address.clone(),
-                register,
-                error_code,
-                warn_code,
-                invalid: reply.state & state_bits::INVALID != 0,
-            });
+            return Err(self.controller_error(register, reply.state));
         }
         Ok(reply.params)
+    }
+
+    /// The [`DriverError::Controller`] of a reply to `register` whose state byte flags a
+    /// problem, with the controller's error and warning codes read now.
+    fn controller_error(&mut self, register: u8, state: u8) -> DriverError {
+        let (error_code, warn_code) = self.error_codes().unwrap_or((0, 0));
+        DriverError::Controller {
+            address: self.address.clone(),
+            register,
+            error_code,
+            warn_code,
+            invalid: state & state_bits::INVALID != 0,
+        }
     }
 
     /// One request and its reply, checked against the request's transaction, protocol and register.
@@ -263,14 +269,7 @@ impl XarmDriver {
     fn motion(&mut self, register: u8, params: &[u8]) -> Result<(), DriverError> {
         let reply = self.exchange(register, params)?;
         if reply.state & (state_bits::ERROR | state_bits::INVALID) != 0 {
-            let (error_code, warn_code) = self.error_codes().unwrap_or((0, 0));
-            return Err(DriverError::Controller {
-                address: self.address.clone(),
-                register,
-                error_code,
-                warn_code,
-                invalid: reply.state & state_bits::INVALID != 0,
-            });
+            return Err(self.controller_error(register, reply.state));
         }
         if reply.state & state_bits::NOT_READY != 0 {
             return Err(DriverError::NotReady { address: self.address.clone(), register });
