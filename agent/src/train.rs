@@ -48,6 +48,7 @@ pub struct TrainOptions {
 
 /// Trains as `options` say; returns the evaluations.
 pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
+    anyhow::ensure!(options.envs >= 1, "--envs must be at least 1");
     crate::runtime::keep_freed_memory();
     let maker = EnvMaker::connect(&options.source)?.with_robot(options.robot.clone());
     let (info, config) = prepare_run(options, &maker)?;
@@ -58,7 +59,6 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         (_, false) => None,
     };
     let env_options = info.env_options(&config);
-    anyhow::ensure!(options.envs >= 1, "--envs must be at least 1");
     let mut envs = match options.envs {
         1 => vec![maker.make(&info.task, &env_options)?],
         n => maker.make_spread(&info.task, &env_options, n)?,

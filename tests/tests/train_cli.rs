@@ -216,6 +216,9 @@ fn bad_input_is_named() {
         (&["--dataset", &data, "--device", "cuda"], "--device cuda: no CUDA device"),
         (&["--dataset", &data, "--device", "tpu"], "invalid value 'tpu' for '--device <DEVICE>'"),
         (&["--dataset", nowhere.to_str().unwrap()], "manifest.json"),
+        (&["--dataset", &data, "--robot", "arm=left"], "unknown robot option \"arm\""),
+        (&["--dataset", &data, "--robot", "controller"], "\"controller\" is not KEY=VALUE"),
+        (&["--dataset", &data, "--envs", "0"], "--envs must be at least 1"),
     ];
     for (extra, expected) in cases {
         let args = [&["train", "--task", "xarm/reach", "--out", run][..], extra].concat();
