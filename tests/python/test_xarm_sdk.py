@@ -8,25 +8,18 @@ The SDK is installed (without dependencies: it needs none for this) into a cache
 from __future__ import annotations
 
 import importlib
-import math
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from fowm import LocalTwin
+from packages import install
 
 SDK = "xarm-python-sdk==1.18.4"
-CACHE = Path(__file__).resolve().parents[2] / ".cache" / "test-packages" / SDK.replace("==", "-")
 
 
 def install_sdk():
-    if not (CACHE / "xarm").is_dir():
-        subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(CACHE), SDK], check=True)
-    if str(CACHE) not in sys.path:
-        sys.path.insert(0, str(CACHE))
+    install("xarm-python-sdk-1.18.4", [SDK])
     return importlib.import_module("xarm.wrapper")
 
 
