@@ -72,8 +72,8 @@ def test_d4rl_import_round_trips_and_passes_the_rust_check(tmp_path):
     source = tmp_path / "small.hdf5"
     columns = write_d4rl(source)
     out = tmp_path / "imported"
-    result = subprocess.run([sys.executable, "-m", "fowm.dataset", "import-d4rl", str(source), "--task", "xarm/reach", "--out", str(out)],
-                            capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "fowm.dataset", "import-d4rl", str(source), "--task", "xarm/reach",
+                             "--out", str(out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert "3 episodes, 12 steps" in result.stdout
 

@@ -53,3 +53,40 @@ def test_windows_is_a_torch_dataset_of_horizon_windows(reach_data):
     assert batch["action"].shape == (8, 5, 3) and batch["obs"]["rgb"].shape == (8, 6, 3, 16, 16)
     with pytest.raises(ValueError, match="horizon"):
         dataset.Windows(reach_data, horizon=0)
+
+
+def test_load_reads_through_safe_open_into_whole_arrays(tmp_path, monkeypatch):
+    """`load` copies each tensor once out of safe_open's maps into arrays for the whole dataset (never
+    safetensors.numpy.load_file), with the same result as concatenating the chunks."""
+    import safetensors.numpy
+    from safetensors.numpy import load_file
+
+    rng = np.random.default_rng(0)
+    lengths = [3, 5, 2, 4, 6]
+    episodes = [{
+        "obs": {"rgb": rng.integers(0, 255, size=(n + 1, 3, 8, 8), dtype=np.uint8),
+                "state": rng.normal(size=(n + 1, 4)).astype(np.float32)},
+        "action": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32), "reward": rng.normal(size=n).astype(np.float32),
+        "terminated": np.zeros(n, np.uint8), "truncated": np.eye(n, dtype=np.uint8)[-1], "success": np.eye(n, dtype=np.uint8)[-1],
+    } for n in lengths]
+    manifest = dataset.new_manifest(task="xarm/reach", observations={"rgb": {"dtype": "uint8", "shape": [3, 8, 8]},
+                                                                     "state": {"dtype": "float32", "shape": [4]}},
+                                    action_low=[-1] * 3, action_high=[1] * 3, source_policy="scripted", command="test",
+                                    image_size=8, has_success=True)
+    monkeypatch.setattr(dataset, "CHUNK_EPISODES", 2)
+    written = dataset.write_episodes(tmp_path / "data", manifest, episodes)
+    assert len(written["chunks"]) == 3 and written["steps"] == 20 and written["success_rate"] == 1.0
+
+    chunks = [load_file(tmp_path / "data" / chunk["file"]) for chunk in written["chunks"]]
+    monkeypatch.setattr(safetensors.numpy, "load_file", lambda *args, **kwargs: pytest.fail("load used load_file"))
+    data = dataset.load(tmp_path / "data")
+    for name in chunks[0]:
+        expected = np.concatenate([chunk[name] for chunk in chunks])
+        actual = data.obs[name[4:]] if name.startswith("obs.") else getattr(data, name)
+        assert actual.dtype == expected.dtype
+        np.testing.assert_array_equal(actual, expected)
+    for mine, original in zip(data.episodes(), episodes):
+        np.testing.assert_array_equal(mine["obs"]["rgb"], original["obs"]["rgb"])
+        np.testing.assert_array_equal(mine["action"], original["action"])
+    with pytest.raises(dataset.DatasetError, match="already exists"):
+        dataset.write_episodes(tmp_path / "data", manifest, episodes)

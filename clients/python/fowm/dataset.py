@@ -12,8 +12,13 @@ HDF5 files into the format.
     windows = dataset.Windows("data/reach", horizon=5)   # a torch Dataset of training windows
 
     python -m fowm.dataset import-d4rl FILE.hdf5 --task xarm/reach --out data/reach-d4rl
+    python -m fowm.dataset import-lerobot LEROBOT_DIR --task xarm/lift --out data/lift-lerobot
+    python -m fowm.dataset export-lerobot data/reach --out lerobot/reach
+    python -m fowm.dataset import-minari MINARI_DIR_OR_ID --task xarm/reach --out data/reach-minari
+    python -m fowm.dataset export-minari data/reach --dataset-id fowm/reach/scripted-v0
 
-Needs the `datasets` extra (`pip install fowm[datasets]`: safetensors, h5py).
+Needs the `datasets` extra (`pip install fowm[datasets]`: safetensors, h5py); LeRobot import and export
+also the `lerobot` extra (pyarrow, av, pillow), Minari the `minari` extra (h5py, pillow).
 """
 
 from __future__ import annotations
@@ -78,23 +83,61 @@ class Dataset:
 
 
 def load(path: str | os.PathLike) -> Dataset:
-    """Loads the dataset in folder `path` with `safetensors.numpy`."""
-    from safetensors.numpy import load_file
+    """Loads the dataset in folder `path` into numpy arrays.
+
+    Each chunk is opened with safetensors' `safe_open`, which maps the file, and every tensor is copied
+    once from the map into its place in arrays sized for the whole dataset: memory holds the dataset
+    once (no per-chunk copies to concatenate). For datasets larger than memory use `lazy` or `Windows`.
+    """
+    from safetensors import safe_open
 
     path = Path(path)
     manifest = _read_manifest(path)
-    parts: dict[str, list[np.ndarray]] = {}
+    # First pass: each chunk's tensor names, dtypes and shapes (headers only), to size the outputs.
+    layouts: list[dict[str, tuple[str, list[int]]]] = []
     for chunk in manifest["chunks"]:
+        file = path / chunk["file"]
         try:
-            tensors = load_file(path / chunk["file"])
+            with safe_open(str(file), framework="numpy") as handle:
+                layouts.append({name: (handle.get_slice(name).get_dtype(), handle.get_slice(name).get_shape())
+                                for name in handle.keys()})
         except Exception as error:  # safetensors raises its own error types
-            raise DatasetError(f"{path / chunk['file']}: cannot load: {error}") from error
-        for name, array in tensors.items():
-            parts.setdefault(name, []).append(array)
-    tensors = {name: np.concatenate(arrays) for name, arrays in parts.items()}
-    if not tensors:
-        tensors = _empty_tensors(manifest)
+            raise DatasetError(f"{file}: cannot load: {error}") from error
+    if not layouts:
+        return Dataset(manifest, _empty_tensors(manifest))
+    names = list(layouts[0])
+    for chunk, layout in zip(manifest["chunks"], layouts):
+        if set(layout) != set(names):
+            raise DatasetError(f"{path / chunk['file']}: holds tensors {sorted(layout)}, the first chunk {sorted(names)}")
+    tensors: dict[str, np.ndarray] = {}
+    for name in names:
+        rows = sum(layout[name][1][0] for layout in layouts)
+        first = np.dtype(_SAFETENSORS_DTYPES.get(layouts[0][name][0], layouts[0][name][0].lower()))
+        tensors[name] = np.empty((rows, *layouts[0][name][1][1:]), dtype=first)
+    offsets = dict.fromkeys(names, 0)
+    for chunk, layout in zip(manifest["chunks"], layouts):
+        file = path / chunk["file"]
+        try:
+            with safe_open(str(file), framework="numpy") as handle:
+                for name in names:
+                    array = handle.get_slice(name)[:]
+                    start = offsets[name]
+                    if array.shape[1:] != tensors[name].shape[1:] or array.dtype != tensors[name].dtype:
+                        raise DatasetError(f"{file}: {name} is {array.dtype} {list(array.shape)}, the first chunk's "
+                                           f"{tensors[name].dtype} [N, {', '.join(map(str, tensors[name].shape[1:]))}]")
+                    tensors[name][start:start + len(array)] = array
+                    offsets[name] = start + len(array)
+        except DatasetError:
+            raise
+        except Exception as error:  # safetensors raises its own error types
+            raise DatasetError(f"{file}: cannot load: {error}") from error
     return Dataset(manifest, tensors)
+
+
+# safetensors' dtype names, as numpy spells them.
+_SAFETENSORS_DTYPES = {"F64": "float64", "F32": "float32", "F16": "float16", "I64": "int64", "I32": "int32",
+                       "I16": "int16", "I8": "int8", "U64": "uint64", "U32": "uint32", "U16": "uint16", "U8": "uint8",
+                       "BOOL": "bool"}
 
 
 class LazyDataset:
@@ -227,6 +270,124 @@ def _write_atomically(path: Path, write) -> None:
     os.replace(temporary, path)
 
 
+def write_dataset_folder(out: Path, write) -> None:
+    """Makes folder `out` all at once: `write(folder)` fills a temporary sibling folder, which is then
+    renamed to `out`; if `write` fails the temporary folder is removed, so nothing partial is left."""
+    import secrets
+    import shutil
+
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DatasetError(f"{out} already exists and is not an empty folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    temporary = out.parent / f".{out.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp"
+    temporary.mkdir()  # with the umask's permissions, as the folder it becomes
+    try:
+        write(temporary)
+        if out.exists():
+            out.rmdir()
+        os.replace(temporary, out)
+    except BaseException:
+        shutil.rmtree(temporary, ignore_errors=True)
+        raise
+
+
+def new_manifest(*, task: str, observations: dict, action_low, action_high, source_policy: str, command: str,
+                 image_size: int = 84, action_repeat: int = 1, seed: int = 0, has_success: bool = False) -> dict:
+    """A manifest for a dataset about to be written with `write_episodes` (totals and chunks still empty)."""
+    keys = set(observations)
+    if not keys or not keys <= {"state", "rgb"}:
+        raise DatasetError(f"observations must be state and/or rgb, got {sorted(keys)}")
+    obs_mode = "all" if keys == {"state", "rgb"} else next(iter(keys))
+    return {
+        "format": FORMAT, "version": VERSION, "task": task, "obs_mode": obs_mode, "image_size": int(image_size),
+        "action_repeat": int(action_repeat), "frame_stack": 1,
+        "observations": {key: {"dtype": spec["dtype"], "shape": [int(n) for n in spec["shape"]]}
+                         for key, spec in sorted(observations.items(), key=lambda item: item[0] != "rgb")},
+        "action_low": [float(x) for x in action_low], "action_high": [float(x) for x in action_high],
+        "source_policy": source_policy, "command": command, "seed": int(seed), "has_success": bool(has_success),
+        "episodes": 0, "steps": 0, "successes": 0, "success_rate": None, "chunks": [],
+    }
+
+
+def write_episodes(out: str | os.PathLike, manifest: dict, episodes, *, widen_action_bounds: bool = False) -> dict:
+    """Writes `episodes` (an iterable of dicts as `Dataset.episodes` yields them: `obs` with T + 1 rows per
+    key, `action`, `reward`, `terminated`, `truncated`, `success` with T rows) as a dataset in the new
+    folder `out`, in chunks as the Rust writer makes them, all at once (see `write_dataset_folder`).
+    Checks each episode against the manifest first; with `widen_action_bounds` the manifest's action
+    bounds are widened to the actions' min and max. Returns the completed manifest."""
+    from safetensors.numpy import save_file
+
+    out = Path(out)
+    obs_specs = manifest["observations"]
+    action_dim = len(manifest["action_low"])
+
+    def check(number: int, episode: dict) -> dict:
+        steps = len(episode["action"])
+        if steps < 1:
+            raise DatasetError(f"episode {number}: has no steps")
+        tensors = {}
+        for key, spec in obs_specs.items():
+            rows = np.asarray(episode["obs"][key])
+            if rows.dtype != np.dtype(spec["dtype"]) or list(rows.shape) != [steps + 1, *spec["shape"]]:
+                raise DatasetError(f"episode {number}: obs.{key} is {rows.dtype} {list(rows.shape)}, "
+                                   f"expected {spec['dtype']} {[steps + 1, *spec['shape']]}")
+            tensors[OBS_PREFIX + key] = rows
+        columns = {"action": (np.float32, (steps, action_dim)), "reward": (np.float32, (steps,)),
+                   "terminated": (np.uint8, (steps,)), "truncated": (np.uint8, (steps,))}
+        if manifest["has_success"]:
+            columns["success"] = (np.uint8, (steps,))
+        for name, (dtype, shape) in columns.items():
+            array = np.asarray(episode[name]).astype(dtype)
+            if array.shape != shape:
+                raise DatasetError(f"episode {number}: {name} has shape {list(array.shape)}, expected {list(shape)}")
+            tensors[name] = array
+        for name, array in tensors.items():
+            if array.dtype.kind == "f" and not np.isfinite(array).all():
+                raise DatasetError(f"episode {number}: {name} row {int(np.argwhere(~np.isfinite(array))[0][0])} is not finite")
+        ends = tensors["terminated"].astype(bool) | tensors["truncated"].astype(bool)
+        if not ends[-1] or ends[:-1].any() or (tensors["terminated"][-1] and tensors["truncated"][-1]):
+            raise DatasetError(f"episode {number}: exactly its last step must be terminated or truncated (not both)")
+        return tensors
+
+    def write(folder: Path) -> None:
+        pending: list[dict] = []
+        size = 0
+
+        def flush() -> None:
+            chunk = {name: np.concatenate([episode[name] for episode in pending]) for name in pending[0]}
+            chunk["episode_length"] = np.array([len(episode["action"]) for episode in pending], dtype=np.int64)
+            name = f"chunk-{len(manifest['chunks']):05d}.safetensors"
+            _write_atomically(folder / name, lambda path: save_file({k: np.ascontiguousarray(v) for k, v in chunk.items()}, path))
+            steps = int(chunk["episode_length"].sum())
+            successes = sum(int(episode["success"][-1]) for episode in pending) if manifest["has_success"] else 0
+            manifest["chunks"].append({"file": name, "episodes": len(pending), "steps": steps, "successes": successes})
+            manifest["episodes"] += len(pending)
+            manifest["steps"] += steps
+            manifest["successes"] += successes
+            pending.clear()
+
+        for number, episode in enumerate(episodes):
+            tensors = check(number, episode)
+            if widen_action_bounds:
+                manifest["action_low"] = np.minimum(manifest["action_low"], tensors["action"].min(axis=0)).tolist()
+                manifest["action_high"] = np.maximum(manifest["action_high"], tensors["action"].max(axis=0)).tolist()
+            pending.append(tensors)
+            size += sum(array.nbytes for array in tensors.values())
+            if len(pending) == CHUNK_EPISODES or size >= CHUNK_BYTES:
+                flush()
+                size = 0
+        if pending:
+            flush()
+        if manifest["episodes"] == 0:
+            raise DatasetError("no episodes to write")
+        if manifest["has_success"]:
+            manifest["success_rate"] = manifest["successes"] / manifest["episodes"]
+        _write_atomically(folder / MANIFEST, lambda path: path.write_text(json.dumps(manifest, indent=2)))
+
+    write_dataset_folder(out, write)
+    return manifest
+
+
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
 
 
@@ -238,7 +399,6 @@ def import_d4rl(source: str | os.PathLike, out: str | os.PathLike, *, task: str,
     `next_observations` row of its last step. D4RL records no success, so `success_rate` is null.
     """
     import h5py
-    from safetensors.numpy import save_file
 
     source, out = Path(source), Path(out)
     try:
@@ -271,43 +431,20 @@ def import_d4rl(source: str | os.PathLike, out: str | os.PathLike, *, task: str,
 
     if (out / MANIFEST).exists():
         raise DatasetError(f"{out} already holds a dataset")
-    out.mkdir(parents=True, exist_ok=True)
-    low = np.minimum(actions.min(axis=0), -1.0)
-    high = np.maximum(actions.max(axis=0), 1.0)
-    manifest = {
-        "format": FORMAT, "version": VERSION, "task": task, "obs_mode": "state", "image_size": 84,
-        "action_repeat": 1, "frame_stack": 1,
-        "observations": {"state": {"dtype": "float32", "shape": [observations.shape[1]]}},
-        "action_low": low.tolist(), "action_high": high.tolist(),
-        "source_policy": f"d4rl:{source.name}",
-        "command": command or f"fowm.dataset.import_d4rl({str(source)!r}, {str(out)!r}, task={task!r})",
-        "seed": 0, "has_success": False, "episodes": 0, "steps": 0, "successes": 0, "success_rate": None,
-        "chunks": [],
-    }
-    episode_bytes = [(end - start) * (observations.shape[1] * 8 + actions.shape[1] * 4 + 6) for start, end in zip(starts, ends)]
-    chunk, size = [], 0
-    for index, (start, end) in enumerate(zip(starts, ends)):
-        chunk.append((start, end))
-        size += episode_bytes[index]
-        if len(chunk) == CHUNK_EPISODES or size >= CHUNK_BYTES or index == len(starts) - 1:
-            first, last = chunk[0][0], chunk[-1][1]
-            obs_rows = np.concatenate([np.concatenate([observations[s:e], next_observations[e - 1:e]]) for s, e in chunk])
-            tensors = {
-                "obs.state": obs_rows,
-                "action": actions[first:last],
-                "reward": rewards[first:last],
-                "terminated": terminated[first:last].astype(np.uint8),
-                "truncated": truncated[first:last].astype(np.uint8),
-                "episode_length": np.array([e - s for s, e in chunk], dtype=np.int64),
-            }
-            name = f"chunk-{len(manifest['chunks']):05d}.safetensors"
-            _write_atomically(out / name, lambda path: save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, path))
-            manifest["chunks"].append({"file": name, "episodes": len(chunk), "steps": int(last - first), "successes": 0})
-            manifest["episodes"] += len(chunk)
-            manifest["steps"] += int(last - first)
-            _write_atomically(out / MANIFEST, lambda path: path.write_text(json.dumps(manifest, indent=2)))
-            chunk, size = [], 0
-    return manifest
+    manifest = new_manifest(
+        task=task, observations={"state": {"dtype": "float32", "shape": [observations.shape[1]]}},
+        action_low=np.minimum(actions.min(axis=0), -1.0), action_high=np.maximum(actions.max(axis=0), 1.0),
+        source_policy=f"d4rl:{source.name}",
+        command=command or f"fowm.dataset.import_d4rl({str(source)!r}, {str(out)!r}, task={task!r})",
+    )
+    episodes = ({
+        "obs": {"state": np.concatenate([observations[s:e], next_observations[e - 1:e]])},
+        "action": actions[s:e], "reward": rewards[s:e], "terminated": terminated[s:e], "truncated": truncated[s:e],
+    } for s, e in zip(starts, ends))
+    try:
+        return write_episodes(out, manifest, episodes)
+    except DatasetError as error:
+        raise DatasetError(f"{source}: {error}") from error
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -317,11 +454,58 @@ def main(argv: list[str] | None = None) -> int:
     d4rl.add_argument("source", help="the .hdf5 file")
     d4rl.add_argument("--task", required=True, help="task id to record, e.g. xarm/reach")
     d4rl.add_argument("--out", required=True, help="dataset folder to write")
+    lerobot_in = commands.add_parser("import-lerobot", help="convert a local LeRobot dataset (v2.1 or v3.0) into a fowm dataset")
+    lerobot_in.add_argument("source", help="the LeRobot dataset folder (with meta/info.json)")
+    lerobot_in.add_argument("--task", required=True, help="task id to record, e.g. xarm/lift")
+    lerobot_in.add_argument("--out", required=True, help="dataset folder to write")
+    lerobot_in.add_argument("--image-size", type=int, help="resize images to this side (default: keep the source's)")
+    lerobot_in.add_argument("--final-obs", choices=("drop", "repeat"), default="drop",
+                            help="drop: each episode's last frame becomes its final observation (default); "
+                                 "repeat: keep every step and repeat the last frame as the final observation")
+    lerobot_in.add_argument("--action-repeat", type=int, default=1, help="env steps per recorded step to record (default 1)")
+    lerobot_out = commands.add_parser("export-lerobot", help="write a fowm dataset as a LeRobot v3.0 dataset")
+    lerobot_out.add_argument("source", help="the fowm dataset folder")
+    lerobot_out.add_argument("--out", required=True, help="LeRobot dataset folder to write")
+    lerobot_out.add_argument("--fps", type=int, default=15, help="frames per second to record (default 15)")
+    minari_in = commands.add_parser("import-minari", help="convert a Minari dataset (folder or id) into a fowm dataset")
+    minari_in.add_argument("source", help="a Minari dataset folder, or a dataset id under MINARI_DATASETS_PATH")
+    minari_in.add_argument("--task", required=True, help="task id to record, e.g. xarm/reach")
+    minari_in.add_argument("--out", required=True, help="dataset folder to write")
+    minari_out = commands.add_parser("export-minari", help="write a fowm dataset as a Minari dataset")
+    minari_out.add_argument("source", help="the fowm dataset folder")
+    minari_out.add_argument("--dataset-id", required=True, help="Minari id, e.g. fowm/reach/scripted-v0")
+    minari_out.add_argument("--out", help="folder to write (default: the id's folder under MINARI_DATASETS_PATH)")
     args = parser.parse_args(argv)
+    command = " ".join(["python -m fowm.dataset", *(sys.argv[1:] if argv is None else argv)])
     try:
-        manifest = import_d4rl(args.source, args.out, task=args.task, command=" ".join(["python -m fowm.dataset", *sys.argv[1:]]))
+        if args.command == "import-d4rl":
+            manifest = import_d4rl(args.source, args.out, task=args.task, command=command)
+        elif args.command == "import-lerobot":
+            from fowm.lerobot_format import import_lerobot
+
+            manifest = import_lerobot(args.source, args.out, task=args.task, image_size=args.image_size,
+                                      final_obs=args.final_obs, action_repeat=args.action_repeat, command=command)
+        elif args.command == "import-minari":
+            from fowm.minari_format import import_minari
+
+            manifest = import_minari(args.source, args.out, task=args.task, command=command)
+        elif args.command == "export-lerobot":
+            from fowm.lerobot_format import export_lerobot
+
+            info = export_lerobot(args.source, args.out, fps=args.fps)
+            print(f"wrote {args.out}: {info['total_episodes']} episodes, {info['total_frames']} frames (LeRobot v3.0)")
+            return 0
+        else:
+            from fowm.minari_format import export_minari
+
+            out = export_minari(args.source, args.dataset_id, out=args.out)
+            print(f"wrote {out}: Minari dataset {args.dataset_id}")
+            return 0
     except DatasetError as error:
         print(f"fowm.dataset: error: {error}", file=sys.stderr)
+        return 1
+    except ImportError as error:
+        print(f"fowm.dataset: error: {error} (install the extra: pip install 'fowm[lerobot]' or 'fowm[minari]')", file=sys.stderr)
         return 1
     print(f"wrote {args.out}: {manifest['episodes']} episodes, {manifest['steps']} steps")
     return 0

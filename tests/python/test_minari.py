@@ -1,0 +1,170 @@
+"""Minari datasets: ours exported and read back by the official `minari` package (load_dataset), Minari
+datasets made by minari's own DataCollector imported into ours, and bad input named.
+
+minari (and pillow, which its hdf5 storage imports) is installed without dependencies into a cached
+test-only folder, `.cache/test-packages/minari-0.5.4/`, never into the project's environment; its
+other dependencies (gymnasium, h5py, numpy, packaging, typing_extensions) are the project's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from fowm import dataset
+from fowm.local_server import find_binary
+from packages import install
+
+PACKAGES = ["minari==0.5.4", "pillow==11.3.0"]
+
+
+@pytest.fixture(scope="module")
+def minari(tmp_path_factory):
+    install("minari-0.5.4", PACKAGES)
+    root = tmp_path_factory.mktemp("minari-datasets")
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    import minari
+
+    yield minari
+    if previous is None:
+        del os.environ["MINARI_DATASETS_PATH"]
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = previous
+
+
+@pytest.fixture(scope="module")
+def reach(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ours") / "reach"
+    result = subprocess.run([str(find_binary("fowm-agent")), "collect", "--task", "xarm/reach", "--policy", "scripted:noise=0.3",
+                             "--episodes", "3", "--obs", "all", "--image-size", "32", "--seed", "5", "--out", str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_ours_exported_are_read_by_minari_load_dataset_and_import_back(minari, reach, tmp_path):
+    result = subprocess.run([sys.executable, "-m", "fowm.dataset", "export-minari", str(reach),
+                             "--dataset-id", "fowm/reach/scripted-v0"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    loaded = minari.load_dataset("fowm/reach/scripted-v0")
+    assert loaded.total_episodes == 3 and loaded.total_steps == 75
+    assert isinstance(loaded.observation_space, gym.spaces.Dict)
+    assert loaded.observation_space["rgb"].shape == (3, 32, 32) and loaded.action_space.shape == (3,)
+    ours = list(dataset.load(reach).episodes())
+    for theirs, mine in zip(loaded.iterate_episodes(), ours):
+        np.testing.assert_array_equal(theirs.observations["rgb"], mine["obs"]["rgb"])
+        np.testing.assert_array_equal(theirs.observations["state"], mine["obs"]["state"])
+        np.testing.assert_array_equal(theirs.actions, mine["action"])
+        np.testing.assert_allclose(theirs.rewards, mine["reward"])
+        np.testing.assert_array_equal(theirs.truncations, mine["truncated"].astype(bool))
+        np.testing.assert_array_equal(theirs.terminations, mine["terminated"].astype(bool))
+        np.testing.assert_array_equal(theirs.infos["success"][1:], mine["success"].astype(bool))
+    assert [e["seed"] for e in loaded.storage.get_episode_metadata(range(3))] == [5, 6, 7]
+
+    # And back, by id: the same dataset.
+    back = tmp_path / "back"
+    dataset.main(["import-minari", "fowm/reach/scripted-v0", "--task", "xarm/reach", "--out", str(back)])
+    again = dataset.load(back)
+    original = dataset.load(reach)
+    for key in ("action", "reward", "terminated", "truncated", "success", "episode_length"):
+        np.testing.assert_array_equal(getattr(again, key), getattr(original, key))
+    for key in ("rgb", "state"):
+        np.testing.assert_array_equal(again.obs[key], original.obs[key])
+    assert again.manifest["success_rate"] == original.manifest["success_rate"]
+    check = subprocess.run([str(find_binary("fowm-agent")), "dataset", "check", str(back)], capture_output=True, text=True)
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def make_minari_dataset(minari, dataset_id: str, episodes: int = 3):
+    """A dataset written by minari itself (create_dataset_from_buffers; its DataCollector would need
+    jax) from episodes of gymnasium's Pendulum, cut at 7 steps (truncated), with a success info."""
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.make("Pendulum-v1", max_episode_steps=7)
+    buffers = []
+    for seed in range(episodes):
+        observation, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        observations, actions, rewards, terminations, truncations, success = [observation], [], [], [], [], [False]
+        done = False
+        while not done:
+            action = env.action_space.sample()
+            observation, reward, terminated, truncated, _ = env.step(action)
+            observations.append(observation)
+            actions.append(action)
+            rewards.append(reward)
+            terminations.append(terminated)
+            truncations.append(truncated)
+            success.append(bool(reward > -1.0))
+            done = terminated or truncated
+        buffers.append(EpisodeBuffer(id=seed, seed=seed, observations=np.stack(observations), actions=np.stack(actions),
+                                     rewards=rewards, terminations=terminations, truncations=truncations,
+                                     infos={"success": np.array(success)}))
+    return minari.create_dataset_from_buffers(dataset_id, buffers, env=env, eval_env=env, algorithm_name="random",
+                                              author="fowm tests", author_email="tests@example.invalid",
+                                              code_permalink="https://example.invalid", description="test")
+
+
+def test_datasets_made_by_minari_import(minari, tmp_path):
+    made = make_minari_dataset(minari, "tests/pendulum/random-v0")
+    out = tmp_path / "ours"
+    folder = Path(os.environ["MINARI_DATASETS_PATH"]) / "tests/pendulum/random-v0"
+    from fowm.minari_format import import_minari
+
+    manifest = import_minari(folder, out, task="pendulum")
+    assert manifest["episodes"] == 3 and manifest["steps"] == 21 and manifest["obs_mode"] == "state"
+    assert manifest["source_policy"] == "minari:tests/pendulum/random-v0" and manifest["action_low"] == [-2.0]
+    data = dataset.load(out)
+    for theirs, mine in zip(made.iterate_episodes(), data.episodes()):
+        np.testing.assert_array_equal(mine["obs"]["state"], theirs.observations.astype(np.float32))
+        np.testing.assert_array_equal(mine["action"], theirs.actions.astype(np.float32))
+        np.testing.assert_array_equal(mine["reward"], theirs.rewards.astype(np.float32))
+        assert mine["truncated"].tolist() == [0] * 6 + [1]
+        np.testing.assert_array_equal(mine["success"], theirs.infos["success"][1:])
+
+
+def test_bad_minari_datasets_are_named_and_leave_nothing(minari, tmp_path):
+    from fowm.minari_format import export_minari, import_minari
+
+    def fails(source, match: str) -> None:
+        out = tmp_path / "out"
+        with pytest.raises(dataset.DatasetError, match=match):
+            import_minari(source, out, task="pendulum")
+        assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")], "partial output left"
+
+    fails(tmp_path / "nothing", r"nothing: not a Minari dataset folder .*metadata\.json missing")
+    make_minari_dataset(minari, "tests/bad/random-v0")
+    data_dir = Path(os.environ["MINARI_DATASETS_PATH"]) / "tests/bad/random-v0" / "data"
+    metadata = json.loads((data_dir / "metadata.json").read_text())
+    (data_dir / "metadata.json").write_text(json.dumps({**metadata, "data_format": "arrow"}))
+    fails("tests/bad/random-v0", r"metadata\.json: data_format 'arrow' is not supported")
+    (data_dir / "metadata.json").write_text(json.dumps({k: v for k, v in metadata.items() if k != "action_space"}))
+    fails("tests/bad/random-v0", r"metadata\.json: missing field 'action_space'")
+    (data_dir / "metadata.json").write_text(json.dumps(metadata))
+
+    import h5py
+
+    with h5py.File(data_dir / "main_data.hdf5", "a") as handle:
+        rewards = handle["episode_2/rewards"][()]
+        del handle["episode_2/rewards"]
+        handle["episode_2/rewards"] = rewards[:-1]
+    fails("tests/bad/random-v0", r"main_data\.hdf5 episode_2: observations \(state\) has 8 rows, expected 7")
+    with h5py.File(data_dir / "main_data.hdf5", "a") as handle:
+        del handle["episode_2/rewards"]
+        rewards[3] = np.inf
+        handle["episode_2/rewards"] = rewards
+    fails("tests/bad/random-v0", r"main_data\.hdf5 episode_2: rewards row 3 is not finite")
+
+    with pytest.raises(dataset.DatasetError, match="not a Minari dataset id"):
+        export_minari(tmp_path / "nothing", "no version")
+    with pytest.raises(dataset.DatasetError, match=r"nothing/manifest\.json"):
+        export_minari(tmp_path / "nothing", "tests/y-v0", out=tmp_path / "x")
+    assert not (tmp_path / "x").exists()
