@@ -390,6 +390,7 @@ impl Service {
             terminated: request.terminated,
             truncated: request.truncated,
             info: BTreeMap::from([("is_success".to_owned(), InfoValue::Bool(request.success))]),
+            reset: None,
         };
         episode.push(&action, &outcome).map_err(|e| Error::bad_request(format!("{e:#}")))?;
         let finished =

@@ -340,6 +340,7 @@ mod forwarding_tests {
                 terminated: false,
                 truncated: false,
                 info: Info::new(),
+                reset: None,
             })
         }
         fn expert_action(&mut self) -> Result<Vec<f32>, Error> {

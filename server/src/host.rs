@@ -379,7 +379,7 @@ impl Host {
                 BatchOp::Reset => (EnvOp::Reset, encode(&ResetRequest { seed: item.seed })),
                 BatchOp::Step => {
                     let action = item.action.expect("check_batch saw an action");
-                    (EnvOp::Step, encode(&StepRequest { action }))
+                    (EnvOp::Step, encode(&StepRequest { action, autoreset: item.autoreset }))
                 }
             };
             let gather = gather.clone();
@@ -557,6 +557,11 @@ fn check_batch(items: &[BatchItem]) -> Result<(), Error> {
                     "batch item {index}: a reset takes no action"
                 )))
             }
+            (BatchOp::Reset, None) if item.autoreset => {
+                return Err(Error::bad_request(format!(
+                    "batch item {index}: autoreset is for steps"
+                )))
+            }
             _ => {}
         }
     }
@@ -627,7 +632,9 @@ fn serve_instance(
             ))),
             None => {
                 let _slot = gate.enter(op);
-                match catch_unwind(AssertUnwindSafe(|| handle(env.as_mut(), op, &job.body))) {
+                match catch_unwind(AssertUnwindSafe(|| {
+                    handle(env.as_mut(), op, &job.body, counters)
+                })) {
                     Ok(result) => result,
                     Err(panic) => {
                         let why = panic_message(&panic);
@@ -668,8 +675,14 @@ fn serve_instance(
     tracing::info!(env_id = %id, "closed env");
 }
 
-/// Decodes one request body, runs it on `env` and encodes the reply.
-fn handle(env: &mut dyn Env, op: EnvOp, body: &[u8]) -> Result<Vec<u8>, Error> {
+/// Decodes one request body, runs it on `env` and encodes the reply (an autoreset's reset counts
+/// in `counters`).
+fn handle(
+    env: &mut dyn Env,
+    op: EnvOp,
+    body: &[u8],
+    counters: &Counters,
+) -> Result<Vec<u8>, Error> {
     match op {
         EnvOp::Reset => {
             let request: ResetRequest = decode(body, "reset request")?;
@@ -678,7 +691,12 @@ fn handle(env: &mut dyn Env, op: EnvOp, body: &[u8]) -> Result<Vec<u8>, Error> {
         EnvOp::Step => {
             let request: StepRequest = decode(body, "step request")?;
             let action = action_values(&request)?;
-            Ok(encode(&env.step(&action)?))
+            let mut outcome = env.step(&action)?;
+            if request.autoreset && (outcome.terminated || outcome.truncated) {
+                outcome.reset = Some(env.reset(None)?);
+                counters.resets.fetch_add(1, Ordering::Relaxed);
+            }
+            Ok(encode(&outcome))
         }
         EnvOp::Spec => {
             decode::<Empty>(body, "spec request")?;
@@ -764,7 +782,7 @@ mod tests {
     }
 
     fn step_body(action: Vec<f32>) -> Vec<u8> {
-        encode(&StepRequest { action: Array::from_f32(action) })
+        encode(&StepRequest::new(Array::from_f32(action)))
     }
 
     #[test]
@@ -837,8 +855,8 @@ mod tests {
         let id = make(&host, key);
         run(&host, &key, id, EnvOp::Reset, vec![]).unwrap();
         let u8_action = Array::from_u8(vec![3], vec![0, 0, 0]).unwrap();
-        let err = run(&host, &key, id, EnvOp::Step, encode(&StepRequest { action: u8_action }))
-            .unwrap_err();
+        let err =
+            run(&host, &key, id, EnvOp::Step, encode(&StepRequest::new(u8_action))).unwrap_err();
         assert_eq!(err.code, ErrorCode::InvalidAction);
         assert!(err.message.contains("uint8"), "{}", err.message);
     }
@@ -931,7 +949,7 @@ mod tests {
         items.push(BatchItem::step(EnvId::random(), action.clone()));
         let reply = batch(&host, &key, items).unwrap();
         let expected: StepOutcome = decode(
-            &run(&host, &key, single, EnvOp::Step, encode(&StepRequest { action })).unwrap(),
+            &run(&host, &key, single, EnvOp::Step, encode(&StepRequest::new(action))).unwrap(),
             "step",
         )
         .unwrap();
@@ -946,7 +964,8 @@ mod tests {
         assert!(batch(&host, &key, vec![]).unwrap().results.is_empty());
         let twice = vec![BatchItem::reset(ids[0], None), BatchItem::reset(ids[0], None)];
         assert!(batch(&host, &key, twice).unwrap_err().message.contains("twice"));
-        let no_action = BatchItem { env_id: ids[0], op: BatchOp::Step, seed: None, action: None };
+        let no_action =
+            BatchItem { action: None, ..BatchItem::step(ids[0], Array::from_f32(vec![0.0])) };
         assert!(batch(&host, &key, vec![no_action])
             .unwrap_err()
             .message
@@ -954,6 +973,40 @@ mod tests {
         let status = host.status(Some(&key), false);
         assert_eq!(status.iter().map(|e| e.steps).sum::<u64>(), 4);
         assert_eq!(host.total_steps(), 4);
+    }
+
+    #[test]
+    fn autoreset_steps_reset_in_the_same_item_when_the_episode_ends() {
+        let (host, key) = (Host::default(), ClientKey::random());
+        let (id, twin) = (make(&host, key), make(&host, key));
+        for env in [id, twin] {
+            run(&host, &key, env, EnvOp::Reset, encode(&ResetRequest { seed: Some(3) })).unwrap();
+        }
+        let action = Array::from_f32(vec![0.2, 0.0, -0.1]);
+        for t in 1..=50 {
+            let item = BatchItem::step_autoreset(id, action.clone());
+            let ok = batch(&host, &key, vec![item]).unwrap().results[0].ok.clone().unwrap();
+            let plain: StepOutcome = decode(
+                &run(&host, &key, twin, EnvOp::Step, encode(&StepRequest::new(action.clone())))
+                    .unwrap(),
+                "step",
+            )
+            .unwrap();
+            assert_eq!((&ok.obs, ok.reward, ok.truncated), (&plain.obs, plain.reward, t == 50));
+            assert_eq!(ok.reset.is_some(), t == 50, "a reset only after the ending step");
+        }
+        // The env is in a new episode: it steps on, and the reset counted.
+        batch(&host, &key, vec![BatchItem::step(id, action.clone())]).unwrap().results[0]
+            .ok
+            .as_ref()
+            .unwrap();
+        assert_eq!(
+            host.status(Some(&key), false).iter().find(|e| e.env_id == id).unwrap().resets,
+            2
+        );
+        let reset_with_autoreset = BatchItem { autoreset: true, ..BatchItem::reset(id, None) };
+        let err = batch(&host, &key, vec![reset_with_autoreset]).unwrap_err();
+        assert!(err.message.contains("autoreset is for steps"), "{err}");
     }
 
     #[test]

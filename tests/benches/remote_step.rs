@@ -111,7 +111,7 @@ fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMod
     let options = EnvOptions { obs, ..Default::default() };
     let mut remote = client.make_with(Some(&server.name), "xarm/push", &options).unwrap();
     let mut local = fowm_envs::make_with("xarm/push", &options).unwrap();
-    let request_size = encode(&StepRequest { action: Array::from_f32(action(0).to_vec()) }).len();
+    let request_size = encode(&StepRequest::new(Array::from_f32(action(0).to_vec()))).len();
     local.reset(Some(0)).unwrap();
     let reply_size = encode(&local.step(&action(0)).unwrap()).len();
     let replier = RawReplier::start(reply_size, None);

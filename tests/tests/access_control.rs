@@ -78,6 +78,7 @@ impl Rogue {
             terminated: false,
             truncated: false,
             info: Default::default(),
+            reset: None,
         });
         let queries = Arc::new(AtomicUsize::new(0));
         let counter = queries.clone();

@@ -121,7 +121,7 @@ fn ten_thousand_random_bodies_leave_the_server_serving_correctly() {
     let closable = client.make(None, "xarm/reach").unwrap();
     targets.push(keys.env_op(&server.name, closable.env_id(), EnvOp::Close));
     let valid = vec![
-        encode(&StepRequest { action: Array::from_f32(vec![0.1, 0.2, 0.3]) }),
+        encode(&StepRequest::new(Array::from_f32(vec![0.1, 0.2, 0.3]))),
         encode(&fowm_proto::ResetRequest { seed: Some(9) }),
         encode(&fowm_proto::MakeRequest {
             task: "xarm/reach".into(),

@@ -52,7 +52,7 @@ fn another_key_can_neither_see_nor_touch_a_clients_envs() {
     let keys = Keys::new(&server.namespace).unwrap();
     let key = ClientKey::random();
     let id = env.env_id();
-    let step = encode(&StepRequest { action: Array::from_f32(vec![1.0; 3]) });
+    let step = encode(&StepRequest::new(Array::from_f32(vec![1.0; 3])));
     let ops: [(EnvOp, Vec<u8>); 6] = [
         (EnvOp::Step, step),
         (EnvOp::Reset, encode(&ResetRequest { seed: Some(9) })),
@@ -67,9 +67,7 @@ fn another_key_can_neither_see_nor_touch_a_clients_envs() {
         assert!(err.message.contains("of yours"), "{err}");
     }
     // A blind batch naming the victim's id resets nothing.
-    let batch = BatchRequest {
-        items: vec![BatchItem { env_id: id, op: BatchOp::Reset, seed: Some(1), action: None }],
-    };
+    let batch = BatchRequest { items: vec![BatchItem::reset(id, Some(1))] };
     let reply =
         raw_reply(&attacker, &keys.server_op(&server.name, ServerOp::Batch), encode(&batch), key)
             .unwrap();
@@ -121,6 +119,7 @@ fn forged_replies_from_a_rogue_queryable_are_ignored() {
         terminated: false,
         truncated: false,
         info: Default::default(),
+        reset: None,
     };
     let _rogue =
         rogue_queryable(&server.endpoint, format!("{}/srv/**", server.namespace), encode(&forged));
@@ -268,7 +267,7 @@ fn queued_bodies_are_bounded_and_the_rest_are_told_busy() {
     let before = peak_rss_mib(server.pid());
     // A few valid steps, then 300 bodies of almost 1 MiB each, all at once: a valid action
     // padded with an unknown field, refused only when its turn comes.
-    let valid = encode(&StepRequest { action: Array::from_f32(vec![0.0; 3]) });
+    let valid = encode(&StepRequest::new(Array::from_f32(vec![0.0; 3])));
     let padded = {
         let action = encode(&Array::from_f32(vec![0.0; 3]));
         let action: rmpv::Value = rmpv::decode::read_value(&mut &action[..]).unwrap();
@@ -321,12 +320,7 @@ fn make_options_that_need_too_much_memory_or_too_large_replies_are_refused() {
     other.make_with(Some(&server.name), "xarm/reach", &big).unwrap();
     // Two such observations in one batch reply would pass the 64 MiB message limit: the batch is
     // refused before any work, not dropped on its way back.
-    let items = [a.env_id(), b.env_id()].map(|env_id| BatchItem {
-        env_id,
-        op: BatchOp::Reset,
-        seed: Some(0),
-        action: None,
-    });
+    let items = [a.env_id(), b.env_id()].map(|env_id| BatchItem::reset(env_id, Some(0)));
     let err = client.batch(&server.name, items.to_vec()).unwrap_err();
     assert_eq!(err.code, ErrorCode::TooLarge, "{err}");
     assert!(err.message.contains("split it"), "{err}");

@@ -100,6 +100,7 @@ mod tests {
             terminated: false,
             truncated: true,
             info: info.clone(),
+            reset: None,
         };
         let reset = ResetOutcome { obs: obs.clone(), info: info.clone() };
         let error = Error::new(ErrorCode::UnknownEnv, "no env 9");
@@ -122,6 +123,7 @@ mod tests {
                                 terminated: false,
                                 truncated: true,
                                 info: info.clone(),
+                                reset: None,
                             }),
                             error: None,
                         },
@@ -132,6 +134,7 @@ mod tests {
                                 terminated: false,
                                 truncated: false,
                                 info: info.clone(),
+                                reset: None,
                             }),
                             error: None,
                         },
@@ -161,7 +164,7 @@ mod tests {
             encode(&std::collections::BTreeMap::from([("task", "a"), ("colour", "b")]));
         let err = decode::<MakeRequest>(&unknown_field, "make request").unwrap_err();
         assert!(err.message.contains("colour"), "{}", err.message);
-        let mut trailing = encode(&StepRequest { action: Array::from_f32(vec![0.0; 3]) });
+        let mut trailing = encode(&StepRequest::new(Array::from_f32(vec![0.0; 3])));
         trailing.push(0xc0);
         assert!(decode::<StepRequest>(&trailing, "step request").is_err());
     }

@@ -236,6 +236,21 @@ pub struct ResetOutcome {
 #[serde(deny_unknown_fields)]
 pub struct StepRequest {
     pub action: Array,
+    /// Reset the env (continuing its random stream) in the same request when this step ends the
+    /// episode; the reset's outcome comes back in the reply's `reset`.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub autoreset: bool,
+}
+
+impl StepRequest {
+    /// A step without autoreset.
+    pub fn new(action: Array) -> Self {
+        Self { action, autoreset: false }
+    }
+}
+
+fn is_false(value: &bool) -> bool {
+    !*value
 }
 
 /// What `expert` returns: the scripted expert's action in the env's current state.
@@ -254,6 +269,9 @@ pub struct StepOutcome {
     pub terminated: bool,
     pub truncated: bool,
     pub info: Info,
+    /// With `autoreset`, when the step ended the episode: the reset that followed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reset: Option<ResetOutcome>,
 }
 
 /// The body of requests that carry no arguments (`info`, `spec`, `close`) and of `close`'s reply.
@@ -349,15 +367,23 @@ pub struct BatchItem {
     pub seed: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action: Option<Array>,
+    /// A step only: reset in the same item when the step ends the episode (see `StepRequest`).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub autoreset: bool,
 }
 
 impl BatchItem {
     pub fn reset(env_id: EnvId, seed: Option<u64>) -> Self {
-        Self { env_id, op: BatchOp::Reset, seed, action: None }
+        Self { env_id, op: BatchOp::Reset, seed, action: None, autoreset: false }
     }
 
     pub fn step(env_id: EnvId, action: Array) -> Self {
-        Self { env_id, op: BatchOp::Step, seed: None, action: Some(action) }
+        Self { env_id, op: BatchOp::Step, seed: None, action: Some(action), autoreset: false }
+    }
+
+    /// A step that resets the env in the same item when it ends the episode.
+    pub fn step_autoreset(env_id: EnvId, action: Array) -> Self {
+        Self { autoreset: true, ..Self::step(env_id, action) }
     }
 }
 
@@ -386,6 +412,9 @@ pub struct BatchOutcome {
     #[serde(default)]
     pub truncated: bool,
     pub info: Info,
+    /// An autoreset step's reset, when the step ended the episode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reset: Option<ResetOutcome>,
 }
 
 /// The result of one batch item: exactly one of `ok` and `error`.

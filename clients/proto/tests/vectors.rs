@@ -97,6 +97,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         terminated: false,
         truncated: true,
         info: info(false),
+        reset: None,
     };
     let reset =
         ResetOutcome { obs: Observation::single("state", state.clone()), info: info(false) };
@@ -189,9 +190,22 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         (
             "step_request",
             "ns/srv/S/env/00000000000000000000000000000001/step",
-            encode(&StepRequest { action: Array::from_f32(vec![1.0, -2.0, 0.5]) }),
+            encode(&StepRequest::new(Array::from_f32(vec![1.0, -2.0, 0.5]))),
         ),
         ("step_reply_state", "ns/srv/S/env/00000000000000000000000000000001/step", encode(&step)),
+        (
+            "step_request_autoreset",
+            "ns/srv/S/env/00000000000000000000000000000001/step",
+            encode(&StepRequest {
+                autoreset: true,
+                ..StepRequest::new(Array::from_f32(vec![0.5]))
+            }),
+        ),
+        (
+            "step_reply_autoreset",
+            "ns/srv/S/env/00000000000000000000000000000001/step",
+            encode(&StepOutcome { reset: Some(reset.clone()), ..step.clone() }),
+        ),
         (
             "step_reply_all",
             "ns/srv/S/env/00000000000000000000000000000001/step",
@@ -201,6 +215,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 terminated: true,
                 truncated: false,
                 info: info(true),
+                reset: None,
             }),
         ),
         (

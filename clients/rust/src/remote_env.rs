@@ -103,7 +103,7 @@ impl Env for RemoteEnv {
         self.client.request(
             &self.server,
             &self.keys[1],
-            &StepRequest { action: Array::from_f32(action.to_vec()) },
+            &StepRequest::new(Array::from_f32(action.to_vec())),
             "step reply",
         )
     }

@@ -373,6 +373,7 @@ impl RealXarmEnv {
             terminated: false,
             truncated,
             info: self.info(outcome.success),
+            reset: None,
         })
     }
 

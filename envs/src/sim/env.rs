@@ -217,6 +217,7 @@ impl Env for XarmEnv {
             terminated: false,
             truncated,
             info: self.info(),
+            reset: None,
         })
     }
 }
