@@ -1,0 +1,285 @@
+"""`fowm.serve` hosts Python gymnasium envs under the wire protocol: fowm's own clients (Python and
+the Rust agent) drive them as they drive fowm-server, and the server keeps the protocol's checks."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+import time
+import uuid
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fowm
+from fowm.client import Client
+from fowm.local_server import find_binary, free_loopback_endpoint
+from fowm.protocol import array_to_wire
+
+
+class Painter(gym.Env):
+    """A small continuous-control env with a camera: a dot moved by the action, drawn by render()."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = "rgb_array", fail_at: int | None = None):
+        self.render_mode = render_mode
+        self.observation_space = gym.spaces.Dict({
+            "position": gym.spaces.Box(-1.0, 1.0, (2,), np.float32),
+            "velocity": gym.spaces.Box(-np.inf, np.inf, (2,), np.float64),
+        })
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.fail_at = fail_at
+        self.position = np.zeros(2)
+        self.t = 0
+
+    def _obs(self):
+        return {"position": self.position.astype(np.float32), "velocity": np.full(2, self.t, np.float64)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.position = self.np_random.uniform(-0.5, 0.5, 2)
+        self.t = 0
+        return self._obs(), {"note": "fresh", "nested": {"dropped": True}}
+
+    def step(self, action):
+        self.t += 1
+        if self.fail_at is not None and self.t >= self.fail_at:
+            raise RuntimeError("the painter's brush broke")
+        self.position = np.clip(self.position + 0.1 * action, -1, 1)
+        distance = float(np.linalg.norm(self.position))
+        return self._obs(), -distance, distance < 0.05, False, {"is_success": distance < 0.05, "distance": np.float32(distance)}
+
+    def render(self):
+        frame = np.zeros((48, 64, 3), np.uint8)
+        row, col = ((self.position + 1) / 2 * [47, 63]).astype(int)
+        frame[row, 8 + col // 2 % 48] = 255
+        frame[..., 1] = self.t % 256
+        return frame
+
+
+def limited(env: gym.Env, steps: int) -> gym.Env:
+    return gym.wrappers.TimeLimit(env, max_episode_steps=steps)
+
+
+@pytest.fixture(scope="module")
+def hosted():
+    endpoint, namespace = free_loopback_endpoint(), f"gs-{uuid.uuid4().hex[:8]}"
+    tasks = {
+        "gym/Pendulum-v1": lambda: gym.make("Pendulum-v1"),
+        "painter": lambda: limited(Painter(), 30),
+        "painter-blind": lambda: limited(Painter(render_mode=None), 30),
+        "painter-fails": lambda: limited(Painter(fail_at=3), 30),
+    }
+    with fowm.serve(tasks, name="gym-host", listen=endpoint, namespace=namespace, reap_grace=1.0) as server:
+        yield server, endpoint, namespace
+
+
+def test_a_served_env_steps_exactly_as_the_gymnasium_env_itself(hosted):
+    server, endpoint, namespace = hosted
+    env = fowm.make("gym/Pendulum-v1", connect=endpoint, namespace=namespace)
+    local = gym.make("Pendulum-v1")
+    assert env.observation_space == local.observation_space
+    assert env.action_space == local.action_space
+    obs, _ = env.reset(seed=11)
+    expected, _ = local.reset(seed=11)
+    np.testing.assert_array_equal(obs, expected)
+    rng = np.random.default_rng(0)
+    steps = 0
+    while True:
+        action = rng.uniform(-3, 3, 1).astype(np.float32)  # beyond the bounds: clipped, as the protocol says
+        obs, reward, terminated, truncated, info = env.step(action)
+        expected, expected_reward, _, expected_truncated, _ = local.step(np.clip(action, -2, 2))
+        np.testing.assert_array_equal(obs, expected)
+        assert reward == pytest.approx(expected_reward, rel=1e-12)
+        assert info["is_success"] is False
+        steps += 1
+        if terminated or truncated:
+            break
+    assert steps == 200 and truncated and expected_truncated
+    with pytest.raises(fowm.EpisodeOver):
+        env.step(np.zeros(1, np.float32))
+    env.close()
+
+
+def test_action_repeat_frame_stack_and_dict_observations(hosted):
+    server, endpoint, namespace = hosted
+    env = fowm.make("painter", connect=endpoint, namespace=namespace, action_repeat=3, frame_stack=2)
+    space = env.observation_space
+    assert isinstance(space, gym.spaces.Dict) and set(space.spaces) == {"position", "velocity"}
+    assert space["position"].shape == (4,) and space["velocity"].dtype == np.float32
+    obs, info = env.reset(seed=5)
+    assert info == {"note": "fresh"}  # values that are not a bool, number or string are dropped
+    np.testing.assert_array_equal(obs["velocity"], [0, 0, 0, 0])
+    local = Painter()
+    local.reset(seed=5)
+    total = sum(local.step(np.full(2, 0.5, np.float32))[1] for _ in range(3))
+    obs, reward, terminated, truncated, info = env.step(np.full(2, 0.5, np.float32))
+    assert reward == pytest.approx(total)
+    np.testing.assert_array_equal(obs["velocity"], [0, 0, 3, 3])  # the stack: the reset frame, then this one
+    assert info["distance"] == pytest.approx(float(np.linalg.norm(local.position)), rel=1e-6)
+    for _ in range(20):
+        if terminated or truncated:
+            break
+        obs, reward, terminated, truncated, info = env.step(np.zeros(2, np.float32))
+    assert truncated and not terminated  # 30 env steps at repeat 3: 10 agent steps
+    env.close()
+
+
+def test_camera_observations_and_render(hosted):
+    server, endpoint, namespace = hosted
+    env = fowm.make("painter", connect=endpoint, namespace=namespace, obs="all", image_size=32, render_mode="rgb_array",
+                    render_size=40)
+    obs, _ = env.reset(seed=0)
+    assert obs["rgb"].shape == (3, 32, 32) and obs["rgb"].dtype == np.uint8
+    assert set(obs) == {"position", "velocity", "rgb"}
+    obs, *_ = env.step(np.zeros(2, np.float32))
+    assert obs["rgb"][1].min() == 1  # the green channel counts the steps
+    assert env.render().shape == (40, 40, 3)
+    env.close()
+    rgb = fowm.make("painter", connect=endpoint, namespace=namespace, obs="rgb", image_size=16)
+    assert rgb.observation_space.shape == (3, 16, 16)
+    assert rgb.reset(seed=0)[0].shape == (3, 16, 16)
+    rgb.close()
+    with pytest.raises(fowm.BadRequest, match="render_mode='rgb_array'"):
+        fowm.make("painter-blind", connect=endpoint, namespace=namespace, obs="rgb")
+
+
+def test_vector_envs_step_in_one_batch(hosted):
+    server, endpoint, namespace = hosted
+    envs = fowm.make_vec("gym/Pendulum-v1", 3, connect=endpoint, namespace=namespace)
+    obs, _ = envs.reset(seed=[1, 2, 3])
+    for i, seed in enumerate([1, 2, 3]):
+        np.testing.assert_array_equal(obs[i], gym.make("Pendulum-v1").reset(seed=seed)[0])
+    obs, reward, terminated, truncated, _ = envs.step(np.zeros((3, 1), np.float32))
+    assert obs.shape == (3, 3) and reward.shape == (3,) and not terminated.any()
+    envs.close()
+    # Same-step autoreset: the server resets ended envs within their step item.
+    envs = fowm.make_vec("painter", 2, connect=endpoint, namespace=namespace, autoreset_mode="same_step",
+                         action_repeat=15)
+    envs.reset(seed=0)
+    envs.step(np.zeros((2, 2), np.float32))
+    obs, _, _, truncated, info = envs.step(np.zeros((2, 2), np.float32))
+    assert truncated.all() and info["_final_obs"].all()
+    np.testing.assert_array_equal(info["final_obs"][0]["velocity"], [30, 30])
+    np.testing.assert_array_equal(obs["velocity"][0], [0, 0])  # the reset's observation
+    envs.close()
+
+
+def test_bad_requests_are_refused_by_name_and_the_server_keeps_serving(hosted):
+    server, endpoint, namespace = hosted
+    with pytest.raises(fowm.UnknownTask, match="painter"):
+        fowm.make("no/such-task", connect=endpoint, namespace=namespace)
+    env = fowm.make("painter", connect=endpoint, namespace=namespace)
+    client, step_key = env.unwrapped._client, env.unwrapped._keys["step"]
+    with pytest.raises(fowm.EpisodeOver):
+        env.step(np.zeros(2, np.float32))
+    env.reset(seed=0)
+    with pytest.raises(fowm.InvalidAction, match="vector of 2"):
+        client.request(step_key, {"action": array_to_wire(np.zeros(3, np.float32))})
+    with pytest.raises(fowm.InvalidAction, match="NaN"):
+        client.request(step_key, {"action": array_to_wire(np.array([np.nan, 0], np.float32))})
+    with pytest.raises(fowm.BadRequest, match="unknown field 'speed'"):
+        client.request(step_key, {"action": array_to_wire(np.zeros(2, np.float32)), "speed": 1})
+    with pytest.raises(fowm.BadRequest, match="bytes"):
+        client.request(step_key, {"action": {"dtype": "float32", "shape": [2], "data": b"\x00" * 5}})
+    with pytest.raises(fowm.BadRequest, match="image_size = 0"):
+        fowm.make("painter", connect=endpoint, namespace=namespace, image_size=0)
+    with pytest.raises(fowm.BadRequest, match="no scripted expert"):
+        client.request(step_key.replace("/step", "/expert"), {})
+    # Another client's key does not reach this env.
+    other = Client(endpoint, namespace)
+    try:
+        with pytest.raises(fowm.UnknownEnv):
+            other.request(step_key, {"action": array_to_wire(np.zeros(2, np.float32))})
+        assert other.request(other.keys.server_op("gym-host", "status"), {})["envs"] == []
+    finally:
+        other.close()
+    obs, *_ = env.step(np.zeros(2, np.float32))
+    assert obs["position"].shape == (2,)
+    env.close()
+
+
+def test_an_env_that_raises_is_crashed_alone(hosted):
+    server, endpoint, namespace = hosted
+    broken = fowm.make("painter-fails", connect=endpoint, namespace=namespace)
+    healthy = fowm.make("painter", connect=endpoint, namespace=namespace)
+    broken.reset(seed=0)
+    healthy.reset(seed=0)
+    broken.step(np.zeros(2, np.float32))
+    broken.step(np.zeros(2, np.float32))
+    with pytest.raises(fowm.InternalError, match="brush broke"):
+        broken.step(np.zeros(2, np.float32))
+    with pytest.raises(fowm.InternalError, match="crashed"):
+        broken.reset(seed=0)
+    healthy.step(np.zeros(2, np.float32))
+    broken.close()
+    healthy.close()
+
+
+def test_envs_of_a_client_that_went_away_are_reaped(hosted):
+    server, endpoint, namespace = hosted
+    client = Client(endpoint, namespace)
+    made = client.request(client.keys.server_op("gym-host", "make"), {"task": "painter", "owner": client.id})
+    assert made["spec"]["max_episode_steps"] == 30
+    before = server._status(None)["reaped"]
+    client.close()
+    deadline = time.monotonic() + 10
+    while made["env_id"] in server._instances and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert made["env_id"] not in server._instances
+    assert server._status(None)["reaped"] == before + 1
+
+
+def test_envs_that_cannot_be_served_are_named_when_serving_starts():
+    discrete = lambda: gym.make("CartPole-v1")  # noqa: E731
+    with pytest.raises(ValueError, match="only 1-D float Box action spaces"):
+        fowm.serve(discrete, listen=free_loopback_endpoint())
+    with pytest.raises(ValueError, match="no episode limit"):
+        fowm.serve(lambda: Painter(), task="painter", listen=free_loopback_endpoint())
+
+
+def test_the_command_line_serves_gymnasium_ids():
+    endpoint, namespace = free_loopback_endpoint(), f"gs-{uuid.uuid4().hex[:8]}"
+    bad = subprocess.run([sys.executable, "-m", "fowm.gym_server", "NoSuchEnv-v9"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "NoSuchEnv-v9" in bad.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "fowm.gym_server", "Pendulum-v1", "--listen", endpoint,
+                             "--namespace", namespace, "--name", "cli-host"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert "serving gym/Pendulum-v1 as cli-host" in proc.stdout.readline()
+        env = fowm.make("gym/Pendulum-v1", connect=endpoint, namespace=namespace)
+        assert env.reset(seed=0)[0].shape == (3,)
+        env.close()
+    finally:
+        proc.terminate()
+        try:
+            code = proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+    assert code == 0
+
+
+def test_the_agent_trains_on_a_gymnasium_env_served_from_python(hosted, tmp_path):
+    server, endpoint, namespace = hosted
+    out = tmp_path / "run"
+    steps_before = server._status(None)["steps"]
+    sets = ["train_steps=300", "seed_steps=100", "eval_freq=150", "eval_episodes=1", "num_samples=64", "num_elites=8",
+            "iterations=2", "horizon=3", "mlp_dim=64", "batch_size=32"]
+    run = subprocess.run(
+        [str(find_binary("fowm-agent")), "train", "--method", "tdmpc", "--task", "gym/Pendulum-v1", "--connect", endpoint,
+         "--namespace", namespace, "--server", "gym-host", "--out", str(out), *sum((["--set", s] for s in sets), [])],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr[-3000:]
+    with open(out / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert rows and all(np.isfinite(float(row[key])) for row in rows for key in row if key.endswith("loss") and row[key])
+    with open(out / "eval.csv") as handle:
+        evaluations = list(csv.DictReader(handle))
+    assert len(evaluations) >= 2 and all(float(row["episode_reward"]) < 0 for row in evaluations)  # Pendulum's costs
+    # 300 training steps, 2 or 3 evaluation episodes of 100 (Pendulum's 200 steps at action repeat 2).
+    assert server._status(None)["steps"] - steps_before >= 300 + 2 * 100
+    assert (out / "checkpoint.safetensors").exists()
