@@ -21,14 +21,17 @@ DEFAULT_RENDER_SIZE = 224
 class FowmEnv(gym.Env[Any, np.ndarray]):
     """An env instance hosted by a fowm server. Use `fowm.make` to create one.
 
-    Observations are writable numpy arrays (copies of the received bytes). `render()` (with
-    `render_mode="rgb_array"`) returns the camera frame as an H×W×3 uint8 array of `render_size`.
+    Observations are writable numpy arrays (copies of the received bytes); images are 3×H×W, or
+    H×W×3 with `channels_last=True` (what gymnasium's image wrappers, e.g. ResizeObservation,
+    expect). `render()` (with `render_mode="rgb_array"`) returns the camera frame as an H×W×3 uint8
+    array of `render_size`.
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 12.5}
 
     def __init__(self, client: Client, task: str, server: str | None = None, seed: int | None = None,
-                 options: dict | None = None, render_mode: str | None = None, render_size: int = DEFAULT_RENDER_SIZE):
+                 options: dict | None = None, render_mode: str | None = None, render_size: int = DEFAULT_RENDER_SIZE,
+                 channels_last: bool = False):
         super().__init__()
         self._closed = True
         self.render_mode = check_render_mode(render_mode)
@@ -40,7 +43,8 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
         self._closed = False
         self.spec_wire = reply["spec"]
         self.task = self.spec_wire["task"]
-        self.observation_space = space_from_wire(self.spec_wire["observation_space"])
+        self.channels_last = bool(channels_last)
+        self.observation_space = observation_space(self.spec_wire["observation_space"], self.channels_last)
         self.action_space = space_from_wire(self.spec_wire["action_space"])
         self.max_episode_steps = int(self.spec_wire["max_episode_steps"])
         self.metadata = {**self.metadata, "render_fps": 1.0 / float(self.spec_wire["step_seconds"])}
@@ -61,13 +65,13 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
         if seed is None:
             seed, self._pending_seed = self._pending_seed, None
         reply = self._client.request(self._keys["reset"], {"seed": seed})
-        return observation(reply["obs"], self.observation_space), dict(reply["info"])
+        return observation(reply["obs"], self.observation_space, self.channels_last), dict(reply["info"])
 
     def step(self, action) -> tuple[Any, float, bool, bool, dict]:
         action = np.asarray(action, dtype=np.float32).reshape(-1)
         reply = self._client.request(self._keys["step"], {"action": array_to_wire(action)})
         return (
-            observation(reply["obs"], self.observation_space),
+            observation(reply["obs"], self.observation_space, self.channels_last),
             float(reply["reward"]),
             bool(reply["terminated"]),
             bool(reply["truncated"]),
@@ -119,10 +123,36 @@ def make_request(task: str, options: dict | None, client: Client) -> dict:
     return {"task": task, "options": options or {}, "owner": client.id}
 
 
-def observation(wire: dict, space: gym.Space) -> Any:
+def _is_image(shape: tuple, dtype) -> bool:
+    return len(shape) == 3 and np.dtype(dtype) == np.uint8
+
+
+def observation_space(wire: dict, channels_last: bool = False) -> gym.Space:
+    """The observation space of a wire spec; with `channels_last`, images are H×W×C."""
+    space = space_from_wire(wire)
+
+    def last(box: gym.Space) -> gym.Space:
+        if isinstance(box, gym.spaces.Box) and _is_image(box.shape, box.dtype):
+            return gym.spaces.Box(np.moveaxis(box.low, 0, -1), np.moveaxis(box.high, 0, -1), dtype=box.dtype)
+        return box
+
+    if not channels_last:
+        return space
+    if isinstance(space, gym.spaces.Dict):
+        return gym.spaces.Dict({name: last(sub) for name, sub in space.spaces.items()})
+    return last(space)
+
+
+def observation(wire: dict, space: gym.Space, channels_last: bool = False) -> Any:
     """An observation's arrays, writable copies of the received bytes (wrappers and agents may
-    write into them): a dict for a Dict space, else the one array."""
-    arrays = {name: np.array(array_from_wire(a)) for name, a in wire.items()}
+    write into them): a dict for a Dict space, else the one array. With `channels_last`, images
+    are H×W×C."""
+    arrays = {}
+    for name, a in wire.items():
+        array = array_from_wire(a)
+        if channels_last and _is_image(array.shape, array.dtype):
+            array = np.moveaxis(array, 0, -1)
+        arrays[name] = np.array(array)
     if isinstance(space, gym.spaces.Dict):
         return arrays
     (only,) = arrays.values()
@@ -185,6 +215,7 @@ def make(
     render_mode: str | None = None,
     render_size: int = DEFAULT_RENDER_SIZE,
     server: str | None = None,
+    channels_last: bool = False,
     **kwargs,
 ) -> FowmEnv:
     """A gymnasium.Env of `task` (e.g. "xarm/reach") on a fowm server.
@@ -200,11 +231,13 @@ def make(
     `fowm.embedded`). `namespace` ("fowm"; ignored with `connect=None`);
     `server` picks a server by name when several share the namespace; `timeout` (10 s) bounds
     every request; `zenoh_config` is a zenoh config file (e.g. with credentials). `render_mode`
-    "rgb_array" makes `render()` return frames of `render_size`.
+    "rgb_array" makes `render()` return frames of `render_size`. `channels_last` gives images as
+    H×W×3 (gymnasium's image wrappers' layout) instead of 3×H×W.
     """
     kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
-    return FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size)
+    return FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size,
+                   channels_last=channels_last)
 
 
 # gymnasium.make reads the entry point's metadata to wrap render modes it lacks (rgb_array_list

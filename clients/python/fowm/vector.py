@@ -15,7 +15,7 @@ from . import errors
 from .client import Client
 from .env import (
     DEFAULT_RENDER_SIZE, RENDER_MODES, check_no_options, check_render_mode, check_seed, make_request, native_image_size,
-    observation, prepare,
+    observation, observation_space, prepare,
 )
 from .protocol import array_from_wire, array_to_wire, check_env_id, space_from_wire
 
@@ -30,7 +30,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
 
     def __init__(self, client: Client, task: str, num_envs: int, server: str | None = None, options: dict | None = None,
                  seed: int | None = None, render_mode: str | None = None, render_size: int = DEFAULT_RENDER_SIZE,
-                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, channels_last: bool = False):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs!r}")
         autoreset_mode = _autoreset_mode(autoreset_mode)
@@ -50,7 +50,8 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         spec = reply["spec"]
         self.task = spec["task"]
         self.num_envs = len(self._env_ids)
-        self.single_observation_space = space_from_wire(spec["observation_space"])
+        self.channels_last = bool(channels_last)
+        self.single_observation_space = observation_space(spec["observation_space"], self.channels_last)
         self.single_action_space = space_from_wire(spec["action_space"])
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -109,8 +110,10 @@ class FowmVectorEnv(gym.vector.VectorEnv):
 
     def step(self, actions) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
+        same_step = self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+        step = {"op": "step", "autoreset": True} if same_step else {"op": "step"}
         items = [
-            {"env_id": env_id, "op": "reset"} if self._autoreset[i] else {"env_id": env_id, "op": "step", "action": array_to_wire(actions[i])}
+            {"env_id": env_id, "op": "reset"} if self._autoreset[i] else {"env_id": env_id, **step, "action": array_to_wire(actions[i])}
             for i, env_id in enumerate(self._env_ids)
         ]
         results = self._batch(items)
@@ -122,17 +125,16 @@ class FowmVectorEnv(gym.vector.VectorEnv):
             infos = self._add_info(infos, dict(result["info"]), i)
         ended = terminated | truncated
         self._last_obs = [r["obs"] for r in results]
-        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and ended.any():
-            # Same-step autoreset: the ended sub-envs reset now; their last observations and infos
-            # move to info["final_obs"] / info["final_info"].
-            finals = np.flatnonzero(ended)
-            resets = self._batch([{"env_id": self._env_ids[i], "op": "reset"} for i in finals])
+        if same_step and ended.any():
+            # Same-step autoreset: the server reset the ended sub-envs within their step item
+            # (`autoreset`); their last observations and infos move to info["final_obs"] /
+            # info["final_info"].
             final_obs = np.empty(self.num_envs, dtype=object)
             final_info = np.empty(self.num_envs, dtype=object)
-            for i, reset in zip(finals, resets):
-                final_obs[i] = observation(self._last_obs[i], self.single_observation_space)
+            for i in np.flatnonzero(ended):
+                final_obs[i] = observation(self._last_obs[i], self.single_observation_space, self.channels_last)
                 final_info[i] = dict(results[i]["info"])
-                self._last_obs[i] = reset["obs"]
+                self._last_obs[i] = results[i]["reset"]["obs"]
             infos["final_obs"], infos["final_info"] = final_obs, final_info
             infos["_final_obs"] = infos["_final_info"] = ended.copy()
             self._autoreset[:] = False
@@ -183,7 +185,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
 
     def _stack(self, wires: list[dict]) -> Any:
         """One batched observation (a copy: the sub-envs' arrays are stacked)."""
-        singles = [observation(w, self.single_observation_space) for w in wires]
+        singles = [observation(w, self.single_observation_space, self.channels_last) for w in wires]
         if isinstance(self.single_observation_space, gym.spaces.Dict):
             return {key: np.stack([s[key] for s in singles]) for key in self.single_observation_space.spaces}
         return np.stack(singles)
@@ -211,6 +213,7 @@ def make_vec(
     server: str | None = None,
     max_episode_steps: int | None = None,
     autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+    channels_last: bool = False,
     **kwargs,
 ) -> FowmVectorEnv:
     """A gymnasium VectorEnv of `num_envs` instances of `task` on one server; the keyword arguments
@@ -222,7 +225,7 @@ def make_vec(
     kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
     envs = FowmVectorEnv(client, task, num_envs, server=server, options=options, seed=seed, render_mode=render_mode,
-                         render_size=render_size, autoreset_mode=autoreset_mode)
+                         render_size=render_size, autoreset_mode=autoreset_mode, channels_last=channels_last)
     own = envs.max_episode_steps
     if max_episode_steps is not None and int(max_episode_steps) < own:
         envs.close()
