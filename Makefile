@@ -1,5 +1,5 @@
 # The README's two commands: `make run` (the main job) and `make test`. Each sets up what it needs.
-.PHONY: setup build lint run test test-rust test-python bench parity
+.PHONY: setup build server lint run test test-rust test-python bench parity
 
 PY := .venv/bin/python
 
@@ -8,6 +8,11 @@ setup:
 
 build: setup
 	cargo build --release --workspace
+
+# fowm-server alone (MuJoCo and zenoh; no torch, no libtorch): target/release/fowm-server.
+server:
+	@scripts/setup --server
+	cargo build --release -p fowm-server
 
 # Style: rustfmt (rustfmt.toml) and clippy with warnings as errors; the release profile reuses the
 # build's compiled build scripts.

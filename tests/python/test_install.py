@@ -19,6 +19,8 @@ SCRIPT = textwrap.dedent("""
     obs, reward, terminated, truncated, info = env.step(np.zeros(3, np.float32))
     assert obs.shape == (14,) and "is_success" in info
     env.close()
+    import importlib.util
+    assert importlib.util.find_spec("torch") is None, "the client needs no torch"
     print("INSTALLED OK")
 """)
 
@@ -36,3 +38,18 @@ def test_pip_install_in_a_clean_virtualenv(tmp_path, server):
                          timeout=120, cwd=tmp_path)
     assert run.returncode == 0 and "INSTALLED OK" in run.stdout, run.stdout + run.stderr
     assert sys.executable != str(python)
+
+
+def test_a_server_only_install_needs_no_torch():
+    """`make server` builds fowm-server alone from scripts/requirements-server.txt: no torch wheel,
+    and no libtorch in the server's dependency tree."""
+    root = PACKAGE.parents[1]
+    lines = (root / "scripts" / "requirements-server.txt").read_text().splitlines()
+    packages = {line.split("==")[0] for line in lines if line and not line.startswith("#")}
+    assert "mujoco" in packages and "torch" not in packages
+    tree = subprocess.run(["cargo", "tree", "-p", "fowm-server", "-e", "normal", "--prefix", "none", "--offline"],
+                          capture_output=True, text=True, cwd=root, timeout=120)
+    assert tree.returncode == 0, tree.stderr
+    crates = {line.split()[0] for line in tree.stdout.splitlines() if line.strip()}
+    assert "mujoco-rs" in crates and "zenoh" in crates
+    assert not crates & {"tch", "torch-sys"}, crates & {"tch", "torch-sys"}
