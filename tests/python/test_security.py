@@ -9,7 +9,6 @@ import logging
 import os
 import secrets
 import stat
-import threading
 import time
 
 import msgpack
