@@ -43,17 +43,6 @@ def packages(tmp_path_factory):
     yield
 
 
-@pytest.fixture(scope="module")
-def reach(tmp_path_factory):
-    """A small dataset of ours (the Rust collector, rgb and state, 32-pixel images)."""
-    out = tmp_path_factory.mktemp("ours") / "reach"
-    result = subprocess.run([str(find_binary("fowm-agent")), "collect", "--task", "xarm/reach", "--policy", "scripted:noise=0.3",
-                             "--episodes", "3", "--obs", "all", "--image-size", "32", "--seed", "3", "--out", str(out)],
-                            capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
-    return out
-
-
 def test_ours_exported_are_read_back_by_lerobots_lerobotdataset(packages, reach, tmp_path):
     from fowm.lerobot_format import export_lerobot
 

@@ -40,16 +40,6 @@ def minari(tmp_path_factory):
         os.environ["MINARI_DATASETS_PATH"] = previous
 
 
-@pytest.fixture(scope="module")
-def reach(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ours") / "reach"
-    result = subprocess.run([str(find_binary("fowm-agent")), "collect", "--task", "xarm/reach", "--policy", "scripted:noise=0.3",
-                             "--episodes", "3", "--obs", "all", "--image-size", "32", "--seed", "5", "--out", str(out)],
-                            capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
-    return out
-
-
 def test_ours_exported_are_read_by_minari_load_dataset_and_import_back(minari, reach, tmp_path):
     result = subprocess.run([sys.executable, "-m", "fowm.dataset", "export-minari", str(reach),
                              "--dataset-id", "fowm/reach/scripted-v0"], capture_output=True, text=True)
@@ -67,7 +57,7 @@ def test_ours_exported_are_read_by_minari_load_dataset_and_import_back(minari, r
         np.testing.assert_array_equal(theirs.truncations, mine["truncated"].astype(bool))
         np.testing.assert_array_equal(theirs.terminations, mine["terminated"].astype(bool))
         np.testing.assert_array_equal(theirs.infos["success"][1:], mine["success"].astype(bool))
-    assert [e["seed"] for e in loaded.storage.get_episode_metadata(range(3))] == [5, 6, 7]
+    assert [e["seed"] for e in loaded.storage.get_episode_metadata(range(3))] == [3, 4, 5]
 
     # And back, by id: the same dataset.
     back = tmp_path / "back"
