@@ -56,6 +56,27 @@ impl Actor {
         }
     }
 
+    /// Brings the bfloat16 planning copy up to the model's updates (with `planner_bf16`; `act`
+    /// does it too). Making the copy the first time draws from libtorch's generator (its layers'
+    /// initialisation), so callers that seed the generator for what follows refresh first.
+    pub fn refresh(&mut self, learner: &Learner) -> anyhow::Result<()> {
+        if !self.bf16 || self.planner.is_none() {
+            return Ok(());
+        }
+        match &mut self.planning_copy {
+            Some((_, at)) if *at == learner.updates => {}
+            Some((copy, at)) => {
+                learner.model.copy_weights_into(copy);
+                *at = learner.updates;
+            }
+            None => {
+                self.planning_copy =
+                    Some((learner.model.copy_in(tch::Kind::BFloat16)?, learner.updates))
+            }
+        }
+        Ok(())
+    }
+
     pub fn act(
         &mut self,
         learner: &Learner,
@@ -64,19 +85,7 @@ impl Actor {
         rng: &mut impl Rng,
     ) -> anyhow::Result<Vec<f32>> {
         let batch = obs_batch(obs, learner.model.vs.device())?;
-        if self.bf16 && self.planner.is_some() {
-            match &mut self.planning_copy {
-                Some((copy, at)) if *at == learner.updates => {}
-                Some((copy, at)) => {
-                    learner.model.copy_weights_into(copy);
-                    *at = learner.updates;
-                }
-                None => {
-                    self.planning_copy =
-                        Some((learner.model.copy_in(tch::Kind::BFloat16)?, learner.updates))
-                }
-            }
-        }
+        self.refresh(learner)?;
         if let Some(planner) = &mut self.planner {
             // The schedules (std floor, horizon) follow the updates made so far.
             planner.at_step(learner.updates);

@@ -105,6 +105,7 @@ fn full_size_agent(dir: &Path) -> anyhow::Result<PathBuf> {
         keep_episodes: None,
         robot: Default::default(),
         envs: 1,
+        video: None,
     })?;
     Ok(run.join(crate::checkpoint::CHECKPOINT))
 }

@@ -11,7 +11,8 @@
 //! Running them (private modules; their types are exported below):
 //! - `train`: the composition root and the training loop; `logger`: its CSV files and curve;
 //! - `run`: the run folder's description; `checkpoint`: weights, optimisers and counters;
-//! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes;
+//! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes; `video`:
+//!   their videos (GIF);
 //! - `policies`: trained agents as collection policies;
 //! - `nets`, `fused`, `adam`: layers, one-pass kernels and the optimiser;
 //! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`;
@@ -38,20 +39,22 @@ mod run;
 mod runtime;
 pub mod service;
 mod train;
+mod video;
 
 pub use actor::Actor;
 pub use adam::Adam;
 pub use bench::{BenchPlan, Reference, CASES as BENCH_CASES};
 pub use checkpoint::{load_agent, Counters};
 pub use config::Config;
-pub use evaluate::{evaluate, Evaluation};
+pub use evaluate::{evaluate, EpisodeRecord, Evaluation};
 pub use learner::{Learner, Method, UpdateMetrics};
-pub use logger::{At, Phase, Summary};
+pub use logger::{write_episodes, At, Phase, Summary};
 pub use policies::Checkpoints;
 pub use precision::{compare as compare_precision, PrecisionReport};
 pub use run::RunInfo;
 pub use runtime::{keep_freed_memory, probe as probe_runtime, DeviceChoice, RuntimeInfo};
-pub use train::{train, TrainOptions, Trainer};
+pub use train::{train, TrainOptions, Trainer, VideoSchedule};
+pub use video::{Video, DEFAULT_SIZE as VIDEO_SIZE};
 
 /// The benchmark (`fowm-agent bench`): one update and one planned action against the reference.
 pub fn bench(

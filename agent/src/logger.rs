@@ -1,8 +1,9 @@
 //! The run's records: RUN/metrics.csv (update figures, per 100 offline updates and per online
-//! episode), RUN/eval.csv (every evaluation), and RUN/curve.png (success against steps, the
-//! offline phase shaded) drawn from them at the end.
+//! episode), RUN/eval.csv (every evaluation's means), RUN/eval_episodes.csv (every evaluation
+//! episode), and RUN/curve.png (success against steps, the offline phase shaded) drawn from them
+//! at the end; and `fowm-agent eval --csv`'s file of one evaluation's episodes.
 
-use crate::evaluate::Evaluation;
+use crate::evaluate::{EpisodeRecord, Evaluation};
 use crate::learner::UpdateMetrics;
 use anyhow::Context;
 use fowm_data::chart::{self, LineChart, Series};
@@ -33,7 +34,7 @@ impl At {
     const COLUMNS: [&str; 3] = ["step", "env_step", "phase"];
 }
 
-/// The run's evaluations, as in RUN/eval.csv.
+/// The run's evaluations, as in RUN/eval.csv and RUN/eval_episodes.csv.
 #[derive(Clone, Debug, Default)]
 pub struct Summary {
     pub evaluations: Vec<(At, Evaluation)>,
@@ -44,6 +45,7 @@ pub struct Logger {
     dir: PathBuf,
     metrics: csv::Writer<File>,
     evals: csv::Writer<File>,
+    eval_episodes: csv::Writer<File>,
     pub summary: Summary,
 }
 
@@ -72,10 +74,13 @@ impl Logger {
             .collect();
         let eval_header: Vec<&str> =
             At::COLUMNS.into_iter().chain(["episode_reward", "episode_success"]).collect();
+        let episodes_header: Vec<&str> =
+            At::COLUMNS.into_iter().chain(EpisodeRecord::COLUMNS).collect();
         Ok(Self {
             dir: dir.to_owned(),
             metrics: append_csv(&dir.join("metrics.csv"), &metrics_header)?,
             evals: append_csv(&dir.join("eval.csv"), &eval_header)?,
+            eval_episodes: append_csv(&dir.join("eval_episodes.csv"), &episodes_header)?,
             summary: Summary::default(),
         })
     }
@@ -92,8 +97,12 @@ impl Logger {
         write_row(&mut self.metrics, (at, reward, success, metrics), "metrics.csv")
     }
 
-    /// An eval.csv row, also kept in the summary.
+    /// The evaluation's eval_episodes.csv rows and its eval.csv row (its means), also kept in
+    /// the summary.
     pub fn evaluation(&mut self, at: At, e: Evaluation) -> anyhow::Result<()> {
+        for episode in &e.episodes {
+            write_row(&mut self.eval_episodes, (at, episode), "eval_episodes.csv")?;
+        }
         write_row(&mut self.evals, (at, e.episode_reward, e.success_rate), "eval.csv")?;
         self.summary.evaluations.push((at, e));
         Ok(())
@@ -129,6 +138,17 @@ impl Logger {
         chart::line_chart(&self.dir.join("curve.png"), &chart)?;
         Ok(self.summary)
     }
+}
+
+/// Writes `episodes` to `path` as CSV (a header, then a row per episode), atomically.
+pub fn write_episodes(path: &Path, episodes: &[EpisodeRecord]) -> anyhow::Result<()> {
+    let mut writer = csv::WriterBuilder::new().has_headers(false).from_writer(Vec::new());
+    writer.write_record(EpisodeRecord::COLUMNS)?;
+    for episode in episodes {
+        writer.serialize(episode)?;
+    }
+    let bytes = writer.into_inner().context("cannot serialise the episodes")?;
+    fowm_data::write_atomically(path, &bytes)
 }
 
 /// Writes one serialised row and flushes it, so a crash keeps every finished row.

@@ -3,13 +3,15 @@
 //! `bench`, and `info` (the libtorch runtime).
 
 use clap::{Args, Parser, Subcommand};
-use fowm_agent::{Checkpoints, Config, DeviceChoice, Method, TrainOptions};
+use fowm_agent::{
+    Checkpoints, Config, DeviceChoice, Method, TrainOptions, Video, VideoSchedule, VIDEO_SIZE,
+};
 use fowm_client::logging::LogArgs;
 use fowm_data::cli::{CollectArgs, DatasetCommand};
 use fowm_data::progress::Display;
 use fowm_data::source::{EnvArgs, EnvMaker};
 use fowm_envs::ObsMode;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Debug, Parser)]
@@ -142,7 +144,8 @@ struct TrainArgs {
     /// Offline dataset folder (fowm-agent collect); not used by tdmpc
     #[arg(long)]
     dataset: Option<PathBuf>,
-    /// Run folder for config.toml, metrics.csv, eval.csv, checkpoint.safetensors, curve.png
+    /// Run folder for config.toml, metrics.csv, eval.csv, eval_episodes.csv,
+    /// checkpoint.safetensors, curve.png
     #[arg(long)]
     out: PathBuf,
     /// A TOML file of config keys over the task preset
@@ -170,6 +173,13 @@ struct TrainArgs {
     /// Envs collecting online episodes side by side (spread over the servers with --connect)
     #[arg(long, default_value_t = 1)]
     envs: usize,
+    /// Write a GIF of each episode of the first evaluation at or past every N steps (step 0
+    /// included) into RUN/videos/step-XXXXX/
+    #[arg(long, value_name = "N")]
+    video_every: Option<usize>,
+    /// Video frame side in pixels (with --video-every)
+    #[arg(long, value_name = "PX", default_value_t = VIDEO_SIZE, requires = "video_every")]
+    video_size: u32,
 }
 
 #[derive(Debug, Args)]
@@ -186,6 +196,16 @@ struct EvalArgs {
     device: DeviceChoice,
     #[command(flatten)]
     env: EnvArgs,
+    /// Write a GIF of each episode into this folder (made if missing):
+    /// DIR/episode-000-seed-1000000.gif, ...
+    #[arg(long, value_name = "DIR")]
+    video: Option<PathBuf>,
+    /// Video frame side in pixels (with --video)
+    #[arg(long, value_name = "PX", default_value_t = VIDEO_SIZE, requires = "video")]
+    video_size: u32,
+    /// Write each episode's seed, return, success (0/1) and length to this CSV file
+    #[arg(long, value_name = "FILE")]
+    csv: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -290,6 +310,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         keep_episodes: args.keep_episodes.clone(),
         robot: args.env.robot_options(),
         envs: args.envs,
+        video: args.video_every.map(|every| VideoSchedule { every, size: args.video_size }),
     };
     let summary = fowm_agent::train(&options)?;
     let first = summary.evaluations.first();
@@ -303,6 +324,9 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
             summary.evaluations.len(),
             args.out.join("eval.csv").display()
         );
+    }
+    if args.video_every.is_some() {
+        println!("evaluation videos in {}", args.out.join("videos").display());
     }
     if let Some(dir) = &args.keep_episodes {
         let manifest = fowm_data::Manifest::read(dir)?;
@@ -319,17 +343,49 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
 fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let device = args.device.device()?;
     let (info, config, learner) = fowm_agent::load_agent(&args.checkpoint, device)?;
+    let video = args.video.map(|dir| Video::new(dir, args.video_size, config.action_repeat));
+    if let Some(video) = &video {
+        video.prepare("--video")?;
+    }
+    if let Some(path) = &args.csv {
+        let parent = path.parent().filter(|p| !p.as_os_str().is_empty());
+        anyhow::ensure!(
+            !path.is_dir() && parent.is_none_or(Path::is_dir),
+            "--csv {}: not a file in an existing folder",
+            path.display()
+        );
+    }
     let task = args.task.unwrap_or(info.task.clone());
     let maker = EnvMaker::connect(&args.env.source())?.with_robot(args.env.robot_options());
     let mut env = maker.make(&task, &info.env_options(&config))?;
     let mut actor = fowm_agent::Actor::new(learner.method, &config);
-    let e = fowm_agent::evaluate(env.as_mut(), &learner, &mut actor, args.episodes, Display::Auto)?;
+    let e = fowm_agent::evaluate(
+        env.as_mut(),
+        &learner,
+        &mut actor,
+        args.episodes,
+        Display::Auto,
+        video.as_ref(),
+    )?;
+    for r in &e.episodes {
+        println!(
+            "episode {} (seed {}): return {:.3}, success {}, {} steps",
+            r.episode, r.seed, r.episode_reward, r.episode_success as u8, r.episode_length
+        );
+    }
     println!(
         "{task}: success rate {:.1} %, mean episode reward {:.3} over {} episodes",
         100.0 * e.success_rate,
         e.episode_reward,
         args.episodes
     );
+    if let Some(path) = &args.csv {
+        fowm_agent::write_episodes(path, &e.episodes)?;
+        println!("episodes: {}", path.display());
+    }
+    if let Some(video) = &video {
+        println!("videos: {}", video.dir.display());
+    }
     Ok(())
 }
 

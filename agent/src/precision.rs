@@ -131,7 +131,7 @@ pub fn compare(
         let mut env = maker.make(&info.task, &info.env_options(&config))?;
         let config = crate::Config { planner_bf16: bf16, update_bf16: false, ..config.clone() };
         let mut actor = Actor::new(learner.method, &config);
-        evaluate(env.as_mut(), &learner, &mut actor, episodes, Display::Auto)
+        evaluate(env.as_mut(), &learner, &mut actor, episodes, Display::Auto, None)
     };
     let n = observations.len().max(1) as f64;
     Ok(PrecisionReport {

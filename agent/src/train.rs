@@ -11,6 +11,7 @@ use crate::learner::{Learner, Method, UpdateMetrics};
 use crate::logger::{At, Logger, Phase, Summary};
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
 use crate::run::{read_run, write_run, RunInfo};
+use crate::video::Video;
 use anyhow::Context;
 use fowm_data::collect::{new_manifest, random_action, Provenance};
 use fowm_data::progress::{Display, Progress};
@@ -44,11 +45,25 @@ pub struct TrainOptions {
     pub robot: fowm_envs::RobotOptions,
     /// Envs collecting online episodes side by side (1: the paper's loop).
     pub envs: usize,
+    /// Videos of some evaluations' episodes (`--video-every`).
+    pub video: Option<VideoSchedule>,
+}
+
+/// Which evaluations write videos of their episodes, and how large: the first evaluation at or
+/// past each multiple of `every` steps (step 0 included), into RUN/videos/step-XXXXX/.
+#[derive(Clone, Debug)]
+pub struct VideoSchedule {
+    pub every: usize,
+    /// Frame side in pixels.
+    pub size: u32,
 }
 
 /// Trains as `options` say; returns the evaluations.
 pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     anyhow::ensure!(options.envs >= 1, "--envs must be at least 1");
+    if let Some(schedule) = &options.video {
+        anyhow::ensure!(schedule.every >= 1, "--video-every must be at least 1");
+    }
     crate::runtime::keep_freed_memory();
     let maker = EnvMaker::connect(&options.source)?.with_robot(options.robot.clone());
     let (info, config) = prepare_run(options, &maker)?;
@@ -86,11 +101,19 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         },
         online: ReplayBuffer::new(layout, horizon, alpha, Some(config.buffer_size)),
     };
+    if let Some(schedule) = &options.video {
+        let videos = options.out.join(VIDEOS);
+        Video::new(videos, schedule.size, config.action_repeat).prepare("--video-every")?;
+    }
     let kept = match &options.keep_episodes {
         Some(dir) => Some(keep_episodes(dir, env.spec(), &first, &info, &config, options)?),
         None => None,
     };
+    let step = counters.offline_updates + counters.online_steps;
+    let next_video = options.video.as_ref().map_or(0, |s| step.div_ceil(s.every) * s.every);
     let trainer = Trainer {
+        video: options.video.clone(),
+        next_video,
         rng: ChaCha8Rng::seed_from_u64(info.seed ^ 0xF0F0),
         actor: Actor::new(info.method, &config),
         logger: Logger::open(&options.out)?,
@@ -131,7 +154,13 @@ pub struct Trainer {
     out: PathBuf,
     device: Device,
     display: Display,
+    video: Option<VideoSchedule>,
+    /// The step from which the next evaluation writes videos.
+    next_video: usize,
 }
+
+/// The run folder's folder of evaluation videos.
+const VIDEOS: &str = "videos";
 
 impl Trainer {
     /// Both phases, then the final checkpoint and the learning curve.
@@ -354,13 +383,21 @@ impl Trainer {
         )
     }
 
-    /// Evaluates, logs it and saves a checkpoint; returns the success rate.
+    /// Evaluates (with videos when the schedule says), logs it and saves a checkpoint; returns
+    /// the success rate.
     fn evaluate(&mut self, at: At) -> anyhow::Result<f64> {
         let episodes = self.config.eval_episodes;
+        let video = self.video_at(at)?;
         let mut attempts = 0;
         let e = loop {
-            let e =
-                evaluate(self.env.as_mut(), &self.learner, &mut self.actor, episodes, self.display);
+            let e = evaluate(
+                self.env.as_mut(),
+                &self.learner,
+                &mut self.actor,
+                episodes,
+                self.display,
+                video.as_ref(),
+            );
             match e {
                 Err(e) if attempts < 3 && EnvMaker::server_gone(&e) => {
                     attempts += 1;
@@ -369,9 +406,24 @@ impl Trainer {
                 other => break other?,
             }
         };
+        let success = e.success_rate;
         self.logger.evaluation(at, e)?;
         checkpoint::save(&self.out, &self.learner, self.counters)?;
-        Ok(e.success_rate)
+        Ok(success)
+    }
+
+    /// The videos of the evaluation at `at` (RUN/videos/step-XXXXX/, prepared), if the schedule
+    /// has one due.
+    fn video_at(&mut self, at: At) -> anyhow::Result<Option<Video>> {
+        let Some(schedule) = &self.video else { return Ok(None) };
+        if at.step < self.next_video {
+            return Ok(None);
+        }
+        self.next_video = (at.step / schedule.every + 1) * schedule.every;
+        let dir = self.out.join(VIDEOS).join(format!("step-{:05}", at.step));
+        let video = Video::new(dir, schedule.size, self.config.action_repeat);
+        video.prepare("--video-every")?;
+        Ok(Some(video))
     }
 
     fn at(&self, phase: Phase) -> At {

@@ -55,12 +55,13 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         keep_episodes: None,
         robot: Default::default(),
         envs: 1,
+        video: None,
     };
     let summary = train(&options).unwrap();
     let phases: Vec<(usize, Phase)> =
         summary.evaluations.iter().map(|(at, _)| (at.step, at.phase)).collect();
     assert_eq!(phases, [(0, Phase::Offline), (300, Phase::Offline), (400, Phase::Online)]);
-    let last = summary.evaluations.last().unwrap().1;
+    let last = &summary.evaluations.last().unwrap().1;
     assert!(
         last.success_rate >= 0.8,
         "success after offline + online training: {:.2}",
@@ -71,6 +72,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         "run.toml",
         "metrics.csv",
         "eval.csv",
+        "eval_episodes.csv",
         "checkpoint.safetensors",
         "curve.png",
     ] {

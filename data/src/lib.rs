@@ -11,6 +11,7 @@
 //! - `writer`: [`DatasetWriter`], appending episodes crash-safely;
 //! - [`stats`]: counts, success rate and the return distribution;
 //! - [`chart`]: line charts and histograms (plotters; PNG or SVG);
+//! - [`frames`]: camera frames as PNG images and GIF episodes;
 //! - [`progress`]: progress bars on a terminal, plain lines otherwise;
 //! - [`source`]: where envs run (in-process or a fowm server) and making them;
 //! - [`collect`]: K envs running a policy in parallel into a dataset;
@@ -24,6 +25,7 @@ pub mod cli;
 pub mod collect;
 mod episode;
 pub mod format;
+pub mod frames;
 pub mod progress;
 mod reader;
 pub mod source;

@@ -1,10 +1,10 @@
 //! `fowm-server render`: a rendered frame (PNG) or a scripted-expert episode (GIF) of a task, so
 //! that a person can look at it.
 
+use fowm_data::frames::{gif, interleave, png};
+use fowm_data::write_atomically;
 use fowm_envs::sim::ScriptedExpert;
 use fowm_envs::{make_xarm_with, Env, EnvOptions, ObsMode};
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::Path;
 
 /// What to render.
@@ -81,43 +81,12 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<String> {
     }
 }
 
-/// 3×H×W channel planes to row-major RGB triples.
-pub fn interleave(chw: &[u8], size: usize) -> Vec<u8> {
-    let plane = size * size;
-    (0..plane).flat_map(|i| [chw[i], chw[plane + i], chw[2 * plane + i]]).collect()
-}
-
-/// Writes via a temporary file renamed into place, so a failed write leaves no partial image.
-fn write_atomically(
-    path: &Path,
-    write: impl FnOnce(BufWriter<File>) -> anyhow::Result<()>,
-) -> anyhow::Result<()> {
-    let tmp = path.with_extension("partial");
-    write(BufWriter::new(File::create(&tmp)?))?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
-}
-
+/// Writes one RGB image (row-major triples, size×size) as a PNG file, atomically.
 pub fn write_png(path: &Path, rgb: &[u8], size: usize) -> anyhow::Result<()> {
-    use mujoco_rs::renderer::png;
-    write_atomically(path, |file| {
-        let mut encoder = png::Encoder::new(file, size as u32, size as u32);
-        encoder.set_color(png::ColorType::Rgb);
-        encoder.set_depth(png::BitDepth::Eight);
-        encoder.write_header()?.write_image_data(rgb)?;
-        Ok(())
-    })
+    write_atomically(path, &png(rgb, size as u32)?)
 }
 
+/// Writes the frames as a looping GIF, one env step (0.08 s) per frame, atomically.
 fn write_gif(path: &Path, frames: &[Vec<u8>], size: usize) -> anyhow::Result<()> {
-    write_atomically(path, |file| {
-        let mut encoder = gif::Encoder::new(file, size as u16, size as u16, &[])?;
-        encoder.set_repeat(gif::Repeat::Infinite)?;
-        for rgb in frames {
-            let mut frame = gif::Frame::from_rgb_speed(size as u16, size as u16, rgb, 10);
-            frame.delay = 8; // hundredths of a second: one env step of 0.08 s
-            encoder.write_frame(&frame)?;
-        }
-        Ok(())
-    })
+    write_atomically(path, &gif(frames, size as u16, 8)?)
 }

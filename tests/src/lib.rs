@@ -185,3 +185,36 @@ pub fn router_and_servers(names: &[&str]) -> (String, String, ServerProcess, Vec
     );
     (endpoint, namespace, router, servers)
 }
+
+/// Runs `fowm-agent` with `args` and waits for it.
+pub fn agent(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(workspace_binary("fowm-agent"))
+        .args(args)
+        .output()
+        .expect("run fowm-agent")
+}
+
+/// A process's stdout and stderr, for assertion messages.
+pub fn text(out: &std::process::Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+/// Collects 6 episodes of xarm/reach from the noisy scripted expert (mixed noise) into
+/// `dir`/data, in-process, with `extra` collect arguments; returns the dataset folder.
+pub fn collect_reach(dir: &std::path::Path, extra: &[&str]) -> PathBuf {
+    let data = dir.join("data");
+    let args = [
+        "collect",
+        "--task",
+        "xarm/reach",
+        "--policy",
+        "scripted:noise=mixed",
+        "--episodes",
+        "6",
+        "--out",
+        data.to_str().unwrap(),
+    ];
+    let out = agent(&[&args[..], extra].concat());
+    assert!(out.status.success(), "{}", text(&out));
+    data
+}

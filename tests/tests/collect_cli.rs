@@ -1,18 +1,10 @@
 //! `fowm-agent collect` and `fowm-agent dataset` as a user runs them: over a real server, killed
 //! with SIGKILL mid-collection and resumed, and with bad arguments.
 
-use fowm_tests::{workspace_binary, ServerProcess};
+use fowm_tests::{agent, text, workspace_binary, ServerProcess};
 use std::path::Path;
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn agent(args: &[&str]) -> Output {
-    Command::new(workspace_binary("fowm-agent")).args(args).output().expect("run fowm-agent")
-}
-
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
-}
 
 fn manifest(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()

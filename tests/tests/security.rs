@@ -5,9 +5,9 @@
 use fowm_client::{Client, SessionOptions};
 use fowm_envs::{Env, EnvOptions, ObsMode};
 use fowm_proto::{
-    decode, encode, Array, BatchItem, BatchOp, BatchReply, BatchRequest, Caller, ClientKey, EnvOp,
-    Error, ErrorCode, Keys, MakeReply, MakeRequest, Observation, ResetRequest, ServerOp,
-    ServerStatus, StepOutcome, StepRequest,
+    decode, encode, Array, BatchItem, BatchReply, BatchRequest, Caller, ClientKey, EnvOp, Error,
+    ErrorCode, Keys, MakeReply, MakeRequest, Observation, ResetRequest, ServerOp, ServerStatus,
+    StepOutcome, StepRequest,
 };
 use fowm_tests::{free_port, unique_namespace, ServerProcess};
 use std::time::Duration;

@@ -1,17 +1,8 @@
 //! `fowm-agent train` and `eval` as a user runs them: on a real server's envs, resumed from a
 //! checkpoint, and refusing bad input with messages that name it.
 
-use fowm_tests::{workspace_binary, ServerProcess};
+use fowm_tests::{agent, collect_reach, text, ServerProcess};
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn agent(args: &[&str]) -> Output {
-    Command::new(workspace_binary("fowm-agent")).args(args).output().expect("run fowm-agent")
-}
-
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
-}
 
 const TINY: &[&str] = &[
     "--set",
@@ -33,26 +24,7 @@ const TINY: &[&str] = &[
 ];
 
 fn collect(dir: &Path, extra: &[&str]) -> String {
-    let data = dir.join("data");
-    let out = agent(
-        &[
-            &[
-                "collect",
-                "--task",
-                "xarm/reach",
-                "--policy",
-                "scripted:noise=mixed",
-                "--episodes",
-                "6",
-                "--out",
-                data.to_str().unwrap(),
-            ][..],
-            extra,
-        ]
-        .concat(),
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    data.to_str().unwrap().to_owned()
+    collect_reach(dir, extra).to_str().unwrap().to_owned()
 }
 
 fn lines(path: &Path) -> usize {

@@ -1,0 +1,201 @@
+//! Evaluation you can watch: `fowm-agent eval --video` writes a GIF per episode (the reset frame
+//! and one per step), `--csv` and the run's eval_episodes.csv a row per episode beside the means
+//! of eval.csv, `train --video-every` videos of its evaluations; bad video options are named
+//! before any episode runs.
+
+use fowm_tests::{agent, collect_reach, text};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+fn path(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A short run in `dir`/run (20 offline updates; evaluations of 2 episodes at steps 0 and 20, each
+/// with videos of 32 px); returns the run folder.
+fn short_run(dir: &Path) -> PathBuf {
+    let data = collect_reach(dir, &[]);
+    let run = dir.join("run");
+    let mut args = vec!["train", "--task", "xarm/reach", "--dataset", path(&data), "--out"];
+    args.extend([path(&run), "--video-every", "20", "--video-size", "32"]);
+    for set in [
+        "mlp_dim=32",
+        "batch_size=16",
+        "num_samples=16",
+        "num_elites=4",
+        "iterations=1",
+        "eval_episodes=2",
+        "offline_steps=20",
+        "eval_freq=20",
+        "train_steps=0",
+    ] {
+        args.extend(["--set", set]);
+    }
+    let train = agent(&args);
+    assert!(train.status.success(), "{}", text(&train));
+    run
+}
+
+/// A CSV file's rows, each column by its header's name.
+fn rows(file: &Path) -> Vec<HashMap<String, String>> {
+    let mut reader = csv::Reader::from_path(file).unwrap();
+    let header: Vec<String> = reader.headers().unwrap().iter().map(str::to_owned).collect();
+    let records = reader.records().map(|r| r.unwrap());
+    records.map(|r| header.iter().cloned().zip(r.iter().map(str::to_owned)).collect()).collect()
+}
+
+fn number(row: &HashMap<String, String>, column: &str) -> f64 {
+    row[column].parse().unwrap_or_else(|_| panic!("{column} in {row:?}"))
+}
+
+/// A GIF's size and its frames (RGBA).
+fn decode_gif(file: &Path) -> ((u16, u16), Vec<Vec<u8>>) {
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::RGBA);
+    let mut decoder = options.read_info(std::fs::File::open(file).unwrap()).unwrap();
+    let size = (decoder.width(), decoder.height());
+    let mut frames = Vec::new();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        assert_eq!((frame.width, frame.height), size, "full frames in {}", file.display());
+        frames.push(frame.buffer.to_vec());
+    }
+    (size, frames)
+}
+
+/// The files in `dir`, sorted.
+fn names(dir: &Path) -> Vec<String> {
+    let entries = std::fs::read_dir(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    let mut names: Vec<String> =
+        entries.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    names
+}
+
+const GIFS: [&str; 2] = ["episode-000-seed-1000000.gif", "episode-001-seed-1000001.gif"];
+
+#[test]
+fn eval_writes_a_video_and_a_row_per_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = short_run(dir.path());
+
+    // The run: eval.csv keeps its means, eval_episodes.csv a row per episode beside them.
+    let means = rows(&run.join("eval.csv"));
+    let episodes = rows(&run.join("eval_episodes.csv"));
+    assert_eq!(means.len(), 2, "evaluations at steps 0 and 20: {means:?}");
+    assert_eq!(episodes.len(), 2 * means.len(), "{episodes:?}");
+    for mean in &means {
+        let of_it: Vec<_> = episodes
+            .iter()
+            .filter(|e| e["step"] == mean["step"] && e["phase"] == mean["phase"])
+            .collect();
+        let seeds: Vec<&str> = of_it.iter().map(|e| e["seed"].as_str()).collect();
+        assert_eq!(seeds, ["1000000", "1000001"], "{of_it:?}");
+        let returns: f64 = of_it.iter().map(|e| number(e, "episode_reward")).sum();
+        assert!(
+            (returns / 2.0 - number(mean, "episode_reward")).abs() < 1e-9,
+            "{of_it:?} {mean:?}"
+        );
+        let successes: f64 = of_it.iter().map(|e| number(e, "episode_success")).sum();
+        assert_eq!(successes / 2.0, number(mean, "episode_success"), "{of_it:?} {mean:?}");
+    }
+    for step in ["step-00000", "step-00020"] {
+        assert_eq!(names(&run.join("videos").join(step)), GIFS, "train --video-every 20");
+    }
+
+    // `eval --video --csv` on the run's checkpoint.
+    let videos = dir.path().join("videos");
+    let table = dir.path().join("episodes.csv");
+    let checkpoint = run.join("checkpoint.safetensors");
+    let out = agent(&[
+        "eval",
+        "--checkpoint",
+        path(&checkpoint),
+        "--episodes",
+        "2",
+        "--video",
+        path(&videos),
+        "--video-size",
+        "48",
+        "--csv",
+        path(&table),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(names(&videos), GIFS, "one GIF per episode, no temporary files left");
+    let evaluated = rows(&table);
+    assert_eq!(evaluated.len(), 2, "{evaluated:?}");
+    for (i, row) in evaluated.iter().enumerate() {
+        assert_eq!(
+            (row["episode"].clone(), row["seed"].clone()),
+            (i.to_string(), (1_000_000 + i).to_string())
+        );
+        assert!(["0", "1"].contains(&row["episode_success"].as_str()), "{row:?}");
+        let length = number(row, "episode_length") as usize;
+        assert!((1..=50).contains(&length), "{row:?}");
+        let (size, frames) = decode_gif(&videos.join(GIFS[i]));
+        assert_eq!(size, (48, 48), "--video-size 48");
+        assert_eq!(frames.len(), length + 1, "the reset frame and one per step");
+        assert!(frames.iter().any(|f| f != &frames[0]), "the arm moves in {}", GIFS[i]);
+    }
+    // The means printed are the episodes'; and the same model scores the same whenever it is
+    // evaluated: these are the run's last evaluation's episodes (videos or not).
+    let mean = evaluated.iter().map(|r| number(r, "episode_reward")).sum::<f64>() / 2.0;
+    assert!(
+        text(&out).contains(&format!("mean episode reward {mean:.3} over 2 episodes")),
+        "{}",
+        text(&out)
+    );
+    for (row, logged) in evaluated.iter().zip(&episodes[2..]) {
+        for column in ["seed", "episode_reward", "episode_success", "episode_length"] {
+            assert_eq!(
+                row[column], logged[column],
+                "{column}: {row:?} against the run's {logged:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_video_options_are_named_before_any_episode_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = short_run(dir.path());
+    let checkpoint = run.join("checkpoint.safetensors");
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"").unwrap();
+    // A folder files cannot be written in: read-only, or where that does not stop this user
+    // (root), /proc/self.
+    let read_only = dir.path().join("read-only");
+    std::fs::create_dir(&read_only).unwrap();
+    let mut permissions = std::fs::metadata(&read_only).unwrap().permissions();
+    permissions.set_readonly(true);
+    std::fs::set_permissions(&read_only, permissions).unwrap();
+    let unwritable = match std::fs::write(read_only.join("probe"), b"") {
+        Ok(()) => PathBuf::from("/proc/self"),
+        Err(_) => read_only.clone(),
+    };
+    let videos = dir.path().join("videos");
+    let nowhere = dir.path().join("none/episodes.csv");
+    let cases: &[(&[&str], &str)] = &[
+        (&["--video", path(&file)], "--video"),
+        (&["--video", path(&file)], "not a folder"),
+        (&["--video", path(&unwritable)], "cannot write files there"),
+        (&["--video", path(&videos), "--video-size", "0"], "--video-size 0 must be in 1..=1024"),
+        (&["--video-size", "64"], "--video <DIR>"),
+        (&["--csv", path(&nowhere)], "--csv"),
+    ];
+    for (extra, expected) in cases {
+        let args =
+            [&["eval", "--checkpoint", path(&checkpoint), "--episodes", "2"][..], extra].concat();
+        let out = agent(&args);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(text(&out).contains(expected), "{args:?}: {expected:?} not in {}", text(&out));
+        assert!(!text(&out).contains("episodes ("), "{args:?} ran episodes: {}", text(&out));
+    }
+    assert!(!videos.join(GIFS[0]).exists(), "no video of a refused evaluation");
+    let train =
+        agent(&["train", "--task", "xarm/reach", "--out", path(&run), "--video-every", "0"]);
+    assert!(
+        !train.status.success() && text(&train).contains("--video-every must be at least 1"),
+        "{}",
+        text(&train)
+    );
+}
