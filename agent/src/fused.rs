@@ -74,7 +74,7 @@ pub fn mish(x: &Tensor) -> Option<Tensor> {
 /// eˣ for x in [−87, 20], 0 below, e²⁰ above; about 1 ulp: 2ᵏ · e^r with k = round(x / ln 2) and a
 /// degree-6 polynomial for e^r, |r| ≤ ln 2 / 2. Branch-free, so loops over it vectorise.
 #[inline(always)]
-fn exp_clamped(x: f32) -> f32 {
+pub(crate) fn exp_clamped(x: f32) -> f32 {
     let underflow = x < -87.0;
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
@@ -103,7 +103,7 @@ fn exp_clamped(x: f32) -> f32 {
 }
 
 /// Loops shorter than this run on the calling thread alone (libtorch's grain size).
-const PARALLEL_MIN: usize = 32_768;
+pub(crate) const PARALLEL_MIN: usize = 32_768;
 
 /// libtorch's OpenMP runtime (libgomp), looked up in the process: `None` if it has none.
 struct OpenMp {
@@ -154,11 +154,13 @@ fn openmp() -> Option<&'static OpenMp> {
 /// One parallel loop: its length and body, shared by the OpenMP threads.
 struct Loop<'a> {
     len: usize,
+    /// Parts start at multiples of this.
+    align: usize,
     body: &'a (dyn Fn(Range<usize>) + Sync),
     openmp: &'static OpenMp,
 }
 
-/// Each OpenMP thread's part of a [`Loop`]: equal ranges, multiples of 16 elements.
+/// Each OpenMP thread's part of a [`Loop`]: equal ranges, multiples of `align` items.
 extern "C" fn run_part(data: *mut c_void) {
     // SAFETY: `data` is the `Loop` that `parallel_for` keeps alive until every thread returns.
     let job = unsafe { &*(data as *const Loop) };
@@ -166,7 +168,7 @@ extern "C" fn run_part(data: *mut c_void) {
     let (thread, threads) = unsafe {
         ((job.openmp.thread_num)() as usize, ((job.openmp.num_threads)() as usize).max(1))
     };
-    let part = job.len.div_ceil(threads).next_multiple_of(16);
+    let part = job.len.div_ceil(threads).next_multiple_of(job.align);
     let start = (thread * part).min(job.len);
     let end = (start + part).min(job.len);
     if start < end {
@@ -177,10 +179,21 @@ extern "C" fn run_part(data: *mut c_void) {
 /// Runs `body` over `0..len` in disjoint parts, on libtorch's OpenMP threads (the calling thread
 /// among them) when the loop is long, else on the calling thread.
 fn parallel_for(len: usize, body: &(dyn Fn(Range<usize>) + Sync)) {
+    parallel_parts(len, 16, len >= PARALLEL_MIN, body);
+}
+
+/// Runs `body` over `0..len` in disjoint parts starting at multiples of `align`, on libtorch's
+/// OpenMP threads when `worth_it`, else on the calling thread.
+pub(crate) fn parallel_parts(
+    len: usize,
+    align: usize,
+    worth_it: bool,
+    body: &(dyn Fn(Range<usize>) + Sync),
+) {
     let threads = tch::get_num_threads().max(1) as c_uint;
     match openmp() {
-        Some(openmp) if len >= PARALLEL_MIN && threads > 1 => {
-            let job = Loop { len, body, openmp };
+        Some(openmp) if worth_it && threads > 1 => {
+            let job = Loop { len, align, body, openmp };
             // SAFETY: GOMP_parallel runs run_part on `threads` threads and returns when all have
             // finished, so `job` outlives every use.
             unsafe { (openmp.parallel)(run_part, &job as *const Loop as *mut c_void, threads, 0) };
@@ -190,20 +203,20 @@ fn parallel_for(len: usize, body: &(dyn Fn(Range<usize>) + Sync)) {
 }
 
 /// A mutable slice that the parts of one parallel loop write disjoint ranges of.
-struct Shared<T>(*mut T, usize);
+pub(crate) struct Shared<T>(*mut T, usize);
 
 // SAFETY: parts only touch disjoint ranges (the `part` contract).
 unsafe impl<T: Send> Sync for Shared<T> {}
 
 impl<T> Shared<T> {
-    fn new(slice: &mut [T]) -> Self {
+    pub(crate) fn new(slice: &mut [T]) -> Self {
         Self(slice.as_mut_ptr(), slice.len())
     }
 
     /// # Safety
     /// Ranges used at the same time must be disjoint, and the slice `new` took must outlive them.
     #[allow(clippy::mut_from_ref)]
-    unsafe fn part(&self, range: Range<usize>) -> &mut [T] {
+    pub(crate) unsafe fn part(&self, range: Range<usize>) -> &mut [T] {
         assert!(range.start <= range.end && range.end <= self.1, "part {range:?} of {}", self.1);
         // SAFETY: in bounds (checked), disjoint from other live parts (the caller's contract).
         unsafe { std::slice::from_raw_parts_mut(self.0.add(range.start), range.len()) }
@@ -253,6 +266,7 @@ macro_rules! kernel {
         }
     };
 }
+pub(crate) use kernel;
 
 kernel! {
     /// mish(x) into `ys`.
@@ -296,13 +310,13 @@ kernel! {
 
 /// bfloat16 bits to float32 (exact).
 #[inline(always)]
-fn from_bf16(bits: u16) -> f32 {
+pub(crate) fn from_bf16(bits: u16) -> f32 {
     f32::from_bits((bits as u32) << 16)
 }
 
 /// float32 to bfloat16 bits, rounding to nearest even (NaN stays NaN).
 #[inline(always)]
-fn to_bf16(x: f32) -> u16 {
+pub(crate) fn to_bf16(x: f32) -> u16 {
     let bits = x.to_bits();
     let rounded = (bits.wrapping_add(0x7FFF + ((bits >> 16) & 1)) >> 16) as u16;
     if x.is_nan() {

@@ -14,7 +14,8 @@
 //! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes; `video`:
 //!   their videos (GIF);
 //! - `policies`: trained agents as collection policies;
-//! - `nets`, `fused`, `adam`: layers, one-pass kernels and the optimiser;
+//! - `nets`, `fused`, `rows`, `adam`: layers, one-pass kernels (Mish, Adam; a layer's bias, norm
+//!   and activation) and the optimiser;
 //! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`;
 //! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`).
 
@@ -35,6 +36,7 @@ pub mod planner;
 mod policies;
 mod precision;
 pub mod replay;
+mod rows;
 mod run;
 mod runtime;
 pub mod service;
@@ -70,4 +72,6 @@ pub mod kernels {
     pub use crate::fused::mish;
     /// Mish composed of libtorch ops (what the one-pass kernel replaces).
     pub use crate::nets::mish as composed_mish;
+    pub use crate::nets::Activation;
+    pub use crate::rows::bias_norm_act;
 }

@@ -150,11 +150,43 @@ impl Mlp {
     }
 }
 
+/// Whether ops on `t` record gradients now: it requires them and gradient mode is on (a view
+/// made without gradient mode does not require them).
+fn tracked(t: &Tensor) -> bool {
+    t.alias().requires_grad()
+}
+
+impl Mlp {
+    /// A layer without gradients in two passes: the matmul, then bias, norm and activation in
+    /// one ([`crate::rows`]); `None` where that does not apply.
+    fn untracked_layer(
+        &self,
+        x: &Tensor,
+        (fc, norm, activation): &(nn::Linear, Option<nn::LayerNorm>, Option<Activation>),
+    ) -> Option<Tensor> {
+        if tracked(x) || tracked(&fc.ws) {
+            return None;
+        }
+        let norm = match norm {
+            Some(norm) => Some((norm.ws.as_ref()?, norm.bs.as_ref()?)),
+            None => None,
+        };
+        let autocast = self.autocast && fc.ws.kind() == Kind::Float;
+        let product =
+            if autocast { autocast_matmul(x, &fc.ws.tr()) } else { x.matmul(&fc.ws.tr()) };
+        crate::rows::bias_norm_act(&product, fc.bs.as_ref()?, norm, *activation)
+    }
+}
+
 impl Module for Mlp {
     /// Runs in the weights' precision (inputs are cast to it).
     fn forward(&self, x: &Tensor) -> Tensor {
         let x = x.to_kind(self.layers[0].0.ws.kind());
-        self.layers.iter().fold(x, |x, (fc, norm, activation)| {
+        self.layers.iter().fold(x, |x, layer| {
+            if let Some(y) = self.untracked_layer(&x, layer) {
+                return y;
+            }
+            let (fc, norm, activation) = layer;
             let x = linear_forward(fc, &x, self.autocast);
             let x = match norm {
                 Some(norm) => norm.forward(&x),
@@ -247,6 +279,16 @@ impl Ensemble {
         for layer in &self.layers {
             let weight = pick(&layer.weight);
             let product = if autocast { autocast_matmul(&x, &weight) } else { x.matmul(&weight) };
+            if !tracked(&product) {
+                let norm = layer.norm.as_ref().map(|(gain, shift)| (pick(gain), pick(shift)));
+                let norm = norm.as_ref().map(|(gain, shift)| (gain, shift));
+                let bias = pick(&layer.bias);
+                if let Some(y) = crate::rows::bias_norm_act(&product, &bias, norm, layer.activation)
+                {
+                    x = y;
+                    continue;
+                }
+            }
             x = product + pick(&layer.bias);
             if let Some((gain, shift)) = &layer.norm {
                 let width = x.size()[2];

@@ -443,3 +443,128 @@ fn adam_steps_as_the_formula_on_both_paths() {
         close(&got, &want);
     }
 }
+
+/// The layer tail composed of libtorch's ops, in float64: bias, LayerNorm with gain and shift,
+/// activation.
+fn composed_tail(
+    x: &Tensor,
+    bias: &Tensor,
+    norm: Option<(&Tensor, &Tensor)>,
+    activation: Option<fowm_agent::kernels::Activation>,
+) -> Tensor {
+    use fowm_agent::kernels::Activation;
+    let double = |t: &Tensor| t.to_kind(Kind::Double);
+    let y = double(x) + double(bias);
+    let width = *y.size().last().unwrap();
+    let y = match norm {
+        Some((gain, shift)) => double(shift).addcmul(
+            &y.layer_norm([width], None::<Tensor>, None::<Tensor>, 1e-5, false),
+            &double(gain),
+        ),
+        None => y,
+    };
+    match activation {
+        None => y,
+        Some(Activation::Mish) => y.mish(),
+        Some(Activation::Tanh) => y.tanh(),
+        Some(Activation::Sigmoid) => y.sigmoid(),
+        Some(Activation::Elu) => y.elu(),
+    }
+}
+
+#[test]
+fn one_pass_layer_tails_match_libtorchs_composed_ops() {
+    use fowm_agent::kernels::{bias_norm_act, Activation};
+    tch::manual_seed(11);
+    let activations = [
+        None,
+        Some(Activation::Mish),
+        Some(Activation::Tanh),
+        Some(Activation::Sigmoid),
+        Some(Activation::Elu),
+    ];
+    // A plain MLP's [B, W] with [W] parameters, and an ensemble's [heads, B, W] with
+    // [heads, 1, W]; widths that are and are not multiples of 16; large enough to run in parts.
+    let shapes: [(&[i64], &[i64]); 4] = [
+        (&[7, 50], &[50]),
+        (&[300, 512], &[512]),
+        (&[5, 70, 512], &[5, 1, 512]),
+        (&[3, 4, 1], &[3, 1, 1]),
+    ];
+    for (shape, parameters) in shapes {
+        // Inputs over the activations' whole range, edges included: tiny, zero, large.
+        let mut x = Tensor::randn(shape, (Kind::Float, Device::Cpu)) * 4.0;
+        let _ = x.get(0).fill_(0.0);
+        let _ = x.get(1).fill_(1e-3);
+        let bias = Tensor::randn(parameters, (Kind::Float, Device::Cpu));
+        let gain = Tensor::rand(parameters, (Kind::Float, Device::Cpu)) + 0.5;
+        let shift = Tensor::randn(parameters, (Kind::Float, Device::Cpu)) * 0.1;
+        for activation in activations {
+            for norm in [None, Some((&gain, &shift))] {
+                let reference = values(&composed_tail(&x, &bias, norm, activation));
+                let ours = values(&bias_norm_act(&x, &bias, norm, activation).unwrap());
+                let worst = ours
+                    .iter()
+                    .zip(&reference)
+                    .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+                    .fold(0f32, f32::max);
+                assert!(
+                    worst < 3e-6,
+                    "{shape:?} {activation:?} norm {}: off by {worst}",
+                    norm.is_some()
+                );
+                // bfloat16 in and out: within bfloat16's rounding of the float32 result.
+                let half = |t: &Tensor| t.to_kind(Kind::BFloat16);
+                let norm_half = norm.map(|(g, s)| (half(g), half(s)));
+                let ours = bias_norm_act(
+                    &half(&x),
+                    &half(&bias),
+                    norm_half.as_ref().map(|(g, s)| (g, s)),
+                    activation,
+                )
+                .unwrap();
+                assert_eq!(ours.kind(), Kind::BFloat16);
+                let reference = values(&composed_tail(
+                    &half(&x),
+                    &half(&bias),
+                    norm_half.as_ref().map(|(g, s)| (g, s)),
+                    activation,
+                ));
+                for (a, b) in values(&ours).iter().zip(&reference) {
+                    assert!(
+                        (a - b).abs() <= 0.008 * b.abs().max(1.0),
+                        "bf16 {activation:?}: {a} vs {b}"
+                    );
+                }
+            }
+        }
+    }
+    // Extremes stay finite and saturate as the functions do.
+    let extremes = t(&[1e30, -1e30, 90.0, -90.0, 0.0]).reshape([1, 5]);
+    let zero = Tensor::zeros([5], (Kind::Float, Device::Cpu));
+    for (activation, expected) in [
+        (Activation::Tanh, [1.0, -1.0, 1.0, -1.0, 0.0]),
+        (Activation::Sigmoid, [1.0, 0.0, 1.0, 0.0, 0.5]),
+        (Activation::Elu, [1e30, -1.0, 90.0, -1.0, 0.0]),
+        (Activation::Mish, [1e30, -0.0, 90.0, -0.0, 0.0]),
+    ] {
+        let y = values(&bias_norm_act(&extremes, &zero, None, Some(activation)).unwrap());
+        for (a, b) in y.iter().zip(expected) {
+            assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "{activation:?}: {y:?}");
+        }
+    }
+    // Products that need gradients, other dtypes and parameters that do not fit are left to
+    // libtorch.
+    let tracked = Tensor::randn([4, 8], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+    let bias = Tensor::zeros([8], (Kind::Float, Device::Cpu));
+    assert!(bias_norm_act(&(&tracked * 1.0), &bias, None, Some(Activation::Tanh)).is_none());
+    assert!(tch::no_grad(|| bias_norm_act(&(&tracked * 1.0), &bias, None, None)).is_some());
+    assert!(bias_norm_act(&tracked.detach().to_kind(Kind::Double), &bias, None, None).is_none());
+    assert!(bias_norm_act(
+        &tracked.detach(),
+        &Tensor::zeros([3], (Kind::Float, Device::Cpu)),
+        None,
+        None
+    )
+    .is_none());
+}
