@@ -5,6 +5,12 @@
 //!   zenoh query/reply with the same request and reply sizes in the same run, both bare and with
 //!   the replier stepping the same env before it answers (the least any env server must spend);
 //! - batched-step throughput for 1, 8 and 32 envs in one round trip each.
+//!
+//! With `--connect ENDPOINT --namespace NS --server NAME` it instead steps xarm/push envs of a
+//! running server, driven from stdin (scripts/bench_python.py uses it to time the Rust client next
+//! to Python's on the same server, in turns): each line `OBS STEPS` (OBS `state`, `rgb` or `all`)
+//! times that many steps of one env of that obs (made, and warmed up with 200 steps, on first use)
+//! and answers one JSON line `{"obs", "steps", "p50_us", "p99_us"}`; end of input ends it.
 
 use fowm_envs::{Env, EnvOptions, ObsMode};
 use fowm_proto::{encode, Array, BatchItem, EnvId, StepRequest};
@@ -208,7 +214,59 @@ fn batched_throughput(server: &ServerProcess, client: &fowm_client::Client) {
     }
 }
 
+/// The value after `flag` on the command line, if it is there.
+fn flag_value(args: &[String], flag: &str) -> Option<String> {
+    args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned()
+}
+
+/// Steps envs of the server at `endpoint` as stdin asks (see the module doc).
+fn remote_mode(args: &[String], endpoint: &str) {
+    use std::io::{BufRead, Write};
+    let namespace = flag_value(args, "--namespace").unwrap_or_else(|| "fowm".to_owned());
+    let server = flag_value(args, "--server").expect("--server NAME");
+    let options = fowm_client::SessionOptions::connect_to(endpoint);
+    let client = fowm_client::Client::open(&options, &namespace).unwrap();
+    let mut envs: Vec<(ObsMode, fowm_client::RemoteEnv)> = Vec::new();
+    let stdout = std::io::stdout();
+    for line in std::io::stdin().lock().lines() {
+        let line = line.unwrap();
+        let mut words = line.split_whitespace();
+        let (Some(name), Some(steps)) = (words.next(), words.next()) else { continue };
+        let obs = match name {
+            "state" => ObsMode::State,
+            "rgb" => ObsMode::Rgb,
+            "all" => ObsMode::All,
+            other => panic!("unknown obs {other:?}: state, rgb or all"),
+        };
+        let steps: usize = steps.parse().expect("STEPS is a count");
+        let index = match envs.iter().position(|(o, _)| *o == obs) {
+            Some(i) => i,
+            None => {
+                let options = EnvOptions { obs, ..Default::default() };
+                let mut env = client.make_with(Some(&server), "xarm/push", &options).unwrap();
+                step_latencies(&mut env, 200);
+                envs.push((obs, env));
+                envs.len() - 1
+            }
+        };
+        let all = step_latencies(&mut envs[index].1, steps);
+        let mut out = stdout.lock();
+        writeln!(
+            out,
+            "{{\"obs\": \"{name}\", \"steps\": {steps}, \"p50_us\": {:.1}, \"p99_us\": {:.1}}}",
+            pct(&all, 0.5),
+            pct(&all, 0.99)
+        )
+        .unwrap();
+        out.flush().unwrap();
+    }
+}
+
 fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(endpoint) = flag_value(&args, "--connect") {
+        return remote_mode(&args, &endpoint);
+    }
     let server = ServerProcess::start_with(&["--max-envs", "1024"]);
     let client = server.client();
     round_trips(&server, &client, ObsMode::State);

@@ -31,24 +31,60 @@ PROBE_TIMEOUT = 1.0
 _ZENOH_TIMEOUT = b"Timeout"
 
 _log = logging.getLogger("fowm")
+_ALL = zenoh.QueryTarget.ALL
+_NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
+_Sample = zenoh.Sample
 
 
 class _Secret:
     """A client key (32 lowercase hex digits) that never shows in a repr, str or log line."""
 
-    __slots__ = ("_hex",)
+    __slots__ = ("_hex", "_attachments")
 
     def __init__(self, hex_key: str):
         self._hex = hex_key
+        # The attachment of each timeout that requests used (a handful: the client's and probes').
+        self._attachments: dict[float, bytes] = {}
 
     def attachment(self, timeout: float) -> bytes:
-        """The attachment of a request that waits `timeout` seconds: {"key", "timeout_ms"}, in that order."""
-        return msgpack.packb({"key": self._hex, "timeout_ms": max(1, round(timeout * 1000))}, use_bin_type=True)
+        """The attachment of a request that waits `timeout` seconds: {"key", "timeout_ms"}, in that
+        order (encoded once per timeout)."""
+        attachment = self._attachments.get(timeout)
+        if attachment is None:
+            if len(self._attachments) >= 64:
+                self._attachments.clear()
+            attachment = msgpack.packb({"key": self._hex, "timeout_ms": max(1, round(timeout * 1000))},
+                                       use_bin_type=True)
+            self._attachments[timeout] = attachment
+        return attachment
 
     def __repr__(self) -> str:
         return "<secret>"
 
     __str__ = __repr__
+
+
+class Route:
+    """A prepared request target: one key of a server (or agent service) with its parsed service
+    name, its zenoh key expression and the attachment of a request that waits `timeout` seconds.
+
+    `Client.route` makes one; `Client.call` sends a body encoded beforehand to it. Envs keep one
+    per operation they send often (step, reset), so that a request parses and encodes nothing but
+    its body. The attachment holds the client's secret key: a route never shows it (no `__dict__`,
+    a repr without it)."""
+
+    __slots__ = ("key", "root", "server", "timeout", "key_expr", "attachment")
+
+    def __init__(self, key: str, root: str, server: str, timeout: float, attachment: bytes):
+        self.key = key
+        self.root = root
+        self.server = server
+        self.timeout = timeout
+        self.key_expr = zenoh.KeyExpr(key)
+        self.attachment = attachment
+
+    def __repr__(self) -> str:
+        return f"fowm.client.Route({self.key!r}, timeout={self.timeout:g})"
 
 
 class Client:
@@ -148,11 +184,6 @@ class Client:
             self._server_zids[(root, server)] = zids[0]
         return zids[0]
 
-    def _session_of(self, server: str, timeout: float, root: str = "alive") -> str:
-        with self._zids_lock:
-            zid = self._server_zids.get((root, server))
-        return zid if zid is not None else self.resolve(server, timeout, root)
-
     def any_server(self) -> str:
         """The first server by name that answers `info` within min(1 s, timeout): tokens that do not
         answer (or whose name several sessions claim) are passed over. Waits up to the timeout."""
@@ -230,6 +261,13 @@ class Client:
             )
         return service
 
+    def route(self, key: str, timeout: float | None = None) -> Route:
+        """A prepared target for requests to `key` (under `{ns}/srv/{server}/` or an agent's
+        prefix) that wait `timeout` seconds (the client's timeout by default); see `call`."""
+        timeout = self.timeout if timeout is None else float(timeout)
+        root, server = self._service_of(key)
+        return Route(key, root, server, timeout, self._secret.attachment(timeout))
+
     def request(self, key: str, body: dict, *, timeout: float | None = None) -> Any:
         """Sends one request to `key` (under `{ns}/srv/{server}/`) and returns the decoded reply;
         error replies raise ServerError subclasses, no reply within the timeout `Timeout`.
@@ -239,18 +277,36 @@ class Client:
         timeout = self.timeout if timeout is None else float(timeout)
         root, server = self._service_of(key)
         payload = self._payload(key, body)
-        expected = self._session_of(server, timeout, root)
+        return self._exchange(key, key, root, server, payload, self._secret.attachment(timeout), timeout)
+
+    def call(self, route: Route, payload: bytes) -> Any:
+        """`request` to a prepared route, with the body already encoded (`protocol.encode`, or a
+        byte-identical encoder): the same checks, replies and errors."""
+        if len(payload) > MAX_REQUEST_BYTES:
+            raise errors.TooLarge(
+                f"the request to {route.key} has {len(payload)} bytes, more than the {MAX_REQUEST_BYTES} servers accept"
+            )
+        return self._exchange(route.key, route.key_expr, route.root, route.server, payload, route.attachment,
+                              route.timeout)
+
+    def _exchange(self, key: str, key_expr, root: str, server: str, payload: bytes, attachment: bytes,
+                  timeout: float) -> Any:
+        """Sends the query and takes the first reply of the server's session (see `request`)."""
+        # A plain read: the dict is only replaced item by item (under the lock, in `resolve`).
+        expected = self._server_zids.get((root, server))
+        if expected is None:
+            expected = self.resolve(server, timeout, root)
         started = time.monotonic()
         try:
             replies = self.session.get(
-                key,
+                key_expr,
                 payload=payload,
-                attachment=self._secret.attachment(timeout),
+                attachment=attachment,
                 # Every queryable on the key gets it, so that a rogue's nearer one cannot hide the
                 # server's; only the server's reply is taken.
-                target=zenoh.QueryTarget.ALL,
+                target=_ALL,
                 # Deliver each reply at once rather than at the query's end.
-                consolidation=zenoh.ConsolidationMode.NONE,
+                consolidation=_NO_CONSOLIDATION,
                 timeout=timeout,
             )
         except Exception as e:  # zenoh's ZError: the session is closed, or the query cannot go
@@ -259,6 +315,9 @@ class Client:
         for reply in replies:
             replier = reply.replier_id
             zid = None if replier is None else str(replier.zid)
+            if zid == expected:
+                # The common case first: the server's own reply.
+                return _outcome(key, reply.result, timeout)
             if zid is None:
                 if reply.err is not None:
                     raise _local_failure(key, reply.err.payload.to_bytes(), timeout)
@@ -266,11 +325,11 @@ class Client:
                 _log.warning("ignored a reply to %s without a replier id (the server %r is session %s)", key, server,
                              expected)
                 continue
-            if zid != expected and reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT:
+            if reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT:
                 # A router timed the query out toward another session's queryable: not an answer.
                 _log.debug("a router timed out %s toward session %s", key, zid)
                 continue
-            if zid != expected and not re_resolved:
+            if not re_resolved:
                 # A server of that name may have restarted: its token then names the new session.
                 re_resolved = True
                 try:
@@ -278,7 +337,7 @@ class Client:
                 except errors.FowmError:
                     pass
             if zid == expected:
-                return _outcome(key, reply, timeout)
+                return _outcome(key, reply.result, timeout)
             ignored += 1
             _log.warning("ignored a reply to %s from session %s, which is not the server %r's (%s)", key, zid, server,
                          expected)
@@ -296,14 +355,15 @@ class Client:
                          target=zenoh.QueryTarget.ALL, timeout=self.timeout)
 
 
-def _outcome(key: str, reply, timeout: float) -> Any:
-    """The decoded reply of the server, or the exception its error reply stands for."""
-    if reply.ok is not None:
+def _outcome(key: str, result, timeout: float) -> Any:
+    """The decoded reply of the server (`result`: a reply's Sample or ReplyError), or the exception
+    its error reply stands for."""
+    if type(result) is _Sample:
         try:
-            return decode(reply.ok.payload.to_bytes())
+            return decode(result.payload.to_bytes())
         except Exception as e:
             raise errors.InternalError(f"the server's reply to {key} could not be decoded: {e}") from e
-    payload = reply.err.payload.to_bytes()
+    payload = result.payload.to_bytes()
     if payload == _ZENOH_TIMEOUT:
         # zenoh's routing timed the query out on its way to the server's queryable, and stamped the
         # server's session id on that error reply (the server's own error replies are maps).

@@ -10,9 +10,10 @@ import numpy as np
 
 from . import errors
 from .client import DEFAULT_TIMEOUT, Client, shared_client
-from .protocol import DEFAULT_NAMESPACE, array_from_wire, array_to_wire, check_env_id, space_from_wire
+from .protocol import DEFAULT_NAMESPACE, DTYPES, array_body_head, array_from_wire, check_env_id, encode, space_from_wire
 
 _MAX_SEED = 2**64
+_F32 = DTYPES["float32"]
 OBS_MODES = ("state", "rgb", "all")
 RENDER_MODES = ("rgb_array",)
 DEFAULT_RENDER_SIZE = 224
@@ -49,6 +50,12 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
         self.max_episode_steps = int(self.spec_wire["max_episode_steps"])
         self.metadata = {**self.metadata, "render_fps": 1.0 / float(self.spec_wire["step_seconds"])}
         self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ("reset", "step", "render", "estop", "close")}
+        # The episode's requests, prepared once: key parsed, attachment encoded.
+        self._step_route = client.route(self._keys["step"])
+        self._reset_route = client.route(self._keys["reset"])
+        self._decode_obs = observation_decoder(self.observation_space, self.channels_last)
+        # The encoded step body before the action's bytes, by action length.
+        self._action_heads: dict[int, bytes] = {}
         self._pending_seed = check_seed(seed)
         self._pid = os.getpid()
 
@@ -64,14 +71,18 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
         super().reset(seed=seed)
         if seed is None:
             seed, self._pending_seed = self._pending_seed, None
-        reply = self._client.request(self._keys["reset"], {"seed": seed})
-        return observation(reply["obs"], self.observation_space, self.channels_last), dict(reply["info"])
+        reply = self._client.call(self._reset_route, encode({"seed": seed}))
+        return self._decode_obs(reply["obs"]), dict(reply["info"])
 
     def step(self, action) -> tuple[Any, float, bool, bool, dict]:
-        action = np.asarray(action, dtype=np.float32).reshape(-1)
-        reply = self._client.request(self._keys["step"], {"action": array_to_wire(action)})
+        # {"action": array_to_wire(the action as a float32 vector)}, its head encoded once.
+        action = np.asarray(action, dtype=_F32)
+        head = self._action_heads.get(action.size)
+        if head is None:
+            head = self._action_heads[action.size] = array_body_head("action", "float32", (action.size,))
+        reply = self._client.call(self._step_route, head + action.tobytes())
         return (
-            observation(reply["obs"], self.observation_space, self.channels_last),
+            self._decode_obs(reply["obs"]),
             float(reply["reward"]),
             bool(reply["terminated"]),
             bool(reply["truncated"]),
@@ -143,20 +154,53 @@ def observation_space(wire: dict, channels_last: bool = False) -> gym.Space:
     return last(space)
 
 
+def array_view(wire: dict, channels_last: bool = False) -> np.ndarray:
+    """A read-only view of a wire array's bytes (H×W×C for an image with `channels_last`)."""
+    dtype = DTYPES.get(wire.get("dtype"))
+    if dtype is None:
+        raise ValueError(f"unknown array dtype {wire.get('dtype')!r}")
+    array = np.frombuffer(wire["data"], dtype=dtype).reshape(wire["shape"])
+    if channels_last and array.ndim == 3 and dtype is _UINT8:
+        return np.moveaxis(array, 0, -1)
+    return array
+
+
+def _writable(wire: dict, channels_last: bool) -> np.ndarray:
+    """A writable copy of a wire array (H×W×C for an image with `channels_last`)."""
+    return np.array(array_view(wire, channels_last))
+
+
+_UINT8 = DTYPES["uint8"]
+
+
+def observation_decoder(space: gym.Space, channels_last: bool = False):
+    """`observation(wire, space, channels_last)` as a function of the wire form alone, with the
+    space's kind looked at once: what an env calls on every reply."""
+    if isinstance(space, gym.spaces.Dict):
+        return lambda wire: {name: _writable(a, channels_last) for name, a in wire.items()}
+
+    def only(wire: dict) -> np.ndarray:
+        (a,) = wire.values()
+        dtype = DTYPES.get(a.get("dtype"))
+        if dtype is None:
+            raise ValueError(f"unknown array dtype {a.get('dtype')!r}")
+        array = _frombuffer(a["data"], dtype=dtype).reshape(a["shape"])
+        if channels_last and array.ndim == 3 and dtype is _UINT8:
+            array = np.moveaxis(array, 0, -1)
+        return _copy(array)
+
+    return only
+
+
+_frombuffer = np.frombuffer
+_copy = np.array
+
+
 def observation(wire: dict, space: gym.Space, channels_last: bool = False) -> Any:
     """An observation's arrays, writable copies of the received bytes (wrappers and agents may
     write into them): a dict for a Dict space, else the one array. With `channels_last`, images
     are H×W×C."""
-    arrays = {}
-    for name, a in wire.items():
-        array = array_from_wire(a)
-        if channels_last and _is_image(array.shape, array.dtype):
-            array = np.moveaxis(array, 0, -1)
-        arrays[name] = np.array(array)
-    if isinstance(space, gym.spaces.Dict):
-        return arrays
-    (only,) = arrays.values()
-    return only
+    return observation_decoder(space, channels_last)(wire)
 
 
 def check_no_options(options: dict | None) -> None:

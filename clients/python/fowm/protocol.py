@@ -25,7 +25,43 @@ def encode(body: dict) -> bytes:
 
 def decode(data: bytes) -> Any:
     """Decodes a MessagePack body."""
-    return msgpack.unpackb(data, raw=False)
+    return _unpackb(data, raw=False)
+
+
+_unpackb = msgpack.unpackb
+# The encoded start of `{name: {"dtype", "shape", "data": <bin header>}}` of each (name, dtype,
+# shape) that `array_body_head` met (a handful: the envs' action shapes).
+_array_body_heads: dict[tuple, bytes] = {}
+
+
+def _bin_header(size: int) -> bytes:
+    if size < 1 << 8:
+        return b"\xc4" + size.to_bytes(1, "big")
+    if size < 1 << 16:
+        return b"\xc5" + size.to_bytes(2, "big")
+    return b"\xc6" + size.to_bytes(4, "big")
+
+
+def array_body_head(name: str, dtype_name: str, shape: tuple) -> bytes:
+    """The bytes of `encode({name: array_to_wire(a)})` before `a`'s data, for an array `a` of that
+    dtype and shape (encoded once, then cached): the head plus the data's little-endian bytes is
+    the whole body."""
+    cache_key = (name, dtype_name, shape)
+    head = _array_body_heads.get(cache_key)
+    if head is None:
+        dtype = DTYPES.get(dtype_name)
+        if dtype is None:
+            raise TypeError(f"arrays of dtype {dtype_name} cannot be sent; use one of {', '.join(DTYPES)}")
+        size = dtype.itemsize
+        for n in shape:
+            size *= n
+        # The map's fields in array_to_wire's order, the data's bin header last.
+        head = (b"\x81" + msgpack.packb(name) + b"\x83" + msgpack.packb("dtype") + msgpack.packb(dtype_name)
+                + msgpack.packb("shape") + msgpack.packb(list(shape)) + msgpack.packb("data") + _bin_header(size))
+        if len(_array_body_heads) >= 256:
+            _array_body_heads.clear()
+        _array_body_heads[cache_key] = head
+    return head
 
 
 def array_to_wire(array: np.ndarray) -> dict:

@@ -14,8 +14,8 @@ from gymnasium.vector.utils import batch_space
 from . import errors
 from .client import Client
 from .env import (
-    DEFAULT_RENDER_SIZE, RENDER_MODES, check_no_options, check_render_mode, check_seed, make_request, native_image_size,
-    observation, observation_space, prepare,
+    DEFAULT_RENDER_SIZE, RENDER_MODES, array_view, check_no_options, check_render_mode, check_seed, make_request,
+    native_image_size, observation, observation_space, prepare,
 )
 from .protocol import array_from_wire, array_to_wire, check_env_id, space_from_wire
 
@@ -184,11 +184,17 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         return results
 
     def _stack(self, wires: list[dict]) -> Any:
-        """One batched observation (a copy: the sub-envs' arrays are stacked)."""
-        singles = [observation(w, self.single_observation_space, self.channels_last) for w in wires]
+        """One batched observation (a copy: the sub-envs' arrays, read in place, are stacked)."""
+        channels_last = self.channels_last
         if isinstance(self.single_observation_space, gym.spaces.Dict):
+            singles = [{name: array_view(a, channels_last) for name, a in w.items()} for w in wires]
             return {key: np.stack([s[key] for s in singles]) for key in self.single_observation_space.spaces}
-        return np.stack(singles)
+        return np.stack([_only_view(w, channels_last) for w in wires])
+
+
+def _only_view(wire: dict, channels_last: bool) -> np.ndarray:
+    (a,) = wire.values()
+    return array_view(a, channels_last)
 
 
 def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
