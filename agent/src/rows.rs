@@ -47,7 +47,7 @@ pub fn bias_norm_act(
     let consistent = width > 0
         && groups > 0
         && bias.numel() == groups * width
-        && rows % groups == 0
+        && rows.is_multiple_of(groups)
         && norm.is_none_or(|(g, s)| g.numel() == bias.numel() && s.numel() == bias.numel());
     if !consistent {
         return None;

@@ -493,7 +493,7 @@ fn one_pass_layer_tails_match_libtorchs_composed_ops() {
     ];
     for (shape, parameters) in shapes {
         // Inputs over the activations' whole range, edges included: tiny, zero, large.
-        let mut x = Tensor::randn(shape, (Kind::Float, Device::Cpu)) * 4.0;
+        let x = Tensor::randn(shape, (Kind::Float, Device::Cpu)) * 4.0;
         let _ = x.get(0).fill_(0.0);
         let _ = x.get(1).fill_(1e-3);
         let bias = Tensor::randn(parameters, (Kind::Float, Device::Cpu));
