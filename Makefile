@@ -31,9 +31,12 @@ test-rust:
 test-python:
 	$(PY) -m pytest -q tests/python
 
+# fowm-agent bench runs the authors' code beside ours from REF, or ../shared/reference/fowm if present.
+BENCH_REF = $(or $(REF),$(wildcard ../shared/reference/fowm))
+
 bench: build
 	cargo bench --workspace
-	target/release/fowm-agent bench
+	target/release/fowm-agent bench $(if $(BENCH_REF),--reference $(BENCH_REF)) --run-estimate
 	$(PY) scripts/bench_python.py
 
 # Regenerates tests/fixtures/parity.* from the authors' code: make parity REF=../shared/reference/fowm

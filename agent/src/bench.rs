@@ -1,22 +1,159 @@
-//! `fowm-agent bench`: one update (state only, and rgb + state) and one planned action at the
-//! paper's sizes, timed next to the PyTorch reference (scripts/bench_reference.py: the same
-//! computations written as the original code is, fp32) run in the same run, and next to the
-//! figures issue 5 gives for the reference on this machine; with the planner's achieved GFLOP/s.
+//! `fowm-agent bench`: one update (rgb + state, and state only) and one planned action at the
+//! paper's sizes, each against its target; with `--reference PATH`, timed next to the authors' own
+//! code run from that source tree (scripts/bench_authors.py) in the same run; with
+//! `--run-estimate`, the wall time of a paper-budget xArm run from the measured parts.
 
 use crate::config::Config;
 use crate::learner::{Learner, Method};
 use crate::model::{ObsBatch, ObsSpec, Told};
 use crate::planner::Planner;
 use crate::replay::{sample_balanced, Layout, ReplayBuffer, StoredEpisode};
+use anyhow::Context;
+use fowm_envs::{EnvOptions, ObsMode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::time::Instant;
-use tch::{Device, Tensor};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use tch::{Device, Kind, Tensor};
 
-/// The reference implementation's times on this machine as issue 5 gives them, in ms.
-pub const REFERENCE_UPDATE_RGB_MS: f64 = 1987.0;
-pub const REFERENCE_UPDATE_STATE_MS: f64 = 221.0;
-pub const REFERENCE_PLAN_MS: f64 = 546.0;
+/// The targets (issue 18), in ms: one update with rgb + state, one with state only, one planned
+/// action.
+pub const TARGET_UPDATE_RGB_MS: f64 = 400.0;
+pub const TARGET_UPDATE_STATE_MS: f64 = 40.0;
+pub const TARGET_PLAN_MS: f64 = 100.0;
+
+/// The cases, by the reference script's names.
+pub const CASES: [&str; 3] = ["update_rgb", "update_state", "plan"];
+
+/// The action dimension of every bench model (xarm/lift's: xyz and the gripper).
+const ACTION_DIM: i64 = 4;
+/// The state sizes: with images (end-effector xyz and gripper angle), and alone (xarm/push's).
+const RGB_STATE_DIM: i64 = 4;
+const STATE_DIM: i64 = 35;
+/// The task whose preset, env and episode length the run estimate uses.
+const ESTIMATE_TASK: &str = "xarm/push";
+
+/// What `fowm-agent bench` times.
+pub struct BenchPlan<'a> {
+    /// Timed runs per case and round (after one warm-up).
+    pub runs: usize,
+    /// Rounds of reference-then-ours per case.
+    pub rounds: usize,
+    /// Names from [`CASES`].
+    pub cases: Vec<&'a str>,
+    /// Whether to print the run estimate after the table (needs every case).
+    pub run_estimate: bool,
+}
+
+/// The authors' code, run one case at a time from their source tree by scripts/bench_authors.py.
+pub struct Reference {
+    python: PathBuf,
+    script: PathBuf,
+    tree: PathBuf,
+    runs: usize,
+}
+
+impl Reference {
+    /// The authors' source tree `tree` (`--reference`), run by the script above this binary with
+    /// `python` (default: the repository's .venv).
+    pub fn locate(tree: PathBuf, python: Option<PathBuf>, runs: usize) -> anyhow::Result<Self> {
+        let tdmpc = tree.join("src/algorithm/tdmpc.py");
+        anyhow::ensure!(
+            tdmpc.is_file(),
+            "--reference {}: {} not found; it must be the authors' fowm source tree (e.g. \
+             ../shared/reference/fowm)",
+            tree.display(),
+            tdmpc.display()
+        );
+        let root = std::env::current_exe()?
+            .ancestors()
+            .find(|dir| dir.join("scripts/bench_authors.py").exists())
+            .map(Path::to_path_buf)
+            .context("scripts/bench_authors.py not found above this binary: run the bench from the repository, or leave out --reference")?;
+        let python = python.unwrap_or_else(|| root.join(".venv/bin/python"));
+        anyhow::ensure!(
+            python.exists(),
+            "{} not found: pass --reference-python PATH (a Python with torch and numpy)",
+            python.display()
+        );
+        Ok(Self { python, script: root.join("scripts/bench_authors.py"), tree, runs })
+    }
+
+    /// Mean ms of `case` (one of [`CASES`]) with as many torch threads as ours use, and which
+    /// torch ran it with how many threads.
+    fn measure(&self, case: &str) -> anyhow::Result<(f64, String)> {
+        let out = std::process::Command::new(&self.python)
+            .arg(&self.script)
+            .arg("--reference")
+            .arg(&self.tree)
+            .args(["--json", "--case", case])
+            .args(["--runs", &self.runs.to_string()])
+            .args(["--threads", &tch::get_num_threads().to_string()])
+            .output()
+            .with_context(|| format!("cannot run {}", self.python.display()))?;
+        anyhow::ensure!(
+            out.status.success(),
+            "{} failed on case {case}: {}",
+            self.script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        parse_figures(&String::from_utf8_lossy(&out.stdout), case)
+    }
+}
+
+/// The ms of `case` in the reference script's output (its last line is one JSON object:
+/// `{case}_ms`, `torch`, `threads`), and which torch ran it with how many threads.
+pub fn parse_figures(stdout: &str, case: &str) -> anyhow::Result<(f64, String)> {
+    let last = stdout.lines().last().unwrap_or_default();
+    let figures: BTreeMap<String, serde_json::Value> = serde_json::from_str(last)
+        .with_context(|| format!("the reference printed {last:?}, not its JSON figures"))?;
+    let ms = figures
+        .get(&format!("{case}_ms"))
+        .and_then(serde_json::Value::as_f64)
+        .with_context(|| format!("no {case}_ms in the reference's figures {last}"))?;
+    let field = |key: &str| {
+        figures.get(key).map_or("?".to_owned(), |v| v.as_str().map_or(v.to_string(), str::to_owned))
+    };
+    Ok((ms, format!("torch {}, {} threads", field("torch"), field("threads"))))
+}
+
+fn median(values: &[f64]) -> f64 {
+    let mut values = values.to_vec();
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        (values[n / 2 - 1] + values[n / 2]) / 2.0
+    }
+}
+
+/// The table's column names, aligned with [`row`].
+pub fn header() -> String {
+    format!(
+        "{:36} {:>10} {:>12} {:>8} {:>10} {:>4}",
+        "", "ours ms", "authors' ms", "speed-up", "target ms", "met"
+    )
+}
+
+/// One table row: the median of ours, the median of the reference (`-` without one), the median
+/// of the rounds' ratios (each listed when there are several), the target and whether our median
+/// meets it.
+pub fn row(name: &str, ours: &[f64], reference: &[f64], target_ms: f64) -> String {
+    let ms = median(ours);
+    let (reference_ms, speedup, rounds) = if reference.is_empty() {
+        ("-".to_owned(), "-".to_owned(), String::new())
+    } else {
+        let ratios: Vec<f64> = reference.iter().zip(ours).map(|(r, o)| r / o).collect();
+        let listed = ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" ");
+        let rounds =
+            if ratios.len() > 1 { format!("   (rounds: {listed})") } else { String::new() };
+        (format!("{:.0}", median(reference)), format!("{:.2}x", median(&ratios)), rounds)
+    };
+    let met = if ms <= target_ms { "yes" } else { "no" };
+    format!("{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {target_ms:10.0} {met:>4}{rounds}")
+}
 
 /// A buffer of random episodes (25 steps, as xArm at action repeat 2).
 fn random_buffer(
@@ -39,12 +176,6 @@ fn random_buffer(
         buffer.push(episode).expect("a well-formed episode");
     }
     buffer
-}
-
-fn learner(spec: &ObsSpec, config: &Config, device: Device) -> anyhow::Result<Learner> {
-    let model = Told::new(spec, 4, config, device)?;
-    let target = Told::new(spec, 4, config, device)?;
-    Ok(Learner::new(Method::Fowm, config.clone(), model, target, 0))
 }
 
 /// Mean ms of `f` over `runs` runs after `warmup`.
@@ -81,223 +212,434 @@ pub fn planner_flops(config: &Config, action_dim: i64) -> f64 {
     config.iterations as f64 * (per_step * config.horizon as f64 + terminal) + policy_prior
 }
 
-/// The PyTorch reference, run one case at a time (scripts/bench_reference.py).
-pub struct Reference {
-    python: std::path::PathBuf,
-    script: std::path::PathBuf,
+/// The observations of the rgb + state cases and of the state-only one.
+fn spec(rgb: bool) -> ObsSpec {
+    match rgb {
+        true => ObsSpec { state_dim: Some(RGB_STATE_DIM), rgb_shape: Some([3, 84, 84]) },
+        false => ObsSpec { state_dim: Some(STATE_DIM), rgb_shape: None },
+    }
+}
+
+/// One round's timing of a case of ours: mean ms over the bench's runs.
+type Timer = Box<dyn FnMut() -> f64>;
+
+/// Times one update on batches sampled from a buffer of 40 random episodes.
+fn update_timer(
+    spec: &ObsSpec,
+    config: &Config,
+    device: Device,
     runs: usize,
+) -> anyhow::Result<Timer> {
+    let model = Told::new(spec, ACTION_DIM, config, device)?;
+    let target = Told::new(spec, ACTION_DIM, config, device)?;
+    let mut learner = Learner::new(Method::Fowm, config.clone(), model, target, 0);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let layout = Layout {
+        state_dim: spec.state_dim.unwrap_or(0) as usize,
+        rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
+        action_dim: ACTION_DIM as usize,
+    };
+    let buffer = random_buffer(layout, config.horizon, 40, &mut rng);
+    let batch_size = config.batch_size;
+    Ok(Box::new(move || {
+        time_ms(1, runs, || {
+            let batch =
+                sample_balanced(Some(&buffer), None, batch_size, 1.0, 0.4, device, &mut rng)
+                    .expect("a batch");
+            learner.update(&batch);
+        })
+    }))
 }
 
-impl Reference {
-    /// The script above this binary, run with `python` (default: the repository's .venv).
-    pub fn locate(python: Option<std::path::PathBuf>, runs: usize) -> anyhow::Result<Self> {
-        use anyhow::Context;
-        let root = std::env::current_exe()?
-            .ancestors()
-            .find(|dir| dir.join("scripts/bench_reference.py").exists())
-            .map(std::path::Path::to_path_buf)
-            .context("scripts/bench_reference.py not found above this binary: run from the repository, or pass --no-reference")?;
-        let python = python.unwrap_or_else(|| root.join(".venv/bin/python"));
-        Ok(Self { python, script: root.join("scripts/bench_reference.py"), runs })
+/// Times one planned action (with exploration noise, as when collecting) from zero observations,
+/// with the model in `kind` (float32, or the bfloat16 planning copy).
+fn plan_timer(
+    spec: &ObsSpec,
+    kind: Kind,
+    config: &Config,
+    device: Device,
+    runs: usize,
+) -> anyhow::Result<Timer> {
+    let mut model = Told::new(spec, ACTION_DIM, config, device)?;
+    if kind != Kind::Float {
+        model = model.copy_in(kind)?;
     }
+    let mut planner = Planner::new(config, config.uncertainty_cost);
+    let obs = ObsBatch {
+        state: spec.state_dim.map(|n| Tensor::zeros([1, n], (Kind::Float, device))),
+        rgb: spec.rgb_shape.map(|[c, h, w]| Tensor::zeros([1, c, h, w], (Kind::Uint8, device))),
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    Ok(Box::new(move || {
+        time_ms(1, runs, || {
+            planner.plan(&model, &obs, true, &mut rng);
+        })
+    }))
+}
 
-    /// Mean ms of `case` (`update_rgb`, `update_state`, `plan`), and which torch ran it with how
-    /// many threads.
-    fn measure(&self, case: &str) -> anyhow::Result<(f64, String)> {
-        use anyhow::Context;
-        let out = std::process::Command::new(&self.python)
-            .arg(&self.script)
-            .args(["--json", "--runs", &self.runs.to_string(), "--case", case])
-            .output()
-            .with_context(|| format!("cannot run {}", self.python.display()))?;
-        anyhow::ensure!(
-            out.status.success(),
-            "the reference failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        let last = stdout.lines().last().unwrap_or_default();
-        let figures: std::collections::BTreeMap<String, serde_json::Value> =
-            serde_json::from_str(last)
-                .with_context(|| format!("the reference printed {last:?}, not its JSON figures"))?;
-        let ms = figures
-            .get(&format!("{case}_ms"))
-            .and_then(|v| v.as_f64())
-            .context("no time in the reference's figures")?;
-        let field = |key: &str| {
-            figures
-                .get(key)
-                .map_or("?".to_owned(), |v| v.as_str().map_or(v.to_string(), str::to_owned))
+/// A row of ours: its label, its key in the medians the run estimate reads, its target, whether
+/// the authors' case computes the same, its timer.
+struct Timed {
+    label: &'static str,
+    key: &'static str,
+    target_ms: f64,
+    same_as_authors: bool,
+    timer: Timer,
+}
+
+/// Ours for `case`: one timer, or for the plan two (float32 model and bfloat16 copy), and with
+/// `run_estimate` a third: the state-only plan in the precision training plans with.
+fn timers(
+    case: &str,
+    config: &Config,
+    device: Device,
+    runs: usize,
+    run_estimate: bool,
+) -> anyhow::Result<Vec<Timed>> {
+    let mut timed = match case {
+        "update_rgb" => vec![Timed {
+            label: "update, rgb 84² + state (4)",
+            key: "update_rgb",
+            target_ms: TARGET_UPDATE_RGB_MS,
+            same_as_authors: true,
+            timer: update_timer(&spec(true), config, device, runs)?,
+        }],
+        "update_state" => vec![Timed {
+            label: "update, state only (35)",
+            key: "update_state",
+            target_ms: TARGET_UPDATE_STATE_MS,
+            same_as_authors: true,
+            timer: update_timer(&spec(false), config, device, runs)?,
+        }],
+        "plan" => vec![
+            Timed {
+                label: "plan one action, fp32",
+                key: "plan_fp32",
+                target_ms: TARGET_PLAN_MS,
+                same_as_authors: true,
+                timer: plan_timer(&spec(true), Kind::Float, config, device, runs)?,
+            },
+            Timed {
+                label: "plan one action, bf16",
+                key: "plan_bf16",
+                target_ms: TARGET_PLAN_MS,
+                same_as_authors: true,
+                timer: plan_timer(&spec(true), Kind::BFloat16, config, device, runs)?,
+            },
+        ],
+        other => anyhow::bail!("unknown bench case {other:?}; expected one of {CASES:?}"),
+    };
+    if case == "plan" && run_estimate {
+        let (label, kind) = match config.planner_bf16 {
+            true => ("plan one action, state (35), bf16", Kind::BFloat16),
+            false => ("plan one action, state (35), fp32", Kind::Float),
         };
-        let about = format!("torch {}, {} threads", field("torch"), field("threads"));
-        Ok((ms, about))
+        timed.push(Timed {
+            label,
+            key: "plan_state",
+            target_ms: TARGET_PLAN_MS,
+            same_as_authors: false,
+            timer: plan_timer(&spec(false), kind, config, device, runs)?,
+        });
     }
-}
-
-/// The cases, by the reference script's names.
-pub const CASES: [&str; 3] = ["update_rgb", "update_state", "plan"];
-
-/// What `fowm-agent bench` times.
-pub struct BenchPlan<'a> {
-    /// Timed runs per case and round (after one warm-up).
-    pub runs: usize,
-    /// Rounds of reference-then-ours per case.
-    pub rounds: usize,
-    /// Names from [`CASES`].
-    pub cases: Vec<&'a str>,
-}
-
-fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        (values[n / 2 - 1] + values[n / 2]) / 2.0
-    }
-}
-
-/// One timed case over the rounds: ours, and the reference run just before ours in each round.
-struct Timings {
-    ours: Vec<f64>,
-    reference: Vec<f64>,
-}
-
-impl Timings {
-    /// The table row: medians of ours and of the reference, the median of the rounds' ratios (each
-    /// listed when there are several), and the ratio to the issue's figure.
-    fn row(&self, name: &str, issue: f64) -> String {
-        let ms = median(self.ours.clone());
-        let (reference_ms, speedup, rounds) = if self.reference.is_empty() {
-            ("-".to_owned(), "-".to_owned(), String::new())
-        } else {
-            let ratios: Vec<f64> =
-                self.reference.iter().zip(&self.ours).map(|(r, o)| r / o).collect();
-            let listed = ratios.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" ");
-            let rounds =
-                if ratios.len() > 1 { format!("   (rounds: {listed})") } else { String::new() };
-            (
-                format!("{:.0}", median(self.reference.clone())),
-                format!("{:.2}x", median(ratios)),
-                rounds,
-            )
-        };
-        format!(
-            "{name:36} {ms:10.1} {reference_ms:>12} {speedup:>8} {issue:10.0} {:7.2}x{rounds}",
-            issue / ms
-        )
-    }
+    Ok(timed)
 }
 
 pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> anyhow::Result<()> {
     crate::runtime::keep_freed_memory();
-    let config = Config::default();
-    let runs = plan.runs;
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
-    // In each round the reference case runs just before ours, so that the machine's drift hits
-    // both alike.
-    let mut about = None;
-    let mut reference_ms = |case: &str, into: &mut Vec<f64>| -> anyhow::Result<()> {
-        if let Some(r) = reference {
-            let (ms, what) = r.measure(case)?;
-            about.get_or_insert(what);
-            into.push(ms);
-        }
-        Ok(())
-    };
-    println!(
-        "{:36} {:>10} {:>12} {:>8} {:>10} {:>8}",
-        "", "ours ms", "reference ms", "speed-up", "issue's ms", "speed-up"
+    anyhow::ensure!(
+        !plan.run_estimate || CASES.iter().all(|c| plan.cases.contains(c)),
+        "--run-estimate needs every case: leave out --case"
     );
+    let config = Config::default();
+    println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
+    println!("{}", header());
+    let mut about = None;
+    let mut medians = BTreeMap::new();
     for &case in &plan.cases {
-        let (name, spec, issue) = match case {
-            "update_rgb" => (
-                "update, rgb 84² + state (4)",
-                ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) },
-                REFERENCE_UPDATE_RGB_MS,
-            ),
-            "update_state" => (
-                "update, state only (35)",
-                ObsSpec { state_dim: Some(35), rgb_shape: None },
-                REFERENCE_UPDATE_STATE_MS,
-            ),
-            "plan" => (
-                "plan one action",
-                ObsSpec { state_dim: Some(4), rgb_shape: Some([3, 84, 84]) },
-                REFERENCE_PLAN_MS,
-            ),
-            other => anyhow::bail!("unknown bench case {other:?}; expected one of {CASES:?}"),
-        };
-        let mut learner = learner(&spec, &config, device)?;
-        if case != "plan" {
-            let layout = Layout {
-                state_dim: spec.state_dim.unwrap_or(0) as usize,
-                rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
-                action_dim: 4,
-            };
-            let buffer = random_buffer(layout, config.horizon, 40, &mut rng);
-            let mut timings = Timings { ours: Vec::new(), reference: Vec::new() };
-            for _ in 0..plan.rounds {
-                reference_ms(case, &mut timings.reference)?;
-                timings.ours.push(time_ms(1, runs, || {
-                    let batch = sample_balanced(
-                        Some(&buffer),
-                        None,
-                        config.batch_size,
-                        1.0,
-                        0.4,
-                        device,
-                        &mut rng,
-                    )
-                    .expect("a batch");
-                    learner.update(&batch);
-                }));
-            }
-            println!("{}", timings.row(name, issue));
-            continue;
-        }
-        let mut planner = Planner::new(&config, config.uncertainty_cost);
-        let obs = ObsBatch {
-            state: Some(Tensor::zeros([1, 4], (tch::Kind::Float, device))),
-            rgb: Some(Tensor::zeros([1, 3, 84, 84], (tch::Kind::Uint8, device))),
-        };
-        let bf16 = learner.model.copy_in(tch::Kind::BFloat16)?;
-        let mut reference = Vec::new();
-        let (mut fp32_ms, mut bf16_ms) = (Vec::new(), Vec::new());
+        let mut timed = timers(case, &config, device, plan.runs, plan.run_estimate)?;
+        let mut reference_ms = Vec::new();
+        let mut ours = vec![Vec::new(); timed.len()];
+        // In each round the reference case runs just before ours, so that the machine's drift
+        // hits both alike.
         for _ in 0..plan.rounds {
-            reference_ms(case, &mut reference)?;
-            for (model, into) in [(&learner.model, &mut fp32_ms), (&bf16, &mut bf16_ms)] {
-                into.push(time_ms(1, runs, || {
-                    planner.plan(model, &obs, true, &mut rng);
-                }));
+            if let Some(r) = reference {
+                let (ms, what) = r.measure(case)?;
+                about.get_or_insert(what);
+                reference_ms.push(ms);
+            }
+            for (t, into) in timed.iter_mut().zip(&mut ours) {
+                into.push((t.timer)());
             }
         }
-        let gflop = planner_flops(&config, 4) / 1e9;
-        for (precision, ours) in [("fp32", fp32_ms), ("bf16", bf16_ms)] {
-            let timings = Timings { ours, reference: reference.clone() };
-            println!("{}", timings.row(&format!("{name}, {precision}"), issue));
+        for (t, ours) in timed.iter().zip(&ours) {
+            let authors: &[f64] = if t.same_as_authors { &reference_ms } else { &[] };
+            println!("{}", row(t.label, ours, authors, t.target_ms));
+            medians.insert(t.key, median(ours));
+            if case == "plan" {
+                let gflop = planner_flops(&config, ACTION_DIM) / 1e9;
+                let rate = |ms: &[f64]| format!("{:.1}", gflop / (median(ms) / 1e3));
+                let authors_rate = if authors.is_empty() { "-".to_owned() } else { rate(authors) };
+                println!(
+                    "{:36} ({gflop:.1} GFLOP per action: {} GFLOP/s; authors' {authors_rate})",
+                    "",
+                    rate(ours)
+                );
+            }
+        }
+        if case == "plan" {
             println!(
-                "{:36} ({gflop:.1} GFLOP per action: {:.1} GFLOP/s; reference {})",
-                "",
-                gflop / (median(timings.ours.clone()) / 1e3),
-                if reference.is_empty() {
-                    "-".to_owned()
-                } else {
-                    format!("{:.1}", gflop / (median(reference.clone()) / 1e3))
-                }
+                "(plan: {}+{} samples, {} iterations, horizon {}; the authors' code plans in fp32)",
+                config.num_samples,
+                config.policy_samples(),
+                config.iterations,
+                config.horizon
             );
         }
+    }
+    if let (Some(r), Some(about)) = (reference, about) {
         println!(
-            "(plan: {}+{} samples, {} iterations, horizon {}; reference figures are fp32)",
-            config.num_samples,
-            config.policy_samples(),
-            config.iterations,
-            config.horizon
+            "(authors' code: {} via scripts/bench_authors.py, {about}; in each of {} round(s) it ran just before ours)",
+            r.tree.display(),
+            plan.rounds
         );
     }
-    if let Some(about) = about {
-        println!("(reference: scripts/bench_reference.py, {about}; in each of {} round(s) it ran just before ours)", plan.rounds);
+    if plan.run_estimate {
+        run_estimate(&medians, &config, plan)?;
     }
     Ok(())
+}
+
+/// Mean ms of one in-process agent step of `task` (the config's action repeat: that many
+/// simulator steps) with `obs` observations, over `episodes` seeded episodes of random actions
+/// (resets untimed); and the agent steps of an episode.
+fn env_step_ms(
+    task: &str,
+    obs: ObsMode,
+    config: &Config,
+    episodes: usize,
+) -> anyhow::Result<(f64, usize)> {
+    let options = EnvOptions {
+        obs,
+        image_size: config.img_size,
+        action_repeat: config.action_repeat,
+        frame_stack: 1,
+        robot: Default::default(),
+    };
+    let mut env =
+        fowm_envs::make_with(task, &options).with_context(|| format!("cannot make {task}"))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (mut spent, mut steps) = (Duration::ZERO, 0);
+    for episode in 0..episodes {
+        env.reset(Some(episode as u64))?;
+        loop {
+            let action = fowm_data::collect::random_action(env.spec(), &mut rng)?;
+            let started = Instant::now();
+            let step = env.step(&action)?;
+            spent += started.elapsed();
+            steps += 1;
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+    }
+    Ok((spent.as_secs_f64() * 1e3 / steps as f64, steps / episodes))
+}
+
+/// What a run does, in counts of the timed parts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RunBudget {
+    pub offline_updates: usize,
+    /// Online agent steps, each a planned action, an env step and an update.
+    pub online_steps: usize,
+    pub evaluations: usize,
+    /// Agent steps of one evaluation (episodes × episode steps), each a planned action and an
+    /// env step.
+    pub evaluation_steps: usize,
+}
+
+impl RunBudget {
+    /// The budget of a run with `config` whose episodes have `episode_steps` agent steps: as
+    /// `train` evaluates, once before the offline updates, every `eval_freq` of them and at
+    /// their end, then every `eval_freq` online steps and at the end.
+    pub fn of(config: &Config, episode_steps: usize) -> Self {
+        let offline = match config.offline_steps {
+            0 => 0,
+            n => 1 + n.div_ceil(config.eval_freq),
+        };
+        Self {
+            offline_updates: config.offline_steps,
+            online_steps: config.train_steps,
+            evaluations: offline + config.train_steps.div_ceil(config.eval_freq),
+            evaluation_steps: config.eval_episodes * episode_steps,
+        }
+    }
+}
+
+/// The measured parts of one modality, in ms.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RunParts {
+    pub update_ms: f64,
+    pub plan_ms: f64,
+    pub env_step_ms: f64,
+}
+
+/// A run's wall time by phase, in seconds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RunEstimate {
+    pub offline_s: f64,
+    pub online_s: f64,
+    pub evaluation_s: f64,
+}
+
+impl RunEstimate {
+    pub fn new(parts: RunParts, budget: RunBudget) -> Self {
+        let act = parts.plan_ms + parts.env_step_ms;
+        Self {
+            offline_s: budget.offline_updates as f64 * parts.update_ms / 1e3,
+            online_s: budget.online_steps as f64 * (act + parts.update_ms) / 1e3,
+            evaluation_s: (budget.evaluations * budget.evaluation_steps) as f64 * act / 1e3,
+        }
+    }
+
+    pub fn total_s(&self) -> f64 {
+        self.offline_s + self.online_s + self.evaluation_s
+    }
+
+    /// One row of the estimate's table: the parts in ms, the phases and the total in hours.
+    pub fn row(&self, name: &str, parts: RunParts) -> String {
+        let h = |s: f64| s / 3600.0;
+        format!(
+            "{name:12} {:>10.1} {:>8.1} {:>11.2} {:>10.2} {:>9.2} {:>7.2} {:>8.2}",
+            parts.update_ms,
+            parts.plan_ms,
+            parts.env_step_ms,
+            h(self.offline_s),
+            h(self.online_s),
+            h(self.evaluation_s),
+            h(self.total_s())
+        )
+    }
+}
+
+/// Prints the wall time of a paper-budget xArm run (the preset of [`ESTIMATE_TASK`]) for rgb +
+/// state and for state alone: the updates and plans (in the precision training plans with, as
+/// `bench` configured them) from the table's medians, the env steps measured here.
+fn run_estimate(
+    medians: &BTreeMap<&str, f64>,
+    bench: &Config,
+    plan: &BenchPlan,
+) -> anyhow::Result<()> {
+    let config = Config::resolve(ESTIMATE_TASK, Method::Fowm, None, &[])?;
+    let plan_key = if bench.planner_bf16 { "plan_bf16" } else { "plan_fp32" };
+    let (rgb_step_ms, episode_steps) =
+        env_step_ms(ESTIMATE_TASK, ObsMode::All, &config, plan.rounds.max(2))?;
+    let (state_step_ms, _) =
+        env_step_ms(ESTIMATE_TASK, ObsMode::State, &config, plan.rounds.max(2))?;
+    let budget = RunBudget::of(&config, episode_steps);
+    let modalities = [
+        (
+            "rgb + state",
+            RunParts {
+                update_ms: medians["update_rgb"],
+                plan_ms: medians[plan_key],
+                env_step_ms: rgb_step_ms,
+            },
+        ),
+        (
+            "state",
+            RunParts {
+                update_ms: medians["update_state"],
+                plan_ms: medians["plan_state"],
+                env_step_ms: state_step_ms,
+            },
+        ),
+    ];
+    println!();
+    println!(
+        "run estimate, {ESTIMATE_TASK} at the paper's budget: {} offline updates; {} online steps \
+         (a planned action, an env step of {} simulator steps, an update); {} evaluations x {} \
+         steps ({} episodes; a planned action and an env step each); {} planning",
+        budget.offline_updates,
+        budget.online_steps,
+        config.action_repeat,
+        budget.evaluations,
+        budget.evaluation_steps,
+        config.eval_episodes,
+        if bench.planner_bf16 { "bf16" } else { "fp32" }
+    );
+    println!(
+        "{:12} {:>10} {:>8} {:>11} {:>10} {:>9} {:>7} {:>8}",
+        "", "update ms", "plan ms", "env step ms", "offline h", "online h", "eval h", "total h"
+    );
+    for (name, parts) in modalities {
+        println!("{}", RunEstimate::new(parts, budget).row(name, parts));
+    }
+    println!("(not counted: resets, buffer pushes, refreshing the bf16 planning copy, logging, checkpoints)");
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_the_reference_figures_from_its_last_line() {
+        let out = "Replay buffer device: cpu\n{\"plan_ms\": 512.5, \"torch\": \"2.15.0\", \"threads\": 2}\n";
+        let (ms, about) = parse_figures(out, "plan").unwrap();
+        assert_eq!(ms, 512.5);
+        assert_eq!(about, "torch 2.15.0, 2 threads");
+        let missing = parse_figures(out, "update_rgb").unwrap_err();
+        assert!(format!("{missing:#}").contains("update_rgb_ms"), "{missing:#}");
+        let garbled = parse_figures("Traceback ...", "plan").unwrap_err();
+        assert!(format!("{garbled:#}").contains("Traceback"), "{garbled:#}");
+    }
+
+    #[test]
+    fn rows_give_medians_ratios_and_the_target() {
+        let fields =
+            |s: &str| s["name".len()..].split_whitespace().map(str::to_owned).collect::<Vec<_>>();
+        // Ours alone: no reference, the target met.
+        assert_eq!(
+            fields(&row("name", &[30.0, 50.0, 35.0], &[], 40.0)),
+            ["35.0", "-", "-", "40", "yes"]
+        );
+        // With the reference: the median of the rounds' ratios (2, 4, 3), each listed.
+        let r = fields(&row("name", &[100.0, 50.0, 200.0], &[200.0, 200.0, 600.0], 90.0));
+        assert_eq!(r, ["100.0", "200", "3.00x", "90", "no", "(rounds:", "2.00", "4.00", "3.00)"]);
+        // One round: no list; a median exactly at the target meets it.
+        assert_eq!(
+            fields(&row("name", &[100.0], &[150.0], 100.0)),
+            ["100.0", "150", "1.50x", "100", "yes"]
+        );
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+    }
+
+    #[test]
+    fn the_paper_budget_and_its_estimate() {
+        let config = Config::resolve("xarm/push", Method::Fowm, None, &[]).unwrap();
+        let budget = RunBudget::of(&config, 25);
+        // 1 before the offline updates + 50 during them, 50 online; 20 episodes of 25 steps.
+        let expected = RunBudget {
+            offline_updates: 25_000,
+            online_steps: 25_000,
+            evaluations: 101,
+            evaluation_steps: 500,
+        };
+        assert_eq!(budget, expected);
+        let parts = RunParts { update_ms: 400.0, plan_ms: 100.0, env_step_ms: 2.0 };
+        let e = RunEstimate::new(parts, budget);
+        assert_eq!(e.offline_s, 10_000.0);
+        assert_eq!(e.online_s, 25_000.0 * 0.502);
+        assert!((e.evaluation_s - 101.0 * 500.0 * 0.102).abs() < 1e-6);
+        assert!((e.total_s() - (10_000.0 + 12_550.0 + 5_151.0)).abs() < 1e-6);
+        let fields: Vec<String> = e.row("rgb + state", parts)["rgb + state".len()..]
+            .split_whitespace()
+            .map(str::to_owned)
+            .collect();
+        assert_eq!(fields, ["400.0", "100.0", "2.00", "2.78", "3.49", "1.43", "7.69"]);
+        // No offline phase: no evaluations before or during it.
+        let online_only = Config { offline_steps: 0, eval_freq: 1000, ..config };
+        assert_eq!(RunBudget::of(&online_only, 25).evaluations, 25);
+    }
 }

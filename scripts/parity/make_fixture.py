@@ -4,10 +4,10 @@
         [--out tests/fixtures/parity.safetensors]
 
 The reference tree (https://github.com/fyhMer/fowm, MIT) is not part of this project and is not
-copied into it: this script copies the reference's `src/` to a temporary directory, rewrites its
-hard-coded CUDA device to the CPU there, imports `algorithm.tdmpc` / `algorithm.helper` from that
-copy and records the numbers it produces. Everything runs in fp32 on one CPU thread with fixed
-seeds, so two runs write byte-identical files.
+copied into it: scripts/reference_code.py copies the reference's `src/` to a temporary directory,
+rewrites its hard-coded CUDA device to the CPU there and imports `algorithm.tdmpc` /
+`algorithm.helper` from that copy; this script records the numbers it produces. Everything runs in
+fp32 on one CPU thread with fixed seeds, so two runs write byte-identical files.
 
 For each case ("all": rgb + state observations, "state": state only) it writes the TOLD model's
 initial weights, a fixed batch, three `TDMPC.update` calls on that batch (metrics, PER priorities,
@@ -22,9 +22,7 @@ import argparse
 import hashlib
 import json
 import os
-import re
 import shlex
-import shutil
 import sys
 import tempfile
 import types
@@ -33,6 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import save_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from reference_code import load_reference  # noqa: E402  (scripts/reference_code.py)
 
 # --------------------------------------------------------------------------------------------------
 # Configuration
@@ -72,48 +73,10 @@ def make_config(case: str) -> types.SimpleNamespace:
 
 
 # --------------------------------------------------------------------------------------------------
-# Loading the reference on the CPU
+# Loading the reference on the CPU (scripts/reference_code.py) and recording its draws
 
 def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def load_reference(reference: Path, workdir: Path):
-    """Copy `reference/src` into workdir, point its CUDA devices at the CPU, import it from there.
-
-    Returns (tdmpc module, helper module, list of rewrites made)."""
-    src = reference / "src"
-    for name in ("tdmpc.py", "helper.py"):
-        if not (src / "algorithm" / name).is_file():
-            sys.exit(f"{src / 'algorithm' / name} not found: --reference must be the fowm tree")
-    dst = workdir / "src"
-    shutil.copytree(src, dst)
-    rewrites = []
-    for path in sorted((dst / "algorithm").glob("*.py")):
-        path.chmod(0o644)
-        text = path.read_text()
-        new = text.replace("torch.device('cuda')", "torch.device('cpu')").replace(".cuda()", ".cpu()")
-        if new != text:
-            rewrites.append(f"{path.name}: torch.device('cuda') -> torch.device('cpu'), .cuda() -> .cpu()")
-            path.write_text(new)
-        leftover = [m.group(0) for m in re.finditer(r".{0,20}cuda.{0,20}", new) if "is_cuda" not in m.group(0)]
-        if leftover:
-            sys.exit(f"unhandled CUDA use left in {path.name}: {leftover}")
-
-    try:  # tdmpc.py imports tqdm at the top but never calls it in the parts used here
-        import tqdm  # noqa: F401
-    except ImportError:
-        stub = types.ModuleType("tqdm")
-        stub.tqdm = lambda iterable=None, *args, **kwargs: iterable
-        sys.modules["tqdm"] = stub
-
-    sys.path.insert(0, str(dst))
-    import algorithm.helper as helper
-    import algorithm.tdmpc as tdmpc
-    for module in (tdmpc, helper):
-        if not Path(module.__file__).resolve().is_relative_to(dst.resolve()):
-            sys.exit(f"imported {module.__name__} from {module.__file__}, not from the CPU copy")
-    return tdmpc, helper, rewrites
 
 
 class PairRecorder:

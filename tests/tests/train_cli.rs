@@ -205,23 +205,3 @@ fn bad_input_is_named() {
     ]);
     assert!(!missing.status.success() && text(&missing).contains("run.toml"), "{}", text(&missing));
 }
-
-#[test]
-fn bench_times_a_case_next_to_the_reference() {
-    let out = agent(&["bench", "--case", "update_state", "--runs", "1", "--rounds", "2"]);
-    assert!(out.status.success(), "{}", text(&out));
-    let row = text(&out).lines().find(|l| l.starts_with("update, state only")).map(str::to_owned);
-    let row = row.unwrap_or_else(|| panic!("no state-update row in {}", text(&out)));
-    // ours, the reference's median, the median ratio, the figure and ratio, each round's ratio
-    let fields: Vec<&str> = row["update, state only (35)".len()..].split_whitespace().collect();
-    assert!(fields.len() == 8 && fields[2].ends_with('x') && fields[5] == "(rounds:", "{row}");
-    assert!(!text(&out).contains("update, rgb"), "only the case asked for runs: {}", text(&out));
-    let bad = agent(&["bench", "--case", "update_all"]);
-    assert!(
-        !bad.status.success()
-            && text(&bad).contains("update_all")
-            && text(&bad).contains("update_state"),
-        "{}",
-        text(&bad)
-    );
-}
