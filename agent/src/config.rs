@@ -47,6 +47,10 @@ pub struct Config {
     pub awr_clamp: f64,
     /// Uncertainty coefficient λ of the planner (0 is TD-MPC's planner).
     pub uncertainty_cost: f64,
+    /// FOWM's Q target r + γV(z′) with V by expectile regression and π by AWR (true, the paper);
+    /// false: TD-MPC's target r + γ Q̄(z′, π(z′)) and policy loss in FOWM's runs (the ablation
+    /// "TD-MPC targets"; planning and sampling stay FOWM's). Other methods ignore it.
+    pub expectile_v: bool,
     /// Online steps of uniform random actions before planning starts (TD-MPC from scratch).
     pub seed_steps: usize,
     /// The planner's std floor against the step: a number, `linear(from, to, steps)`, or empty
@@ -113,6 +117,7 @@ impl Default for Config {
             a_scaling: 3.0,
             awr_clamp: 100.0,
             uncertainty_cost: 1.0,
+            expectile_v: true,
             seed_steps: 0,
             std_schedule: String::new(),
             horizon_schedule: String::new(),

@@ -150,6 +150,12 @@ impl Learner {
         }
     }
 
+    /// Whether the world-model update uses FOWM's V target, expectile V and AWR π (FOWM unless
+    /// its config turns `expectile_v` off), else TD-MPC's target and policy loss.
+    fn expectile_v(&self) -> bool {
+        self.method == Method::Fowm && self.config.expectile_v
+    }
+
     /// Augments images (random shift) and returns the batch's observations.
     fn augmented(&mut self, batch: &Batch) -> Vec<ObsBatch> {
         let pad = self.config.shift_pad;
@@ -202,7 +208,7 @@ impl Learner {
     ) -> (UpdateMetrics, Vec<f64>) {
         let c = self.config.clone();
         let horizon = c.horizon as i64;
-        let fowm = self.method == Method::Fowm;
+        let fowm = self.expectile_v();
         let b = batch.weights.size()[0];
         let device = batch.weights.device();
         // ρ^t as [H, 1, 1]; tensors of all steps are [H, B, ·], and [H·B, ·] when they go through
@@ -307,7 +313,7 @@ impl Learner {
         let (horizon, b) = (actions.size()[0], actions.size()[1]);
         let steps = |t: &Tensor| t.reshape([horizon, b, -1]);
         let pi = steps(&self.model.pi(z));
-        let pi_loss = if self.method == Method::Fowm {
+        let pi_loss = if self.expectile_v() {
             let flat_actions = actions.reshape([horizon * b, -1]);
             let weights = tch::no_grad(|| {
                 let q = self.target.q_min(z, &flat_actions, pairs);
@@ -387,4 +393,50 @@ fn concat_obs(steps: &[ObsBatch]) -> ObsBatch {
         parts.map(|p| Tensor::cat(&p, 0))
     };
     ObsBatch { state: cat(|o| o.state.as_ref()), rgb: cat(|o| o.rgb.as_ref()) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ObsSpec;
+    use crate::replay::{sample_balanced, Layout, ReplayBuffer, StoredEpisode};
+
+    /// One update of a fresh tiny `method` learner (seed 0) with `sets` on a fixed batch.
+    fn one_update(method: Method, sets: &[&str]) -> UpdateMetrics {
+        let mut sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        sets.extend(
+            ["mlp_dim=16", "enc_dim=16", "latent_dim=8", "horizon=2", "batch_size=4"]
+                .map(String::from),
+        );
+        let config = Config::resolve("xarm/reach", method, None, &sets).unwrap();
+        let spec = ObsSpec { state_dim: Some(3), rgb_shape: None };
+        tch::manual_seed(0);
+        let model = Told::new(&spec, 2, &config, tch::Device::Cpu).unwrap();
+        let target = Told::new(&spec, 2, &config, tch::Device::Cpu).unwrap();
+        let mut learner = Learner::new(method, config, model, target, 0);
+        let layout = Layout { state_dim: 3, rgb_shape: None, action_dim: 2 };
+        let mut buffer = ReplayBuffer::new(layout, 2, 0.6, None);
+        let steps = 5;
+        let obs: Vec<f32> = (0..3 * (steps + 1)).map(|i| (i as f32 * 0.37).sin()).collect();
+        let actions: Vec<f32> = (0..2 * steps).map(|i| (i as f32 * 0.71).cos()).collect();
+        let rewards: Vec<f32> = (0..steps).map(|i| i as f32 * 0.1).collect();
+        buffer
+            .push(StoredEpisode::new(obs, Vec::new(), actions, rewards, vec![0.0; steps]))
+            .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let batch =
+            sample_balanced(Some(&buffer), None, 4, 1.0, 0.4, tch::Device::Cpu, &mut rng).unwrap();
+        learner.update(&batch).0
+    }
+
+    #[test]
+    fn fowm_without_expectile_v_updates_as_tdmpc_does() {
+        let fowm = one_update(Method::Fowm, &[]);
+        assert!(fowm.v_loss > 0.0, "FOWM trains V: {fowm:?}");
+        let ablated = one_update(Method::Fowm, &["expectile_v=false"]);
+        assert_eq!(ablated.v_loss, 0.0, "no V loss with TD-MPC targets");
+        // The same update as TD-MPC (+offline)'s, figure by figure.
+        assert_eq!(format!("{ablated:?}"), format!("{:?}", one_update(Method::TdmpcOffline, &[])));
+        assert_ne!(format!("{ablated:?}"), format!("{fowm:?}"));
+    }
 }

@@ -17,7 +17,9 @@
 //! - `nets`, `fused`, `rows`, `adam`: layers, one-pass kernels (Mish, Adam; a layer's bias, norm
 //!   and activation) and the optimiser;
 //! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`;
-//! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`).
+//! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`);
+//! - [`sweep`]: experiment files run as many `train` processes; [`report`]: their runs
+//!   aggregated over seeds ([`stats`]) into figures and a table.
 
 mod actor;
 mod adam;
@@ -36,10 +38,13 @@ pub mod planner;
 mod policies;
 mod precision;
 pub mod replay;
+pub mod report;
 mod rows;
 mod run;
 mod runtime;
 pub mod service;
+pub mod stats;
+pub mod sweep;
 mod train;
 mod video;
 

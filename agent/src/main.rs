@@ -1,6 +1,6 @@
 //! `fowm-agent`: the learning process: `train` and `eval` (FOWM, TD-MPC, IQL), data collection and
 //! dataset tools (`collect`, `dataset`, as in fowm-data, plus trained agents as policies),
-//! `bench`, and `info` (the libtorch runtime).
+//! `bench`, `sweep` and `report` (experiments over many runs), and `info` (the libtorch runtime).
 
 use clap::{Args, Parser, Subcommand};
 use fowm_agent::{
@@ -40,7 +40,8 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate a checkpoint: success rate and return over N episodes.
     Eval(EvalArgs),
-    /// Time one update and one planned action, next to the PyTorch reference run in the same run.
+    /// Time one update and one planned action against their targets (and the authors' code with
+    /// --reference); --run-estimate: a paper-budget run's wall time.
     Bench(BenchArgs),
     /// The bfloat16 A/B: a trained agent planning in float32 against its bfloat16 planner copy.
     ComparePrecision(CompareArgs),
@@ -48,6 +49,41 @@ enum Command {
     Serve(ServeArgs),
     /// Time act in-process against act over zenoh, and collection over 1 and 2 servers.
     BenchService(BenchServiceArgs),
+    /// Run an experiment file: tasks × methods × seeds, each a `train` run in
+    /// OUT/<task>/<method>[-<variant>]/seed-<n>; finished runs are skipped, interrupted ones
+    /// resumed.
+    Sweep(SweepArgs),
+    /// Aggregate runs over seeds: learning curves (PNG, SVG) and report.md.
+    Report(ReportArgs),
+}
+
+#[derive(Debug, Args)]
+struct SweepArgs {
+    /// The experiment file (e.g. agent/experiments/comparison.toml)
+    experiment: PathBuf,
+    /// Which of the file's budgets (e.g. paper, cpu, gpu)
+    #[arg(long, default_value = "paper")]
+    budget: String,
+    /// Folder of the runs, the collected datasets and sweep.toml [default:
+    /// runs/<experiment file name>-<budget>]
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Runs at a time (each gets cores / K libtorch threads unless OMP_NUM_THREADS is set)
+    #[arg(long, default_value_t = 1)]
+    parallel: usize,
+    /// Print the commands instead of running them
+    #[arg(long)]
+    dry_run: bool,
+}
+
+#[derive(Debug, Args)]
+struct ReportArgs {
+    /// Run folders, or folders holding runs (e.g. a sweep's OUT)
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Folder for the figures and report.md
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -118,19 +154,24 @@ struct BenchArgs {
     /// Timed runs of each case
     #[arg(long, default_value_t = 5)]
     runs: usize,
-    /// Python with torch for the reference (scripts/bench_reference.py) [default: the
-    /// repository's .venv/bin/python]
+    /// The authors' fowm source tree (holds src/algorithm/tdmpc.py), e.g.
+    /// ../shared/reference/fowm: each case of their code (run by scripts/bench_authors.py on the
+    /// CPU) is timed just before ours [default: ours alone]
     #[arg(long, value_name = "PATH")]
+    reference: Option<PathBuf>,
+    /// Python with torch for --reference [default: the repository's .venv/bin/python]
+    #[arg(long, value_name = "PATH", requires = "reference")]
     reference_python: Option<PathBuf>,
-    /// Skip the reference run (the figures are still printed)
-    #[arg(long)]
-    no_reference: bool,
     /// What to time: update_rgb, update_state, plan (repeatable) [default: all]
     #[arg(long, value_name = "CASE", value_parser = clap::builder::PossibleValuesParser::new(fowm_agent::BENCH_CASES))]
     case: Vec<String>,
     /// Rounds of reference-then-ours per case; the ratio printed is the median of the rounds'
     #[arg(long, default_value_t = 1)]
     rounds: usize,
+    /// Then print the wall time of a paper-budget xArm run (rgb + state, and state), from the
+    /// measured updates and plans and an in-process env step
+    #[arg(long, conflicts_with = "case")]
+    run_estimate: bool,
 }
 
 #[derive(Debug, Args)]
@@ -242,8 +283,37 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             };
             println!("{}", fowm_agent::bench_service::run(&plan)?);
         }
+        Command::Sweep(args) => return run_sweep(args),
+        Command::Report(args) => {
+            let options = fowm_agent::report::ReportOptions { runs: args.runs, out: args.out };
+            for path in fowm_agent::report::report(&options)? {
+                println!("wrote {}", path.display());
+            }
+        }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Runs a sweep; fails (exit code 1) when a run failed.
+fn run_sweep(args: SweepArgs) -> anyhow::Result<ExitCode> {
+    let stem = args.experiment.file_stem().map(|s| s.to_string_lossy().into_owned());
+    let out = args.out.unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!(
+            "{}-{}",
+            stem.as_deref().unwrap_or("sweep"),
+            args.budget
+        ))
+    });
+    let options = fowm_agent::sweep::SweepOptions {
+        experiment: args.experiment,
+        budget: args.budget,
+        out,
+        parallel: args.parallel,
+        dry_run: args.dry_run,
+        exe: std::env::current_exe()?,
+    };
+    let summary = fowm_agent::sweep::sweep(&options)?;
+    Ok(if summary.failed > 0 { ExitCode::FAILURE } else { ExitCode::SUCCESS })
 }
 
 /// Serves until SIGINT or SIGTERM, then saves a checkpoint.
@@ -391,15 +461,20 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
 
 fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
     let runs = args.runs.max(1);
-    let reference = match args.no_reference {
-        true => None,
-        false => Some(fowm_agent::Reference::locate(args.reference_python, runs)?),
+    let reference = match args.reference {
+        Some(tree) => Some(fowm_agent::Reference::locate(tree, args.reference_python, runs)?),
+        None => None,
     };
     let cases: Vec<&str> = match args.case.is_empty() {
         true => fowm_agent::BENCH_CASES.to_vec(),
         false => args.case.iter().map(String::as_str).collect(),
     };
-    let plan = fowm_agent::BenchPlan { runs, rounds: args.rounds.max(1), cases };
+    let plan = fowm_agent::BenchPlan {
+        runs,
+        rounds: args.rounds.max(1),
+        cases,
+        run_estimate: args.run_estimate,
+    };
     fowm_agent::bench(args.device.device()?, &plan, reference.as_ref())
 }
 

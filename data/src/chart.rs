@@ -54,7 +54,22 @@ pub struct LineChart<'a> {
 
 /// Writes `chart` to `path` (`.png` or `.svg`), skipping non-finite points.
 pub fn line_chart(path: &Path, chart: &LineChart) -> anyhow::Result<()> {
-    save(path, chart)
+    save(path, &Banded { chart, bands: &[] })
+}
+
+/// A shaded band around a series, e.g. a confidence interval: (x, low, high) points.
+pub type Band = Vec<(f64, f64, f64)>;
+
+/// As [`line_chart`], with `bands[i]` shaded around `chart.series[i]` in its colour (a band may
+/// be empty; extra bands are ignored).
+pub fn line_chart_with_bands(path: &Path, chart: &LineChart, bands: &[Band]) -> anyhow::Result<()> {
+    save(path, &Banded { chart, bands })
+}
+
+/// A line chart with bands around its series.
+struct Banded<'a> {
+    chart: &'a LineChart<'a>,
+    bands: &'a [Band],
 }
 
 /// A histogram from bin edges (len = counts.len() + 1) and counts.
@@ -141,31 +156,41 @@ fn register_font_once() -> anyhow::Result<()> {
     Ok(())
 }
 
-impl Draw for LineChart<'_> {
+impl Draw for Banded<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
     where
         DB::ErrorType: 'static,
     {
-        let lines: Vec<Vec<(f64, f64)>> = self
+        let this = self.chart;
+        let lines: Vec<Vec<(f64, f64)>> = this
             .series
             .iter()
             .map(|s| s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()))
             .map(Iterator::collect)
             .collect();
-        let boundary = self.phase_boundary.filter(|(x, _)| x.is_finite());
+        let bands: Vec<Band> = self
+            .bands
+            .iter()
+            .take(lines.len())
+            .map(|b| {
+                b.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite() && p.2.is_finite())
+            })
+            .map(Iterator::collect)
+            .collect();
+        let boundary = this.phase_boundary.filter(|(x, _)| x.is_finite());
         let xs = lines.iter().flatten().map(|p| p.0).chain(boundary.map(|b| b.0));
-        let x = fit(xs, 0.03);
+        let x = fit(xs.chain(bands.iter().flatten().map(|p| p.0)), 0.03);
         // Points stay within a fixed y range; a little room around it keeps markers off the axes.
-        let fixed = self.y_range.filter(|&(lo, hi)| lo.is_finite() && hi.is_finite() && lo < hi);
+        let fixed = this.y_range.filter(|&(lo, hi)| lo.is_finite() && hi.is_finite() && lo < hi);
         let (clip, y) = match fixed {
             Some(range) => (range, widen(range, 0.02)),
             None => {
-                let y = fit(lines.iter().flatten().map(|p| p.1), 0.05);
+                let band_ys = bands.iter().flatten().flat_map(|p| [p.1, p.2]);
+                let y = fit(lines.iter().flatten().map(|p| p.1).chain(band_ys), 0.05);
                 (y, y)
             }
         };
-        let mut chart = axes(root, self.title, self.x_label, self.y_label, x, y)?;
-
+        let mut chart = axes(root, this.title, this.x_label, this.y_label, x, y)?;
         if let Some((at, label)) = boundary {
             let shaded = [(x.0, y.0), (at, y.1)];
             chart.draw_series([Rectangle::new(shaded, BLACK.mix(0.06).filled())])?;
@@ -179,7 +204,15 @@ impl Draw for LineChart<'_> {
             ])?;
         }
 
-        for (i, (series, points)) in self.series.iter().zip(&lines).enumerate() {
+        for (i, band) in bands.iter().enumerate().filter(|(_, b)| !b.is_empty()) {
+            let colour = PALETTE[i % PALETTE.len()];
+            let clamp = |v: f64| v.clamp(clip.0, clip.1);
+            let upper = band.iter().map(|&(bx, _, hi)| (bx, clamp(hi)));
+            let lower = band.iter().rev().map(|&(bx, lo, _)| (bx, clamp(lo)));
+            let outline: Vec<(f64, f64)> = upper.chain(lower).collect();
+            chart.draw_series([Polygon::new(outline, colour.mix(0.18).filled())])?;
+        }
+        for (i, (series, points)) in this.series.iter().zip(&lines).enumerate() {
             let colour = PALETTE[i % PALETTE.len()];
             let drawn = chart.draw_series(
                 LineSeries::new(
@@ -196,7 +229,7 @@ impl Draw for LineChart<'_> {
                 });
             }
         }
-        if self.series.iter().any(|s| !s.label.is_empty()) {
+        if this.series.iter().any(|s| !s.label.is_empty()) {
             chart
                 .configure_series_labels()
                 .position(SeriesLabelPosition::LowerRight)
@@ -384,6 +417,21 @@ mod tests {
         }
         assert!(texts.iter().any(|t| t == "online finetuning"), "{texts:?}");
         assert!(texts.iter().any(|t| t == "40k"), "round ticks with a suffix: {texts:?}");
+    }
+
+    #[test]
+    fn line_chart_with_bands_draws_them_and_ignores_bad_ones() {
+        let series = curves();
+        let band = |s: &Series| s.points.iter().map(|&(x, y)| (x, y - 5.0, y + 5.0)).collect();
+        let bands: Vec<Band> = vec![band(&series[0]), vec![(0.0, f64::NAN, 1.0)], band(&series[1])];
+        let texts =
+            write_both(|path| line_chart_with_bands(path, &learning_curve(&series), &bands));
+        assert!(texts.iter().any(|t| t == "TD-MPC + data"), "{texts:?}");
+        let dir = tempfile::tempdir().unwrap();
+        let svg = dir.path().join("bands.svg");
+        line_chart_with_bands(&svg, &learning_curve(&series), &bands[..1]).unwrap();
+        let text = fs::read_to_string(&svg).unwrap();
+        assert_eq!(text.matches("<polygon").count(), 1, "one band drawn");
     }
 
     #[test]

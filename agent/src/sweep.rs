@@ -1,0 +1,854 @@
+//! `fowm-agent sweep`: an experiment file (tasks × methods and their variants × seeds, the
+//! datasets, named budgets) expanded into runs, each trained by this binary's `train` as a child
+//! process in its own folder OUT/<task>/<method>[-<variant>]/seed-<n>, K at a time. Finished runs
+//! are skipped and interrupted ones resumed, so running a sweep again continues it; the state of
+//! every run is written to OUT/sweep.toml after each one ends.
+
+use crate::config::Config;
+use crate::method::Method;
+use anyhow::Context;
+use fowm_envs::ObsMode;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::fs::OpenOptions;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+
+/// An experiment file (agent/experiments/*.toml; docs/agent.md, "Experiments").
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    /// What the experiment shows (free text).
+    #[serde(default)]
+    pub description: String,
+    /// Run seeds (a budget may replace them).
+    pub seeds: Vec<u64>,
+    /// Config overrides (`key=value`) of every run.
+    #[serde(default)]
+    pub set: Vec<String>,
+    /// The tasks, by task id.
+    pub tasks: BTreeMap<String, TaskEntry>,
+    /// The methods and their variants: each entry is one curve of the comparison.
+    pub methods: Vec<MethodEntry>,
+    /// Offline datasets, by name: an existing folder, or collected into OUT/data/<name>.
+    #[serde(default)]
+    pub datasets: BTreeMap<String, DatasetEntry>,
+    /// Named budgets (`--budget NAME`): config overrides applied before every other.
+    pub budgets: BTreeMap<String, Budget>,
+}
+
+/// A task of the experiment.
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskEntry {
+    /// The name of the offline dataset (in `[datasets]`) the task's runs learn from; required
+    /// when a method uses offline data.
+    pub dataset: Option<String>,
+    /// Config overrides of the task's runs.
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+/// A method, or a named variant of one, run on every task.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodEntry {
+    pub method: Method,
+    /// Names the variant: its runs go to <method>-<variant>.
+    pub variant: Option<String>,
+    /// Config overrides of the method's (or variant's) runs.
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+/// An offline dataset: `path` (an existing dataset folder, relative to the current folder), or
+/// `collect` (arguments of `fowm-agent collect` besides --task, --out and --obs, e.g. the policy
+/// and --episodes) with the `task` to collect on.
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetEntry {
+    pub path: Option<PathBuf>,
+    pub task: Option<String>,
+    pub collect: Option<Vec<String>>,
+}
+
+/// A named budget.
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    /// Config overrides (`key=value`) of every run, before the experiment's, the task's and the
+    /// method's.
+    #[serde(default)]
+    pub set: Vec<String>,
+    /// Config overrides of one method's runs (all its variants) under this budget, by method
+    /// name, after `set` (e.g. TD-MPC's seed steps and schedules scaled to a short run).
+    #[serde(default)]
+    pub methods: BTreeMap<String, Vec<String>>,
+    /// Replaces the experiment's seeds.
+    pub seeds: Option<Vec<u64>>,
+    /// Observations of collected datasets and of runs without a dataset (TD-MPC from scratch).
+    #[serde(default)]
+    pub obs: ObsMode,
+}
+
+impl Experiment {
+    /// Reads and checks an experiment file; errors name the file and the field.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the experiment file {}", path.display()))?;
+        Self::parse(&text).with_context(|| format!("experiment file {}", path.display()))
+    }
+
+    /// Parses and checks an experiment's TOML text.
+    pub fn parse(text: &str) -> anyhow::Result<Self> {
+        let experiment: Experiment = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        experiment.check()?;
+        Ok(experiment)
+    }
+
+    /// The references between fields and the names that become folders.
+    fn check(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(!self.tasks.is_empty(), "`tasks` is empty");
+        anyhow::ensure!(!self.methods.is_empty(), "`methods` is empty");
+        anyhow::ensure!(!self.budgets.is_empty(), "`budgets` is empty");
+        check_seeds(&self.seeds, "seeds")?;
+        for (name, budget) in &self.budgets {
+            check_name(name, &format!("budget name {name:?}"))?;
+            for method in budget.methods.keys() {
+                <Method as clap::ValueEnum>::from_str(method, false).map_err(|_| {
+                    anyhow::anyhow!("budgets.{name}.methods: {method:?} is not a method")
+                })?;
+            }
+            if let Some(seeds) = &budget.seeds {
+                check_seeds(seeds, &format!("budgets.{name}.seeds"))?;
+            }
+        }
+        let mut labels = BTreeSet::new();
+        for (i, entry) in self.methods.iter().enumerate() {
+            if let Some(variant) = &entry.variant {
+                check_name(variant, &format!("methods[{i}].variant"))?;
+            }
+            let label = entry.label();
+            anyhow::ensure!(labels.insert(label.clone()), "methods[{i}]: {label} is listed twice");
+        }
+        for (name, d) in &self.datasets {
+            check_name(name, &format!("dataset name {name:?}"))?;
+            match (&d.path, &d.collect, &d.task) {
+                (Some(_), None, None) | (None, Some(_), Some(_)) => {}
+                (None, Some(_), None) => anyhow::bail!("datasets.{name}: `collect` needs `task`"),
+                _ => anyhow::bail!("datasets.{name}: give either `path`, or `collect` and `task`"),
+            }
+        }
+        let offline = self.methods.iter().any(|m| m.method.uses_offline_data());
+        for (task, entry) in &self.tasks {
+            check_name(task, &format!("task {task:?}"))?;
+            match &entry.dataset {
+                Some(name) => anyhow::ensure!(
+                    self.datasets.contains_key(name),
+                    "tasks.{task:?}.dataset: no dataset {name:?} in [datasets] (known: {})",
+                    self.datasets.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
+                None => anyhow::ensure!(
+                    !offline,
+                    "tasks.{task:?}: `dataset` is missing (a method learns from offline data)"
+                ),
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Seeds must be given and distinct.
+fn check_seeds(seeds: &[u64], field: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(!seeds.is_empty(), "`{field}` is empty");
+    let distinct: BTreeSet<_> = seeds.iter().collect();
+    anyhow::ensure!(distinct.len() == seeds.len(), "`{field}` lists a seed twice");
+    Ok(())
+}
+
+/// A name that becomes part of a path: letters, digits, `-`, `_`, `.` and (tasks) `/`, never `..`.
+fn check_name(name: &str, what: &str) -> anyhow::Result<()> {
+    let ok = !name.is_empty()
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || "-_./".contains(c))
+        && name.split('/').all(|part| !part.is_empty() && part != "." && part != "..");
+    anyhow::ensure!(ok, "{what}: use letters, digits, - _ . (and / in task ids)");
+    Ok(())
+}
+
+impl MethodEntry {
+    /// The run folder's name: the method, and `-<variant>` for a variant.
+    pub fn label(&self) -> String {
+        match &self.variant {
+            Some(v) => format!("{}-{v}", self.method),
+            None => self.method.to_string(),
+        }
+    }
+}
+
+/// A dataset the sweep collects before the runs that need it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Collection {
+    pub name: String,
+    pub dir: PathBuf,
+    /// `fowm-agent` arguments (collect, --resume when the folder holds a dataset).
+    pub args: Vec<String>,
+}
+
+/// One run of the matrix.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunSpec {
+    pub task: String,
+    pub method: Method,
+    /// `<method>[-<variant>]`.
+    pub label: String,
+    pub seed: u64,
+    pub dir: PathBuf,
+    pub dataset: Option<PathBuf>,
+    /// The name of the dataset to collect first, if the sweep collects it.
+    pub collection: Option<String>,
+    pub obs: ObsMode,
+    /// Config overrides, in order: the budget's, the budget's for the method, the experiment's,
+    /// the task's, the method entry's.
+    pub sets: Vec<String>,
+}
+
+/// An experiment expanded for one budget: what to collect and what to run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub collections: Vec<Collection>,
+    pub runs: Vec<RunSpec>,
+}
+
+/// Expands `experiment` under `budget` into runs in `out` (tasks, then methods, then seeds), and
+/// resolves each run's config so bad overrides fail before anything runs.
+pub fn plan(experiment: &Experiment, budget: &str, out: &Path) -> anyhow::Result<Plan> {
+    let chosen = experiment.budgets.get(budget).with_context(|| {
+        let known: Vec<&str> = experiment.budgets.keys().map(String::as_str).collect();
+        format!("no budget {budget:?} in the experiment (it has {})", known.join(", "))
+    })?;
+    let seeds = chosen.seeds.as_ref().unwrap_or(&experiment.seeds);
+    let dataset_dir = |name: &str| out.join("data").join(name);
+    let mut runs = Vec::new();
+    let mut used = BTreeSet::new();
+    for (task, task_entry) in &experiment.tasks {
+        for entry in &experiment.methods {
+            let no_sets = Vec::new();
+            let budget_method = chosen.methods.get(entry.method.name()).unwrap_or(&no_sets);
+            let sets: Vec<String> =
+                [&chosen.set, budget_method, &experiment.set, &task_entry.set, &entry.set]
+                    .into_iter()
+                    .flatten()
+                    .cloned()
+                    .collect();
+            let label = entry.label();
+            Config::resolve(task, entry.method, None, &sets)
+                .with_context(|| format!("the config of {label} on {task} (budget {budget})"))?;
+            let offline = entry.method.uses_offline_data();
+            let named = task_entry.dataset.as_deref().filter(|_| offline);
+            let source = named.map(|name| (name, &experiment.datasets[name]));
+            let dataset =
+                source.map(|(name, d)| d.path.clone().unwrap_or_else(|| dataset_dir(name)));
+            let collection =
+                source.filter(|(_, d)| d.collect.is_some()).map(|(name, _)| name.to_owned());
+            used.extend(collection.clone());
+            for &seed in seeds {
+                runs.push(RunSpec {
+                    task: task.clone(),
+                    method: entry.method,
+                    label: label.clone(),
+                    seed,
+                    dir: out.join(task).join(&label).join(format!("seed-{seed}")),
+                    dataset: dataset.clone(),
+                    collection: collection.clone(),
+                    obs: chosen.obs,
+                    sets: sets.clone(),
+                });
+            }
+        }
+    }
+    let collections = used
+        .into_iter()
+        .map(|name| {
+            let d = &experiment.datasets[&name];
+            let dir = dataset_dir(&name);
+            let mut args: Vec<String> =
+                ["collect", "--task", d.task.as_deref().unwrap_or_default()]
+                    .map(str::to_owned)
+                    .into();
+            args.extend(["--out".into(), path_arg(&dir), "--obs".into(), chosen.obs.to_string()]);
+            args.extend(d.collect.iter().flatten().cloned());
+            if dir.join(fowm_data::format::MANIFEST).exists() {
+                args.push("--resume".into());
+            }
+            Collection { name, dir, args }
+        })
+        .collect();
+    Ok(Plan { collections, runs })
+}
+
+fn path_arg(path: &Path) -> String {
+    path.to_string_lossy().into_owned()
+}
+
+/// How far a run folder got.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RunState {
+    /// No run yet (no RUN/run.toml).
+    New,
+    /// Started and not finished: resumed with `train --resume`.
+    Started,
+    /// Finished: `train` draws RUN/curve.png last, after the final checkpoint.
+    Finished,
+}
+
+/// The file `train` writes last: its presence marks a finished run.
+pub const FINISHED_MARK: &str = "curve.png";
+/// The run folder's log of the sweep's `train` processes (stdout and stderr, appended).
+pub const LOG: &str = "train.log";
+
+/// The state of the run in `dir`.
+pub fn run_state(dir: &Path) -> RunState {
+    if dir.join(FINISHED_MARK).exists() {
+        RunState::Finished
+    } else if dir.join("run.toml").exists() {
+        RunState::Started
+    } else {
+        RunState::New
+    }
+}
+
+impl RunSpec {
+    /// The `fowm-agent` arguments that continue the run from `state` (none when finished): a new
+    /// run with the resolved overrides, or `train --resume` (the run keeps its own config).
+    pub fn train_args(&self, state: RunState) -> Option<Vec<String>> {
+        let dir = path_arg(&self.dir);
+        let mut args: Vec<String> =
+            ["train", "--task", &self.task, "--method", self.method.name(), "--out", &dir]
+                .map(str::to_owned)
+                .into();
+        match state {
+            RunState::Finished => return None,
+            RunState::Started => args.push("--resume".into()),
+            RunState::New => {
+                args.extend(["--seed".into(), self.seed.to_string()]);
+                args.extend(["--obs".into(), self.obs.to_string()]);
+                if let Some(dataset) = &self.dataset {
+                    args.extend(["--dataset".into(), path_arg(dataset)]);
+                }
+                for set in &self.sets {
+                    args.extend(["--set".into(), set.clone()]);
+                }
+            }
+        }
+        Some(args)
+    }
+}
+
+/// What became of a run, as OUT/sweep.toml records it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    /// Finished (now or by an earlier sweep).
+    Done,
+    /// Its `train` failed (see RUN/train.log); the next sweep resumes it.
+    Failed,
+    /// Not run to the end yet.
+    Pending,
+}
+
+/// One run's line of OUT/sweep.toml.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub task: String,
+    pub label: String,
+    pub seed: u64,
+    pub dir: PathBuf,
+    pub status: Status,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// OUT/sweep.toml: the experiment, the budget, the counts and every run's status.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SweepSummary {
+    pub experiment: PathBuf,
+    pub budget: String,
+    pub done: usize,
+    pub failed: usize,
+    pub pending: usize,
+    pub runs: Vec<RunRecord>,
+}
+
+impl SweepSummary {
+    fn new(experiment: &Path, budget: &str, runs: Vec<RunRecord>) -> Self {
+        let mut summary = Self {
+            experiment: experiment.to_owned(),
+            budget: budget.to_owned(),
+            done: 0,
+            failed: 0,
+            pending: 0,
+            runs,
+        };
+        summary.count();
+        summary
+    }
+
+    fn count(&mut self) {
+        let count = |s: Status| self.runs.iter().filter(|r| r.status == s).count();
+        (self.done, self.failed, self.pending) =
+            (count(Status::Done), count(Status::Failed), count(Status::Pending));
+    }
+
+    /// Writes OUT/sweep.toml atomically.
+    pub fn write(&self, out: &Path) -> anyhow::Result<()> {
+        let text = toml::to_string(self).context("cannot describe the sweep")?;
+        fowm_data::write_atomically(&out.join("sweep.toml"), text.as_bytes())
+    }
+}
+
+/// `fowm-agent sweep`'s inputs.
+pub struct SweepOptions {
+    pub experiment: PathBuf,
+    pub budget: String,
+    pub out: PathBuf,
+    /// Runs at a time.
+    pub parallel: usize,
+    /// Print the commands instead of running them.
+    pub dry_run: bool,
+    /// The `fowm-agent` binary the runs use.
+    pub exe: PathBuf,
+}
+
+/// Runs (or with `dry_run` prints) the sweep; returns its summary (also in OUT/sweep.toml).
+pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
+    anyhow::ensure!(options.parallel >= 1, "--parallel must be at least 1");
+    let experiment = Experiment::read(&options.experiment)?;
+    let plan = plan(&experiment, &options.budget, &options.out)?;
+    let states: Vec<RunState> = plan.runs.iter().map(|r| run_state(&r.dir)).collect();
+    let records = plan
+        .runs
+        .iter()
+        .zip(&states)
+        .map(|(run, &state)| RunRecord {
+            task: run.task.clone(),
+            label: run.label.clone(),
+            seed: run.seed,
+            dir: run.dir.clone(),
+            status: if state == RunState::Finished { Status::Done } else { Status::Pending },
+            error: None,
+        })
+        .collect();
+    let summary = SweepSummary::new(&options.experiment, &options.budget, records);
+    let todo: Vec<usize> =
+        (0..plan.runs.len()).filter(|&i| states[i] != RunState::Finished).collect();
+    let needed: BTreeSet<&str> =
+        todo.iter().filter_map(|&i| plan.runs[i].collection.as_deref()).collect();
+    let collections: Vec<&Collection> =
+        plan.collections.iter().filter(|c| needed.contains(c.name.as_str())).collect();
+    println!(
+        "sweep {} (budget {}): {} runs, {} finished, {} to run{}",
+        options.experiment.display(),
+        options.budget,
+        plan.runs.len(),
+        plan.runs.len() - todo.len(),
+        todo.len(),
+        if options.parallel > 1 {
+            format!(", {} at a time", options.parallel)
+        } else {
+            String::new()
+        }
+    );
+    if options.dry_run {
+        for c in &collections {
+            println!("{}", shell_line(&options.exe, &c.args));
+        }
+        for (run, &state) in plan.runs.iter().zip(&states) {
+            match run.train_args(state) {
+                Some(args) => println!("{}", shell_line(&options.exe, &args)),
+                None => println!("# finished: {}", run.dir.display()),
+            }
+        }
+        return Ok(summary);
+    }
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("cannot create {}", options.out.display()))?;
+    let summary = Mutex::new(summary);
+    summary.lock().unwrap().write(&options.out)?;
+    let mut failed_collections = BTreeMap::new();
+    for c in collections {
+        println!("collecting the dataset {} into {}", c.name, c.dir.display());
+        let log = options.out.join("data").join(format!("{}.log", c.name));
+        if let Err(e) = run_logged(&options.exe, &c.args, &log, 1) {
+            eprintln!("sweep: the dataset {} failed: {e:#}", c.name);
+            failed_collections.insert(c.name.clone(), format!("dataset {}: {e:#}", c.name));
+        }
+    }
+    let queue: Mutex<VecDeque<usize>> = Mutex::new(VecDeque::new());
+    for &i in &todo {
+        let blocked = plan.runs[i].collection.as_ref().and_then(|c| failed_collections.get(c));
+        match blocked {
+            Some(error) => finish(&summary, &options.out, i, Err(anyhow::anyhow!("{error}")))?,
+            None => queue.lock().unwrap().push_back(i),
+        }
+    }
+    let threads = threads_per_run(options.parallel);
+    let started = std::time::Instant::now();
+    std::thread::scope(|scope| -> anyhow::Result<()> {
+        let workers: Vec<_> = (0..options.parallel)
+            .map(|_| {
+                scope.spawn(|| -> anyhow::Result<()> {
+                    loop {
+                        let Some(i) = queue.lock().unwrap().pop_front() else { return Ok(()) };
+                        let run = &plan.runs[i];
+                        let args = run.train_args(run_state(&run.dir));
+                        let Some(args) = args else {
+                            finish(&summary, &options.out, i, Ok(()))?;
+                            continue;
+                        };
+                        println!("start {} ({})", run.dir.display(), args.join(" "));
+                        std::fs::create_dir_all(&run.dir)
+                            .with_context(|| format!("cannot create {}", run.dir.display()))?;
+                        let result = run_logged(&options.exe, &args, &run.dir.join(LOG), threads);
+                        finish(&summary, &options.out, i, result)?;
+                    }
+                })
+            })
+            .collect();
+        for worker in workers {
+            worker.join().expect("a sweep worker panicked")?;
+        }
+        Ok(())
+    })?;
+    let summary = summary.into_inner().unwrap();
+    println!(
+        "sweep finished in {:.0} s: {} done, {} failed, {} pending ({})",
+        started.elapsed().as_secs_f64(),
+        summary.done,
+        summary.failed,
+        summary.pending,
+        options.out.join("sweep.toml").display()
+    );
+    for r in summary.runs.iter().filter(|r| r.status == Status::Failed) {
+        println!("  failed: {}: {}", r.dir.display(), r.error.as_deref().unwrap_or(""));
+    }
+    Ok(summary)
+}
+
+/// Records how run `i` ended, prints it and rewrites OUT/sweep.toml.
+fn finish(
+    summary: &Mutex<SweepSummary>,
+    out: &Path,
+    i: usize,
+    result: anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let mut summary = summary.lock().unwrap();
+    let record = &mut summary.runs[i];
+    match result {
+        Ok(()) => {
+            record.status = Status::Done;
+            record.error = None;
+            println!("done  {}", record.dir.display());
+        }
+        Err(e) => {
+            record.status = Status::Failed;
+            record.error = Some(format!("{e:#}"));
+            eprintln!("sweep: {} failed: {e:#}", record.dir.display());
+        }
+    }
+    summary.count();
+    summary.write(out)
+}
+
+/// Runs `exe args` with stdout and stderr appended to `log` (after a line naming the command),
+/// libtorch limited to `threads` threads unless OMP_NUM_THREADS is set; an error (naming the log
+/// and its last lines) when it fails.
+fn run_logged(exe: &Path, args: &[String], log: &Path, threads: usize) -> anyhow::Result<()> {
+    if let Some(dir) = log.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let mut file = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("cannot open {}", log.display()))?;
+    use std::io::Write;
+    let now = humantime::format_rfc3339_seconds(std::time::SystemTime::now());
+    writeln!(file, "== {now} fowm-agent sweep runs: {}", shell_line(exe, args))?;
+    let mut command = Command::new(exe);
+    command.args(args).stdin(Stdio::null()).stdout(file.try_clone()?).stderr(file);
+    if std::env::var_os("OMP_NUM_THREADS").is_none() {
+        command.env("OMP_NUM_THREADS", threads.to_string());
+    }
+    let status = command.status().with_context(|| format!("cannot start {}", exe.display()))?;
+    if status.success() {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    let tail: Vec<&str> = text.lines().rev().take(3).collect();
+    let tail: Vec<&str> = tail.into_iter().rev().collect();
+    anyhow::bail!("{status}; log {}: {}", log.display(), tail.join(" | "))
+}
+
+/// libtorch threads per run when `parallel` runs share this machine's cores.
+fn threads_per_run(parallel: usize) -> usize {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    (cores / parallel).max(1)
+}
+
+/// `exe args` as a shell line (arguments with spaces or quotes single-quoted).
+fn shell_line(exe: &Path, args: &[String]) -> String {
+    let quote = |a: &str| {
+        let plain = !a.is_empty()
+            && a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@".contains(c));
+        if plain {
+            a.to_owned()
+        } else {
+            format!("'{}'", a.replace('\'', r"'\''"))
+        }
+    };
+    std::iter::once(exe.to_string_lossy().into_owned())
+        .chain(args.iter().map(|a| quote(a)))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const EXPERIMENT: &str = r#"
+        description = "test"
+        seeds = [1, 2]
+        set = ["eval_episodes=2"]
+
+        [tasks."xarm/push"]
+        dataset = "push"
+        set = ["horizon=3"]
+
+        [tasks."xarm/lift"]
+        dataset = "lift"
+
+        [[methods]]
+        method = "fowm"
+
+        [[methods]]
+        method = "fowm"
+        variant = "lambda-0"
+        set = ["uncertainty_cost=0"]
+
+        [[methods]]
+        method = "tdmpc"
+
+        [datasets.push]
+        task = "xarm/push"
+        collect = ["--policy", "scripted:noise=mixed", "--episodes", "10"]
+
+        [datasets.lift]
+        path = "data/lift"
+
+        [budgets.paper]
+
+        [budgets.cpu]
+        set = ["offline_steps=100", "mlp_dim=64"]
+        seeds = [7]
+        obs = "state"
+        methods.tdmpc = ["seed_steps=10"]
+    "#;
+
+    fn error_of(text: &str) -> String {
+        format!("{:#}", Experiment::parse(text).unwrap_err())
+    }
+
+    #[test]
+    fn experiments_parse_and_bad_fields_are_named() {
+        let e = Experiment::parse(EXPERIMENT).unwrap();
+        assert_eq!(e.methods[1].label(), "fowm-lambda-0");
+        assert_eq!(e.budgets["cpu"].seeds, Some(vec![7]));
+        let cases = [
+            (EXPERIMENT.replace("description", "descripton"), "unknown field `descripton`"),
+            (EXPERIMENT.replace("variant = ", "varient = "), "unknown field `varient`"),
+            (EXPERIMENT.replace("method = \"tdmpc\"", "method = \"dreamer\""), "dreamer"),
+            (
+                EXPERIMENT.replace("dataset = \"lift\"", "dataset = \"lifts\""),
+                "no dataset \"lifts\"",
+            ),
+            (EXPERIMENT.replace("dataset = \"lift\"", ""), "`dataset` is missing"),
+            (EXPERIMENT.replace("seeds = [1, 2]", "seeds = [1, 1]"), "`seeds` lists a seed twice"),
+            (EXPERIMENT.replace("seeds = [7]", "seeds = []"), "`budgets.cpu.seeds` is empty"),
+            (EXPERIMENT.replace("task = \"xarm/push\"\n", ""), "datasets.push: `collect` needs"),
+            (EXPERIMENT.replace("lambda-0", "../up"), "methods[1].variant"),
+            (EXPERIMENT.replace("variant = \"lambda-0\"", ""), "fowm is listed twice"),
+            (EXPERIMENT.replace("obs = \"state\"", "obs = \"depth\""), "depth"),
+            (EXPERIMENT.replace("methods.tdmpc", "methods.tdmcp"), "\"tdmcp\" is not a method"),
+        ];
+        for (text, expected) in cases {
+            let error = error_of(&text);
+            assert!(error.contains(expected), "{expected:?} not in {error:?}");
+        }
+    }
+
+    #[test]
+    fn the_matrix_is_tasks_by_methods_by_seeds() {
+        let e = Experiment::parse(EXPERIMENT).unwrap();
+        let out = Path::new("out");
+        let plan = plan(&e, "paper", out).unwrap();
+        assert_eq!(plan.runs.len(), 2 * 3 * 2);
+        let dirs: Vec<String> = plan.runs.iter().map(|r| path_arg(&r.dir)).collect();
+        assert_eq!(dirs[0], "out/xarm/lift/fowm/seed-1");
+        assert!(dirs.contains(&"out/xarm/push/fowm-lambda-0/seed-2".to_owned()), "{dirs:?}");
+        let push_variant = plan.runs.iter().find(|r| r.dir.ends_with("push/fowm-lambda-0/seed-2"));
+        let run = push_variant.unwrap();
+        assert_eq!(run.sets, ["eval_episodes=2", "horizon=3", "uncertainty_cost=0"]);
+        assert_eq!(run.dataset.as_deref(), Some(Path::new("out/data/push")));
+        assert_eq!(run.collection.as_deref(), Some("push"));
+        // TD-MPC from scratch learns from no dataset; lift's dataset is a given folder.
+        let tdmpc = plan.runs.iter().find(|r| r.method == Method::Tdmpc).unwrap();
+        assert_eq!((tdmpc.dataset.as_ref(), tdmpc.collection.as_ref()), (None, None));
+        let lift = &plan.runs[0];
+        assert_eq!(
+            (lift.dataset.as_deref(), lift.collection.as_ref()),
+            (Some(Path::new("data/lift")), None)
+        );
+        assert_eq!(plan.collections.len(), 1);
+        let c = &plan.collections[0];
+        assert_eq!(
+            c.args.join(" "),
+            "collect --task xarm/push --out out/data/push --obs state --policy scripted:noise=mixed \
+             --episodes 10"
+        );
+        // The cpu budget: its seeds, and its overrides first.
+        let cpu = super::plan(&e, "cpu", out).unwrap();
+        assert_eq!(cpu.runs.len(), 2 * 3);
+        assert!(cpu
+            .runs
+            .iter()
+            .all(|r| r.seed == 7 && r.sets[..2] == ["offline_steps=100", "mlp_dim=64"]));
+        let tdmpc = cpu.runs.iter().find(|r| r.method == Method::Tdmpc).unwrap();
+        assert_eq!(tdmpc.sets[2], "seed_steps=10", "the budget's sets for the method come next");
+        assert!(cpu
+            .runs
+            .iter()
+            .filter(|r| r.method != Method::Tdmpc)
+            .all(|r| !r.sets.contains(&"seed_steps=10".to_owned())));
+        let error = format!("{:#}", super::plan(&e, "gpu", out).unwrap_err());
+        assert!(error.contains("no budget \"gpu\"") && error.contains("cpu, paper"), "{error}");
+        let bad = EXPERIMENT.replace("horizon=3", "horizn=3");
+        let error = format!(
+            "{:#}",
+            super::plan(&Experiment::parse(&bad).unwrap(), "cpu", out).unwrap_err()
+        );
+        assert!(
+            error.contains("fowm on xarm/push (budget cpu)") && error.contains("horizn"),
+            "{error}"
+        );
+    }
+
+    #[test]
+    fn the_shipped_experiments_plan_under_every_budget() {
+        let files = [
+            ("comparison", include_str!("../experiments/comparison.toml"), 2 * 4 * 5),
+            ("ablations", include_str!("../experiments/ablations.toml"), 2 * 6 * 5),
+            ("transfer", include_str!("../experiments/transfer.toml"), 9 * 2 * 5),
+        ];
+        for (name, text, paper_runs) in files {
+            let e = Experiment::parse(text).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+            assert_eq!(e.budgets.keys().collect::<Vec<_>>(), ["cpu", "gpu", "paper"], "{name}");
+            for budget in e.budgets.keys() {
+                let plan = plan(&e, budget, Path::new("out"))
+                    .unwrap_or_else(|e| panic!("{name} --budget {budget}: {e:#}"));
+                if budget == "paper" {
+                    assert_eq!(plan.runs.len(), paper_runs, "{name}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn finished_runs_are_skipped_and_started_ones_resumed() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = Experiment::parse(EXPERIMENT).unwrap();
+        let plan = plan(&e, "cpu", dir.path()).unwrap();
+        let [new, started, finished] = [&plan.runs[0], &plan.runs[1], &plan.runs[2]];
+        std::fs::create_dir_all(&started.dir).unwrap();
+        std::fs::write(started.dir.join("run.toml"), "").unwrap();
+        std::fs::create_dir_all(&finished.dir).unwrap();
+        std::fs::write(finished.dir.join("run.toml"), "").unwrap();
+        std::fs::write(finished.dir.join(FINISHED_MARK), "").unwrap();
+        assert_eq!(
+            [&new.dir, &started.dir, &finished.dir].map(|d| run_state(d)),
+            [RunState::New, RunState::Started, RunState::Finished]
+        );
+        let args = new.train_args(RunState::New).unwrap().join(" ");
+        assert!(args.starts_with("train --task xarm/lift --method fowm --out "), "{args}");
+        assert!(
+            args.contains("--seed 7 --obs state --dataset data/lift --set offline_steps=100"),
+            "{args}"
+        );
+        let resume = started.train_args(RunState::Started).unwrap();
+        assert_eq!(resume.last().map(String::as_str), Some("--resume"));
+        assert!(!resume.contains(&"--set".to_owned()), "a resumed run keeps its config");
+        assert_eq!(finished.train_args(RunState::Finished), None);
+        // A collected dataset is continued with --resume once its folder holds one.
+        let data = dir.path().join("data/push");
+        std::fs::create_dir_all(&data).unwrap();
+        std::fs::write(data.join(fowm_data::format::MANIFEST), "{}").unwrap();
+        let again = super::plan(&e, "cpu", dir.path()).unwrap();
+        assert_eq!(again.collections[0].args.last().map(String::as_str), Some("--resume"));
+    }
+
+    #[test]
+    fn a_dry_run_prints_and_runs_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("e.toml");
+        std::fs::write(&file, EXPERIMENT).unwrap();
+        let out = dir.path().join("out");
+        let options = SweepOptions {
+            experiment: file,
+            budget: "cpu".into(),
+            out: out.clone(),
+            parallel: 2,
+            dry_run: true,
+            exe: PathBuf::from("/nonexistent/fowm-agent"),
+        };
+        let summary = sweep(&options).unwrap();
+        assert_eq!((summary.done, summary.failed, summary.pending), (0, 0, 6));
+        assert!(!out.exists(), "a dry run writes nothing");
+    }
+
+    #[test]
+    fn a_failing_run_is_recorded_and_the_others_go_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("e.toml");
+        let text = EXPERIMENT.replace(
+            r#"task = "xarm/push"
+        collect = ["--policy", "scripted:noise=mixed", "--episodes", "10"]"#,
+            r#"path = "data/push""#,
+        );
+        assert!(!text.contains("collect"), "no dataset to collect");
+        std::fs::write(&file, text).unwrap();
+        let out = dir.path().join("out");
+        // `false` stands for a train that always fails, `true` for one that always succeeds.
+        for (exe, status) in [("false", Status::Failed), ("true", Status::Done)] {
+            let options = SweepOptions {
+                experiment: file.clone(),
+                budget: "cpu".into(),
+                out: out.clone(),
+                parallel: 2,
+                dry_run: false,
+                exe: PathBuf::from(format!("/bin/{exe}")),
+            };
+            let summary = sweep(&options).unwrap();
+            assert!(summary.runs.iter().all(|r| r.status == status), "{:?}", summary.runs);
+            let written: SweepSummary =
+                toml::from_str(&std::fs::read_to_string(out.join("sweep.toml")).unwrap()).unwrap();
+            assert_eq!(written.runs.len(), 6);
+            assert_eq!(written.failed, if status == Status::Failed { 6 } else { 0 });
+            let log = std::fs::read_to_string(summary.runs[0].dir.join(LOG)).unwrap();
+            assert!(
+                log.contains("fowm-agent sweep runs: ") && log.contains("train --task"),
+                "{log}"
+            );
+        }
+    }
+}
