@@ -74,6 +74,12 @@ struct SweepArgs {
     /// Print the commands instead of running them
     #[arg(long)]
     dry_run: bool,
+    /// Only this task's runs (repeatable) [default: every task of the file]
+    #[arg(long = "task")]
+    tasks: Vec<String>,
+    /// Only this seed's runs (repeatable) [default: every seed of the budget]
+    #[arg(long = "seed")]
+    seeds: Vec<u64>,
 }
 
 #[derive(Debug, Args)]
@@ -311,6 +317,8 @@ fn run_sweep(args: SweepArgs) -> anyhow::Result<ExitCode> {
         parallel: args.parallel,
         dry_run: args.dry_run,
         exe: std::env::current_exe()?,
+        only_tasks: args.tasks,
+        only_seeds: args.seeds,
     };
     let summary = fowm_agent::sweep::sweep(&options)?;
     Ok(if summary.failed > 0 { ExitCode::FAILURE } else { ExitCode::SUCCESS })

@@ -418,13 +418,45 @@ pub struct SweepOptions {
     pub dry_run: bool,
     /// The `fowm-agent` binary the runs use.
     pub exe: PathBuf,
+    /// Only these tasks and seeds of the experiment (all when empty): a part of a sweep, whose
+    /// runs the whole sweep later skips.
+    pub only_tasks: Vec<String>,
+    pub only_seeds: Vec<u64>,
+}
+
+/// Keeps the runs of `tasks` and `seeds` (all when empty) and the collections they use; a task
+/// or seed the plan does not have is an error naming it.
+pub fn select(mut plan: Plan, tasks: &[String], seeds: &[u64]) -> anyhow::Result<Plan> {
+    for task in tasks {
+        anyhow::ensure!(
+            plan.runs.iter().any(|r| &r.task == task),
+            "--task {task}: the experiment has no such task"
+        );
+    }
+    for seed in seeds {
+        anyhow::ensure!(
+            plan.runs.iter().any(|r| r.seed == *seed),
+            "--seed {seed}: the experiment (under this budget) has no such seed"
+        );
+    }
+    plan.runs.retain(|r| {
+        (tasks.is_empty() || tasks.contains(&r.task))
+            && (seeds.is_empty() || seeds.contains(&r.seed))
+    });
+    let used: BTreeSet<&String> = plan.runs.iter().filter_map(|r| r.collection.as_ref()).collect();
+    plan.collections.retain(|c| used.contains(&c.name));
+    Ok(plan)
 }
 
 /// Runs (or with `dry_run` prints) the sweep; returns its summary (also in OUT/sweep.toml).
 pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
     anyhow::ensure!(options.parallel >= 1, "--parallel must be at least 1");
     let experiment = Experiment::read(&options.experiment)?;
-    let plan = plan(&experiment, &options.budget, &options.out)?;
+    let plan = select(
+        plan(&experiment, &options.budget, &options.out)?,
+        &options.only_tasks,
+        &options.only_seeds,
+    )?;
     let states: Vec<RunState> = plan.runs.iter().map(|r| run_state(&r.dir)).collect();
     let records = plan
         .runs
@@ -810,10 +842,33 @@ mod tests {
             parallel: 2,
             dry_run: true,
             exe: PathBuf::from("/nonexistent/fowm-agent"),
+            only_tasks: Vec::new(),
+            only_seeds: Vec::new(),
         };
         let summary = sweep(&options).unwrap();
         assert_eq!((summary.done, summary.failed, summary.pending), (0, 0, 6));
         assert!(!out.exists(), "a dry run writes nothing");
+    }
+
+    #[test]
+    fn a_part_of_a_sweep_runs_only_its_tasks_and_seeds() {
+        let experiment = Experiment::parse(EXPERIMENT).unwrap();
+        let whole = plan(&experiment, "paper", Path::new("out")).unwrap();
+        let tasks: BTreeSet<&String> = whole.runs.iter().map(|r| &r.task).collect();
+        let first = (*tasks.iter().next().unwrap()).clone();
+        let part =
+            select(plan(&experiment, "paper", Path::new("out")).unwrap(), &[first.clone()], &[2])
+                .unwrap();
+        assert!(!part.runs.is_empty() && part.runs.len() < whole.runs.len());
+        assert!(part.runs.iter().all(|r| r.task == first && r.seed == 2));
+        let used: BTreeSet<&String> =
+            part.runs.iter().filter_map(|r| r.collection.as_ref()).collect();
+        assert!(part.collections.iter().all(|c| used.contains(&c.name)));
+        let whole_again = plan(&experiment, "paper", Path::new("out")).unwrap();
+        let error = select(whole_again, &["xarm/nope".into()], &[]).err().unwrap().to_string();
+        assert!(error.contains("--task xarm/nope"), "{error}");
+        let error = select(whole, &[], &[99]).err().unwrap().to_string();
+        assert!(error.contains("--seed 99"), "{error}");
     }
 
     #[test]
@@ -837,6 +892,8 @@ mod tests {
                 parallel: 2,
                 dry_run: false,
                 exe: PathBuf::from(format!("/bin/{exe}")),
+                only_tasks: Vec::new(),
+                only_seeds: Vec::new(),
             };
             let summary = sweep(&options).unwrap();
             assert!(summary.runs.iter().all(|r| r.status == status), "{:?}", summary.runs);
