@@ -856,9 +856,12 @@ mod tests {
         let whole = plan(&experiment, "paper", Path::new("out")).unwrap();
         let tasks: BTreeSet<&String> = whole.runs.iter().map(|r| &r.task).collect();
         let first = (*tasks.iter().next().unwrap()).clone();
-        let part =
-            select(plan(&experiment, "paper", Path::new("out")).unwrap(), &[first.clone()], &[2])
-                .unwrap();
+        let part = select(
+            plan(&experiment, "paper", Path::new("out")).unwrap(),
+            std::slice::from_ref(&first),
+            &[2],
+        )
+        .unwrap();
         assert!(!part.runs.is_empty() && part.runs.len() < whole.runs.len());
         assert!(part.runs.iter().all(|r| r.task == first && r.seed == 2));
         let used: BTreeSet<&String> =
