@@ -164,7 +164,8 @@ impl Mlp {
         x: &Tensor,
         (fc, norm, activation): &(nn::Linear, Option<nn::LayerNorm>, Option<Activation>),
     ) -> Option<Tensor> {
-        if tracked(x) || tracked(&fc.ws) {
+        // Elsewhere (CUDA) the product would be computed here and again by the composed path.
+        if tracked(x) || tracked(&fc.ws) || !crate::rows::handles(x) {
             return None;
         }
         let norm = match norm {

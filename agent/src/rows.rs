@@ -34,11 +34,7 @@ pub fn bias_norm_act(
     activation: Option<Activation>,
 ) -> Option<Tensor> {
     let kind = product.kind();
-    if product.device() != Device::Cpu
-        || !matches!(kind, Kind::Float | Kind::BFloat16)
-        || product.requires_grad()
-        || product.dim() < 1
-    {
+    if !handles(product) || product.requires_grad() || product.dim() < 1 {
         return None;
     }
     let width = *product.size().last()? as usize;
@@ -90,6 +86,11 @@ fn run_parts<E: Element + Send + Sync>(
         // SAFETY: the parts' row ranges are disjoint.
         kernel(&xs[elements.clone()], unsafe { ys.part(elements) }, tail, rows.start)
     });
+}
+
+/// Whether [`bias_norm_act`] runs on tensors like `t`: float32 or bfloat16 on the CPU.
+pub(crate) fn handles(t: &Tensor) -> bool {
+    t.device() == Device::Cpu && matches!(t.kind(), Kind::Float | Kind::BFloat16)
 }
 
 /// A stored element: float32, or bfloat16 bits.
