@@ -261,6 +261,8 @@ fn plan_timer(
     runs: usize,
 ) -> anyhow::Result<Timer> {
     let mut model = Told::new(spec, ACTION_DIM, config, device)?;
+    // fp32 is fp32 throughout (no bfloat16 matmuls), as the authors' planner.
+    model.set_autocast(false);
     if kind != Kind::Float {
         model = model.copy_in(kind)?;
     }

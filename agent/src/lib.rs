@@ -29,6 +29,7 @@ mod checkpoint;
 pub mod config;
 mod evaluate;
 mod fused;
+pub mod fused_step;
 pub mod learner;
 mod logger;
 mod method;

@@ -3,6 +3,7 @@
 //! online model and its Polyak-averaged target.
 
 use crate::config::Config;
+use crate::fused_step::FusedStep;
 use crate::nets::{self, ConvEncoder, Ensemble, Mlp};
 use rand::Rng;
 use tch::nn::{self, Module};
@@ -72,6 +73,11 @@ pub trait LatentModel {
     fn pi(&self, z: &Tensor) -> Tensor;
     /// Every Q head: [heads, B, 1].
     fn q_all(&self, z: &Tensor, a: &Tensor) -> Tensor;
+    /// d and R (with `dynamics`) and every Q head (with `q`) as one [`FusedStep`] of the weights
+    /// now, where the model has one; `None`: the planner composes `next` and `q_all`.
+    fn fused_step(&self, _dynamics: bool, _q: bool) -> Option<FusedStep> {
+        None
+    }
 }
 
 impl LatentModel for Told {
@@ -89,6 +95,9 @@ impl LatentModel for Told {
     }
     fn q_all(&self, z: &Tensor, a: &Tensor) -> Tensor {
         Told::q_all(self, z, a)
+    }
+    fn fused_step(&self, dynamics: bool, q: bool) -> Option<FusedStep> {
+        FusedStep::new(dynamics.then_some((&self.dynamics, &self.reward)), q.then_some(&self.q))
     }
 }
 
@@ -270,7 +279,7 @@ impl Told {
 }
 
 /// The input of d, R and Q: [z, a] along the last axis, in z's precision.
-fn latent_action(z: &Tensor, a: &Tensor) -> Tensor {
+pub(crate) fn latent_action(z: &Tensor, a: &Tensor) -> Tensor {
     Tensor::cat(&[z, &a.to_kind(z.kind())], -1)
 }
 

@@ -150,6 +150,38 @@ impl Mlp {
     }
 }
 
+/// One layer's parameters, as views of the network's: `weight` [in, out], `bias` [out], the
+/// LayerNorm's gain and shift [out].
+pub(crate) struct LayerView {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub norm: Option<(Tensor, Tensor)>,
+    pub activation: Option<Activation>,
+}
+
+impl Mlp {
+    /// Its layers' parameters (`None` if a layer has no bias or a norm no gain and shift).
+    pub(crate) fn layer_views(&self) -> Option<Vec<LayerView>> {
+        self.layers
+            .iter()
+            .map(|(fc, norm, activation)| {
+                let norm = match norm {
+                    Some(n) => {
+                        Some((n.ws.as_ref()?.shallow_clone(), n.bs.as_ref()?.shallow_clone()))
+                    }
+                    None => None,
+                };
+                Some(LayerView {
+                    weight: fc.ws.tr(),
+                    bias: fc.bs.as_ref()?.shallow_clone(),
+                    norm,
+                    activation: *activation,
+                })
+            })
+            .collect()
+    }
+}
+
 /// Whether ops on `t` record gradients now: it requires them and gradient mode is on (a view
 /// made without gradient mode does not require them).
 fn tracked(t: &Tensor) -> bool {
@@ -258,6 +290,25 @@ impl Ensemble {
             })
             .collect();
         Self { layers, autocast: false }
+    }
+
+    /// The number of heads.
+    pub(crate) fn heads(&self) -> i64 {
+        self.layers[0].weight.size()[0]
+    }
+
+    /// The layers' parameters of head `head`.
+    pub(crate) fn head_views(&self, head: i64) -> Vec<LayerView> {
+        let flat = |t: &Tensor| t.get(head).view([-1]);
+        self.layers
+            .iter()
+            .map(|layer| LayerView {
+                weight: layer.weight.get(head),
+                bias: flat(&layer.bias),
+                norm: layer.norm.as_ref().map(|(g, s)| (flat(g), flat(s))),
+                activation: layer.activation,
+            })
+            .collect()
     }
 
     /// All heads on `x` ([B, input], shared by the heads, or [heads, B, input]): [heads, B, output].

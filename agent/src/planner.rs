@@ -5,6 +5,7 @@
 //! TD-MPC's planner.
 
 use crate::config::{Config, Schedules};
+use crate::fused_step::FusedStep;
 use crate::model::{ensemble_std, min_of_two, HeadPairs, LatentModel, ObsBatch};
 use rand::Rng;
 use tch::{Kind, Tensor};
@@ -21,6 +22,13 @@ pub struct Refit {
     pub elite_index: Tensor,
     /// [elites, 1]
     pub score: Tensor,
+}
+
+/// A model's fused steps for one plan: d, R (and the Q heads when the planner penalises
+/// uncertainty) along the horizon, the Q heads at its end; `None`: composed ops.
+struct FusedSteps {
+    step: Option<FusedStep>,
+    terminal: Option<FusedStep>,
 }
 
 /// Planner settings (from the config) and its warm-start memory.
@@ -97,24 +105,57 @@ impl Planner {
         actions: &Tensor,
         pairs: &mut impl HeadPairs,
     ) -> Tensor {
+        self.estimate_value_with(model, &self.fused_steps(model), z, actions, pairs)
+    }
+
+    /// The model's fused steps for this planner (see [`FusedSteps`]).
+    fn fused_steps(&self, model: &impl LatentModel) -> FusedSteps {
+        FusedSteps {
+            step: model.fused_step(true, self.uncertainty_cost > 0.0),
+            terminal: model.fused_step(false, true),
+        }
+    }
+
+    /// [`Planner::estimate_value`] with the model's fused steps prepared.
+    fn estimate_value_with(
+        &self,
+        model: &impl LatentModel,
+        fused: &FusedSteps,
+        z: &Tensor,
+        actions: &Tensor,
+        pairs: &mut impl HeadPairs,
+    ) -> Tensor {
         let mut z = z.shallow_clone();
+        let penalised = self.uncertainty_cost > 0.0;
         // Returns accumulate in float32 whatever precision the model computes in.
         let float = |t: Tensor| t.to_kind(Kind::Float);
         let mut value = Tensor::zeros([z.size()[0], 1], (Kind::Float, z.device()));
         let mut discount = 1.0;
         for t in 0..self.horizon {
             let a = actions.get(t);
-            let (next, reward) = model.next(&z, &a);
+            let (next, reward, qs) = match &fused.step {
+                Some(step) => {
+                    let out = step.run(&z, &a);
+                    (out.next.expect("d"), out.reward.expect("R"), out.qs)
+                }
+                None => {
+                    let (next, reward) = model.next(&z, &a);
+                    (next, reward, penalised.then(|| model.q_all(&z, &a)))
+                }
+            };
             value += float(reward) * discount;
-            if self.uncertainty_cost > 0.0 {
-                value -=
-                    float(ensemble_std(&model.q_all(&z, &a))) * (self.uncertainty_cost * discount);
+            if let Some(qs) = qs {
+                value -= float(ensemble_std(&qs)) * (self.uncertainty_cost * discount);
             }
             z = next;
             discount *= self.discount;
         }
         let a = Self::noisy_pi(model, &z, self.min_std);
-        let qs = float(model.q_all(&z, &a));
+        let qs = match &fused.terminal {
+            Some(terminal) => terminal.run(&z, &a).qs.expect("the Q heads"),
+            None => model.q_all(&z, &a),
+        };
+        let qs = float(qs);
         let terminal = min_of_two(&qs, pairs) - ensemble_std(&qs) * self.uncertainty_cost;
         value + terminal * discount
     }
@@ -186,13 +227,16 @@ impl Planner {
         let mut std = Tensor::full([h, a_dim], self.max_std, (Kind::Float, device));
         let mut elites = Tensor::zeros([h, self.num_elites, a_dim], (Kind::Float, device));
         let mut score = Tensor::ones([self.num_elites, 1], (Kind::Float, device));
+        let fused = self.fused_steps(model);
         for _ in 0..self.iterations {
             let noise = Tensor::randn([h, n, a_dim], (Kind::Float, device));
             let mut actions = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1.0, 1.0);
             if let Some(pa) = &policy_actions {
                 actions = Tensor::cat(&[actions, pa.shallow_clone()], 1);
             }
-            let value = self.estimate_value(model, &z, &actions, rng).nan_to_num(0.0, None, None);
+            let value = self
+                .estimate_value_with(model, &fused, &z, &actions, rng)
+                .nan_to_num(0.0, None, None);
             let refit = self.refit(&actions, &value, &mean);
             (mean, std, elites, score) = (refit.mean, refit.std, refit.elites, refit.score);
             self.last_elites = Some(refit.elite_index);

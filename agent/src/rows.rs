@@ -97,6 +97,10 @@ pub(crate) fn handles(t: &Tensor) -> bool {
 trait Element: Copy {
     fn load(self) -> f32;
     fn store(x: f32) -> Self;
+    #[cfg(target_arch = "x86_64")]
+    fn avx512_in(xs: &[Self]) -> avx512::In<'_>;
+    #[cfg(target_arch = "x86_64")]
+    fn avx512_out(ys: &mut [Self]) -> avx512::Out<'_>;
 }
 
 impl Element for f32 {
@@ -108,6 +112,14 @@ impl Element for f32 {
     fn store(x: f32) -> Self {
         x
     }
+    #[cfg(target_arch = "x86_64")]
+    fn avx512_in(xs: &[Self]) -> avx512::In<'_> {
+        avx512::In::F32(xs)
+    }
+    #[cfg(target_arch = "x86_64")]
+    fn avx512_out(ys: &mut [Self]) -> avx512::Out<'_> {
+        avx512::Out::F32(ys)
+    }
 }
 
 impl Element for u16 {
@@ -118,6 +130,14 @@ impl Element for u16 {
     #[inline(always)]
     fn store(x: f32) -> Self {
         to_bf16(x)
+    }
+    #[cfg(target_arch = "x86_64")]
+    fn avx512_in(xs: &[Self]) -> avx512::In<'_> {
+        avx512::In::Bf16(xs)
+    }
+    #[cfg(target_arch = "x86_64")]
+    fn avx512_out(ys: &mut [Self]) -> avx512::Out<'_> {
+        avx512::Out::Bf16(ys)
     }
 }
 
@@ -138,27 +158,236 @@ kernel! {
 #[inline(always)]
 fn run_tail<E: Element>(xs: &[E], ys: &mut [E], tail: &Tail, first_row: usize) {
     let width = tail.width;
-    let mut row = vec![0f32; width];
+    let mut buffer = vec![0f32; width];
     for (index, (x, y)) in xs.chunks_exact(width).zip(ys.chunks_exact_mut(width)).enumerate() {
         let group = (first_row + index) / tail.rows_per_group;
         let span = group * width..(group + 1) * width;
-        for ((v, &x), &b) in row.iter_mut().zip(x).zip(&tail.bias[span.clone()]) {
-            *v = x.load() + b;
+        let norm = tail.norm.as_ref().map(|(g, s)| (&g[span.clone()], &s[span.clone()]));
+        row_tail(x, &tail.bias[span], norm, tail.activation, &mut buffer, Sink::Row(y));
+    }
+}
+
+/// Where [`row_tail`] puts a row's results.
+enum Sink<'a, E> {
+    Row(&'a mut [E]),
+    /// Only the dot product of the row with these weights (returned).
+    Dot(&'a [f32]),
+}
+
+/// One row's tail (`act(LayerNorm(x + bias) · gain + shift)`) into `sink`, through `buffer`
+/// (the row's width): with [`avx512`]'s intrinsics where the CPU and the width allow, else the
+/// portable loops. Returns the dot product for [`Sink::Dot`], else 0.
+#[inline(always)]
+fn row_tail<E: Element>(
+    x: &[E],
+    bias: &[f32],
+    norm: Option<(&[f32], &[f32])>,
+    activation: Option<Activation>,
+    buffer: &mut [f32],
+    sink: Sink<E>,
+) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if buffer.len().is_multiple_of(16) && avx512::available() {
+        let out = match sink {
+            Sink::Row(y) => E::avx512_out(y),
+            Sink::Dot(w) => avx512::Out::Dot(w),
+        };
+        // SAFETY: the CPU has the features; every slice is the row's width, a multiple of 16.
+        return unsafe { avx512::row(E::avx512_in(x), bias, norm, activation, buffer, out) };
+    }
+    tail_row(x, bias, norm, activation, buffer);
+    match sink {
+        Sink::Row(y) => {
+            for (y, &v) in y.iter_mut().zip(buffer.iter()) {
+                *y = E::store(v);
+            }
+            0.0
         }
-        if let Some((gain, shift)) = &tail.norm {
-            normalise(&mut row, &gain[span.clone()], &shift[span]);
+        Sink::Dot(weights) => lane_sum_of_products(buffer, weights),
+    }
+}
+
+/// One row's tail into `row` (float32): `act(LayerNorm(x + bias) · gain + shift)`.
+#[inline(always)]
+fn tail_row<E: Element>(
+    x: &[E],
+    bias: &[f32],
+    norm: Option<(&[f32], &[f32])>,
+    activation: Option<Activation>,
+    row: &mut [f32],
+) {
+    for ((v, &x), &b) in row.iter_mut().zip(x).zip(bias) {
+        *v = x.load() + b;
+    }
+    if let Some((gain, shift)) = norm {
+        normalise(row, gain, shift);
+    }
+    match activation {
+        None => {}
+        Some(Activation::Mish) => row.iter_mut().for_each(|v| *v = mish(*v)),
+        Some(Activation::Tanh) => row.iter_mut().for_each(|v| *v = tanh(*v)),
+        Some(Activation::Sigmoid) => row.iter_mut().for_each(|v| *v = sigmoid(*v)),
+        Some(Activation::Elu) => row.iter_mut().for_each(|v| *v = elu(*v)),
+    }
+}
+
+/// The tail of one segment of a [`segment_tails`] product, as float32 parameters.
+pub(crate) struct Segment {
+    pub bias: Vec<f32>,
+    pub norm: Option<(Vec<f32>, Vec<f32>)>,
+    pub activation: Option<Activation>,
+    /// A last layer of width 1 (weights, bias) after the tail: the segment then gives one number
+    /// a row (its dot product) instead of the row.
+    pub head: Option<(Vec<f32>, f32)>,
+}
+
+/// Where a [`segment_tails`] product's elements are: segment `s`, row `n`, column `i` at
+/// `s · segment_stride + n · row_stride + i`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct SegmentLayout {
+    pub rows: usize,
+    pub width: usize,
+    pub segment_stride: usize,
+    pub row_stride: usize,
+}
+
+/// The tails of several layers whose products share one tensor (`product`, CPU, float32 or
+/// bfloat16, contiguous, laid out as `layout` says), each with its own parameters
+/// (`segments`): in one pass over the rows. Segments without a head give their rows, stacked in
+/// their order, as `[segments without a head, rows, width]` in `product`'s precision (`None`
+/// if every segment has a head); segments with a head give `[segments with a head, rows]` float32.
+pub(crate) fn segment_tails(
+    product: &Tensor,
+    layout: SegmentLayout,
+    segments: &[Segment],
+) -> (Option<Tensor>, Tensor) {
+    let SegmentLayout { rows, width, segment_stride, row_stride } = layout;
+    assert!(handles(product) && product.is_contiguous(), "segment_tails: a contiguous CPU tensor");
+    let last = (segments.len().max(1) - 1) * segment_stride
+        + rows.max(1).saturating_sub(1) * row_stride
+        + width;
+    assert!(last <= product.numel(), "segment_tails: layout {layout:?} beyond the product");
+    for s in segments {
+        let sized = |v: &Vec<f32>| v.len() == width;
+        assert!(
+            sized(&s.bias)
+                && s.norm.as_ref().is_none_or(|(g, h)| sized(g) && sized(h))
+                && s.head.as_ref().is_none_or(|(w, _)| sized(w)),
+            "segment_tails: parameters of width {width}"
+        );
+    }
+    let with_rows = segments.iter().filter(|s| s.head.is_none()).count();
+    let with_heads = segments.len() - with_rows;
+    let device = (product.kind(), Device::Cpu);
+    let row_out = (with_rows > 0)
+        .then(|| Tensor::empty([with_rows as i64, rows as i64, width as i64], device));
+    let heads_out = Tensor::empty([with_heads as i64, rows as i64], (Kind::Float, Device::Cpu));
+    let job = SegmentJob { layout, segments };
+    let outputs = |t: &Tensor| t.numel();
+    let (row_len, head_len) = (row_out.as_ref().map_or(0, outputs), heads_out.numel());
+    // SAFETY: the outputs are freshly allocated contiguous CPU tensors of their length; the
+    // input was checked to hold every element the layout reaches.
+    let heads = Shared::new(unsafe {
+        std::slice::from_raw_parts_mut(heads_out.data_ptr() as *mut f32, head_len)
+    });
+    let parallel = rows * width * segments.len() >= PARALLEL_MIN;
+    match product.kind() {
+        Kind::BFloat16 => {
+            let xs = unsafe { std::slice::from_raw_parts(product.data_ptr() as *const u16, last) };
+            let ys = Shared::new(match &row_out {
+                Some(t) => unsafe {
+                    std::slice::from_raw_parts_mut(t.data_ptr() as *mut u16, row_len)
+                },
+                None => &mut [],
+            });
+            parallel_parts(rows, 1, parallel, &|part| segments_bf16(xs, &ys, &heads, &job, part));
         }
-        match tail.activation {
-            None => {}
-            Some(Activation::Mish) => row.iter_mut().for_each(|v| *v = mish(*v)),
-            Some(Activation::Tanh) => row.iter_mut().for_each(|v| *v = tanh(*v)),
-            Some(Activation::Sigmoid) => row.iter_mut().for_each(|v| *v = sigmoid(*v)),
-            Some(Activation::Elu) => row.iter_mut().for_each(|v| *v = elu(*v)),
-        }
-        for (y, &v) in y.iter_mut().zip(&row) {
-            *y = E::store(v);
+        _ => {
+            let xs = unsafe { std::slice::from_raw_parts(product.data_ptr() as *const f32, last) };
+            let ys = Shared::new(match &row_out {
+                Some(t) => unsafe {
+                    std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, row_len)
+                },
+                None => &mut [],
+            });
+            parallel_parts(rows, 1, parallel, &|part| segments_f32(xs, &ys, &heads, &job, part));
         }
     }
+    (row_out, heads_out)
+}
+
+/// What the parts of one [`segment_tails`] pass share.
+pub(crate) struct SegmentJob<'a> {
+    layout: SegmentLayout,
+    segments: &'a [Segment],
+}
+
+kernel! {
+    /// [`segment_tails`] of rows `part` (bfloat16 product and rows).
+    fn segments_bf16(xs: &[u16], ys: &Shared<u16>, heads: &Shared<f32>, job: &SegmentJob, part: std::ops::Range<usize>) {
+        run_segments(xs, ys, heads, job, part)
+    }
+}
+
+kernel! {
+    /// [`segment_tails`] of rows `part` (float32 product and rows).
+    fn segments_f32(xs: &[f32], ys: &Shared<f32>, heads: &Shared<f32>, job: &SegmentJob, part: std::ops::Range<usize>) {
+        run_segments(xs, ys, heads, job, part)
+    }
+}
+
+#[inline(always)]
+fn run_segments<E: Element>(
+    xs: &[E],
+    ys: &Shared<E>,
+    heads: &Shared<f32>,
+    job: &SegmentJob,
+    part: std::ops::Range<usize>,
+) {
+    let SegmentLayout { rows, width, segment_stride, row_stride } = job.layout;
+    let mut buffer = vec![0f32; width];
+    let (mut with_rows, mut with_heads) = (0, 0);
+    for (s, segment) in job.segments.iter().enumerate() {
+        let norm = segment.norm.as_ref().map(|(g, h)| (&g[..], &h[..]));
+        for n in part.clone() {
+            let start = s * segment_stride + n * row_stride;
+            let x = &xs[start..start + width];
+            let (bias, activation) = (&segment.bias, segment.activation);
+            match &segment.head {
+                Some((weights, head_bias)) => {
+                    let index = with_heads * rows + n;
+                    // SAFETY: each part writes its own rows' elements only.
+                    let out = unsafe { heads.part(index..index + 1) };
+                    let dot = row_tail(x, bias, norm, activation, &mut buffer, Sink::Dot(weights));
+                    out[0] = dot + head_bias;
+                }
+                None => {
+                    let start = (with_rows * rows + n) * width;
+                    // SAFETY: as above.
+                    let y = unsafe { ys.part(start..start + width) };
+                    row_tail(x, bias, norm, activation, &mut buffer, Sink::Row(y));
+                }
+            }
+        }
+        match segment.head {
+            Some(_) => with_heads += 1,
+            None => with_rows += 1,
+        }
+    }
+}
+
+/// Σ a·b over two rows, in 16 lanes (see [`lane_sum`]).
+#[inline(always)]
+fn lane_sum_of_products(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let (mut xs, mut ys) = (a.chunks_exact(16), b.chunks_exact(16));
+    for (x, y) in (&mut xs).zip(&mut ys) {
+        for ((lane, &x), &y) in lanes.iter_mut().zip(x).zip(y) {
+            *lane += x * y;
+        }
+    }
+    let rest: f32 = xs.remainder().iter().zip(ys.remainder()).map(|(x, y)| x * y).sum();
+    lanes.iter().sum::<f32>() + rest
 }
 
 /// LayerNorm of one row (biased variance, ε = 1e-5) with its gain and shift, in place.
@@ -227,4 +456,240 @@ fn mish(x: f32) -> f32 {
     let e = exp_clamped(x);
     let n = e * (e + 2.0);
     x - 2.0 * x / (n + 2.0)
+}
+
+/// The row tails written with AVX-512 intrinsics (and AVX512-BF16's rounding conversion): a
+/// reciprocal estimate refined by one Newton step instead of each division (about one float32
+/// ulp; the division is most of the portable loop's time), `scalef` for 2ᵏ, and bfloat16 stores
+/// in one instruction. The same functions as the portable code above, to float32 rounding.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{EPS, SMALL};
+    use crate::nets::Activation;
+    use std::arch::x86_64::*;
+
+    /// Whether this CPU runs them (rows must also be whole multiples of 16 wide).
+    pub(super) fn available() -> bool {
+        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16")
+    }
+
+    /// Where a row's results go.
+    pub(super) enum Out<'a> {
+        Bf16(&'a mut [u16]),
+        F32(&'a mut [f32]),
+        /// Only the dot product of the row with these weights (returned).
+        Dot(&'a [f32]),
+    }
+
+    /// A row's elements as loaded: bfloat16 bits or float32.
+    pub(super) enum In<'a> {
+        Bf16(&'a [u16]),
+        F32(&'a [f32]),
+    }
+
+    /// The tail of one row (see `tail_row`) into `out`, through `buffer` (the row's width);
+    /// returns the dot product for [`Out::Dot`], else 0.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F and AVX512-BF16 ([`available`]); every slice is the row's width, a
+    /// multiple of 16.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn row(
+        x: In,
+        bias: &[f32],
+        norm: Option<(&[f32], &[f32])>,
+        activation: Option<Activation>,
+        buffer: &mut [f32],
+        out: Out,
+    ) -> f32 {
+        // Every choice is made here, outside the loops, so that each loop is straight-line
+        // code (one copy of it per input, activation and output).
+        // SAFETY (every load and store): offsets 16·i + 0..16 lie within the slices, which are
+        // the row's width long (the caller's contract).
+        match x {
+            In::Bf16(x) => with_activation(
+                |i| {
+                    let bits = _mm256_loadu_si256(x.as_ptr().add(16 * i) as *const __m256i);
+                    _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(bits)))
+                },
+                bias,
+                norm,
+                activation,
+                buffer,
+                out,
+            ),
+            In::F32(x) => with_activation(
+                |i| _mm512_loadu_ps(x.as_ptr().add(16 * i)),
+                bias,
+                norm,
+                activation,
+                buffer,
+                out,
+            ),
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn with_activation(
+        load: impl Fn(usize) -> __m512,
+        bias: &[f32],
+        norm: Option<(&[f32], &[f32])>,
+        activation: Option<Activation>,
+        buffer: &mut [f32],
+        out: Out,
+    ) -> f32 {
+        match activation {
+            None => with_output(load, |v| v, bias, norm, buffer, out),
+            Some(Activation::Mish) => with_output(load, |v| mish(v), bias, norm, buffer, out),
+            Some(Activation::Tanh) => with_output(load, |v| tanh(v), bias, norm, buffer, out),
+            Some(Activation::Sigmoid) => with_output(load, |v| sigmoid(v), bias, norm, buffer, out),
+            Some(Activation::Elu) => with_output(load, |v| elu(v), bias, norm, buffer, out),
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn with_output(
+        load: impl Fn(usize) -> __m512,
+        activate: impl Fn(__m512) -> __m512,
+        bias: &[f32],
+        norm: Option<(&[f32], &[f32])>,
+        buffer: &mut [f32],
+        out: Out,
+    ) -> f32 {
+        match out {
+            Out::Bf16(y) => tail(load, activate, bias, norm, buffer, |i, v| {
+                let bits = std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(v));
+                _mm256_storeu_si256(y.as_mut_ptr().add(16 * i) as *mut __m256i, bits)
+            }),
+            Out::F32(y) => tail(load, activate, bias, norm, buffer, |i, v| {
+                _mm512_storeu_ps(y.as_mut_ptr().add(16 * i), v)
+            }),
+            Out::Dot(w) => {
+                let mut dot = _mm512_setzero_ps();
+                tail(load, activate, bias, norm, buffer, |i, v| {
+                    dot = _mm512_fmadd_ps(v, _mm512_loadu_ps(w.as_ptr().add(16 * i)), dot)
+                });
+                _mm512_reduce_add_ps(dot)
+            }
+        }
+    }
+
+    /// The passes over one row: bias (and the norm's sums), the norm's variance, then norm,
+    /// activation and `emit` of each 16 results.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn tail(
+        load: impl Fn(usize) -> __m512,
+        activate: impl Fn(__m512) -> __m512,
+        bias: &[f32],
+        norm: Option<(&[f32], &[f32])>,
+        buffer: &mut [f32],
+        mut emit: impl FnMut(usize, __m512),
+    ) -> f32 {
+        let width = buffer.len();
+        let chunks = width / 16;
+        let at = |s: &[f32], i: usize| _mm512_loadu_ps(s.as_ptr().add(16 * i));
+        match norm {
+            None => {
+                for i in 0..chunks {
+                    emit(i, activate(_mm512_add_ps(load(i), at(bias, i))));
+                }
+            }
+            Some((gain, shift)) => {
+                let mut sum = _mm512_setzero_ps();
+                for i in 0..chunks {
+                    let v = _mm512_add_ps(load(i), at(bias, i));
+                    _mm512_storeu_ps(buffer.as_mut_ptr().add(16 * i), v);
+                    sum = _mm512_add_ps(sum, v);
+                }
+                let n = width as f32;
+                let mean = _mm512_set1_ps(_mm512_reduce_add_ps(sum) / n);
+                let mut squares = _mm512_setzero_ps();
+                for i in 0..chunks {
+                    let d = _mm512_sub_ps(at(buffer, i), mean);
+                    squares = _mm512_fmadd_ps(d, d, squares);
+                }
+                let variance = _mm512_reduce_add_ps(squares) / n;
+                let scale = _mm512_set1_ps(1.0 / (variance + EPS).sqrt());
+                for i in 0..chunks {
+                    let normalised = _mm512_mul_ps(_mm512_sub_ps(at(buffer, i), mean), scale);
+                    emit(i, activate(_mm512_fmadd_ps(normalised, at(gain, i), at(shift, i))));
+                }
+            }
+        }
+        0.0
+    }
+
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> __m512 {
+        _mm512_set1_ps(x)
+    }
+
+    /// 1 / d for d ≥ 1: the 14-bit estimate and one Newton step.
+    #[inline(always)]
+    unsafe fn recip(d: __m512) -> __m512 {
+        let r = _mm512_rcp14_ps(d);
+        _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, splat(2.0)))
+    }
+
+    /// `exp_clamped`: eˣ for x in [−87, 20], 0 below, e²⁰ above (NaN stays NaN).
+    #[inline(always)]
+    unsafe fn exp(x: __m512) -> __m512 {
+        let underflow = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, splat(-87.0));
+        // The constant first: max and min then return x when it is NaN.
+        let x = _mm512_min_ps(splat(20.0), _mm512_max_ps(splat(-87.0), x));
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(x, splat(std::f32::consts::LOG2_E)),
+        );
+        let r = _mm512_fnmadd_ps(k, splat(0.693_145_75), x);
+        let r = _mm512_fnmadd_ps(k, splat(1.428_606_8e-6), r);
+        let mut p = splat(1.0 / 720.0);
+        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, splat(c));
+        }
+        _mm512_maskz_mov_ps(!underflow, _mm512_scalef_ps(p, k))
+    }
+
+    /// tanh(x) = 1 − 2 / (e²ˣ + 1); its Taylor series near 0.
+    #[inline(always)]
+    unsafe fn tanh(x: __m512) -> __m512 {
+        let e = exp(_mm512_add_ps(x, x));
+        let far = _mm512_fnmadd_ps(splat(2.0), recip(_mm512_add_ps(e, splat(1.0))), splat(1.0));
+        let x2 = _mm512_mul_ps(x, x);
+        let inner = _mm512_fmadd_ps(x2, splat(2.0 / 15.0), splat(-1.0 / 3.0));
+        let near = _mm512_mul_ps(x, _mm512_fmadd_ps(x2, inner, splat(1.0)));
+        let small = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(_mm512_abs_ps(x), splat(SMALL));
+        _mm512_mask_blend_ps(small, far, near)
+    }
+
+    /// 1 / (1 + e⁻ˣ).
+    #[inline(always)]
+    unsafe fn sigmoid(x: __m512) -> __m512 {
+        recip(_mm512_add_ps(splat(1.0), exp(_mm512_sub_ps(_mm512_setzero_ps(), x))))
+    }
+
+    /// x for x > 0, eˣ − 1 otherwise (its Taylor series near 0).
+    #[inline(always)]
+    unsafe fn elu(x: __m512) -> __m512 {
+        let mut p = splat(1.0 / 24.0);
+        for c in [1.0 / 6.0, 0.5, 1.0] {
+            p = _mm512_fmadd_ps(p, x, splat(c));
+        }
+        let near = _mm512_mul_ps(x, p);
+        let far = _mm512_sub_ps(exp(x), splat(1.0));
+        let close = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, splat(-SMALL));
+        let negative = _mm512_mask_blend_ps(close, far, near);
+        let positive = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, _mm512_setzero_ps());
+        _mm512_mask_blend_ps(positive, negative, x)
+    }
+
+    /// x · n / (n + 2) with n = eˣ (eˣ + 2) (this form stays exact where n is 0).
+    #[inline(always)]
+    unsafe fn mish(x: __m512) -> __m512 {
+        let e = exp(x);
+        let n = _mm512_mul_ps(e, _mm512_add_ps(e, splat(2.0)));
+        _mm512_mul_ps(x, _mm512_mul_ps(n, recip(_mm512_add_ps(n, splat(2.0)))))
+    }
 }

@@ -539,18 +539,27 @@ fn one_pass_layer_tails_match_libtorchs_composed_ops() {
             }
         }
     }
-    // Extremes stay finite and saturate as the functions do.
-    let extremes = t(&[1e30, -1e30, 90.0, -90.0, 0.0]).reshape([1, 5]);
-    let zero = Tensor::zeros([5], (Kind::Float, Device::Cpu));
-    for (activation, expected) in [
-        (Activation::Tanh, [1.0, -1.0, 1.0, -1.0, 0.0]),
-        (Activation::Sigmoid, [1.0, 0.0, 1.0, 0.0, 0.5]),
-        (Activation::Elu, [1e30, -1.0, 90.0, -1.0, 0.0]),
-        (Activation::Mish, [1e30, -0.0, 90.0, -0.0, 0.0]),
-    ] {
-        let y = values(&bias_norm_act(&extremes, &zero, None, Some(activation)).unwrap());
-        for (a, b) in y.iter().zip(expected) {
-            assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "{activation:?}: {y:?}");
+    // Extremes stay finite and saturate as the functions do, in rows of 5 (portable loops) and
+    // of 16 (the AVX-512 rows where the CPU has them).
+    for repeats in [1, 16] {
+        let extremes = t(&[1e30, -1e30, 90.0, -90.0, 0.0]).repeat([repeats]).reshape([repeats, 5]);
+        let extremes = extremes.tr().reshape([-1, 16.min(5 * repeats)]);
+        let width = extremes.size()[1];
+        let zero = Tensor::zeros([width], (Kind::Float, Device::Cpu));
+        for (activation, expected) in [
+            (Activation::Tanh, [1.0, -1.0, 1.0, -1.0, 0.0]),
+            (Activation::Sigmoid, [1.0, 0.0, 1.0, 0.0, 0.5]),
+            (Activation::Elu, [1e30, -1.0, 90.0, -1.0, 0.0]),
+            (Activation::Mish, [1e30, -0.0, 90.0, -0.0, 0.0]),
+        ] {
+            let y = bias_norm_act(&extremes, &zero, None, Some(activation)).unwrap();
+            let expected = t(&expected).repeat_interleave_self_int(repeats, None, None);
+            for (a, b) in values(&y).iter().zip(values(&expected)) {
+                assert!(
+                    (a - b).abs() <= 1e-6 * b.abs().max(1.0),
+                    "{activation:?} {width}: {a} vs {b}"
+                );
+            }
         }
     }
     // Products that need gradients, other dtypes and parameters that do not fit are left to
@@ -567,4 +576,65 @@ fn one_pass_layer_tails_match_libtorchs_composed_ops() {
         None
     )
     .is_none());
+}
+
+/// The largest |a − b| / max(1, |b|) over two tensors.
+fn worst_relative(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.size(), b.size());
+    values(a)
+        .iter()
+        .zip(values(b))
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn the_fused_planning_step_computes_what_the_networks_do() {
+    tch::manual_seed(5);
+    // 512 wide: the AVX-512 rows where the CPU has them; 40: the portable loops.
+    for (mlp_dim, latent_dim) in [(512, 50), (40, 7)] {
+        let config = Config { mlp_dim, latent_dim, enc_dim: 32, ..Config::default() };
+        let spec = ObsSpec { state_dim: Some(6), rgb_shape: None };
+        let mut model = Told::new(&spec, 4, &config, Device::Cpu).unwrap();
+        model.set_autocast(false);
+        // Every weight moved off its initialisation (the reward's and Q's last layers start at 0).
+        tch::no_grad(|| {
+            for (_, mut v) in model.vs.variables() {
+                let _ = v.g_add_(&(v.randn_like() * 0.05));
+            }
+        });
+        let z = Tensor::rand([300, latent_dim], (Kind::Float, Device::Cpu));
+        let a = Tensor::rand([300, 4], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let half = model.copy_in(Kind::BFloat16).unwrap();
+        let mut mixed = Told::new(&spec, 4, &config, Device::Cpu).unwrap();
+        model.copy_weights_into(&mut mixed);
+        mixed.set_autocast(true);
+        // float32: to float32 rounding; bfloat16 and autocast: to bfloat16's (the fused step
+        // keeps R and Q's last dot products in float32, the networks round them).
+        for (name, model, tolerance) in
+            [("fp32", &model, 2e-5), ("bf16", &half, 0.02), ("autocast", &mixed, 0.02)]
+        {
+            let step = model.fused_step(true, true).expect("a CPU model of TOLD's shape");
+            let out = step.run(&z, &a);
+            let (next, reward) = tch::no_grad(|| model.next(&z, &a));
+            let qs = tch::no_grad(|| model.q_all(&z, &a));
+            let next_fused = out.next.unwrap();
+            assert_eq!(next_fused.kind(), next.kind(), "{name}: d's precision");
+            for (what, ours, theirs) in [
+                ("d", &next_fused, &next),
+                ("R", &out.reward.unwrap(), &reward),
+                ("Q", &out.qs.unwrap(), &qs),
+            ] {
+                let worst = worst_relative(ours, theirs);
+                assert!(worst < tolerance, "{name} {mlp_dim}: {what} off by {worst}");
+            }
+            // The Q heads alone (the horizon's end), and d and R alone (λ = 0).
+            let q_only = model.fused_step(false, true).unwrap().run(&z, &a);
+            assert!(q_only.next.is_none() && q_only.reward.is_none());
+            assert!(worst_relative(&q_only.qs.unwrap(), &qs) < tolerance, "{name}: Q alone");
+            let d_only = model.fused_step(true, false).unwrap().run(&z, &a);
+            assert!(d_only.qs.is_none());
+            assert!(worst_relative(&d_only.reward.unwrap(), &reward) < tolerance, "{name}: R");
+        }
+    }
 }
