@@ -422,11 +422,15 @@ impl Module for ConvEncoder {
         let pixels = pixels.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
         let autocast = self.autocast && self.out.ws.kind() == Kind::Float;
         let kind = if autocast { BF16 } else { self.out.ws.kind() };
-        let x = pixels.to_kind(kind) / 255.0;
+        // In place where autograd allows: the pixels' copy and the convolutions' outputs (a
+        // convolution's backward needs its input, not its output) are fresh tensors, and those
+        // of an rgb update are over 100 MB each.
+        let mut x = pixels.to_kind(kind);
+        let _ = x.g_div_scalar_(255.0);
         let x = self.convs.iter().fold(x, |x, conv| {
             let ws = conv.ws.to_kind(kind);
             let bs = conv.bs.as_ref().map(|b| b.to_kind(kind));
-            x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1).relu()
+            x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1).relu_()
         });
         let x = x.flatten(1, -1);
         let x =

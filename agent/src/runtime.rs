@@ -7,8 +7,12 @@ use tch::{Device, Kind, Tensor};
 /// By default every allocation above a (dynamic) threshold is its own `mmap`, so each fresh
 /// tensor of a few MB page-faults on first touch and is unmapped again when dropped. The planner
 /// and the updates allocate thousands of such tensors per step: measured here, a Mish over
-/// [5, 563, 512] took 9 ms that way and 2.7 ms with this, a batched matmul 13 ms and 7 ms. Called
-/// once per process, before training or benchmarking; later calls do nothing.
+/// [5, 563, 512] took 9 ms that way and 2.7 ms with this, a batched matmul 13 ms and 7 ms. glibc's
+/// threshold stops at 32 MiB, and an rgb update's convolution activations are larger (the first
+/// layer's output over 6 × 256 images is 150 MB), so `mmap` is off altogether: every block comes
+/// from the heap and stays there (an rgb update: about 850 ms with page faults a third of it,
+/// about 550 ms without; the peak resident memory within 10 %). Called once per process, before
+/// training or benchmarking; later calls do nothing.
 pub fn keep_freed_memory() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
@@ -19,6 +23,7 @@ pub fn keep_freed_memory() {
             // 32 MiB is the largest threshold glibc accepts on 64-bit systems.
             libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
             libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+            libc::mallopt(libc::M_MMAP_MAX, 0);
         }
     });
 }

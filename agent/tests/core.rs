@@ -225,6 +225,13 @@ fn random_shifts_move_images_by_whole_pixels_within_the_pad() {
         let (row, col) = (centre / 8, centre % 8);
         assert!((2..=6).contains(&row) && (2..=6).contains(&col), "pixel from ({row}, {col})");
     }
+    // uint8 images take a one-pass copy; the same draws give what libtorch's replicate padding
+    // and crops give (other dtypes), edges included.
+    let images = Tensor::randint(256, [30, 3, 11, 9], (Kind::Uint8, Device::Cpu));
+    let bytes = random_shift(&images, 4, &mut ChaCha8Rng::seed_from_u64(3));
+    let floats = random_shift(&images.to_kind(Kind::Float), 4, &mut ChaCha8Rng::seed_from_u64(3));
+    assert!(bytes.equal(&floats.to_kind(Kind::Uint8)));
+    assert!(!bytes.equal(&images), "shifted");
 }
 
 #[test]
