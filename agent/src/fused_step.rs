@@ -39,7 +39,8 @@ pub struct FusedStep {
     q_heads: i64,
     width: usize,
     /// Zero columns after [z, a] (and zero rows under the first weights) that make the
-    /// matmul's inner size even: oneDNN's bfloat16 matmul is ~30 % faster at 56 than at 54.
+    /// matmul's inner size a multiple of 4: oneDNN's bfloat16 matmul [563, K] · [K, 3584] takes
+    /// ~0.3 ms at K = 52, 56 or 60 and ~0.38 ms at 54 or 58 here.
     padding: i64,
     /// Matmuls in bfloat16 of float32 weights (the networks' autocast).
     autocast: bool,
@@ -125,7 +126,7 @@ impl FusedStep {
             }
         });
         let first = Tensor::cat(&stack(0), 1);
-        let padding = input % 2;
+        let padding = (4 - input % 4) % 4;
         let first =
             Tensor::cat(&[first.shallow_clone(), first.zeros_like().narrow(0, 0, padding)], 0);
         Some(Self {
