@@ -392,3 +392,70 @@ kernel! {
         }
     }
 }
+
+/// ReLU in place of a CPU float32 or bfloat16 tensor whose elements are dense in memory (any
+/// order of strides: the encoder's channels-last activations), without gradients: one pass,
+/// where libtorch's bfloat16 ReLU converts every element to float32 and back. Returns whether it
+/// did; otherwise the caller uses libtorch's. NaN stays NaN; −0 and negatives become +0.
+pub fn relu_in_place(x: &Tensor) -> bool {
+    let handled = x.device() == Device::Cpu
+        && matches!(x.kind(), Kind::Float | Kind::BFloat16)
+        && !x.alias().requires_grad()
+        && dense(x);
+    if !handled {
+        return false;
+    }
+    let n = x.numel();
+    if x.kind() == Kind::BFloat16 {
+        // SAFETY: x is a dense CPU bfloat16 tensor of n elements starting at data_ptr (checked);
+        // the caller hands it over for writing, and no gradient records it.
+        let xs =
+            Shared::new(unsafe { std::slice::from_raw_parts_mut(x.data_ptr() as *mut u16, n) });
+        // SAFETY: the parts' ranges are disjoint.
+        parallel_for(n, &|r| relu_bf16(unsafe { xs.part(r) }));
+    } else {
+        // SAFETY: as above, float32.
+        let xs =
+            Shared::new(unsafe { std::slice::from_raw_parts_mut(x.data_ptr() as *mut f32, n) });
+        // SAFETY: the parts' ranges are disjoint.
+        parallel_for(n, &|r| relu_f32(unsafe { xs.part(r) }));
+    }
+    true
+}
+
+/// Whether `t`'s elements fill `numel()` consecutive places from its data pointer (in some order
+/// of its dimensions).
+fn dense(t: &Tensor) -> bool {
+    let (sizes, strides) = (t.size(), t.stride());
+    let mut dims: Vec<(i64, i64)> =
+        sizes.into_iter().zip(strides).filter(|&(size, _)| size != 1).collect();
+    dims.sort_by_key(|&(_, stride)| stride);
+    let mut expected = 1;
+    for (size, stride) in dims {
+        if stride != expected {
+            return false;
+        }
+        expected *= size;
+    }
+    t.numel() > 0
+}
+
+kernel! {
+    /// max(x, 0) in place (bfloat16 bits); NaN stays.
+    fn relu_bf16(xs: &mut [u16]) {
+        for x in xs.iter_mut() {
+            // Sign bit set and not a NaN (magnitude bits at most infinity's): a negative or −0.
+            let negative = (*x & 0x8000) != 0 && (*x & 0x7FFF) <= 0x7F80;
+            *x = if negative { 0 } else { *x };
+        }
+    }
+}
+
+kernel! {
+    /// max(x, 0) in place; NaN stays.
+    fn relu_f32(xs: &mut [f32]) {
+        for x in xs.iter_mut() {
+            *x = if *x <= 0.0 { 0.0 } else { *x };
+        }
+    }
+}

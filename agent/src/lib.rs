@@ -75,7 +75,7 @@ pub fn bench(
 
 /// The one-pass kernels, for benchmarks against libtorch's own ops.
 pub mod kernels {
-    pub use crate::fused::mish;
+    pub use crate::fused::{mish, relu_in_place};
     /// Mish composed of libtorch ops (what the one-pass kernel replaces).
     pub use crate::nets::mish as composed_mish;
     pub use crate::nets::Activation;

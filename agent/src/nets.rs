@@ -430,7 +430,11 @@ impl Module for ConvEncoder {
         let x = self.convs.iter().fold(x, |x, conv| {
             let ws = conv.ws.to_kind(kind);
             let bs = conv.bs.as_ref().map(|b| b.to_kind(kind));
-            x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1).relu_()
+            let mut y = x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1);
+            match crate::fused::relu_in_place(&y) {
+                true => y,
+                false => y.relu_(),
+            }
         });
         let x = x.flatten(1, -1);
         let x =
