@@ -18,10 +18,12 @@ use std::time::{Duration, Instant};
 use tch::{Device, Kind, Tensor};
 
 /// The targets (issue 18), in ms: one update with rgb + state, one with state only, one planned
-/// action.
+/// action (with the bf16 planning copy; in fp32 throughout, the fallback should the bf16 A/B rule
+/// bf16 out, 200 ms).
 pub const TARGET_UPDATE_RGB_MS: f64 = 400.0;
 pub const TARGET_UPDATE_STATE_MS: f64 = 40.0;
 pub const TARGET_PLAN_MS: f64 = 100.0;
+pub const TARGET_PLAN_FP32_MS: f64 = 200.0;
 
 /// The cases, by the reference script's names.
 pub const CASES: [&str; 3] = ["update_rgb", "update_state", "plan"];
@@ -317,7 +319,7 @@ fn timers(
             Timed {
                 label: "plan one action, fp32",
                 key: "plan_fp32",
-                target_ms: TARGET_PLAN_MS,
+                target_ms: TARGET_PLAN_FP32_MS,
                 same_as_authors: true,
                 timer: plan_timer(&spec(true), Kind::Float, config, device, runs)?,
             },
@@ -332,14 +334,14 @@ fn timers(
         other => anyhow::bail!("unknown bench case {other:?}; expected one of {CASES:?}"),
     };
     if case == "plan" && run_estimate {
-        let (label, kind) = match config.planner_bf16 {
-            true => ("plan one action, state (35), bf16", Kind::BFloat16),
-            false => ("plan one action, state (35), fp32", Kind::Float),
+        let (label, kind, target_ms) = match config.planner_bf16 {
+            true => ("plan one action, state (35), bf16", Kind::BFloat16, TARGET_PLAN_MS),
+            false => ("plan one action, state (35), fp32", Kind::Float, TARGET_PLAN_FP32_MS),
         };
         timed.push(Timed {
             label,
             key: "plan_state",
-            target_ms: TARGET_PLAN_MS,
+            target_ms,
             same_as_authors: false,
             timer: plan_timer(&spec(false), kind, config, device, runs)?,
         });

@@ -14,8 +14,9 @@
 //! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes; `video`:
 //!   their videos (GIF);
 //! - `policies`: trained agents as collection policies;
-//! - `nets`, `fused`, `rows`, `adam`: layers, one-pass kernels (Mish, Adam; a layer's bias, norm
-//!   and activation) and the optimiser;
+//! - `nets`, `fused`, `rows`, `adam`: layers, one-pass kernels (Mish, ReLU, Adam; a layer's bias,
+//!   norm and activation) and the optimiser; [`fused_step`]: the planner's latent step (d, R and
+//!   the Q heads) in few passes;
 //! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`;
 //! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`);
 //! - [`sweep`]: experiment files run as many `train` processes; [`report`]: their runs
