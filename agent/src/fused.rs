@@ -459,3 +459,73 @@ kernel! {
         }
     }
 }
+
+/// uint8 pixels [N, C, H, W] (CPU) as `kind` (float32 or bfloat16) scaled to [0, 1), laid out
+/// channels-last (NCHW shape, NHWC strides), in one pass: what `pixels.permute(NHWC)
+/// .contiguous()`, `.to_kind(kind)` and `/ 255` give in three. Each of the 256 byte values maps
+/// through a table that libtorch's own cast and division computed, so the values are libtorch's
+/// bit for bit. `None` for other inputs (the caller composes libtorch's ops).
+pub fn scaled_pixels_channels_last(pixels: &Tensor, kind: Kind) -> Option<Tensor> {
+    let handled = pixels.device() == Device::Cpu
+        && pixels.kind() == Kind::Uint8
+        && pixels.dim() == 4
+        && matches!(kind, Kind::Float | Kind::BFloat16)
+        && pixels.numel() > 0;
+    if !handled {
+        return None;
+    }
+    let table = Tensor::arange(256, (Kind::Uint8, Device::Cpu)).to_kind(kind) / 255.0;
+    let size = pixels.size();
+    let [n, c, h, w] = [size[0], size[1], size[2], size[3]];
+    let output = Tensor::empty([n, h, w, c], (kind, Device::Cpu)).permute([0, 3, 1, 2]);
+    let input = pixels.contiguous();
+    let total = input.numel();
+    // SAFETY: `input` is a contiguous uint8 CPU tensor of `total` bytes, alive here.
+    let bytes = unsafe { std::slice::from_raw_parts(input.data_ptr() as *const u8, total) };
+    let shape = [c as usize, h as usize, w as usize];
+    match kind {
+        Kind::BFloat16 => {
+            let table: Vec<u16> = Vec::<f32>::try_from(table.to_kind(Kind::Float))
+                .expect("256 values")
+                .into_iter()
+                .map(to_bf16)
+                .collect();
+            // SAFETY: `output` was just allocated dense with `total` bfloat16 elements.
+            let out =
+                unsafe { std::slice::from_raw_parts_mut(output.data_ptr() as *mut u16, total) };
+            to_channels_last(bytes, out, &table, shape);
+        }
+        _ => {
+            let table = Vec::<f32>::try_from(table).expect("256 values");
+            // SAFETY: as above, float32.
+            let out =
+                unsafe { std::slice::from_raw_parts_mut(output.data_ptr() as *mut f32, total) };
+            to_channels_last(bytes, out, &table, shape);
+        }
+    }
+    Some(output)
+}
+
+/// `out` (images of H·W·C, channels last) = `table[bytes]` (images of C·H·W), per image in
+/// parallel on libtorch's threads.
+fn to_channels_last<T: Copy + Send + Sync>(
+    bytes: &[u8],
+    out: &mut [T],
+    table: &[T],
+    [c, h, w]: [usize; 3],
+) {
+    let image = c * h * w;
+    let out = Shared::new(out);
+    parallel_parts(bytes.len() / image, 1, bytes.len() >= PARALLEL_MIN, &|images| {
+        for i in images {
+            // SAFETY: each part writes its own images.
+            let target = unsafe { out.part(i * image..(i + 1) * image) };
+            let source = &bytes[i * image..(i + 1) * image];
+            for (pixel, values) in target.chunks_exact_mut(c).enumerate() {
+                for (channel, value) in values.iter_mut().enumerate() {
+                    *value = table[source[channel * h * w + pixel] as usize];
+                }
+            }
+        }
+    });
+}

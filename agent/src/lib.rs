@@ -76,7 +76,7 @@ pub fn bench(
 
 /// The one-pass kernels, for benchmarks against libtorch's own ops.
 pub mod kernels {
-    pub use crate::fused::{mish, relu_in_place};
+    pub use crate::fused::{mish, relu_in_place, scaled_pixels_channels_last};
     /// Mish composed of libtorch ops (what the one-pass kernel replaces).
     pub use crate::nets::mish as composed_mish;
     pub use crate::nets::Activation;

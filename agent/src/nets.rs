@@ -419,14 +419,14 @@ impl Module for ConvEncoder {
         // Channels-last (NHWC strides, NCHW shape): oneDNN's convolutions then skip their layout
         // reorders, about 1.5× faster forward + backward here, with the same results. Elementwise
         // ops keep the layout, so it is set once, on the uint8 pixels.
-        let pixels = pixels.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
         let autocast = self.autocast && self.out.ws.kind() == Kind::Float;
         let kind = if autocast { BF16 } else { self.out.ws.kind() };
-        // In place where autograd allows: the pixels' copy and the convolutions' outputs (a
-        // convolution's backward needs its input, not its output) are fresh tensors, and those
-        // of an rgb update are over 100 MB each.
-        let mut x = pixels.to_kind(kind);
-        let _ = x.g_div_scalar_(255.0);
+        let x = crate::fused::scaled_pixels_channels_last(pixels, kind).unwrap_or_else(|| {
+            let pixels = pixels.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
+            pixels.to_kind(kind) / 255.0
+        });
+        // The convolutions' ReLU in place where autograd allows (a convolution's backward needs
+        // its input, not its output): those of an rgb update are over 100 MB each.
         let x = self.convs.iter().fold(x, |x, conv| {
             let ws = conv.ws.to_kind(kind);
             let bs = conv.bs.as_ref().map(|b| b.to_kind(kind));

@@ -670,3 +670,22 @@ fn in_place_relu_matches_libtorchs_on_dense_tensors_and_leaves_the_rest() {
     assert!(!relu_in_place(&x.shallow_clone().set_requires_grad(true)));
     assert!(!relu_in_place(&x.to_kind(Kind::Double)));
 }
+
+#[test]
+fn pixels_scale_to_channels_last_as_libtorchs_ops_do() {
+    use fowm_agent::kernels::scaled_pixels_channels_last;
+    let pixels = Tensor::randint(256, [20, 3, 84, 84], (Kind::Uint8, Device::Cpu));
+    let _ = pixels.get(0).fill_(255);
+    let _ = pixels.get(1).fill_(0);
+    for kind in [Kind::Float, Kind::BFloat16] {
+        let ours = scaled_pixels_channels_last(&pixels, kind).unwrap();
+        let theirs =
+            pixels.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]).to_kind(kind) / 255.0;
+        assert_eq!(ours.kind(), kind);
+        assert_eq!(ours.size(), theirs.size());
+        assert_eq!(ours.stride(), theirs.stride(), "channels-last strides");
+        assert!(ours.equal(&theirs), "{kind:?}: bit for bit");
+    }
+    assert!(scaled_pixels_channels_last(&pixels.to_kind(Kind::Float), Kind::Float).is_none());
+    assert!(scaled_pixels_channels_last(&pixels, Kind::Double).is_none());
+}
