@@ -223,6 +223,34 @@ impl<T> Shared<T> {
     }
 }
 
+/// The `len` elements of type `T` at a CPU tensor's data pointer (empty when `len` is 0, where
+/// libtorch's pointer may be null).
+///
+/// # Safety
+/// `t` holds at least `len` dense elements of `T` from its data pointer, alive as long as the
+/// slice.
+pub(crate) unsafe fn elements<T>(t: &Tensor, len: usize) -> &[T] {
+    match len {
+        0 => &[],
+        // SAFETY: the caller's contract.
+        _ => unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, len) },
+    }
+}
+
+/// [`elements`], writable.
+///
+/// # Safety
+/// As for [`elements`]; besides, nothing else reads or writes those elements while the slice
+/// lives.
+#[allow(clippy::mut_from_ref)] // a Tensor is a shared handle: exclusivity is the caller's contract
+pub(crate) unsafe fn elements_mut<T>(t: &Tensor, len: usize) -> &mut [T] {
+    match len {
+        0 => &mut [],
+        // SAFETY: the caller's contract.
+        _ => unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, len) },
+    }
+}
+
 /// The elements of a contiguous float32 CPU tensor (`None` for any other).
 pub(crate) fn floats(t: &Tensor) -> Option<&[f32]> {
     let plain = t.defined()
@@ -396,7 +424,9 @@ kernel! {
 /// ReLU in place of a CPU float32 or bfloat16 tensor whose elements are dense in memory (any
 /// order of strides: the encoder's channels-last activations), without gradients: one pass,
 /// where libtorch's bfloat16 ReLU converts every element to float32 and back. Returns whether it
-/// did; otherwise the caller uses libtorch's. NaN stays NaN; −0 and negatives become +0.
+/// did; otherwise the caller uses libtorch's. NaN stays NaN; −0 and negatives become +0. Unlike
+/// libtorch's in-place ops it does not count as a modification for autograd: `x` must be the
+/// caller's own fresh result, saved by nothing for a backward.
 pub fn relu_in_place(x: &Tensor) -> bool {
     let handled = x.device() == Device::Cpu
         && matches!(x.kind(), Kind::Float | Kind::BFloat16)

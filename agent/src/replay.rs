@@ -442,13 +442,14 @@ impl Buffers {
 /// Random-shift augmentation: pads each image by `pad` (edge pixels repeated) and crops it back at
 /// a random integer offset per image (drawn per image: the row offset, then the column offset).
 pub fn random_shift(images: &Tensor, pad: i64, rng: &mut impl Rng) -> Tensor {
-    if pad == 0 {
+    if pad == 0 || images.numel() == 0 {
         return images.shallow_clone();
     }
     let shifts: Vec<(i64, i64)> = (0..images.size()[0])
         .map(|_| (rng.random_range(0..=2 * pad) - pad, rng.random_range(0..=2 * pad) - pad))
         .collect();
-    if images.device() == Device::Cpu && images.kind() == Kind::Uint8 && images.dim() == 4 {
+    let bytes = images.device() == Device::Cpu && images.kind() == Kind::Uint8;
+    if bytes && images.dim() == 4 {
         return shift_bytes(&images.contiguous(), &shifts);
     }
     let size = images.size();

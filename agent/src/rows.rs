@@ -7,7 +7,10 @@
 //! Rows belong to groups of equal size (the heads of an ensemble: `[heads, B, W]` with bias, gain
 //! and shift `[heads, 1, W]`; one group for a plain MLP's `[B, W]` and `[W]`).
 
-use crate::fused::{exp_clamped, from_bf16, kernel, parallel_parts, to_bf16, Shared, PARALLEL_MIN};
+use crate::fused::{
+    elements, elements_mut, exp_clamped, from_bf16, kernel, parallel_parts, to_bf16, Shared,
+    PARALLEL_MIN,
+};
 use crate::nets::Activation;
 use tch::{Device, Kind, Tensor};
 
@@ -266,7 +269,10 @@ pub(crate) fn segment_tails(
     let last = (segments.len().max(1) - 1) * segment_stride
         + rows.max(1).saturating_sub(1) * row_stride
         + width;
-    assert!(last <= product.numel(), "segment_tails: layout {layout:?} beyond the product");
+    assert!(
+        rows == 0 || last <= product.numel(),
+        "segment_tails: layout {layout:?} beyond the product"
+    );
     for s in segments {
         let sized = |v: &Vec<f32>| v.len() == width;
         assert!(
@@ -283,33 +289,33 @@ pub(crate) fn segment_tails(
         .then(|| Tensor::empty([with_rows as i64, rows as i64, width as i64], device));
     let heads_out = Tensor::empty([with_heads as i64, rows as i64], (Kind::Float, Device::Cpu));
     let job = SegmentJob { layout, segments };
-    let outputs = |t: &Tensor| t.numel();
-    let (row_len, head_len) = (row_out.as_ref().map_or(0, outputs), heads_out.numel());
-    // SAFETY: the outputs are freshly allocated contiguous CPU tensors of their length; the
-    // input was checked to hold every element the layout reaches.
-    let heads = Shared::new(unsafe {
-        std::slice::from_raw_parts_mut(heads_out.data_ptr() as *mut f32, head_len)
-    });
+    let row_len = row_out.as_ref().map_or(0, |t| t.numel());
+    let (ys, heads, last) = (row_out.as_ref(), heads_out.numel(), if rows == 0 { 0 } else { last });
+    // SAFETY: the outputs are freshly allocated contiguous CPU tensors of their length (nothing
+    // else sees them yet); the input was checked to hold every element the layout reaches.
+    let heads = Shared::new(unsafe { elements_mut::<f32>(&heads_out, heads) });
     let parallel = rows * width * segments.len() >= PARALLEL_MIN;
     match product.kind() {
         Kind::BFloat16 => {
-            let xs = unsafe { std::slice::from_raw_parts(product.data_ptr() as *const u16, last) };
-            let ys = Shared::new(match &row_out {
-                Some(t) => unsafe {
-                    std::slice::from_raw_parts_mut(t.data_ptr() as *mut u16, row_len)
-                },
-                None => &mut [],
-            });
+            // SAFETY: as above.
+            let (xs, ys) = unsafe {
+                (
+                    elements::<u16>(product, last),
+                    ys.map_or(&mut [][..], |t| elements_mut(t, row_len)),
+                )
+            };
+            let ys = Shared::new(ys);
             parallel_parts(rows, 1, parallel, &|part| segments_bf16(xs, &ys, &heads, &job, part));
         }
         _ => {
-            let xs = unsafe { std::slice::from_raw_parts(product.data_ptr() as *const f32, last) };
-            let ys = Shared::new(match &row_out {
-                Some(t) => unsafe {
-                    std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, row_len)
-                },
-                None => &mut [],
-            });
+            // SAFETY: as above.
+            let (xs, ys) = unsafe {
+                (
+                    elements::<f32>(product, last),
+                    ys.map_or(&mut [][..], |t| elements_mut(t, row_len)),
+                )
+            };
+            let ys = Shared::new(ys);
             parallel_parts(rows, 1, parallel, &|part| segments_f32(xs, &ys, &heads, &job, part));
         }
     }

@@ -232,6 +232,8 @@ fn random_shifts_move_images_by_whole_pixels_within_the_pad() {
     let floats = random_shift(&images.to_kind(Kind::Float), 4, &mut ChaCha8Rng::seed_from_u64(3));
     assert!(bytes.equal(&floats.to_kind(Kind::Uint8)));
     assert!(!bytes.equal(&images), "shifted");
+    let none = images.narrow(0, 0, 0);
+    assert_eq!(random_shift(&none, 4, &mut rng).size(), [0, 3, 11, 9]);
 }
 
 #[test]
@@ -642,6 +644,10 @@ fn the_fused_planning_step_computes_what_the_networks_do() {
             let d_only = model.fused_step(true, false).unwrap().run(&z, &a);
             assert!(d_only.qs.is_none());
             assert!(worst_relative(&d_only.reward.unwrap(), &reward) < tolerance, "{name}: R");
+            // No rows: empty results, as the networks give.
+            let empty = step.run(&z.narrow(0, 0, 0), &a.narrow(0, 0, 0));
+            assert_eq!(empty.next.unwrap().size(), [0, latent_dim]);
+            assert_eq!(empty.qs.unwrap().size(), [5, 0, 1]);
         }
     }
 }
