@@ -436,18 +436,14 @@ pub fn relu_in_place(x: &Tensor) -> bool {
         return false;
     }
     let n = x.numel();
+    // SAFETY (both): x is a dense CPU tensor of n elements of its kind from its data pointer
+    // (checked); the caller hands it over for writing, and no gradient records it. The parts'
+    // ranges are disjoint.
     if x.kind() == Kind::BFloat16 {
-        // SAFETY: x is a dense CPU bfloat16 tensor of n elements starting at data_ptr (checked);
-        // the caller hands it over for writing, and no gradient records it.
-        let xs =
-            Shared::new(unsafe { std::slice::from_raw_parts_mut(x.data_ptr() as *mut u16, n) });
-        // SAFETY: the parts' ranges are disjoint.
+        let xs = Shared::new(unsafe { elements_mut::<u16>(x, n) });
         parallel_for(n, &|r| relu_bf16(unsafe { xs.part(r) }));
     } else {
-        // SAFETY: as above, float32.
-        let xs =
-            Shared::new(unsafe { std::slice::from_raw_parts_mut(x.data_ptr() as *mut f32, n) });
-        // SAFETY: the parts' ranges are disjoint.
+        let xs = Shared::new(unsafe { elements_mut::<f32>(x, n) });
         parallel_for(n, &|r| relu_f32(unsafe { xs.part(r) }));
     }
     true
@@ -511,7 +507,7 @@ pub fn scaled_pixels_channels_last(pixels: &Tensor, kind: Kind) -> Option<Tensor
     let input = pixels.contiguous();
     let total = input.numel();
     // SAFETY: `input` is a contiguous uint8 CPU tensor of `total` bytes, alive here.
-    let bytes = unsafe { std::slice::from_raw_parts(input.data_ptr() as *const u8, total) };
+    let bytes = unsafe { elements::<u8>(&input, total) };
     let shape = [c as usize, h as usize, w as usize];
     match kind {
         Kind::BFloat16 => {
@@ -521,16 +517,12 @@ pub fn scaled_pixels_channels_last(pixels: &Tensor, kind: Kind) -> Option<Tensor
                 .map(to_bf16)
                 .collect();
             // SAFETY: `output` was just allocated dense with `total` bfloat16 elements.
-            let out =
-                unsafe { std::slice::from_raw_parts_mut(output.data_ptr() as *mut u16, total) };
-            to_channels_last(bytes, out, &table, shape);
+            to_channels_last(bytes, unsafe { elements_mut::<u16>(&output, total) }, &table, shape);
         }
         _ => {
             let table = Vec::<f32>::try_from(table).expect("256 values");
             // SAFETY: as above, float32.
-            let out =
-                unsafe { std::slice::from_raw_parts_mut(output.data_ptr() as *mut f32, total) };
-            to_channels_last(bytes, out, &table, shape);
+            to_channels_last(bytes, unsafe { elements_mut::<f32>(&output, total) }, &table, shape);
         }
     }
     Some(output)

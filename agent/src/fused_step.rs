@@ -7,7 +7,7 @@
 
 use crate::model::latent_action;
 use crate::nets::{Activation, Ensemble, LayerView, Mlp};
-use crate::rows::{self, Segment, SegmentLayout};
+use crate::rows::{self, parameter_floats, Segment, SegmentLayout};
 use tch::{Kind, Tensor};
 
 /// What one [`FusedStep::run`] gives: d's next latent [N, L] (in the model's precision), R's
@@ -46,16 +46,10 @@ pub struct FusedStep {
     autocast: bool,
 }
 
-/// A tensor's values as float32.
-fn floats(t: &Tensor) -> Vec<f32> {
-    Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).contiguous().view([-1]))
-        .expect("float parameters")
-}
-
 fn segment(layer: &LayerView, head: Option<(Vec<f32>, f32)>) -> Segment {
     Segment {
-        bias: floats(&layer.bias),
-        norm: layer.norm.as_ref().map(|(g, s)| (floats(g), floats(s))),
+        bias: parameter_floats(&layer.bias),
+        norm: layer.norm.as_ref().map(|(g, s)| (parameter_floats(g), parameter_floats(s))),
         activation: layer.activation,
         head,
     }
@@ -64,7 +58,7 @@ fn segment(layer: &LayerView, head: Option<(Vec<f32>, f32)>) -> Segment {
 /// A width-1 last layer without norm or activation as (weights, bias), else `None`.
 fn scalar_head(layer: &LayerView) -> Option<(Vec<f32>, f32)> {
     let plain = layer.weight.size()[1] == 1 && layer.norm.is_none() && layer.activation.is_none();
-    plain.then(|| (floats(&layer.weight), floats(&layer.bias)[0]))
+    plain.then(|| (parameter_floats(&layer.weight), parameter_floats(&layer.bias)[0]))
 }
 
 impl FusedStep {
@@ -88,9 +82,6 @@ impl FusedStep {
             autocast = Some(autocast.unwrap_or(true) && q.autocast);
         }
         let first_layer = &members.first()?.0.first()?.weight;
-        if !rows::handles(first_layer) {
-            return None;
-        }
         let (input, width) = (first_layer.size()[0], first_layer.size()[1]);
         let kind = first_layer.kind();
         let shaped = members.iter().all(|(layers, _)| {
@@ -127,8 +118,8 @@ impl FusedStep {
         });
         let first = Tensor::cat(&stack(0), 1);
         let padding = (4 - input % 4) % 4;
-        let first =
-            Tensor::cat(&[first.shallow_clone(), first.zeros_like().narrow(0, 0, padding)], 0);
+        let zero_rows = Tensor::zeros([padding, first.size()[1]], (kind, first.device()));
+        let first = Tensor::cat(&[first, zero_rows], 0);
         Some(Self {
             first: first.to_kind(matmul_kind).contiguous(),
             first_tails: members.iter().map(|(layers, _)| segment(&layers[0], None)).collect(),
@@ -155,7 +146,7 @@ impl FusedStep {
         let x = latent_action(z, a).to_kind(self.first.kind());
         let x = match self.padding {
             0 => x,
-            p => Tensor::cat(&[x.shallow_clone(), x.zeros_like().narrow(1, 0, p)], 1),
+            p => Tensor::cat(&[&x, &Tensor::zeros([x.size()[0], p], (x.kind(), x.device()))], 1),
         };
         let (n, w, members) = (x.size()[0] as usize, self.width, self.first_tails.len());
         let first = x.matmul(&self.first);

@@ -474,10 +474,7 @@ fn shift_bytes(images: &Tensor, shifts: &[(i64, i64)]) -> Tensor {
     // SAFETY: both are contiguous uint8 CPU tensors of n bytes, alive for this function; the
     // output is freshly allocated, so nothing else reads or writes it.
     let (input, out) = unsafe {
-        (
-            std::slice::from_raw_parts(images.data_ptr() as *const u8, n),
-            std::slice::from_raw_parts_mut(output.data_ptr() as *mut u8, n),
-        )
+        (crate::fused::elements::<u8>(images, n), crate::fused::elements_mut(&output, n))
     };
     let plane = h * w;
     for (i, &(dy, dx)) in shifts.iter().enumerate() {

@@ -51,15 +51,11 @@ pub fn bias_norm_act(
     if !consistent {
         return None;
     }
-    let floats = |t: &Tensor| -> Vec<f32> {
-        Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).contiguous().view([-1]))
-            .expect("float32 parameters")
-    };
     let tail = Tail {
         width,
         rows_per_group: rows / groups,
-        bias: floats(bias),
-        norm: norm.map(|(gain, shift)| (floats(gain), floats(shift))),
+        bias: parameter_floats(bias),
+        norm: norm.map(|(gain, shift)| (parameter_floats(gain), parameter_floats(shift))),
         activation,
     };
     let input = product.contiguous();
@@ -69,6 +65,12 @@ pub fn bias_norm_act(
         _ => run_parts::<f32>(&input, &output, &tail, tail_f32),
     }
     Some(output)
+}
+
+/// A parameter tensor's values as float32, flattened.
+pub(crate) fn parameter_floats(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).contiguous().view([-1]))
+        .expect("float parameters")
 }
 
 /// Runs `kernel` over the rows of `input` into `output` (contiguous CPU tensors of `E`, the
@@ -288,36 +290,12 @@ pub(crate) fn segment_tails(
     let row_out = (with_rows > 0)
         .then(|| Tensor::empty([with_rows as i64, rows as i64, width as i64], device));
     let heads_out = Tensor::empty([with_heads as i64, rows as i64], (Kind::Float, Device::Cpu));
-    let job = SegmentJob { layout, segments };
-    let row_len = row_out.as_ref().map_or(0, |t| t.numel());
-    let (ys, heads, last) = (row_out.as_ref(), heads_out.numel(), if rows == 0 { 0 } else { last });
-    // SAFETY: the outputs are freshly allocated contiguous CPU tensors of their length (nothing
-    // else sees them yet); the input was checked to hold every element the layout reaches.
-    let heads = Shared::new(unsafe { elements_mut::<f32>(&heads_out, heads) });
-    let parallel = rows * width * segments.len() >= PARALLEL_MIN;
+    let job = SegmentJob { layout, segments, last: if rows == 0 { 0 } else { last } };
     match product.kind() {
         Kind::BFloat16 => {
-            // SAFETY: as above.
-            let (xs, ys) = unsafe {
-                (
-                    elements::<u16>(product, last),
-                    ys.map_or(&mut [][..], |t| elements_mut(t, row_len)),
-                )
-            };
-            let ys = Shared::new(ys);
-            parallel_parts(rows, 1, parallel, &|part| segments_bf16(xs, &ys, &heads, &job, part));
+            run_segment_parts(product, row_out.as_ref(), &heads_out, &job, segments_bf16)
         }
-        _ => {
-            // SAFETY: as above.
-            let (xs, ys) = unsafe {
-                (
-                    elements::<f32>(product, last),
-                    ys.map_or(&mut [][..], |t| elements_mut(t, row_len)),
-                )
-            };
-            let ys = Shared::new(ys);
-            parallel_parts(rows, 1, parallel, &|part| segments_f32(xs, &ys, &heads, &job, part));
-        }
+        _ => run_segment_parts(product, row_out.as_ref(), &heads_out, &job, segments_f32),
     }
     (row_out, heads_out)
 }
@@ -326,6 +304,35 @@ pub(crate) fn segment_tails(
 pub(crate) struct SegmentJob<'a> {
     layout: SegmentLayout,
     segments: &'a [Segment],
+    /// The product's elements the layout reaches.
+    last: usize,
+}
+
+/// The parts' kernel of a [`segment_tails`] pass over products and rows of `E`.
+type SegmentKernel<E> = fn(&[E], &Shared<E>, &Shared<f32>, &SegmentJob, std::ops::Range<usize>);
+
+/// Runs `kernel` over `job`'s rows of `product` into `row_out` and `heads_out`, in parts of
+/// rows on libtorch's threads when the work is large.
+fn run_segment_parts<E: Element + Send + Sync>(
+    product: &Tensor,
+    row_out: Option<&Tensor>,
+    heads_out: &Tensor,
+    job: &SegmentJob,
+    kernel: SegmentKernel<E>,
+) {
+    let SegmentLayout { rows, width, .. } = job.layout;
+    // SAFETY: the outputs are freshly allocated contiguous CPU tensors of their length (nothing
+    // else sees them yet); the product was checked to hold every element the layout reaches.
+    let (xs, ys, heads) = unsafe {
+        (
+            elements::<E>(product, job.last),
+            row_out.map_or(&mut [][..], |t| elements_mut(t, t.numel())),
+            elements_mut::<f32>(heads_out, heads_out.numel()),
+        )
+    };
+    let (ys, heads) = (Shared::new(ys), Shared::new(heads));
+    let parallel = rows * width * job.segments.len() >= PARALLEL_MIN;
+    parallel_parts(rows, 1, parallel, &|part| kernel(xs, &ys, &heads, job, part));
 }
 
 kernel! {
