@@ -50,6 +50,14 @@ impl Actor {
         }
     }
 
+    /// This actor acting with π's mean action alone (tanh π(h(o)), no planning, no noise when
+    /// evaluating): what the policy prior has learnt, beside what the planner makes of it.
+    pub fn policy_only(mut self) -> Self {
+        self.planner = None;
+        self.planning_copy = None;
+        self
+    }
+
     pub fn reset(&mut self) {
         if let Some(p) = &mut self.planner {
             p.reset();

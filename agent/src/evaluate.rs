@@ -8,6 +8,7 @@
 
 use crate::actor::Actor;
 use crate::learner::Learner;
+use crate::planner::PlanStats;
 use crate::video::{Recording, Video};
 use fowm_data::progress::{Display, Progress};
 use fowm_envs::{Env, InfoValue};
@@ -28,12 +29,90 @@ pub struct EpisodeRecord {
     pub episode_success: bool,
     /// Agent steps (a video has one frame more: the reset's).
     pub episode_length: usize,
+    /// The planner's diagnostics, means over the episode's plans (empty when π acts alone).
+    /// The share of the final elites that were π's samples.
+    pub pi_elite_share: Option<f64>,
+    /// The final elites' mean uncertainty penalty λ (Σ γ^t u_t + γ^H u_H).
+    pub penalty: Option<f64>,
+    /// The final elites' mean |penalised return|.
+    pub abs_value: Option<f64>,
+    /// The sum over the episode of the model's reward R(z, a) for the actions taken.
+    pub predicted_return: Option<f64>,
+    /// The mean |R(z, a) − r| between the model's and the env's reward of each step.
+    pub reward_error: Option<f64>,
+    /// The mean distance ‖a − a*‖ between the agent's action and the scripted expert's a* in
+    /// the same state (only when asked for, and the env has an expert).
+    pub expert_gap: Option<f64>,
 }
 
 impl EpisodeRecord {
     /// The column names of the fields (a test checks them against serde).
-    pub const COLUMNS: [&str; 5] =
-        ["episode", "seed", "episode_reward", "episode_success", "episode_length"];
+    pub const COLUMNS: [&str; 11] = [
+        "episode",
+        "seed",
+        "episode_reward",
+        "episode_success",
+        "episode_length",
+        "pi_elite_share",
+        "penalty",
+        "abs_value",
+        "predicted_return",
+        "reward_error",
+        "expert_gap",
+    ];
+
+    /// A record of no steps yet.
+    fn start(episode: usize, seed: u64) -> Self {
+        Self {
+            episode,
+            seed,
+            episode_reward: 0.0,
+            episode_success: false,
+            episode_length: 0,
+            pi_elite_share: None,
+            penalty: None,
+            abs_value: None,
+            predicted_return: None,
+            reward_error: None,
+            expert_gap: None,
+        }
+    }
+}
+
+/// Sums of the planner's per-step diagnostics over an episode.
+#[derive(Default)]
+struct PlanSums {
+    plans: usize,
+    policy_elite_share: f64,
+    penalty: f64,
+    abs_value: f64,
+    predicted_return: f64,
+    reward_error: f64,
+}
+
+impl PlanSums {
+    /// Adds one step's plan `stats` and the env's `reward` for its action.
+    fn add(&mut self, stats: &PlanStats, reward: f64) {
+        self.plans += 1;
+        self.policy_elite_share += stats.policy_elite_share;
+        self.penalty += stats.penalty;
+        self.abs_value += stats.abs_value;
+        self.predicted_return += stats.predicted_reward;
+        self.reward_error += (stats.predicted_reward - reward).abs();
+    }
+
+    /// The episode's means into `record` (nothing when no step was planned).
+    fn record(&self, record: &mut EpisodeRecord) {
+        if self.plans == 0 {
+            return;
+        }
+        let n = self.plans as f64;
+        record.pi_elite_share = Some(self.policy_elite_share / n);
+        record.penalty = Some(self.penalty / n);
+        record.abs_value = Some(self.abs_value / n);
+        record.predicted_return = Some(self.predicted_return);
+        record.reward_error = Some(self.reward_error / n);
+    }
 }
 
 fn zero_or_one<S: serde::Serializer>(value: &bool, serializer: S) -> Result<S::Ok, S::Error> {
@@ -58,6 +137,12 @@ impl Evaluation {
         let successes = episodes.iter().filter(|e| e.episode_success).count();
         Self { episode_reward: returns / n, success_rate: successes as f64 / n, episodes }
     }
+
+    /// The mean over the episodes of a diagnostic (none unless every episode has it).
+    pub fn mean_of(&self, field: impl Fn(&EpisodeRecord) -> Option<f64>) -> Option<f64> {
+        let values: Option<Vec<f64>> = self.episodes.iter().map(field).collect();
+        values.filter(|v| !v.is_empty()).map(|v| v.iter().sum::<f64>() / v.len() as f64)
+    }
 }
 
 /// The seed of evaluation episode `i`: apart from every training and collection seed.
@@ -65,17 +150,33 @@ fn evaluation_seed(i: usize) -> u64 {
     1_000_000 + i as u64
 }
 
-/// Runs `episodes` evaluation episodes (seeds 1 000 000 + i, no exploration), showing progress
-/// as `display` says, and with `video` writes each episode's video once it ends (the folder must
-/// be prepared). Leaves libtorch's generator seeded from the last episode's seed.
+/// How to evaluate: episodes, progress display, videos, and whether to compare each action with
+/// the env's scripted expert.
+pub struct EvalPlan<'a> {
+    pub episodes: usize,
+    pub display: Display,
+    /// Write each episode's video here once it ends (the folder must be prepared).
+    pub video: Option<&'a Video>,
+    /// Record each episode's mean ‖a − a*‖ to the expert's action (envs without one: none).
+    pub expert_gap: bool,
+}
+
+impl EvalPlan<'_> {
+    /// `episodes` episodes, progress shown as `display`, no videos, no expert comparison.
+    pub fn episodes(episodes: usize, display: Display) -> Self {
+        Self { episodes, display, video: None, expert_gap: false }
+    }
+}
+
+/// Runs the plan's evaluation episodes (seeds 1 000 000 + i, no exploration). Leaves libtorch's
+/// generator seeded from the last episode's seed.
 pub fn evaluate(
     env: &mut dyn Env,
     learner: &Learner,
     actor: &mut Actor,
-    episodes: usize,
-    display: Display,
-    video: Option<&Video>,
+    plan: &EvalPlan,
 ) -> anyhow::Result<Evaluation> {
+    let (episodes, display, video) = (plan.episodes, plan.display, plan.video);
     let mut progress = Progress::new(display, "eval", episodes as u64, "episodes");
     let mut records = Vec::with_capacity(episodes);
     for i in 0..episodes {
@@ -89,16 +190,24 @@ pub fn evaluate(
         if let Some(recording) = &mut recording {
             recording.capture(env)?;
         }
-        let mut record = EpisodeRecord {
-            episode: i,
-            seed,
-            episode_reward: 0.0,
-            episode_success: false,
-            episode_length: 0,
-        };
+        let mut record = EpisodeRecord::start(i, seed);
+        let mut sums = PlanSums::default();
+        let mut gap = plan.expert_gap.then_some((0.0, 0usize));
         loop {
             let action = actor.act(learner, &obs, false, &mut rng)?;
+            if let Some((sum, steps)) = &mut gap {
+                match env.expert_action() {
+                    Ok(expert) => {
+                        *sum += distance(&action, &expert);
+                        *steps += 1;
+                    }
+                    Err(_) => gap = None,
+                }
+            }
             let step = env.step(&action)?;
+            if let Some(stats) = actor.planner.as_ref().and_then(|p| p.last_stats.as_ref()) {
+                sums.add(stats, step.reward);
+            }
             if let Some(recording) = &mut recording {
                 recording.capture(env)?;
             }
@@ -111,6 +220,8 @@ pub fn evaluate(
                 break;
             }
         }
+        sums.record(&mut record);
+        record.expert_gap = gap.filter(|g| g.1 > 0).map(|(sum, steps)| sum / steps as f64);
         if let (Some(video), Some(recording)) = (video, &recording) {
             recording.write(&video.path(i, seed), video.frame_delay)?;
         }
@@ -123,6 +234,11 @@ pub fn evaluate(
     Ok(Evaluation::of(records))
 }
 
+/// The Euclidean distance between two actions.
+fn distance(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>().sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -131,28 +247,32 @@ mod tests {
     fn episode_columns_are_its_serialised_field_names() {
         let mut writer = csv::Writer::from_writer(vec![]);
         let record = EpisodeRecord {
-            episode: 1,
-            seed: 1_000_001,
             episode_reward: 2.5,
             episode_success: true,
             episode_length: 25,
+            pi_elite_share: Some(0.25),
+            predicted_return: Some(-1.5),
+            ..EpisodeRecord::start(1, 1_000_001)
         };
         writer.serialize(record).unwrap();
         let text = String::from_utf8(writer.into_inner().unwrap()).unwrap();
-        assert_eq!(text, format!("{}\n1,1000001,2.5,1,25\n", EpisodeRecord::COLUMNS.join(",")));
+        let row = "1,1000001,2.5,1,25,0.25,,,-1.5,,";
+        assert_eq!(text, format!("{}\n{row}\n", EpisodeRecord::COLUMNS.join(",")));
     }
 
     #[test]
     fn means_are_over_the_episodes() {
         let record = |episode_reward, episode_success| EpisodeRecord {
-            episode: 0,
-            seed: 0,
             episode_reward,
             episode_success,
             episode_length: 1,
+            penalty: Some(episode_reward / 10.0),
+            ..EpisodeRecord::start(0, 0)
         };
         let e = Evaluation::of(vec![record(1.0, true), record(2.0, false)]);
         assert_eq!((e.episode_reward, e.success_rate), (1.5, 0.5));
+        assert_eq!(e.mean_of(|r| r.penalty), Some(0.15000000000000002));
+        assert_eq!(e.mean_of(|r| r.abs_value), None);
         assert_eq!(Evaluation::of(vec![]).success_rate, 0.0);
     }
 }

@@ -55,7 +55,7 @@ pub use adam::Adam;
 pub use bench::{BenchPlan, Reference, CASES as BENCH_CASES};
 pub use checkpoint::{load_agent, Counters};
 pub use config::Config;
-pub use evaluate::{evaluate, EpisodeRecord, Evaluation};
+pub use evaluate::{evaluate, EpisodeRecord, EvalPlan, Evaluation};
 pub use learner::{Learner, Method, UpdateMetrics};
 pub use logger::{write_episodes, At, Phase, Summary};
 pub use policies::Checkpoints;

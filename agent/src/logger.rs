@@ -49,9 +49,23 @@ pub struct Logger {
     pub summary: Summary,
 }
 
-/// A CSV file opened for appending, with `header` written first when it is new.
+/// A CSV file opened for appending, with `header` written first when it is new; an existing
+/// file must have `header` (a run written by another version is not appended to).
 fn append_csv(path: &Path, header: &[&str]) -> anyhow::Result<csv::Writer<File>> {
     let new = !path.exists();
+    if !new {
+        let existing = csv::Reader::from_path(path)
+            .and_then(|mut r| r.headers().cloned())
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        anyhow::ensure!(
+            existing.iter().eq(header.iter().copied()),
+            "{} has the columns {:?}, this version writes {:?}: resume the run with the version \
+             that started it, or start a new run",
+            path.display(),
+            existing.iter().collect::<Vec<_>>(),
+            header
+        );
+    }
     let file = OpenOptions::new()
         .create(true)
         .append(true)
@@ -164,6 +178,17 @@ fn write_row(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_existing_csv_with_other_columns_is_not_appended_to() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("eval_episodes.csv");
+        drop(append_csv(&path, &["a", "b"]).unwrap());
+        drop(append_csv(&path, &["a", "b"]).unwrap());
+        let error = append_csv(&path, &["a", "b", "c"]).expect_err("refused").to_string();
+        assert!(error.contains("eval_episodes.csv has the columns [\"a\", \"b\"]"), "{error}");
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "a,b\n");
+    }
 
     #[test]
     fn at_columns_are_its_serialised_field_names() {

@@ -250,9 +250,27 @@ struct EvalArgs {
     /// Video frame side in pixels (with --video)
     #[arg(long, value_name = "PX", default_value_t = VIDEO_SIZE, requires = "video")]
     video_size: u32,
-    /// Write each episode's seed, return, success (0/1) and length to this CSV file
+    /// Write each episode's seed, return, success (0/1), length and the planner's diagnostics
+    /// to this CSV file
     #[arg(long, value_name = "FILE")]
     csv: Option<PathBuf>,
+    /// Also record each episode's mean distance between the agent's actions and the task's
+    /// scripted expert's in the same states (envs with an expert)
+    #[arg(long)]
+    expert_gap: bool,
+    /// Who acts: the method's own way (`plan` for FOWM and TD-MPC, π for IQL), or π's mean
+    /// action alone (`pi`: no planning)
+    #[arg(long, value_enum, default_value_t = EvalPolicy::Method)]
+    policy: EvalPolicy,
+}
+
+/// `eval --policy`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum EvalPolicy {
+    /// As the method acts (the planner, or π for IQL).
+    Method,
+    /// π's mean action, no planning.
+    Pi,
 }
 
 fn main() -> ExitCode {
@@ -437,18 +455,25 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let maker = EnvMaker::connect(&args.env.source())?.with_robot(args.env.robot_options());
     let mut env = maker.make(&task, &info.env_options(&config))?;
     let mut actor = fowm_agent::Actor::new(learner.method, &config);
-    let e = fowm_agent::evaluate(
-        env.as_mut(),
-        &learner,
-        &mut actor,
-        args.episodes,
-        Display::Auto,
-        video.as_ref(),
-    )?;
+    if args.policy == EvalPolicy::Pi {
+        actor = actor.policy_only();
+    }
+    let plan = fowm_agent::EvalPlan {
+        episodes: args.episodes,
+        display: Display::Auto,
+        video: video.as_ref(),
+        expert_gap: args.expert_gap,
+    };
+    let e = fowm_agent::evaluate(env.as_mut(), &learner, &mut actor, &plan)?;
     for r in &e.episodes {
         println!(
-            "episode {} (seed {}): return {:.3}, success {}, {} steps",
-            r.episode, r.seed, r.episode_reward, r.episode_success as u8, r.episode_length
+            "episode {} (seed {}): return {:.3}, success {}, {} steps{}",
+            r.episode,
+            r.seed,
+            r.episode_reward,
+            r.episode_success as u8,
+            r.episode_length,
+            r.predicted_return.map_or(String::new(), |p| format!(", model's return {p:.3}"))
         );
     }
     println!(
@@ -457,6 +482,23 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         e.episode_reward,
         args.episodes
     );
+    if let Some(gap) = e.mean_of(|r| r.expert_gap) {
+        println!("mean distance to the scripted expert's action: {gap:.4} per step");
+    }
+    if let Some(share) = e.mean_of(|r| r.pi_elite_share) {
+        let mean = |f: fn(&fowm_agent::EpisodeRecord) -> Option<f64>| e.mean_of(f).unwrap_or(0.0);
+        println!(
+            "planner: {:.1} % of the final elites from π; mean penalty λ·u {:.4} against mean \
+             |value| {:.4}; the model's return {:.3} against the env's {:.3} (mean |R − r| {:.4} \
+             per step)",
+            100.0 * share,
+            mean(|r| r.penalty),
+            mean(|r| r.abs_value),
+            mean(|r| r.predicted_return),
+            e.episode_reward,
+            mean(|r| r.reward_error),
+        );
+    }
     if let Some(path) = &args.csv {
         fowm_agent::write_episodes(path, &e.episodes)?;
         println!("episodes: {}", path.display());

@@ -24,6 +24,19 @@ pub struct Refit {
     pub score: Tensor,
 }
 
+/// Diagnostics of one plan, from its last iteration.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PlanStats {
+    /// The share of the final elites that were π's samples.
+    pub policy_elite_share: f64,
+    /// The final elites' mean uncertainty penalty λ (Σ_t γ^t u_t + γ^H u_H).
+    pub penalty: f64,
+    /// The final elites' mean |penalised return|.
+    pub abs_value: f64,
+    /// The model's reward R(z₀, a) for the action returned.
+    pub predicted_reward: f64,
+}
+
 /// A model's fused steps for one plan: d, R (and the Q heads when the planner penalises
 /// uncertainty) along the horizon, the Q heads at its end; `None`: composed ops.
 struct FusedSteps {
@@ -51,6 +64,8 @@ pub struct Planner {
     previous_mean: Option<Tensor>,
     /// The last plan's final elites (indices into its population), for comparisons.
     pub last_elites: Option<Tensor>,
+    /// What the last plan saw (none before the first plan, or with no iterations).
+    pub last_stats: Option<PlanStats>,
     schedules: Schedules,
 }
 
@@ -71,6 +86,7 @@ impl Planner {
             uncertainty_cost,
             previous_mean: None,
             last_elites: None,
+            last_stats: None,
             schedules: config.schedules(),
         }
     }
@@ -125,11 +141,25 @@ impl Planner {
         actions: &Tensor,
         pairs: &mut impl HeadPairs,
     ) -> Tensor {
+        self.penalised_value(model, fused, z, actions, pairs).0
+    }
+
+    /// Each sequence's penalised return and its uncertainty penalty λ (Σ_t γ^t u_t + γ^H u_H),
+    /// both [N, 1] float32.
+    fn penalised_value(
+        &self,
+        model: &impl LatentModel,
+        fused: &FusedSteps,
+        z: &Tensor,
+        actions: &Tensor,
+        pairs: &mut impl HeadPairs,
+    ) -> (Tensor, Tensor) {
         let mut z = z.shallow_clone();
         let penalised = self.uncertainty_cost > 0.0;
         // Returns accumulate in float32 whatever precision the model computes in.
         let float = |t: Tensor| t.to_kind(Kind::Float);
         let mut value = Tensor::zeros([z.size()[0], 1], (Kind::Float, z.device()));
+        let mut penalty = Tensor::zeros([z.size()[0], 1], (Kind::Float, z.device()));
         let mut discount = 1.0;
         for t in 0..self.horizon {
             let a = actions.get(t);
@@ -145,7 +175,9 @@ impl Planner {
             };
             value += float(reward) * discount;
             if let Some(qs) = qs {
-                value -= float(ensemble_std(&qs)) * (self.uncertainty_cost * discount);
+                let cost = float(ensemble_std(&qs)) * (self.uncertainty_cost * discount);
+                value -= &cost;
+                penalty += cost;
             }
             z = next;
             discount *= self.discount;
@@ -156,8 +188,9 @@ impl Planner {
             None => model.q_all(&z, &a),
         };
         let qs = float(qs);
-        let terminal = min_of_two(&qs, pairs) - ensemble_std(&qs) * self.uncertainty_cost;
-        value + terminal * discount
+        let cost = ensemble_std(&qs) * self.uncertainty_cost;
+        let terminal = min_of_two(&qs, pairs) - &cost;
+        (value + terminal * discount, penalty + cost * discount)
     }
 
     /// One iteration's refit from the sampled `actions` [H, N, A] and their `value` [N, 1]: the
@@ -228,17 +261,18 @@ impl Planner {
         let mut elites = Tensor::zeros([h, self.num_elites, a_dim], (Kind::Float, device));
         let mut score = Tensor::ones([self.num_elites, 1], (Kind::Float, device));
         let fused = self.fused_steps(model);
+        let mut last = None;
         for _ in 0..self.iterations {
             let noise = Tensor::randn([h, n, a_dim], (Kind::Float, device));
             let mut actions = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1.0, 1.0);
             if let Some(pa) = &policy_actions {
                 actions = Tensor::cat(&[actions, pa.shallow_clone()], 1);
             }
-            let value = self
-                .estimate_value_with(model, &fused, &z, &actions, rng)
-                .nan_to_num(0.0, None, None);
+            let (value, penalty) = self.penalised_value(model, &fused, &z, &actions, rng);
+            let value = value.nan_to_num(0.0, None, None);
             let refit = self.refit(&actions, &value, &mean);
             (mean, std, elites, score) = (refit.mean, refit.std, refit.elites, refit.score);
+            last = Some((value, penalty, refit.elite_index.shallow_clone()));
             self.last_elites = Some(refit.elite_index);
         }
         let probabilities: Vec<f32> = Vec::<f32>::try_from(score.squeeze_dim(1)).expect("scores");
@@ -254,6 +288,17 @@ impl Planner {
             action = (&action + std.get(0) * Tensor::randn([a_dim], (Kind::Float, device)))
                 .clamp(-1.0, 1.0);
         }
+        self.last_stats = last.map(|(value, penalty, elite_index)| {
+            let mean_of = |t: &Tensor| t.index_select(0, &elite_index).mean(Kind::Float);
+            let from_policy = elite_index.ge(n).to_kind(Kind::Float).mean(Kind::Float);
+            let reward = model.next(&z0, &action.unsqueeze(0)).1;
+            PlanStats {
+                policy_elite_share: from_policy.double_value(&[]),
+                penalty: mean_of(&penalty).double_value(&[]),
+                abs_value: mean_of(&value.abs()).double_value(&[]),
+                predicted_reward: reward.to_kind(Kind::Float).double_value(&[0, 0]),
+            }
+        });
         Vec::<f32>::try_from(action.to_device(tch::Device::Cpu)).expect("an action")
     }
 }

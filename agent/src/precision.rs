@@ -7,7 +7,7 @@
 
 use crate::actor::Actor;
 use crate::checkpoint::load_agent;
-use crate::evaluate::{evaluate, Evaluation};
+use crate::evaluate::{evaluate, EvalPlan, Evaluation};
 use crate::model::ObsBatch;
 use crate::planner::Planner;
 use crate::replay::{Buffers, Layout, ReplayBuffer};
@@ -131,7 +131,7 @@ pub fn compare(
         let mut env = maker.make(&info.task, &info.env_options(&config))?;
         let config = crate::Config { planner_bf16: bf16, update_bf16: false, ..config.clone() };
         let mut actor = Actor::new(learner.method, &config);
-        evaluate(env.as_mut(), &learner, &mut actor, episodes, Display::Auto, None)
+        evaluate(env.as_mut(), &learner, &mut actor, &EvalPlan::episodes(episodes, Display::Auto))
     };
     let n = observations.len().max(1) as f64;
     Ok(PrecisionReport {

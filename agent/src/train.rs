@@ -6,7 +6,7 @@
 use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
 use crate::config::Config;
-use crate::evaluate::evaluate;
+use crate::evaluate::{evaluate, EvalPlan};
 use crate::learner::{Learner, Method, UpdateMetrics};
 use crate::logger::{At, Logger, Phase, Summary};
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
@@ -390,14 +390,9 @@ impl Trainer {
         let video = self.video_at(at)?;
         let mut attempts = 0;
         let e = loop {
-            let e = evaluate(
-                self.env.as_mut(),
-                &self.learner,
-                &mut self.actor,
-                episodes,
-                self.display,
-                video.as_ref(),
-            );
+            let plan =
+                EvalPlan { video: video.as_ref(), ..EvalPlan::episodes(episodes, self.display) };
+            let e = evaluate(self.env.as_mut(), &self.learner, &mut self.actor, &plan);
             match e {
                 Err(e) if attempts < 3 && EnvMaker::server_gone(&e) => {
                     attempts += 1;

@@ -90,6 +90,39 @@ fn toy_plan(uncertainty_cost: f64) -> f32 {
     planner.plan(&Toy, &obs, false, &mut rng)[0]
 }
 
+/// The stats of a toy plan with `uncertainty_cost`, and the action it returned.
+fn toy_plan_stats(uncertainty_cost: f64) -> (fowm_agent::planner::PlanStats, f32) {
+    let config =
+        Config { num_samples: 256, num_elites: 32, iterations: 6, horizon: 3, ..Config::default() };
+    let mut planner = Planner::new(&config, uncertainty_cost);
+    assert_eq!(planner.last_stats, None, "no stats before the first plan");
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    tch::manual_seed(1);
+    let obs =
+        ObsBatch { state: Some(Tensor::zeros([1, 1], (Kind::Float, Device::Cpu))), rgb: None };
+    let action = planner.plan(&Toy, &obs, false, &mut rng)[0];
+    (planner.last_stats.expect("stats of the plan"), action)
+}
+
+#[test]
+fn the_planners_diagnostics_say_where_its_elites_came_from_and_what_it_expects() {
+    // λ = 0: the elites take a ≈ 1 (reward a); π's samples (a ≈ 0) are never among them.
+    let (greedy, action) = toy_plan_stats(0.0);
+    assert_eq!(greedy.policy_elite_share, 0.0, "{greedy:?}");
+    assert_eq!(greedy.penalty, 0.0, "no penalty with λ = 0");
+    // The toy's R(z, a) is a: the predicted reward is the returned action's.
+    assert!((greedy.predicted_reward - action as f64).abs() < 1e-6, "{greedy:?} {action}");
+    // Three steps of reward ≈ 1 (γ = 0.9) and a terminal Q of π's action 0.
+    assert!((2.5..=2.71).contains(&greedy.abs_value), "{greedy:?}");
+
+    // λ = 1: the penalty 1.58·max(a, 0) outweighs the reward, the best actions are a ≈ 0 where
+    // π's samples are: some elites are π's, and their penalty is small.
+    let (careful, action) = toy_plan_stats(1.0);
+    assert!(careful.policy_elite_share > 0.0, "{careful:?}");
+    assert!(careful.penalty > 0.0 && careful.penalty < 0.2, "{careful:?}");
+    assert!((careful.predicted_reward - action as f64).abs() < 1e-6, "{careful:?} {action}");
+}
+
 #[test]
 fn the_planner_finds_the_best_action_and_avoids_disagreement_when_penalised() {
     let greedy = toy_plan(0.0);

@@ -1,7 +1,8 @@
 //! Evaluation you can watch: `fowm-agent eval --video` writes a GIF per episode (the reset frame
 //! and one per step), `--csv` and the run's eval_episodes.csv a row per episode beside the means
 //! of eval.csv, `train --video-every` videos of its evaluations; bad video options are named
-//! before any episode runs.
+//! before any episode runs. What the planner saw (its diagnostics), π acting alone and the
+//! distance to the scripted expert's actions come with the episodes.
 
 use fowm_tests::{agent, collect_reach, text};
 use std::collections::HashMap;
@@ -152,6 +153,65 @@ fn eval_writes_a_video_and_a_row_per_episode() {
             );
         }
     }
+}
+
+/// `eval --csv` of the run's checkpoint with `extra` arguments: its rows and its output.
+fn evaluated(
+    dir: &Path,
+    run: &Path,
+    name: &str,
+    extra: &[&str],
+) -> (Vec<HashMap<String, String>>, String) {
+    let table = dir.join(name);
+    let checkpoint = run.join("checkpoint.safetensors");
+    let mut args = vec!["eval", "--checkpoint", path(&checkpoint), "--episodes", "2"];
+    args.extend(["--csv", path(&table)]);
+    args.extend(extra);
+    let out = agent(&args);
+    assert!(out.status.success(), "{}", text(&out));
+    (rows(&table), text(&out))
+}
+
+#[test]
+fn evaluations_say_what_the_planner_saw_and_pi_acts_alone_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = short_run(dir.path());
+    const DIAGNOSTICS: [&str; 5] =
+        ["pi_elite_share", "penalty", "abs_value", "predicted_return", "reward_error"];
+
+    // The planner's diagnostics, in the run's episodes and in `eval`'s.
+    let (planned, out) = evaluated(dir.path(), &run, "planned.csv", &["--expert-gap"]);
+    for row in rows(&run.join("eval_episodes.csv")).iter().chain(&planned) {
+        let share = number(row, "pi_elite_share");
+        assert!((0.0..=1.0).contains(&share), "{row:?}");
+        for column in ["penalty", "abs_value", "reward_error"] {
+            assert!(number(row, column) >= 0.0, "{column}: {row:?}");
+        }
+        assert!(number(row, "predicted_return").is_finite(), "{row:?}");
+    }
+    for row in &planned {
+        // reach's expert acts in every state: a distance of at most ‖2·1‖ over three axes.
+        let gap = number(row, "expert_gap");
+        assert!(gap > 0.0 && gap <= 2.0 * 3f64.sqrt(), "{row:?}");
+    }
+    assert!(out.contains("of the final elites from π"), "{out}");
+    assert!(out.contains("mean distance to the scripted expert's action"), "{out}");
+
+    // π's mean action alone: no planner, so no planner diagnostics; deterministic, so two
+    // evaluations agree; and not what the planner does.
+    let (alone, out) = evaluated(dir.path(), &run, "alone.csv", &["--policy", "pi"]);
+    let (again, _) = evaluated(dir.path(), &run, "again.csv", &["--policy", "pi"]);
+    for row in &alone {
+        for column in DIAGNOSTICS.iter().chain(&["expert_gap"]) {
+            assert_eq!(row[*column], "", "{column}: {row:?}");
+        }
+    }
+    assert!(!out.contains("of the final elites from π"), "{out}");
+    let returns = |rows: &[HashMap<String, String>]| -> Vec<String> {
+        rows.iter().map(|r| r["episode_reward"].clone()).collect()
+    };
+    assert_eq!(returns(&alone), returns(&again), "π's mean action is deterministic");
+    assert_ne!(returns(&alone), returns(&planned), "π alone is not the planner");
 }
 
 #[test]
