@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reference_code import load_reference  # noqa: E402  (scripts/reference_code.py)
+from reference_code import authors_config, load_reference  # noqa: E402  (scripts/reference_code.py)
 
 CASES = ("update_rgb", "update_state", "plan")
 ACTION_DIM, RGB_STATE_DIM, STATE_DIM, EPISODES = 4, 4, 35, 40
@@ -46,44 +46,18 @@ TINY = dict(latent_dim=8, mlp_dim=16, enc_dim=16, num_channels=4, batch_size=4, 
             num_elites=4, iterations=1, max_buffer_size=200)
 
 
-def read_yaml(path: Path) -> dict:
-    """The flat `key: value  # comment` lines of one of their config files."""
-    values = {}
-    for line in path.read_text().splitlines():
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        key, _, text = line.partition(":")
-        text = text.strip().strip("'\"")
-        for kind in (int, float):
-            try:
-                values[key.strip()] = kind(text)
-                break
-            except ValueError:
-                pass
-        else:
-            values[key.strip()] = {"true": True, "false": False}.get(text, text)
-    return values
-
-
 def make_config(reference: Path, case: str, sizes: str) -> types.SimpleNamespace:
-    """Their config for `case`, merged as their cfg.py does, with `${key}` references resolved."""
+    """Their config for `case`, merged as their cfg.py does."""
     rgb = case != "update_state"
-    values = read_yaml(reference / "cfgs" / "config.yaml")
-    if rgb:
-        values.update(read_yaml(reference / "cfgs" / "pixels.yaml"))
-    values.update(read_yaml(reference / "cfgs" / "tasks" / "xarm_lift.yaml"))
-    for key, value in values.items():
-        if isinstance(value, str) and value.startswith("${") and value.endswith("}"):
-            values[key] = values[value[2:-1]]
-    values.update(RUN_SETTINGS, modality="all" if rgb else "state")
+    overrides = dict(RUN_SETTINGS, modality="all" if rgb else "state")
     if sizes == "tiny":
-        values.update(TINY)
+        overrides.update(TINY)
+    cfg = authors_config(reference, "xarm_lift.yaml", pixels=rgb, overrides=overrides)
     if rgb:
-        values["obs_shape"] = {"rgb": (3, values["img_size"], values["img_size"]), "state": (RGB_STATE_DIM,)}
+        cfg.obs_shape = {"rgb": (3, cfg.img_size, cfg.img_size), "state": (RGB_STATE_DIM,)}
     else:
-        values["obs_shape"] = (STATE_DIM,)
-    return types.SimpleNamespace(**values)
+        cfg.obs_shape = (STATE_DIM,)
+    return cfg
 
 
 def random_dataset(cfg) -> dict:

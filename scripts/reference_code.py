@@ -2,8 +2,10 @@
 
 The reference tree is not part of this project and is not copied into it: `load_reference` copies
 its `src/` to a temporary directory, rewrites the hard-coded CUDA device to the CPU there and
-imports `algorithm.tdmpc` / `algorithm.helper` from that copy. Used by scripts/parity/make_fixture.py
-(the parity fixture) and scripts/bench_authors.py (the reference side of `fowm-agent bench`).
+imports `algorithm.tdmpc` / `algorithm.helper` from that copy. `authors_config` merges their config
+files as their cfg.py does. Used by scripts/parity/make_fixture.py (the parity fixture),
+scripts/bench_authors.py (the reference side of `fowm-agent bench`) and scripts/authors_offline.py
+(their agent trained on our datasets and evaluated in our envs).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import shutil
 import sys
 import types
 from pathlib import Path
+from typing import Any
 
 
 def load_reference(reference: Path, workdir: Path):
@@ -54,3 +57,41 @@ def load_reference(reference: Path, workdir: Path):
         if not Path(module.__file__).resolve().is_relative_to(dst.resolve()):
             sys.exit(f"imported {module.__name__} from {module.__file__}, not from the CPU copy")
     return tdmpc, helper, rewrites
+
+
+def read_yaml(path: Path) -> dict:
+    """The flat `key: value  # comment` lines of one of their config files."""
+    values: dict[str, Any] = {}
+    for line in path.read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        key, _, text = line.partition(":")
+        text = text.strip().strip("'\"")
+        for kind in (int, float):
+            try:
+                values[key.strip()] = kind(text)
+                break
+            except ValueError:
+                pass
+        else:
+            values[key.strip()] = {"true": True, "false": False}.get(text, text)
+    return values
+
+
+def authors_config(reference: Path, task_file: str, *, pixels: bool, overrides: dict) -> types.SimpleNamespace:
+    """Their config as their cfg.py merges it: cfgs/config.yaml, then cfgs/pixels.yaml (with `pixels`),
+    then cfgs/tasks/`task_file`, `${key}` references resolved, then `overrides` (what their train script
+    sets beside the files: modality, obs_shape, action_dim, devices; and any hyperparameter)."""
+    values = read_yaml(reference / "cfgs" / "config.yaml")
+    if pixels:
+        values.update(read_yaml(reference / "cfgs" / "pixels.yaml"))
+    task = reference / "cfgs" / "tasks" / task_file
+    if not task.is_file():
+        sys.exit(f"{task} not found: --reference must be the fowm tree")
+    values.update(read_yaml(task))
+    for key, value in values.items():
+        if isinstance(value, str) and value.startswith("${") and value.endswith("}"):
+            values[key] = values[value[2:-1]]
+    values.update(overrides)
+    return types.SimpleNamespace(**values)

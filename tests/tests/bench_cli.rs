@@ -1,6 +1,7 @@
 //! `fowm-agent bench` as a user runs it: ours alone, next to the authors' code from their source
 //! tree (`../shared/reference/fowm` beside the repository; skipped where it is absent), and
-//! refusing a reference path that is not that tree.
+//! refusing a reference path that is not that tree; and scripts/authors_offline.py, their agent
+//! trained on our data and evaluated in our env.
 
 use fowm_tests::{agent, text};
 use std::path::PathBuf;
@@ -85,6 +86,45 @@ fn the_authors_code_runs_at_tiny_sizes() {
         assert!(ms.is_some_and(|ms| ms > 0.0), "{case}: {figures}");
     }
     assert_eq!(figures["threads"], 1, "{figures}");
+}
+
+#[test]
+fn the_authors_agent_trains_on_our_data_and_plays_our_env() {
+    let Some(tree) = authors_tree() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let data = fowm_tests::collect_reach(dir.path(), &[]);
+    let table = dir.path().join("episodes.csv");
+    let mut command = Command::new(root().join(".venv/bin/python"));
+    command.arg(root().join("scripts/authors_offline.py")).arg("--reference").arg(&tree);
+    command.arg("--dataset").arg(&data).arg("--csv").arg(&table);
+    command.args(["--updates", "3", "--eval-at", "1", "--episodes", "2", "--threads", "1"]);
+    for set in ["mlp_dim=16", "enc_dim=16", "latent_dim=8", "batch_size=8", "num_samples=16"] {
+        command.args(["--set", set]);
+    }
+    command.args(["--set", "num_elites=4", "--set", "iterations=1"]);
+    let out = command.output().expect("run scripts/authors_offline.py");
+    assert!(out.status.success(), "{}", text(&out));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("6 episodes, 150 steps, the data's own success"), "{stdout}");
+    for line in ["updates 1 (", "updates 3 ("] {
+        assert_eq!(stdout.matches(line).count(), 2, "their plan and their pi at {line}: {stdout}");
+    }
+    // A row per episode, policy and evaluation, seeded as `fowm-agent eval` seeds them.
+    let rows = std::fs::read_to_string(&table).unwrap();
+    let mut lines = rows.lines();
+    assert_eq!(
+        lines.next(),
+        Some("updates,policy,episode,seed,episode_reward,episode_success"),
+        "{rows}"
+    );
+    let seeds: Vec<String> =
+        lines.map(|l| l.split(',').take(4).collect::<Vec<_>>().join(",")).collect();
+    let expected: Vec<String> = ["1", "3"]
+        .iter()
+        .flat_map(|u| ["plan", "pi"].map(move |p| (u, p)))
+        .flat_map(|(u, p)| (0..2).map(move |i| format!("{u},{p},{i},{}", 1_000_000 + i)))
+        .collect();
+    assert_eq!(seeds, expected, "{rows}");
 }
 
 #[test]
