@@ -71,6 +71,77 @@ fn collected_data_reads_back_as_the_env_produced_it() {
     assert!(check(dir.path()).is_empty());
 }
 
+/// The state observations of `seed`'s reset of a push env as evaluations make it.
+fn push_start(seed: u64) -> Vec<f32> {
+    let options = EnvOptions { obs: ObsMode::State, action_repeat: 2, ..Default::default() };
+    let mut env = fowm_envs::make_with("xarm/push", &options).unwrap();
+    env.reset(Some(seed)).unwrap().obs.get("state").unwrap().to_f32_vec()
+}
+
+#[test]
+fn push_data_pairs_each_action_with_the_state_the_expert_chose_it_in() {
+    // The plain expert (no noise) at action repeat 2, as the near-expert data is collected.
+    let dir = tempfile::tempdir().unwrap();
+    let plan = plan("xarm/push", "scripted", 3, 1, ObsMode::State);
+    let manifest = collected(dir.path(), &plan);
+    assert_eq!(manifest.action_repeat, 2);
+    let dataset = Dataset::open(dir.path()).unwrap();
+    let mut env = fowm_envs::make_with("xarm/push", &plan.options).unwrap();
+    for (i, episode) in dataset.episodes().enumerate() {
+        let ObsSlice::F32(state) = episode.obs("state", DType::Float32) else { panic!("f32") };
+        let (actions, rewards) = (episode.actions(), episode.rewards());
+        let success = episode.success().expect("push records success");
+        let mut obs = env.reset(Some(fowm_data::collect::episode_seed(5, i))).unwrap().obs;
+        for t in 0..episode.len() {
+            // What the agent will see at step t is the state the expert acted in.
+            assert_eq!(&state[35 * t..35 * (t + 1)], obs.get("state").unwrap().as_f32().unwrap());
+            let expert = env.expert_action().unwrap();
+            assert_eq!(&actions[3 * t..3 * (t + 1)], expert.as_slice(), "episode {i} step {t}");
+            let step = env.step(&expert).unwrap();
+            assert_eq!(rewards[t], step.reward as f32, "episode {i} step {t}");
+            let succeeded =
+                matches!(step.info.get("is_success"), Some(fowm_envs::InfoValue::Bool(true)));
+            assert_eq!(success[t], succeeded as u8, "episode {i} step {t}");
+            obs = step.obs;
+        }
+    }
+}
+
+#[test]
+fn evaluation_resets_draw_from_the_collections_start_distribution() {
+    // Collection seeds episode i with seed + i, evaluation with 1 000 000 + i: the same reset
+    // of the same env, so the same start distribution. Compare 64 of each: every start inside the
+    // documented ranges, and the means of object, goal and gripper positions within 3 standard
+    // errors of each other (U(±h) has sd h/√3).
+    let collection: Vec<Vec<f32>> =
+        (0..64).map(|i| push_start(fowm_data::collect::episode_seed(0, i))).collect();
+    let evaluation: Vec<Vec<f32>> = (0..64).map(|i| push_start(1_000_000 + i as u64)).collect();
+    // State layout: eef − c at 0, goal − c at 6, object − c at 9 (docs/tasks.md); c = (1.655,
+    // 0.3, 0.63625).
+    let c = [1.655, 0.3, 0.63625];
+    let ranges = [
+        ("eef x", 0, 1.280, 0.05 + 0.01),
+        ("eef y", 1, 0.295, 0.05 + 0.01),
+        ("goal x", 6, 1.600, 0.1),
+        ("goal y", 7, 0.200, 0.1),
+        ("object x", 9, 1.405, 0.08),
+        ("object y", 10, 0.300, 0.08),
+    ];
+    for (name, index, centre, half) in ranges {
+        let world = |starts: &[Vec<f32>]| -> Vec<f64> {
+            starts.iter().map(|s| s[index] as f64 + c[index % 3]).collect()
+        };
+        let (a, b) = (world(&collection), world(&evaluation));
+        for x in a.iter().chain(&b) {
+            assert!((x - centre).abs() <= half + 1e-3, "{name} {x} outside {centre} ± {half}");
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let standard_error = (half / 3f64.sqrt()) * (2.0 / 64.0f64).sqrt();
+        let gap = (mean(&a) - mean(&b)).abs();
+        assert!(gap < 3.0 * standard_error, "{name}: means {} and {} differ", mean(&a), mean(&b));
+    }
+}
+
 #[test]
 fn parallel_collection_writes_the_same_bytes_as_one_env() {
     let one = tempfile::tempdir().unwrap();
