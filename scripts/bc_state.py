@@ -72,7 +72,7 @@ def main() -> None:
                 success |= bool(info["is_success"])
                 done = terminated or truncated
             wins += success
-        print(f"updates {count}: loss {float(loss):.4f}, success {100 * wins / args.episodes:.1f} %, "
+        print(f"updates {count}: loss {loss.item():.4f}, success {100 * wins / args.episodes:.1f} %, "
               f"mean return {total / args.episodes:.3f}", flush=True)
     env.close()
 

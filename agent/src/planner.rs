@@ -121,7 +121,7 @@ impl Planner {
         actions: &Tensor,
         pairs: &mut impl HeadPairs,
     ) -> Tensor {
-        self.estimate_value_with(model, &self.fused_steps(model), z, actions, pairs)
+        self.penalised_value(model, &self.fused_steps(model), z, actions, pairs).0
     }
 
     /// The model's fused steps for this planner (see [`FusedSteps`]).
@@ -132,20 +132,9 @@ impl Planner {
         }
     }
 
-    /// [`Planner::estimate_value`] with the model's fused steps prepared.
-    fn estimate_value_with(
-        &self,
-        model: &impl LatentModel,
-        fused: &FusedSteps,
-        z: &Tensor,
-        actions: &Tensor,
-        pairs: &mut impl HeadPairs,
-    ) -> Tensor {
-        self.penalised_value(model, fused, z, actions, pairs).0
-    }
-
-    /// Each sequence's penalised return and its uncertainty penalty λ (Σ_t γ^t u_t + γ^H u_H),
-    /// both [N, 1] float32.
+    /// Each sequence's penalised return (as [`Planner::estimate_value`]) and its uncertainty
+    /// penalty λ (Σ_t γ^t u_t + γ^H u_H), both [N, 1] float32, with the model's fused steps
+    /// prepared.
     fn penalised_value(
         &self,
         model: &impl LatentModel,
