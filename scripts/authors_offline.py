@@ -3,7 +3,7 @@ datasets, evaluated in our env through the Python client.
 
     .venv/bin/python scripts/authors_offline.py --reference ../shared/reference/fowm \\
         --dataset data/push-expert --updates 2000 [--eval-at 500,1000] [--episodes 20] [--seed 1] \\
-        [--set mlp_dim=256 ...] [--connect ENDPOINT] [--threads 1] [--csv FILE] [--save FILE]
+        [--set mlp_dim=256 ...] [--connect ENDPOINT] [--threads 1] [--csv FILE]
 
 scripts/reference_code.py copies their `src/` to a temporary directory on the CPU and imports it
 (nothing of theirs is copied into this project). The config is theirs for the dataset's task
@@ -17,8 +17,8 @@ At each `--eval-at` point (and at the end) their `agent.act(obs, t0, eval_mode=T
 `--episodes` episodes of our env (`fowm.make(task, obs=..., action_repeat=...)` from the dataset's
 manifest; a local server unless `--connect`), seeded 1 000 000 + i as `fowm-agent eval` seeds them,
 and also their policy alone (`mpc = False`: tanh π(z), no noise). Each episode's return and success
-(any step) go to `--csv`; a line per evaluation is printed. `--save FILE` writes their model's and
-target's state dicts (safetensors, their names) after the last update.
+(any step) go to `--csv`, flushed after each evaluation (a crash keeps every finished one); a
+line per evaluation is printed.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reference_code import authors_config, load_reference  # noqa: E402  (scripts/reference_code.py)
+from reference_code import authors_config, load_reference, parse_value  # noqa: E402  (scripts/reference_code.py)
 
 # Their task config files, by our task ids: those their code ships, and push's for reach (their
 # push values are the paper's xArm values, as agent/configs/reach.toml's are).
@@ -51,14 +51,7 @@ def parse_sets(sets: list[str]) -> dict:
         key, sep, value = text.partition("=")
         if not sep or not key:
             sys.exit(f"--set {text!r} is not key=value")
-        for kind in (int, float):
-            try:
-                values[key] = kind(value)
-                break
-            except ValueError:
-                pass
-        else:
-            values[key] = {"true": True, "false": False}.get(value, value)
+        values[key] = parse_value(value)
     return values
 
 
@@ -134,7 +127,6 @@ def main() -> None:
     parser.add_argument("--connect", help="a fowm server's endpoint (default: a local server)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--csv", type=Path, help="write each evaluation episode here")
-    parser.add_argument("--save", type=Path, help="write their model and target weights here (safetensors)")
     args = parser.parse_args()
 
     import fowm
@@ -180,9 +172,10 @@ def main() -> None:
                 step += 1
             for policy, mpc in (("plan", True), ("pi", False)):
                 results = evaluate(agent, env, args.episodes, step, mpc)
-                for i, (seed, total, success) in enumerate(results):
-                    if writer:
+                if writer:
+                    for i, (seed, total, success) in enumerate(results):
                         writer.writerow([step, policy, i, seed, f"{total:.6f}", int(success)])
+                    handle.flush()
                 wins = sum(s for _, _, s in results)
                 mean_return = sum(r for _, r, _ in results) / max(len(results), 1)
                 print(f"updates {step} ({time.perf_counter() - started:.0f} s), their {policy}: success "
@@ -192,11 +185,6 @@ def main() -> None:
             # Resume their training's random streams where the updates left them.
             torch.manual_seed(args.seed * 7919 + step)
             np.random.seed(args.seed * 7919 + step)
-        if args.save:
-            from safetensors.torch import save_file
-            tensors = {f"model.{k}": v.contiguous() for k, v in agent.model.state_dict().items()}
-            tensors.update({f"target.{k}": v.contiguous() for k, v in agent.model_target.state_dict().items()})
-            save_file(tensors, str(args.save))
     env.close()
     if writer:
         handle.close()

@@ -59,6 +59,16 @@ def load_reference(reference: Path, workdir: Path):
     return tdmpc, helper, rewrites
 
 
+def parse_value(text: str) -> Any:
+    """A config value as their files write it: an int, a float, true/false, or the text itself."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text, text)
+
+
 def read_yaml(path: Path) -> dict:
     """The flat `key: value  # comment` lines of one of their config files."""
     values: dict[str, Any] = {}
@@ -67,15 +77,7 @@ def read_yaml(path: Path) -> dict:
         if not line:
             continue
         key, _, text = line.partition(":")
-        text = text.strip().strip("'\"")
-        for kind in (int, float):
-            try:
-                values[key.strip()] = kind(text)
-                break
-            except ValueError:
-                pass
-        else:
-            values[key.strip()] = {"true": True, "false": False}.get(text, text)
+        values[key.strip()] = parse_value(text.strip().strip("'\""))
     return values
 
 
