@@ -95,3 +95,41 @@ fn experts_plan_for_held_actions() {
         }
     }
 }
+
+/// The push expert comes down behind the object once and pushes it home without lifting off
+/// between pushes (at the agent's action repeat): few mode switches, so that a learner can
+/// imitate it from its data. An expert that rose and re-approached whenever its pads drifted a
+/// centimetre off the push line was one that behaviour cloning could not follow (issue 26).
+#[test]
+fn the_push_expert_comes_down_once_and_pushes_without_lifting_off() {
+    use fowm_envs::{make_with, EnvOptions};
+    let options = EnvOptions { action_repeat: 2, ..Default::default() };
+    let mut env = make_with("xarm/push", &options).unwrap();
+    let (episodes, mut lifted) = (40, 0);
+    for seed in 0..episodes {
+        let mut obs = env.reset(Some(seed)).unwrap().obs;
+        let (mut was_low, mut lifted_off) = (false, false);
+        loop {
+            // From the state's eef − object (25..28) and object − goal (28..31): low behind the
+            // object is at its height, on the far side from the goal.
+            let state = obs.get("state").and_then(|a| a.as_f32()).unwrap().to_vec();
+            let (eef_obj, obj_goal) = (&state[25..28], &state[28..31]);
+            let ahead = -(eef_obj[0] * obj_goal[0] + eef_obj[1] * obj_goal[1])
+                / obj_goal[0].hypot(obj_goal[1]);
+            lifted_off |= was_low && eef_obj[2] > 0.05;
+            was_low |= eef_obj[2] < 0.03 && ahead < -0.03;
+            let action = env.expert_action().unwrap();
+            let step = env.step(&action).unwrap();
+            let success = matches!(step.info.get("is_success"), Some(InfoValue::Bool(true)));
+            if success || step.truncated {
+                break;
+            }
+            obs = step.obs;
+        }
+        lifted += lifted_off as u32;
+    }
+    assert!(
+        lifted <= 2,
+        "the push expert lifted off between pushes in {lifted}/{episodes} episodes"
+    );
+}

@@ -292,11 +292,21 @@ impl Task for Push {
         (self.object_pos(sim) - self.goal(sim)).norm() <= SUCCESS_DISTANCE
     }
 
+    /// Measured for a middle success band per object (the sphere rolls on, the cylinder's
+    /// curved side deflects it).
     fn mixed_quality_noise(&self, hold_steps: u32) -> f64 {
-        super::calibrated_noise(0.2, 0.14, hold_steps)
+        let (one, two) = match self.variant.object {
+            PushObject::Cube => (0.5, 0.25),
+            PushObject::Sphere => (0.3, 0.2),
+            PushObject::Cylinder => (0.4, 0.2),
+        };
+        super::calibrated_noise(one, two, hold_steps)
     }
 
-    /// Comes down behind the object (seen from the push target) and pushes it along the line.
+    /// Comes down behind the object (seen from the push target) and pushes it along the line,
+    /// steering back onto the line while low behind the object rather than lifting off. It blends
+    /// where the expert it replaced switched (sliding behind and pushing; travelling and coming
+    /// down), so that a learner can imitate it from its data (docs/tasks.md).
     fn expert_action(&self, sim: &Sim) -> Vec<f32> {
         let eef = sim.robot.eef(&sim.data);
         let obj = self.object_pos(sim);
@@ -317,25 +327,31 @@ impl Task for Push {
         let relative = eef.xy() - obj.xy();
         let ahead = relative.dot(&along);
         let lateral = (relative - along * ahead).norm();
-        let low = eef.z < push_z + 0.015;
-        let in_place = ahead < -(radius + 0.005) && ahead > -(radius + 0.06) && lateral < 0.02;
-        if in_place && low {
-            // Push: move the object a fraction of the way (slowing near the target so it does not
-            // slide past), correcting sideways drift.
+        let low = eef.z < push_z + 0.03;
+        if low && ahead < -(radius + 0.005) {
+            // Low behind the object: push it a fraction of the way (slowing near the target so
+            // it does not slide past), the more the nearer the pads are to the push line and to
+            // the object; off the line, slide back behind it first.
+            let close = ((radius + 0.08 + ahead) / 0.03).clamp(0.0, 1.0);
+            let on_line = ((0.03 - lateral) / 0.02).clamp(0.0, 1.0) * close;
             let aim = obj.xy() + along * ((0.5 * distance).min(0.04) - radius - 0.01);
             let correction = (behind - eef.xy()) - along * (behind - eef.xy()).dot(&along);
-            let next = aim + correction;
-            // Spheres roll on after a push: push them more gently.
-            let top_speed = if self.variant.object == PushObject::Sphere { 0.03 } else { 0.04 };
+            let next = behind + (aim + correction - behind) * on_line;
+            // Spheres roll on and cylinders slide off after a push: push them more gently.
+            let top_speed = if self.variant.object == PushObject::Cube { 0.04 } else { 0.03 };
             let speed = (0.5 * distance).clamp(0.01, top_speed);
+            let speed = FULL_STEP + (speed - FULL_STEP) * close;
             return move_towards(sim, &Vector3::new(next.x, next.y, push_z), speed, None);
         }
-        let over_behind = (eef.xy() - behind).norm() < 0.012;
-        if over_behind {
-            return move_towards(sim, &Vector3::new(behind.x, behind.y, push_z), FULL_STEP, None);
-        }
-        if eef.z < safe_z - 0.01 {
-            // Too low to travel: rise first, backing away from the object.
+        if eef.z < safe_z - 0.01 && ahead >= -(radius + 0.005) {
+            let side = relative - along * ahead;
+            if ahead < 0.0 && lateral >= radius + 0.005 {
+                // Low beside the object's rear half: back off along the push line, clear of it,
+                // to behind it.
+                let back = obj.xy() - along * (radius + 0.03) + side;
+                return move_towards(sim, &Vector3::new(back.x, back.y, push_z), FULL_STEP, None);
+            }
+            // Too low to travel, ahead of the object: rise first, backing away from it.
             let away =
                 if relative.norm() > 1e-6 { relative.normalize() * 0.02 } else { Vector2::zeros() };
             return move_towards(
@@ -345,6 +361,9 @@ impl Task for Push {
                 None,
             );
         }
-        move_towards(sim, &Vector3::new(behind.x, behind.y, safe_z), FULL_STEP, None)
+        // Travel to behind the object, coming down as the pads near it.
+        let height = (((eef.xy() - behind).norm() - 0.005) / 0.025).clamp(0.0, 1.0);
+        let z = push_z + (safe_z - push_z) * height;
+        move_towards(sim, &Vector3::new(behind.x, behind.y, z), FULL_STEP, None)
     }
 }
