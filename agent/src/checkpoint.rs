@@ -3,6 +3,7 @@
 
 use crate::config::Config;
 use crate::learner::Learner;
+use crate::model::StateNorm;
 use crate::run::{read_run, RunInfo};
 use anyhow::Context;
 use std::collections::HashMap;
@@ -17,6 +18,10 @@ pub struct Counters {
     pub episodes: usize,
 }
 
+/// Keys (after `model.` / `target.`) of the state standardisation, when the model has one.
+const STATE_MEAN: &str = "state_norm.mean";
+const STATE_STD: &str = "state_norm.std";
+
 /// The checkpoint's file name in a run folder.
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 
@@ -25,6 +30,10 @@ pub fn save(dir: &Path, learner: &Learner, counters: Counters) -> anyhow::Result
     let mut named: Vec<(String, Tensor)> = Vec::new();
     for (prefix, model) in [("model", &learner.model), ("target", &learner.target)] {
         named.extend(model.vs.variables().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
+        if let Some(norm) = model.state_norm() {
+            named.push((format!("{prefix}.{STATE_MEAN}"), norm.mean.shallow_clone()));
+            named.push((format!("{prefix}.{STATE_STD}"), norm.std.shallow_clone()));
+        }
     }
     named.extend(learner.model_optim.state("optim.model"));
     named.extend(learner.pi_optim.state("optim.pi"));
@@ -62,6 +71,19 @@ pub fn load(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
             }
             Ok(())
         })?;
+        // Checkpoints written before the standardisation existed have none: raw states.
+        let norm = match (
+            saved.get(&format!("{prefix}.{STATE_MEAN}")),
+            saved.get(&format!("{prefix}.{STATE_STD}")),
+        ) {
+            (Some(mean), Some(std)) => Some(StateNorm { mean: mean.copy(), std: std.copy() }),
+            (None, None) => None,
+            _ => anyhow::bail!(
+                "{}: has only half of {prefix}'s state standardisation",
+                path.display()
+            ),
+        };
+        model.set_state_norm(norm).with_context(|| format!("{}", path.display()))?;
     }
     learner.model_optim.load_state("optim.model", &saved)?;
     learner.pi_optim.load_state("optim.pi", &saved)?;

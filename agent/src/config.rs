@@ -68,8 +68,15 @@ pub struct Config {
     pub mixture_coef: f64,
     pub min_std: f64,
     pub max_std: f64,
+    /// 0: the CEM starts each plan at the previous plan (zero at an episode's start) with std
+    /// `max_std`, as the original. Positive: it starts at π's own mean sequence through the
+    /// model, with this std, so the planner searches near the policy (for narrow data).
+    pub prior_std: f64,
     pub temperature: f64,
     pub momentum: f64,
+    /// Standardise state observations by the offline dataset's per-feature mean and std before
+    /// the encoder (a run without a dataset, or false: raw states, as the original).
+    pub normalise_state: bool,
     /// Plan with a bfloat16 copy of the model (fast on CPUs with AMX; returns stay float32).
     pub planner_bf16: bool,
     /// Updates run matmuls and convolutions in bfloat16 from the float32 weights (autocast: the
@@ -128,8 +135,10 @@ impl Default for Config {
             mixture_coef: 0.1,
             min_std: 0.05,
             max_std: 2.0,
+            prior_std: 0.0,
             temperature: 0.5,
             momentum: 0.1,
+            normalise_state: true,
             planner_bf16: true,
             update_bf16: true,
             buffer_size: 10_000,
@@ -242,6 +251,11 @@ impl Config {
                 "min_std",
                 self.min_std > 0.0 && self.min_std <= self.max_std,
                 "positive and at most max_std",
+            ),
+            (
+                "prior_std",
+                self.prior_std >= 0.0 && self.prior_std <= self.max_std,
+                "in [0, max_std]",
             ),
             ("lr", self.lr > 0.0 && self.lr.is_finite(), "positive"),
             ("temperature", self.temperature > 0.0, "positive"),

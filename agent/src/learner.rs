@@ -4,7 +4,7 @@
 
 use crate::adam::Adam;
 use crate::config::Config;
-use crate::model::{HeadPairs, ObsBatch, Told};
+use crate::model::{HeadPairs, ObsBatch, StateNorm, Told};
 use crate::replay::{random_shift, Batch};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -148,6 +148,12 @@ impl Learner {
             rng: ChaCha8Rng::seed_from_u64(seed),
             config,
         }
+    }
+
+    /// Standardises state observations with `norm` in the model and its target.
+    pub fn set_state_norm(&mut self, norm: StateNorm) -> anyhow::Result<()> {
+        self.target.set_state_norm(Some(norm.clone()))?;
+        self.model.set_state_norm(Some(norm))
     }
 
     /// Whether the world-model update uses FOWM's V target, expectile V and AWR π (FOWM unless

@@ -5,6 +5,7 @@
 use crate::config::Config;
 use crate::fused_step::FusedStep;
 use crate::nets::{self, ConvEncoder, Ensemble, Mlp};
+use anyhow::Context;
 use rand::Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
@@ -115,6 +116,46 @@ pub struct Told {
     pub num_q: i64,
     obs_spec: ObsSpec,
     config: Config,
+    /// Standardises state observations before the state encoder; `None`: raw states.
+    state_norm: Option<StateNorm>,
+}
+
+/// A fixed per-feature standardisation of state observations, (s − mean) / std in float32
+/// whatever the model's precision (not a trained weight: set once, from the offline data).
+#[derive(Debug)]
+pub struct StateNorm {
+    /// [state_dim] float32
+    pub mean: Tensor,
+    /// [state_dim] float32, at least [`StateNorm::MIN_STD`]
+    pub std: Tensor,
+}
+
+impl StateNorm {
+    /// The smallest std divided by: a feature (nearly) constant in the data is centred, not blown
+    /// up.
+    pub const MIN_STD: f64 = 1e-2;
+
+    /// The standardisation of `states` [N, state_dim] by their per-feature mean and std.
+    pub fn of_states(states: &Tensor) -> Self {
+        let states = states.to_kind(Kind::Float);
+        let mean = states.mean_dim(0, false, Kind::Float);
+        let std = states.std_dim(0, false, false).clamp_min(Self::MIN_STD);
+        Self { mean, std }
+    }
+
+    fn apply(&self, s: &Tensor) -> Tensor {
+        ((s.to_kind(Kind::Float) - &self.mean) / &self.std).to_kind(s.kind())
+    }
+
+    fn to_device(&self, device: Device) -> Self {
+        Self { mean: self.mean.to_device(device), std: self.std.to_device(device) }
+    }
+}
+
+impl Clone for StateNorm {
+    fn clone(&self) -> Self {
+        Self { mean: self.mean.copy(), std: self.std.copy() }
+    }
 }
 
 impl Told {
@@ -161,6 +202,7 @@ impl Told {
             num_q: config.num_q as i64,
             obs_spec: obs.clone(),
             config: config.clone(),
+            state_norm: None,
             vs,
         };
         model.set_autocast(
@@ -192,8 +234,10 @@ impl Told {
         Ok(copy)
     }
 
-    /// Copies every weight into `other` (same structure), converting precision.
+    /// Copies every weight (and the state standardisation) into `other` (same structure),
+    /// converting precision.
     pub fn copy_weights_into(&self, other: &mut Told) {
+        other.state_norm.clone_from(&self.state_norm);
         let source = self.vs.variables();
         tch::no_grad(|| {
             for (name, mut t) in other.vs.variables() {
@@ -205,13 +249,40 @@ impl Told {
     /// h: observations to latents [B, latent] (the mean of the image and state embeddings, as the
     /// original's `TOLD.encode`).
     pub fn encode(&self, obs: &ObsBatch) -> Tensor {
-        let state = self.state_encoder.as_ref().zip(obs.state.as_ref()).map(|(e, s)| e.forward(s));
+        let state = self.state_encoder.as_ref().zip(obs.state.as_ref()).map(|(e, s)| {
+            match &self.state_norm {
+                Some(norm) => e.forward(&norm.apply(s)),
+                None => e.forward(s),
+            }
+        });
         let rgb = self.rgb_encoder.as_ref().zip(obs.rgb.as_ref()).map(|(e, x)| e.forward(x));
         match (state, rgb) {
             (Some(s), Some(r)) => (s + r) * 0.5,
             (Some(z), None) | (None, Some(z)) => z,
             (None, None) => panic!("an observation batch without the model's inputs"),
         }
+    }
+
+    /// The state standardisation in use (`None`: raw states).
+    pub fn state_norm(&self) -> Option<&StateNorm> {
+        self.state_norm.as_ref()
+    }
+
+    /// Standardises state observations with `norm` from now on (`None`: raw states again).
+    pub fn set_state_norm(&mut self, norm: Option<StateNorm>) -> anyhow::Result<()> {
+        if let Some(norm) = &norm {
+            let dim = self
+                .obs_spec
+                .state_dim
+                .context("a state standardisation for a model without state input")?;
+            anyhow::ensure!(
+                norm.mean.size() == [dim] && norm.std.size() == [dim],
+                "a state standardisation of shape {:?} for states of {dim} features",
+                norm.mean.size()
+            );
+        }
+        self.state_norm = norm.map(|n| n.to_device(self.vs.device()));
+        Ok(())
     }
 
     /// d and R: the next latent and the predicted reward [B, 1] of taking `a` in `z`.

@@ -1,6 +1,7 @@
 //! The planner: MPPI over action sequences in the world model's latent space (TD-MPC's), with a
 //! share of the population following the policy prior, elites, temperature-weighted refits,
-//! momentum, a warm start from the previous plan, and std bounds. The return of a sequence is
+//! momentum, a warm start from the previous plan (or, with `prior_std`, a start at π's own
+//! sequence), and std bounds. The return of a sequence is
 //! Σ_t γ^t (R_t − λ u_t) + γ^H (Q(z_H, π(z_H)) − λ u_H) with u the Q-ensemble's std; λ = 0 is
 //! TD-MPC's planner.
 
@@ -58,6 +59,9 @@ pub struct Planner {
     /// The lower bound of the refit std (`std_schedule` at the current step).
     pub std_floor: f64,
     pub max_std: f64,
+    /// Positive: each plan's CEM starts at π's mean sequence with this std (0: the original's
+    /// start, the previous plan with std `max_std`).
+    pub prior_std: f64,
     pub discount: f64,
     /// λ: the uncertainty coefficient.
     pub uncertainty_cost: f64,
@@ -82,6 +86,7 @@ impl Planner {
             min_std: config.min_std,
             std_floor: config.schedules().std_at(0),
             max_std: config.max_std,
+            prior_std: config.prior_std,
             discount: config.discount,
             uncertainty_cost,
             previous_mean: None,
@@ -217,6 +222,30 @@ impl Planner {
         tch::no_grad(|| self.plan_inner(model, obs, explore, rng))
     }
 
+    /// The CEM's starting mean [H, A]: the previous plan shifted by one step (the horizon may
+    /// have grown since), zero where there is none.
+    fn warm_start(&self, h: i64, a_dim: i64, device: tch::Device) -> Tensor {
+        let mean = Tensor::zeros([h, a_dim], (Kind::Float, device));
+        if let Some(previous) = &self.previous_mean {
+            let kept = (h - 1).min(previous.size()[0] - 1);
+            mean.narrow(0, 0, kept).copy_(&previous.narrow(0, 1, kept));
+        }
+        mean
+    }
+
+    /// π's mean actions [H, A] along the model's rollout from `z0` [1, L].
+    fn policy_sequence(model: &impl LatentModel, z0: &Tensor, h: i64) -> Tensor {
+        let mut z = z0.shallow_clone();
+        let steps: Vec<Tensor> = (0..h)
+            .map(|_| {
+                let a = Self::noisy_pi(model, &z, 0.0);
+                z = model.next(&z, &a).0;
+                a.squeeze_dim(0)
+            })
+            .collect();
+        Tensor::stack(&steps, 0)
+    }
+
     fn plan_inner(
         &mut self,
         model: &impl LatentModel,
@@ -240,13 +269,15 @@ impl Planner {
             Tensor::stack(&steps, 0)
         });
         let z = z0.repeat([n + p, 1]);
-        let mut mean = Tensor::zeros([h, a_dim], (Kind::Float, device));
-        if let Some(previous) = &self.previous_mean {
-            // The previous plan shifted by one step (the horizon may have grown since).
-            let kept = (h - 1).min(previous.size()[0] - 1);
-            mean.narrow(0, 0, kept).copy_(&previous.narrow(0, 1, kept));
-        }
-        let mut std = Tensor::full([h, a_dim], self.max_std, (Kind::Float, device));
+        let (mut mean, mut std) = if self.prior_std > 0.0 {
+            let std = Tensor::full([h, a_dim], self.prior_std, (Kind::Float, device));
+            (Self::policy_sequence(model, &z0, h), std)
+        } else {
+            (
+                self.warm_start(h, a_dim, device),
+                Tensor::full([h, a_dim], self.max_std, (Kind::Float, device)),
+            )
+        };
         let mut elites = Tensor::zeros([h, self.num_elites, a_dim], (Kind::Float, device));
         let mut score = Tensor::ones([self.num_elites, 1], (Kind::Float, device));
         let fused = self.fused_steps(model);

@@ -176,6 +176,15 @@ impl ReplayBuffer {
         self.episodes.len()
     }
 
+    /// Every state observation held (each episode's, its last included), as [N, state_dim]
+    /// float32; `None` without state observations or episodes.
+    pub fn states(&self) -> Option<tch::Tensor> {
+        let dim = self.layout.state_dim;
+        let rows: Vec<f32> = self.episodes.iter().flat_map(|e| e.state.iter().copied()).collect();
+        (dim > 0 && !rows.is_empty())
+            .then(|| tch::Tensor::from_slice(&rows).view([(rows.len() / dim) as i64, dim as i64]))
+    }
+
     /// Sequences that can be sampled.
     pub fn windows(&self) -> usize {
         self.episodes.iter().map(|e| e.priorities.len()).sum()

@@ -9,6 +9,7 @@ use crate::config::Config;
 use crate::evaluate::{evaluate, EvalPlan};
 use crate::learner::{Learner, Method, UpdateMetrics};
 use crate::logger::{At, Logger, Phase, Summary};
+use crate::model::StateNorm;
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
 use crate::run::{read_run, write_run, RunInfo};
 use crate::video::Video;
@@ -109,6 +110,12 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         Some(dir) => Some(keep_episodes(dir, env.spec(), &first, &info, &config, options)?),
         None => None,
     };
+    let fresh = counters == Counters::default();
+    if let (true, true, Some(states)) =
+        (fresh, config.normalise_state, buffers.offline.as_ref().and_then(ReplayBuffer::states))
+    {
+        learner.set_state_norm(StateNorm::of_states(&states))?;
+    }
     let step = counters.offline_updates + counters.online_steps;
     let next_video = options.video.as_ref().map_or(0, |s| step.div_ceil(s.every) * s.every);
     let trainer = Trainer {

@@ -4,7 +4,7 @@
 
 use fowm_agent::config::Config;
 use fowm_agent::learner::losses;
-use fowm_agent::model::{ensemble_std, LatentModel, ObsBatch, ObsSpec, Told};
+use fowm_agent::model::{ensemble_std, LatentModel, ObsBatch, ObsSpec, StateNorm, Told};
 use fowm_agent::planner::Planner;
 use fowm_agent::replay::{random_shift, sample_balanced, Layout, ReplayBuffer, StoredEpisode};
 use rand::SeedableRng;
@@ -267,6 +267,70 @@ fn random_shifts_move_images_by_whole_pixels_within_the_pad() {
     assert!(!bytes.equal(&images), "shifted");
     let none = images.narrow(0, 0, 0);
     assert_eq!(random_shift(&none, 4, &mut rng).size(), [0, 3, 11, 9]);
+}
+
+#[test]
+fn a_policy_prior_keeps_the_planners_search_near_pi() {
+    // The toy rewards a (best +1) and π says 0. From the original's start (mean 0, std 2) the
+    // planner finds a ≈ 1; from π's sequence with std 0.01 it stays near π.
+    let plan = |prior_std: f64| {
+        let config = Config {
+            num_samples: 256,
+            num_elites: 32,
+            iterations: 1,
+            horizon: 3,
+            mixture_coef: 0.0,
+            prior_std,
+            ..Config::default()
+        };
+        let mut planner = Planner::new(&config, 0.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        tch::manual_seed(1);
+        let obs =
+            ObsBatch { state: Some(Tensor::zeros([1, 1], (Kind::Float, Device::Cpu))), rgb: None };
+        planner.plan(&Toy, &obs, false, &mut rng)[0]
+    };
+    let free = plan(0.0);
+    assert!(free > 0.8, "the original's start searches the whole action range: {free}");
+    let near = plan(0.01);
+    assert!(near.abs() < 0.05, "a search started at π with std 0.01 stays near π (0): {near}");
+    let bad = Config { prior_std: 3.0, ..Config::default() }.validate().unwrap_err();
+    assert!(bad.to_string().contains("prior_std"), "{bad}");
+}
+
+#[test]
+fn a_models_state_standardisation_is_applied_before_its_encoder_in_any_precision() {
+    let config = Config { mlp_dim: 32, enc_dim: 16, ..Config::default() };
+    let spec = ObsSpec { state_dim: Some(3), rgb_shape: None };
+    tch::manual_seed(0);
+    let mut model = Told::new(&spec, 2, &config, Device::Cpu).unwrap();
+    model.set_autocast(false);
+    let states =
+        Tensor::from_slice(&[1.0f32, 10.0, 0.3, 3.0, 30.0, 0.3, 2.0, 50.0, 0.3]).view([3, 3]);
+    let norm = StateNorm::of_states(&states);
+    // Per feature: mean (2, 30, 0.3); population std (√(2/3), 20·√(2/3), 0 → the floor).
+    close(&values(&norm.mean), &[2.0, 30.0, 0.3]);
+    let third = (2.0f32 / 3.0).sqrt();
+    close(&values(&norm.std), &[third, 20.0 * third, StateNorm::MIN_STD as f32]);
+    let raw = ObsBatch { state: Some(states.shallow_clone()), rgb: None };
+    let standardised = ObsBatch {
+        state: Some((&states - norm.mean.unsqueeze(0)) / norm.std.unsqueeze(0)),
+        rgb: None,
+    };
+    let expected = model.encode(&standardised);
+    model.set_state_norm(Some(norm.clone())).unwrap();
+    assert!(model.encode(&raw).allclose(&expected, 1e-6, 1e-6, false));
+    // The bfloat16 planning copy standardises in float32 too, then encodes in bfloat16.
+    let copy = model.copy_in(Kind::BFloat16).unwrap();
+    assert!(copy.state_norm().is_some(), "the copy keeps the standardisation");
+    let z = copy.encode(&raw).to_kind(Kind::Float);
+    assert!(worst_relative(&z, &expected) < 0.05, "{}", worst_relative(&z, &expected));
+    let wrong = StateNorm {
+        mean: Tensor::zeros([4], (Kind::Float, Device::Cpu)),
+        std: Tensor::ones([4], (Kind::Float, Device::Cpu)),
+    };
+    let error = model.set_state_norm(Some(wrong)).unwrap_err();
+    assert!(error.to_string().contains("3 features"), "{error}");
 }
 
 #[test]

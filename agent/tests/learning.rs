@@ -43,7 +43,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
     let options = TrainOptions {
         task: "xarm/reach".into(),
         method: Method::Fowm,
-        dataset: Some(data),
+        dataset: Some(data.clone()),
         out: out.clone(),
         config,
         seed: 1,
@@ -78,6 +78,30 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
     ] {
         assert!(out.join(file).exists(), "{file} missing");
     }
+    // The states were standardised by the dataset's per-feature mean, kept in the checkpoint.
+    let (_, _, learner) =
+        fowm_agent::load_agent(&out.join("checkpoint.safetensors"), tch::Device::Cpu).unwrap();
+    let norm = learner.model.state_norm().expect("a state standardisation from the dataset");
+    let dataset = fowm_data::Dataset::open(&data).unwrap();
+    let (mut sum, mut rows) = (vec![0.0f64; 0], 0usize);
+    for episode in dataset.episodes() {
+        let fowm_data::ObsSlice::F32(states) = episode.obs("state", fowm_proto::DType::Float32)
+        else {
+            panic!("float32 states")
+        };
+        let dim = states.len() / (episode.len() + 1);
+        sum.resize(dim, 0.0);
+        for row in states.chunks(dim) {
+            rows += 1;
+            row.iter().zip(&mut sum).for_each(|(x, s)| *s += *x as f64);
+        }
+    }
+    let mean = Vec::<f32>::try_from(&norm.mean).unwrap();
+    assert_eq!(mean.len(), sum.len());
+    for (m, s) in mean.iter().zip(&sum) {
+        assert!((*m as f64 - s / rows as f64).abs() < 1e-4, "{m} vs {}", s / rows as f64);
+    }
+    assert!(learner.target.state_norm().is_some(), "the target standardises too");
     let eval = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     assert!(eval.starts_with("step,env_step,phase,episode_reward,episode_success\n"), "{eval}");
     let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
