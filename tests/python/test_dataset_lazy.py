@@ -3,6 +3,7 @@ the same arrays as `load`, and `fowm.dataset.Windows` is a torch Dataset of trai
 
 from __future__ import annotations
 
+import json
 import subprocess
 
 import numpy as np
@@ -90,3 +91,29 @@ def test_load_reads_through_safe_open_into_whole_arrays(tmp_path, monkeypatch):
         np.testing.assert_array_equal(mine["action"], original["action"])
     with pytest.raises(dataset.DatasetError, match="already exists"):
         dataset.write_episodes(tmp_path / "data", manifest, episodes)
+
+
+def test_a_loaded_datasets_manifest_rewrites_it_relabelled(tmp_path, monkeypatch):
+    """Rewriting a dataset with its own manifest (here with new rewards) gives a dataset of just the new
+    chunks and totals: none of the source's chunks or counts carry over, and the source's manifest is
+    left as it was."""
+    rng = np.random.default_rng(1)
+    episodes = [{
+        "obs": {"state": rng.normal(size=(n + 1, 4)).astype(np.float32)},
+        "action": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32), "reward": rng.normal(size=n).astype(np.float32),
+        "terminated": np.zeros(n, np.uint8), "truncated": np.eye(n, dtype=np.uint8)[-1], "success": np.eye(n, dtype=np.uint8)[-1],
+    } for n in [3, 4, 5]]
+    manifest = dataset.new_manifest(task="xarm/push", observations={"state": {"dtype": "float32", "shape": [4]}},
+                                    action_low=[-1] * 3, action_high=[1] * 3, source_policy="scripted", command="test",
+                                    has_success=True)
+    monkeypatch.setattr(dataset, "CHUNK_EPISODES", 2)
+    dataset.write_episodes(tmp_path / "source", manifest, episodes)
+    source = dataset.load(tmp_path / "source")
+    before = json.dumps(source.manifest, sort_keys=True)
+    relabelled = [{**episode, "reward": episode["reward"] + 1} for episode in source.episodes()]
+    written = dataset.write_episodes(tmp_path / "relabelled", source.manifest, relabelled)
+    assert json.dumps(source.manifest, sort_keys=True) == before
+    assert (written["episodes"], written["steps"], len(written["chunks"])) == (3, 12, 2)
+    again = dataset.load(tmp_path / "relabelled")
+    for mine, original in zip(again.episodes(), source.episodes()):
+        np.testing.assert_allclose(mine["reward"], original["reward"] + 1)

@@ -314,10 +314,13 @@ def write_episodes(out: str | os.PathLike, manifest: dict, episodes, *, widen_ac
     key, `action`, `reward`, `terminated`, `truncated`, `success` with T rows) as a dataset in the new
     folder `out`, in chunks as the Rust writer makes them, all at once (see `write_dataset_folder`).
     Checks each episode against the manifest first; with `widen_action_bounds` the manifest's action
-    bounds are widened to the actions' min and max. Returns the completed manifest."""
+    bounds are widened to the actions' min and max. `manifest` may be another dataset's (to rewrite it,
+    e.g. relabelled): its totals and chunks are not carried over, and it is not modified. Returns the
+    completed manifest."""
     from safetensors.numpy import save_file
 
     out = Path(out)
+    manifest = {**manifest, "episodes": 0, "steps": 0, "successes": 0, "success_rate": None, "chunks": []}
     obs_specs = manifest["observations"]
     action_dim = len(manifest["action_low"])
 
