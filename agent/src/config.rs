@@ -198,18 +198,7 @@ impl Config {
             overlay(&mut table, parsed, &format!("--config {}", path.display()))?;
         }
         for set in sets {
-            let (key, value) =
-                set.split_once('=').with_context(|| format!("--set {set:?} is not key=value"))?;
-            let (key, value) = (key.trim(), value.trim());
-            let value = parse_table(&format!("v = {value}"))
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(value.to_owned()));
-            overlay(
-                &mut table,
-                toml::Table::from_iter([(key.to_owned(), value)]),
-                &format!("--set {set}"),
-            )?;
+            overlay_set(&mut table, set)?;
         }
         let config: Config = toml::Value::Table(table).try_into().context("the resolved config")?;
         config.validate()?;
@@ -223,6 +212,25 @@ impl Config {
         overlay(&mut table, parse_table(text).with_context(|| origin.to_owned())?, origin)?;
         let config: Config =
             toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// This config with `--set key=value` overrides of how the agent acts ([`ACTING_KEYS`]: the
+    /// planner's settings), for evaluating a trained agent otherwise; other keys are refused, naming
+    /// them, as they would not match the trained networks.
+    pub fn with_acting_sets(&self, sets: &[String]) -> anyhow::Result<Self> {
+        let mut table = toml::Table::try_from(self.clone()).expect("a config serialises");
+        for set in sets {
+            let key = set.split_once('=').map_or(set.as_str(), |(k, _)| k).trim();
+            anyhow::ensure!(
+                ACTING_KEYS.contains(&key),
+                "--set {set}: {key:?} is not a setting of how a trained agent acts (one of {})",
+                ACTING_KEYS.join(", ")
+            );
+            overlay_set(&mut table, set)?;
+        }
+        let config: Config = toml::Value::Table(table).try_into().context("the config")?;
         config.validate()?;
         Ok(config)
     }
@@ -376,6 +384,35 @@ fn parse_table(text: &str) -> anyhow::Result<toml::Table> {
 }
 
 /// Sets each key of `over` in `base`; a key `base` lacks is an error naming it and `origin`.
+/// The keys `eval --set` may override: the planner's, which change how a trained agent acts and
+/// not what it learnt.
+pub const ACTING_KEYS: &[&str] = &[
+    "horizon",
+    "iterations",
+    "num_samples",
+    "num_elites",
+    "mixture_coef",
+    "min_std",
+    "max_std",
+    "prior_std",
+    "temperature",
+    "momentum",
+    "uncertainty_cost",
+    "planner_bf16",
+];
+
+/// Overlays one `key=value` (a TOML value, or else a string) onto `table`.
+fn overlay_set(table: &mut toml::Table, set: &str) -> anyhow::Result<()> {
+    let (key, value) =
+        set.split_once('=').with_context(|| format!("--set {set:?} is not key=value"))?;
+    let (key, value) = (key.trim(), value.trim());
+    let value = parse_table(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_owned()));
+    overlay(table, toml::Table::from_iter([(key.to_owned(), value)]), &format!("--set {set}"))
+}
+
 fn overlay(base: &mut toml::Table, over: toml::Table, origin: &str) -> anyhow::Result<()> {
     for (key, value) in over {
         let Some(slot) = base.get_mut(&key) else {

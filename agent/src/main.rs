@@ -262,6 +262,10 @@ struct EvalArgs {
     /// action alone (`pi`: no planning)
     #[arg(long, value_enum, default_value_t = EvalPolicy::Method)]
     policy: EvalPolicy,
+    /// Plan otherwise than the run's config (repeatable): a planner setting, e.g. prior_std=0.05
+    /// or uncertainty_cost=10 (docs/agent.md, "Configuration")
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
 }
 
 /// `eval --policy`.
@@ -439,6 +443,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
 fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let device = args.device.device()?;
     let (info, config, learner) = fowm_agent::load_agent(&args.checkpoint, device)?;
+    let config = config.with_acting_sets(&args.sets)?;
     let video = args.video.map(|dir| Video::new(dir, args.video_size, config.action_repeat));
     if let Some(video) = &video {
         video.prepare("--video")?;

@@ -212,6 +212,24 @@ fn evaluations_say_what_the_planner_saw_and_pi_acts_alone_when_asked() {
     };
     assert_eq!(returns(&alone), returns(&again), "π's mean action is deterministic");
     assert_ne!(returns(&alone), returns(&planned), "π alone is not the planner");
+
+    // The planner set otherwise: a search near π (std 10⁻³, one iteration, no std floor to
+    // widen it) acts about as π does; a setting of what was learnt is refused, naming it.
+    let near = ["--set", "prior_std=0.001", "--set", "iterations=1", "--set", "min_std=0.001"];
+    let (near_pi, _) = evaluated(dir.path(), &run, "near.csv", &near);
+    for (a, b) in near_pi.iter().zip(&alone) {
+        let (a, b) = (number(a, "episode_reward"), number(b, "episode_reward"));
+        assert!((a - b).abs() < 0.05 * b.abs().max(1.0), "near π {a} against π {b}");
+    }
+    let checkpoint = run.join("checkpoint.safetensors");
+    let args = ["eval", "--checkpoint", path(&checkpoint), "--set", "mlp_dim=64"];
+    let refused = agent(&args);
+    assert!(!refused.status.success(), "{}", text(&refused));
+    assert!(
+        text(&refused).contains("\"mlp_dim\" is not a setting of how a trained agent acts"),
+        "{}",
+        text(&refused)
+    );
 }
 
 #[test]
