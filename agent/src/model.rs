@@ -280,6 +280,11 @@ impl Told {
                 "a state standardisation of shape {:?} for states of {dim} features",
                 norm.mean.size()
             );
+            let finite = |t: &Tensor| t.isfinite().all().int64_value(&[]) == 1;
+            anyhow::ensure!(
+                finite(&norm.mean) && finite(&norm.std) && norm.std.min().double_value(&[]) > 0.0,
+                "a state standardisation with a mean or std that is not finite, or a std not above 0"
+            );
         }
         self.state_norm = norm.map(|n| n.to_device(self.vs.device()));
         Ok(())

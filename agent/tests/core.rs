@@ -331,6 +331,12 @@ fn a_models_state_standardisation_is_applied_before_its_encoder_in_any_precision
     };
     let error = model.set_state_norm(Some(wrong)).unwrap_err();
     assert!(error.to_string().contains("3 features"), "{error}");
+    let zero = StateNorm {
+        mean: Tensor::zeros([3], (Kind::Float, Device::Cpu)),
+        std: Tensor::from_slice(&[1.0f32, 0.0, 1.0]),
+    };
+    let error = model.set_state_norm(Some(zero)).unwrap_err();
+    assert!(error.to_string().contains("not above 0"), "{error}");
 }
 
 #[test]
