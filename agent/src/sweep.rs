@@ -778,14 +778,27 @@ mod tests {
 
     #[test]
     fn the_shipped_experiments_plan_under_every_budget() {
+        let three = ["cpu", "gpu", "paper"].as_slice();
         let files = [
-            ("comparison", include_str!("../experiments/comparison.toml"), 2 * 4 * 5),
-            ("ablations", include_str!("../experiments/ablations.toml"), 2 * 6 * 5),
-            ("transfer", include_str!("../experiments/transfer.toml"), 9 * 2 * 5),
+            ("comparison", include_str!("../experiments/comparison.toml"), 2 * 4 * 5, three),
+            ("ablations", include_str!("../experiments/ablations.toml"), 2 * 6 * 5, three),
+            ("transfer", include_str!("../experiments/transfer.toml"), 9 * 2 * 5, three),
+            (
+                "near_expert",
+                include_str!("../experiments/near_expert.toml"),
+                5 * 4,
+                &["cpu", "paper"],
+            ),
+            (
+                "near_expert_offline",
+                include_str!("../experiments/near_expert_offline.toml"),
+                4,
+                &["cpu", "paper"],
+            ),
         ];
-        for (name, text, paper_runs) in files {
+        for (name, text, paper_runs, budgets) in files {
             let e = Experiment::parse(text).unwrap_or_else(|e| panic!("{name}: {e:#}"));
-            assert_eq!(e.budgets.keys().collect::<Vec<_>>(), ["cpu", "gpu", "paper"], "{name}");
+            assert_eq!(e.budgets.keys().collect::<Vec<_>>(), budgets, "{name}");
             for budget in e.budgets.keys() {
                 let plan = plan(&e, budget, Path::new("out"))
                     .unwrap_or_else(|e| panic!("{name} --budget {budget}: {e:#}"));
