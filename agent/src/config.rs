@@ -383,7 +383,6 @@ fn parse_table(text: &str) -> anyhow::Result<toml::Table> {
     text.parse::<toml::Table>().map_err(|e| anyhow::anyhow!("{e}"))
 }
 
-/// Sets each key of `over` in `base`; a key `base` lacks is an error naming it and `origin`.
 /// The keys `eval --set` may override: the planner's, which change how a trained agent acts and
 /// not what it learnt.
 pub const ACTING_KEYS: &[&str] = &[
@@ -413,6 +412,7 @@ fn overlay_set(table: &mut toml::Table, set: &str) -> anyhow::Result<()> {
     overlay(table, toml::Table::from_iter([(key.to_owned(), value)]), &format!("--set {set}"))
 }
 
+/// Sets each key of `over` in `base`; a key `base` lacks is an error naming it and `origin`.
 fn overlay(base: &mut toml::Table, over: toml::Table, origin: &str) -> anyhow::Result<()> {
     for (key, value) in over {
         let Some(slot) = base.get_mut(&key) else {

@@ -235,7 +235,7 @@ pub fn evaluate(
 }
 
 /// The Euclidean distance between two actions.
-fn distance(a: &[f32], b: &[f32]) -> f64 {
+pub(crate) fn distance(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>().sqrt()
 }
 

@@ -233,14 +233,15 @@ impl Planner {
         mean
     }
 
-    /// π's mean actions [H, A] along the model's rollout from `z0` [1, L].
-    fn policy_sequence(model: &impl LatentModel, z0: &Tensor, h: i64) -> Tensor {
-        let mut z = z0.shallow_clone();
+    /// π's actions [H, B, A] (exploration noise of std `std`) along the model's rollout from
+    /// the latents `z` [B, L].
+    fn policy_rollout(model: &impl LatentModel, z: &Tensor, h: i64, std: f64) -> Tensor {
+        let mut z = z.shallow_clone();
         let steps: Vec<Tensor> = (0..h)
             .map(|_| {
-                let a = Self::noisy_pi(model, &z, 0.0);
+                let a = Self::noisy_pi(model, &z, std);
                 z = model.next(&z, &a).0;
-                a.squeeze_dim(0)
+                a
             })
             .collect();
         Tensor::stack(&steps, 0)
@@ -257,21 +258,12 @@ impl Planner {
             (self.horizon, self.num_samples, self.policy_samples, model.action_dim());
         let z0 = model.encode(obs);
         let device = z0.device();
-        let policy_actions = (p > 0).then(|| {
-            let mut z = z0.repeat([p, 1]);
-            let steps: Vec<Tensor> = (0..h)
-                .map(|_| {
-                    let a = Self::noisy_pi(model, &z, self.min_std);
-                    z = model.next(&z, &a).0;
-                    a
-                })
-                .collect();
-            Tensor::stack(&steps, 0)
-        });
+        let policy_actions =
+            (p > 0).then(|| Self::policy_rollout(model, &z0.repeat([p, 1]), h, self.min_std));
         let z = z0.repeat([n + p, 1]);
         let (mut mean, mut std) = if self.prior_std > 0.0 {
             let std = Tensor::full([h, a_dim], self.prior_std, (Kind::Float, device));
-            (Self::policy_sequence(model, &z0, h), std)
+            (Self::policy_rollout(model, &z0, h, 0.0).squeeze_dim(1), std)
         } else {
             (
                 self.warm_start(h, a_dim, device),

@@ -7,7 +7,7 @@
 
 use crate::actor::Actor;
 use crate::checkpoint::load_agent;
-use crate::evaluate::{evaluate, EvalPlan, Evaluation};
+use crate::evaluate::{distance, evaluate, EvalPlan, Evaluation};
 use crate::model::ObsBatch;
 use crate::planner::Planner;
 use crate::replay::{Buffers, Layout, ReplayBuffer};
@@ -100,9 +100,6 @@ pub fn compare(
     let (mut seed_overlap, mut seed_distances) = (0.0, Vec::new());
     let shared =
         |a: &[i64], b: &[i64]| b.iter().filter(|e| a.contains(e)).count() as f64 / a.len() as f64;
-    let distance = |a: &[f32], b: &[f32]| {
-        a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt()
-    };
     let mut progress = Progress::new(Display::Auto, "states", observations.len() as u64, "states");
     for (i, obs) in observations.iter().enumerate() {
         let mut plan = |bf16: bool, seed: u64| {

@@ -110,11 +110,12 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         Some(dir) => Some(keep_episodes(dir, env.spec(), &first, &info, &config, options)?),
         None => None,
     };
-    let fresh = counters == Counters::default();
-    if let (true, true, Some(states)) =
-        (fresh, config.normalise_state, buffers.offline.as_ref().and_then(ReplayBuffer::states))
-    {
-        learner.set_state_norm(StateNorm::of_states(&states))?;
+    // A new run takes its state standardisation from the offline data; a resumed one has its
+    // checkpoint's.
+    if counters == Counters::default() && config.normalise_state {
+        if let Some(states) = buffers.offline.as_ref().and_then(ReplayBuffer::states) {
+            learner.set_state_norm(StateNorm::of_states(&states))?;
+        }
     }
     let step = counters.offline_updates + counters.online_steps;
     let next_video = options.video.as_ref().map_or(0, |s| step.div_ceil(s.every) * s.every);
