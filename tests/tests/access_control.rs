@@ -200,8 +200,11 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
         assert_eq!((ours.obs, ours.reward), (theirs.obs, theirs.reward), "step {t}");
     }
     // The server sees alice's liveliness token through the router: her env outlives the reap
-    // grace.
-    std::thread::sleep(Duration::from_millis(2500));
+    // grace. Not 2.5 s: that is zenoh's keep-alive period (lease 10 s / 4), and a request that
+    // reaches the router as it writes a keep-alive on the same TLS link can lose its reply
+    // (zenoh-link-tls 1.10.2 reads and writes one rustls connection from two tasks; see
+    // docs/server.md, "Known limits").
+    std::thread::sleep(Duration::from_millis(1800));
     let action = [0.0, 0.0, 0.1];
     assert_eq!(env.step(&action).unwrap().obs, local.step(&action).unwrap().obs);
     assert_eq!(alice.status("lab").unwrap().envs.len(), 1);
