@@ -5,7 +5,9 @@
 //! instance becomes a [`Job`] on that instance's bounded queue; its worker decodes the body, runs
 //! the env and hands the encoded reply (or error) to the job's reply function. A panic inside an
 //! env is caught: that request gets an `internal` error, the instance is marked crashed (every
-//! later request but `close` gets the same error), and every other instance carries on.
+//! later request but `close` gets the same error), and every other instance carries on. A request
+//! repeated with the number of the instance's last one (its reply was lost on the way) gets the
+//! same reply again without the env running twice.
 //!
 //! The host also enforces the limits ([`HostLimits`]: instances, memory, queued work, globally and
 //! per client), fans a batch out to its instances' workers, gives renders out fairly between
@@ -36,6 +38,9 @@ pub struct Job {
     pub reply: ReplyFn,
     /// When the client stops waiting: a job still queued then is answered `timeout`, not run.
     pub deadline: Option<Instant>,
+    /// The client's number for the request ([`fowm_proto::Caller::request`], 0 for none): a job
+    /// with the number of the instance's last run job gets that job's result again, not run.
+    pub request: u64,
 }
 
 /// What an instance's worker counts; shared with the host for `status`.
@@ -341,6 +346,7 @@ impl Host {
         body: &[u8],
         reply: ReplyFn,
         deadline: Option<Instant>,
+        number: u64,
     ) {
         let request: BatchRequest = match decode(body, "batch request") {
             Ok(request) => request,
@@ -384,7 +390,8 @@ impl Host {
             };
             let gather = gather.clone();
             let reply = Box::new(move |result| gather.put(index, result));
-            self.dispatch(caller, item.env_id, Job { op, body, reply, deadline });
+            let job = Job { op, body, reply, deadline, request: number };
+            self.dispatch(caller, item.env_id, job);
         }
     }
 
@@ -605,6 +612,8 @@ fn serve_instance(
     gate: Gate,
 ) {
     let mut crashed: Option<String> = None;
+    // The number of the last numbered job that ran, and its result.
+    let mut last: Option<(u64, Result<Vec<u8>, Error>)> = None;
     loop {
         if counters.closing.load(Ordering::Relaxed) {
             // Answer what is still queued, without running it.
@@ -619,6 +628,13 @@ fn serve_instance(
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         };
         let op = job.op;
+        if let Some((_, result)) =
+            last.as_ref().filter(|(n, _)| job.request != 0 && *n == job.request)
+        {
+            tracing::debug!(env_id = %id, op = op.as_str(), request = job.request, "repeated request");
+            (job.reply)(result.clone());
+            continue;
+        }
         if job.deadline.is_some_and(|d| Instant::now() > d) {
             (job.reply)(Err(Error::new(
                 ErrorCode::Timeout,
@@ -662,6 +678,9 @@ fn serve_instance(
                 counters.resets.fetch_add(1, Ordering::Relaxed);
             }
             _ => {}
+        }
+        if job.request != 0 {
+            last = Some((job.request, result.clone()));
         }
         (job.reply)(result);
     }
@@ -762,7 +781,8 @@ mod tests {
 
     fn job(op: EnvOp, body: Vec<u8>) -> (Job, Reply) {
         let (tx, rx) = mpsc::channel();
-        (Job { op, body, reply: Box::new(move |r| tx.send(r).unwrap()), deadline: None }, rx)
+        let reply = Box::new(move |r| tx.send(r).unwrap());
+        (Job { op, body, reply, deadline: None, request: 0 }, rx)
     }
 
     fn run(
@@ -810,6 +830,37 @@ mod tests {
         );
         assert_eq!(host.shutdown(Duration::from_secs(5)), 0);
         assert!(host.is_empty());
+    }
+
+    #[test]
+    fn a_repeated_request_gets_the_first_reply_without_the_env_running_again() {
+        let (host, key) = (Host::default(), ClientKey::random());
+        let id = make(&host, key);
+        let numbered = |op, body, number| {
+            let (mut job, reply) = job(op, body);
+            job.request = number;
+            host.dispatch(&key, id, job);
+            reply.recv().unwrap()
+        };
+        let steps = || host.status(Some(&key), false)[0].steps;
+        numbered(EnvOp::Reset, encode(&ResetRequest { seed: Some(3) }), 7).unwrap();
+        let action = || step_body(vec![0.5, 0.0, 0.0]);
+        let first = numbered(EnvOp::Step, action(), 8).unwrap();
+        // The reply to 8 was lost: 8 again is answered with it, and the arm does not move twice.
+        assert_eq!(numbered(EnvOp::Step, action(), 8).unwrap(), first);
+        assert_eq!(steps(), 1);
+        let next = numbered(EnvOp::Step, action(), 9).unwrap();
+        assert_ne!(next, first, "a new number runs");
+        assert_eq!(steps(), 2);
+        // An error reply is repeated too; unnumbered requests always run.
+        let bad = numbered(EnvOp::Step, step_body(vec![f32::NAN; 3]), 10).unwrap_err();
+        assert_eq!(numbered(EnvOp::Step, action(), 10).unwrap_err(), bad);
+        numbered(EnvOp::Step, action(), 0).unwrap();
+        numbered(EnvOp::Step, action(), 0).unwrap();
+        assert_eq!(steps(), 4);
+        // Only the last number is kept: an older one runs again.
+        numbered(EnvOp::Step, action(), 9).unwrap();
+        assert_eq!(steps(), 5);
     }
 
     #[test]
@@ -868,7 +919,7 @@ mod tests {
     ) -> Result<fowm_proto::BatchReply, Error> {
         let (tx, rx) = mpsc::channel();
         let reply = Box::new(move |r| tx.send(r).unwrap());
-        host.dispatch_batch(key, &encode(&BatchRequest { items }), reply, None);
+        host.dispatch_batch(key, &encode(&BatchRequest { items }), reply, None, 0);
         rx.recv().unwrap().and_then(|bytes| decode(&bytes, "batch reply"))
     }
 
@@ -1065,6 +1116,7 @@ mod tests {
                 let _ = held.recv();
             }),
             deadline: None,
+            request: 0,
         };
         host.dispatch(&key, id, stuck);
         running.recv().unwrap();

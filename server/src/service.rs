@@ -290,7 +290,9 @@ impl Router {
         };
         match route {
             Ok(Route::Server(ServerOp::Batch)) => match needs_caller(caller) {
-                Ok(c) => self.host.dispatch_batch(&c.key, &body, reply.boxed(), deadline(&c)),
+                Ok(c) => {
+                    self.host.dispatch_batch(&c.key, &body, reply.boxed(), deadline(&c), c.request)
+                }
                 Err(e) => reply.send(Err(e)),
             },
             Ok(Route::Server(op)) => {
@@ -305,7 +307,8 @@ impl Router {
             }
             Ok(Route::Env(id, op)) => match needs_caller(caller) {
                 Ok(c) => {
-                    let job = Job { op, body, reply: reply.boxed(), deadline: deadline(&c) };
+                    let (reply, deadline) = (reply.boxed(), deadline(&c));
+                    let job = Job { op, body, reply, deadline, request: c.request };
                     self.host.dispatch(&c.key, id, job)
                 }
                 Err(e) => reply.send(Err(e)),

@@ -283,3 +283,85 @@ def test_the_agent_trains_on_a_gymnasium_env_served_from_python(hosted, tmp_path
     # 300 training steps, 2 or 3 evaluation episodes of 100 (Pendulum's 200 steps at action repeat 2).
     assert server._status(None)["steps"] - steps_before >= 300 + 2 * 100
     assert (out / "checkpoint.safetensors").exists()
+
+
+def test_a_request_sent_again_with_its_number_gets_the_first_reply_and_runs_once(hosted):
+    server, endpoint, namespace = hosted
+    env = fowm.make("painter", connect=endpoint, namespace=namespace)
+    env.reset(seed=1)
+    client, step_key = env.unwrapped._client, env.unwrapped._keys["step"]
+    payload = fowm.protocol.encode({"action": array_to_wire(np.full(2, 0.5, np.float32))})
+    instance = server._instances[env.unwrapped.env_id]
+
+    def step(number: int) -> dict:
+        attachment = client._secret.attachment(10.0, number)
+        return client._exchange(step_key, step_key, "alive", "gym-host", payload, attachment, 10.0)
+
+    first = step(5_000)
+    assert instance.steps == 1
+    again = step(5_000)
+    assert instance.steps == 1, "the repeat was run"
+    assert np.array_equal(again["obs"]["position"], first["obs"]["position"])
+    step(5_001)
+    assert instance.steps == 2
+    env.close()
+
+
+def test_the_client_sends_again_only_what_is_safe_to_send_again(hosted):
+    """A session posing as server "flaky" drops the first query of each request (its reply lost on
+    the way) and answers the next; it never answers status."""
+    import msgpack
+    import zenoh
+
+    server, endpoint, namespace = hosted
+    client = Client(endpoint, namespace, timeout=5.0)
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(config)
+    prefix = f"{namespace}/srv/flaky/"
+    seen: list[tuple[str, dict]] = []  # each query's op and caller attachment
+    got: list[tuple[str, int]] = []  # each query's op and request number
+
+    def answer(query):
+        op = str(query.key_expr)[len(prefix):]
+        caller = msgpack.unpackb(query.attachment.to_bytes(), raw=False)
+        again = (op, caller) in seen
+        seen.append((op, caller))
+        got.append((op, caller.get("request", 0)))
+        if again and op != "status":
+            body = {"server": "flaky", "version": "2", "tasks": []} if op == "info" else {"results": []}
+            query.reply(query.key_expr, fowm.protocol.encode(body))
+
+    queryable = session.declare_queryable(prefix + "**", answer, complete=True)
+    token = session.liveliness().declare_token(f"{namespace}/alive/flaky/{session.zid()}")
+    try:
+        deadline = time.monotonic() + 5
+        while "flaky" not in client.servers() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert client.info("flaky")["server"] == "flaky"
+        assert got == [("info", 0), ("info", 0)]
+        assert client.batch("flaky", []) == []
+        assert client.batch("flaky", []) == []
+        numbers = [n for op, n in got if op == "batch"]
+        assert len(numbers) == 4 and numbers[0] == numbers[1] != 0 and numbers[2] == numbers[3] != numbers[0]
+        with pytest.raises(fowm.Unavailable, match="no server answers"):
+            client.request(client.keys.server_op("flaky", "make"), {"task": "painter"})
+        assert [op for op, _ in got].count("make") == 1
+        started = time.monotonic()
+        with pytest.raises(fowm.Unavailable, match="sent 4 times"):
+            client.status("flaky")
+        assert time.monotonic() - started < 3
+        assert [op for op, _ in got].count("status") == 4
+        policies = {op: client.repeat_policy(client.keys.server_op("flaky", op)) for op in ("info", "make", "batch")}
+        assert policies == {"info": "unchanged", "make": "never", "batch": "numbered"}
+        env_key = f"{prefix}env/{'0' * 32}/"
+        assert client.repeat_policy(env_key + "step") == "numbered"
+        assert client.repeat_policy(env_key + "close") == "never"
+        assert client.repeat_policy(f"{namespace}/agent/a/act") == "never"
+    finally:
+        token.undeclare()
+        queryable.undeclare()
+        session.close()
+        client.close()

@@ -81,6 +81,8 @@ def test_the_caller_attachment_encodes_as_the_vector():
 
     secret = _Secret("0123456789abcdef0123456789abcdef")
     assert secret.attachment(10.0) == (VECTORS / "caller_attachment.msgpack").read_bytes()
+    assert secret.attachment(10.0, 42) == (VECTORS / "caller_attachment_numbered.msgpack").read_bytes()
+    assert secret.attachment(10.0, 0) == secret.attachment(10.0)
     assert "0123" not in repr(secret) and "0123" not in str(secret)
 
 

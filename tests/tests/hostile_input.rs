@@ -135,7 +135,7 @@ fn ten_thousand_random_bodies_leave_the_server_serving_correctly() {
     ];
     let session = fowm_client::SessionOptions::connect_to(&server.endpoint).open().unwrap();
     // The fuzzer acts with the victim's key, so that its bodies reach the victim's env.
-    let caller = encode(&fowm_proto::Caller { key: client.key(), timeout_ms: 30_000 });
+    let caller = encode(&fowm_proto::Caller::new(client.key(), 30_000));
     let mut rng = Rng(0x5eed_f00d);
     let mut codes: BTreeMap<String, usize> = BTreeMap::new();
     let mut sent = 0;

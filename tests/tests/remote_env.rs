@@ -84,7 +84,7 @@ fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
     let step_key = keys.env_op(&server.name, victim.env_id(), EnvOp::Step);
     let step = |a: Vec<f32>| encode(&StepRequest::new(Array::from_f32(a)));
     let unknown = fowm_proto::EnvId::random();
-    let caller = encode(&fowm_proto::Caller { key: client.key(), timeout_ms: 10_000 });
+    let caller = encode(&fowm_proto::Caller::new(client.key(), 10_000));
 
     let cases: Vec<(&str, String, Vec<u8>, ErrorCode, &str)> = vec![
         (

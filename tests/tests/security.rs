@@ -23,7 +23,7 @@ fn raw_reply(
     let replies = session
         .get(key)
         .payload(body)
-        .attachment(encode(&Caller { key: caller, timeout_ms: 10_000 }))
+        .attachment(encode(&Caller::new(caller, 10_000)))
         .timeout(Duration::from_secs(10))
         .wait()
         .unwrap();
@@ -230,7 +230,7 @@ fn an_oversized_body_is_refused_without_the_server_holding_it() {
     let _ = attacker
         .get(&key)
         .payload(body)
-        .attachment(encode(&Caller { key: ClientKey::random(), timeout_ms: 1000 }))
+        .attachment(encode(&Caller::new(ClientKey::random(), 1000)))
         .timeout(Duration::from_secs(5))
         .wait()
         .map(|replies| replies.recv());
@@ -283,7 +283,7 @@ fn queued_bodies_are_bounded_and_the_rest_are_told_busy() {
             session
                 .get(&step_key)
                 .payload(body)
-                .attachment(encode(&Caller { key, timeout_ms: 30_000 }))
+                .attachment(encode(&Caller::new(key, 30_000)))
                 .timeout(Duration::from_secs(30))
                 .wait()
                 .unwrap()

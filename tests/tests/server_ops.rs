@@ -50,7 +50,7 @@ fn raw_make(
     let replies = session
         .get(keys.server_op(&server.name, ServerOp::Make))
         .payload(encode(&make))
-        .attachment(encode(&Caller { key, timeout_ms: 10_000 }))
+        .attachment(encode(&Caller::new(key, 10_000)))
         .wait()
         .unwrap();
     let sample = replies.recv().unwrap().into_result().unwrap();

@@ -7,7 +7,7 @@ use std::fmt;
 use std::str::FromStr;
 
 /// 128 bits from the operating system's generator.
-fn random_bits() -> u128 {
+pub(crate) fn random_bits() -> u128 {
     let mut bytes = [0u8; 16];
     getrandom::fill(&mut bytes).expect("the operating system's random generator works");
     u128::from_le_bytes(bytes)

@@ -176,6 +176,28 @@ pub struct Caller {
     pub key: ClientKey,
     /// How long the client waits for the reply: work still queued after that is dropped.
     pub timeout_ms: u64,
+    /// The client's number for this request (0: none). An env op or batch sent again with the
+    /// number of the env's last request gets that request's reply without being run again: a
+    /// client whose reply was lost on the way repeats the request safely.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub request: u64,
+}
+
+fn is_zero(value: &u64) -> bool {
+    *value == 0
+}
+
+impl Caller {
+    /// A caller with `key` that waits `timeout_ms`, its request unnumbered.
+    pub fn new(key: ClientKey, timeout_ms: u64) -> Self {
+        Self { key, timeout_ms, request: 0 }
+    }
+
+    /// A random number below 2^63 for a client to count its requests from: two clients that
+    /// share a key do not reuse each other's numbers.
+    pub fn first_request_number() -> u64 {
+        (crate::ids::random_bits() as u64) >> 1
+    }
 }
 
 /// `make`: create an env instance of a task.

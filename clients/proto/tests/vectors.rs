@@ -141,9 +141,14 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         (
             "caller_attachment",
             "(the attachment of every request)",
+            encode(&Caller::new("0123456789abcdef0123456789abcdef".parse().unwrap(), 10_000)),
+        ),
+        (
+            "caller_attachment_numbered",
+            "(the attachment of an env op or batch: a repeat gets the first reply)",
             encode(&Caller {
-                key: "0123456789abcdef0123456789abcdef".parse().unwrap(),
-                timeout_ms: 10_000,
+                request: 42,
+                ..Caller::new("0123456789abcdef0123456789abcdef".parse().unwrap(), 10_000)
             }),
         ),
         (

@@ -3,12 +3,19 @@
 Replies are trusted only from the zenoh session a server's liveliness token names
 (`{ns}/alive/{server}/{zid}`): a reply from any other session (a rogue queryable on the same keys)
 is dropped and logged. Every request carries the client's secret key and its timeout in the zenoh
-attachment (a MessagePack map `{"key", "timeout_ms"}`); the envs a client makes answer only to its
-key.
+attachment (a MessagePack map `{"key", "timeout_ms"}`, and `"request"`, a request number, on env
+ops and batches); the envs a client makes answer only to its key.
+
+A request whose query ends with no reply at all before its timeout (the link to the router dropped:
+docs/server.md, "Known limits") is sent again, up to `REPEATS` times, when that is safe: a server
+answers an env op or batch repeated with the same number with the first reply, without running it
+again, and `info`, `status` and `label` change nothing twice. `make`, `close` and agent requests
+are not repeated.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -29,6 +36,12 @@ DEFAULT_TIMEOUT = 10.0
 PROBE_TIMEOUT = 1.0
 # The payload of the error reply zenoh makes when a query times out.
 _ZENOH_TIMEOUT = b"Timeout"
+# How many times a request that got no reply at all is sent again, when that is safe.
+REPEATS = 3
+# The pause before the first repeat (seconds); it doubles for each next one.
+_FIRST_REPEAT_PAUSE = 0.05
+# Repeat policies (`repeat_policy`).
+NUMBERED, UNCHANGED, NEVER = "numbered", "unchanged", "never"
 
 _log = logging.getLogger("fowm")
 _ALL = zenoh.QueryTarget.ALL
@@ -39,16 +52,27 @@ _Sample = zenoh.Sample
 class _Secret:
     """A client key (32 lowercase hex digits) that never shows in a repr, str or log line."""
 
-    __slots__ = ("_hex", "_attachments")
+    __slots__ = ("_hex", "_attachments", "_numbered")
 
     def __init__(self, hex_key: str):
         self._hex = hex_key
         # The attachment of each timeout that requests used (a handful: the client's and probes').
         self._attachments: dict[float, bytes] = {}
+        # Per timeout, a numbered attachment's bytes up to its number.
+        self._numbered: dict[float, bytes] = {}
 
-    def attachment(self, timeout: float) -> bytes:
-        """The attachment of a request that waits `timeout` seconds: {"key", "timeout_ms"}, in that
-        order (encoded once per timeout)."""
+    def attachment(self, timeout: float, request: int = 0) -> bytes:
+        """The attachment of a request that waits `timeout` seconds: {"key", "timeout_ms"}, and
+        "request" when `request` is not 0, in that order (encoded once per timeout)."""
+        if request:
+            prefix = self._numbered.get(timeout)
+            if prefix is None:
+                if len(self._numbered) >= 64:
+                    self._numbered.clear()
+                # The map header for three entries, the two of the plain attachment, the third key.
+                prefix = b"\x83" + self.attachment(timeout)[1:] + msgpack.packb("request")
+                self._numbered[timeout] = prefix
+            return prefix + msgpack.packb(request)
         attachment = self._attachments.get(timeout)
         if attachment is None:
             if len(self._attachments) >= 64:
@@ -73,15 +97,16 @@ class Route:
     its body. The attachment holds the client's secret key: a route never shows it (no `__dict__`,
     a repr without it)."""
 
-    __slots__ = ("key", "root", "server", "timeout", "key_expr", "attachment")
+    __slots__ = ("key", "root", "server", "timeout", "key_expr", "attachment", "repeat")
 
-    def __init__(self, key: str, root: str, server: str, timeout: float, attachment: bytes):
+    def __init__(self, key: str, root: str, server: str, timeout: float, attachment: bytes, repeat: str = NEVER):
         self.key = key
         self.root = root
         self.server = server
         self.timeout = timeout
         self.key_expr = zenoh.KeyExpr(key)
         self.attachment = attachment
+        self.repeat = repeat
 
     def __repr__(self) -> str:
         return f"fowm.client.Route({self.key!r}, timeout={self.timeout:g})"
@@ -112,6 +137,9 @@ class Client:
         self.endpoint = connect
         self.timeout = float(timeout)
         self._secret = _Secret(key if key is not None else secrets.token_hex(16))
+        # The last request number given out: from a random start below 2**63, so that two clients
+        # sharing a key do not reuse each other's numbers (itertools.count is atomic under the GIL).
+        self._numbers = itertools.count(secrets.randbits(63) + 1)
         # The zenoh session id each server name resolved to.
         self._server_zids: dict[tuple[str, str], str] = {}
         self._zids_lock = threading.Lock()
@@ -266,7 +294,21 @@ class Client:
         prefix) that wait `timeout` seconds (the client's timeout by default); see `call`."""
         timeout = self.timeout if timeout is None else float(timeout)
         root, server = self._service_of(key)
-        return Route(key, root, server, timeout, self._secret.attachment(timeout))
+        return Route(key, root, server, timeout, self._secret.attachment(timeout), self.repeat_policy(key))
+
+    def repeat_policy(self, key: str) -> str:
+        """Whether a request to `key` that got no reply may be sent again: `NUMBERED` (env ops and
+        batches: numbered, the server answers a repeat with the first reply), `UNCHANGED` (info,
+        status, label) or `NEVER` (make, close, agents)."""
+        server = self.keys.server_of_key(key)
+        if server is None:
+            return NEVER
+        op = key[len(f"{self.keys.namespace}/srv/{server}/"):]
+        if op in ("info", "status", "label"):
+            return UNCHANGED
+        if op == "batch" or (op.startswith("env/") and not op.endswith("/close")):
+            return NUMBERED
+        return NEVER
 
     def request(self, key: str, body: dict, *, timeout: float | None = None) -> Any:
         """Sends one request to `key` (under `{ns}/srv/{server}/`) and returns the decoded reply;
@@ -277,7 +319,7 @@ class Client:
         timeout = self.timeout if timeout is None else float(timeout)
         root, server = self._service_of(key)
         payload = self._payload(key, body)
-        return self._exchange(key, key, root, server, payload, self._secret.attachment(timeout), timeout)
+        return self._repeating(key, key, root, server, payload, timeout, self.repeat_policy(key))
 
     def call(self, route: Route, payload: bytes) -> Any:
         """`request` to a prepared route, with the body already encoded (`protocol.encode`, or a
@@ -286,12 +328,37 @@ class Client:
             raise errors.TooLarge(
                 f"the request to {route.key} has {len(payload)} bytes, more than the {MAX_REQUEST_BYTES} servers accept"
             )
-        return self._exchange(route.key, route.key_expr, route.root, route.server, payload, route.attachment,
-                              route.timeout)
+        if route.repeat == NEVER:
+            return self._exchange(route.key, route.key_expr, route.root, route.server, payload, route.attachment,
+                                  route.timeout)
+        return self._repeating(route.key, route.key_expr, route.root, route.server, payload, route.timeout,
+                               route.repeat)
+
+    def _repeating(self, key: str, key_expr, root: str, server: str, payload: bytes, timeout: float,
+                   repeat: str) -> Any:
+        """`_exchange`, sent again after a pause while the query ends with no reply at all, up to
+        `REPEATS` times and the timeout, as `repeat` allows (see the module's doc)."""
+        number = next(self._numbers) if repeat == NUMBERED else 0
+        attachment = self._secret.attachment(timeout, number)
+        started, pause = time.monotonic(), _FIRST_REPEAT_PAUSE
+        for sent in range(1, REPEATS + 2):
+            left = timeout - (time.monotonic() - started)
+            reply = self._exchange(key, key_expr, root, server, payload, attachment, max(left, 0.001), quiet=True)
+            if reply is not _NO_REPLY:
+                return reply
+            if repeat == NEVER or sent > REPEATS or time.monotonic() - started + pause >= timeout:
+                break
+            _log.debug("no reply at all to %s; sending it again (%d)", key, sent)
+            time.sleep(pause)
+            pause *= 2
+        times = f" (sent {sent} times)" if sent > 1 else ""
+        raise errors.Unavailable(f"no server answers {key}{times}")
 
     def _exchange(self, key: str, key_expr, root: str, server: str, payload: bytes, attachment: bytes,
-                  timeout: float) -> Any:
-        """Sends the query and takes the first reply of the server's session (see `request`)."""
+                  timeout: float, quiet: bool = False) -> Any:
+        """Sends the query and takes the first reply of the server's session (see `request`); a
+        query that ends with no reply at all returns `_NO_REPLY` when `quiet`, else raises
+        `Unavailable`."""
         # A plain read: the dict is only replaced item by item (under the lock, in `resolve`).
         expected = self._server_zids.get((root, server))
         if expected is None:
@@ -347,12 +414,18 @@ class Client:
             raise errors.Unavailable(
                 f"{ignored} replies to {key} came from other sessions than {server!r}'s and were ignored"
             )
+        if quiet:
+            return _NO_REPLY
         raise errors.Unavailable(f"no server answers {key}")
 
     def send(self, key: str, body: dict) -> None:
         """Sends a request without waiting for its reply."""
         self.session.get(key, payload=self._payload(key, body), attachment=self._secret.attachment(self.timeout),
                          target=zenoh.QueryTarget.ALL, timeout=self.timeout)
+
+
+# What `_exchange` returns for a query that ended with no reply at all.
+_NO_REPLY = object()
 
 
 def _outcome(key: str, result, timeout: float) -> Any:

@@ -108,6 +108,13 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
                 self._client.request(self._keys["close"], {})
             except errors.UnknownEnv:
                 pass  # the server already closed it (idle, or restarted)
+            except errors.Unavailable:
+                # The reply was lost (docs/server.md, "Known limits"): closing again either closes
+                # it or finds it closed by the first request.
+                try:
+                    self._client.request(self._keys["close"], {})
+                except errors.UnknownEnv:
+                    pass
 
     def __del__(self):
         # A collected env releases its server instance without waiting for the reply (not from a

@@ -270,6 +270,9 @@ class _Job:
     run: Callable[[], Any]
     deliver: Callable[[Any], None]  # called with the reply dict or a WireError
     deadline: float
+    # The caller's request number (0: none): a job with the number of the instance's last run job
+    # gets that job's reply again, not run.
+    request: int = 0
 
 
 class _Instance:
@@ -287,6 +290,8 @@ class _Instance:
         self.in_episode = False
         self.elapsed = 0
         self.frames: dict[str, list[np.ndarray]] = {}
+        # The number of the last numbered job that ran, and its reply.
+        self.last_request: tuple[int, Any] | None = None
         self.jobs: queue.Queue[_Job | None] = queue.Queue(maxsize=QUEUE_PER_ENV)
         self.thread = threading.Thread(target=self._work, name=f"fowm-env-{env_id[:8]}", daemon=True)
         self.thread.start()
@@ -331,6 +336,9 @@ class _Instance:
             if self.closed:
                 job.deliver(WireError("unknown_env", f"env {self.env_id} was closed"))
                 continue
+            if job.request and self.last_request is not None and self.last_request[0] == job.request:
+                job.deliver(self.last_request[1])  # a repeat: its first reply was lost
+                continue
             if time.monotonic() > job.deadline:
                 job.deliver(WireError("timeout", "the request waited past its timeout_ms and was dropped"))
                 continue
@@ -344,6 +352,8 @@ class _Instance:
                 self.errors += 1
                 self.crashed = True
                 reply = WireError("internal", f"the env raised {type(error).__name__}: {error}")
+            if job.request:
+                self.last_request = (job.request, reply)
             job.deliver(reply)
 
     # env operations (run on the worker)
@@ -478,11 +488,12 @@ def _action(wire: Any, length: int) -> np.ndarray:
     return action
 
 
-def _caller(query) -> tuple[str | None, float]:
-    """(client key, timeout in seconds) from a query's attachment; no attachment gives (None, 10 s)."""
+def _caller(query) -> tuple[str | None, float, int]:
+    """(client key, timeout in seconds, request number) from a query's attachment; no attachment
+    gives (None, 10 s, 0)."""
     attachment = query.attachment
     if attachment is None:
-        return None, 10.0
+        return None, 10.0, 0
     data = attachment.to_bytes()
     if len(data) > MAX_ATTACHMENT_BYTES:
         raise WireError("too_large", f"the caller attachment is {len(data)} bytes, over {MAX_ATTACHMENT_BYTES}")
@@ -490,12 +501,13 @@ def _caller(query) -> tuple[str | None, float]:
         caller = msgpack.unpackb(data, raw=False)
     except Exception:
         raise _bad("the caller attachment is not MessagePack") from None
-    if not isinstance(caller, dict) or set(caller) != {"key", "timeout_ms"}:
-        raise _bad("the caller attachment must be a map {key, timeout_ms}")
+    if not isinstance(caller, dict) or not {"key", "timeout_ms"} <= set(caller) <= {"key", "timeout_ms", "request"}:
+        raise _bad("the caller attachment must be a map {key, timeout_ms, request (optional)}")
     if not is_hex_id(caller["key"]):
         raise _bad("the caller attachment's key must be 32 lowercase hex digits")
     timeout_ms = _uint(caller["timeout_ms"], "timeout_ms", 0, (1 << 64) - 1)
-    return caller["key"], min(timeout_ms, MAX_TIMEOUT_MS) / 1000.0
+    request = _uint(caller.get("request", 0), "request", 0, (1 << 64) - 1)
+    return caller["key"], min(timeout_ms, MAX_TIMEOUT_MS) / 1000.0, request
 
 
 # --- the server -------------------------------------------------------------------------------------------
@@ -634,7 +646,7 @@ class EnvServer:
             raise WireError("unavailable", "the server is shutting down")
         key = str(query.key_expr)
         op = key[len(self._prefix):] if key.startswith(self._prefix) else ""
-        caller, timeout = _caller(query)
+        caller, timeout, request = _caller(query)
         payload = query.payload
         data = payload.to_bytes() if payload is not None else b""
         if len(data) > MAX_REQUEST_BYTES:
@@ -658,7 +670,7 @@ class EnvServer:
             except queue.Full:
                 raise WireError("busy", "too many make requests are waiting: retry") from None
         elif op == "batch":
-            self._batch(self._need(caller, "batch"), _fields(body, {"items"}, "batch"), deadline, reply)
+            self._batch(self._need(caller, "batch"), _fields(body, {"items"}, "batch"), deadline, request, reply)
         elif op == "label":
             raise _bad("label needs the server's admin key, and this server has no robot envs")
         elif op.startswith("env/"):
@@ -669,7 +681,7 @@ class EnvServer:
                 raise _bad(f"no env operation {env_op[:40]!r} (reset, step, spec, render, expert, estop, close)")
             key = self._need(caller, env_op)
             instance = self._instance(key, env_id)
-            self._env_request(instance, env_op, body, deadline, reply)
+            self._env_request(instance, env_op, body, deadline, request, reply)
         else:
             raise _bad(f"no server operation {op[:40]!r} (info, status, make, batch, label, env/ID/OP)")
 
@@ -686,7 +698,8 @@ class EnvServer:
             raise WireError("unknown_env", f"no env {env_id} of this client on this server")
         return instance
 
-    def _env_request(self, instance: _Instance, op: str, body: Any, deadline: float, reply: Callable[[Any], None]) -> None:
+    def _env_request(self, instance: _Instance, op: str, body: Any, deadline: float, request: int,
+                     reply: Callable[[Any], None]) -> None:
         if op == "close":
             _fields(body, set(), "close")
             self._close_instance(instance.env_id, reaped=False, then=lambda: reply({}))
@@ -709,9 +722,10 @@ class EnvServer:
             _fields(body, set(), op)
             raise _bad(f"{instance.task.task} has no scripted expert" if op == "expert" else
                        f"{instance.task.task} has no arm to stop")
-        self._submit(instance, run, deadline, reply)
+        self._submit(instance, run, deadline, request, reply)
 
-    def _submit(self, instance: _Instance, run: Callable[[], Any], deadline: float, deliver: Callable[[Any], None]) -> None:
+    def _submit(self, instance: _Instance, run: Callable[[], Any], deadline: float, request: int,
+                deliver: Callable[[Any], None]) -> None:
         key = instance.key
         with self._lock:
             if self._queued.get(key, 0) >= QUEUED_PER_CLIENT:
@@ -724,13 +738,13 @@ class EnvServer:
             deliver(result)
 
         try:
-            instance.submit(_Job(run, done, deadline))
+            instance.submit(_Job(run, done, deadline, request))
         except WireError:
             with self._lock:
                 self._queued[key] -= 1
             raise
 
-    def _batch(self, key: str, body: dict, deadline: float, reply: Callable[[Any], None]) -> None:
+    def _batch(self, key: str, body: dict, deadline: float, request: int, reply: Callable[[Any], None]) -> None:
         items = body.get("items")
         if not isinstance(items, list):
             raise _bad("batch needs items, a list")
@@ -780,7 +794,7 @@ class EnvServer:
             deliver = lambda result, index=index: finish(index, result)  # noqa: E731
             try:
                 instance = self._instance(key, env_id)
-                self._submit(instance, plan(instance), deadline, deliver)
+                self._submit(instance, plan(instance), deadline, request, deliver)
             except WireError as error:
                 deliver(error)
 

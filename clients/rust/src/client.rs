@@ -4,15 +4,23 @@
 //! (`{ns}/alive/{server}/{zid}`): a reply from any other session (a rogue queryable on the same
 //! keys) is dropped and logged. Every request carries the client's secret key and its timeout in
 //! the zenoh attachment ([`Caller`]); the envs a client makes answer only to its key.
+//!
+//! A request whose query ends with no reply at all before its timeout (the link to the router
+//! dropped: see docs/server.md, "Known limits") is sent again, up to [`REPEATS`] times, when
+//! repeating it is safe: env ops and batches carry a request number, and a server answers a
+//! repeated number with the first reply without running it again; `info`, `status` and `label`
+//! change nothing twice. `make`, `close` and agent requests are not repeated.
 
 use crate::session::SessionOptions;
 use fowm_proto::{
-    decode, encode, BatchItem, BatchOutcome, BatchReply, Caller, ClientKey, Error, ErrorCode, Keys,
-    ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE, MAX_REQUEST_BYTES,
+    decode, encode, BatchItem, BatchOutcome, BatchReply, Caller, ClientKey, EnvOp, Error,
+    ErrorCode, Keys, Route, ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE,
+    MAX_REQUEST_BYTES,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -25,6 +33,12 @@ const PROBE_TIMEOUT: Duration = Duration::from_secs(1);
 
 /// Marks an agent service's name where the client keeps servers' (no server name has a `/`).
 const AGENT_PREFIX: &str = "agent/";
+
+/// How many times a request that got no reply at all is sent again, when that is safe.
+pub const REPEATS: u32 = 3;
+
+/// The pause before the first repeat; it doubles for each next one.
+const FIRST_REPEAT_PAUSE: Duration = Duration::from_millis(50);
 
 /// A server found by [`Client::list`]: its info, and its status or why there is none.
 pub type ServerListing = (ServerInfo, Result<ServerStatus, Error>);
@@ -46,6 +60,8 @@ pub struct Client {
     key: ClientKey,
     /// The session id each server name resolved to.
     server_sessions: Arc<Mutex<HashMap<String, String>>>,
+    /// The last request number given out ([`Caller::first_request_number`] at first).
+    requests: Arc<AtomicU64>,
     _token: Arc<zenoh::liveliness::LivelinessToken>,
 }
 
@@ -68,6 +84,7 @@ impl Client {
             id,
             key: ClientKey::random(),
             server_sessions: Arc::default(),
+            requests: Arc::new(AtomicU64::new(Caller::first_request_number())),
             _token: Arc::new(token),
         })
     }
@@ -298,9 +315,24 @@ impl Client {
         Ok(reply.results.into_iter().map(fowm_proto::BatchResult::into_result).collect())
     }
 
-    /// The attachment of this client's requests.
-    fn caller(&self) -> Vec<u8> {
-        encode(&Caller { key: self.key, timeout_ms: (self.timeout.as_millis() as u64).max(1) })
+    /// The attachment of this client's requests, numbered with `request` (0: unnumbered).
+    fn caller(&self, request: u64) -> Vec<u8> {
+        let timeout_ms = (self.timeout.as_millis() as u64).max(1);
+        encode(&Caller { request, ..Caller::new(self.key, timeout_ms) })
+    }
+
+    /// Whether a request to `key` of `server` that got no reply may be sent again, and whether
+    /// it carries a request number for that.
+    fn repeat_policy(&self, server: &str, key: &str) -> Repeat {
+        match self.keys.route(server, key) {
+            Ok(Route::Env(_, EnvOp::Close)) | Ok(Route::Server(ServerOp::Make)) | Err(_) => {
+                Repeat::Never
+            }
+            Ok(Route::Env(..)) | Ok(Route::Server(ServerOp::Batch)) => Repeat::Numbered,
+            Ok(Route::Server(ServerOp::Info | ServerOp::Status | ServerOp::Label)) => {
+                Repeat::Unchanged
+            }
+        }
     }
 
     /// The encoded `body`, or `too_large` beyond what servers accept.
@@ -326,7 +358,7 @@ impl Client {
             .session
             .get(key)
             .payload(body)
-            .attachment(self.caller())
+            .attachment(self.caller(0))
             .target(zenoh::query::QueryTarget::All)
             .timeout(self.timeout)
             .wait();
@@ -335,6 +367,8 @@ impl Client {
     /// Sends one request to `key` of `server` and decodes its reply; error replies become `Err`.
     /// Replies from other sessions than the server's are dropped; if a server of that name
     /// restarted (a new session id on its token), its replies are accepted from then on.
+    /// A request that got no reply at all is sent again when that is safe (see the module's
+    /// doc), until [`REPEATS`] repeats or the timeout.
     pub(crate) fn request<Req: Serialize, Rep: DeserializeOwned>(
         &self,
         server: &str,
@@ -342,19 +376,64 @@ impl Client {
         body: &Req,
         what: &str,
     ) -> Result<Rep, Error> {
-        let expected = self.session_of(server)?;
+        let body = Self::encode_request(key, body)?;
+        let policy = self.repeat_policy(server, key);
+        let number = match policy {
+            Repeat::Numbered => {
+                self.requests.fetch_add(1, Ordering::Relaxed).wrapping_add(1).max(1)
+            }
+            Repeat::Unchanged | Repeat::Never => 0,
+        };
+        let attachment = self.caller(number);
         let started = Instant::now();
+        let (mut sent, mut pause) = (0, FIRST_REPEAT_PAUSE);
+        loop {
+            sent += 1;
+            if let Some(reply) =
+                self.request_once(server, key, &body, &attachment, what, started)?
+            {
+                return Ok(reply);
+            }
+            let may_repeat = policy != Repeat::Never
+                && sent <= REPEATS
+                && started.elapsed() + pause < self.timeout;
+            if !may_repeat {
+                let times = if sent > 1 { format!(" (sent {sent} times)") } else { String::new() };
+                return Err(Error::new(
+                    ErrorCode::Unavailable,
+                    format!("no server answers {key}{times}"),
+                ));
+            }
+            tracing::debug!(key, sent, "no reply at all; sending it again");
+            std::thread::sleep(pause);
+            pause *= 2;
+        }
+    }
+
+    /// Sends one request and decodes its reply; `Ok(None)` when the query ended with no reply
+    /// at all before the timeout.
+    fn request_once<Rep: DeserializeOwned>(
+        &self,
+        server: &str,
+        key: &str,
+        body: &[u8],
+        attachment: &[u8],
+        what: &str,
+        started: Instant,
+    ) -> Result<Option<Rep>, Error> {
+        let expected = self.session_of(server)?;
+        let left = self.timeout.saturating_sub(started.elapsed()).max(Duration::from_millis(1));
         let replies = self
             .session
             .get(key)
-            .payload(Self::encode_request(key, body)?)
-            .attachment(self.caller())
+            .payload(body.to_vec())
+            .attachment(attachment.to_vec())
             // Every queryable on the key gets it, so that a rogue's nearer one cannot hide the
             // server's; only the server's reply is taken.
             .target(zenoh::query::QueryTarget::All)
             // Deliver the reply at once rather than at the query's final message.
             .consolidation(zenoh::query::ConsolidationMode::None)
-            .timeout(self.timeout)
+            .timeout(left)
             .wait()
             .map_err(|e| {
                 Error::new(ErrorCode::Unavailable, format!("query to {key} failed: {e}"))
@@ -379,12 +458,14 @@ impl Client {
                     if zid == expected || self.resolve(server).ok().as_ref() == Some(&zid) =>
                 {
                     return match result {
-                        Ok(sample) => decode(&sample.payload().to_bytes(), what).map_err(|e| {
-                            Error::internal(format!(
-                                "the server's {what} could not be decoded: {}",
-                                e.message
-                            ))
-                        }),
+                        Ok(sample) => {
+                            decode(&sample.payload().to_bytes(), what).map(Some).map_err(|e| {
+                                Error::internal(format!(
+                                    "the server's {what} could not be decoded: {}",
+                                    e.message
+                                ))
+                            })
+                        }
                         Err(err) => Err(decode::<Error>(&err.payload().to_bytes(), "error reply")
                             .unwrap_or_else(|e| {
                                 Error::internal(format!(
@@ -408,13 +489,23 @@ impl Client {
         }
         Err(match (started.elapsed() >= self.timeout, ignored) {
             (true, _) => timeout(key, self.timeout),
-            (false, 0) => Error::new(ErrorCode::Unavailable, format!("no server answers {key}")),
+            (false, 0) => return Ok(None),
             (false, n) => Error::new(
                 ErrorCode::Unavailable,
                 format!("{n} replies to {key} came from other sessions than {server:?}'s and were ignored"),
             ),
         })
     }
+}
+
+/// Whether a request that got no reply may be sent again ([`Client::repeat_policy`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Repeat {
+    /// It carries a request number: the server answers a repeat with the first reply.
+    Numbered,
+    /// Running it twice changes nothing.
+    Unchanged,
+    Never,
 }
 
 fn timeout(key: &str, after: Duration) -> Error {

@@ -151,14 +151,23 @@ impl Env for RemoteEnv {
             return Ok(());
         }
         self.closed = true;
-        self.client
-            .request::<_, fowm_proto::Empty>(
+        let close = || {
+            self.client.request::<_, fowm_proto::Empty>(
                 &self.server,
                 &self.keys[3],
                 &fowm_proto::Empty {},
                 "close reply",
             )
-            .map(|_| ())
+        };
+        match close() {
+            // The reply was lost (docs/server.md, "Known limits"): closing again either closes
+            // it or finds it closed by the first request.
+            Err(e) if e.code == ErrorCode::Unavailable => match close() {
+                Err(again) if again.code == ErrorCode::UnknownEnv => Ok(()),
+                result => result.map(drop),
+            },
+            result => result.map(drop),
+        }
     }
 }
 
