@@ -39,6 +39,9 @@ fn remote_reach_matches_in_process_bit_for_bit() {
     remote.reset(None).unwrap();
     remote.close().unwrap();
     assert_eq!(remote.reset(None).unwrap_err().code, ErrorCode::UnknownEnv);
+    // The server's log goes to a pipe, not a terminal: plain text, no colour codes.
+    let log = server.log();
+    assert!(log.contains("made env") && !log.contains('\u{1b}'), "{log}");
 }
 
 #[test]

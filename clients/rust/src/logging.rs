@@ -32,13 +32,19 @@ impl LogArgs {
 }
 
 /// Installs the global `tracing` subscriber: stderr, filter from [`LOG_ENV`] (default
-/// [`DEFAULT_FILTER`]), text or JSON with the event's fields flattened into the object.
+/// [`DEFAULT_FILTER`]), text or JSON with the event's fields flattened into the object. Text has
+/// ANSI colours only on a terminal, and not with `NO_COLOR` set (files and CI logs stay plain).
 ///
 /// # Panics
 ///
 /// If a global subscriber is already set; call it once, first thing in `main`.
 pub fn init_logging(format: LogFormat) {
-    let logs = tracing_subscriber::fmt().with_env_filter(filter()).with_writer(std::io::stderr);
+    use std::io::IsTerminal;
+    let colour = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
+    let logs = tracing_subscriber::fmt()
+        .with_env_filter(filter())
+        .with_writer(std::io::stderr)
+        .with_ansi(colour);
     match format {
         LogFormat::Text => logs.init(),
         LogFormat::Json => logs.json().flatten_event(true).init(),
