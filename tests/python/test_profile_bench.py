@@ -73,7 +73,8 @@ def test_a_real_profile_of_an_update_accounts_for_its_samples():
     assert result.stdout.startswith("update, state only (35)")
     rows = [line for line in result.stdout.splitlines() if line.startswith("| ") and "%" in line]
     total = sum(float(line.rsplit("|", 2)[1].strip().rstrip(" %")) for line in rows)
-    assert 95.0 <= total <= 100.5, result.stdout
+    # Each share is printed to 0.1 %: the printed sum may exceed 100 % by up to 0.05 a row.
+    assert 95.0 <= total <= 100.0 + 0.05 * len(rows) + 1e-9, result.stdout
     assert any("matmuls" in line for line in rows)
 
 
