@@ -786,13 +786,13 @@ mod tests {
             (
                 "near_expert",
                 include_str!("../experiments/near_expert.toml"),
-                5 * 4,
+                6 * 4,
                 &["cpu", "paper"],
             ),
             (
                 "near_expert_offline",
                 include_str!("../experiments/near_expert_offline.toml"),
-                4,
+                2 * 4,
                 &["cpu", "paper"],
             ),
         ];
