@@ -319,7 +319,8 @@ class Client:
         timeout = self.timeout if timeout is None else float(timeout)
         root, server = self._service_of(key)
         payload = self._payload(key, body)
-        return self._repeating(key, key, root, server, payload, timeout, self.repeat_policy(key))
+        return self._repeating(key, key, root, server, payload, self._secret.attachment(timeout), timeout,
+                               self.repeat_policy(key))
 
     def call(self, route: Route, payload: bytes) -> Any:
         """`request` to a prepared route, with the body already encoded (`protocol.encode`, or a
@@ -328,18 +329,16 @@ class Client:
             raise errors.TooLarge(
                 f"the request to {route.key} has {len(payload)} bytes, more than the {MAX_REQUEST_BYTES} servers accept"
             )
-        if route.repeat == NEVER:
-            return self._exchange(route.key, route.key_expr, route.root, route.server, payload, route.attachment,
-                                  route.timeout)
-        return self._repeating(route.key, route.key_expr, route.root, route.server, payload, route.timeout,
-                               route.repeat)
+        return self._repeating(route.key, route.key_expr, route.root, route.server, payload, route.attachment,
+                               route.timeout, route.repeat)
 
-    def _repeating(self, key: str, key_expr, root: str, server: str, payload: bytes, timeout: float,
-                   repeat: str) -> Any:
+    def _repeating(self, key: str, key_expr, root: str, server: str, payload: bytes, attachment: bytes,
+                   timeout: float, repeat: str) -> Any:
         """`_exchange`, sent again after a pause while the query ends with no reply at all, up to
-        `REPEATS` times and the timeout, as `repeat` allows (see the module's doc)."""
-        number = next(self._numbers) if repeat == NUMBERED else 0
-        attachment = self._secret.attachment(timeout, number)
+        `REPEATS` times and the timeout, as `repeat` allows (see the module's doc). `attachment` is
+        the unnumbered one; a `NUMBERED` request gets its number here."""
+        if repeat == NUMBERED:
+            attachment = self._secret.attachment(timeout, next(self._numbers))
         started, pause = time.monotonic(), _FIRST_REPEAT_PAUSE
         for sent in range(1, REPEATS + 2):
             left = timeout - (time.monotonic() - started)

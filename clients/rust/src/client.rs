@@ -23,6 +23,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 /// The default time a request waits for its reply.
@@ -376,7 +377,8 @@ impl Client {
         body: &Req,
         what: &str,
     ) -> Result<Rep, Error> {
-        let body = Self::encode_request(key, body)?;
+        // Encoded once; each send shares the bytes (a ZBytes clone copies no data).
+        let body = ZBytes::from(Self::encode_request(key, body)?);
         let policy = self.repeat_policy(server, key);
         let number = match policy {
             Repeat::Numbered => {
@@ -384,7 +386,7 @@ impl Client {
             }
             Repeat::Unchanged | Repeat::Never => 0,
         };
-        let attachment = self.caller(number);
+        let attachment = ZBytes::from(self.caller(number));
         let started = Instant::now();
         let (mut sent, mut pause) = (0, FIRST_REPEAT_PAUSE);
         loop {
@@ -416,8 +418,8 @@ impl Client {
         &self,
         server: &str,
         key: &str,
-        body: &[u8],
-        attachment: &[u8],
+        body: &ZBytes,
+        attachment: &ZBytes,
         what: &str,
         started: Instant,
     ) -> Result<Option<Rep>, Error> {
@@ -426,8 +428,8 @@ impl Client {
         let replies = self
             .session
             .get(key)
-            .payload(body.to_vec())
-            .attachment(attachment.to_vec())
+            .payload(body.clone())
+            .attachment(attachment.clone())
             // Every queryable on the key gets it, so that a rogue's nearer one cannot hide the
             // server's; only the server's reply is taken.
             .target(zenoh::query::QueryTarget::All)
