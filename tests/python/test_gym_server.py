@@ -304,6 +304,17 @@ def test_a_request_sent_again_with_its_number_gets_the_first_reply_and_runs_once
     assert np.array_equal(again["obs"]["position"], first["obs"]["position"])
     step(5_001)
     assert instance.steps == 2
+    # A request number that is not an unsigned integer is refused by name, and the env serves on.
+    import msgpack
+
+    plain = msgpack.unpackb(client._secret.attachment(10.0), raw=False)
+    for bad in ("seven", -1, 1.5):
+        attachment = msgpack.packb({**plain, "request": bad})
+        with pytest.raises(fowm.BadRequest, match="request"):
+            client._exchange(step_key, step_key, "alive", "gym-host", payload, attachment, 10.0)
+    assert instance.steps == 2
+    step(5_002)
+    assert instance.steps == 3
     env.close()
 
 

@@ -53,6 +53,26 @@ fn a_step_sent_again_with_its_number_gets_the_first_reply_and_moves_the_arm_once
         .unwrap();
     let reply = replies.recv().unwrap().into_result().unwrap();
     assert_eq!(decode::<StepOutcome>(&reply.payload().to_bytes(), "step").unwrap(), second);
+
+    // A request number that is not an unsigned integer is refused by name, and the env serves on.
+    for bad in [rmpv::Value::from("seven"), rmpv::Value::from(-1), rmpv::Value::from(1.5)] {
+        let caller =
+            rmpv::decode::read_value(&mut &encode(&Caller::new(client.key(), 10_000))[..]).unwrap();
+        let rmpv::Value::Map(mut fields) = caller else { panic!("the caller is a map") };
+        fields.push(("request".into(), bad.clone()));
+        let caller = rmpv::Value::Map(fields);
+        let mut attachment = Vec::new();
+        rmpv::encode::write_value(&mut attachment, &caller).unwrap();
+        let replies =
+            session.get(&step_key).payload(body.clone()).attachment(attachment).wait().unwrap();
+        let error = replies.recv().unwrap().into_result().expect_err("a bad number is refused");
+        let error: fowm_proto::Error = decode(&error.payload().to_bytes(), "error").unwrap();
+        assert_eq!(error.code, fowm_proto::ErrorCode::BadRequest, "{bad}: {error}");
+        assert!(error.message.contains("caller attachment"), "{bad}: {error}");
+    }
+    assert_eq!(steps(), 2, "refused requests do not step");
+    step(1_002);
+    assert_eq!(steps(), 3);
     fowm_envs::Env::close(&mut env).unwrap();
 }
 
