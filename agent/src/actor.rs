@@ -1,12 +1,12 @@
 //! How a trained agent acts on one observation: planning with its model (FOWM, TD-MPC) or with
 //! its policy (IQL).
 
-use crate::config::Config;
 use crate::learner::{Learner, Method};
 use crate::model::{ObsBatch, Told};
 use crate::planner::Planner;
 use anyhow::Context;
 use fowm_envs::Observation;
+use fowm_lab::config::Config;
 use rand::Rng;
 use tch::{Device, Tensor};
 

@@ -3,13 +3,13 @@
 //! code run from that source tree (scripts/bench_authors.py) in the same run; with
 //! `--run-estimate`, the wall time of a paper-budget xArm run from the measured parts.
 
-use crate::config::Config;
 use crate::learner::{Learner, Method};
 use crate::model::{ObsBatch, ObsSpec, Told};
 use crate::planner::Planner;
 use crate::replay::{sample_balanced, Layout, ReplayBuffer, StoredEpisode};
 use anyhow::Context;
 use fowm_envs::{EnvOptions, ObsMode};
+use fowm_lab::config::Config;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;

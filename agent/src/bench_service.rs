@@ -5,14 +5,14 @@
 //! `FOWM_BENCH_SERVICE_LOG=1 FOWM_LOG=fowm_agent=debug` shows the service's own time per act.
 
 use crate::actor::Actor;
-use crate::config::Config;
 use crate::learner::Method;
 use crate::train::{train, TrainOptions};
 use fowm_client::{AgentClient, Client, SessionOptions};
+use fowm_common::progress::Display;
 use fowm_data::collect::{collect, CollectPlan, Target};
-use fowm_data::progress::Display;
 use fowm_data::source::EnvSource;
 use fowm_envs::{EnvOptions, ObsMode};
+use fowm_lab::config::Config;
 use rand::SeedableRng;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

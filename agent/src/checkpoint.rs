@@ -1,11 +1,11 @@
 //! RUN/checkpoint.safetensors: model, target, both optimisers and the loop's counters, written
 //! atomically (temporary file, fsync, rename, folder fsync); and loading a trained agent from it.
 
-use crate::config::Config;
 use crate::learner::Learner;
 use crate::model::StateNorm;
-use crate::run::{read_run, RunInfo};
 use anyhow::Context;
+use fowm_lab::config::Config;
+use fowm_lab::run::{read_run, RunInfo};
 use std::collections::HashMap;
 use std::path::Path;
 use tch::{Device, Tensor};
@@ -42,7 +42,7 @@ pub fn save(dir: &Path, learner: &Learner, counters: Counters) -> anyhow::Result
             .map(|v| v as i64);
     named.push(("counters".into(), Tensor::from_slice(&values)));
     let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
-    fowm_data::write_atomically_with(&dir.join(CHECKPOINT), |temporary| {
+    fowm_common::write_atomically_with(&dir.join(CHECKPOINT), |temporary| {
         Tensor::write_safetensors(&refs, temporary).context("cannot write the checkpoint")
     })
 }
@@ -102,7 +102,7 @@ pub fn load(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
 pub fn load_agent(checkpoint: &Path, device: Device) -> anyhow::Result<(RunInfo, Config, Learner)> {
     let dir = checkpoint.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let (info, config) = read_run(dir)?;
-    let mut learner = info.learner(&config, device)?;
+    let mut learner = crate::Learner::for_run(&info, &config, device)?;
     load(checkpoint, &mut learner)?;
     Ok((info, config, learner))
 }

@@ -10,7 +10,7 @@ use crate::actor::Actor;
 use crate::learner::Learner;
 use crate::planner::PlanStats;
 use crate::video::{Recording, Video};
-use fowm_data::progress::{Display, Progress};
+use fowm_common::progress::{Display, Progress};
 use fowm_envs::{Env, InfoValue};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

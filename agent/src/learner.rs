@@ -3,14 +3,15 @@
 //! policy loss; and IQL (no world model: encoder, Q ensemble, V and π on single transitions).
 
 use crate::adam::Adam;
-use crate::config::Config;
-use crate::model::{HeadPairs, ObsBatch, StateNorm, Told};
+use crate::model::{HeadPairs, ObsBatch, ObsSpec, StateNorm, Told};
 use crate::replay::{random_shift, Batch};
+use fowm_lab::config::Config;
+use fowm_lab::run::RunInfo;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Reduction, Tensor};
 
-pub use crate::method::Method;
+pub use fowm_lab::Method;
 
 /// The loss pieces, as the paper writes them.
 pub mod losses {
@@ -148,6 +149,16 @@ impl Learner {
             rng: ChaCha8Rng::seed_from_u64(seed),
             config,
         }
+    }
+
+    /// A fresh learner (online model and target) for the run `info` describes, seeded with its
+    /// seed.
+    pub fn for_run(info: &RunInfo, config: &Config, device: tch::Device) -> anyhow::Result<Self> {
+        let spec = ObsSpec::from_fields(&info.observations)?;
+        tch::manual_seed(info.seed as i64);
+        let model = Told::new(&spec, info.action_dim, config, device)?;
+        let target = Told::new(&spec, info.action_dim, config, device)?;
+        Ok(Self::new(info.method, config.clone(), model, target, info.seed))
     }
 
     /// Standardises state observations with `norm` in the model and its target.

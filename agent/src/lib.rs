@@ -1,8 +1,8 @@
 //! fowm-agent: offline-to-online learning of TD-MPC world models (FOWM, TD-MPC, IQL), on top of
-//! fowm-data's datasets and env sources.
+//! fowm-data's datasets and env sources, and of fowm-lab's run descriptions (the [`Config`], the
+//! [`Method`], the run folder's files).
 //!
 //! The method's components (public modules):
-//! - [`config`]: every hyperparameter, the paper's defaults, presets and overrides;
 //! - [`model`]: TOLD, the world model (encoder, latent dynamics, reward, Q ensemble, V, π);
 //! - [`planner`]: MPPI with the ensemble-uncertainty penalty;
 //! - [`learner`]: the FOWM, TD-MPC and IQL updates and their losses;
@@ -10,7 +10,7 @@
 //!
 //! Running them (private modules; their types are exported below):
 //! - `train`: the composition root and the training loop; `logger`: its CSV files and curve;
-//! - `run`: the run folder's description; `checkpoint`: weights, optimisers and counters;
+//! - `checkpoint`: weights, optimisers and counters;
 //! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes; `video`:
 //!   their videos (GIF);
 //! - `policies`: trained agents as collection policies;
@@ -18,35 +18,27 @@
 //!   norm and activation) and the optimiser; [`fused_step`]: the planner's latent step (d, R and
 //!   the Q heads) in few passes;
 //! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`;
-//! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`);
-//! - [`sweep`]: experiment files run as many `train` processes; [`report`]: their runs
-//!   aggregated over seeds ([`stats`]) into figures and a table.
+//! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`).
 
 mod actor;
 mod adam;
 mod bench;
 pub mod bench_service;
 mod checkpoint;
-pub mod config;
 mod evaluate;
 mod fused;
 pub mod fused_step;
 pub mod learner;
 mod logger;
-mod method;
 pub mod model;
 mod nets;
 pub mod planner;
 mod policies;
 mod precision;
 pub mod replay;
-pub mod report;
 mod rows;
-mod run;
 mod runtime;
 pub mod service;
-pub mod stats;
-pub mod sweep;
 mod train;
 mod video;
 
@@ -54,13 +46,12 @@ pub use actor::Actor;
 pub use adam::Adam;
 pub use bench::{BenchPlan, Reference, CASES as BENCH_CASES};
 pub use checkpoint::{load_agent, Counters};
-pub use config::Config;
 pub use evaluate::{evaluate, EpisodeRecord, EvalPlan, Evaluation};
-pub use learner::{Learner, Method, UpdateMetrics};
+pub use fowm_lab::{Config, Method, RunInfo};
+pub use learner::{Learner, UpdateMetrics};
 pub use logger::{write_episodes, At, Phase, Summary};
 pub use policies::Checkpoints;
 pub use precision::{compare as compare_precision, PrecisionReport};
-pub use run::RunInfo;
 pub use runtime::{keep_freed_memory, probe as probe_runtime, DeviceChoice, RuntimeInfo};
 pub use train::{train, TrainOptions, Trainer, VideoSchedule};
 pub use video::{Video, DEFAULT_SIZE as VIDEO_SIZE};

@@ -6,7 +6,7 @@
 use crate::evaluate::{EpisodeRecord, Evaluation};
 use crate::learner::UpdateMetrics;
 use anyhow::Context;
-use fowm_data::chart::{self, LineChart, Series};
+use fowm_chart::{self as chart, LineChart, Series};
 use serde::Serialize;
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
@@ -162,7 +162,7 @@ pub fn write_episodes(path: &Path, episodes: &[EpisodeRecord]) -> anyhow::Result
         writer.serialize(episode)?;
     }
     let bytes = writer.into_inner().context("cannot serialise the episodes")?;
-    fowm_data::write_atomically(path, &bytes)
+    fowm_common::write_atomically(path, &bytes)
 }
 
 /// Writes one serialised row and flushes it, so a crash keeps every finished row.

@@ -6,9 +6,9 @@ use clap::{Args, Parser, Subcommand};
 use fowm_agent::{
     Checkpoints, Config, DeviceChoice, Method, TrainOptions, Video, VideoSchedule, VIDEO_SIZE,
 };
-use fowm_client::logging::LogArgs;
+use fowm_common::logging::LogArgs;
+use fowm_common::progress::Display;
 use fowm_data::cli::{CollectArgs, DatasetCommand};
-use fowm_data::progress::Display;
 use fowm_data::source::{EnvArgs, EnvMaker};
 use fowm_envs::ObsMode;
 use std::path::{Path, PathBuf};
@@ -313,8 +313,8 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         }
         Command::Sweep(args) => return run_sweep(args),
         Command::Report(args) => {
-            let options = fowm_agent::report::ReportOptions { runs: args.runs, out: args.out };
-            for path in fowm_agent::report::report(&options)? {
+            let options = fowm_lab::report::ReportOptions { runs: args.runs, out: args.out };
+            for path in fowm_lab::report::report(&options)? {
                 println!("wrote {}", path.display());
             }
         }
@@ -332,7 +332,7 @@ fn run_sweep(args: SweepArgs) -> anyhow::Result<ExitCode> {
             args.budget
         ))
     });
-    let options = fowm_agent::sweep::SweepOptions {
+    let options = fowm_lab::sweep::SweepOptions {
         experiment: args.experiment,
         budget: args.budget,
         out,
@@ -342,7 +342,7 @@ fn run_sweep(args: SweepArgs) -> anyhow::Result<ExitCode> {
         only_tasks: args.tasks,
         only_seeds: args.seeds,
     };
-    let summary = fowm_agent::sweep::sweep(&options)?;
+    let summary = fowm_lab::sweep::sweep(&options)?;
     Ok(if summary.failed > 0 { ExitCode::FAILURE } else { ExitCode::SUCCESS })
 }
 

@@ -2,10 +2,10 @@
 //! dynamics d, reward R, policy π, an ensemble of Q heads and a state value V. A run keeps two: the
 //! online model and its Polyak-averaged target.
 
-use crate::config::Config;
 use crate::fused_step::FusedStep;
 use crate::nets::{self, ConvEncoder, Ensemble, Mlp};
 use anyhow::Context;
+use fowm_lab::config::Config;
 use rand::Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};

@@ -5,9 +5,9 @@
 //! Σ_t γ^t (R_t − λ u_t) + γ^H (Q(z_H, π(z_H)) − λ u_H) with u the Q-ensemble's std; λ = 0 is
 //! TD-MPC's planner.
 
-use crate::config::{Config, Schedules};
 use crate::fused_step::FusedStep;
 use crate::model::{ensemble_std, min_of_two, HeadPairs, LatentModel, ObsBatch};
+use fowm_lab::config::{Config, Schedules};
 use rand::Rng;
 use tch::{Kind, Tensor};
 

@@ -12,7 +12,7 @@ use crate::model::ObsBatch;
 use crate::planner::Planner;
 use crate::replay::{Buffers, Layout, ReplayBuffer};
 use anyhow::Context;
-use fowm_data::progress::{Display, Progress};
+use fowm_common::progress::{Display, Progress};
 use fowm_data::source::EnvMaker;
 use fowm_data::{Dataset, ObsSlice};
 use fowm_envs::DType;

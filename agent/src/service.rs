@@ -9,12 +9,12 @@
 
 use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
-use crate::config::Config;
 use crate::learner::{Learner, UpdateMetrics};
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
-use crate::run::RunInfo;
 use anyhow::Context;
 use fowm_data::{Dataset, Episode};
+use fowm_lab::config::Config;
+use fowm_lab::run::RunInfo;
 use fowm_proto::{
     decode, encode, ActReply, ActRequest, AgentOp, AgentStatus, Array, Caller, ClientKey, Error,
     ErrorCode, InfoValue, Keys, ObserveReply, ObserveRequest, SaveReply, StepOutcome,
@@ -111,7 +111,7 @@ impl AgentService {
         let mut threads = Vec::new();
         let learner_jobs = if options.learn {
             // The learner's own copy: model, target and optimisers, as the run left them.
-            let mut learning = info.learner(&config, options.device)?;
+            let mut learning = crate::Learner::for_run(&info, &config, options.device)?;
             let counters = checkpoint::load(&options.checkpoint, &mut learning)?;
             let config_here = config.clone();
             let buffers = buffers_for(&info, &config_here, options.dataset.as_ref())?;

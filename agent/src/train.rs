@@ -5,20 +5,20 @@
 
 use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
-use crate::config::Config;
 use crate::evaluate::{evaluate, EvalPlan};
 use crate::learner::{Learner, Method, UpdateMetrics};
 use crate::logger::{At, Logger, Phase, Summary};
 use crate::model::StateNorm;
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
-use crate::run::{read_run, write_run, RunInfo};
 use crate::video::Video;
 use anyhow::Context;
+use fowm_common::progress::{Display, Progress};
 use fowm_data::collect::{new_manifest, random_action, Provenance};
-use fowm_data::progress::{Display, Progress};
 use fowm_data::source::{EnvMaker, EnvSource};
 use fowm_data::{Dataset, DatasetWriter, Episode, Manifest};
 use fowm_envs::{Env, EnvOptions, EnvSpec, InfoValue, ObsMode, Observation, Space};
+use fowm_lab::config::Config;
+use fowm_lab::run::{read_run, write_run, RunInfo};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::PathBuf;
@@ -68,7 +68,10 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     crate::runtime::keep_freed_memory();
     let maker = EnvMaker::connect(&options.source)?.with_robot(options.robot.clone());
     let (info, config) = prepare_run(options, &maker)?;
-    crate::run::record_invocation(&options.out, crate::run::Invocation::now(options.device))?;
+    fowm_lab::run::record_invocation(
+        &options.out,
+        fowm_lab::run::Invocation::now(format!("{:?}", options.device)),
+    )?;
     let dataset = match (&info.dataset, info.method.uses_offline_data()) {
         (Some(path), true) => Some(Dataset::open(path)?),
         (None, true) => anyhow::bail!("--method {} needs --dataset", info.method),
@@ -87,7 +90,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         "the env's observations {observed:?} differ from the run's {:?}",
         info.observations
     );
-    let mut learner = info.learner(&config, options.device)?;
+    let mut learner = crate::Learner::for_run(&info, &config, options.device)?;
     let checkpoint = options.out.join(checkpoint::CHECKPOINT);
     let counters = match options.resume && checkpoint.exists() {
         true => checkpoint::load(&checkpoint, &mut learner)?,

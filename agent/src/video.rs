@@ -82,15 +82,15 @@ impl Recording {
                 image.shape()
             )
         })?;
-        self.frames.push(fowm_data::frames::interleave(pixels, side));
+        self.frames.push(fowm_common::frames::interleave(pixels, side));
         Ok(())
     }
 
     /// Writes the frames to `path` as a looping GIF, each shown `frame_delay` hundredths of a
     /// second, atomically.
     pub fn write(&self, path: &Path, frame_delay: u16) -> anyhow::Result<()> {
-        let bytes = fowm_data::frames::gif(&self.frames, self.size as u16, frame_delay)?;
-        fowm_data::write_atomically(path, &bytes)
+        let bytes = fowm_common::frames::gif(&self.frames, self.size as u16, frame_delay)?;
+        fowm_common::write_atomically(path, &bytes)
             .with_context(|| format!("cannot write the video {}", path.display()))
     }
 }

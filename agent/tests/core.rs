@@ -2,11 +2,11 @@
 //! toy models with a known best action (and an ensemble that disagrees), prioritised replay,
 //! balanced sampling, image shifts, and TOLD's shapes.
 
-use fowm_agent::config::Config;
 use fowm_agent::learner::losses;
 use fowm_agent::model::{ensemble_std, LatentModel, ObsBatch, ObsSpec, StateNorm, Told};
 use fowm_agent::planner::Planner;
 use fowm_agent::replay::{random_shift, sample_balanced, Layout, ReplayBuffer, StoredEpisode};
+use fowm_lab::config::Config;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};

@@ -3,8 +3,8 @@
 //! at reduced network and planner sizes so that it runs in CI on 2 CPU cores.
 
 use fowm_agent::{train, Config, Method, Phase, TrainOptions};
+use fowm_common::progress::Display;
 use fowm_data::collect::{collect, CollectPlan, Target};
-use fowm_data::progress::Display;
 use fowm_data::source::EnvSource;
 use fowm_envs::{EnvOptions, ObsMode};
 

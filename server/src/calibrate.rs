@@ -3,7 +3,7 @@
 //! docs/real-robot.md). The arm does not move.
 
 use crate::snapshot::write_png;
-use fowm_data::frames::interleave;
+use fowm_common::frames::interleave;
 use fowm_envs::real::camera::{square_chw, Camera, V4l2Camera};
 use fowm_envs::real::reward::{Colour, RealTaskKind, RewardInput, RewardProvider, VisionReward};
 use fowm_envs::real::sidecar::{SideChannel, TwinCamera};

@@ -3,8 +3,8 @@
 use crate::host::HostLimits;
 use crate::service::ServerConfig;
 use clap::Parser;
-pub use fowm_client::logging::LogFormat;
 use fowm_client::{Mode, SessionOptions};
+pub use fowm_common::logging::LogFormat;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::time::Duration;

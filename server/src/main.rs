@@ -9,7 +9,7 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    fowm_client::logging::init_logging(cli.serve.log_format);
+    fowm_common::logging::init_logging(cli.serve.log_format);
     let (verb, result) = match &cli.command {
         Some(Command::Render(args)) => {
             ("render", fowm_server::snapshot::render(args).map_err(|e| e.to_string()))

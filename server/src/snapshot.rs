@@ -1,8 +1,8 @@
 //! `fowm-server render`: a rendered frame (PNG) or a scripted-expert episode (GIF) of a task, so
 //! that a person can look at it.
 
-use fowm_data::frames::{gif, interleave, png};
-use fowm_data::write_atomically;
+use fowm_common::frames::{gif, interleave, png};
+use fowm_common::write_atomically;
 use fowm_envs::sim::ScriptedExpert;
 use fowm_envs::{make_xarm_with, Env, EnvOptions, ObsMode};
 use std::path::Path;

@@ -2,17 +2,14 @@
 //!
 //! [`Client`] joins a namespace and finds servers; [`RemoteEnv`] is an env instance on a server and
 //! implements the same [`fowm_envs::Env`] trait as in-process envs; [`session`] holds the zenoh
-//! options servers and clients share; [`logging`] is the `tracing` setup of the fowm binaries;
-//! [`AgentClient`] talks to an agent service (`fowm-agent serve`).
+//! options servers and clients share; [`AgentClient`] talks to an agent service (`fowm-agent serve`).
 
 pub mod agent;
 pub mod client;
-pub mod logging;
 pub mod remote_env;
 pub mod session;
 
 pub use agent::AgentClient;
 pub use client::{Client, ServerListing, SilentServer, DEFAULT_TIMEOUT};
-pub use logging::{init_logging, LogFormat};
 pub use remote_env::RemoteEnv;
 pub use session::{Mode, SessionOptions};

@@ -1,7 +1,7 @@
 //! The on-disk format: `manifest.json` and `chunk-NNNNN.safetensors` files (docs/datasets.md).
 
-use crate::atomic::write_atomically;
 use anyhow::Context;
+use fowm_common::write_atomically;
 use fowm_proto::DType;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;

@@ -403,7 +403,7 @@ impl SweepSummary {
     /// Writes OUT/sweep.toml atomically.
     pub fn write(&self, out: &Path) -> anyhow::Result<()> {
         let text = toml::to_string(self).context("cannot describe the sweep")?;
-        fowm_data::write_atomically(&out.join("sweep.toml"), text.as_bytes())
+        fowm_common::write_atomically(&out.join("sweep.toml"), text.as_bytes())
     }
 }
 
@@ -780,18 +780,18 @@ mod tests {
     fn the_shipped_experiments_plan_under_every_budget() {
         let three = ["cpu", "gpu", "paper"].as_slice();
         let files = [
-            ("comparison", include_str!("../experiments/comparison.toml"), 2 * 4 * 5, three),
-            ("ablations", include_str!("../experiments/ablations.toml"), 2 * 6 * 5, three),
-            ("transfer", include_str!("../experiments/transfer.toml"), 9 * 2 * 5, three),
+            ("comparison", include_str!("../../experiments/comparison.toml"), 2 * 4 * 5, three),
+            ("ablations", include_str!("../../experiments/ablations.toml"), 2 * 6 * 5, three),
+            ("transfer", include_str!("../../experiments/transfer.toml"), 9 * 2 * 5, three),
             (
                 "near_expert",
-                include_str!("../experiments/near_expert.toml"),
+                include_str!("../../experiments/near_expert.toml"),
                 6 * 4,
                 &["cpu", "paper"],
             ),
             (
                 "near_expert_offline",
-                include_str!("../experiments/near_expert_offline.toml"),
+                include_str!("../../experiments/near_expert_offline.toml"),
                 2 * 4,
                 &["cpu", "paper"],
             ),

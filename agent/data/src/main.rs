@@ -2,7 +2,7 @@
 //! libtorch (`fowm-agent collect` adds trained agents as policies).
 
 use clap::{Parser, Subcommand};
-use fowm_client::logging::LogArgs;
+use fowm_common::logging::LogArgs;
 use fowm_data::cli::{self, CollectArgs, DatasetCommand};
 use std::process::ExitCode;
 

@@ -63,10 +63,10 @@ impl Method {
     /// The method's config preset, layered over the task's (TOML text).
     pub fn preset(self) -> &'static str {
         match self {
-            Method::Fowm => include_str!("../configs/methods/fowm.toml"),
-            Method::Tdmpc => include_str!("../configs/methods/tdmpc.toml"),
-            Method::TdmpcOffline => include_str!("../configs/methods/tdmpc-offline.toml"),
-            Method::Iql => include_str!("../configs/methods/iql.toml"),
+            Method::Fowm => include_str!("../../configs/methods/fowm.toml"),
+            Method::Tdmpc => include_str!("../../configs/methods/tdmpc.toml"),
+            Method::TdmpcOffline => include_str!("../../configs/methods/tdmpc-offline.toml"),
+            Method::Iql => include_str!("../../configs/methods/iql.toml"),
         }
     }
 }

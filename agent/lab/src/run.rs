@@ -2,15 +2,13 @@
 //! (RUN/config.toml), written atomically and read back typed.
 
 use crate::config::Config;
-use crate::learner::{Learner, Method};
-use crate::model::{ObsSpec, Told};
+use crate::method::Method;
 use anyhow::Context;
 use fowm_data::FieldSpec;
 use fowm_envs::{EnvOptions, ObsMode};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use tch::Device;
 
 /// What a run is, besides its hyperparameters (RUN/run.toml).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -36,23 +34,14 @@ impl RunInfo {
             robot: Default::default(),
         }
     }
-
-    /// A fresh learner (online model and target) for this run, seeded with its seed.
-    pub fn learner(&self, config: &Config, device: Device) -> anyhow::Result<Learner> {
-        let spec = ObsSpec::from_fields(&self.observations)?;
-        tch::manual_seed(self.seed as i64);
-        let model = Told::new(&spec, self.action_dim, config, device)?;
-        let target = Told::new(&spec, self.action_dim, config, device)?;
-        Ok(Learner::new(self.method, config.clone(), model, target, self.seed))
-    }
 }
 
 /// Writes RUN/run.toml and RUN/config.toml, each atomically.
 pub fn write_run(dir: &Path, info: &RunInfo, config: &Config) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let info = toml::to_string(info).context("cannot describe the run")?;
-    fowm_data::write_atomically(&dir.join("config.toml"), config.to_toml().as_bytes())?;
-    fowm_data::write_atomically(&dir.join("run.toml"), info.as_bytes())
+    fowm_common::write_atomically(&dir.join("config.toml"), config.to_toml().as_bytes())?;
+    fowm_common::write_atomically(&dir.join("run.toml"), info.as_bytes())
 }
 
 /// One invocation on a run folder: what made it, where and when.
@@ -71,12 +60,12 @@ pub struct Invocation {
 
 impl Invocation {
     /// This process's invocation, now.
-    pub fn now(device: tch::Device) -> Self {
+    pub fn now(device: String) -> Self {
         Self {
             version: env!("CARGO_PKG_VERSION").to_owned(),
             commit: source_commit(),
             command: std::env::args().collect::<Vec<_>>().join(" "),
-            device: format!("{device:?}"),
+            device,
             started: humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string(),
         }
     }
@@ -111,7 +100,7 @@ pub fn record_invocation(dir: &Path, invocation: Invocation) -> anyhow::Result<(
     };
     provenance.invocation.push(invocation);
     let text = toml::to_string(&provenance).context("cannot describe the run's provenance")?;
-    fowm_data::write_atomically(&path, text.as_bytes())
+    fowm_common::write_atomically(&path, text.as_bytes())
 }
 
 /// Reads RUN/run.toml and RUN/config.toml.

@@ -158,11 +158,11 @@ impl Default for Config {
 /// The preset shipped for a task (transfer variants use push's), as TOML text.
 pub fn preset(task: &str) -> Option<&'static str> {
     match task {
-        "xarm/reach" => Some(include_str!("../configs/reach.toml")),
-        "xarm/lift" | "xarm/pick" => Some(include_str!("../configs/lift.toml")),
-        "xarm/peg_in_box" => Some(include_str!("../configs/peg_in_box.toml")),
-        t if t.starts_with("xarm/push") => Some(include_str!("../configs/push.toml")),
-        "real/xarm7-reach" | "real/xarm7-pick" => Some(include_str!("../configs/real.toml")),
+        "xarm/reach" => Some(include_str!("../../configs/reach.toml")),
+        "xarm/lift" | "xarm/pick" => Some(include_str!("../../configs/lift.toml")),
+        "xarm/peg_in_box" => Some(include_str!("../../configs/peg_in_box.toml")),
+        t if t.starts_with("xarm/push") => Some(include_str!("../../configs/push.toml")),
+        "real/xarm7-reach" | "real/xarm7-pick" => Some(include_str!("../../configs/real.toml")),
         _ => None,
     }
 }

@@ -11,13 +11,18 @@ pub fn interleave(chw: &[u8], side: usize) -> Vec<u8> {
 
 /// One RGB image (row-major triples, side×side) as PNG bytes.
 pub fn png(rgb: &[u8], side: u32) -> anyhow::Result<Vec<u8>> {
+    png_sized(rgb, (side, side))
+}
+
+/// One RGB image (row-major triples, width×height) as PNG bytes.
+pub fn png_sized(rgb: &[u8], (width, height): (u32, u32)) -> anyhow::Result<Vec<u8>> {
     let mut bytes = Vec::new();
-    {
-        let mut encoder = png::Encoder::new(&mut bytes, side, side);
-        encoder.set_color(png::ColorType::Rgb);
-        encoder.set_depth(png::BitDepth::Eight);
-        encoder.write_header()?.write_image_data(rgb).context("cannot encode the PNG")?;
-    }
+    let mut encoder = png::Encoder::new(&mut bytes, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().context("cannot encode the PNG")?;
+    writer.write_image_data(rgb).context("cannot encode the PNG")?;
+    writer.finish().context("cannot encode the PNG")?;
     Ok(bytes)
 }
 

@@ -7,12 +7,12 @@
 //! [`DatasetWriter::resume`] adopts it. A chunk closes at [`CHUNK_BYTES`] or [`CHUNK_EPISODES`], so
 //! rewriting it stays cheap.
 
-use crate::atomic::write_atomically;
 use crate::check;
 use crate::chunk::Chunk;
 use crate::episode::{Column, Episode};
 use crate::format::{self, chunk_file, ChunkEntry, Manifest};
 use anyhow::Context;
+use fowm_common::write_atomically;
 use safetensors::tensor::{Dtype, TensorView};
 use std::fs;
 use std::path::{Path, PathBuf};

@@ -6,7 +6,7 @@
 use crate::run::read_run;
 use crate::stats::{self, Estimate, IQM_MIN_SEEDS};
 use anyhow::Context;
-use fowm_data::chart::{self, Band, LineChart, Series};
+use fowm_chart::{self as chart, Band, LineChart, Series};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -255,7 +255,7 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
         }
     }
     let path = options.out.join("report.md");
-    fowm_data::write_atomically(&path, md.as_bytes())?;
+    fowm_common::write_atomically(&path, md.as_bytes())?;
     written.push(path);
     Ok(written)
 }

@@ -2,8 +2,9 @@
 //! (learning curves) and histograms (return distributions). Each chart is drawn once, generic over
 //! the plotters backend, and written crash-safely.
 
-use crate::write_atomically;
 use anyhow::Context;
+use fowm_common::frames::png_sized;
+use fowm_common::write_atomically;
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -106,7 +107,7 @@ fn save(path: &Path, chart: &impl Draw) -> anyhow::Result<()> {
             Some("png") => {
                 let mut rgb = vec![0u8; 3 * SIZE.0 as usize * SIZE.1 as usize];
                 draw_on(BitMapBackend::with_buffer(&mut rgb, SIZE), chart)?;
-                write_atomically(path, &encode_png(&rgb, SIZE)?)
+                write_atomically(path, &png_sized(&rgb, SIZE)?)
             }
             Some("svg") => {
                 let mut svg = String::new();
@@ -120,18 +121,6 @@ fn save(path: &Path, chart: &impl Draw) -> anyhow::Result<()> {
         }
     };
     write().with_context(|| format!("cannot write the chart {}", path.display()))
-}
-
-/// `rgb` (8-bit RGB rows) as PNG bytes.
-fn encode_png(rgb: &[u8], (width, height): (u32, u32)) -> anyhow::Result<Vec<u8>> {
-    let mut bytes = Vec::new();
-    let mut encoder = png::Encoder::new(&mut bytes, width, height);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder.write_header().context("cannot encode the PNG")?;
-    writer.write_image_data(rgb).context("cannot encode the PNG")?;
-    writer.finish().context("cannot encode the PNG")?;
-    Ok(bytes)
 }
 
 /// Draws `chart` on a white `backend` and presents it.

@@ -2,10 +2,10 @@
 //! binary and `fowm-agent` (which adds `checkpoint:PATH` policies).
 
 use crate::collect::{self, AgentPolicies, CollectPlan, Target};
-use crate::progress::{self, Progress};
 use crate::source::EnvArgs;
 use crate::stats::{self, Stats};
-use crate::{chart, check, Dataset};
+use crate::{check, Dataset};
+use fowm_common::progress::{self, Progress};
 use fowm_envs::{EnvOptions, ObsMode};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -154,7 +154,7 @@ pub fn run_dataset(command: DatasetCommand) -> anyhow::Result<ExitCode> {
             if let Some(plot) = plot {
                 let (edges, counts) = stats::histogram(&stats.returns, bins as usize);
                 let title = format!("{}: episode returns ({} episodes)", m.task, m.episodes);
-                chart::histogram(&plot, &title, "episode return", &edges, &counts)?;
+                fowm_chart::histogram(&plot, &title, "episode return", &edges, &counts)?;
                 println!("wrote the return histogram to {}", plot.display());
             }
         }
