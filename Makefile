@@ -1,5 +1,5 @@
 # The README's two commands: `make run` (the main job) and `make test`. Each sets up what it needs.
-.PHONY: setup build server lint run test test-rust test-python bench parity
+.PHONY: setup build server lint run test test-rust test-python bench parity constants
 
 PY := .venv/bin/python
 
@@ -25,8 +25,11 @@ run: build
 
 test: build test-rust test-python
 
+# Then the kernels once more on their portable loops (FOWM_KERNELS=portable): their own tests
+# (AVX-512 against portable) and the agent's against libtorch's ops.
 test-rust:
 	cargo test --release --workspace
+	FOWM_KERNELS=portable cargo test --release --workspace --lib --test core
 
 test-python:
 	$(PY) -m pytest -q tests/python
@@ -43,3 +46,9 @@ bench: build
 parity: setup
 	@test -n "$(REF)" || { echo "usage: make parity REF=PATH (the authors' fowm source tree)"; exit 2; }
 	$(PY) scripts/parity/make_fixture.py --reference $(REF)
+
+# Regenerates the Python package's copy of the wire's constants and task table from the Rust side
+# (fowm-server's python::tests fails while the checked-in module is stale).
+constants: build
+	target/release/fowm-server python-constants > clients/python/fowm/_wire.py.tmp
+	mv clients/python/fowm/_wire.py.tmp clients/python/fowm/_wire.py

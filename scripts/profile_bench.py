@@ -48,8 +48,8 @@ KINDS = [
         ),
     ),
     (
-        "our one-pass kernels (fused, rows)",
-        lambda d, s: d == "fowm-agent" and re.search(r"fused::|rows::", s),
+        "our one-pass kernels (fowm-kernels)",
+        lambda d, s: d == "fowm-agent" and re.search(r"fowm_kernels::|fused::", s),
     ),
     (
         "other elementwise ops and reductions (libtorch)",
@@ -85,6 +85,13 @@ def shares(report: str) -> dict[str, float]:
             kind = next((name for name, test in KINDS if test(dso, symbol)), OTHER)
             totals[kind] += share
     return totals
+
+
+def normalised(totals: dict[str, float]) -> dict[str, float]:
+    """`totals` as shares of their sum: perf prints each line's share to 0.01 %, and over
+    thousands of lines those roundings add up to tenths of a percent."""
+    sampled = sum(totals.values())
+    return {kind: 100.0 * total / sampled for kind, total in totals.items()} if sampled else totals
 
 
 def main():
@@ -147,7 +154,7 @@ def main():
     print("\n".join(timed), end="\n\n")
     print(f"| where `bench --case {args.case}` spends its time | share of samples |")
     print("| --- | --- |")
-    for name, share in sorted(shares(report).items(), key=lambda kv: -kv[1]):
+    for name, share in sorted(normalised(shares(report)).items(), key=lambda kv: -kv[1]):
         if share >= 0.05:
             print(f"| {name} | {share:.1f} % |")
 

@@ -38,7 +38,7 @@ impl Adam {
     }
 
     /// Clips the gradients to total norm `max_norm`, takes one Adam step and returns the norm
-    /// before clipping. Float32 CPU parameters take one pass of [`fused::adam_step`] (moments and
+    /// before clipping. Float32 CPU parameters take one pass of `fowm_kernels::elementwise::adam_step` (moments and
     /// change) and one subtraction each; others take libtorch's elementwise ops.
     pub fn step(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
@@ -46,7 +46,7 @@ impl Adam {
             let squares = |g: &Tensor| {
                 fused::floats(g).map_or_else(
                     || g.square().sum(Kind::Double).double_value(&[]),
-                    fused::sum_of_squares,
+                    fowm_kernels::elementwise::sum_of_squares,
                 )
             };
             let norm = grads.iter().filter(|g| g.defined()).map(squares).sum::<f64>().sqrt();
@@ -54,7 +54,7 @@ impl Adam {
             self.steps += 1;
             let correction1 = 1.0 - BETA1.powi(self.steps as i32);
             let correction2 = 1.0 - BETA2.powi(self.steps as i32);
-            let constants = fused::AdamStep {
+            let constants = fowm_kernels::elementwise::AdamStep {
                 scale: scale as f32,
                 beta1: BETA1 as f32,
                 beta2: BETA2 as f32,
@@ -79,7 +79,7 @@ impl Adam {
                     )
                 };
                 if let (Some(g), Some(m), Some(v), Some(delta)) = fused_step {
-                    fused::adam_step(g, m, v, delta, constants);
+                    fowm_kernels::elementwise::adam_step(g, m, v, delta, constants);
                     // A libtorch subtraction, so that autograd sees the parameter change.
                     param -= &self.deltas[i];
                     continue;

@@ -5,9 +5,10 @@
 //! pass. Forward only, on the CPU (float32 or bfloat16), for networks of TOLD's shape (three
 //! layers, equal hidden widths); the composed ops do everything else.
 
+use crate::fused::{self as rows, parameter_floats};
 use crate::model::latent_action;
 use crate::nets::{Activation, Ensemble, LayerView, Mlp};
-use crate::rows::{self, parameter_floats, Segment, SegmentLayout};
+use fowm_kernels::rows::{Segment, SegmentLayout};
 use tch::{Kind, Tensor};
 
 /// What one [`FusedStep::run`] gives: d's next latent [N, L] (in the model's precision), R's

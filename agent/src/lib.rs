@@ -14,9 +14,10 @@
 //! - `actor`: acting by planning or by the policy; `evaluate`: evaluation episodes; `video`:
 //!   their videos (GIF);
 //! - `policies`: trained agents as collection policies;
-//! - `nets`, `fused`, `rows`, `adam`: layers, one-pass kernels (Mish, ReLU, Adam; a layer's bias,
-//!   norm and activation) and the optimiser; [`fused_step`]: the planner's latent step (d, R and
-//!   the Q heads) in few passes;
+//! - `nets`, `adam`: layers and the optimiser; `fused`: the one place where tensors meet
+//!   fowm-kernels' one-pass CPU kernels (Mish, ReLU, a layer's bias, norm and activation, pixel
+//!   layouts, Adam), falling back to libtorch's ops; [`fused_step`]: the planner's latent step
+//!   (d, R and the Q heads) in few passes;
 //! - `runtime`: the libtorch runtime and the device choice; `bench`: `fowm-agent bench`;
 //! - `precision`: the bfloat16 A/B (`fowm-agent compare-precision`).
 
@@ -36,7 +37,6 @@ pub mod planner;
 mod policies;
 mod precision;
 pub mod replay;
-mod rows;
 mod runtime;
 pub mod service;
 mod train;
@@ -67,9 +67,8 @@ pub fn bench(
 
 /// The one-pass kernels, for benchmarks against libtorch's own ops.
 pub mod kernels {
-    pub use crate::fused::{mish, relu_in_place, scaled_pixels_channels_last};
+    pub use crate::fused::{bias_norm_act, mish, relu_owned, scaled_pixels_channels_last};
     /// Mish composed of libtorch ops (what the one-pass kernel replaces).
     pub use crate::nets::mish as composed_mish;
     pub use crate::nets::Activation;
-    pub use crate::rows::bias_norm_act;
 }

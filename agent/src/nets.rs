@@ -47,23 +47,16 @@ fn linear_forward(linear: &nn::Linear, x: &Tensor, autocast: bool) -> Tensor {
     }
 }
 
-/// An activation after a layer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Activation {
-    Mish,
-    Tanh,
-    Elu,
-    Sigmoid,
-}
+/// An activation after a layer (fowm-kernels' enum, which the layer tails also take).
+pub use fowm_kernels::Activation;
 
-impl Activation {
-    pub fn apply(self, x: &Tensor) -> Tensor {
-        match self {
-            Activation::Mish => mish(x),
-            Activation::Tanh => x.tanh(),
-            Activation::Elu => x.elu(),
-            Activation::Sigmoid => x.sigmoid(),
-        }
+/// `activation` of `x` on a tensor (Mish through [`mish`]).
+pub fn activate(activation: Activation, x: &Tensor) -> Tensor {
+    match activation {
+        Activation::Mish => mish(x),
+        Activation::Tanh => x.tanh(),
+        Activation::Elu => x.elu(),
+        Activation::Sigmoid => x.sigmoid(),
     }
 }
 
@@ -190,14 +183,14 @@ fn tracked(t: &Tensor) -> bool {
 
 impl Mlp {
     /// A layer without gradients in two passes: the matmul, then bias, norm and activation in
-    /// one ([`crate::rows`]); `None` where that does not apply.
+    /// one ([`crate::fused`]); `None` where that does not apply.
     fn untracked_layer(
         &self,
         x: &Tensor,
         (fc, norm, activation): &(nn::Linear, Option<nn::LayerNorm>, Option<Activation>),
     ) -> Option<Tensor> {
         // Elsewhere (CUDA) the product would be computed here and again by the composed path.
-        if tracked(x) || tracked(&fc.ws) || !crate::rows::handles(x) {
+        if tracked(x) || tracked(&fc.ws) || !crate::fused::handles(x) {
             return None;
         }
         let norm = match norm {
@@ -207,7 +200,7 @@ impl Mlp {
         let autocast = self.autocast && fc.ws.kind() == Kind::Float;
         let product =
             if autocast { autocast_matmul(x, &fc.ws.tr()) } else { x.matmul(&fc.ws.tr()) };
-        crate::rows::bias_norm_act(&product, fc.bs.as_ref()?, norm, *activation)
+        crate::fused::bias_norm_act(&product, fc.bs.as_ref()?, norm, *activation)
     }
 }
 
@@ -226,7 +219,7 @@ impl Module for Mlp {
                 None => x,
             };
             match activation {
-                Some(activation) => activation.apply(&x),
+                Some(activation) => activate(*activation, &x),
                 None => x,
             }
         })
@@ -335,7 +328,8 @@ impl Ensemble {
                 let norm = layer.norm.as_ref().map(|(gain, shift)| (pick(gain), pick(shift)));
                 let norm = norm.as_ref().map(|(gain, shift)| (gain, shift));
                 let bias = pick(&layer.bias);
-                if let Some(y) = crate::rows::bias_norm_act(&product, &bias, norm, layer.activation)
+                if let Some(y) =
+                    crate::fused::bias_norm_act(&product, &bias, norm, layer.activation)
                 {
                     x = y;
                     continue;
@@ -348,7 +342,7 @@ impl Ensemble {
                 x = pick(shift).addcmul(&normalised, &pick(gain));
             }
             if let Some(activation) = layer.activation {
-                x = activation.apply(&x);
+                x = activate(activation, &x);
             }
         }
         x
@@ -430,11 +424,8 @@ impl Module for ConvEncoder {
         let x = self.convs.iter().fold(x, |x, conv| {
             let ws = conv.ws.to_kind(kind);
             let bs = conv.bs.as_ref().map(|b| b.to_kind(kind));
-            let mut y = x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1);
-            match crate::fused::relu_in_place(&y) {
-                true => y,
-                false => y.relu_(),
-            }
+            let y = x.conv2d(&ws, bs.as_ref(), [CONV_STRIDE; 2], [0, 0], [1, 1], 1);
+            crate::fused::relu_owned(y).unwrap_or_else(|mut y| y.relu_())
         });
         let x = x.flatten(1, -1);
         let x =

@@ -459,7 +459,7 @@ pub fn random_shift(images: &Tensor, pad: i64, rng: &mut impl Rng) -> Tensor {
         .collect();
     let bytes = images.device() == Device::Cpu && images.kind() == Kind::Uint8;
     if bytes && images.dim() == 4 {
-        return shift_bytes(&images.contiguous(), &shifts);
+        return crate::fused::shift_bytes(&images.contiguous(), &shifts);
     }
     let size = images.size();
     let (h, w) = (size[2], size[3]);
@@ -470,40 +470,4 @@ pub fn random_shift(images: &Tensor, pad: i64, rng: &mut impl Rng) -> Tensor {
         .map(|(i, &(dy, dx))| padded.get(i as i64).narrow(1, dy + pad, h).narrow(2, dx + pad, w))
         .collect();
     Tensor::stack(&crops, 0).to_kind(images.kind())
-}
-
-/// [`random_shift`] of contiguous uint8 images [N, C, H, W] on the CPU by `shifts` (rows,
-/// columns; each within ±pad) in one pass over the bytes: output pixel (y, x) of image i is input
-/// pixel (y + dy, x + dx), clamped to the image.
-fn shift_bytes(images: &Tensor, shifts: &[(i64, i64)]) -> Tensor {
-    let size = images.size();
-    let (channels, h, w) = (size[1] as usize, size[2] as usize, size[3] as usize);
-    let output = images.empty_like();
-    let n = images.numel();
-    // SAFETY: both are contiguous uint8 CPU tensors of n bytes, alive for this function; the
-    // output is freshly allocated, so nothing else reads or writes it.
-    let (input, out) = unsafe {
-        (crate::fused::elements::<u8>(images, n), crate::fused::elements_mut(&output, n))
-    };
-    let plane = h * w;
-    for (i, &(dy, dx)) in shifts.iter().enumerate() {
-        let image = i * channels * plane..(i + 1) * channels * plane;
-        let (source, target) = (&input[image.clone()], &mut out[image]);
-        // Columns x with 0 ≤ x + dx < w come from the source row's [x + dx]; the others repeat
-        // the row's first or last pixel.
-        let first = (-dx).clamp(0, w as i64) as usize;
-        let end = (w as i64 - dx).clamp(0, w as i64) as usize;
-        for (row, target_row) in target.chunks_exact_mut(w).enumerate() {
-            let (channel, y) = (row / h, row % h);
-            let source_y = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
-            let source_row = &source[channel * plane + source_y * w..][..w];
-            if first < end {
-                let from = (first as i64 + dx) as usize;
-                target_row[first..end].copy_from_slice(&source_row[from..from + end - first]);
-            }
-            target_row[..first].fill(source_row[0]);
-            target_row[end..].fill(source_row[w - 1]);
-        }
-    }
-    output
 }

@@ -757,27 +757,29 @@ fn the_fused_planning_step_computes_what_the_networks_do() {
 
 #[test]
 fn in_place_relu_matches_libtorchs_on_dense_tensors_and_leaves_the_rest() {
-    use fowm_agent::kernels::relu_in_place;
+    use fowm_agent::kernels::relu_owned;
     let specials = t(&[f32::NAN, -0.0, 0.0, f32::NEG_INFINITY, f32::INFINITY, -1e-30, 1e-30, -3.5]);
     for kind in [Kind::Float, Kind::BFloat16] {
         // Channels-last strides (the encoder's activations), large enough to run in parts.
         let x = (Tensor::randn([8, 32, 39, 39], (Kind::Float, Device::Cpu)) * 3.0).to_kind(kind);
         let x = x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
         let expected = x.relu();
-        assert!(relu_in_place(&x));
+        let x = relu_owned(x).expect("handled");
         assert!(x.equal(&expected), "{kind:?}");
         let edges = specials.to_kind(kind);
         let expected = edges.relu();
-        assert!(relu_in_place(&edges));
+        let edges = relu_owned(edges).expect("handled");
         let (ours, theirs) = (values(&edges), values(&expected));
         assert!(ours[0].is_nan() && theirs[0].is_nan(), "NaN stays NaN");
         assert_eq!(&ours[1..], &theirs[1..], "{kind:?}");
     }
-    // Not dense (a strided view), needing gradients, or another dtype: left to libtorch.
+    // Not dense (a strided view), needing gradients, or another dtype: given back untouched.
     let x = Tensor::randn([6, 6], (Kind::Float, Device::Cpu));
-    assert!(!relu_in_place(&x.slice(1, 0, 6, 2)));
-    assert!(!relu_in_place(&x.shallow_clone().set_requires_grad(true)));
-    assert!(!relu_in_place(&x.to_kind(Kind::Double)));
+    let strided = x.slice(1, 0, 6, 2);
+    let given_back = relu_owned(strided.shallow_clone()).expect_err("a strided view");
+    assert!(given_back.equal(&strided));
+    assert!(relu_owned(x.shallow_clone().set_requires_grad(true)).is_err());
+    assert!(relu_owned(x.to_kind(Kind::Double)).is_err());
 }
 
 #[test]

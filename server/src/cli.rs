@@ -102,6 +102,8 @@ pub enum Command {
     Label(LabelArgs),
     /// Look through a robot camera with the vision reward's eyes (frame, masks, decision)
     Calibrate(crate::calibrate::CalibrateArgs),
+    /// Print the wire's constants and the task table as the Python module fowm/_wire.py
+    PythonConstants,
 }
 
 /// `fowm-server label`: one operator label.

@@ -20,6 +20,10 @@ fn main() -> ExitCode {
         Some(Command::Calibrate(args)) => {
             ("calibrate", fowm_server::calibrate::calibrate(args).map_err(|e| format!("{e:#}")))
         }
+        Some(Command::PythonConstants) => {
+            print!("{}", fowm_server::python::python_constants());
+            return ExitCode::SUCCESS;
+        }
         None => return serve(&cli),
     };
     match result {

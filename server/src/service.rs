@@ -21,9 +21,6 @@ use std::time::{Duration, Instant};
 use zenoh::query::Query;
 use zenoh::Wait;
 
-/// The largest attachment a request may carry.
-const MAX_ATTACHMENT_BYTES: usize = 1024;
-
 /// What a server needs to start.
 #[derive(Clone, Debug)]
 pub struct ServerConfig {
@@ -246,12 +243,13 @@ struct Router {
 /// The caller a request's attachment names, if it carries one; sizes are checked first.
 fn caller_of(query: &Query) -> Result<Option<Caller>, Error> {
     let Some(attachment) = query.attachment() else { return Ok(None) };
-    if attachment.len() > MAX_ATTACHMENT_BYTES {
+    if attachment.len() > fowm_proto::MAX_ATTACHMENT_BYTES {
         return Err(Error::new(
             ErrorCode::TooLarge,
             format!(
-                "the attachment has {} bytes, more than {MAX_ATTACHMENT_BYTES}",
-                attachment.len()
+                "the attachment has {} bytes, more than {}",
+                attachment.len(),
+                fowm_proto::MAX_ATTACHMENT_BYTES
             ),
         ));
     }
@@ -286,7 +284,9 @@ impl Router {
             })
         };
         let deadline = |caller: &Caller| {
-            Instant::now().checked_add(Duration::from_millis(caller.timeout_ms.min(3_600_000)))
+            Instant::now().checked_add(Duration::from_millis(
+                caller.timeout_ms.min(fowm_proto::MAX_TIMEOUT_MS),
+            ))
         };
         match route {
             Ok(Route::Server(ServerOp::Batch)) => match needs_caller(caller) {

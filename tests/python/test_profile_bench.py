@@ -29,7 +29,7 @@ def test_samples_are_sorted_into_kinds_of_work():
             "    20.00%  [JIT] tid 4994        [.] 0x00007f9f32e3f0f1",
             "    10.00%  libgomp.so.1          [.] 0x000000000001de62",
             "     5.50%  libtorch_cpu.so       [.] at::native::AVX2::reduced_float_copy_kernel(at::TensorIteratorBase&, bool)",
-            "     4.00%  fowm-agent            [.] fowm_agent::rows::avx512::row",
+            "     4.00%  fowm-agent            [.] fowm_kernels::rows::avx512::row",
             "     3.00%  fowm-agent            [.] fowm_agent::replay::sample_balanced",
             "     2.00%  libtorch_cpu.so       [.] Sleef_finz_expm1f16_u10avx512f",
             "     1.50%  [kernel.kallsyms]     [k] clear_page_erms",
@@ -41,13 +41,14 @@ def test_samples_are_sorted_into_kinds_of_work():
     assert shares["matmuls and convolutions (oneDNN, MKL)"] == pytest.approx(20.0)
     assert shares["OpenMP waits and fork-joins (libgomp)"] == pytest.approx(10.0)
     assert shares["bf16 <-> fp32 casts (autocast)"] == pytest.approx(5.5)
-    assert shares["our one-pass kernels (fused, rows)"] == pytest.approx(4.0)
+    assert shares["our one-pass kernels (fowm-kernels)"] == pytest.approx(4.0)
     assert shares["our other code (sampling, planner glue)"] == pytest.approx(3.0)
     assert shares["activations forward and backward (libtorch)"] == pytest.approx(2.0)
     assert shares["allocator and page faults"] == pytest.approx(1.5)
     assert shares["LayerNorm forward and backward (libtorch)"] == pytest.approx(1.0)
     assert shares["other"] == pytest.approx(0.5)
     assert sum(shares.values()) == pytest.approx(47.5)
+    assert sum(load_script().normalised(shares).values()) == pytest.approx(100.0)
 
 
 def perf_records() -> bool:

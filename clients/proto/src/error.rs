@@ -38,6 +38,23 @@ pub enum ErrorCode {
 }
 
 impl ErrorCode {
+    /// Every code, in the protocol's order.
+    pub const ALL: [ErrorCode; 13] = [
+        ErrorCode::BadRequest,
+        ErrorCode::UnknownTask,
+        ErrorCode::UnknownEnv,
+        ErrorCode::InvalidAction,
+        ErrorCode::EpisodeOver,
+        ErrorCode::TooManyEnvs,
+        ErrorCode::TooLarge,
+        ErrorCode::Busy,
+        ErrorCode::SimulationUnstable,
+        ErrorCode::RobotError,
+        ErrorCode::Internal,
+        ErrorCode::Timeout,
+        ErrorCode::Unavailable,
+    ];
+
     /// The wire name of the code.
     pub fn as_str(self) -> &'static str {
         match self {

@@ -29,3 +29,10 @@ pub const PROTOCOL_VERSION: &str = "2";
 
 /// The largest request body a server accepts, in bytes (a `too_large` error beyond).
 pub const MAX_REQUEST_BYTES: usize = 1 << 20;
+
+/// The largest caller attachment a server accepts, in bytes (a `too_large` error beyond).
+pub const MAX_ATTACHMENT_BYTES: usize = 1024;
+
+/// The longest timeout a caller may ask a server to honour, in milliseconds (larger ones are
+/// capped here: an hour).
+pub const MAX_TIMEOUT_MS: u64 = 3_600_000;

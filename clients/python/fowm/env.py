@@ -10,11 +10,11 @@ import numpy as np
 
 from . import errors
 from .client import DEFAULT_TIMEOUT, Client, shared_client
+from ._wire import OBS_MODES
 from .protocol import DEFAULT_NAMESPACE, DTYPES, array_body_head, array_from_wire, check_env_id, encode, space_from_wire
 
 _MAX_SEED = 2**64
 _F32 = DTYPES["float32"]
-OBS_MODES = ("state", "rgb", "all")
 RENDER_MODES = ("rgb_array",)
 DEFAULT_RENDER_SIZE = 224
 

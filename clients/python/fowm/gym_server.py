@@ -37,18 +37,12 @@ import gymnasium as gym
 import msgpack
 import numpy as np
 
+from ._wire import (MAX_ACTION_REPEAT, MAX_ATTACHMENT_BYTES, MAX_BATCH_ITEMS, MAX_FRAME_STACK, MAX_IMAGE_SIZE,
+                    MAX_REPLY_BYTES, MAX_TIMEOUT_MS, OBS_MODES, PROTOCOL_VERSION, QUEUE_PER_ENV, QUEUED_PER_CLIENT)
 from .protocol import (DEFAULT_NAMESPACE, DTYPES, MAX_REQUEST_BYTES, Keys, array_to_wire, check_chunk, encode,
                        is_hex_id)
 
-PROTOCOL_VERSION = "2"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-MAX_ATTACHMENT_BYTES = 1024
-MAX_REPLY_BYTES = 64 << 20
-MAX_BATCH_ITEMS = 1024
-MAX_TIMEOUT_MS = 3_600_000
-QUEUE_PER_ENV = 8
-QUEUED_PER_CLIENT = 64
-OBS_MODES = ("state", "rgb", "all")
 MAKE_OPTIONS = {"obs", "image_size", "action_repeat", "frame_stack", "robot"}
 
 
@@ -716,7 +710,7 @@ class EnvServer:
             _fields(body, set(), "spec")
             run = instance.spec
         elif op == "render":
-            size = _uint(_fields(body, {"size"}, "render").get("size", 84), "size", 1, 1024)
+            size = _uint(_fields(body, {"size"}, "render").get("size", 84), "size", 1, MAX_IMAGE_SIZE)
             run = lambda: instance.render(size)  # noqa: E731
         else:  # expert, estop
             _fields(body, set(), op)
@@ -825,9 +819,9 @@ class EnvServer:
             raise _bad("robot options are for the real/ tasks only")
         options = {
             "obs": options.get("obs", "state"),
-            "image_size": _uint(options.get("image_size", 84), "image_size", 1, 1024),
-            "action_repeat": _uint(options.get("action_repeat", 1), "action_repeat", 1, 50),
-            "frame_stack": _uint(options.get("frame_stack", 1), "frame_stack", 1, 16),
+            "image_size": _uint(options.get("image_size", 84), "image_size", 1, MAX_IMAGE_SIZE),
+            "action_repeat": _uint(options.get("action_repeat", 1), "action_repeat", 1, MAX_ACTION_REPEAT),
+            "frame_stack": _uint(options.get("frame_stack", 1), "frame_stack", 1, MAX_FRAME_STACK),
         }
         if options["obs"] not in OBS_MODES:
             raise _bad(f"obs = {options['obs']!r} is not one of {', '.join(OBS_MODES)}")

@@ -11,9 +11,8 @@ import gymnasium as gym
 import msgpack
 import numpy as np
 
-DEFAULT_NAMESPACE = "fowm"
-# The largest request body a server accepts (fowm_proto::MAX_REQUEST_BYTES).
-MAX_REQUEST_BYTES = 1 << 20
+from ._wire import DEFAULT_NAMESPACE, MAX_REQUEST_BYTES
+
 DTYPES = {"uint8": np.dtype("<u1"), "float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
 _RESERVED = set("*$#?/")
 

@@ -6,24 +6,16 @@ import re
 
 import gymnasium as gym
 
-# The tasks every fowm-server hosts (its `info` lists them; a test checks they agree).
-TASKS = (
-    "xarm/reach", "xarm/push", "xarm/lift", "xarm/pick", "xarm/peg_in_box",
-    "xarm/push-cube", "xarm/push-cube-bright", "xarm/push-cube-obstacle",
-    "xarm/push-sphere", "xarm/push-sphere-bright", "xarm/push-sphere-obstacle",
-    "xarm/push-cylinder", "xarm/push-cylinder-bright", "xarm/push-cylinder-obstacle",
-    "real/xarm7-reach", "real/xarm7-pick",
-)
+from ._wire import EPISODE_STEPS, TASKS
+
+# TASKS: the tasks every fowm-server hosts; EPISODE_STEPS: env steps per episode of every task
+# with the default options (the xArm tasks' 50; the real tasks' default robot config), the
+# registration's limit, so `env.spec.max_episode_steps` is right. Both come from the Rust side.
 
 
 def gym_id(task: str) -> str:
     """`xarm/push-sphere-bright` → `fowm/XarmPushSphereBright-v0`."""
     return "fowm/" + "".join(part.capitalize() for part in re.split(r"[/_-]", task)) + "-v0"
-
-
-# Env steps per episode of every task with the default options (the xArm tasks' 50; the real
-# tasks' default robot config): the registration's limit, so `env.spec.max_episode_steps` is right.
-EPISODE_STEPS = 50
 
 
 def register_all() -> None:

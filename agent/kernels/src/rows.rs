@@ -1,122 +1,99 @@
 //! One pass for a layer's elementwise tail: `act(LayerNorm(x + bias) · gain + shift)` (or
-//! `act(x + bias)` without the norm) over the rows of a matmul's product, on the CPU, in float32
-//! or bfloat16 (computed in float32 and rounded once). libtorch runs the bias, the norm, its affine
-//! and the activation as four or five passes, and its bfloat16 tanh and ELU are slow; here each row
-//! is read once and written once. Forward only: products that need gradients take libtorch's ops.
+//! `act(x + bias)` without the norm) over the rows of a matmul's product, in float32 or bfloat16
+//! (computed in float32 and rounded once). libtorch runs the bias, the norm, its affine and the
+//! activation as four or five passes, and its bfloat16 tanh and ELU are slow; here each row is
+//! read once and written once.
 //!
 //! Rows belong to groups of equal size (the heads of an ensemble: `[heads, B, W]` with bias, gain
 //! and shift `[heads, 1, W]`; one group for a plain MLP's `[B, W]` and `[W]`).
 
-use crate::fused::{
-    elements, elements_mut, exp_clamped, from_bf16, kernel, parallel_parts, to_bf16, Shared,
-    PARALLEL_MIN,
-};
-use crate::nets::Activation;
-use tch::{Device, Kind, Tensor};
+use crate::parallel::{parallel_parts, Shared, PARALLEL_MIN};
+use crate::path::kernel;
+use crate::{bf16, exp_clamped, Activation, Element};
 
 /// LayerNorm's ε (libtorch's default, as the networks use).
 const EPS: f32 = 1e-5;
 
-/// A layer's tail: its parameters as float32, one row of `width` per group.
-pub(crate) struct Tail {
-    width: usize,
-    rows_per_group: usize,
-    bias: Vec<f32>,
-    norm: Option<(Vec<f32>, Vec<f32>)>,
-    activation: Option<Activation>,
+/// A layer's tail: its parameters as float32, one row of `width` per group of `rows_per_group`
+/// rows.
+#[derive(Clone, Debug)]
+pub struct Tail {
+    pub width: usize,
+    pub rows_per_group: usize,
+    pub bias: Vec<f32>,
+    /// LayerNorm's gain and shift, if the layer has one.
+    pub norm: Option<(Vec<f32>, Vec<f32>)>,
+    pub activation: Option<Activation>,
 }
 
-/// `act(LayerNorm(product + bias) · gain + shift)` (no norm when `norm` is `None`, no activation
-/// when `activation` is), row by row over the last axis, in `product`'s precision; `None` where
-/// this does not apply (not a CPU float32 or bfloat16 tensor, gradients needed, or parameters
-/// that do not divide the rows into groups): callers then compose libtorch's ops.
-pub fn bias_norm_act(
-    product: &Tensor,
-    bias: &Tensor,
-    norm: Option<(&Tensor, &Tensor)>,
-    activation: Option<Activation>,
-) -> Option<Tensor> {
-    let kind = product.kind();
-    if !handles(product) || product.requires_grad() || product.dim() < 1 {
-        return None;
+impl Tail {
+    /// Panics unless the parameters fit `rows` rows of `self.width`.
+    fn check(&self, rows: usize) {
+        let groups = self.bias.len() / self.width.max(1);
+        let fits = self.width > 0
+            && self.bias.len() == groups * self.width
+            && self
+                .norm
+                .as_ref()
+                .is_none_or(|(g, s)| g.len() == self.bias.len() && s.len() == self.bias.len())
+            && rows == groups * self.rows_per_group
+            && (rows == 0 || self.rows_per_group > 0);
+        assert!(
+            fits,
+            "row tails: {rows} rows do not fit {} parameters of width {} in groups of {}",
+            self.bias.len(),
+            self.width,
+            self.rows_per_group
+        );
     }
-    let width = *product.size().last()? as usize;
-    let rows = product.numel() / width.max(1);
-    let groups = bias.numel() / width.max(1);
-    let consistent = width > 0
-        && groups > 0
-        && bias.numel() == groups * width
-        && rows.is_multiple_of(groups)
-        && norm.is_none_or(|(g, s)| g.numel() == bias.numel() && s.numel() == bias.numel());
-    if !consistent {
-        return None;
-    }
-    let tail = Tail {
-        width,
-        rows_per_group: rows / groups,
-        bias: parameter_floats(bias),
-        norm: norm.map(|(gain, shift)| (parameter_floats(gain), parameter_floats(shift))),
-        activation,
-    };
-    let input = product.contiguous();
-    let output = input.empty_like();
-    match kind {
-        Kind::BFloat16 => run_parts::<u16>(&input, &output, &tail, tail_bf16),
-        _ => run_parts::<f32>(&input, &output, &tail, tail_f32),
-    }
-    Some(output)
 }
 
-/// A parameter tensor's values as float32, flattened.
-pub(crate) fn parameter_floats(t: &Tensor) -> Vec<f32> {
-    Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).contiguous().view([-1]))
-        .expect("float parameters")
+/// The tail of each row of `xs` into `ys` (float32), in parts of whole rows on libtorch's
+/// threads when the work is large.
+///
+/// # Panics
+/// If `xs` and `ys` differ in length or `tail`'s parameters do not fit their rows.
+pub fn row_tails_f32(xs: &[f32], ys: &mut [f32], tail: &Tail) {
+    run_parts(xs, ys, tail, tail_f32)
 }
 
-/// Runs `kernel` over the rows of `input` into `output` (contiguous CPU tensors of `E`, the
-/// same shape), in parts of whole rows on libtorch's threads when the work is large.
-fn run_parts<E: Element + Send + Sync>(
-    input: &Tensor,
-    output: &Tensor,
+/// [`row_tails_f32`] in bfloat16.
+pub fn row_tails_bf16(xs: &[bf16], ys: &mut [bf16], tail: &Tail) {
+    run_parts(xs, ys, tail, tail_bf16)
+}
+
+fn run_parts<E: Lanes>(
+    xs: &[E],
+    ys: &mut [E],
     tail: &Tail,
     kernel: fn(&[E], &mut [E], &Tail, usize),
 ) {
-    let (n, width) = (input.numel(), tail.width);
-    // SAFETY: `input` and the freshly allocated `output` are distinct contiguous CPU tensors of
-    // n elements of E, alive for this call.
-    let xs = unsafe { std::slice::from_raw_parts(input.data_ptr() as *const E, n) };
-    let ys = Shared::new(unsafe { std::slice::from_raw_parts_mut(output.data_ptr() as *mut E, n) });
-    parallel_parts(n / width, 1, n >= PARALLEL_MIN, &|rows| {
-        let elements = rows.start * width..rows.end * width;
+    assert_eq!(xs.len(), ys.len(), "row tails: input and output of unequal length");
+    let width = tail.width.max(1);
+    assert!(
+        xs.len().is_multiple_of(width),
+        "row tails: {} values are not rows of {width}",
+        xs.len()
+    );
+    let rows = xs.len() / width;
+    tail.check(rows);
+    let ys = Shared::new(ys);
+    parallel_parts(rows, 1, xs.len() >= PARALLEL_MIN, &|part| {
+        let elements = part.start * width..part.end * width;
         // SAFETY: the parts' row ranges are disjoint.
-        kernel(&xs[elements.clone()], unsafe { ys.part(elements) }, tail, rows.start)
+        kernel(&xs[elements.clone()], unsafe { ys.part(elements) }, tail, part.start)
     });
 }
 
-/// Whether [`bias_norm_act`] runs on tensors like `t`: float32 or bfloat16 on the CPU.
-pub(crate) fn handles(t: &Tensor) -> bool {
-    t.device() == Device::Cpu && matches!(t.kind(), Kind::Float | Kind::BFloat16)
-}
-
-/// A stored element: float32, or bfloat16 bits.
-trait Element: Copy {
-    fn load(self) -> f32;
-    fn store(x: f32) -> Self;
+/// An element the tails load and store, with its view for the intrinsics.
+trait Lanes: Element {
     #[cfg(target_arch = "x86_64")]
     fn avx512_in(xs: &[Self]) -> avx512::In<'_>;
     #[cfg(target_arch = "x86_64")]
     fn avx512_out(ys: &mut [Self]) -> avx512::Out<'_>;
 }
 
-impl Element for f32 {
-    #[inline(always)]
-    fn load(self) -> f32 {
-        self
-    }
-    #[inline(always)]
-    fn store(x: f32) -> Self {
-        x
-    }
+impl Lanes for f32 {
     #[cfg(target_arch = "x86_64")]
     fn avx512_in(xs: &[Self]) -> avx512::In<'_> {
         avx512::In::F32(xs)
@@ -127,28 +104,20 @@ impl Element for f32 {
     }
 }
 
-impl Element for u16 {
-    #[inline(always)]
-    fn load(self) -> f32 {
-        from_bf16(self)
-    }
-    #[inline(always)]
-    fn store(x: f32) -> Self {
-        to_bf16(x)
-    }
+impl Lanes for bf16 {
     #[cfg(target_arch = "x86_64")]
     fn avx512_in(xs: &[Self]) -> avx512::In<'_> {
-        avx512::In::Bf16(xs)
+        avx512::In::Bf16(bytemuck::cast_slice(xs))
     }
     #[cfg(target_arch = "x86_64")]
     fn avx512_out(ys: &mut [Self]) -> avx512::Out<'_> {
-        avx512::Out::Bf16(ys)
+        avx512::Out::Bf16(bytemuck::cast_slice_mut(ys))
     }
 }
 
 kernel! {
     /// The tail of rows `first_row..` (bfloat16 in and out).
-    fn tail_bf16(xs: &[u16], ys: &mut [u16], tail: &Tail, first_row: usize) {
+    fn tail_bf16(xs: &[bf16], ys: &mut [bf16], tail: &Tail, first_row: usize) {
         run_tail(xs, ys, tail, first_row)
     }
 }
@@ -161,7 +130,7 @@ kernel! {
 }
 
 #[inline(always)]
-fn run_tail<E: Element>(xs: &[E], ys: &mut [E], tail: &Tail, first_row: usize) {
+fn run_tail<E: Lanes>(xs: &[E], ys: &mut [E], tail: &Tail, first_row: usize) {
     let width = tail.width;
     let mut buffer = vec![0f32; width];
     for (index, (x, y)) in xs.chunks_exact(width).zip(ys.chunks_exact_mut(width)).enumerate() {
@@ -180,10 +149,10 @@ enum Sink<'a, E> {
 }
 
 /// One row's tail (`act(LayerNorm(x + bias) · gain + shift)`) into `sink`, through `buffer`
-/// (the row's width): with [`avx512`]'s intrinsics where the CPU and the width allow, else the
+/// (the row's width): with [`avx512`]'s intrinsics where the path and the width allow, else the
 /// portable loops. Returns the dot product for [`Sink::Dot`], else 0.
 #[inline(always)]
-fn row_tail<E: Element>(
+fn row_tail<E: Lanes>(
     x: &[E],
     bias: &[f32],
     norm: Option<(&[f32], &[f32])>,
@@ -192,12 +161,12 @@ fn row_tail<E: Element>(
     sink: Sink<E>,
 ) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if buffer.len().is_multiple_of(16) && avx512::available() {
+    if buffer.len().is_multiple_of(16) && crate::path::tail_intrinsics() {
         let out = match sink {
             Sink::Row(y) => E::avx512_out(y),
             Sink::Dot(w) => avx512::Out::Dot(w),
         };
-        // SAFETY: the CPU has the features; every slice is the row's width, a multiple of 16.
+        // SAFETY: the path has the CPU's AVX-512F and AVX512-BF16 (`tail_intrinsics`).
         return unsafe { avx512::row(E::avx512_in(x), bias, norm, activation, buffer, out) };
     }
     tail_row(x, bias, norm, activation, buffer);
@@ -236,8 +205,9 @@ fn tail_row<E: Element>(
     }
 }
 
-/// The tail of one segment of a [`segment_tails`] product, as float32 parameters.
-pub(crate) struct Segment {
+/// The tail of one segment of a [`segment_tails_f32`] product, as float32 parameters.
+#[derive(Clone, Debug)]
+pub struct Segment {
     pub bias: Vec<f32>,
     pub norm: Option<(Vec<f32>, Vec<f32>)>,
     pub activation: Option<Activation>,
@@ -246,111 +216,123 @@ pub(crate) struct Segment {
     pub head: Option<(Vec<f32>, f32)>,
 }
 
-/// Where a [`segment_tails`] product's elements are: segment `s`, row `n`, column `i` at
+/// Where a segmented product's elements are: segment `s`, row `n`, column `i` at
 /// `s · segment_stride + n · row_stride + i`.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct SegmentLayout {
+pub struct SegmentLayout {
     pub rows: usize,
     pub width: usize,
     pub segment_stride: usize,
     pub row_stride: usize,
 }
 
-/// The tails of several layers whose products share one tensor (`product`, CPU, float32 or
-/// bfloat16, contiguous, laid out as `layout` says), each with its own parameters
-/// (`segments`): in one pass over the rows. Segments without a head give their rows, stacked in
-/// their order, as `[segments without a head, rows, width]` in `product`'s precision (`None`
-/// if every segment has a head); segments with a head give `[segments with a head, rows]` float32.
-pub(crate) fn segment_tails(
-    product: &Tensor,
-    layout: SegmentLayout,
-    segments: &[Segment],
-) -> (Option<Tensor>, Tensor) {
-    let SegmentLayout { rows, width, segment_stride, row_stride } = layout;
-    assert!(handles(product) && product.is_contiguous(), "segment_tails: a contiguous CPU tensor");
-    let last = (segments.len().max(1) - 1) * segment_stride
-        + rows.max(1).saturating_sub(1) * row_stride
-        + width;
-    assert!(
-        rows == 0 || last <= product.numel(),
-        "segment_tails: layout {layout:?} beyond the product"
-    );
-    for s in segments {
-        let sized = |v: &Vec<f32>| v.len() == width;
-        assert!(
-            sized(&s.bias)
-                && s.norm.as_ref().is_none_or(|(g, h)| sized(g) && sized(h))
-                && s.head.as_ref().is_none_or(|(w, _)| sized(w)),
-            "segment_tails: parameters of width {width}"
-        );
-    }
-    let with_rows = segments.iter().filter(|s| s.head.is_none()).count();
-    let with_heads = segments.len() - with_rows;
-    let device = (product.kind(), Device::Cpu);
-    let row_out = (with_rows > 0)
-        .then(|| Tensor::empty([with_rows as i64, rows as i64, width as i64], device));
-    let heads_out = Tensor::empty([with_heads as i64, rows as i64], (Kind::Float, Device::Cpu));
-    let job = SegmentJob { layout, segments, last: if rows == 0 { 0 } else { last } };
-    match product.kind() {
-        Kind::BFloat16 => {
-            run_segment_parts(product, row_out.as_ref(), &heads_out, &job, segments_bf16)
+impl SegmentLayout {
+    /// The number of the product's elements the layout reaches with `segments` segments.
+    pub fn reach(&self, segments: usize) -> usize {
+        if self.rows == 0 || segments == 0 {
+            return 0;
         }
-        _ => run_segment_parts(product, row_out.as_ref(), &heads_out, &job, segments_f32),
+        (segments - 1) * self.segment_stride + (self.rows - 1) * self.row_stride + self.width
     }
-    (row_out, heads_out)
+
+    /// The lengths of the outputs of `segments`: the rows of those without a head, stacked
+    /// (`[segments without a head, rows, width]`), and the heads' values (`[segments with a
+    /// head, rows]`).
+    pub fn output_lengths(&self, segments: &[Segment]) -> (usize, usize) {
+        let with_heads = segments.iter().filter(|s| s.head.is_some()).count();
+        let with_rows = segments.len() - with_heads;
+        (with_rows * self.rows * self.width, with_heads * self.rows)
+    }
 }
 
-/// What the parts of one [`segment_tails`] pass share.
+/// The tails of several layers whose products share one slice (`xs`, laid out as `layout`
+/// says), each with its own parameters: in one pass over the rows. Segments without a head write
+/// their rows, stacked in their order, into `rows_out`; segments with a head write their values
+/// into `heads_out` (lengths: [`SegmentLayout::output_lengths`]).
+///
+/// # Panics
+/// If `xs` is shorter than the layout reaches, the outputs are not as long as they must be, or
+/// a segment's parameters are not `layout.width` wide.
+pub fn segment_tails_f32(
+    xs: &[f32],
+    layout: SegmentLayout,
+    segments: &[Segment],
+    rows_out: &mut [f32],
+    heads_out: &mut [f32],
+) {
+    run_segment_parts(xs, layout, segments, rows_out, heads_out, segments_f32)
+}
+
+/// [`segment_tails_f32`] of a bfloat16 product (rows out in bfloat16, heads in float32).
+pub fn segment_tails_bf16(
+    xs: &[bf16],
+    layout: SegmentLayout,
+    segments: &[Segment],
+    rows_out: &mut [bf16],
+    heads_out: &mut [f32],
+) {
+    run_segment_parts(xs, layout, segments, rows_out, heads_out, segments_bf16)
+}
+
+/// What the parts of one segmented pass share.
 pub(crate) struct SegmentJob<'a> {
     layout: SegmentLayout,
     segments: &'a [Segment],
-    /// The product's elements the layout reaches.
-    last: usize,
 }
 
-/// The parts' kernel of a [`segment_tails`] pass over products and rows of `E`.
+/// The parts' kernel of a segmented pass over products and rows of `E`.
 type SegmentKernel<E> = fn(&[E], &Shared<E>, &Shared<f32>, &SegmentJob, std::ops::Range<usize>);
 
-/// Runs `kernel` over `job`'s rows of `product` into `row_out` and `heads_out`, in parts of
-/// rows on libtorch's threads when the work is large.
-fn run_segment_parts<E: Element + Send + Sync>(
-    product: &Tensor,
-    row_out: Option<&Tensor>,
-    heads_out: &Tensor,
-    job: &SegmentJob,
+fn run_segment_parts<E: Lanes>(
+    xs: &[E],
+    layout: SegmentLayout,
+    segments: &[Segment],
+    rows_out: &mut [E],
+    heads_out: &mut [f32],
     kernel: SegmentKernel<E>,
 ) {
-    let SegmentLayout { rows, width, .. } = job.layout;
-    // SAFETY: the outputs are freshly allocated contiguous CPU tensors of their length (nothing
-    // else sees them yet); the product was checked to hold every element the layout reaches.
-    let (xs, ys, heads) = unsafe {
-        (
-            elements::<E>(product, job.last),
-            row_out.map_or(&mut [][..], |t| elements_mut(t, t.numel())),
-            elements_mut::<f32>(heads_out, heads_out.numel()),
-        )
-    };
-    let (ys, heads) = (Shared::new(ys), Shared::new(heads));
-    let parallel = rows * width * job.segments.len() >= PARALLEL_MIN;
-    parallel_parts(rows, 1, parallel, &|part| kernel(xs, &ys, &heads, job, part));
+    let SegmentLayout { rows, width, .. } = layout;
+    assert!(
+        xs.len() >= layout.reach(segments.len()),
+        "segment tails: layout {layout:?} beyond the product's {} values",
+        xs.len()
+    );
+    assert!(
+        segments.iter().all(|s| {
+            let sized = |v: &Vec<f32>| v.len() == width;
+            sized(&s.bias)
+                && s.norm.as_ref().is_none_or(|(g, h)| sized(g) && sized(h))
+                && s.head.as_ref().is_none_or(|(w, _)| sized(w))
+        }),
+        "segment tails: parameters of width {width}"
+    );
+    assert_eq!(
+        (rows_out.len(), heads_out.len()),
+        layout.output_lengths(segments),
+        "segment tails: output lengths"
+    );
+    let job = SegmentJob { layout, segments };
+    let (ys, heads) = (Shared::new(rows_out), Shared::new(heads_out));
+    let parallel = rows * width * segments.len() >= PARALLEL_MIN;
+    parallel_parts(rows, 1, parallel, &|part| kernel(xs, &ys, &heads, &job, part));
 }
 
 kernel! {
-    /// [`segment_tails`] of rows `part` (bfloat16 product and rows).
-    fn segments_bf16(xs: &[u16], ys: &Shared<u16>, heads: &Shared<f32>, job: &SegmentJob, part: std::ops::Range<usize>) {
+    /// The segmented tails of rows `part` (bfloat16 product and rows).
+    fn segments_bf16(xs: &[bf16], ys: &Shared<bf16>, heads: &Shared<f32>, job: &SegmentJob, part: std::ops::Range<usize>) {
         run_segments(xs, ys, heads, job, part)
     }
 }
 
 kernel! {
-    /// [`segment_tails`] of rows `part` (float32 product and rows).
+    /// The segmented tails of rows `part` (float32 product and rows).
     fn segments_f32(xs: &[f32], ys: &Shared<f32>, heads: &Shared<f32>, job: &SegmentJob, part: std::ops::Range<usize>) {
         run_segments(xs, ys, heads, job, part)
     }
 }
 
 #[inline(always)]
-fn run_segments<E: Element>(
+fn run_segments<E: Lanes>(
     xs: &[E],
     ys: &Shared<E>,
     heads: &Shared<f32>,
@@ -478,13 +460,8 @@ fn mish(x: f32) -> f32 {
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::{EPS, SMALL};
-    use crate::nets::Activation;
+    use crate::Activation;
     use std::arch::x86_64::*;
-
-    /// Whether this CPU runs them (rows must also be whole multiples of 16 wide).
-    pub(super) fn available() -> bool {
-        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16")
-    }
 
     /// Where a row's results go.
     pub(super) enum Out<'a> {
@@ -494,20 +471,39 @@ mod avx512 {
         Dot(&'a [f32]),
     }
 
+    impl Out<'_> {
+        /// The row's width, for the outputs that are rows.
+        pub(super) fn len(&self) -> Option<usize> {
+            match self {
+                Out::Bf16(y) => Some(y.len()),
+                Out::F32(y) => Some(y.len()),
+                Out::Dot(w) => Some(w.len()),
+            }
+        }
+    }
+
     /// A row's elements as loaded: bfloat16 bits or float32.
     pub(super) enum In<'a> {
         Bf16(&'a [u16]),
         F32(&'a [f32]),
     }
 
+    impl In<'_> {
+        pub(super) fn len(&self) -> usize {
+            match self {
+                In::Bf16(x) => x.len(),
+                In::F32(x) => x.len(),
+            }
+        }
+    }
+
     /// The tail of one row (see `tail_row`) into `out`, through `buffer` (the row's width);
     /// returns the dot product for [`Out::Dot`], else 0.
     ///
-    /// # Safety
-    /// The CPU has AVX-512F and AVX512-BF16 ([`available`]); every slice is the row's width, a
-    /// multiple of 16.
+    /// Every slice must be the row's width, a multiple of 16 (checked: a row of another width
+    /// panics). Callable only where the CPU has AVX-512F and AVX512-BF16.
     #[target_feature(enable = "avx512f,avx512bf16")]
-    pub(super) unsafe fn row(
+    pub(super) fn row(
         x: In,
         bias: &[f32],
         norm: Option<(&[f32], &[f32])>,
@@ -516,13 +512,23 @@ mod avx512 {
         out: Out,
     ) -> f32 {
         // Every choice is made here, outside the loops, so that each loop is straight-line
-        // code (one copy of it per input, activation and output).
-        // SAFETY (every load and store): offsets 16·i + 0..16 lie within the slices, which are
-        // the row's width long (the caller's contract).
+        // code (one copy of it per input, activation and output). Every load and store below
+        // reads or writes 16 values at offset 16·i, i < width / 16, of a slice checked here to
+        // be the row's width.
+        let width = buffer.len();
+        assert!(width.is_multiple_of(16), "AVX-512 row tails: width {width}");
+        let widths = [bias.len(), x.len(), out.len().unwrap_or(width)];
+        let norms = norm.map_or([width; 2], |(g, s)| [g.len(), s.len()]);
+        assert!(
+            widths.iter().chain(&norms).all(|&n| n == width),
+            "AVX-512 row tails: slices {widths:?} {norms:?} for width {width}"
+        );
         match x {
             In::Bf16(x) => with_activation(
                 |i| {
-                    let bits = _mm256_loadu_si256(x.as_ptr().add(16 * i) as *const __m256i);
+                    let at = x.as_ptr().wrapping_add(16 * i) as *const __m256i;
+                    // SAFETY: 16 values within the row (checked above).
+                    let bits = unsafe { _mm256_loadu_si256(at) };
                     _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(bits)))
                 },
                 bias,
@@ -532,7 +538,8 @@ mod avx512 {
                 out,
             ),
             In::F32(x) => with_activation(
-                |i| _mm512_loadu_ps(x.as_ptr().add(16 * i)),
+                // SAFETY: 16 values within the row (checked above).
+                |i| unsafe { _mm512_loadu_ps(x.as_ptr().wrapping_add(16 * i)) },
                 bias,
                 norm,
                 activation,
@@ -544,7 +551,7 @@ mod avx512 {
 
     #[inline]
     #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn with_activation(
+    fn with_activation(
         load: impl Fn(usize) -> __m512,
         bias: &[f32],
         norm: Option<(&[f32], &[f32])>,
@@ -563,7 +570,7 @@ mod avx512 {
 
     #[inline]
     #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn with_output(
+    fn with_output(
         load: impl Fn(usize) -> __m512,
         activate: impl Fn(__m512) -> __m512,
         bias: &[f32],
@@ -573,16 +580,23 @@ mod avx512 {
     ) -> f32 {
         match out {
             Out::Bf16(y) => tail(load, activate, bias, norm, buffer, |i, v| {
-                let bits = std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(v));
-                _mm256_storeu_si256(y.as_mut_ptr().add(16 * i) as *mut __m256i, bits)
+                // SAFETY: __m256bh and __m256i are both 256 plain bits.
+                let bits =
+                    unsafe { std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(v)) };
+                let at = y.as_mut_ptr().wrapping_add(16 * i) as *mut __m256i;
+                // SAFETY: 16 values within the row (checked in `row`).
+                unsafe { _mm256_storeu_si256(at, bits) }
             }),
             Out::F32(y) => tail(load, activate, bias, norm, buffer, |i, v| {
-                _mm512_storeu_ps(y.as_mut_ptr().add(16 * i), v)
+                // SAFETY: as above.
+                unsafe { _mm512_storeu_ps(y.as_mut_ptr().wrapping_add(16 * i), v) }
             }),
             Out::Dot(w) => {
                 let mut dot = _mm512_setzero_ps();
                 tail(load, activate, bias, norm, buffer, |i, v| {
-                    dot = _mm512_fmadd_ps(v, _mm512_loadu_ps(w.as_ptr().add(16 * i)), dot)
+                    // SAFETY: as above.
+                    let weights = unsafe { _mm512_loadu_ps(w.as_ptr().wrapping_add(16 * i)) };
+                    dot = _mm512_fmadd_ps(v, weights, dot)
                 });
                 _mm512_reduce_add_ps(dot)
             }
@@ -593,7 +607,7 @@ mod avx512 {
     /// activation and `emit` of each 16 results.
     #[inline]
     #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn tail(
+    fn tail(
         load: impl Fn(usize) -> __m512,
         activate: impl Fn(__m512) -> __m512,
         bias: &[f32],
@@ -603,7 +617,8 @@ mod avx512 {
     ) -> f32 {
         let width = buffer.len();
         let chunks = width / 16;
-        let at = |s: &[f32], i: usize| _mm512_loadu_ps(s.as_ptr().add(16 * i));
+        // SAFETY: 16 values within the row (checked in `row`).
+        let at = |s: &[f32], i: usize| unsafe { _mm512_loadu_ps(s.as_ptr().wrapping_add(16 * i)) };
         match norm {
             None => {
                 for i in 0..chunks {
@@ -614,7 +629,8 @@ mod avx512 {
                 let mut sum = _mm512_setzero_ps();
                 for i in 0..chunks {
                     let v = _mm512_add_ps(load(i), at(bias, i));
-                    _mm512_storeu_ps(buffer.as_mut_ptr().add(16 * i), v);
+                    // SAFETY: as above.
+                    unsafe { _mm512_storeu_ps(buffer.as_mut_ptr().wrapping_add(16 * i), v) };
                     sum = _mm512_add_ps(sum, v);
                 }
                 let n = width as f32;
@@ -635,21 +651,24 @@ mod avx512 {
         0.0
     }
 
-    #[inline(always)]
-    unsafe fn splat(x: f32) -> __m512 {
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn splat(x: f32) -> __m512 {
         _mm512_set1_ps(x)
     }
 
     /// 1 / d for d ≥ 1: the 14-bit estimate and one Newton step.
-    #[inline(always)]
-    unsafe fn recip(d: __m512) -> __m512 {
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn recip(d: __m512) -> __m512 {
         let r = _mm512_rcp14_ps(d);
         _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, splat(2.0)))
     }
 
     /// `exp_clamped`: eˣ for x in [−87, 20], 0 below, e²⁰ above (NaN stays NaN).
-    #[inline(always)]
-    unsafe fn exp(x: __m512) -> __m512 {
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn exp(x: __m512) -> __m512 {
         let underflow = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, splat(-87.0));
         // The constant first: max and min then return x when it is NaN.
         let x = _mm512_min_ps(splat(20.0), _mm512_max_ps(splat(-87.0), x));
@@ -666,8 +685,9 @@ mod avx512 {
     }
 
     /// tanh(x) = 1 − 2 / (e²ˣ + 1); its Taylor series near 0.
-    #[inline(always)]
-    unsafe fn tanh(x: __m512) -> __m512 {
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn tanh(x: __m512) -> __m512 {
         let e = exp(_mm512_add_ps(x, x));
         let far = _mm512_fnmadd_ps(splat(2.0), recip(_mm512_add_ps(e, splat(1.0))), splat(1.0));
         let x2 = _mm512_mul_ps(x, x);
@@ -678,14 +698,16 @@ mod avx512 {
     }
 
     /// 1 / (1 + e⁻ˣ).
-    #[inline(always)]
-    unsafe fn sigmoid(x: __m512) -> __m512 {
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn sigmoid(x: __m512) -> __m512 {
         recip(_mm512_add_ps(splat(1.0), exp(_mm512_sub_ps(_mm512_setzero_ps(), x))))
     }
 
     /// x for x > 0, eˣ − 1 otherwise (its Taylor series near 0).
-    #[inline(always)]
-    unsafe fn elu(x: __m512) -> __m512 {
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn elu(x: __m512) -> __m512 {
         let mut p = splat(1.0 / 24.0);
         for c in [1.0 / 6.0, 0.5, 1.0] {
             p = _mm512_fmadd_ps(p, x, splat(c));
@@ -699,8 +721,9 @@ mod avx512 {
     }
 
     /// x · n / (n + 2) with n = eˣ (eˣ + 2) (this form stays exact where n is 0).
-    #[inline(always)]
-    unsafe fn mish(x: __m512) -> __m512 {
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn mish(x: __m512) -> __m512 {
         let e = exp(x);
         let n = _mm512_mul_ps(e, _mm512_add_ps(e, splat(2.0)));
         _mm512_mul_ps(x, _mm512_mul_ps(n, recip(_mm512_add_ps(n, splat(2.0)))))
