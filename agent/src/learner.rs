@@ -327,7 +327,21 @@ impl Learner {
         pairs: &mut impl HeadPairs,
     ) -> f64 {
         let c = &self.config;
-        let (horizon, b) = (actions.size()[0], actions.size()[1]);
+        let (all_steps, b) = (actions.size()[0], actions.size()[1]);
+        // The first `policy_steps` steps only (the encoder's latents are step 0).
+        let horizon = match c.policy_steps {
+            0 => all_steps,
+            n => (n as i64).min(all_steps),
+        };
+        let (z, actions, rho) = if horizon < all_steps {
+            (
+                &z.narrow(0, 0, horizon * b),
+                &actions.narrow(0, 0, horizon),
+                &rho.narrow(0, 0, horizon),
+            )
+        } else {
+            (z, actions, rho)
+        };
         let steps = |t: &Tensor| t.reshape([horizon, b, -1]);
         let pi = steps(&self.model.pi(z));
         let pi_loss = if self.expectile_v() {
@@ -420,6 +434,12 @@ mod tests {
 
     /// One update of a fresh tiny `method` learner (seed 0) with `sets` on a fixed batch.
     fn one_update(method: Method, sets: &[&str]) -> UpdateMetrics {
+        let (mut learner, batch) = tiny_learner_and_batch(method, sets);
+        learner.update(&batch).0
+    }
+
+    /// A fresh tiny `method` learner (seed 0) with `sets`, and a fixed batch (horizon 2).
+    fn tiny_learner_and_batch(method: Method, sets: &[&str]) -> (Learner, Batch) {
         let mut sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
         sets.extend(
             ["mlp_dim=16", "enc_dim=16", "latent_dim=8", "horizon=2", "batch_size=4"]
@@ -430,7 +450,7 @@ mod tests {
         tch::manual_seed(0);
         let model = Told::new(&spec, 2, &config, tch::Device::Cpu).unwrap();
         let target = Told::new(&spec, 2, &config, tch::Device::Cpu).unwrap();
-        let mut learner = Learner::new(method, config, model, target, 0);
+        let learner = Learner::new(method, config, model, target, 0);
         let layout = Layout { state_dim: 3, rgb_shape: None, action_dim: 2 };
         let mut buffer = ReplayBuffer::new(layout, 2, 0.6, None);
         let steps = 5;
@@ -443,7 +463,32 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let batch =
             sample_balanced(Some(&buffer), None, 4, 1.0, 0.4, tch::Device::Cpu, &mut rng).unwrap();
-        learner.update(&batch).0
+        (learner, batch)
+    }
+
+    /// π's parameters after one FOWM update with `sets`, with the batch's actions after the
+    /// first step replaced by others if `other_later_actions`.
+    fn pi_after_update(sets: &[&str], other_later_actions: bool) -> Vec<f32> {
+        let (mut learner, mut batch) = tiny_learner_and_batch(Method::Fowm, sets);
+        if other_later_actions {
+            let later = batch.actions.narrow(0, 1, 1);
+            batch.actions = Tensor::cat(&[batch.actions.narrow(0, 0, 1), -later * 0.5], 0);
+        }
+        learner.update(&batch);
+        let (pi, _) = learner.model.split_variables();
+        pi.iter()
+            .flat_map(|(_, t)| Vec::<f32>::try_from(t.detach().flatten(0, -1)).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn policy_steps_1_trains_pi_on_the_first_step_alone() {
+        // With every step, π also regresses the later steps' actions (on imagined latents).
+        assert_ne!(pi_after_update(&[], false), pi_after_update(&[], true));
+        // With the first step only, those actions (and the latents the model imagines from
+        // them) do not reach π.
+        let first_only = ["policy_steps=1"];
+        assert_eq!(pi_after_update(&first_only, false), pi_after_update(&first_only, true));
     }
 
     #[test]

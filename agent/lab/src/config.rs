@@ -45,6 +45,9 @@ pub struct Config {
     pub a_scaling: f64,
     /// Clamp of the AWR weights exp(β A).
     pub awr_clamp: f64,
+    /// The policy loss over the first this many steps of the horizon (0: all, the original);
+    /// 1 trains π on the encoder's latents only, none of the model's imagined ones.
+    pub policy_steps: usize,
     /// Uncertainty coefficient λ of the planner (0 is TD-MPC's planner).
     pub uncertainty_cost: f64,
     /// FOWM's Q target r + γV(z′) with V by expectile regression and π by AWR (true, the paper);
@@ -123,6 +126,7 @@ impl Default for Config {
             expectile: 0.9,
             a_scaling: 3.0,
             awr_clamp: 100.0,
+            policy_steps: 0,
             uncertainty_cost: 1.0,
             expectile_v: true,
             seed_steps: 0,
@@ -240,6 +244,7 @@ impl Config {
         let checks: &[(&str, bool, &str)] = &[
             ("batch_size", self.batch_size >= 2, "at least 2"),
             ("horizon", self.horizon >= 1, "at least 1"),
+            ("policy_steps", self.policy_steps <= self.horizon, "at most horizon (0: all)"),
             ("iterations", self.iterations >= 1, "at least 1"),
             ("num_samples", self.num_samples >= 1, "at least 1"),
             (
@@ -475,6 +480,12 @@ mod tests {
             Config::resolve("xarm/reach", Method::Fowm, None, &["horizon".into()]).unwrap_err()
         );
         assert!(err.contains("is not key=value"), "{err}");
+        let err = format!(
+            "{:#}",
+            Config::resolve("xarm/reach", Method::Fowm, None, &["policy_steps=6".into()])
+                .unwrap_err()
+        );
+        assert!(err.contains("policy_steps must be at most horizon"), "{err}");
     }
 
     #[test]

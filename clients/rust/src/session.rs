@@ -78,7 +78,7 @@ impl SessionOptions {
                 Error::bad_request(format!("invalid zenoh setting {key} = {value}: {e}"))
             })
         };
-        set(&mut config, "mode", json_string(self.mode.as_str()))?;
+        set(&mut config, "mode", json(&self.mode.as_str()))?;
         set(&mut config, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
         for endpoint in self.listen.iter().chain(&self.connect) {
             if !endpoint.contains('/') {
@@ -88,10 +88,10 @@ impl SessionOptions {
             }
         }
         if !self.listen.is_empty() {
-            set(&mut config, "listen/endpoints", json_list(&self.listen))?;
+            set(&mut config, "listen/endpoints", json(&self.listen))?;
         }
         if !self.connect.is_empty() {
-            set(&mut config, "connect/endpoints", json_list(&self.connect))?;
+            set(&mut config, "connect/endpoints", json(&self.connect))?;
         }
         for (key, value) in &self.settings {
             set(&mut config, key, value.clone())?;
@@ -125,12 +125,9 @@ impl fmt::Display for SessionOptions {
     }
 }
 
-fn json_string(s: &str) -> String {
-    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
-}
-
-fn json_list(items: &[String]) -> String {
-    format!("[{}]", items.iter().map(|s| json_string(s)).collect::<Vec<_>>().join(","))
+/// `value` as JSON text (what zenoh's `insert_json5` takes).
+fn json(value: &impl serde::Serialize) -> String {
+    serde_json::to_string(value).expect("strings and lists of strings serialise")
 }
 
 #[cfg(test)]
