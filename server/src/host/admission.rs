@@ -1,0 +1,198 @@
+//! Admission: making an instance within the limits, and queueing a job for one.
+
+use super::worker::{panic_message, serve_instance, Gate};
+use super::*;
+
+/// A job's share of the queue limits, given back when the job is answered or dropped.
+struct Ticket {
+    table: Arc<Mutex<Table>>,
+    key: ClientKey,
+    bytes: usize,
+}
+
+impl Drop for Ticket {
+    fn drop(&mut self) {
+        let mut table = lock(&self.table);
+        table.queued_bytes -= self.bytes;
+        if let Some(n) = table.queued.get_mut(&self.key) {
+            *n -= 1;
+            if *n == 0 {
+                table.queued.remove(&self.key);
+            }
+        }
+    }
+}
+
+impl Host {
+    /// Makes an instance of `task` with `options` for the client with `key` (and liveliness id
+    /// `owner`) and starts its worker; returns its handle and spec. Refused with `too_many_envs`
+    /// at the instance limits and `too_large` beyond the memory and message limits.
+    pub fn make(
+        &self,
+        task: &str,
+        options: &EnvOptions,
+        owner: Option<&str>,
+        key: ClientKey,
+    ) -> Result<(EnvId, EnvSpec), Error> {
+        options.validate()?;
+        let memory = env_memory(options);
+        let observation_bytes = observation_bytes(options);
+        if observation_bytes > self.limits.max_message_bytes as u64 {
+            return Err(Error::new(
+                ErrorCode::TooLarge,
+                format!(
+                    "an observation of {} MiB would not fit in this server's {} MiB messages: \
+                     use smaller images or stacks",
+                    observation_bytes >> 20,
+                    self.limits.max_message_bytes >> 20
+                ),
+            ));
+        }
+        // Checked before making (to spare making an env that cannot be kept) and again under the
+        // lock at insertion, where it is exact.
+        self.check_room(&lock(&self.table), options, memory, &key)?;
+        let env = catch_unwind(|| fowm_envs::make_with(task, options)).map_err(|p| {
+            Error::internal(format!("making {task:?} panicked: {}", panic_message(&p)))
+        })??;
+        let spec = env.spec().clone();
+        let id = EnvId::random();
+        let counters = Arc::new(Counters::default());
+        counters.last_used_ms.store(self.now_ms(), Ordering::Relaxed);
+        let (jobs, queue) = mpsc::sync_channel(self.limits.queue_per_env);
+        let renders = options.obs != ObsMode::State;
+        let thread = {
+            let (counters, totals, gate) =
+                (counters.clone(), self.totals.clone(), self.gate.clone());
+            std::thread::Builder::new()
+                .name(format!("env-{}", &id.to_string()[..8]))
+                .spawn(move || {
+                    let gate = Gate { gate: &gate, turn: key, renders };
+                    serve_instance(id, env, queue, &counters, &totals, gate)
+                })
+                .map_err(|e| Error::internal(format!("cannot start a worker thread: {e}")))?
+        };
+        let mut table = lock(&self.table);
+        if let Err(e) = self.check_room(&table, options, memory, &key) {
+            counters.closing.store(true, Ordering::Relaxed);
+            drop(jobs);
+            return Err(e);
+        }
+        let owner = owner.map(str::to_owned);
+        let worker = Worker {
+            task: task.to_owned(),
+            owner: owner.clone(),
+            key,
+            jobs,
+            thread,
+            counters,
+            memory,
+            observation_bytes,
+            owner_seen: Instant::now(),
+        };
+        table.workers.insert(id, worker);
+        drop(table);
+        tracing::info!(env_id = %id, task, owner, memory_mib = memory >> 20, "made env");
+        Ok((id, spec))
+    }
+
+    /// Whether one more instance costing `memory` fits the global and the client's limits.
+    fn check_room(
+        &self,
+        table: &Table,
+        options: &EnvOptions,
+        memory: u64,
+        key: &ClientKey,
+    ) -> Result<(), Error> {
+        let l = &self.limits;
+        if table.workers.len() >= l.max_envs {
+            return Err(Error::new(
+                ErrorCode::TooManyEnvs,
+                format!(
+                    "this server already hosts its limit of {} envs (--max-envs); close some \
+                     first",
+                    l.max_envs
+                ),
+            ));
+        }
+        let (mine, my_memory) = table.load_of(key);
+        if mine >= l.max_envs_per_client {
+            return Err(Error::new(
+                ErrorCode::TooManyEnvs,
+                format!(
+                    "this client already holds its limit of {} envs on this server \
+                     (--max-envs-per-client); close some first",
+                    l.max_envs_per_client
+                ),
+            ));
+        }
+        let used = table.memory();
+        if used + memory > l.memory_budget {
+            let left = l.memory_budget.saturating_sub(used);
+            return Err(over_budget("the server", options, memory, left, l.memory_budget));
+        }
+        if my_memory + memory > l.client_memory_budget {
+            let (left, budget) =
+                (l.client_memory_budget.saturating_sub(my_memory), l.client_memory_budget);
+            return Err(over_budget("this client", options, memory, left, budget));
+        }
+        Ok(())
+    }
+
+    /// Queues `job` for instance `id` if `caller` made it; any other id is answered at once with
+    /// `unknown_env`, a full queue or the client's full share with `busy`.
+    pub fn dispatch(&self, caller: &ClientKey, id: EnvId, job: Job) {
+        let mut table = lock(&self.table);
+        let mine = table.workers.get(&id).is_some_and(|w| w.key.matches(caller));
+        if !mine {
+            drop(table);
+            return (job.reply)(Err(unknown_env(id)));
+        }
+        if job.op == EnvOp::Close {
+            if let Err(e) = decode::<Empty>(&job.body, "close request") {
+                drop(table);
+                return (job.reply)(Err(e));
+            }
+            // Out of the table now: queued jobs are answered, the closer once the env is closed.
+            let worker = table.workers.remove(&id).expect("checked");
+            drop(table);
+            *worker.counters.closer.lock().unwrap_or_else(|p| p.into_inner()) = Some(job.reply);
+            worker.counters.closing.store(true, Ordering::Relaxed);
+            return;
+        }
+        let queued = table.queued.get(caller).copied().unwrap_or(0);
+        if queued >= self.limits.queued_per_client {
+            drop(table);
+            return (job.reply)(Err(busy(format!(
+                "this client already has {queued} requests queued on this server; wait for \
+                 their replies"
+            ))));
+        }
+        if table.queued_bytes + job.body.len() > self.limits.queued_bytes {
+            drop(table);
+            return (job.reply)(Err(busy("the server's queues are full; retry shortly".into())));
+        }
+        *table.queued.entry(*caller).or_default() += 1;
+        table.queued_bytes += job.body.len();
+        let worker = &table.workers[&id];
+        worker.counters.last_used_ms.store(self.now_ms(), Ordering::Relaxed);
+        let jobs = worker.jobs.clone();
+        drop(table);
+        let ticket = Ticket { table: self.table.clone(), key: *caller, bytes: job.body.len() };
+        let reply = job.reply;
+        let job = Job {
+            reply: Box::new(move |result| {
+                drop(ticket);
+                reply(result)
+            }),
+            ..job
+        };
+        match jobs.try_send(job) {
+            Ok(()) => {}
+            Err(mpsc::TrySendError::Full(job)) => (job.reply)(Err(busy(format!(
+                "env {id} already has {} requests queued; wait for their replies",
+                self.limits.queue_per_env
+            )))),
+            Err(mpsc::TrySendError::Disconnected(job)) => (job.reply)(Err(unknown_env(id))),
+        }
+    }
+}
