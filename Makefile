@@ -14,11 +14,12 @@ server:
 	@scripts/setup --server
 	cargo build --release -p fowm-server
 
-# Style: rustfmt (rustfmt.toml) and clippy with warnings as errors; the release profile reuses the
-# build's compiled build scripts.
+# Style: rustfmt (rustfmt.toml) and clippy with warnings as errors (the release profile reuses the
+# build's compiled build scripts); ruff on the Python package (clients/python/pyproject.toml).
 lint: build
 	cargo fmt --all --check
 	cargo clippy --release --workspace --all-targets -- -D warnings
+	$(PY) -m ruff check clients/python/fowm
 
 run: build
 	scripts/demo

@@ -71,7 +71,7 @@ class AgentClient:
     def close(self) -> None:
         self._client.close()
 
-    def __enter__(self) -> "AgentClient":
+    def __enter__(self) -> AgentClient:
         return self
 
     def __exit__(self, *exc) -> None:

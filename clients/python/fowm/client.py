@@ -28,7 +28,8 @@ import msgpack
 import zenoh
 
 from . import errors
-from .protocol import DEFAULT_NAMESPACE, MAX_REQUEST_BYTES, Keys, decode, encode, is_hex_id
+from ._wire import MAX_REQUEST_BYTES
+from .protocol import DEFAULT_NAMESPACE, Keys, decode, encode, is_hex_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_TIMEOUT = 10.0

@@ -115,7 +115,7 @@ def load(path: str | os.PathLike) -> Dataset:
         first = np.dtype(_SAFETENSORS_DTYPES.get(layouts[0][name][0], layouts[0][name][0].lower()))
         tensors[name] = np.empty((rows, *layouts[0][name][1][1:]), dtype=first)
     offsets = dict.fromkeys(names, 0)
-    for chunk, layout in zip(manifest["chunks"], layouts):
+    for chunk, _layout in zip(manifest["chunks"], layouts):
         file = path / chunk["file"]
         try:
             with safe_open(str(file), framework="numpy") as handle:
@@ -150,7 +150,7 @@ class LazyDataset:
         self.manifest = manifest
         # (chunk index, episode index within it, first step, steps) per episode; filled per chunk.
         self._index: list[tuple[int, int, int, int]] = []
-        for number, chunk in enumerate(manifest["chunks"]):
+        for number, _chunk in enumerate(manifest["chunks"]):
             lengths = self._tensor(number, "episode_length")
             step = 0
             for within, length in enumerate(int(n) for n in lengths):

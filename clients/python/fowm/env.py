@@ -9,8 +9,8 @@ import gymnasium as gym
 import numpy as np
 
 from . import errors
-from .client import DEFAULT_TIMEOUT, Client, shared_client
 from ._wire import OBS_MODES
+from .client import DEFAULT_TIMEOUT, Client, shared_client
 from .protocol import DEFAULT_NAMESPACE, DTYPES, array_body_head, array_from_wire, check_env_id, encode, space_from_wire
 
 _MAX_SEED = 2**64
@@ -49,7 +49,8 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
         self.action_space = space_from_wire(self.spec_wire["action_space"])
         self.max_episode_steps = int(self.spec_wire["max_episode_steps"])
         self.metadata = {**self.metadata, "render_fps": 1.0 / float(self.spec_wire["step_seconds"])}
-        self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ("reset", "step", "render", "estop", "close")}
+        ops = ("reset", "step", "render", "estop", "close")
+        self._keys = {op: client.keys.env_op(self._server, self.env_id, op) for op in ops}
         # The episode's requests, prepared once: key parsed, attachment encoded.
         self._step_route = client.route(self._keys["step"])
         self._reset_route = client.route(self._keys["reset"])

@@ -20,6 +20,7 @@ field, queues and instance counts are bounded, and envs of clients that went awa
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import queue
@@ -29,18 +30,29 @@ import socket
 import sys
 import threading
 import time
-import json
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import gymnasium as gym
 import msgpack
 import numpy as np
 
-from ._wire import (MAX_ACTION_REPEAT, MAX_ATTACHMENT_BYTES, MAX_BATCH_ITEMS, MAX_FRAME_STACK, MAX_IMAGE_SIZE,
-                    MAX_REPLY_BYTES, MAX_TIMEOUT_MS, OBS_MODES, PROTOCOL_VERSION, QUEUE_PER_ENV, QUEUED_PER_CLIENT)
-from .protocol import (DEFAULT_NAMESPACE, DTYPES, MAX_REQUEST_BYTES, Keys, array_to_wire, check_chunk, encode,
-                       is_hex_id)
+from ._wire import (
+    MAX_ACTION_REPEAT,
+    MAX_ATTACHMENT_BYTES,
+    MAX_BATCH_ITEMS,
+    MAX_FRAME_STACK,
+    MAX_IMAGE_SIZE,
+    MAX_REPLY_BYTES,
+    MAX_REQUEST_BYTES,
+    MAX_TIMEOUT_MS,
+    OBS_MODES,
+    PROTOCOL_VERSION,
+    QUEUE_PER_ENV,
+    QUEUED_PER_CLIENT,
+)
+from .protocol import DEFAULT_NAMESPACE, DTYPES, Keys, array_to_wire, check_chunk, encode, is_hex_id
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 MAKE_OPTIONS = {"obs", "image_size", "action_repeat", "frame_stack", "robot"}
@@ -273,7 +285,7 @@ class _Instance:
     """An env instance, its episode state and the worker thread that runs its jobs in order."""
 
     def __init__(self, env_id: str, key: str, owner: str | None, task: _Task, options: dict, layout: _Layout,
-                 env: gym.Env, server: "EnvServer"):
+                 env: gym.Env, server: EnvServer):
         self.env_id, self.key, self.owner, self.task = env_id, key, owner, task
         self.options, self.layout, self.env, self.server = options, layout, env, server
         self.resets = self.steps = self.errors = 0
@@ -562,7 +574,7 @@ class EnvServer:
     def __repr__(self) -> str:
         return f"fowm.EnvServer(name={self.name!r}, endpoint={self.endpoint!r}, tasks={sorted(self.tasks)})"
 
-    def __enter__(self) -> "EnvServer":
+    def __enter__(self) -> EnvServer:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -120,7 +120,7 @@ class LocalServer:
         if self.socket_dir is not None:
             shutil.rmtree(self.socket_dir, ignore_errors=True)
 
-    def __enter__(self) -> "LocalServer":
+    def __enter__(self) -> LocalServer:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -167,7 +167,7 @@ class LocalTwin:
                 self.proc.kill()
                 self.proc.wait()
 
-    def __enter__(self) -> "LocalTwin":
+    def __enter__(self) -> LocalTwin:
         return self
 
     def __exit__(self, *exc) -> None:

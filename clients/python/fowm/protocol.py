@@ -11,7 +11,7 @@ import gymnasium as gym
 import msgpack
 import numpy as np
 
-from ._wire import DEFAULT_NAMESPACE, MAX_REQUEST_BYTES
+from ._wire import DEFAULT_NAMESPACE
 
 DTYPES = {"uint8": np.dtype("<u1"), "float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
 _RESERVED = set("*$#?/")

@@ -12,7 +12,8 @@ within the step that ended them, their last observation in `infos[i]["terminal_o
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode

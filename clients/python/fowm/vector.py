@@ -4,7 +4,8 @@ per call (the server's `batch` query); `fowm.make_vec` creates one."""
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -14,8 +15,17 @@ from gymnasium.vector.utils import batch_space
 from . import errors
 from .client import Client
 from .env import (
-    DEFAULT_RENDER_SIZE, RENDER_MODES, array_view, check_no_options, check_render_mode, check_seed, make_request,
-    native_image_size, observation, observation_space, prepare,
+    DEFAULT_RENDER_SIZE,
+    RENDER_MODES,
+    array_view,
+    check_no_options,
+    check_render_mode,
+    check_seed,
+    make_request,
+    native_image_size,
+    observation,
+    observation_space,
+    prepare,
 )
 from .protocol import array_from_wire, array_to_wire, check_env_id, space_from_wire
 
@@ -113,7 +123,9 @@ class FowmVectorEnv(gym.vector.VectorEnv):
         same_step = self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
         step = {"op": "step", "autoreset": True} if same_step else {"op": "step"}
         items = [
-            {"env_id": env_id, "op": "reset"} if self._autoreset[i] else {"env_id": env_id, **step, "action": array_to_wire(actions[i])}
+            {"env_id": env_id, "op": "reset"}
+            if self._autoreset[i]
+            else {"env_id": env_id, **step, "action": array_to_wire(actions[i])}
             for i, env_id in enumerate(self._env_ids)
         ]
         results = self._batch(items)
@@ -161,7 +173,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
             except errors.FowmError:
                 pass  # already gone (idle-reaped, or the server stopped)
 
-    def __enter__(self) -> "FowmVectorEnv":
+    def __enter__(self) -> FowmVectorEnv:
         return self
 
     def __exit__(self, *exc) -> None:
