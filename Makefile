@@ -15,11 +15,15 @@ server:
 	cargo build --release -p fowm-server
 
 # Style: rustfmt (rustfmt.toml) and clippy with warnings as errors (the release profile reuses the
-# build's compiled build scripts); ruff on the Python package (clients/python/pyproject.toml).
+# build's compiled build scripts); ruff and mypy on the Python package (clients/python/pyproject.toml).
 lint: build
 	cargo fmt --all --check
 	cargo clippy --release --workspace --all-targets -- -D warnings
 	$(PY) -m ruff check clients/python/fowm
+	$(PY) -m mypy --config-file clients/python/pyproject.toml clients/python/fowm
+	@# The layering: the server links no libtorch, plotters or safetensors; the lab no libtorch.
+	@! cargo tree -p fowm-server -e normal --prefix none | grep -E '^(tch|torch-sys|plotters|safetensors) '
+	@! cargo tree -p fowm-lab -e normal --prefix none | grep -E '^(tch|torch-sys) '
 
 run: build
 	scripts/demo

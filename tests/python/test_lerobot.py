@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from fowm import dataset
+from fowm.dataset import cli as dataset_cli
 from fowm.local_server import find_binary
 from packages import install
 
@@ -44,7 +45,7 @@ def packages(tmp_path_factory):
 
 
 def test_ours_exported_are_read_back_by_lerobots_lerobotdataset(packages, reach, tmp_path):
-    from fowm.lerobot_format import export_lerobot
+    from fowm.dataset.lerobot import export_lerobot
 
     out = tmp_path / "lerobot-reach"
     result = subprocess.run([sys.executable, "-m", "fowm.dataset", "export-lerobot", str(reach), "--out", str(out)],
@@ -78,7 +79,7 @@ def test_ours_exported_are_read_back_by_lerobots_lerobotdataset(packages, reach,
     # Back into ours: each episode keeps its recorded transitions less the last (whose next observation
     # LeRobot does not hold).
     back = tmp_path / "back"
-    dataset.main(["import-lerobot", str(out), "--task", "xarm/reach", "--out", str(back), "--action-repeat", "2"])
+    dataset_cli.main(["import-lerobot", str(out), "--task", "xarm/reach", "--out", str(back), "--action-repeat", "2"])
     again = list(dataset.load(back).episodes())
     assert [len(e["action"]) for e in again] == [24, 24, 24]
     np.testing.assert_array_equal(again[1]["obs"]["rgb"], ours[1]["obs"]["rgb"][:25])
@@ -248,7 +249,7 @@ def assert_imported(out: Path, episodes: list[dict], final_obs: str = "drop") ->
 
 
 def test_v21_folders_import_like_the_papers_xarm_datasets(packages, tmp_path):
-    from fowm.lerobot_format import import_lerobot
+    from fowm.dataset.lerobot import import_lerobot
 
     episodes = make_episodes()
     write_v21(tmp_path / "v21", episodes)
@@ -265,7 +266,7 @@ def test_v21_folders_import_like_the_papers_xarm_datasets(packages, tmp_path):
 
 
 def test_v30_folders_with_many_episodes_per_file_import(packages, tmp_path):
-    from fowm.lerobot_format import import_lerobot
+    from fowm.dataset.lerobot import import_lerobot
 
     episodes = make_episodes(lengths=(4, 7, 5), action_dim=3, seed=1)
     write_v30(tmp_path / "v30", episodes, action_dim=3)
@@ -281,7 +282,7 @@ def test_v30_folders_with_many_episodes_per_file_import(packages, tmp_path):
 
 
 def test_bad_lerobot_folders_are_named_and_leave_nothing(packages, tmp_path):
-    from fowm.lerobot_format import import_lerobot
+    from fowm.dataset.lerobot import import_lerobot
 
     def fails(root: Path, match: str, **options) -> None:
         out = tmp_path / "out"

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from fowm import dataset
+from fowm.dataset import cli as dataset_cli
 from fowm.local_server import find_binary
 from packages import install
 
@@ -61,7 +62,7 @@ def test_ours_exported_are_read_by_minari_load_dataset_and_import_back(minari, r
 
     # And back, by id: the same dataset.
     back = tmp_path / "back"
-    dataset.main(["import-minari", "fowm/reach/scripted-v0", "--task", "xarm/reach", "--out", str(back)])
+    dataset_cli.main(["import-minari", "fowm/reach/scripted-v0", "--task", "xarm/reach", "--out", str(back)])
     again = dataset.load(back)
     original = dataset.load(reach)
     for key in ("action", "reward", "terminated", "truncated", "success", "episode_length"):
@@ -107,7 +108,7 @@ def test_datasets_made_by_minari_import(minari, tmp_path):
     made = make_minari_dataset(minari, "tests/pendulum/random-v0")
     out = tmp_path / "ours"
     folder = Path(os.environ["MINARI_DATASETS_PATH"]) / "tests/pendulum/random-v0"
-    from fowm.minari_format import import_minari
+    from fowm.dataset.minari import import_minari
 
     manifest = import_minari(folder, out, task="pendulum")
     assert manifest["episodes"] == 3 and manifest["steps"] == 21 and manifest["obs_mode"] == "state"
@@ -122,7 +123,7 @@ def test_datasets_made_by_minari_import(minari, tmp_path):
 
 
 def test_bad_minari_datasets_are_named_and_leave_nothing(minari, tmp_path):
-    from fowm.minari_format import export_minari, import_minari
+    from fowm.dataset.minari import export_minari, import_minari
 
     def fails(source, match: str) -> None:
         out = tmp_path / "out"

@@ -15,6 +15,7 @@ are not repeated.
 
 from __future__ import annotations
 
+import builtins
 import itertools
 import json
 import logging
@@ -249,7 +250,8 @@ class Client:
         """Every server alive in the namespace that answers `info`: `(listed, silent)`, where
         `listed` holds (info, status or the error getting it) and `silent` (name, error) for each
         announced server that did not answer."""
-        listed, silent = [], []
+        listed: list[tuple[dict, dict | Exception]] = []
+        silent: list[tuple[str, Exception]] = []
         for server in self.servers():
             try:
                 info = self.info(server)
@@ -263,7 +265,7 @@ class Client:
             listed.append((info, status))
         return listed, silent
 
-    def batch(self, server: str, items: list[dict]) -> list[dict | errors.ServerError]:
+    def batch(self, server: str, items: builtins.list[dict]) -> builtins.list[dict | errors.ServerError]:
         """Resets (`{"env_id", "op": "reset", "seed"}`) and steps (`{"env_id", "op": "step",
         "action": ARRAY}`) of distinct instances in one round trip: each item's reply, or its error."""
         results = self.request(self.keys.server_op(server, "batch"), {"items": items})["results"]

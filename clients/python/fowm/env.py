@@ -164,7 +164,7 @@ def observation_space(wire: dict, channels_last: bool = False) -> gym.Space:
 
 def array_view(wire: dict, channels_last: bool = False) -> np.ndarray:
     """A read-only view of a wire array's bytes (H×W×C for an image with `channels_last`)."""
-    dtype = DTYPES.get(wire.get("dtype"))
+    dtype = DTYPES.get(str(wire.get("dtype")))
     if dtype is None:
         raise ValueError(f"unknown array dtype {wire.get('dtype')!r}")
     array = np.frombuffer(wire["data"], dtype=dtype).reshape(wire["shape"])
@@ -294,4 +294,4 @@ def make(
 
 # gymnasium.make reads the entry point's metadata to wrap render modes it lacks (rgb_array_list
 # through RenderCollection, human through HumanRendering).
-make.metadata = FowmEnv.metadata
+make.metadata = FowmEnv.metadata  # type: ignore[attr-defined]  # a function attribute gymnasium reads

@@ -20,6 +20,7 @@ field, queues and instance counts are bounded, and envs of clients that went awa
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -129,6 +130,7 @@ class _Layout:
             if part.image:
                 spaces[part.name] = {"type": "box", "dtype": "uint8", "shape": [3 * k, s, s], "low": [0.0], "high": [255.0]}
             else:
+                assert part.low is not None and part.high is not None  # state parts have bounds
                 spaces[part.name] = {"type": "box", "dtype": "float32", "shape": [len(part.low) * k],
                                      "low": [float(v) for v in np.tile(part.low, k)],
                                      "high": [float(v) for v in np.tile(part.high, k)]}
@@ -155,7 +157,8 @@ class _Layout:
     def observation_bytes(self) -> int:
         total = 0
         for part in self.parts:
-            total += 3 * self.image_size ** 2 * self.frame_stack if part.image else 4 * len(part.low) * self.frame_stack
+            state_values = 0 if part.low is None else len(part.low)
+            total += 3 * self.image_size ** 2 * self.frame_stack if part.image else 4 * state_values * self.frame_stack
         return total
 
 
@@ -397,7 +400,8 @@ class _Instance:
             raise WireError("episode_over", "no episode in progress: call reset")
         action = np.clip(action.astype(np.float64), self.task.action_low, self.task.action_high)
         action = action.astype(self.env.action_space.dtype)
-        total, terminated, truncated, succeeded, info = 0.0, False, False, False, {}
+        total, terminated, truncated, succeeded = 0.0, False, False, False
+        info: dict[str, Any] = {}
         for _ in range(self.options["action_repeat"]):
             obs, reward, terminated, truncated, info = self.env.step(action)
             total += float(reward)
@@ -432,7 +436,7 @@ class _Instance:
         frame = self.env.render() if self.env.render_mode == "rgb_array" else None
         if frame is None:
             raise _bad(f"{self.task.task} has no camera to render: its env was not made with render_mode='rgb_array'")
-        return {"rgb": array_to_wire(square_resize(frame, size))}
+        return {"rgb": array_to_wire(square_resize(np.asarray(frame), size))}
 
     def status(self) -> dict:
         return {"env_id": self.env_id, "task": self.task.task, "owner": self.owner, "resets": self.resets,
@@ -764,20 +768,21 @@ class EnvServer:
             op = item.get("op")
             allowed = {"env_id", "op", "seed"} if op == "reset" else {"env_id", "op", "action", "autoreset"}
             _fields(item, allowed, f"batch item {number}")
-            env_id = item.get("env_id")
-            if not is_hex_id(env_id):
+            raw_id = item.get("env_id")
+            if not is_hex_id(raw_id):
                 raise _bad(f"batch item {number}: env_id must be 32 lowercase hex digits")
+            env_id = str(raw_id)
             if env_id in seen:
                 raise _bad(f"batch item {number}: env {env_id} appears twice")
             seen.add(env_id)
             if op == "reset":
                 seed = _seed(item)
-                plans.append((env_id, lambda inst, seed=seed: (lambda: inst.reset(seed))))
+                plans.append((env_id, functools.partial(_batch_reset, seed=seed)))
             elif op == "step":
                 if "action" not in item:
                     raise _bad(f"batch item {number}: a step needs an action")
                 wire, autoreset = item["action"], _flag(item, "autoreset")
-                plans.append((env_id, lambda inst, wire=wire, autoreset=autoreset: _batch_step(inst, wire, autoreset)))
+                plans.append((env_id, functools.partial(_batch_step, wire=wire, autoreset=autoreset)))
             else:
                 raise _bad(f"batch item {number}: op must be 'reset' or 'step', got {op!r}")
         results: list[Any] = [None] * len(plans)
@@ -878,7 +883,11 @@ class EnvServer:
                 self._counters.reaped += 1
         instance.stop()
         if then is not None:
-            threading.Thread(target=lambda: (instance.thread.join(timeout=30), then()), daemon=True).start()
+            def join_then(then: Callable[[], None] = then) -> None:
+                instance.thread.join(timeout=30)
+                then()
+
+            threading.Thread(target=join_then, daemon=True).start()
 
     def _reap_loop(self) -> None:
         """Closes instances idle past the idle timeout, and those whose owner's client token has been
@@ -909,6 +918,11 @@ class EnvServer:
                     self._close_instance(instance.env_id, reaped=True)
 
 
+def _batch_reset(instance: _Instance, seed: int | None) -> Callable[[], Any]:
+    """A batch item's reset of `instance`, to run on its worker."""
+    return lambda: instance.reset(seed)
+
+
 def _batch_step(instance: _Instance, wire: Any, autoreset: bool) -> Callable[[], Any]:
     action = _action(wire, len(instance.task.action_low))
     return lambda: instance.step(action, autoreset)
@@ -936,7 +950,8 @@ def serve(envs: Callable[[], gym.Env] | Mapping[str, Callable[[], gym.Env]], *, 
     if callable(envs) and not isinstance(envs, Mapping):
         if task is None:
             probe = envs()
-            spec_id = probe.spec.id if getattr(probe, "spec", None) is not None else None
+            spec = getattr(probe, "spec", None)
+            spec_id = spec.id if spec is not None else None
             probe.close()
             if spec_id is None:
                 raise ValueError("the env has no spec.id to name its task: pass task=...")

@@ -146,6 +146,7 @@ class LocalTwin:
             [str(binary), "twin", "--scene", scene, "--speed", str(speed), *ports, *(args or [])],
             stdout=subprocess.PIPE, text=True,
         )
+        assert self.proc.stdout is not None  # stdout=PIPE
         line = self.proc.stdout.readline()
         found = re.findall(r":(\d+)", line)
         if " ready " not in line or len(found) != 4:

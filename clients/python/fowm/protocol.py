@@ -13,7 +13,7 @@ import numpy as np
 
 from ._wire import DEFAULT_NAMESPACE
 
-DTYPES = {"uint8": np.dtype("<u1"), "float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
+DTYPES: dict[str, np.dtype[Any]] = {"uint8": np.dtype("<u1"), "float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
 _RESERVED = set("*$#?/")
 
 
@@ -75,7 +75,7 @@ def array_to_wire(array: np.ndarray) -> dict:
 
 def array_from_wire(wire: dict) -> np.ndarray:
     """A read-only numpy view of a wire array's bytes (no copy)."""
-    dtype = DTYPES.get(wire.get("dtype"))
+    dtype = DTYPES.get(str(wire.get("dtype")))
     if dtype is None:
         raise ValueError(f"unknown array dtype {wire.get('dtype')!r}")
     return np.frombuffer(wire["data"], dtype=dtype).reshape(wire["shape"])
@@ -190,4 +190,4 @@ def check_env_id(env_id: object) -> str:
     """An env id from a reply: 32 lowercase hex digits (a 128-bit random handle)."""
     if not is_hex_id(env_id):
         raise ValueError(f"env id {env_id!r} is not 32 lowercase hex digits")
-    return env_id
+    return str(env_id)

@@ -116,7 +116,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
             self._autoreset[i] = False
             self._last_obs[i] = result["obs"]
             infos = self._add_info(infos, dict(result["info"]), i)
-        return self._stack(self._last_obs), infos
+        return self._stack(self._observed()), infos
 
     def step(self, actions) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
@@ -143,8 +143,9 @@ class FowmVectorEnv(gym.vector.VectorEnv):
             # info["final_info"].
             final_obs = np.empty(self.num_envs, dtype=object)
             final_info = np.empty(self.num_envs, dtype=object)
-            for i in np.flatnonzero(ended):
-                final_obs[i] = observation(self._last_obs[i], self.single_observation_space, self.channels_last)
+            last = self._observed()
+            for i in map(int, np.flatnonzero(ended)):
+                final_obs[i] = observation(last[i], self.single_observation_space, self.channels_last)
                 final_info[i] = dict(results[i]["info"])
                 self._last_obs[i] = results[i]["reset"]["obs"]
             infos["final_obs"], infos["final_info"] = final_obs, final_info
@@ -152,7 +153,7 @@ class FowmVectorEnv(gym.vector.VectorEnv):
             self._autoreset[:] = False
         else:
             self._autoreset = ended
-        return self._stack(self._last_obs), rewards, terminated, truncated, infos
+        return self._stack(self._observed()), rewards, terminated, truncated, infos
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
@@ -189,11 +190,18 @@ class FowmVectorEnv(gym.vector.VectorEnv):
                 pass
 
     def _batch(self, items: list[dict]) -> list[dict]:
-        results = self._client.batch(self._server, items)
-        for i, result in enumerate(results):
+        replies: list[dict] = []
+        for i, result in enumerate(self._client.batch(self._server, items)):
             if isinstance(result, errors.ServerError):
                 raise type(result)(f"sub-env {i} (env {self._env_ids[i]}): {result.message}", code=result.code)
-        return results
+            replies.append(result)
+        return replies
+
+    def _observed(self) -> list[dict]:
+        """Every sub-env's last observation (each has one once reset checked it)."""
+        observed = [obs for obs in self._last_obs if obs is not None]
+        assert len(observed) == self.num_envs, "a sub-env was never reset"
+        return observed
 
     def _stack(self, wires: list[dict]) -> Any:
         """One batched observation (a copy: the sub-envs' arrays, read in place, are stacked)."""
@@ -211,6 +219,7 @@ def _only_view(wire: dict, channels_last: bool) -> np.ndarray:
 
 def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
     """gymnasium's AutoresetMode from itself, its value ("SameStep") or its name ("same_step")."""
+    chosen: AutoresetMode | None
     if isinstance(mode, AutoresetMode):
         chosen = mode
     else:

@@ -143,7 +143,8 @@ def _obs_layout(space: dict, file: Path) -> dict:
         return {"rgb": "", "state": []} if _is_image(space) else {"rgb": None, "state": [""]}
     if space["type"] != "Dict":
         raise DatasetError(f"{file}: observation_space {space['type']} is not supported (Box or Dict of Boxes)")
-    images, states = [], []
+    images: list[str] = []
+    states: list[str] = []
     for key, subspace in space["subspaces"].items():
         if subspace.get("type") != "Box":
             raise DatasetError(f"{file}: observation_space subspace {key!r} is a {subspace.get('type')}, not a Box")
@@ -169,7 +170,7 @@ def _read_episode(group, name: str, layout: dict, has_success: bool) -> dict:
         return group[path][()]
 
     steps = len(dataset("rewards"))
-    obs = {}
+    obs: dict[str, np.ndarray] = {}
     if layout["rgb"] is not None:
         key = layout["rgb"]
         path = "observations" if key == "" else f"observations/{key}"

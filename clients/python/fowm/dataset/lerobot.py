@@ -16,6 +16,7 @@ import io
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -236,7 +237,7 @@ def _read_episodes_meta(source: Path, info: dict, version: str) -> list[dict]:
     """Per episode: episode_index, length, data_file, video_files and from_timestamps (per video key),
     meta_file (where its length was read), in episode order."""
     video_keys = [key for key, spec in info["features"].items() if spec.get("dtype") == "video"]
-    result = []
+    result: list[dict[str, Any]] = []
     if version == "v3.0":
         import pyarrow.parquet as pq
 
@@ -245,6 +246,9 @@ def _read_episodes_meta(source: Path, info: dict, version: str) -> list[dict]:
             raise DatasetError(f"{source / 'meta' / 'episodes'}: no episode metadata (chunk-*/file-*.parquet)")
         data_path = info.get("data_path") or DATA_PATH
         video_path = info.get("video_path")
+        if video_keys and not isinstance(video_path, str):
+            raise DatasetError(f"{source / INFO}: data_path or video_path missing or malformed: video_path {video_path!r}")
+        video_template = video_path if isinstance(video_path, str) else ""
         for file in files:
             try:
                 rows = pq.read_table(file).to_pylist()
@@ -261,8 +265,8 @@ def _read_episodes_meta(source: Path, info: dict, version: str) -> list[dict]:
                     "episode_index": int(row["episode_index"]), "length": int(row["length"]),
                     "meta_file": file.relative_to(source),
                     "data_file": data_path.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]),
-                    "video_files": {key: video_path.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
-                                                           file_index=row[f"videos/{key}/file_index"]) for key in video_keys},
+                    "video_files": {key: video_template.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+                                                              file_index=row[f"videos/{key}/file_index"]) for key in video_keys},
                     "from_timestamps": {key: float(row[f"videos/{key}/from_timestamp"]) for key in video_keys},
                 })
     else:
@@ -418,7 +422,7 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
     for spec in features.values():
         spec["fps"] = fps
     task = f"fowm {manifest['task']}"
-    info = {
+    info: dict[str, Any] = {
         "codebase_version": WRITE_VERSION, "robot_type": "xarm" if manifest["task"].startswith("xarm/") else None,
         "total_episodes": 0, "total_frames": 0, "total_tasks": 1, "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": 200, "fps": fps, "splits": {},
@@ -449,7 +453,7 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
             if pending and pending_bytes >= DATA_FILE_MB << 20:
                 flush()
             chunk, file = divmod(file_number, CHUNKS_SIZE)
-            columns: dict[str, list] = {}
+            columns: dict[str, Any] = {}
             if "rgb" in obs_specs:
                 images = episode["obs"]["rgb"][:steps]
                 columns[IMAGE_KEY] = [{"bytes": _png(Image, image.transpose(1, 2, 0)), "path": None} for image in images]
