@@ -438,6 +438,14 @@ mod tests {
         learner.update(&batch).0
     }
 
+    /// Held by each test while it seeds and uses libtorch's global random generator: tests run
+    /// on parallel threads, and interleaved draws would give two "equal" learners other weights.
+    static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    fn torch_rng() -> std::sync::MutexGuard<'static, ()> {
+        TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     /// A fresh tiny `method` learner (seed 0) with `sets`, and a fixed batch (horizon 2).
     fn tiny_learner_and_batch(method: Method, sets: &[&str]) -> (Learner, Batch) {
         let mut sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
@@ -483,6 +491,7 @@ mod tests {
 
     #[test]
     fn policy_steps_1_trains_pi_on_the_first_step_alone() {
+        let _rng = torch_rng();
         // With every step, π also regresses the later steps' actions (on imagined latents).
         assert_ne!(pi_after_update(&[], false), pi_after_update(&[], true));
         // With the first step only, those actions (and the latents the model imagines from
@@ -493,6 +502,7 @@ mod tests {
 
     #[test]
     fn fowm_without_expectile_v_updates_as_tdmpc_does() {
+        let _rng = torch_rng();
         let fowm = one_update(Method::Fowm, &[]);
         assert!(fowm.v_loss > 0.0, "FOWM trains V: {fowm:?}");
         let ablated = one_update(Method::Fowm, &["expectile_v=false"]);

@@ -1,10 +1,10 @@
 //! `fowm-agent collect` and `fowm-agent dataset` as a user runs them: over a real server, killed
 //! with SIGKILL mid-collection and resumed, and with bad arguments.
 
-use fowm_tests::{agent, text, workspace_binary, ServerProcess};
+use fowm_tests::{agent, eventually, text, workspace_binary, ServerProcess};
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 fn manifest(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()
@@ -148,13 +148,10 @@ fn sigkill_mid_collection_keeps_every_finished_episode_and_resume_completes() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let started = Instant::now();
-    while !out.join("manifest.json").exists()
-        || manifest(&out)["episodes"].as_u64().unwrap_or(0) < 5
-    {
-        assert!(started.elapsed() < Duration::from_secs(60), "collection made no progress");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let progressed = eventually(Duration::from_secs(60), || {
+        out.join("manifest.json").exists() && manifest(&out)["episodes"].as_u64().unwrap_or(0) >= 5
+    });
+    assert!(progressed, "collection made no progress");
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
     let kept = manifest(&out)["episodes"].as_u64().unwrap();

@@ -25,8 +25,12 @@ fn the_instance_limit_and_the_idle_timeout_hold_over_the_wire() {
     a.close().unwrap();
     let mut c = client.make(None, "xarm/reach").unwrap();
     c.reset(Some(0)).unwrap();
-    // Nothing touches c for longer than the idle timeout: the server closes it.
-    std::thread::sleep(Duration::from_millis(2500));
+    // Nothing touches c for longer than the idle timeout: the server closes it (status is a
+    // server request, so watching for it does not touch c).
+    let reaped = eventually(Duration::from_secs(10), || {
+        client.status(&server.name).is_ok_and(|status| status.envs.is_empty())
+    });
+    assert!(reaped, "the idle env was not reaped");
     assert_eq!(c.step(&[0.0; 3]).unwrap_err().code, ErrorCode::UnknownEnv);
     let status = client.status(&server.name).unwrap();
     assert_eq!(status.reaped, 2, "{status:?}");
