@@ -23,7 +23,27 @@ pub fn workspace_binary(name: &str) -> PathBuf {
     path
 }
 
-/// A TCP port on 127.0.0.1 that was free a moment ago.
+/// Starts what `start` starts on `PREFIX:PORT` for a port of 127.0.0.1 that was free a moment
+/// ago; if another process took that port before it could bind it (`start` then fails with a
+/// log saying the address is in use), tries another. Returns the endpoint and what started.
+pub fn on_a_free_port<T>(
+    prefix: &str,
+    mut start: impl FnMut(&str) -> Result<T, String>,
+) -> (String, T) {
+    const TRIES: usize = 5;
+    for _ in 0..TRIES {
+        let endpoint = format!("{prefix}:{}", free_port());
+        match start(&endpoint) {
+            Ok(started) => return (endpoint, started),
+            Err(log) if log.contains("Address already in use") => continue,
+            Err(log) => panic!("{endpoint}: it exited before it was ready:\n{log}"),
+        }
+    }
+    panic!("{TRIES} free ports in a row were taken before the process bound them")
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago (another process may take it before the
+/// caller binds it: listeners go through [`on_a_free_port`]).
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port()
 }
@@ -64,10 +84,13 @@ impl ServerProcess {
 
     /// Starts a server with extra command-line arguments.
     pub fn start_with(extra: &[&str]) -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let mut args = vec!["--listen", &endpoint];
-        args.extend(extra);
-        Self::spawn(&endpoint, &unique_namespace(), &format!("srv{}", free_port()), &args)
+        let (namespace, name) = (unique_namespace(), format!("srv{}", free_port()));
+        let (_, server) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+            let mut args = vec!["--listen", endpoint];
+            args.extend(extra);
+            Self::try_spawn_with_env(endpoint, &namespace, &name, &args, &[])
+        });
+        server
     }
 
     /// Starts `fowm-server --namespace NAMESPACE --name NAME ARGS...`, which clients reach at
@@ -84,6 +107,19 @@ impl ServerProcess {
         args: &[&str],
         vars: &[(&str, &str)],
     ) -> Self {
+        Self::try_spawn_with_env(endpoint, namespace, name, args, vars)
+            .unwrap_or_else(|log| panic!("fowm-server exited before its ready line:\n{log}"))
+    }
+
+    /// [`ServerProcess::spawn_with_env`], or what the server wrote on stderr if it exited before
+    /// its ready line.
+    pub fn try_spawn_with_env(
+        endpoint: &str,
+        namespace: &str,
+        name: &str,
+        args: &[&str],
+        vars: &[(&str, &str)],
+    ) -> Result<Self, String> {
         let (endpoint, namespace, name) =
             (endpoint.to_owned(), namespace.to_owned(), name.to_owned());
         let mut child = Command::new(workspace_binary("fowm-server"))
@@ -106,7 +142,7 @@ impl ServerProcess {
         let log = Arc::new(Mutex::new(String::new()));
         let stderr = child.stderr.take().unwrap();
         let sink = log.clone();
-        std::thread::spawn(move || {
+        let reader = std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 eprintln!("{line}");
                 let mut log = sink.lock().unwrap();
@@ -114,8 +150,20 @@ impl ServerProcess {
                 log.push('\n');
             }
         });
-        rx.recv_timeout(Duration::from_secs(60)).expect("fowm-server printed its ready line");
-        Self { child, endpoint, namespace, name, log }
+        match rx.recv_timeout(Duration::from_secs(60)) {
+            Ok(()) => Ok(Self { child, endpoint, namespace, name, log }),
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                // Its stdout closed without the ready line: it exited; its stderr says why.
+                let _ = child.wait();
+                let _ = reader.join();
+                let log = log.lock().unwrap().clone();
+                Err(log)
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                let _ = child.kill();
+                panic!("fowm-server printed no ready line within 60 s")
+            }
+        }
     }
 
     /// What the server wrote on stderr so far.
@@ -157,14 +205,11 @@ impl Drop for ServerProcess {
 /// connected to it as clients, in a fresh namespace; returns once a client through the router sees
 /// all of them: (router endpoint, namespace, router, servers).
 pub fn router_and_servers(names: &[&str]) -> (String, String, ServerProcess, Vec<ServerProcess>) {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
-    let router = ServerProcess::spawn(
-        &endpoint,
-        &namespace,
-        "router",
-        &["--mode", "router", "--listen", &endpoint],
-    );
+    let (endpoint, router) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+        let args = ["--mode", "router", "--listen", endpoint];
+        ServerProcess::try_spawn_with_env(endpoint, &namespace, "router", &args, &[])
+    });
     let servers: Vec<_> = names
         .iter()
         .map(|name| {
@@ -217,4 +262,33 @@ pub fn collect_reach(dir: &std::path::Path, extra: &[&str]) -> PathBuf {
     let out = agent(&[&args[..], extra].concat());
     assert!(out.status.success(), "{}", text(&out));
     data
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_server_on_a_taken_port_says_so_and_another_port_is_tried() {
+        // The message the retry looks for is the server's own.
+        let taken = TcpListener::bind("127.0.0.1:0").unwrap();
+        let endpoint = format!("tcp/{}", taken.local_addr().unwrap());
+        let args = ["--listen", endpoint.as_str()];
+        let log =
+            ServerProcess::try_spawn_with_env(&endpoint, &unique_namespace(), "x", &args, &[])
+                .err()
+                .expect("a server cannot listen on a taken port");
+        assert!(log.contains("Address already in use"), "{log}");
+        // A start that finds its first port taken gets another.
+        let mut tried = Vec::new();
+        let (endpoint, ()) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+            tried.push(endpoint.to_owned());
+            match tried.len() {
+                1 => Err("... Address already in use (os error 98) ...".to_owned()),
+                _ => Ok(()),
+            }
+        });
+        assert_eq!(tried.len(), 2);
+        assert_eq!(endpoint, tried[1]);
+    }
 }

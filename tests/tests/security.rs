@@ -9,7 +9,7 @@ use fowm_proto::{
     ErrorCode, Keys, MakeReply, MakeRequest, Observation, ResetRequest, ServerOp, ServerStatus,
     StepOutcome, StepRequest,
 };
-use fowm_tests::{free_port, unique_namespace, ServerProcess};
+use fowm_tests::{on_a_free_port, unique_namespace, ServerProcess};
 use std::time::Duration;
 use zenoh::Wait;
 
@@ -185,14 +185,11 @@ fn a_server_that_never_answers_times_out_and_is_listed_as_silent() {
 
 #[test]
 fn a_handle_from_before_a_server_restart_reaches_no_env_of_the_new_one() {
-    let router = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
-    let _router = ServerProcess::spawn(
-        &router,
-        &namespace,
-        "router",
-        &["--mode", "router", "--listen", &router],
-    );
+    let (router, _router) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+        let args = ["--mode", "router", "--listen", endpoint];
+        ServerProcess::try_spawn_with_env(endpoint, &namespace, "router", &args, &[])
+    });
     let start = || {
         ServerProcess::spawn(
             &router,

@@ -8,7 +8,8 @@ use fowm_proto::{
     MakeRequest, ServerOp,
 };
 use fowm_tests::{
-    eventually, free_port, router_and_servers, unique_namespace, workspace_binary, ServerProcess,
+    eventually, on_a_free_port, router_and_servers, unique_namespace, workspace_binary,
+    ServerProcess,
 };
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -236,26 +237,27 @@ fn with_user_password_auth_only_clients_with_credentials_get_envs() {
     );
     let good = auth_config(dir.path(), "alice.json5", &format!("{{ {scouting_off}, transport: {{ auth: {{ usrpwd: {{ user: \"alice\", password: \"wonderland\" }} }} }} }}"));
     let wrong = auth_config(dir.path(), "mallory.json5", &format!("{{ {scouting_off}, transport: {{ auth: {{ usrpwd: {{ user: \"alice\", password: \"guess\" }} }} }} }}"));
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
     let admin_text = EnvId::random().to_string(); // any 32 hex digits
     let admin: ClientKey = admin_text.parse().unwrap();
     let admin_file = dir.path().join("admin.key");
     std::fs::write(&admin_file, format!("{admin_text}\n")).unwrap();
-    let server = ServerProcess::spawn_with_env(
-        &endpoint,
-        &namespace,
-        "guarded",
-        &[
-            "--zenoh-config",
-            &server_config,
-            "--listen",
-            &endpoint,
-            "--admin-key-file",
-            admin_file.to_str().unwrap(),
-        ],
-        &[("FOWM_LOG", "trace")],
-    );
+    let (endpoint, server) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+        ServerProcess::try_spawn_with_env(
+            endpoint,
+            &namespace,
+            "guarded",
+            &[
+                "--zenoh-config",
+                &server_config,
+                "--listen",
+                endpoint,
+                "--admin-key-file",
+                admin_file.to_str().unwrap(),
+            ],
+            &[("FOWM_LOG", "trace")],
+        )
+    });
 
     let options = |config: Option<&str>| SessionOptions {
         mode: Mode::Client,
