@@ -7,7 +7,7 @@ import subprocess
 import pytest
 
 from fowm import LocalServer
-from fowm.local_server import find_binary
+from fowm.servers.local_server import find_binary
 
 
 @pytest.fixture(scope="module")

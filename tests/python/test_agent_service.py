@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import fowm
-from fowm.local_server import find_binary, free_loopback_endpoint
+from fowm.servers.local_server import find_binary, free_loopback_endpoint
 
 TINY = ["--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16", "--set", "num_elites=4",
         "--set", "iterations=1", "--set", "eval_episodes=1", "--set", "offline_steps=20", "--set", "eval_freq=20",

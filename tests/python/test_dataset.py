@@ -13,7 +13,7 @@ from safetensors.numpy import load_file
 
 import fowm
 from fowm import dataset
-from fowm.local_server import find_binary
+from fowm.servers.local_server import find_binary
 
 
 def agent(*args: str) -> subprocess.CompletedProcess:

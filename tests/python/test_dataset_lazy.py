@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fowm import dataset
-from fowm.local_server import find_binary
+from fowm.servers.local_server import find_binary
 
 torch = pytest.importorskip("torch")
 

@@ -15,7 +15,7 @@ import pytest
 
 import fowm
 from fowm.client import Client
-from fowm.local_server import find_binary, free_loopback_endpoint
+from fowm.servers.local_server import find_binary, free_loopback_endpoint
 from fowm.protocol import array_to_wire
 
 
@@ -243,9 +243,9 @@ def test_envs_that_cannot_be_served_are_named_when_serving_starts():
 
 def test_the_command_line_serves_gymnasium_ids():
     endpoint, namespace = free_loopback_endpoint(), f"gs-{uuid.uuid4().hex[:8]}"
-    bad = subprocess.run([sys.executable, "-m", "fowm.gym_server", "NoSuchEnv-v9"], capture_output=True, text=True, timeout=60)
+    bad = subprocess.run([sys.executable, "-m", "fowm.servers.gym_server", "NoSuchEnv-v9"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "NoSuchEnv-v9" in bad.stderr
-    proc = subprocess.Popen([sys.executable, "-m", "fowm.gym_server", "Pendulum-v1", "--listen", endpoint,
+    proc = subprocess.Popen([sys.executable, "-m", "fowm.servers.gym_server", "Pendulum-v1", "--listen", endpoint,
                              "--namespace", namespace, "--name", "cli-host"], stdout=subprocess.PIPE, text=True)
     try:
         assert "serving gym/Pendulum-v1 as cli-host" in proc.stdout.readline()

@@ -187,6 +187,6 @@ def test_async_vector_envs_run_fowm_envs_in_spawned_workers_and_refuse_forked_on
         assert "Unavailable" in message and "'spawn'" in message, message
         obs, *_ = parent.step(parent.action_space.sample())
         assert obs.shape == (14,)
-        assert fowm.embedded.embedded_server().running
+        assert fowm.servers.embedded.embedded_server().running
     finally:
         parent.close()

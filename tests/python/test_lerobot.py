@@ -21,7 +21,7 @@ import pytest
 
 from fowm import dataset
 from fowm.dataset import cli as dataset_cli
-from fowm.local_server import find_binary
+from fowm.servers.local_server import find_binary
 from packages import install
 
 PACKAGES = [

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from fowm.local_server import find_binary
+from fowm.servers.local_server import find_binary
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "profile_bench.py"
 

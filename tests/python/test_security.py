@@ -17,7 +17,7 @@ import pytest
 import zenoh
 
 import fowm
-import fowm.embedded
+import fowm.servers.embedded
 from fowm.protocol import array_to_wire, encode
 
 ZERO = np.zeros(3, np.float32)
@@ -242,12 +242,12 @@ def test_new_error_codes_are_exported():
 
 
 def test_the_embedded_server_listens_on_a_private_unix_socket():
-    fowm.embedded.stop_embedded()
+    fowm.servers.embedded.stop_embedded()
     try:
         with fowm.make("xarm/reach") as env:
             env.reset(seed=0)
             env.step(ZERO)
-            embedded = fowm.embedded.embedded_server()
+            embedded = fowm.servers.embedded.embedded_server()
             assert embedded is not None and embedded.running
             assert embedded.endpoint.startswith("unixsock-stream/"), embedded.endpoint
             path = embedded.endpoint[len("unixsock-stream/"):]
@@ -257,9 +257,9 @@ def test_the_embedded_server_listens_on_a_private_unix_socket():
             assert stat.S_IMODE(mode.st_mode) == 0o700 and mode.st_uid == os.getuid()
             assert stat.S_ISSOCK(os.stat(path).st_mode)
             assert embedded.namespace != "fowm" and env._client.endpoint == embedded.endpoint
-            assert fowm.embedded.default_server() == (embedded.endpoint, embedded.namespace), "one per process"
+            assert fowm.servers.embedded.default_server() == (embedded.endpoint, embedded.namespace), "one per process"
     finally:
-        fowm.embedded.stop_embedded()
+        fowm.servers.embedded.stop_embedded()
     assert not os.path.exists(directory), "stopping the embedded server deletes its socket directory"
 
 

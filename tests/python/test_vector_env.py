@@ -166,12 +166,12 @@ def _port_free(port: int) -> bool:
 
 
 EMBEDDED_SCRIPT = textwrap.dedent("""
-    import fowm, fowm.embedded, numpy as np
+    import fowm, fowm.servers.embedded, numpy as np
     env = fowm.make("xarm/reach")
     env.reset(seed=0)
     env.step(np.zeros(3, np.float32))
     again = fowm.make("xarm/reach")
-    server = fowm.embedded.embedded_server()
+    server = fowm.servers.embedded.embedded_server()
     print("EMBEDDED", server.proc.pid if server else "none", server.socket_dir if server else "none", flush=True)
 """)
 

@@ -28,18 +28,18 @@ from .errors import (
     UnknownEnv,
     UnknownTask,
 )
-from .local_server import LocalServer, LocalTwin
 from .registration import TASKS, gym_id, register_all
+from .servers.local_server import LocalServer, LocalTwin
 from .vector import FowmVectorEnv, make_vec
 
 register_all()
 
 
 def __getattr__(name: str):
-    # fowm.serve and fowm.EnvServer load fowm.gym_server on first use (so that `python -m
-    # fowm.gym_server` runs a module the package has not imported yet).
+    # fowm.serve and fowm.EnvServer load fowm.servers.gym_server on first use (so that `python -m
+    # fowm.servers.gym_server` runs a module the package has not imported yet).
     if name in ("serve", "EnvServer"):
-        from . import gym_server
+        from .servers import gym_server
 
         return getattr(gym_server, name)
     raise AttributeError(f"module 'fowm' has no attribute {name!r}")

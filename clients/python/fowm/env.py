@@ -244,7 +244,7 @@ def prepare(
     zenoh_config: str | None = None,
 ) -> tuple[Client, dict]:
     """The shared client and the `make` options that `fowm.make` and `fowm.make_vec` arguments
-    describe. `connect=None` means the default local server (see `fowm.embedded`)."""
+    describe. `connect=None` means the default local server (see `fowm.servers.embedded`)."""
     if obs not in OBS_MODES:
         raise ValueError(f"obs must be 'state', 'rgb' or 'all', got {obs!r}")
     options = {"obs": obs, "image_size": int(image_size), "action_repeat": int(action_repeat), "frame_stack": int(frame_stack)}
@@ -254,7 +254,7 @@ def prepare(
             raise ValueError(f"unknown robot options {sorted(unknown)}; robot options are {sorted(ROBOT_OPTIONS)}")
         options["robot"] = {k: str(v) for k, v in robot.items() if v is not None}
     if connect is None:
-        from .embedded import default_server
+        from .servers.embedded import default_server
 
         connect, namespace = default_server()
     return shared_client(connect, namespace, timeout, zenoh_config), options
@@ -280,7 +280,7 @@ def make(
     stacks the last frames along the first axis. `seed` seeds the first reset that is called
     without one. `connect` is the server's (or a router's) endpoint; `None` uses the server this
     process starts for itself (on a private Unix socket, in a namespace of its own; see
-    `fowm.embedded`). `namespace` ("fowm"; ignored with `connect=None`);
+    `fowm.servers.embedded`). `namespace` ("fowm"; ignored with `connect=None`);
     `server` picks a server by name when several share the namespace; `timeout` (10 s) bounds
     every request; `zenoh_config` is a zenoh config file (e.g. with credentials). `render_mode`
     "rgb_array" makes `render()` return frames of `render_size`. `channels_last` gives images as

@@ -7,7 +7,7 @@ fowm-server's tasks.
                         listen="tcp/127.0.0.1:7447")
     server.wait()            # until Ctrl-C (or server.close() from another thread)
 
-    python -m fowm.gym_server Pendulum-v1 MountainCarContinuous-v0 --listen tcp/127.0.0.1:7447
+    python -m fowm.servers.gym_server Pendulum-v1 MountainCarContinuous-v0 --listen tcp/127.0.0.1:7447
 
 Observations: a Box of numbers becomes `state` (float32, flattened); a uint8 H×W×3 image `rgb`
 (3×S×S, centre-cropped and resized to the make option `image_size`); a Dict one key per sub-space.
@@ -39,7 +39,7 @@ import gymnasium as gym
 import msgpack
 import numpy as np
 
-from ._wire import (
+from .._wire import (
     MAX_ACTION_REPEAT,
     MAX_ATTACHMENT_BYTES,
     MAX_BATCH_ITEMS,
@@ -53,7 +53,7 @@ from ._wire import (
     QUEUE_PER_ENV,
     QUEUED_PER_CLIENT,
 )
-from .protocol import DEFAULT_NAMESPACE, DTYPES, Keys, array_to_wire, check_chunk, encode, is_hex_id
+from ..protocol import DEFAULT_NAMESPACE, DTYPES, Keys, array_to_wire, check_chunk, encode, is_hex_id
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 MAKE_OPTIONS = {"obs", "image_size", "action_repeat", "frame_stack", "robot"}
@@ -964,7 +964,7 @@ def serve(envs: Callable[[], gym.Env] | Mapping[str, Callable[[], gym.Env]], *, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fowm.gym_server",
+    parser = argparse.ArgumentParser(prog="python -m fowm.servers.gym_server",
                                      description="Host gymnasium envs (by id) under the fowm wire protocol.")
     parser.add_argument("ids", nargs="+", help="gymnasium env ids, e.g. Pendulum-v1; served as tasks gym/ID")
     parser.add_argument("--listen", help=f"endpoint to listen on (default {DEFAULT_LISTEN} without --connect)")
@@ -986,7 +986,7 @@ def main(argv: list[str] | None = None) -> int:
         server = serve(tasks, name=args.name, listen=args.listen, connect=args.connect, namespace=args.namespace,
                        zenoh_config=args.zenoh_config, max_episode_steps=args.max_episode_steps, max_envs=args.max_envs)
     except ValueError as error:
-        print(f"fowm.gym_server: error: {error}", file=sys.stderr)
+        print(f"fowm.servers.gym_server: error: {error}", file=sys.stderr)
         return 2
     print(f"serving {', '.join(sorted(server.tasks))} as {server.name} on {server.endpoint}", flush=True)
     server.wait()

@@ -21,7 +21,7 @@ def find_binary(name: str) -> Path:
     explicit = os.environ.get(variable)
     if explicit:
         return Path(explicit)
-    repo_build = Path(__file__).resolve().parents[3] / "target" / "release" / name
+    repo_build = Path(__file__).resolve().parents[4] / "target" / "release" / name
     if repo_build.exists():
         return repo_build
     on_path = shutil.which(name)
