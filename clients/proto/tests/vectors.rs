@@ -336,19 +336,11 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             encode(&SaveReply { path: "run/checkpoint.safetensors".into(), updates: 1250 }),
         ),
     ]);
-    for code in [
-        ErrorCode::BadRequest,
-        ErrorCode::UnknownTask,
-        ErrorCode::UnknownEnv,
-        ErrorCode::InvalidAction,
-        ErrorCode::EpisodeOver,
-        ErrorCode::TooManyEnvs,
-        ErrorCode::TooLarge,
-        ErrorCode::Busy,
-        ErrorCode::SimulationUnstable,
-        ErrorCode::RobotError,
-        ErrorCode::Internal,
-    ] {
+    // Every code a server sends (timeout and unavailable are the client's own).
+    let sent = ErrorCode::ALL
+        .into_iter()
+        .filter(|code| !matches!(code, ErrorCode::Timeout | ErrorCode::Unavailable));
+    for code in sent {
         let name: &'static str = Box::leak(format!("error_{}", code.as_str()).into_boxed_str());
         vectors.push((
             name,
