@@ -87,7 +87,7 @@ impl Host {
             counters,
             memory,
             observation_bytes,
-            owner_seen: Instant::now(),
+            owner_seen_ms: self.now_ms(),
         };
         table.workers.insert(id, worker);
         drop(table);

@@ -80,8 +80,9 @@ struct Worker {
     /// The memory [`env_memory`] estimates for it, and its observation's size.
     memory: u64,
     observation_bytes: u64,
-    /// When its owner's liveliness token was last seen (made counts as seen).
-    owner_seen: Instant,
+    /// When its owner's liveliness token was last seen, in the host clock's milliseconds (made
+    /// counts as seen).
+    owner_seen_ms: u64,
 }
 
 /// Counters of the whole host, closed instances included.
@@ -113,11 +114,42 @@ impl Table {
     }
 }
 
+/// The time reaping goes by: milliseconds since some start.
+pub trait Clock: Send + Sync {
+    fn now_ms(&self) -> u64;
+}
+
+/// Wall time since the clock was made.
+struct WallClock(Instant);
+
+impl Clock for WallClock {
+    fn now_ms(&self) -> u64 {
+        self.0.elapsed().as_millis() as u64
+    }
+}
+
+/// A clock that moves only when told to (for tests of what must not happen before a time).
+#[derive(Default)]
+pub struct ManualClock(AtomicU64);
+
+impl ManualClock {
+    pub fn advance(&self, by: Duration) {
+        self.0.fetch_add(by.as_millis() as u64, Ordering::Relaxed);
+    }
+}
+
+impl Clock for ManualClock {
+    fn now_ms(&self) -> u64 {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
 /// The table of hosted env instances.
 pub struct Host {
     table: Arc<Mutex<Table>>,
     limits: HostLimits,
-    started: Instant,
+    /// The time idle instances and absent owners are reaped by.
+    clock: Arc<dyn Clock>,
     totals: Arc<Totals>,
     gate: Arc<RenderGate>,
 }
@@ -134,10 +166,15 @@ fn lock(table: &Mutex<Table>) -> MutexGuard<'_, Table> {
 
 impl Host {
     pub fn new(limits: HostLimits) -> Self {
+        Self::with_clock(limits, Arc::new(WallClock(Instant::now())))
+    }
+
+    /// A host whose reaping goes by `clock` (wall time in [`Host::new`]).
+    pub fn with_clock(limits: HostLimits, clock: Arc<dyn Clock>) -> Self {
         Self {
             table: Arc::default(),
             limits,
-            started: Instant::now(),
+            clock,
             totals: Arc::default(),
             gate: Arc::new(RenderGate::new(limits.render_slots)),
         }
@@ -220,7 +257,7 @@ impl Host {
     }
 
     fn now_ms(&self) -> u64 {
-        self.started.elapsed().as_millis() as u64
+        self.clock.now_ms()
     }
 }
 

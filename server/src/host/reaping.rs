@@ -19,18 +19,18 @@ impl Host {
     /// (gone away, never existed, or cut off by an outage that outlasted the grace); returns
     /// their ids.
     pub fn reap_absent_owners(&self, alive: &HashSet<String>) -> Vec<EnvId> {
-        let now = Instant::now();
+        let now = self.now_ms();
         {
             let mut table = lock(&self.table);
             for worker in table.workers.values_mut() {
                 if worker.owner.as_ref().is_some_and(|o| alive.contains(o)) {
-                    worker.owner_seen = now;
+                    worker.owner_seen_ms = now;
                 }
             }
         }
-        let grace = self.limits.reap_grace;
+        let grace = self.limits.reap_grace.as_millis() as u64;
         self.reap(
-            |w| w.owner.is_some() && now.duration_since(w.owner_seen) > grace,
+            |w| w.owner.is_some() && now.saturating_sub(w.owner_seen_ms) > grace,
             "its client went away",
         )
     }

@@ -352,7 +352,8 @@ fn idle_and_orphaned_instances_are_reaped_after_the_grace() {
         reap_grace: Duration::from_millis(200),
         ..HostLimits::default()
     };
-    let host = Host::new(limits);
+    let clock = Arc::new(ManualClock::default());
+    let host = Host::with_clock(limits, clock.clone());
     let key = ClientKey::random();
     let make_for =
         |owner| host.make("xarm/reach", &EnvOptions::default(), Some(owner), key).unwrap().0;
@@ -360,7 +361,9 @@ fn idle_and_orphaned_instances_are_reaped_after_the_grace() {
     let alive = |ids: &[&str]| ids.iter().map(|s| s.to_string()).collect::<HashSet<_>>();
     // Within the grace nothing is reaped, even for owners not seen.
     assert!(host.reap_absent_owners(&alive(&["them"])).is_empty());
-    std::thread::sleep(Duration::from_millis(300));
+    clock.advance(Duration::from_millis(200));
+    assert!(host.reap_absent_owners(&alive(&["them"])).is_empty(), "at the grace, not past it");
+    clock.advance(Duration::from_millis(100));
     let mut reaped = host.reap_absent_owners(&alive(&["them"]));
     reaped.sort();
     let mut expected = vec![mine, ghost];
@@ -371,7 +374,9 @@ fn idle_and_orphaned_instances_are_reaped_after_the_grace() {
         ErrorCode::UnknownEnv
     );
     assert!(host.reap_idle().is_empty(), "used recently");
-    std::thread::sleep(Duration::from_millis(700));
+    clock.advance(Duration::from_millis(300));
+    assert!(host.reap_idle().is_empty(), "at the idle timeout, not past it");
+    clock.advance(Duration::from_millis(400));
     assert_eq!(host.reap_idle(), vec![theirs]);
     assert!(host.is_empty());
     assert_eq!(host.total_reaped(), 3);
