@@ -305,7 +305,12 @@ fn sigterm_answers_the_queries_in_flight_then_exits() {
     let started = Instant::now();
     let (batch_client, name) = (client.clone(), server.name.clone());
     let in_flight = std::thread::spawn(move || batch_client.batch(&name, items));
-    std::thread::sleep(Duration::from_millis(40));
+    // The batch has reached the server once a first step of it is done (16 steps of 50 action
+    // repeats take far longer than that on 2 cores).
+    let arrived = eventually(Duration::from_secs(10), || {
+        client.status(&server.name).is_ok_and(|s| s.envs.iter().any(|e| e.steps > 0))
+    });
+    assert!(arrived, "the batch never reached the server");
     let status = server.terminate();
     let results = in_flight.join().unwrap().expect("the batch in flight was answered");
     assert!(status.success(), "{status:?}");
