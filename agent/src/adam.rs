@@ -38,8 +38,9 @@ impl Adam {
     }
 
     /// Clips the gradients to total norm `max_norm`, takes one Adam step and returns the norm
-    /// before clipping. Float32 CPU parameters take one pass of `fowm_kernels::elementwise::adam_step` (moments and
-    /// change) and one subtraction each; others take libtorch's elementwise ops.
+    /// before clipping. Float32 CPU parameters take one pass of
+    /// `fowm_kernels::elementwise::adam_step` (moments and change) and one subtraction each;
+    /// others take libtorch's elementwise ops.
     pub fn step(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
             let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).collect();

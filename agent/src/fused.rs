@@ -247,18 +247,18 @@ pub fn scaled_pixels_channels_last(pixels: &Tensor, kind: Kind) -> Option<Tensor
     Some(output)
 }
 
-/// Contiguous uint8 CPU images [N, C, H, W] shifted by `shifts` (one per image; see
+/// uint8 CPU images [N, C, H, W] shifted by `shifts` (one per image; see
 /// `fowm_kernels::images::shift_images`) in one pass over the bytes.
 pub fn shift_bytes(images: &Tensor, shifts: &[(i64, i64)]) -> Tensor {
+    assert!(
+        images.kind() == Kind::Uint8 && images.device() == Device::Cpu && images.dim() == 4,
+        "shift_bytes: uint8 CPU images [N, C, H, W]"
+    );
     let size = images.size();
     let shape = [size[1] as usize, size[2] as usize, size[3] as usize];
     let images = images.contiguous();
     let output = images.empty_like();
     let n = images.numel();
-    assert!(
-        images.kind() == Kind::Uint8 && images.device() == Device::Cpu,
-        "shift_bytes: uint8 CPU images"
-    );
     // SAFETY: both are contiguous uint8 CPU tensors of n bytes, alive for this function; the
     // output is freshly allocated, so nothing else reads or writes it.
     let (input, out) = unsafe { (elements::<u8>(&images, n), elements_mut::<u8>(&output, n)) };

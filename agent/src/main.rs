@@ -281,6 +281,10 @@ fn main() -> ExitCode {
     fowm_agent::keep_freed_memory();
     let cli = Cli::parse();
     cli.log.init();
+    if let Err(e) = fowm_kernels::path::chosen_path() {
+        eprintln!("fowm-agent: error: {e}");
+        return ExitCode::FAILURE;
+    }
     run(cli.command).unwrap_or_else(|e| {
         eprintln!("fowm-agent: error: {e:#}");
         ExitCode::FAILURE

@@ -459,7 +459,7 @@ pub fn random_shift(images: &Tensor, pad: i64, rng: &mut impl Rng) -> Tensor {
         .collect();
     let bytes = images.device() == Device::Cpu && images.kind() == Kind::Uint8;
     if bytes && images.dim() == 4 {
-        return crate::fused::shift_bytes(&images.contiguous(), &shifts);
+        return crate::fused::shift_bytes(images, &shifts);
     }
     let size = images.size();
     let (h, w) = (size[2], size[3]);

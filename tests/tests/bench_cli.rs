@@ -55,6 +55,18 @@ fn bench_times_a_case_alone_against_its_target() {
 }
 
 #[test]
+fn an_unknown_kernel_path_is_refused_by_name() {
+    let out = Command::new(fowm_tests::workspace_binary("fowm-agent"))
+        .args(["bench", "--case", "plan"])
+        .env("FOWM_KERNELS", "avx9000")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let text = text(&out);
+    assert!(text.contains("FOWM_KERNELS=\"avx9000\": expected \"portable\" or \"auto\""), "{text}");
+}
+
+#[test]
 fn bench_refuses_a_reference_that_is_not_the_authors_tree() {
     let out = agent(&["bench", "--reference", "/nonexistent/fowm", "--case", "plan"]);
     assert!(!out.status.success(), "{}", text(&out));

@@ -22,15 +22,21 @@ pub enum Path {
 /// # Panics
 ///
 /// If [`PATH_ENV`] holds anything but `portable`, `auto` or nothing (a typo would silently test
-/// the wrong path).
+/// the wrong path); binaries call [`chosen_path`] first to report that as an error.
 pub fn path() -> Path {
     static PATH: OnceLock<Path> = OnceLock::new();
-    *PATH.get_or_init(|| match std::env::var(PATH_ENV).as_deref() {
-        Ok("portable") => Path::Portable,
-        Ok("auto") | Ok("") | Err(std::env::VarError::NotPresent) => best(),
-        Ok(other) => panic!("{PATH_ENV}={other:?}: expected \"portable\" or \"auto\""),
-        Err(std::env::VarError::NotUnicode(_)) => panic!("{PATH_ENV} is not UTF-8"),
-    })
+    *PATH.get_or_init(|| chosen_path().unwrap_or_else(|e| panic!("{e}")))
+}
+
+/// The path [`PATH_ENV`] asks for (the best the CPU has without it), or the error naming a value
+/// it does not know.
+pub fn chosen_path() -> Result<Path, String> {
+    match std::env::var(PATH_ENV).as_deref() {
+        Ok("portable") => Ok(Path::Portable),
+        Ok("auto") | Ok("") | Err(std::env::VarError::NotPresent) => Ok(best()),
+        Ok(other) => Err(format!("{PATH_ENV}={other:?}: expected \"portable\" or \"auto\"")),
+        Err(std::env::VarError::NotUnicode(_)) => Err(format!("{PATH_ENV} is not UTF-8")),
+    }
 }
 
 /// The best path of this CPU.
