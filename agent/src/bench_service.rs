@@ -131,22 +131,20 @@ fn act_latency(checkpoint: &Path, acts: usize) -> anyhow::Result<(f64, f64)> {
         .collect::<anyhow::Result<Vec<_>>>()?;
     drop(learner);
     // The service in a process of its own, as it runs for a user.
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
     let namespace = format!("bench/{}", std::process::id());
-    let mut service = Command::new(std::env::current_exe()?)
-        .args(["serve", "--task", "xarm/reach", "--name", "bench", "--namespace", &namespace])
-        .args(["--listen", &endpoint, "--checkpoint"])
-        .arg(checkpoint)
-        .stdout(Stdio::piped())
-        .stderr(if std::env::var_os("FOWM_BENCH_SERVICE_LOG").is_some() {
-            Stdio::inherit()
-        } else {
-            Stdio::null()
-        })
-        .spawn()?;
-    let mut line = String::new();
-    BufReader::new(service.stdout.take().expect("piped")).read_line(&mut line)?;
-    anyhow::ensure!(line.contains(" ready "), "fowm-agent serve did not start: {line}");
+    let (endpoint, mut service) = on_a_free_port(|endpoint| {
+        let mut command = Command::new(std::env::current_exe()?);
+        command
+            .args(["serve", "--task", "xarm/reach", "--name", "bench", "--namespace", &namespace])
+            .args(["--listen", endpoint, "--checkpoint"])
+            .arg(checkpoint)
+            .stderr(if std::env::var_os("FOWM_BENCH_SERVICE_LOG").is_some() {
+                Stdio::inherit()
+            } else {
+                Stdio::null()
+            });
+        spawn_ready(&mut command)
+    })?;
     let client = Client::open(&SessionOptions::connect_to(&endpoint), &namespace)?;
     let agent = AgentClient::new(client, "bench");
     agent.act(&obs, true, false)?; // warm-up, and the agent's session resolved
@@ -162,8 +160,35 @@ fn act_latency(checkpoint: &Path, acts: usize) -> anyhow::Result<(f64, f64)> {
     Ok((p50(local), p50(remote)))
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+/// Runs `start` on `tcp/127.0.0.1:PORT` for a port that was free a moment ago, and on another if
+/// it fails (another process may have taken the port first); returns the endpoint and what started.
+fn on_a_free_port<T>(
+    mut start: impl FnMut(&str) -> anyhow::Result<T>,
+) -> anyhow::Result<(String, T)> {
+    const TRIES: usize = 5;
+    let mut failed = Vec::new();
+    for _ in 0..TRIES {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        match start(&endpoint) {
+            Ok(started) => return Ok((endpoint, started)),
+            Err(e) => failed.push(format!("{endpoint}: {e:#}")),
+        }
+    }
+    anyhow::bail!("{TRIES} tries failed:\n{}", failed.join("\n"))
+}
+
+/// Spawns `command` with its stdout piped here and waits for its ready line (` ready `).
+fn spawn_ready(command: &mut Command) -> anyhow::Result<Child> {
+    let mut child = command.stdout(Stdio::piped()).spawn()?;
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line)?;
+    if !line.contains(" ready ") {
+        let _ = child.kill();
+        let _ = child.wait();
+        anyhow::bail!("{command:?} exited before its ready line");
+    }
+    Ok(child)
 }
 
 /// `fowm-server` processes: the first a router (it hosts envs too), the others connected to it.
@@ -177,22 +202,18 @@ impl Network {
     fn start(servers: usize) -> anyhow::Result<Self> {
         let binary = std::env::current_exe()?.with_file_name("fowm-server");
         anyhow::ensure!(binary.exists(), "{} is missing: build the workspace", binary.display());
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
         let namespace = format!("bench/{}-{servers}", std::process::id());
-        let mut children = Vec::new();
-        for i in 0..servers {
+        let server = |i: usize, mode: &str, endpoint: &str| {
             let mut command = Command::new(&binary);
             command.args(["--namespace", &namespace, "--name", &format!("bench{i}")]);
-            if i == 0 {
-                command.args(["--mode", "router", "--listen", &endpoint]);
-            } else {
-                command.args(["--mode", "client", "--connect", &endpoint]);
-            }
-            let mut child = command.stdout(Stdio::piped()).stderr(Stdio::null()).spawn()?;
-            let mut line = String::new();
-            BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line)?;
-            anyhow::ensure!(line.contains(" ready "), "fowm-server did not start: {line}");
-            children.push(child);
+            let endpoint_flag = if mode == "router" { "--listen" } else { "--connect" };
+            command.args(["--mode", mode, endpoint_flag, endpoint]).stderr(Stdio::null());
+            spawn_ready(&mut command)
+        };
+        let (endpoint, router) = on_a_free_port(|endpoint| server(0, "router", endpoint))?;
+        let mut children = vec![router];
+        for i in 1..servers {
+            children.push(server(i, "client", &endpoint)?);
         }
         let network = Self { endpoint, namespace, children };
         let client =

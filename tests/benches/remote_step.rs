@@ -14,7 +14,7 @@
 
 use fowm_envs::{Env, EnvOptions, ObsMode};
 use fowm_proto::{encode, Array, BatchItem, EnvId, StepRequest};
-use fowm_tests::{free_port, ServerProcess};
+use fowm_tests::ServerProcess;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -68,10 +68,12 @@ struct RawReplier {
 
 impl RawReplier {
     fn start(reply_size: usize, mut work: Option<Box<dyn Env>>) -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let options =
-            fowm_client::SessionOptions { listen: vec![endpoint.clone()], ..Default::default() };
-        let session = options.open().unwrap();
+        let (endpoint, session) = fowm_tests::on_a_free_port("tcp/127.0.0.1", |endpoint| {
+            let listen = vec![endpoint.to_owned()];
+            fowm_client::SessionOptions { listen, ..Default::default() }
+                .open()
+                .map_err(|e| e.to_string())
+        });
         let queryable = session.declare_queryable("bench/raw").wait().unwrap();
         let payload = vec![0x5au8; reply_size];
         if let Some(env) = work.as_mut() {

@@ -225,6 +225,11 @@ def test_envs_of_a_client_that_went_away_are_reaped(hosted):
     made = client.request(client.keys.server_op("gym-host", "make"), {"task": "painter", "owner": client.id})
     assert made["spec"]["max_episode_steps"] == 30
     before = server._status(None)["reaped"]
+    instance = server._instances[made["env_id"]]
+    deadline = time.monotonic() + 10
+    while instance.status()["owner_seen_s"] is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert 0 <= instance.status()["owner_seen_s"] < 5, "the reaper saw the client's token"
     client.close()
     deadline = time.monotonic() + 10
     while made["env_id"] in server._instances and time.monotonic() < deadline:

@@ -32,6 +32,23 @@ def raw_session(endpoint: str) -> zenoh.Session:
     return zenoh.open(config)
 
 
+def wait_until_routed(session: zenoh.Session, endpoint: str, namespace: str) -> None:
+    """Waits until what `session` declared so far has reached the router at `endpoint`: it declares a
+    client token last, and a session through that router sees it (declarations on one link arrive in
+    order)."""
+    barrier = f"{namespace}/client/barrier-{session.zid()}"
+    token = session.liveliness().declare_token(barrier)
+    observer = raw_session(endpoint)
+    try:
+        deadline = time.monotonic() + 10
+        while not any(reply.ok is not None for reply in observer.liveliness().get(barrier, timeout=1.0)):
+            assert time.monotonic() < deadline, f"the router never passed on {barrier}"
+            time.sleep(0.05)
+    finally:
+        observer.close()
+        token.undeclare()
+
+
 def make(server, **kwargs):
     return fowm.make("xarm/reach", connect=server.endpoint, namespace=server.namespace, **kwargs)
 
@@ -115,7 +132,7 @@ def test_a_rogue_queryable_cannot_forge_replies(fresh_server, caplog):
 
     queryable = rogue.declare_queryable(f"{srv.namespace}/srv/**", forge, complete=True)
     try:
-        time.sleep(0.3)  # the declaration reaches the server's router
+        wait_until_routed(rogue, srv.endpoint, srv.namespace)
         with caplog.at_level(logging.WARNING, logger="fowm"):
             for _ in range(3):
                 _, reward, terminated, _, _ = env.step(ZERO)
@@ -137,7 +154,7 @@ def test_a_rogue_queryable_cannot_forge_replies(fresh_server, caplog):
         # A rogue that also claims the server's name makes the name ambiguous: refused, not guessed.
         token = rogue.liveliness().declare_token(f"{srv.namespace}/alive/{srv.name}/{rogue.zid()}")
         try:
-            time.sleep(0.2)
+            wait_until_routed(rogue, srv.endpoint, srv.namespace)
             late = fowm.Client(srv.endpoint, srv.namespace, timeout=5.0)
             try:
                 with pytest.raises(fowm.Unavailable, match="posing as the server") as e:
@@ -162,7 +179,7 @@ def test_a_rogue_liveliness_token_does_not_break_make_or_list(fresh_server):
     token = rogue.liveliness().declare_token(f"{srv.namespace}/alive/!rogue/xyz")
     queryable = rogue.declare_queryable(f"{srv.namespace}/srv/!rogue/**", held.append, complete=True)
     try:
-        time.sleep(0.3)
+        wait_until_routed(rogue, srv.endpoint, srv.namespace)
         client = fowm.Client(srv.endpoint, srv.namespace, timeout=3.0)
         try:
             assert client.servers() == ["!rogue", srv.name], "the rogue sorts first"
@@ -193,7 +210,7 @@ def test_no_reply_within_the_timeout_is_a_timeout(server):
     queryable = silent.declare_queryable(f"{server.namespace}/srv/slow/**", held.append, complete=True)
     client = fowm.Client(server.endpoint, server.namespace, timeout=0.5)
     try:
-        time.sleep(0.3)
+        wait_until_routed(silent, server.endpoint, server.namespace)
         started = time.monotonic()
         with pytest.raises(fowm.Timeout) as e:
             client.info("slow")

@@ -66,14 +66,103 @@ pub fn unique_namespace() -> String {
     format!("fowmtest/{}-{}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
 }
 
+/// A child process past its ready line, killed on drop; its stderr is collected (and passed on
+/// to the test's stderr).
+pub struct ReadyProcess {
+    child: Child,
+    log: Arc<Mutex<String>>,
+    stderr_reader: Option<std::thread::JoinHandle<()>>,
+}
+
+impl ReadyProcess {
+    /// Spawns `command` with stdout and stderr piped here and waits up to 60 s for a stdout line
+    /// that contains `ready`; if the process exits first, returns what it wrote on stderr.
+    pub fn spawn(command: &mut Command, ready: &str) -> Result<Self, String> {
+        let mut child = command
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawn {command:?}: {e}"));
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        let ready = ready.to_owned();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if line.contains(&ready) {
+                    let _ = tx.send(());
+                }
+            }
+        });
+        let log = Arc::new(Mutex::new(String::new()));
+        let stderr = child.stderr.take().unwrap();
+        let sink = log.clone();
+        let stderr_reader = std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                eprintln!("{line}");
+                let mut log = sink.lock().unwrap();
+                log.push_str(&line);
+                log.push('\n');
+            }
+        });
+        let mut process = Self { child, log, stderr_reader: Some(stderr_reader) };
+        match rx.recv_timeout(Duration::from_secs(60)) {
+            Ok(()) => Ok(process),
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                // Its stdout closed without the ready line: it exited; its stderr says why.
+                process.wait();
+                Err(process.log())
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                process.kill();
+                panic!("{command:?} printed no ready line within 60 s")
+            }
+        }
+    }
+
+    /// What it wrote on stderr so far (all of it once it has exited).
+    pub fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
+    }
+
+    /// The child's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Kills it now.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        self.wait();
+    }
+
+    /// Sends SIGTERM and waits for the exit status.
+    pub fn terminate(&mut self) -> std::process::ExitStatus {
+        let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
+        self.wait().expect("wait for the child")
+    }
+
+    /// Waits for the exit, then for the end of its stderr.
+    fn wait(&mut self) -> Option<std::process::ExitStatus> {
+        let status = self.child.wait().ok();
+        if let Some(reader) = self.stderr_reader.take() {
+            let _ = reader.join();
+        }
+        status
+    }
+}
+
+impl Drop for ReadyProcess {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
 /// A `fowm-server` child process, killed on drop.
 pub struct ServerProcess {
-    child: Child,
+    process: ReadyProcess,
     pub endpoint: String,
     pub namespace: String,
     pub name: String,
-    /// Everything it wrote on stderr so far (also passed on to the test's stderr).
-    log: Arc<Mutex<String>>,
 }
 
 impl ServerProcess {
@@ -120,55 +209,19 @@ impl ServerProcess {
         args: &[&str],
         vars: &[(&str, &str)],
     ) -> Result<Self, String> {
-        let (endpoint, namespace, name) =
-            (endpoint.to_owned(), namespace.to_owned(), name.to_owned());
-        let mut child = Command::new(workspace_binary("fowm-server"))
-            .args(["--namespace", &namespace, "--name", &name])
+        let mut command = Command::new(workspace_binary("fowm-server"));
+        command
+            .args(["--namespace", namespace, "--name", name])
             .args(args)
-            .envs(vars.iter().copied())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn fowm-server");
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if line.contains(" ready ") {
-                    let _ = tx.send(());
-                }
-            }
-        });
-        let log = Arc::new(Mutex::new(String::new()));
-        let stderr = child.stderr.take().unwrap();
-        let sink = log.clone();
-        let reader = std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                eprintln!("{line}");
-                let mut log = sink.lock().unwrap();
-                log.push_str(&line);
-                log.push('\n');
-            }
-        });
-        match rx.recv_timeout(Duration::from_secs(60)) {
-            Ok(()) => Ok(Self { child, endpoint, namespace, name, log }),
-            Err(mpsc::RecvTimeoutError::Disconnected) => {
-                // Its stdout closed without the ready line: it exited; its stderr says why.
-                let _ = child.wait();
-                let _ = reader.join();
-                let log = log.lock().unwrap().clone();
-                Err(log)
-            }
-            Err(mpsc::RecvTimeoutError::Timeout) => {
-                let _ = child.kill();
-                panic!("fowm-server printed no ready line within 60 s")
-            }
-        }
+            .envs(vars.iter().copied());
+        let process = ReadyProcess::spawn(&mut command, " ready ")?;
+        let (endpoint, namespace, name) = (endpoint.into(), namespace.into(), name.into());
+        Ok(Self { process, endpoint, namespace, name })
     }
 
     /// What the server wrote on stderr so far.
     pub fn log(&self) -> String {
-        self.log.lock().unwrap().clone()
+        self.process.log()
     }
 
     /// A client connected to this server.
@@ -179,25 +232,17 @@ impl ServerProcess {
 
     /// The child's process id.
     pub fn pid(&self) -> u32 {
-        self.child.id()
+        self.process.pid()
     }
 
     /// Kills the server now.
     pub fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.process.kill();
     }
 
     /// Sends SIGTERM and waits for the exit status.
     pub fn terminate(&mut self) -> std::process::ExitStatus {
-        let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
-        self.child.wait().expect("wait for fowm-server")
-    }
-}
-
-impl Drop for ServerProcess {
-    fn drop(&mut self) {
-        self.kill();
+        self.process.terminate()
     }
 }
 

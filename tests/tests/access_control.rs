@@ -7,7 +7,7 @@
 use fowm_client::{Client, Mode, SessionOptions};
 use fowm_envs::Env;
 use fowm_proto::{encode, Keys, Observation, ServerOp, StepOutcome};
-use fowm_tests::{eventually, free_port, ServerProcess};
+use fowm_tests::{eventually, on_a_free_port, ServerProcess};
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -64,7 +64,7 @@ struct Rogue {
     queries: Arc<AtomicUsize>,
     _queryable: zenoh::query::Queryable<()>,
     _tokens: Vec<zenoh::liveliness::LivelinessToken>,
-    _session: zenoh::Session,
+    session: zenoh::Session,
 }
 
 impl Rogue {
@@ -92,11 +92,29 @@ impl Rogue {
             .wait()
             .expect("zenoh declares it locally; the router drops it");
         let zid = session.zid().to_string();
-        let tokens = ["rogue", "lab"]
+        let mut tokens: Vec<_> = ["rogue", "lab"]
             .iter()
             .map(|name| session.liveliness().declare_token(keys.alive(name, &zid)).wait().unwrap())
             .collect();
-        Self { queries, _queryable: queryable, _tokens: tokens, _session: session }
+        // Last, what a client account may declare: once others see it, the router has
+        // handled (and refused) the declarations above, which came first on the same link.
+        tokens.push(session.liveliness().declare_token(Self::barrier(keys, &zid)).wait().unwrap());
+        Self { queries, _queryable: queryable, _tokens: tokens, session }
+    }
+
+    /// The client token a rogue declares after its others.
+    fn barrier(keys: &Keys, zid: &str) -> String {
+        keys.client(&format!("rogue-{zid}"))
+    }
+
+    /// Waits until `observer` sees this rogue's last declaration through the router.
+    fn wait_until_handled(&self, observer: &zenoh::Session, keys: &Keys) {
+        let barrier = Self::barrier(keys, &self.session.zid().to_string());
+        let seen = eventually(Duration::from_secs(10), || {
+            let replies = observer.liveliness().get(&barrier).wait().unwrap();
+            replies.recv().is_ok_and(|reply| reply.result().is_ok())
+        });
+        assert!(seen, "the router never passed on {barrier}");
     }
 
     fn queries(&self) -> usize {
@@ -143,13 +161,10 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
         ),
     );
 
-    let endpoint = format!("tls/localhost:{}", free_port());
-    let _router = ServerProcess::spawn(
-        &endpoint,
-        NAMESPACE,
-        "hub",
-        &["--mode", "router", "--zenoh-config", &router_config, "--listen", &endpoint],
-    );
+    let (endpoint, _router) = on_a_free_port("tls/localhost", |endpoint| {
+        let args = ["--mode", "router", "--zenoh-config", &router_config, "--listen", endpoint];
+        ServerProcess::try_spawn_with_env(endpoint, NAMESPACE, "hub", &args, &[])
+    });
     let lab = ServerProcess::spawn_with_env(
         &endpoint,
         NAMESPACE,
@@ -175,9 +190,13 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
     let keys = Keys::new(NAMESPACE).unwrap();
 
     // Two accounts with valid credentials try to serve `{ns}/srv/**` and to announce servers.
-    let bob_rogue = Rogue::start(&options(&bob_config), &keys);
+    // mallory, whose account may declare nothing, goes first: her declarations are sent before
+    // bob's session opens, and bob's barrier shows when the router has handled his.
     let mallory_rogue = Rogue::start(&options(&mallory_config), &keys);
-    std::thread::sleep(Duration::from_millis(500));
+    let bob_rogue = Rogue::start(&options(&bob_config), &keys);
+    // (Only the servers' account may query client tokens.)
+    let observer = options(&server_config).open().unwrap();
+    bob_rogue.wait_until_handled(&observer, &keys);
 
     // alice sees the two real servers only: neither `rogue` nor a second claim on `lab` (which
     // would make her client refuse the name).
@@ -199,12 +218,12 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
         let (ours, theirs) = (env.step(&action).unwrap(), local.step(&action).unwrap());
         assert_eq!((ours.obs, ours.reward), (theirs.obs, theirs.reward), "step {t}");
     }
-    // The server sees alice's liveliness token through the router: her env outlives the reap
-    // grace. Not 2.5 s: that is zenoh's keep-alive period (lease 10 s / 4), and a request that
-    // reaches the router as it writes a keep-alive on the same TLS link can lose its reply
-    // (zenoh-link-tls 1.10.2 reads and writes one rustls connection from two tasks; see
-    // docs/server.md, "Known limits").
-    std::thread::sleep(Duration::from_millis(1800));
+    // The server sees alice's liveliness token through the router, so her env outlives the
+    // reap grace.
+    let seen = eventually(Duration::from_secs(10), || {
+        alice.status("lab").unwrap().envs[0].owner_seen_s.is_some_and(|s| s < 1.0)
+    });
+    assert!(seen, "the server never saw alice's token");
     let action = [0.0, 0.0, 0.1];
     assert_eq!(env.step(&action).unwrap().obs, local.step(&action).unwrap().obs);
     assert_eq!(alice.status("lab").unwrap().envs.len(), 1);

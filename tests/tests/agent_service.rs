@@ -3,9 +3,8 @@
 
 use fowm_client::{AgentClient, Client, SessionOptions};
 use fowm_proto::{decode, AgentOp, Error, ErrorCode, Keys};
-use fowm_tests::{free_port, unique_namespace, workspace_binary};
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use fowm_tests::{on_a_free_port, unique_namespace, workspace_binary, ReadyProcess};
+use std::process::Command;
 use std::time::Duration;
 use zenoh::Wait;
 
@@ -27,18 +26,22 @@ fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
         train.extend(["--set", set]);
     }
     agent_cli(&train);
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let namespace = unique_namespace();
     let checkpoint = run.join("checkpoint.safetensors");
-    let mut child = Command::new(workspace_binary("fowm-agent"))
-        .args(["serve", "--task", "xarm/reach", "--name", "rusty", "--namespace", &namespace])
-        .args(["--listen", &endpoint, "--checkpoint", checkpoint.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    assert!(line.contains("fowm-agent serve rusty ready"), "{line}");
+    let (endpoint, _agent) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+        let mut command = Command::new(workspace_binary("fowm-agent"));
+        command.args([
+            "serve",
+            "--task",
+            "xarm/reach",
+            "--name",
+            "rusty",
+            "--namespace",
+            &namespace,
+        ]);
+        command.args(["--listen", endpoint, "--checkpoint", checkpoint.to_str().unwrap()]);
+        ReadyProcess::spawn(&mut command, "fowm-agent serve rusty ready")
+    });
 
     let client = Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
     let agent = AgentClient::new(client, "rusty");
@@ -72,6 +75,4 @@ fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
     let err = raw(keys.agent_op("rusty", AgentOp::Status), vec![0xc1, 0x00]);
     assert_eq!(err.code, ErrorCode::BadRequest, "{err}");
     assert!(agent.status().is_ok(), "still serving");
-    let _ = child.kill();
-    let _ = child.wait();
 }

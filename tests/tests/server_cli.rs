@@ -27,33 +27,16 @@ fn bad_flags_are_refused_by_name() {
 
 #[test]
 fn json_logs_are_one_object_per_line_with_fields() {
-    use std::io::{BufRead, BufReader};
-    let endpoint = format!("tcp/127.0.0.1:{}", fowm_tests::free_port());
-    let mut child = Command::new(workspace_binary("fowm-server"))
-        .args([
-            "--listen",
-            &endpoint,
-            "--name",
-            "jsonlogs",
-            "--namespace",
-            &fowm_tests::unique_namespace(),
-            "--log-format",
-            "json",
-        ])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stdout = BufReader::new(child.stdout.take().unwrap());
-    let mut ready = String::new();
-    stdout.read_line(&mut ready).unwrap();
-    assert!(ready.contains(" ready "), "{ready}");
-    let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
-    assert!(child.wait().unwrap().success());
-    let lines: Vec<serde_json::Value> = BufReader::new(child.stderr.take().unwrap())
-        .lines()
-        .map(|l| serde_json::from_str(&l.unwrap()).expect("each log line is JSON"))
-        .collect();
+    let namespace = fowm_tests::unique_namespace();
+    let (_, mut server) = fowm_tests::on_a_free_port("tcp/127.0.0.1", |endpoint| {
+        let mut command = Command::new(workspace_binary("fowm-server"));
+        command.args(["--listen", endpoint, "--name", "jsonlogs", "--namespace", &namespace]);
+        fowm_tests::ReadyProcess::spawn(command.args(["--log-format", "json"]), " ready ")
+    });
+    assert!(server.terminate().success());
+    let log = server.log();
+    let lines: Vec<serde_json::Value> =
+        log.lines().map(|l| serde_json::from_str(l).expect("each log line is JSON")).collect();
     let serving = lines
         .iter()
         .find(|l| l["message"].as_str().is_some_and(|m| m.starts_with("serving")))

@@ -63,6 +63,33 @@ fn raw_make(
 }
 
 #[test]
+fn a_blink_shorter_than_the_grace_closes_nothing() {
+    // A long grace, so that nothing here races it: the server's status shows it lose sight of
+    // the owner and see it again (the grace's arithmetic is the host's unit tests', on a
+    // manual clock).
+    let server = ServerProcess::start_with(&["--reap-grace", "60"]);
+    let keys = Keys::new(&server.namespace).unwrap();
+    let key = ClientKey::random();
+    // The key's holder, whose status lists the env, watches under another client id.
+    let observer = server.client().with_key(key);
+    let seen_s = || observer.status(&server.name).unwrap().envs[0].owner_seen_s;
+    let session = SessionOptions::connect_to(&server.endpoint).open().unwrap();
+    let token = session.liveliness().declare_token(keys.client("blinky")).wait().unwrap();
+    raw_make(&session, &server, "blinky", key);
+    assert!(eventually(Duration::from_secs(10), || seen_s().is_some()), "the owner was never seen");
+    // A router hiccup: the token goes away, the server notices, then it is back.
+    drop(token);
+    assert!(
+        eventually(Duration::from_secs(10), || seen_s() > Some(1.5)),
+        "the absence went unseen"
+    );
+    let _token = session.liveliness().declare_token(keys.client("blinky")).wait().unwrap();
+    assert!(eventually(Duration::from_secs(10), || seen_s() < Some(1.5)), "not seen again");
+    let status = observer.status(&server.name).unwrap();
+    assert_eq!((status.hosted, status.reaped), (1, 0), "a short absence closed the env");
+}
+
+#[test]
 fn envs_of_a_client_gone_longer_than_the_grace_are_closed() {
     let server = ServerProcess::start_with(&["--reap-grace", "1"]);
     let keys = Keys::new(&server.namespace).unwrap();
@@ -77,12 +104,6 @@ fn envs_of_a_client_gone_longer_than_the_grace_are_closed() {
     assert_eq!(hosted(), 2);
     // An owner that never held a token is closed after the grace, a live one is kept.
     assert!(eventually(Duration::from_secs(5), || hosted() == 1), "the ghost's env outlived it");
-    // A blink shorter than the grace (a router hiccup) closes nothing.
-    drop(token);
-    std::thread::sleep(Duration::from_millis(300));
-    let token = session.liveliness().declare_token(keys.client("crashy")).wait().unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
-    assert_eq!(hosted(), 1, "a short absence closed the env");
     // The client vanishes without closing its env (as a crashed process would).
     drop(token);
     session.close().wait().unwrap();

@@ -343,6 +343,10 @@ pub struct EnvStatus {
     pub errors: u64,
     /// Seconds since its last request.
     pub idle_s: f64,
+    /// Seconds since the server last saw its owner's liveliness token; none before it first
+    /// did (or when it has no owner). Grows during an outage, and back to ~0 when it ends.
+    #[serde(default)]
+    pub owner_seen_s: Option<f64>,
     /// Whether it panicked (it then answers only `close`).
     pub crashed: bool,
 }

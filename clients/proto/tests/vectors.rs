@@ -134,6 +134,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                     steps: 150,
                     errors: 0,
                     idle_s: 0.25,
+                    owner_seen_s: Some(0.5),
                     crashed: false,
                 }],
             }),

@@ -88,6 +88,7 @@ impl Host {
             memory,
             observation_bytes,
             owner_seen_ms: self.now_ms(),
+            owner_ever_seen: false,
         };
         table.workers.insert(id, worker);
         drop(table);

@@ -81,8 +81,10 @@ struct Worker {
     memory: u64,
     observation_bytes: u64,
     /// When its owner's liveliness token was last seen, in the host clock's milliseconds (made
-    /// counts as seen).
+    /// counts as seen: the grace counts from here).
     owner_seen_ms: u64,
+    /// Whether its owner's token has been seen since it was made.
+    owner_ever_seen: bool,
 }
 
 /// Counters of the whole host, closed instances included.
@@ -222,6 +224,9 @@ impl Host {
                     steps: c.steps.load(Ordering::Relaxed),
                     errors: c.errors.load(Ordering::Relaxed),
                     idle_s: now.saturating_sub(c.last_used_ms.load(Ordering::Relaxed)) as f64 / 1e3,
+                    owner_seen_s: w
+                        .owner_ever_seen
+                        .then(|| now.saturating_sub(w.owner_seen_ms) as f64 / 1e3),
                     crashed: c.crashed.load(Ordering::Relaxed),
                 }
             })

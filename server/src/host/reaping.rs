@@ -25,6 +25,7 @@ impl Host {
             for worker in table.workers.values_mut() {
                 if worker.owner.as_ref().is_some_and(|o| alive.contains(o)) {
                     worker.owner_seen_ms = now;
+                    worker.owner_ever_seen = true;
                 }
             }
         }

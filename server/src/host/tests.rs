@@ -381,3 +381,28 @@ fn idle_and_orphaned_instances_are_reaped_after_the_grace() {
     assert!(host.is_empty());
     assert_eq!(host.total_reaped(), 3);
 }
+
+#[test]
+fn an_owner_seen_again_within_the_grace_keeps_its_env_and_restarts_the_grace() {
+    let limits = HostLimits { reap_grace: Duration::from_millis(200), ..HostLimits::default() };
+    let clock = Arc::new(ManualClock::default());
+    let host = Host::with_clock(limits, clock.clone());
+    let key = ClientKey::random();
+    let mine = host.make("xarm/reach", &EnvOptions::default(), Some("me"), key).unwrap().0;
+    let seen_s = || host.status(Some(&key), false)[0].owner_seen_s;
+    let (me, nobody) = (HashSet::from(["me".to_owned()]), HashSet::new());
+    assert_eq!(seen_s(), None, "not seen yet");
+    assert!(host.reap_absent_owners(&me).is_empty());
+    assert_eq!(seen_s(), Some(0.0));
+    // A blink: gone for 150 ms, then back.
+    clock.advance(Duration::from_millis(150));
+    assert!(host.reap_absent_owners(&nobody).is_empty());
+    assert_eq!(seen_s(), Some(0.15));
+    assert!(host.reap_absent_owners(&me).is_empty());
+    assert_eq!(seen_s(), Some(0.0));
+    // Gone again: the grace counts from the last sighting, not from the first absence.
+    clock.advance(Duration::from_millis(150));
+    assert!(host.reap_absent_owners(&nobody).is_empty(), "300 ms after the blink began");
+    clock.advance(Duration::from_millis(100));
+    assert_eq!(host.reap_absent_owners(&nobody), vec![mine]);
+}

@@ -293,7 +293,8 @@ class _Instance:
         self.options, self.layout, self.env, self.server = options, layout, env, server
         self.resets = self.steps = self.errors = 0
         self.last_used = time.monotonic()
-        self.owner_seen = self.last_used
+        self.owner_seen = self.last_used  # the grace counts from here
+        self.owner_ever_seen = False
         self.crashed = False
         self.closed = False
         self.in_episode = False
@@ -441,6 +442,7 @@ class _Instance:
     def status(self) -> dict:
         return {"env_id": self.env_id, "task": self.task.task, "owner": self.owner, "resets": self.resets,
                 "steps": self.steps, "errors": self.errors, "idle_s": time.monotonic() - self.last_used,
+                "owner_seen_s": time.monotonic() - self.owner_seen if self.owner_ever_seen else None,
                 "crashed": self.crashed}
 
 
@@ -910,7 +912,7 @@ class EnvServer:
             for instance in instances:
                 if present is not None and instance.owner:
                     if instance.owner in present:
-                        instance.owner_seen = now
+                        instance.owner_seen, instance.owner_ever_seen = now, True
                     elif now - instance.owner_seen > self.reap_grace:
                         self._close_instance(instance.env_id, reaped=True)
                         continue
