@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import fowm
-from fowm.servers.local_server import find_binary, free_loopback_endpoint
+from fowm.servers.local_server import find_binary, on_a_free_port, spawn_ready
 
 TINY = ["--set", "mlp_dim=32", "--set", "batch_size=16", "--set", "num_samples=16", "--set", "num_elites=4",
         "--set", "iterations=1", "--set", "eval_episodes=1", "--set", "offline_steps=20", "--set", "eval_freq=20",
@@ -36,14 +36,10 @@ def pretrained(tmp_path_factory):
 
 @pytest.fixture
 def service(pretrained):
-    endpoint, namespace, name = free_loopback_endpoint(), f"agenttest/{uuid.uuid4().hex[:8]}", "lab-agent"
-    proc = subprocess.Popen(
-        [str(find_binary("fowm-agent")), "serve", "--task", "xarm/reach", "--checkpoint", str(pretrained), "--learn",
-         "--listen", endpoint, "--namespace", namespace, "--name", name],
-        stdout=subprocess.PIPE, text=True,
-    )
-    line = proc.stdout.readline()
-    assert " ready " in line, line
+    namespace, name = f"agenttest/{uuid.uuid4().hex[:8]}", "lab-agent"
+    command = [str(find_binary("fowm-agent")), "serve", "--task", "xarm/reach", "--checkpoint", str(pretrained),
+               "--learn", "--namespace", namespace, "--name", name]
+    endpoint, proc = on_a_free_port(lambda endpoint: spawn_ready(command, endpoint, rest_of_stdout=True))
     client = fowm.AgentClient(endpoint, name=name, namespace=namespace)
     yield proc, client
     client.close()

@@ -15,7 +15,7 @@ import pytest
 
 import fowm
 from fowm.client import Client
-from fowm.servers.local_server import find_binary, free_loopback_endpoint
+from fowm.servers.local_server import find_binary, free_loopback_endpoint, on_a_free_port, spawn_ready
 from fowm.protocol import array_to_wire
 
 
@@ -66,14 +66,16 @@ def limited(env: gym.Env, steps: int) -> gym.Env:
 
 @pytest.fixture(scope="module")
 def hosted():
-    endpoint, namespace = free_loopback_endpoint(), f"gs-{uuid.uuid4().hex[:8]}"
+    namespace = f"gs-{uuid.uuid4().hex[:8]}"
     tasks = {
         "gym/Pendulum-v1": lambda: gym.make("Pendulum-v1"),
         "painter": lambda: limited(Painter(), 30),
         "painter-blind": lambda: limited(Painter(render_mode=None), 30),
         "painter-fails": lambda: limited(Painter(fail_at=3), 30),
     }
-    with fowm.serve(tasks, name="gym-host", listen=endpoint, namespace=namespace, reap_grace=1.0) as server:
+    endpoint, server = on_a_free_port(
+        lambda endpoint: fowm.serve(tasks, name="gym-host", listen=endpoint, namespace=namespace, reap_grace=1.0))
+    with server:
         yield server, endpoint, namespace
 
 
@@ -247,13 +249,14 @@ def test_envs_that_cannot_be_served_are_named_when_serving_starts():
 
 
 def test_the_command_line_serves_gymnasium_ids():
-    endpoint, namespace = free_loopback_endpoint(), f"gs-{uuid.uuid4().hex[:8]}"
+    namespace = f"gs-{uuid.uuid4().hex[:8]}"
     bad = subprocess.run([sys.executable, "-m", "fowm.servers.gym_server", "NoSuchEnv-v9"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "NoSuchEnv-v9" in bad.stderr
-    proc = subprocess.Popen([sys.executable, "-m", "fowm.servers.gym_server", "Pendulum-v1", "--listen", endpoint,
-                             "--namespace", namespace, "--name", "cli-host"], stdout=subprocess.PIPE, text=True)
+    command = [sys.executable, "-m", "fowm.servers.gym_server", "Pendulum-v1", "--namespace", namespace,
+               "--name", "cli-host"]
+    endpoint, proc = on_a_free_port(
+        lambda endpoint: spawn_ready(command, endpoint, ready_line="serving gym/Pendulum-v1 as cli-host"))
     try:
-        assert "serving gym/Pendulum-v1 as cli-host" in proc.stdout.readline()
         env = fowm.make("gym/Pendulum-v1", connect=endpoint, namespace=namespace)
         assert env.reset(seed=0)[0].shape == (3,)
         env.close()

@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+import collections
 import os
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
 import threading
+import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 READY_TIMEOUT = 60.0
+PORT_TRIES = 5
+
+T = TypeVar("T")
 
 
 def find_binary(name: str) -> Path:
@@ -38,10 +46,25 @@ def find_server_binary() -> Path:
 
 
 def free_loopback_endpoint() -> str:
-    """A tcp endpoint on 127.0.0.1 whose port was free a moment ago."""
+    """A tcp endpoint on 127.0.0.1 whose port was free a moment ago (another process may take it
+    first: listeners go through `on_a_free_port`)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def on_a_free_port(start: Callable[[str], T]) -> tuple[str, T]:
+    """Runs `start` on a free loopback endpoint, and again on another while it fails because the
+    port was taken in between (an error saying "Address already in use"); returns the endpoint and
+    what `start` returned. Any other error is raised as it is."""
+    for _ in range(PORT_TRIES):
+        endpoint = free_loopback_endpoint()
+        try:
+            return endpoint, start(endpoint)
+        except Exception as e:
+            if "Address already in use" not in str(e):
+                raise
+    raise RuntimeError(f"{PORT_TRIES} free ports in a row were taken before they could be bound")
 
 
 def unix_sockets_supported() -> bool:
@@ -57,6 +80,47 @@ def private_socket_dir() -> str:
         path = tempfile.mkdtemp(prefix="fowm-", dir="/tmp")
     os.chmod(path, 0o700)
     return path
+
+
+def spawn_ready(command: list[str], endpoint: str, environment: dict[str, str] | None = None,
+                ready_line: str = " ready ", rest_of_stdout: bool = False) -> subprocess.Popen:
+    """Starts `command --listen ENDPOINT` (fowm-server, `fowm-agent serve`, the gym server) and waits
+    for a stdout line that contains `ready_line`; its stderr is passed on to ours. The rest of its stdout
+    is read and dropped, or with `rest_of_stdout` left for the caller to read. Raises RuntimeError with the end of its stderr if
+    it exits first."""
+    what = f"{Path(command[0]).name} at {endpoint}"
+    proc = subprocess.Popen([*command, "--listen", endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=environment)
+    ready, ended = threading.Event(), threading.Event()
+    tail: collections.deque[str] = collections.deque(maxlen=40)
+
+    def watch_stdout():
+        for line in proc.stdout:
+            if ready_line in line:
+                ready.set()
+                if rest_of_stdout:
+                    return
+        ended.set()
+
+    def pass_on_stderr():
+        for line in proc.stderr:
+            sys.stderr.write(line)
+            tail.append(line)
+
+    threading.Thread(target=watch_stdout, daemon=True).start()
+    stderr_thread = threading.Thread(target=pass_on_stderr, daemon=True)
+    stderr_thread.start()
+    deadline = time.monotonic() + READY_TIMEOUT
+    while not ready.wait(0.05):
+        if ended.is_set() and not ready.is_set():
+            status = proc.wait()
+            stderr_thread.join(5)
+            raise RuntimeError(f"{what} exited ({status}) before it was ready:\n" + "".join(tail))
+        if time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            raise RuntimeError(f"{what} did not become ready within {READY_TIMEOUT:g} s")
+    return proc
 
 
 class LocalServer:
@@ -76,30 +140,18 @@ class LocalServer:
         if endpoint is None and unix_socket:
             self.socket_dir = private_socket_dir()
             endpoint = f"unixsock-stream/{os.path.join(self.socket_dir, 'fowm.sock')}"
-        self.endpoint = endpoint or free_loopback_endpoint()
         self.namespace = namespace or f"local/{uuid.uuid4().hex[:12]}"
         self.name = name or f"local-{uuid.uuid4().hex[:8]}"
+        command = [str(binary), "--namespace", self.namespace, "--name", self.name, *(args or [])]
+        environment = {**os.environ, "FOWM_LOG": os.environ.get("FOWM_LOG", log)}
         try:
-            self.proc = subprocess.Popen(
-                [str(binary), "--listen", self.endpoint, "--namespace", self.namespace, "--name", self.name, *(args or [])],
-                stdout=subprocess.PIPE,
-                text=True,
-                env={**os.environ, "FOWM_LOG": os.environ.get("FOWM_LOG", log)},
-            )
+            if endpoint is None:
+                self.endpoint, self.proc = on_a_free_port(lambda e: spawn_ready(command, e, environment))
+            else:
+                self.endpoint, self.proc = endpoint, spawn_ready(command, endpoint, environment)
         except BaseException:
             self._remove_socket_dir()
             raise
-        ready = threading.Event()
-
-        def watch_stdout():
-            for line in self.proc.stdout:
-                if " ready " in line:
-                    ready.set()
-
-        threading.Thread(target=watch_stdout, daemon=True).start()
-        if not ready.wait(READY_TIMEOUT):
-            self.stop()
-            raise RuntimeError(f"fowm-server at {self.endpoint} did not become ready within {READY_TIMEOUT:g} s")
 
     @property
     def running(self) -> bool:
