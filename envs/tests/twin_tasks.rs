@@ -8,18 +8,27 @@ use fowm_envs::real::protocol::robot_state;
 use fowm_envs::real::reward::{
     OperatorBoard, RealTaskKind, RewardInput, RewardProvider, VisionCalibration, VisionReward,
 };
+use fowm_envs::real::sidecar::SideChannel;
 use fowm_envs::real::twin::{Twin, TwinConfig, TwinScene};
 use fowm_envs::real::SafetyLimits;
-use fowm_envs::{make_with, EnvOptions, ErrorCode, InfoValue, ObsMode, RobotOptions};
+use fowm_envs::real::{RealXarmEnv, RobotConfig};
+use fowm_envs::{make_with, Env, EnvOptions, Error, ErrorCode, InfoValue, ObsMode, RobotOptions};
+use std::sync::Arc;
 
 fn twin_on(scene: TwinScene, speed: f64, command_port: u16, side_port: u16) -> Twin {
+    restart(scene, speed, command_port, side_port, None)
+}
+
+/// A twin on these ports, with this side-channel token (none: a fresh one).
+fn restart(scene: TwinScene, speed: f64, command: u16, side: u16, token: Option<&str>) -> Twin {
     Twin::start(&TwinConfig {
-        command_port,
+        command_port: command,
         report_port: 0,
         rich_port: 0,
-        side_port,
+        side_port: side,
         scene,
         speed,
+        side_token: token.map(str::to_owned),
         ..TwinConfig::default()
     })
     .expect("the twin starts")
@@ -35,12 +44,34 @@ fn options(twin: &Twin, obs: ObsMode, reward: &str) -> EnvOptions {
         image_size: 224,
         robot: RobotOptions {
             controller: Some(twin.command_address().to_string()),
-            side_channel: Some(twin.side_address().to_string()),
             reward: Some(reward.into()),
             ..RobotOptions::default()
         },
         ..EnvOptions::default()
     }
+}
+
+/// The robot config `fowm-server twin --robot-config-out` writes for `twin`.
+fn config_of(twin: &Twin) -> RobotConfig {
+    let (controller, side) = (twin.command_address().to_string(), twin.side_address().to_string());
+    RobotConfig::for_twin(&controller, &side, twin.side_token())
+}
+
+/// A real task's env on `twin`, within the twin's robot config.
+fn real(task: &str, twin: &Twin, options: &EnvOptions) -> Result<Box<dyn Env>, Error> {
+    real_within(task, config_of(twin), options)
+}
+
+fn real_within(
+    task: &str,
+    config: RobotConfig,
+    options: &EnvOptions,
+) -> Result<Box<dyn Env>, Error> {
+    Ok(Box::new(RealXarmEnv::with_config(task, options, Arc::new(config))?))
+}
+
+fn side_of(twin: &Twin) -> SideChannel {
+    SideChannel::new(twin.side_address().to_string(), twin.side_token())
 }
 
 fn success(info: &fowm_envs::Info) -> bool {
@@ -66,7 +97,7 @@ fn expert_episode(env: &mut Box<dyn fowm_envs::Env>, seed: u64, steps: usize) ->
 #[test]
 fn the_scripted_expert_reaches_the_target_in_the_twin() {
     let twin = twin(TwinScene::Reach);
-    let mut env = make_with(REACH, &options(&twin, ObsMode::All, "twin")).unwrap();
+    let mut env = real(REACH, &twin, &options(&twin, ObsMode::All, "twin")).unwrap();
     assert_eq!(env.spec().action_space.as_box().unwrap().shape, vec![2]);
     let reset = env.reset(Some(0)).unwrap();
     assert_eq!(reset.obs.get("rgb").unwrap().shape(), [3, 224, 224]);
@@ -81,7 +112,7 @@ fn the_scripted_expert_reaches_the_target_in_the_twin() {
 #[test]
 fn the_scripted_expert_picks_and_lifts_in_the_twin() {
     let twin = twin(TwinScene::Pick);
-    let mut env = make_with(PICK, &options(&twin, ObsMode::State, "twin")).unwrap();
+    let mut env = real(PICK, &twin, &options(&twin, ObsMode::State, "twin")).unwrap();
     assert_eq!(env.spec().action_space.as_box().unwrap().shape, vec![4]);
     for seed in 0..2 {
         let (_, best, solved) = expert_episode(&mut env, seed, 50);
@@ -115,7 +146,7 @@ fn targets_never_leave_the_safety_cube_for_100000_random_actions() {
 fn the_twin_arm_stays_in_the_cube_whatever_the_actions() {
     use rand::{Rng, SeedableRng};
     let twin = twin(TwinScene::Pick);
-    let mut env = make_with(PICK, &options(&twin, ObsMode::State, "twin")).unwrap();
+    let mut env = real(PICK, &twin, &options(&twin, ObsMode::State, "twin")).unwrap();
     let limits = SafetyLimits::default();
     env.reset(Some(1)).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
@@ -131,7 +162,7 @@ fn the_twin_arm_stays_in_the_cube_whatever_the_actions() {
 #[test]
 fn the_watchdog_stops_the_arm_when_steps_stop_and_the_episode_goes_on() {
     let twin = twin(TwinScene::Reach);
-    let mut env = make_with(REACH, &options(&twin, ObsMode::State, "twin")).unwrap();
+    let mut env = real(REACH, &twin, &options(&twin, ObsMode::State, "twin")).unwrap();
     env.reset(Some(2)).unwrap();
     env.step(&[0.5, 0.0]).unwrap();
     assert_ne!(twin.with_arm(|a| a.state()), robot_state::STOPPING);
@@ -143,17 +174,47 @@ fn the_watchdog_stops_the_arm_when_steps_stop_and_the_episode_goes_on() {
 }
 
 #[test]
+fn a_controller_error_after_a_watchdog_stop_is_never_cleared_by_a_step() {
+    let twin = twin(TwinScene::Reach);
+    let mut env = real(REACH, &twin, &options(&twin, ObsMode::State, "twin")).unwrap();
+    for round in 0..2 {
+        env.reset(Some(2)).unwrap();
+        env.step(&[0.5, 0.0]).unwrap();
+        let stopped = || twin.with_arm(|a| a.state()) == robot_state::STOPPING;
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while !stopped() && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        assert!(stopped(), "round {round}: the watchdog stopped the arm");
+        // A fault while stopped (after the first trip, and again after a later one).
+        twin.with_arm(|a| a.fault(22));
+        let err = env.step(&[0.5, 0.0]).unwrap_err();
+        assert_eq!(err.code, ErrorCode::RobotError, "round {round}: {err}");
+        assert!(err.message.contains("error code 22"), "{err}");
+        assert_eq!(twin.with_arm(|a| a.error_code), 22, "round {round}: still set");
+        assert_eq!(env.step(&[0.5, 0.0]).unwrap_err().code, ErrorCode::EpisodeOver);
+        assert_eq!(twin.with_arm(|a| a.error_code), 22, "a step does not clear it");
+        let reset = env.reset(Some(2)).unwrap();
+        assert_eq!(reset.info.get("cleared_error_code"), Some(&InfoValue::Int(22)));
+        assert_eq!(twin.with_arm(|a| a.error_code), 0, "only the reset cleared it");
+        env.step(&[0.5, 0.0]).unwrap();
+    }
+}
+
+#[test]
 fn a_controller_error_or_disconnect_ends_the_episode_and_reset_recovers() {
     let twin = twin(TwinScene::Reach);
     let (command, side) = (twin.command_address().port(), twin.side_address().port());
-    let mut env = make_with(REACH, &options(&twin, ObsMode::State, "twin")).unwrap();
+    let token = twin.side_token().to_owned();
+    let mut env = real(REACH, &twin, &options(&twin, ObsMode::State, "twin")).unwrap();
     env.reset(Some(0)).unwrap();
     twin.with_arm(|a| a.fault(31));
     let err = env.step(&[0.2, 0.2]).unwrap_err();
     assert_eq!(err.code, ErrorCode::RobotError, "{err}");
     assert!(err.message.contains("error code 31"), "{err}");
     assert_eq!(env.step(&[0.0, 0.0]).unwrap_err().code, ErrorCode::EpisodeOver);
-    env.reset(Some(0)).unwrap();
+    let reset = env.reset(Some(0)).unwrap();
+    assert_eq!(reset.info.get("cleared_error_code"), Some(&InfoValue::Int(31)), "read back");
     env.step(&[0.1, 0.0]).unwrap();
     // The controller goes away mid-episode.
     twin.shutdown();
@@ -161,7 +222,7 @@ fn a_controller_error_or_disconnect_ends_the_episode_and_reset_recovers() {
     assert_eq!(err.code, ErrorCode::RobotError, "{err}");
     assert!(err.message.contains("connection"), "{err}");
     // It comes back on the same ports: the next reset reconnects.
-    let _back = twin_on(TwinScene::Reach, 10.0, command, side);
+    let _back = restart(TwinScene::Reach, 10.0, command, side, Some(&token));
     env.reset(Some(0)).unwrap();
     env.step(&[0.1, 0.0]).unwrap();
 }
@@ -169,7 +230,7 @@ fn a_controller_error_or_disconnect_ends_the_episode_and_reset_recovers() {
 #[test]
 fn an_emergency_stop_stops_the_arm_and_ends_the_episode() {
     let twin = twin(TwinScene::Reach);
-    let mut env = make_with(REACH, &options(&twin, ObsMode::State, "twin")).unwrap();
+    let mut env = real(REACH, &twin, &options(&twin, ObsMode::State, "twin")).unwrap();
     env.reset(Some(0)).unwrap();
     env.emergency_stop().unwrap();
     assert_eq!(twin.with_arm(|a| a.state()), robot_state::STOPPING);
@@ -178,31 +239,70 @@ fn an_emergency_stop_stops_the_arm_and_ends_the_episode() {
 }
 
 #[test]
-fn one_env_per_arm_and_only_allowed_controllers() {
+fn one_env_per_arm_under_any_name_and_only_allowed_controllers() {
     let twin = twin(TwinScene::Reach);
-    let first = make_with(REACH, &options(&twin, ObsMode::State, "twin")).unwrap();
-    let err = make_with(REACH, &options(&twin, ObsMode::State, "twin")).err().unwrap();
-    assert_eq!(err.code, ErrorCode::Busy, "{err}");
+    let port = twin.command_address().port();
+    let named = |controller: &str| {
+        let mut options = options(&twin, ObsMode::State, "twin");
+        options.robot.controller = Some(controller.into());
+        options
+    };
+    let mut config = config_of(&twin);
+    config.controllers = vec![format!("127.0.0.1:{port}"), format!("localhost:{port}")];
+    let first = real_within(REACH, config.clone(), &named(&format!("127.0.0.1:{port}"))).unwrap();
+    let err =
+        real_within(REACH, config.clone(), &named(&format!("localhost:{port}"))).err().unwrap();
+    assert_eq!(err.code, ErrorCode::Busy, "the same arm by another name: {err}");
+    // Not listed exactly: refused before anything is connected to.
+    for other in [format!("127.0.0.1:0{port}"), "127.0.0.1:22".into(), "192.168.1.207:502".into()] {
+        let err = real_within(REACH, config.clone(), &named(&other)).err().unwrap();
+        assert_eq!(err.code, ErrorCode::BadRequest, "{other}: {err}");
+        assert!(err.message.contains("not one this server allows"), "{other}: {err}");
+    }
     drop(first);
-    let mut elsewhere = options(&twin, ObsMode::State, "twin");
-    elsewhere.robot.controller = Some("192.168.1.207:502".into());
-    let err = make_with(REACH, &elsewhere).err().unwrap();
-    assert_eq!(err.code, ErrorCode::BadRequest);
-    assert!(err.message.contains("192.168.1.207:502"), "{err}");
     let mut camera = options(&twin, ObsMode::State, "twin");
     camera.robot.camera = Some("/dev/sda".into());
-    assert!(make_with(REACH, &camera).err().unwrap().message.contains("/dev/sda"));
+    assert!(real(REACH, &twin, &camera).err().unwrap().message.contains("/dev/sda"));
     let mut reward = options(&twin, ObsMode::State, "magic");
     reward.robot.camera = None;
-    assert!(make_with(REACH, &reward).err().unwrap().message.contains("magic"));
-    let sim_with_robot = EnvOptions { robot: elsewhere.robot, ..EnvOptions::default() };
+    assert!(real(REACH, &twin, &reward).err().unwrap().message.contains("magic"));
+    let sim_with_robot =
+        EnvOptions { robot: named("127.0.0.1:502").robot, ..EnvOptions::default() };
     assert!(make_with("xarm/reach", &sim_with_robot).err().unwrap().message.contains("real tasks"));
+    // The process's own config (no --robot-config): no arm at all.
+    let err = make_with(REACH, &options(&twin, ObsMode::State, "operator")).err().unwrap();
+    assert!(err.message.contains("not one this server allows (none)"), "{err}");
+}
+
+#[test]
+fn twin_cameras_rewards_and_side_channels_need_a_twin_config() {
+    let twin = twin(TwinScene::Reach);
+    let mut plain = config_of(&twin);
+    plain.twin = false;
+    for (camera, reward) in [(None, Some("twin")), (Some("twin"), Some("operator")), (None, None)] {
+        let mut options = options(&twin, ObsMode::State, "operator");
+        options.robot.camera = camera.map(str::to_owned);
+        options.robot.reward = reward.map(str::to_owned);
+        let err = real_within(REACH, plain.clone(), &options).err().unwrap();
+        assert_eq!(err.code, ErrorCode::BadRequest, "{camera:?} {reward:?}: {err}");
+    }
+    let mut side = options(&twin, ObsMode::State, "twin");
+    side.robot.side_channel = Some(format!("127.0.0.1:{}", twin.command_address().port()));
+    let err = real(REACH, &twin, &side).err().unwrap();
+    assert!(err.message.contains("is not the twin's side channel"), "{err}");
+    // Without the token the side channel turns a local process away.
+    let mut stranger = SideChannel::new(twin.side_address().to_string(), "0".repeat(32));
+    assert!(stranger.truth().is_err());
+    assert!(stranger.fault(22).is_err());
+    assert_eq!(twin.with_arm(|a| a.error_code), 0, "no fault was injected");
+    assert!(side_of(&twin).truth().is_ok());
+    assert!(twin.side_address().ip().is_loopback());
 }
 
 #[test]
 fn vision_and_operator_rewards_follow_the_rendered_scene() {
     let twin = twin(TwinScene::Reach);
-    let mut env = make_with(REACH, &options(&twin, ObsMode::All, "vision")).unwrap();
+    let mut env = real(REACH, &twin, &options(&twin, ObsMode::All, "vision")).unwrap();
     // The expert (twin truth) moves the prism over the target; vision must agree at both ends.
     env.reset(Some(0)).unwrap();
     let mut rewards = Vec::new();
@@ -216,9 +316,9 @@ fn vision_and_operator_rewards_follow_the_rendered_scene() {
 
     // Pick: the vision provider on frames of the twin's pick scene, grasped and lifted by hand.
     let pick = twin_on(TwinScene::Pick, 1.0, 0, 0);
-    let mut side = fowm_envs::real::sidecar::SideChannel::new(pick.side_address().to_string());
+    let mut side = side_of(&pick);
     let mut vision = VisionReward::new(VisionCalibration::default());
-    let frame = |side: &mut fowm_envs::real::sidecar::SideChannel| {
+    let frame = |side: &mut SideChannel| {
         let rgb = side.frame(224).unwrap();
         let mut chw = vec![0u8; rgb.len()];
         for i in 0..224 * 224 {
@@ -239,10 +339,10 @@ fn vision_and_operator_rewards_follow_the_rendered_scene() {
     assert_eq!(vision.reward(&input(&lifted, true)).unwrap().reward, 1.0);
 
     // Operator: the label in force, reset to 0 with each episode.
-    let mut env = make_with(REACH, &options(&twin, ObsMode::State, "operator")).unwrap();
+    let mut env = real(REACH, &twin, &options(&twin, ObsMode::State, "operator")).unwrap();
     env.reset(Some(0)).unwrap();
     assert_eq!(env.step(&[0.0, 0.0]).unwrap().reward, 0.0);
-    OperatorBoard::global().set(1.0).unwrap();
+    OperatorBoard::label(Some(&twin.command_address().to_string()), 1.0).unwrap();
     let outcome = env.step(&[0.0, 0.0]).unwrap();
     assert_eq!(outcome.reward, 1.0);
     assert!(success(&outcome.info));
@@ -256,7 +356,7 @@ fn every_twin_scene_shows_its_object_to_the_camera() {
     let calibration = VisionCalibration::default();
     for scene in TwinScene::ALL {
         let twin = twin_on(scene, 1.0, 0, 0);
-        let mut side = fowm_envs::real::sidecar::SideChannel::new(twin.side_address().to_string());
+        let mut side = side_of(&twin);
         side.arrange(5).unwrap();
         let truth = side.truth().unwrap();
         assert_eq!(truth.scene, scene.name());
@@ -269,8 +369,7 @@ fn every_twin_scene_shows_its_object_to_the_camera() {
         assert_eq!(target.is_some(), scene.holds_object(), "{}: the blue target", scene.name());
         if scene == TwinScene::ReachTwoPrisms {
             let plain = twin_on(TwinScene::Reach, 1.0, 0, 0);
-            let mut side =
-                fowm_envs::real::sidecar::SideChannel::new(plain.side_address().to_string());
+            let mut side = side_of(&plain);
             side.arrange(5).unwrap();
             let rgb = side.frame(224).unwrap();
             let chw: Vec<u8> =

@@ -15,9 +15,10 @@ pub struct CalibrateArgs {
     /// `twin` or a V4L2 device the robot config allows, e.g. /dev/video4
     #[arg(long, default_value = "twin")]
     pub camera: String,
-    /// The twin's side channel (for `--camera twin`)
-    #[arg(long, default_value = "127.0.0.1:30010")]
-    pub side_channel: String,
+    /// The robot config: the cameras it allows, the vision calibration, and for `--camera twin`
+    /// the twin's side channel and token (`fowm-server twin --robot-config-out` writes one)
+    #[arg(long, value_name = "FILE")]
+    pub robot_config: Option<PathBuf>,
     /// reach (object above target) or pick (grasped and lifted)
     #[arg(long, default_value = "reach")]
     pub task: String,
@@ -34,14 +35,28 @@ pub struct CalibrateArgs {
 
 /// Grabs a frame, writes it and its masks, prints the blobs and the reward decision.
 pub fn calibrate(args: &CalibrateArgs) -> anyhow::Result<String> {
-    let config = fowm_envs::real::config::current();
+    let config = match &args.robot_config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| {
+                anyhow::anyhow!("cannot read the robot config {}: {e}", path.display())
+            })?;
+            fowm_envs::real::RobotConfig::from_toml(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message))?
+        }
+        None => fowm_envs::real::RobotConfig::default(),
+    };
     let kind = match args.task.as_str() {
         "reach" => RealTaskKind::Reach,
         "pick" => RealTaskKind::Pick,
         other => anyhow::bail!("--task {other:?} must be reach or pick"),
     };
     let mut camera: Box<dyn Camera> = if args.camera == "twin" {
-        Box::new(TwinCamera::new(SideChannel::new(args.side_channel.clone()), 256))
+        anyhow::ensure!(
+            config.twin,
+            "--camera twin needs a robot config with twin = true (--robot-config)"
+        );
+        let token = config.twin_token.clone().unwrap_or_default();
+        Box::new(TwinCamera::new(SideChannel::new(config.twin_side_channel.clone(), token), 256))
     } else if config.cameras.contains(&args.camera) {
         let [w, h] = config.camera_resolution;
         Box::new(V4l2Camera::open(&args.camera, w, h)?)

@@ -114,6 +114,9 @@ pub struct LabelArgs {
     /// The server to label for
     #[arg(long)]
     pub server: String,
+    /// The arm whose episode it labels (host:port); needed when the server has several
+    #[arg(long, value_name = "HOST:PORT")]
+    pub controller: Option<String>,
     #[command(flatten)]
     pub network: ListArgs,
 }
@@ -366,7 +369,7 @@ pub fn label(args: &LabelArgs) -> Result<String, String> {
         return Err("labels need the server's admin key: pass --admin-key-file".into());
     }
     let client = args.network.client()?;
-    client.label(&args.server, label).map_err(|e| e.to_string())?;
+    client.label(&args.server, label, args.controller.as_deref()).map_err(|e| e.to_string())?;
     Ok(format!("label {label} sent to {}", args.server))
 }
 

@@ -9,12 +9,13 @@
 
 use crate::host::{Host, HostLimits, Job, ReplyFn};
 use fowm_client::SessionOptions;
+use fowm_proto::MAX_MAKES_IN_FLIGHT;
 use fowm_proto::{
     decode, encode, Caller, ClientKey, Error, ErrorCode, Keys, MakeReply, MakeRequest, Route,
     ServerInfo, ServerOp, ServerStatus, MAX_REQUEST_BYTES, PROTOCOL_VERSION,
 };
 use std::collections::HashSet;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -81,8 +82,9 @@ struct QueryCounters {
     errors: AtomicU64,
 }
 
-/// A query for the server itself (info, status, make), served on the server-ops thread so that a
-/// slow `make` never holds up env queries.
+/// A query for the server itself (info, status, make), served on the server-ops thread so that it
+/// never holds up env queries; a `make` is passed on to a thread of its own, so that a slow one
+/// holds up neither `info` nor `status`.
 struct ServerJob {
     op: ServerOp,
     body: Vec<u8>,
@@ -132,7 +134,11 @@ impl Server {
             spawn(
                 "server-ops",
                 Box::new(move || {
+                    let makes = Arc::new(AtomicUsize::new(0));
                     let serve = |job: ServerJob| {
+                        if job.op == ServerOp::Make {
+                            return make_on_a_thread_of_its_own(&router, &makes, job);
+                        }
                         let result = router.serve(job.op, &job.body, job.caller.as_ref());
                         job.reply.send(result);
                     };
@@ -256,6 +262,31 @@ fn caller_of(query: &Query) -> Result<Option<Caller>, Error> {
     decode::<Caller>(&attachment.to_bytes(), "caller attachment").map(Some)
 }
 
+/// Runs a `make` on a thread of its own, within [`MAX_MAKES_IN_FLIGHT`].
+fn make_on_a_thread_of_its_own(router: &Arc<Router>, makes: &Arc<AtomicUsize>, job: ServerJob) {
+    if makes.fetch_add(1, Ordering::SeqCst) >= MAX_MAKES_IN_FLIGHT {
+        makes.fetch_sub(1, Ordering::SeqCst);
+        let message = format!("{MAX_MAKES_IN_FLIGHT} makes are in progress: try again shortly");
+        return job.reply.send(Err(Error::new(ErrorCode::Busy, message)));
+    }
+    /// Gives the make's place back when dropped (after replying, or if no thread started).
+    struct Place(Arc<AtomicUsize>);
+    impl Drop for Place {
+        fn drop(&mut self) {
+            self.0.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+    let (router, place) = (router.clone(), Place(makes.clone()));
+    let spawned = std::thread::Builder::new().name("make".into()).spawn(move || {
+        let _place = place;
+        let result = router.serve(job.op, &job.body, job.caller.as_ref());
+        job.reply.send(result);
+    });
+    if let Err(e) = spawned {
+        tracing::error!("cannot start a make thread: {e}");
+    }
+}
+
 impl Router {
     fn route(&self, query: Query) {
         let reply = self.replier(query);
@@ -358,8 +389,11 @@ impl Router {
                         "labels need the server's admin key (--admin-key-file)",
                     ));
                 }
-                fowm_envs::real::reward::OperatorBoard::global().set(request.label)?;
-                tracing::info!(label = request.label, "operator label");
+                let arm = fowm_envs::real::reward::OperatorBoard::label(
+                    request.controller.as_deref(),
+                    request.label,
+                )?;
+                tracing::info!(label = request.label, arm, "operator label");
                 Ok(encode(&fowm_proto::Empty {}))
             }
             ServerOp::Make => {

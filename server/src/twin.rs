@@ -1,6 +1,7 @@
 //! `fowm-server twin`: the xArm controller twin (see `fowm_envs::real::twin`) on loopback, until
 //! SIGINT or SIGTERM; and the operator's terminal labels of `fowm-server --operator-terminal`.
 
+use fowm_envs::real::config::RobotConfig;
 use fowm_envs::real::twin::{Twin, TwinConfig, TwinScene};
 use signal_hook::consts::{SIGINT, SIGTERM};
 use std::io::Write;
@@ -33,6 +34,10 @@ pub struct TwinArgs {
     /// Seed of the first arrangement of the objects
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Write the robot config that serves this twin (its controller address, side channel and
+    /// token; mode 0600) to FILE, for `fowm-server --robot-config FILE`
+    #[arg(long, value_name = "FILE")]
+    pub robot_config_out: Option<std::path::PathBuf>,
 }
 
 /// Runs the twin until a signal; prints a ready line with the ports it listens on.
@@ -51,13 +56,26 @@ pub fn run(args: &TwinArgs) -> Result<String, String> {
         ..TwinConfig::default()
     })
     .map_err(|e| e.message)?;
+    if let Some(path) = &args.robot_config_out {
+        let config = RobotConfig::for_twin(
+            &twin.command_address().to_string(),
+            &twin.side_address().to_string(),
+            twin.side_token(),
+        );
+        let text = toml::to_string(&config).map_err(|e| format!("robot config: {e}"))?;
+        let header = "# The robot config of a `fowm-server twin`: pass it as --robot-config.\n";
+        fowm_common::write_atomically(path, (header.to_owned() + &text).as_bytes())
+            .map_err(|e| format!("cannot write {}: {e:#}", path.display()))?;
+    }
     println!(
-        "fowm-server twin ready (scene {}, commands {}, reports {} normal {} rich, side channel {})",
+        "fowm-server twin ready (scene {}, commands {}, reports {} normal {} rich, side channel {}, \
+         token {})",
         args.scene.name(),
         twin.command_address(),
         twin.report_address(),
         twin.rich_report_address(),
-        twin.side_address()
+        twin.side_address(),
+        twin.side_token()
     );
     let _ = std::io::stdout().flush();
     signals.forever().next();
@@ -75,9 +93,9 @@ pub fn read_operator_labels(input: impl std::io::BufRead + Send + 'static) {
                 continue;
             }
             match OperatorBoard::parse(&line)
-                .and_then(|l| OperatorBoard::global().set(l).map(|()| l))
+                .and_then(|l| OperatorBoard::label(None, l).map(|arm| (l, arm)))
             {
-                Ok(label) => eprintln!("operator label {label}"),
+                Ok((label, arm)) => eprintln!("operator label {label} for arm {arm}"),
                 Err(e) => eprintln!("{}", e.message),
             }
         }
@@ -91,8 +109,7 @@ mod tests {
 
     #[test]
     fn terminal_labels_set_the_operator_board_and_bad_lines_are_skipped() {
-        let board = OperatorBoard::global();
-        board.set(0.0).unwrap();
+        let board = OperatorBoard::for_arm("127.0.0.1:5020");
         read_operator_labels(std::io::Cursor::new("maybe\n\n0.5\nsuccess\n"));
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
         while board.get() != 1.0 && std::time::Instant::now() < deadline {

@@ -3,8 +3,6 @@ options `fowm.make("real/xarm7-reach", obs="all")` finds a twin on this machine'
 
 from __future__ import annotations
 
-import os
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -13,21 +11,17 @@ from gymnasium.utils.passive_env_checker import (
 )
 
 import fowm
-from fowm import LocalTwin
+from fowm import LocalServer, LocalTwin
 
 
 @pytest.fixture(scope="module")
 def default_twin():
-    """A twin on the controller's own ports (502 needs root; else a free port and options)."""
-    if os.geteuid() == 0:
-        with LocalTwin(scene="reach", speed=10.0, free_ports=False) as twin:
-            yield twin, {}
-    else:
-        with LocalTwin(scene="reach", speed=10.0) as twin:
-            yield twin, {"robot": {"controller": twin.controller, "side_channel": f"127.0.0.1:{twin.side_port}"}}
+    """A twin, and a server given the robot config the twin wrote: the make options that reach it."""
+    with LocalTwin(scene="reach", speed=10.0) as twin, LocalServer(args=["--robot-config", twin.robot_config]) as server:
+        yield twin, {"connect": server.endpoint, "namespace": server.namespace}
 
 
-def test_make_real_reach_runs_against_a_local_twin_with_no_further_setup(default_twin):
+def test_make_real_reach_runs_against_a_twin_through_a_server_with_its_robot_config(default_twin):
     twin, extra = default_twin
     env = fowm.make("real/xarm7-reach", obs="all", **extra)
     try:
@@ -52,12 +46,17 @@ def test_make_real_reach_runs_against_a_local_twin_with_no_further_setup(default
         env.close()
 
 
+def test_a_server_without_a_robot_config_drives_no_arm(server):
+    with pytest.raises(fowm.BadRequest, match="drives no arm"):
+        fowm.make("real/xarm7-reach", connect=server.endpoint, namespace=server.namespace)
+
+
 def test_the_gymnasium_ids_and_robot_options_are_checked(default_twin):
     twin, extra = default_twin
     with pytest.raises(ValueError, match="unknown robot options"):
-        fowm.make("real/xarm7-pick", robot={"arm": "left"})
+        fowm.make("real/xarm7-pick", robot={"arm": "left"}, **extra)
     with pytest.raises(fowm.BadRequest, match="magic"):
-        fowm.make("real/xarm7-pick", robot={**extra.get("robot", {}), "reward": "magic"})
+        fowm.make("real/xarm7-pick", robot={"reward": "magic"}, **extra)
     env = gym.make("fowm/RealXarm7Pick-v0", obs="state", **extra)
     try:
         obs, _ = env.reset(seed=0)

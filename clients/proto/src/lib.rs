@@ -36,3 +36,7 @@ pub const MAX_ATTACHMENT_BYTES: usize = 1024;
 /// The longest timeout a caller may ask a server to honour, in milliseconds (larger ones are
 /// capped here: an hour).
 pub const MAX_TIMEOUT_MS: u64 = 3_600_000;
+
+/// `make`s a server runs at once, each on a thread of its own (connecting to a controller that
+/// never answers takes seconds); more are answered `busy`.
+pub const MAX_MAKES_IN_FLIGHT: usize = 4;

@@ -230,11 +230,14 @@ pub struct ServerInfo {
     pub tasks: Vec<String>,
 }
 
-/// `label`: the operator's reward label for the server's `operator`-rewarded envs (0, 0.5, 1).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// `label`: the operator's reward label (0, 0.5, 1) for the episode of the arm `controller`
+/// (`host:port`) labelled by the operator; left out, the one such arm.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LabelRequest {
     pub label: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller: Option<String>,
 }
 
 /// `reset`: start a new episode, optionally reseeding the env's random generator.

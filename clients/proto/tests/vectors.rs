@@ -290,7 +290,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             }),
         ),
         ("estop_request", "ns/srv/S/env/{id}/estop", encode(&Empty {})),
-        ("label_request", "ns/srv/S/label", encode(&LabelRequest { label: 0.5 })),
+        ("label_request", "ns/srv/S/label", encode(&LabelRequest { label: 0.5, controller: None })),
         (
             "act_request",
             "ns/agent/A/act",

@@ -270,14 +270,16 @@ impl Client {
         self.request(server, &key, &fowm_proto::Empty {}, "status reply")
     }
 
-    /// Sets the operator's reward label (0, 0.5 or 1) on `server`; needs the server's admin key
-    /// ([`Client::with_key`]).
-    pub fn label(&self, server: &str, label: f64) -> Result<(), Error> {
+    /// Sets the operator's reward label (0, 0.5 or 1) on `server`, for the episode on arm
+    /// `controller` (none: the server's one arm labelled by the operator); needs the server's
+    /// admin key ([`Client::with_key`]).
+    pub fn label(&self, server: &str, label: f64, controller: Option<&str>) -> Result<(), Error> {
         let key = self.keys.server_op(server, ServerOp::Label);
+        let controller = controller.map(str::to_owned);
         self.request::<_, fowm_proto::Empty>(
             server,
             &key,
-            &fowm_proto::LabelRequest { label },
+            &fowm_proto::LabelRequest { label, controller },
             "label reply",
         )
         .map(drop)

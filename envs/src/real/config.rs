@@ -1,6 +1,8 @@
 //! The deployment's robot configuration: set once by whoever runs the server (a TOML file,
 //! `fowm-server --robot-config FILE`), never by clients. It lists the controllers and cameras
-//! clients may pick, the safety limits, the fixed start positions and the vision calibration.
+//! clients may pick, whether the controllers are twins (and the twin's side channel), the safety
+//! limits, the fixed start positions and the vision calibration. Without one a server drives no
+//! arm: the defaults list no controller.
 
 use super::reward::VisionCalibration;
 use super::safety::SafetyLimits;
@@ -12,8 +14,17 @@ use std::sync::{Arc, RwLock};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RobotConfig {
-    /// Controllers clients may connect envs to: `host` (any port) or `host:port`.
+    /// Controllers clients may connect envs to, each `host:port`: the server connects to
+    /// nothing else.
     pub controllers: Vec<String>,
+    /// Whether the controllers are twins (`fowm-server twin`): only then may clients pick the
+    /// twin's camera and reward, and only then does the server use the twin's side channel
+    /// (ground truth for the scripted expert, arranging objects between episodes).
+    pub twin: bool,
+    /// The twin's side channel, `host:port` on loopback (with `twin`).
+    pub twin_side_channel: String,
+    /// The token the twin printed at start (with `twin`): the side channel refuses others.
+    pub twin_token: Option<String>,
     /// V4L2 devices clients may use as the camera (besides `twin`).
     pub cameras: Vec<String>,
     /// The resolution asked of V4L2 cameras (width, height); frames are centre-cropped and resized.
@@ -36,7 +47,10 @@ pub struct RobotConfig {
 impl Default for RobotConfig {
     fn default() -> Self {
         Self {
-            controllers: vec!["127.0.0.1".into(), "localhost".into()],
+            controllers: Vec::new(),
+            twin: false,
+            twin_side_channel: format!("127.0.0.1:{}", super::sidecar::DEFAULT_PORT),
+            twin_token: None,
             cameras: Vec::new(),
             camera_resolution: [640, 480],
             safety: SafetyLimits::default(),
@@ -86,14 +100,54 @@ impl RobotConfig {
         if !(1..=10_000).contains(&self.episode_steps) {
             return Err(Error::bad_request("robot config: episode_steps must be in 1..=10000"));
         }
+        for controller in &self.controllers {
+            if !is_host_and_port(controller) {
+                return Err(Error::bad_request(format!(
+                    "robot config: controller {controller:?} must be host:port (a port 1-65535, \
+                     written without leading zeros)"
+                )));
+            }
+        }
+        if self.twin {
+            if !is_host_and_port(&self.twin_side_channel) {
+                return Err(Error::bad_request(format!(
+                    "robot config: twin_side_channel {:?} must be host:port",
+                    self.twin_side_channel
+                )));
+            }
+            if self.twin_token.as_ref().is_none_or(|t| t.len() < 16) {
+                return Err(Error::bad_request(
+                    "robot config: twin = true needs twin_token, the token `fowm-server twin` \
+                     prints at start (16 characters or more)",
+                ));
+            }
+        }
         Ok(())
     }
 
-    /// Checks a client's controller choice against the allowed list.
+    /// Checks a client's controller choice against the allowed list (exactly as listed).
     pub fn allows_controller(&self, address: &str) -> bool {
-        let host = address.rsplit_once(':').map_or(address, |(h, _)| h);
-        self.controllers.iter().any(|allowed| allowed == address || allowed == host)
+        self.controllers.iter().any(|allowed| allowed == address)
     }
+
+    /// The robot config of a twin on this machine: its controller address, side channel and
+    /// token, and the defaults for the rest.
+    pub fn for_twin(controller: &str, side_channel: &str, token: &str) -> Self {
+        Self {
+            controllers: vec![controller.to_owned()],
+            twin: true,
+            twin_side_channel: side_channel.to_owned(),
+            twin_token: Some(token.to_owned()),
+            ..Self::default()
+        }
+    }
+}
+
+/// Whether `address` is `host:port` with a non-empty host and a port written as 1-65535.
+fn is_host_and_port(address: &str) -> bool {
+    let Some((host, port)) = address.rsplit_once(':') else { return false };
+    let canonical = port.parse::<u16>().is_ok_and(|p| p != 0 && p.to_string() == port);
+    !host.is_empty() && canonical
 }
 
 /// The configuration in force in this process.
@@ -120,13 +174,38 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_defaults_are_valid_and_allow_only_this_machine() {
+    fn the_defaults_are_valid_and_allow_no_controller() {
         let config = RobotConfig::default();
         config.validate().unwrap();
+        assert!(!config.twin);
+        for address in ["127.0.0.1:502", "localhost:502", "192.168.1.207:502"] {
+            assert!(!config.allows_controller(address), "{address}");
+        }
+    }
+
+    #[test]
+    fn controllers_are_host_and_port_and_match_exactly() {
+        for bad in ["192.168.1.207", "192.168.1.207:", ":502", "10.0.0.1:0502", "10.0.0.1:0"] {
+            let text = format!("controllers = [{bad:?}]");
+            let err = RobotConfig::from_toml(&text).unwrap_err();
+            assert!(err.message.contains("must be host:port"), "{bad}: {}", err.message);
+        }
+        let config = RobotConfig::from_toml("controllers = [\"127.0.0.1:502\"]").unwrap();
         assert!(config.allows_controller("127.0.0.1:502"));
-        assert!(config.allows_controller("localhost"));
-        assert!(!config.allows_controller("192.168.1.207:502"));
-        assert!(!config.allows_controller("127.0.0.2:502"));
+        for other in ["127.0.0.1", "127.0.0.1:0502", "localhost:502", "127.0.0.1:503"] {
+            assert!(!config.allows_controller(other), "{other}");
+        }
+    }
+
+    #[test]
+    fn a_twin_needs_its_token() {
+        let err = RobotConfig::from_toml("twin = true").unwrap_err();
+        assert!(err.message.contains("twin_token"), "{}", err.message);
+        let config =
+            RobotConfig::for_twin("127.0.0.1:502", "127.0.0.1:30010", "0123456789abcdef0123");
+        config.validate().unwrap();
+        let text = toml::to_string(&config).unwrap();
+        assert_eq!(RobotConfig::from_toml(&text).unwrap(), config, "{text}");
     }
 
     #[test]

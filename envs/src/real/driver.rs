@@ -247,6 +247,12 @@ impl XarmDriver {
     pub fn arm(&mut self) -> Result<(), DriverError> {
         self.clean_error()?;
         self.clean_warn()?;
+        self.resume()
+    }
+
+    /// Enables motion, position mode, run state, clearing nothing: a controller with an error or
+    /// warning set refuses (as [`DriverError::Controller`]).
+    pub fn resume(&mut self) -> Result<(), DriverError> {
         self.motion_enable(true)?;
         self.set_mode(super::protocol::mode::POSITION)?;
         self.set_state(super::protocol::set_state::RUN)

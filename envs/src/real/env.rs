@@ -13,7 +13,7 @@ use super::reward::{
     VisionReward,
 };
 use super::safety::{SafetyLimits, Watchdog};
-use super::sidecar::{SideChannel, TwinCamera, DEFAULT_PORT};
+use super::sidecar::{SideChannel, TwinCamera};
 use crate::env::{clip_action, Env};
 use fowm_proto::{
     Array, BoxSpace, DType, DictSpace, EnvOptions, EnvSpec, Error, ErrorCode, Info, InfoValue,
@@ -21,6 +21,7 @@ use fowm_proto::{
 };
 use rand::{Rng, SeedableRng};
 use std::collections::{BTreeMap, HashSet};
+use std::net::{SocketAddr, ToSocketAddrs};
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
@@ -29,8 +30,6 @@ pub const REACH: &str = "real/xarm7-reach";
 pub const PICK: &str = "real/xarm7-pick";
 /// Length of the proprioceptive state.
 pub const PROPRIO_DIM: usize = 8;
-/// The controller's default address: a twin on this machine.
-pub const DEFAULT_CONTROLLER: &str = "127.0.0.1:502";
 /// The TCP points straight down: roll, pitch, yaw (rad).
 const DOWN: [f32; 3] = [std::f32::consts::PI, 0.0, 0.0];
 /// How long one command may take to answer.
@@ -45,31 +44,53 @@ pub fn task_kind(task: &str) -> Option<RealTaskKind> {
     }
 }
 
-/// Controllers in use by an env of this process: one env per arm.
-fn leases() -> &'static Mutex<HashSet<String>> {
-    static LEASES: OnceLock<Mutex<HashSet<String>>> = OnceLock::new();
+/// The socket addresses of controllers in use by an env of this process: one env per arm,
+/// whatever name an address is given by.
+fn leases() -> &'static Mutex<HashSet<SocketAddr>> {
+    static LEASES: OnceLock<Mutex<HashSet<SocketAddr>>> = OnceLock::new();
     LEASES.get_or_init(Default::default)
 }
 
-/// Holds a controller for one env; released on drop.
-struct Lease(String);
+/// Holds a controller (every address its name resolves to) for one env; released on drop.
+struct Lease(Vec<SocketAddr>);
 
 impl Lease {
-    fn take(address: &str) -> Result<Self, Error> {
+    fn take(controller: &str) -> Result<Self, Error> {
+        let unreachable =
+            || Error::new(ErrorCode::RobotError, format!("cannot reach controller {controller}"));
+        let addresses: Vec<SocketAddr> = controller
+            .to_socket_addrs()
+            .map_err(|e| {
+                tracing::warn!(controller, "cannot resolve the controller: {e}");
+                unreachable()
+            })?
+            .collect();
+        if addresses.is_empty() {
+            return Err(unreachable());
+        }
         let mut held = leases().lock().unwrap_or_else(|p| p.into_inner());
-        if !held.insert(address.to_owned()) {
+        if addresses.iter().any(|a| held.contains(a)) {
             return Err(Error::new(
                 ErrorCode::Busy,
-                format!("controller {address} is in use by another env: close it first"),
+                format!("controller {controller} is in use by another env: close it first"),
             ));
         }
-        Ok(Self(address.to_owned()))
+        held.extend(addresses.iter().copied());
+        Ok(Self(addresses))
+    }
+
+    /// The arm's name for its operator board: its first address.
+    fn arm(&self) -> String {
+        self.0[0].to_string()
     }
 }
 
 impl Drop for Lease {
     fn drop(&mut self) {
-        leases().lock().unwrap_or_else(|p| p.into_inner()).remove(&self.0);
+        let mut held = leases().lock().unwrap_or_else(|p| p.into_inner());
+        for address in &self.0 {
+            held.remove(address);
+        }
     }
 }
 
@@ -87,6 +108,8 @@ pub struct RealXarmEnv {
     /// The twin's side channel, when the controller is a twin (expert, arranging objects).
     side: Option<SideChannel>,
     watchdog: Watchdog,
+    /// The watchdog's stops already answered (by refusing a controller error, or resuming).
+    trips_answered: u64,
     /// The commanded TCP position (base frame, metres), always inside the safety cube.
     target: [f64; 3],
     gripper_target: i32,
@@ -101,32 +124,94 @@ pub struct RealXarmEnv {
 
 impl RealXarmEnv {
     /// Connects to the controller, camera and reward provider that `options.robot` names (within
-    /// what the deployment's configuration allows).
+    /// what the deployment's configuration, [`current`], allows).
     pub fn new(task: &str, options: &EnvOptions) -> Result<Self, Error> {
+        Self::with_config(task, options, current())
+    }
+
+    /// [`RealXarmEnv::new`] within what `config` allows.
+    pub fn with_config(
+        task: &str,
+        options: &EnvOptions,
+        config: std::sync::Arc<RobotConfig>,
+    ) -> Result<Self, Error> {
         let kind = task_kind(task).ok_or_else(|| Error::new(ErrorCode::UnknownTask, task))?;
-        let config = current();
         let robot = &options.robot;
-        let controller = robot.controller.clone().unwrap_or_else(|| DEFAULT_CONTROLLER.into());
-        let controller =
-            if controller.contains(':') { controller } else { format!("{controller}:502") };
+        let controller = match (&robot.controller, config.controllers.as_slice()) {
+            (Some(c), _) if c.contains(':') => c.clone(),
+            (Some(c), _) => format!("{c}:502"),
+            (None, [only]) => only.clone(),
+            (None, []) => {
+                return Err(Error::bad_request(
+                    "this server drives no arm: its robot config lists no controller (see \
+                     fowm-server --robot-config)",
+                ))
+            }
+            (None, several) => {
+                return Err(Error::bad_request(format!(
+                    "name the controller (robot.controller): this server allows {}",
+                    several.join(", ")
+                )))
+            }
+        };
         if !config.allows_controller(&controller) {
             return Err(Error::bad_request(format!(
                 "controller {controller} is not one this server allows ({}): see its --robot-config",
-                config.controllers.join(", ")
-            )));
-        }
-        let host = controller.rsplit_once(':').map_or(controller.as_str(), |(h, _)| h);
-        let side_address = robot.side_channel.clone().unwrap_or(format!("{host}:{DEFAULT_PORT}"));
-        if !side_address.starts_with(&format!("{host}:")) {
-            return Err(Error::bad_request(format!(
-                "side_channel {side_address} must be on the controller's host {host}"
+                if config.controllers.is_empty() { "none".into() } else { config.controllers.join(", ") }
             )));
         }
         let lease = Lease::take(&controller)?;
-        let driver = XarmDriver::connect(&controller, COMMAND_TIMEOUT)?;
-        let camera_name = robot.camera.clone().unwrap_or_else(|| "twin".into());
+        let driver = XarmDriver::connect(&controller, COMMAND_TIMEOUT).map_err(|e| {
+            // Said alike whatever the port's state; the reason goes to the server's log only.
+            tracing::warn!(controller, "cannot connect to the controller: {e}");
+            Error::new(ErrorCode::RobotError, format!("cannot reach controller {controller}"))
+        })?;
+        let twin = |what: &str| {
+            if config.twin {
+                Ok(())
+            } else {
+                Err(Error::bad_request(format!(
+                    "{what} needs a twin, and this server's robot config does not say twin = true"
+                )))
+            }
+        };
+        let side = |config: &RobotConfig| {
+            let token = config.twin_token.clone().unwrap_or_default();
+            SideChannel::new(config.twin_side_channel.clone(), token)
+        };
+        if let Some(asked) = &robot.side_channel {
+            twin("a side channel")?;
+            if *asked != config.twin_side_channel {
+                return Err(Error::bad_request(format!(
+                    "side_channel {asked} is not the twin's side channel in this server's robot \
+                     config ({}): leave it out",
+                    config.twin_side_channel
+                )));
+            }
+        }
+        let default_source = if config.twin { "twin" } else { "operator" };
+        let camera_name = robot.camera.clone().unwrap_or_else(|| {
+            if config.twin {
+                "twin".into()
+            } else {
+                config.cameras.first().cloned().unwrap_or_default()
+            }
+        });
+        let reward_name = robot.reward.clone().unwrap_or_else(|| default_source.into());
+        if camera_name == "twin" {
+            twin("camera \"twin\"")?;
+        }
+        if reward_name == "twin" {
+            twin("reward \"twin\"")?;
+        }
+        if camera_name.is_empty() {
+            return Err(Error::bad_request(
+                "name a camera (robot.camera): this server's robot config lists none, and its \
+                 controllers are not twins",
+            ));
+        }
         let camera: Box<dyn Camera> = if camera_name == "twin" {
-            Box::new(TwinCamera::new(SideChannel::new(side_address.clone()), 256))
+            Box::new(TwinCamera::new(side(&config), 256))
         } else if config.cameras.contains(&camera_name) {
             let [w, h] = config.camera_resolution;
             Box::new(V4l2Camera::open(&camera_name, w, h)?)
@@ -136,13 +221,10 @@ impl RealXarmEnv {
                 config.cameras.join(", ")
             )));
         };
-        let reward: Box<dyn RewardProvider> = match robot.reward.as_deref().unwrap_or("twin") {
-            "twin" => Box::new(TwinReward::new(
-                SideChannel::new(side_address.clone()),
-                config.lift_height,
-            )),
+        let reward: Box<dyn RewardProvider> = match reward_name.as_str() {
+            "twin" => Box::new(TwinReward::new(side(&config), config.lift_height)),
             "vision" => Box::new(VisionReward::new(config.vision.clone())),
-            "operator" => Box::new(OperatorReward::new(OperatorBoard::global())),
+            "operator" => Box::new(OperatorReward::new(OperatorBoard::for_arm(&lease.arm()))),
             other => {
                 return Err(Error::bad_request(format!(
                     "reward {other:?} is not one of twin, vision, operator"
@@ -182,9 +264,7 @@ impl RealXarmEnv {
             max_episode_steps: config.episode_steps,
             step_seconds: config.safety.max_step / config.safety.speed(),
         };
-        let side = (robot.camera.as_deref().unwrap_or("twin") == "twin"
-            || robot.reward.as_deref().unwrap_or("twin") == "twin")
-            .then(|| SideChannel::new(side_address));
+        let side = config.twin.then(|| side(&config));
         Ok(Self {
             kind,
             spec,
@@ -198,6 +278,7 @@ impl RealXarmEnv {
             reward,
             side,
             watchdog,
+            trips_answered: 0,
             gripper_target: gripper::OPEN,
             gripper_position: gripper::OPEN,
             gripper_stuck: false,
@@ -264,12 +345,24 @@ impl RealXarmEnv {
         Ok(())
     }
 
-    /// The reset routine: clear errors and enable motion, lift to the cube's top, go over the
-    /// start position, descend to the task's start height, set the gripper.
-    fn reset_routine(&mut self, start: [f64; 2]) -> Result<(), Error> {
+    /// The reset routine: read back the controller's error and warning codes, then clear them and
+    /// enable motion, lift to the cube's top, go over the start position, descend to the task's
+    /// start height, set the gripper. Returns the codes it cleared (when there were any).
+    fn reset_routine(&mut self, start: [f64; 2]) -> Result<Option<(u8, u8)>, Error> {
         if self.driver.version().is_err() {
             // The connection broke (a controller restart, a cable): make a new one.
             self.driver.reconnect()?;
+        }
+        let status = self.driver.status()?;
+        let cleared = (status.error_code != 0 || status.warn_code != 0)
+            .then_some((status.error_code, status.warn_code));
+        if let Some((error_code, warn_code)) = cleared {
+            tracing::warn!(
+                controller = self.driver.address(),
+                error_code,
+                warn_code,
+                "reset clears the controller's error"
+            );
         }
         self.driver.arm()?;
         self.driver.gripper_enable(true)?;
@@ -288,7 +381,8 @@ impl RealXarmEnv {
         };
         self.gripper_target = -100; // forces the command
         self.grip(opening)?;
-        self.move_to([start[0], start[1], height])
+        self.move_to([start[0], start[1], height])?;
+        Ok(cleared)
     }
 
     /// The observation of the current state (reads the pose and a camera frame).
@@ -338,11 +432,31 @@ impl RealXarmEnv {
         }
     }
 
-    fn try_step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
-        if self.watchdog.trips() > 0 {
-            // The watchdog stopped the arm while the client was silent: run again.
-            self.driver.arm()?;
+    /// After the watchdog stopped the arm (the client was silent): runs again if the controller
+    /// reports no error; an error it reports ends the episode (only a reset clears it).
+    fn resume_after_watchdog(&mut self) -> Result<(), Error> {
+        let trips = self.watchdog.trips();
+        if trips == self.trips_answered {
+            return Ok(());
         }
+        self.trips_answered = trips;
+        let status = self.driver.status()?;
+        if status.error_code != 0 || status.warn_code != 0 {
+            return Err(Error::new(
+                ErrorCode::RobotError,
+                format!(
+                    "the controller reports error code {}, warning code {} since the watchdog \
+                     stopped the arm: the episode is over (reset reads and clears it)",
+                    status.error_code, status.warn_code
+                ),
+            ));
+        }
+        self.driver.resume()?;
+        Ok(())
+    }
+
+    fn try_step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
+        self.resume_after_watchdog()?;
         let delta = match self.kind {
             RealTaskKind::Reach => [action[0] as f64, action[1] as f64, 0.0],
             RealTaskKind::Pick => [action[0] as f64, action[1] as f64, action[2] as f64],
@@ -454,19 +568,25 @@ impl Env for RealXarmEnv {
         };
         let arrange_seed: u64 = self.rng.random();
         let result = (|| {
-            self.reset_routine(start)?;
+            let cleared = self.reset_routine(start)?;
             if let Some(side) = self.side.as_mut() {
                 // The lab assistant: in the twin, objects are put back by the side channel.
                 side.arrange(arrange_seed)?;
             }
             self.reward.reset()?;
-            self.observe()
+            self.observe().map(|(obs, _)| (obs, cleared))
         })();
-        let (obs, _) = result.map_err(|e| self.fail(e))?;
+        let (obs, cleared) = result.map_err(|e| self.fail(e))?;
         self.steps = 0;
         self.in_episode = true;
+        self.trips_answered = self.watchdog.trips();
         self.watchdog.feed();
-        Ok(ResetOutcome { obs, info: self.info(false) })
+        let mut info = self.info(false);
+        if let Some((error_code, warn_code)) = cleared {
+            info.insert("cleared_error_code".into(), InfoValue::Int(error_code.into()));
+            info.insert("cleared_warn_code".into(), InfoValue::Int(warn_code.into()));
+        }
+        Ok(ResetOutcome { obs, info })
     }
 
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {

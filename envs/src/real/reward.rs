@@ -6,7 +6,8 @@
 use super::sidecar::SideChannel;
 use fowm_proto::Error;
 use serde::{Deserialize, Serialize};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock, Weak};
 
 /// Which real task a reward is for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -242,19 +243,78 @@ impl RewardProvider for VisionReward {
     }
 }
 
-/// The operator's current label (0, 0.5 or 1), set from outside the env: the server forwards
-/// labels published on zenoh or typed at its terminal. One board per process: a deployment has one
-/// person watching one robot.
+/// The operator's current label (0, 0.5 or 1) for one arm's episode, set from outside the env:
+/// the server forwards the admin's labels (over zenoh, or typed at its terminal). One board per
+/// arm, alive while an env labelled by the operator holds that arm; its reset starts it at 0.
 #[derive(Debug, Default)]
 pub struct OperatorBoard {
     label: Mutex<f64>,
 }
 
+/// The live boards, by arm.
+fn boards() -> &'static Mutex<HashMap<String, Weak<OperatorBoard>>> {
+    static BOARDS: OnceLock<Mutex<HashMap<String, Weak<OperatorBoard>>>> = OnceLock::new();
+    BOARDS.get_or_init(Default::default)
+}
+
 impl OperatorBoard {
-    /// The process's board.
-    pub fn global() -> Arc<OperatorBoard> {
-        static BOARD: OnceLock<Arc<OperatorBoard>> = OnceLock::new();
-        BOARD.get_or_init(Default::default).clone()
+    /// The board of `arm` (a controller's socket address), made when no env holds it.
+    pub fn for_arm(arm: &str) -> Arc<OperatorBoard> {
+        let mut boards = boards().lock().unwrap_or_else(|p| p.into_inner());
+        boards.retain(|_, board| board.strong_count() > 0);
+        if let Some(board) = boards.get(arm).and_then(Weak::upgrade) {
+            return board;
+        }
+        let board = Arc::new(OperatorBoard::default());
+        boards.insert(arm.to_owned(), Arc::downgrade(&board));
+        board
+    }
+
+    /// Sets `label` on the board of `arm` (a controller address, `host:port`, under any name
+    /// that resolves to it), or with none on the one live board; returns the arm. Refused when
+    /// that arm has no env labelled by the operator, or with none named when several have.
+    pub fn label(arm: Option<&str>, label: f64) -> Result<String, Error> {
+        use std::net::ToSocketAddrs;
+        let resolved: Vec<String> = match arm {
+            Some(name) => name
+                .to_socket_addrs()
+                .map_err(|e| Error::bad_request(format!("arm {name}: {e}")))?
+                .map(|a| a.to_string())
+                .collect(),
+            None => Vec::new(),
+        };
+        let mut live: Vec<(String, Arc<OperatorBoard>)> = boards()
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .filter_map(|(arm, board)| Some((arm.clone(), board.upgrade()?)))
+            .collect();
+        live.sort_by(|a, b| a.0.cmp(&b.0));
+        let arms = || live.iter().map(|(a, _)| a.as_str()).collect::<Vec<_>>().join(", ");
+        let (arm, board) = match arm {
+            Some(arm) => live.iter().find(|(a, _)| resolved.contains(a)).ok_or_else(|| {
+                Error::bad_request(format!(
+                    "no env labelled by the operator holds arm {arm} (those that do: {})",
+                    arms()
+                ))
+            })?,
+            None => match live.as_slice() {
+                [one] => one,
+                [] => {
+                    return Err(Error::bad_request(
+                        "no env labelled by the operator is running: nothing to label",
+                    ))
+                }
+                _ => {
+                    return Err(Error::bad_request(format!(
+                        "several arms are labelled by the operator: name one ({})",
+                        arms()
+                    )))
+                }
+            },
+        };
+        board.set(label)?;
+        Ok(arm.clone())
     }
 
     /// Sets the label; only 0, 0.5 and 1 are labels.
@@ -376,5 +436,34 @@ mod tests {
         assert_eq!(operator.reward(&input).unwrap().reward, 0.0);
         assert!(board.set(0.7).is_err());
         assert!(OperatorBoard::parse("maybe").unwrap_err().message.contains("maybe"));
+    }
+
+    #[test]
+    fn labels_go_to_one_arms_board_and_other_arms_resets_leave_it() {
+        // Only this test makes boards in this test binary.
+        assert!(OperatorBoard::label(None, 1.0).unwrap_err().message.contains("nothing to label"));
+        let first = OperatorBoard::for_arm("127.0.0.1:5021");
+        assert_eq!(OperatorBoard::label(None, 1.0).unwrap(), "127.0.0.1:5021");
+        assert_eq!(first.get(), 1.0);
+        let second = OperatorBoard::for_arm("127.0.0.1:5022");
+        let mut second_reward = OperatorReward::new(second.clone());
+        second_reward.reset().unwrap();
+        assert_eq!(first.get(), 1.0, "another arm's reset leaves this arm's label");
+        let err = OperatorBoard::label(None, 0.5).unwrap_err();
+        assert!(
+            err.message.contains("name one (127.0.0.1:5021, 127.0.0.1:5022)"),
+            "{}",
+            err.message
+        );
+        assert_eq!(OperatorBoard::label(Some("localhost:5022"), 0.5).unwrap(), "127.0.0.1:5022");
+        assert_eq!((first.get(), second.get()), (1.0, 0.5));
+        assert!(OperatorBoard::label(Some("127.0.0.1:5023"), 0.5).is_err());
+        drop(second_reward);
+        drop(second);
+        assert_eq!(
+            OperatorBoard::label(None, 0.0).unwrap(),
+            "127.0.0.1:5021",
+            "a closed arm's board is gone"
+        );
     }
 }

@@ -1,7 +1,9 @@
 //! The twin's side channel (TCP, default port 30010): what a real lab gets from its camera, its
 //! operator and its hands, the twin gives over this link: camera frames of the twin's scene, the
 //! scene's ground truth (for the `twin` reward and the scripted expert) and re-arranging the objects
-//! between episodes. Frames are a u32 big-endian length and a MessagePack body.
+//! between episodes. Frames are a u32 big-endian length and a MessagePack body. The twin serves it
+//! on loopback only, and a connection's first request must be [`SideRequest::Hello`] with the
+//! token the twin printed at start: any other process on the machine is turned away.
 
 use fowm_proto::Error;
 use serde::{Deserialize, Serialize};
@@ -18,6 +20,8 @@ pub const MAX_FRAME: usize = 3 * 1024 * 1024 + 4096;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case")]
 pub enum SideRequest {
+    /// The first request of a connection: the twin's token (`fowm-server twin` prints it).
+    Hello { token: String },
     /// The external camera's view, `size`² RGB (interleaved, top row first).
     Frame { size: u32 },
     /// The scene's ground truth.
@@ -60,6 +64,8 @@ pub enum SideReply {
     },
     Truth(Truth),
     Arranged,
+    /// The token was right: the connection may send requests.
+    Welcome,
     Error {
         message: String,
     },
@@ -101,14 +107,21 @@ pub fn read_message<T: for<'de> Deserialize<'de>>(
 /// A connection to a twin's side channel.
 pub struct SideChannel {
     address: String,
+    token: String,
     stream: Option<TcpStream>,
     timeout: Duration,
 }
 
 impl SideChannel {
-    /// A link to the side channel at `address` (`host:port`), connected on first use.
-    pub fn new(address: impl Into<String>) -> Self {
-        Self { address: address.into(), stream: None, timeout: Duration::from_secs(5) }
+    /// A link to the side channel at `address` (`host:port`) with the twin's `token`, connected
+    /// (and greeted) on first use.
+    pub fn new(address: impl Into<String>, token: impl Into<String>) -> Self {
+        Self {
+            address: address.into(),
+            token: token.into(),
+            stream: None,
+            timeout: Duration::from_secs(5),
+        }
     }
 
     pub fn address(&self) -> &str {
@@ -136,6 +149,17 @@ impl SideChannel {
             stream.set_read_timeout(Some(self.timeout))?;
             stream.set_write_timeout(Some(self.timeout))?;
             stream.set_nodelay(true)?;
+            let mut stream = stream;
+            write_message(&mut stream, &SideRequest::Hello { token: self.token.clone() })?;
+            match read_message::<SideReply>(&mut stream)? {
+                Some(SideReply::Welcome) => {}
+                _ => {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::PermissionDenied,
+                        "the twin refused the token (see the robot config's twin_token)",
+                    ))
+                }
+            }
             self.stream = Some(stream);
         }
         let stream = self.stream.as_mut().expect("connected above");

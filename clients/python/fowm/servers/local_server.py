@@ -184,8 +184,10 @@ class LocalTwin:
 
     With `free_ports=True` (the default) every port is a free one, read back from the twin's ready
     line into `command_port`, `report_port`, `rich_port` and `side_port`; with `free_ports=False`
-    the twin takes the controller's own ports (502, 30001, 30002) and the side channel's 30010, where
-    the `real/xarm7-*` tasks look for it by default. `args` are more `fowm-server twin` flags.
+    the twin takes the controller's own ports (502, 30001, 30002) and the side channel's 30010.
+    The twin writes the robot config that serves it (its controller, side channel and token) to
+    `robot_config`, a file only this user can read: a server given it (`LocalServer(args=
+    ["--robot-config", twin.robot_config])`) drives this twin. `args` are more `fowm-server twin` flags.
     """
 
     def __init__(self, scene: str = "reach", speed: float = 1.0, free_ports: bool = True,
@@ -194,17 +196,22 @@ class LocalTwin:
 
         binary = binary or find_server_binary()
         ports = ["--port", "0", "--report-port", "0", "--rich-port", "0", "--side-port", "0"] if free_ports else []
+        self._dir = tempfile.mkdtemp(prefix="fowm-twin-")
+        self.robot_config = os.path.join(self._dir, "twin.toml")
         self.proc = subprocess.Popen(
-            [str(binary), "twin", "--scene", scene, "--speed", str(speed), *ports, *(args or [])],
+            [str(binary), "twin", "--scene", scene, "--speed", str(speed), *ports,
+             "--robot-config-out", self.robot_config, *(args or [])],
             stdout=subprocess.PIPE, text=True,
         )
         assert self.proc.stdout is not None  # stdout=PIPE
         line = self.proc.stdout.readline()
         found = re.findall(r":(\d+)", line)
-        if " ready " not in line or len(found) != 4:
+        token = re.search(r"token ([0-9a-f]+)", line)
+        if " ready " not in line or len(found) != 4 or token is None:
             self.stop()
             raise RuntimeError(f"fowm-server twin did not start: {line.strip() or 'no output'}")
         self.command_port, self.report_port, self.rich_port, self.side_port = map(int, found)
+        self.token = token.group(1)
 
     @property
     def controller(self) -> str:
@@ -219,6 +226,7 @@ class LocalTwin:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self) -> LocalTwin:
         return self

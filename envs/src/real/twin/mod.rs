@@ -41,6 +41,8 @@ pub struct TwinConfig {
     pub seed: u64,
     /// Report frames per second on each report stream.
     pub report_hz: f64,
+    /// The side channel's token (none: a fresh random one).
+    pub side_token: Option<String>,
 }
 
 impl Default for TwinConfig {
@@ -55,6 +57,7 @@ impl Default for TwinConfig {
             speed: 1.0,
             seed: 0,
             report_hz: 10.0,
+            side_token: None,
         }
     }
 }
@@ -73,6 +76,7 @@ pub struct Twin {
     streams: Arc<Mutex<Connections>>,
     threads: Vec<JoinHandle<()>>,
     addresses: [SocketAddr; 4],
+    side_token: Arc<str>,
 }
 
 /// The twin's mutable arm, recovering from a poisoned lock.
@@ -90,19 +94,27 @@ impl Twin {
             )));
         }
         let arm = Arc::new(Mutex::new(TwinArm::new(config.scene, config.seed)?));
-        let bind = |port: u16, what: &str| {
-            TcpListener::bind((config.host.as_str(), port)).map_err(|e| {
-                Error::bad_request(format!(
-                    "cannot listen for {what} on {}:{port}: {e}",
-                    config.host
+        let side_token: Arc<str> = match &config.side_token {
+            Some(token) if token.len() < 16 => {
+                return Err(Error::bad_request(
+                    "the side channel's token needs 16 characters or more",
                 ))
+            }
+            Some(token) => token.as_str().into(),
+            None => fowm_proto::EnvId::random().to_string().into(),
+        };
+        let bind = |host: &str, port: u16, what: &str| {
+            TcpListener::bind((host, port)).map_err(|e| {
+                Error::bad_request(format!("cannot listen for {what} on {host}:{port}: {e}"))
             })
         };
+        let host = config.host.as_str();
         let listeners = [
-            bind(config.command_port, "commands")?,
-            bind(config.report_port, "the normal report")?,
-            bind(config.rich_port, "the rich report")?,
-            bind(config.side_port, "the side channel")?,
+            bind(host, config.command_port, "commands")?,
+            bind(host, config.report_port, "the normal report")?,
+            bind(host, config.rich_port, "the rich report")?,
+            // Ground truth and fault injection: for local processes with the token only.
+            bind("127.0.0.1", config.side_port, "the side channel")?,
         ];
         let mut addresses = Vec::new();
         for listener in &listeners {
@@ -119,17 +131,23 @@ impl Twin {
         let period = Duration::from_secs_f64(1.0 / config.report_hz.clamp(1.0, 200.0));
         for (kind, listener) in listeners.into_iter().enumerate() {
             let (arm, stop, streams) = (arm.clone(), stop.clone(), streams.clone());
+            let token = side_token.clone();
             threads.push(std::thread::spawn(move || {
                 accept(listener, &stop, &streams, move |stream| match kind {
                     0 => serve_commands(stream, &arm),
                     1 => serve_reports(stream, &arm, period, false),
                     2 => serve_reports(stream, &arm, period, true),
-                    _ => serve_side(stream, &arm),
+                    _ => serve_side(stream, &arm, &token),
                 })
             }));
         }
         let addresses = [addresses[0], addresses[1], addresses[2], addresses[3]];
-        Ok(Self { arm, stop, streams, threads, addresses })
+        Ok(Self { arm, stop, streams, threads, addresses, side_token })
+    }
+
+    /// The token a side-channel connection must greet with.
+    pub fn side_token(&self) -> &str {
+        &self.side_token
     }
 
     /// The command port's address (the controller address clients connect to).
@@ -413,10 +431,29 @@ fn serve_reports(mut stream: TcpStream, arm: &Mutex<TwinArm>, period: Duration, 
     }
 }
 
-/// Answers side-channel requests until the client disconnects.
-fn serve_side(mut stream: TcpStream, arm: &Mutex<TwinArm>) {
+/// Whether two tokens are equal, in time that does not depend on where they differ.
+fn same_token(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |d, (x, y)| d | (x ^ y)) == 0
+}
+
+/// Answers side-channel requests until the client disconnects; a connection that does not open
+/// with the right token is answered with an error and closed.
+fn serve_side(mut stream: TcpStream, arm: &Mutex<TwinArm>, token: &str) {
+    let greeted = matches!(
+        read_message::<SideRequest>(&mut stream),
+        Ok(Some(SideRequest::Hello { token: given })) if same_token(&given, token)
+    );
+    if !greeted {
+        let refusal = "the side channel's first request must be hello with the twin's token";
+        let _ = write_message(&mut stream, &SideReply::Error { message: refusal.into() });
+        return;
+    }
+    if write_message(&mut stream, &SideReply::Welcome).is_err() {
+        return;
+    }
     while let Ok(Some(request)) = read_message::<SideRequest>(&mut stream) {
         let reply = match request {
+            SideRequest::Hello { .. } => SideReply::Welcome,
             SideRequest::Frame { size } => {
                 // Render outside the arm's lock: copy the state first.
                 let frame = lock(arm).frame(size as usize);
