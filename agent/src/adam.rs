@@ -38,7 +38,8 @@ impl Adam {
     }
 
     /// Clips the gradients to total norm `max_norm`, takes one Adam step and returns the norm
-    /// before clipping. Float32 CPU parameters take one pass of
+    /// before clipping. Gradients with a non-finite norm (a NaN or an infinity anywhere) are not
+    /// applied: the parameters and moments stay as they were, and the norm says why. Float32 CPU parameters take one pass of
     /// `fowm_kernels::elementwise::adam_step` (moments and change) and one subtraction each;
     /// others take libtorch's elementwise ops.
     pub fn step(&mut self, max_norm: f64) -> f64 {
@@ -51,6 +52,9 @@ impl Adam {
                 )
             };
             let norm = grads.iter().filter(|g| g.defined()).map(squares).sum::<f64>().sqrt();
+            if !norm.is_finite() {
+                return norm;
+            }
             let scale = if norm > max_norm { max_norm / (norm + 1e-6) } else { 1.0 };
             self.steps += 1;
             let correction1 = 1.0 - BETA1.powi(self.steps as i32);

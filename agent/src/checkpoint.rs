@@ -41,10 +41,26 @@ pub fn save(dir: &Path, learner: &Learner, counters: Counters) -> anyhow::Result
         [counters.offline_updates, counters.online_steps, counters.episodes, learner.updates]
             .map(|v| v as i64);
     named.push(("counters".into(), Tensor::from_slice(&values)));
+    let poisoned: Vec<&str> =
+        named.iter().filter(|(_, t)| !is_finite(t)).map(|(n, _)| n.as_str()).collect();
+    anyhow::ensure!(
+        poisoned.is_empty(),
+        "not saved: {} of {} tensors hold NaN or infinite values ({}{}); the checkpoint on disk \
+         is kept",
+        poisoned.len(),
+        named.len(),
+        poisoned[..poisoned.len().min(3)].join(", "),
+        if poisoned.len() > 3 { ", ..." } else { "" }
+    );
     let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
     fowm_common::write_atomically_with(&dir.join(CHECKPOINT), |temporary| {
         Tensor::write_safetensors(&refs, temporary).context("cannot write the checkpoint")
     })
+}
+
+/// Whether every value of `t` is finite (integer tensors always are).
+pub fn is_finite(t: &Tensor) -> bool {
+    !t.is_floating_point() || t.isfinite().all().int64_value(&[]) != 0
 }
 
 /// Loads a checkpoint into `learner`; returns its counters.

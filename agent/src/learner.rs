@@ -116,6 +116,8 @@ pub struct Learner {
     pub model_optim: Adam,
     pub pi_optim: Adam,
     pub updates: usize,
+    /// Updates with a non-finite loss or gradient: their non-finite steps were not applied.
+    pub skipped_updates: u64,
     rng: ChaCha8Rng,
 }
 
@@ -146,6 +148,7 @@ impl Learner {
             model_optim,
             pi_optim,
             updates: 0,
+            skipped_updates: 0,
             rng: ChaCha8Rng::seed_from_u64(seed),
             config,
         }
@@ -209,6 +212,11 @@ impl Learner {
             self.model.ema_into(&mut self.target, self.config.tau);
         }
         self.updates += 1;
+        if !metrics.values().all(f64::is_finite) {
+            // The optimisers kept the parameters; the samples keep their priorities.
+            self.skipped_updates += 1;
+            return (metrics, Vec::new());
+        }
         (metrics, priorities)
     }
 
@@ -302,8 +310,12 @@ impl Learner {
         // The original scales this gradient by 1/H (a hook on the weighted loss).
         (&weighted / c.horizon as f64).backward();
         let grad_norm = self.model_optim.step(c.grad_clip_norm);
-
-        let pi_loss = self.update_policy(&z_rollout.detach(), &actions, &rho, pairs);
+        // A non-finite model gradient skips the whole update, π's included.
+        let pi_loss = if grad_norm.is_finite() {
+            self.update_policy(&z_rollout.detach(), &actions, &rho, pairs)
+        } else {
+            f64::NAN
+        };
         let metrics = UpdateMetrics {
             consistency_loss: mean(&consistency),
             reward_loss: mean(&reward_loss),
@@ -387,6 +399,11 @@ impl Learner {
         self.model_optim.zero_grad();
         loss.backward();
         let grad_norm = self.model_optim.step(c.grad_clip_norm);
+        if !grad_norm.is_finite() {
+            // Skipped whole, π's update included.
+            let metrics = UpdateMetrics { grad_norm, pi_loss: f64::NAN, ..Default::default() };
+            return (metrics, Vec::new());
+        }
         let weights = tch::no_grad(|| {
             losses::awr_weights(&q_target, &self.model.v(&z_detached), c.a_scaling, c.awr_clamp)
         });

@@ -25,7 +25,7 @@ mod actor;
 mod adam;
 mod bench;
 pub mod bench_service;
-mod checkpoint;
+pub mod checkpoint;
 mod evaluate;
 mod fused;
 pub mod fused_step;

@@ -133,6 +133,13 @@ struct ServeArgs {
     zenoh_config: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
+    /// The key (32 hex digits) `observe` and `save` need: whoever holds it feeds the agent's
+    /// learning [default: the agent takes neither]
+    #[arg(long, value_name = "FILE")]
+    learner_key_file: Option<PathBuf>,
+    /// Seconds a client may stay silent before the agent forgets it (and its episode)
+    #[arg(long, default_value_t = 600.0, value_name = "SECONDS")]
+    caller_idle_timeout: f64,
 }
 
 #[derive(Debug, Args)]
@@ -373,6 +380,21 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
         dataset: args.dataset.clone(),
         learn: args.learn,
         device: args.device.device()?,
+        learner_key: args
+            .learner_key_file
+            .as_deref()
+            .map(|path| fowm_client::read_key_file(path, "the learner key"))
+            .transpose()
+            .map_err(|e| anyhow::anyhow!(e))?,
+        caller_idle_timeout: std::time::Duration::try_from_secs_f64(args.caller_idle_timeout)
+            .ok()
+            .filter(|t| !t.is_zero())
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--caller-idle-timeout {} must be a positive number of seconds",
+                    args.caller_idle_timeout
+                )
+            })?,
     };
     let service = fowm_agent::service::AgentService::start(&options)?;
     anyhow::ensure!(

@@ -234,6 +234,19 @@ impl Told {
         Ok(copy)
     }
 
+    /// The names of the weights that hold a NaN or an infinity (none in a healthy model).
+    pub fn non_finite_weights(&self) -> Vec<String> {
+        let mut names: Vec<String> = self
+            .vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| !crate::checkpoint::is_finite(t))
+            .map(|(name, _)| name)
+            .collect();
+        names.sort();
+        names
+    }
+
     /// Copies every weight (and the state standardisation) into `other` (same structure),
     /// converting precision.
     pub fn copy_weights_into(&self, other: &mut Told) {

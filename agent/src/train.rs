@@ -455,7 +455,9 @@ pub(crate) fn update_on_buffers(
     let ratio = if online { config.offline_ratio } else { 1.0 };
     let batch = buffers.sample(config.batch_size, ratio, online, config.per_beta, device, rng)?;
     let (metrics, priorities) = learner.update(&batch);
-    buffers.update_priorities(&batch, &priorities);
+    if !priorities.is_empty() {
+        buffers.update_priorities(&batch, &priorities);
+    }
     Ok(metrics)
 }
 

@@ -18,6 +18,12 @@ pub trait Env: Send {
     /// Applies one action (of the action space's length; values outside its bounds are clipped).
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error>;
 
+    /// The least and greatest reward one step can give (a step of this env: with an action repeat,
+    /// the sum of its repeats). Unbounded unless the env says.
+    fn reward_range(&self) -> (f64, f64) {
+        (f64::NEG_INFINITY, f64::INFINITY)
+    }
+
     /// The task's scripted expert action in the current state (a controller on privileged state),
     /// for collecting demonstrations. Envs without an expert answer `bad_request`.
     fn expert_action(&mut self) -> Result<Vec<f32>, Error> {

@@ -37,6 +37,11 @@ pub trait Wrapper: Send {
         self.inner_mut().step(action)
     }
 
+    /// [`Env::reward_range`].
+    fn wrapper_reward_range(&self) -> (f64, f64) {
+        self.inner().reward_range()
+    }
+
     /// [`Env::expert_action`].
     fn wrapper_expert_action(&mut self) -> Result<Vec<f32>, Error> {
         self.inner_mut().expert_action()
@@ -67,6 +72,9 @@ impl<W: Wrapper> Env for W {
     }
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         self.wrapper_step(action)
+    }
+    fn reward_range(&self) -> (f64, f64) {
+        self.wrapper_reward_range()
     }
     fn expert_action(&mut self) -> Result<Vec<f32>, Error> {
         self.wrapper_expert_action()
@@ -125,6 +133,14 @@ impl<E: Env> Wrapper for ActionRepeat<E> {
 
     fn wrapper_spec(&self) -> &EnvSpec {
         &self.spec
+    }
+
+    /// Up to `repeat` inner steps' rewards, summed (fewer when the episode ends first, so the sum
+    /// may also be one step's when that is outside `repeat` times the range).
+    fn wrapper_reward_range(&self) -> (f64, f64) {
+        let (low, high) = self.env.reward_range();
+        let k = self.repeat as f64;
+        (low.min(k * low), high.max(k * high))
     }
 
     fn wrapper_step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {

@@ -278,11 +278,7 @@ impl ServeArgs {
 
 /// The admin key in `path`: 32 hex digits (surrounding whitespace allowed).
 pub fn read_admin_key(path: &Path) -> Result<fowm_proto::ClientKey, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read the admin key file {}: {e}", path.display()))?;
-    text.trim().parse().map_err(|e: fowm_proto::Error| {
-        format!("the admin key file {}: {}", path.display(), e.message.replace(text.trim(), "…"))
-    })
+    fowm_client::read_key_file(path, "the admin key")
 }
 
 fn read_file_config(path: &Path) -> Result<FileConfig, String> {

@@ -3,6 +3,7 @@ online episodes: the agent acts, learns from what it is told, and answers bad re
 
 from __future__ import annotations
 
+import secrets
 import subprocess
 import uuid
 
@@ -35,12 +36,15 @@ def pretrained(tmp_path_factory):
 
 
 @pytest.fixture
-def service(pretrained):
+def service(pretrained, tmp_path):
     namespace, name = f"agenttest/{uuid.uuid4().hex[:8]}", "lab-agent"
+    learner_key = secrets.token_hex(16)
+    (tmp_path / "learner.key").write_text(learner_key + "\n")
     command = [str(find_binary("fowm-agent")), "serve", "--task", "xarm/reach", "--checkpoint", str(pretrained),
-               "--learn", "--namespace", namespace, "--name", name]
+               "--learn", "--namespace", namespace, "--name", name,
+               "--learner-key-file", str(tmp_path / "learner.key")]
     endpoint, proc = on_a_free_port(lambda endpoint: spawn_ready(command, endpoint, rest_of_stdout=True))
-    client = fowm.AgentClient(endpoint, name=name, namespace=namespace)
+    client = fowm.AgentClient(endpoint, name=name, namespace=namespace, key=learner_key)
     yield proc, client
     client.close()
     if proc.poll() is None:
@@ -98,6 +102,22 @@ def test_bad_requests_get_error_replies_and_the_agent_keeps_serving(service):
     good = np.zeros(14, np.float32)
     with pytest.raises(fowm.InvalidAction, match="3 finite numbers"):
         agent.observe(obs=good, action=[0.0, np.nan, 0.0], reward=0.0, next_obs=good, terminated=False, truncated=False)
+    with pytest.raises(fowm.BadRequest, match="is not within the task's range"):
+        agent.observe(obs=good, action=[0.0, 0.0, 0.0], reward=1e38, next_obs=good, terminated=False, truncated=False)
+    poisoned = good.copy()
+    poisoned[3] = np.nan
+    with pytest.raises(fowm.BadRequest, match="must be finite"):
+        agent.observe(obs=good, action=[0.0, 0.0, 0.0], reward=0.0, next_obs=poisoned, terminated=False, truncated=False)
+    stranger = fowm.AgentClient(agent._client.endpoint, name=agent.name, namespace=agent._client.keys.namespace)
+    try:
+        assert stranger.act(good).shape == (3,), "acting needs no key"
+        with pytest.raises(fowm.BadRequest, match="learner's key"):
+            stranger.observe(obs=good, action=[0.0, 0.0, 0.0], reward=0.0, next_obs=good, terminated=False,
+                             truncated=False)
+        with pytest.raises(fowm.BadRequest, match="learner's key"):
+            stranger.save()
+    finally:
+        stranger.close()
     with pytest.raises(fowm.BadRequest, match="unknown agent operation"):
         agent._request("fly", {})
     with pytest.raises(fowm.BadRequest, match="act request"):

@@ -1,10 +1,17 @@
 //! `fowm-agent serve` from Rust: the client library's `AgentClient`, and raw requests without a
-//! caller or to unknown operations, which get error replies while the service keeps serving.
+//! caller or to unknown operations, which get error replies while the service keeps serving; and
+//! the service under attack: over-long episodes, throw-away keys, a flood from one caller and a
+//! poisoned checkpoint are refused while honest callers are served.
 
 use fowm_client::{AgentClient, Client, SessionOptions};
-use fowm_proto::{decode, AgentOp, Error, ErrorCode, Keys};
-use fowm_tests::{on_a_free_port, unique_namespace, workspace_binary, ReadyProcess};
+use fowm_proto::{
+    decode, ActRequest, AgentOp, Array, Caller, ClientKey, Error, ErrorCode, Keys, Observation,
+    ObserveRequest,
+};
+use fowm_tests::{eventually, on_a_free_port, unique_namespace, workspace_binary, ReadyProcess};
 use std::process::Command;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 use zenoh::Wait;
 
@@ -13,10 +20,9 @@ fn agent_cli(args: &[&str]) {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
-#[test]
-fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
-    let dir = tempfile::tempdir().unwrap();
-    let (data, run) = (dir.path().join("data"), dir.path().join("run"));
+/// Collects 2 reach episodes and pretrains a tiny agent on them in `dir`; returns its checkpoint.
+fn tiny_agent(dir: &std::path::Path) -> std::path::PathBuf {
+    let (data, run) = (dir.join("data"), dir.join("run"));
     let collect = ["collect", "--task", "xarm/reach", "--policy", "scripted:noise=0.2"];
     agent_cli(&[&collect[..], &["--episodes", "2", "--out", data.to_str().unwrap()]].concat());
     let tiny = "mlp_dim=32 batch_size=16 num_samples=16 num_elites=4 iterations=1 eval_episodes=1 offline_steps=2 train_steps=0";
@@ -26,8 +32,35 @@ fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
         train.extend(["--set", set]);
     }
     agent_cli(&train);
+    run.join("checkpoint.safetensors")
+}
+
+/// `fowm-agent serve` for xarm/reach on `checkpoint` with `extra` flags: (endpoint, namespace,
+/// process).
+fn serve(checkpoint: &std::path::Path, extra: &[&str]) -> (String, String, ReadyProcess) {
     let namespace = unique_namespace();
-    let checkpoint = run.join("checkpoint.safetensors");
+    let (endpoint, agent) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+        let mut command = Command::new(workspace_binary("fowm-agent"));
+        command.args([
+            "serve",
+            "--task",
+            "xarm/reach",
+            "--name",
+            "rusty",
+            "--namespace",
+            &namespace,
+        ]);
+        command.args(["--listen", endpoint, "--checkpoint", checkpoint.to_str().unwrap()]);
+        ReadyProcess::spawn(command.args(extra), "fowm-agent serve rusty ready")
+    });
+    (endpoint, namespace, agent)
+}
+
+#[test]
+fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    let namespace = unique_namespace();
     let (endpoint, _agent) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
         let mut command = Command::new(workspace_binary("fowm-agent"));
         command.args([
@@ -51,7 +84,8 @@ fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
     assert_eq!(action.len(), 3);
     let status = agent.status().unwrap();
     assert_eq!((status.task.as_str(), status.learning, status.steps), ("xarm/reach", false, 0));
-    assert!(agent.save().unwrap().path.ends_with("checkpoint.safetensors"));
+    let err = agent.save().unwrap_err();
+    assert!(err.message.contains("without --learner-key-file"), "{err}");
     let wrong = fowm_proto::Observation::single("state", fowm_proto::Array::from_f32(vec![0.0; 4]));
     let err = agent.act(&wrong, false, false).unwrap_err();
     assert_eq!(err.code, ErrorCode::BadRequest);
@@ -75,4 +109,156 @@ fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
     let err = raw(keys.agent_op("rusty", AgentOp::Status), vec![0xc1, 0x00]);
     assert_eq!(err.code, ErrorCode::BadRequest, "{err}");
     assert!(agent.status().is_ok(), "still serving");
+}
+
+/// A reach observation: the 14-dim state vector, all `x`.
+fn state(x: f32) -> Observation {
+    Observation::single("state", Array::from_f32(vec![x; 14]))
+}
+
+fn step(truncated: bool) -> ObserveRequest {
+    ObserveRequest {
+        obs: state(0.1),
+        action: Array::from_f32(vec![0.0; 3]),
+        reward: -0.2,
+        next_obs: state(0.1),
+        terminated: false,
+        truncated,
+        success: false,
+    }
+}
+
+#[test]
+fn episodes_end_within_the_tasks_length_and_idle_callers_make_room() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    let key_text = fowm_proto::EnvId::random().to_string();
+    let learner_key: ClientKey = key_text.parse().unwrap();
+    let key_file = dir.path().join("learner.key");
+    std::fs::write(&key_file, format!("{key_text}\n")).unwrap();
+    let extra = ["--learner-key-file", key_file.to_str().unwrap(), "--caller-idle-timeout", "5"];
+    let (endpoint, namespace, _agent) = serve(&checkpoint, &extra);
+    let client = || Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
+    let learner = AgentClient::new(client().with_key(learner_key), "rusty");
+    // The task's episodes have 25 steps (50 env steps, each action repeated twice): the 25th must
+    // end the episode, and a caller's episode cannot grow past it.
+    for _ in 0..24 {
+        learner.observe(&step(false)).unwrap();
+    }
+    let err = learner.observe(&step(false)).unwrap_err();
+    assert!(err.message.contains("at most 25 steps"), "{err}");
+    assert_eq!(learner.observe(&step(true)).unwrap().episodes, 1);
+    // 63 throw-away keys and the learner fill the caller table; once they fall silent past the
+    // idle timeout, a new caller is served.
+    let session = SessionOptions::connect_to(&endpoint).open().unwrap();
+    let keys = Keys::new(&namespace).unwrap();
+    let raw_act = |key: ClientKey| -> Result<(), Error> {
+        let act = fowm_proto::encode(&ActRequest { obs: state(0.1), t0: true, eval: true });
+        let replies = session
+            .get(keys.agent_op("rusty", AgentOp::Act))
+            .payload(act)
+            .attachment(fowm_proto::encode(&Caller::new(key, 10_000)))
+            .timeout(Duration::from_secs(10))
+            .wait()
+            .unwrap();
+        match replies.recv().unwrap().into_result() {
+            Ok(_) => Ok(()),
+            Err(e) => Err(decode(&e.payload().to_bytes(), "error reply").unwrap()),
+        }
+    };
+    let started = std::time::Instant::now();
+    for _ in 1..fowm_proto::MAX_AGENT_CALLERS {
+        raw_act(ClientKey::random()).unwrap();
+    }
+    let newcomer = ClientKey::random();
+    let err = raw_act(newcomer).unwrap_err();
+    if started.elapsed() < Duration::from_secs(5) {
+        // (A machine slower than that has forgotten the first callers already.)
+        assert_eq!(err.code, ErrorCode::Busy, "{err}");
+        assert!(err.message.contains("active clients already"), "{err}");
+    }
+    let served = eventually(Duration::from_secs(15), || raw_act(newcomer).is_ok());
+    assert!(served, "the idle callers were never forgotten");
+}
+
+#[test]
+fn a_flood_from_one_caller_waits_behind_itself() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    let (endpoint, namespace, _agent) = serve(&checkpoint, &[]);
+    let keys = Keys::new(&namespace).unwrap();
+    let session = SessionOptions::connect_to(&endpoint).open().unwrap();
+    let victim = AgentClient::new(
+        Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap(),
+        "rusty",
+    );
+    victim.act(&state(0.1), true, false).unwrap(); // the victim's session and state are ready
+    let (answered, busy) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let attacker = ClientKey::random();
+    let act = fowm_proto::encode(&ActRequest { obs: state(0.1), t0: false, eval: false });
+    let flood: Vec<_> = (0..100)
+        .map(|_| {
+            let (answered, busy) = (answered.clone(), busy.clone());
+            session
+                .get(keys.agent_op("rusty", AgentOp::Act))
+                .payload(act.clone())
+                .attachment(fowm_proto::encode(&Caller::new(attacker, 60_000)))
+                .timeout(Duration::from_secs(60))
+                .callback(move |reply| match reply.result() {
+                    Ok(_) => drop(answered.fetch_add(1, Ordering::SeqCst)),
+                    Err(e) => {
+                        let err: Error = decode(&e.payload().to_bytes(), "error").unwrap();
+                        assert_eq!(err.code, ErrorCode::Busy, "{err}");
+                        busy.fetch_add(1, Ordering::SeqCst);
+                    }
+                })
+                .wait()
+                .unwrap()
+        })
+        .collect();
+    victim.act(&state(0.1), false, false).unwrap();
+    let ahead = answered.load(Ordering::SeqCst);
+    // At most the attacker's queue (8) and the one in service were served before the victim.
+    assert!(ahead <= 9, "{ahead} of the attacker's requests went before the victim's");
+    assert!(
+        eventually(Duration::from_secs(60), || answered.load(Ordering::SeqCst)
+            + busy.load(Ordering::SeqCst)
+            == 100),
+        "every flood request was answered"
+    );
+    assert!(busy.load(Ordering::SeqCst) >= 80, "the flood beyond its queue was told busy");
+    drop(flood);
+}
+
+#[test]
+fn a_checkpoint_with_non_finite_weights_does_not_act() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    poison_first_float_tensor(&checkpoint);
+    let (endpoint, namespace, _agent) = serve(&checkpoint, &[]);
+    let agent = AgentClient::new(
+        Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap(),
+        "rusty",
+    );
+    let err = agent.act(&state(0.1), true, true).unwrap_err();
+    assert_eq!(err.code, ErrorCode::Internal, "{err}");
+    assert!(err.message.contains("non-finite weights"), "{err}");
+    assert!(agent.status().is_ok(), "still serving");
+}
+
+/// Writes NaN over the first value of the first float32 tensor of a safetensors file (an 8-byte
+/// header length, a JSON header, then the data).
+fn poison_first_float_tensor(path: &std::path::Path) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
+    let (_, tensor) = header
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(name, t)| name.starts_with("model.") && t["dtype"] == "F32")
+        .expect("a float32 tensor of the model");
+    let start = 8 + header_len + tensor["data_offsets"][0].as_u64().unwrap() as usize;
+    bytes[start..start + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(path, bytes).unwrap();
 }

@@ -97,6 +97,9 @@ pub struct AgentStatus {
     pub success_rate: Option<f64>,
     /// The last update's losses.
     pub losses: BTreeMap<String, f64>,
+    /// Updates not applied: a non-finite loss or gradient, or a non-finite weight after them.
+    #[serde(default)]
+    pub skipped_updates: u64,
 }
 
 /// Reply to `save`: where the checkpoint went (the agent's own run folder).

@@ -37,6 +37,10 @@ pub const MAX_ATTACHMENT_BYTES: usize = 1024;
 /// capped here: an hour).
 pub const MAX_TIMEOUT_MS: u64 = 3_600_000;
 
+/// Callers an agent service keeps an episode and planner state for at once (those silent past its
+/// idle timeout are forgotten to make room).
+pub const MAX_AGENT_CALLERS: usize = 64;
+
 /// `make`s a server runs at once, each on a thread of its own (connecting to a controller that
 /// never answers takes seconds); more are answered `busy`.
 pub const MAX_MAKES_IN_FLIGHT: usize = 4;

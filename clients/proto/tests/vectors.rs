@@ -329,6 +329,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 pending_updates: 12,
                 success_rate: Some(0.0),
                 losses: BTreeMap::from([("value_loss".to_owned(), 0.125)]),
+                skipped_updates: 1,
             }),
         ),
         (

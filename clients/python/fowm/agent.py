@@ -28,11 +28,12 @@ def obs_to_wire(obs: Any) -> dict:
 class AgentClient:
     """A connection to the agent service `name` (`fowm-agent serve --name NAME`), reached at
     `connect`. The agent keeps one episode and planner state per client: what this client observes
-    goes into its own episodes."""
+    goes into its own episodes. `observe` and `save` need the agent's learner key (`key`: the 32 hex
+    digits of its `--learner-key-file`); `act` and `status` need none."""
 
     def __init__(self, connect: str = DEFAULT_AGENT_ENDPOINT, *, name: str = "agent", namespace: str = DEFAULT_NAMESPACE,
-                 timeout: float = DEFAULT_TIMEOUT, zenoh_config: str | None = None):
-        self._client = Client(connect, namespace, timeout, zenoh_config)
+                 timeout: float = DEFAULT_TIMEOUT, zenoh_config: str | None = None, key: str | None = None):
+        self._client = Client(connect, namespace, timeout, zenoh_config, key=key)
         self.name = name
 
     def _request(self, op: str, body: dict) -> Any:

@@ -523,3 +523,13 @@ fn local_failure(key: &str, payload: &[u8]) -> Error {
         format!("the query to {key} failed: {}", String::from_utf8_lossy(payload)),
     )
 }
+
+/// The key in the file `path` (32 hex digits, surrounding whitespace allowed), for `what` (e.g.
+/// "the admin key"); the error names the file and never repeats its content.
+pub fn read_key_file(path: &std::path::Path, what: &str) -> Result<ClientKey, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {what} file {}: {e}", path.display()))?;
+    text.trim().parse().map_err(|e: Error| {
+        format!("{what} file {}: {}", path.display(), e.message.replace(text.trim(), "…"))
+    })
+}

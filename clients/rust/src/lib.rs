@@ -10,6 +10,6 @@ pub mod remote_env;
 pub mod session;
 
 pub use agent::AgentClient;
-pub use client::{Client, ServerListing, SilentServer, DEFAULT_TIMEOUT};
+pub use client::{read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT};
 pub use remote_env::RemoteEnv;
 pub use session::{Mode, SessionOptions};

@@ -551,6 +551,11 @@ fn watchdog_for(controller: &str, limits: &SafetyLimits) -> Watchdog {
 }
 
 impl Env for RealXarmEnv {
+    /// Every provider rewards 0, 0.5 or 1.
+    fn reward_range(&self) -> (f64, f64) {
+        (0.0, 1.0)
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }

@@ -163,6 +163,10 @@ impl XarmEnv {
 }
 
 impl Env for XarmEnv {
+    fn reward_range(&self) -> (f64, f64) {
+        self.task.reward_range()
+    }
+
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }

@@ -157,6 +157,13 @@ impl Task for Lift {
         self.reach_term(sim, action[3] as f64) / 100.0 + self.pick_term(sim)
     }
 
+    /// The reach term (at least −3 spans, at most a full grip's 1/50) over 100, plus the pick
+    /// term (from 0 to the target height, itself within the scene).
+    fn reward_range(&self) -> (f64, f64) {
+        let span = super::SCENE_SPAN;
+        (-3.0 * span / 100.0, 1.0 / 50.0 / 100.0 + span)
+    }
+
     fn is_success(&self, sim: &Sim) -> bool {
         self.object_pos(sim).z >= self.target_height()
     }

@@ -68,6 +68,10 @@ pub trait Task: Send {
     /// Reward for the state reached after applying the (clipped) action.
     fn reward(&self, sim: &Sim, action: &[f32]) -> f64;
 
+    /// The least and greatest [`Task::reward`] can give, for any state of the scene (distances
+    /// at most [`SCENE_SPAN`]) and any clipped action.
+    fn reward_range(&self) -> (f64, f64);
+
     /// Whether the task is solved in the current state.
     fn is_success(&self, sim: &Sim) -> bool;
 
@@ -159,6 +163,13 @@ pub(crate) fn push3(out: &mut Vec<f32>, v: &Vector3<f64>) {
 }
 
 /// Squared norm of the xyz part of an action.
+/// A bound on every distance between two points of the scene (the arm's reach, the table, an
+/// object fallen to the floor), in metres: what the tasks' reward ranges assume.
+pub const SCENE_SPAN: f64 = 4.0;
+
+/// The most [`xyz_norm_squared`] of a clipped action can be.
+pub(crate) const MAX_XYZ_NORM_SQUARED: f64 = 3.0;
+
 pub(crate) fn xyz_norm_squared(action: &[f32]) -> f64 {
     action.iter().take(3).map(|&a| (a as f64) * (a as f64)).sum()
 }

@@ -149,6 +149,12 @@ impl Task for PegInBox {
         over_box - 0.2 * xyz_norm_squared(action) - d_xy
     }
 
+    /// Over the box at most 2 (peg in it); else −6 d − 0.2 ‖a‖² − d_xy at worst.
+    fn reward_range(&self) -> (f64, f64) {
+        let span = super::SCENE_SPAN;
+        (-(7.0 * span + 0.2 * super::MAX_XYZ_NORM_SQUARED), 2.0)
+    }
+
     fn is_success(&self, sim: &Sim) -> bool {
         (self.peg_pos(sim) - self.box_pos(sim)).norm() <= SUCCESS_DISTANCE
     }

@@ -288,6 +288,10 @@ impl Task for Push {
             + ACTION_PENALTY * xyz_norm_squared(action))
     }
 
+    fn reward_range(&self) -> (f64, f64) {
+        (-(super::SCENE_SPAN + ACTION_PENALTY * super::MAX_XYZ_NORM_SQUARED), 0.0)
+    }
+
     fn is_success(&self, sim: &Sim) -> bool {
         (self.object_pos(sim) - self.goal(sim)).norm() <= SUCCESS_DISTANCE
     }

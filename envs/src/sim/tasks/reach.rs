@@ -89,6 +89,10 @@ impl Task for Reach {
         -(distance + ACTION_PENALTY * xyz_norm_squared(action))
     }
 
+    fn reward_range(&self) -> (f64, f64) {
+        (-(super::SCENE_SPAN + ACTION_PENALTY * super::MAX_XYZ_NORM_SQUARED), 0.0)
+    }
+
     fn is_success(&self, sim: &Sim) -> bool {
         (sim.robot.eef(&sim.data) - self.goal(sim)).norm() <= SUCCESS_DISTANCE
     }

@@ -6,7 +6,20 @@
 //! with `learn`, a learner thread turns each finished episode into as many updates (balanced with
 //! the offline data, as in training) and copies the new weights into the acting model after each
 //! update. `act` waits at most for that copy, never for an update.
+//!
+//! What callers send is checked by value ([`checks`]): observations, actions and rewards must be
+//! finite and inside the task's bounds, episodes end within the task's length. `observe` and
+//! `save` need the learner's key (`--learner-key-file`); `act` and `status` are open to whom the
+//! network lets in. Requests wait in one bounded queue per caller, served in turn ([`queue`]);
+//! callers idle longer than the idle timeout are forgotten. Updates whose loss or gradient is not
+//! finite are not applied (and counted), a model with a non-finite weight is never published to
+//! acting nor saved.
 
+pub mod checks;
+pub mod queue;
+
+use self::checks::TaskBounds;
+use self::queue::FairQueue;
 use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
 use crate::learner::{Learner, UpdateMetrics};
@@ -23,14 +36,14 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use zenoh::Wait;
 
 /// How many clients may hold episodes and planner state at once.
-pub const MAX_CALLERS: usize = 64;
+pub use fowm_proto::MAX_AGENT_CALLERS as MAX_CALLERS;
 
 /// What `fowm-agent serve` runs.
 pub struct ServeOptions {
@@ -45,18 +58,28 @@ pub struct ServeOptions {
     /// Learn from observed transitions.
     pub learn: bool,
     pub device: tch::Device,
+    /// The key `observe` and `save` need (none: the service takes neither).
+    pub learner_key: Option<ClientKey>,
+    /// Callers silent this long are forgotten (their episode in progress with them).
+    pub caller_idle_timeout: Duration,
 }
 
 /// One caller's episode in progress and its planner state.
 struct CallerState {
     actor: Actor,
     episode: Option<Episode>,
+    last_request: Instant,
 }
 
 /// What the service thread and the learner thread share.
 struct Shared {
     /// The model `act` uses.
     acting: Mutex<Learner>,
+    /// The acting model's weights that are not finite (a checkpoint that held them): it then
+    /// refuses to act.
+    acting_non_finite: Mutex<Vec<String>>,
+    /// Updates not applied (a non-finite loss or gradient) or not published (a non-finite weight).
+    skipped_updates: AtomicU64,
     progress: Mutex<Progress>,
 }
 
@@ -106,7 +129,13 @@ impl AgentService {
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(std::path::Path::new("."))
             .to_path_buf();
-        let shared = Arc::new(Shared { acting: Mutex::new(acting), progress: Mutex::default() });
+        let acting_non_finite = Mutex::new(acting.model.non_finite_weights());
+        let shared = Arc::new(Shared {
+            acting: Mutex::new(acting),
+            acting_non_finite,
+            skipped_updates: AtomicU64::new(0),
+            progress: Mutex::default(),
+        });
         let stop = Arc::new(AtomicBool::new(false));
         let mut threads = Vec::new();
         let learner_jobs = if options.learn {
@@ -133,10 +162,11 @@ impl AgentService {
             None
         };
         let session = options.session.open()?;
-        let (jobs, queue) = mpsc::channel::<zenoh::query::Query>();
+        let queue = Arc::new(FairQueue::<zenoh::query::Query>::default());
+        let incoming = queue.clone();
         let queryable = session
             .declare_queryable(keys.agent_all(&options.name))
-            .callback(move |query| drop(jobs.send(query)))
+            .callback(move |query| enqueue(&incoming, query))
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot declare the agent's queryable: {e}"))?;
         let token = session
@@ -145,11 +175,15 @@ impl AgentService {
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot declare the agent's liveliness token: {e}"))?;
         let task = info.task.clone();
+        let bounds = TaskBounds::for_run(&info, &config);
         let mut service = Service {
             name: options.name.clone(),
             keys,
             info,
             config,
+            bounds,
+            learner_key: options.learner_key,
+            caller_idle_timeout: options.caller_idle_timeout,
             callers: HashMap::new(),
             shared: shared.clone(),
             learner_jobs: learner_jobs.clone(),
@@ -160,7 +194,7 @@ impl AgentService {
             let stop = stop.clone();
             threads.push(std::thread::spawn(move || {
                 while !stop.load(Ordering::SeqCst) {
-                    if let Ok(query) = queue.recv_timeout(Duration::from_millis(100)) {
+                    if let Some(query) = queue.pop(Duration::from_millis(100)) {
                         service.answer(&query);
                     }
                 }
@@ -208,6 +242,27 @@ impl Drop for AgentService {
     /// Stops the service and learner threads (without saving: [`AgentService::shutdown`] saves).
     fn drop(&mut self) {
         self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
+/// Queues `query` for its caller (the key its attachment names, read after a size check); a
+/// caller with too many requests waiting is answered `busy` at once.
+fn enqueue(queue: &FairQueue<zenoh::query::Query>, query: zenoh::query::Query) {
+    let caller = query
+        .attachment()
+        .filter(|a| a.len() <= fowm_proto::MAX_ATTACHMENT_BYTES)
+        .and_then(|a| decode::<Caller>(&a.to_bytes(), "caller attachment").ok())
+        .map(|c| c.key);
+    if let Err(query) = queue.push(caller, query) {
+        let busy = Error::new(
+            ErrorCode::Busy,
+            format!(
+                "{} requests of this caller are waiting already (at most {} of all callers)",
+                queue::PER_CALLER,
+                queue::TOTAL
+            ),
+        );
+        let _ = query.reply_err(encode(&busy)).wait();
     }
 }
 
@@ -259,6 +314,9 @@ struct Service {
     keys: Keys,
     info: RunInfo,
     config: Config,
+    bounds: TaskBounds,
+    learner_key: Option<ClientKey>,
+    caller_idle_timeout: Duration,
     callers: HashMap<ClientKey, CallerState>,
     shared: Arc<Shared>,
     learner_jobs: Option<mpsc::Sender<LearnerJob>>,
@@ -281,19 +339,26 @@ impl Service {
 
     fn handle(&mut self, query: &zenoh::query::Query) -> Result<Vec<u8>, Error> {
         let op = self.keys.agent_route(&self.name, query.key_expr().as_str())?;
-        let body = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-        if body.len() > fowm_proto::MAX_REQUEST_BYTES {
-            return Err(Error::new(ErrorCode::TooLarge, "the request body is over 1 MiB"));
+        // Sizes first: nothing is copied before it is known to fit.
+        if query.payload().map_or(0, |p| p.len()) > fowm_proto::MAX_REQUEST_BYTES {
+            return Err(Error::new(
+                ErrorCode::TooLarge,
+                format!("the request body is over {} bytes", fowm_proto::MAX_REQUEST_BYTES),
+            ));
         }
         let caller = match query.attachment() {
-            Some(a) if a.len() <= 1024 => {
+            Some(a) if a.len() <= fowm_proto::MAX_ATTACHMENT_BYTES => {
                 Some(decode::<Caller>(&a.to_bytes(), "caller attachment")?)
             }
             Some(_) => {
-                return Err(Error::new(ErrorCode::TooLarge, "the attachment is over 1024 bytes"))
+                return Err(Error::new(
+                    ErrorCode::TooLarge,
+                    format!("the attachment is over {} bytes", fowm_proto::MAX_ATTACHMENT_BYTES),
+                ))
             }
             None => None,
         };
+        let body = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
         match op {
             AgentOp::Status => {
                 decode::<fowm_proto::Empty>(&body, "status request")?;
@@ -304,12 +369,13 @@ impl Service {
                 Ok(encode(&self.act(needs_caller(caller)?, &request)?))
             }
             AgentOp::Observe => {
+                let key = self.needs_learner(caller, "observe")?;
                 let request: ObserveRequest = decode(&body, "observe request")?;
-                Ok(encode(&self.observe(needs_caller(caller)?, &request)?))
+                Ok(encode(&self.observe(key, &request)?))
             }
             AgentOp::Save => {
+                self.needs_learner(caller, "save")?;
                 decode::<fowm_proto::Empty>(&body, "save request")?;
-                needs_caller(caller)?;
                 let reply = match &self.learner_jobs {
                     Some(jobs) => request_save(jobs)?,
                     None => save_acting(&self.shared, &self.run_dir)?,
@@ -319,7 +385,22 @@ impl Service {
         }
     }
 
-    /// Checks an observation against the run's fields; the error names the difference.
+    /// The caller's key if it is the learner's: `observe` and `save` need it.
+    fn needs_learner(&self, caller: Option<Caller>, op: &str) -> Result<ClientKey, Error> {
+        let key = needs_caller(caller)?;
+        match &self.learner_key {
+            Some(learner) if learner.matches(&key) => Ok(key),
+            Some(_) => Err(Error::bad_request(format!(
+                "{op} needs the learner's key (the one in this agent's --learner-key-file)"
+            ))),
+            None => Err(Error::bad_request(format!(
+                "this agent takes no {op}: it was started without --learner-key-file"
+            ))),
+        }
+    }
+
+    /// Checks an observation against the run's fields and the task's bounds; the error names
+    /// the difference.
     fn check_obs(&self, obs: &fowm_proto::Observation, what: &str) -> Result<(), Error> {
         let fields = Episode::field_specs(obs);
         if fields != self.info.observations {
@@ -328,21 +409,35 @@ impl Service {
                 self.info.observations
             )));
         }
-        Ok(())
+        self.bounds.check_observation(obs, what)
     }
 
+    /// The caller's state, made for a new caller once callers idle past the timeout are
+    /// forgotten; `busy` when [`MAX_CALLERS`] callers are active.
     fn caller(&mut self, key: ClientKey) -> Result<&mut CallerState, Error> {
-        if !self.callers.contains_key(&key) && self.callers.len() >= MAX_CALLERS {
-            return Err(Error::new(
-                ErrorCode::Busy,
-                format!("the agent serves {MAX_CALLERS} clients already"),
-            ));
+        let now = Instant::now();
+        if !self.callers.contains_key(&key) {
+            let timeout = self.caller_idle_timeout;
+            self.callers.retain(|_, c| now.duration_since(c.last_request) < timeout);
+            if self.callers.len() >= MAX_CALLERS {
+                return Err(Error::new(
+                    ErrorCode::Busy,
+                    format!(
+                        "the agent serves {MAX_CALLERS} active clients already (a client silent \
+                         for {} s is forgotten)",
+                        timeout.as_secs_f64()
+                    ),
+                ));
+            }
         }
         let (method, config) = (self.info.method, &self.config);
-        Ok(self
-            .callers
-            .entry(key)
-            .or_insert_with(|| CallerState { actor: Actor::new(method, config), episode: None }))
+        let state = self.callers.entry(key).or_insert_with(|| CallerState {
+            actor: Actor::new(method, config),
+            episode: None,
+            last_request: now,
+        });
+        state.last_request = now;
+        Ok(state)
     }
 
     fn act(&mut self, key: ClientKey, request: &ActRequest) -> Result<ActReply, Error> {
@@ -354,11 +449,25 @@ impl Service {
             state.actor.reset();
         }
         let started = std::time::Instant::now();
+        {
+            let poisoned = shared.acting_non_finite.lock().unwrap_or_else(|p| p.into_inner());
+            if !poisoned.is_empty() {
+                return Err(Error::internal(format!(
+                    "the model holds non-finite weights ({}): it does not act",
+                    poisoned.join(", ")
+                )));
+            }
+        }
         let acting = shared.acting.lock().unwrap_or_else(|p| p.into_inner());
         let action = state
             .actor
             .act(&acting, &request.obs, !request.eval, &mut rng)
             .map_err(|e| Error::internal(format!("acting failed: {e:#}")))?;
+        if action.iter().any(|a| !a.is_finite()) {
+            return Err(Error::internal(format!(
+                "the planner gave a non-finite action {action:?}"
+            )));
+        }
         tracing::debug!(ms = started.elapsed().as_secs_f64() * 1e3, "act");
         Ok(ActReply { action: Array::from_f32(action), updates: acting.updates as u64 })
     }
@@ -367,17 +476,18 @@ impl Service {
         self.check_obs(&request.obs, "obs")?;
         self.check_obs(&request.next_obs, "next_obs")?;
         let action = request.action.to_f32_vec();
-        if action.len() != self.info.action_dim as usize || action.iter().any(|a| !a.is_finite()) {
-            return Err(Error::invalid_action(format!(
-                "the action must be {} finite numbers, got {:?}",
-                self.info.action_dim,
-                request.action.shape()
+        self.bounds.check_action(&action)?;
+        self.bounds.check_reward(request.reward)?;
+        let max_steps = self.bounds.max_episode_steps as usize;
+        let state = self.caller(key)?;
+        let length = state.episode.as_ref().map_or(0, Episode::len);
+        if length + 1 >= max_steps && !(request.terminated || request.truncated) {
+            return Err(Error::bad_request(format!(
+                "step {} of an episode of this task (at most {max_steps} steps) must end it: \
+                 report it truncated",
+                length + 1
             )));
         }
-        if !request.reward.is_finite() {
-            return Err(Error::bad_request(format!("reward {} is not finite", request.reward)));
-        }
-        let state = self.caller(key)?;
         let episode = match &mut state.episode {
             Some(episode) => episode,
             None => state.episode.insert(
@@ -427,6 +537,7 @@ impl Service {
             success_rate: (n > 0)
                 .then(|| progress.successes.iter().filter(|&&s| s).count() as f64 / n as f64),
             losses: progress.losses.clone(),
+            skipped_updates: self.shared.skipped_updates.load(Ordering::Relaxed),
         }
     }
 }
@@ -473,7 +584,12 @@ impl LearnerThread {
                 None => {}
             }
             if owed > 0 && self.buffers.has_data() {
+                let skipped = self.learner.skipped_updates;
                 match self.update() {
+                    Ok(_) if self.learner.skipped_updates > skipped => {
+                        tracing::warn!("an update with a non-finite loss or gradient was skipped");
+                        self.shared.skipped_updates.fetch_add(1, Ordering::Relaxed);
+                    }
                     Ok(metrics) => self.publish(&metrics),
                     Err(e) => tracing::error!("an update failed: {e:#}"),
                 }
@@ -495,8 +611,15 @@ impl LearnerThread {
         )
     }
 
-    /// Copies the new weights into the acting model and records the losses.
+    /// Copies the new weights into the acting model and records the losses; a model with a
+    /// non-finite weight is not published.
     fn publish(&self, metrics: &UpdateMetrics) {
+        let poisoned = self.learner.model.non_finite_weights();
+        if !poisoned.is_empty() {
+            tracing::error!(weights = poisoned.join(", "), "not published: non-finite weights");
+            self.shared.skipped_updates.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
         {
             let mut acting = self.shared.acting.lock().unwrap_or_else(|p| p.into_inner());
             self.learner.model.copy_weights_into(&mut acting.model);
