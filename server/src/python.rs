@@ -50,6 +50,16 @@ pub fn python_constants() -> String {
         "The longest timeout a caller may ask a server to honour, in ms.",
     );
     line(
+        "ACCEPT_TIMEOUT_MS",
+        fowm_proto::ACCEPT_TIMEOUT_MS.to_string(),
+        "How long a listener waits for a new connection's handshake, in ms.",
+    );
+    line(
+        "ACCEPT_PENDING",
+        fowm_proto::ACCEPT_PENDING.to_string(),
+        "Connections a listener lets be mid-handshake at once.",
+    );
+    line(
         "MAX_BATCH_ITEMS",
         BatchRequest::MAX_ITEMS.to_string(),
         "The most items one batch may hold.",

@@ -58,6 +58,7 @@ impl ServerConfig {
             ("transport/link/rx/max_message_size".to_owned(), received.to_string()),
             ("transport/unicast/max_sessions".to_owned(), self.limits.max_sessions.to_string()),
         ]);
+        session.settings.extend(fowm_client::listener_settings());
         session
     }
 }

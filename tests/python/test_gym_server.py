@@ -384,3 +384,28 @@ def test_the_client_sends_again_only_what_is_safe_to_send_again(hosted):
         queryable.undeclare()
         session.close()
         client.close()
+
+
+def test_silent_connections_neither_lock_clients_out_nor_stay_open(hosted):
+    """As the Rust server: zenoh's default of 100 pending handshakes is raised and the accept timeout cut."""
+    import socket
+
+    from fowm._wire import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS
+
+    _, endpoint, namespace = hosted
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    attack = [socket.create_connection((host, int(port))) for _ in range(ACCEPT_PENDING - 56)]
+    try:
+        started = time.monotonic()
+        client = Client(endpoint, namespace)
+        try:
+            assert client.info("gym-host")["server"] == "gym-host", "a client gets through"
+        finally:
+            client.close()
+        for sock in attack[:5]:
+            sock.settimeout(4 * ACCEPT_TIMEOUT_MS / 1000)
+            assert sock.recv(64) == b"", "the server closed the silent connection"
+        assert time.monotonic() - started < 4 * ACCEPT_TIMEOUT_MS / 1000
+    finally:
+        for sock in attack:
+            sock.close()

@@ -10,7 +10,7 @@ use fowm_proto::{
     StepOutcome, StepRequest,
 };
 use fowm_tests::{on_a_free_port, unique_namespace, ServerProcess};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use zenoh::Wait;
 
 /// The first reply to `body` on `key`, sent as the caller with `key`.
@@ -321,4 +321,35 @@ fn make_options_that_need_too_much_memory_or_too_large_replies_are_refused() {
     let err = client.batch(&server.name, items.to_vec()).unwrap_err();
     assert_eq!(err.code, ErrorCode::TooLarge, "{err}");
     assert!(err.message.contains("split it"), "{err}");
+}
+
+/// Opens `n` TCP connections to `endpoint` (tcp/HOST:PORT) that never say a word.
+fn silent_connections(endpoint: &str, n: usize) -> Vec<std::net::TcpStream> {
+    let address = endpoint.trim_start_matches("tcp/");
+    (0..n).map(|_| std::net::TcpStream::connect(address).expect("a TCP connection")).collect()
+}
+
+#[test]
+fn silent_connections_before_any_handshake_neither_lock_clients_out_nor_stay_open() {
+    use std::io::Read;
+    let server = ServerProcess::start();
+    // Past zenoh's default of 100 pending handshakes, below the server's bound.
+    let attack = silent_connections(&server.endpoint, fowm_proto::ACCEPT_PENDING - 56);
+    let started = Instant::now();
+    let client = server.client();
+    assert_eq!(client.info(&server.name).unwrap().server, server.name, "a client gets through");
+    // The server closes each silent connection after its accept timeout.
+    let timeout = Duration::from_millis(fowm_proto::ACCEPT_TIMEOUT_MS);
+    for mut stream in attack.into_iter().take(5) {
+        stream.set_read_timeout(Some(4 * timeout)).unwrap();
+        let read = stream.read(&mut [0u8; 64]);
+        let closed = match &read {
+            Ok(n) => *n == 0,
+            Err(e) => {
+                !matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut)
+            }
+        };
+        assert!(closed, "a silent connection stayed open: {read:?}");
+    }
+    assert!(started.elapsed() < 4 * timeout, "closed after the accept timeout");
 }

@@ -161,7 +161,9 @@ impl AgentService {
         } else {
             None
         };
-        let session = options.session.open()?;
+        let mut session = options.session.clone();
+        session.settings.extend(fowm_client::listener_settings());
+        let session = session.open()?;
         let queue = Arc::new(FairQueue::<zenoh::query::Query>::default());
         let incoming = queue.clone();
         let queryable = session

@@ -37,6 +37,17 @@ pub const MAX_ATTACHMENT_BYTES: usize = 1024;
 /// capped here: an hour).
 pub const MAX_TIMEOUT_MS: u64 = 3_600_000;
 
+/// How long a listener (server, router, agent service, gym server) waits for a new connection to
+/// finish zenoh's handshake before closing it, in ms (zenoh's default: 10 s). Silent connections
+/// hold one of [`ACCEPT_PENDING`] places until then.
+pub const ACCEPT_TIMEOUT_MS: u64 = 2_000;
+
+/// Connections a listener lets be mid-handshake at once (zenoh's default: 100); more are closed
+/// at once. An attacker must hold this many silent connections, re-opened every
+/// [`ACCEPT_TIMEOUT_MS`], to lock new clients out: past that, a host firewall's per-source
+/// connection limit is the defence (docs/server.md).
+pub const ACCEPT_PENDING: usize = 256;
+
 /// Callers an agent service keeps an episode and planner state for at once (those silent past its
 /// idle timeout are forgotten to make room).
 pub const MAX_AGENT_CALLERS: usize = 64;

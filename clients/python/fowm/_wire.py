@@ -14,6 +14,10 @@ MAX_REQUEST_BYTES = 1048576
 MAX_ATTACHMENT_BYTES = 1024
 # The longest timeout a caller may ask a server to honour, in ms.
 MAX_TIMEOUT_MS = 3600000
+# How long a listener waits for a new connection's handshake, in ms.
+ACCEPT_TIMEOUT_MS = 2000
+# Connections a listener lets be mid-handshake at once.
+ACCEPT_PENDING = 256
 # The most items one batch may hold.
 MAX_BATCH_ITEMS = 1024
 # The largest image_size of make.

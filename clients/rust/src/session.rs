@@ -59,6 +59,15 @@ pub struct SessionOptions {
     pub settings: Vec<(String, String)>,
 }
 
+/// The zenoh settings every fowm listener uses against connections that never authenticate
+/// ([`fowm_proto::ACCEPT_TIMEOUT_MS`], [`fowm_proto::ACCEPT_PENDING`]).
+pub fn listener_settings() -> Vec<(String, String)> {
+    vec![
+        ("transport/unicast/accept_timeout".into(), fowm_proto::ACCEPT_TIMEOUT_MS.to_string()),
+        ("transport/unicast/accept_pending".into(), fowm_proto::ACCEPT_PENDING.to_string()),
+    ]
+}
+
 impl SessionOptions {
     /// A client-mode session that connects to `endpoint`.
     pub fn connect_to(endpoint: &str) -> Self {

@@ -40,6 +40,8 @@ import msgpack
 import numpy as np
 
 from .._wire import (
+    ACCEPT_PENDING,
+    ACCEPT_TIMEOUT_MS,
     MAX_ACTION_REPEAT,
     MAX_ATTACHMENT_BYTES,
     MAX_BATCH_ITEMS,
@@ -559,6 +561,9 @@ class EnvServer:
         if connect:
             config.insert_json5("connect/endpoints", json.dumps([connect]))
         config.insert_json5("scouting/multicast/enabled", "false")
+        # Connections that never finish the handshake give their place back soon (fowm's listeners' settings).
+        config.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
+        config.insert_json5("transport/unicast/accept_pending", str(ACCEPT_PENDING))
         self.endpoint = listen or connect
         self._session = zenoh.open(config)
         self.zid = str(self._session.zid())
