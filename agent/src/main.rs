@@ -140,6 +140,9 @@ struct ServeArgs {
     /// Seconds a client may stay silent before the agent forgets it (and its episode)
     #[arg(long, default_value_t = 600.0, value_name = "SECONDS")]
     caller_idle_timeout: f64,
+    /// Listen beyond loopback without access control in the zenoh config (refused otherwise)
+    #[arg(long)]
+    insecure: bool,
 }
 
 #[derive(Debug, Args)]
@@ -367,10 +370,18 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     } else {
         args.listen.clone()
     };
+    // Joining a router only: a client session, which listens nowhere (a peer would listen on
+    // every address by zenoh's defaults).
+    let mode = if listen.is_empty() && !args.connect.is_empty() {
+        fowm_client::Mode::Client
+    } else {
+        fowm_client::Mode::Peer
+    };
     let options = fowm_agent::service::ServeOptions {
         name: args.name.clone(),
         namespace: args.namespace.clone(),
         session: fowm_client::SessionOptions {
+            mode,
             listen: listen.clone(),
             connect: args.connect.clone(),
             zenoh_config: args.zenoh_config.clone(),
@@ -396,6 +407,7 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
                 )
             })?,
     };
+    options.session.check_exposure(args.insecure)?;
     let service = fowm_agent::service::AgentService::start(&options)?;
     anyhow::ensure!(
         service.task() == args.task,

@@ -74,6 +74,10 @@ pub struct ServeArgs {
     /// A file holding the admin key (32 hex digits): its holder sees every client's envs in status
     #[arg(long, value_name = "FILE")]
     pub admin_key_file: Option<PathBuf>,
+    /// Listen beyond loopback without access control in the zenoh config (refused otherwise:
+    /// any machine that reaches the port could serve, drive and close envs)
+    #[arg(long)]
+    pub insecure: bool,
     /// Seconds shutdown waits for running env work; a second signal exits at once [default: 10]
     #[arg(long, value_name = "SECONDS")]
     pub shutdown_deadline: Option<f64>,
@@ -253,16 +257,17 @@ impl ServeArgs {
                 .map_err(|e| format!("{}: {}", path.display(), e.message))?;
             fowm_envs::real::configure(robot).map_err(|e| e.message)?;
         }
+        let session = SessionOptions {
+            mode,
+            listen,
+            connect: pick(&self.connect, &file.connect),
+            multicast_scouting: self.multicast_scouting || file.multicast_scouting.unwrap_or(false),
+            zenoh_config,
+            settings: Vec::new(),
+        };
+        session.check_exposure(self.insecure).map_err(|e| e.message)?;
         Ok(ServerConfig {
-            session: SessionOptions {
-                mode,
-                listen,
-                connect: pick(&self.connect, &file.connect),
-                multicast_scouting: self.multicast_scouting
-                    || file.multicast_scouting.unwrap_or(false),
-                zenoh_config,
-                settings: Vec::new(),
-            },
+            session,
             namespace: self
                 .namespace
                 .clone()

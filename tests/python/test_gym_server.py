@@ -409,3 +409,22 @@ def test_silent_connections_neither_lock_clients_out_nor_stay_open(hosted):
     finally:
         for sock in attack:
             sock.close()
+
+
+def test_listening_beyond_loopback_needs_access_control_or_insecure(tmp_path):
+    from fowm.servers.gym_server import is_local_endpoint
+
+    assert is_local_endpoint("tcp/127.0.0.1:7447") and is_local_endpoint("tcp/[::1]:1")
+    assert not is_local_endpoint("tcp/0.0.0.0:7447") and not is_local_endpoint("tls/robot-pc:7447")
+    painter = {"painter": lambda: limited(Painter(), 30)}
+    with pytest.raises(ValueError, match="refusing to listen on tcp/0.0.0.0:0 without access control"):
+        fowm.serve(painter, listen="tcp/0.0.0.0:0")
+    acl = tmp_path / "acl.json5"
+    acl.write_text('{ access_control: { enabled: true, default_permission: "allow", rules: [], subjects: [], '
+                   'policies: [] } }')
+    for kwargs in ({"insecure": True}, {"zenoh_config": str(acl)}):
+        with fowm.serve(painter, listen="tcp/0.0.0.0:0", **kwargs) as server:
+            assert server.name
+    cli = subprocess.run([sys.executable, "-m", "fowm.servers.gym_server", "Pendulum-v1", "--listen", "tcp/0.0.0.0:0"],
+                         capture_output=True, text=True, timeout=60)
+    assert cli.returncode == 2 and "--insecure" in cli.stderr, cli.stderr

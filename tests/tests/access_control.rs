@@ -4,11 +4,13 @@
 //! `alice`, and two accounts that try to pose as servers: `bob`, a client, and `mallory`, on no
 //! list. Loopback only, with certificates generated here, multicast scouting off.
 
+use fowm_client::AgentClient;
 use fowm_client::{Client, Mode, SessionOptions};
 use fowm_envs::Env;
 use fowm_proto::{encode, Keys, Observation, ServerOp, StepOutcome};
-use fowm_tests::{eventually, on_a_free_port, ServerProcess};
+use fowm_tests::{eventually, on_a_free_port, workspace_binary, ReadyProcess, ServerProcess};
 use std::path::Path;
+use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -62,7 +64,7 @@ fn write_certificates(dir: &Path) {
 /// outcomes (and counts the queries it gets), and tokens for a server `rogue` and for `lab`.
 struct Rogue {
     queries: Arc<AtomicUsize>,
-    _queryable: zenoh::query::Queryable<()>,
+    _queryables: Vec<zenoh::query::Queryable<()>>,
     _tokens: Vec<zenoh::liveliness::LivelinessToken>,
     session: zenoh::Session,
 }
@@ -81,16 +83,22 @@ impl Rogue {
             reset: None,
         });
         let queries = Arc::new(AtomicUsize::new(0));
-        let counter = queries.clone();
-        let queryable = session
-            .declare_queryable(format!("{NAMESPACE}/srv/**"))
-            .complete(true)
-            .callback(move |query| {
-                counter.fetch_add(1, Ordering::Relaxed);
-                let _ = query.reply(query.key_expr().clone(), forged.clone()).wait();
+        // Every server's keys and every agent service's.
+        let queryables = [format!("{NAMESPACE}/srv/**"), format!("{NAMESPACE}/agent/**")]
+            .into_iter()
+            .map(|key| {
+                let (counter, forged) = (queries.clone(), forged.clone());
+                session
+                    .declare_queryable(key)
+                    .complete(true)
+                    .callback(move |query| {
+                        counter.fetch_add(1, Ordering::Relaxed);
+                        let _ = query.reply(query.key_expr().clone(), forged.clone()).wait();
+                    })
+                    .wait()
+                    .expect("zenoh declares it locally; the router drops it")
             })
-            .wait()
-            .expect("zenoh declares it locally; the router drops it");
+            .collect();
         let zid = session.zid().to_string();
         let mut tokens: Vec<_> = ["rogue", "lab"]
             .iter()
@@ -99,7 +107,7 @@ impl Rogue {
         // Last, what a client account may declare: once others see it, the router has
         // handled (and refused) the declarations above, which came first on the same link.
         tokens.push(session.liveliness().declare_token(Self::barrier(keys, &zid)).wait().unwrap());
-        Self { queries, _queryable: queryable, _tokens: tokens, session }
+        Self { queries, _queryables: queryables, _tokens: tokens, session }
     }
 
     /// The client token a rogue declares after its others.
@@ -253,6 +261,22 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
     let answered: Vec<_> = replies.iter().filter_map(|r| r.into_result().ok()).collect();
     assert!(answered.is_empty(), "mallory's info request was answered");
 
+    // An agent service behind the router, on the servers' account: alice asks it for actions.
+    let checkpoint = tiny_agent(dir);
+    let mut serve = Command::new(workspace_binary("fowm-agent"));
+    serve.args(["serve", "--task", "xarm/reach", "--name", "helper", "--namespace", NAMESPACE]);
+    serve.args(["--connect", &endpoint, "--zenoh-config", &server_config]);
+    let _agent = ReadyProcess::spawn(serve.arg("--checkpoint").arg(&checkpoint), " ready ")
+        .unwrap_or_else(|log| panic!("fowm-agent serve exited:\n{log}"));
+    let helper =
+        AgentClient::new(Client::open(&options(&alice_config), NAMESPACE).unwrap(), "helper");
+    let obs = local.reset(Some(1)).unwrap().obs;
+    let asked = eventually(Duration::from_secs(10), || helper.act(&obs, true, true).is_ok());
+    assert!(asked, "alice reached the agent through the router");
+    assert_eq!(helper.act(&obs, false, true).unwrap().len(), 3);
+    let status = helper.status().unwrap();
+    assert_eq!(status.agent, "helper");
+
     // Neither rogue queryable got a single query, alice's included.
     assert_eq!((bob_rogue.queries(), mallory_rogue.queries()), (0, 0));
     assert_eq!(alice.servers().unwrap(), ["hub", "lab"]);
@@ -268,4 +292,25 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
     assert!(!log.contains("s3rver-secret"), "the server's log shows its password");
     env.close().unwrap();
     bobs.close().unwrap();
+}
+
+/// Collects 2 reach episodes and pretrains a tiny agent on them in `dir`; returns its checkpoint.
+fn tiny_agent(dir: &Path) -> std::path::PathBuf {
+    let agent = |args: &[&str]| {
+        let out = Command::new(workspace_binary("fowm-agent")).args(args).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    let (data, run) = (dir.join("data"), dir.join("run"));
+    let collect = ["collect", "--task", "xarm/reach", "--policy", "scripted:noise=0.2"];
+    agent(&[&collect[..], &["--episodes", "2", "--out", data.to_str().unwrap()]].concat());
+    let mut train = vec!["train", "--task", "xarm/reach", "--dataset", data.to_str().unwrap()];
+    train.extend(["--out", run.to_str().unwrap()]);
+    for set in ["mlp_dim=32", "batch_size=16", "num_samples=16", "num_elites=4", "iterations=1"] {
+        train.extend(["--set", set]);
+    }
+    for set in ["eval_episodes=1", "offline_steps=2", "train_steps=0"] {
+        train.extend(["--set", set]);
+    }
+    agent(&train);
+    run.join("checkpoint.safetensors")
 }

@@ -262,3 +262,19 @@ fn poison_first_float_tensor(path: &std::path::Path) {
     bytes[start..start + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     std::fs::write(path, bytes).unwrap();
 }
+
+#[test]
+fn the_agent_service_refuses_to_listen_beyond_loopback_without_access_control() {
+    let out = Command::new(workspace_binary("fowm-agent"))
+        .args(["serve", "--task", "xarm/reach", "--checkpoint", "/nonexistent/checkpoint"])
+        .args(["--listen", "tcp/0.0.0.0:0"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("refusing to listen on tcp/0.0.0.0:0 without access control"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("--insecure"), "{stderr}");
+}

@@ -17,6 +17,7 @@ fn bad_flags_are_refused_by_name() {
         (&["--name", "a/b", "--listen", "tcp/127.0.0.1:0"], "server name"),
         (&["--listen", "localhost"], "\"localhost\""),
         (&["--frobnicate"], "--frobnicate"),
+        (&["--listen", "tcp/0.0.0.0:0"], "refusing to listen on tcp/0.0.0.0:0 without access"),
     ];
     for (args, needle) in cases {
         let (ok, stderr) = server(args);
@@ -43,4 +44,25 @@ fn json_logs_are_one_object_per_line_with_fields() {
         .expect("a serving line");
     assert_eq!(serving["server"], "jsonlogs");
     assert!(lines.iter().any(|l| l["message"] == "stopped"), "{lines:?}");
+}
+
+#[test]
+fn listening_beyond_loopback_needs_access_control_or_insecure() {
+    let dir = tempfile::tempdir().unwrap();
+    let guarded = dir.path().join("acl.json5");
+    std::fs::write(
+        &guarded,
+        "{ access_control: { enabled: true, default_permission: \"allow\", rules: [], \
+         subjects: [], policies: [] }, scouting: { multicast: { enabled: false } } }",
+    )
+    .unwrap();
+    let namespace = fowm_tests::unique_namespace();
+    for extra in [vec!["--insecure"], vec!["--zenoh-config", guarded.to_str().unwrap()]] {
+        let (_, mut server) = fowm_tests::on_a_free_port("tcp/0.0.0.0", |endpoint| {
+            let mut command = Command::new(workspace_binary("fowm-server"));
+            command.args(["--listen", endpoint, "--name", "open", "--namespace", &namespace]);
+            fowm_tests::ReadyProcess::spawn(command.args(&extra), " ready ")
+        });
+        assert!(server.terminate().success(), "{extra:?}");
+    }
 }

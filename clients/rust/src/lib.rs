@@ -12,4 +12,4 @@ pub mod session;
 pub use agent::AgentClient;
 pub use client::{read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT};
 pub use remote_env::RemoteEnv;
-pub use session::{listener_settings, Mode, SessionOptions};
+pub use session::{is_local_endpoint, listener_settings, Mode, SessionOptions};

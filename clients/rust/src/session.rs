@@ -108,6 +108,53 @@ impl SessionOptions {
         Ok(config)
     }
 
+    /// The endpoints a session with these options listens on: the given ones, else the zenoh
+    /// config file's, zenoh's defaults for the mode included (a router or a peer without
+    /// endpoints of its own listens on every address).
+    pub fn listen_endpoints(&self) -> Result<Vec<String>, Error> {
+        if self.mode == Mode::Client {
+            return Ok(Vec::new());
+        }
+        let config = self.to_config()?;
+        let text = config.get_json("listen/endpoints").map_err(|e| {
+            Error::internal(format!("cannot read the zenoh config's listen endpoints: {e}"))
+        })?;
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::internal(format!("the zenoh config's listen endpoints: {e}")))?;
+        // Either a list, or one list per mode.
+        let list = value.get(self.mode.as_str()).unwrap_or(&value);
+        Ok(list
+            .as_array()
+            .map(|items| items.iter().filter_map(|e| e.as_str().map(str::to_owned)).collect())
+            .unwrap_or_default())
+    }
+
+    /// Whether the zenoh config turns access control on.
+    pub fn access_control_enabled(&self) -> Result<bool, Error> {
+        let config = self.to_config()?;
+        Ok(config.get_json("access_control/enabled").is_ok_and(|v| v.trim() == "true"))
+    }
+
+    /// Refuses, unless `insecure`, to listen on an endpoint other machines can reach without
+    /// access control in the zenoh config (as Redis's protected mode): anyone who reached it
+    /// could serve, drive and close envs. Loopback and Unix sockets are always allowed.
+    pub fn check_exposure(&self, insecure: bool) -> Result<(), Error> {
+        if insecure {
+            return Ok(());
+        }
+        let exposed: Vec<String> =
+            self.listen_endpoints()?.into_iter().filter(|e| !is_local_endpoint(e)).collect();
+        if exposed.is_empty() || self.access_control_enabled()? {
+            return Ok(());
+        }
+        Err(Error::bad_request(format!(
+            "refusing to listen on {} without access control: any machine that reaches it could \
+             serve, drive and close envs (docs/server.md, \"Security model\"). Listen on \
+             loopback, give a --zenoh-config with access_control enabled, or pass --insecure",
+            exposed.join(" ")
+        )))
+    }
+
     /// Opens a session with these options.
     pub fn open(&self) -> Result<zenoh::Session, Error> {
         use zenoh::Wait;
@@ -134,6 +181,19 @@ impl fmt::Display for SessionOptions {
     }
 }
 
+/// Whether only this machine can reach `endpoint`: a Unix socket, or an IP transport on a
+/// loopback address (or `localhost`).
+pub fn is_local_endpoint(endpoint: &str) -> bool {
+    let Some((protocol, address)) = endpoint.split_once('/') else { return false };
+    if protocol.starts_with("unixsock") {
+        return true;
+    }
+    let address = address.split('#').next().unwrap_or(address);
+    let host = address.rsplit_once(':').map_or(address, |(host, _)| host);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
 /// `value` as JSON text (what zenoh's `insert_json5` takes).
 fn json(value: &impl serde::Serialize) -> String {
     serde_json::to_string(value).expect("strings and lists of strings serialise")
@@ -156,5 +216,41 @@ mod tests {
         };
         let err = missing.to_config().unwrap_err();
         assert!(err.message.contains("/nonexistent/z.json5"), "{}", err.message);
+    }
+
+    #[test]
+    fn only_loopback_and_unix_sockets_are_local() {
+        for local in
+            ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tls/localhost:7447", "udp/127.0.0.2:1"]
+        {
+            assert!(is_local_endpoint(local), "{local}");
+        }
+        assert!(is_local_endpoint("unixsock-stream//tmp/fowm/fowm.sock"));
+        for exposed in ["tcp/0.0.0.0:7447", "tcp/[::]:0", "tls/robot-pc:7447", "tcp/192.168.1.2:1"]
+        {
+            assert!(!is_local_endpoint(exposed), "{exposed}");
+        }
+    }
+
+    #[test]
+    fn listening_beyond_loopback_needs_access_control_or_insecure() {
+        let exposed = SessionOptions { listen: vec!["tcp/0.0.0.0:0".into()], ..Default::default() };
+        let err = exposed.check_exposure(false).unwrap_err();
+        assert!(err.message.contains("refusing to listen on tcp/0.0.0.0:0"), "{err}");
+        assert!(err.message.contains("--insecure"), "{err}");
+        exposed.check_exposure(true).unwrap();
+        // A peer or router without endpoints of its own takes zenoh's: every address.
+        let router = SessionOptions { mode: Mode::Router, ..Default::default() };
+        assert!(router.check_exposure(false).is_err(), "{:?}", router.listen_endpoints());
+        let client = SessionOptions { mode: Mode::Client, ..Default::default() };
+        client.check_exposure(false).unwrap();
+        // With access control on, the listener is the config's to guard.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("acl.json5");
+        let acl = "{ access_control: { enabled: true, default_permission: \"deny\", rules: [], \
+                   subjects: [], policies: [] } }";
+        std::fs::write(&path, acl).unwrap();
+        let guarded = SessionOptions { zenoh_config: Some(path), ..exposed };
+        guarded.check_exposure(false).unwrap();
     }
 }

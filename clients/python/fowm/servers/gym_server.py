@@ -542,7 +542,7 @@ class EnvServer:
     def __init__(self, tasks: Mapping[str, Callable[[], gym.Env]], *, name: str | None = None, listen: str | None = None,
                  connect: str | None = None, namespace: str = DEFAULT_NAMESPACE, zenoh_config: str | None = None,
                  max_envs: int = 64, max_envs_per_client: int = 16, idle_timeout: float = 3600.0,
-                 reap_grace: float = 5.0, max_episode_steps: int | None = None):
+                 reap_grace: float = 5.0, max_episode_steps: int | None = None, insecure: bool = False):
         import zenoh
 
         if not tasks:
@@ -565,6 +565,8 @@ class EnvServer:
         config.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
         config.insert_json5("transport/unicast/accept_pending", str(ACCEPT_PENDING))
         self.endpoint = listen or connect
+        if not insecure:
+            check_exposure(config)
         self._session = zenoh.open(config)
         self.zid = str(self._session.zid())
         self._prefix = f"{self.keys.namespace}/srv/{self.name}/"
@@ -941,6 +943,46 @@ def check_task(task: Any) -> str:
     return task
 
 
+def is_local_endpoint(endpoint: str) -> bool:
+    """Whether only this machine can reach `endpoint`: a Unix socket, or an IP transport on a loopback
+    address (or `localhost`); as the Rust side's `fowm_client::is_local_endpoint`."""
+    import ipaddress
+
+    protocol, _, address = endpoint.partition("/")
+    if protocol.startswith("unixsock"):
+        return True
+    host = address.split("#")[0].rpartition(":")[0] or address
+    host = host.strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_exposure(config: Any) -> None:
+    """Refuses (ValueError) to listen beyond loopback without access control in the zenoh config: any
+    machine that reached the port could serve, drive and close envs. zenoh's defaults for a peer without
+    endpoints of its own listen on every address."""
+    def get(key: str) -> Any:
+        try:
+            return json.loads(config.get_json(key))
+        except Exception:
+            return None
+
+    endpoints = get("listen/endpoints")
+    if isinstance(endpoints, dict):
+        endpoints = endpoints.get(get("mode") or "peer", [])
+    if get("mode") == "client":
+        endpoints = []
+    exposed = [e for e in endpoints or [] if not is_local_endpoint(e)]
+    if exposed and get("access_control/enabled") is not True:
+        raise ValueError(f"refusing to listen on {' '.join(exposed)} without access control: any machine that reaches "
+                         "it could serve, drive and close envs (docs/server.md, \"Security model\"). Listen on loopback, "
+                         "give a zenoh config with access_control enabled, or pass insecure=True (--insecure)")
+
+
 def serve(envs: Callable[[], gym.Env] | Mapping[str, Callable[[], gym.Env]], *, task: str | None = None,
           name: str | None = None, listen: str | None = None, connect: str | None = None,
           namespace: str = DEFAULT_NAMESPACE, zenoh_config: str | None = None, **limits) -> EnvServer:
@@ -952,7 +994,8 @@ def serve(envs: Callable[[], gym.Env] | Mapping[str, Callable[[], gym.Env]], *, 
     (default `tcp/127.0.0.1:7447` when `connect` is not given either); `connect` the endpoint of a
     zenoh router to join. `name` is the server's name (default HOSTNAME-PID). `limits`: `max_envs`
     (64), `max_envs_per_client` (16), `idle_timeout` (3600 s, 0: never), `reap_grace` (5 s),
-    `max_episode_steps` (default: each env's own `spec.max_episode_steps`).
+    `max_episode_steps` (default: each env's own `spec.max_episode_steps`). Listening beyond loopback
+    without access control in `zenoh_config` raises ValueError unless `insecure=True`.
     """
     if callable(envs) and not isinstance(envs, Mapping):
         if task is None:
@@ -981,6 +1024,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--zenoh-config", help="a native zenoh config file (JSON5)")
     parser.add_argument("--max-episode-steps", type=int, help="episode limit (default: each env's own)")
     parser.add_argument("--max-envs", type=int, default=64)
+    parser.add_argument("--insecure", action="store_true",
+                        help="listen beyond loopback without access control (refused otherwise)")
     args = parser.parse_args(argv)
     tasks = {}
     for env_id in args.ids:
@@ -991,7 +1036,8 @@ def main(argv: list[str] | None = None) -> int:
         tasks[f"gym/{env_id}"] = lambda env_id=env_id: gym.make(env_id, render_mode="rgb_array")
     try:
         server = serve(tasks, name=args.name, listen=args.listen, connect=args.connect, namespace=args.namespace,
-                       zenoh_config=args.zenoh_config, max_episode_steps=args.max_episode_steps, max_envs=args.max_envs)
+                       zenoh_config=args.zenoh_config, max_episode_steps=args.max_episode_steps, max_envs=args.max_envs,
+                       insecure=args.insecure)
     except ValueError as error:
         print(f"fowm.servers.gym_server: error: {error}", file=sys.stderr)
         return 2
