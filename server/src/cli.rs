@@ -393,6 +393,9 @@ mod tests {
             "namespace = \"lab\"\nmax_envs = 4\nidle_timeout_s = 0\nzenoh_config = \"z.json5\"\n",
         )
         .unwrap();
+        // The zenoh config file is read at once (its endpoints are checked before serving).
+        let zenoh = "{ listen: { endpoints: [\"tcp/127.0.0.1:0\"] } }";
+        std::fs::write(dir.path().join("z.json5"), zenoh).unwrap();
         let config =
             parse(&["--config", path.to_str().unwrap(), "--max-envs", "8"]).config().unwrap();
         assert_eq!(config.namespace, "lab");

@@ -85,6 +85,21 @@ pub fn python_constants() -> String {
         "A server's largest reply by default, in bytes.",
     );
     line(
+        "MEMORY_BUDGET",
+        limits.memory_budget.to_string(),
+        "The memory a server's envs may hold together by default, in bytes.",
+    );
+    line(
+        "CLIENT_MEMORY_BUDGET",
+        limits.client_memory_budget.to_string(),
+        "The memory one client's envs may hold by default, in bytes.",
+    );
+    line(
+        "BASE_ENV_BYTES",
+        crate::limits::BASE_ENV_BYTES.to_string(),
+        "The memory an env is priced at before its frames, in bytes.",
+    );
+    line(
         "QUEUE_PER_ENV",
         limits.queue_per_env.to_string(),
         "Jobs that may wait in one env's queue by default.",

@@ -429,10 +429,28 @@ fn reap_until(
     host: &Host,
     every: Duration,
 ) {
+    // Whether the session has had a router, and is cut off from it now.
+    let (mut had_router, mut cut_off) = (false, false);
     while !stop.load(Ordering::Relaxed) {
         let started = Instant::now();
-        if let Some(alive) = alive_clients(session, keys, every.max(Duration::from_millis(500))) {
-            host.reap_absent_owners(&alive);
+        let routers = session.info().routers_zid().wait().count();
+        had_router |= routers > 0;
+        if had_router && routers == 0 {
+            // A router outage: no client can be seen, so none is counted absent.
+            if !cut_off {
+                tracing::warn!("cut off from the router: reaping waits until it is back");
+            }
+            cut_off = true;
+        } else {
+            if cut_off {
+                tracing::info!("the router is back: every client's reap grace starts again");
+                host.restart_grace();
+                cut_off = false;
+            }
+            if let Some(alive) = alive_clients(session, keys, every.max(Duration::from_millis(500)))
+            {
+                host.reap_absent_owners(&alive);
+            }
         }
         host.reap_idle();
         while started.elapsed() < every && !stop.load(Ordering::Relaxed) {

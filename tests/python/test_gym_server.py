@@ -428,3 +428,30 @@ def test_listening_beyond_loopback_needs_access_control_or_insecure(tmp_path):
     cli = subprocess.run([sys.executable, "-m", "fowm.servers.gym_server", "Pendulum-v1", "--listen", "tcp/0.0.0.0:0"],
                          capture_output=True, text=True, timeout=60)
     assert cli.returncode == 2 and "--insecure" in cli.stderr, cli.stderr
+
+
+def test_memory_budgets_and_oversized_batches_are_refused_before_any_work(tmp_path):
+    """As the Rust server: makes are priced against the server's and each client's memory budget, and a
+    batch whose reply would not fit a message is refused whole, before any of its steps runs."""
+    painter = {"painter": lambda: limited(Painter(), 30)}
+    namespace = f"gs-{uuid.uuid4().hex[:8]}"
+    endpoint, server = on_a_free_port(lambda endpoint: fowm.serve(
+        painter, name="budget", listen=endpoint, namespace=namespace, client_memory_budget=150 << 20))
+    with server:
+        client = Client(endpoint, namespace)
+        try:
+            make = client.keys.server_op("budget", "make")
+            big = {"task": "painter", "options": {"obs": "rgb", "image_size": 1024, "frame_stack": 8}}
+            ids = [client.request(make, big)["env_id"] for _ in range(3)]  # 8 + 24 + 6 MiB each
+            with pytest.raises(fowm.TooLarge, match="this client has .* MiB left of its 150 MiB"):
+                client.request(make, big)
+            # A batch resetting all three would reply ~72 MiB: refused whole, nothing reset.
+            batch = client.keys.server_op("budget", "batch")
+            resets = {"items": [{"env_id": i, "op": "reset", "seed": 0} for i in ids]}
+            with pytest.raises(fowm.TooLarge, match="split it"):
+                client.request(batch, resets)
+            status = client.request(client.keys.server_op("budget", "status"), {})
+            assert [e["resets"] for e in status["envs"]] == [0, 0, 0], "no item ran"
+            assert len(client.request(batch, {"items": resets["items"][:2]})["results"]) == 2
+        finally:
+            client.close()

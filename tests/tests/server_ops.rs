@@ -343,3 +343,36 @@ fn sigterm_answers_the_queries_in_flight_then_exits() {
     );
     std::mem::forget(envs); // their server is gone; do not send closes
 }
+
+#[test]
+fn a_router_outage_longer_than_the_grace_closes_no_env() {
+    let namespace = unique_namespace();
+    let (endpoint, mut router) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
+        let args = ["--mode", "router", "--listen", endpoint];
+        ServerProcess::try_spawn_with_env(endpoint, &namespace, "router", &args, &[])
+    });
+    let lab_args = ["--mode", "client", "--connect", &endpoint, "--reap-grace", "5"];
+    let _lab = ServerProcess::spawn(&endpoint, &namespace, "lab", &lab_args);
+    let client = Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
+    let lab_seen = || client.servers().is_ok_and(|s| s.iter().any(|n| n == "lab"));
+    assert!(eventually(Duration::from_secs(10), lab_seen), "the lab server joined");
+    let mut env = client.make(Some("lab"), "xarm/reach").unwrap();
+    env.reset(Some(0)).unwrap();
+    let seen = || {
+        client.status("lab").is_ok_and(|s| s.envs.first().is_some_and(|e| e.owner_seen_s.is_some()))
+    };
+    assert!(eventually(Duration::from_secs(10), seen), "the lab saw its client");
+    // The router is gone for 3 s: the scenario itself, not a wait for something to happen. With
+    // the time both sessions take to reconnect, the client is unseen for longer than the grace.
+    router.kill();
+    std::thread::sleep(Duration::from_secs(3));
+    let _router = ServerProcess::spawn(
+        &endpoint,
+        &namespace,
+        "router",
+        &["--mode", "router", "--listen", &endpoint],
+    );
+    let stepped = eventually(Duration::from_secs(30), || env.step(&[0.0, 0.0, 0.1]).is_ok());
+    assert!(stepped, "the env was closed by the outage");
+    assert_eq!(client.status("lab").unwrap().reaped, 0);
+}

@@ -28,6 +28,12 @@ MAX_ACTION_REPEAT = 50
 MAX_FRAME_STACK = 16
 # A server's largest reply by default, in bytes.
 MAX_REPLY_BYTES = 67108864
+# The memory a server's envs may hold together by default, in bytes.
+MEMORY_BUDGET = 8589934592
+# The memory one client's envs may hold by default, in bytes.
+CLIENT_MEMORY_BUDGET = 2147483648
+# The memory an env is priced at before its frames, in bytes.
+BASE_ENV_BYTES = 8388608
 # Jobs that may wait in one env's queue by default.
 QUEUE_PER_ENV = 8
 # Jobs one client may have queued or running by default.

@@ -36,6 +36,16 @@ impl Host {
         )
     }
 
+    /// Starts every owner's grace again from now: the server itself was cut off from the network
+    /// (its router gone) and is back, so an owner it could not see meanwhile gets the whole grace
+    /// to be seen again.
+    pub fn restart_grace(&self) {
+        let now = self.now_ms();
+        for worker in lock(&self.table).workers.values_mut() {
+            worker.owner_seen_ms = worker.owner_seen_ms.max(now);
+        }
+    }
+
     fn reap(&self, doomed: impl Fn(&Worker) -> bool, why: &str) -> Vec<EnvId> {
         let mut table = lock(&self.table);
         let ids: Vec<EnvId> =

@@ -406,3 +406,20 @@ fn an_owner_seen_again_within_the_grace_keeps_its_env_and_restarts_the_grace() {
     clock.advance(Duration::from_millis(100));
     assert_eq!(host.reap_absent_owners(&nobody), vec![mine]);
 }
+
+#[test]
+fn the_grace_starts_again_when_the_server_is_back_from_an_outage() {
+    let limits = HostLimits { reap_grace: Duration::from_millis(200), ..HostLimits::default() };
+    let clock = Arc::new(ManualClock::default());
+    let host = Host::with_clock(limits, clock.clone());
+    let key = ClientKey::random();
+    let mine = host.make("xarm/reach", &EnvOptions::default(), Some("me"), key).unwrap().0;
+    assert!(host.reap_absent_owners(&HashSet::from(["me".to_owned()])).is_empty());
+    // The server is cut off for 300 ms (it does not reap meanwhile), then back.
+    clock.advance(Duration::from_millis(300));
+    host.restart_grace();
+    clock.advance(Duration::from_millis(150));
+    assert!(host.reap_absent_owners(&HashSet::new()).is_empty(), "within the new grace");
+    clock.advance(Duration::from_millis(100));
+    assert_eq!(host.reap_absent_owners(&HashSet::new()), vec![mine]);
+}

@@ -42,6 +42,9 @@ import numpy as np
 from .._wire import (
     ACCEPT_PENDING,
     ACCEPT_TIMEOUT_MS,
+    BASE_ENV_BYTES,
+    CLIENT_MEMORY_BUDGET,
+    MEMORY_BUDGET,
     MAX_ACTION_REPEAT,
     MAX_ATTACHMENT_BYTES,
     MAX_BATCH_ITEMS,
@@ -542,7 +545,8 @@ class EnvServer:
     def __init__(self, tasks: Mapping[str, Callable[[], gym.Env]], *, name: str | None = None, listen: str | None = None,
                  connect: str | None = None, namespace: str = DEFAULT_NAMESPACE, zenoh_config: str | None = None,
                  max_envs: int = 64, max_envs_per_client: int = 16, idle_timeout: float = 3600.0,
-                 reap_grace: float = 5.0, max_episode_steps: int | None = None, insecure: bool = False):
+                 reap_grace: float = 5.0, max_episode_steps: int | None = None, insecure: bool = False,
+                 memory_budget: int = MEMORY_BUDGET, client_memory_budget: int = CLIENT_MEMORY_BUDGET):
         import zenoh
 
         if not tasks:
@@ -551,6 +555,7 @@ class EnvServer:
         self.name = check_chunk(name or f"{socket.gethostname()}-{os.getpid()}", "server name")
         self.tasks = {check_task(task): _probe(task, make_env, max_episode_steps) for task, make_env in tasks.items()}
         self.max_envs, self.max_envs_per_client = int(max_envs), int(max_envs_per_client)
+        self.memory_budget, self.client_memory_budget = int(memory_budget), int(client_memory_budget)
         self.idle_timeout, self.reap_grace = float(idle_timeout), float(reap_grace)
         if listen is None and connect is None:
             listen = DEFAULT_LISTEN
@@ -667,9 +672,10 @@ class EnvServer:
         op = key[len(self._prefix):] if key.startswith(self._prefix) else ""
         caller, timeout, request = _caller(query)
         payload = query.payload
+        size = len(payload) if payload is not None else 0
+        if size > MAX_REQUEST_BYTES:  # checked before anything is copied
+            raise WireError("too_large", f"the request body is {size} bytes, over {MAX_REQUEST_BYTES}")
         data = payload.to_bytes() if payload is not None else b""
-        if len(data) > MAX_REQUEST_BYTES:
-            raise WireError("too_large", f"the request body is {len(data)} bytes, over {MAX_REQUEST_BYTES}")
         try:
             body = msgpack.unpackb(data, raw=False) if data else {}
         except Exception:
@@ -794,6 +800,12 @@ class EnvServer:
                 plans.append((env_id, functools.partial(_batch_step, wire=wire, autoreset=autoreset)))
             else:
                 raise _bad(f"batch item {number}: op must be 'reset' or 'step', got {op!r}")
+        with self._lock:
+            held = [self._instances.get(env_id) for env_id, _ in plans]
+        reply_bytes = sum(i.layout.observation_bytes() for i in held if i is not None and i.key == key)
+        if reply_bytes + (64 << 10) > MAX_REPLY_BYTES:  # refused before any of it runs
+            raise WireError("too_large", f"the reply to this batch would hold about {reply_bytes >> 20} MiB of "
+                                         f"observations, more than this server's {MAX_REPLY_BYTES >> 20} MiB: split it")
         results: list[Any] = [None] * len(plans)
         remaining = [len(plans)]
         lock = threading.Lock()
@@ -857,11 +869,21 @@ class EnvServer:
         layout = task.layout(options)
         if layout.observation_bytes() + (64 << 10) > MAX_REPLY_BYTES:
             raise WireError("too_large", f"an observation of {layout.observation_bytes()} bytes would not fit a reply")
+        memory = env_memory(options)
         with self._lock:
             if len(self._instances) >= self.max_envs:
                 raise WireError("too_many_envs", f"this server hosts its limit of {self.max_envs} envs")
             if sum(i.key == key for i in self._instances.values()) >= self.max_envs_per_client:
                 raise WireError("too_many_envs", f"this client holds its limit of {self.max_envs_per_client} envs")
+            used = sum(env_memory(i.options) for i in self._instances.values())
+            mine = sum(env_memory(i.options) for i in self._instances.values() if i.key == key)
+            for what, held, budget in (("this server", used, self.memory_budget),
+                                       ("this client", mine, self.client_memory_budget)):
+                if held + memory > budget:
+                    raise WireError("too_large", f"an env with image_size {options['image_size']} and frame_stack "
+                                                 f"{options['frame_stack']} needs about {-(-memory >> 20)} MiB; {what} has "
+                                                 f"{(budget - held) >> 20} MiB left of its {budget >> 20} MiB: use "
+                                                 "smaller images or stacks, or close envs")
         env = task.make_env()
         if options["obs"] != "state" and getattr(env, "render_mode", None) != "rgb_array":
             env.close()
@@ -941,6 +963,15 @@ def check_task(task: Any) -> str:
     if not isinstance(task, str) or not task or len(task) > 200:
         raise ValueError(f"a task id must be a non-empty string of at most 200 characters, got {task!r}")
     return task
+
+
+def env_memory(options: Mapping[str, Any]) -> int:
+    """The memory an env made with `options` holds, priced as the Rust server prices it: the base, its
+    observation (its frame stack) and two frames more (the render buffer, the observation being encoded)."""
+    frame = 3 * int(options["image_size"]) ** 2
+    frames = 0 if options["obs"] == "state" else int(options["frame_stack"])
+    rendered = 0 if options["obs"] == "state" else 2 * frame
+    return BASE_ENV_BYTES + frame * frames + (64 << 10) + rendered
 
 
 def is_local_endpoint(endpoint: str) -> bool:
