@@ -108,6 +108,17 @@ impl Server {
         }
         config.limits.validate()?;
         let session = config.session().open()?;
+        let name_check = Duration::from_secs(1);
+        if let Some(holder) =
+            fowm_client::name_holder(&session, &keys.alive_of(&config.name), name_check)?
+        {
+            return Err(Error::bad_request(format!(
+                "a server named {:?} already serves namespace {:?} (zenoh session {holder}): give \
+                 this one another --name, or stop that one (a server that has just died keeps its \
+                 name until its zenoh lease ends, about 10 s)",
+                config.name, config.namespace
+            )));
+        }
         let zenoh_err = |what: &str, e: zenoh::Error| {
             Error::internal(format!("cannot declare the {what}: {e}"))
         };

@@ -455,3 +455,10 @@ def test_memory_budgets_and_oversized_batches_are_refused_before_any_work(tmp_pa
             assert len(client.request(batch, {"items": resets["items"][:2]})["results"]) == 2
         finally:
             client.close()
+
+
+def test_a_second_server_of_one_name_is_refused_with_the_reason(hosted):
+    server, endpoint, namespace = hosted
+    painter = {"painter": lambda: limited(Painter(), 30)}
+    with pytest.raises(ValueError, match="a server named 'gym-host' already serves"):
+        fowm.serve(painter, name="gym-host", connect=endpoint, namespace=namespace)

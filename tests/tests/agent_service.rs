@@ -278,3 +278,16 @@ fn the_agent_service_refuses_to_listen_beyond_loopback_without_access_control() 
     );
     assert!(stderr.contains("--insecure"), "{stderr}");
 }
+
+#[test]
+fn a_second_agent_of_one_name_is_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    let (endpoint, namespace, _first) = serve(&checkpoint, &[]);
+    let mut command = Command::new(workspace_binary("fowm-agent"));
+    command.args(["serve", "--task", "xarm/reach", "--name", "rusty", "--namespace", &namespace]);
+    command.args(["--connect", &endpoint, "--checkpoint", checkpoint.to_str().unwrap()]);
+    let second = ReadyProcess::spawn(&mut command, "fowm-agent serve rusty ready");
+    let log = second.err().expect("a second agent of one name started");
+    assert!(log.contains("an agent named \"rusty\" already serves"), "{log}");
+}

@@ -376,3 +376,29 @@ fn a_router_outage_longer_than_the_grace_closes_no_env() {
     assert!(stepped, "the env was closed by the outage");
     assert_eq!(client.status("lab").unwrap().reaped, 0);
 }
+
+#[test]
+fn a_second_server_of_one_name_or_a_prior_claim_stops_the_new_server_with_the_reason() {
+    let first = ServerProcess::start();
+    let args = ["--mode", "client", "--connect", &first.endpoint];
+    let second = ServerProcess::try_spawn_with_env(
+        &first.endpoint,
+        &first.namespace,
+        &first.name,
+        &args,
+        &[],
+    );
+    let log = second.err().expect("the second server of one name started");
+    assert!(log.contains(&format!("a server named {:?} already serves", first.name)), "{log}");
+    // A rogue session that claimed a name first: the real server refuses to start beside it.
+    let rogue = SessionOptions::connect_to(&first.endpoint).open().unwrap();
+    let keys = Keys::new(&first.namespace).unwrap();
+    let zid = rogue.zid().to_string();
+    let _claim = rogue.liveliness().declare_token(keys.alive("lab", &zid)).wait().unwrap();
+    let real =
+        ServerProcess::try_spawn_with_env(&first.endpoint, &first.namespace, "lab", &args, &[]);
+    let log = real.err().expect("the server started beside a rogue claim to its name");
+    assert!(log.contains(&zid), "the holder is named: {log}");
+    // The first server serves on.
+    assert_eq!(first.client().info(&first.name).unwrap().server, first.name);
+}

@@ -164,6 +164,17 @@ impl AgentService {
         let mut session = options.session.clone();
         session.settings.extend(fowm_client::listener_settings());
         let session = session.open()?;
+        let name_check = Duration::from_secs(1);
+        if let Some(holder) =
+            fowm_client::name_holder(&session, &keys.agent_alive_of(&options.name), name_check)?
+        {
+            anyhow::bail!(
+                "an agent named {:?} already serves namespace {:?} (zenoh session {holder}): give \
+                 this one another --name, or stop that one",
+                options.name,
+                options.namespace
+            );
+        }
         let queue = Arc::new(FairQueue::<zenoh::query::Query>::default());
         let incoming = queue.clone();
         let queryable = session

@@ -533,3 +533,21 @@ pub fn read_key_file(path: &std::path::Path, what: &str) -> Result<ClientKey, St
         format!("{what} file {}: {}", path.display(), e.message.replace(text.trim(), "…"))
     })
 }
+
+/// The zenoh session id in the first liveliness token on `tokens` (the key expression of one
+/// server's or agent's name) that answers within `timeout`: whoever claims that name already. A
+/// second service of one name would make clients refuse both, so services check before they start.
+pub fn name_holder(
+    session: &zenoh::Session,
+    tokens: &str,
+    timeout: Duration,
+) -> Result<Option<String>, Error> {
+    let replies =
+        session.liveliness().get(tokens).timeout(timeout).wait().map_err(|e| {
+            Error::new(ErrorCode::Unavailable, format!("liveliness query failed: {e}"))
+        })?;
+    let holder = replies.iter().filter_map(|reply| reply.into_result().ok()).find_map(|sample| {
+        sample.key_expr().as_str().rsplit_once('/').map(|(_, zid)| zid.to_owned())
+    });
+    Ok(holder)
+}

@@ -10,6 +10,8 @@ pub mod remote_env;
 pub mod session;
 
 pub use agent::AgentClient;
-pub use client::{read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT};
+pub use client::{
+    name_holder, read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT,
+};
 pub use remote_env::RemoteEnv;
 pub use session::{is_local_endpoint, listener_settings, Mode, SessionOptions};

@@ -574,6 +574,11 @@ class EnvServer:
             check_exposure(config)
         self._session = zenoh.open(config)
         self.zid = str(self._session.zid())
+        holder = self._name_holder(f"{self.keys.namespace}/alive/{self.name}/*")
+        if holder is not None:
+            self._session.close()
+            raise ValueError(f"a server named {self.name!r} already serves namespace {self.keys.namespace!r} (zenoh "
+                             f"session {holder}): give this one another name, or stop that one")
         self._prefix = f"{self.keys.namespace}/srv/{self.name}/"
         self._started = time.monotonic()
         self._counters = _Counters()
@@ -633,6 +638,13 @@ class EnvServer:
             self._counters.steps += 1
 
     # queries
+
+    def _name_holder(self, tokens: str) -> str | None:
+        """The session id in the first liveliness token on `tokens` that answers within 1 s."""
+        for reply in self._session.liveliness().get(tokens, timeout=1.0):
+            if reply.ok is not None:
+                return str(reply.ok.key_expr).rsplit("/", 1)[-1]
+        return None
 
     def _on_query(self, query) -> None:
         replied = False
