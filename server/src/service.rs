@@ -53,7 +53,7 @@ impl ServerConfig {
     /// (requests are small) and the sessions it accepts.
     fn session(&self) -> SessionOptions {
         let mut session = self.session.clone();
-        let received = 2 * MAX_REQUEST_BYTES + 64 * 1024;
+        let received = fowm_client::REQUESTS_ONLY_RX_BYTES;
         session.settings.extend([
             ("transport/link/rx/max_message_size".to_owned(), received.to_string()),
             ("transport/unicast/max_sessions".to_owned(), self.limits.max_sessions.to_string()),

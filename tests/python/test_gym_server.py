@@ -462,3 +462,31 @@ def test_a_second_server_of_one_name_is_refused_with_the_reason(hosted):
     painter = {"painter": lambda: limited(Painter(), 30)}
     with pytest.raises(ValueError, match="a server named 'gym-host' already serves"):
         fowm.serve(painter, name="gym-host", connect=endpoint, namespace=namespace)
+
+
+def test_an_oversized_body_is_refused_without_the_server_holding_it():
+    """zenoh refuses a message over the gym server's limit in its transport (as for fowm-server)."""
+    def peak_rss_mib(pid: int) -> int:
+        with open(f"/proc/{pid}/status") as status:
+            line = next(line for line in status if line.startswith("VmHWM:"))
+        return int(line.split()[1]) // 1024
+
+    namespace = f"gs-{uuid.uuid4().hex[:8]}"
+    command = [sys.executable, "-m", "fowm.servers.gym_server", "Pendulum-v1", "--namespace", namespace,
+               "--name", "big-body"]
+    endpoint, proc = on_a_free_port(lambda e: spawn_ready(command, e, ready_line="serving gym/Pendulum-v1"))
+    try:
+        client = Client(endpoint, namespace)
+        try:
+            assert client.info("big-body")["server"] == "big-body"
+            before = peak_rss_mib(proc.pid)
+            replies = client.session.get(f"{namespace}/srv/big-body/info", payload=b"\x91" * (128 << 20), timeout=5.0)
+            list(replies)
+            grown = peak_rss_mib(proc.pid) - before
+            assert grown < 64, f"a 128 MiB body grew the server by {grown} MiB"
+            assert client.info("big-body")["server"] == "big-body", "still serving"
+        finally:
+            client.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)

@@ -291,3 +291,31 @@ fn a_second_agent_of_one_name_is_refused_with_the_reason() {
     let log = second.err().expect("a second agent of one name started");
     assert!(log.contains("an agent named \"rusty\" already serves"), "{log}");
 }
+
+#[test]
+fn an_oversized_body_is_refused_without_the_agent_holding_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    let (endpoint, namespace, agent_process) = serve(&checkpoint, &[]);
+    let keys = Keys::new(&namespace).unwrap();
+    let before = fowm_tests::peak_rss_mib(agent_process.pid());
+    let attacker = SessionOptions::connect_to(&endpoint).open().unwrap();
+    let body = vec![0x91u8; 128 << 20];
+    // zenoh refuses a message over the agent's limit in its transport; whatever the attacker sees,
+    // the agent neither holds the body nor stops serving.
+    let _ = attacker
+        .get(keys.agent_op("rusty", AgentOp::Act))
+        .payload(body)
+        .attachment(fowm_proto::encode(&Caller::new(ClientKey::random(), 1000)))
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .map(|replies| replies.recv());
+    drop(attacker);
+    let grown = fowm_tests::peak_rss_mib(agent_process.pid()).saturating_sub(before);
+    assert!(grown < 64, "a 128 MiB body grew the agent by {grown} MiB");
+    let agent = AgentClient::new(
+        Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap(),
+        "rusty",
+    );
+    assert_eq!(agent.act(&state(0.1), true, true).unwrap().len(), 3, "still serving");
+}

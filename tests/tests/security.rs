@@ -9,7 +9,7 @@ use fowm_proto::{
     ErrorCode, Keys, MakeReply, MakeRequest, Observation, ResetRequest, ServerOp, ServerStatus,
     StepOutcome, StepRequest,
 };
-use fowm_tests::{on_a_free_port, unique_namespace, ServerProcess};
+use fowm_tests::{on_a_free_port, peak_rss_mib, unique_namespace, ServerProcess};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -32,13 +32,6 @@ fn raw_reply(
         Ok(sample) => Ok(sample.payload().to_bytes().to_vec()),
         Err(err) => Err(decode(&err.payload().to_bytes(), "error reply").expect("decodes")),
     }
-}
-
-/// The server's peak resident memory (VmHWM) in MiB.
-fn peak_rss_mib(pid: u32) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let line = status.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
-    line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() / 1024
 }
 
 #[test]

@@ -163,6 +163,9 @@ impl AgentService {
         };
         let mut session = options.session.clone();
         session.settings.extend(fowm_client::listener_settings());
+        // It only answers requests: zenoh refuses bigger messages before they are held.
+        let received = fowm_client::REQUESTS_ONLY_RX_BYTES.to_string();
+        session.settings.push(("transport/link/rx/max_message_size".into(), received));
         let session = session.open()?;
         let name_check = Duration::from_secs(1);
         if let Some(holder) =

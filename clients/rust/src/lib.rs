@@ -14,4 +14,6 @@ pub use client::{
     name_holder, read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT,
 };
 pub use remote_env::RemoteEnv;
-pub use session::{is_local_endpoint, listener_settings, Mode, SessionOptions};
+pub use session::{
+    is_local_endpoint, listener_settings, Mode, SessionOptions, REQUESTS_ONLY_RX_BYTES,
+};

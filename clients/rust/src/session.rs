@@ -68,6 +68,11 @@ pub fn listener_settings() -> Vec<(String, String)> {
     ]
 }
 
+/// The largest message a session that only answers requests receives: twice the largest
+/// request body, and room for its attachment and framing. zenoh refuses bigger ones in its
+/// transport, before they are held in memory.
+pub const REQUESTS_ONLY_RX_BYTES: usize = 2 * fowm_proto::MAX_REQUEST_BYTES + 64 * 1024;
+
 impl SessionOptions {
     /// A client-mode session that connects to `endpoint`.
     pub fn connect_to(endpoint: &str) -> Self {

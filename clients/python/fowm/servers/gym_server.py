@@ -569,6 +569,8 @@ class EnvServer:
         # Connections that never finish the handshake give their place back soon (fowm's listeners' settings).
         config.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
         config.insert_json5("transport/unicast/accept_pending", str(ACCEPT_PENDING))
+        # It only answers requests: zenoh refuses bigger messages before they are held.
+        config.insert_json5("transport/link/rx/max_message_size", str(2 * MAX_REQUEST_BYTES + (64 << 10)))
         self.endpoint = listen or connect
         if not insecure:
             check_exposure(config)
