@@ -60,22 +60,7 @@ fn serve(checkpoint: &std::path::Path, extra: &[&str]) -> (String, String, Ready
 fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
     let dir = tempfile::tempdir().unwrap();
     let checkpoint = tiny_agent(dir.path());
-    let namespace = unique_namespace();
-    let (endpoint, _agent) = on_a_free_port("tcp/127.0.0.1", |endpoint| {
-        let mut command = Command::new(workspace_binary("fowm-agent"));
-        command.args([
-            "serve",
-            "--task",
-            "xarm/reach",
-            "--name",
-            "rusty",
-            "--namespace",
-            &namespace,
-        ]);
-        command.args(["--listen", endpoint, "--checkpoint", checkpoint.to_str().unwrap()]);
-        ReadyProcess::spawn(&mut command, "fowm-agent serve rusty ready")
-    });
-
+    let (endpoint, namespace, _agent) = serve(&checkpoint, &[]);
     let client = Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
     let agent = AgentClient::new(client, "rusty");
     let mut env = fowm_envs::make("xarm/reach").unwrap();
