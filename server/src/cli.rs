@@ -140,7 +140,7 @@ pub struct ListArgs {
     /// Seconds to wait for answers
     #[arg(long, default_value_t = 2.0)]
     pub timeout: f64,
-    /// A file holding the server's admin key: status then counts every client's envs
+    /// A file holding the server's admin key (`label` needs it; `list` sends it nowhere)
     #[arg(long, value_name = "FILE")]
     pub admin_key_file: Option<PathBuf>,
 }
@@ -334,6 +334,12 @@ impl ListArgs {
 pub fn list(args: &ListArgs) -> Result<String, String> {
     if !(args.timeout.is_finite() && args.timeout > 0.0) {
         return Err(format!("--timeout {} must be a positive number of seconds", args.timeout));
+    }
+    if args.admin_key_file.is_some() {
+        // Every announced server would get it, fake ones included, and the listing needs none.
+        return Err("list sends no admin key (every announced server would receive it, fake ones \
+                    included): leave out --admin-key-file"
+            .into());
     }
     let client = args.client()?;
     let (servers, silent) = client.list().map_err(|e| e.to_string())?;

@@ -18,6 +18,7 @@ fn bad_flags_are_refused_by_name() {
         (&["--listen", "localhost"], "\"localhost\""),
         (&["--frobnicate"], "--frobnicate"),
         (&["--listen", "tcp/0.0.0.0:0"], "refusing to listen on tcp/0.0.0.0:0 without access"),
+        (&["list", "--admin-key-file", "admin.key"], "list sends no admin key"),
     ];
     for (args, needle) in cases {
         let (ok, stderr) = server(args);
