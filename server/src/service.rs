@@ -258,22 +258,6 @@ struct Router {
     max_reply_bytes: usize,
 }
 
-/// The caller a request's attachment names, if it carries one; sizes are checked first.
-fn caller_of(query: &Query) -> Result<Option<Caller>, Error> {
-    let Some(attachment) = query.attachment() else { return Ok(None) };
-    if attachment.len() > fowm_proto::MAX_ATTACHMENT_BYTES {
-        return Err(Error::new(
-            ErrorCode::TooLarge,
-            format!(
-                "the attachment has {} bytes, more than {}",
-                attachment.len(),
-                fowm_proto::MAX_ATTACHMENT_BYTES
-            ),
-        ));
-    }
-    decode::<Caller>(&attachment.to_bytes(), "caller attachment").map(Some)
-}
-
 /// Runs a `make` on a thread of its own, within [`MAX_MAKES_IN_FLIGHT`].
 fn make_on_a_thread_of_its_own(router: &Arc<Router>, makes: &Arc<AtomicUsize>, job: ServerJob) {
     if makes.fetch_add(1, Ordering::SeqCst) >= MAX_MAKES_IN_FLIGHT {
@@ -312,7 +296,7 @@ impl Router {
                 ),
             )));
         }
-        let caller = match caller_of(&reply.query) {
+        let caller = match fowm_client::caller_of(&reply.query) {
             Ok(caller) => caller,
             Err(e) => return reply.send(Err(e)),
         };

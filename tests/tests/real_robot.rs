@@ -298,8 +298,9 @@ fn the_twins_robot_config_is_private_and_its_side_channel_wants_the_token() {
 }
 
 /// A port on loopback whose accept queue is full: a connection to it hangs until the driver's
-/// timeout. Its listener and the queued connections hold it so while alive.
-fn silent_controller() -> (std::net::SocketAddr, impl Drop) {
+/// timeout. The listener and the queued connections returned with it hold it so while alive.
+fn silent_controller() -> (std::net::SocketAddr, (std::net::TcpListener, Vec<std::net::TcpStream>))
+{
     use std::net::{TcpListener, TcpStream};
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let address = listener.local_addr().unwrap();
@@ -310,11 +311,7 @@ fn silent_controller() -> (std::net::SocketAddr, impl Drop) {
         queued.push(stream);
         assert!(queued.len() < 10_000, "the accept queue never filled");
     }
-    struct Held(#[allow(dead_code)] TcpListener, #[allow(dead_code)] Vec<TcpStream>);
-    impl Drop for Held {
-        fn drop(&mut self) {}
-    }
-    (address, Held(listener, queued))
+    (address, (listener, queued))
 }
 
 #[test]

@@ -178,7 +178,7 @@ impl AgentService {
                 options.namespace
             );
         }
-        let queue = Arc::new(FairQueue::<zenoh::query::Query>::default());
+        let queue = Arc::new(FairQueue::<Request>::default());
         let incoming = queue.clone();
         let queryable = session
             .declare_queryable(keys.agent_all(&options.name))
@@ -210,8 +210,8 @@ impl AgentService {
             let stop = stop.clone();
             threads.push(std::thread::spawn(move || {
                 while !stop.load(Ordering::SeqCst) {
-                    if let Some(query) = queue.pop(Duration::from_millis(100)) {
-                        service.answer(&query);
+                    if let Some((query, caller)) = queue.pop(Duration::from_millis(100)) {
+                        service.answer(&query, caller);
                     }
                 }
             }));
@@ -261,15 +261,16 @@ impl Drop for AgentService {
     }
 }
 
-/// Queues `query` for its caller (the key its attachment names, read after a size check); a
-/// caller with too many requests waiting is answered `busy` at once.
-fn enqueue(queue: &FairQueue<zenoh::query::Query>, query: zenoh::query::Query) {
-    let caller = query
-        .attachment()
-        .filter(|a| a.len() <= fowm_proto::MAX_ATTACHMENT_BYTES)
-        .and_then(|a| decode::<Caller>(&a.to_bytes(), "caller attachment").ok())
-        .map(|c| c.key);
-    if let Err(query) = queue.push(caller, query) {
+/// A query waiting for the service thread, with the caller its attachment names (read once).
+type Request = (zenoh::query::Query, Result<Option<Caller>, Error>);
+
+/// Queues `query` for its caller (a request whose attachment is missing or bad waits with the
+/// anonymous ones, and is answered with that error); a caller with too many requests waiting is
+/// answered `busy` at once.
+fn enqueue(queue: &FairQueue<Request>, query: zenoh::query::Query) {
+    let caller = fowm_client::caller_of(&query);
+    let key = caller.as_ref().ok().and_then(|c| c.as_ref().map(|c| c.key));
+    if let Err((query, _)) = queue.push(key, (query, caller)) {
         let busy = Error::new(
             ErrorCode::Busy,
             format!(
@@ -341,9 +342,9 @@ struct Service {
 }
 
 impl Service {
-    fn answer(&mut self, query: &zenoh::query::Query) {
+    fn answer(&mut self, query: &zenoh::query::Query, caller: Result<Option<Caller>, Error>) {
         let key = query.key_expr().as_str().to_owned();
-        let result = self.handle(query);
+        let result = caller.and_then(|caller| self.handle(query, caller));
         let sent = match result {
             Ok(body) => query.reply(key.as_str(), body).wait(),
             Err(error) => query.reply_err(encode(&error)).wait(),
@@ -353,7 +354,11 @@ impl Service {
         }
     }
 
-    fn handle(&mut self, query: &zenoh::query::Query) -> Result<Vec<u8>, Error> {
+    fn handle(
+        &mut self,
+        query: &zenoh::query::Query,
+        caller: Option<Caller>,
+    ) -> Result<Vec<u8>, Error> {
         let op = self.keys.agent_route(&self.name, query.key_expr().as_str())?;
         // Sizes first: nothing is copied before it is known to fit.
         if query.payload().map_or(0, |p| p.len()) > fowm_proto::MAX_REQUEST_BYTES {
@@ -362,18 +367,6 @@ impl Service {
                 format!("the request body is over {} bytes", fowm_proto::MAX_REQUEST_BYTES),
             ));
         }
-        let caller = match query.attachment() {
-            Some(a) if a.len() <= fowm_proto::MAX_ATTACHMENT_BYTES => {
-                Some(decode::<Caller>(&a.to_bytes(), "caller attachment")?)
-            }
-            Some(_) => {
-                return Err(Error::new(
-                    ErrorCode::TooLarge,
-                    format!("the attachment is over {} bytes", fowm_proto::MAX_ATTACHMENT_BYTES),
-                ))
-            }
-            None => None,
-        };
         let body = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
         match op {
             AgentOp::Status => {

@@ -551,3 +551,20 @@ pub fn name_holder(
     });
     Ok(holder)
 }
+
+/// The caller a request's attachment names, if it carries one; its size is checked before it is
+/// copied (servers and the agent service read it so).
+pub fn caller_of(query: &zenoh::query::Query) -> Result<Option<Caller>, Error> {
+    let Some(attachment) = query.attachment() else { return Ok(None) };
+    if attachment.len() > fowm_proto::MAX_ATTACHMENT_BYTES {
+        return Err(Error::new(
+            ErrorCode::TooLarge,
+            format!(
+                "the attachment has {} bytes, more than {}",
+                attachment.len(),
+                fowm_proto::MAX_ATTACHMENT_BYTES
+            ),
+        ));
+    }
+    decode::<Caller>(&attachment.to_bytes(), "caller attachment").map(Some)
+}

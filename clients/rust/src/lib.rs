@@ -11,7 +11,7 @@ pub mod session;
 
 pub use agent::AgentClient;
 pub use client::{
-    name_holder, read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT,
+    caller_of, name_holder, read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT,
 };
 pub use remote_env::RemoteEnv;
 pub use session::{

@@ -115,11 +115,12 @@ impl RobotConfig {
                     self.twin_side_channel
                 )));
             }
-            if self.twin_token.as_ref().is_none_or(|t| t.len() < 16) {
-                return Err(Error::bad_request(
+            let shortest = super::sidecar::MIN_TOKEN_LEN;
+            if self.twin_token.as_ref().is_none_or(|t| t.len() < shortest) {
+                return Err(Error::bad_request(format!(
                     "robot config: twin = true needs twin_token, the token `fowm-server twin` \
-                     prints at start (16 characters or more)",
-                ));
+                     prints at start ({shortest} characters or more)"
+                )));
             }
         }
         Ok(())

@@ -13,6 +13,8 @@ use std::time::Duration;
 
 /// The side channel's default port.
 pub const DEFAULT_PORT: u16 = 30010;
+/// The shortest token a twin's side channel takes (the robot config's `twin_token` too).
+pub const MIN_TOKEN_LEN: usize = 16;
 /// The largest side-channel frame (a 1024² RGB image and its envelope).
 pub const MAX_FRAME: usize = 3 * 1024 * 1024 + 4096;
 

@@ -95,10 +95,11 @@ impl Twin {
         }
         let arm = Arc::new(Mutex::new(TwinArm::new(config.scene, config.seed)?));
         let side_token: Arc<str> = match &config.side_token {
-            Some(token) if token.len() < 16 => {
-                return Err(Error::bad_request(
-                    "the side channel's token needs 16 characters or more",
-                ))
+            Some(token) if token.len() < crate::real::sidecar::MIN_TOKEN_LEN => {
+                return Err(Error::bad_request(format!(
+                    "the side channel's token needs {} characters or more",
+                    crate::real::sidecar::MIN_TOKEN_LEN
+                )))
             }
             Some(token) => token.as_str().into(),
             None => fowm_proto::EnvId::random().to_string().into(),
