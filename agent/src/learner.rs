@@ -140,7 +140,7 @@ impl Learner {
         model.polyak_into(&mut target, 1.0);
         let (pi, rest) = model.split_variables();
         let model_optim = Adam::new(rest, config.lr);
-        let pi_optim = Adam::new(pi, config.lr);
+        let pi_optim = Adam::new(pi, config.policy_lr());
         Self {
             method,
             model,

@@ -27,6 +27,8 @@ pub struct Config {
     // Optimisation.
     pub batch_size: usize,
     pub lr: f64,
+    /// π's own Adam learning rate (0: `lr`, as the original).
+    pub pi_lr: f64,
     pub grad_clip_norm: f64,
     pub discount: f64,
     /// Temporal weighting ρ of the per-step losses over the horizon.
@@ -115,6 +117,7 @@ impl Default for Config {
             img_size: 84,
             batch_size: 256,
             lr: 3e-4,
+            pi_lr: 0.0,
             grad_clip_norm: 10.0,
             discount: 0.9,
             rho: 0.5,
@@ -271,6 +274,7 @@ impl Config {
                 "in [0, max_std]",
             ),
             ("lr", self.lr > 0.0 && self.lr.is_finite(), "positive"),
+            ("pi_lr", self.pi_lr >= 0.0 && self.pi_lr.is_finite(), "at least 0 (0: lr)"),
             ("temperature", self.temperature > 0.0, "positive"),
             ("uncertainty_cost", self.uncertainty_cost >= 0.0, "at least 0"),
             ("per_alpha", self.per_alpha >= 0.0, "at least 0"),
@@ -310,6 +314,15 @@ impl Config {
     /// Trajectories of the population that follow the policy prior.
     pub fn policy_samples(&self) -> usize {
         (self.mixture_coef * self.num_samples as f64) as usize
+    }
+
+    /// π's learning rate: `pi_lr`, or `lr` where it is 0.
+    pub fn policy_lr(&self) -> f64 {
+        if self.pi_lr > 0.0 {
+            self.pi_lr
+        } else {
+            self.lr
+        }
     }
 
     /// The resolved config as TOML (written to RUN/config.toml).
@@ -443,6 +456,16 @@ fn overlay(base: &mut toml::Table, over: toml::Table, origin: &str) -> anyhow::R
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pi_lr_defaults_to_lr_and_overrides_it_when_set() {
+        let c = Config::resolve("xarm/push", Method::Fowm, None, &[]).unwrap();
+        assert_eq!(c.policy_lr(), c.lr);
+        let c = Config::resolve("xarm/push", Method::Fowm, None, &["pi_lr=1e-3".into()]).unwrap();
+        assert_eq!((c.policy_lr(), c.lr), (1e-3, 3e-4));
+        let err = Config::resolve("xarm/push", Method::Fowm, None, &["pi_lr=-1".into()]);
+        assert!(format!("{:#}", err.unwrap_err()).contains("pi_lr"));
+    }
 
     #[test]
     fn presets_parse_and_overrides_are_checked() {
