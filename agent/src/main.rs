@@ -133,10 +133,15 @@ struct ServeArgs {
     zenoh_config: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
-    /// The key (32 hex digits) `observe` and `save` need: whoever holds it feeds the agent's
-    /// learning [default: the agent takes neither]
+    /// The learner's key file, which `observe` and `save` need: whoever holds it feeds the
+    /// agent's learning. A public key (`fowm-server keygen`'s FILE.pub: the learner signs), or
+    /// 32 hex digits (a secret its requests carry) [default: the agent takes neither]
     #[arg(long, value_name = "FILE")]
     learner_key_file: Option<PathBuf>,
+    /// This agent's identity key, which seals its replies to signed requests (clients pin its
+    /// public key); created (mode 0600) if missing [default: a new key each run]
+    #[arg(long, value_name = "FILE")]
+    identity_file: Option<PathBuf>,
     /// Seconds a client may stay silent before the agent forgets it (and its episode)
     #[arg(long, default_value_t = 600.0, value_name = "SECONDS")]
     caller_idle_timeout: f64,
@@ -394,7 +399,13 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
         learner_key: args
             .learner_key_file
             .as_deref()
-            .map(|path| fowm_client::read_key_file(path, "the learner key"))
+            .map(|path| fowm_client::signing::read_trusted_identity(path, "the learner key"))
+            .transpose()
+            .map_err(|e| anyhow::anyhow!(e))?,
+        identity: args
+            .identity_file
+            .as_deref()
+            .map(|path| fowm_client::SigningKey::read_or_create(path, "the agent's identity key"))
             .transpose()
             .map_err(|e| anyhow::anyhow!(e))?,
         caller_idle_timeout: std::time::Duration::try_from_secs_f64(args.caller_idle_timeout)

@@ -3,8 +3,10 @@
 use crate::host::HostLimits;
 use crate::service::ServerConfig;
 use clap::Parser;
-use fowm_client::{Mode, SessionOptions};
+use fowm_client::signing;
+use fowm_client::{Mode, SessionOptions, SigningKey};
 pub use fowm_common::logging::LogFormat;
+use fowm_proto::Identity;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -27,7 +29,7 @@ pub struct Cli {
 pub struct ServeArgs {
     /// TOML file with any of: mode, listen, connect, namespace, name, multicast_scouting,
     /// zenoh_config, max_envs, max_envs_per_client, memory_budget_mib, client_memory_mib,
-    /// idle_timeout_s, reap_grace_s, admin_key_file, shutdown_deadline_s
+    /// idle_timeout_s, reap_grace_s, admin_key_file, identity_file, shutdown_deadline_s
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Endpoint to listen on (repeatable) [default: tcp/127.0.0.1:7447, unless --mode client or
@@ -71,9 +73,15 @@ pub struct ServeArgs {
     /// Close a client's instances once its liveliness token has been gone this long [default: 5]
     #[arg(long, value_name = "SECONDS")]
     pub reap_grace: Option<f64>,
-    /// A file holding the admin key (32 hex digits): its holder sees every client's envs in status
+    /// The admin's key file: its holder sees every client's envs in status and sets operator
+    /// labels. A public key (`fowm-server keygen`'s ADMIN.pub: the admin signs, nothing secret
+    /// crosses the wire), or 32 hex digits (a secret every admin request carries)
     #[arg(long, value_name = "FILE")]
     pub admin_key_file: Option<PathBuf>,
+    /// This server's identity key, which seals its replies to signed requests (clients pin its
+    /// public key); created (mode 0600) if missing [default: a new key each run]
+    #[arg(long, value_name = "FILE")]
+    pub identity_file: Option<PathBuf>,
     /// Listen beyond loopback without access control in the zenoh config (refused otherwise:
     /// any machine that reaches the port could serve, drive and close envs)
     #[arg(long)]
@@ -106,8 +114,32 @@ pub enum Command {
     Label(LabelArgs),
     /// Look through a robot camera with the vision reward's eyes (frame, masks, decision)
     Calibrate(crate::calibrate::CalibrateArgs),
+    /// Make an Ed25519 key pair: FILE (secret, mode 0600) and FILE.pub, for a server's identity
+    /// (--identity-file) or its admin (the server takes FILE.pub, the admin's tools FILE)
+    Keygen(KeygenArgs),
     /// Print the wire's constants and the task table as the Python module fowm/_wire.py
     PythonConstants,
+}
+
+/// `fowm-server keygen`: a new identity key pair.
+#[derive(Debug, Clone, clap::Args)]
+pub struct KeygenArgs {
+    /// Where to write the secret key (its public key goes to FILE.pub); never overwritten
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+}
+
+/// Writes a new key pair as `args` say; the summary names both files and the public key.
+pub fn keygen(args: &KeygenArgs) -> Result<String, String> {
+    let key = fowm_client::SigningKey::generate();
+    key.write_new(&args.out)?;
+    let public = fowm_client::signing::public_path_of(&args.out);
+    Ok(format!(
+        "wrote {} (secret, mode 0600) and {} (public key {})",
+        args.out.display(),
+        public.display(),
+        key.public()
+    ))
 }
 
 /// `fowm-server label`: one operator label.
@@ -140,7 +172,8 @@ pub struct ListArgs {
     /// Seconds to wait for answers
     #[arg(long, default_value_t = 2.0)]
     pub timeout: f64,
-    /// A file holding the server's admin key (`label` needs it; `list` sends it nowhere)
+    /// The admin's key file: the secret key `fowm-server keygen` wrote (requests are signed with
+    /// it), or the 32 hex digits of a secret admin key (`label` needs it; `list` takes none)
     #[arg(long, value_name = "FILE")]
     pub admin_key_file: Option<PathBuf>,
 }
@@ -163,6 +196,7 @@ struct FileConfig {
     idle_timeout_s: Option<f64>,
     reap_grace_s: Option<f64>,
     admin_key_file: Option<PathBuf>,
+    identity_file: Option<PathBuf>,
     shutdown_deadline_s: Option<f64>,
     robot_config: Option<PathBuf>,
 }
@@ -247,7 +281,15 @@ impl ServeArgs {
             .admin_key_file
             .clone()
             .or_else(|| file.admin_key_file.as_ref().map(|p| base.join(p)));
-        let admin_key = admin_key_file.as_deref().map(read_admin_key).transpose()?;
+        let admin = admin_key_file.as_deref().map(read_admin).transpose()?;
+        let identity_file = self
+            .identity_file
+            .clone()
+            .or_else(|| file.identity_file.as_ref().map(|p| base.join(p)));
+        let identity = identity_file
+            .as_deref()
+            .map(|path| SigningKey::read_or_create(path, "the server's identity key"))
+            .transpose()?;
         let robot_config =
             self.robot_config.clone().or_else(|| file.robot_config.as_ref().map(|p| base.join(p)));
         if let Some(path) = &robot_config {
@@ -275,15 +317,22 @@ impl ServeArgs {
                 .unwrap_or_else(|| fowm_proto::DEFAULT_NAMESPACE.to_owned()),
             name: self.name.clone().or(file.name).unwrap_or_else(default_name),
             limits,
-            admin_key,
+            admin,
+            identity,
             shutdown_deadline: Duration::from_secs_f64(deadline_s),
         })
     }
 }
 
-/// The admin key in `path`: 32 hex digits (surrounding whitespace allowed).
-pub fn read_admin_key(path: &Path) -> Result<fowm_proto::ClientKey, String> {
-    fowm_client::read_key_file(path, "the admin key")
+/// The admin a server trusts, from `path`: a public key file (or the secret key file beside it)
+/// for a signing admin, else 32 hex digits of a secret admin key.
+pub fn read_admin(path: &Path) -> Result<Identity, String> {
+    signing::read_trusted_identity(path, "the admin key")
+}
+
+/// `client` acting as the admin of the file `path`.
+pub fn as_admin(client: fowm_client::Client, path: &Path) -> Result<fowm_client::Client, String> {
+    signing::acting_as(client, path, "the admin key")
 }
 
 fn read_file_config(path: &Path) -> Result<FileConfig, String> {
@@ -323,10 +372,10 @@ impl ListArgs {
         let client = fowm_client::Client::open(&options, &self.namespace)
             .map_err(|e| e.to_string())?
             .with_timeout(Duration::from_secs_f64(self.timeout));
-        Ok(match &self.admin_key_file {
-            Some(path) => client.with_key(read_admin_key(path)?),
-            None => client,
-        })
+        match &self.admin_key_file {
+            Some(path) => as_admin(client, path),
+            None => Ok(client),
+        }
     }
 }
 

@@ -2,13 +2,13 @@
 //! the client after the last one served (round robin over clients, first come first served within
 //! a client), so that one client's many or large renders cannot starve another's.
 
-use fowm_proto::ClientKey;
+use fowm_proto::Identity;
 use std::collections::{BTreeMap, VecDeque};
 use std::ops::Bound::{Excluded, Unbounded};
 use std::sync::{Condvar, Mutex};
 
 /// Who waits for a slot: one key per client.
-pub type Turn = ClientKey;
+pub type Turn = Identity;
 
 #[derive(Default)]
 struct State {
@@ -93,13 +93,14 @@ impl Drop for Slot<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use fowm_proto::ClientKey;
     use std::sync::{mpsc, Arc};
     use std::time::Duration;
 
     #[test]
     fn a_second_client_is_served_before_the_first_clients_backlog() {
         let gate = Arc::new(RenderGate::new(1));
-        let mut keys = [ClientKey::random(), ClientKey::random()];
+        let mut keys = [Identity::Key(ClientKey::random()), Identity::Key(ClientKey::random())];
         keys.sort();
         let [one, two] = keys;
         let (order_tx, order) = mpsc::channel();

@@ -20,6 +20,7 @@ fn main() -> ExitCode {
         Some(Command::Calibrate(args)) => {
             ("calibrate", fowm_server::calibrate::calibrate(args).map_err(|e| format!("{e:#}")))
         }
+        Some(Command::Keygen(args)) => ("keygen", fowm_server::cli::keygen(args)),
         Some(Command::PythonConstants) => {
             print!("{}", fowm_server::python::python_constants());
             return ExitCode::SUCCESS;
@@ -66,10 +67,11 @@ fn serve(cli: &Cli) -> ExitCode {
     };
     // The ready line: scripts and tests wait for it before connecting.
     println!(
-        "fowm-server {} ready (namespace {}, {})",
+        "fowm-server {} ready (namespace {}, {}, identity {})",
         server.name(),
         config.namespace,
-        config.session
+        config.session,
+        server.identity()
     );
     let _ = std::io::stdout().flush();
     if let Some(signal) = signals.forever().next() {

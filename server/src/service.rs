@@ -4,15 +4,20 @@
 //! closes instances that are idle or whose client is gone.
 //!
 //! Env operations, `batch` and `make` need a [`Caller`] in their zenoh attachment: the client's
-//! key, which owns the envs it makes, and its timeout, after which queued work for it is dropped.
-//! `status` without one lists no envs; `info` needs none.
+//! key, or its public key and signature (fowm_proto::signing), which own the envs it makes, and
+//! its timeout, after which queued work for it is dropped. `status` without one lists no envs;
+//! `info` needs none. The server seals every reply to a signed request with its identity key,
+//! and refuses a signed `make` or `label` whose number is stale or not above that signer's last.
 
 use crate::host::{Host, HostLimits, Job, ReplyFn};
-use fowm_client::SessionOptions;
+use fowm_client::freshness::Freshness;
+use fowm_client::signing::identity_of;
+use fowm_client::{SessionOptions, SigningKey};
 use fowm_proto::MAX_MAKES_IN_FLIGHT;
 use fowm_proto::{
-    decode, encode, Caller, ClientKey, Error, ErrorCode, Keys, MakeReply, MakeRequest, Route,
-    ServerInfo, ServerOp, ServerStatus, MAX_REQUEST_BYTES, PROTOCOL_VERSION,
+    decode, encode, Caller, Error, ErrorCode, Identity, Keys, MakeReply, MakeRequest, PublicKey,
+    Route, SealedError, ServerInfo, ServerOp, ServerStatus, Signature, MAX_REQUEST_BYTES,
+    PROTOCOL_VERSION,
 };
 use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
@@ -30,8 +35,12 @@ pub struct ServerConfig {
     /// The server's name in the namespace (a single key chunk).
     pub name: String,
     pub limits: HostLimits,
-    /// The key that sees every client's envs in `status` (the operator's view).
-    pub admin_key: Option<ClientKey>,
+    /// Who sees every client's envs in `status` and sets operator labels: a secret key, or
+    /// (signed, nothing secret on the wire) a public key.
+    pub admin: Option<Identity>,
+    /// The key that seals this server's replies to signed requests (clients pin its public
+    /// key); none: a new one for this run.
+    pub identity: Option<SigningKey>,
     /// How long shutdown waits for running env work before it leaves it.
     pub shutdown_deadline: Duration,
 }
@@ -44,7 +53,8 @@ impl ServerConfig {
             namespace: namespace.to_owned(),
             name: name.to_owned(),
             limits: HostLimits::default(),
-            admin_key: None,
+            admin: None,
+            identity: None,
             shutdown_deadline: Duration::from_secs(10),
         }
     }
@@ -74,6 +84,7 @@ pub struct Server {
     threads: Vec<JoinHandle<()>>,
     session: zenoh::Session,
     shutdown_deadline: Duration,
+    identity: PublicKey,
 }
 
 /// Queries answered, and how many with an error.
@@ -89,8 +100,15 @@ struct QueryCounters {
 struct ServerJob {
     op: ServerOp,
     body: Vec<u8>,
-    caller: Option<Caller>,
+    caller: Option<Verified>,
     reply: Replier,
+}
+
+/// A request's caller, and the identity its key or signature proves.
+#[derive(Clone, Copy)]
+struct Verified {
+    caller: Caller,
+    identity: Identity,
 }
 
 impl Server {
@@ -138,7 +156,9 @@ impl Server {
             started: Instant::now(),
             counters: Arc::default(),
             server_ops,
-            admin_key: config.admin_key,
+            admin: config.admin,
+            identity: config.identity.clone().unwrap_or_else(SigningKey::generate),
+            freshness: Freshness::default(),
             max_reply_bytes: config.limits.max_message_bytes,
         });
         let server_thread = {
@@ -188,10 +208,12 @@ impl Server {
         tracing::info!(
             server = config.name,
             namespace = config.namespace,
+            identity = %router.identity.public(),
             "serving ({})",
             config.session
         );
         Ok(Self {
+            identity: router.identity.public(),
             name: config.name.clone(),
             keys,
             host,
@@ -206,6 +228,11 @@ impl Server {
 
     pub fn name(&self) -> &str {
         &self.name
+    }
+
+    /// The public key that seals this server's replies (what clients pin).
+    pub fn identity(&self) -> PublicKey {
+        self.identity
     }
 
     pub fn keys(&self) -> &Keys {
@@ -254,7 +281,10 @@ struct Router {
     started: Instant,
     counters: Arc<QueryCounters>,
     server_ops: mpsc::Sender<ServerJob>,
-    admin_key: Option<ClientKey>,
+    admin: Option<Identity>,
+    identity: SigningKey,
+    /// Signed `make`s and `label`s seen lately, against replays.
+    freshness: Freshness,
     max_reply_bytes: usize,
 }
 
@@ -285,7 +315,10 @@ fn make_on_a_thread_of_its_own(router: &Arc<Router>, makes: &Arc<AtomicUsize>, j
 
 impl Router {
     fn route(&self, query: Query) {
-        let reply = self.replier(query);
+        let caller = fowm_client::caller_of(&query);
+        // A reply to a signed request is sealed, even when the request is refused.
+        let seal = caller.as_ref().ok().and_then(|c| c.as_ref()?.signature);
+        let reply = self.replier(query, seal);
         let size = reply.query.payload().map_or(0, |p| p.len());
         if size > MAX_REQUEST_BYTES {
             return reply.send(Err(Error::new(
@@ -296,13 +329,22 @@ impl Router {
                 ),
             )));
         }
-        let caller = match fowm_client::caller_of(&reply.query) {
+        let body = reply.query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let key_expr = reply.query.key_expr().as_str().to_owned();
+        let verified = caller.and_then(|caller| {
+            caller
+                .map(|caller| {
+                    let identity = identity_of(&caller, &key_expr, &body)?;
+                    Ok(Verified { caller, identity })
+                })
+                .transpose()
+        });
+        let caller = match verified {
             Ok(caller) => caller,
             Err(e) => return reply.send(Err(e)),
         };
-        let body = reply.query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-        let route = self.keys.route(&self.name, reply.query.key_expr().as_str());
-        let needs_caller = |caller: Option<Caller>| {
+        let route = self.keys.route(&self.name, &key_expr);
+        let needs_caller = |caller: Option<Verified>| {
             caller.ok_or_else(|| {
                 Error::bad_request(
                     "the request carries no caller attachment {key, timeout_ms}: see \
@@ -317,9 +359,13 @@ impl Router {
         };
         match route {
             Ok(Route::Server(ServerOp::Batch)) => match needs_caller(caller) {
-                Ok(c) => {
-                    self.host.dispatch_batch(&c.key, &body, reply.boxed(), deadline(&c), c.request)
-                }
+                Ok(v) => self.host.dispatch_batch(
+                    &v.identity,
+                    &body,
+                    reply.boxed(),
+                    deadline(&v.caller),
+                    v.caller.request,
+                ),
                 Err(e) => reply.send(Err(e)),
             },
             Ok(Route::Server(op)) => {
@@ -333,10 +379,10 @@ impl Router {
                 }
             }
             Ok(Route::Env(id, op)) => match needs_caller(caller) {
-                Ok(c) => {
-                    let (reply, deadline) = (reply.boxed(), deadline(&c));
-                    let job = Job { op, body, reply, deadline, request: c.request };
-                    self.host.dispatch(&c.key, id, job)
+                Ok(v) => {
+                    let (reply, deadline) = (reply.boxed(), deadline(&v.caller));
+                    let job = Job { op, body, reply, deadline, request: v.caller.request };
+                    self.host.dispatch(&v.identity, id, job)
                 }
                 Err(e) => reply.send(Err(e)),
             },
@@ -344,11 +390,34 @@ impl Router {
         }
     }
 
-    fn replier(&self, query: Query) -> Replier {
-        Replier { query, counters: self.counters.clone(), max_bytes: self.max_reply_bytes }
+    fn replier(&self, query: Query, request_signature: Option<Signature>) -> Replier {
+        Replier {
+            query,
+            counters: self.counters.clone(),
+            max_bytes: self.max_reply_bytes,
+            seal: request_signature.map(|s| (self.identity.clone(), s)),
+        }
     }
 
-    fn serve(&self, op: ServerOp, body: &[u8], caller: Option<&Caller>) -> Result<Vec<u8>, Error> {
+    /// Whether `caller` is the server's admin.
+    fn is_admin(&self, caller: Option<&Verified>) -> bool {
+        matches!((caller, &self.admin), (Some(c), Some(a)) if c.identity.matches(a))
+    }
+
+    /// Refuses a signed caller's `make` or `label` that is stale or seen before (a replay).
+    fn check_fresh(&self, caller: &Verified) -> Result<(), Error> {
+        match caller.identity {
+            Identity::Signer(signer) => self.freshness.check(&signer, caller.caller.request),
+            Identity::Key(_) => Ok(()),
+        }
+    }
+
+    fn serve(
+        &self,
+        op: ServerOp,
+        body: &[u8],
+        caller: Option<&Verified>,
+    ) -> Result<Vec<u8>, Error> {
         match op {
             ServerOp::Info => {
                 decode::<fowm_proto::Empty>(body, "info request")?;
@@ -361,8 +430,7 @@ impl Router {
             ServerOp::Status => {
                 decode::<fowm_proto::Empty>(body, "status request")?;
                 let limits = self.host.limits();
-                let key = caller.map(|c| &c.key);
-                let admin = matches!((key, &self.admin_key), (Some(k), Some(a)) if k.matches(a));
+                let admin = self.is_admin(caller);
                 Ok(encode(&ServerStatus {
                     server: self.name.clone(),
                     version: PROTOCOL_VERSION.to_owned(),
@@ -374,17 +442,17 @@ impl Router {
                     hosted: self.host.len() as u64,
                     max_envs: limits.max_envs as u64,
                     idle_timeout_s: limits.idle_timeout.map_or(0.0, |t| t.as_secs_f64()),
-                    envs: self.host.status(key, admin),
+                    envs: self.host.status(caller.map(|c| &c.identity), admin),
                 }))
             }
             ServerOp::Label => {
                 let request: fowm_proto::LabelRequest = decode(body, "label request")?;
-                let key = caller.map(|c| &c.key);
-                if !matches!((key, &self.admin_key), (Some(k), Some(a)) if k.matches(a)) {
+                if !self.is_admin(caller) {
                     return Err(Error::bad_request(
                         "labels need the server's admin key (--admin-key-file)",
                     ));
                 }
+                self.check_fresh(caller.expect("the admin has a caller"))?;
                 let arm = fowm_envs::real::reward::OperatorBoard::label(
                     request.controller.as_deref(),
                     request.label,
@@ -397,6 +465,7 @@ impl Router {
                 let caller = caller.ok_or_else(|| {
                     Error::bad_request("make needs a caller attachment {key, timeout_ms}")
                 })?;
+                self.check_fresh(caller)?;
                 if let Some(owner) = &request.owner {
                     if !fowm_proto::keys::is_plain_chunk(owner) {
                         return Err(Error::bad_request(format!(
@@ -406,7 +475,7 @@ impl Router {
                 }
                 let owner = request.owner.as_deref();
                 let (env_id, spec) =
-                    self.host.make(&request.task, &request.options, owner, caller.key)?;
+                    self.host.make(&request.task, &request.options, owner, caller.identity)?;
                 Ok(encode(&MakeReply { env_id, spec }))
             }
             ServerOp::Batch => unreachable!("batches go to the host"),
@@ -482,6 +551,8 @@ struct Replier {
     counters: Arc<QueryCounters>,
     /// A larger reply is answered `too_large` instead (zenoh would drop it silently).
     max_bytes: usize,
+    /// For a signed request: the server's key and the request's signature, to seal the reply.
+    seal: Option<(SigningKey, Signature)>,
 }
 
 impl Replier {
@@ -499,11 +570,22 @@ impl Replier {
             other => other,
         };
         let query = &self.query;
-        let sent = match result {
-            Ok(body) => query.reply(query.key_expr().clone(), body).wait(),
-            Err(error) => {
+        let sent = match (result, &self.seal) {
+            (Ok(body), None) => query.reply(query.key_expr().clone(), body).wait(),
+            (Ok(body), Some((key, request))) => {
+                let seal = encode(&key.seal(request, true, &body));
+                query.reply(query.key_expr().clone(), body).attachment(seal).wait()
+            }
+            (Err(error), seal) => {
                 self.counters.errors.fetch_add(1, Ordering::Relaxed);
-                query.reply_err(encode(&error)).wait()
+                let error = encode(&error);
+                match seal {
+                    None => query.reply_err(error).wait(),
+                    Some((key, request)) => {
+                        let seal = key.seal(request, false, &error);
+                        query.reply_err(encode(&SealedError { error, seal })).wait()
+                    }
+                }
             }
         };
         if let Err(e) = sent {

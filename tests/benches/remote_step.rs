@@ -4,6 +4,8 @@
 //! - step round trip p50/p99 for state and for all (84² rgb + state) observations, next to a raw
 //!   zenoh query/reply with the same request and reply sizes in the same run, both bare and with
 //!   the replier stepping the same env before it answers (the least any env server must spend);
+//! - the same step from an unsigned client (a secret key instead of a signature), and what signing
+//!   costs in-process: signing a request and checking it, sealing a reply and checking the seal;
 //! - batched-step throughput for 1, 8 and 32 envs in one round trip each.
 //!
 //! With `--connect ENDPOINT --namespace NS --server NAME` it instead steps xarm/push envs of a
@@ -125,8 +127,12 @@ fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMod
     let replier = RawReplier::start(reply_size, None);
     let working =
         RawReplier::start(reply_size, Some(fowm_envs::make_with("xarm/push", &options).unwrap()));
+    let mut unsigned =
+        client.clone().unsigned().make_with(Some(&server.name), "xarm/push", &options).unwrap();
     step_latencies(&mut remote, 200); // warm up
+    step_latencies(&mut unsigned, 200);
     let ours = step_latencies(&mut remote, STEPS);
+    let plain = step_latencies(&mut unsigned, STEPS);
     let raw = raw_latencies(&replier, request_size, STEPS);
     let raw_working = raw_latencies(&working, request_size, STEPS);
     let compute = step_latencies(local.as_mut(), STEPS);
@@ -140,6 +146,11 @@ fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMod
         "  fowm remote step                  {:8.1}  {:8.1}",
         pct(&ours, 0.5),
         pct(&ours, 0.99)
+    );
+    println!(
+        "  fowm remote step, unsigned        {:8.1}  {:8.1}",
+        pct(&plain, 0.5),
+        pct(&plain, 0.99)
     );
     println!("  raw zenoh query/reply, same sizes {:8.1}  {:8.1}", pct(&raw, 0.5), pct(&raw, 0.99));
     println!(
@@ -166,6 +177,43 @@ fn round_trips(server: &ServerProcess, client: &fowm_client::Client, obs: ObsMod
         "  fowm spec / raw replier           {:8.2}x {:8.2}x   (the protocol's own overhead)",
         pct(&spec, 0.5) / pct(&raw, 0.5),
         pct(&spec, 0.99) / pct(&raw, 0.99)
+    );
+    println!(
+        "  signed / unsigned step            {:8.2}x {:8.2}x   ({:+.1} us at p50)",
+        pct(&ours, 0.5) / pct(&plain, 0.5),
+        pct(&ours, 0.99) / pct(&plain, 0.99),
+        pct(&ours, 0.5) - pct(&plain, 0.5)
+    );
+    signing_costs(request_size, reply_size);
+}
+
+/// What signing costs in-process per step, for a request and a reply of these sizes.
+fn signing_costs(request_size: usize, reply_size: usize) {
+    use fowm_client::signing::{identity_of, seal_verifies};
+    let (client, server) =
+        (fowm_client::SigningKey::generate(), fowm_client::SigningKey::generate());
+    let (body, reply) = (vec![0xa5u8; request_size], vec![0x5au8; reply_size]);
+    let key = "fowm/srv/bench/env/00000000000000000000000000000000/step";
+    let caller = client.sign_request(key, 10_000, 1, &body);
+    let signature = caller.signature.unwrap();
+    let seal = server.seal(&signature, true, &reply);
+    let time = |f: &mut dyn FnMut()| pct(&latencies(STEPS, |_| f()), 0.5);
+    let sign = time(&mut || {
+        std::hint::black_box(client.sign_request(key, 10_000, 1, &body));
+    });
+    let check = time(&mut || {
+        std::hint::black_box(identity_of(&caller, key, &body).unwrap());
+    });
+    let sealing = time(&mut || {
+        std::hint::black_box(server.seal(&signature, true, &reply));
+    });
+    let unsealing = time(&mut || {
+        assert!(seal_verifies(&seal, &server.public(), &signature, true, &reply));
+    });
+    println!(
+        "  signing in-process, p50 us: sign {sign:.1}, check {check:.1}, seal {sealing:.1}, check \
+         the seal {unsealing:.1} (total {:.1})",
+        sign + check + sealing + unsealing
     );
 }
 

@@ -3,7 +3,6 @@ online episodes: the agent acts, learns from what it is told, and answers bad re
 
 from __future__ import annotations
 
-import secrets
 import subprocess
 import uuid
 
@@ -38,13 +37,15 @@ def pretrained(tmp_path_factory):
 @pytest.fixture
 def service(pretrained, tmp_path):
     namespace, name = f"agenttest/{uuid.uuid4().hex[:8]}", "lab-agent"
-    learner_key = secrets.token_hex(16)
-    (tmp_path / "learner.key").write_text(learner_key + "\n")
+    # The learner signs: the agent holds its public key, nothing of it crosses the wire.
+    subprocess.run([str(find_binary("fowm-server")), "keygen", "--out", str(tmp_path / "learner.key")], check=True,
+                   capture_output=True)
     command = [str(find_binary("fowm-agent")), "serve", "--task", "xarm/reach", "--checkpoint", str(pretrained),
                "--learn", "--namespace", namespace, "--name", name,
-               "--learner-key-file", str(tmp_path / "learner.key")]
+               "--learner-key-file", str(tmp_path / "learner.key.pub")]
     endpoint, proc = on_a_free_port(lambda endpoint: spawn_ready(command, endpoint, rest_of_stdout=True))
-    client = fowm.AgentClient(endpoint, name=name, namespace=namespace, key=learner_key)
+    seed = fowm.client.read_signing_key(str(tmp_path / "learner.key"))
+    client = fowm.AgentClient(endpoint, name=name, namespace=namespace, signing_key=seed)
     yield proc, client
     client.close()
     if proc.poll() is None:

@@ -4,6 +4,7 @@ the Rust agent) drive them as they drive fowm-server, and the server keeps the p
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 import time
@@ -302,15 +303,16 @@ def test_a_request_sent_again_with_its_number_gets_the_first_reply_and_runs_once
     instance = server._instances[env.unwrapped.env_id]
 
     def step(number: int) -> dict:
-        attachment = client._secret.attachment(10.0, number)
-        return client._exchange(step_key, step_key, "alive", "gym-host", payload, attachment, 10.0)
+        attachment, signature = client._signer.attachment(step_key, 10.0, payload, number)
+        return client._exchange(step_key, step_key, "alive", "gym-host", payload, attachment, 10.0, signature=signature)
 
-    first = step(5_000)
+    base = client._signer.number()  # signed numbers rise per env
+    first = step(base + 1)
     assert instance.steps == 1
-    again = step(5_000)
+    again = step(base + 1)
     assert instance.steps == 1, "the repeat was run"
     assert np.array_equal(again["obs"]["position"], first["obs"]["position"])
-    step(5_001)
+    step(base + 2)
     assert instance.steps == 2
     # A request number that is not an unsigned integer is refused by name, and the env serves on.
     import msgpack
@@ -321,7 +323,7 @@ def test_a_request_sent_again_with_its_number_gets_the_first_reply_and_runs_once
         with pytest.raises(fowm.BadRequest, match="request"):
             client._exchange(step_key, step_key, "alive", "gym-host", payload, attachment, 10.0)
     assert instance.steps == 2
-    step(5_002)
+    step(base + 3)
     assert instance.steps == 3
     env.close()
 
@@ -333,7 +335,8 @@ def test_the_client_sends_again_only_what_is_safe_to_send_again(hosted):
     import zenoh
 
     server, endpoint, namespace = hosted
-    client = Client(endpoint, namespace, timeout=5.0)
+    # Unsigned: flaky seals nothing, and its repeats are told apart by their attachments.
+    client = Client(endpoint, namespace, timeout=5.0, signed=False)
     config = zenoh.Config()
     config.insert_json5("mode", '"client"')
     config.insert_json5("connect/endpoints", f'["{endpoint}"]')
@@ -490,3 +493,67 @@ def test_an_oversized_body_is_refused_without_the_server_holding_it():
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+def test_signed_requests_are_checked_and_their_replies_sealed(hosted):
+    """As fowm-server (tests/tests/signed_requests.rs): a signed make and step run, each reply carries the
+    server's valid seal, a sniffed step sent again once the client moved on is refused, an altered one does
+    not verify, and the env belongs to the public key alone."""
+    import msgpack
+    import zenoh
+    from nacl.signing import SigningKey, VerifyKey
+
+    from fowm import signing
+
+    server, endpoint, namespace = hosted
+    key = SigningKey.generate()
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(config)
+    numbers = iter(range(time.time_ns() // 1000, 1 << 63))
+
+    def signed(key_expr: str, body: dict, number: int | None = None) -> tuple[bytes, bytes, bytes]:
+        payload, number = msgpack.packb(body), number or next(numbers)
+        signature = key.sign(signing.request_message(key_expr, 10_000, number, payload)).signature
+        caller = {"timeout_ms": 10_000, "request": number, "signer": bytes(key.verify_key), "signature": signature}
+        return payload, msgpack.packb(caller), signature
+
+    def send(key_expr: str, payload: bytes, attachment: bytes, signature: bytes):
+        reply = next(iter(session.get(key_expr, payload=payload, attachment=attachment, timeout=10.0)))
+        if reply.ok is not None:
+            seal = msgpack.unpackb(reply.ok.attachment.to_bytes())
+            body = reply.ok.payload.to_bytes()
+            VerifyKey(seal["server"]).verify(signing.reply_message(signature, True, body), seal["signature"])
+            assert seal["server"] == bytes(server.identity.verify_key)
+            return msgpack.unpackb(body, raw=False)
+        sealed = msgpack.unpackb(reply.err.payload.to_bytes())
+        VerifyKey(sealed["seal"]["server"]).verify(signing.reply_message(signature, False, sealed["error"]),
+                                                  sealed["seal"]["signature"])
+        return msgpack.unpackb(sealed["error"], raw=False)
+
+    prefix = f"{namespace}/srv/gym-host"
+    try:
+        made = send(f"{prefix}/make", *signed(f"{prefix}/make", {"task": "painter"}))
+        env_id = made["env_id"]
+        step_key = f"{prefix}/env/{env_id}/step"
+        send(f"{prefix}/env/{env_id}/reset", *signed(f"{prefix}/env/{env_id}/reset", {"seed": 1}))
+        action = {"action": array_to_wire(np.full(2, 0.5, np.float32))}
+        sniffed = signed(step_key, action)
+        assert "obs" in send(step_key, *sniffed)
+        assert "obs" in send(step_key, *signed(step_key, action))
+        instance = server._instances[env_id]
+        assert instance.steps == 2
+        refused = send(step_key, *sniffed)
+        assert refused["code"] == "bad_request" and "replayed" in refused["message"], refused
+        payload, attachment, signature = signed(step_key, action)
+        altered = msgpack.packb({"action": array_to_wire(np.full(2, -0.5, np.float32))})
+        refused = send(step_key, altered, attachment, signature)
+        assert "does not verify" in refused["message"], refused
+        assert instance.steps == 2
+        # The env is the public key's: the Python client's secret keys never reach it.
+        assert instance.key == "signer:" + bytes(key.verify_key).hex()
+        send(f"{prefix}/env/{env_id}/close", *signed(f"{prefix}/env/{env_id}/close", {}))
+    finally:
+        session.close()

@@ -219,8 +219,9 @@ def test_no_reply_within_the_timeout_is_a_timeout(server):
         assert 0.4 < time.monotonic() - started < 3
         assert held, "the query reached the silent queryable"
         attachment = msgpack.unpackb(held[0].attachment.to_bytes())
-        assert list(attachment) == ["key", "timeout_ms"] and attachment["timeout_ms"] == 500
-        assert len(attachment["key"]) == 32 and int(attachment["key"], 16) >= 0
+        assert list(attachment) == ["timeout_ms", "request", "signer", "signature"], "signed, no secret key"
+        assert attachment["timeout_ms"] == 500
+        assert attachment["signer"] == client.signer and len(attachment["signature"]) == 64
     finally:
         client.close()
         queryable.undeclare()
@@ -302,3 +303,46 @@ def test_a_restarted_server_is_accepted_under_its_new_session():
     finally:
         client.close()
         first.stop()
+
+
+def test_the_python_clients_signed_requests_cannot_be_replayed_and_it_pins_the_server(server):
+    """The Python client signs (no secret key on the wire), a sniffed step sent again once the client moved
+    on is refused, and a client pinned to another identity than the server's takes none of its replies."""
+    sniffer = raw_session(server.endpoint)
+    seen: list = []
+    queryable = sniffer.declare_queryable(f"{server.namespace}/srv/**", seen.append)
+    client = fowm.Client(server.endpoint, server.namespace, timeout=5.0)
+    try:
+        wait_until_routed(sniffer, server.endpoint, server.namespace)
+        name = client.any_server()
+        made = client.request(client.keys.server_op(name, "make"), {"task": "xarm/reach", "owner": client.id})
+        env_id = made["env_id"]
+        step_key = client.keys.env_op(name, env_id, "step")
+        client.request(client.keys.env_op(name, env_id, "reset"), {"seed": 1})
+        step = {"action": fowm.protocol.array_to_wire(np.full(3, 0.1, np.float32))}
+        client.request(step_key, step)
+        sniffed = next(q for q in reversed(seen) if str(q.key_expr).endswith("/step"))
+        attachment, payload = sniffed.attachment.to_bytes(), sniffed.payload.to_bytes()
+        assert "key" not in msgpack.unpackb(attachment) and msgpack.unpackb(attachment)["signer"] == client.signer
+        client.request(step_key, step)
+        replies = list(sniffer.get(step_key, payload=payload, attachment=attachment, timeout=5.0))
+        error = next(msgpack.unpackb(msgpack.unpackb(r.err.payload.to_bytes())["error"]) for r in replies if r.err)
+        assert error["code"] == "bad_request" and "replayed" in error["message"], error
+        steps = next(e for e in client.status(name)["envs"] if e["env_id"] == env_id)["steps"]
+        assert steps == 2, "the replay did not step"
+        learnt = client.pinned(name)
+        assert learnt is not None and len(learnt) == 32
+        wrong = fowm.Client(server.endpoint, server.namespace, timeout=2.0)
+        try:
+            wrong.pin(name, secrets.token_bytes(32))
+            with pytest.raises(fowm.Unavailable, match="pinned identity"):
+                wrong.info(name)
+            wrong.pin(name, learnt.hex())
+            assert wrong.info(name)["server"] == name
+        finally:
+            wrong.close()
+        client.request(client.keys.env_op(name, env_id, "close"), {})
+    finally:
+        queryable.undeclare()
+        client.close()
+        sniffer.close()

@@ -77,6 +77,8 @@ pub fn unique_namespace() -> String {
 /// to the test's stderr).
 pub struct ReadyProcess {
     child: Child,
+    /// The line that said it was ready.
+    ready_line: String,
     log: Arc<Mutex<String>>,
     stderr_reader: Option<std::thread::JoinHandle<()>>,
 }
@@ -96,7 +98,7 @@ impl ReadyProcess {
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 if line.contains(&ready) {
-                    let _ = tx.send(());
+                    let _ = tx.send(line);
                 }
             }
         });
@@ -111,9 +113,13 @@ impl ReadyProcess {
                 log.push('\n');
             }
         });
-        let mut process = Self { child, log, stderr_reader: Some(stderr_reader) };
+        let mut process =
+            Self { child, ready_line: String::new(), log, stderr_reader: Some(stderr_reader) };
         match rx.recv_timeout(Duration::from_secs(60)) {
-            Ok(()) => Ok(process),
+            Ok(line) => {
+                process.ready_line = line;
+                Ok(process)
+            }
             Err(mpsc::RecvTimeoutError::Disconnected) => {
                 // Its stdout closed without the ready line: it exited; its stderr says why.
                 process.wait();
@@ -124,6 +130,11 @@ impl ReadyProcess {
                 panic!("{command:?} printed no ready line within 60 s")
             }
         }
+    }
+
+    /// The line that said it was ready.
+    pub fn ready_line(&self) -> &str {
+        &self.ready_line
     }
 
     /// What it wrote on stderr so far (all of it once it has exited).
@@ -229,6 +240,14 @@ impl ServerProcess {
     /// What the server wrote on stderr so far.
     pub fn log(&self) -> String {
         self.process.log()
+    }
+
+    /// The public key that seals the server's replies, from its ready line.
+    pub fn identity(&self) -> fowm_proto::PublicKey {
+        let line = self.process.ready_line();
+        let hex = line.rsplit_once("identity ").map(|(_, rest)| rest.trim_end_matches(')'));
+        hex.and_then(|h| h.parse().ok())
+            .unwrap_or_else(|| panic!("no identity in the ready line {line:?}"))
     }
 
     /// A client connected to this server.

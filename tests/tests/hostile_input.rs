@@ -101,7 +101,7 @@ fn random_body(rng: &mut Rng, valid: &[Vec<u8>]) -> Vec<u8> {
 #[test]
 fn ten_thousand_random_bodies_leave_the_server_serving_correctly() {
     let server = ServerProcess::start();
-    let client = server.client();
+    let client = server.client().unsigned();
     let mut victim = client.make(None, "xarm/reach").unwrap();
     victim.reset(Some(1)).unwrap();
     let keys = Keys::new(&server.namespace).unwrap();

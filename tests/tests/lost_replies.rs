@@ -15,7 +15,8 @@ use zenoh::Wait;
 #[test]
 fn a_step_sent_again_with_its_number_gets_the_first_reply_and_moves_the_arm_once() {
     let server = ServerProcess::start();
-    let client = server.client();
+    // Unsigned: the test numbers raw requests with the client's secret key.
+    let client = server.client().unsigned();
     let mut env = client.make(Some(&server.name), "xarm/reach").unwrap();
     fowm_envs::Env::reset(&mut env, Some(4)).unwrap();
     let session = fowm_client::SessionOptions::connect_to(&server.endpoint).open().unwrap();
@@ -133,7 +134,8 @@ impl Flaky {
 #[test]
 fn the_client_sends_again_only_what_is_safe_to_send_again() {
     let hub = ServerProcess::start();
-    let client = hub.client().with_timeout(Duration::from_secs(5));
+    // Unsigned: flaky seals nothing, and its repeats are told apart by their attachments.
+    let client = hub.client().unsigned().with_timeout(Duration::from_secs(5));
     let flaky = Flaky::start(&hub.endpoint, client.keys());
     assert!(fowm_tests::eventually(Duration::from_secs(5), || {
         client.servers().unwrap().contains(&"flaky".to_owned())

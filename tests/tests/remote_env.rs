@@ -76,7 +76,7 @@ fn raw_error(session: &zenoh::Session, key: &str, body: Vec<u8>, caller: Option<
 #[test]
 fn bad_input_gets_error_replies_and_the_server_keeps_serving() {
     let server = ServerProcess::start();
-    let client = server.client();
+    let client = server.client().unsigned();
     let mut victim = client.make(Some(&server.name), "xarm/reach").unwrap();
     let mut bystander = client.make(Some(&server.name), "xarm/reach").unwrap();
     victim.reset(Some(1)).unwrap();

@@ -25,12 +25,14 @@ use crate::checkpoint::{self, Counters};
 use crate::learner::{Learner, UpdateMetrics};
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
 use anyhow::Context;
+use fowm_client::freshness::Freshness;
+use fowm_client::SigningKey;
 use fowm_data::{Dataset, Episode};
 use fowm_lab::config::Config;
 use fowm_lab::run::RunInfo;
 use fowm_proto::{
-    decode, encode, ActReply, ActRequest, AgentOp, AgentStatus, Array, Caller, ClientKey, Error,
-    ErrorCode, InfoValue, Keys, ObserveReply, ObserveRequest, SaveReply, StepOutcome,
+    decode, encode, ActReply, ActRequest, AgentOp, AgentStatus, Array, Caller, Error, ErrorCode,
+    Identity, InfoValue, Keys, ObserveReply, ObserveRequest, SaveReply, StepOutcome,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -58,8 +60,10 @@ pub struct ServeOptions {
     /// Learn from observed transitions.
     pub learn: bool,
     pub device: tch::Device,
-    /// The key `observe` and `save` need (none: the service takes neither).
-    pub learner_key: Option<ClientKey>,
+    /// Who may `observe` and `save` (none: the service takes neither).
+    pub learner_key: Option<Identity>,
+    /// The key that seals replies to signed requests; none: a new one for this run.
+    pub identity: Option<fowm_client::SigningKey>,
     /// Callers silent this long are forgotten (their episode in progress with them).
     pub caller_idle_timeout: Duration,
 }
@@ -179,10 +183,11 @@ impl AgentService {
             );
         }
         let queue = Arc::new(FairQueue::<Request>::default());
-        let incoming = queue.clone();
+        let identity = options.identity.clone().unwrap_or_else(SigningKey::generate);
+        let (incoming, seal, fresh) = (queue.clone(), identity.clone(), Freshness::default());
         let queryable = session
             .declare_queryable(keys.agent_all(&options.name))
-            .callback(move |query| enqueue(&incoming, query))
+            .callback(move |query| enqueue(&incoming, query, &fresh, &seal))
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot declare the agent's queryable: {e}"))?;
         let token = session
@@ -199,6 +204,7 @@ impl AgentService {
             config,
             bounds,
             learner_key: options.learner_key,
+            identity: identity.clone(),
             caller_idle_timeout: options.caller_idle_timeout,
             callers: HashMap::new(),
             shared: shared.clone(),
@@ -210,8 +216,8 @@ impl AgentService {
             let stop = stop.clone();
             threads.push(std::thread::spawn(move || {
                 while !stop.load(Ordering::SeqCst) {
-                    if let Some((query, caller)) = queue.pop(Duration::from_millis(100)) {
-                        service.answer(&query, caller);
+                    if let Some(request) = queue.pop(Duration::from_millis(100)) {
+                        service.answer(request);
                     }
                 }
             }));
@@ -261,16 +267,50 @@ impl Drop for AgentService {
     }
 }
 
-/// A query waiting for the service thread, with the caller its attachment names (read once).
-type Request = (zenoh::query::Query, Result<Option<Caller>, Error>);
+/// A query waiting for the service thread: the signature its reply is sealed for (a signed
+/// request's), and the identity its attachment proves (checked once, on arrival).
+struct Request {
+    query: zenoh::query::Query,
+    signature: Option<fowm_proto::Signature>,
+    caller: Result<Option<Identity>, Error>,
+}
+
+/// Who sent `query`: its caller's key, or its signer once the signature, the body's size and
+/// (against replays) the request number's freshness are checked.
+fn identity_of(
+    query: &zenoh::query::Query,
+    caller: &Caller,
+    fresh: &Freshness,
+) -> Result<Identity, Error> {
+    let size = query.payload().map_or(0, |p| p.len());
+    if size > fowm_proto::MAX_REQUEST_BYTES {
+        return Err(Error::new(
+            ErrorCode::TooLarge,
+            format!("the request body is over {} bytes", fowm_proto::MAX_REQUEST_BYTES),
+        ));
+    }
+    let body = query.payload().map(|p| p.to_bytes()).unwrap_or_default();
+    let identity = fowm_client::signing::identity_of(caller, query.key_expr().as_str(), &body)?;
+    if let Identity::Signer(signer) = &identity {
+        fresh.check(signer, caller.request)?;
+    }
+    Ok(identity)
+}
 
 /// Queues `query` for its caller (a request whose attachment is missing or bad waits with the
 /// anonymous ones, and is answered with that error); a caller with too many requests waiting is
 /// answered `busy` at once.
-fn enqueue(queue: &FairQueue<Request>, query: zenoh::query::Query) {
+fn enqueue(
+    queue: &FairQueue<Request>,
+    query: zenoh::query::Query,
+    fresh: &Freshness,
+    seal: &SigningKey,
+) {
     let caller = fowm_client::caller_of(&query);
-    let key = caller.as_ref().ok().and_then(|c| c.as_ref().map(|c| c.key));
-    if let Err((query, _)) = queue.push(key, (query, caller)) {
+    let signature = caller.as_ref().ok().and_then(|c| c.as_ref()?.signature);
+    let caller = caller.and_then(|c| c.map(|c| identity_of(&query, &c, fresh)).transpose());
+    let identity = caller.as_ref().ok().copied().flatten();
+    if let Err(request) = queue.push(identity, Request { query, signature, caller }) {
         let busy = Error::new(
             ErrorCode::Busy,
             format!(
@@ -279,7 +319,32 @@ fn enqueue(queue: &FairQueue<Request>, query: zenoh::query::Query) {
                 queue::TOTAL
             ),
         );
-        let _ = query.reply_err(encode(&busy)).wait();
+        reply(&request.query, request.signature.as_ref().map(|s| (seal, s)), Err(busy));
+    }
+}
+
+/// Answers `query` with `result`, sealed with the service's key for a signed request.
+fn reply(
+    query: &zenoh::query::Query,
+    seal: Option<(&SigningKey, &fowm_proto::Signature)>,
+    result: Result<Vec<u8>, Error>,
+) {
+    let key = query.key_expr().as_str();
+    let sent = match (result, seal) {
+        (Ok(body), None) => query.reply(key, body).wait(),
+        (Ok(body), Some((service, request))) => {
+            let seal = encode(&service.seal(request, true, &body));
+            query.reply(key, body).attachment(seal).wait()
+        }
+        (Err(error), None) => query.reply_err(encode(&error)).wait(),
+        (Err(error), Some((service, request))) => {
+            let error = encode(&error);
+            let seal = service.seal(request, false, &error);
+            query.reply_err(encode(&fowm_proto::SealedError { error, seal })).wait()
+        }
+    };
+    if let Err(e) = sent {
+        tracing::warn!(key, "reply failed: {e}");
     }
 }
 
@@ -332,9 +397,10 @@ struct Service {
     info: RunInfo,
     config: Config,
     bounds: TaskBounds,
-    learner_key: Option<ClientKey>,
+    learner_key: Option<Identity>,
+    identity: SigningKey,
     caller_idle_timeout: Duration,
-    callers: HashMap<ClientKey, CallerState>,
+    callers: HashMap<Identity, CallerState>,
     shared: Arc<Shared>,
     learner_jobs: Option<mpsc::Sender<LearnerJob>>,
     run_dir: PathBuf,
@@ -342,22 +408,16 @@ struct Service {
 }
 
 impl Service {
-    fn answer(&mut self, query: &zenoh::query::Query, caller: Result<Option<Caller>, Error>) {
-        let key = query.key_expr().as_str().to_owned();
-        let result = caller.and_then(|caller| self.handle(query, caller));
-        let sent = match result {
-            Ok(body) => query.reply(key.as_str(), body).wait(),
-            Err(error) => query.reply_err(encode(&error)).wait(),
-        };
-        if let Err(e) = sent {
-            tracing::warn!(key, "reply failed: {e}");
-        }
+    fn answer(&mut self, request: Request) {
+        let Request { query, signature, caller } = request;
+        let result = caller.and_then(|caller| self.handle(&query, caller));
+        reply(&query, signature.as_ref().map(|s| (&self.identity, s)), result);
     }
 
     fn handle(
         &mut self,
         query: &zenoh::query::Query,
-        caller: Option<Caller>,
+        caller: Option<Identity>,
     ) -> Result<Vec<u8>, Error> {
         let op = self.keys.agent_route(&self.name, query.key_expr().as_str())?;
         // Sizes first: nothing is copied before it is known to fit.
@@ -394,8 +454,8 @@ impl Service {
         }
     }
 
-    /// The caller's key if it is the learner's: `observe` and `save` need it.
-    fn needs_learner(&self, caller: Option<Caller>, op: &str) -> Result<ClientKey, Error> {
+    /// The caller if it is the learner: `observe` and `save` need it.
+    fn needs_learner(&self, caller: Option<Identity>, op: &str) -> Result<Identity, Error> {
         let key = needs_caller(caller)?;
         match &self.learner_key {
             Some(learner) if learner.matches(&key) => Ok(key),
@@ -423,7 +483,7 @@ impl Service {
 
     /// The caller's state, made for a new caller once callers idle past the timeout are
     /// forgotten; `busy` when [`MAX_CALLERS`] callers are active.
-    fn caller(&mut self, key: ClientKey) -> Result<&mut CallerState, Error> {
+    fn caller(&mut self, key: Identity) -> Result<&mut CallerState, Error> {
         let now = Instant::now();
         if !self.callers.contains_key(&key) {
             let timeout = self.caller_idle_timeout;
@@ -449,7 +509,7 @@ impl Service {
         Ok(state)
     }
 
-    fn act(&mut self, key: ClientKey, request: &ActRequest) -> Result<ActReply, Error> {
+    fn act(&mut self, key: Identity, request: &ActRequest) -> Result<ActReply, Error> {
         self.check_obs(&request.obs, "the observation")?;
         let shared = self.shared.clone();
         let mut rng = ChaCha8Rng::from_rng(&mut self.rng);
@@ -481,7 +541,7 @@ impl Service {
         Ok(ActReply { action: Array::from_f32(action), updates: acting.updates as u64 })
     }
 
-    fn observe(&mut self, key: ClientKey, request: &ObserveRequest) -> Result<ObserveReply, Error> {
+    fn observe(&mut self, key: Identity, request: &ObserveRequest) -> Result<ObserveReply, Error> {
         self.check_obs(&request.obs, "obs")?;
         self.check_obs(&request.next_obs, "next_obs")?;
         let action = request.action.to_f32_vec();
@@ -551,8 +611,8 @@ impl Service {
     }
 }
 
-fn needs_caller(caller: Option<Caller>) -> Result<ClientKey, Error> {
-    caller.map(|c| c.key).ok_or_else(|| {
+fn needs_caller(caller: Option<Identity>) -> Result<Identity, Error> {
+    caller.ok_or_else(|| {
         Error::bad_request("the request carries no caller attachment {key, timeout_ms}")
     })
 }

@@ -1,7 +1,7 @@
 //! The agent service's request queue: one bounded queue per caller, served in turn, so that a
 //! caller who floods the service waits behind itself, not in front of everyone else.
 
-use fowm_proto::ClientKey;
+use fowm_proto::Identity;
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Condvar, Mutex};
 use std::time::Duration;
@@ -18,9 +18,9 @@ pub struct FairQueue<T> {
 }
 
 struct State<T> {
-    queues: HashMap<Option<ClientKey>, VecDeque<T>>,
+    queues: HashMap<Option<Identity>, VecDeque<T>>,
     /// Callers with requests waiting, in the order they are served.
-    turns: VecDeque<Option<ClientKey>>,
+    turns: VecDeque<Option<Identity>>,
     waiting: usize,
 }
 
@@ -34,7 +34,7 @@ impl<T> Default for FairQueue<T> {
 impl<T> FairQueue<T> {
     /// Queues `item` for `caller`; gives it back when that caller already has [`PER_CALLER`]
     /// requests waiting, or all callers [`TOTAL`].
-    pub fn push(&self, caller: Option<ClientKey>, item: T) -> Result<(), T> {
+    pub fn push(&self, caller: Option<Identity>, item: T) -> Result<(), T> {
         let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
         let waiting = state.queues.get(&caller).map_or(0, VecDeque::len);
         if waiting >= PER_CALLER || state.waiting >= TOTAL {
@@ -73,11 +73,13 @@ impl<T> FairQueue<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use fowm_proto::ClientKey;
 
     #[test]
     fn a_flooding_caller_waits_behind_itself_and_is_bounded() {
         let queue = FairQueue::default();
-        let (flooder, victim) = (Some(ClientKey::random()), Some(ClientKey::random()));
+        let (flooder, victim) =
+            (Some(Identity::Key(ClientKey::random())), Some(Identity::Key(ClientKey::random())));
         for i in 0..PER_CALLER {
             queue.push(flooder, ("flood", i)).unwrap();
         }
@@ -94,8 +96,9 @@ mod tests {
     #[test]
     fn all_callers_together_are_bounded() {
         let queue = FairQueue::default();
-        let accepted =
-            (0..2 * TOTAL).filter(|&i| queue.push(Some(ClientKey::random()), i).is_ok()).count();
+        let accepted = (0..2 * TOTAL)
+            .filter(|&i| queue.push(Some(Identity::Key(ClientKey::random())), i).is_ok())
+            .count();
         assert_eq!(accepted, TOTAL);
     }
 }

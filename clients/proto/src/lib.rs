@@ -1,7 +1,8 @@
 //! fowm-proto: the wire contract between fowm servers, agents and clients.
 //!
 //! Pure data (serde only): key expressions ([`keys`]), request and reply bodies ([`message`]), arrays
-//! ([`array`]), spaces ([`space`]), error codes ([`error`]) and the MessagePack codec ([`codec`]).
+//! ([`array`]), spaces ([`space`]), error codes ([`error`]), signed requests' bytes ([`signing`]) and
+//! the MessagePack codec ([`codec`]).
 //! docs/protocol.md is the human-readable spec of the same contract.
 
 pub mod agent;
@@ -11,6 +12,7 @@ pub mod error;
 pub mod ids;
 pub mod keys;
 pub mod message;
+pub mod signing;
 pub mod space;
 
 pub use agent::{
@@ -22,6 +24,7 @@ pub use error::{Error, ErrorCode};
 pub use ids::{ClientKey, EnvId};
 pub use keys::{EnvOp, Keys, Route, ServerOp, DEFAULT_NAMESPACE};
 pub use message::*;
+pub use signing::{Identity, PublicKey, ReplySeal, SealedError, Signature};
 pub use space::{BoxSpace, DictSpace, Space};
 
 /// The protocol version servers report in `info`.

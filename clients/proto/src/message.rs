@@ -2,6 +2,7 @@
 
 use crate::array::Array;
 use crate::ids::{ClientKey, EnvId};
+use crate::signing::{PublicKey, Signature};
 use crate::space::Space;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -168,19 +169,28 @@ impl EnvOptions {
     }
 }
 
-/// The zenoh attachment of every request: who asks, and how long it waits.
+/// The zenoh attachment of every request: who asks, and how long it waits. An unsigned caller
+/// carries its secret `key`; a signed one its public key (`signer`) and the `signature` of
+/// [`crate::signing::request_message`] instead (see [`crate::signing`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Caller {
     /// The client's secret; an env answers only to the key that made it.
-    pub key: ClientKey,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<ClientKey>,
     /// How long the client waits for the reply: work still queued after that is dropped.
     pub timeout_ms: u64,
     /// The client's number for this request (0: none). An env op or batch sent again with the
     /// number of the env's last request gets that request's reply without being run again: a
-    /// client whose reply was lost on the way repeats the request safely.
+    /// client whose reply was lost on the way repeats the request safely. Signed requests are
+    /// always numbered, from the client's clock in microseconds up.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub request: u64,
+    /// A signed caller's public key: the identity its envs belong to.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub signer: Option<PublicKey>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub signature: Option<Signature>,
 }
 
 fn is_zero(value: &u64) -> bool {
@@ -188,9 +198,14 @@ fn is_zero(value: &u64) -> bool {
 }
 
 impl Caller {
-    /// A caller with `key` that waits `timeout_ms`, its request unnumbered.
+    /// An unsigned caller with `key` that waits `timeout_ms`, its request unnumbered.
     pub fn new(key: ClientKey, timeout_ms: u64) -> Self {
-        Self { key, timeout_ms, request: 0 }
+        Self { key: Some(key), timeout_ms, request: 0, signer: None, signature: None }
+    }
+
+    /// A signed caller: `signer`'s `signature` of request number `request`.
+    pub fn signed(signer: PublicKey, signature: Signature, timeout_ms: u64, request: u64) -> Self {
+        Self { key: None, timeout_ms, request, signer: Some(signer), signature: Some(signature) }
     }
 
     /// A random number below 2^63 for a client to count its requests from: two clients that

@@ -28,12 +28,15 @@ def obs_to_wire(obs: Any) -> dict:
 class AgentClient:
     """A connection to the agent service `name` (`fowm-agent serve --name NAME`), reached at
     `connect`. The agent keeps one episode and planner state per client: what this client observes
-    goes into its own episodes. `observe` and `save` need the agent's learner key (`key`: the 32 hex
-    digits of its `--learner-key-file`); `act` and `status` need none."""
+    goes into its own episodes. `observe` and `save` need the agent's learner: `signing_key`, the seed
+    of the secret key file whose public key is the agent's `--learner-key-file`
+    (`fowm.client.read_signing_key`), or `key`, the 32 hex digits of a secret learner key file; `act`
+    and `status` need none."""
 
     def __init__(self, connect: str = DEFAULT_AGENT_ENDPOINT, *, name: str = "agent", namespace: str = DEFAULT_NAMESPACE,
-                 timeout: float = DEFAULT_TIMEOUT, zenoh_config: str | None = None, key: str | None = None):
-        self._client = Client(connect, namespace, timeout, zenoh_config, key=key)
+                 timeout: float = DEFAULT_TIMEOUT, zenoh_config: str | None = None, key: str | None = None,
+                 signing_key: bytes | None = None):
+        self._client = Client(connect, namespace, timeout, zenoh_config, key=key, signing_key=signing_key)
         self.name = name
 
     def _request(self, op: str, body: dict) -> Any:

@@ -1,10 +1,13 @@
 """`Client`: a zenoh session in a namespace that finds fowm servers and sends them requests.
 
-Replies are trusted only from the zenoh session a server's liveliness token names
-(`{ns}/alive/{server}/{zid}`): a reply from any other session (a rogue queryable on the same keys)
-is dropped and logged. Every request carries the client's secret key and its timeout in the zenoh
-attachment (a MessagePack map `{"key", "timeout_ms"}`, and `"request"`, a request number, on env
-ops and batches); the envs a client makes answer only to its key.
+Requests are signed (docs/protocol.md, "Signed requests"): each carries the client's Ed25519 public
+key, its timeout, a rising number and the signature of them and the body in the zenoh attachment;
+the envs a client makes answer only to its public key, and nothing secret crosses the wire. Servers
+seal their replies with their identity key; a client takes a reply only under the seal of the
+identity pinned for that server name (given with `pin`, or learnt from the zenoh session the
+server's liveliness token `{ns}/alive/{server}/{zid}` names), and drops and logs any other. A client
+made with a secret `key` (or `signed=False`) sends `{"key", "timeout_ms"}` instead (and `"request"`
+on env ops and batches), trusting replies by their session alone.
 
 A request whose query ends with no reply at all before its timeout (the link to the router dropped:
 docs/server.md, "Known limits") is sent again, up to `REPEATS` times, when that is safe: a server
@@ -26,9 +29,10 @@ import time
 from typing import Any
 
 import msgpack
+import nacl.signing
 import zenoh
 
-from . import errors
+from . import errors, signing
 from ._wire import MAX_REQUEST_BYTES
 from .protocol import DEFAULT_NAMESPACE, Keys, decode, encode, is_hex_id
 
@@ -90,6 +94,33 @@ class _Secret:
     __str__ = __repr__
 
 
+class _Signer:
+    """A client's Ed25519 key: signs each request with a new number (never below the clock in µs)."""
+
+    __slots__ = ("_key", "public", "_last", "_lock")
+
+    def __init__(self, seed: bytes | None):
+        self._key = nacl.signing.SigningKey(seed) if seed is not None else nacl.signing.SigningKey.generate()
+        self.public = bytes(self._key.verify_key)
+        self._last = 0
+        self._lock = threading.Lock()
+
+    def number(self) -> int:
+        with self._lock:
+            self._last = max(self._last + 1, time.time_ns() // 1000)
+            return self._last
+
+    def attachment(self, key: str, timeout: float, payload: bytes, number: int = 0) -> tuple[bytes, bytes]:
+        """The signed attachment of a request to `key` carrying `payload`, and its signature."""
+        timeout_ms, number = max(1, round(timeout * 1000)), number or self.number()
+        signature = self._key.sign(signing.request_message(key, timeout_ms, number, payload)).signature
+        caller = {"timeout_ms": timeout_ms, "request": number, "signer": self.public, "signature": signature}
+        return msgpack.packb(caller, use_bin_type=True), signature
+
+    def __repr__(self) -> str:
+        return f"<signer {self.public.hex()}>"
+
+
 class Route:
     """A prepared request target: one key of a server (or agent service) with its parsed service
     name, its zenoh key expression and the attachment of a request that waits `timeout` seconds.
@@ -121,14 +152,17 @@ class Client:
     it as their owner, so servers close them if this process goes away without closing them.
     `zenoh_config` is a native zenoh config file (JSON5) to start from, e.g. with credentials.
 
-    Each client has a secret key (random, or `key`: 32 lowercase hex digits, e.g. a server's admin
-    key, which sees every client's envs in `status`). The envs it makes answer only to that key:
-    another client gets `UnknownEnv` for them, and `status` lists only the caller's own envs (with
-    `hosted`, the count of every client's). The key never appears in a repr or a log.
+    Each client signs with an Ed25519 key (random, or `signing_key`: a 32-byte seed, e.g. the one in
+    an admin or learner key file of `fowm-server keygen`, see `read_signing_key`). The envs it makes
+    answer only to its public key: another client gets `UnknownEnv` for them, and `status` lists
+    only the caller's own envs (with `hosted`, the count of every client's). With `key` (32
+    lowercase hex digits, e.g. a server's secret admin key) or `signed=False` it sends a secret key
+    instead; that key never appears in a repr or a log.
     """
 
     def __init__(self, connect: str = DEFAULT_ENDPOINT, namespace: str = DEFAULT_NAMESPACE, timeout: float = DEFAULT_TIMEOUT,
-                 zenoh_config: str | None = None, key: str | None = None):
+                 zenoh_config: str | None = None, key: str | None = None, signing_key: bytes | None = None,
+                 signed: bool = True):
         if "/" not in connect:
             raise ValueError(f"endpoint {connect!r} must be PROTOCOL/ADDRESS, e.g. {DEFAULT_ENDPOINT}")
         if not timeout > 0:
@@ -139,6 +173,12 @@ class Client:
         self.endpoint = connect
         self.timeout = float(timeout)
         self._secret = _Secret(key if key is not None else secrets.token_hex(16))
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("signing_key must be a 32-byte Ed25519 seed")
+        self._signer = _Signer(signing_key) if signed and key is None else None
+        # The identity pinned for each (root, server): (public key, the session it was learnt from, or
+        # None when given with `pin`).
+        self._pins: dict[tuple[str, str], tuple[bytes, str | None]] = {}
         # The last request number given out: from a random start below 2**63, so that two clients
         # sharing a key do not reuse each other's numbers (itertools.count is atomic under the GIL).
         self._numbers = itertools.count(secrets.randbits(63) + 1)
@@ -173,6 +213,25 @@ class Client:
     def close(self) -> None:
         self._token.undeclare()
         self.session.close()
+
+    @property
+    def signer(self) -> bytes | None:
+        """The public key this client signs with (the owner of the envs it makes), if it signs."""
+        return None if self._signer is None else self._signer.public
+
+    def pin(self, server: str, identity: bytes | str, root: str = "alive") -> None:
+        """Trusts replies of `server` (`root` "agent-alive": an agent service) only under the seal of
+        `identity` (32 bytes, or 64 hex digits as the server's ready line prints it), from whichever
+        session they come: a rogue that claims the name is refused."""
+        public = bytes.fromhex(identity) if isinstance(identity, str) else bytes(identity)
+        if len(public) != 32:
+            raise ValueError("an identity is a 32-byte Ed25519 public key")
+        self._pins[(root, server)] = (public, None)
+
+    def pinned(self, server: str, root: str = "alive") -> bytes | None:
+        """The identity `server` is pinned to: given, or learnt from its session's replies."""
+        pin = self._pins.get((root, server))
+        return None if pin is None else pin[0]
 
     # --- finding servers -------------------------------------------------------------------------
 
@@ -340,12 +399,16 @@ class Client:
         """`_exchange`, sent again after a pause while the query ends with no reply at all, up to
         `REPEATS` times and the timeout, as `repeat` allows (see the module's doc). `attachment` is
         the unnumbered one; a `NUMBERED` request gets its number here."""
-        if repeat == NUMBERED:
+        signature = None
+        if self._signer is not None:
+            attachment, signature = self._signer.attachment(key, timeout, payload)
+        elif repeat == NUMBERED:
             attachment = self._secret.attachment(timeout, next(self._numbers))
         started, pause = time.monotonic(), _FIRST_REPEAT_PAUSE
         for sent in range(1, REPEATS + 2):
             left = timeout - (time.monotonic() - started)
-            reply = self._exchange(key, key_expr, root, server, payload, attachment, max(left, 0.001), quiet=True)
+            reply = self._exchange(key, key_expr, root, server, payload, attachment, max(left, 0.001), quiet=True,
+                                   signature=signature)
             if reply is not _NO_REPLY:
                 return reply
             if repeat == NEVER or sent > REPEATS or time.monotonic() - started + pause >= timeout:
@@ -353,14 +416,21 @@ class Client:
             _log.debug("no reply at all to %s; sending it again (%d)", key, sent)
             time.sleep(pause)
             pause *= 2
+            if self._signer is not None and repeat == UNCHANGED:
+                # A signed label must not repeat its number: signed again.
+                attachment, signature = self._signer.attachment(key, timeout, payload)
         times = f" (sent {sent} times)" if sent > 1 else ""
         raise errors.Unavailable(f"no server answers {key}{times}")
 
     def _exchange(self, key: str, key_expr, root: str, server: str, payload: bytes, attachment: bytes,
-                  timeout: float, quiet: bool = False) -> Any:
-        """Sends the query and takes the first reply of the server's session (see `request`); a
-        query that ends with no reply at all returns `_NO_REPLY` when `quiet`, else raises
-        `Unavailable`."""
+                  timeout: float, quiet: bool = False, signature: bytes | None = None) -> Any:
+        """Sends the query and takes the first reply of the server's session (see `request`), under
+        the pinned seal for a signed request (`signature`); a query that ends with no reply at all
+        returns `_NO_REPLY` when `quiet`, else raises `Unavailable`."""
+        pin = self._pins.get((root, server)) if signature is not None else None
+        if pin is not None and pin[1] is None and signature is not None:
+            return self._exchange_pinned(key, key_expr, root, server, payload, attachment, timeout, quiet, signature,
+                                         pin[0])
         # A plain read: the dict is only replaced item by item (under the lock, in `resolve`).
         expected = self._server_zids.get((root, server))
         if expected is None:
@@ -386,7 +456,13 @@ class Client:
             zid = None if replier is None else str(replier.zid)
             if zid == expected:
                 # The common case first: the server's own reply.
-                return _outcome(key, reply.result, timeout)
+                if signature is None or (reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT):
+                    return _outcome(key, reply.result, timeout)
+                sealed = self._sealed_by_session(key, root, server, zid, reply, signature)
+                if sealed is not None:
+                    return _sealed_outcome(key, *sealed, timeout)
+                ignored += 1
+                continue
             if zid is None:
                 if reply.err is not None:
                     raise _local_failure(key, reply.err.payload.to_bytes(), timeout)
@@ -406,7 +482,11 @@ class Client:
                 except errors.FowmError:
                     pass
             if zid == expected:
-                return _outcome(key, reply.result, timeout)
+                if signature is None or (reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT):
+                    return _outcome(key, reply.result, timeout)
+                sealed = self._sealed_by_session(key, root, server, zid, reply, signature)
+                if sealed is not None:
+                    return _sealed_outcome(key, *sealed, timeout)
             ignored += 1
             _log.warning("ignored a reply to %s from session %s, which is not the server %r's (%s)", key, zid, server,
                          expected)
@@ -420,10 +500,75 @@ class Client:
             return _NO_REPLY
         raise errors.Unavailable(f"no server answers {key}")
 
+    def _sealed_by_session(self, key: str, root: str, server: str, zid: str, reply,
+                           signature: bytes) -> tuple[bool, bytes] | None:
+        """The reply of the server's session `zid` to a signed request, (ok, body or error bytes), if
+        its seal verifies and its identity is the one learnt for the name: a session keeps one
+        identity, and a new session of the server's (a restart) may bring another."""
+        unsealed = _unseal(reply, signature)
+        if unsealed is None:
+            _log.warning("ignored a reply to %s from session %s without a valid seal", key, zid)
+            return None
+        identity, ok, body = unsealed
+        pin = self._pins.get((root, server))
+        if pin is not None and pin[0] != identity and pin[1] == zid:
+            _log.warning("ignored a reply to %s sealed by %s: session %s sealed with %s before", key, identity.hex(),
+                         zid, pin[0].hex())
+            return None
+        self._pins[(root, server)] = (identity, zid)
+        return ok, body
+
+    def _exchange_pinned(self, key: str, key_expr, root: str, server: str, payload: bytes, attachment: bytes,
+                         timeout: float, quiet: bool, signature: bytes, identity: bytes) -> Any:
+        """`_exchange` for a server pinned by hand: the first reply under its identity's valid seal,
+        from whichever session."""
+        started = time.monotonic()
+        try:
+            replies = self.session.get(key_expr, payload=payload, attachment=attachment, target=_ALL,
+                                       consolidation=_NO_CONSOLIDATION, timeout=timeout)
+        except Exception as e:
+            raise errors.Unavailable(f"the query to {key} failed: {e}") from e
+        ignored = 0
+        for reply in replies:
+            if reply.replier_id is None and reply.err is not None:
+                raise _local_failure(key, reply.err.payload.to_bytes(), timeout)
+            unsealed = _unseal(reply, signature)
+            if unsealed is not None and unsealed[0] == identity:
+                return _sealed_outcome(key, unsealed[1], unsealed[2], timeout)
+            if reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT:
+                continue
+            ignored += 1
+            _log.warning("ignored a reply to %s not sealed by %s's pinned identity", key, server)
+        if ignored:  # the likelier cause, even at the timeout: say so
+            raise errors.Unavailable(f"{ignored} replies to {key} were not sealed by {server!r}'s pinned identity and "
+                                     "were ignored")
+        if time.monotonic() - started >= timeout * 0.99:
+            raise errors.Timeout(f"no reply from {key} within {timeout:g} s")
+        if quiet:
+            return _NO_REPLY
+        raise errors.Unavailable(f"no server answers {key}")
+
     def send(self, key: str, body: dict) -> None:
         """Sends a request without waiting for its reply."""
-        self.session.get(key, payload=self._payload(key, body), attachment=self._secret.attachment(self.timeout),
-                         target=zenoh.QueryTarget.ALL, timeout=self.timeout)
+        payload = self._payload(key, body)
+        if self._signer is not None:
+            attachment, _ = self._signer.attachment(key, self.timeout, payload)
+        else:
+            attachment = self._secret.attachment(self.timeout)
+        self.session.get(key, payload=payload, attachment=attachment, target=zenoh.QueryTarget.ALL,
+                         timeout=self.timeout)
+
+
+def read_signing_key(path: str) -> bytes:
+    """The 32-byte seed in a secret key file of `fowm-server keygen` ("fowm-ed25519-secret HEX"); the
+    error names the file, never its content."""
+    words = open(path).read().split()
+    if len(words) != 2 or words[0] != "fowm-ed25519-secret" or len(words[1]) != 64:
+        raise ValueError(f"{path} is not a secret key file of fowm-server keygen (\"fowm-ed25519-secret <64 hex digits>\")")
+    try:
+        return bytes.fromhex(words[1])
+    except ValueError:
+        raise ValueError(f"{path} is not a secret key file of fowm-server keygen") from None
 
 
 # What `_exchange` returns for a query that ended with no reply at all.
@@ -448,6 +593,36 @@ def _outcome(key: str, result, timeout: float) -> Any:
     except Exception as e:
         raise errors.InternalError(f"the server's error reply to {key} could not be decoded: {e}") from e
     raise errors.error_from_reply(body)
+
+
+def _unseal(reply, signature: bytes) -> tuple[bytes, bool, bytes] | None:
+    """(the sealing identity, ok, the body or the error's bytes) of a reply to the request signed
+    `signature`, if it carries a seal that verifies."""
+    try:
+        if reply.ok is not None:
+            seal = msgpack.unpackb(reply.ok.attachment.to_bytes())
+            ok, body = True, reply.ok.payload.to_bytes()
+        else:
+            sealed = msgpack.unpackb(reply.err.payload.to_bytes())
+            seal, ok, body = sealed["seal"], False, sealed["error"]
+        nacl.signing.VerifyKey(seal["server"]).verify(signing.reply_message(signature, ok, body), seal["signature"])
+        return bytes(seal["server"]), ok, body
+    except Exception:  # no attachment, not MessagePack, missing fields, a bad key or signature
+        return None
+
+
+def _sealed_outcome(key: str, ok: bool, body: bytes, timeout: float) -> Any:
+    """The decoded reply, or the exception its error stands for, of a sealed reply."""
+    if ok:
+        try:
+            return decode(body)
+        except Exception as e:
+            raise errors.InternalError(f"the server's reply to {key} could not be decoded: {e}") from e
+    try:
+        error = decode(body)
+    except Exception as e:
+        raise errors.InternalError(f"the server's error reply to {key} could not be decoded: {e}") from e
+    raise errors.error_from_reply(error)
 
 
 def _local_failure(key: str, payload: bytes, timeout: float) -> errors.FowmError:

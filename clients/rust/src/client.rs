@@ -1,9 +1,13 @@
 //! `Client`: a zenoh session in a namespace that finds servers and makes remote envs.
 //!
-//! Replies are trusted only from the session a server's liveliness token names
-//! (`{ns}/alive/{server}/{zid}`): a reply from any other session (a rogue queryable on the same
-//! keys) is dropped and logged. Every request carries the client's secret key and its timeout in
-//! the zenoh attachment ([`Caller`]); the envs a client makes answer only to its key.
+//! Requests are signed (fowm_proto::signing): each carries the client's public key, its timeout,
+//! a rising number and the signature of all of them and the body, in the zenoh attachment
+//! ([`Caller`]); the envs a client makes answer only to its key, and nothing secret crosses the
+//! wire. A server seals its replies with its identity key. A server name is pinned to that key:
+//! given ([`Client::pin`]), or on first use, from the session the server's liveliness token names
+//! (`{ns}/alive/{server}/{zid}`); a reply without a valid seal of the pinned key (a rogue's) is
+//! dropped and logged. [`Client::unsigned`] sends a secret key instead (servers before signing),
+//! trusting replies by session alone.
 //!
 //! A request whose query ends with no reply at all before its timeout (the link to the router
 //! dropped: see docs/server.md, "Known limits") is sent again, up to [`REPEATS`] times, when
@@ -12,10 +16,11 @@
 //! change nothing twice. `make`, `close` and agent requests are not repeated.
 
 use crate::session::SessionOptions;
+use crate::signing::{seal_verifies, SigningKey};
 use fowm_proto::{
     decode, encode, BatchItem, BatchOutcome, BatchReply, Caller, ClientKey, EnvOp, Error,
-    ErrorCode, Keys, Route, ServerInfo, ServerOp, ServerStatus, DEFAULT_NAMESPACE,
-    MAX_REQUEST_BYTES,
+    ErrorCode, Keys, PublicKey, ReplySeal, Route, SealedError, ServerInfo, ServerOp, ServerStatus,
+    Signature, DEFAULT_NAMESPACE, MAX_REQUEST_BYTES,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -59,10 +64,16 @@ pub struct Client {
     timeout: Duration,
     id: String,
     key: ClientKey,
+    /// Signs every request; none: requests carry `key` instead.
+    signer: Option<SigningKey>,
+    /// The identity each server name is pinned to (given, or learnt from its session's replies).
+    pins: Arc<Mutex<HashMap<String, Pin>>>,
     /// The session id each server name resolved to.
     server_sessions: Arc<Mutex<HashMap<String, String>>>,
-    /// The last request number given out ([`Caller::first_request_number`] at first).
+    /// The last unsigned request number given out ([`Caller::first_request_number`] at first).
     requests: Arc<AtomicU64>,
+    /// The last signed request number given out (at least the clock in microseconds).
+    signed_requests: Arc<AtomicU64>,
     _token: Arc<zenoh::liveliness::LivelinessToken>,
 }
 
@@ -84,8 +95,11 @@ impl Client {
             timeout: DEFAULT_TIMEOUT,
             id,
             key: ClientKey::random(),
+            signer: Some(SigningKey::generate()),
+            pins: Arc::default(),
             server_sessions: Arc::default(),
             requests: Arc::new(AtomicU64::new(Caller::first_request_number())),
+            signed_requests: Arc::default(),
             _token: Arc::new(token),
         })
     }
@@ -101,16 +115,56 @@ impl Client {
         self
     }
 
-    /// This client's secret key (the owner of the envs it makes; never log it).
+    /// This client's secret key, which its requests carry when it is [`Client::unsigned`] (never
+    /// log it).
     pub fn key(&self) -> ClientKey {
         self.key
     }
 
-    /// The same client acting with `key` (e.g. the server's admin key, to see every env in
-    /// `status`); envs made before answer only to the key they were made with.
+    /// The same client, unsigned, acting with the secret `key` (e.g. a server's 32-hex-digit
+    /// admin key); envs made before answer only to the identity they were made with.
     pub fn with_key(mut self, key: ClientKey) -> Self {
         self.key = key;
+        self.signer = None;
         self
+    }
+
+    /// The same client signing with `key` (e.g. the admin's, from `fowm-server keygen`); envs
+    /// made before answer only to the identity they were made with.
+    pub fn with_signing_key(mut self, key: SigningKey) -> Self {
+        self.signer = Some(key);
+        self
+    }
+
+    /// The same client sending its secret key instead of signing (for servers that predate
+    /// signed requests); it trusts replies by their session alone.
+    pub fn unsigned(mut self) -> Self {
+        self.signer = None;
+        self
+    }
+
+    /// The public key this client signs with (the owner of the envs it makes), if it signs.
+    pub fn signer(&self) -> Option<PublicKey> {
+        self.signer.as_ref().map(SigningKey::public)
+    }
+
+    /// Trusts replies of `server` (an agent service: `agent/NAME`) only under the seal of
+    /// `identity`, from whichever session they come: a rogue that claimed the name first is
+    /// refused, and so is a restart of the server with another identity.
+    pub fn pin(&self, server: &str, identity: PublicKey) {
+        self.lock_pins().insert(server.to_owned(), Pin::Given(identity));
+    }
+
+    /// The identity `server` is pinned to, if any: given, or learnt from the replies of the
+    /// session its token names (a restart, a new session, may bring a new one).
+    pub fn pinned(&self, server: &str) -> Option<PublicKey> {
+        self.lock_pins().get(server).map(|pin| match pin {
+            Pin::Given(key) | Pin::Learnt(key, _) => *key,
+        })
+    }
+
+    fn lock_pins(&self) -> std::sync::MutexGuard<'_, HashMap<String, Pin>> {
+        self.pins.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     pub fn timeout(&self) -> Duration {
@@ -318,10 +372,38 @@ impl Client {
         Ok(reply.results.into_iter().map(fowm_proto::BatchResult::into_result).collect())
     }
 
-    /// The attachment of this client's requests, numbered with `request` (0: unnumbered).
-    fn caller(&self, request: u64) -> Vec<u8> {
+    /// The attachment of a request to `key` with `body`, and its signature when this client
+    /// signs. An unsigned request is numbered `request` (0: unnumbered); a signed one always
+    /// is, by `request` or, for 0, by a new number.
+    fn caller(&self, key: &str, body: &[u8], request: u64) -> (Vec<u8>, Option<Signature>) {
         let timeout_ms = (self.timeout.as_millis() as u64).max(1);
-        encode(&Caller { request, ..Caller::new(self.key, timeout_ms) })
+        match &self.signer {
+            None => (encode(&Caller { request, ..Caller::new(self.key, timeout_ms) }), None),
+            Some(signer) => {
+                let number = if request == 0 { self.next_number() } else { request };
+                let caller = signer.sign_request(key, timeout_ms, number, body);
+                (encode(&caller), caller.signature)
+            }
+        }
+    }
+
+    /// The next request number: one above the last, and for a signed client never below its
+    /// clock in microseconds (servers refuse a signed `make` whose number is stale).
+    fn next_number(&self) -> u64 {
+        let (counter, floor) = match self.signer {
+            Some(_) => (
+                &self.signed_requests,
+                std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_micros() as u64),
+            ),
+            None => (&self.requests, 0),
+        };
+        let next = |n: u64| n.wrapping_add(1).max(floor).max(1);
+        let previous = counter
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |n| Some(next(n)))
+            .expect("the update always succeeds");
+        next(previous)
     }
 
     /// Whether a request to `key` of `server` that got no reply may be sent again, and whether
@@ -357,11 +439,12 @@ impl Client {
     /// Sends a request to `key` and ignores any reply.
     pub(crate) fn send<Req: Serialize>(&self, key: &str, body: &Req) {
         let Ok(body) = Self::encode_request(key, body) else { return };
+        let (attachment, _) = self.caller(key, &body, 0);
         let _ = self
             .session
             .get(key)
             .payload(body)
-            .attachment(self.caller(0))
+            .attachment(attachment)
             .target(zenoh::query::QueryTarget::All)
             .timeout(self.timeout)
             .wait();
@@ -380,22 +463,20 @@ impl Client {
         what: &str,
     ) -> Result<Rep, Error> {
         // Encoded once; each send shares the bytes (a ZBytes clone copies no data).
-        let body = ZBytes::from(Self::encode_request(key, body)?);
+        let bytes = Self::encode_request(key, body)?;
         let policy = self.repeat_policy(server, key);
         let number = match policy {
-            Repeat::Numbered => {
-                self.requests.fetch_add(1, Ordering::Relaxed).wrapping_add(1).max(1)
-            }
+            Repeat::Numbered => self.next_number(),
             Repeat::Unchanged | Repeat::Never => 0,
         };
-        let attachment = ZBytes::from(self.caller(number));
+        let (mut attachment, mut signature) = self.caller(key, &bytes, number);
+        let body = ZBytes::from(bytes);
         let started = Instant::now();
         let (mut sent, mut pause) = (0, FIRST_REPEAT_PAUSE);
         loop {
             sent += 1;
-            if let Some(reply) =
-                self.request_once(server, key, &body, &attachment, what, started)?
-            {
+            let sending = Sending { body: &body, attachment: ZBytes::from(attachment), signature };
+            if let Some(reply) = self.request_once(server, key, &sending, what, started)? {
                 return Ok(reply);
             }
             let may_repeat = policy != Repeat::Never
@@ -411,27 +492,40 @@ impl Client {
             tracing::debug!(key, sent, "no reply at all; sending it again");
             std::thread::sleep(pause);
             pause *= 2;
+            // A numbered request goes again as it was; an unchanged one (a signed `label`
+            // must not repeat its number) is signed again.
+            (attachment, signature) = match policy {
+                Repeat::Numbered => (sending.attachment.to_bytes().into_owned(), signature),
+                Repeat::Unchanged | Repeat::Never => self.caller(key, &sending.body.to_bytes(), 0),
+            };
         }
     }
 
     /// Sends one request and decodes its reply; `Ok(None)` when the query ended with no reply
-    /// at all before the timeout.
+    /// at all before the timeout. A signed request's reply is taken if it carries a valid seal
+    /// of the server's pinned identity (pinned now, from the server's session, if none is);
+    /// an unsigned one's if it comes from the server's session.
     fn request_once<Rep: DeserializeOwned>(
         &self,
         server: &str,
         key: &str,
-        body: &ZBytes,
-        attachment: &ZBytes,
+        sending: &Sending<'_>,
         what: &str,
         started: Instant,
     ) -> Result<Option<Rep>, Error> {
-        let expected = self.session_of(server)?;
+        let pin = sending.signature.and_then(|_| self.lock_pins().get(server).cloned());
+        // A server pinned by hand is known by its seal, whichever session answers; others by
+        // the session their token names.
+        let expected = match pin {
+            Some(Pin::Given(_)) => None,
+            _ => Some(self.session_of(server)?),
+        };
         let left = self.timeout.saturating_sub(started.elapsed()).max(Duration::from_millis(1));
         let replies = self
             .session
             .get(key)
-            .payload(body.clone())
-            .attachment(attachment.clone())
+            .payload(sending.body.clone())
+            .attachment(sending.attachment.clone())
             // Every queryable on the key gets it, so that a rogue's nearer one cannot hide the
             // server's; only the server's reply is taken.
             .target(zenoh::query::QueryTarget::All)
@@ -442,63 +536,167 @@ impl Client {
             .map_err(|e| {
                 Error::new(ErrorCode::Unavailable, format!("query to {key} failed: {e}"))
             })?;
-        let mut ignored = 0;
+        let (mut ignored, mut unsealed) = (0, 0);
         while let Ok(reply) = replies.recv() {
             let replier = reply.replier_id().map(|id| id.zid().to_string());
             // zenoh ends a query that ran out of time with an error reply "Timeout", which may
             // name the server's session or a silent one as its replier.
             if let Err(err) = reply.result() {
                 if &*err.payload().to_bytes() == b"Timeout" {
-                    if replier.is_none() || replier.as_deref() == Some(expected.as_str()) {
+                    if replier.is_none() || replier == expected {
                         return Err(timeout(key, self.timeout));
                     }
                     continue;
                 }
             }
-            match (reply.result(), replier) {
-                // A session other than the cached one is the server only if its token says so
-                // now (the server restarted).
-                (result, Some(zid))
-                    if zid == expected || self.resolve(server).ok().as_ref() == Some(&zid) =>
-                {
-                    return match result {
-                        Ok(sample) => {
-                            decode(&sample.payload().to_bytes(), what).map(Some).map_err(|e| {
-                                Error::internal(format!(
-                                    "the server's {what} could not be decoded: {}",
-                                    e.message
-                                ))
-                            })
-                        }
-                        Err(err) => Err(decode::<Error>(&err.payload().to_bytes(), "error reply")
-                            .unwrap_or_else(|e| {
-                                Error::internal(format!(
-                                    "the server's error reply could not be decoded: {}",
-                                    e.message
-                                ))
-                            })),
-                    };
+            let Some(zid) = replier else {
+                match reply.result() {
+                    Err(err) => return Err(local_failure(key, &err.payload().to_bytes())),
+                    Ok(_) => continue,
                 }
-                (Err(err), None) => return Err(local_failure(key, &err.payload().to_bytes())),
-                (_, replier) => {
+            };
+            // A session other than the cached one is the server's only if its token says so
+            // now (the server restarted).
+            let servers_session = || match &expected {
+                Some(e) => zid == *e || self.resolve(server).ok().as_ref() == Some(&zid),
+                None => false,
+            };
+            let outcome = match sending.signature {
+                None if servers_session() => Some(reply_outcome(&reply)),
+                None => None,
+                Some(signature) => match unseal(&reply, &signature) {
+                    Err(why) => {
+                        unsealed += 1;
+                        tracing::warn!(key, replier = zid, "ignored a reply: {why}");
+                        continue;
+                    }
+                    Ok((identity, outcome)) => {
+                        let trusted = match &pin {
+                            Some(Pin::Given(given)) => *given == identity,
+                            // One session keeps one identity; a new session of the server's
+                            // (a restart) may bring another.
+                            Some(Pin::Learnt(learnt, session)) => {
+                                servers_session() && (*learnt == identity || *session != zid)
+                            }
+                            None => servers_session(),
+                        };
+                        if !trusted {
+                            tracing::warn!(
+                                key,
+                                replier = zid,
+                                %identity,
+                                "ignored a reply sealed by another identity than the server's"
+                            );
+                            ignored += 1;
+                            continue;
+                        }
+                        if !matches!(pin, Some(Pin::Given(_))) {
+                            self.lock_pins()
+                                .insert(server.to_owned(), Pin::Learnt(identity, zid.clone()));
+                        }
+                        Some(outcome)
+                    }
+                },
+            };
+            match outcome {
+                Some(Ok(body)) => {
+                    return decode(&body, what).map(Some).map_err(|e| {
+                        Error::internal(format!(
+                            "the server's {what} could not be decoded: {}",
+                            e.message
+                        ))
+                    })
+                }
+                Some(Err(error)) => {
+                    return Err(decode::<Error>(&error, "error reply").unwrap_or_else(|e| {
+                        Error::internal(format!(
+                            "the server's error reply could not be decoded: {}",
+                            e.message
+                        ))
+                    }))
+                }
+                None => {
                     ignored += 1;
                     tracing::warn!(
                         key,
-                        ?replier,
+                        replier = zid,
                         server_session = expected,
                         "ignored a reply from another session than the server's"
                     );
                 }
             }
         }
-        Err(match (started.elapsed() >= self.timeout, ignored) {
-            (true, _) => timeout(key, self.timeout),
-            (false, 0) => return Ok(None),
-            (false, n) => Error::new(
+        Err(match (started.elapsed() >= self.timeout, ignored, unsealed) {
+            (true, _, _) => timeout(key, self.timeout),
+            (false, 0, 0) => return Ok(None),
+            (false, 0, n) => Error::new(
                 ErrorCode::Unavailable,
-                format!("{n} replies to {key} came from other sessions than {server:?}'s and were ignored"),
+                format!(
+                    "{n} replies to {key} carried no valid seal and were ignored (a server that \
+                     predates signed requests needs an unsigned client)"
+                ),
+            ),
+            (false, n, _) => Error::new(
+                ErrorCode::Unavailable,
+                format!("{n} replies to {key} came from others than {server:?} and were ignored"),
             ),
         })
+    }
+}
+
+/// The identity a server name is pinned to.
+#[derive(Clone, Debug, PartialEq)]
+enum Pin {
+    /// Given by hand ([`Client::pin`]): only its seal is taken, from any session.
+    Given(PublicKey),
+    /// Learnt from the replies of the session the server's token named (its id here).
+    Learnt(PublicKey, String),
+}
+
+/// One request as sent: its body, its attachment and, when signed, its signature.
+struct Sending<'a> {
+    body: &'a ZBytes,
+    attachment: ZBytes,
+    signature: Option<Signature>,
+}
+
+/// A reply's body (`Ok`) or its error's encoded bytes (`Err`).
+type Outcome = Result<Vec<u8>, Vec<u8>>;
+
+/// A reply's body (`Ok`) or its error's encoded bytes (`Err`), unsealed.
+fn reply_outcome(reply: &zenoh::query::Reply) -> Outcome {
+    match reply.result() {
+        Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+        Err(err) => Err(err.payload().to_bytes().into_owned()),
+    }
+}
+
+/// The identity that sealed `reply` to the request signed `request`, and the reply's body or
+/// error bytes; why not, if its seal is missing or does not verify.
+fn unseal(
+    reply: &zenoh::query::Reply,
+    request: &Signature,
+) -> Result<(PublicKey, Outcome), String> {
+    let (seal, outcome) = match reply.result() {
+        Ok(sample) => {
+            let attachment = sample.attachment().ok_or("it carries no seal")?;
+            let seal = decode::<ReplySeal>(&attachment.to_bytes(), "seal")
+                .map_err(|e| format!("its seal is malformed: {}", e.message))?;
+            (seal, Ok(sample.payload().to_bytes().into_owned()))
+        }
+        Err(err) => {
+            let sealed = decode::<SealedError>(&err.payload().to_bytes(), "sealed error")
+                .map_err(|_| "its error carries no seal".to_owned())?;
+            (sealed.seal, Err(sealed.error))
+        }
+    };
+    let (ok, body) = match &outcome {
+        Ok(body) => (true, body),
+        Err(error) => (false, error),
+    };
+    match seal_verifies(&seal, &seal.server, request, ok, body) {
+        true => Ok((seal.server, outcome)),
+        false => Err(format!("its seal by {} does not verify", seal.server)),
     }
 }
 

@@ -6,8 +6,10 @@
 
 pub mod agent;
 pub mod client;
+pub mod freshness;
 pub mod remote_env;
 pub mod session;
+pub mod signing;
 
 pub use agent::AgentClient;
 pub use client::{
@@ -17,3 +19,4 @@ pub use remote_env::RemoteEnv;
 pub use session::{
     is_local_endpoint, listener_settings, Mode, SessionOptions, REQUESTS_ONLY_RX_BYTES,
 };
+pub use signing::SigningKey;

@@ -6,7 +6,7 @@ use super::*;
 /// A job's share of the queue limits, given back when the job is answered or dropped.
 struct Ticket {
     table: Arc<Mutex<Table>>,
-    key: ClientKey,
+    key: Identity,
     bytes: usize,
 }
 
@@ -32,7 +32,7 @@ impl Host {
         task: &str,
         options: &EnvOptions,
         owner: Option<&str>,
-        key: ClientKey,
+        key: Identity,
     ) -> Result<(EnvId, EnvSpec), Error> {
         options.validate()?;
         let memory = env_memory(options);
@@ -102,7 +102,7 @@ impl Host {
         table: &Table,
         options: &EnvOptions,
         memory: u64,
-        key: &ClientKey,
+        key: &Identity,
     ) -> Result<(), Error> {
         let l = &self.limits;
         if table.workers.len() >= l.max_envs {
@@ -141,7 +141,7 @@ impl Host {
 
     /// Queues `job` for instance `id` if `caller` made it; any other id is answered at once with
     /// `unknown_env`, a full queue or the client's full share with `busy`.
-    pub fn dispatch(&self, caller: &ClientKey, id: EnvId, job: Job) {
+    pub fn dispatch(&self, caller: &Identity, id: EnvId, job: Job) {
         let mut table = lock(&self.table);
         let mine = table.workers.get(&id).is_some_and(|w| w.key.matches(caller));
         if !mine {

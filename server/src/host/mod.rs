@@ -30,8 +30,8 @@ pub use crate::limits::HostLimits;
 use crate::limits::{env_memory, observation_bytes, over_budget};
 use fowm_envs::{ArrayData, Env, EnvOptions, EnvSpec, Error, ErrorCode, ObsMode};
 use fowm_proto::{
-    decode, encode, encode_batch_reply, Array, BatchItem, BatchOp, BatchRequest, ClientKey, Empty,
-    EnvId, EnvOp, EnvStatus, ExpertReply, RenderReply, RenderRequest, ResetRequest, StepRequest,
+    decode, encode, encode_batch_reply, Array, BatchItem, BatchOp, BatchRequest, Empty, EnvId,
+    EnvOp, EnvStatus, ExpertReply, Identity, RenderReply, RenderRequest, ResetRequest, StepRequest,
 };
 use std::collections::{HashMap, HashSet};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -73,7 +73,7 @@ struct Counters {
 struct Worker {
     task: String,
     owner: Option<String>,
-    key: ClientKey,
+    key: Identity,
     jobs: mpsc::SyncSender<Job>,
     thread: JoinHandle<()>,
     counters: Arc<Counters>,
@@ -99,14 +99,14 @@ struct Totals {
 struct Table {
     workers: HashMap<EnvId, Worker>,
     /// Jobs queued or running, per client key.
-    queued: HashMap<ClientKey, usize>,
+    queued: HashMap<Identity, usize>,
     /// Request bytes held by queued jobs.
     queued_bytes: usize,
 }
 
 impl Table {
     /// The instances of `key`: how many, and their memory.
-    fn load_of(&self, key: &ClientKey) -> (usize, u64) {
+    fn load_of(&self, key: &Identity) -> (usize, u64) {
         let mine = self.workers.values().filter(|w| w.key.matches(key));
         mine.fold((0, 0), |(n, memory), w| (n + 1, memory + w.memory))
     }
@@ -206,7 +206,7 @@ impl Host {
     }
 
     /// The counters of `caller`'s instances (of every instance with `all`), by id.
-    pub fn status(&self, caller: Option<&ClientKey>, all: bool) -> Vec<EnvStatus> {
+    pub fn status(&self, caller: Option<&Identity>, all: bool) -> Vec<EnvStatus> {
         let now = self.now_ms();
         let table = lock(&self.table);
         let visible = |w: &Worker| all || caller.is_some_and(|key| w.key.matches(key));

@@ -1,7 +1,7 @@
 //! The host's unit tests.
 
 use super::*;
-use fowm_proto::{Array, StepOutcome};
+use fowm_proto::{Array, ClientKey, StepOutcome};
 use std::sync::mpsc::Receiver;
 
 type Reply = Receiver<Result<Vec<u8>, Error>>;
@@ -12,19 +12,13 @@ fn job(op: EnvOp, body: Vec<u8>) -> (Job, Reply) {
     (Job { op, body, reply, deadline: None, request: 0 }, rx)
 }
 
-fn run(
-    host: &Host,
-    key: &ClientKey,
-    id: EnvId,
-    op: EnvOp,
-    body: Vec<u8>,
-) -> Result<Vec<u8>, Error> {
+fn run(host: &Host, key: &Identity, id: EnvId, op: EnvOp, body: Vec<u8>) -> Result<Vec<u8>, Error> {
     let (job, rx) = job(op, body);
     host.dispatch(key, id, job);
     rx.recv().unwrap()
 }
 
-fn make(host: &Host, key: ClientKey) -> EnvId {
+fn make(host: &Host, key: Identity) -> EnvId {
     host.make("xarm/reach", &EnvOptions::default(), None, key).unwrap().0
 }
 
@@ -34,7 +28,7 @@ fn step_body(action: Vec<f32>) -> Vec<u8> {
 
 #[test]
 fn instances_step_independently_and_close() {
-    let (host, key) = (Host::default(), ClientKey::random());
+    let (host, key) = (Host::default(), Identity::Key(ClientKey::random()));
     let (a, spec) = host.make("xarm/reach", &EnvOptions::default(), None, key).unwrap();
     let b = make(&host, key);
     assert_ne!(a, b);
@@ -58,7 +52,7 @@ fn instances_step_independently_and_close() {
 
 #[test]
 fn a_repeated_request_gets_the_first_reply_without_the_env_running_again() {
-    let (host, key) = (Host::default(), ClientKey::random());
+    let (host, key) = (Host::default(), Identity::Key(ClientKey::random()));
     let id = make(&host, key);
     let numbered = |op, body, number| {
         let (mut job, reply) = job(op, body);
@@ -90,7 +84,8 @@ fn a_repeated_request_gets_the_first_reply_without_the_env_running_again() {
 #[test]
 fn an_env_answers_only_the_key_that_made_it() {
     let host = Host::default();
-    let (victim, attacker) = (ClientKey::random(), ClientKey::random());
+    let (victim, attacker) =
+        (Identity::Key(ClientKey::random()), Identity::Key(ClientKey::random()));
     let id = make(&host, victim);
     run(&host, &victim, id, EnvOp::Reset, encode(&ResetRequest { seed: Some(3) })).unwrap();
     for op in [
@@ -123,7 +118,7 @@ fn an_env_answers_only_the_key_that_made_it() {
 
 #[test]
 fn unknown_tasks_and_bad_action_dtypes_are_named() {
-    let (host, key) = (Host::default(), ClientKey::random());
+    let (host, key) = (Host::default(), Identity::Key(ClientKey::random()));
     let err = host.make("xarm/dance", &EnvOptions::default(), None, key).unwrap_err();
     assert_eq!(err.code, ErrorCode::UnknownTask);
     assert!(err.message.contains("xarm/reach"), "{}", err.message);
@@ -137,7 +132,7 @@ fn unknown_tasks_and_bad_action_dtypes_are_named() {
 
 fn batch(
     host: &Host,
-    key: &ClientKey,
+    key: &Identity,
     items: Vec<BatchItem>,
 ) -> Result<fowm_proto::BatchReply, Error> {
     let (tx, rx) = mpsc::channel();
@@ -150,7 +145,7 @@ fn batch(
 fn instance_limits_are_enforced_and_closing_makes_room() {
     let limits = HostLimits { max_envs: 3, max_envs_per_client: 2, ..HostLimits::default() };
     let host = Host::new(limits);
-    let (me, other) = (ClientKey::random(), ClientKey::random());
+    let (me, other) = (Identity::Key(ClientKey::random()), Identity::Key(ClientKey::random()));
     let a = make(&host, me);
     make(&host, me);
     let err = host.make("xarm/reach", &EnvOptions::default(), None, me).unwrap_err();
@@ -172,7 +167,7 @@ fn make_options_are_priced_against_the_memory_budgets() {
         ..HostLimits::default()
     };
     let host = Host::new(limits);
-    let key = ClientKey::random();
+    let key = Identity::Key(ClientKey::random());
     let big = EnvOptions {
         obs: ObsMode::Rgb,
         image_size: 1024,
@@ -198,7 +193,7 @@ fn make_options_are_priced_against_the_memory_budgets() {
 
 #[test]
 fn batches_match_single_requests_and_report_errors_per_item() {
-    let (host, key) = (Host::default(), ClientKey::random());
+    let (host, key) = (Host::default(), Identity::Key(ClientKey::random()));
     let ids: Vec<EnvId> = (0..3).map(|_| make(&host, key)).collect();
     let single = make(&host, key);
     let reply =
@@ -242,7 +237,7 @@ fn batches_match_single_requests_and_report_errors_per_item() {
 
 #[test]
 fn autoreset_steps_reset_in_the_same_item_when_the_episode_ends() {
-    let (host, key) = (Host::default(), ClientKey::random());
+    let (host, key) = (Host::default(), Identity::Key(ClientKey::random()));
     let (id, twin) = (make(&host, key), make(&host, key));
     for env in [id, twin] {
         run(&host, &key, env, EnvOp::Reset, encode(&ResetRequest { seed: Some(3) })).unwrap();
@@ -275,7 +270,7 @@ fn autoreset_steps_reset_in_the_same_item_when_the_episode_ends() {
 fn queues_are_bounded_and_cancelled_on_close() {
     let limits = HostLimits { queue_per_env: 2, queued_per_client: 5, ..HostLimits::default() };
     let host = Host::new(limits);
-    let key = ClientKey::random();
+    let key = Identity::Key(ClientKey::random());
     let id = host
         .make("xarm/reach", &EnvOptions { obs: ObsMode::Rgb, ..EnvOptions::default() }, None, key)
         .unwrap()
@@ -308,7 +303,7 @@ fn queues_are_bounded_and_cancelled_on_close() {
 #[test]
 fn shutdown_answers_queued_work_and_leaves_a_stuck_worker_at_its_deadline() {
     let host = Host::new(HostLimits::default());
-    let key = ClientKey::random();
+    let key = Identity::Key(ClientKey::random());
     let id = make(&host, key);
     // A job whose reply blocks its worker until released: a stuck env.
     let (release, held) = mpsc::channel::<()>();
@@ -336,7 +331,7 @@ fn shutdown_answers_queued_work_and_leaves_a_stuck_worker_at_its_deadline() {
 
 #[test]
 fn work_past_its_clients_deadline_is_dropped() {
-    let (host, key) = (Host::default(), ClientKey::random());
+    let (host, key) = (Host::default(), Identity::Key(ClientKey::random()));
     let id = make(&host, key);
     let (mut late, rx) = job(EnvOp::Reset, encode(&ResetRequest { seed: None }));
     late.deadline = Some(Instant::now() - Duration::from_millis(1));
@@ -354,7 +349,7 @@ fn idle_and_orphaned_instances_are_reaped_after_the_grace() {
     };
     let clock = Arc::new(ManualClock::default());
     let host = Host::with_clock(limits, clock.clone());
-    let key = ClientKey::random();
+    let key = Identity::Key(ClientKey::random());
     let make_for =
         |owner| host.make("xarm/reach", &EnvOptions::default(), Some(owner), key).unwrap().0;
     let (mine, ghost, theirs) = (make_for("me"), make_for("never-existed"), make_for("them"));
@@ -387,7 +382,7 @@ fn an_owner_seen_again_within_the_grace_keeps_its_env_and_restarts_the_grace() {
     let limits = HostLimits { reap_grace: Duration::from_millis(200), ..HostLimits::default() };
     let clock = Arc::new(ManualClock::default());
     let host = Host::with_clock(limits, clock.clone());
-    let key = ClientKey::random();
+    let key = Identity::Key(ClientKey::random());
     let mine = host.make("xarm/reach", &EnvOptions::default(), Some("me"), key).unwrap().0;
     let seen_s = || host.status(Some(&key), false)[0].owner_seen_s;
     let (me, nobody) = (HashSet::from(["me".to_owned()]), HashSet::new());
@@ -412,7 +407,7 @@ fn the_grace_starts_again_when_the_server_is_back_from_an_outage() {
     let limits = HostLimits { reap_grace: Duration::from_millis(200), ..HostLimits::default() };
     let clock = Arc::new(ManualClock::default());
     let host = Host::with_clock(limits, clock.clone());
-    let key = ClientKey::random();
+    let key = Identity::Key(ClientKey::random());
     let mine = host.make("xarm/reach", &EnvOptions::default(), Some("me"), key).unwrap().0;
     assert!(host.reap_absent_owners(&HashSet::from(["me".to_owned()])).is_empty());
     // The server is cut off for 300 ms (it does not reap meanwhile), then back.

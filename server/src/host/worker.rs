@@ -1,13 +1,14 @@
 //! An instance's worker thread: it takes jobs off the instance's queue, decodes each, runs the
 //! env (a panic is caught and marks the instance crashed), replies, and replays the reply of a
-//! repeated request.
+//! repeated request. A signed owner's requests must come with rising numbers: an older number
+//! is a replayed (or reordered) request, and refused.
 
 use super::*;
 
 /// What a worker needs to take a render slot.
 pub(super) struct Gate<'a> {
     pub(super) gate: &'a RenderGate,
-    pub(super) turn: ClientKey,
+    pub(super) turn: Identity,
     /// Whether resets and steps render (rgb observations); renders always do.
     pub(super) renders: bool,
 }
@@ -36,6 +37,8 @@ pub(super) fn serve_instance(
     let mut crashed: Option<String> = None;
     // The number of the last numbered job that ran, and its result.
     let mut last: Option<(u64, Result<Vec<u8>, Error>)> = None;
+    // The highest number run, for a signed owner (whose numbers must rise).
+    let (strict, mut highest) = (gate.turn.is_signed(), 0u64);
     loop {
         if counters.closing.load(Ordering::Relaxed) {
             // Answer what is still queued, without running it.
@@ -55,6 +58,14 @@ pub(super) fn serve_instance(
         {
             tracing::debug!(env_id = %id, op = op.as_str(), request = job.request, "repeated request");
             (job.reply)(result.clone());
+            continue;
+        }
+        if strict && job.request <= highest {
+            (job.reply)(Err(Error::bad_request(format!(
+                "request number {} is not above env {id}'s last ({highest}): a replayed or \
+                 reordered request",
+                job.request
+            ))));
             continue;
         }
         if job.deadline.is_some_and(|d| Instant::now() > d) {
@@ -103,6 +114,7 @@ pub(super) fn serve_instance(
         }
         if job.request != 0 {
             last = Some((job.request, result.clone()));
+            highest = highest.max(job.request);
         }
         (job.reply)(result);
     }

@@ -39,6 +39,7 @@ import gymnasium as gym
 import msgpack
 import numpy as np
 
+from .. import signing
 from .._wire import (
     ACCEPT_PENDING,
     ACCEPT_TIMEOUT_MS,
@@ -307,6 +308,8 @@ class _Instance:
         self.frames: dict[str, list[np.ndarray]] = {}
         # The number of the last numbered job that ran, and its reply.
         self.last_request: tuple[int, Any] | None = None
+        # The highest number run: a signed owner's numbers must rise (an older one is a replay).
+        self.highest_request = 0
         self.jobs: queue.Queue[_Job | None] = queue.Queue(maxsize=QUEUE_PER_ENV)
         self.thread = threading.Thread(target=self._work, name=f"fowm-env-{env_id[:8]}", daemon=True)
         self.thread.start()
@@ -354,6 +357,10 @@ class _Instance:
             if job.request and self.last_request is not None and self.last_request[0] == job.request:
                 job.deliver(self.last_request[1])  # a repeat: its first reply was lost
                 continue
+            if self.key.startswith(SIGNER_PREFIX) and job.request <= self.highest_request:
+                job.deliver(_bad(f"request number {job.request} is not above env {self.env_id}'s last "
+                                 f"({self.highest_request}): a replayed or reordered request"))
+                continue
             if time.monotonic() > job.deadline:
                 job.deliver(WireError("timeout", "the request waited past its timeout_ms and was dropped"))
                 continue
@@ -369,6 +376,7 @@ class _Instance:
                 reply = WireError("internal", f"the env raised {type(error).__name__}: {error}")
             if job.request:
                 self.last_request = (job.request, reply)
+                self.highest_request = max(self.highest_request, job.request)
             job.deliver(reply)
 
     # env operations (run on the worker)
@@ -505,12 +513,38 @@ def _action(wire: Any, length: int) -> np.ndarray:
     return action
 
 
-def _caller(query) -> tuple[str | None, float, int]:
-    """(client key, timeout in seconds, request number) from a query's attachment; no attachment
-    gives (None, 10 s, 0)."""
+@dataclass
+class _Caller:
+    """A query's caller attachment: its key or (signed) its signer and signature, its timeout and number."""
+    key: str | None = None
+    timeout_ms: int = 10_000
+    request: int = 0
+    signer: bytes | None = None
+    signature: bytes | None = None
+
+    def identity(self, key_expr: str, body: bytes) -> str:
+        """Who sent it: the key, or "signer:HEX" once the signature of `key_expr`, `body` and the rest verifies."""
+        if self.signer is None:
+            assert self.key is not None
+            return self.key
+        assert self.signature is not None
+        if not self.request:
+            raise _bad("a signed request must carry a request number")
+        if not signing.verify_request(self.signer, self.signature, key_expr, self.timeout_ms, self.request, body):
+            raise _bad("the request's signature does not verify (altered, or signed for another key)")
+        return SIGNER_PREFIX + self.signer.hex()
+
+
+# Identities of signed callers: never a 32-hex-digit key.
+SIGNER_PREFIX = "signer:"
+CALLER_FIELDS = {"key", "timeout_ms", "request", "signer", "signature"}
+
+
+def _caller(query) -> _Caller | None:
+    """The caller a query's attachment names (None without one), checked field by field."""
     attachment = query.attachment
     if attachment is None:
-        return None, 10.0, 0
+        return None
     data = attachment.to_bytes()
     if len(data) > MAX_ATTACHMENT_BYTES:
         raise WireError("too_large", f"the caller attachment is {len(data)} bytes, over {MAX_ATTACHMENT_BYTES}")
@@ -518,13 +552,20 @@ def _caller(query) -> tuple[str | None, float, int]:
         caller = msgpack.unpackb(data, raw=False)
     except Exception:
         raise _bad("the caller attachment is not MessagePack") from None
-    if not isinstance(caller, dict) or not {"key", "timeout_ms"} <= set(caller) <= {"key", "timeout_ms", "request"}:
-        raise _bad("the caller attachment must be a map {key, timeout_ms, request (optional)}")
-    if not is_hex_id(caller["key"]):
-        raise _bad("the caller attachment's key must be 32 lowercase hex digits")
+    if not isinstance(caller, dict) or "timeout_ms" not in caller or not set(caller) <= CALLER_FIELDS:
+        raise _bad("the caller attachment must be a map {key or signer and signature, timeout_ms, request (optional)}")
     timeout_ms = _uint(caller["timeout_ms"], "timeout_ms", 0, (1 << 64) - 1)
     request = _uint(caller.get("request", 0), "request", 0, (1 << 64) - 1)
-    return caller["key"], min(timeout_ms, MAX_TIMEOUT_MS) / 1000.0, request
+    if set(caller) & {"signer", "signature"}:
+        signer, signature = caller.get("signer"), caller.get("signature")
+        if "key" in caller or not isinstance(signer, bytes) or not isinstance(signature, bytes):
+            raise _bad("the caller attachment carries either a key, or a signer and a signature")
+        if len(signer) != 32 or len(signature) != 64:
+            raise _bad("a signer is 32 bytes and a signature 64")
+        return _Caller(None, timeout_ms, request, signer, signature)
+    if not is_hex_id(caller.get("key")):
+        raise _bad("the caller attachment's key must be 32 lowercase hex digits")
+    return _Caller(caller["key"], timeout_ms, request)
 
 
 # --- the server -------------------------------------------------------------------------------------------
@@ -546,12 +587,17 @@ class EnvServer:
                  connect: str | None = None, namespace: str = DEFAULT_NAMESPACE, zenoh_config: str | None = None,
                  max_envs: int = 64, max_envs_per_client: int = 16, idle_timeout: float = 3600.0,
                  reap_grace: float = 5.0, max_episode_steps: int | None = None, insecure: bool = False,
-                 memory_budget: int = MEMORY_BUDGET, client_memory_budget: int = CLIENT_MEMORY_BUDGET):
+                 memory_budget: int = MEMORY_BUDGET, client_memory_budget: int = CLIENT_MEMORY_BUDGET,
+                 identity: bytes | None = None):
+        import nacl.signing
         import zenoh
 
         if not tasks:
             raise ValueError("serve needs at least one task")
         self.keys = Keys(namespace)
+        # Seals replies to signed requests (clients pin its public key): `identity`, a 32-byte seed, or a new one.
+        self.identity = nacl.signing.SigningKey(identity) if identity is not None else nacl.signing.SigningKey.generate()
+        self._freshness = signing.Freshness()
         self.name = check_chunk(name or f"{socket.gethostname()}-{os.getpid()}", "server name")
         self.tasks = {check_task(task): _probe(task, make_env, max_episode_steps) for task, make_env in tasks.items()}
         self.max_envs, self.max_envs_per_client = int(max_envs), int(max_envs_per_client)
@@ -650,6 +696,7 @@ class EnvServer:
 
     def _on_query(self, query) -> None:
         replied = False
+        signature: bytes | None = None  # a signed request's: its reply is sealed
 
         def reply(result: Any) -> None:
             nonlocal replied
@@ -660,36 +707,42 @@ class EnvServer:
                 self._counters.requests += 1
                 self._counters.errors += isinstance(result, WireError)
             try:
+                payload = None if isinstance(result, WireError) else encode(result)
+                if payload is not None and len(payload) > MAX_REPLY_BYTES:
+                    result = WireError("too_large", f"the reply would be {len(payload)} bytes, over {MAX_REPLY_BYTES}")
                 if isinstance(result, WireError):
-                    query.reply_err(result.body())
+                    error = result.body()
+                    query.reply_err(error if signature is None else signing.sealed_error(self.identity, signature, error))
+                elif signature is None or payload is None:
+                    query.reply(query.key_expr, payload)
                 else:
-                    payload = encode(result)
-                    if len(payload) > MAX_REPLY_BYTES:
-                        query.reply_err(WireError("too_large", f"the reply would be {len(payload)} bytes, over "
-                                                  f"{MAX_REPLY_BYTES}").body())
-                    else:
-                        query.reply(query.key_expr, payload)
+                    seal = msgpack.packb(signing.seal(self.identity, signature, True, payload))
+                    query.reply(query.key_expr, payload, attachment=seal)
             finally:
                 query.drop()
 
         try:
-            self._route(query, reply)
+            caller = _caller(query)
+            signature = caller.signature if caller is not None else None
+            self._route(query, caller, reply)
         except WireError as error:
             reply(error)
         except Exception as error:  # a fault of this server: say so rather than stay silent
             reply(WireError("internal", f"{type(error).__name__}: {error}"))
 
-    def _route(self, query, reply: Callable[[Any], None]) -> None:
+    def _route(self, query, attachment: _Caller | None, reply: Callable[[Any], None]) -> None:
         if self._stopping.is_set():
             raise WireError("unavailable", "the server is shutting down")
         key = str(query.key_expr)
         op = key[len(self._prefix):] if key.startswith(self._prefix) else ""
-        caller, timeout, request = _caller(query)
         payload = query.payload
         size = len(payload) if payload is not None else 0
         if size > MAX_REQUEST_BYTES:  # checked before anything is copied
             raise WireError("too_large", f"the request body is {size} bytes, over {MAX_REQUEST_BYTES}")
         data = payload.to_bytes() if payload is not None else b""
+        caller = attachment.identity(key, data) if attachment is not None else None
+        timeout = min(attachment.timeout_ms if attachment else 10_000, MAX_TIMEOUT_MS) / 1000.0
+        request = attachment.request if attachment else 0
         try:
             body = msgpack.unpackb(data, raw=False) if data else {}
         except Exception:
@@ -704,6 +757,10 @@ class EnvServer:
         elif op == "make":
             body = _fields(body, {"task", "options", "owner"}, "make")
             key = self._need(caller, "make")
+            if attachment is not None and attachment.signer is not None:
+                refused = self._freshness.check(attachment.signer, request)
+                if refused:
+                    raise _bad(refused)
             try:
                 self._makes.put_nowait((key, body, reply))
             except queue.Full:

@@ -1,0 +1,80 @@
+"""Signed requests (docs/protocol.md, "Signed requests"), with PyNaCl's Ed25519: the bytes a client
+signs for a request and a server for its reply, checking a signed caller, and sealing a reply.
+
+The layouts are fowm-proto's (`fowm_proto::signing`), byte for byte:
+request = REQUEST_TAG, len(key_expr) as u32 LE, key_expr, timeout_ms u64 LE, request u64 LE, sha256(body);
+reply = REPLY_TAG, the request's 64-byte signature, 1 (a reply) or 0 (an error), sha256(reply body).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import threading
+import time
+
+import msgpack
+from nacl.exceptions import BadSignatureError
+from nacl.signing import SigningKey, VerifyKey
+
+REQUEST_TAG = b"fowm-request-1\0"
+REPLY_TAG = b"fowm-reply-1\0"
+# How far a signed make's request number (the client's clock in µs) may be from the server's, in s.
+FRESHNESS_S = 300
+
+
+def request_message(key_expr: str, timeout_ms: int, request: int, body: bytes) -> bytes:
+    """The bytes a signed client signs for a request to `key_expr` carrying `body`."""
+    key = key_expr.encode()
+    return (REQUEST_TAG + struct.pack("<I", len(key)) + key + struct.pack("<QQ", timeout_ms, request)
+            + hashlib.sha256(body).digest())
+
+
+def reply_message(request_signature: bytes, ok: bool, body: bytes) -> bytes:
+    """The bytes a server signs for its reply (`ok`) or error (its encoded bytes) to a signed request."""
+    return REPLY_TAG + request_signature + (b"\x01" if ok else b"\x00") + hashlib.sha256(body).digest()
+
+
+def verify_request(signer: bytes, signature: bytes, key_expr: str, timeout_ms: int, request: int,
+                   body: bytes) -> bool:
+    """Whether `signature` is `signer`'s signature of the request."""
+    try:
+        VerifyKey(signer).verify(request_message(key_expr, timeout_ms, request, body), signature)
+        return True
+    except (BadSignatureError, ValueError):
+        return False
+
+
+def seal(key: SigningKey, request_signature: bytes, ok: bool, body: bytes) -> dict:
+    """The seal {server, signature} of a reply to the request signed `request_signature`."""
+    signature = key.sign(reply_message(request_signature, ok, body)).signature
+    return {"server": bytes(key.verify_key), "signature": signature}
+
+
+def sealed_error(key: SigningKey, request_signature: bytes, error: bytes) -> bytes:
+    """An error reply to a signed request: the encoded error and its seal."""
+    return msgpack.packb({"error": error, "seal": seal(key, request_signature, False, error)})
+
+
+class Freshness:
+    """Signed makes refused when their number (the client's clock in µs) is stale or not above the
+    signer's last (env operations are guarded per env instead)."""
+
+    def __init__(self) -> None:
+        self._last: dict[bytes, int] = {}
+        self._lock = threading.Lock()
+
+    def check(self, signer: bytes, request: int) -> str | None:
+        """Why the request is refused, or None (it is then remembered)."""
+        now, window = time.time_ns() // 1000, FRESHNESS_S * 1_000_000
+        if abs(request - now) > window:
+            return (f"the signed request's number (its client's clock) is {abs(request - now) // 1_000_000} s from "
+                    f"this server's clock, more than {FRESHNESS_S} s: a replayed request, or a clock that is off")
+        with self._lock:
+            seen = self._last.get(signer)
+            if seen is not None and request <= seen:
+                return f"request number {request} is not above this signer's last ({seen}): a replayed request"
+            if len(self._last) >= 65_536:
+                self._last = {k: v for k, v in self._last.items() if v + window >= now}
+            self._last[signer] = request
+        return None
