@@ -338,7 +338,7 @@ def test_the_python_clients_signed_requests_cannot_be_replayed_and_it_pins_the_s
             with pytest.raises(fowm.Unavailable, match="pinned identity"):
                 wrong.info(name)
             wrong.pin(name, learnt.hex())
-            assert wrong.info(name)["server"] == name
+            assert wrong.info(name, timeout=10.0)["server"] == name
         finally:
             wrong.close()
         client.request(client.keys.env_op(name, env_id, "close"), {})

@@ -456,11 +456,9 @@ class Client:
             zid = None if replier is None else str(replier.zid)
             if zid == expected:
                 # The common case first: the server's own reply.
-                if signature is None or (reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT):
-                    return _outcome(key, reply.result, timeout)
-                sealed = self._sealed_by_session(key, root, server, zid, reply, signature)
-                if sealed is not None:
-                    return _sealed_outcome(key, *sealed, timeout)
+                taken = self._servers_reply(key, root, server, zid, reply, signature, timeout)
+                if taken is not _NOT_TAKEN:
+                    return taken
                 ignored += 1
                 continue
             if zid is None:
@@ -482,11 +480,9 @@ class Client:
                 except errors.FowmError:
                     pass
             if zid == expected:
-                if signature is None or (reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT):
-                    return _outcome(key, reply.result, timeout)
-                sealed = self._sealed_by_session(key, root, server, zid, reply, signature)
-                if sealed is not None:
-                    return _sealed_outcome(key, *sealed, timeout)
+                taken = self._servers_reply(key, root, server, zid, reply, signature, timeout)
+                if taken is not _NOT_TAKEN:
+                    return taken
             ignored += 1
             _log.warning("ignored a reply to %s from session %s, which is not the server %r's (%s)", key, zid, server,
                          expected)
@@ -499,6 +495,15 @@ class Client:
         if quiet:
             return _NO_REPLY
         raise errors.Unavailable(f"no server answers {key}")
+
+    def _servers_reply(self, key: str, root: str, server: str, zid: str, reply, signature: bytes | None,
+                       timeout: float) -> Any:
+        """The decoded reply of the server's session `zid` (its error raised), or `_NOT_TAKEN` when the
+        reply to a signed request lacks a valid seal of the server's identity."""
+        if signature is None or (reply.err is not None and reply.err.payload.to_bytes() == _ZENOH_TIMEOUT):
+            return _outcome(key, reply.result, timeout)
+        sealed = self._sealed_by_session(key, root, server, zid, reply, signature)
+        return _NOT_TAKEN if sealed is None else _sealed_outcome(key, *sealed, timeout)
 
     def _sealed_by_session(self, key: str, root: str, server: str, zid: str, reply,
                            signature: bytes) -> tuple[bool, bytes] | None:
@@ -573,6 +578,8 @@ def read_signing_key(path: str) -> bytes:
 
 # What `_exchange` returns for a query that ended with no reply at all.
 _NO_REPLY = object()
+# What `_servers_reply` returns for a reply it does not take.
+_NOT_TAKEN = object()
 
 
 def _outcome(key: str, result, timeout: float) -> Any:
