@@ -249,15 +249,25 @@ def test_envs_that_cannot_be_served_are_named_when_serving_starts():
         fowm.serve(lambda: Painter(), task="painter", listen=free_loopback_endpoint())
 
 
-def test_the_command_line_serves_gymnasium_ids():
+def test_the_command_line_serves_gymnasium_ids(tmp_path):
     namespace = f"gs-{uuid.uuid4().hex[:8]}"
     bad = subprocess.run([sys.executable, "-m", "fowm.servers.gym_server", "NoSuchEnv-v9"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "NoSuchEnv-v9" in bad.stderr
+    identity_file = tmp_path / "gym-host.key"
     command = [sys.executable, "-m", "fowm.servers.gym_server", "Pendulum-v1", "--namespace", namespace,
-               "--name", "cli-host"]
+               "--name", "cli-host", "--identity-file", str(identity_file)]
     endpoint, proc = on_a_free_port(
         lambda endpoint: spawn_ready(command, endpoint, ready_line="serving gym/Pendulum-v1 as cli-host"))
     try:
+        # The identity is made on first start, private to its owner, and clients may pin it.
+        assert identity_file.stat().st_mode & 0o777 == 0o600
+        from nacl.signing import SigningKey
+
+        public = bytes(SigningKey(fowm.client.read_signing_key(str(identity_file))).verify_key)
+        client = fowm.Client(endpoint, namespace, timeout=10.0)
+        client.pin("cli-host", public)
+        assert client.info("cli-host")["server"] == "cli-host"
+        client.close()
         env = fowm.make("gym/Pendulum-v1", connect=endpoint, namespace=namespace)
         assert env.reset(seed=0)[0].shape == (3,)
         env.close()

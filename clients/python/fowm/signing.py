@@ -9,6 +9,7 @@ reply = REPLY_TAG, the request's 64-byte signature, 1 (a reply) or 0 (an error),
 from __future__ import annotations
 
 import hashlib
+import os
 import struct
 import threading
 import time
@@ -54,6 +55,28 @@ def seal(key: SigningKey, request_signature: bytes, ok: bool, body: bytes) -> di
 def sealed_error(key: SigningKey, request_signature: bytes, error: bytes) -> bytes:
     """An error reply to a signed request: the encoded error and its seal."""
     return msgpack.packb({"error": error, "seal": seal(key, request_signature, False, error)})
+
+
+SECRET_FILE_TAG = "fowm-ed25519-secret"
+
+
+def read_or_create_identity(path: str) -> bytes:
+    """The 32-byte seed in the identity key file `path` ("fowm-ed25519-secret HEX", as `fowm-server
+    keygen` writes), or a new one written there (mode 0600, atomically) if the file is missing."""
+    if os.path.exists(path):
+        words = open(path).read().split()
+        if len(words) != 2 or words[0] != SECRET_FILE_TAG or len(words[1]) != 64:
+            raise ValueError(f"{path} is not an identity key file (\"{SECRET_FILE_TAG} <64 hex digits>\")")
+        return bytes.fromhex(words[1])
+    seed = bytes(SigningKey.generate())
+    temporary = f"{path}.tmp-{os.getpid()}"
+    fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{SECRET_FILE_TAG} {seed.hex()}\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(temporary, path)
+    return seed
 
 
 class Freshness:

@@ -1128,6 +1128,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-envs", type=int, default=64)
     parser.add_argument("--insecure", action="store_true",
                         help="listen beyond loopback without access control (refused otherwise)")
+    parser.add_argument("--identity-file", help="the key that seals replies to signed requests (clients pin it); "
+                                                "created (mode 0600) if missing (default: a new key each run)")
     args = parser.parse_args(argv)
     tasks = {}
     for env_id in args.ids:
@@ -1137,13 +1139,15 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unknown gymnasium env id {env_id!r}: {error}")
         tasks[f"gym/{env_id}"] = lambda env_id=env_id: gym.make(env_id, render_mode="rgb_array")
     try:
+        identity = signing.read_or_create_identity(args.identity_file) if args.identity_file else None
         server = serve(tasks, name=args.name, listen=args.listen, connect=args.connect, namespace=args.namespace,
                        zenoh_config=args.zenoh_config, max_episode_steps=args.max_episode_steps, max_envs=args.max_envs,
-                       insecure=args.insecure)
-    except ValueError as error:
+                       insecure=args.insecure, identity=identity)
+    except (ValueError, OSError) as error:
         print(f"fowm.servers.gym_server: error: {error}", file=sys.stderr)
         return 2
-    print(f"serving {', '.join(sorted(server.tasks))} as {server.name} on {server.endpoint}", flush=True)
+    print(f"serving {', '.join(sorted(server.tasks))} as {server.name} on {server.endpoint}, identity "
+          f"{bytes(server.identity.verify_key).hex()}", flush=True)
     server.wait()
     return 0
 
