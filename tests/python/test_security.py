@@ -346,3 +346,33 @@ def test_the_python_clients_signed_requests_cannot_be_replayed_and_it_pins_the_s
         queryable.undeclare()
         client.close()
         sniffer.close()
+
+
+def test_a_known_servers_file_records_first_use_and_pins_what_it_names(server, tmp_path):
+    """As SSH's known_hosts: a client records each server identity it learns in the file, a later client
+    pins what the file names (a server showing another identity is refused), and a bad line is named."""
+    known = tmp_path / "known_servers"
+    first = fowm.Client(server.endpoint, server.namespace, timeout=5.0, known_servers=str(known))
+    try:
+        name = first.any_server()
+        first.info(name)
+        learnt = first.pinned(name)
+    finally:
+        first.close()
+    assert known.read_text() == f"{server.namespace}/{name} {learnt.hex()}\n"
+    later = fowm.Client(server.endpoint, server.namespace, timeout=5.0, known_servers=str(known))
+    try:
+        assert later.pinned(name) == learnt, "pinned from the file before any request"
+        assert later.info(name)["server"] == name
+    finally:
+        later.close()
+    known.write_text(f"# another identity for the name\n{server.namespace}/{name} {'ab' * 32}\n")
+    wrong = fowm.Client(server.endpoint, server.namespace, timeout=2.0, known_servers=str(known))
+    try:
+        with pytest.raises(fowm.Unavailable, match="pinned identity"):
+            wrong.info(name)
+    finally:
+        wrong.close()
+    known.write_text("fowm/lab not-a-key\n")
+    with pytest.raises(ValueError, match=r"known_servers:1: expected NAME and 64 hex digits"):
+        fowm.Client(server.endpoint, server.namespace, known_servers=str(known))

@@ -49,6 +49,10 @@ _FIRST_REPEAT_PAUSE = 0.05
 # Repeat policies (`repeat_policy`).
 NUMBERED, UNCHANGED, NEVER = "numbered", "unchanged", "never"
 
+# A file of pinned server identities: one "NAME HEX" per line, NAME `{namespace}/{server}` or
+# `{namespace}/agent/{agent}`; clients pin what it names and record there each name they learn.
+KNOWN_SERVERS_ENV = "FOWM_KNOWN_SERVERS"
+
 _log = logging.getLogger("fowm")
 _ALL = zenoh.QueryTarget.ALL
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
@@ -162,7 +166,7 @@ class Client:
 
     def __init__(self, connect: str = DEFAULT_ENDPOINT, namespace: str = DEFAULT_NAMESPACE, timeout: float = DEFAULT_TIMEOUT,
                  zenoh_config: str | None = None, key: str | None = None, signing_key: bytes | None = None,
-                 signed: bool = True):
+                 signed: bool = True, known_servers: str | None = None):
         if "/" not in connect:
             raise ValueError(f"endpoint {connect!r} must be PROTOCOL/ADDRESS, e.g. {DEFAULT_ENDPOINT}")
         if not timeout > 0:
@@ -179,6 +183,12 @@ class Client:
         # The identity pinned for each (root, server): (public key, the session it was learnt from, or
         # None when given with `pin`).
         self._pins: dict[tuple[str, str], tuple[bytes, str | None]] = {}
+        # The known-servers file (`known_servers`, else $FOWM_KNOWN_SERVERS): its names are pinned, and
+        # each identity learnt on first use is recorded there.
+        self._known_servers = known_servers if known_servers is not None else os.environ.get(KNOWN_SERVERS_ENV)
+        if self._known_servers:
+            for (root, server), public in read_known_servers(self._known_servers, namespace).items():
+                self._pins[(root, server)] = (public, None)
         # The last request number given out: from a random start below 2**63, so that two clients
         # sharing a key do not reuse each other's numbers (itertools.count is atomic under the GIL).
         self._numbers = itertools.count(secrets.randbits(63) + 1)
@@ -516,6 +526,9 @@ class Client:
             return None
         identity, ok, body = unsealed
         pin = self._pins.get((root, server))
+        if pin is None and self._known_servers:
+            name = f"{self.keys.namespace}/{server}" if root == "alive" else f"{self.keys.namespace}/agent/{server}"
+            record_known_server(self._known_servers, name, identity)
         if pin is not None and pin[0] != identity and pin[1] == zid:
             _log.warning("ignored a reply to %s sealed by %s: session %s sealed with %s before", key, identity.hex(),
                          zid, pin[0].hex())
@@ -562,6 +575,44 @@ class Client:
             attachment = self._secret.attachment(self.timeout)
         self.session.get(key, payload=payload, attachment=attachment, target=zenoh.QueryTarget.ALL,
                          timeout=self.timeout)
+
+
+def read_known_servers(path: str, namespace: str) -> dict[tuple[str, str], bytes]:
+    """The identities a known-servers file pins in `namespace`, by (root, name) ("alive": servers,
+    "agent-alive": agent services); a missing file pins none, a bad line is a ValueError naming it."""
+    pins: dict[tuple[str, str], bytes] = {}
+    if not os.path.exists(path):
+        return pins
+    for number, line in enumerate(open(path).read().splitlines(), 1):
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        if len(words) != 2 or not _is_hex(words[1], 64):
+            raise ValueError(f"{path}:{number}: expected NAME and 64 hex digits, got {line[:80]!r}")
+        rest = words[0][len(namespace) + 1:] if words[0].startswith(f"{namespace}/") else None
+        if rest is None:
+            continue
+        root, name = ("agent-alive", rest[len("agent/"):]) if rest.startswith("agent/") else ("alive", rest)
+        if name and "/" not in name:
+            pins[(root, name)] = bytes.fromhex(words[1])
+    return pins
+
+
+def record_known_server(path: str, name: str, identity: bytes) -> None:
+    """Adds "NAME HEX" to the known-servers file (made if missing), atomically."""
+    existing = open(path).read() if os.path.exists(path) else ""
+    if existing and not existing.endswith("\n"):
+        existing += "\n"
+    temporary = f"{path}.tmp-{os.getpid()}-{threading.get_ident()}"
+    with open(temporary, "w") as f:
+        f.write(f"{existing}{name} {identity.hex()}\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(temporary, path)
+
+
+def _is_hex(text: str, digits: int) -> bool:
+    return len(text) == digits and all(c in "0123456789abcdef" for c in text)
 
 
 def read_signing_key(path: str) -> bytes:
