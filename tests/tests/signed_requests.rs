@@ -221,3 +221,26 @@ fn a_signing_admin_sees_every_env_and_sends_no_secret() {
     };
     assert!(err.contains("holds a public key"), "{err}");
 }
+
+#[test]
+fn a_known_servers_file_records_first_use_and_then_pins_the_server() {
+    let server = ServerProcess::start();
+    let dir = tempfile::tempdir().unwrap();
+    let known = dir.path().join("known_servers");
+    let first = server.client().with_known_servers(&known).unwrap();
+    first.info(&server.name).unwrap();
+    let entry = format!("{}/{} {}\n", server.namespace, server.name, server.identity());
+    assert_eq!(std::fs::read_to_string(&known).unwrap(), entry, "recorded on first use");
+    let later = server.client().with_known_servers(&known).unwrap();
+    assert_eq!(later.pinned(&server.name), Some(server.identity()), "pinned before any request");
+    assert!(later.info(&server.name).is_ok());
+    // A file that names another identity for the server: its replies are refused.
+    let other = SigningKey::generate().public();
+    std::fs::write(&known, format!("{}/{} {other}\n", server.namespace, server.name)).unwrap();
+    let wrong = server.client().with_known_servers(&known).unwrap();
+    let err = wrong.with_timeout(Duration::from_secs(2)).info(&server.name).unwrap_err();
+    assert!(err.message.contains("ignored"), "{err}");
+    std::fs::write(&known, "fowm/lab 1234\n").unwrap();
+    let Err(err) = server.client().with_known_servers(&known) else { panic!("a bad file loaded") };
+    assert!(err.message.contains("known_servers:1"), "{err}");
+}

@@ -68,6 +68,8 @@ pub struct Client {
     signer: Option<SigningKey>,
     /// The identity each server name is pinned to (given, or learnt from its session's replies).
     pins: Arc<Mutex<HashMap<String, Pin>>>,
+    /// The known-servers file ([`crate::known_servers`]) that identities learnt are recorded in.
+    known_servers: Option<std::path::PathBuf>,
     /// The session id each server name resolved to.
     server_sessions: Arc<Mutex<HashMap<String, String>>>,
     /// The last unsigned request number given out ([`Caller::first_request_number`] at first).
@@ -97,11 +99,29 @@ impl Client {
             key: ClientKey::random(),
             signer: Some(SigningKey::generate()),
             pins: Arc::default(),
+            known_servers: None,
             server_sessions: Arc::default(),
             requests: Arc::new(AtomicU64::new(Caller::first_request_number())),
             signed_requests: Arc::default(),
             _token: Arc::new(token),
         })
+        .and_then(|client| match std::env::var_os(crate::known_servers::ENV_VAR) {
+            Some(path) if !path.is_empty() => client.with_known_servers(path.as_ref()),
+            _ => Ok(client),
+        })
+    }
+
+    /// The same client pinning every server the known-servers file `path` names in its namespace
+    /// (as [`Client::pin`]), and recording there each identity it learns on first use (as SSH's
+    /// known_hosts); `$FOWM_KNOWN_SERVERS` gives every client of a process one at open.
+    pub fn with_known_servers(mut self, path: &std::path::Path) -> Result<Self, Error> {
+        let pins =
+            crate::known_servers::read(path, self.keys.namespace()).map_err(Error::bad_request)?;
+        for (server, identity) in pins {
+            self.pin(&server, identity);
+        }
+        self.known_servers = Some(path.to_owned());
+        Ok(self)
     }
 
     /// A client-mode session connected to `endpoint` in the default namespace.
@@ -161,6 +181,18 @@ impl Client {
         self.lock_pins().get(server).map(|pin| match pin {
             Pin::Given(key) | Pin::Learnt(key, _) => *key,
         })
+    }
+
+    /// Records `server`'s identity learnt on first use in the known-servers file, if there is one.
+    fn record_known(&self, server: &str, identity: &PublicKey) {
+        let Some(path) = &self.known_servers else { return };
+        let name = crate::known_servers::entry_name(self.keys.namespace(), server);
+        match crate::known_servers::record(path, &name, identity) {
+            Ok(()) => {
+                tracing::info!(server, %identity, file = %path.display(), "recorded a server's identity")
+            }
+            Err(e) => tracing::warn!(server, "{e}"),
+        }
     }
 
     fn lock_pins(&self) -> std::sync::MutexGuard<'_, HashMap<String, Pin>> {
@@ -589,6 +621,9 @@ impl Client {
                             );
                             ignored += 1;
                             continue;
+                        }
+                        if pin.is_none() {
+                            self.record_known(server, &identity);
                         }
                         if !matches!(pin, Some(Pin::Given(_))) {
                             self.lock_pins()

@@ -7,6 +7,7 @@
 pub mod agent;
 pub mod client;
 pub mod freshness;
+pub mod known_servers;
 pub mod remote_env;
 pub mod session;
 pub mod signing;
