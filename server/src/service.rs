@@ -369,6 +369,13 @@ impl Router {
                 Err(e) => reply.send(Err(e)),
             },
             Ok(Route::Server(op)) => {
+                // Checked on arrival, in the order requests came: a make refused `busy` later
+                // has used its number all the same.
+                if let (ServerOp::Make | ServerOp::Label, Some(v)) = (op, &caller) {
+                    if let Err(e) = self.check_fresh(v) {
+                        return reply.send(Err(e));
+                    }
+                }
                 if let Err(mpsc::SendError(job)) =
                     self.server_ops.send(ServerJob { op, body, caller, reply })
                 {
@@ -404,7 +411,8 @@ impl Router {
         matches!((caller, &self.admin), (Some(c), Some(a)) if c.identity.matches(a))
     }
 
-    /// Refuses a signed caller's `make` or `label` that is stale or seen before (a replay).
+    /// Refuses a signed caller's `make`, `label` or admin `status` that is stale or seen before
+    /// (a replay).
     fn check_fresh(&self, caller: &Verified) -> Result<(), Error> {
         match caller.identity {
             Identity::Signer(signer) => self.freshness.check(&signer, caller.caller.request),
@@ -431,6 +439,10 @@ impl Router {
                 decode::<fowm_proto::Empty>(body, "status request")?;
                 let limits = self.host.limits();
                 let admin = self.is_admin(caller);
+                if let (true, Some(caller)) = (admin, caller) {
+                    // The admin's view is every client's envs: a sniffed one is not shown again.
+                    self.check_fresh(caller)?;
+                }
                 Ok(encode(&ServerStatus {
                     server: self.name.clone(),
                     version: PROTOCOL_VERSION.to_owned(),
@@ -452,7 +464,6 @@ impl Router {
                         "labels need the server's admin key (--admin-key-file)",
                     ));
                 }
-                self.check_fresh(caller.expect("the admin has a caller"))?;
                 let arm = fowm_envs::real::reward::OperatorBoard::label(
                     request.controller.as_deref(),
                     request.label,
@@ -465,7 +476,6 @@ impl Router {
                 let caller = caller.ok_or_else(|| {
                     Error::bad_request("make needs a caller attachment {key, timeout_ms}")
                 })?;
-                self.check_fresh(caller)?;
                 if let Some(owner) = &request.owner {
                     if !fowm_proto::keys::is_plain_chunk(owner) {
                         return Err(Error::bad_request(format!(

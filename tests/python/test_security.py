@@ -332,7 +332,10 @@ def test_the_python_clients_signed_requests_cannot_be_replayed_and_it_pins_the_s
         assert steps == 2, "the replay did not step"
         learnt = client.pinned(name)
         assert learnt is not None and len(learnt) == 32
-        wrong = fowm.Client(server.endpoint, server.namespace, timeout=2.0)
+        # Without the silent queryable, each query ends at the server's reply.
+        queryable.undeclare()
+        queryable = None
+        wrong = fowm.Client(server.endpoint, server.namespace, timeout=10.0)
         try:
             wrong.pin(name, secrets.token_bytes(32))
             with pytest.raises(fowm.Unavailable, match="pinned identity"):
@@ -343,7 +346,8 @@ def test_the_python_clients_signed_requests_cannot_be_replayed_and_it_pins_the_s
             wrong.close()
         client.request(client.keys.env_op(name, env_id, "close"), {})
     finally:
-        queryable.undeclare()
+        if queryable is not None:
+            queryable.undeclare()
         client.close()
         sniffer.close()
 

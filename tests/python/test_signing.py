@@ -37,8 +37,15 @@ def test_a_signers_make_numbers_must_be_fresh_and_rise():
     import time
 
     fresh, signer = signing.Freshness(), b"\x01" * 32
-    now = time.time_ns() // 1000
+    now = time.time_ns() // 1000 + 1_000
     assert fresh.check(signer, now) is None
-    assert "not above" in (fresh.check(signer, now) or "")
-    assert fresh.check(signer, now + 1) is None
-    assert "from this server's clock" in (fresh.check(b"\x02" * 32, now - (signing.FRESHNESS_S + 1) * 1_000_000) or "")
+    assert "used already" in (fresh.check(signer, now) or ("", ""))[1]
+    assert fresh.check(signer, now + 10) is None
+    assert fresh.check(signer, now + 3) is None, "out of order within the window"
+    assert fresh.check(signer, now + 3) is not None, "but once"
+    assert fresh.check(signer, now + 100) is None
+    assert "more than 64 below" in (fresh.check(signer, now + 20) or ("", ""))[1]
+    stale = fresh.check(b"\x02" * 32, now - (signing.FRESHNESS_S + 1) * 1_000_000)
+    assert stale is not None and "from this server's clock" in stale[1]
+    earlier_run = fresh.check(b"\x03" * 32, now - 60_000_000)
+    assert earlier_run is not None and "before this server started" in earlier_run[1]

@@ -149,6 +149,8 @@ fn a_client_pinned_to_the_servers_identity_refuses_a_rogue_that_claims_its_name(
     let rogue = fowm_client::SessionOptions::connect_to(&server.endpoint).open().unwrap();
     let keys = fowm_proto::Keys::new(&server.namespace).unwrap();
     let rogue_key = SigningKey::generate();
+    let answered = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let counter = answered.clone();
     let _token = rogue
         .liveliness()
         .declare_token(keys.alive(&server.name, &rogue.zid().to_string()))
@@ -166,6 +168,7 @@ fn a_client_pinned_to_the_servers_identity_refuses_a_rogue_that_claims_its_name(
             let caller = fowm_client::caller_of(&query).unwrap().unwrap();
             let seal: ReplySeal = rogue_key.seal(&caller.signature.unwrap(), true, &forged);
             query.reply(query.key_expr().clone(), forged).attachment(encode(&seal)).wait().unwrap();
+            counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         })
         .wait()
         .unwrap();
@@ -180,13 +183,14 @@ fn a_client_pinned_to_the_servers_identity_refuses_a_rogue_that_claims_its_name(
         assert_eq!(info.server, server.name);
         assert!(info.tasks.iter().any(|t| t == "xarm/reach"), "{:?}", info.tasks);
     }
+    assert!(answered.load(std::sync::atomic::Ordering::Relaxed) >= 5, "the rogue answered each");
     let mut env = client.make(Some(&server.name), "xarm/reach").unwrap();
     env.reset(Some(3)).unwrap();
     env.close().unwrap();
     // A client pinned to another key refuses the server too.
     let wrong = server.client();
     wrong.pin(&server.name, SigningKey::generate().public());
-    let err = wrong.with_timeout(Duration::from_secs(2)).info(&server.name).unwrap_err();
+    let err = wrong.with_timeout(Duration::from_secs(5)).info(&server.name).unwrap_err();
     assert!(err.message.contains("ignored"), "{err}");
 }
 
@@ -208,12 +212,15 @@ fn a_signing_admin_sees_every_env_and_sends_no_secret() {
     let env = owner.make(Some(&server.name), "xarm/reach").unwrap();
     let stranger = server.client();
     assert!(stranger.status(&server.name).unwrap().envs.is_empty(), "a stranger sees none");
-    let operator = server.client().with_signing_key(admin);
+    let operator = server.client().with_signing_key(admin.clone());
     let envs = operator.status(&server.name).unwrap().envs;
     assert_eq!(envs.iter().map(|e| e.env_id).collect::<Vec<_>>(), [env.env_id()]);
-    let (_, attachment, _) = sniffer.last("/status");
+    let (key, attachment, body) = sniffer.last("/status");
     let caller: Caller = decode(&attachment, "caller").unwrap();
-    assert_eq!(caller.key, None, "the admin sends no secret");
+    assert_eq!((caller.key, caller.signer), (None, Some(admin.public())), "signed, no secret");
+    // The admin's view, sniffed and sent again, is not shown again.
+    let err = sniffer.send(&key, &attachment, &body).unwrap_err();
+    assert!(err.message.contains("replayed"), "{err}");
     // The admin's tools refuse the public file.
     let Err(err) = fowm_client::signing::acting_as(server.client(), &public, "the admin key")
     else {
@@ -238,7 +245,7 @@ fn a_known_servers_file_records_first_use_and_then_pins_the_server() {
     let other = SigningKey::generate().public();
     std::fs::write(&known, format!("{}/{} {other}\n", server.namespace, server.name)).unwrap();
     let wrong = server.client().with_known_servers(&known).unwrap();
-    let err = wrong.with_timeout(Duration::from_secs(2)).info(&server.name).unwrap_err();
+    let err = wrong.with_timeout(Duration::from_secs(5)).info(&server.name).unwrap_err();
     assert!(err.message.contains("ignored"), "{err}");
     std::fs::write(&known, "fowm/lab 1234\n").unwrap();
     let Err(err) = server.client().with_known_servers(&known) else { panic!("a bad file loaded") };

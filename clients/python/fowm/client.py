@@ -179,6 +179,8 @@ class Client:
         self._secret = _Secret(key if key is not None else secrets.token_hex(16))
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("signing_key must be a 32-byte Ed25519 seed")
+        if signing_key is not None and (key is not None or not signed):
+            raise ValueError("a client either signs (signing_key) or carries a secret key (key, signed=False)")
         self._signer = _Signer(signing_key) if signed and key is None else None
         # The identity pinned for each (root, server): (public key, the session it was learnt from, or
         # None when given with `pin`).
@@ -526,14 +528,19 @@ class Client:
             return None
         identity, ok, body = unsealed
         pin = self._pins.get((root, server))
+        # A pin given (or from a known-servers file) admits its identity only; a learnt one, its
+        # session's.
+        if pin is not None and pin[0] != identity and pin[1] in (None, zid):
+            _log.warning("ignored a reply to %s sealed by %s, not by the identity pinned for %r (%s)", key,
+                         identity.hex(), server, pin[0].hex())
+            return None
+        learnt: str | None = zid
         if pin is None and self._known_servers:
             name = f"{self.keys.namespace}/{server}" if root == "alive" else f"{self.keys.namespace}/agent/{server}"
             record_known_server(self._known_servers, name, identity)
-        if pin is not None and pin[0] != identity and pin[1] == zid:
-            _log.warning("ignored a reply to %s sealed by %s: session %s sealed with %s before", key, identity.hex(),
-                         zid, pin[0].hex())
-            return None
-        self._pins[(root, server)] = (identity, zid)
+            learnt = None  # recorded: pinned as the file pins it
+        if pin is None or pin[1] is not None:
+            self._pins[(root, server)] = (identity, learnt)
         return ok, body
 
     def _exchange_pinned(self, key: str, key_expr, root: str, server: str, payload: bytes, attachment: bytes,

@@ -79,25 +79,44 @@ def read_or_create_identity(path: str) -> bytes:
     return seed
 
 
+# Signers remembered at once, and how far below a signer's highest number a request may still come, once.
+MAX_SIGNERS, WINDOW = 65_536, 64
+
+
 class Freshness:
-    """Signed makes refused when their number (the client's clock in µs) is stale or not above the
-    signer's last (env operations are guarded per env instead)."""
+    """Replays of signed makes refused, as fowm-client's `freshness`: a number (the client's clock in
+    µs) further than FRESHNESS_S from the server's clock, from before the server started, or one the
+    signer used already (out of order by up to WINDOW is fine). Env operations are guarded per env."""
 
     def __init__(self) -> None:
-        self._last: dict[bytes, int] = {}
+        self._seen: dict[bytes, tuple[int, int]] = {}  # signer -> (highest, bit k: highest - 1 - k came)
         self._lock = threading.Lock()
+        self._started = time.time_ns() // 1000
 
-    def check(self, signer: bytes, request: int) -> str | None:
-        """Why the request is refused, or None (it is then remembered)."""
+    def check(self, signer: bytes, request: int) -> tuple[str, str] | None:
+        """(wire error code, why) the request is refused, or None (it is then remembered)."""
         now, window = time.time_ns() // 1000, FRESHNESS_S * 1_000_000
         if abs(request - now) > window:
-            return (f"the signed request's number (its client's clock) is {abs(request - now) // 1_000_000} s from "
-                    f"this server's clock, more than {FRESHNESS_S} s: a replayed request, or a clock that is off")
+            return "bad_request", (f"the signed request's number (its client's clock) is {abs(request - now) // 1_000_000} s "
+                                   f"from this server's clock, more than {FRESHNESS_S} s: a replayed request, or a clock "
+                                   "that is off")
+        if request < self._started:
+            return "bad_request", ("the signed request's number (its client's clock) is from before this server started: a "
+                                   "request to an earlier run replayed, or a clock behind this one's")
         with self._lock:
-            seen = self._last.get(signer)
-            if seen is not None and request <= seen:
-                return f"request number {request} is not above this signer's last ({seen}): a replayed request"
-            if len(self._last) >= 65_536:
-                self._last = {k: v for k, v in self._last.items() if v + window >= now}
-            self._last[signer] = request
+            if signer not in self._seen and len(self._seen) >= MAX_SIGNERS:
+                self._seen = {k: v for k, v in self._seen.items() if v[0] + window >= now}
+                if len(self._seen) >= MAX_SIGNERS:
+                    return "busy", "too many signers made requests lately; retry shortly"
+            highest, below = self._seen.get(signer, (0, 0))
+            if request > highest:
+                shift = request - highest
+                below = ((below << shift) | (1 << (shift - 1))) & ((1 << WINDOW) - 1) if shift <= WINDOW else 0
+                self._seen[signer] = (request, below)
+                return None
+            back = highest - request
+            if back == 0 or back > WINDOW or below & (1 << (back - 1)):
+                return "bad_request", (f"request number {request} was used already, or is more than {WINDOW} below this "
+                                       f"signer's highest ({highest}): a replayed request")
+            self._seen[signer] = (highest, below | (1 << (back - 1)))
         return None

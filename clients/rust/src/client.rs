@@ -183,15 +183,19 @@ impl Client {
         })
     }
 
-    /// Records `server`'s identity learnt on first use in the known-servers file, if there is one.
-    fn record_known(&self, server: &str, identity: &PublicKey) {
-        let Some(path) = &self.known_servers else { return };
+    /// Records `server`'s identity learnt on first use in the known-servers file; whether it did.
+    fn record_known(&self, server: &str, identity: &PublicKey) -> bool {
+        let Some(path) = &self.known_servers else { return false };
         let name = crate::known_servers::entry_name(self.keys.namespace(), server);
         match crate::known_servers::record(path, &name, identity) {
             Ok(()) => {
-                tracing::info!(server, %identity, file = %path.display(), "recorded a server's identity")
+                tracing::info!(server, %identity, file = %path.display(), "recorded a server's identity");
+                true
             }
-            Err(e) => tracing::warn!(server, "{e}"),
+            Err(e) => {
+                tracing::warn!(server, "{e}");
+                false
+            }
         }
     }
 
@@ -622,12 +626,15 @@ impl Client {
                             ignored += 1;
                             continue;
                         }
-                        if pin.is_none() {
-                            self.record_known(server, &identity);
-                        }
-                        if !matches!(pin, Some(Pin::Given(_))) {
-                            self.lock_pins()
-                                .insert(server.to_owned(), Pin::Learnt(identity, zid.clone()));
+                        // Recorded in a known-servers file, it is pinned as the file pins it.
+                        let learnt = match pin.is_none() && self.record_known(server, &identity) {
+                            true => Pin::Given(identity),
+                            false => Pin::Learnt(identity, zid.clone()),
+                        };
+                        let mut pins = self.lock_pins();
+                        // A pin given meanwhile stays.
+                        if !matches!(pins.get(server), Some(Pin::Given(_))) {
+                            pins.insert(server.to_owned(), learnt);
                         }
                         Some(outcome)
                     }

@@ -161,8 +161,16 @@ impl Host {
             return;
         }
         let queued = table.queued.get(caller).copied().unwrap_or(0);
+        // A signed request refused here has used its number all the same.
+        let counters = table.workers[&id].counters.clone();
+        let used = |request: u64| {
+            if caller.is_signed() {
+                counters.refused_number.fetch_max(request, Ordering::Relaxed);
+            }
+        };
         if queued >= self.limits.queued_per_client {
             drop(table);
+            used(job.request);
             return (job.reply)(Err(busy(format!(
                 "this client already has {queued} requests queued on this server; wait for \
                  their replies"
@@ -170,6 +178,7 @@ impl Host {
         }
         if table.queued_bytes + job.body.len() > self.limits.queued_bytes {
             drop(table);
+            used(job.request);
             return (job.reply)(Err(busy("the server's queues are full; retry shortly".into())));
         }
         *table.queued.entry(*caller).or_default() += 1;
@@ -189,10 +198,13 @@ impl Host {
         };
         match jobs.try_send(job) {
             Ok(()) => {}
-            Err(mpsc::TrySendError::Full(job)) => (job.reply)(Err(busy(format!(
-                "env {id} already has {} requests queued; wait for their replies",
-                self.limits.queue_per_env
-            )))),
+            Err(mpsc::TrySendError::Full(job)) => {
+                used(job.request);
+                (job.reply)(Err(busy(format!(
+                    "env {id} already has {} requests queued; wait for their replies",
+                    self.limits.queue_per_env
+                ))))
+            }
             Err(mpsc::TrySendError::Disconnected(job)) => (job.reply)(Err(unknown_env(id))),
         }
     }

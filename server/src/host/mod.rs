@@ -68,6 +68,9 @@ struct Counters {
     closing: AtomicBool,
     /// Who asked to close the instance: answered once the env is closed.
     closer: Mutex<Option<ReplyFn>>,
+    /// The highest number of a signed request refused before it reached the worker (`busy`):
+    /// used all the same, so that it cannot be sent again later.
+    refused_number: AtomicU64,
 }
 
 struct Worker {

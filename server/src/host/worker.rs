@@ -39,6 +39,8 @@ pub(super) fn serve_instance(
     let mut last: Option<(u64, Result<Vec<u8>, Error>)> = None;
     // The highest number run, for a signed owner (whose numbers must rise).
     let (strict, mut highest) = (gate.turn.is_signed(), 0u64);
+    // The highest number of a job dropped past its deadline.
+    let mut dropped = 0u64;
     loop {
         if counters.closing.load(Ordering::Relaxed) {
             // Answer what is still queued, without running it.
@@ -60,15 +62,18 @@ pub(super) fn serve_instance(
             (job.reply)(result.clone());
             continue;
         }
-        if strict && job.request <= highest {
+        let used = highest.max(dropped).max(counters.refused_number.load(Ordering::Relaxed));
+        if strict && job.request <= used {
             (job.reply)(Err(Error::bad_request(format!(
-                "request number {} is not above env {id}'s last ({highest}): a replayed or \
+                "request number {} is not above env {id}'s last ({used}): a replayed or \
                  reordered request",
                 job.request
             ))));
             continue;
         }
         if job.deadline.is_some_and(|d| Instant::now() > d) {
+            // Not run, but its number is used: it cannot be sent again later.
+            dropped = dropped.max(job.request);
             (job.reply)(Err(Error::new(
                 ErrorCode::Timeout,
                 format!("dropped {} for env {id}: its client stopped waiting", op.as_str()),

@@ -320,6 +320,8 @@ class _Instance:
         try:
             self.jobs.put_nowait(job)
         except queue.Full:
+            if self.key.startswith(SIGNER_PREFIX):  # refused, its number is used all the same
+                self.highest_request = max(self.highest_request, job.request)
             raise WireError("busy", f"env {self.env_id} has {QUEUE_PER_ENV} jobs waiting: retry after earlier replies") from None
 
     def stop(self) -> None:
@@ -362,6 +364,8 @@ class _Instance:
                                  f"({self.highest_request}): a replayed or reordered request"))
                 continue
             if time.monotonic() > job.deadline:
+                # Not run, but its number is used: it cannot be sent again later.
+                self.highest_request = max(self.highest_request, job.request)
                 job.deliver(WireError("timeout", "the request waited past its timeout_ms and was dropped"))
                 continue
             self.last_used = time.monotonic()
@@ -760,7 +764,7 @@ class EnvServer:
             if attachment is not None and attachment.signer is not None:
                 refused = self._freshness.check(attachment.signer, request)
                 if refused:
-                    raise _bad(refused)
+                    raise WireError(*refused)
             try:
                 self._makes.put_nowait((key, body, reply))
             except queue.Full:
