@@ -16,8 +16,7 @@ use fowm_client::{SessionOptions, SigningKey};
 use fowm_proto::MAX_MAKES_IN_FLIGHT;
 use fowm_proto::{
     decode, encode, Caller, Error, ErrorCode, Identity, Keys, MakeReply, MakeRequest, PublicKey,
-    Route, SealedError, ServerInfo, ServerOp, ServerStatus, Signature, MAX_REQUEST_BYTES,
-    PROTOCOL_VERSION,
+    Route, ServerInfo, ServerOp, ServerStatus, Signature, MAX_REQUEST_BYTES, PROTOCOL_VERSION,
 };
 use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
@@ -579,28 +578,11 @@ impl Replier {
             )),
             other => other,
         };
-        let query = &self.query;
-        let sent = match (result, &self.seal) {
-            (Ok(body), None) => query.reply(query.key_expr().clone(), body).wait(),
-            (Ok(body), Some((key, request))) => {
-                let seal = encode(&key.seal(request, true, &body));
-                query.reply(query.key_expr().clone(), body).attachment(seal).wait()
-            }
-            (Err(error), seal) => {
-                self.counters.errors.fetch_add(1, Ordering::Relaxed);
-                let error = encode(&error);
-                match seal {
-                    None => query.reply_err(error).wait(),
-                    Some((key, request)) => {
-                        let seal = key.seal(request, false, &error);
-                        query.reply_err(encode(&SealedError { error, seal })).wait()
-                    }
-                }
-            }
-        };
-        if let Err(e) = sent {
-            tracing::warn!(key = query.key_expr().as_str(), "reply failed: {e}");
+        if result.is_err() {
+            self.counters.errors.fetch_add(1, Ordering::Relaxed);
         }
+        let seal = self.seal.as_ref().map(|(key, request)| (key, request));
+        fowm_client::send_reply(&self.query, seal, result);
     }
 
     fn boxed(self) -> ReplyFn {

@@ -319,32 +319,8 @@ fn enqueue(
                 queue::TOTAL
             ),
         );
-        reply(&request.query, request.signature.as_ref().map(|s| (seal, s)), Err(busy));
-    }
-}
-
-/// Answers `query` with `result`, sealed with the service's key for a signed request.
-fn reply(
-    query: &zenoh::query::Query,
-    seal: Option<(&SigningKey, &fowm_proto::Signature)>,
-    result: Result<Vec<u8>, Error>,
-) {
-    let key = query.key_expr().as_str();
-    let sent = match (result, seal) {
-        (Ok(body), None) => query.reply(key, body).wait(),
-        (Ok(body), Some((service, request))) => {
-            let seal = encode(&service.seal(request, true, &body));
-            query.reply(key, body).attachment(seal).wait()
-        }
-        (Err(error), None) => query.reply_err(encode(&error)).wait(),
-        (Err(error), Some((service, request))) => {
-            let error = encode(&error);
-            let seal = service.seal(request, false, &error);
-            query.reply_err(encode(&fowm_proto::SealedError { error, seal })).wait()
-        }
-    };
-    if let Err(e) = sent {
-        tracing::warn!(key, "reply failed: {e}");
+        let seal = request.signature.as_ref().map(|s| (seal, s));
+        fowm_client::send_reply(&request.query, seal, Err(busy));
     }
 }
 
@@ -411,7 +387,7 @@ impl Service {
     fn answer(&mut self, request: Request) {
         let Request { query, signature, caller } = request;
         let result = caller.and_then(|caller| self.handle(&query, caller));
-        reply(&query, signature.as_ref().map(|s| (&self.identity, s)), result);
+        fowm_client::send_reply(&query, signature.as_ref().map(|s| (&self.identity, s)), result);
     }
 
     fn handle(

@@ -34,7 +34,7 @@ import zenoh
 
 from . import errors, signing
 from ._wire import MAX_REQUEST_BYTES
-from .protocol import DEFAULT_NAMESPACE, Keys, decode, encode, is_hex_id
+from .protocol import DEFAULT_NAMESPACE, Keys, decode, encode, is_hex, is_hex_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_TIMEOUT = 10.0
@@ -594,7 +594,7 @@ def read_known_servers(path: str, namespace: str) -> dict[tuple[str, str], bytes
         words = line.split("#", 1)[0].split()
         if not words:
             continue
-        if len(words) != 2 or not _is_hex(words[1], 64):
+        if len(words) != 2 or not is_hex(words[1], 64):
             raise ValueError(f"{path}:{number}: expected NAME and 64 hex digits, got {line[:80]!r}")
         rest = words[0][len(namespace) + 1:] if words[0].startswith(f"{namespace}/") else None
         if rest is None:
@@ -618,20 +618,8 @@ def record_known_server(path: str, name: str, identity: bytes) -> None:
     os.replace(temporary, path)
 
 
-def _is_hex(text: str, digits: int) -> bool:
-    return len(text) == digits and all(c in "0123456789abcdef" for c in text)
-
-
-def read_signing_key(path: str) -> bytes:
-    """The 32-byte seed in a secret key file of `fowm-server keygen` ("fowm-ed25519-secret HEX"); the
-    error names the file, never its content."""
-    words = open(path).read().split()
-    if len(words) != 2 or words[0] != "fowm-ed25519-secret" or len(words[1]) != 64:
-        raise ValueError(f"{path} is not a secret key file of fowm-server keygen (\"fowm-ed25519-secret <64 hex digits>\")")
-    try:
-        return bytes.fromhex(words[1])
-    except ValueError:
-        raise ValueError(f"{path} is not a secret key file of fowm-server keygen") from None
+# The seed in a secret key file of `fowm-server keygen`, for `signing_key=`.
+read_signing_key = signing.read_secret_key_file
 
 
 # What `_exchange` returns for a query that ended with no reply at all.

@@ -181,9 +181,14 @@ def _is_plain(chunk: str) -> bool:
     return bool(chunk) and not _RESERVED & set(chunk)
 
 
+def is_hex(text: object, digits: int) -> bool:
+    """Whether `text` is exactly `digits` lowercase hex digits."""
+    return isinstance(text, str) and len(text) == digits and all(c in "0123456789abcdef" for c in text)
+
+
 def is_hex_id(text: object) -> bool:
     """Whether `text` is an env id or client key: 32 lowercase hex digits."""
-    return isinstance(text, str) and len(text) == 32 and all(c in "0123456789abcdef" for c in text)
+    return is_hex(text, 32)
 
 
 def check_env_id(env_id: object) -> str:

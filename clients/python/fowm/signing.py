@@ -60,14 +60,23 @@ def sealed_error(key: SigningKey, request_signature: bytes, error: bytes) -> byt
 SECRET_FILE_TAG = "fowm-ed25519-secret"
 
 
+def read_secret_key_file(path: str) -> bytes:
+    """The 32-byte seed in a secret key file of `fowm-server keygen` ("fowm-ed25519-secret HEX"); the
+    error names the file, never its content."""
+    words = open(path).read().split()
+    if len(words) != 2 or words[0] != SECRET_FILE_TAG or len(words[1]) != 64:
+        raise ValueError(f"{path} is not a secret key file of fowm-server keygen (\"{SECRET_FILE_TAG} <64 hex digits>\")")
+    try:
+        return bytes.fromhex(words[1])
+    except ValueError:
+        raise ValueError(f"{path} is not a secret key file of fowm-server keygen") from None
+
+
 def read_or_create_identity(path: str) -> bytes:
     """The 32-byte seed in the identity key file `path` ("fowm-ed25519-secret HEX", as `fowm-server
     keygen` writes), or a new one written there (mode 0600, atomically) if the file is missing."""
     if os.path.exists(path):
-        words = open(path).read().split()
-        if len(words) != 2 or words[0] != SECRET_FILE_TAG or len(words[1]) != 64:
-            raise ValueError(f"{path} is not an identity key file (\"{SECRET_FILE_TAG} <64 hex digits>\")")
-        return bytes.fromhex(words[1])
+        return read_secret_key_file(path)
     seed = bytes(SigningKey.generate())
     temporary = f"{path}.tmp-{os.getpid()}"
     fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)

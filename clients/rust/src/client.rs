@@ -792,6 +792,33 @@ pub fn name_holder(
     Ok(holder)
 }
 
+/// Answers `query` with `result` (a reply body, or the error to reply with), sealed with `seal`'s
+/// key for the request it signed (servers and the agent service reply so); a failed send is
+/// logged.
+pub fn send_reply(
+    query: &zenoh::query::Query,
+    seal: Option<(&SigningKey, &Signature)>,
+    result: Result<Vec<u8>, Error>,
+) {
+    let key = query.key_expr();
+    let sent = match (result, seal) {
+        (Ok(body), None) => query.reply(key.clone(), body).wait(),
+        (Ok(body), Some((signer, request))) => {
+            let seal = encode(&signer.seal(request, true, &body));
+            query.reply(key.clone(), body).attachment(seal).wait()
+        }
+        (Err(error), None) => query.reply_err(encode(&error)).wait(),
+        (Err(error), Some((signer, request))) => {
+            let error = encode(&error);
+            let seal = signer.seal(request, false, &error);
+            query.reply_err(encode(&SealedError { error, seal })).wait()
+        }
+    };
+    if let Err(e) = sent {
+        tracing::warn!(key = key.as_str(), "reply failed: {e}");
+    }
+}
+
 /// The caller a request's attachment names, if it carries one; its size is checked before it is
 /// copied (servers and the agent service read it so).
 pub fn caller_of(query: &zenoh::query::Query) -> Result<Option<Caller>, Error> {

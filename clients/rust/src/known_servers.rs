@@ -53,23 +53,17 @@ pub fn entry_name(namespace: &str, server: &str) -> String {
 
 /// Adds `NAME HEX` to `path` (made if missing), rewriting the file atomically.
 pub fn record(path: &Path, name: &str, identity: &PublicKey) -> Result<(), String> {
-    use std::io::Write;
-    let fail = |e: std::io::Error| format!("cannot record in {}: {e}", path.display());
     let mut text = match std::fs::read_to_string(path) {
         Ok(text) => text,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
-        Err(e) => return Err(fail(e)),
+        Err(e) => return Err(format!("cannot record in {}: {e}", path.display())),
     };
     if !text.is_empty() && !text.ends_with('\n') {
         text.push('\n');
     }
     text.push_str(&format!("{name} {identity}\n"));
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let mut file = tempfile::NamedTempFile::new_in(dir).map_err(fail)?;
-    file.write_all(text.as_bytes()).map_err(fail)?;
-    file.as_file().sync_all().map_err(fail)?;
-    file.persist(path).map_err(|e| fail(e.error))?;
-    Ok(())
+    fowm_common::write_atomically(path, text.as_bytes())
+        .map_err(|e| format!("cannot record in {}: {e:#}", path.display()))
 }
 
 #[cfg(test)]

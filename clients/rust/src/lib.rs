@@ -14,7 +14,8 @@ pub mod signing;
 
 pub use agent::AgentClient;
 pub use client::{
-    caller_of, name_holder, read_key_file, Client, ServerListing, SilentServer, DEFAULT_TIMEOUT,
+    caller_of, name_holder, read_key_file, send_reply, Client, ServerListing, SilentServer,
+    DEFAULT_TIMEOUT,
 };
 pub use remote_env::RemoteEnv;
 pub use session::{

@@ -2,7 +2,7 @@
 //! files, signing a request and checking one, sealing a reply and checking a seal. The bytes
 //! signed are fowm-proto's ([`fowm_proto::signing`]).
 
-use fowm_proto::signing::{parse_hex_bytes, reply_message, request_message};
+use fowm_proto::signing::{hex, parse_hex_bytes, reply_message, request_message};
 use fowm_proto::{Caller, Error, ErrorCode, Identity, PublicKey, ReplySeal, Signature};
 use ring::signature::{Ed25519KeyPair, KeyPair, UnparsedPublicKey, ED25519};
 use std::path::Path;
@@ -222,10 +222,6 @@ pub fn sha256(bytes: &[u8]) -> [u8; 32] {
     ring::digest::digest(&ring::digest::SHA256, bytes).as_ref().try_into().expect("32 bytes")
 }
 
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
 fn getrandom(bytes: &mut [u8]) {
     use ring::rand::SecureRandom;
     ring::rand::SystemRandom::new()
@@ -291,7 +287,6 @@ mod tests {
     #[test]
     fn signatures_match_the_python_clients_byte_for_byte() {
         let key = SigningKey::from_seed([7; 32]);
-        let hex = |bytes: &[u8]| hex(bytes);
         assert_eq!(
             key.public().to_string(),
             "ea4a6c63e29c520abef5507b132ec5f9954776aebebe7b92421eea691446d22c"
