@@ -57,14 +57,15 @@ pub struct ServeArgs {
     /// The most env instances this server hosts at once [default: 256]
     #[arg(long, value_name = "N")]
     pub max_envs: Option<usize>,
-    /// The most env instances one client holds at once [default: 64]
+    /// The most env instances one client holds at once (one account, for requests sent as a
+    /// zenoh account: docs/server.md) [default: 64]
     #[arg(long, value_name = "N")]
     pub max_envs_per_client: Option<usize>,
     /// The memory all env instances may take, as estimated from their make options
     /// (about 8 MiB + 3 × image_size² × (frame_stack + 2) bytes each) [default: 8192]
     #[arg(long, value_name = "MIB")]
     pub memory_budget_mib: Option<u64>,
-    /// The memory one client's env instances may take [default: 2048]
+    /// The memory one client's (or account's) env instances may take [default: 2048]
     #[arg(long, value_name = "MIB")]
     pub client_memory_mib: Option<u64>,
     /// Close instances without a request for this many seconds; 0: never [default: 3600]

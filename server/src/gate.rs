@@ -1,14 +1,13 @@
 //! A fair gate for renders: at most `slots` run at once, and when one ends the next slot goes to
-//! the client after the last one served (round robin over clients, first come first served within
-//! a client), so that one client's many or large renders cannot starve another's.
+//! the share after the last one served (round robin over clients' shares, first come first served
+//! within one), so that one client's many or large renders cannot starve another's.
 
-use fowm_proto::Identity;
 use std::collections::{BTreeMap, VecDeque};
 use std::ops::Bound::{Excluded, Unbounded};
 use std::sync::{Condvar, Mutex};
 
-/// Who waits for a slot: one key per client.
-pub type Turn = Identity;
+/// Who waits for a slot: one share (an account, or a client's identity) each.
+pub type Turn = crate::host::Share;
 
 #[derive(Default)]
 struct State {
@@ -55,12 +54,12 @@ impl RenderGate {
     fn grant(&self, state: &mut State) {
         let mut granted_any = false;
         while state.running < self.slots {
-            let after = state.last_served;
-            let later = match after {
+            let later = match &state.last_served {
                 Some(c) => state.waiting.range((Excluded(c), Unbounded)).next(),
                 None => None,
             };
-            let next = later.map(|(&c, _)| c).or_else(|| state.waiting.keys().next().copied());
+            let next =
+                later.map(|(c, _)| c.clone()).or_else(|| state.waiting.keys().next().cloned());
             let Some(client) = next else { break };
             let queue = state.waiting.get_mut(&client).expect("a waiting client");
             let ticket = queue.pop_front().expect("non-empty");
@@ -93,23 +92,25 @@ impl Drop for Slot<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use fowm_proto::ClientKey;
+    use crate::host::Share;
+    use fowm_proto::{ClientKey, Identity};
     use std::sync::{mpsc, Arc};
     use std::time::Duration;
 
     #[test]
     fn a_second_client_is_served_before_the_first_clients_backlog() {
         let gate = Arc::new(RenderGate::new(1));
-        let mut keys = [Identity::Key(ClientKey::random()), Identity::Key(ClientKey::random())];
+        let share = || Share::Identity(Identity::Key(ClientKey::random()));
+        let mut keys = [share(), share()];
         keys.sort();
         let [one, two] = keys;
         let (order_tx, order) = mpsc::channel();
-        let first = gate.enter(one);
+        let first = gate.enter(one.clone());
         let mut threads = Vec::new();
         // Client 1 queues five renders, then client 2 one.
-        for (client, label) in
-            [(one, "a1"), (one, "a2"), (one, "a3"), (one, "a4"), (one, "a5"), (two, "b1")]
-        {
+        let labels = ["a1", "a2", "a3", "a4", "a5", "b1"];
+        for (i, label) in labels.into_iter().enumerate() {
+            let client = if i < 5 { one.clone() } else { two.clone() };
             let (gate, order_tx) = (gate.clone(), order_tx.clone());
             threads.push(std::thread::spawn(move || {
                 let _slot = gate.enter(client);

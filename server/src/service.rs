@@ -9,7 +9,7 @@
 //! `info` needs none. The server seals every reply to a signed request with its identity key,
 //! and refuses a signed `make` or `label` whose number is stale or not above that signer's last.
 
-use crate::host::{Host, HostLimits, Job, ReplyFn};
+use crate::host::{Host, HostLimits, Job, ReplyFn, Requester};
 use fowm_client::freshness::Freshness;
 use fowm_client::signing::identity_of;
 use fowm_client::{SessionOptions, SigningKey};
@@ -103,11 +103,11 @@ struct ServerJob {
     reply: Replier,
 }
 
-/// A request's caller, and the identity its key or signature proves.
-#[derive(Clone, Copy)]
+/// A request's caller, the identity its key or signature proves, and whose quotas it uses.
+#[derive(Clone)]
 struct Verified {
     caller: Caller,
-    identity: Identity,
+    requester: Requester,
 }
 
 impl Server {
@@ -330,11 +330,13 @@ impl Router {
         }
         let body = reply.query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
         let key_expr = reply.query.key_expr().as_str().to_owned();
+        let addressed = self.keys.route(&self.name, &key_expr);
+        let account = addressed.as_ref().ok().and_then(|a| a.account);
         let verified = caller.and_then(|caller| {
             caller
                 .map(|caller| {
                     let identity = identity_of(&caller, &key_expr, &body)?;
-                    Ok(Verified { caller, identity })
+                    Ok(Verified { caller, requester: Requester::new(identity, account) })
                 })
                 .transpose()
         });
@@ -342,7 +344,7 @@ impl Router {
             Ok(caller) => caller,
             Err(e) => return reply.send(Err(e)),
         };
-        let route = self.keys.route(&self.name, &key_expr);
+        let route = addressed.map(|a| a.route);
         let needs_caller = |caller: Option<Verified>| {
             caller.ok_or_else(|| {
                 Error::bad_request(
@@ -359,7 +361,7 @@ impl Router {
         match route {
             Ok(Route::Server(ServerOp::Batch)) => match needs_caller(caller) {
                 Ok(v) => self.host.dispatch_batch(
-                    &v.identity,
+                    &v.requester,
                     &body,
                     reply.boxed(),
                     deadline(&v.caller),
@@ -388,7 +390,7 @@ impl Router {
                 Ok(v) => {
                     let (reply, deadline) = (reply.boxed(), deadline(&v.caller));
                     let job = Job { op, body, reply, deadline, request: v.caller.request };
-                    self.host.dispatch(&v.identity, id, job)
+                    self.host.dispatch(&v.requester, id, job)
                 }
                 Err(e) => reply.send(Err(e)),
             },
@@ -407,13 +409,13 @@ impl Router {
 
     /// Whether `caller` is the server's admin.
     fn is_admin(&self, caller: Option<&Verified>) -> bool {
-        matches!((caller, &self.admin), (Some(c), Some(a)) if c.identity.matches(a))
+        matches!((caller, &self.admin), (Some(c), Some(a)) if c.requester.identity.matches(a))
     }
 
     /// Refuses a signed caller's `make`, `label` or admin `status` that is stale or seen before
     /// (a replay).
     fn check_fresh(&self, caller: &Verified) -> Result<(), Error> {
-        match caller.identity {
+        match caller.requester.identity {
             Identity::Signer(signer) => self.freshness.check(&signer, caller.caller.request),
             Identity::Key(_) => Ok(()),
         }
@@ -453,7 +455,7 @@ impl Router {
                     hosted: self.host.len() as u64,
                     max_envs: limits.max_envs as u64,
                     idle_timeout_s: limits.idle_timeout.map_or(0.0, |t| t.as_secs_f64()),
-                    envs: self.host.status(caller.map(|c| &c.identity), admin),
+                    envs: self.host.status(caller.map(|c| &c.requester.identity), admin),
                 }))
             }
             ServerOp::Label => {
@@ -483,8 +485,12 @@ impl Router {
                     }
                 }
                 let owner = request.owner.as_deref();
-                let (env_id, spec) =
-                    self.host.make(&request.task, &request.options, owner, caller.identity)?;
+                let (env_id, spec) = self.host.make(
+                    &request.task,
+                    &request.options,
+                    owner,
+                    caller.requester.clone(),
+                )?;
                 Ok(encode(&MakeReply { env_id, spec }))
             }
             ServerOp::Batch => unreachable!("batches go to the host"),

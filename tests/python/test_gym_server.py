@@ -14,8 +14,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import zenoh
+
 import fowm
-from fowm.client import Client
+from fowm.client import Client, _account_of
+from fowm.protocol import Keys
 from fowm.servers.local_server import find_binary, free_loopback_endpoint, on_a_free_port, spawn_ready
 from fowm.protocol import array_to_wire
 
@@ -468,6 +471,92 @@ def test_memory_budgets_and_oversized_batches_are_refused_before_any_work(tmp_pa
             assert len(client.request(batch, {"items": resets["items"][:2]})["results"]) == 2
         finally:
             client.close()
+
+
+def test_malformed_signed_attachments_are_refused_by_name_and_the_server_keeps_serving(hosted):
+    import msgpack
+
+    server, endpoint, namespace = hosted
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(config)
+    make_key = f"{namespace}/srv/gym-host/make"
+    body = msgpack.packb({"task": "painter"})
+    hosted_before = len(server._instances)
+    cases = [
+        ("a short signer", {"request": 9, "signer": b"\7" * 31, "signature": b"\7" * 64}, "32 bytes"),
+        ("a short signature", {"request": 9, "signer": b"\7" * 32, "signature": b"\7" * 63}, "signature 64"),
+        ("a signer without a signature", {"request": 9, "signer": b"\7" * 32}, "either a key, or a signer"),
+        ("a key beside a signer", {"key": "ab" * 16, "request": 9, "signer": b"\7" * 32, "signature": b"\7" * 64},
+         "either a key, or a signer"),
+        ("a signer as text", {"request": 9, "signer": "ab" * 16, "signature": b"\7" * 64}, "either a key, or a signer"),
+        ("no request number", {"signer": b"\7" * 32, "signature": b"\7" * 64}, "request number"),
+        ("a forged signature", {"request": 9, "signer": b"\7" * 32, "signature": b"\7" * 64}, "does not verify"),
+    ]
+    try:
+        for what, fields, named in cases:
+            attachment = msgpack.packb({"timeout_ms": 5000, **fields})
+            reply = next(iter(session.get(make_key, payload=body, attachment=attachment, timeout=5.0)))
+            assert reply.err is not None, what
+            error = msgpack.unpackb(reply.err.payload.to_bytes(), raw=False)
+            if "seal" in error:  # an error to a request with a signature is sealed
+                error = msgpack.unpackb(error["error"], raw=False)
+            assert error["code"] == "bad_request" and named in error["message"], (what, error)
+        assert len(server._instances) == hosted_before, "nothing was made"
+        client = Client(endpoint, namespace)
+        try:
+            env_id = client.request(client.keys.server_op("gym-host", "make"), {"task": "painter"})["env_id"]
+            client.request(client.keys.env_op("gym-host", env_id, "close"), {})
+        finally:
+            client.close()
+    finally:
+        session.close()
+
+
+def test_the_key_pairs_of_one_account_share_its_quotas():
+    """Requests sent as an account (`by/ACCOUNT/`, which the router's access control binds to the session's
+    account) count against the account's quotas however many key pairs send them, as on fowm-server; each env
+    still answers only to the key pair that made it."""
+    painter = {"painter": lambda: limited(Painter(), 30)}
+    namespace = f"gs-{uuid.uuid4().hex[:8]}"
+    endpoint, server = on_a_free_port(lambda endpoint: fowm.serve(
+        painter, name="shares", listen=endpoint, namespace=namespace, max_envs_per_client=2))
+    with server:
+        clients = [Client(endpoint, namespace) for _ in range(3)]
+        try:
+            def make(client: Client, account: str | None) -> str:
+                client.keys = Keys(namespace, account)
+                return client.request(client.keys.server_op("shares", "make"), {"task": "painter"})["env_id"]
+
+            first = make(clients[0], "alice")
+            make(clients[1], "alice")
+            with pytest.raises(fowm.TooManyEnvs, match="account 'alice' holds its limit of 2 envs"):
+                make(clients[2], "alice")
+            make(clients[2], "bob")  # another account's share
+            make(clients[2], None)  # the key pair's own
+            spec = clients[1].keys.env_op("shares", first, "spec")
+            with pytest.raises(fowm.UnknownEnv):
+                clients[1].request(spec, {})
+            assert clients[0].request(clients[0].keys.env_op("shares", first, "spec"), {})["task"] == "painter"
+            with pytest.raises(fowm.BadRequest, match="names no account"):
+                clients[0].request(f"{namespace}/srv/shares/by/alice", {})
+        finally:
+            for client in clients:
+                client.close()
+
+
+def test_a_client_authenticating_as_an_account_sends_as_it():
+    config = zenoh.Config()
+    assert _account_of(config) is None
+    config.insert_json5("transport/auth/usrpwd/user", '"alice"')
+    assert _account_of(config) == "alice"
+    keys = Keys("fowm", "alice")
+    assert keys.env_op("lab", "ab" * 16, "step") == f"fowm/srv/lab/by/alice/env/{'ab' * 16}/step"
+    assert keys.op_of_key("lab", keys.server_op("lab", "make")) == "make"
+    with pytest.raises(ValueError, match="account"):
+        Keys("fowm", "a/b")
 
 
 def test_a_second_server_of_one_name_is_refused_with_the_reason(hosted):

@@ -9,6 +9,8 @@ import logging
 import os
 import secrets
 import stat
+import subprocess
+import sys
 import time
 
 import msgpack
@@ -18,6 +20,7 @@ import zenoh
 
 import fowm
 import fowm.servers.embedded
+from fowm.client import read_known_servers
 from fowm.protocol import array_to_wire, encode
 
 ZERO = np.zeros(3, np.float32)
@@ -350,6 +353,17 @@ def test_the_python_clients_signed_requests_cannot_be_replayed_and_it_pins_the_s
             queryable.undeclare()
         client.close()
         sniffer.close()
+
+
+def test_processes_recording_in_one_known_servers_file_at_once_lose_no_entry(tmp_path):
+    """Recording takes `{path}.lock` (the Rust client takes the same lock), so writers take turns."""
+    known = str(tmp_path / "known_servers")
+    script = ("import sys; from fowm.client import record_known_server as r; "
+              "[r(sys.argv[1], f'lab/arm{sys.argv[2]}-{i}', bytes([i]) * 32) for i in range(20)]")
+    writers = [subprocess.Popen([sys.executable, "-c", script, known, str(n)]) for n in range(4)]
+    assert [w.wait(timeout=60) for w in writers] == [0] * 4
+    pins = read_known_servers(known, "lab")
+    assert len(pins) == 80, sorted(pins)
 
 
 def test_a_known_servers_file_records_first_use_and_pins_what_it_names(server, tmp_path):

@@ -2,7 +2,8 @@
 //! are read from the doc; only their `/etc/fowm/` paths change): a router that authenticates every
 //! session and enforces zenoh's access control over TLS, a server connecting as `server`, a client
 //! `alice`, and two accounts that try to pose as servers: `bob`, a client, and `mallory`, on no
-//! list. Loopback only, with certificates generated here, multicast scouting off.
+//! list. Each client account sends requests as itself only, and shares one quota over all its
+//! key pairs. Loopback only, with certificates generated here, multicast scouting off.
 
 use fowm_client::AgentClient;
 use fowm_client::{Client, Mode, SessionOptions};
@@ -186,6 +187,8 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
             &endpoint,
             "--reap-grace",
             "1",
+            "--max-envs-per-client",
+            "2",
         ],
         &[("FOWM_LOG", "debug")],
     );
@@ -244,6 +247,36 @@ fn only_the_servers_account_serves_and_only_named_accounts_send_requests() {
     let status = bob.status("lab").unwrap();
     assert_eq!((status.hosted, status.envs.len()), (2, 1), "{status:?}");
     assert_eq!(status.envs[0].env_id, bobs.env_id());
+
+    // Fresh key pairs do not buy alice more envs: her requests go as her account, whose quota
+    // (2 envs) all her clients share. bob's share is his own.
+    let alice_again = Client::open(&options(&alice_config), NAMESPACE)
+        .unwrap()
+        .with_signing_key(fowm_client::signing::SigningKey::generate());
+    assert_eq!(alice_again.keys().account(), Some("alice"));
+    let mut second = alice_again.make(Some("lab"), "xarm/reach").unwrap();
+    let alice_third = Client::open(&options(&alice_config), NAMESPACE)
+        .unwrap()
+        .with_signing_key(fowm_client::signing::SigningKey::generate());
+    let err = alice_third.make(Some("lab"), "xarm/reach").err().expect("a third env for alice");
+    assert_eq!(err.code, fowm_proto::ErrorCode::TooManyEnvs, "{err}");
+    assert!(err.message.contains("account \"alice\""), "{err}");
+    let mut bobs_second = bob.make(Some("lab"), "xarm/reach").unwrap();
+    bobs_second.close().unwrap();
+    // alice cannot send as bob, nor as no account: the router drops both.
+    let alice_raw = options(&alice_config).open().unwrap();
+    let as_bob = Keys::new(NAMESPACE).unwrap().with_account("bob").unwrap();
+    for key in [as_bob.server_op("lab", ServerOp::Info), keys.server_op("lab", ServerOp::Info)] {
+        let replies = alice_raw
+            .get(&key)
+            .payload(encode(&fowm_proto::Empty {}))
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .unwrap();
+        let answered = replies.iter().filter(|r| r.result().is_ok()).count();
+        assert_eq!(answered, 0, "alice's request to {key} was answered");
+    }
+    second.close().unwrap();
 
     // mallory's account is on no list: she connects, but finds no server and gets no reply.
     let mallory = Client::open(&options(&mallory_config), NAMESPACE)

@@ -183,7 +183,12 @@ fn a_client_pinned_to_the_servers_identity_refuses_a_rogue_that_claims_its_name(
         assert_eq!(info.server, server.name);
         assert!(info.tasks.iter().any(|t| t == "xarm/reach"), "{:?}", info.tasks);
     }
-    assert!(answered.load(std::sync::atomic::Ordering::Relaxed) >= 5, "the rogue answered each");
+    // (The rogue's callback may still run when the server's reply has come: wait for it.)
+    let rogue_answered = || answered.load(std::sync::atomic::Ordering::Relaxed) >= 5;
+    assert!(
+        fowm_tests::eventually(Duration::from_secs(5), rogue_answered),
+        "the rogue answered each"
+    );
     let mut env = client.make(Some(&server.name), "xarm/reach").unwrap();
     env.reset(Some(3)).unwrap();
     env.close().unwrap();
@@ -250,4 +255,100 @@ fn a_known_servers_file_records_first_use_and_then_pins_the_server() {
     std::fs::write(&known, "fowm/lab 1234\n").unwrap();
     let Err(err) = server.client().with_known_servers(&known) else { panic!("a bad file loaded") };
     assert!(err.message.contains("known_servers:1"), "{err}");
+}
+
+#[test]
+fn malformed_signed_attachments_are_refused_by_name_and_the_server_keeps_serving() {
+    use rmpv::Value;
+    let server = ServerProcess::start();
+    let sniffer = Sniffer::start(&server);
+    let client = server.client();
+    let make_key = client.keys().server_op(&server.name, fowm_proto::ServerOp::Make);
+    let body = encode(&fowm_proto::MakeRequest {
+        task: "xarm/reach".into(),
+        options: Default::default(),
+        owner: None,
+    });
+    let bytes = |n: usize| Value::Binary(vec![7; n]);
+    let attachment = |fields: Vec<(&str, Value)>| {
+        let map = fields.into_iter().map(|(k, v)| (Value::from(k), v)).collect();
+        let mut out = Vec::new();
+        rmpv::encode::write_value(&mut out, &Value::Map(map)).unwrap();
+        out
+    };
+    let timeout = ("timeout_ms", Value::from(5000));
+    let cases = [
+        (
+            "a short signer",
+            vec![
+                timeout.clone(),
+                ("request", 9.into()),
+                ("signer", bytes(31)),
+                ("signature", bytes(64)),
+            ],
+            "32 bytes",
+        ),
+        (
+            "a short signature",
+            vec![
+                timeout.clone(),
+                ("request", 9.into()),
+                ("signer", bytes(32)),
+                ("signature", bytes(63)),
+            ],
+            "64 bytes",
+        ),
+        (
+            "a signer without a signature",
+            vec![timeout.clone(), ("request", 9.into()), ("signer", bytes(32))],
+            "either a key, or a signer and a signature",
+        ),
+        (
+            "a key beside a signer",
+            vec![
+                timeout.clone(),
+                ("key", Value::from("ab".repeat(16))),
+                ("request", 9.into()),
+                ("signer", bytes(32)),
+                ("signature", bytes(64)),
+            ],
+            "either a key, or a signer and a signature",
+        ),
+        (
+            "no request number",
+            vec![timeout.clone(), ("signer", bytes(32)), ("signature", bytes(64))],
+            "request number",
+        ),
+        (
+            "a forged signature",
+            vec![
+                timeout.clone(),
+                ("request", 9.into()),
+                ("signer", bytes(32)),
+                ("signature", bytes(64)),
+            ],
+            "does not verify",
+        ),
+    ];
+    for (what, fields, named) in cases {
+        let replies = sniffer
+            .session
+            .get(&make_key)
+            .payload(body.clone())
+            .attachment(attachment(fields))
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap();
+        let reply = replies.recv().expect("a reply");
+        let err = reply.result().expect_err(what).payload().to_bytes().into_owned();
+        // An error to a request with a signature is sealed; others are plain.
+        let err: Error = match decode::<fowm_proto::SealedError>(&err, "sealed error") {
+            Ok(sealed) => decode(&sealed.error, "error").unwrap(),
+            Err(_) => decode(&err, "error").unwrap(),
+        };
+        assert_eq!(err.code, ErrorCode::BadRequest, "{what}: {err}");
+        assert!(err.message.contains(named), "{what}: {err}");
+    }
+    assert_eq!(client.status(&server.name).unwrap().hosted, 0, "nothing was made");
+    client.make(Some(&server.name), "xarm/reach").expect("the server keeps serving");
 }

@@ -5,7 +5,12 @@
 //! {ns}/client/{client}                    liveliness token of a client (its envs live as long)
 //! {ns}/srv/{server}/{server_op}           info, status, make, batch
 //! {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, estop, close
+//! {ns}/srv/{server}/by/{account}/...      the same, sent as the zenoh account `account`
 //! ```
+//! A request under `by/{account}` counts against that account's quotas (envs, memory, queued
+//! work, render turns) instead of its own identity's: where the router's access control lets
+//! each account query only its own `by/{account}` keys, every key pair of one account shares one
+//! account's quotas. Without access control the account is whatever the client says.
 //! A server answers everything under `{ns}/srv/{server}/**` with one complete queryable, so that a
 //! request for an env id it does not host still gets an `unknown_env` error reply instead of
 //! silence. Its token names its zenoh session id, and clients accept replies from that session
@@ -78,6 +83,15 @@ pub enum Route {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Keys {
     namespace: String,
+    /// The account requests are sent as (`by/{account}`), if any.
+    account: Option<String>,
+}
+
+/// A request key decoded: what it addresses, and the account it is sent as.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Addressed<'a> {
+    pub route: Route,
+    pub account: Option<&'a str>,
 }
 
 impl Keys {
@@ -89,11 +103,35 @@ impl Keys {
                 "namespace {namespace:?} must be non-empty '/'-separated chunks without '*', '$', '#' or '?'"
             )));
         }
-        Ok(Self { namespace: namespace.to_owned() })
+        Ok(Self { namespace: namespace.to_owned(), account: None })
+    }
+
+    /// These keys, with requests to servers sent as `account` (`{ns}/srv/{server}/by/{account}/...`).
+    pub fn with_account(mut self, account: &str) -> Result<Self, Error> {
+        if !is_plain_chunk(account) {
+            return Err(Error::bad_request(format!(
+                "account {account:?} must be a non-empty key chunk without '/', '*', '$', '#' or '?'"
+            )));
+        }
+        self.account = Some(account.to_owned());
+        Ok(self)
     }
 
     pub fn namespace(&self) -> &str {
         &self.namespace
+    }
+
+    /// The account requests are sent as, if any.
+    pub fn account(&self) -> Option<&str> {
+        self.account.as_deref()
+    }
+
+    /// `{ns}/srv/{server}`, then `/by/{account}` where requests are sent as an account.
+    fn request_prefix(&self, server: &str) -> String {
+        match &self.account {
+            Some(account) => format!("{}/srv/{server}/by/{account}", self.namespace),
+            None => format!("{}/srv/{server}", self.namespace),
+        }
     }
 
     /// The liveliness token a server declares; `zid` is its zenoh session id.
@@ -179,15 +217,16 @@ impl Keys {
     }
 
     pub fn server_op(&self, server: &str, op: ServerOp) -> String {
-        format!("{}/srv/{server}/{}", self.namespace, op.as_str())
+        format!("{}/{}", self.request_prefix(server), op.as_str())
     }
 
     pub fn env_op(&self, server: &str, env_id: EnvId, op: EnvOp) -> String {
-        format!("{}/srv/{server}/env/{env_id}/{}", self.namespace, op.as_str())
+        format!("{}/env/{env_id}/{}", self.request_prefix(server), op.as_str())
     }
 
-    /// Decodes a key under `server`'s prefix into what it addresses.
-    pub fn route(&self, server: &str, key: &str) -> Result<Route, Error> {
+    /// Decodes a key under `server`'s prefix into what it addresses and the account it is sent
+    /// as (whatever account these keys send as).
+    pub fn route<'k>(&self, server: &str, key: &'k str) -> Result<Addressed<'k>, Error> {
         let bad = || Error::bad_request(format!("no operation at key {key:?}"));
         let rest = key
             .strip_prefix(&self.namespace)
@@ -195,8 +234,16 @@ impl Keys {
             .and_then(|k| k.strip_prefix(server))
             .and_then(|k| k.strip_prefix('/'))
             .ok_or_else(bad)?;
-        let chunks: Vec<&str> = rest.split('/').collect();
-        match chunks.as_slice() {
+        let mut chunks: Vec<&str> = rest.split('/').collect();
+        let account = match chunks.as_slice() {
+            ["by", account, _, ..] if is_plain_chunk(account) => Some(*account),
+            ["by", ..] => return Err(bad()),
+            _ => None,
+        };
+        if account.is_some() {
+            chunks.drain(..2);
+        }
+        let route = match chunks.as_slice() {
             ["info"] => Ok(Route::Server(ServerOp::Info)),
             ["status"] => Ok(Route::Server(ServerOp::Status)),
             ["make"] => Ok(Route::Server(ServerOp::Make)),
@@ -219,7 +266,8 @@ impl Keys {
                 Ok(Route::Env(id, op))
             }
             _ => Err(bad()),
-        }
+        }?;
+        Ok(Addressed { route, account })
     }
 }
 
@@ -238,11 +286,38 @@ mod tests {
         let id: EnvId = "000000000000000000000000000000a7".parse().unwrap();
         let k = keys.env_op("s1", id, EnvOp::Step);
         assert_eq!(k, "lab/a/srv/s1/env/000000000000000000000000000000a7/step");
-        assert_eq!(keys.route("s1", &k).unwrap(), Route::Env(id, EnvOp::Step));
+        assert_eq!(keys.route("s1", &k).unwrap().route, Route::Env(id, EnvOp::Step));
+        assert_eq!(keys.route("s1", &k).unwrap().account, None);
         let k = keys.server_op("s1", ServerOp::Make);
-        assert_eq!(keys.route("s1", &k).unwrap(), Route::Server(ServerOp::Make));
+        assert_eq!(keys.route("s1", &k).unwrap().route, Route::Server(ServerOp::Make));
         assert_eq!(keys.server_of_alive_key(&keys.alive("s1", "ab12")), Some(("s1", "ab12")));
         assert_eq!(keys.server_of_alive_key("lab/a/alive/s1"), None);
+    }
+
+    #[test]
+    fn accounts_round_trip() {
+        let keys = Keys::new("fowm").unwrap().with_account("alice").unwrap();
+        let id: EnvId = "000000000000000000000000000000a7".parse().unwrap();
+        let k = keys.env_op("lab", id, EnvOp::Step);
+        assert_eq!(k, "fowm/srv/lab/by/alice/env/000000000000000000000000000000a7/step");
+        let server_keys = Keys::new("fowm").unwrap();
+        let addressed = server_keys.route("lab", &k).unwrap();
+        assert_eq!(
+            addressed,
+            Addressed { route: Route::Env(id, EnvOp::Step), account: Some("alice") }
+        );
+        let k = keys.server_op("lab", ServerOp::Make);
+        assert_eq!(k, "fowm/srv/lab/by/alice/make");
+        assert_eq!(server_keys.route("lab", &k).unwrap().route, Route::Server(ServerOp::Make));
+        for bad in ["", "a/b", "*", "a$"] {
+            assert!(Keys::new("fowm").unwrap().with_account(bad).is_err(), "{bad:?}");
+        }
+        for key in ["fowm/srv/lab/by/alice", "fowm/srv/lab/by/*/make", "fowm/srv/lab/by//make"] {
+            assert_eq!(
+                server_keys.route("lab", key).unwrap_err().code,
+                crate::ErrorCode::BadRequest
+            );
+        }
     }
 
     #[test]

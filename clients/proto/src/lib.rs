@@ -22,7 +22,7 @@ pub use array::{Array, ArrayData, ArrayError, DType};
 pub use codec::{decode, encode, encode_batch_reply};
 pub use error::{Error, ErrorCode};
 pub use ids::{ClientKey, EnvId};
-pub use keys::{EnvOp, Keys, Route, ServerOp, DEFAULT_NAMESPACE};
+pub use keys::{Addressed, EnvOp, Keys, Route, ServerOp, DEFAULT_NAMESPACE};
 pub use message::*;
 pub use signing::{Identity, PublicKey, ReplySeal, SealedError, Signature};
 pub use space::{BoxSpace, DictSpace, Space};

@@ -19,6 +19,7 @@ are not repeated.
 from __future__ import annotations
 
 import builtins
+import fcntl
 import itertools
 import json
 import logging
@@ -154,7 +155,9 @@ class Client:
 
     It declares a liveliness token `{namespace}/client/{id}` while open, and the envs it makes name
     it as their owner, so servers close them if this process goes away without closing them.
-    `zenoh_config` is a native zenoh config file (JSON5) to start from, e.g. with credentials.
+    `zenoh_config` is a native zenoh config file (JSON5) to start from, e.g. with credentials: a
+    client that authenticates as a zenoh account (`transport/auth/usrpwd/user`) sends its requests
+    as that account (`{ns}/srv/{server}/by/{account}/...`), whose quotas it then shares.
 
     Each client signs with an Ed25519 key (random, or `signing_key`: a 32-byte seed, e.g. the one in
     an admin or learner key file of `fowm-server keygen`, see `read_signing_key`). The envs it makes
@@ -201,6 +204,7 @@ class Client:
             config = zenoh.Config.from_file(str(zenoh_config)) if zenoh_config else zenoh.Config()
         except Exception as e:
             raise ValueError(f"cannot use zenoh config file {zenoh_config}: {e}") from e
+        self.keys = Keys(namespace, _account_of(config))
         config.insert_json5("mode", '"client"')
         config.insert_json5("connect/endpoints", json.dumps([connect]))
         config.insert_json5("scouting/multicast/enabled", "false")
@@ -377,7 +381,7 @@ class Client:
         server = self.keys.server_of_key(key)
         if server is None:
             return NEVER
-        op = key[len(f"{self.keys.namespace}/srv/{server}/"):]
+        op = self.keys.op_of_key(server, key)
         if op in ("info", "status", "label"):
             return UNCHANGED
         if op == "batch" or (op.startswith("env/") and not op.endswith("/close")):
@@ -606,16 +610,19 @@ def read_known_servers(path: str, namespace: str) -> dict[tuple[str, str], bytes
 
 
 def record_known_server(path: str, name: str, identity: bytes) -> None:
-    """Adds "NAME HEX" to the known-servers file (made if missing), atomically."""
-    existing = open(path).read() if os.path.exists(path) else ""
-    if existing and not existing.endswith("\n"):
-        existing += "\n"
-    temporary = f"{path}.tmp-{os.getpid()}-{threading.get_ident()}"
-    with open(temporary, "w") as f:
-        f.write(f"{existing}{name} {identity.hex()}\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(temporary, path)
+    """Adds "NAME HEX" to the known-servers file (made if missing), atomically; processes recording at
+    once take turns on an exclusive lock of `{path}.lock` (as fowm's Rust client), so none loses an entry."""
+    with open(f"{path}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        existing = open(path).read() if os.path.exists(path) else ""
+        if existing and not existing.endswith("\n"):
+            existing += "\n"
+        temporary = f"{path}.tmp-{os.getpid()}-{threading.get_ident()}"
+        with open(temporary, "w") as f:
+            f.write(f"{existing}{name} {identity.hex()}\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(temporary, path)
 
 
 # The seed in a secret key file of `fowm-server keygen`, for `signing_key=`.
@@ -626,6 +633,17 @@ read_signing_key = signing.read_secret_key_file
 _NO_REPLY = object()
 # What `_servers_reply` returns for a reply it does not take.
 _NOT_TAKEN = object()
+
+
+def _account_of(config) -> str | None:
+    """The zenoh account `config` authenticates as (`transport/auth/usrpwd/user`), if any."""
+    try:
+        user = json.loads(config.get_json("transport/auth/usrpwd/user"))
+    except Exception:
+        return None
+    if user is not None and not isinstance(user, str):
+        raise ValueError(f"the zenoh config's transport/auth/usrpwd/user must be a string, got {user!r}")
+    return user or None
 
 
 def _outcome(key: str, result, timeout: float) -> Any:

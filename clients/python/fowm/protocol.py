@@ -112,13 +112,17 @@ class Keys:
     {ns}/client/{client}                    liveliness token of a client (its envs live as long)
     {ns}/srv/{server}/{server_op}           info, status, make, batch
     {ns}/srv/{server}/env/{env_id}/{env_op} reset, step, spec, render, expert, estop, close
+    {ns}/srv/{server}/by/{account}/...      the same, sent as the zenoh account `account`
     ```
+    Requests under `by/{account}` count against the account's quotas (where the router's access
+    control lets each account query only its own), and keys made with `account` send them so.
     """
 
-    def __init__(self, namespace: str = DEFAULT_NAMESPACE):
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE, account: str | None = None):
         for chunk in namespace.split("/"):
             check_chunk(chunk, "namespace chunk")
         self.namespace = namespace
+        self.account = check_chunk(account, "account") if account is not None else None
 
     def alive(self, server: str, zid: str) -> str:
         """The liveliness token a server declares; `zid` is its zenoh session id."""
@@ -143,7 +147,7 @@ class Keys:
         if not key.startswith(prefix):
             return None
         server, _, zid = key[len(prefix):].partition("/")
-        return (server, zid) if _is_plain(server) and _is_plain(zid) else None
+        return (server, zid) if is_plain(server) and is_plain(zid) else None
 
     def agent_op(self, agent: str, op: str) -> str:
         """An agent service's operation (`fowm-agent serve`)."""
@@ -158,7 +162,7 @@ class Keys:
         prefix = f"{self.namespace}/agent/"
         if key.startswith(prefix):
             agent, sep, rest = key[len(prefix):].partition("/")
-            if sep and rest and _is_plain(agent):
+            if sep and rest and is_plain(agent):
                 return "agent-alive", agent
         return None
 
@@ -168,16 +172,28 @@ class Keys:
         if not key.startswith(prefix):
             return None
         server, sep, rest = key[len(prefix):].partition("/")
-        return server if sep and rest and _is_plain(server) else None
+        return server if sep and rest and is_plain(server) else None
+
+    def _request_prefix(self, server: str) -> str:
+        by = f"/by/{self.account}" if self.account is not None else ""
+        return f"{self.namespace}/srv/{server}{by}"
 
     def server_op(self, server: str, op: str) -> str:
-        return f"{self.namespace}/srv/{server}/{op}"
+        return f"{self._request_prefix(server)}/{op}"
 
     def env_op(self, server: str, env_id: str, op: str) -> str:
-        return f"{self.namespace}/srv/{server}/env/{check_chunk(str(env_id), 'env id')}/{op}"
+        return f"{self._request_prefix(server)}/env/{check_chunk(str(env_id), 'env id')}/{op}"
+
+    def op_of_key(self, server: str, key: str) -> str:
+        """The operation `key` under `server`'s prefix asks for (`make`, `env/ID/step`...), past
+        any `by/{account}`."""
+        op = key[len(f"{self.namespace}/srv/{server}/"):]
+        if op.startswith("by/"):
+            op = op[len("by/"):].partition("/")[2]
+        return op
 
 
-def _is_plain(chunk: str) -> bool:
+def is_plain(chunk: str) -> bool:
     return bool(chunk) and not _RESERVED & set(chunk)
 
 

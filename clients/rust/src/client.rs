@@ -80,9 +80,14 @@ pub struct Client {
 }
 
 impl Client {
-    /// Opens a session with `options` in `namespace`.
+    /// Opens a session with `options` in `namespace`. A session that authenticates as a zenoh
+    /// account (`transport/auth/usrpwd/user` in its zenoh config) sends its requests as that
+    /// account ([`Keys::with_account`]): its quotas are the account's.
     pub fn open(options: &SessionOptions, namespace: &str) -> Result<Self, Error> {
-        let keys = Keys::new(namespace)?;
+        let keys = match options.account()? {
+            Some(account) => Keys::new(namespace)?.with_account(&account)?,
+            None => Keys::new(namespace)?,
+        };
         let session = options.open()?;
         let id = session.zid().to_string();
         let token = session.liveliness().declare_token(keys.client(&id)).wait().map_err(|e| {
@@ -445,7 +450,7 @@ impl Client {
     /// Whether a request to `key` of `server` that got no reply may be sent again, and whether
     /// it carries a request number for that.
     fn repeat_policy(&self, server: &str, key: &str) -> Repeat {
-        match self.keys.route(server, key) {
+        match self.keys.route(server, key).map(|addressed| addressed.route) {
             Ok(Route::Env(_, EnvOp::Close)) | Ok(Route::Server(ServerOp::Make)) | Err(_) => {
                 Repeat::Never
             }

@@ -51,8 +51,18 @@ pub fn entry_name(namespace: &str, server: &str) -> String {
     format!("{namespace}/{server}")
 }
 
-/// Adds `NAME HEX` to `path` (made if missing), rewriting the file atomically.
+/// Adds `NAME HEX` to `path` (made if missing), rewriting the file atomically. Processes that
+/// record at once take turns (an exclusive lock on `{path}.lock`, which fowm's Python client
+/// takes too), so that none loses another's entry.
 pub fn record(path: &Path, name: &str, identity: &PublicKey) -> Result<(), String> {
+    let lock_path = lock_path_of(path);
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .and_then(|file| file.lock().map(|()| file))
+        .map_err(|e| format!("cannot lock {}: {e}", lock_path.display()))?;
     let mut text = match std::fs::read_to_string(path) {
         Ok(text) => text,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
@@ -62,8 +72,17 @@ pub fn record(path: &Path, name: &str, identity: &PublicKey) -> Result<(), Strin
         text.push('\n');
     }
     text.push_str(&format!("{name} {identity}\n"));
-    fowm_common::write_atomically(path, text.as_bytes())
-        .map_err(|e| format!("cannot record in {}: {e:#}", path.display()))
+    let written = fowm_common::write_atomically(path, text.as_bytes())
+        .map_err(|e| format!("cannot record in {}: {e:#}", path.display()));
+    drop(lock);
+    written
+}
+
+/// The lock file beside the known-servers file `path`.
+fn lock_path_of(path: &Path) -> std::path::PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".lock");
+    name.into()
 }
 
 #[cfg(test)]
@@ -86,5 +105,22 @@ mod tests {
         std::fs::write(&path, "# a comment\nlab/arm not-hex\n").unwrap();
         let err = read(&path, "lab").unwrap_err();
         assert!(err.contains("known_servers:2: expected NAME and 64 hex digits"), "{err}");
+    }
+
+    #[test]
+    fn concurrent_records_lose_no_entry() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("known_servers");
+        std::thread::scope(|scope| {
+            for i in 0..16u8 {
+                let path = &path;
+                scope.spawn(move || {
+                    record(path, &entry_name("lab", &format!("arm{i}")), &PublicKey([i; 32]))
+                        .unwrap()
+                });
+            }
+        });
+        let pins = read(&path, "lab").unwrap();
+        assert_eq!(pins.len(), 16, "{pins:?}");
     }
 }

@@ -134,6 +134,16 @@ impl SessionOptions {
             .unwrap_or_default())
     }
 
+    /// The zenoh account these options authenticate as (`transport/auth/usrpwd/user`), if any.
+    pub fn account(&self) -> Result<Option<String>, Error> {
+        let config = self.to_config()?;
+        let Ok(text) = config.get_json("transport/auth/usrpwd/user") else { return Ok(None) };
+        let user: Option<String> = serde_json::from_str(&text).map_err(|e| {
+            Error::bad_request(format!("the zenoh config's transport/auth/usrpwd/user: {e}"))
+        })?;
+        Ok(user.filter(|user| !user.is_empty()))
+    }
+
     /// Whether the zenoh config turns access control on.
     pub fn access_control_enabled(&self) -> Result<bool, Error> {
         let config = self.to_config()?;

@@ -6,7 +6,7 @@ use super::*;
 /// A job's share of the queue limits, given back when the job is answered or dropped.
 struct Ticket {
     table: Arc<Mutex<Table>>,
-    key: Identity,
+    share: Share,
     bytes: usize,
 }
 
@@ -14,26 +14,28 @@ impl Drop for Ticket {
     fn drop(&mut self) {
         let mut table = lock(&self.table);
         table.queued_bytes -= self.bytes;
-        if let Some(n) = table.queued.get_mut(&self.key) {
+        if let Some(n) = table.queued.get_mut(&self.share) {
             *n -= 1;
             if *n == 0 {
-                table.queued.remove(&self.key);
+                table.queued.remove(&self.share);
             }
         }
     }
 }
 
 impl Host {
-    /// Makes an instance of `task` with `options` for the client with `key` (and liveliness id
-    /// `owner`) and starts its worker; returns its handle and spec. Refused with `too_many_envs`
-    /// at the instance limits and `too_large` beyond the memory and message limits.
+    /// Makes an instance of `task` with `options` for `requester` (with liveliness id `owner`)
+    /// and starts its worker; returns its handle and spec. Refused with `too_many_envs` at the
+    /// instance limits and `too_large` beyond the memory and message limits, the per-client ones
+    /// counted over the requester's share.
     pub fn make(
         &self,
         task: &str,
         options: &EnvOptions,
         owner: Option<&str>,
-        key: Identity,
+        requester: impl Into<Requester>,
     ) -> Result<(EnvId, EnvSpec), Error> {
+        let Requester { identity: key, share } = requester.into();
         options.validate()?;
         let memory = env_memory(options);
         let observation_bytes = observation_bytes(options);
@@ -50,7 +52,7 @@ impl Host {
         }
         // Checked before making (to spare making an env that cannot be kept) and again under the
         // lock at insertion, where it is exact.
-        self.check_room(&lock(&self.table), options, memory, &key)?;
+        self.check_room(&lock(&self.table), options, memory, &share)?;
         let env = catch_unwind(|| fowm_envs::make_with(task, options)).map_err(|p| {
             Error::internal(format!("making {task:?} panicked: {}", panic_message(&p)))
         })??;
@@ -63,16 +65,17 @@ impl Host {
         let thread = {
             let (counters, totals, gate) =
                 (counters.clone(), self.totals.clone(), self.gate.clone());
+            let (turn, strict) = (share.clone(), key.is_signed());
             std::thread::Builder::new()
                 .name(format!("env-{}", &id.to_string()[..8]))
                 .spawn(move || {
-                    let gate = Gate { gate: &gate, turn: key, renders };
+                    let gate = Gate { gate: &gate, turn, renders, strict };
                     serve_instance(id, env, queue, &counters, &totals, gate)
                 })
                 .map_err(|e| Error::internal(format!("cannot start a worker thread: {e}")))?
         };
         let mut table = lock(&self.table);
-        if let Err(e) = self.check_room(&table, options, memory, &key) {
+        if let Err(e) = self.check_room(&table, options, memory, &share) {
             counters.closing.store(true, Ordering::Relaxed);
             drop(jobs);
             return Err(e);
@@ -82,6 +85,7 @@ impl Host {
             task: task.to_owned(),
             owner: owner.clone(),
             key,
+            share,
             jobs,
             thread,
             counters,
@@ -96,13 +100,13 @@ impl Host {
         Ok((id, spec))
     }
 
-    /// Whether one more instance costing `memory` fits the global and the client's limits.
+    /// Whether one more instance costing `memory` fits the global limits and `share`'s.
     fn check_room(
         &self,
         table: &Table,
         options: &EnvOptions,
         memory: u64,
-        key: &Identity,
+        share: &Share,
     ) -> Result<(), Error> {
         let l = &self.limits;
         if table.workers.len() >= l.max_envs {
@@ -115,13 +119,14 @@ impl Host {
                 ),
             ));
         }
-        let (mine, my_memory) = table.load_of(key);
+        let (mine, my_memory) = table.load_of(share);
         if mine >= l.max_envs_per_client {
             return Err(Error::new(
                 ErrorCode::TooManyEnvs,
                 format!(
-                    "this client already holds its limit of {} envs on this server \
+                    "{} already holds its limit of {} envs on this server \
                      (--max-envs-per-client); close some first",
+                    share.holder(),
                     l.max_envs_per_client
                 ),
             ));
@@ -134,14 +139,15 @@ impl Host {
         if my_memory + memory > l.client_memory_budget {
             let (left, budget) =
                 (l.client_memory_budget.saturating_sub(my_memory), l.client_memory_budget);
-            return Err(over_budget("this client", options, memory, left, budget));
+            return Err(over_budget(&share.holder(), options, memory, left, budget));
         }
         Ok(())
     }
 
-    /// Queues `job` for instance `id` if `caller` made it; any other id is answered at once with
-    /// `unknown_env`, a full queue or the client's full share with `busy`.
-    pub fn dispatch(&self, caller: &Identity, id: EnvId, job: Job) {
+    /// Queues `job` for instance `id` if `requester` made it; any other id is answered at once
+    /// with `unknown_env`, a full queue or the requester's full share with `busy`.
+    pub fn dispatch(&self, requester: &Requester, id: EnvId, job: Job) {
+        let (caller, share) = (&requester.identity, &requester.share);
         let mut table = lock(&self.table);
         let mine = table.workers.get(&id).is_some_and(|w| w.key.matches(caller));
         if !mine {
@@ -160,7 +166,7 @@ impl Host {
             worker.counters.closing.store(true, Ordering::Relaxed);
             return;
         }
-        let queued = table.queued.get(caller).copied().unwrap_or(0);
+        let queued = table.queued.get(share).copied().unwrap_or(0);
         // A signed request refused here has used its number all the same.
         let counters = table.workers[&id].counters.clone();
         let used = |request: u64| {
@@ -172,8 +178,8 @@ impl Host {
             drop(table);
             used(job.request);
             return (job.reply)(Err(busy(format!(
-                "this client already has {queued} requests queued on this server; wait for \
-                 their replies"
+                "{} already has {queued} requests queued on this server; wait for their replies",
+                share.holder()
             ))));
         }
         if table.queued_bytes + job.body.len() > self.limits.queued_bytes {
@@ -181,13 +187,14 @@ impl Host {
             used(job.request);
             return (job.reply)(Err(busy("the server's queues are full; retry shortly".into())));
         }
-        *table.queued.entry(*caller).or_default() += 1;
+        *table.queued.entry(share.clone()).or_default() += 1;
         table.queued_bytes += job.body.len();
         let worker = &table.workers[&id];
         worker.counters.last_used_ms.store(self.now_ms(), Ordering::Relaxed);
         let jobs = worker.jobs.clone();
         drop(table);
-        let ticket = Ticket { table: self.table.clone(), key: *caller, bytes: job.body.len() };
+        let ticket =
+            Ticket { table: self.table.clone(), share: share.clone(), bytes: job.body.len() };
         let reply = job.reply;
         let job = Job {
             reply: Box::new(move |result| {

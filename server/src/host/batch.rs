@@ -8,7 +8,7 @@ impl Host {
     /// whose reply would exceed the message limit is refused whole with `too_large`.
     pub fn dispatch_batch(
         &self,
-        caller: &Identity,
+        caller: &Requester,
         body: &[u8],
         reply: ReplyFn,
         deadline: Option<Instant>,

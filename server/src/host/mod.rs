@@ -40,6 +40,45 @@ use std::sync::{mpsc, Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+/// Whose quotas (envs, memory, queued work, render turns) a request counts against: the account
+/// its key is sent as ([`fowm_proto::Addressed::account`]), else the identity it proves.
+#[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Share {
+    Account(Arc<str>),
+    Identity(Identity),
+}
+
+/// Who sends a request: the identity its envs belong to, and whose quotas it uses.
+#[derive(Clone, Debug)]
+pub struct Requester {
+    pub identity: Identity,
+    pub share: Share,
+}
+
+impl Requester {
+    /// `identity`, counted against `account`'s quotas where the request is sent as one.
+    pub fn new(identity: Identity, account: Option<&str>) -> Self {
+        let share = account.map_or(Share::Identity(identity), |a| Share::Account(a.into()));
+        Self { identity, share }
+    }
+}
+
+impl Share {
+    /// Who holds it, as an error message names them.
+    fn holder(&self) -> String {
+        match self {
+            Share::Account(account) => format!("account {account:?}"),
+            Share::Identity(_) => "this client".to_owned(),
+        }
+    }
+}
+
+impl From<Identity> for Requester {
+    fn from(identity: Identity) -> Self {
+        Self::new(identity, None)
+    }
+}
+
 /// Where a job's result goes: the encoded reply body, or the error to reply with.
 pub type ReplyFn = Box<dyn FnOnce(Result<Vec<u8>, Error>) + Send>;
 
@@ -77,6 +116,8 @@ struct Worker {
     task: String,
     owner: Option<String>,
     key: Identity,
+    /// Whose quotas it counts against.
+    share: Share,
     jobs: mpsc::SyncSender<Job>,
     thread: JoinHandle<()>,
     counters: Arc<Counters>,
@@ -101,16 +142,16 @@ struct Totals {
 #[derive(Default)]
 struct Table {
     workers: HashMap<EnvId, Worker>,
-    /// Jobs queued or running, per client key.
-    queued: HashMap<Identity, usize>,
+    /// Jobs queued or running, per share.
+    queued: HashMap<Share, usize>,
     /// Request bytes held by queued jobs.
     queued_bytes: usize,
 }
 
 impl Table {
-    /// The instances of `key`: how many, and their memory.
-    fn load_of(&self, key: &Identity) -> (usize, u64) {
-        let mine = self.workers.values().filter(|w| w.key.matches(key));
+    /// The instances counted against `share`: how many, and their memory.
+    fn load_of(&self, share: &Share) -> (usize, u64) {
+        let mine = self.workers.values().filter(|w| w.share == *share);
         mine.fold((0, 0), |(n, memory), w| (n + 1, memory + w.memory))
     }
 

@@ -14,7 +14,7 @@ fn job(op: EnvOp, body: Vec<u8>) -> (Job, Reply) {
 
 fn run(host: &Host, key: &Identity, id: EnvId, op: EnvOp, body: Vec<u8>) -> Result<Vec<u8>, Error> {
     let (job, rx) = job(op, body);
-    host.dispatch(key, id, job);
+    host.dispatch(&(*key).into(), id, job);
     rx.recv().unwrap()
 }
 
@@ -57,7 +57,7 @@ fn a_repeated_request_gets_the_first_reply_without_the_env_running_again() {
     let numbered = |op, body, number| {
         let (mut job, reply) = job(op, body);
         job.request = number;
-        host.dispatch(&key, id, job);
+        host.dispatch(&key.into(), id, job);
         reply.recv().unwrap()
     };
     let steps = || host.status(Some(&key), false)[0].steps;
@@ -137,7 +137,7 @@ fn batch(
 ) -> Result<fowm_proto::BatchReply, Error> {
     let (tx, rx) = mpsc::channel();
     let reply = Box::new(move |r| tx.send(r).unwrap());
-    host.dispatch_batch(key, &encode(&BatchRequest { items }), reply, None, 0);
+    host.dispatch_batch(&(*key).into(), &encode(&BatchRequest { items }), reply, None, 0);
     rx.recv().unwrap().and_then(|bytes| decode(&bytes, "batch reply"))
 }
 
@@ -156,6 +156,46 @@ fn instance_limits_are_enforced_and_closing_makes_room() {
     assert!(err.message.contains("limit of 3 envs"), "{}", err.message);
     run(&host, &me, a, EnvOp::Close, vec![]).unwrap();
     make(&host, other);
+}
+
+#[test]
+fn the_key_pairs_of_one_account_share_its_quotas() {
+    let limits =
+        HostLimits { max_envs_per_client: 2, queued_per_client: 3, ..HostLimits::default() };
+    let host = Host::new(limits);
+    let pairs: Vec<Identity> = (0..3).map(|_| Identity::Key(ClientKey::random())).collect();
+    let as_alice = |identity: Identity| Requester::new(identity, Some("alice"));
+    let first =
+        host.make("xarm/reach", &EnvOptions::default(), None, as_alice(pairs[0])).unwrap().0;
+    let second =
+        host.make("xarm/reach", &EnvOptions::default(), None, as_alice(pairs[1])).unwrap().0;
+    let err =
+        host.make("xarm/reach", &EnvOptions::default(), None, as_alice(pairs[2])).unwrap_err();
+    assert_eq!(err.code, ErrorCode::TooManyEnvs);
+    assert!(err.message.contains("account \"alice\""), "{}", err.message);
+    // Another account, and the same key pair outside the account, have shares of their own.
+    host.make("xarm/reach", &EnvOptions::default(), None, Requester::new(pairs[2], Some("bob")))
+        .unwrap();
+    host.make("xarm/reach", &EnvOptions::default(), None, pairs[2]).unwrap();
+    // The env still belongs to the key pair that made it, not to the account.
+    let (job_, reply) = job(EnvOp::Spec, vec![]);
+    host.dispatch(&as_alice(pairs[1]), first, job_);
+    assert_eq!(reply.recv().unwrap().unwrap_err().code, ErrorCode::UnknownEnv);
+    // Queued work is counted over the account: slow renders fill alice's 3, whoever sends them.
+    let render = encode(&RenderRequest { size: 1024 });
+    let replies: Vec<Reply> = [(0, first), (1, second), (0, first), (1, second)]
+        .into_iter()
+        .map(|(pair, id)| {
+            let (job_, reply) = job(EnvOp::Render, render.clone());
+            host.dispatch(&as_alice(pairs[pair]), id, job_);
+            reply
+        })
+        .collect();
+    let refused = replies.into_iter().filter_map(|r| r.recv().unwrap().err()).collect::<Vec<_>>();
+    assert!(refused.iter().all(|e| e.code == ErrorCode::Busy), "{refused:?}");
+    assert!(!refused.is_empty(), "a fourth queued job of alice's went through");
+    assert!(refused.iter().any(|e| e.message.contains("account \"alice\"")), "{refused:?}");
+    host.shutdown(Duration::from_secs(5));
 }
 
 #[test]
@@ -280,12 +320,12 @@ fn queues_are_bounded_and_cancelled_on_close() {
     let replies: Vec<Reply> = (0..6)
         .map(|_| {
             let (job, rx) = job(EnvOp::Render, render.clone());
-            host.dispatch(&key, id, job);
+            host.dispatch(&key.into(), id, job);
             rx
         })
         .collect();
     let (close, closed) = job(EnvOp::Close, vec![]);
-    host.dispatch(&key, id, close);
+    host.dispatch(&key.into(), id, close);
     let results: Vec<Result<Vec<u8>, Error>> = replies.iter().map(|r| r.recv().unwrap()).collect();
     let codes: Vec<Option<ErrorCode>> =
         results.iter().map(|r| r.as_ref().err().map(|e| e.code)).collect();
@@ -318,10 +358,10 @@ fn shutdown_answers_queued_work_and_leaves_a_stuck_worker_at_its_deadline() {
         deadline: None,
         request: 0,
     };
-    host.dispatch(&key, id, stuck);
+    host.dispatch(&key.into(), id, stuck);
     running.recv().unwrap();
     let (queued, queued_reply) = job(EnvOp::Step, step_body(vec![0.0; 3]));
-    host.dispatch(&key, id, queued);
+    host.dispatch(&key.into(), id, queued);
     // Without the deadline this would wait for the stuck worker forever.
     assert_eq!(host.shutdown(Duration::from_millis(100)), 1);
     release.send(()).unwrap();
@@ -335,7 +375,7 @@ fn work_past_its_clients_deadline_is_dropped() {
     let id = make(&host, key);
     let (mut late, rx) = job(EnvOp::Reset, encode(&ResetRequest { seed: None }));
     late.deadline = Some(Instant::now() - Duration::from_millis(1));
-    host.dispatch(&key, id, late);
+    host.dispatch(&key.into(), id, late);
     assert_eq!(rx.recv().unwrap().unwrap_err().code, ErrorCode::Timeout);
     assert_eq!(host.status(Some(&key), false)[0].resets, 0);
 }

@@ -8,9 +8,11 @@ use super::*;
 /// What a worker needs to take a render slot.
 pub(super) struct Gate<'a> {
     pub(super) gate: &'a RenderGate,
-    pub(super) turn: Identity,
+    pub(super) turn: Share,
     /// Whether resets and steps render (rgb observations); renders always do.
     pub(super) renders: bool,
+    /// Whether the owner signs (its request numbers must rise).
+    pub(super) strict: bool,
 }
 
 impl Gate<'_> {
@@ -20,7 +22,7 @@ impl Gate<'_> {
             EnvOp::Reset | EnvOp::Step => self.renders,
             _ => false,
         };
-        renders.then(|| self.gate.enter(self.turn))
+        renders.then(|| self.gate.enter(self.turn.clone()))
     }
 }
 
@@ -38,7 +40,7 @@ pub(super) fn serve_instance(
     // The number of the last numbered job that ran, and its result.
     let mut last: Option<(u64, Result<Vec<u8>, Error>)> = None;
     // The highest number run, for a signed owner (whose numbers must rise).
-    let (strict, mut highest) = (gate.turn.is_signed(), 0u64);
+    let (strict, mut highest) = (gate.strict, 0u64);
     // The highest number of a job dropped past its deadline.
     let mut dropped = 0u64;
     loop {

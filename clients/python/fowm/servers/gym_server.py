@@ -59,7 +59,7 @@ from .._wire import (
     QUEUE_PER_ENV,
     QUEUED_PER_CLIENT,
 )
-from ..protocol import DEFAULT_NAMESPACE, DTYPES, Keys, array_to_wire, check_chunk, encode, is_hex_id
+from ..protocol import DEFAULT_NAMESPACE, DTYPES, Keys, array_to_wire, check_chunk, encode, is_hex_id, is_plain
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 MAKE_OPTIONS = {"obs", "image_size", "action_repeat", "frame_stack", "robot"}
@@ -293,9 +293,9 @@ class _Job:
 class _Instance:
     """An env instance, its episode state and the worker thread that runs its jobs in order."""
 
-    def __init__(self, env_id: str, key: str, owner: str | None, task: _Task, options: dict, layout: _Layout,
-                 env: gym.Env, server: EnvServer):
-        self.env_id, self.key, self.owner, self.task = env_id, key, owner, task
+    def __init__(self, env_id: str, key: str, share: str, owner: str | None, task: _Task, options: dict,
+                 layout: _Layout, env: gym.Env, server: EnvServer):
+        self.env_id, self.key, self.share, self.owner, self.task = env_id, key, share, owner, task
         self.options, self.layout, self.env, self.server = options, layout, env, server
         self.resets = self.steps = self.errors = 0
         self.last_used = time.monotonic()
@@ -541,6 +541,15 @@ class _Caller:
 
 # Identities of signed callers: never a 32-hex-digit key.
 SIGNER_PREFIX = "signer:"
+# Shares of accounts (requests under by/ACCOUNT/): never an identity.
+ACCOUNT_PREFIX = "account:"
+
+
+def _holder(share: str) -> str:
+    """Who holds a share, as an error message names them."""
+    return f"account {share[len(ACCOUNT_PREFIX):]!r}" if share.startswith(ACCOUNT_PREFIX) else "this client"
+
+
 CALLER_FIELDS = {"key", "timeout_ms", "request", "signer", "signature"}
 
 
@@ -739,12 +748,18 @@ class EnvServer:
             raise WireError("unavailable", "the server is shutting down")
         key = str(query.key_expr)
         op = key[len(self._prefix):] if key.startswith(self._prefix) else ""
+        account = None
+        if op.startswith("by/"):  # sent as a zenoh account: its quotas are the account's
+            account, sep, op = op[len("by/"):].partition("/")
+            if not sep or not op or not is_plain(account):
+                raise _bad(f"{key[:80]!r} names no account and operation (by/ACCOUNT/OP)")
         payload = query.payload
         size = len(payload) if payload is not None else 0
         if size > MAX_REQUEST_BYTES:  # checked before anything is copied
             raise WireError("too_large", f"the request body is {size} bytes, over {MAX_REQUEST_BYTES}")
         data = payload.to_bytes() if payload is not None else b""
         caller = attachment.identity(key, data) if attachment is not None else None
+        share = ACCOUNT_PREFIX + account if account is not None else caller
         timeout = min(attachment.timeout_ms if attachment else 10_000, MAX_TIMEOUT_MS) / 1000.0
         request = attachment.request if attachment else 0
         try:
@@ -766,7 +781,7 @@ class EnvServer:
                 if refused:
                     raise WireError(*refused)
             try:
-                self._makes.put_nowait((key, body, reply))
+                self._makes.put_nowait((key, share, body, reply))
             except queue.Full:
                 raise WireError("busy", "too many make requests are waiting: retry") from None
         elif op == "batch":
@@ -826,10 +841,10 @@ class EnvServer:
 
     def _submit(self, instance: _Instance, run: Callable[[], Any], deadline: float, request: int,
                 deliver: Callable[[Any], None]) -> None:
-        key = instance.key
+        key = instance.share
         with self._lock:
             if self._queued.get(key, 0) >= QUEUED_PER_CLIENT:
-                raise WireError("busy", f"this client has {QUEUED_PER_CLIENT} jobs queued or running: retry later")
+                raise WireError("busy", f"{_holder(key)} has {QUEUED_PER_CLIENT} jobs queued or running: retry later")
             self._queued[key] = self._queued.get(key, 0) + 1
 
         def done(result: Any) -> None:
@@ -912,15 +927,15 @@ class EnvServer:
             request = self._makes.get()
             if request is None:
                 return
-            key, body, reply = request
+            key, share, body, reply = request
             try:
-                reply(self._make(key, body))
+                reply(self._make(key, share, body))
             except WireError as error:
                 reply(error)
             except Exception as error:
                 reply(WireError("internal", f"making the env failed: {type(error).__name__}: {error}"))
 
-    def _make(self, key: str, body: dict) -> dict:
+    def _make(self, key: str, share: str, body: dict) -> dict:
         task_id = body.get("task")
         if not isinstance(task_id, str):
             raise _bad("make needs task, a string")
@@ -948,12 +963,12 @@ class EnvServer:
         with self._lock:
             if len(self._instances) >= self.max_envs:
                 raise WireError("too_many_envs", f"this server hosts its limit of {self.max_envs} envs")
-            if sum(i.key == key for i in self._instances.values()) >= self.max_envs_per_client:
-                raise WireError("too_many_envs", f"this client holds its limit of {self.max_envs_per_client} envs")
+            if sum(i.share == share for i in self._instances.values()) >= self.max_envs_per_client:
+                raise WireError("too_many_envs", f"{_holder(share)} holds its limit of {self.max_envs_per_client} envs")
             used = sum(env_memory(i.options) for i in self._instances.values())
-            mine = sum(env_memory(i.options) for i in self._instances.values() if i.key == key)
+            mine = sum(env_memory(i.options) for i in self._instances.values() if i.share == share)
             for what, held, budget in (("this server", used, self.memory_budget),
-                                       ("this client", mine, self.client_memory_budget)):
+                                       (_holder(share), mine, self.client_memory_budget)):
                 if held + memory > budget:
                     raise WireError("too_large", f"an env with image_size {options['image_size']} and frame_stack "
                                                  f"{options['frame_stack']} needs about {-(-memory >> 20)} MiB; {what} has "
@@ -964,7 +979,7 @@ class EnvServer:
             env.close()
             raise _bad(f"obs = {options['obs']!r} needs frames, but {task_id}'s env was not made with render_mode='rgb_array'")
         env_id = secrets.token_hex(16)
-        instance = _Instance(env_id, key, owner, task, options, layout, env, self)
+        instance = _Instance(env_id, key, share, owner, task, options, layout, env, self)
         with self._lock:
             self._instances[env_id] = instance
         return {"env_id": env_id, "spec": instance.spec()}
