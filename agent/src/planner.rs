@@ -6,10 +6,78 @@
 //! TD-MPC's planner.
 
 use crate::fused_step::FusedStep;
-use crate::model::{ensemble_std, min_of_two, HeadPairs, LatentModel, ObsBatch};
+use crate::model::{ensemble_std, min_of_two, HeadPairs, LatentModel, ObsBatch, RecordedPairs};
 use fowm_lab::config::{Config, Schedules};
 use rand::Rng;
-use tch::{Kind, Tensor};
+use std::collections::VecDeque;
+use tch::{Device, Kind, Tensor};
+
+/// Where the planner's random draws come from: any [`Rng`] (its normal noise from libtorch's
+/// generator, its head pairs and final elite from the rng), or the draws another implementation
+/// made, replayed in order ([`RecordedDraws`], in parity tests).
+pub trait PlanDraws: HeadPairs {
+    /// Standard normal float32 draws of `shape`.
+    fn normal(&mut self, shape: &[i64], device: Device) -> Tensor;
+    /// An index drawn with probability ∝ `weights` (the elite the plan returns).
+    fn choose(&mut self, weights: &[f32]) -> usize;
+}
+
+impl<R: Rng> PlanDraws for R {
+    fn normal(&mut self, shape: &[i64], device: Device) -> Tensor {
+        Tensor::randn(shape, (Kind::Float, device))
+    }
+
+    fn choose(&mut self, weights: &[f32]) -> usize {
+        let mut u = self.random::<f32>() * weights.iter().sum::<f32>();
+        let chosen = weights.iter().position(|&p| {
+            u -= p;
+            u <= 0.0
+        });
+        chosen.unwrap_or(weights.len() - 1)
+    }
+}
+
+/// Draws another implementation made (head pairs, normal noise, elite choices), each kind
+/// replayed in its order; a normal draw of another shape than the one recorded panics.
+#[derive(Default)]
+pub struct RecordedDraws {
+    pub pairs: RecordedPairs,
+    pub normals: VecDeque<Tensor>,
+    pub choices: VecDeque<usize>,
+}
+
+impl From<RecordedPairs> for RecordedDraws {
+    fn from(pairs: RecordedPairs) -> Self {
+        Self { pairs, ..Self::default() }
+    }
+}
+
+impl RecordedDraws {
+    /// Whether every recorded draw was used.
+    pub fn is_used_up(&self) -> bool {
+        self.pairs.0.is_empty() && self.normals.is_empty() && self.choices.is_empty()
+    }
+}
+
+impl HeadPairs for RecordedDraws {
+    fn next_pair(&mut self, heads: i64) -> [i64; 2] {
+        self.pairs.next_pair(heads)
+    }
+}
+
+impl PlanDraws for RecordedDraws {
+    fn normal(&mut self, shape: &[i64], device: Device) -> Tensor {
+        let draw = self.normals.pop_front().expect("a recorded normal draw for every one made");
+        assert_eq!(draw.size(), shape, "the recorded normal draw's shape");
+        draw.to_kind(Kind::Float).to_device(device)
+    }
+
+    fn choose(&mut self, weights: &[f32]) -> usize {
+        let chosen = self.choices.pop_front().expect("a recorded choice for every one made");
+        assert!(chosen < weights.len(), "recorded choice {chosen} of {} weights", weights.len());
+        chosen
+    }
+}
 
 /// What one planner iteration computes.
 pub struct Refit {
@@ -102,6 +170,11 @@ impl Planner {
         self.horizon = self.schedules.horizon_at(step) as i64;
     }
 
+    /// The last plan's final CEM mean [H, A], the next plan's warm start.
+    pub fn previous_mean(&self) -> Option<&Tensor> {
+        self.previous_mean.as_ref()
+    }
+
     /// Forgets the previous plan (call at the start of an episode).
     pub fn reset(&mut self) {
         self.previous_mean = None;
@@ -109,13 +182,19 @@ impl Planner {
 
     /// π's action with exploration noise of std `std` as the original's `TOLD.pi(z, std)`: the
     /// noise clipped to ±0.3, the action to ±(1 − 10⁻⁶) (a truncated normal); no noise at 0.
-    fn noisy_pi(model: &impl LatentModel, z: &Tensor, std: f64) -> Tensor {
+    fn noisy_pi(
+        model: &impl LatentModel,
+        z: &Tensor,
+        std: f64,
+        draws: &mut impl PlanDraws,
+    ) -> Tensor {
         let a = model.pi(z).to_kind(Kind::Float);
         if std <= 0.0 {
             return a;
         }
         let eps = 1e-6;
-        (&a + (a.randn_like() * std).clamp(-0.3, 0.3)).clamp(-1.0 + eps, 1.0 - eps)
+        let noise = draws.normal(&a.size(), a.device());
+        (&a + (noise * std).clamp(-0.3, 0.3)).clamp(-1.0 + eps, 1.0 - eps)
     }
 
     /// The penalised return of each action sequence `actions` [H, N, A] from latents `z` [N, L].
@@ -124,9 +203,9 @@ impl Planner {
         model: &impl LatentModel,
         z: &Tensor,
         actions: &Tensor,
-        pairs: &mut impl HeadPairs,
+        draws: &mut impl PlanDraws,
     ) -> Tensor {
-        self.penalised_value(model, &self.fused_steps(model), z, actions, pairs).0
+        self.penalised_value(model, &self.fused_steps(model), z, actions, draws).0
     }
 
     /// The model's fused steps for this planner (see [`FusedSteps`]).
@@ -146,7 +225,7 @@ impl Planner {
         fused: &FusedSteps,
         z: &Tensor,
         actions: &Tensor,
-        pairs: &mut impl HeadPairs,
+        draws: &mut impl PlanDraws,
     ) -> (Tensor, Tensor) {
         let mut z = z.shallow_clone();
         let penalised = self.uncertainty_cost > 0.0;
@@ -176,14 +255,14 @@ impl Planner {
             z = next;
             discount *= self.discount;
         }
-        let a = Self::noisy_pi(model, &z, self.min_std);
+        let a = Self::noisy_pi(model, &z, self.min_std, draws);
         let qs = match &fused.terminal {
             Some(terminal) => terminal.run(&z, &a).qs.expect("the Q heads"),
             None => model.q_all(&z, &a),
         };
         let qs = float(qs);
         let cost = ensemble_std(&qs) * self.uncertainty_cost;
-        let terminal = min_of_two(&qs, pairs) - &cost;
+        let terminal = min_of_two(&qs, draws) - &cost;
         (value + terminal * discount, penalty + cost * discount)
     }
 
@@ -211,15 +290,16 @@ impl Planner {
     }
 
     /// Plans from one observation and returns the action: the mean of the chosen elite in
-    /// evaluation, plus exploration noise of the elites' std otherwise.
+    /// evaluation, plus exploration noise of the elites' std otherwise. Its random draws come
+    /// from `draws` (an [`Rng`], in production).
     pub fn plan(
         &mut self,
         model: &impl LatentModel,
         obs: &ObsBatch,
         explore: bool,
-        rng: &mut impl Rng,
+        draws: &mut impl PlanDraws,
     ) -> Vec<f32> {
-        tch::no_grad(|| self.plan_inner(model, obs, explore, rng))
+        tch::no_grad(|| self.plan_inner(model, obs, explore, draws))
     }
 
     /// The CEM's starting mean [H, A]: the previous plan shifted by one step (the horizon may
@@ -235,11 +315,17 @@ impl Planner {
 
     /// π's actions [H, B, A] (exploration noise of std `std`) along the model's rollout from
     /// the latents `z` [B, L].
-    fn policy_rollout(model: &impl LatentModel, z: &Tensor, h: i64, std: f64) -> Tensor {
+    fn policy_rollout(
+        model: &impl LatentModel,
+        z: &Tensor,
+        h: i64,
+        std: f64,
+        draws: &mut impl PlanDraws,
+    ) -> Tensor {
         let mut z = z.shallow_clone();
         let steps: Vec<Tensor> = (0..h)
             .map(|_| {
-                let a = Self::noisy_pi(model, &z, std);
+                let a = Self::noisy_pi(model, &z, std, draws);
                 z = model.next(&z, &a).0;
                 a
             })
@@ -252,18 +338,18 @@ impl Planner {
         model: &impl LatentModel,
         obs: &ObsBatch,
         explore: bool,
-        rng: &mut impl Rng,
+        draws: &mut impl PlanDraws,
     ) -> Vec<f32> {
         let (h, n, p, a_dim) =
             (self.horizon, self.num_samples, self.policy_samples, model.action_dim());
         let z0 = model.encode(obs);
         let device = z0.device();
-        let policy_actions =
-            (p > 0).then(|| Self::policy_rollout(model, &z0.repeat([p, 1]), h, self.min_std));
+        let policy_actions = (p > 0)
+            .then(|| Self::policy_rollout(model, &z0.repeat([p, 1]), h, self.min_std, draws));
         let z = z0.repeat([n + p, 1]);
         let (mut mean, mut std) = if self.prior_std > 0.0 {
             let std = Tensor::full([h, a_dim], self.prior_std, (Kind::Float, device));
-            (Self::policy_rollout(model, &z0, h, 0.0).squeeze_dim(1), std)
+            (Self::policy_rollout(model, &z0, h, 0.0, draws).squeeze_dim(1), std)
         } else {
             (
                 self.warm_start(h, a_dim, device),
@@ -275,12 +361,12 @@ impl Planner {
         let fused = self.fused_steps(model);
         let mut last = None;
         for _ in 0..self.iterations {
-            let noise = Tensor::randn([h, n, a_dim], (Kind::Float, device));
+            let noise = draws.normal(&[h, n, a_dim], device);
             let mut actions = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1.0, 1.0);
             if let Some(pa) = &policy_actions {
                 actions = Tensor::cat(&[actions, pa.shallow_clone()], 1);
             }
-            let (value, penalty) = self.penalised_value(model, &fused, &z, &actions, rng);
+            let (value, penalty) = self.penalised_value(model, &fused, &z, &actions, draws);
             let value = value.nan_to_num(0.0, None, None);
             let refit = self.refit(&actions, &value, &mean);
             (mean, std, elites, score) = (refit.mean, refit.std, refit.elites, refit.score);
@@ -288,17 +374,11 @@ impl Planner {
             self.last_elites = Some(refit.elite_index);
         }
         let probabilities: Vec<f32> = Vec::<f32>::try_from(score.squeeze_dim(1)).expect("scores");
-        let mut u = rng.random::<f32>() * probabilities.iter().sum::<f32>();
-        let chosen = probabilities.iter().position(|&p| {
-            u -= p;
-            u <= 0.0
-        });
-        let chosen = chosen.unwrap_or(probabilities.len() - 1) as i64;
+        let chosen = draws.choose(&probabilities) as i64;
         self.previous_mean = Some(mean);
         let mut action = elites.get(0).get(chosen);
         if explore {
-            action = (&action + std.get(0) * Tensor::randn([a_dim], (Kind::Float, device)))
-                .clamp(-1.0, 1.0);
+            action = (&action + std.get(0) * draws.normal(&[a_dim], device)).clamp(-1.0, 1.0);
         }
         self.last_stats = last.map(|(value, penalty, elite_index)| {
             let mean_of = |t: &Tensor| t.index_select(0, &elite_index).mean(Kind::Float);

@@ -166,15 +166,8 @@ fn weights_after_updates(
     let start = flat(&learner);
     let dataset = Dataset::open(info.dataset.as_ref().context("the run has no dataset")?)?;
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
-    let buffers = Buffers {
-        offline: Some(ReplayBuffer::from_dataset(
-            &dataset,
-            layout,
-            config.horizon,
-            config.per_alpha,
-        )?),
-        online: ReplayBuffer::new(layout, config.horizon, config.per_alpha, Some(1)),
-    };
+    let offline = ReplayBuffer::from_dataset(&dataset, layout, config.horizon, config.per_alpha)?;
+    let buffers = Buffers::new(Some(offline), layout, config.horizon, config.per_alpha, 1, true);
     let mut rng = ChaCha8Rng::seed_from_u64(batch_seed);
     for k in 0..count {
         tch::manual_seed((batch_seed * 1_000_000 + k as u64) as i64);

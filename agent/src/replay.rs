@@ -167,6 +167,12 @@ impl ReplayBuffer {
         Ok(buffer)
     }
 
+    /// This buffer bounded at `capacity_steps` (oldest episodes leave first), or unbounded.
+    pub fn with_capacity(mut self, capacity_steps: Option<usize>) -> Self {
+        self.capacity_steps = capacity_steps;
+        self
+    }
+
     /// Steps held.
     pub fn steps(&self) -> usize {
         self.steps
@@ -410,16 +416,52 @@ pub fn sample_balanced(
 pub struct Buffers {
     pub offline: Option<ReplayBuffer>,
     pub online: ReplayBuffer,
+    /// Whether online batches are balanced between the two ([`Buffers::sample`]); otherwise
+    /// online episodes join the offline buffer, sampled alone (the original's
+    /// `balanced_sampling: false`, TD-MPC (+offline)'s replay).
+    pub balanced: bool,
 }
 
 impl Buffers {
+    /// The buffers of a run: `offline` (the dataset's, if any) and an online buffer of
+    /// `buffer_size` steps. Unbalanced, the offline buffer takes the online episodes, bounded at
+    /// max(its steps, `buffer_size`) as the original's `ReplayBuffer(cfg, dataset)`, oldest out
+    /// first (the original overwrites its ring from the dataset's start).
+    pub fn new(
+        offline: Option<ReplayBuffer>,
+        layout: Layout,
+        horizon: usize,
+        alpha: f64,
+        buffer_size: usize,
+        balanced: bool,
+    ) -> Self {
+        let offline = match balanced {
+            true => offline,
+            false => offline.map(|b| {
+                let capacity = b.steps().max(buffer_size);
+                b.with_capacity(Some(capacity))
+            }),
+        };
+        let online = ReplayBuffer::new(layout, horizon, alpha, Some(buffer_size));
+        Self { offline, online, balanced }
+    }
+
+    /// Adds an episode collected online: to the online buffer, or (unbalanced, with offline
+    /// data) to the offline one.
+    pub fn push_online(&mut self, episode: StoredEpisode) -> anyhow::Result<()> {
+        match (self.balanced, self.offline.as_mut()) {
+            (false, Some(offline)) => offline.push(episode),
+            _ => self.online.push(episode),
+        }
+    }
+
     /// Whether either buffer has a window to sample.
     pub fn has_data(&self) -> bool {
         self.offline.as_ref().is_some_and(|b| b.windows() > 0) || self.online.windows() > 0
     }
 
     /// A batch of `n`, `offline_ratio` of it offline ([`sample_balanced`]); `online: false`
-    /// samples the offline buffer alone.
+    /// samples the offline buffer alone, and so does an unbalanced one (which holds both).
     pub fn sample(
         &self,
         n: usize,
@@ -429,7 +471,7 @@ impl Buffers {
         device: Device,
         rng: &mut impl Rng,
     ) -> anyhow::Result<Batch> {
-        let online = online.then_some(&self.online);
+        let online = (online && (self.balanced || self.offline.is_none())).then_some(&self.online);
         sample_balanced(self.offline.as_ref(), online, n, offline_ratio, beta, device, rng)
     }
 

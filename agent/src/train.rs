@@ -98,13 +98,12 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     };
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
     let (horizon, alpha) = (config.horizon, config.per_alpha);
-    let buffers = Buffers {
-        offline: match &dataset {
-            Some(d) => Some(ReplayBuffer::from_dataset(d, layout, horizon, alpha)?),
-            None => None,
-        },
-        online: ReplayBuffer::new(layout, horizon, alpha, Some(config.buffer_size)),
+    let offline = match &dataset {
+        Some(d) => Some(ReplayBuffer::from_dataset(d, layout, horizon, alpha)?),
+        None => None,
     };
+    let buffers =
+        Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling);
     if let Some(schedule) = &options.video {
         let videos = options.out.join(VIDEOS);
         Video::new(videos, schedule.size, config.action_repeat).prepare("--video-every")?;
@@ -230,7 +229,7 @@ impl Trainer {
                 if let (Some(writer), true) = (self.kept.as_mut(), episode.is_finished()) {
                     writer.append(episode.clone())?;
                 }
-                self.buffers.online.push(StoredEpisode::from_episode(&episode))?;
+                self.buffers.push_online(StoredEpisode::from_episode(&episode))?;
                 let mut sum = UpdateMetrics::default();
                 for _ in 0..episode.len() {
                     sum.add(&self.update(true)?);

@@ -5,7 +5,9 @@
 use fowm_agent::learner::losses;
 use fowm_agent::model::{ensemble_std, LatentModel, ObsBatch, ObsSpec, StateNorm, Told};
 use fowm_agent::planner::Planner;
-use fowm_agent::replay::{random_shift, sample_balanced, Layout, ReplayBuffer, StoredEpisode};
+use fowm_agent::replay::{
+    random_shift, sample_balanced, Buffers, Layout, ReplayBuffer, StoredEpisode,
+};
 use fowm_lab::config::Config;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -243,6 +245,41 @@ fn balanced_batches_mix_offline_and_online_data_by_ratio() {
                 && actions[offline_rows..].iter().all(|&a| a == 1.0)
         );
     }
+}
+
+#[test]
+fn unbalanced_buffers_append_online_episodes_to_the_offline_data_and_sample_them_as_one() {
+    // The original's `balanced_sampling: false` (TD-MPC (+offline)): one buffer of
+    // max(dataset, buffer_size) steps holding the dataset and then the online episodes.
+    let mut offline = ReplayBuffer::new(layout(), 1, 1.0, None);
+    for _ in 0..3 {
+        offline.push(episode(2, 0.0)).unwrap();
+    }
+    let mut buffers = Buffers::new(Some(offline), layout(), 1, 1.0, 4, false);
+    buffers.push_online(episode(2, 1.0)).unwrap();
+    let held = buffers.offline.as_ref().unwrap();
+    assert_eq!((held.episodes(), held.steps()), (3, 6), "6 steps held: the oldest left");
+    assert_eq!(buffers.online.episodes(), 0, "the online buffer stays empty");
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let batch = buffers.sample(600, 0.5, true, 0.4, Device::Cpu, &mut rng).unwrap();
+    assert_eq!(
+        batch.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(),
+        [(600, false)]
+    );
+    // The online episode entered at the buffer's highest priority (all 1): a third of the draws.
+    let online_rows = values(&batch.actions.get(0)).iter().filter(|&&a| a == 1.0).count();
+    assert!((online_rows as f64 / 600.0 - 1.0 / 3.0).abs() < 0.06, "{online_rows} of 600");
+    // Balanced, the same episode goes to the online buffer and batches are split by the ratio.
+    let mut offline = ReplayBuffer::new(layout(), 1, 1.0, None);
+    offline.push(episode(2, 0.0)).unwrap();
+    let mut buffers = Buffers::new(Some(offline), layout(), 1, 1.0, 4, true);
+    buffers.push_online(episode(2, 1.0)).unwrap();
+    assert_eq!(buffers.online.episodes(), 1);
+    let batch = buffers.sample(8, 0.5, true, 0.4, Device::Cpu, &mut rng).unwrap();
+    assert_eq!(
+        batch.parts.iter().map(|(ids, o)| (ids.len(), *o)).collect::<Vec<_>>(),
+        [(4, false), (4, true)]
+    );
 }
 
 #[test]

@@ -4,12 +4,17 @@
 //! `scripts/parity/make_fixture.py --reference PATH`, see scripts/parity/README.md): its initial
 //! weights, one fixed batch, every loss term, the gradient norm, the priorities and the weights
 //! of model and target after 1 and 3 updates, the value estimates of fixed action sequences with
-//! λ = 0 and λ = 1, and one planner iteration from fixed samples. The original's Q-head draws are
-//! recorded and replayed here ([`RecordedPairs`]). Both cases: rgb + state, and state only.
+//! λ = 0 and λ = 1, one planner iteration from fixed samples, and three whole `plan()` calls. The
+//! original's random draws (Q-head pairs, normal noise, the final elite) are recorded and replayed
+//! here ([`RecordedPairs`], [`RecordedDraws`]). Both cases: rgb + state, and state only.
+//!
+//! The production paths under test: `Learner::update_with` (world model, V and π updates, target
+//! EMA, priorities), `Told::encode`, `Planner::estimate_value`, `Planner::refit` and the whole
+//! `Planner::plan` (with its fused steps) in float32.
 
 use fowm_agent::learner::{Learner, Method};
 use fowm_agent::model::{ensemble_std, ObsBatch, ObsSpec, RecordedPairs, Told};
-use fowm_agent::planner::Planner;
+use fowm_agent::planner::{Planner, RecordedDraws};
 use fowm_agent::replay::Batch;
 use fowm_agent::Config;
 use std::collections::{BTreeMap, HashMap};
@@ -22,6 +27,8 @@ const TOLERANCE: f64 = 1e-5;
 struct Fixture {
     tensors: HashMap<String, Tensor>,
     config: serde_json::Value,
+    /// The whole of parity.json.
+    meta: serde_json::Value,
 }
 
 fn fixture() -> Fixture {
@@ -33,7 +40,7 @@ fn fixture() -> Fixture {
     let text =
         std::fs::read_to_string(dir.join("parity.json")).expect("tests/fixtures/parity.json");
     let json: serde_json::Value = serde_json::from_str(&text).expect("parity.json parses");
-    Fixture { tensors, config: json["config"].clone() }
+    Fixture { tensors, config: json["config"].clone(), meta: json }
 }
 
 impl Fixture {
@@ -48,6 +55,11 @@ impl Fixture {
 
     /// Our config with the fixture's values (float32, no bf16, no random shift).
     fn agent_config(&self) -> Config {
+        self.agent_config_with(&[])
+    }
+
+    /// [`Fixture::agent_config`] with `extra` `key=value` settings on top.
+    fn agent_config_with(&self, extra: &[String]) -> Config {
         let c = &self.config;
         let keys = [
             "latent_dim",
@@ -81,6 +93,7 @@ impl Fixture {
         ];
         let mut sets: Vec<String> = keys.iter().map(|k| format!("{k}={}", c[k])).collect();
         sets.extend(["update_bf16=false", "planner_bf16=false", "shift_pad=0"].map(String::from));
+        sets.extend(extra.iter().cloned());
         Config::resolve("xarm/reach", Method::Fowm, None, &sets).expect("the fixture's config")
     }
 }
@@ -334,8 +347,10 @@ fn values_match(case: &str) {
     for lambda in [0, 1] {
         // The fixture's terminal action is π's without noise (min_std = 0 there).
         let planner = planner(&f, lambda as f64, 0.0);
-        let mut pairs = f.pairs(&format!("{case}/value/lambda{lambda}/q_pairs"));
-        let value = tch::no_grad(|| planner.estimate_value(&model, z, actions, &mut pairs));
+        let mut draws =
+            RecordedDraws::from(f.pairs(&format!("{case}/value/lambda{lambda}/q_pairs")));
+        let value = tch::no_grad(|| planner.estimate_value(&model, z, actions, &mut draws));
+        assert!(draws.is_used_up(), "{case}: every recorded head pair is used");
         assert_close(
             &format!("{case} G, λ = {lambda}"),
             &value,
@@ -353,9 +368,9 @@ fn plan_iteration_matches(case: &str) {
         (p("mean_in").unsqueeze(1) + p("std_in").unsqueeze(1) * p("noise")).clamp(-1.0, 1.0);
     assert_close(&format!("{case} plan actions"), &actions, p("actions"));
     let value_planner = planner(&f, 1.0, 0.0);
-    let mut pairs = f.pairs(&format!("{case}/plan/q_pairs"));
+    let mut draws = RecordedDraws::from(f.pairs(&format!("{case}/plan/q_pairs")));
     let z = p("z").repeat([samples, 1]);
-    let value = tch::no_grad(|| value_planner.estimate_value(&model, &z, &actions, &mut pairs))
+    let value = tch::no_grad(|| value_planner.estimate_value(&model, &z, &actions, &mut draws))
         .nan_to_num(0.0, None, None);
     assert_close(&format!("{case} plan value"), &value, p("value"));
     // The refit clamps the std at the std schedule's value (min_std = 0.05).
@@ -372,6 +387,60 @@ fn plan_iteration_matches(case: &str) {
     assert_close(&format!("{case} plan score"), &refit.score, p("score"));
     assert_close(&format!("{case} plan mean"), &refit.mean, p("mean"));
     assert_close(&format!("{case} plan std"), &refit.std, p("std"));
+}
+
+/// The reference's own `TDMPC.plan()`, three calls in a row, replayed through our production
+/// planner (`Planner::plan`: the policy rollout, 6 CEM iterations with π's share of the
+/// population, fused steps, refits with momentum, the warm start from the previous mean, the final
+/// elite draw and the exploration noise) with every draw the reference made.
+fn whole_plans_match(case: &str) {
+    let f = fixture();
+    let model = trained_model(&f, case);
+    let plan_config = f.meta["plan_config"].as_object().expect("parity.json's plan_config");
+    let sets: Vec<String> = plan_config.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    let config = f.agent_config_with(&sets);
+    let mut planner = Planner::new(&config, config.uncertainty_cost);
+    let first = |t: &Tensor| t.narrow(0, 0, 1);
+    let obs = batch(&f, case).obs.swap_remove(0);
+    let obs = ObsBatch { state: obs.state.as_ref().map(first), rgb: obs.rgb.as_ref().map(first) };
+    assert_close(
+        &format!("{case} plans: z"),
+        &model.encode(&obs),
+        f.get(&format!("{case}/plans/z")),
+    );
+    for (name, call) in f.meta["plans"].as_object().expect("parity.json's plans") {
+        let at = format!("{case}/plans/{name}");
+        if call["t0"].as_bool().unwrap() {
+            planner.reset();
+        }
+        planner.at_step(call["step"].as_u64().unwrap() as usize);
+        let mut normals: Vec<(&String, &Tensor)> =
+            f.tensors.iter().filter(|(k, _)| k.starts_with(&format!("{at}/normal"))).collect();
+        normals.sort_by_key(|(k, _)| k.as_str());
+        let choices = Vec::<i64>::try_from(f.get(&format!("{at}/choice"))).unwrap();
+        let mut draws = RecordedDraws {
+            pairs: f.pairs(&format!("{at}/q_pairs")),
+            normals: normals.into_iter().map(|(_, t)| t.shallow_clone()).collect(),
+            choices: choices.into_iter().map(|c| c as usize).collect(),
+        };
+        let explore = !call["eval_mode"].as_bool().unwrap();
+        let action = planner.plan(&model, &obs, explore, &mut draws);
+        assert!(draws.is_used_up(), "{at}: every recorded draw is used, and no other");
+        assert_close(
+            &format!("{at} action"),
+            &Tensor::from_slice(&action),
+            f.get(&format!("{at}/action")),
+        );
+        let mean = planner.previous_mean().expect("a plan keeps its mean");
+        assert_close(&format!("{at} mean"), mean, f.get(&format!("{at}/mean")));
+    }
+}
+
+#[test]
+fn whole_plans_match_the_original() {
+    whole_plans_match("all");
+    whole_plans_match("state");
+    report("whole plans");
 }
 
 #[test]

@@ -30,7 +30,7 @@ fn buffers(reward: f32) -> Buffers {
         vec![0.0; steps],
     );
     offline.push(episode).unwrap();
-    Buffers { offline: Some(offline), online: ReplayBuffer::new(layout, 2, 0.6, None) }
+    Buffers::new(Some(offline), layout, 2, 0.6, 10_000, true)
 }
 
 fn weights(model: &Told) -> Vec<(String, Tensor)> {

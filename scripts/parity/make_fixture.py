@@ -61,6 +61,15 @@ CASES = {
     "state": dict(modality="state", obs_shape=(STATE_DIM,)),
 }
 
+# The whole plan() runs (make_plans): 6 iterations, π's share of the population (int(0.1 · 32) = 3
+# trajectories), on the latent of the batch's first sample; three calls in a row: an episode's first
+# step, a later one (momentum and the warm start from the previous mean, exploration noise), and an
+# evaluation step (no noise).
+PLAN_CONFIG = dict(iterations=6, mixture_coef=0.1, num_samples=32, num_elites=4)
+PLANS = (("plan1", dict(step=0, t0=True, eval_mode=False)),
+         ("plan2", dict(step=1, t0=False, eval_mode=False)),
+         ("plan3", dict(step=2, t0=False, eval_mode=True)))
+
 # Which weights the value-estimate and planner parts use (see make_value / make_plan): at
 # initialisation the reward head and every Q head end in a zeroed layer, so rewards, Q values and
 # the ensemble std are all exactly 0 and every trajectory would have value 0 (top-k of ties).
@@ -74,6 +83,15 @@ def make_config(case: str) -> types.SimpleNamespace:
 
 # --------------------------------------------------------------------------------------------------
 # Loading the reference on the CPU (scripts/reference_code.py) and recording its draws
+
+def cpu_model() -> str:
+    """The CPU's model name (torch's kernels may round differently on another)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return "unknown"
+    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown")
+
 
 def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -89,6 +107,7 @@ class PairRecorder:
     def __init__(self, seed: int):
         self._rng = np.random.RandomState(seed)
         self.draws: list[list[int]] = []
+        self.choices: list[int] = []  # plan()'s final elite: np.random.choice(k, p=score)
         recorder = self
 
         class _Random:
@@ -98,7 +117,10 @@ class PairRecorder:
             @staticmethod
             def choice(*args, **kwargs):
                 out = recorder._rng.choice(*args, **kwargs)
-                recorder.draws.append([int(i) for i in np.atleast_1d(out)])
+                if kwargs.get("p") is not None:
+                    recorder.choices.append(int(out))
+                else:
+                    recorder.draws.append([int(i) for i in np.atleast_1d(out)])
                 return out
 
         self.random = _Random()
@@ -110,6 +132,34 @@ class PairRecorder:
         """The draws since the last take(), as an int64 [k, 2] tensor."""
         draws, self.draws = self.draws, []
         return torch.tensor(draws, dtype=torch.int64).reshape(-1, 2)
+
+
+class NormalRecorder:
+    """Records every standard normal draw plan() makes, in call order: `torch.randn` (the CEM's
+    samples, the exploration noise) and helper's `_standard_normal` (`TruncatedNormal.sample`, π's
+    noise). The draws themselves come from torch's seeded generator as usual."""
+
+    def __init__(self, helper):
+        self.helper, self.draws = helper, []
+
+    def __enter__(self):
+        self._randn, self._standard_normal = torch.randn, self.helper._standard_normal
+
+        def randn(*args, **kwargs):
+            out = self._randn(*args, **kwargs)
+            self.draws.append(out.detach().clone())
+            return out
+
+        def standard_normal(*args, **kwargs):
+            out = self._standard_normal(*args, **kwargs)
+            self.draws.append(out.detach().clone())
+            return out
+
+        torch.randn, self.helper._standard_normal = randn, standard_normal
+        return self
+
+    def __exit__(self, *exc):
+        torch.randn, self.helper._standard_normal = self._randn, self._standard_normal
 
 
 def seed_everything(seed: int) -> None:
@@ -271,6 +321,37 @@ def make_plan(agent, helper, z: torch.Tensor, recorder: PairRecorder, c: str, ou
     return float(sorted_values[cfg.num_elites - 1] - sorted_values[cfg.num_elites])
 
 
+@torch.no_grad()
+def make_plans(tdmpc, helper, batch, weights: dict, recorder: PairRecorder, c: str, out: dict, seed: int) -> None:
+    """Three calls of the reference's own plan() (PLANS) with its draws recorded: for each, the normal
+    draws in order (plan{k}/normal{i}), the Q-head pairs, the final elite's index, the action returned
+    and the mean kept for the next call."""
+    cfg = make_config(c)
+    for key, value in PLAN_CONFIG.items():
+        setattr(cfg, key, value)
+    agent = tdmpc.TDMPC(cfg)
+    agent.model.load_state_dict(weights)
+    torch.manual_seed(seed)
+    obs = model_obs(batch, "obs", c)
+    z = agent.model.encode({k: v[:1] for k, v in obs.items()} if isinstance(obs, dict) else obs[:1])
+    out[f"{c}/plans/z"] = z.clone()
+    recorder.take()
+    recorder.choices.clear()
+    # The recorder's stream is put back afterwards: the other parts' draws stay as they were.
+    saved = recorder._rng.get_state()
+    for name, call in PLANS:
+        with NormalRecorder(helper) as normals:
+            action = agent.plan(z, **call)
+        for i, draw in enumerate(normals.draws):
+            out[f"{c}/plans/{name}/normal{i:03d}"] = draw
+        out[f"{c}/plans/{name}/q_pairs"] = recorder.take()
+        out[f"{c}/plans/{name}/choice"] = torch.tensor(recorder.choices, dtype=torch.int64)
+        recorder.choices.clear()
+        out[f"{c}/plans/{name}/action"] = action.clone()
+        out[f"{c}/plans/{name}/mean"] = agent._prev_mean.clone()
+    recorder._rng.set_state(saved)
+
+
 def make_case(tdmpc, helper, recorder: PairRecorder, c: str, out: dict) -> dict:
     """All parts for one case; returns a summary for parity.json and the console."""
     seed_everything(SEED)
@@ -291,6 +372,8 @@ def make_case(tdmpc, helper, recorder: PairRecorder, c: str, out: dict) -> dict:
                                        if k.startswith(f"{c}/{VALUE_WEIGHTS}/")})
     z = make_value(value_agent, batch, recorder, c, out, SEED + 2)
     gap = make_plan(value_agent, helper, z, recorder, c, out, SEED + 3)
+    weights = {k[len(f"{c}/{VALUE_WEIGHTS}/"):]: v for k, v in out.items() if k.startswith(f"{c}/{VALUE_WEIGHTS}/")}
+    make_plans(tdmpc, helper, batch, weights, recorder, c, out, SEED + 4)
     return {"update1_metrics": metrics, "plan_elite_gap": gap}
 
 
@@ -331,6 +414,13 @@ NOTES = {
     "metrics": ("0-dim float32 tensors of every numeric metric update() returns (demo_batch_size "
                 "and expectile included); update{u}/adv is update_pi's info['adv'] = adv[0], [B, 1]"),
     "priorities": "what update() passes to update_priorities: priority_loss.clamp(max=1e4), squeezed to [B]",
+    "plans": ("the reference's own TDMPC.plan(z, step, t0, eval_mode), three calls in a row on one agent "
+              f"(PLANS: {[name for name, _ in PLANS]}, config {PLAN_CONFIG} over config), from z = the "
+              "batch's first observation encoded, with the value weights; normal{i} are its standard "
+              "normal draws in call order (torch.randn: CEM samples [H, N, A] and the exploration noise "
+              "[A]; helper._standard_normal: pi's TruncatedNormal noise [rows, A]); q_pairs its "
+              "Q(..., 'min') head pairs; choice the final elite index (np.random.choice(k, p=score)); "
+              "action what plan() returned; mean its _prev_mean afterwards"),
 }
 
 
@@ -367,6 +457,8 @@ def main() -> None:
         "update_steps": list(range(NUM_UPDATES)),
         "snapshots_after": list(SNAPSHOT_AFTER),
         "value_weights": VALUE_WEIGHTS,
+        "plan_config": PLAN_CONFIG,
+        "plans": {name: call for name, call in PLANS},
         "notes": NOTES,
         "reference": {
             "sha256": {"src/algorithm/tdmpc.py": sha256(ref_src / "tdmpc.py"),
@@ -374,7 +466,7 @@ def main() -> None:
             "cpu_rewrites": rewrites,
         },
         "versions": {"torch": torch.__version__, "numpy": np.__version__,
-                     "python": ".".join(map(str, sys.version_info[:3]))},
+                     "python": ".".join(map(str, sys.version_info[:3])), "cpu": cpu_model()},
         "command": shlex.join([".venv/bin/python", "scripts/parity/make_fixture.py",
                                "--reference", str(args.reference), "--out", str(args.out)]),
         "summary": summary,

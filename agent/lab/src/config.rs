@@ -94,7 +94,13 @@ pub struct Config {
     pub per_beta: f64,
     /// Fraction of each online batch drawn from the offline data.
     pub offline_ratio: f64,
-    /// Random-shift augmentation pad in pixels (image size / 21).
+    /// Online batches balanced between the offline data and the online episodes
+    /// (`offline_ratio`); `false` is the original's `balanced_sampling: false`: online episodes
+    /// join the offline data in one buffer (of max(dataset, `buffer_size`) steps, oldest out
+    /// first), sampled as one with prioritised replay.
+    pub balanced_sampling: bool,
+    /// Random-shift augmentation pad in pixels; -1 (the default) resolves to image size / 21
+    /// (rounded down), as the original's `RandomShiftsAug`: 4 at 84², 10 at 224².
     pub shift_pad: i64,
     // Architecture.
     pub num_q: usize,
@@ -152,7 +158,8 @@ impl Default for Config {
             per_alpha: 0.6,
             per_beta: 0.4,
             offline_ratio: 0.5,
-            shift_pad: 4,
+            balanced_sampling: true,
+            shift_pad: AUTO_SHIFT_PAD,
             num_q: 5,
             mlp_dim: 512,
             latent_dim: 50,
@@ -161,6 +168,9 @@ impl Default for Config {
         }
     }
 }
+
+/// `shift_pad`'s default: the original's pad, image size / 21.
+const AUTO_SHIFT_PAD: i64 = -1;
 
 /// The preset shipped for a task (transfer variants use push's), as TOML text.
 pub fn preset(task: &str) -> Option<&'static str> {
@@ -207,7 +217,8 @@ impl Config {
         for set in sets {
             overlay_set(&mut table, set)?;
         }
-        let config: Config = toml::Value::Table(table).try_into().context("the resolved config")?;
+        let config =
+            Config::derived(toml::Value::Table(table).try_into().context("the resolved config")?);
         config.validate()?;
         Ok(config)
     }
@@ -217,8 +228,9 @@ impl Config {
     pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
         let mut table = toml::Table::try_from(Config::default()).expect("the defaults serialise");
         overlay(&mut table, parse_table(text).with_context(|| origin.to_owned())?, origin)?;
-        let config: Config =
-            toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?;
+        let config = Config::derived(
+            toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?,
+        );
         config.validate()?;
         Ok(config)
     }
@@ -237,9 +249,18 @@ impl Config {
             );
             overlay_set(&mut table, set)?;
         }
-        let config: Config = toml::Value::Table(table).try_into().context("the config")?;
+        let config = Config::derived(toml::Value::Table(table).try_into().context("the config")?);
         config.validate()?;
         Ok(config)
+    }
+
+    /// `self` with the values derived from others filled in: `shift_pad` -1 becomes
+    /// `img_size / 21`.
+    fn derived(mut self) -> Self {
+        if self.shift_pad == AUTO_SHIFT_PAD {
+            self.shift_pad = i64::from(self.img_size / 21);
+        }
+        self
     }
 
     /// Rejects values the agent cannot run with, naming the key.
@@ -283,7 +304,7 @@ impl Config {
             ("update_freq", self.update_freq >= 1, "at least 1"),
             ("buffer_size", self.buffer_size >= 1, "at least 1"),
             ("action_repeat", (1..=50).contains(&self.action_repeat), "in 1..=50"),
-            ("shift_pad", self.shift_pad >= 0, "at least 0"),
+            ("shift_pad", self.shift_pad >= 0, "at least 0 (or -1: img_size / 21)"),
             ("mlp_dim", self.mlp_dim >= 1, "at least 1"),
             ("latent_dim", self.latent_dim >= 1, "at least 1"),
             ("enc_dim", self.enc_dim >= 1, "at least 1"),
@@ -525,6 +546,33 @@ mod tests {
         let bad =
             Config::resolve("xarm/lift", Method::Fowm, None, &["std_schedule=linear(1, 2)".into()]);
         assert!(format!("{:#}", bad.unwrap_err()).contains("config key std_schedule"));
+    }
+
+    #[test]
+    fn tdmpc_offline_samples_one_buffer_and_the_others_balanced_batches() {
+        for (method, balanced) in [
+            (Method::TdmpcOffline, false),
+            (Method::Fowm, true),
+            (Method::Iql, true),
+            (Method::Tdmpc, true),
+        ] {
+            let c = Config::resolve("xarm/push", method, None, &[]).unwrap();
+            assert_eq!(c.balanced_sampling, balanced, "{method}");
+        }
+    }
+
+    #[test]
+    fn the_shift_pad_scales_with_the_image_as_the_originals() {
+        let pad = |task: &str, sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+            Config::resolve(task, Method::Fowm, None, &sets).unwrap().shift_pad
+        };
+        assert_eq!(pad("xarm/push", &[]), 4, "int(84 / 21)");
+        assert_eq!(pad("real/xarm7-reach", &[]), 10, "int(224 / 21)");
+        assert_eq!(pad("xarm/push", &["img_size=64"]), 3);
+        assert_eq!(pad("xarm/push", &["shift_pad=0"]), 0, "an explicit pad stays");
+        let err = Config::resolve("xarm/push", Method::Fowm, None, &["shift_pad=-2".into()]);
+        assert!(format!("{:#}", err.unwrap_err()).contains("shift_pad must be at least 0"));
     }
 
     #[test]

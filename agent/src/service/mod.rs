@@ -339,10 +339,7 @@ fn buffers_for(
         }
         None => None,
     };
-    Ok(Buffers {
-        offline,
-        online: ReplayBuffer::new(layout, horizon, alpha, Some(config.buffer_size)),
-    })
+    Ok(Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling))
 }
 
 fn request_save(jobs: &mpsc::Sender<LearnerJob>) -> Result<SaveReply, Error> {
@@ -619,7 +616,7 @@ impl LearnerThread {
                     owed += episode.len() as u64;
                     self.counters.online_steps += episode.len();
                     self.counters.episodes += 1;
-                    if let Err(e) = self.buffers.online.push(episode) {
+                    if let Err(e) = self.buffers.push_online(episode) {
                         tracing::error!("an observed episode could not be stored: {e:#}");
                     }
                 }
