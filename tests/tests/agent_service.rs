@@ -86,7 +86,8 @@ fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
         let err = reply.result().expect_err("an error reply");
         decode(&err.payload().to_bytes(), "error reply").unwrap()
     };
-    let act = fowm_proto::encode(&fowm_proto::ActRequest { obs, t0: false, eval: true });
+    let act =
+        fowm_proto::encode(&fowm_proto::ActRequest { obs, t0: false, eval: true, owner: None });
     let err = raw(keys.agent_op("rusty", AgentOp::Act), act);
     assert!(err.message.contains("caller attachment"), "{err}");
     let err = raw(format!("{namespace}/agent/rusty/fly"), vec![]);
@@ -138,7 +139,8 @@ fn episodes_end_within_the_tasks_length_and_idle_callers_make_room() {
     let session = SessionOptions::connect_to(&endpoint).open().unwrap();
     let keys = Keys::new(&namespace).unwrap();
     let raw_act = |key: ClientKey| -> Result<(), Error> {
-        let act = fowm_proto::encode(&ActRequest { obs: state(0.1), t0: true, eval: true });
+        let act =
+            fowm_proto::encode(&ActRequest { obs: state(0.1), t0: true, eval: true, owner: None });
         let replies = session
             .get(keys.agent_op("rusty", AgentOp::Act))
             .payload(act)
@@ -167,6 +169,49 @@ fn episodes_end_within_the_tasks_length_and_idle_callers_make_room() {
 }
 
 #[test]
+fn the_callers_of_gone_clients_make_room_before_the_idle_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    // Idle callers are kept an hour: only their clients' being gone can free the table.
+    let (endpoint, namespace, _agent) = serve(&checkpoint, &["--caller-idle-timeout", "3600"]);
+    let session = SessionOptions::connect_to(&endpoint).open().unwrap();
+    let keys = Keys::new(&namespace).unwrap();
+    let raw_act = |key: ClientKey, owner: &str| -> Result<(), Error> {
+        let owner = Some(owner.to_owned());
+        let act = fowm_proto::encode(&ActRequest { obs: state(0.1), t0: true, eval: true, owner });
+        let replies = session
+            .get(keys.agent_op("rusty", AgentOp::Act))
+            .payload(act)
+            .attachment(fowm_proto::encode(&Caller::new(key, 10_000)))
+            .timeout(Duration::from_secs(10))
+            .wait()
+            .unwrap();
+        match replies.recv().unwrap().into_result() {
+            Ok(_) => Ok(()),
+            Err(e) => Err(decode(&e.payload().to_bytes(), "error reply").unwrap()),
+        }
+    };
+    // A live client, and callers that name sessions holding no token (clients that went away).
+    let live = AgentClient::new(
+        Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap(),
+        "rusty",
+    );
+    live.act(&state(0.1), true, true).unwrap();
+    for i in 1..fowm_proto::MAX_AGENT_CALLERS {
+        raw_act(ClientKey::random(), &format!("gone{i}")).unwrap();
+    }
+    // The table is full; a newcomer whose own session is alive makes the agent look its
+    // callers' clients up, forget the gone ones, and serve it.
+    let newcomer = Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
+    let newcomer = AgentClient::new(newcomer, "rusty");
+    newcomer.act(&state(0.1), true, true).expect("the gone callers were forgotten");
+    assert_eq!(newcomer.status().unwrap().callers, 2, "the live client's caller and the newcomer");
+    live.act(&state(0.1), false, true).unwrap();
+    raw_act(ClientKey::random(), "gone-later").unwrap();
+    assert_eq!(live.status().unwrap().callers, 3);
+}
+
+#[test]
 fn a_flood_from_one_caller_waits_behind_itself() {
     let dir = tempfile::tempdir().unwrap();
     let checkpoint = tiny_agent(dir.path());
@@ -180,7 +225,8 @@ fn a_flood_from_one_caller_waits_behind_itself() {
     victim.act(&state(0.1), true, false).unwrap(); // the victim's session and state are ready
     let (answered, busy) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
     let attacker = ClientKey::random();
-    let act = fowm_proto::encode(&ActRequest { obs: state(0.1), t0: false, eval: false });
+    let act =
+        fowm_proto::encode(&ActRequest { obs: state(0.1), t0: false, eval: false, owner: None });
     let flood: Vec<_> = (0..100)
         .map(|_| {
             let (answered, busy) = (answered.clone(), busy.clone());

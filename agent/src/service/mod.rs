@@ -73,6 +73,8 @@ struct CallerState {
     actor: Actor,
     episode: Option<Episode>,
     last_request: Instant,
+    /// The zenoh session its `act` requests name ([`ActRequest::owner`]).
+    owner: Option<String>,
 }
 
 /// What the service thread and the learner thread share.
@@ -207,6 +209,8 @@ impl AgentService {
             identity: identity.clone(),
             caller_idle_timeout: options.caller_idle_timeout,
             callers: HashMap::new(),
+            last_gone_check: None,
+            session: session.clone(),
             shared: shared.clone(),
             learner_jobs: learner_jobs.clone(),
             run_dir: run_dir.clone(),
@@ -374,6 +378,10 @@ struct Service {
     identity: SigningKey,
     caller_idle_timeout: Duration,
     callers: HashMap<Identity, CallerState>,
+    /// When the callers' clients were last looked up ([`Service::forget_gone_callers`]).
+    last_gone_check: Option<Instant>,
+    /// The service's session, for those lookups.
+    session: zenoh::Session,
     shared: Arc<Shared>,
     learner_jobs: Option<mpsc::Sender<LearnerJob>>,
     run_dir: PathBuf,
@@ -454,13 +462,17 @@ impl Service {
         self.bounds.check_observation(obs, what)
     }
 
-    /// The caller's state, made for a new caller once callers idle past the timeout are
-    /// forgotten; `busy` when [`MAX_CALLERS`] callers are active.
-    fn caller(&mut self, key: Identity) -> Result<&mut CallerState, Error> {
+    /// The caller's state (its client's session `owner`, where its request names one), made for
+    /// a new caller once callers idle past the timeout, or whose client is gone, are forgotten;
+    /// `busy` when [`MAX_CALLERS`] callers are active.
+    fn caller(&mut self, key: Identity, owner: Option<&str>) -> Result<&mut CallerState, Error> {
         let now = Instant::now();
         if !self.callers.contains_key(&key) {
             let timeout = self.caller_idle_timeout;
             self.callers.retain(|_, c| now.duration_since(c.last_request) < timeout);
+            if self.callers.len() >= MAX_CALLERS {
+                self.forget_gone_callers(now, owner);
+            }
             if self.callers.len() >= MAX_CALLERS {
                 return Err(Error::new(
                     ErrorCode::Busy,
@@ -477,16 +489,54 @@ impl Service {
             actor: Actor::new(method, config),
             episode: None,
             last_request: now,
+            owner: None,
         });
         state.last_request = now;
+        if let Some(owner) = owner {
+            state.owner = Some(owner.to_owned());
+        }
         Ok(state)
+    }
+
+    /// Forgets the callers whose client (the session their `act` named) no longer holds its
+    /// liveliness token, as fowm-server reaps the envs of gone clients. At most once a second;
+    /// nothing when the lookup fails or does not show the asking client's own token (`asking`:
+    /// then it saw too little to tell).
+    fn forget_gone_callers(&mut self, now: Instant, asking: Option<&str>) {
+        let recent = self.last_gone_check.is_some_and(|t| now.duration_since(t).as_secs() < 1);
+        let Some(asking) = asking.filter(|_| !recent) else { return };
+        self.last_gone_check = Some(now);
+        let replies = self
+            .session
+            .liveliness()
+            .get(self.keys.client_any())
+            .timeout(Duration::from_secs(1))
+            .wait();
+        let Ok(replies) = replies else { return };
+        let alive: std::collections::HashSet<String> = replies
+            .iter()
+            .filter_map(|reply| reply.into_result().ok())
+            .filter_map(|sample| {
+                self.keys.client_of_key(sample.key_expr().as_str()).map(str::to_owned)
+            })
+            .collect();
+        if !alive.contains(asking) {
+            return;
+        }
+        let before = self.callers.len();
+        self.callers.retain(|_, c| c.owner.as_ref().is_none_or(|o| alive.contains(o)));
+        tracing::info!(
+            forgotten = before - self.callers.len(),
+            "forgot the callers of gone clients"
+        );
     }
 
     fn act(&mut self, key: Identity, request: &ActRequest) -> Result<ActReply, Error> {
         self.check_obs(&request.obs, "the observation")?;
         let shared = self.shared.clone();
         let mut rng = ChaCha8Rng::from_rng(&mut self.rng);
-        let state = self.caller(key)?;
+        let owner = request.owner.as_deref().filter(|o| fowm_proto::keys::is_plain_chunk(o));
+        let state = self.caller(key, owner)?;
         if request.t0 {
             state.actor.reset();
         }
@@ -521,7 +571,7 @@ impl Service {
         self.bounds.check_action(&action)?;
         self.bounds.check_reward(request.reward)?;
         let max_steps = self.bounds.max_episode_steps as usize;
-        let state = self.caller(key)?;
+        let state = self.caller(key, None)?;
         let length = state.episode.as_ref().map_or(0, Episode::len);
         if length + 1 >= max_steps && !(request.terminated || request.truncated) {
             return Err(Error::bad_request(format!(
@@ -580,6 +630,7 @@ impl Service {
                 .then(|| progress.successes.iter().filter(|&&s| s).count() as f64 / n as f64),
             losses: progress.losses.clone(),
             skipped_updates: self.shared.skipped_updates.load(Ordering::Relaxed),
+            callers: self.callers.len() as u64,
         }
     }
 }

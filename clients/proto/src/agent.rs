@@ -44,6 +44,10 @@ pub struct ActRequest {
     /// Act for evaluation: no exploration noise.
     #[serde(default)]
     pub eval: bool,
+    /// The caller's zenoh session id: once its liveliness token `{ns}/client/{owner}` is gone,
+    /// the agent may forget the caller's state before it has been idle for the idle timeout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub owner: Option<String>,
 }
 
 /// Reply to `act`.
@@ -100,6 +104,9 @@ pub struct AgentStatus {
     /// Updates not applied: a non-finite loss or gradient, or a non-finite weight after them.
     #[serde(default)]
     pub skipped_updates: u64,
+    /// Callers whose state (planner memory, episode in progress) the agent keeps.
+    #[serde(default)]
+    pub callers: u64,
 }
 
 /// Reply to `save`: where the checkpoint went (the agent's own run folder).

@@ -294,7 +294,12 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         (
             "act_request",
             "ns/agent/A/act",
-            encode(&ActRequest { obs: state(), t0: true, eval: false }),
+            encode(&ActRequest {
+                obs: state(),
+                t0: true,
+                eval: false,
+                owner: Some("a1b2c3d4e5f60718".into()),
+            }),
         ),
         (
             "act_reply",
@@ -330,6 +335,7 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 success_rate: Some(0.0),
                 losses: BTreeMap::from([("value_loss".to_owned(), 0.125)]),
                 skipped_updates: 1,
+                callers: 3,
             }),
         ),
         (

@@ -45,7 +45,9 @@ class AgentClient:
     def act(self, obs: Any, *, t0: bool = False, eval: bool = False) -> np.ndarray:
         """The agent's action for `obs` (float32). `t0` marks an episode's first step; `eval` acts
         without exploration noise."""
-        reply = self._request("act", {"obs": obs_to_wire(obs), "t0": bool(t0), "eval": bool(eval)})
+        # `owner`: this client's session, so that the agent forgets its state once it is gone.
+        body = {"obs": obs_to_wire(obs), "t0": bool(t0), "eval": bool(eval), "owner": self._client.id}
+        reply = self._request("act", body)
         return np.array(array_from_wire(reply["action"]), dtype=np.float32)
 
     def observe(self, *, obs: Any, action: Any, reward: float, next_obs: Any, terminated: bool, truncated: bool,

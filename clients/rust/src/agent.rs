@@ -31,8 +31,9 @@ impl AgentClient {
 
     /// The action for `obs`; `t0` marks an episode's first step, `eval` acts without noise.
     pub fn act(&self, obs: &Observation, t0: bool, eval: bool) -> Result<Vec<f32>, Error> {
+        let owner = Some(self.client.id().to_owned());
         let reply: ActReply =
-            self.call(AgentOp::Act, &ActRequest { obs: obs.clone(), t0, eval })?;
+            self.call(AgentOp::Act, &ActRequest { obs: obs.clone(), t0, eval, owner })?;
         Ok(reply.action.to_f32_vec())
     }
 
