@@ -99,6 +99,8 @@ pub struct ReplayBuffer {
     steps: usize,
     horizon: usize,
     alpha: f64,
+    /// Whether an episode has left for lack of room.
+    evicted: bool,
 }
 
 /// Sequences sampled from a buffer.
@@ -131,6 +133,7 @@ impl ReplayBuffer {
             steps: 0,
             horizon,
             alpha,
+            evicted: false,
         }
     }
 
@@ -171,6 +174,12 @@ impl ReplayBuffer {
     pub fn with_capacity(mut self, capacity_steps: Option<usize>) -> Self {
         self.capacity_steps = capacity_steps;
         self
+    }
+
+    /// Whether the buffer is full, as the original's ring: its steps reach its capacity, or an
+    /// episode has left for room. A full buffer is sampled without replacement.
+    pub fn is_full(&self) -> bool {
+        self.evicted || self.capacity_steps.is_some_and(|c| self.steps >= c)
     }
 
     /// Steps held.
@@ -220,26 +229,80 @@ impl ReplayBuffer {
             let old = self.episodes.pop_front().expect("more than one episode");
             self.steps -= old.len();
             self.first_serial += 1;
+            self.evicted = true;
         }
         Ok(())
     }
 
-    /// Samples `n` sequences with probability ∝ priority^α.
+    /// Each window's probability P ∝ priority^α, in window order (episode by episode, start by
+    /// start).
+    pub fn probabilities(&self) -> Vec<f64> {
+        let weights: Vec<f64> = self
+            .episodes
+            .iter()
+            .flat_map(|e| e.priorities.iter().map(|p| p.powf(self.alpha)))
+            .collect();
+        let total: f64 = weights.iter().sum();
+        weights.into_iter().map(|w| w / total).collect()
+    }
+
+    /// Samples `n` sequences with probability ∝ priority^α: with replacement, or, once the
+    /// buffer is full and holds `n` windows, without (as the original's
+    /// `np.random.choice(..., replace=not self._full)`).
     pub fn sample(&self, n: usize, beta: f64, rng: &mut impl Rng) -> anyhow::Result<Sample> {
-        let mut cumulative = Vec::with_capacity(self.windows());
-        let mut total = 0.0;
-        for e in &self.episodes {
-            for p in &e.priorities {
-                total += p.powf(self.alpha);
-                cumulative.push(total);
-            }
-        }
+        let mut weights: Vec<f64> = self
+            .episodes
+            .iter()
+            .flat_map(|e| e.priorities.iter().map(|p| p.powf(self.alpha)))
+            .collect();
         anyhow::ensure!(
-            !cumulative.is_empty(),
+            !weights.is_empty(),
             "no episode of at least {} steps to sample from",
             self.horizon
         );
-        let windows = cumulative.len() as f64;
+        let distinct = self.is_full() && n <= weights.len();
+        let mut windows = Vec::with_capacity(n);
+        // Rounds of draws from the windows not drawn yet (with replacement: one round), each
+        // keeping the draws new to the batch, as numpy's choice without replacement.
+        while windows.len() < n {
+            let mut cumulative = Vec::with_capacity(weights.len());
+            let mut total = 0.0;
+            for w in &weights {
+                total += w;
+                cumulative.push(total);
+            }
+            anyhow::ensure!(total > 0.0, "no window left with a priority above 0 to sample");
+            for _ in windows.len()..n {
+                let u = rng.random::<f64>() * total;
+                let window = cumulative.partition_point(|&c| c <= u).min(cumulative.len() - 1);
+                let new = weights[window] > 0.0 && !windows.contains(&window);
+                if !distinct || new {
+                    windows.push(window);
+                }
+            }
+            if distinct {
+                windows.iter().for_each(|&w| weights[w] = 0.0);
+            }
+        }
+        self.gather(&windows, beta)
+    }
+
+    /// The sequences of the given windows (indices in window order, as [`Self::probabilities`]),
+    /// with their importance weights (N P(i))^−β normalised by their maximum.
+    pub fn gather(&self, windows: &[usize], beta: f64) -> anyhow::Result<Sample> {
+        let total: f64 = self
+            .episodes
+            .iter()
+            .flat_map(|e| e.priorities.iter())
+            .map(|p| p.powf(self.alpha))
+            .sum();
+        let count = self.windows();
+        anyhow::ensure!(count > 0, "no episode of at least {} steps to sample from", self.horizon);
+        anyhow::ensure!(
+            windows.iter().all(|&w| w < count),
+            "a window index past the buffer's {count} windows"
+        );
+        let n = windows.len();
         let mut sample = Sample {
             state: vec![Vec::new(); self.horizon + 1],
             rgb: vec![Vec::new(); self.horizon + 1],
@@ -259,15 +322,14 @@ impl ReplayBuffer {
                 Some(start)
             })
             .collect();
+        let windows_count = count as f64;
         let (l, rgb_len) = (self.layout, self.layout.rgb_len());
-        for _ in 0..n {
-            let u = rng.random::<f64>() * total;
-            let window = cumulative.partition_point(|&c| c <= u).min(cumulative.len() - 1);
+        for &window in windows {
             let e = offsets.partition_point(|&o| o <= window) - 1;
             let start = window - offsets[e];
             let episode = &self.episodes[e];
             let probability = episode.priorities[start].powf(self.alpha) / total;
-            sample.weights.push((windows * probability).powf(-beta) as f32);
+            sample.weights.push((windows_count * probability).powf(-beta) as f32);
             sample.ids.push(SampleId { episode: self.first_serial + e as u64, start });
             // Past the episode's end the window repeats its last observation, with zero actions
             // and rewards and `done` set: those steps are masked out of the loss.
@@ -424,9 +486,10 @@ pub struct Buffers {
 
 impl Buffers {
     /// The buffers of a run: `offline` (the dataset's, if any) and an online buffer of
-    /// `buffer_size` steps. Unbalanced, the offline buffer takes the online episodes, bounded at
-    /// max(its steps, `buffer_size`) as the original's `ReplayBuffer(cfg, dataset)`, oldest out
-    /// first (the original overwrites its ring from the dataset's start).
+    /// `buffer_size` steps. The offline buffer is bounded at max(its steps, `buffer_size`), as
+    /// the original's `ReplayBuffer(cfg, dataset)` (so a dataset of at least `buffer_size` steps
+    /// fills it, and it is sampled without replacement); unbalanced, it takes the online
+    /// episodes, oldest out first (the original overwrites its ring from the dataset's start).
     pub fn new(
         offline: Option<ReplayBuffer>,
         layout: Layout,
@@ -435,13 +498,10 @@ impl Buffers {
         buffer_size: usize,
         balanced: bool,
     ) -> Self {
-        let offline = match balanced {
-            true => offline,
-            false => offline.map(|b| {
-                let capacity = b.steps().max(buffer_size);
-                b.with_capacity(Some(capacity))
-            }),
-        };
+        let offline = offline.map(|b| {
+            let capacity = b.steps().max(buffer_size);
+            b.with_capacity(Some(capacity))
+        });
         let online = ReplayBuffer::new(layout, horizon, alpha, Some(buffer_size));
         Self { offline, online, balanced }
     }
@@ -499,9 +559,19 @@ pub fn random_shift(images: &Tensor, pad: i64, rng: &mut impl Rng) -> Tensor {
     let shifts: Vec<(i64, i64)> = (0..images.size()[0])
         .map(|_| (rng.random_range(0..=2 * pad) - pad, rng.random_range(0..=2 * pad) - pad))
         .collect();
+    shift_images(images, pad, &shifts)
+}
+
+/// Each image of `images` [N, C, H, W] moved by its (row, column) offset of `shifts`, each in
+/// −pad..=pad, the edge pixels repeated into what it uncovers ([`random_shift`] with the offsets
+/// given).
+pub fn shift_images(images: &Tensor, pad: i64, shifts: &[(i64, i64)]) -> Tensor {
+    if pad == 0 || images.numel() == 0 {
+        return images.shallow_clone();
+    }
     let bytes = images.device() == Device::Cpu && images.kind() == Kind::Uint8;
     if bytes && images.dim() == 4 {
-        return crate::fused::shift_bytes(images, &shifts);
+        return crate::fused::shift_bytes(images, shifts);
     }
     let size = images.size();
     let (h, w) = (size[2], size[3]);

@@ -15,7 +15,7 @@
 use fowm_agent::learner::{Learner, Method};
 use fowm_agent::model::{ensemble_std, ObsBatch, ObsSpec, RecordedPairs, Told};
 use fowm_agent::planner::{Planner, RecordedDraws};
-use fowm_agent::replay::Batch;
+use fowm_agent::replay::{shift_images, Batch, Layout, ReplayBuffer, SampleId, StoredEpisode};
 use fowm_agent::Config;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
@@ -441,6 +441,129 @@ fn whole_plans_match_the_original() {
     whole_plans_match("all");
     whole_plans_match("state");
     report("whole plans");
+}
+
+/// The reference's `ReplayBuffer` (priorities written, a new episode at the max priority, PER
+/// probabilities and importance weights, the sampled windows) and `RandomShiftsAug` (with its
+/// recorded shifts), against ours (`ReplayBuffer::push`, `update_priorities`, `probabilities`,
+/// `gather`; `shift_images` on bytes, as training shifts them, and on floats).
+#[test]
+fn replay_and_augmentation_match_the_original() {
+    let f = fixture();
+    let r = &f.meta["replay"];
+    let n = |key: &str| r[key].as_u64().unwrap() as usize;
+    let (steps, horizon) = (n("episode_length"), n("horizon"));
+    let layout = Layout { state_dim: n("state_dim"), rgb_shape: None, action_dim: n("action_dim") };
+    let mut buffer = ReplayBuffer::new(layout, horizon, 0.6, Some(n("capacity")));
+    let floats = |name: &str| Vec::<f32>::try_from(f.get(name).reshape([-1])).unwrap();
+    let episode = |k: usize| {
+        let at = format!("replay/episode{k}");
+        let (state, actions) = (floats(&format!("{at}/obs")), floats(&format!("{at}/action")));
+        StoredEpisode::new(
+            state,
+            Vec::new(),
+            actions,
+            floats(&format!("{at}/reward")),
+            vec![0.0; steps],
+        )
+    };
+    let id = |window: i64| SampleId {
+        episode: window as u64 / steps as u64,
+        start: window as usize % steps,
+    };
+    buffer.push(episode(0)).unwrap();
+    buffer.push(episode(1)).unwrap();
+    let written = Vec::<i64>::try_from(f.get("replay/update/idxs")).unwrap();
+    let priorities: Vec<f64> =
+        floats("replay/update/priorities").iter().map(|&p| p as f64).collect();
+    buffer.update_priorities(&written.iter().map(|&w| id(w)).collect::<Vec<_>>(), &priorities);
+    buffer.push(episode(2)).unwrap();
+    assert_eq!(f.get("replay/full").int64_value(&[]), 1, "the reference's ring is full");
+    assert_eq!(
+        f.get("replay/sample/replace").int64_value(&[]),
+        0,
+        "and samples without replacement"
+    );
+    assert!(buffer.is_full(), "ours is full too");
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    for _ in 0..50 {
+        let mut ids = buffer.sample(n("batch"), 0.4, &mut rng).unwrap().ids;
+        ids.sort_by_key(|id| (id.episode, id.start));
+        ids.dedup();
+        assert_eq!(ids.len(), n("batch"), "a full buffer's batch holds distinct windows");
+    }
+    let ours = Tensor::from_slice(&buffer.probabilities()).to_kind(Kind::Float);
+    assert_close(
+        "replay P ∝ p^α (the new episode at the max priority)",
+        &ours,
+        f.get("replay/sample/p"),
+    );
+    let sampled = Vec::<i64>::try_from(f.get("replay/sample/idxs")).unwrap();
+    let windows: Vec<usize> = sampled.iter().map(|&w| w as usize).collect();
+    let sample = buffer.gather(&windows, 0.4).unwrap();
+    assert_close(
+        "replay weights",
+        &Tensor::from_slice(&sample.weights),
+        f.get("replay/sample/weights"),
+    );
+    // The windows' data up to each one's first done step (theirs runs on past an episode's end,
+    // into what the ring holds next; both mask it out).
+    let (their_done, their_action) = (f.get("replay/sample/done"), f.get("replay/sample/action"));
+    let (their_reward, their_next) =
+        (f.get("replay/sample/reward"), f.get("replay/sample/next_obs"));
+    for (b, &window) in windows.iter().enumerate() {
+        let b64 = b as i64;
+        assert_close(
+            "replay obs",
+            &Tensor::from_slice(&sample.state[0][b * 2..b * 2 + 2]),
+            &f.get("replay/sample/obs").get(b64),
+        );
+        for t in 0..horizon {
+            let what = format!("replay window {window}, step {t}");
+            assert_close(
+                &format!("{what} action"),
+                &Tensor::from_slice(&sample.actions[t][b..b + 1]),
+                &their_action.get(t as i64).get(b64),
+            );
+            assert_close(
+                &format!("{what} reward"),
+                &Tensor::from_slice(&sample.rewards[t][b..b + 1]),
+                &their_reward.get(t as i64).get(b64),
+            );
+            assert_close(
+                &format!("{what} next obs"),
+                &Tensor::from_slice(&sample.state[t + 1][b * 2..b * 2 + 2]),
+                &their_next.get(t as i64).get(b64),
+            );
+            assert_eq!(
+                sample.done[t][b],
+                their_done.double_value(&[t as i64, b64]) as f32,
+                "{what} done"
+            );
+            if sample.done[t][b] == 1.0 {
+                break;
+            }
+        }
+    }
+    // Shifts: theirs (x, y) in 0..=2 pad through grid_sample; ours (row, column) in −pad..=pad.
+    let pad = f.get("aug/pad").int64_value(&[]);
+    let drawn = Vec::<i64>::try_from(f.get("aug/shift").reshape([-1])).unwrap();
+    let shifts: Vec<(i64, i64)> = drawn.chunks(2).map(|xy| (xy[1] - pad, xy[0] - pad)).collect();
+    let (images, theirs) = (f.get("aug/images"), f.get("aug/shifted"));
+    let bytes = shift_images(images, pad, &shifts);
+    assert_eq!(bytes.kind(), Kind::Uint8);
+    assert!(
+        bytes.to_kind(Kind::Float).equal(&theirs.round()),
+        "shifted bytes: the reference's pixels"
+    );
+    let floats = shift_images(&images.to_kind(Kind::Float), pad, &shifts);
+    let worst = (floats - theirs).abs().max().double_value(&[]);
+    // grid_sample interpolates at (almost exactly) pixel centres: within TOLERANCE of 255.
+    assert!(
+        worst <= 255.0 * TOLERANCE,
+        "shifted floats differ by {worst} (grid_sample's rounding)"
+    );
+    report("replay and augmentation");
 }
 
 #[test]

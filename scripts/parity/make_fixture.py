@@ -378,6 +378,82 @@ def make_case(tdmpc, helper, recorder: PairRecorder, c: str, out: dict) -> dict:
 
 
 # --------------------------------------------------------------------------------------------------
+# Replay and augmentation (helper.py's ReplayBuffer and RandomShiftsAug), case-independent
+
+REPLAY = dict(episode_length=6, horizon=3, capacity=18, state_dim=2, action_dim=1, batch=8)
+
+
+def make_replay(helper, out: dict) -> None:
+    """The reference's ReplayBuffer (state, ring of 18 steps = 3 episodes of 6, horizon 3): two episodes,
+    priorities set for four windows, a third episode (entering at the max priority, filling the ring),
+    then one sample() (without replacement once full) with its np.random.choice probabilities recorded;
+    and RandomShiftsAug on a uint8-valued batch with its torch.randint shifts recorded."""
+    r = REPLAY
+    cfg = types.SimpleNamespace(buffer_device="cpu", modality="state", obs_shape=(r["state_dim"],),
+                                action_dim=r["action_dim"], horizon=r["horizon"], batch_size=r["batch"],
+                                episode_length=r["episode_length"], train_steps=r["capacity"],
+                                max_buffer_size=r["capacity"], per_alpha=0.6, per_beta=0.4,
+                                frame_stack=1, img_size=IMG_SIZE)
+    g = torch.Generator().manual_seed(SEED + 5)
+    buffer = helper.ReplayBuffer(cfg)
+    T = r["episode_length"]
+
+    def episode(k: int):
+        obs = torch.randn(T + 1, r["state_dim"], generator=g).numpy()
+        actions = (torch.rand(T, r["action_dim"], generator=g) * 2 - 1).numpy()
+        rewards = torch.randn(T, generator=g).numpy()
+        out[f"replay/episode{k}/obs"], out[f"replay/episode{k}/action"] = torch.from_numpy(obs), torch.from_numpy(actions)
+        out[f"replay/episode{k}/reward"] = torch.from_numpy(rewards)
+        return helper.Episode.from_trajectory(cfg, obs, actions, rewards)
+
+    buffer += episode(0)
+    buffer += episode(1)
+    idxs = torch.tensor([1, 4, 7, 11])
+    priorities = torch.tensor([[0.5], [3.0], [1.5], [0.25]])
+    buffer.update_priorities(idxs, priorities)
+    out["replay/update/idxs"], out["replay/update/priorities"] = idxs, priorities.squeeze(1)
+    buffer += episode(2)
+    out["replay/priorities"] = buffer._priorities[:buffer.capacity].clone()
+    out["replay/full"] = torch.tensor(int(buffer._full))
+
+    seen = {}
+    choice = np.random.choice
+
+    def recording_choice(a, size=None, replace=True, p=None):
+        seen["p"], seen["replace"] = torch.tensor(p), replace
+        return choice(a, size, replace=replace, p=p)
+
+    np.random.seed(SEED + 6)
+    helper.np.random.choice = recording_choice
+    try:
+        obs, next_obs, action, reward, mask, done, sampled, weights = buffer.sample()
+    finally:
+        helper.np.random.choice = choice
+    out.update({"replay/sample/p": seen["p"].float(), "replay/sample/replace": torch.tensor(int(seen["replace"])),
+                "replay/sample/idxs": sampled.to(torch.int64), "replay/sample/weights": weights,
+                "replay/sample/obs": obs, "replay/sample/next_obs": next_obs, "replay/sample/action": action,
+                "replay/sample/reward": reward.squeeze(2), "replay/sample/done": done.squeeze(2).float()})
+
+    aug_cfg = types.SimpleNamespace(modality="all", img_size=IMG_SIZE)
+    aug = helper.RandomShiftsAug(aug_cfg)
+    images = torch.randint(0, 256, (4, 3, IMG_SIZE, IMG_SIZE), generator=g).float()
+    shifts = []
+    randint = torch.randint
+
+    def recording_randint(*args, **kwargs):
+        shift = randint(*args, **kwargs)
+        shifts.append(shift.clone())
+        return shift
+
+    torch.manual_seed(SEED + 7)
+    torch.randint = recording_randint
+    try:
+        shifted = aug(images)
+    finally:
+        torch.randint = randint
+    out.update({"aug/images": images.to(torch.uint8), "aug/pad": torch.tensor(aug.pad),
+                "aug/shift": shifts[0].reshape(-1, 2).to(torch.int64), "aug/shifted": shifted})
+
 
 NOTES = {
     "q_pairs": (
@@ -414,6 +490,13 @@ NOTES = {
     "metrics": ("0-dim float32 tensors of every numeric metric update() returns (demo_batch_size "
                 "and expectile included); update{u}/adv is update_pi's info['adv'] = adv[0], [B, 1]"),
     "priorities": "what update() passes to update_priorities: priority_loss.clamp(max=1e4), squeezed to [B]",
+    "replay": (f"helper.ReplayBuffer ({REPLAY}): episodes 0 and 1 added (from_trajectory: no done but the "
+               "last step's), update_priorities(update/idxs, update/priorities), episode 2 added at the max "
+               "priority (the ring is then full); priorities = _priorities[:capacity]; sample/p the "
+               "probabilities sample() passed to np.random.choice (replace = not full), sample/idxs and "
+               "weights what it returned, with the windows' obs, next_obs [H, B, S], action, reward, done"),
+    "aug": ("helper.RandomShiftsAug(img_size 64: pad int(64/21) = 3) on aug/images (uint8 values as float); "
+            "aug/shift its torch.randint draw [N, 2] = (x, y) offsets in 0..=2 pad; aug/shifted its output"),
     "plans": ("the reference's own TDMPC.plan(z, step, t0, eval_mode), three calls in a row on one agent "
               f"(PLANS: {[name for name, _ in PLANS]}, config {PLAN_CONFIG} over config), from z = the "
               "batch's first observation encoded, with the value weights; normal{i} are its standard "
@@ -443,6 +526,7 @@ def main() -> None:
         tdmpc.np = recorder  # only the tdmpc module sees the recorder
         for c in CASES:
             summary[c] = make_case(tdmpc, helper, recorder, c, out)
+        make_replay(helper, out)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in sorted(out.items())}, str(args.out))
@@ -458,6 +542,7 @@ def main() -> None:
         "snapshots_after": list(SNAPSHOT_AFTER),
         "value_weights": VALUE_WEIGHTS,
         "plan_config": PLAN_CONFIG,
+        "replay": REPLAY,
         "plans": {name: call for name, call in PLANS},
         "notes": NOTES,
         "reference": {
