@@ -457,7 +457,8 @@ pub fn sample_balanced(
     let online = online.filter(|b| b.windows() > 0);
     let offline = offline.filter(|b| b.windows() > 0);
     let from_offline = match (offline, online) {
-        (Some(_), Some(_)) => ((n as f64 * offline_ratio).round() as usize).min(n),
+        // int(ratio · n), as the original's demo_batch_size.
+        (Some(_), Some(_)) => ((n as f64 * offline_ratio) as usize).min(n),
         (Some(_), None) => n,
         (None, Some(_)) => 0,
         (None, None) => anyhow::bail!("no data to sample a batch from"),

@@ -229,6 +229,8 @@ fn balanced_batches_mix_offline_and_online_data_by_ratio() {
     for (ratio, expected) in [
         (0.5, vec![(128, false), (128, true)]),
         (0.25, vec![(64, false), (192, true)]),
+        // int(0.3 · 256) = 76, as the original's demo_batch_size (not 77).
+        (0.3, vec![(76, false), (180, true)]),
         (0.0, vec![(256, true)]),
     ] {
         let batch =
