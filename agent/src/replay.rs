@@ -271,7 +271,10 @@ impl ReplayBuffer {
                 total += w;
                 cumulative.push(total);
             }
-            anyhow::ensure!(total > 0.0, "no window left with a priority above 0 to sample");
+            anyhow::ensure!(
+                total.is_finite() && total > 0.0,
+                "the windows' priorities sum to {total}: nothing to sample by"
+            );
             for _ in windows.len()..n {
                 let u = rng.random::<f64>() * total;
                 let window = cumulative.partition_point(|&c| c <= u).min(cumulative.len() - 1);

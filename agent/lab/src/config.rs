@@ -111,8 +111,16 @@ pub struct Config {
 }
 
 impl Default for Config {
-    /// The paper's xArm values (REFERENCE.md §3, seed Table 5).
+    /// The paper's xArm values (REFERENCE.md §3, seed Table 5), derived keys resolved.
     fn default() -> Self {
+        Self::unresolved().derived()
+    }
+}
+
+impl Config {
+    /// The defaults with derived keys unresolved (`shift_pad` -1), the base the loaders lay
+    /// presets, files and `--set`s over before resolving.
+    fn unresolved() -> Self {
         Self {
             offline_steps: 25_000,
             train_steps: 25_000,
@@ -193,7 +201,8 @@ impl Config {
         file: Option<&std::path::Path>,
         sets: &[String],
     ) -> anyhow::Result<Self> {
-        let mut table = toml::Table::try_from(Config::default()).expect("the defaults serialise");
+        let mut table =
+            toml::Table::try_from(Config::unresolved()).expect("the defaults serialise");
         if let Some(text) = preset(task) {
             overlay(
                 &mut table,
@@ -226,7 +235,8 @@ impl Config {
     /// A config from TOML text over the defaults (keys it lacks keep their defaults: runs written
     /// before a key existed still load); unknown keys and bad values are errors naming `origin`.
     pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
-        let mut table = toml::Table::try_from(Config::default()).expect("the defaults serialise");
+        let mut table =
+            toml::Table::try_from(Config::unresolved()).expect("the defaults serialise");
         overlay(&mut table, parse_table(text).with_context(|| origin.to_owned())?, origin)?;
         let config = Config::derived(
             toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?,
@@ -568,6 +578,7 @@ mod tests {
             Config::resolve(task, Method::Fowm, None, &sets).unwrap().shift_pad
         };
         assert_eq!(pad("xarm/push", &[]), 4, "int(84 / 21)");
+        assert_eq!(Config::default().shift_pad, 4, "the defaults resolve it too");
         assert_eq!(pad("real/xarm7-reach", &[]), 10, "int(224 / 21)");
         assert_eq!(pad("xarm/push", &["img_size=64"]), 3);
         assert_eq!(pad("xarm/push", &["shift_pad=0"]), 0, "an explicit pad stays");

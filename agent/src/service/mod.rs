@@ -505,24 +505,22 @@ impl Service {
     fn forget_gone_callers(&mut self, now: Instant, asking: Option<&str>) {
         let recent = self.last_gone_check.is_some_and(|t| now.duration_since(t).as_secs() < 1);
         let Some(asking) = asking.filter(|_| !recent) else { return };
-        self.last_gone_check = Some(now);
-        let replies = self
-            .session
-            .liveliness()
-            .get(self.keys.client_any())
-            .timeout(Duration::from_secs(1))
-            .wait();
-        let Ok(replies) = replies else { return };
-        let alive: std::collections::HashSet<String> = replies
-            .iter()
-            .filter_map(|reply| reply.into_result().ok())
-            .filter_map(|sample| {
-                self.keys.client_of_key(sample.key_expr().as_str()).map(str::to_owned)
-            })
-            .collect();
-        if !alive.contains(asking) {
-            return;
-        }
+        let timeout = Duration::from_secs(1);
+        let replies = self.session.liveliness().get(self.keys.client_any()).timeout(timeout).wait();
+        let alive: Option<std::collections::HashSet<String>> = replies.ok().map(|replies| {
+            replies
+                .iter()
+                .filter_map(|reply| reply.into_result().ok())
+                .filter_map(|sample| {
+                    self.keys.client_of_key(sample.key_expr().as_str()).map(str::to_owned)
+                })
+                .collect()
+        });
+        // Counted from the lookup's end, so lookups never follow each other back to back.
+        self.last_gone_check = Some(Instant::now());
+        // A lookup that ran into its timeout may have seen only some tokens.
+        let complete = now.elapsed() < timeout;
+        let Some(alive) = alive.filter(|alive| complete && alive.contains(asking)) else { return };
         let before = self.callers.len();
         self.callers.retain(|_, c| c.owner.as_ref().is_none_or(|o| alive.contains(o)));
         tracing::info!(

@@ -541,7 +541,12 @@ class Client:
         learnt: str | None = zid
         if pin is None and self._known_servers:
             name = f"{self.keys.namespace}/{server}" if root == "alive" else f"{self.keys.namespace}/agent/{server}"
-            record_known_server(self._known_servers, name, identity)
+            filed = record_known_server(self._known_servers, name, identity)
+            if filed != identity:  # another process recorded another identity first
+                _log.warning("ignored a reply to %s sealed by %s: %s pins %r to %s", key, identity.hex(),
+                             self._known_servers, server, filed.hex())
+                self._pins[(root, server)] = (filed, None)
+                return None
             learnt = None  # recorded: pinned as the file pins it
         if pin is None or pin[1] is not None:
             self._pins[(root, server)] = (identity, learnt)
@@ -609,12 +614,19 @@ def read_known_servers(path: str, namespace: str) -> dict[tuple[str, str], bytes
     return pins
 
 
-def record_known_server(path: str, name: str, identity: bytes) -> None:
-    """Adds "NAME HEX" to the known-servers file (made if missing), atomically; processes recording at
-    once take turns on an exclusive lock of `{path}.lock` (as fowm's Rust client), so none loses an entry."""
+def record_known_server(path: str, name: str, identity: bytes) -> bytes:
+    """Adds "NAME HEX" to the known-servers file (made if missing), atomically, unless it names NAME
+    already (recorded meanwhile by another process: the first identity stays); returns the identity the
+    file pins NAME to. Processes recording at once take turns on an exclusive lock of `{path}.lock` (as
+    fowm's Rust client), so none loses an entry."""
     with open(f"{path}.lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         existing = open(path).read() if os.path.exists(path) else ""
+        # Another process may have recorded the name since: the first identity recorded stays.
+        for line in existing.splitlines():
+            words = line.split("#", 1)[0].split()
+            if len(words) == 2 and words[0] == name:
+                return bytes.fromhex(words[1])
         if existing and not existing.endswith("\n"):
             existing += "\n"
         temporary = f"{path}.tmp-{os.getpid()}-{threading.get_ident()}"
@@ -623,6 +635,7 @@ def record_known_server(path: str, name: str, identity: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(temporary, path)
+    return identity
 
 
 # The seed in a secret key file of `fowm-server keygen`, for `signing_key=`.

@@ -188,18 +188,20 @@ impl Client {
         })
     }
 
-    /// Records `server`'s identity learnt on first use in the known-servers file; whether it did.
-    fn record_known(&self, server: &str, identity: &PublicKey) -> bool {
-        let Some(path) = &self.known_servers else { return false };
+    /// Records `server`'s identity learnt on first use in the known-servers file; the identity
+    /// the file pins it to then (another process may have recorded another first), none without
+    /// a file or when it cannot be written.
+    fn record_known(&self, server: &str, identity: &PublicKey) -> Option<PublicKey> {
+        let path = self.known_servers.as_ref()?;
         let name = crate::known_servers::entry_name(self.keys.namespace(), server);
         match crate::known_servers::record(path, &name, identity) {
-            Ok(()) => {
-                tracing::info!(server, %identity, file = %path.display(), "recorded a server's identity");
-                true
+            Ok(filed) => {
+                tracing::info!(server, identity = %filed, file = %path.display(), "known server");
+                Some(filed)
             }
             Err(e) => {
                 tracing::warn!(server, "{e}");
-                false
+                None
             }
         }
     }
@@ -631,10 +633,18 @@ impl Client {
                             ignored += 1;
                             continue;
                         }
-                        // Recorded in a known-servers file, it is pinned as the file pins it.
-                        let learnt = match pin.is_none() && self.record_known(server, &identity) {
-                            true => Pin::Given(identity),
-                            false => Pin::Learnt(identity, zid.clone()),
+                        // Recorded in a known-servers file, it is pinned as the file pins it; a
+                        // file that another process filled first pins its identity instead.
+                        let filed = pin.is_none().then(|| self.record_known(server, &identity));
+                        if let Some(other) = filed.flatten().filter(|filed| *filed != identity) {
+                            tracing::warn!(key, replier = zid, %identity, %other, "ignored a reply: the known-servers file pins another identity");
+                            self.lock_pins().insert(server.to_owned(), Pin::Given(other));
+                            ignored += 1;
+                            continue;
+                        }
+                        let learnt = match filed.flatten() {
+                            Some(_) => Pin::Given(identity),
+                            None => Pin::Learnt(identity, zid.clone()),
                         };
                         let mut pins = self.lock_pins();
                         // A pin given meanwhile stays.

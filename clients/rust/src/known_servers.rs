@@ -51,10 +51,12 @@ pub fn entry_name(namespace: &str, server: &str) -> String {
     format!("{namespace}/{server}")
 }
 
-/// Adds `NAME HEX` to `path` (made if missing), rewriting the file atomically. Processes that
-/// record at once take turns (an exclusive lock on `{path}.lock`, which fowm's Python client
-/// takes too), so that none loses another's entry.
-pub fn record(path: &Path, name: &str, identity: &PublicKey) -> Result<(), String> {
+/// Adds `NAME HEX` to `path` (made if missing), rewriting the file atomically, unless the file
+/// names NAME already (another process recorded it meanwhile: the first identity recorded
+/// stays); returns the identity the file pins NAME to. Processes that record at once take turns
+/// (an exclusive lock on `{path}.lock`, which fowm's Python client takes too), so that none
+/// loses another's entry.
+pub fn record(path: &Path, name: &str, identity: &PublicKey) -> Result<PublicKey, String> {
     let lock_path = lock_path_of(path);
     let lock = std::fs::OpenOptions::new()
         .create(true)
@@ -68,6 +70,17 @@ pub fn record(path: &Path, name: &str, identity: &PublicKey) -> Result<(), Strin
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
         Err(e) => return Err(format!("cannot record in {}: {e}", path.display())),
     };
+    // Another process may have recorded the name since this one read the file: the first
+    // identity recorded stays, as first use means.
+    let recorded = text.lines().find_map(|line| {
+        let words: Vec<&str> = line.split('#').next().unwrap_or("").split_whitespace().collect();
+        (words.len() == 2 && words[0] == name).then(|| words[1].to_owned())
+    });
+    if let Some(hex) = recorded {
+        return hex
+            .parse()
+            .map_err(|_| format!("{}: {name}'s identity {hex:?} is not hex", path.display()));
+    }
     if !text.is_empty() && !text.ends_with('\n') {
         text.push('\n');
     }
@@ -75,7 +88,7 @@ pub fn record(path: &Path, name: &str, identity: &PublicKey) -> Result<(), Strin
     let written = fowm_common::write_atomically(path, text.as_bytes())
         .map_err(|e| format!("cannot record in {}: {e:#}", path.display()));
     drop(lock);
-    written
+    written.map(|()| *identity)
 }
 
 /// The lock file beside the known-servers file `path`.
@@ -116,11 +129,15 @@ mod tests {
                 let path = &path;
                 scope.spawn(move || {
                     record(path, &entry_name("lab", &format!("arm{i}")), &PublicKey([i; 32]))
-                        .unwrap()
+                        .unwrap();
                 });
             }
         });
         let pins = read(&path, "lab").unwrap();
         assert_eq!(pins.len(), 16, "{pins:?}");
+        // A name recorded meanwhile keeps its first identity.
+        let kept = record(&path, &entry_name("lab", "arm3"), &PublicKey([9; 32])).unwrap();
+        assert_eq!(kept, PublicKey([3; 32]), "the identity recorded first");
+        assert_eq!(read(&path, "lab").unwrap()["arm3"], PublicKey([3; 32]));
     }
 }

@@ -145,9 +145,10 @@ impl Host {
     }
 
     /// Queues `job` for instance `id` if `requester` made it; any other id is answered at once
-    /// with `unknown_env`, a full queue or the requester's full share with `busy`.
+    /// with `unknown_env`, a full queue or a full share with `busy` (the share the instance was
+    /// made with: a request naming another account does not move its work elsewhere).
     pub fn dispatch(&self, requester: &Requester, id: EnvId, job: Job) {
-        let (caller, share) = (&requester.identity, &requester.share);
+        let caller = &requester.identity;
         let mut table = lock(&self.table);
         let mine = table.workers.get(&id).is_some_and(|w| w.key.matches(caller));
         if !mine {
@@ -166,7 +167,8 @@ impl Host {
             worker.counters.closing.store(true, Ordering::Relaxed);
             return;
         }
-        let queued = table.queued.get(share).copied().unwrap_or(0);
+        let share = table.workers[&id].share.clone();
+        let queued = table.queued.get(&share).copied().unwrap_or(0);
         // A signed request refused here has used its number all the same.
         let counters = table.workers[&id].counters.clone();
         let used = |request: u64| {
@@ -193,8 +195,7 @@ impl Host {
         worker.counters.last_used_ms.store(self.now_ms(), Ordering::Relaxed);
         let jobs = worker.jobs.clone();
         drop(table);
-        let ticket =
-            Ticket { table: self.table.clone(), share: share.clone(), bytes: job.body.len() };
+        let ticket = Ticket { table: self.table.clone(), share, bytes: job.body.len() };
         let reply = job.reply;
         let job = Job {
             reply: Box::new(move |result| {
