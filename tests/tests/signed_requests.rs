@@ -220,7 +220,16 @@ fn a_signing_admin_sees_every_env_and_sends_no_secret() {
     let operator = server.client().with_signing_key(admin.clone());
     let envs = operator.status(&server.name).unwrap().envs;
     assert_eq!(envs.iter().map(|e| e.env_id).collect::<Vec<_>>(), [env.env_id()]);
-    let (key, attachment, body) = sniffer.last("/status");
+    // (The sniffer may get the operator's request after the server has answered it: wait.)
+    let signer_of = |attachment: &[u8]| decode::<Caller>(attachment, "caller").unwrap().signer;
+    let admins = || {
+        let seen = sniffer.seen.lock().unwrap();
+        let mine =
+            |(k, a, _): &&Sniffed| k.ends_with("/status") && signer_of(a) == Some(admin.public());
+        seen.iter().rev().find(mine).cloned()
+    };
+    assert!(fowm_tests::eventually(Duration::from_secs(5), || admins().is_some()), "sniffed");
+    let (key, attachment, body) = admins().expect("the admin's sniffed status");
     let caller: Caller = decode(&attachment, "caller").unwrap();
     assert_eq!((caller.key, caller.signer), (None, Some(admin.public())), "signed, no secret");
     // The admin's view, sniffed and sent again, is not shown again.
