@@ -234,14 +234,16 @@ impl ReplayBuffer {
         Ok(())
     }
 
+    /// Each window's priority^α, in window order (episode by episode, start by start).
+    fn window_weights(&self) -> Vec<f64> {
+        let priorities = self.episodes.iter().flat_map(|e| e.priorities.iter());
+        priorities.map(|p| p.powf(self.alpha)).collect()
+    }
+
     /// Each window's probability P ∝ priority^α, in window order (episode by episode, start by
     /// start).
     pub fn probabilities(&self) -> Vec<f64> {
-        let weights: Vec<f64> = self
-            .episodes
-            .iter()
-            .flat_map(|e| e.priorities.iter().map(|p| p.powf(self.alpha)))
-            .collect();
+        let weights = self.window_weights();
         let total: f64 = weights.iter().sum();
         weights.into_iter().map(|w| w / total).collect()
     }
@@ -250,11 +252,7 @@ impl ReplayBuffer {
     /// buffer is full and holds `n` windows, without (as the original's
     /// `np.random.choice(..., replace=not self._full)`).
     pub fn sample(&self, n: usize, beta: f64, rng: &mut impl Rng) -> anyhow::Result<Sample> {
-        let mut weights: Vec<f64> = self
-            .episodes
-            .iter()
-            .flat_map(|e| e.priorities.iter().map(|p| p.powf(self.alpha)))
-            .collect();
+        let mut weights = self.window_weights();
         anyhow::ensure!(
             !weights.is_empty(),
             "no episode of at least {} steps to sample from",
@@ -293,12 +291,7 @@ impl ReplayBuffer {
     /// The sequences of the given windows (indices in window order, as [`Self::probabilities`]),
     /// with their importance weights (N P(i))^−β normalised by their maximum.
     pub fn gather(&self, windows: &[usize], beta: f64) -> anyhow::Result<Sample> {
-        let total: f64 = self
-            .episodes
-            .iter()
-            .flat_map(|e| e.priorities.iter())
-            .map(|p| p.powf(self.alpha))
-            .sum();
+        let total: f64 = self.window_weights().iter().sum();
         let count = self.windows();
         anyhow::ensure!(count > 0, "no episode of at least {} steps to sample from", self.horizon);
         anyhow::ensure!(

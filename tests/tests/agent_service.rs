@@ -102,6 +102,29 @@ fn state(x: f32) -> Observation {
     Observation::single("state", Array::from_f32(vec![x; 14]))
 }
 
+/// An `act` for agent "rusty" sent as a bare session with the secret key `key` (as a throw-away
+/// client would), naming `owner` as its session; the agent's answer.
+fn raw_act(
+    session: &zenoh::Session,
+    keys: &Keys,
+    key: ClientKey,
+    owner: Option<&str>,
+) -> Result<(), Error> {
+    let owner = owner.map(str::to_owned);
+    let act = fowm_proto::encode(&ActRequest { obs: state(0.1), t0: true, eval: true, owner });
+    let replies = session
+        .get(keys.agent_op("rusty", AgentOp::Act))
+        .payload(act)
+        .attachment(fowm_proto::encode(&Caller::new(key, 10_000)))
+        .timeout(Duration::from_secs(10))
+        .wait()
+        .unwrap();
+    match replies.recv().unwrap().into_result() {
+        Ok(_) => Ok(()),
+        Err(e) => Err(decode(&e.payload().to_bytes(), "error reply").unwrap()),
+    }
+}
+
 fn step(truncated: bool) -> ObserveRequest {
     ObserveRequest {
         obs: state(0.1),
@@ -138,21 +161,7 @@ fn episodes_end_within_the_tasks_length_and_idle_callers_make_room() {
     // idle timeout, a new caller is served.
     let session = SessionOptions::connect_to(&endpoint).open().unwrap();
     let keys = Keys::new(&namespace).unwrap();
-    let raw_act = |key: ClientKey| -> Result<(), Error> {
-        let act =
-            fowm_proto::encode(&ActRequest { obs: state(0.1), t0: true, eval: true, owner: None });
-        let replies = session
-            .get(keys.agent_op("rusty", AgentOp::Act))
-            .payload(act)
-            .attachment(fowm_proto::encode(&Caller::new(key, 10_000)))
-            .timeout(Duration::from_secs(10))
-            .wait()
-            .unwrap();
-        match replies.recv().unwrap().into_result() {
-            Ok(_) => Ok(()),
-            Err(e) => Err(decode(&e.payload().to_bytes(), "error reply").unwrap()),
-        }
-    };
+    let raw_act = |key: ClientKey| raw_act(&session, &keys, key, None);
     let started = std::time::Instant::now();
     for _ in 1..fowm_proto::MAX_AGENT_CALLERS {
         raw_act(ClientKey::random()).unwrap();
@@ -176,21 +185,7 @@ fn the_callers_of_gone_clients_make_room_before_the_idle_timeout() {
     let (endpoint, namespace, _agent) = serve(&checkpoint, &["--caller-idle-timeout", "3600"]);
     let session = SessionOptions::connect_to(&endpoint).open().unwrap();
     let keys = Keys::new(&namespace).unwrap();
-    let raw_act = |key: ClientKey, owner: &str| -> Result<(), Error> {
-        let owner = Some(owner.to_owned());
-        let act = fowm_proto::encode(&ActRequest { obs: state(0.1), t0: true, eval: true, owner });
-        let replies = session
-            .get(keys.agent_op("rusty", AgentOp::Act))
-            .payload(act)
-            .attachment(fowm_proto::encode(&Caller::new(key, 10_000)))
-            .timeout(Duration::from_secs(10))
-            .wait()
-            .unwrap();
-        match replies.recv().unwrap().into_result() {
-            Ok(_) => Ok(()),
-            Err(e) => Err(decode(&e.payload().to_bytes(), "error reply").unwrap()),
-        }
-    };
+    let raw_act = |key: ClientKey, owner: &str| raw_act(&session, &keys, key, Some(owner));
     // A live client, and callers that name sessions holding no token (clients that went away).
     let live = AgentClient::new(
         Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap(),
