@@ -48,7 +48,7 @@ bench: build
 	$(PY) scripts/bench_python.py
 
 # Regenerates tests/fixtures/parity.* from the authors' code: make parity REF=../shared/reference/fowm
-parity: setup
+parity: build
 	@test -n "$(REF)" || { echo "usage: make parity REF=PATH (the authors' fowm source tree)"; exit 2; }
 	$(PY) scripts/parity/make_fixture.py --reference $(REF)
 

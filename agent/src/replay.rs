@@ -327,8 +327,10 @@ impl ReplayBuffer {
             let probability = episode.priorities[start].powf(self.alpha) / total;
             sample.weights.push((windows_count * probability).powf(-beta) as f32);
             sample.ids.push(SampleId { episode: self.first_serial + e as u64, start });
-            // Past the episode's end the window repeats its last observation, with zero actions
-            // and rewards and `done` set: those steps are masked out of the loss.
+            // Past the episode's end the window repeats its last observation, with zero rewards
+            // and `done` set: the world model's and the values' losses mask those steps out. Its
+            // actions read on into the episodes stored after it (zeros past the newest), as the
+            // original's ring does: π's loss, unmasked there, regresses on them.
             let len = episode.len();
             for t in 0..=self.horizon {
                 let row = (start + t).min(len);
@@ -347,7 +349,12 @@ impl ReplayBuffer {
                     sample.terminated[t].push(episode.terminated[step]);
                     sample.done[t].push((step + 1 == len) as u8 as f32);
                 } else {
-                    sample.actions[t].extend(std::iter::repeat_n(0.0, l.action_dim));
+                    match self.read_on(e, step) {
+                        Some((next, at)) => sample.actions[t].extend_from_slice(
+                            &next.actions[at * l.action_dim..(at + 1) * l.action_dim],
+                        ),
+                        None => sample.actions[t].extend(std::iter::repeat_n(0.0, l.action_dim)),
+                    }
                     sample.rewards[t].push(0.0);
                     sample.terminated[t].push(0.0);
                     sample.done[t].push(1.0);
@@ -357,6 +364,19 @@ impl ReplayBuffer {
         let max = sample.weights.iter().copied().fold(f32::MIN_POSITIVE, f32::max);
         sample.weights.iter_mut().for_each(|w| *w /= max);
         Ok(sample)
+    }
+
+    /// The episode and step that `step` of episode `e` (at or past its end) reads on into: the
+    /// episodes stored after it, in order; None past the newest.
+    fn read_on(&self, mut e: usize, mut step: usize) -> Option<(&StoredEpisode, usize)> {
+        while step >= self.episodes[e].len() {
+            step -= self.episodes[e].len();
+            e += 1;
+            if e == self.episodes.len() {
+                return None;
+            }
+        }
+        Some((&self.episodes[e], step))
     }
 
     /// Sets the priorities of sampled sequences (episodes that have left are skipped).

@@ -191,7 +191,7 @@ fn windows_past_an_episodes_end_are_done_and_masked() {
     // Start 1 of a 2-step episode: step 1 is its last, steps 2 and 3 lie past its end.
     let done: Vec<f32> = sample.done.iter().map(|d| d[from_start_1]).collect();
     assert_eq!(done, [1.0, 1.0, 1.0]);
-    assert_eq!(sample.actions[1][from_start_1], 0.0, "no action past the end");
+    assert_eq!(sample.actions[1][from_start_1], 0.0, "no action past the newest episode's end");
     assert_eq!(sample.state[3][from_start_1], 5.0, "the last observation is repeated");
     let batch =
         fowm_agent::replay::Batch::from_samples(vec![(sample, false)], layout(), Device::Cpu);
@@ -199,6 +199,24 @@ fn windows_past_an_episodes_end_are_done_and_masked() {
     let mask = |row| values(&batch.loss_mask().select(1, row).reshape([-1]));
     assert_eq!(mask(from_start_0), [1.0, 1.0, 0.0]);
     assert_eq!(mask(from_start_1 as i64), [1.0, 0.0, 0.0]);
+}
+
+#[test]
+fn actions_past_an_episodes_end_read_on_into_the_next_stored_episode() {
+    // As the original's ring: π's loss, not masked there, sees them.
+    let mut buffer = ReplayBuffer::new(layout(), 3, 1.0, None);
+    for (steps, marker) in [(2, 5.0), (1, 6.0), (2, 7.0)] {
+        buffer.push(episode(steps, marker)).unwrap();
+    }
+    // Window 1 (episode 0, start 1): its step 1, then episode 1's step 0, then episode 2's step 0.
+    let sample = buffer.gather(&[1, 4], 0.4).unwrap();
+    let actions: Vec<f32> = sample.actions.iter().map(|a| a[0]).collect();
+    assert_eq!(actions, [5.0, 6.0, 7.0]);
+    let done: Vec<f32> = sample.done.iter().map(|d| d[0]).collect();
+    assert_eq!(done, [1.0, 1.0, 1.0], "past its end the window is done all the same");
+    // Window 4 (the newest episode's last step): zeros past it.
+    let actions: Vec<f32> = sample.actions.iter().map(|a| a[1]).collect();
+    assert_eq!(actions, [7.0, 0.0, 0.0]);
 }
 
 #[test]

@@ -6,7 +6,9 @@
 //! of model and target after 1 and 3 updates, the value estimates of fixed action sequences with
 //! λ = 0 and λ = 1, one planner iteration from fixed samples, and three whole `plan()` calls. The
 //! original's random draws (Q-head pairs, normal noise, the final elite) are recorded and replayed
-//! here ([`RecordedPairs`], [`RecordedDraws`]). Both cases: rgb + state, and state only.
+//! here ([`RecordedPairs`], [`RecordedDraws`]). Both cases: rgb + state, and state only. Then
+//! the reference's replay buffer and shifts, and a trained model's balanced updates from two
+//! buffers (`balanced_updates_of_a_trained_model_match_the_original`).
 //!
 //! The production paths under test: `Learner::update_with` (world model, V and π updates, target
 //! EMA, priorities), `Told::encode`, `Planner::estimate_value`, `Planner::refit` and the whole
@@ -15,7 +17,9 @@
 use fowm_agent::learner::{Learner, Method};
 use fowm_agent::model::{ensemble_std, ObsBatch, ObsSpec, RecordedPairs, Told};
 use fowm_agent::planner::{Planner, RecordedDraws};
-use fowm_agent::replay::{shift_images, Batch, Layout, ReplayBuffer, SampleId, StoredEpisode};
+use fowm_agent::replay::{
+    shift_images, Batch, Buffers, Layout, ReplayBuffer, SampleId, StoredEpisode,
+};
 use fowm_agent::Config;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
@@ -60,42 +64,47 @@ impl Fixture {
 
     /// [`Fixture::agent_config`] with `extra` `key=value` settings on top.
     fn agent_config_with(&self, extra: &[String]) -> Config {
-        let c = &self.config;
-        let keys = [
-            "latent_dim",
-            "mlp_dim",
-            "enc_dim",
-            "num_channels",
-            "img_size",
-            "num_q",
-            "horizon",
-            "batch_size",
-            "rho",
-            "discount",
-            "consistency_coef",
-            "reward_coef",
-            "value_coef",
-            "lr",
-            "grad_clip_norm",
-            "tau",
-            "update_freq",
-            "expectile",
-            "A_scaling",
-            "uncertainty_cost",
-            "min_std",
-            "max_std",
-            "temperature",
-            "momentum",
-            "num_samples",
-            "num_elites",
-            "mixture_coef",
-            "iterations",
-        ];
-        let mut sets: Vec<String> = keys.iter().map(|k| format!("{k}={}", c[k])).collect();
-        sets.extend(["update_bf16=false", "planner_bf16=false", "shift_pad=0"].map(String::from));
-        sets.extend(extra.iter().cloned());
-        Config::resolve("xarm/reach", Method::Fowm, None, &sets).expect("the fixture's config")
+        config_from(&self.config, extra)
     }
+}
+
+/// Our config with the values of the fixture's config `c` (float32, no bf16, no random shift)
+/// and `extra` `key=value` settings on top.
+fn config_from(c: &serde_json::Value, extra: &[String]) -> Config {
+    let keys = [
+        "latent_dim",
+        "mlp_dim",
+        "enc_dim",
+        "num_channels",
+        "img_size",
+        "num_q",
+        "horizon",
+        "batch_size",
+        "rho",
+        "discount",
+        "consistency_coef",
+        "reward_coef",
+        "value_coef",
+        "lr",
+        "grad_clip_norm",
+        "tau",
+        "update_freq",
+        "expectile",
+        "A_scaling",
+        "uncertainty_cost",
+        "min_std",
+        "max_std",
+        "temperature",
+        "momentum",
+        "num_samples",
+        "num_elites",
+        "mixture_coef",
+        "iterations",
+    ];
+    let mut sets: Vec<String> = keys.iter().map(|k| format!("{k}={}", c[k])).collect();
+    sets.extend(["update_bf16=false", "planner_bf16=false", "shift_pad=0"].map(String::from));
+    sets.extend(extra.iter().cloned());
+    Config::resolve("xarm/reach", Method::Fowm, None, &sets).expect("the fixture's config")
 }
 
 /// Where an original parameter lives in ours: a variable, or one head of an ensemble variable
@@ -506,8 +515,9 @@ fn replay_and_augmentation_match_the_original() {
         &Tensor::from_slice(&sample.weights),
         f.get("replay/sample/weights"),
     );
-    // The windows' data up to each one's first done step (theirs runs on past an episode's end,
-    // into what the ring holds next; both mask it out).
+    // The windows' actions at every step (past an episode's end both read on into what is
+    // stored next: π's loss sees them), the rest up to each one's first done step (the losses
+    // that read rewards and later observations mask what follows).
     let (their_done, their_action) = (f.get("replay/sample/done"), f.get("replay/sample/action"));
     let (their_reward, their_next) =
         (f.get("replay/sample/reward"), f.get("replay/sample/next_obs"));
@@ -519,12 +529,14 @@ fn replay_and_augmentation_match_the_original() {
             &f.get("replay/sample/obs").get(b64),
         );
         for t in 0..horizon {
-            let what = format!("replay window {window}, step {t}");
             assert_close(
-                &format!("{what} action"),
+                &format!("replay window {window}, step {t} action"),
                 &Tensor::from_slice(&sample.actions[t][b..b + 1]),
                 &their_action.get(t as i64).get(b64),
             );
+        }
+        for t in 0..horizon {
+            let what = format!("replay window {window}, step {t}");
             assert_close(
                 &format!("{what} reward"),
                 &Tensor::from_slice(&sample.rewards[t][b..b + 1]),
@@ -590,4 +602,169 @@ fn a_planner_iteration_matches_the_original() {
     plan_iteration_matches("all");
     plan_iteration_matches("state");
     report("planner iteration");
+}
+
+/// The trained case's config: parity.json's `trained.config`, as its updates were recorded.
+fn trained_config(f: &Fixture) -> Config {
+    config_from(&f.meta["trained"]["config"], &[])
+}
+
+/// A figure of the trained case's config.
+fn trained_usize(f: &Fixture, key: &str) -> usize {
+    f.meta["trained"]["config"][key].as_u64().unwrap_or_else(|| panic!("trained.config.{key}"))
+        as usize
+}
+
+/// The episodes stored under `trained/{which}/` (rows of every episode concatenated), as ours.
+fn trained_episodes(f: &Fixture, which: &str) -> Vec<StoredEpisode> {
+    let at = format!("trained/{which}");
+    let floats =
+        |name: &str| Vec::<f32>::try_from(f.get(&format!("{at}/{name}")).reshape([-1])).unwrap();
+    let (obs, actions) = (floats("obs"), floats("action"));
+    let (rewards, terminated) = (floats("reward"), floats("terminated"));
+    let (s, a) = (trained_usize(f, "state_dim"), trained_usize(f, "action_dim"));
+    let (mut row, mut step) = (0, 0);
+    let lengths = Vec::<i64>::try_from(f.get(&format!("{at}/lengths"))).unwrap();
+    lengths
+        .iter()
+        .map(|&len| {
+            let len = len as usize;
+            let episode = StoredEpisode::new(
+                obs[row * s..(row + len + 1) * s].to_vec(),
+                Vec::new(),
+                actions[step * a..(step + len) * a].to_vec(),
+                rewards[step..step + len].to_vec(),
+                terminated[step..step + len].to_vec(),
+            );
+            (row, step) = (row + len + 1, step + len);
+            episode
+        })
+        .collect()
+}
+
+/// A learner where the reference's pretraining left it: model, target, both optimisers' Adam
+/// moments and step count, the update count.
+fn trained_learner(f: &Fixture) -> Learner {
+    let config = trained_config(f);
+    let spec = ObsSpec { state_dim: Some(trained_usize(f, "state_dim") as i64), rgb_shape: None };
+    let action_dim = trained_usize(f, "action_dim") as i64;
+    let new = || Told::new(&spec, action_dim, &config, Device::Cpu).unwrap();
+    let mut model = new();
+    load(&mut model, f, "trained/start/model/");
+    let mut learner = Learner::new(Method::Fowm, config.clone(), model, new(), 0);
+    load(&mut learner.target, f, "trained/start/target/");
+    // The original's moments per parameter, put in our layout through a scratch model.
+    let steps = f.meta["trained"]["train_updates"].as_i64().unwrap();
+    let mut moments = HashMap::new();
+    for moment in ["m", "v"] {
+        let mut scratch = new();
+        load(&mut scratch, f, &format!("trained/start/adam/{moment}/"));
+        for (name, value) in scratch.vs.variables() {
+            let optimiser = if name.starts_with("pi.") { "pi" } else { "model" };
+            moments.insert(format!("{optimiser}.{moment}.{name}"), value);
+        }
+    }
+    for optimiser in ["model", "pi"] {
+        moments.insert(format!("{optimiser}.steps"), Tensor::from_slice(&[steps]));
+    }
+    learner.model_optim.load_state("model", &moments).unwrap();
+    learner.pi_optim.load_state("pi", &moments).unwrap();
+    learner.updates = steps as usize;
+    learner
+}
+
+/// The windows' probabilities p^α / Σ p^α of the reference's priorities `name`.
+fn their_probabilities(f: &Fixture, name: &str, alpha: f64) -> Tensor {
+    let p = f.get(name).to_kind(Kind::Double).pow_tensor_scalar(alpha);
+    &p / p.sum(Kind::Double)
+}
+
+/// The reference pretrained (1000 updates of `TDMPC.update` on a 16-episode push dataset that
+/// fowm-data collected), then three of its online updates with balanced batches: half from the
+/// offline buffer (full: sampled without replacement), half from an online buffer of 4 other
+/// episodes, each part's importance weights normalised on its own; the gradient clip fires in
+/// update 3 and π's in all three, the AWR clamp on some samples (parity.json's `trained`).
+/// Ours from the same start (weights, target, Adam moments, update count, offline priorities),
+/// on the production paths: `Buffers::new` / `push_online`, `ReplayBuffer::gather` with the
+/// reference's indices, `Batch::from_samples` (offline part first: theirs is online first),
+/// `Learner::update_with` and `Buffers::update_priorities`.
+#[test]
+fn balanced_updates_of_a_trained_model_match_the_original() {
+    let f = fixture();
+    let config = trained_config(&f);
+    let (alpha, beta) = (config.per_alpha, config.per_beta);
+    let layout = Layout {
+        state_dim: trained_usize(&f, "state_dim"),
+        rgb_shape: None,
+        action_dim: trained_usize(&f, "action_dim"),
+    };
+    let mut offline = ReplayBuffer::new(layout, config.horizon, alpha, None);
+    for episode in trained_episodes(&f, "offline") {
+        offline.push(episode).unwrap();
+    }
+    let capacity = trained_usize(&f, "max_buffer_size");
+    let mut buffers = Buffers::new(Some(offline), layout, config.horizon, alpha, capacity, true);
+    for episode in trained_episodes(&f, "online") {
+        buffers.push_online(episode).unwrap();
+    }
+    let offline = buffers.offline.as_mut().unwrap();
+    assert!(offline.is_full(), "the offline buffer is full, as the reference's");
+    let every: Vec<usize> = (0..offline.windows()).collect();
+    let ids = offline.gather(&every, beta).unwrap().ids;
+    let start = Vec::<f32>::try_from(f.get("trained/start/offline_priorities")).unwrap();
+    // update_priorities adds the original's 10⁻⁶, which the stored priorities hold already.
+    offline.update_priorities(&ids, &start.iter().map(|&p| p as f64 - 1e-6).collect::<Vec<_>>());
+
+    let mut learner = trained_learner(&f);
+    for u in 1..=3 {
+        let at = format!("trained/update{u}");
+        let windows = |which: &str| -> Vec<usize> {
+            let idxs = Vec::<i64>::try_from(f.get(&format!("{at}/{which}_idxs"))).unwrap();
+            idxs.into_iter().map(|i| i as usize).collect()
+        };
+        let offline = buffers.offline.as_ref().unwrap().gather(&windows("offline"), beta).unwrap();
+        let online = buffers.online.gather(&windows("online"), beta).unwrap();
+        for (which, sample) in [("offline", &offline), ("online", &online)] {
+            assert_close(
+                &format!("{at} {which} weights"),
+                &Tensor::from_slice(&sample.weights),
+                f.get(&format!("{at}/{which}_weights")),
+            );
+        }
+        let batch =
+            Batch::from_samples(vec![(offline, false), (online, true)], layout, Device::Cpu);
+        let mut pairs = f.pairs(&format!("{at}/q_pairs"));
+        let (metrics, priorities) = learner.update_with(&batch, &mut pairs);
+        assert!(pairs.0.is_empty(), "{at}: every recorded head pair is used");
+        let metric = |name: &str| scalar(f.get(&format!("{at}/metrics/{name}")));
+        for (name, ours) in [
+            ("consistency_loss", metrics.consistency_loss),
+            ("reward_loss", metrics.reward_loss),
+            ("Q_value_loss", metrics.value_loss),
+            ("V_value_loss", metrics.v_loss),
+            ("pi_loss", metrics.pi_loss),
+            ("grad_norm", metrics.grad_norm),
+        ] {
+            assert_close(&format!("{at} {name}"), &Tensor::from_slice(&[ours]), &metric(name));
+        }
+        buffers.update_priorities(&batch, &priorities);
+        for (which, buffer) in
+            [("offline", buffers.offline.as_ref().unwrap()), ("online", &buffers.online)]
+        {
+            assert_close(
+                &format!("{at} {which} probabilities"),
+                &Tensor::from_slice(&buffer.probabilities()),
+                &their_probabilities(&f, &format!("{at}/{which}_priorities"), alpha),
+            );
+        }
+        if u == 1 || u == 3 {
+            for (role, model) in [("model", &learner.model), ("target", &learner.target)] {
+                let prefix = format!("trained/after{u}/{role}/");
+                for (name, original) in originals(&f, &prefix) {
+                    assert_close(&format!("{prefix}{name}"), &ours(model, name), original);
+                }
+            }
+        }
+    }
+    report("balanced updates of a trained model");
 }

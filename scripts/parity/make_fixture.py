@@ -1,7 +1,7 @@
 """Builds the parity fixture: what the authors' own FOWM / TD-MPC code computes, for the Rust tests.
 
     .venv/bin/python scripts/parity/make_fixture.py --reference ../shared/reference/fowm \
-        [--out tests/fixtures/parity.safetensors]
+        [--fowm-data target/release/fowm-data] [--out tests/fixtures/parity.safetensors]
 
 The reference tree (https://github.com/fyhMer/fowm, MIT) is not part of this project and is not
 copied into it: scripts/reference_code.py copies the reference's `src/` to a temporary directory,
@@ -12,13 +12,17 @@ fp32 on one CPU thread with fixed seeds, so two runs write byte-identical files.
 For each case ("all": rgb + state observations, "state": state only) it writes the TOLD model's
 initial weights, a fixed batch, three `TDMPC.update` calls on that batch (metrics, PER priorities,
 the Q-head pairs drawn, the weights after updates 1 and 3), value estimates of fixed action
-sequences and one planner (CEM) iteration with fixed noise. `parity.json` next to the fixture holds
+sequences, one planner (CEM) iteration with fixed noise and three whole plan() calls; then the
+reference's replay buffer and shift augmentation, and a trained case ("trained": pretrained on a
+dataset fowm-data collects, then balanced online updates from two buffers, see make_trained).
+`parity.json` next to the fixture holds
 the configuration and the notes the Rust side needs; scripts/parity/README.md describes the names.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import os
@@ -455,6 +459,172 @@ def make_replay(helper, out: dict) -> None:
                 "aug/shift": shifts[0].reshape(-1, 2).to(torch.int64), "aug/shifted": shifted})
 
 
+# --------------------------------------------------------------------------------------------------
+# A trained model on a real dataset (the "trained" case), balanced batches from two buffers
+
+# fowm-data collects both datasets (scripted push expert, mixed noise; deterministic by seed). The
+# reference pretrains on the offline one alone (its train_off2on.py's offline phase, TRAIN_UPDATES
+# updates), then the recorded updates take balanced batches (demo_schedule 0.5: half from each) of
+# the offline buffer and an online buffer holding the second dataset's episodes, as its online phase.
+TRAINED = dict(
+    task="xarm/push", offline_episodes=16, online_episodes=4, offline_seed=1, online_seed=2,
+    offline_policy="scripted:noise=mixed", online_policy="random", train_updates=1000, recorded_updates=3,
+)
+# After pretraining at the authors' values, this model's gradient norms stay below 1 and exp(3 · adv)
+# below 2: neither the gradient clip (10) nor the AWR clamp (100) would fire. The recorded updates
+# therefore clip at 0.5 and scale advantages by 30, so that each branch fires on some updates or
+# samples and not on others (trained["grad_norms"], ["awr_clamped_at_step0"] in parity.json).
+RECORDED_CONFIG = dict(grad_clip_norm=0.5, A_scaling=30.0)
+TRAINED_CONFIG = dict(latent_dim=32, mlp_dim=64, enc_dim=64, batch_size=32, lr=1e-3, max_buffer_size=400,
+                      train_steps=1000, buffer_device="cpu", data_first_percent=1.0)
+
+
+def collect(fowm_data: Path, out: Path, policy: str, episodes: int, seed: int) -> list[dict]:
+    """A state-only dataset from fowm-data collect; returns its episodes as numpy arrays."""
+    import subprocess
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "clients" / "python"))
+    from fowm import dataset  # noqa: E402  (clients/python, no torch)
+
+    subprocess.run([str(fowm_data), "collect", "--task", TRAINED["task"], "--policy", policy,
+                    "--episodes", str(episodes), "--obs", "state", "--envs", "1", "--seed", str(seed),
+                    "--out", str(out)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return [{"obs": e["obs"]["state"].copy(), "action": e["action"].copy(), "reward": e["reward"].copy(),
+             "terminated": e["terminated"].copy()} for e in dataset.load(out).episodes()]
+
+
+def dataset_dict(episodes: list[dict]) -> dict:
+    """The layout the reference's ReplayBuffer(cfg, dataset) takes (its get_dataset_dict's)."""
+    cat = np.concatenate
+    dones = []
+    for e in episodes:
+        d = e["terminated"].astype(bool)
+        d[-1] = True
+        dones.append(d)
+    return {"observations": cat([e["obs"][:-1] for e in episodes]),
+            "next_observations": cat([e["obs"][1:] for e in episodes]),
+            "actions": cat([e["action"] for e in episodes]), "rewards": cat([e["reward"] for e in episodes]),
+            "masks": cat([1.0 - e["terminated"].astype(np.float32) for e in episodes]).astype(np.float32),
+            "dones": cat(dones)}
+
+
+def store_episodes(prefix: str, episodes: list[dict], out: dict) -> None:
+    """Every episode's rows, concatenated: obs [steps + episodes, S], the rest [steps, ·]."""
+    for key in ("obs", "action", "reward", "terminated"):
+        out[f"{prefix}/{key}"] = torch.from_numpy(np.concatenate([e[key] for e in episodes])).float()
+    out[f"{prefix}/lengths"] = torch.tensor([len(e["action"]) for e in episodes], dtype=torch.int64)
+
+
+class ClipRecorder:
+    """Records the norm every clip_grad_norm_ call returns (the world model's, then π's)."""
+
+    def __enter__(self):
+        self.norms, self._clip = [], torch.nn.utils.clip_grad_norm_
+
+        def clip(*args, **kwargs):
+            norm = self._clip(*args, **kwargs)
+            self.norms.append(float(norm))
+            return norm
+
+        torch.nn.utils.clip_grad_norm_ = clip
+        return self
+
+    def __exit__(self, *exc):
+        torch.nn.utils.clip_grad_norm_ = self._clip
+
+
+class RecordingBuffer:
+    """Wraps a reference ReplayBuffer: records the indices and weights each sample() returned."""
+
+    def __init__(self, buffer):
+        self.buffer, self.sampled, self.weights = buffer, [], []
+
+    def __getattr__(self, name):
+        return getattr(self.buffer, name)
+
+    def sample(self):
+        out = self.buffer.sample()
+        self.sampled.append(out[6].clone())
+        self.weights.append(out[7].clone())
+        return out
+
+
+def adam_moments(optim, named: list[tuple[str, torch.nn.Parameter]]) -> dict[str, tuple]:
+    """{state_dict name: (exp_avg, exp_avg_sq, step)} of the parameters the optimiser has state for."""
+    state = optim.state
+    return {name: (state[p]["exp_avg"], state[p]["exp_avg_sq"], int(state[p]["step"]))
+            for name, p in named if p in state}
+
+
+def make_trained(tdmpc, helper, recorder: PairRecorder, fowm_data: Path, workdir: Path, out: dict) -> dict:
+    """The reference pretrained on a real dataset, then recorded_updates balanced updates."""
+    t = TRAINED
+    offline = collect(fowm_data, workdir / "offline", t["offline_policy"], t["offline_episodes"], t["offline_seed"])
+    online = collect(fowm_data, workdir / "online", t["online_policy"], t["online_episodes"], t["online_seed"])
+    store_episodes("trained/offline", offline, out)
+    store_episodes("trained/online", online, out)
+    state_dim, action_dim = offline[0]["obs"].shape[1], offline[0]["action"].shape[1]
+    episode_length = len(offline[0]["action"])
+    assert all(len(e["action"]) == episode_length for e in offline + online)
+
+    seed_everything(SEED)
+    cfg = types.SimpleNamespace(**{**BASE_CONFIG, **TRAINED_CONFIG}, modality="state", obs_shape=(state_dim,),
+                                episode_length=episode_length)
+    cfg.action_dim = action_dim
+    agent = tdmpc.TDMPC(cfg)
+    offline_buffer = helper.ReplayBuffer(cfg, dataset=dataset_dict(offline))  # shares cfg, as train_off2on
+    assert offline_buffer._full
+    for step in range(t["train_updates"]):
+        agent.update(offline_buffer, step)
+    recorder.take()
+
+    named = list(agent.model.named_parameters())
+    pi_named = [(f"_pi.{n}", p) for n, p in agent.model._pi.named_parameters()]
+    moments = {**adam_moments(agent.optim, named), **adam_moments(agent.pi_optim, pi_named)}
+    assert sorted(moments) == sorted(n for n, _ in named), "every parameter has Adam state"
+    out.update(state_tensors("trained/start/model", agent.model))
+    out.update(state_tensors("trained/start/target", agent.model_target))
+    for name, (m, v, _) in moments.items():
+        out[f"trained/start/adam/m/{name}"], out[f"trained/start/adam/v/{name}"] = m.clone(), v.clone()
+    steps = {step for _, _, step in moments.values()}
+    assert steps == {t["train_updates"]}, steps
+    out["trained/start/offline_priorities"] = offline_buffer._priorities[:offline_buffer.capacity].clone()
+
+    for key, value in RECORDED_CONFIG.items():
+        setattr(cfg, key, value)
+    online_buffer = helper.ReplayBuffer(copy.deepcopy(cfg))
+    for e in online:
+        online_buffer += helper.Episode.from_trajectory(cfg, e["obs"], e["action"], e["reward"])
+    assert not online_buffer._full
+    demo, replay = RecordingBuffer(offline_buffer), RecordingBuffer(online_buffer)
+    norms, clamped = [], []
+    for u in range(1, t["recorded_updates"] + 1):
+        step = t["train_updates"] + u - 1
+        with ClipRecorder() as clip:
+            metrics = agent.update(replay, step, demo_buffer=demo)
+        at = f"trained/update{u}"
+        out[f"{at}/q_pairs"] = recorder.take()
+        out[f"{at}/online_idxs"] = replay.sampled[-1].to(torch.int64)
+        out[f"{at}/offline_idxs"] = demo.sampled[-1].to(torch.int64)
+        out[f"{at}/online_weights"], out[f"{at}/offline_weights"] = replay.weights[-1], demo.weights[-1]
+        for key, value in sorted(metrics.items()):
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                out[f"{at}/metrics/{key}"] = torch.tensor(value, dtype=torch.float32)
+        out[f"{at}/adv"] = metrics["adv"].detach().clone()
+        out[f"{at}/pi_grad_norm"] = torch.tensor(clip.norms[1], dtype=torch.float32)
+        out[f"{at}/online_priorities"] = online_buffer._priorities[:online_buffer.idx].clone()
+        out[f"{at}/offline_priorities"] = offline_buffer._priorities[:offline_buffer.capacity].clone()
+        norms.append(clip.norms)
+        clamped.append(int((torch.exp(metrics["adv"] * cfg.A_scaling) > 100).sum()))
+        if u in SNAPSHOT_AFTER:
+            out.update(state_tensors(f"{at.replace('update', 'after')}/model", agent.model))
+            out.update(state_tensors(f"{at.replace('update', 'after')}/target", agent.model_target))
+    config = {k: v for k, v in vars(cfg).items() if isinstance(v, (int, float, str))}  # as recorded
+    config["state_dim"] = state_dim
+    return {"config": config, "episode_length": episode_length,
+            "grad_norms": [n[0] for n in norms], "pi_grad_norms": [n[1] for n in norms],
+            "awr_clamped_at_step0": clamped}
+
+
 NOTES = {
     "q_pairs": (
         "TOLD.Q(z, a, 'min') draws np.random.choice(num_q, 2, replace=False); each row is one draw "
@@ -510,6 +680,8 @@ NOTES = {
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--reference", required=True, type=Path, help="the fowm tree (holds src/algorithm)")
+    parser.add_argument("--fowm-data", type=Path, default=Path("target/release/fowm-data"),
+                        help="the fowm-data binary that collects the trained case's datasets")
     parser.add_argument("--out", type=Path, default=Path("tests/fixtures/parity.safetensors"),
                         help="fixture path; parity.json is written next to it")
     args = parser.parse_args()
@@ -527,6 +699,7 @@ def main() -> None:
         for c in CASES:
             summary[c] = make_case(tdmpc, helper, recorder, c, out)
         make_replay(helper, out)
+        trained = make_trained(tdmpc, helper, recorder, args.fowm_data.resolve(), Path(tmp), out)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in sorted(out.items())}, str(args.out))
@@ -543,6 +716,7 @@ def main() -> None:
         "value_weights": VALUE_WEIGHTS,
         "plan_config": PLAN_CONFIG,
         "replay": REPLAY,
+        "trained": {**TRAINED, "recorded_config": RECORDED_CONFIG, **trained},
         "plans": {name: call for name, call in PLANS},
         "notes": NOTES,
         "reference": {
@@ -553,7 +727,8 @@ def main() -> None:
         "versions": {"torch": torch.__version__, "numpy": np.__version__,
                      "python": ".".join(map(str, sys.version_info[:3])), "cpu": cpu_model()},
         "command": shlex.join([".venv/bin/python", "scripts/parity/make_fixture.py",
-                               "--reference", str(args.reference), "--out", str(args.out)]),
+                               "--reference", str(args.reference), "--fowm-data", str(args.fowm_data),
+                               "--out", str(args.out)]),
         "summary": summary,
         "tensor_count": len(out),
     }
@@ -565,6 +740,9 @@ def main() -> None:
         print(f"[{c}] update 1: " + ", ".join(f"{k}={v:.7g}" for k, v in s["update1_metrics"].items()))
         print(f"[{c}] planner: value gap between elite {BASE_CONFIG['num_elites']} and the next: "
               f"{s['plan_elite_gap']:.3g}")
+    print(f"[trained] grad norms {trained['grad_norms']} (clip {RECORDED_CONFIG['grad_clip_norm']}), pi's "
+          f"{trained['pi_grad_norms']}; exp({RECORDED_CONFIG['A_scaling']}·adv) > 100 at t = 0: {trained['awr_clamped_at_step0']} of "
+          f"{TRAINED_CONFIG['batch_size']}")
 
 
 if __name__ == "__main__":
