@@ -206,7 +206,9 @@ impl Told {
             vs,
         };
         model.set_autocast(
-            config.update_bf16 && device == Device::Cpu && crate::runtime::cpu_has_amx_bf16(),
+            config.update_bf16
+                && device == Device::Cpu
+                && (config.bf16_any_cpu || crate::runtime::cpu_has_amx_bf16()),
         );
         Ok(model)
     }

@@ -14,19 +14,27 @@
 //! EMA, priorities), `Told::encode`, `Planner::estimate_value`, `Planner::refit` and the whole
 //! `Planner::plan` (with its fused steps) in float32.
 
-use fowm_agent::learner::{Learner, Method};
+use fowm_agent::learner::{Learner, Method, UpdateMetrics};
 use fowm_agent::model::{ensemble_std, ObsBatch, ObsSpec, RecordedPairs, Told};
 use fowm_agent::planner::{Planner, RecordedDraws};
 use fowm_agent::replay::{
     shift_images, Batch, Buffers, Layout, ReplayBuffer, SampleId, StoredEpisode,
 };
 use fowm_agent::Config;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use tch::{Device, Kind, Tensor};
 
 /// Relative tolerance of every comparison: |ours − original| ≤ TOLERANCE · max(|original|, 1).
 const TOLERANCE: f64 = 1e-5;
+
+/// bfloat16's bounds ([`bfloat16_stays_within_float32s_own_noise`]): the largest share of
+/// float32's own spread (another batch order for updates, other draws for plans) that
+/// bfloat16's distance from the reference may reach.
+const BF16_UPDATE_SHARE: f64 = 0.25;
+const BF16_PLAN_SHARE: f64 = 0.35;
 
 struct Fixture {
     tensors: HashMap<String, Tensor>,
@@ -398,6 +406,49 @@ fn plan_iteration_matches(case: &str) {
     assert_close(&format!("{case} plan std"), &refit.std, p("std"));
 }
 
+/// One of the fixture's `plan()` calls: its name, whether it starts an episode, the step and
+/// whether it explores.
+struct PlanCall {
+    name: String,
+    t0: bool,
+    step: usize,
+    explore: bool,
+}
+
+/// What the fixture's whole plans of `case` share: the config (parity.json's `plan_config` on
+/// top), the first observation of the batch and the calls in order.
+fn plan_setup(f: &Fixture, case: &str) -> (Config, ObsBatch, Vec<PlanCall>) {
+    let plan_config = f.meta["plan_config"].as_object().expect("parity.json's plan_config");
+    let sets: Vec<String> = plan_config.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    let first = |t: &Tensor| t.narrow(0, 0, 1);
+    let obs = batch(f, case).obs.swap_remove(0);
+    let obs = ObsBatch { state: obs.state.as_ref().map(first), rgb: obs.rgb.as_ref().map(first) };
+    let calls = f.meta["plans"].as_object().expect("parity.json's plans");
+    let calls = calls
+        .iter()
+        .map(|(name, call)| PlanCall {
+            name: name.clone(),
+            t0: call["t0"].as_bool().unwrap(),
+            step: call["step"].as_u64().unwrap() as usize,
+            explore: !call["eval_mode"].as_bool().unwrap(),
+        })
+        .collect();
+    (f.agent_config_with(&sets), obs, calls)
+}
+
+/// Every draw the reference made in the plan call `at`.
+fn recorded_plan_draws(f: &Fixture, at: &str) -> RecordedDraws {
+    let mut normals: Vec<(&String, &Tensor)> =
+        f.tensors.iter().filter(|(k, _)| k.starts_with(&format!("{at}/normal"))).collect();
+    normals.sort_by_key(|(k, _)| k.as_str());
+    let choices = Vec::<i64>::try_from(f.get(&format!("{at}/choice"))).unwrap();
+    RecordedDraws {
+        pairs: f.pairs(&format!("{at}/q_pairs")),
+        normals: normals.into_iter().map(|(_, t)| t.shallow_clone()).collect(),
+        choices: choices.into_iter().map(|c| c as usize).collect(),
+    }
+}
+
 /// The reference's own `TDMPC.plan()`, three calls in a row, replayed through our production
 /// planner (`Planner::plan`: the policy rollout, 6 CEM iterations with π's share of the
 /// population, fused steps, refits with momentum, the warm start from the previous mean, the final
@@ -405,35 +456,21 @@ fn plan_iteration_matches(case: &str) {
 fn whole_plans_match(case: &str) {
     let f = fixture();
     let model = trained_model(&f, case);
-    let plan_config = f.meta["plan_config"].as_object().expect("parity.json's plan_config");
-    let sets: Vec<String> = plan_config.iter().map(|(k, v)| format!("{k}={v}")).collect();
-    let config = f.agent_config_with(&sets);
+    let (config, obs, calls) = plan_setup(&f, case);
     let mut planner = Planner::new(&config, config.uncertainty_cost);
-    let first = |t: &Tensor| t.narrow(0, 0, 1);
-    let obs = batch(&f, case).obs.swap_remove(0);
-    let obs = ObsBatch { state: obs.state.as_ref().map(first), rgb: obs.rgb.as_ref().map(first) };
     assert_close(
         &format!("{case} plans: z"),
         &model.encode(&obs),
         f.get(&format!("{case}/plans/z")),
     );
-    for (name, call) in f.meta["plans"].as_object().expect("parity.json's plans") {
-        let at = format!("{case}/plans/{name}");
-        if call["t0"].as_bool().unwrap() {
+    for call in calls {
+        let at = format!("{case}/plans/{}", call.name);
+        if call.t0 {
             planner.reset();
         }
-        planner.at_step(call["step"].as_u64().unwrap() as usize);
-        let mut normals: Vec<(&String, &Tensor)> =
-            f.tensors.iter().filter(|(k, _)| k.starts_with(&format!("{at}/normal"))).collect();
-        normals.sort_by_key(|(k, _)| k.as_str());
-        let choices = Vec::<i64>::try_from(f.get(&format!("{at}/choice"))).unwrap();
-        let mut draws = RecordedDraws {
-            pairs: f.pairs(&format!("{at}/q_pairs")),
-            normals: normals.into_iter().map(|(_, t)| t.shallow_clone()).collect(),
-            choices: choices.into_iter().map(|c| c as usize).collect(),
-        };
-        let explore = !call["eval_mode"].as_bool().unwrap();
-        let action = planner.plan(&model, &obs, explore, &mut draws);
+        planner.at_step(call.step);
+        let mut draws = recorded_plan_draws(&f, &at);
+        let action = planner.plan(&model, &obs, call.explore, &mut draws);
         assert!(draws.is_used_up(), "{at}: every recorded draw is used, and no other");
         assert_close(
             &format!("{at} action"),
@@ -679,6 +716,68 @@ fn their_probabilities(f: &Fixture, name: &str, alpha: f64) -> Tensor {
     &p / p.sum(Kind::Double)
 }
 
+/// The trained case from where the reference's pretraining left it: its two buffers (the
+/// offline one with the reference's priorities) and the learner ([`trained_learner`]).
+struct TrainedRun {
+    buffers: Buffers,
+    learner: Learner,
+    layout: Layout,
+    beta: f64,
+}
+
+impl TrainedRun {
+    fn new(f: &Fixture) -> Self {
+        let config = trained_config(f);
+        let alpha = config.per_alpha;
+        let layout = Layout {
+            state_dim: trained_usize(f, "state_dim"),
+            rgb_shape: None,
+            action_dim: trained_usize(f, "action_dim"),
+        };
+        let mut offline = ReplayBuffer::new(layout, config.horizon, alpha, None);
+        for episode in trained_episodes(f, "offline") {
+            offline.push(episode).unwrap();
+        }
+        let capacity = trained_usize(f, "max_buffer_size");
+        let mut buffers =
+            Buffers::new(Some(offline), layout, config.horizon, alpha, capacity, true);
+        for episode in trained_episodes(f, "online") {
+            buffers.push_online(episode).unwrap();
+        }
+        let offline = buffers.offline.as_mut().unwrap();
+        assert!(offline.is_full(), "the offline buffer is full, as the reference's");
+        let every: Vec<usize> = (0..offline.windows()).collect();
+        let ids = offline.gather(&every, config.per_beta).unwrap().ids;
+        let start = Vec::<f32>::try_from(f.get("trained/start/offline_priorities")).unwrap();
+        // update_priorities adds the original's 10⁻⁶, which the stored priorities hold already.
+        let start: Vec<f64> = start.iter().map(|&p| p as f64 - 1e-6).collect();
+        offline.update_priorities(&ids, &start);
+        Self { buffers, learner: trained_learner(f), layout, beta: config.per_beta }
+    }
+
+    /// One update on the batch the reference drew in its update `u` (each buffer's windows by
+    /// its indices, with the Q-head pairs it drew), priorities written back; returns its figures
+    /// and each part's importance weights (offline, online).
+    fn update(&mut self, f: &Fixture, u: usize) -> (UpdateMetrics, [Vec<f32>; 2]) {
+        let at = format!("trained/update{u}");
+        let windows = |which: &str| -> Vec<usize> {
+            let idxs = Vec::<i64>::try_from(f.get(&format!("{at}/{which}_idxs"))).unwrap();
+            idxs.into_iter().map(|i| i as usize).collect()
+        };
+        let offline = self.buffers.offline.as_ref().unwrap();
+        let offline = offline.gather(&windows("offline"), self.beta).unwrap();
+        let online = self.buffers.online.gather(&windows("online"), self.beta).unwrap();
+        let weights = [offline.weights.clone(), online.weights.clone()];
+        let parts = vec![(offline, false), (online, true)];
+        let batch = Batch::from_samples(parts, self.layout, Device::Cpu);
+        let mut pairs = f.pairs(&format!("{at}/q_pairs"));
+        let (metrics, priorities) = self.learner.update_with(&batch, &mut pairs);
+        assert!(pairs.0.is_empty(), "{at}: every recorded head pair is used");
+        self.buffers.update_priorities(&batch, &priorities);
+        (metrics, weights)
+    }
+}
+
 /// The reference pretrained (1000 updates of `TDMPC.update` on a 16-episode push dataset that
 /// fowm-data collected), then three of its online updates with balanced batches: half from the
 /// offline buffer (full: sampled without replacement), half from an online buffer of 4 other
@@ -691,51 +790,18 @@ fn their_probabilities(f: &Fixture, name: &str, alpha: f64) -> Tensor {
 #[test]
 fn balanced_updates_of_a_trained_model_match_the_original() {
     let f = fixture();
-    let config = trained_config(&f);
-    let (alpha, beta) = (config.per_alpha, config.per_beta);
-    let layout = Layout {
-        state_dim: trained_usize(&f, "state_dim"),
-        rgb_shape: None,
-        action_dim: trained_usize(&f, "action_dim"),
-    };
-    let mut offline = ReplayBuffer::new(layout, config.horizon, alpha, None);
-    for episode in trained_episodes(&f, "offline") {
-        offline.push(episode).unwrap();
-    }
-    let capacity = trained_usize(&f, "max_buffer_size");
-    let mut buffers = Buffers::new(Some(offline), layout, config.horizon, alpha, capacity, true);
-    for episode in trained_episodes(&f, "online") {
-        buffers.push_online(episode).unwrap();
-    }
-    let offline = buffers.offline.as_mut().unwrap();
-    assert!(offline.is_full(), "the offline buffer is full, as the reference's");
-    let every: Vec<usize> = (0..offline.windows()).collect();
-    let ids = offline.gather(&every, beta).unwrap().ids;
-    let start = Vec::<f32>::try_from(f.get("trained/start/offline_priorities")).unwrap();
-    // update_priorities adds the original's 10⁻⁶, which the stored priorities hold already.
-    offline.update_priorities(&ids, &start.iter().map(|&p| p as f64 - 1e-6).collect::<Vec<_>>());
-
-    let mut learner = trained_learner(&f);
+    let mut run = TrainedRun::new(&f);
+    let alpha = run.learner.config.per_alpha;
     for u in 1..=3 {
         let at = format!("trained/update{u}");
-        let windows = |which: &str| -> Vec<usize> {
-            let idxs = Vec::<i64>::try_from(f.get(&format!("{at}/{which}_idxs"))).unwrap();
-            idxs.into_iter().map(|i| i as usize).collect()
-        };
-        let offline = buffers.offline.as_ref().unwrap().gather(&windows("offline"), beta).unwrap();
-        let online = buffers.online.gather(&windows("online"), beta).unwrap();
-        for (which, sample) in [("offline", &offline), ("online", &online)] {
+        let (metrics, weights) = run.update(&f, u);
+        for (which, weights) in ["offline", "online"].iter().zip(&weights) {
             assert_close(
                 &format!("{at} {which} weights"),
-                &Tensor::from_slice(&sample.weights),
+                &Tensor::from_slice(weights),
                 f.get(&format!("{at}/{which}_weights")),
             );
         }
-        let batch =
-            Batch::from_samples(vec![(offline, false), (online, true)], layout, Device::Cpu);
-        let mut pairs = f.pairs(&format!("{at}/q_pairs"));
-        let (metrics, priorities) = learner.update_with(&batch, &mut pairs);
-        assert!(pairs.0.is_empty(), "{at}: every recorded head pair is used");
         let metric = |name: &str| scalar(f.get(&format!("{at}/metrics/{name}")));
         for (name, ours) in [
             ("consistency_loss", metrics.consistency_loss),
@@ -747,7 +813,7 @@ fn balanced_updates_of_a_trained_model_match_the_original() {
         ] {
             assert_close(&format!("{at} {name}"), &Tensor::from_slice(&[ours]), &metric(name));
         }
-        buffers.update_priorities(&batch, &priorities);
+        let buffers = &run.buffers;
         for (which, buffer) in
             [("offline", buffers.offline.as_ref().unwrap()), ("online", &buffers.online)]
         {
@@ -758,7 +824,7 @@ fn balanced_updates_of_a_trained_model_match_the_original() {
             );
         }
         if u == 1 || u == 3 {
-            for (role, model) in [("model", &learner.model), ("target", &learner.target)] {
+            for (role, model) in [("model", &run.learner.model), ("target", &run.learner.target)] {
                 let prefix = format!("trained/after{u}/{role}/");
                 for (name, original) in originals(&f, &prefix) {
                     assert_close(&format!("{prefix}{name}"), &ours(model, name), original);
@@ -767,4 +833,103 @@ fn balanced_updates_of_a_trained_model_match_the_original() {
         }
     }
     report("balanced updates of a trained model");
+}
+
+/// ‖ours − original‖ over every parameter of `model` that the fixture holds under `prefix`.
+fn distance(model: &Told, f: &Fixture, prefix: &str) -> f64 {
+    originals(f, prefix)
+        .into_iter()
+        .map(|(name, original)| {
+            let diff = ours(model, name).to_kind(Kind::Double)
+                - original.to_kind(Kind::Double).reshape(ours(model, name).size());
+            diff.square().sum(Kind::Double).double_value(&[])
+        })
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// bfloat16 held to float32's own noise. Updates: the trained case's three updates with bfloat16
+/// autocast in model and target (as training runs them on CPUs with AMX-BF16; forced here, the
+/// rounding is bfloat16's on any CPU) end this far from the reference's float32 weights, against
+/// ours in float32 on the same batches in another order (3, 2, 1). Plans: the whole `plan()`
+/// calls with the bfloat16 planning copy (`Told::copy_in`, as `Actor` plans) and the reference's
+/// draws, against float32 with other draws (another seed).
+///
+/// Measured on 2026-12-24 (AMD EPYC, AVX2): updates 0.028 of the distance the float32 updates
+/// moved against 0.33 for another batch order (ratio 0.085); plans 0.18 (rgb + state: one
+/// elite chosen differently) and 0.0068 (state) against 1.5 and 1.1 with other draws. The
+/// bounds below leave a factor of about 3 over the largest ratio.
+#[test]
+fn bfloat16_stays_within_float32s_own_noise() {
+    let f = fixture();
+    let start = distance(&trained_learner(&f).model, &f, "trained/after3/model/");
+    let run = |order: [usize; 3], autocast: bool| {
+        let mut run = TrainedRun::new(&f);
+        run.learner.model.set_autocast(autocast);
+        run.learner.target.set_autocast(autocast);
+        for u in order {
+            run.update(&f, u);
+        }
+        distance(&run.learner.model, &f, "trained/after3/model/")
+    };
+    let float32 = run([1, 2, 3], false);
+    let bfloat16 = run([1, 2, 3], true);
+    let other_order = run([3, 2, 1], false);
+    eprintln!(
+        "updates: ‖w − w_original‖ / ‖w_original − w_start‖: float32 {:.2e}, bfloat16 {:.2e}, \
+         float32 in another batch order {:.2e}",
+        float32 / start,
+        bfloat16 / start,
+        other_order / start
+    );
+    assert!(float32 / start < 1e-4, "float32 ends where the reference does");
+    assert!(
+        bfloat16 > 10.0 * float32,
+        "autocast is on: bfloat16 rounds ({bfloat16:e} against {float32:e})"
+    );
+    assert!(
+        bfloat16 <= BF16_UPDATE_SHARE * other_order,
+        "bfloat16 updates drift {bfloat16:e} from the reference: more than {BF16_UPDATE_SHARE} \
+         of another batch order's {other_order:e}"
+    );
+
+    // Plans: the mean distance of each call's action from the reference's.
+    let plans = |case: &str, model: &Told, seed: Option<u64>| -> f64 {
+        let (config, obs, calls) = plan_setup(&f, case);
+        let mut planner = Planner::new(&config, config.uncertainty_cost);
+        let mut total = 0.0;
+        for (k, call) in calls.iter().enumerate() {
+            let at = format!("{case}/plans/{}", call.name);
+            if call.t0 {
+                planner.reset();
+            }
+            planner.at_step(call.step);
+            let action = match seed {
+                None => planner.plan(model, &obs, call.explore, &mut recorded_plan_draws(&f, &at)),
+                Some(seed) => {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed * 100 + k as u64);
+                    planner.plan(model, &obs, call.explore, &mut rng)
+                }
+            };
+            let theirs = f.get(&format!("{at}/action")).to_kind(Kind::Float);
+            total += (Tensor::from_slice(&action) - theirs).norm().double_value(&[]);
+        }
+        total / calls.len() as f64
+    };
+    for case in ["all", "state"] {
+        let model = trained_model(&f, case);
+        let copy = model.copy_in(Kind::BFloat16).unwrap();
+        let bfloat16 = plans(case, &copy, None);
+        let seeds: Vec<f64> = (1..=4).map(|seed| plans(case, &model, Some(seed))).collect();
+        let other_seeds = seeds.iter().sum::<f64>() / seeds.len() as f64;
+        eprintln!(
+            "plans ({case}): ‖a − a_original‖: bfloat16 {bfloat16:.3e}, float32 with other \
+             draws {other_seeds:.3e} ({seeds:.3?})"
+        );
+        assert!(
+            bfloat16 <= BF16_PLAN_SHARE * other_seeds,
+            "{case}: bfloat16 plans {bfloat16:e} from the reference's actions: more than \
+             {BF16_PLAN_SHARE} of other draws' {other_seeds:e}"
+        );
+    }
 }

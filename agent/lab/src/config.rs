@@ -85,8 +85,12 @@ pub struct Config {
     /// Plan with a bfloat16 copy of the model (fast on CPUs with AMX; returns stay float32).
     pub planner_bf16: bool,
     /// Updates run matmuls and convolutions in bfloat16 from the float32 weights (autocast: the
-    /// weights, their gradients and the optimiser stay float32). Used on CPUs with AMX only.
+    /// weights, their gradients and the optimiser stay float32). Used on CPUs with AMX only,
+    /// unless `bf16_any_cpu`.
     pub update_bf16: bool,
+    /// `update_bf16` on any CPU, AMX or not (slower without; for precision experiments, whose
+    /// bfloat16 rounding is the same on every CPU).
+    pub bf16_any_cpu: bool,
     // Replay.
     /// Capacity of the online buffer, in agent steps.
     pub buffer_size: usize,
@@ -162,6 +166,7 @@ impl Config {
             normalise_state: true,
             planner_bf16: true,
             update_bf16: true,
+            bf16_any_cpu: false,
             buffer_size: 10_000,
             per_alpha: 0.6,
             per_beta: 0.4,
