@@ -4,6 +4,7 @@
 use crate::learner::{Learner, Method};
 use crate::model::{ObsBatch, Told};
 use crate::planner::Planner;
+use crate::runtime::bf16_pays_off;
 use anyhow::Context;
 use fowm_envs::Observation;
 use fowm_lab::config::Config;
@@ -30,12 +31,14 @@ pub fn obs_batch(obs: &Observation, device: Device) -> anyhow::Result<ObsBatch> 
     Ok(ObsBatch { state, rgb })
 }
 
-/// How an agent acts: planning (with the method's λ) or its policy (IQL). With `planner_bf16`
-/// it plans with a bfloat16 copy of the model, refreshed whenever the model has been updated.
+/// How an agent acts: planning (with the method's λ) or its policy (IQL). With `planner_bf16`,
+/// where bfloat16 pays off ([`crate::runtime::bf16_pays_off`]), it plans with a bfloat16 copy of
+/// the model, refreshed whenever the model has been updated.
 pub struct Actor {
     pub planner: Option<Planner>,
     pub min_std: f64,
     bf16: bool,
+    bf16_any_cpu: bool,
     /// The bfloat16 copy and the update count it was taken at.
     planning_copy: Option<(Told, usize)>,
 }
@@ -46,6 +49,7 @@ impl Actor {
             planner: method.plans().then(|| Planner::new(config, method.uncertainty_cost(config))),
             min_std: config.min_std,
             bf16: config.planner_bf16,
+            bf16_any_cpu: config.bf16_any_cpu,
             planning_copy: None,
         }
     }
@@ -68,7 +72,8 @@ impl Actor {
     /// does it too). Making the copy the first time draws from libtorch's generator (its layers'
     /// initialisation), so callers that seed the generator for what follows refresh first.
     pub fn refresh(&mut self, learner: &Learner) -> anyhow::Result<()> {
-        if !self.bf16 || self.planner.is_none() {
+        let device = learner.model.vs.device();
+        if !self.bf16 || self.planner.is_none() || !bf16_pays_off(device, self.bf16_any_cpu) {
             return Ok(());
         }
         match &mut self.planning_copy {

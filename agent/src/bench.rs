@@ -315,22 +315,29 @@ fn timers(
             same_as_authors: true,
             timer: update_timer(&spec(false), config, device, runs)?,
         }],
-        "plan" => vec![
-            Timed {
-                label: "plan one action, fp32",
-                key: "plan_fp32",
-                target_ms: TARGET_PLAN_FP32_MS,
-                same_as_authors: true,
-                timer: plan_timer(&spec(true), Kind::Float, config, device, runs)?,
-            },
-            Timed {
-                label: "plan one action, bf16",
-                key: "plan_bf16",
-                target_ms: TARGET_PLAN_MS,
-                same_as_authors: true,
-                timer: plan_timer(&spec(true), Kind::BFloat16, config, device, runs)?,
-            },
-        ],
+        "plan" => vec![Timed {
+            label: "plan one action, fp32",
+            key: "plan_fp32",
+            target_ms: TARGET_PLAN_FP32_MS,
+            same_as_authors: true,
+            timer: plan_timer(&spec(true), Kind::Float, config, device, runs)?,
+        }]
+        .into_iter()
+        .chain(
+            config
+                .planner_bf16
+                .then(|| -> anyhow::Result<Timed> {
+                    Ok(Timed {
+                        label: "plan one action, bf16",
+                        key: "plan_bf16",
+                        target_ms: TARGET_PLAN_MS,
+                        same_as_authors: true,
+                        timer: plan_timer(&spec(true), Kind::BFloat16, config, device, runs)?,
+                    })
+                })
+                .transpose()?,
+        )
+        .collect(),
         other => anyhow::bail!("unknown bench case {other:?}; expected one of {CASES:?}"),
     };
     if case == "plan" && run_estimate {
@@ -355,7 +362,14 @@ pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> a
         !plan.run_estimate || CASES.iter().all(|c| plan.cases.contains(c)),
         "--run-estimate needs every case: leave out --case"
     );
-    let config = Config::default();
+    let mut config = Config::default();
+    // Where bfloat16 would be slower (a CPU without AMX), training plans in float32: so does this.
+    config.planner_bf16 &= crate::runtime::bf16_pays_off(device, config.bf16_any_cpu);
+    if !config.planner_bf16 {
+        println!(
+            "no AMX-BF16 on this CPU: bfloat16 planning is off (training plans in float32 here)"
+        );
+    }
     println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
     println!("{}", header());
     let mut about = None;

@@ -208,7 +208,7 @@ impl Told {
         model.set_autocast(
             config.update_bf16
                 && device == Device::Cpu
-                && (config.bf16_any_cpu || crate::runtime::cpu_has_amx_bf16()),
+                && crate::runtime::bf16_pays_off(device, config.bf16_any_cpu),
         );
         Ok(model)
     }

@@ -126,7 +126,12 @@ pub fn compare(
     progress.finish();
     let evaluation = |bf16: bool| -> anyhow::Result<Evaluation> {
         let mut env = maker.make(&info.task, &info.env_options(&config))?;
-        let config = crate::Config { planner_bf16: bf16, update_bf16: false, ..config.clone() };
+        let config = crate::Config {
+            planner_bf16: bf16,
+            update_bf16: false,
+            bf16_any_cpu: true,
+            ..config.clone()
+        };
         let mut actor = Actor::new(learner.method, &config);
         evaluate(env.as_mut(), &learner, &mut actor, &EvalPlan::episodes(episodes, Display::Auto))
     };

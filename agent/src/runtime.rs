@@ -40,6 +40,14 @@ pub fn cpu_has_amx_bf16() -> bool {
     })
 }
 
+/// Whether bfloat16 is worth running on `device`: a GPU, a CPU with AMX-BF16, or any CPU with
+/// `any_cpu` (precision experiments: bfloat16 rounds the same everywhere). Without AMX, libtorch's
+/// bfloat16 matmuls are slower than float32 ones, not faster: 19× on an AVX2 AMD EPYC (a
+/// [2815, 512] × [512, 512] product, one thread: 1378 ms against 73 ms).
+pub fn bf16_pays_off(device: Device, any_cpu: bool) -> bool {
+    device != Device::Cpu || any_cpu || cpu_has_amx_bf16()
+}
+
 /// What the linked libtorch offers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RuntimeInfo {
@@ -95,5 +103,13 @@ mod tests {
         let info = super::probe();
         assert!(info.matmul_ok, "{info:?}");
         assert!(info.cpu_threads >= 1);
+    }
+
+    #[test]
+    fn bfloat16_runs_on_gpus_on_amx_cpus_and_where_asked_only() {
+        use super::{bf16_pays_off, cpu_has_amx_bf16, Device};
+        assert!(bf16_pays_off(Device::Cuda(0), false));
+        assert!(bf16_pays_off(Device::Cpu, true), "bf16_any_cpu forces it");
+        assert_eq!(bf16_pays_off(Device::Cpu, false), cpu_has_amx_bf16());
     }
 }

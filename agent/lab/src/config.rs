@@ -82,14 +82,15 @@ pub struct Config {
     /// Standardise state observations by the offline dataset's per-feature mean and std before
     /// the encoder (a run without a dataset, or false: raw states, as the original).
     pub normalise_state: bool,
-    /// Plan with a bfloat16 copy of the model (fast on CPUs with AMX; returns stay float32).
+    /// Plan with a bfloat16 copy of the model (fast on CPUs with AMX and on GPUs; returns stay
+    /// float32). Used there only, unless `bf16_any_cpu`.
     pub planner_bf16: bool,
     /// Updates run matmuls and convolutions in bfloat16 from the float32 weights (autocast: the
     /// weights, their gradients and the optimiser stay float32). Used on CPUs with AMX only,
     /// unless `bf16_any_cpu`.
     pub update_bf16: bool,
-    /// `update_bf16` on any CPU, AMX or not (slower without; for precision experiments, whose
-    /// bfloat16 rounding is the same on every CPU).
+    /// `planner_bf16` and `update_bf16` on any CPU, AMX or not (much slower without; for
+    /// precision experiments, whose bfloat16 rounding is the same on every CPU).
     pub bf16_any_cpu: bool,
     // Replay.
     /// Capacity of the online buffer, in agent steps.
