@@ -31,6 +31,7 @@ pub struct RunCurve {
     pub task: String,
     /// The method, or `<method>-<variant>` from the sweep's folder layout.
     pub label: String,
+    pub seed: u64,
     pub points: Vec<Point>,
 }
 
@@ -103,6 +104,7 @@ pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
         dir: dir.to_owned(),
         task: info.task,
         label,
+        seed: info.seed,
         points: points.into_values().collect(),
     })
 }
@@ -142,6 +144,8 @@ impl Metric {
 /// A group's curve of one metric: at each x every seed has, the seeds' values.
 pub struct Aggregate {
     pub seeds: usize,
+    /// Each run's seed, in the order of the values.
+    pub run_seeds: Vec<u64>,
     /// (x, whether offline, the seeds' values), ascending in x.
     pub points: Vec<(i64, bool, Vec<f64>)>,
     /// The largest x any seed reached (beyond the last shared one when runs differ in length).
@@ -156,7 +160,8 @@ impl Aggregate {
         let offline = |x: i64| runs[0].points.iter().any(|p| p.x == x && p.offline);
         let points = stats::align(&curves).into_iter().map(|(x, v)| (x, offline(x), v)).collect();
         let longest = runs.iter().filter_map(|r| r.points.last()).map(|p| p.x).max().unwrap_or(0);
-        Aggregate { seeds: runs.len(), points, longest }
+        let run_seeds = runs.iter().map(|r| r.seed).collect();
+        Aggregate { seeds: runs.len(), run_seeds, points, longest }
     }
 
     /// The values at the end of offline pretraining (its last shared evaluation), if any.
@@ -168,6 +173,32 @@ impl Aggregate {
     pub fn last(&self) -> Option<(i64, &[f64])> {
         self.points.last().map(|p| (p.0, p.2.as_slice()))
     }
+
+    /// The final score of each seed: the mean of the last [`FINAL_EVALUATIONS`] shared
+    /// evaluations of the last phase (online, or offline for runs without one), with the x range
+    /// they span.
+    pub fn final_scores(&self) -> Option<((i64, i64), Vec<f64>)> {
+        let last_phase = self.points.last()?.1;
+        let phase: Vec<&(i64, bool, Vec<f64>)> =
+            self.points.iter().filter(|p| p.1 == last_phase).collect();
+        let lastn = &phase[phase.len().saturating_sub(FINAL_EVALUATIONS)..];
+        let n = lastn.len() as f64;
+        let scores = (0..self.seeds).map(|s| lastn.iter().map(|p| p.2[s]).sum::<f64>() / n);
+        Some(((lastn[0].0, lastn[lastn.len() - 1].0), scores.collect()))
+    }
+}
+
+/// How many of a run's last evaluations its final score averages ([`Aggregate::final_scores`]):
+/// one evaluation of 20 episodes swings by a binomial SD of up to 11 points.
+pub const FINAL_EVALUATIONS: usize = 3;
+
+/// The fewest seeds a 95 % interval is given for; with fewer, tables give the range (a bootstrap
+/// over 3 values is their [min, max] and covers about 75 %, not 95 %).
+pub const CI_MIN_SEEDS: usize = 5;
+
+/// The group the paired comparisons are made against: `fowm` if the task has it, else the first.
+fn reference_label<'a>(labels: &[&'a str]) -> Option<&'a str> {
+    labels.iter().copied().find(|l| *l == "fowm").or_else(|| labels.first().copied())
 }
 
 /// `fowm-agent report`'s inputs.
@@ -194,12 +225,13 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
     writeln!(
         md,
         "{} runs. Means over seeds with 95 % percentile-bootstrap confidence intervals over seeds \
-         ({} resamples, RNG seed {}); IQM = interquartile mean (the mean of the middle half of \
-         the seeds, as rliable computes it) with its bootstrap interval, given where a group has \
-         at least {IQM_MIN_SEEDS} seeds. \"Offline\" is the evaluation at the end of offline \
-         pretraining, \"final\" the last evaluation every seed of the group has. In the figures \
-         the shaded region left of env step 0 is offline pretraining, drawn at one update per \
-         agent step (× action repeat).\n",
+         ({} resamples, RNG seed {}) where a group has at least {CI_MIN_SEEDS} seeds, else the \
+         seeds' range; IQM = interquartile mean (the mean of the middle half of the seeds, as \
+         rliable computes it), given where a group has at least {IQM_MIN_SEEDS} seeds. \
+         \"Offline\" is the evaluation at the end of offline pretraining; \"final\" each seed's \
+         mean over the last {FINAL_EVALUATIONS} evaluations every seed of the group has (the env \
+         steps they span). In the figures the shaded region left of env step 0 is offline \
+         pretraining, drawn at one update per agent step (× action repeat).\n",
         curves.len(),
         stats::RESAMPLES,
         stats::BOOTSTRAP_SEED
@@ -252,6 +284,10 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
             }
             writeln!(md)?;
             table(&mut md, &aggregates)?;
+            let labels: Vec<&str> = aggregates.iter().map(|(l, _)| *l).collect();
+            if let Some(reference) = reference_label(&labels) {
+                paired_table(&mut md, &aggregates, reference)?;
+            }
         }
     }
     let path = options.out.join("report.md");
@@ -264,25 +300,30 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
 fn table(md: &mut String, aggregates: &[(&str, Aggregate)]) -> anyhow::Result<()> {
     writeln!(
         md,
-        "| method | seeds | env steps | offline: mean [95 % CI] | offline: IQM [95 % CI] | final: \
-         mean [95 % CI] | final: IQM [95 % CI] |"
+        "| method | seeds | env steps | offline: mean | offline: IQM | final: mean | final: IQM |"
     )?;
     writeln!(md, "| --- | ---: | ---: | --- | --- | --- | --- |")?;
     let cells = |values: Option<&[f64]>, seeds: usize| -> (String, String) {
         let Some(values) = values else { return ("—".into(), "—".into()) };
         let iqm = match seeds >= IQM_MIN_SEEDS {
-            true => cell(stats::estimate(values, stats::iqm)),
+            true => cell(values, stats::iqm),
             false => format!("— ({seeds} < {IQM_MIN_SEEDS} seeds)"),
         };
-        (cell(stats::estimate(values, stats::mean)), iqm)
+        (cell(values, stats::mean), iqm)
     };
     for (label, a) in aggregates {
         let (offline_mean, offline_iqm) = cells(a.offline_end(), a.seeds);
-        let (final_mean, final_iqm) = cells(a.last().map(|l| l.1), a.seeds);
-        let steps = match a.last() {
-            Some((x, _)) if x < a.longest => format!("{x} (some seeds reach {})", a.longest),
-            Some((x, _)) => x.to_string(),
-            None => "—".into(),
+        let finals = a.final_scores();
+        let (final_mean, final_iqm) = cells(finals.as_ref().map(|f| f.1.as_slice()), a.seeds);
+        let steps = match (a.last(), &finals) {
+            (Some((x, _)), Some(((from, _), _))) => {
+                let span = if *from < x { format!("{from}–{x}") } else { x.to_string() };
+                match x < a.longest {
+                    true => format!("{span} (some seeds reach {})", a.longest),
+                    false => span,
+                }
+            }
+            _ => "—".into(),
         };
         writeln!(
             md,
@@ -294,9 +335,94 @@ fn table(md: &mut String, aggregates: &[(&str, Aggregate)]) -> anyhow::Result<()
     Ok(())
 }
 
-/// `value [lo, hi]` with one decimal.
-fn cell(e: Estimate) -> String {
+/// `statistic` of `values` with one decimal, and its 95 % interval `[lo, hi]` from
+/// [`CI_MIN_SEEDS`] values on, else the values' range.
+fn cell(values: &[f64], statistic: fn(&[f64]) -> f64) -> String {
+    if values.len() < CI_MIN_SEEDS {
+        let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        return format!("{:.1} (range {lo:.1}–{hi:.1})", statistic(values));
+    }
+    let e = stats::estimate(values, statistic);
     format!("{:.1} [{:.1}, {:.1}]", e.value, e.lo, e.hi)
+}
+
+/// Paired comparisons of one task and metric against `reference`: per other group, the seeds
+/// both ran, the mean difference (reference − other) at the offline end and of the final scores
+/// with its interval and sign-flip p ([`stats::paired_difference`]), and the probability that a
+/// reference run's final score beats one of the other group's (rliable's, over all their runs).
+fn paired_table(
+    md: &mut String,
+    aggregates: &[(&str, Aggregate)],
+    reference: &str,
+) -> anyhow::Result<()> {
+    let Some((_, base)) = aggregates.iter().find(|(l, _)| *l == reference) else { return Ok(()) };
+    let others: Vec<&(&str, Aggregate)> =
+        aggregates.iter().filter(|(l, _)| *l != reference).collect();
+    if others.is_empty() {
+        return Ok(());
+    }
+    writeln!(
+        md,
+        "Paired by seed against {reference}: {reference} − method, mean [95 % CI] (or range under \
+         {CI_MIN_SEEDS} seeds) and the two-sided sign-flip permutation p; P({reference} > method): \
+         the probability that a run of {reference} ends above one of the method (rliable's \
+         probability of improvement, over all runs of each).\n"
+    )?;
+    writeln!(
+        md,
+        "| method | paired seeds | offline: {reference} − method | final: {reference} − method | \
+         P({reference} > method), final |"
+    )?;
+    writeln!(md, "| --- | ---: | --- | --- | --- |")?;
+    let by_seed = |a: &Aggregate, values: Option<Vec<f64>>| -> BTreeMap<u64, f64> {
+        values.map(|v| a.run_seeds.iter().copied().zip(v).collect()).unwrap_or_default()
+    };
+    let finals = |a: &Aggregate| a.final_scores().map(|f| f.1);
+    let offline = |a: &Aggregate| a.offline_end().map(<[f64]>::to_vec);
+    for (label, other) in others {
+        let paired = |get: &dyn Fn(&Aggregate) -> Option<Vec<f64>>| -> (usize, String) {
+            let (x, y) = (by_seed(base, get(base)), by_seed(other, get(other)));
+            let seeds: Vec<u64> = x.keys().filter(|s| y.contains_key(s)).copied().collect();
+            if seeds.is_empty() {
+                return (0, "—".into());
+            }
+            let xs: Vec<f64> = seeds.iter().map(|s| x[s]).collect();
+            let ys: Vec<f64> = seeds.iter().map(|s| y[s]).collect();
+            let p = stats::paired_difference(&xs, &ys);
+            let d: Vec<f64> = xs.iter().zip(&ys).map(|(a, b)| a - b).collect();
+            (seeds.len(), format!("{}, p = {:.3}", signed(&cell(&d, stats::mean)), p.p))
+        };
+        let (n_offline, offline) = paired(&offline);
+        let (n_final, last) = paired(&finals);
+        let improvement = match (finals(base), finals(other)) {
+            (Some(x), Some(y)) => {
+                let e = stats::probability_of_improvement_estimate(
+                    &[&x],
+                    &[&y],
+                    stats::RESAMPLES,
+                    stats::BOOTSTRAP_SEED,
+                );
+                match x.len().min(y.len()) >= CI_MIN_SEEDS {
+                    true => format!("{:.2} [{:.2}, {:.2}]", e.value, e.lo, e.hi),
+                    false => format!("{:.2}", e.value),
+                }
+            }
+            _ => "—".into(),
+        };
+        let seeds = n_offline.max(n_final);
+        writeln!(md, "| {label} | {seeds} | {offline} | {last} | {improvement} |")?;
+    }
+    writeln!(md)?;
+    Ok(())
+}
+
+/// A cell with an explicit sign on its leading value.
+fn signed(cell: &str) -> String {
+    match cell.starts_with('-') {
+        true => cell.to_owned(),
+        false => format!("+{cell}"),
+    }
 }
 
 /// OUT/NAME.png and OUT/NAME.svg: each group's `statistic` (named `which`) over seeds against env steps, its 95 %
@@ -405,8 +531,56 @@ mod tests {
         let row = md.lines().nth(2).unwrap();
         assert_eq!(
             row,
-            "| fowm | 2 | 50 (some seeds reach 100) | 30.0 [20.0, 40.0] | — (2 < 4 seeds) | 60.0 \
-             [40.0, 80.0] | — (2 < 4 seeds) |"
+            "| fowm | 2 | 50 (some seeds reach 100) | 30.0 (range 20.0–40.0) | — (2 < 4 seeds) | \
+             60.0 (range 40.0–80.0) | — (2 < 4 seeds) |"
+        );
+    }
+
+    #[test]
+    fn final_scores_average_the_last_evaluations_of_the_last_phase() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = "10,0,offline,0,0.9\n35,50,online,0,0.1\n60,100,online,0,0.2\n\
+                    85,150,online,0,0.3\n110,200,online,0,0.7\n";
+        let run = read_curve(&fake_run(dir.path(), "fowm", "fowm", 1, rows)).unwrap();
+        let g = Aggregate::of(&[&run], Metric::Success);
+        let ((from, to), scores) = g.final_scores().unwrap();
+        assert_eq!((from, to), (100, 200));
+        assert!((scores[0] - 40.0).abs() < 1e-9, "(20 + 30 + 70) / 3: {scores:?}");
+        let offline_only =
+            read_curve(&fake_run(dir.path(), "iql", "iql", 1, "10,0,offline,0,0.5\n"));
+        let g = Aggregate::of(&[&offline_only.unwrap()], Metric::Success);
+        assert_eq!(g.final_scores().unwrap().1, [50.0], "a run without an online phase");
+    }
+
+    #[test]
+    fn paired_tables_compare_each_method_with_fowm_by_seed() {
+        let dir = tempfile::tempdir().unwrap();
+        let runs = dir.path().join("runs");
+        for seed in 1..=6 {
+            let s = seed as f64 / 20.0;
+            let fowm = format!("10,0,offline,0,{}\n35,50,online,0,{}\n", s + 0.1, s + 0.2);
+            fake_run(&runs, "fowm", "fowm", seed, &fowm);
+            fake_run(
+                &runs,
+                "tdmpc",
+                "tdmpc",
+                seed,
+                &format!("10,0,offline,0,{s}\n35,50,online,0,{s}\n"),
+            );
+        }
+        fake_run(&runs, "tdmpc", "tdmpc", 7, "10,0,offline,0,0\n35,50,online,0,0\n");
+        let out = dir.path().join("report");
+        report(&ReportOptions { runs: vec![runs], out: out.clone() }).unwrap();
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        // Six shared seeds, fowm ahead by 10 points offline and 20 final on each: p = 2 / 2⁶;
+        // seed 7 has no fowm run to pair with. Final fowm 25–50 against tdmpc 0–30 (all 7 runs):
+        // of the 42 pairs one loses (25 < 30) and one ties (30 = 30), (42 − 1.5) / 42 = 0.96.
+        assert!(
+            md.contains(
+                "| tdmpc | 6 | +10.0 [10.0, 10.0], p = 0.031 | +20.0 [20.0, 20.0], p = 0.031 | \
+                 0.96 ["
+            ),
+            "{md}"
         );
     }
 
@@ -436,9 +610,9 @@ mod tests {
         let md = std::fs::read_to_string(out.join("report.md")).unwrap();
         assert!(md.contains("## xarm/reach") && md.contains("### success rate (%)"), "{md}");
         // Offline success of the 4 seeds: 10, 20, 30, 40 %; IQM: the middle two, 25 %.
-        assert!(md.contains("| fowm | 4 | 50 | 25.0 ["), "{md}");
+        assert!(md.contains("| fowm | 4 | 50 | 25.0 (range 10.0–40.0) | 25.0 (range"), "{md}");
         assert!(
-            md.contains("| tdmpc | 1 | 50 | — | — | 50.0 [50.0, 50.0] | — (1 < 4 seeds) |"),
+            md.contains("| tdmpc | 1 | 50 | — | — | 50.0 (range 50.0–50.0) | — (1 < 4 seeds) |"),
             "{md}"
         );
         assert!(md.contains("leaves out the groups with fewer than 4 seeds"), "{md}");
