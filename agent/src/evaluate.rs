@@ -1,10 +1,12 @@
-//! Evaluation: episodes from fixed seeds without exploration noise; each episode's return,
+//! Evaluation: episodes from given seeds without exploration noise; each episode's return,
 //! success and length, and their mean return and success rate (an episode succeeds if success
 //! held at any of its steps, as the original's `evaluate`). Each episode seeds the env, the
 //! planner's generator and libtorch's from its own seed, so an evaluation is a function of the
-//! agent alone: the same model scores the same whenever it is evaluated, and evaluating draws
-//! nothing from training's random streams. Videos (`Video`) change nothing either: rendering
-//! only reads the env's state.
+//! agent and its seeds alone, and evaluating draws nothing from training's random streams.
+//! Training evaluates each round from other start states ([`round_seeds`]: per run seed and
+//! step), `fowm-agent eval` from fixed ones ([`FIXED_SEEDS`], or `--seed`), so checkpoints
+//! compare on the same episodes. Videos (`Video`) change nothing either: rendering only reads
+//! the env's state.
 
 use crate::actor::Actor;
 use crate::learner::Learner;
@@ -145,9 +147,23 @@ impl Evaluation {
     }
 }
 
-/// The seed of evaluation episode `i`: apart from every training and collection seed.
-fn evaluation_seed(i: usize) -> u64 {
-    1_000_000 + i as u64
+/// The first episode seed of `fowm-agent eval` unless `--seed` says otherwise: episode i starts
+/// from seed 1 000 000 + i.
+pub const FIXED_SEEDS: u64 = 1_000_000;
+
+/// The first episode seed of a run's evaluation round at `step` of `phase` (offline: 0, online:
+/// 1), episode i starting from it + i: a different set of start states for every round and every
+/// run seed, each a multiple of 2¹⁶ at or above 2⁶² so that the rounds' 65 536 seeds never meet
+/// each other's (but by a hash collision) nor training's and collection's seeds (below 2⁶²).
+pub fn round_seeds(run_seed: u64, phase: u64, step: u64) -> u64 {
+    let mut x = run_seed ^ phase.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.rotate_left(32);
+    for _ in 0..2 {
+        // SplitMix64's finaliser.
+        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        x ^= x >> 31;
+    }
+    (x | 1 << 62) & !0xFFFF
 }
 
 /// How to evaluate: episodes, progress display, videos, and whether to compare each action with
@@ -159,17 +175,20 @@ pub struct EvalPlan<'a> {
     pub video: Option<&'a Video>,
     /// Record each episode's mean ‖a − a*‖ to the expert's action (envs without one: none).
     pub expert_gap: bool,
+    /// Episode i starts from seed `first_seed + i`.
+    pub first_seed: u64,
 }
 
 impl EvalPlan<'_> {
-    /// `episodes` episodes, progress shown as `display`, no videos, no expert comparison.
+    /// `episodes` episodes from [`FIXED_SEEDS`], progress shown as `display`, no videos, no
+    /// expert comparison.
     pub fn episodes(episodes: usize, display: Display) -> Self {
-        Self { episodes, display, video: None, expert_gap: false }
+        Self { episodes, display, video: None, expert_gap: false, first_seed: FIXED_SEEDS }
     }
 }
 
-/// Runs the plan's evaluation episodes (seeds 1 000 000 + i, no exploration). Leaves libtorch's
-/// generator seeded from the last episode's seed.
+/// Runs the plan's evaluation episodes (seeds `first_seed + i`, no exploration). Leaves
+/// libtorch's generator seeded from the last episode's seed.
 pub fn evaluate(
     env: &mut dyn Env,
     learner: &Learner,
@@ -180,7 +199,7 @@ pub fn evaluate(
     let mut progress = Progress::new(display, "eval", episodes as u64, "episodes");
     let mut records = Vec::with_capacity(episodes);
     for i in 0..episodes {
-        let seed = evaluation_seed(i);
+        let seed = plan.first_seed.wrapping_add(i as u64);
         let mut obs = env.reset(Some(seed))?.obs;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         actor.refresh(learner)?;
@@ -242,6 +261,28 @@ pub(crate) fn distance(a: &[f32], b: &[f32]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_round_and_run_seed_evaluates_from_its_own_start_states() {
+        let mut seen = std::collections::BTreeSet::new();
+        for run_seed in 0..8 {
+            for phase in 0..2 {
+                for step in (0..50_000).step_by(500) {
+                    let first = round_seeds(run_seed, phase, step);
+                    assert_eq!(
+                        first,
+                        round_seeds(run_seed, phase, step),
+                        "a function of its inputs"
+                    );
+                    assert!(first >= 1 << 62 && first & 0xFFFF == 0, "{first:#x}");
+                    assert!(
+                        seen.insert(first),
+                        "round ({run_seed}, {phase}, {step}) repeats a seed"
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn episode_columns_are_its_serialised_field_names() {

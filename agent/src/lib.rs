@@ -46,7 +46,7 @@ pub use actor::Actor;
 pub use adam::Adam;
 pub use bench::{BenchPlan, Reference, CASES as BENCH_CASES};
 pub use checkpoint::{load_agent, Counters};
-pub use evaluate::{evaluate, EpisodeRecord, EvalPlan, Evaluation};
+pub use evaluate::{evaluate, round_seeds, EpisodeRecord, EvalPlan, Evaluation, FIXED_SEEDS};
 pub use fowm_lab::{Config, Method, RunInfo};
 pub use learner::{Learner, UpdateMetrics};
 pub use logger::{write_episodes, At, Phase, Summary};

@@ -254,6 +254,10 @@ struct EvalArgs {
     task: Option<String>,
     #[arg(long, default_value_t = 20)]
     episodes: usize,
+    /// Episode i starts from seed SEED + i (the same default for every checkpoint, so they
+    /// compare on the same episodes; training's rounds use other seeds)
+    #[arg(long, default_value_t = fowm_agent::FIXED_SEEDS)]
+    seed: u64,
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     #[command(flatten)]
@@ -517,6 +521,7 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         display: Display::Auto,
         video: video.as_ref(),
         expert_gap: args.expert_gap,
+        first_seed: args.seed,
     };
     let e = fowm_agent::evaluate(env.as_mut(), &learner, &mut actor, &plan)?;
     for r in &e.episodes {

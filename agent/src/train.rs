@@ -5,7 +5,7 @@
 
 use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
-use crate::evaluate::{evaluate, EvalPlan};
+use crate::evaluate::{evaluate, round_seeds, EvalPlan};
 use crate::learner::{Learner, Method, UpdateMetrics};
 use crate::logger::{At, Logger, Phase, Summary};
 use crate::model::StateNorm;
@@ -400,8 +400,12 @@ impl Trainer {
         let video = self.video_at(at)?;
         let mut attempts = 0;
         let e = loop {
-            let plan =
-                EvalPlan { video: video.as_ref(), ..EvalPlan::episodes(episodes, self.display) };
+            let first_seed = round_seeds(self.info.seed, at.phase as u64, at.step as u64);
+            let plan = EvalPlan {
+                video: video.as_ref(),
+                first_seed,
+                ..EvalPlan::episodes(episodes, self.display)
+            };
             let e = evaluate(self.env.as_mut(), &self.learner, &mut self.actor, &plan);
             match e {
                 Err(e) if attempts < 3 && EnvMaker::server_gone(&e) => {

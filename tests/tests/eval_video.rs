@@ -72,7 +72,10 @@ fn names(dir: &Path) -> Vec<String> {
     names
 }
 
-const GIFS: [&str; 2] = ["episode-000-seed-1000000.gif", "episode-001-seed-1000001.gif"];
+/// The GIFs of a two-episode evaluation whose first episode starts from `seed`.
+fn gifs(seed: u64) -> [String; 2] {
+    [0, 1].map(|i| format!("episode-00{i}-seed-{}.gif", seed + i))
+}
 
 #[test]
 fn eval_writes_a_video_and_a_row_per_episode() {
@@ -84,13 +87,16 @@ fn eval_writes_a_video_and_a_row_per_episode() {
     let episodes = rows(&run.join("eval_episodes.csv"));
     assert_eq!(means.len(), 2, "evaluations at steps 0 and 20: {means:?}");
     assert_eq!(episodes.len(), 2 * means.len(), "{episodes:?}");
+    let mut first_seeds = Vec::new();
     for mean in &means {
         let of_it: Vec<_> = episodes
             .iter()
             .filter(|e| e["step"] == mean["step"] && e["phase"] == mean["phase"])
             .collect();
-        let seeds: Vec<&str> = of_it.iter().map(|e| e["seed"].as_str()).collect();
-        assert_eq!(seeds, ["1000000", "1000001"], "{of_it:?}");
+        let seeds: Vec<u64> = of_it.iter().map(|e| e["seed"].parse().unwrap()).collect();
+        assert_eq!(seeds[1], seeds[0] + 1, "a round's episodes start from consecutive seeds");
+        assert!(seeds[0] >= 1 << 62, "apart from training's seeds: {seeds:?}");
+        first_seeds.push(seeds[0]);
         let returns: f64 = of_it.iter().map(|e| number(e, "episode_reward")).sum();
         assert!(
             (returns / 2.0 - number(mean, "episode_reward")).abs() < 1e-9,
@@ -99,11 +105,13 @@ fn eval_writes_a_video_and_a_row_per_episode() {
         let successes: f64 = of_it.iter().map(|e| number(e, "episode_success")).sum();
         assert_eq!(successes / 2.0, number(mean, "episode_success"), "{of_it:?} {mean:?}");
     }
-    for step in ["step-00000", "step-00020"] {
-        assert_eq!(names(&run.join("videos").join(step)), GIFS, "train --video-every 20");
+    assert_ne!(first_seeds[0], first_seeds[1], "each round starts from other states");
+    for (step, seed) in ["step-00000", "step-00020"].iter().zip(&first_seeds) {
+        assert_eq!(names(&run.join("videos").join(step)), gifs(*seed), "train --video-every 20");
     }
 
-    // `eval --video --csv` on the run's checkpoint.
+    // `eval --video --csv --seed` on the run's checkpoint, from its last round's seeds.
+    let last = first_seeds[1];
     let videos = dir.path().join("videos");
     let table = dir.path().join("episodes.csv");
     let checkpoint = run.join("checkpoint.safetensors");
@@ -119,26 +127,29 @@ fn eval_writes_a_video_and_a_row_per_episode() {
         "48",
         "--csv",
         path(&table),
+        "--seed",
+        &last.to_string(),
     ]);
     assert!(out.status.success(), "{}", text(&out));
-    assert_eq!(names(&videos), GIFS, "one GIF per episode, no temporary files left");
+    assert_eq!(names(&videos), gifs(last), "one GIF per episode, no temporary files left");
     let evaluated = rows(&table);
     assert_eq!(evaluated.len(), 2, "{evaluated:?}");
     for (i, row) in evaluated.iter().enumerate() {
         assert_eq!(
             (row["episode"].clone(), row["seed"].clone()),
-            (i.to_string(), (1_000_000 + i).to_string())
+            (i.to_string(), (last + i as u64).to_string())
         );
         assert!(["0", "1"].contains(&row["episode_success"].as_str()), "{row:?}");
         let length = number(row, "episode_length") as usize;
         assert!((1..=50).contains(&length), "{row:?}");
-        let (size, frames) = decode_gif(&videos.join(GIFS[i]));
+        let (size, frames) = decode_gif(&videos.join(&gifs(last)[i]));
         assert_eq!(size, (48, 48), "--video-size 48");
         assert_eq!(frames.len(), length + 1, "the reset frame and one per step");
-        assert!(frames.iter().any(|f| f != &frames[0]), "the arm moves in {}", GIFS[i]);
+        assert!(frames.iter().any(|f| f != &frames[0]), "the arm moves in episode {i}");
     }
     // The means printed are the episodes'; and the same model scores the same whenever it is
-    // evaluated: these are the run's last evaluation's episodes (videos or not).
+    // evaluated from the same seeds: these are the run's last evaluation's episodes (videos or
+    // not).
     let mean = evaluated.iter().map(|r| number(r, "episode_reward")).sum::<f64>() / 2.0;
     assert!(
         text(&out).contains(&format!("mean episode reward {mean:.3} over 2 episodes")),
@@ -268,7 +279,8 @@ fn bad_video_options_are_named_before_any_episode_runs() {
         assert!(text(&out).contains(expected), "{args:?}: {expected:?} not in {}", text(&out));
         assert!(!text(&out).contains("episodes ("), "{args:?} ran episodes: {}", text(&out));
     }
-    assert!(!videos.join(GIFS[0]).exists(), "no video of a refused evaluation");
+    let gifs_written = videos.is_dir() && names(&videos).iter().any(|n| n.ends_with(".gif"));
+    assert!(!gifs_written, "no video of a refused evaluation");
     let train =
         agent(&["train", "--task", "xarm/reach", "--out", path(&run), "--video-every", "0"]);
     assert!(
