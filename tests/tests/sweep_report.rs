@@ -140,3 +140,54 @@ fn bad_experiment_files_are_refused_by_field() {
         text(&out)
     );
 }
+
+#[test]
+fn a_sweep_checks_the_collected_dataset_against_its_pinned_hash() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("pinned.toml");
+    let out = dir.path().join("out");
+    let experiment = |sha256: &str| {
+        format!(
+            r#"
+seeds = [1]
+
+[tasks."xarm/reach"]
+dataset = "reach"
+
+[datasets.reach]
+task = "xarm/reach"
+collect = ["--policy", "scripted:noise=0.1", "--episodes", "2"]
+sha256 = "{sha256}"
+
+[[methods]]
+method = "iql"
+
+[budgets.tiny]
+obs = "state"
+set = ["mlp_dim=32", "batch_size=16", "eval_episodes=1", "offline_steps=5", "eval_freq=5", "train_steps=0"]
+"#
+        )
+    };
+    let sweep = || {
+        let args =
+            ["sweep", file.to_str().unwrap(), "--budget", "tiny", "--out", out.to_str().unwrap()];
+        agent(&args)
+    };
+    std::fs::write(&file, experiment("0000")).unwrap();
+    let wrong = sweep();
+    let said = text(&wrong);
+    assert!(!wrong.status.success(), "{said}");
+    assert!(said.contains("the experiment file pins 0000"), "{said}");
+    let hash = said
+        .lines()
+        .find_map(|l| l.strip_prefix("dataset reach: sha256 "))
+        .unwrap_or_else(|| panic!("the sweep prints the hash: {said}"))
+        .to_owned();
+    assert_eq!(hash.len(), 64, "{hash}");
+    let listed = agent(&["dataset", "hash", out.join("data/reach").to_str().unwrap()]);
+    assert!(text(&listed).starts_with(&hash), "fowm-agent dataset hash agrees: {}", text(&listed));
+    std::fs::write(&file, experiment(&hash)).unwrap();
+    let pinned = sweep();
+    assert!(pinned.status.success(), "{}", text(&pinned));
+    assert!(out.join("xarm/reach/iql/seed-1/eval.csv").is_file());
+}

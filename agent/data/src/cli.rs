@@ -57,6 +57,8 @@ pub struct CollectArgs {
 pub enum DatasetCommand {
     /// Report every problem of a dataset (NaN, shapes, dtypes, action bounds, episode boundaries).
     Check { path: PathBuf },
+    /// The dataset's content hash (SHA-256 of its chunks), as experiment files pin it.
+    Hash { path: PathBuf },
     /// Counts, success rate and the episode-return distribution.
     Stats {
         path: PathBuf,
@@ -122,6 +124,9 @@ pub fn run_collect(args: CollectArgs, agents: Option<&dyn AgentPolicies>) -> any
 /// Runs a `dataset` command; `check` fails (exit code 1) when it finds problems.
 pub fn run_dataset(command: DatasetCommand) -> anyhow::Result<ExitCode> {
     match command {
+        DatasetCommand::Hash { path } => {
+            println!("{}  {}", crate::Manifest::content_hash(&path)?, path.display());
+        }
         DatasetCommand::Check { path } => {
             let problems = check::check(&path);
             for problem in &problems {

@@ -166,6 +166,25 @@ impl Manifest {
         Ok(manifest)
     }
 
+    /// The SHA-256 of the dataset in `dir` as hex: of each chunk's file name and bytes, in the
+    /// manifest's order. It names the data alone (not the command, paths or machine that made
+    /// it), so a dataset collected again from the same recipe and seed has the same hash.
+    pub fn content_hash(dir: &Path) -> anyhow::Result<String> {
+        use sha2::{Digest, Sha256};
+        let manifest = Self::read(dir)?;
+        let mut hasher = Sha256::new();
+        for chunk in &manifest.chunks {
+            let path = dir.join(&chunk.file);
+            let bytes =
+                fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+            hasher.update((chunk.file.len() as u64).to_le_bytes());
+            hasher.update(chunk.file.as_bytes());
+            hasher.update((bytes.len() as u64).to_le_bytes());
+            hasher.update(&bytes);
+        }
+        Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    }
+
     /// Replaces `dir/manifest.json` atomically.
     pub fn write(&self, dir: &Path) -> anyhow::Result<()> {
         let text = serde_json::to_string_pretty(self).expect("a manifest serialises");

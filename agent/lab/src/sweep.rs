@@ -64,13 +64,16 @@ pub struct MethodEntry {
 
 /// An offline dataset: `path` (an existing dataset folder, relative to the current folder), or
 /// `collect` (arguments of `fowm-agent collect` besides --task, --out and --obs, e.g. the policy
-/// and --episodes) with the `task` to collect on.
+/// and --episodes) with the `task` to collect on; `sha256`, if given, the content hash the
+/// collected dataset must have (`fowm-data dataset hash`), so a sweep on another machine checks
+/// that it trains on the same data.
 #[derive(Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetEntry {
     pub path: Option<PathBuf>,
     pub task: Option<String>,
     pub collect: Option<Vec<String>>,
+    pub sha256: Option<String>,
 }
 
 /// A named budget.
@@ -193,6 +196,23 @@ pub struct Collection {
     pub dir: PathBuf,
     /// `fowm-agent` arguments (collect, --resume when the folder holds a dataset).
     pub args: Vec<String>,
+    /// The content hash the dataset must have, if the experiment pins it.
+    pub sha256: Option<String>,
+}
+
+impl Collection {
+    /// Checks the collected dataset's content hash against the pinned one (printing it, to pin).
+    pub fn verify(&self) -> anyhow::Result<()> {
+        let hash = fowm_data::Manifest::content_hash(&self.dir)?;
+        println!("dataset {}: sha256 {hash}", self.name);
+        match &self.sha256 {
+            Some(pinned) if *pinned != hash => anyhow::bail!(
+                "its content hash is {hash}, the experiment file pins {pinned}: this machine \
+                 collected other data from the same recipe (another build, CPU or simulator?)"
+            ),
+            _ => Ok(()),
+        }
+    }
 }
 
 /// One run of the matrix.
@@ -281,7 +301,7 @@ pub fn plan(experiment: &Experiment, budget: &str, out: &Path) -> anyhow::Result
             if dir.join(fowm_data::format::MANIFEST).exists() {
                 args.push("--resume".into());
             }
-            Collection { name, dir, args }
+            Collection { name, dir, args, sha256: d.sha256.clone() }
         })
         .collect();
     Ok(Plan { collections, runs })
@@ -511,7 +531,8 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
     for c in collections {
         println!("collecting the dataset {} into {}", c.name, c.dir.display());
         let log = options.out.join("data").join(format!("{}.log", c.name));
-        if let Err(e) = run_logged(&options.exe, &c.args, &log, 1) {
+        let collected = run_logged(&options.exe, &c.args, &log, 1).and_then(|()| c.verify());
+        if let Err(e) = collected {
             eprintln!("sweep: the dataset {} failed: {e:#}", c.name);
             failed_collections.insert(c.name.clone(), format!("dataset {}: {e:#}", c.name));
         }
