@@ -139,7 +139,7 @@ impl Logger {
         let series: Vec<Series> = [("offline pretraining", offline), ("online finetuning", online)]
             .into_iter()
             .filter(|(_, points)| !points.is_empty())
-            .map(|(label, points)| Series { label: label.to_owned(), points })
+            .map(|(label, points)| Series { label: label.to_owned(), points, runs: Vec::new() })
             .collect();
         let chart = LineChart {
             title,
@@ -148,6 +148,7 @@ impl Logger {
             series: &series,
             y_range: Some((0.0, 100.0)),
             phase_boundary: boundary.map(|(step, _)| (step, "online finetuning starts")),
+            shaded_label: None,
         };
         chart::line_chart(&self.dir.join("curve.png"), &chart)?;
         Ok(self.summary)

@@ -98,11 +98,9 @@ fn a_sweep_runs_once_resumes_and_reports() {
     let report_dir = dir.path().join("report");
     let report = agent(&["report", out.to_str().unwrap(), "--out", report_dir.to_str().unwrap()]);
     assert!(report.status.success(), "{}", text(&report));
-    for name in ["xarm-reach-success", "xarm-reach-return"] {
-        for ext in ["png", "svg"] {
-            let path = report_dir.join(format!("{name}.{ext}"));
-            assert!(std::fs::metadata(&path).unwrap().len() > 1000, "{}", path.display());
-        }
+    for ext in ["png", "svg"] {
+        let path = report_dir.join(format!("xarm-reach.{ext}"));
+        assert!(std::fs::metadata(&path).unwrap().len() > 1000, "{}", path.display());
     }
     let md = std::fs::read_to_string(report_dir.join("report.md")).unwrap();
     for expected in [

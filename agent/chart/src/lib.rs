@@ -1,6 +1,7 @@
 //! Charts as PNG or SVG, drawn with plotters in the embedded DejaVu Sans font: line charts
-//! (learning curves) and histograms (return distributions). Each chart is drawn once, generic over
-//! the plotters backend, and written crash-safely.
+//! (learning curves, alone or as panels side by side with one legend below them) and histograms
+//! (return distributions). Each chart is drawn once, generic over the plotters backend, and
+//! written crash-safely.
 
 use anyhow::Context;
 use fowm_common::frames::png_sized;
@@ -13,8 +14,12 @@ use plotters::style::{register_font, FontStyle};
 use std::path::Path;
 use std::sync::OnceLock;
 
-/// Image size in pixels (the SVG's too).
+/// Image size in pixels (the SVG's too) of one chart; panels side by side are each this wide.
 const SIZE: (u32, u32) = (800, 500);
+/// Height of one row of the legend below the plot.
+const LEGEND_ROW: u32 = 24;
+/// Legend entries per row.
+const LEGEND_COLUMNS: usize = 3;
 /// The font family every text uses: DejaVu Sans, registered under this name.
 const FONT: &str = "sans-serif";
 const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
@@ -37,6 +42,8 @@ const PALETTE: [RGBColor; 10] = [
 pub struct Series {
     pub label: String,
     pub points: Vec<(f64, f64)>,
+    /// Thin lines under it in its colour, e.g. each seed's curve under the mean.
+    pub runs: Vec<Vec<(f64, f64)>>,
 }
 
 /// A line chart: learning curves.
@@ -51,11 +58,14 @@ pub struct LineChart<'a> {
     /// A vertical line with a label, e.g. where offline pretraining ends and online finetuning
     /// begins; the region left of it is lightly shaded.
     pub phase_boundary: Option<(f64, &'a str)>,
+    /// A label inside the shaded region, whose x ticks are then left blank (its x scale is not
+    /// the axis's, e.g. offline updates drawn shorter than online steps).
+    pub shaded_label: Option<&'a str>,
 }
 
 /// Writes `chart` to `path` (`.png` or `.svg`), skipping non-finite points.
 pub fn line_chart(path: &Path, chart: &LineChart) -> anyhow::Result<()> {
-    save(path, &Banded { chart, bands: &[] })
+    save(path, &Panels { panels: &[(chart, &[])] })
 }
 
 /// A shaded band around a series, e.g. a confidence interval: (x, low, high) points.
@@ -64,13 +74,22 @@ pub type Band = Vec<(f64, f64, f64)>;
 /// As [`line_chart`], with `bands[i]` shaded around `chart.series[i]` in its colour (a band may
 /// be empty; extra bands are ignored).
 pub fn line_chart_with_bands(path: &Path, chart: &LineChart, bands: &[Band]) -> anyhow::Result<()> {
-    save(path, &Banded { chart, bands })
+    save(path, &Panels { panels: &[(chart, bands)] })
 }
 
-/// A line chart with bands around its series.
-struct Banded<'a> {
-    chart: &'a LineChart<'a>,
-    bands: &'a [Band],
+/// Line charts with bands side by side in one image, with one legend below them: the first
+/// panel's series labels (the panels show the same series, e.g. success beside return).
+pub fn line_charts_side_by_side(
+    path: &Path,
+    panels: &[(&LineChart, &[Band])],
+) -> anyhow::Result<()> {
+    anyhow::ensure!(!panels.is_empty(), "no panels to draw");
+    save(path, &Panels { panels })
+}
+
+/// Line charts with bands around their series, side by side.
+struct Panels<'a> {
+    panels: &'a [(&'a LineChart<'a>, &'a [Band])],
 }
 
 /// A histogram from bin edges (len = counts.len() + 1) and counts.
@@ -97,6 +116,11 @@ trait Draw {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
     where
         DB::ErrorType: 'static;
+
+    /// The image's size in pixels.
+    fn size(&self) -> (u32, u32) {
+        SIZE
+    }
 }
 
 /// Draws `chart` and writes it atomically in the format named by `path`'s extension.
@@ -105,13 +129,14 @@ fn save(path: &Path, chart: &impl Draw) -> anyhow::Result<()> {
         let extension = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
         match extension.as_deref() {
             Some("png") => {
-                let mut rgb = vec![0u8; 3 * SIZE.0 as usize * SIZE.1 as usize];
-                draw_on(BitMapBackend::with_buffer(&mut rgb, SIZE), chart)?;
-                write_atomically(path, &png_sized(&rgb, SIZE)?)
+                let size = chart.size();
+                let mut rgb = vec![0u8; 3 * size.0 as usize * size.1 as usize];
+                draw_on(BitMapBackend::with_buffer(&mut rgb, size), chart)?;
+                write_atomically(path, &png_sized(&rgb, size)?)
             }
             Some("svg") => {
                 let mut svg = String::new();
-                draw_on(SVGBackend::with_string(&mut svg, SIZE), chart)?;
+                draw_on(SVGBackend::with_string(&mut svg, chart.size()), chart)?;
                 write_atomically(path, svg.as_bytes())
             }
             other => anyhow::bail!(
@@ -145,92 +170,130 @@ fn register_font_once() -> anyhow::Result<()> {
     Ok(())
 }
 
-impl Draw for Banded<'_> {
+impl Draw for Panels<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
     where
         DB::ErrorType: 'static,
     {
-        let this = self.chart;
-        let lines: Vec<Vec<(f64, f64)>> = this
+        let labels: Vec<&str> = self.panels[0]
+            .0
             .series
             .iter()
-            .map(|s| s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()))
-            .map(Iterator::collect)
+            .map(|s| s.label.as_str())
+            .filter(|l| !l.is_empty())
             .collect();
-        let bands: Vec<Band> = self
-            .bands
-            .iter()
-            .take(lines.len())
-            .map(|b| {
-                b.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite() && p.2.is_finite())
-            })
-            .map(Iterator::collect)
-            .collect();
-        let boundary = this.phase_boundary.filter(|(x, _)| x.is_finite());
-        let xs = lines.iter().flatten().map(|p| p.0).chain(boundary.map(|b| b.0));
-        let x = fit(xs.chain(bands.iter().flatten().map(|p| p.0)), 0.03);
-        // Points stay within a fixed y range; a little room around it keeps markers off the axes.
-        let fixed = this.y_range.filter(|&(lo, hi)| lo.is_finite() && hi.is_finite() && lo < hi);
-        let (clip, y) = match fixed {
-            Some(range) => (range, widen(range, 0.02)),
-            None => {
-                let band_ys = bands.iter().flatten().flat_map(|p| [p.1, p.2]);
-                let y = fit(lines.iter().flatten().map(|p| p.1).chain(band_ys), 0.05);
-                (y, y)
-            }
-        };
-        let mut chart = axes(root, this.title, this.x_label, this.y_label, x, y)?;
-        if let Some((at, label)) = boundary {
-            let shaded = [(x.0, y.0), (at, y.1)];
-            chart.draw_series([Rectangle::new(shaded, BLACK.mix(0.06).filled())])?;
-            chart.draw_series(LineSeries::new([(at, y.0), (at, y.1)], INK.stroke_width(1)))?;
-            // The label sits right of the line, or left of it near the right edge.
-            let near_right = at > x.0 + 0.7 * (x.1 - x.0);
-            let (side, dx) = if near_right { (HPos::Right, -6) } else { (HPos::Left, 6) };
-            let style = (FONT, 14).into_font().color(&INK).pos(Pos::new(side, VPos::Top));
-            chart.draw_series([
-                EmptyElement::at((at, y.1)) + Text::new(label.to_string(), (dx, 6), style)
-            ])?;
+        let rows = labels.len().div_ceil(LEGEND_COLUMNS) as u32;
+        let legend_height = if rows == 0 { 0 } else { rows * LEGEND_ROW + 12 };
+        let (plots, legend) = root.split_vertically(self.size().1 - legend_height);
+        let areas = plots.split_evenly((1, self.panels.len()));
+        for (area, (chart, bands)) in areas.iter().zip(self.panels) {
+            draw_panel(area, chart, bands)?;
         }
-
-        for (i, band) in bands.iter().enumerate().filter(|(_, b)| !b.is_empty()) {
+        let (width, _) = legend.dim_in_pixel();
+        let column = width as i32 / LEGEND_COLUMNS as i32;
+        for (i, label) in labels.iter().enumerate() {
             let colour = PALETTE[i % PALETTE.len()];
-            let clamp = |v: f64| v.clamp(clip.0, clip.1);
-            let upper = band.iter().map(|&(bx, _, hi)| (bx, clamp(hi)));
-            let lower = band.iter().rev().map(|&(bx, lo, _)| (bx, clamp(lo)));
-            let outline: Vec<(f64, f64)> = upper.chain(lower).collect();
-            chart.draw_series([Polygon::new(outline, colour.mix(0.18).filled())])?;
-        }
-        for (i, (series, points)) in this.series.iter().zip(&lines).enumerate() {
-            let colour = PALETTE[i % PALETTE.len()];
-            let drawn = chart.draw_series(
-                LineSeries::new(
-                    points.iter().map(|&(px, py)| (px, py.clamp(clip.0, clip.1))),
-                    colour.stroke_width(2),
-                )
-                .point_size(3),
-            )?;
-            if !series.label.is_empty() {
-                drawn.label(&series.label).legend(move |(x, y)| {
-                    EmptyElement::at((x, y))
-                        + PathElement::new([(0, 0), (20, 0)], colour.stroke_width(2))
-                        + Circle::new((10, 0), 3, colour.filled())
-                });
-            }
-        }
-        if this.series.iter().any(|s| !s.label.is_empty()) {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .margin(12)
-                .legend_area_size(28)
-                .label_font((FONT, 14).into_font().color(&INK))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK.mix(0.3))
-                .draw()?;
+            let (x, y) = (
+                16 + column * (i % LEGEND_COLUMNS) as i32,
+                6 + LEGEND_ROW as i32 * (i / LEGEND_COLUMNS) as i32 + LEGEND_ROW as i32 / 2,
+            );
+            legend.draw(&PathElement::new([(x, y), (x + 24, y)], colour.stroke_width(2)))?;
+            legend.draw(&Circle::new((x + 12, y), 3, colour.filled()))?;
+            let style = (FONT, 14).into_font().color(&INK).pos(Pos::new(HPos::Left, VPos::Center));
+            legend.draw(&Text::new(label.to_string(), (x + 32, y), style))?;
         }
         Ok(())
     }
+
+    fn size(&self) -> (u32, u32) {
+        let legend = self.panels[0].0.series.iter().filter(|s| !s.label.is_empty()).count();
+        let rows = legend.div_ceil(LEGEND_COLUMNS) as u32;
+        let legend_height = if rows == 0 { 0 } else { rows * LEGEND_ROW + 12 };
+        (SIZE.0 * self.panels.len() as u32, SIZE.1 + legend_height)
+    }
+}
+
+/// One line chart with `bands[i]` around `chart.series[i]` and thin lines of each series' runs
+/// under it, on `area` (its legend is drawn by the caller, below every panel).
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    this: &LineChart,
+    bands: &[Band],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let finite = |points: &[(f64, f64)]| -> Vec<(f64, f64)> {
+        points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect()
+    };
+    let lines: Vec<Vec<(f64, f64)>> = this.series.iter().map(|s| finite(&s.points)).collect();
+    let runs: Vec<Vec<Vec<(f64, f64)>>> =
+        this.series.iter().map(|s| s.runs.iter().map(|r| finite(r)).collect()).collect();
+    let bands: Vec<Band> = bands
+        .iter()
+        .take(lines.len())
+        .map(|b| {
+            b.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite() && p.2.is_finite())
+        })
+        .map(Iterator::collect)
+        .collect();
+    let boundary = this.phase_boundary.filter(|(x, _)| x.is_finite());
+    let all_points = || lines.iter().chain(runs.iter().flatten()).flatten();
+    let xs = all_points().map(|p| p.0).chain(boundary.map(|b| b.0));
+    let x = fit(xs.chain(bands.iter().flatten().map(|p| p.0)), 0.03);
+    // Points stay within a fixed y range; a little room around it keeps markers off the axes.
+    let fixed = this.y_range.filter(|&(lo, hi)| lo.is_finite() && hi.is_finite() && lo < hi);
+    let (clip, y) = match fixed {
+        Some(range) => (range, widen(range, 0.02)),
+        None => {
+            let band_ys = bands.iter().flatten().flat_map(|p| [p.1, p.2]);
+            let y = fit(all_points().map(|p| p.1).chain(band_ys), 0.05);
+            (y, y)
+        }
+    };
+    let blank_before = boundary.filter(|_| this.shaded_label.is_some()).map(|b| b.0);
+    let mut chart = axes(area, this.title, this.x_label, this.y_label, x, y, blank_before)?;
+    if let Some((at, label)) = boundary {
+        let shaded = [(x.0, y.0), (at, y.1)];
+        chart.draw_series([Rectangle::new(shaded, BLACK.mix(0.06).filled())])?;
+        chart.draw_series(LineSeries::new([(at, y.0), (at, y.1)], INK.stroke_width(1)))?;
+        // The label sits right of the line, or left of it near the right edge.
+        let near_right = at > x.0 + 0.7 * (x.1 - x.0);
+        let (side, dx) = if near_right { (HPos::Right, -6) } else { (HPos::Left, 6) };
+        let style = (FONT, 14).into_font().color(&INK).pos(Pos::new(side, VPos::Top));
+        chart.draw_series([
+            EmptyElement::at((at, y.1)) + Text::new(label.to_string(), (dx, 6), style)
+        ])?;
+        if let Some(text) = this.shaded_label {
+            let style =
+                (FONT, 13).into_font().color(&INK).pos(Pos::new(HPos::Center, VPos::Bottom));
+            chart.draw_series([EmptyElement::at(((x.0 + at) / 2.0, y.0))
+                + Text::new(text.to_string(), (0, -6), style)])?;
+        }
+    }
+    for (i, band) in bands.iter().enumerate().filter(|(_, b)| !b.is_empty()) {
+        let colour = PALETTE[i % PALETTE.len()];
+        let clamp = |v: f64| v.clamp(clip.0, clip.1);
+        let upper = band.iter().map(|&(bx, _, hi)| (bx, clamp(hi)));
+        let lower = band.iter().rev().map(|&(bx, lo, _)| (bx, clamp(lo)));
+        let outline: Vec<(f64, f64)> = upper.chain(lower).collect();
+        chart.draw_series([Polygon::new(outline, colour.mix(0.18).filled())])?;
+    }
+    let clipped = |points: &[(f64, f64)]| -> Vec<(f64, f64)> {
+        points.iter().map(|&(px, py)| (px, py.clamp(clip.0, clip.1))).collect()
+    };
+    for (i, series_runs) in runs.iter().enumerate() {
+        let colour = PALETTE[i % PALETTE.len()];
+        for run in series_runs {
+            chart.draw_series(LineSeries::new(clipped(run), colour.mix(0.35).stroke_width(1)))?;
+        }
+    }
+    for (i, points) in lines.iter().enumerate() {
+        let colour = PALETTE[i % PALETTE.len()];
+        chart
+            .draw_series(LineSeries::new(clipped(points), colour.stroke_width(2)).point_size(3))?;
+    }
+    Ok(())
 }
 
 impl Draw for Histogram<'_> {
@@ -255,7 +318,7 @@ impl Draw for Histogram<'_> {
         let x = fit(bins.iter().flat_map(|&(lo, hi, _)| [lo, hi]), 0.02);
         let most = bins.iter().map(|b| b.2).max().unwrap_or(0).max(1);
         let y = (0.0, most as f64 * 1.08);
-        let mut chart = axes(root, self.title, self.x_label, "count", x, y)?;
+        let mut chart = axes(root, self.title, self.x_label, "count", x, y, None)?;
         let fill = PALETTE[0].mix(0.8).filled();
         let outline = PALETTE[0].stroke_width(1);
         let bars = bins.iter().filter(|b| b.2 > 0);
@@ -269,7 +332,8 @@ impl Draw for Histogram<'_> {
     }
 }
 
-/// The chart's coordinates over `x` × `y`, with title, axis labels, round ticks and a light grid.
+/// The chart's coordinates over `x` × `y`, with title, axis labels, round ticks (none on x below
+/// `blank_before`) and a light grid.
 fn axes<'a, DB: DrawingBackend>(
     root: &'a DrawingArea<DB, Shift>,
     title: &str,
@@ -277,6 +341,7 @@ fn axes<'a, DB: DrawingBackend>(
     y_label: &str,
     x: (f64, f64),
     y: (f64, f64),
+    blank_before: Option<f64>,
 ) -> anyhow::Result<ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>>
 where
     DB::ErrorType: 'static,
@@ -298,7 +363,10 @@ where
         .light_line_style(TRANSPARENT)
         .x_labels(8)
         .y_labels(6)
-        .x_label_formatter(&|v| tick(*v))
+        .x_label_formatter(&|v| match blank_before {
+            Some(at) if *v < at => String::new(),
+            _ => tick(*v),
+        })
         .y_label_formatter(&|v| tick(*v))
         .draw()?;
     Ok(chart)
@@ -349,6 +417,7 @@ mod tests {
         let curve = |label: &str, scale: f64| Series {
             label: label.into(),
             points: (0..=10).map(|i| (i as f64 * 10_000.0, scale * (i * i) as f64)).collect(),
+            runs: Vec::new(),
         };
         vec![curve("TD-MPC", 1.0), curve("TD-MPC + data", 0.9)]
     }
@@ -361,22 +430,31 @@ mod tests {
             series,
             y_range: Some((0.0, 100.0)),
             phase_boundary: Some((40_000.0, "online finetuning")),
+            shaded_label: None,
         }
     }
 
-    /// Checks that `path` decodes as an 800×500 PNG with axes and text drawn on it.
-    fn assert_png(path: &Path) {
+    /// Checks that `path` decodes as a PNG of `size(width, height)` with axes and text drawn on
+    /// it.
+    fn assert_png_sized(path: &Path, size: impl Fn(u32, u32) -> bool) {
         let bytes = fs::read(path).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{} is a PNG", path.display());
         assert_eq!(&bytes[12..16], b"IHDR");
         let width = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
         let height = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
-        assert_eq!((width, height), SIZE);
+        assert!(size(width, height), "{} is {width}×{height}", path.display());
         let mut reader = png::Decoder::new(std::io::Cursor::new(&bytes)).read_info().unwrap();
         let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
         reader.next_frame(&mut rgb).unwrap();
         let inked = rgb.chunks_exact(3).filter(|p| p != &[255, 255, 255]).count();
         assert!(inked > 2_000, "{} has only {inked} non-white pixels", path.display());
+    }
+
+    /// [`assert_png_sized`]: one 800×500 chart, with its legend's rows below it.
+    fn assert_png(path: &Path) {
+        assert_png_sized(path, |w, h| {
+            w == SIZE.0 && (SIZE.1..=SIZE.1 + 4 * LEGEND_ROW + 12).contains(&h)
+        });
     }
 
     /// The texts of an SVG's `<text>` elements.
@@ -443,6 +521,38 @@ mod tests {
     }
 
     #[test]
+    fn panels_stand_side_by_side_over_one_legend_with_each_run_drawn_thin() {
+        let mut series = curves();
+        series[0].runs =
+            vec![vec![(0.0, 0.0), (50_000.0, 30.0)], vec![(0.0, 5.0), (50_000.0, 10.0)]];
+        let success = learning_curve(&series);
+        let shaded = LineChart {
+            title: "reach return",
+            y_range: None,
+            shaded_label: Some("offline: 2000 updates"),
+            ..learning_curve(&series)
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let (png, svg) = (dir.path().join("both.png"), dir.path().join("both.svg"));
+        for path in [&png, &svg] {
+            line_charts_side_by_side(path, &[(&success, &[]), (&shaded, &[])]).unwrap();
+        }
+        // Two panels of 800 over one legend row (2 series).
+        assert_png_sized(&png, |w, h| (w, h) == (2 * SIZE.0, SIZE.1 + LEGEND_ROW + 12));
+        let texts = svg_texts(&svg);
+        for text in ["reach success", "reach return", "offline: 2000 updates"] {
+            assert!(texts.iter().any(|t| t == text), "no text {text:?} in {texts:?}");
+        }
+        let legend = texts.iter().filter(|t| *t == "TD-MPC").count();
+        assert_eq!(legend, 1, "one legend for both panels: {texts:?}");
+        // Left of the boundary (40k) the shaded panel's ticks are blank, the other's are not.
+        assert_eq!(texts.iter().filter(|t| *t == "20k").count(), 1, "{texts:?}");
+        let svg_text = fs::read_to_string(&svg).unwrap();
+        assert!(svg_text.matches("<polyline").count() >= 2 * 4 + 2, "means and runs drawn");
+        assert!(line_charts_side_by_side(&png, &[]).is_err(), "no panels");
+    }
+
+    #[test]
     fn overwrites_an_existing_chart() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("curve.png");
@@ -467,8 +577,9 @@ mod tests {
 
     #[test]
     fn degenerate_line_charts_are_drawn() {
-        let series =
-            |points: &[(f64, f64)]| vec![Series { label: "s".into(), points: points.into() }];
+        let series = |points: &[(f64, f64)]| {
+            vec![Series { label: "s".into(), points: points.into(), runs: Vec::new() }]
+        };
         let nan = f64::NAN;
         let cases = [
             vec![],
@@ -479,7 +590,11 @@ mod tests {
             series(&[(nan, 1.0), (1.0, f64::INFINITY), (2.0, nan), (f64::NEG_INFINITY, 0.0)]),
             series(&[(nan, nan), (1.0, 2.0), (2.0, 150.0), (3.0, -20.0)]),
             series(&[(-1e300, 1e300), (1e300, -1e300)]),
-            vec![Series { label: String::new(), points: vec![(0.0, 1.0), (1.0, 2.0)] }],
+            vec![Series {
+                label: String::new(),
+                points: vec![(0.0, 1.0), (1.0, 2.0)],
+                runs: vec![vec![(0.5, f64::NAN)]],
+            }],
         ];
         for series in &cases {
             for (y_range, phase_boundary) in [
@@ -495,6 +610,7 @@ mod tests {
                     series,
                     y_range,
                     phase_boundary,
+                    shaded_label: phase_boundary.map(|_| "shaded"),
                 };
                 write_both(|path| line_chart(path, &chart));
             }

@@ -126,13 +126,6 @@ impl Metric {
         }
     }
 
-    fn name(self) -> &'static str {
-        match self {
-            Metric::Success => "success",
-            Metric::Return => "return",
-        }
-    }
-
     fn title(self) -> &'static str {
         match self {
             Metric::Success => "success rate (%)",
@@ -239,54 +232,42 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
     for (task, labels) in &groups {
         writeln!(md, "## {task}\n")?;
         let slug = task.replace('/', "-");
-        for metric in Metric::ALL {
-            let aggregates: Vec<(&str, Aggregate)> =
-                labels.iter().map(|(label, runs)| (*label, Aggregate::of(runs, metric))).collect();
-            let name = format!("{slug}-{}", metric.name());
-            written.extend(figure(
-                &options.out,
-                &name,
-                task,
-                metric,
-                &aggregates,
-                ("mean", stats::mean),
-            )?);
-            let enough: Vec<(&str, Aggregate)> = labels
-                .iter()
-                .filter(|(_, runs)| runs.len() >= IQM_MIN_SEEDS)
-                .map(|(label, runs)| (*label, Aggregate::of(runs, metric)))
-                .collect();
-            let iqm_name = format!("{name}-iqm");
-            if !enough.is_empty() {
-                written.extend(figure(
-                    &options.out,
-                    &iqm_name,
-                    task,
-                    metric,
-                    &enough,
-                    ("IQM", stats::iqm),
-                )?);
+        let by_metric = |min_seeds: usize| -> Vec<(Metric, Vec<(&str, Aggregate)>)> {
+            let chosen = labels.iter().filter(|(_, runs)| runs.len() >= min_seeds);
+            let groups: Vec<_> = chosen.collect();
+            Metric::ALL
+                .map(|m| {
+                    (m, groups.iter().map(|(l, runs)| (**l, Aggregate::of(runs, m))).collect())
+                })
+                .into()
+        };
+        let all = by_metric(0);
+        written.extend(figure(&options.out, &slug, task, &all, ("mean", stats::mean))?);
+        let enough = by_metric(IQM_MIN_SEEDS);
+        let iqm_name = format!("{slug}-iqm");
+        let with_iqm = enough[0].1.len();
+        if with_iqm > 0 {
+            written.extend(figure(&options.out, &iqm_name, task, &enough, ("IQM", stats::iqm))?);
+        }
+        writeln!(md, "![{task}: mean]({slug}.svg)")?;
+        match with_iqm {
+            0 => {
+                writeln!(md, "\nNo IQM figure: every group has fewer than {IQM_MIN_SEEDS} seeds.")?
             }
+            n if n < labels.len() => writeln!(
+                md,
+                "![{task}: IQM]({iqm_name}.svg)\n\nThe IQM figure leaves out the groups with fewer \
+                 than {IQM_MIN_SEEDS} seeds."
+            )?,
+            _ => writeln!(md, "![{task}: IQM]({iqm_name}.svg)")?,
+        }
+        writeln!(md)?;
+        for (metric, aggregates) in &all {
             writeln!(md, "### {}\n", metric.title())?;
-            writeln!(md, "![{task} {}: mean]({name}.svg)", metric.name())?;
-            match enough.len() {
-                0 => writeln!(
-                    md,
-                    "\nNo IQM figure: every group has fewer than {IQM_MIN_SEEDS} seeds."
-                )?,
-                n if n < aggregates.len() => writeln!(
-                    md,
-                    "![{task} {}: IQM]({iqm_name}.svg)\n\nThe IQM figure leaves out the groups \
-                     with fewer than {IQM_MIN_SEEDS} seeds.",
-                    metric.name()
-                )?,
-                _ => writeln!(md, "![{task} {}: IQM]({iqm_name}.svg)", metric.name())?,
-            }
-            writeln!(md)?;
-            table(&mut md, &aggregates)?;
+            table(&mut md, aggregates)?;
             let labels: Vec<&str> = aggregates.iter().map(|(l, _)| *l).collect();
             if let Some(reference) = reference_label(&labels) {
-                paired_table(&mut md, &aggregates, reference)?;
+                paired_table(&mut md, aggregates, reference)?;
             }
         }
     }
@@ -425,48 +406,80 @@ fn signed(cell: &str) -> String {
     }
 }
 
-/// OUT/NAME.png and OUT/NAME.svg: each group's `statistic` (named `which`) over seeds against env steps, its 95 %
-/// bootstrap interval shaded around it, offline pretraining shaded left of 0.
+/// OUT/NAME.png and OUT/NAME.svg: success beside return, each group's `statistic` (named `which`)
+/// over seeds against env steps with its 95 % bootstrap interval shaded around it and each seed's
+/// curve drawn thin under it, one legend below; offline pretraining shaded left of 0 and, where
+/// it would take more than a quarter of the axis, drawn shorter (not to scale, its ticks blank).
 fn figure(
     out: &Path,
     name: &str,
     task: &str,
-    metric: Metric,
-    aggregates: &[(&str, Aggregate)],
+    by_metric: &[(Metric, Vec<(&str, Aggregate)>)],
     (which, statistic): (&str, fn(&[f64]) -> f64),
 ) -> anyhow::Result<Vec<PathBuf>> {
-    let mut series = Vec::new();
-    let mut bands: Vec<Band> = Vec::new();
-    for (label, a) in aggregates {
-        let estimates: Vec<(f64, Estimate)> = a
-            .points
-            .iter()
-            .map(|(x, _, values)| {
-                (
-                    *x as f64,
-                    stats::bootstrap(values, statistic, stats::RESAMPLES, stats::BOOTSTRAP_SEED),
-                )
-            })
-            .collect();
-        series.push(Series {
-            label: format!("{label} ({} seeds)", a.seeds),
-            points: estimates.iter().map(|(x, e)| (*x, e.value)).collect(),
-        });
-        bands.push(estimates.iter().map(|(x, e)| (*x, e.lo, e.hi)).collect());
-    }
-    let offline = aggregates.iter().any(|(_, a)| a.points.iter().any(|p| p.1));
-    let title = format!("{task}: {} ({which}, 95 % CI)", metric.title());
-    let chart = LineChart {
-        title: &title,
-        x_label: "env steps (offline pretraining shaded, before 0)",
-        y_label: metric.title(),
-        series: &series,
-        y_range: (metric == Metric::Success).then_some((0.0, 100.0)),
-        phase_boundary: offline.then_some((0.0, "online finetuning starts")),
+    let every = || by_metric.iter().flat_map(|(_, a)| a).flat_map(|(_, a)| &a.points);
+    let (first, last) = every().fold((0, 0), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+    let offline = every().any(|p| p.1);
+    // Offline shorter than a third of the online span draws at scale; longer, it is squeezed to it.
+    let squeeze = match (first, last) {
+        (f, l) if f < 0 && l > 0 && -f * 3 > l => l as f64 / 3.0 / -f as f64,
+        _ => 1.0,
     };
+    let place = |x: i64| if x < 0 { x as f64 * squeeze } else { x as f64 };
+    let mut panels = Vec::new();
+    for (metric, aggregates) in by_metric {
+        let mut series = Vec::new();
+        let mut bands: Vec<Band> = Vec::new();
+        for (label, a) in aggregates {
+            let estimates: Vec<(f64, Estimate)> = a
+                .points
+                .iter()
+                .map(|(x, _, values)| {
+                    let e = stats::bootstrap(
+                        values,
+                        statistic,
+                        stats::RESAMPLES,
+                        stats::BOOTSTRAP_SEED,
+                    );
+                    (place(*x), e)
+                })
+                .collect();
+            let runs = (0..a.seeds)
+                .map(|s| a.points.iter().map(|(x, _, values)| (place(*x), values[s])).collect())
+                .collect();
+            series.push(Series {
+                label: format!("{label} ({} seeds)", a.seeds),
+                points: estimates.iter().map(|(x, e)| (*x, e.value)).collect(),
+                runs,
+            });
+            bands.push(estimates.iter().map(|(x, e)| (*x, e.lo, e.hi)).collect());
+        }
+        panels.push((
+            *metric,
+            format!("{task}: {} ({which}, 95 % CI)", metric.title()),
+            series,
+            bands,
+        ));
+    }
+    let charts: Vec<(LineChart, &[Band])> = panels
+        .iter()
+        .map(|(metric, title, series, bands)| {
+            let chart = LineChart {
+                title,
+                x_label: "env steps (offline pretraining shaded, before 0)",
+                y_label: metric.title(),
+                series,
+                y_range: (*metric == Metric::Success).then_some((0.0, 100.0)),
+                phase_boundary: offline.then_some((0.0, "online")),
+                shaded_label: (squeeze < 1.0).then_some("offline (not to scale)"),
+            };
+            (chart, bands.as_slice())
+        })
+        .collect();
+    let refs: Vec<(&LineChart, &[Band])> = charts.iter().map(|(c, b)| (c, *b)).collect();
     let paths = ["png", "svg"].map(|ext| out.join(format!("{name}.{ext}")));
     for path in &paths {
-        chart::line_chart_with_bands(path, &chart, &bands)?;
+        chart::line_charts_side_by_side(path, &refs)?;
     }
     Ok(paths.into())
 }
@@ -599,12 +612,7 @@ mod tests {
         let written = report(&ReportOptions { runs: vec![runs], out: out.clone() }).unwrap();
         let names: Vec<String> =
             written.iter().map(|p| p.file_name().unwrap().to_string_lossy().into()).collect();
-        for name in [
-            "xarm-reach-success.png",
-            "xarm-reach-return.svg",
-            "xarm-reach-success-iqm.svg",
-            "report.md",
-        ] {
+        for name in ["xarm-reach.png", "xarm-reach.svg", "xarm-reach-iqm.svg", "report.md"] {
             assert!(names.contains(&name.to_owned()), "{name} in {names:?}");
         }
         let md = std::fs::read_to_string(out.join("report.md")).unwrap();
@@ -616,7 +624,10 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("leaves out the groups with fewer than 4 seeds"), "{md}");
-        let svg = std::fs::read_to_string(out.join("xarm-reach-success.svg")).unwrap();
-        assert!(svg.contains("fowm (4 seeds)") && svg.contains("online finetuning starts"));
+        let svg = std::fs::read_to_string(out.join("xarm-reach.svg")).unwrap();
+        assert!(svg.contains("fowm (4 seeds)") && svg.contains("\nonline\n"), "{svg}");
+        assert!(svg.contains("success rate (%)") && svg.contains("episode return"), "both panels");
+        // Offline (20 updates × 2 = 40 env steps) is longer than a third of online (50): squeezed.
+        assert!(svg.contains("offline (not to scale)"), "{svg}");
     }
 }
