@@ -297,6 +297,21 @@ fn scalar(t: &Tensor) -> Tensor {
     t.reshape([1]).to_kind(Kind::Double)
 }
 
+/// Each loss term and the gradient norm of an update against the original's under `at`.
+fn assert_metrics_match(f: &Fixture, at: &str, metrics: &UpdateMetrics) {
+    let metric = |name: &str| scalar(f.get(&format!("{at}/metrics/{name}")));
+    for (name, ours) in [
+        ("consistency_loss", metrics.consistency_loss),
+        ("reward_loss", metrics.reward_loss),
+        ("Q_value_loss", metrics.value_loss),
+        ("V_value_loss", metrics.v_loss),
+        ("pi_loss", metrics.pi_loss),
+        ("grad_norm", metrics.grad_norm),
+    ] {
+        assert_close(&format!("{at} {name}"), &Tensor::from_slice(&[ours]), &metric(name));
+    }
+}
+
 fn updates_match(case: &str) {
     let f = fixture();
     let mut learner = learner(&f, case);
@@ -306,17 +321,7 @@ fn updates_match(case: &str) {
         let mut pairs = f.pairs(&format!("{at}/q_pairs"));
         let (metrics, priorities) = learner.update_with(&batch, &mut pairs);
         assert!(pairs.0.is_empty(), "{at}: every recorded head pair is used");
-        let metric = |name: &str| scalar(f.get(&format!("{at}/metrics/{name}")));
-        for (name, ours) in [
-            ("consistency_loss", metrics.consistency_loss),
-            ("reward_loss", metrics.reward_loss),
-            ("Q_value_loss", metrics.value_loss),
-            ("V_value_loss", metrics.v_loss),
-            ("pi_loss", metrics.pi_loss),
-            ("grad_norm", metrics.grad_norm),
-        ] {
-            assert_close(&format!("{at} {name}"), &Tensor::from_slice(&[ours]), &metric(name));
-        }
+        assert_metrics_match(&f, &at, &metrics);
         assert_close(
             &format!("{at} priorities"),
             &Tensor::from_slice(&priorities),
@@ -802,17 +807,7 @@ fn balanced_updates_of_a_trained_model_match_the_original() {
                 f.get(&format!("{at}/{which}_weights")),
             );
         }
-        let metric = |name: &str| scalar(f.get(&format!("{at}/metrics/{name}")));
-        for (name, ours) in [
-            ("consistency_loss", metrics.consistency_loss),
-            ("reward_loss", metrics.reward_loss),
-            ("Q_value_loss", metrics.value_loss),
-            ("V_value_loss", metrics.v_loss),
-            ("pi_loss", metrics.pi_loss),
-            ("grad_norm", metrics.grad_norm),
-        ] {
-            assert_close(&format!("{at} {name}"), &Tensor::from_slice(&[ours]), &metric(name));
-        }
+        assert_metrics_match(&f, &at, &metrics);
         let buffers = &run.buffers;
         for (which, buffer) in
             [("offline", buffers.offline.as_ref().unwrap()), ("online", &buffers.online)]
