@@ -62,17 +62,20 @@ pub struct MethodEntry {
     pub set: Vec<String>,
 }
 
-/// An offline dataset: `path` (an existing dataset folder, relative to the current folder), or
+/// An offline dataset: `path` (an existing dataset folder, relative to the current folder),
 /// `collect` (arguments of `fowm-agent collect` besides --task, --out and --obs, e.g. the policy
-/// and --episodes) with the `task` to collect on; `sha256`, if given, the content hash the
-/// collected dataset must have (`fowm-data dataset hash`), so a sweep on another machine checks
-/// that it trains on the same data.
+/// and --episodes), or `train` (arguments of `fowm-agent train` besides --task, --out, --obs and
+/// --keep-episodes: the dataset is a training run's online episodes, e.g. the paper's first N
+/// steps of TD-MPC from scratch), each with the `task` to run on; `sha256`, if given, the
+/// content hash the dataset must have (`fowm-data dataset hash`), so a sweep on another machine
+/// checks that it trains on the same data.
 #[derive(Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetEntry {
     pub path: Option<PathBuf>,
     pub task: Option<String>,
     pub collect: Option<Vec<String>>,
+    pub train: Option<Vec<String>>,
     pub sha256: Option<String>,
 }
 
@@ -137,10 +140,17 @@ impl Experiment {
         }
         for (name, d) in &self.datasets {
             check_name(name, &format!("dataset name {name:?}"))?;
-            match (&d.path, &d.collect, &d.task) {
-                (Some(_), None, None) | (None, Some(_), Some(_)) => {}
-                (None, Some(_), None) => anyhow::bail!("datasets.{name}: `collect` needs `task`"),
-                _ => anyhow::bail!("datasets.{name}: give either `path`, or `collect` and `task`"),
+            match (&d.path, &d.collect, &d.train, &d.task) {
+                (Some(_), None, None, None)
+                | (None, Some(_), None, Some(_))
+                | (None, None, Some(_), Some(_)) => {}
+                (None, Some(_), None, None) => {
+                    anyhow::bail!("datasets.{name}: `collect` needs `task`")
+                }
+                (None, None, Some(_), None) => anyhow::bail!("datasets.{name}: `train` needs `task`"),
+                _ => anyhow::bail!(
+                    "datasets.{name}: give one of `path`, `collect` and `task`, or `train` and `task`"
+                ),
             }
         }
         let offline = self.methods.iter().any(|m| m.method.uses_offline_data());
@@ -194,13 +204,28 @@ impl MethodEntry {
 pub struct Collection {
     pub name: String,
     pub dir: PathBuf,
-    /// `fowm-agent` arguments (collect, --resume when the folder holds a dataset).
+    /// `fowm-agent` arguments (collect, --resume when the folder holds a dataset; or train
+    /// --keep-episodes), none when the dataset is complete.
     pub args: Vec<String>,
+    /// Folders removed before running `args` (an unfinished training run and its episodes).
+    pub fresh: Vec<PathBuf>,
     /// The content hash the dataset must have, if the experiment pins it.
     pub sha256: Option<String>,
 }
 
 impl Collection {
+    /// Makes the dataset (unless complete) and verifies it.
+    fn collect(&self, exe: &Path, log: &Path) -> anyhow::Result<()> {
+        if !self.args.is_empty() {
+            for dir in self.fresh.iter().filter(|d| d.exists()) {
+                std::fs::remove_dir_all(dir)
+                    .with_context(|| format!("cannot clear {}", dir.display()))?;
+            }
+            run_logged(exe, &self.args, log, 1)?;
+        }
+        self.verify()
+    }
+
     /// Checks the collected dataset's content hash against the pinned one (printing it, to pin).
     pub fn verify(&self) -> anyhow::Result<()> {
         let hash = fowm_data::Manifest::content_hash(&self.dir)?;
@@ -270,7 +295,7 @@ pub fn plan(experiment: &Experiment, budget: &str, out: &Path) -> anyhow::Result
             let dataset =
                 source.map(|(name, d)| d.path.clone().unwrap_or_else(|| dataset_dir(name)));
             let collection =
-                source.filter(|(_, d)| d.collect.is_some()).map(|(name, _)| name.to_owned());
+                source.filter(|(_, d)| d.path.is_none()).map(|(name, _)| name.to_owned());
             used.extend(collection.clone());
             for &seed in seeds {
                 runs.push(RunSpec {
@@ -292,16 +317,32 @@ pub fn plan(experiment: &Experiment, budget: &str, out: &Path) -> anyhow::Result
         .map(|name| {
             let d = &experiment.datasets[&name];
             let dir = dataset_dir(&name);
-            let mut args: Vec<String> =
-                ["collect", "--task", d.task.as_deref().unwrap_or_default()]
-                    .map(str::to_owned)
-                    .into();
-            args.extend(["--out".into(), path_arg(&dir), "--obs".into(), chosen.obs.to_string()]);
+            let task = d.task.as_deref().unwrap_or_default();
+            let obs = chosen.obs.to_string();
+            let sha256 = d.sha256.clone();
+            if let Some(train) = &d.train {
+                // The run that keeps its episodes, beside the dataset; a run that did not finish
+                // is started again from nothing (--keep-episodes starts a new dataset).
+                let run = out.join("data").join(format!("{name}-run"));
+                let done = run_state(&run) == RunState::Finished
+                    && dir.join(fowm_data::format::MANIFEST).exists();
+                let mut args: Vec<String> = ["train", "--task", task].map(str::to_owned).into();
+                args.extend(["--out".into(), path_arg(&run), "--obs".into(), obs]);
+                args.extend(["--keep-episodes".into(), path_arg(&dir)]);
+                args.extend(train.iter().cloned());
+                let (args, fresh) = match done {
+                    true => (Vec::new(), Vec::new()),
+                    false => (args, vec![dir.clone(), run]),
+                };
+                return Collection { name, dir, args, fresh, sha256 };
+            }
+            let mut args: Vec<String> = ["collect", "--task", task].map(str::to_owned).into();
+            args.extend(["--out".into(), path_arg(&dir), "--obs".into(), obs]);
             args.extend(d.collect.iter().flatten().cloned());
             if dir.join(fowm_data::format::MANIFEST).exists() {
                 args.push("--resume".into());
             }
-            Collection { name, dir, args, sha256: d.sha256.clone() }
+            Collection { name, dir, args, fresh: Vec::new(), sha256 }
         })
         .collect();
     Ok(Plan { collections, runs })
@@ -513,7 +554,10 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
     );
     if options.dry_run {
         for c in &collections {
-            println!("{}", shell_line(&options.exe, &c.args));
+            match c.args.is_empty() {
+                true => println!("# collected: {}", c.dir.display()),
+                false => println!("{}", shell_line(&options.exe, &c.args)),
+            }
         }
         for (run, &state) in plan.runs.iter().zip(&states) {
             match run.train_args(state) {
@@ -531,7 +575,7 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
     for c in collections {
         println!("collecting the dataset {} into {}", c.name, c.dir.display());
         let log = options.out.join("data").join(format!("{}.log", c.name));
-        let collected = run_logged(&options.exe, &c.args, &log, 1).and_then(|()| c.verify());
+        let collected = c.collect(&options.exe, &log);
         if let Err(e) = collected {
             eprintln!("sweep: the dataset {} failed: {e:#}", c.name);
             failed_collections.insert(c.name.clone(), format!("dataset {}: {e:#}", c.name));
@@ -739,6 +783,48 @@ mod tests {
             let error = error_of(&text);
             assert!(error.contains(expected), "{expected:?} not in {error:?}");
         }
+    }
+
+    #[test]
+    fn a_dataset_can_be_a_training_runs_kept_episodes() {
+        // The paper's data: the online episodes of TD-MPC learning from scratch.
+        let text = EXPERIMENT.replace(
+            "collect = [\"--policy\", \"scripted:noise=mixed\", \"--episodes\", \"10\"]",
+            "train = [\"--method\", \"tdmpc\", \"--set\", \"train_steps=500\"]",
+        );
+        let e = Experiment::parse(&text).unwrap();
+        let out = tempfile::tempdir().unwrap();
+        let c = plan(&e, "cpu", out.path()).unwrap().collections.remove(0);
+        let (run, data) = (out.path().join("data/push-run"), out.path().join("data/push"));
+        let expected = [
+            "train",
+            "--task",
+            "xarm/push",
+            "--out",
+            &path_arg(&run),
+            "--obs",
+            "state",
+            "--keep-episodes",
+            &path_arg(&data),
+            "--method",
+            "tdmpc",
+            "--set",
+            "train_steps=500",
+        ];
+        assert_eq!(c.args, expected);
+        assert_eq!(c.fresh, [data.clone(), run.clone()], "an unfinished run starts again");
+        // A finished run with its dataset: nothing to run.
+        std::fs::create_dir_all(&run).unwrap();
+        std::fs::create_dir_all(&data).unwrap();
+        std::fs::write(run.join("run.toml"), "").unwrap();
+        std::fs::write(run.join(FINISHED_MARK), "").unwrap();
+        std::fs::write(data.join(fowm_data::format::MANIFEST), "{}").unwrap();
+        let c = plan(&e, "cpu", out.path()).unwrap().collections.remove(0);
+        assert!(c.args.is_empty() && c.fresh.is_empty(), "{c:?}");
+        let error = error_of(&text.replace("task = \"xarm/push\"\n", ""));
+        assert!(error.contains("datasets.push: `train` needs `task`"), "{error}");
+        let both = text.replace("train = [", "collect = [\"-x\"]\ntrain = [");
+        assert!(error_of(&both).contains("give one of `path`"), "{}", error_of(&both));
     }
 
     #[test]
