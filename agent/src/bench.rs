@@ -315,29 +315,26 @@ fn timers(
             same_as_authors: true,
             timer: update_timer(&spec(false), config, device, runs)?,
         }],
-        "plan" => vec![Timed {
-            label: "plan one action, fp32",
-            key: "plan_fp32",
-            target_ms: TARGET_PLAN_FP32_MS,
-            same_as_authors: true,
-            timer: plan_timer(&spec(true), Kind::Float, config, device, runs)?,
-        }]
-        .into_iter()
-        .chain(
-            config
-                .planner_bf16
-                .then(|| -> anyhow::Result<Timed> {
-                    Ok(Timed {
-                        label: "plan one action, bf16",
-                        key: "plan_bf16",
-                        target_ms: TARGET_PLAN_MS,
-                        same_as_authors: true,
-                        timer: plan_timer(&spec(true), Kind::BFloat16, config, device, runs)?,
-                    })
-                })
-                .transpose()?,
-        )
-        .collect(),
+        "plan" => {
+            let mut timed = vec![Timed {
+                label: "plan one action, fp32",
+                key: "plan_fp32",
+                target_ms: TARGET_PLAN_FP32_MS,
+                same_as_authors: true,
+                timer: plan_timer(&spec(true), Kind::Float, config, device, runs)?,
+            }];
+            // Only where training plans in bfloat16 (`run` turned it off elsewhere).
+            if config.planner_bf16 {
+                timed.push(Timed {
+                    label: "plan one action, bf16",
+                    key: "plan_bf16",
+                    target_ms: TARGET_PLAN_MS,
+                    same_as_authors: true,
+                    timer: plan_timer(&spec(true), Kind::BFloat16, config, device, runs)?,
+                });
+            }
+            timed
+        }
         other => anyhow::bail!("unknown bench case {other:?}; expected one of {CASES:?}"),
     };
     if case == "plan" && run_estimate {
