@@ -175,16 +175,8 @@ impl Draw for Panels<'_> {
     where
         DB::ErrorType: 'static,
     {
-        let labels: Vec<&str> = self.panels[0]
-            .0
-            .series
-            .iter()
-            .map(|s| s.label.as_str())
-            .filter(|l| !l.is_empty())
-            .collect();
-        let rows = labels.len().div_ceil(LEGEND_COLUMNS) as u32;
-        let legend_height = if rows == 0 { 0 } else { rows * LEGEND_ROW + 12 };
-        let (plots, legend) = root.split_vertically(self.size().1 - legend_height);
+        let labels = self.labels();
+        let (plots, legend) = root.split_vertically(SIZE.1);
         let areas = plots.split_evenly((1, self.panels.len()));
         for (area, (chart, bands)) in areas.iter().zip(self.panels) {
             draw_panel(area, chart, bands)?;
@@ -206,10 +198,17 @@ impl Draw for Panels<'_> {
     }
 
     fn size(&self) -> (u32, u32) {
-        let legend = self.panels[0].0.series.iter().filter(|s| !s.label.is_empty()).count();
-        let rows = legend.div_ceil(LEGEND_COLUMNS) as u32;
+        let rows = self.labels().len().div_ceil(LEGEND_COLUMNS) as u32;
         let legend_height = if rows == 0 { 0 } else { rows * LEGEND_ROW + 12 };
         (SIZE.0 * self.panels.len() as u32, SIZE.1 + legend_height)
+    }
+}
+
+impl Panels<'_> {
+    /// The legend's entries: the first panel's series labels (empty ones left out).
+    fn labels(&self) -> Vec<&str> {
+        let series = self.panels[0].0.series.iter();
+        series.map(|s| s.label.as_str()).filter(|l| !l.is_empty()).collect()
     }
 }
 

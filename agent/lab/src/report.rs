@@ -370,9 +370,9 @@ fn paired_table(
             }
             let xs: Vec<f64> = seeds.iter().map(|s| x[s]).collect();
             let ys: Vec<f64> = seeds.iter().map(|s| y[s]).collect();
-            let p = stats::paired_difference(&xs, &ys);
-            let d: Vec<f64> = xs.iter().zip(&ys).map(|(a, b)| a - b).collect();
-            (seeds.len(), format!("{}, p = {:.3}", signed(&cell(&d, stats::mean)), p.p))
+            let paired = stats::paired_difference(&xs, &ys);
+            let difference = signed(&cell(&paired.differences, stats::mean));
+            (seeds.len(), format!("{difference}, p = {:.3}", paired.p))
         };
         let (n_offline, offline) = paired(&offline);
         let (n_final, last) = paired(&finals);

@@ -78,12 +78,15 @@ pub fn stratified_bootstrap(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut sample = owned;
-    let mut stats: Vec<f64> = (0..resamples.max(1))
-        .map(|_| {
-            resample(tasks, &mut sample, &mut rng);
-            statistic(&sample)
-        })
-        .collect();
+    let stats = (0..resamples.max(1)).map(|_| {
+        resample(tasks, &mut sample, &mut rng);
+        statistic(&sample)
+    });
+    percentile_interval(value, stats.collect())
+}
+
+/// `value` with the 2.5 and 97.5 % quantiles of its bootstrap replicates `stats`.
+fn percentile_interval(value: f64, mut stats: Vec<f64>) -> Estimate {
     stats.sort_by(f64::total_cmp);
     Estimate { value, lo: quantile(&stats, 0.025), hi: quantile(&stats, 0.975) }
 }
@@ -127,15 +130,12 @@ pub fn probability_of_improvement_estimate(
     let (mut xs, mut ys) = (owned(x), owned(y));
     let value = probability_of_improvement(&xs, &ys);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut stats: Vec<f64> = (0..resamples.max(1))
-        .map(|_| {
-            resample(x, &mut xs, &mut rng);
-            resample(y, &mut ys, &mut rng);
-            probability_of_improvement(&xs, &ys)
-        })
-        .collect();
-    stats.sort_by(f64::total_cmp);
-    Estimate { value, lo: quantile(&stats, 0.025), hi: quantile(&stats, 0.975) }
+    let stats = (0..resamples.max(1)).map(|_| {
+        resample(x, &mut xs, &mut rng);
+        resample(y, &mut ys, &mut rng);
+        probability_of_improvement(&xs, &ys)
+    });
+    percentile_interval(value, stats.collect())
 }
 
 /// The share of runs (over every task) scoring above `tau`: a point of the score distribution,
@@ -146,11 +146,10 @@ pub fn share_above(tasks: &[Vec<f64>], tau: f64) -> f64 {
 }
 
 /// Paired differences x_i − y_i of runs that share seed i.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Paired {
-    pub seeds: usize,
-    /// The mean difference with its 95 % percentile-bootstrap interval (of the differences).
-    pub difference: Estimate,
+    /// x_i − y_i, seed by seed (their mean and interval: [`estimate`] of them).
+    pub differences: Vec<f64>,
     /// The two-sided sign-flip permutation p: the share of sign assignments to the differences
     /// whose mean is at least as far from 0 as the observed one.
     pub p: f64,
@@ -164,8 +163,7 @@ pub const EXACT_PERMUTATION_SEEDS: usize = 16;
 pub fn paired_difference(x: &[f64], y: &[f64]) -> Paired {
     assert_eq!(x.len(), y.len(), "paired runs: one of each per seed");
     let d: Vec<f64> = x.iter().zip(y).map(|(a, b)| a - b).collect();
-    let difference = estimate(&d, mean);
-    let observed = difference.value.abs() - 1e-12;
+    let observed = mean(&d).abs() - 1e-12;
     let n = d.len();
     let flipped_mean = |flip: &dyn Fn(usize) -> bool| -> f64 {
         let sum: f64 = d.iter().enumerate().map(|(i, v)| if flip(i) { -v } else { *v }).sum();
@@ -188,7 +186,7 @@ pub fn paired_difference(x: &[f64], y: &[f64]) -> Paired {
         // The observed assignment counts too, so p is never 0.
         (1 + extreme) as f64 / (1 + RESAMPLES) as f64
     };
-    Paired { seeds: n, difference, p }
+    Paired { differences: d, p }
 }
 
 /// The report's estimate of `statistic` ([`RESAMPLES`] resamples, [`BOOTSTRAP_SEED`]).
@@ -265,8 +263,7 @@ mod tests {
     fn paired_differences_have_exact_sign_flip_p_values() {
         // Differences 1, 2, 3: of the 8 sign assignments only +++ and −−− reach |mean| 2.
         let p = paired_difference(&[1.0, 2.0, 3.0], &[0.0; 3]);
-        assert_eq!(p.seeds, 3);
-        assert_eq!(p.difference.value, 2.0);
+        assert_eq!(p.differences, [1.0, 2.0, 3.0]);
         assert_eq!(p.p, 0.25);
         // No difference at all: every assignment is as extreme.
         assert_eq!(paired_difference(&[0.5; 4], &[0.5; 4]).p, 1.0);
