@@ -229,11 +229,25 @@ fn bad_arguments_are_named() {
         out.to_str().unwrap(),
     ]);
     assert!(text(&unknown).contains("unknown task \"xarm/fly\""), "{}", text(&unknown));
-    let missing = agent(&["dataset", "stats", dir.path().join("nowhere").to_str().unwrap()]);
+    for command in ["stats", "hash"] {
+        let missing = agent(&["dataset", command, dir.path().join("nowhere").to_str().unwrap()]);
+        assert!(
+            !missing.status.success() && text(&missing).contains("manifest.json"),
+            "{command}: {}",
+            text(&missing)
+        );
+    }
+    // A dataset whose chunk is gone: the hash names the missing file.
+    let broken = dir.path().join("broken");
+    let args = ["collect", "--task", "xarm/reach", "--policy", "random", "--episodes", "1"];
+    let made = agent(&[&args[..], &["--out", broken.to_str().unwrap()]].concat());
+    assert!(made.status.success(), "{}", text(&made));
+    std::fs::remove_file(broken.join("chunk-00000.safetensors")).unwrap();
+    let hash = agent(&["dataset", "hash", broken.to_str().unwrap()]);
     assert!(
-        !missing.status.success() && text(&missing).contains("manifest.json"),
+        !hash.status.success() && text(&hash).contains("chunk-00000.safetensors"),
         "{}",
-        text(&missing)
+        text(&hash)
     );
 }
 
