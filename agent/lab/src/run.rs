@@ -49,7 +49,7 @@ pub fn write_run(dir: &Path, info: &RunInfo, config: &Config) -> anyhow::Result<
 pub struct Invocation {
     /// fowm's version.
     pub version: String,
-    /// The git commit of the build's source tree (`unknown` outside a repository).
+    /// The git commit checked out when the binary was built (`unknown` outside a repository).
     pub commit: String,
     /// The full command line.
     pub command: String,
@@ -63,27 +63,12 @@ impl Invocation {
     pub fn now(device: String) -> Self {
         Self {
             version: env!("CARGO_PKG_VERSION").to_owned(),
-            commit: source_commit(),
+            commit: env!("FOWM_SOURCE_COMMIT").to_owned(),
             command: std::env::args().collect::<Vec<_>>().join(" "),
             device,
             started: humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string(),
         }
     }
-}
-
-/// The commit of the repository this binary was built in (binaries live in its target/ folder).
-fn source_commit() -> String {
-    let dir = std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_path_buf));
-    dir.and_then(|dir| {
-        let out = std::process::Command::new("git")
-            .args(["rev-parse", "HEAD"])
-            .current_dir(dir)
-            .stderr(std::process::Stdio::null())
-            .output()
-            .ok()?;
-        out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_owned())
-    })
-    .unwrap_or_else(|| "unknown".to_owned())
 }
 
 /// Appends `invocation` to RUN/provenance.toml (one `[[invocation]]` per train or resume).
