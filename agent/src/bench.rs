@@ -475,12 +475,12 @@ pub struct RunBudget {
 
 impl RunBudget {
     /// The budget of a run with `config` whose episodes have `episode_steps` agent steps: as
-    /// `train` evaluates, once before the offline updates, every `eval_freq` of them and at
-    /// their end, then every `eval_freq` online steps and at the end.
+    /// `train` evaluates, once before the offline updates, every `offline_eval_every()` of them
+    /// and at their end, then every `eval_freq` online steps and at the end.
     pub fn of(config: &Config, episode_steps: usize) -> Self {
         let offline = match config.offline_steps {
             0 => 0,
-            n => 1 + n.div_ceil(config.eval_freq),
+            n => 1 + n.div_ceil(config.offline_eval_every()),
         };
         Self {
             offline_updates: config.offline_steps,

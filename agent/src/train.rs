@@ -182,7 +182,8 @@ impl Trainer {
         self.logger.finish(&format!("{} on {}", self.info.method, self.info.task))
     }
 
-    /// Updates on the offline data alone, evaluating before the first and every `eval_freq`.
+    /// Updates on the offline data alone, evaluating before the first, every
+    /// `offline_eval_every()` (the config's) and after the last.
     fn offline(&mut self) -> anyhow::Result<()> {
         let total = if self.buffers.offline.is_some() { self.config.offline_steps } else { 0 };
         if total == 0 {
@@ -199,7 +200,7 @@ impl Trainer {
             if step.is_multiple_of(100) || step == total {
                 self.logger.update(self.at(Phase::Offline), None, &metrics)?;
             }
-            if step.is_multiple_of(self.config.eval_freq) || step == total {
+            if step.is_multiple_of(self.config.offline_eval_every()) || step == total {
                 let success = self.evaluate(self.at(Phase::Offline))?;
                 progress.note(format!("success {:.0} %", 100.0 * success));
             } else if self.config.save_freq > 0 && step.is_multiple_of(self.config.save_freq) {

@@ -18,6 +18,8 @@ pub struct Config {
     pub train_steps: usize,
     /// Evaluate every this many steps (updates offline, agent steps online).
     pub eval_freq: usize,
+    /// Evaluate the offline phase every this many updates instead (0: `eval_freq`).
+    pub offline_eval_freq: usize,
     pub eval_episodes: usize,
     /// Save a checkpoint every this many steps (0: only at the end of each phase).
     pub save_freq: usize,
@@ -130,6 +132,7 @@ impl Config {
             offline_steps: 25_000,
             train_steps: 25_000,
             eval_freq: 500,
+            offline_eval_freq: 0,
             eval_episodes: 20,
             save_freq: 0,
             action_repeat: 2,
@@ -353,6 +356,15 @@ impl Config {
         (self.mixture_coef * self.num_samples as f64) as usize
     }
 
+    /// How often the offline phase evaluates (updates): `offline_eval_freq`, or `eval_freq`
+    /// where it is 0.
+    pub fn offline_eval_every(&self) -> usize {
+        match self.offline_eval_freq {
+            0 => self.eval_freq,
+            n => n,
+        }
+    }
+
     /// π's learning rate: `pi_lr`, or `lr` where it is 0.
     pub fn policy_lr(&self) -> f64 {
         if self.pi_lr > 0.0 {
@@ -493,6 +505,15 @@ fn overlay(base: &mut toml::Table, over: toml::Table, origin: &str) -> anyhow::R
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn offline_eval_freq_defaults_to_eval_freq_and_overrides_it_when_set() {
+        let c = Config::resolve("xarm/push", Method::Fowm, None, &["eval_freq=250".into()]).unwrap();
+        assert_eq!(c.offline_eval_every(), 250);
+        let sets = ["eval_freq=250".into(), "offline_eval_freq=1000".into()];
+        let c = Config::resolve("xarm/push", Method::Fowm, None, &sets).unwrap();
+        assert_eq!((c.offline_eval_every(), c.eval_freq), (1000, 250));
+    }
 
     #[test]
     fn pi_lr_defaults_to_lr_and_overrides_it_when_set() {
