@@ -508,7 +508,8 @@ mod tests {
 
     #[test]
     fn offline_eval_freq_defaults_to_eval_freq_and_overrides_it_when_set() {
-        let c = Config::resolve("xarm/push", Method::Fowm, None, &["eval_freq=250".into()]).unwrap();
+        let c =
+            Config::resolve("xarm/push", Method::Fowm, None, &["eval_freq=250".into()]).unwrap();
         assert_eq!(c.offline_eval_every(), 250);
         let sets = ["eval_freq=250".into(), "offline_eval_freq=1000".into()];
         let c = Config::resolve("xarm/push", Method::Fowm, None, &sets).unwrap();

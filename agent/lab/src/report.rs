@@ -1,7 +1,8 @@
 //! `fowm-agent report`: runs' evaluations (RUN/eval.csv) grouped by task and by method or variant,
 //! aggregated over seeds (mean and IQM with 95 % bootstrap intervals, [`crate::stats`]) into
 //! learning-curve figures (PNG and SVG, one per task and metric) and OUT/report.md, a table of the
-//! performance at the end of offline pretraining and at the end of the run.
+//! performance at the end of offline pretraining, at the end of the run and over its online phase,
+//! paired by seed against FOWM, and of the planner's diagnostics (RUN/eval_episodes.csv).
 
 use crate::run::read_run;
 use crate::stats::{self, Estimate, IQM_MIN_SEEDS};
@@ -22,6 +23,21 @@ pub struct Point {
     /// Success rate in %.
     pub success: f64,
     pub episode_reward: f64,
+    /// The planner's diagnostics of this evaluation, if RUN/eval_episodes.csv has them.
+    pub diagnostics: Option<Diagnostics>,
+}
+
+/// The planner's diagnostics of one evaluation, means over its episodes' means.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Diagnostics {
+    /// The final elites' uncertainty penalty λ (Σ γ^t u_t + γ^H u_H).
+    pub penalty: f64,
+    /// The final elites' |penalised return|.
+    pub abs_value: f64,
+    /// The share of the final elites that were π's samples.
+    pub pi_elite_share: f64,
+    /// |R(z, a) − r| between the model's and the env's reward along the episodes.
+    pub reward_error: f64,
 }
 
 /// A run's evaluations and what it is.
@@ -70,8 +86,57 @@ pub fn find_runs(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
     Ok(found)
 }
 
-/// Reads a run: its task and method (RUN/run.toml), action repeat (RUN/config.toml) and
-/// evaluations (RUN/eval.csv; a step logged twice, as after a resume, counts its last row).
+/// An RUN/eval_episodes.csv row (the columns the report reads).
+#[derive(Debug, Deserialize)]
+struct EpisodeRow {
+    step: i64,
+    phase: String,
+    pi_elite_share: Option<f64>,
+    penalty: Option<f64>,
+    abs_value: Option<f64>,
+    reward_error: Option<f64>,
+}
+
+/// Each evaluation's planner diagnostics in RUN/eval_episodes.csv by (phase, step): the means
+/// over its episodes, where every episode has them (none where π acts alone, or no such file).
+fn read_diagnostics(dir: &Path) -> anyhow::Result<BTreeMap<(String, i64), Diagnostics>> {
+    let path = dir.join("eval_episodes.csv");
+    if !path.is_file() {
+        return Ok(BTreeMap::new());
+    }
+    let mut reader =
+        csv::Reader::from_path(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut rounds: BTreeMap<(String, i64), Vec<Option<[f64; 4]>>> = BTreeMap::new();
+    for row in reader.deserialize() {
+        let row: EpisodeRow =
+            row.with_context(|| format!("{}: a malformed row", path.display()))?;
+        let values = match (row.penalty, row.abs_value, row.pi_elite_share, row.reward_error) {
+            (Some(p), Some(v), Some(s), Some(e)) => Some([p, v, s, e]),
+            _ => None,
+        };
+        rounds.entry((row.phase, row.step)).or_default().push(values);
+    }
+    let mean = |episodes: &[[f64; 4]], i: usize| {
+        episodes.iter().map(|e| e[i]).sum::<f64>() / episodes.len() as f64
+    };
+    Ok(rounds
+        .into_iter()
+        .filter_map(|(round, episodes)| {
+            let episodes: Vec<[f64; 4]> = episodes.into_iter().collect::<Option<_>>()?;
+            let diagnostics = Diagnostics {
+                penalty: mean(&episodes, 0),
+                abs_value: mean(&episodes, 1),
+                pi_elite_share: mean(&episodes, 2),
+                reward_error: mean(&episodes, 3),
+            };
+            Some((round, diagnostics))
+        })
+        .collect())
+}
+
+/// Reads a run: its task and method (RUN/run.toml), action repeat (RUN/config.toml),
+/// evaluations (RUN/eval.csv; a step logged twice, as after a resume, counts its last row) and
+/// their planner diagnostics (RUN/eval_episodes.csv, where present).
 pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
     let (info, config) = read_run(dir)?;
     let path = dir.join("eval.csv");
@@ -81,6 +146,7 @@ pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
         .deserialize()
         .collect::<Result<_, _>>()
         .with_context(|| format!("{}: a malformed row", path.display()))?;
+    let diagnostics = read_diagnostics(dir)?;
     let offline_end = rows.iter().filter(|r| r.phase == "offline").map(|r| r.step).max();
     let repeat = config.action_repeat as i64;
     let mut points: BTreeMap<i64, Point> = BTreeMap::new();
@@ -95,7 +161,8 @@ pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
             None => row.env_step,
         };
         let (success, episode_reward) = (100.0 * row.episode_success, row.episode_reward);
-        points.insert(x, Point { x, offline, success, episode_reward });
+        let diagnostics = diagnostics.get(&(row.phase, row.step)).copied();
+        points.insert(x, Point { x, offline, success, episode_reward, diagnostics });
     }
     let method = info.method.name();
     let folder = dir.parent().and_then(Path::file_name).map(|n| n.to_string_lossy().into_owned());
@@ -109,20 +176,31 @@ pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
     })
 }
 
-/// The report's two metrics.
+/// What the report aggregates over seeds: the two metrics it charts, and the planner's
+/// diagnostics.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Metric {
     Success,
     Return,
+    Penalty,
+    AbsValue,
+    PiEliteShare,
+    RewardError,
 }
 
 impl Metric {
     const ALL: [Metric; 2] = [Metric::Success, Metric::Return];
 
-    fn of(self, p: &Point) -> f64 {
+    /// The metric at `p`, if the run recorded it.
+    fn of(self, p: &Point) -> Option<f64> {
+        let d = p.diagnostics;
         match self {
-            Metric::Success => p.success,
-            Metric::Return => p.episode_reward,
+            Metric::Success => Some(p.success),
+            Metric::Return => Some(p.episode_reward),
+            Metric::Penalty => d.map(|d| d.penalty),
+            Metric::AbsValue => d.map(|d| d.abs_value),
+            Metric::PiEliteShare => d.map(|d| d.pi_elite_share),
+            Metric::RewardError => d.map(|d| d.reward_error),
         }
     }
 
@@ -130,6 +208,10 @@ impl Metric {
         match self {
             Metric::Success => "success rate (%)",
             Metric::Return => "episode return",
+            Metric::Penalty => "λ·u",
+            Metric::AbsValue => "|value|",
+            Metric::PiEliteShare => "π's share of elites",
+            Metric::RewardError => "|R − r|",
         }
     }
 }
@@ -146,10 +228,12 @@ pub struct Aggregate {
 }
 
 impl Aggregate {
-    /// Aligns `runs` (one group's seeds) at their shared x values.
+    /// Aligns `runs` (one group's seeds) at the x values where all of them recorded `metric`.
     pub fn of(runs: &[&RunCurve], metric: Metric) -> Self {
-        let curves: Vec<Vec<(i64, f64)>> =
-            runs.iter().map(|r| r.points.iter().map(|p| (p.x, metric.of(p))).collect()).collect();
+        let curve = |r: &RunCurve| -> Vec<(i64, f64)> {
+            r.points.iter().filter_map(|p| Some((p.x, metric.of(p)?))).collect()
+        };
+        let curves: Vec<Vec<(i64, f64)>> = runs.iter().map(|r| curve(r)).collect();
         let offline = |x: i64| runs[0].points.iter().any(|p| p.x == x && p.offline);
         let points = stats::align(&curves).into_iter().map(|(x, v)| (x, offline(x), v)).collect();
         let longest = runs.iter().filter_map(|r| r.points.last()).map(|p| p.x).max().unwrap_or(0);
@@ -160,6 +244,15 @@ impl Aggregate {
     /// The values at the end of offline pretraining (its last shared evaluation), if any.
     pub fn offline_end(&self) -> Option<&[f64]> {
         self.points.iter().rev().find(|p| p.1).map(|p| p.2.as_slice())
+    }
+
+    /// Each seed's mean over the shared evaluations of the online phase, if it has any.
+    pub fn online_means(&self) -> Option<Vec<f64>> {
+        let online: Vec<&(i64, bool, Vec<f64>)> = self.points.iter().filter(|p| !p.1).collect();
+        let n = online.len() as f64;
+        (!online.is_empty())
+            .then(|| (0..self.seeds).map(|s| online.iter().map(|p| p.2[s]).sum::<f64>() / n))
+            .map(Iterator::collect)
     }
 
     /// The values at the last shared evaluation, and its x.
@@ -270,6 +363,9 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
                 paired_table(&mut md, aggregates, reference)?;
             }
         }
+        let labelled: Vec<(&str, Vec<&RunCurve>)> =
+            labels.iter().map(|(l, runs)| (*l, runs.clone())).collect();
+        diagnostics_table(&mut md, &labelled)?;
     }
     let path = options.out.join("report.md");
     fowm_common::write_atomically(&path, md.as_bytes())?;
@@ -329,9 +425,10 @@ fn cell(values: &[f64], statistic: fn(&[f64]) -> f64) -> String {
 }
 
 /// Paired comparisons of one task and metric against `reference`: per other group, the seeds
-/// both ran, the mean difference (reference − other) at the offline end and of the final scores
-/// with its interval and sign-flip p ([`stats::paired_difference`]), and the probability that a
-/// reference run's final score beats one of the other group's (rliable's, over all their runs).
+/// both ran, the mean difference (reference − other) at the offline end, of the final scores and
+/// of the means over the online phase, each with its interval and sign-flip p
+/// ([`stats::paired_difference`]), and the probability that a reference run's final score beats
+/// one of the other group's (rliable's, over all their runs).
 fn paired_table(
     md: &mut String,
     aggregates: &[(&str, Aggregate)],
@@ -346,16 +443,17 @@ fn paired_table(
     writeln!(
         md,
         "Paired by seed against {reference}: {reference} − method, mean [95 % CI] (or range under \
-         {CI_MIN_SEEDS} seeds) and the two-sided sign-flip permutation p; P({reference} > method): \
-         the probability that a run of {reference} ends above one of the method (rliable's \
+         {CI_MIN_SEEDS} seeds) and the two-sided sign-flip permutation p; \"online\": each seed's \
+         mean over all the online phase's shared evaluations; P({reference} > method): the \
+         probability that a run of {reference} ends above one of the method (rliable's \
          probability of improvement, over all runs of each).\n"
     )?;
     writeln!(
         md,
         "| method | paired seeds | offline: {reference} − method | final: {reference} − method | \
-         P({reference} > method), final |"
+         online: {reference} − method | P({reference} > method), final |"
     )?;
-    writeln!(md, "| --- | ---: | --- | --- | --- |")?;
+    writeln!(md, "| --- | ---: | --- | --- | --- | --- |")?;
     let by_seed = |a: &Aggregate, values: Option<Vec<f64>>| -> BTreeMap<u64, f64> {
         values.map(|v| a.run_seeds.iter().copied().zip(v).collect()).unwrap_or_default()
     };
@@ -376,6 +474,7 @@ fn paired_table(
         };
         let (n_offline, offline) = paired(&offline);
         let (n_final, last) = paired(&finals);
+        let (_, online) = paired(&Aggregate::online_means);
         let improvement = match (finals(base), finals(other)) {
             (Some(x), Some(y)) => {
                 let e = stats::probability_of_improvement_estimate(
@@ -392,7 +491,61 @@ fn paired_table(
             _ => "—".into(),
         };
         let seeds = n_offline.max(n_final);
-        writeln!(md, "| {label} | {seeds} | {offline} | {last} | {improvement} |")?;
+        writeln!(md, "| {label} | {seeds} | {offline} | {last} | {online} | {improvement} |")?;
+    }
+    writeln!(md)?;
+    Ok(())
+}
+
+/// The planner's diagnostics of one task: per group whose runs all recorded them, at the offline
+/// end and over the final evaluations (as the final score), the seeds' mean uncertainty penalty
+/// λ·u of the final elites, their |value|, the penalty's share of it, π's share of the elites and
+/// the model's reward error.
+fn diagnostics_table(md: &mut String, labels: &[(&str, Vec<&RunCurve>)]) -> anyhow::Result<()> {
+    let metrics = [Metric::Penalty, Metric::AbsValue, Metric::PiEliteShare, Metric::RewardError];
+    let mut rows = Vec::new();
+    for (label, runs) in labels {
+        let aggregates = metrics.map(|m| Aggregate::of(runs, m));
+        if aggregates[0].points.is_empty() {
+            continue;
+        }
+        let at = |when: &dyn Fn(&Aggregate) -> Option<Vec<f64>>| -> Option<[f64; 4]> {
+            let means: Option<Vec<f64>> =
+                aggregates.iter().map(|a| when(a).map(|v| stats::mean(&v))).collect();
+            means.map(|m| [m[0], m[1], m[2], m[3]])
+        };
+        let offline = at(&|a| a.offline_end().map(<[f64]>::to_vec));
+        let last = at(&|a| a.final_scores().map(|f| f.1));
+        for (when, values) in [("offline", offline), ("final", last)] {
+            if let Some([penalty, value, share, error]) = values {
+                let ratio = match value > 0.0 {
+                    true => format!("{:.1} %", 100.0 * penalty / value),
+                    false => "—".into(),
+                };
+                rows.push(format!(
+                    "| {label} | {} | {when} | {penalty:.3} | {value:.3} | {ratio} | {share:.3} | \
+                     {error:.3} |",
+                    runs.len()
+                ));
+            }
+        }
+    }
+    if rows.is_empty() {
+        return Ok(());
+    }
+    writeln!(md, "### planner diagnostics\n")?;
+    writeln!(
+        md,
+        "Means over seeds of each evaluation's episode means: the final elites' uncertainty \
+         penalty λ·u (Σ γ^t u_t + γ^H u_H, u the Q-ensemble's std) and |penalised return|, the \
+         penalty as a share of it (of the means), the share of the final elites that were π's \
+         samples, and |R(z, a) − r| between the model's and the env's reward; \"offline\" at \
+         the end of offline pretraining, \"final\" over the evaluations of the final score.\n"
+    )?;
+    writeln!(md, "| method | seeds | when | λ·u | \\|value\\| | λ·u / \\|value\\| | π's share of elites | \\|R − r\\| |")?;
+    writeln!(md, "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |")?;
+    for row in rows {
+        writeln!(md, "{row}")?;
     }
     writeln!(md)?;
     Ok(())
@@ -591,10 +744,61 @@ mod tests {
         assert!(
             md.contains(
                 "| tdmpc | 6 | +10.0 [10.0, 10.0], p = 0.031 | +20.0 [20.0, 20.0], p = 0.031 | \
-                 0.96 ["
+                 +20.0 [20.0, 20.0], p = 0.031 | 0.96 ["
             ),
             "{md}"
         );
+    }
+
+    #[test]
+    fn online_means_average_every_shared_online_evaluation() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = "10,0,offline,0,0.9\n35,50,online,0,0.1\n60,100,online,0,0.3\n";
+        let run = read_curve(&fake_run(dir.path(), "fowm", "fowm", 1, rows)).unwrap();
+        let means = Aggregate::of(&[&run], Metric::Success).online_means().unwrap();
+        assert!((means[0] - 20.0).abs() < 1e-9, "{means:?}");
+        let offline_only = read_curve(&fake_run(dir.path(), "iql", "iql", 1, rows.split_at(19).0));
+        assert_eq!(Aggregate::of(&[&offline_only.unwrap()], Metric::Success).online_means(), None);
+    }
+
+    #[test]
+    fn planner_diagnostics_are_read_per_evaluation_and_tabled_per_group() {
+        let dir = tempfile::tempdir().unwrap();
+        let runs = dir.path().join("runs");
+        let header = "step,env_step,phase,episode,seed,episode_reward,episode_success,\
+                      episode_length,pi_elite_share,penalty,abs_value,predicted_return,\
+                      reward_error,expert_gap\n";
+        for seed in 1..=2 {
+            let run = fake_run(&runs, "fowm", "fowm", seed, "10,0,offline,0,0\n35,50,online,0,0\n");
+            let p = seed as f64 / 10.0;
+            let episodes = format!(
+                "{header}10,0,offline,0,1,0,0,25,0.5,{p},2,0,0.25,\n\
+                 10,0,offline,1,2,0,0,25,0.25,{p},1,0,0.75,\n\
+                 35,50,online,0,3,0,0,25,0,0.5,1,0,0,\n"
+            );
+            std::fs::write(run.join("eval_episodes.csv"), episodes).unwrap();
+        }
+        let iql = fake_run(&runs, "iql", "iql", 1, "10,0,offline,0,0\n");
+        let header_only = format!("{header}10,0,offline,0,1,0,0,25,,,,,,\n");
+        std::fs::write(iql.join("eval_episodes.csv"), header_only).unwrap();
+        let curve = read_curve(&runs.join("fowm/seed-1")).unwrap();
+        let expected =
+            Diagnostics { penalty: 0.1, abs_value: 1.5, pi_elite_share: 0.375, reward_error: 0.5 };
+        assert_eq!(curve.points[0].diagnostics, Some(expected));
+        assert_eq!(read_curve(&iql).unwrap().points[0].diagnostics, None, "π acts alone");
+        let out = dir.path().join("report");
+        report(&ReportOptions { runs: vec![runs], out: out.clone() }).unwrap();
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        // Penalty 0.1 and 0.2 over the seeds offline: 0.15 of |value| 1.5, 10 %.
+        assert!(
+            md.contains("| fowm | 2 | offline | 0.150 | 1.500 | 10.0 % | 0.375 | 0.500 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| fowm | 2 | final | 0.500 | 1.000 | 50.0 % | 0.000 | 0.000 |"),
+            "{md}"
+        );
+        assert!(!md.contains("| iql | 1 | offline"), "no diagnostics without a planner: {md}");
     }
 
     #[test]
