@@ -106,6 +106,7 @@ fn full_size_agent(dir: &Path) -> anyhow::Result<PathBuf> {
         robot: Default::default(),
         envs: 1,
         video: None,
+        init_from: None,
     })?;
     Ok(run.join(crate::checkpoint::CHECKPOINT))
 }

@@ -1,5 +1,6 @@
 //! RUN/checkpoint.safetensors: model, target, both optimisers and the loop's counters, written
-//! atomically (temporary file, fsync, rename, folder fsync); and loading a trained agent from it.
+//! atomically (temporary file, fsync, rename, folder fsync); loading a trained agent from it, and
+//! starting a new run from another run's weights (`train --init-from`).
 
 use crate::learner::Learner;
 use crate::model::StateNorm;
@@ -63,30 +64,76 @@ pub fn is_finite(t: &Tensor) -> bool {
     !t.is_floating_point() || t.isfinite().all().int64_value(&[]) != 0
 }
 
-/// Loads a checkpoint into `learner`; returns its counters.
-pub fn load(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
-    let saved: HashMap<String, Tensor> = Tensor::read_safetensors(path)
+/// The checkpoint `path` names: the file itself, or RUN/checkpoint.safetensors of a run folder;
+/// an error that names what is missing otherwise.
+pub fn resolve(path: &Path) -> anyhow::Result<std::path::PathBuf> {
+    if path.is_dir() {
+        let file = path.join(CHECKPOINT);
+        anyhow::ensure!(
+            file.is_file(),
+            "{} is a folder without a {CHECKPOINT} (not a run folder, or a run that has not \
+             saved one yet)",
+            path.display()
+        );
+        return Ok(file);
+    }
+    anyhow::ensure!(path.is_file(), "no checkpoint or run folder at {}", path.display());
+    Ok(path.to_owned())
+}
+
+/// The tensors of the checkpoint at `path` by name.
+fn read(path: &Path) -> anyhow::Result<HashMap<String, Tensor>> {
+    Ok(Tensor::read_safetensors(path)
         .with_context(|| format!("cannot read checkpoint {}", path.display()))?
         .into_iter()
-        .collect();
+        .collect())
+}
+
+/// Why a model tensor could not be taken from a checkpoint, if it could not.
+fn mismatch(saved: &HashMap<String, Tensor>, key: &str, here: &[i64]) -> Option<String> {
+    match saved.get(key) {
+        None => Some(format!("{key} (not in the checkpoint)")),
+        Some(value) if value.size() != here => {
+            Some(format!("{key} ({:?} there, {here:?} here)", value.size()))
+        }
+        Some(_) => None,
+    }
+}
+
+/// Copies the model's and the target's weights and state standardisations from `saved` into
+/// `learner`: every tensor, or with `partial` those of the same name and shape. Returns the
+/// tensors left as they were (with why); without `partial`, any such tensor is an error that
+/// names them and nothing is copied.
+fn load_models(
+    saved: &HashMap<String, Tensor>,
+    path: &Path,
+    learner: &mut Learner,
+    partial: bool,
+) -> anyhow::Result<Vec<String>> {
+    let mut left = Vec::new();
+    for (prefix, model) in [("model", &learner.model), ("target", &learner.target)] {
+        for (name, t) in model.vs.variables() {
+            left.extend(mismatch(saved, &format!("{prefix}.{name}"), &t.size()));
+        }
+    }
+    anyhow::ensure!(
+        partial || left.is_empty(),
+        "{}: {} of the model's tensors do not fit it (another task's observations or actions, or \
+         other sizes?): {}{}",
+        path.display(),
+        left.len(),
+        left[..left.len().min(4)].join(", "),
+        if left.len() > 4 { ", ..." } else { "" }
+    );
     for (prefix, model) in [("model", &mut learner.model), ("target", &mut learner.target)] {
-        tch::no_grad(|| -> anyhow::Result<()> {
+        tch::no_grad(|| {
             for (name, mut t) in model.vs.variables() {
                 let key = format!("{prefix}.{name}");
-                let value = saved.get(&key).with_context(|| {
-                    format!("{}: lacks {key} (another model shape?)", path.display())
-                })?;
-                anyhow::ensure!(
-                    value.size() == t.size(),
-                    "{}: {key} has shape {:?}, the model {:?}",
-                    path.display(),
-                    value.size(),
-                    t.size()
-                );
-                t.copy_(value);
+                if mismatch(saved, &key, &t.size()).is_none() {
+                    t.copy_(&saved[&key]);
+                }
             }
-            Ok(())
-        })?;
+        });
         // Checkpoints written before the standardisation existed have none: raw states.
         let norm = match (
             saved.get(&format!("{prefix}.{STATE_MEAN}")),
@@ -99,10 +146,65 @@ pub fn load(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
                 path.display()
             ),
         };
-        model.set_state_norm(norm).with_context(|| format!("{}", path.display()))?;
+        let fits = norm.as_ref().is_none_or(|n| Some(n.mean.size()[0]) == model.state_dim());
+        match (fits, partial) {
+            (true, _) => {
+                model.set_state_norm(norm).with_context(|| format!("{}", path.display()))?
+            }
+            (false, true) => left.push(format!("{prefix}.state_norm (another state size)")),
+            (false, false) => anyhow::bail!(
+                "{}: {prefix}'s state standardisation is for another state size",
+                path.display()
+            ),
+        }
     }
-    learner.model_optim.load_state("optim.model", &saved)?;
-    learner.pi_optim.load_state("optim.pi", &saved)?;
+    Ok(left)
+}
+
+/// What a run took from another run's checkpoint ([`init_from`]).
+#[derive(Debug)]
+pub struct Initialised {
+    /// Whether the state standardisation (or its absence: raw states) came with the weights.
+    pub standardisation: bool,
+    /// The tensors left as initialised (with `partial`), with why.
+    pub fresh: Vec<String>,
+}
+
+/// Starts `learner` from the weights (model, target, state standardisation) of the checkpoint at
+/// `path`, with its optimisers' state too if `optimiser`; its counters are not taken (the run
+/// starts at step 0). Tensors of another name or shape are an error naming them, unless
+/// `partial`: then they keep their initialisation and are returned (not with `optimiser`).
+pub fn init_from(
+    path: &Path,
+    learner: &mut Learner,
+    optimiser: bool,
+    partial: bool,
+) -> anyhow::Result<Initialised> {
+    let saved = read(path)?;
+    let fresh = load_models(&saved, path, learner, partial)?;
+    if optimiser {
+        anyhow::ensure!(
+            fresh.is_empty(),
+            "{}: cannot take the optimisers' state when not every tensor fits ({})",
+            path.display(),
+            fresh.join(", ")
+        );
+        load_optimisers(&saved, learner)?;
+    }
+    let standardisation = !fresh.iter().any(|f| f.starts_with("model.state_norm"));
+    Ok(Initialised { standardisation, fresh })
+}
+
+fn load_optimisers(saved: &HashMap<String, Tensor>, learner: &mut Learner) -> anyhow::Result<()> {
+    learner.model_optim.load_state("optim.model", saved)?;
+    learner.pi_optim.load_state("optim.pi", saved)
+}
+
+/// Loads a checkpoint into `learner`; returns its counters.
+pub fn load(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
+    let saved = read(path)?;
+    load_models(&saved, path, learner, false)?;
+    load_optimisers(&saved, learner)?;
     let counters = saved.get("counters").context("the checkpoint lacks counters")?;
     let c: Vec<i64> = Vec::<i64>::try_from(counters).context("counters")?;
     anyhow::ensure!(c.len() == 4, "the checkpoint's counters are malformed");
@@ -114,8 +216,10 @@ pub fn load(path: &Path, learner: &mut Learner) -> anyhow::Result<Counters> {
     })
 }
 
-/// Loads a trained agent from a checkpoint in a run folder (with its config.toml and run.toml).
+/// Loads a trained agent from a checkpoint in a run folder (with its config.toml and run.toml),
+/// or from a run folder's checkpoint.
 pub fn load_agent(checkpoint: &Path, device: Device) -> anyhow::Result<(RunInfo, Config, Learner)> {
+    let checkpoint = &resolve(checkpoint)?;
     let dir = checkpoint.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let (info, config) = read_run(dir)?;
     let mut learner = crate::Learner::for_run(&info, &config, device)?;

@@ -53,7 +53,7 @@ pub use logger::{write_episodes, At, Phase, Summary};
 pub use policies::Checkpoints;
 pub use precision::{compare as compare_precision, PrecisionReport};
 pub use runtime::{keep_freed_memory, probe as probe_runtime, DeviceChoice, RuntimeInfo};
-pub use train::{train, TrainOptions, Trainer, VideoSchedule};
+pub use train::{train, InitOptions, TrainOptions, Trainer, VideoSchedule};
 pub use video::{Video, DEFAULT_SIZE as VIDEO_SIZE};
 
 /// The benchmark (`fowm-agent bench`): one update and one planned action against the reference.

@@ -4,7 +4,8 @@
 
 use clap::{Args, Parser, Subcommand};
 use fowm_agent::{
-    Checkpoints, Config, DeviceChoice, Method, TrainOptions, Video, VideoSchedule, VIDEO_SIZE,
+    Checkpoints, Config, DeviceChoice, InitOptions, Method, TrainOptions, Video, VideoSchedule,
+    VIDEO_SIZE,
 };
 use fowm_common::logging::LogArgs;
 use fowm_common::progress::Display;
@@ -242,12 +243,24 @@ struct TrainArgs {
     /// Video frame side in pixels (with --video-every)
     #[arg(long, value_name = "PX", default_value_t = VIDEO_SIZE, requires = "video_every")]
     video_size: u32,
+    /// Start from another run's weights (model, target, state standardisation): its folder or
+    /// its checkpoint; this run keeps its own config, dataset and task (run.toml records it)
+    #[arg(long, value_name = "RUN_OR_CHECKPOINT", conflicts_with = "resume")]
+    init_from: Option<PathBuf>,
+    /// Take the optimisers' state too (with --init-from)
+    #[arg(long, requires = "init_from")]
+    init_optimiser: bool,
+    /// Keep the tensors that fit and leave the others (another state or action size) at their
+    /// initialisation, naming them (with --init-from)
+    #[arg(long, requires = "init_from", conflicts_with = "init_optimiser")]
+    init_partial: bool,
 }
 
 #[derive(Debug, Args)]
 struct EvalArgs {
-    /// RUN/checkpoint.safetensors (its run folder holds config.toml and run.toml)
-    #[arg(long)]
+    /// A run folder, or RUN/checkpoint.safetensors (its run folder holds config.toml and
+    /// run.toml)
+    #[arg(long, value_name = "RUN_OR_CHECKPOINT")]
     checkpoint: PathBuf,
     /// Task to evaluate on (default: the run's)
     #[arg(long)]
@@ -464,6 +477,11 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         robot: args.env.robot_options(),
         envs: args.envs,
         video: args.video_every.map(|every| VideoSchedule { every, size: args.video_size }),
+        init_from: args.init_from.map(|path| InitOptions {
+            path,
+            optimiser: args.init_optimiser,
+            partial: args.init_partial,
+        }),
     };
     let summary = fowm_agent::train(&options)?;
     let first = summary.evaluations.first();

@@ -283,6 +283,11 @@ impl Told {
         self.state_norm.as_ref()
     }
 
+    /// The length of the state observations the model reads (none: pixels alone).
+    pub fn state_dim(&self) -> Option<i64> {
+        self.obs_spec.state_dim
+    }
+
     /// Standardises state observations with `norm` from now on (`None`: raw states again).
     pub fn set_state_norm(&mut self, norm: Option<StateNorm>) -> anyhow::Result<()> {
         if let Some(norm) = &norm {

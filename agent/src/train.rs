@@ -18,10 +18,10 @@ use fowm_data::source::{EnvMaker, EnvSource};
 use fowm_data::{Dataset, DatasetWriter, Episode, Manifest};
 use fowm_envs::{Env, EnvOptions, EnvSpec, InfoValue, ObsMode, Observation, Space};
 use fowm_lab::config::Config;
-use fowm_lab::run::{read_run, write_run, RunInfo};
+use fowm_lab::run::{read_run, write_run, InitFrom, RunInfo};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use tch::Device;
 
 /// `fowm-agent train`'s inputs.
@@ -48,6 +48,20 @@ pub struct TrainOptions {
     pub envs: usize,
     /// Videos of some evaluations' episodes (`--video-every`).
     pub video: Option<VideoSchedule>,
+    /// Start from another run's weights (`--init-from`).
+    pub init_from: Option<InitOptions>,
+}
+
+/// `--init-from`: a new run starts from another run's checkpoint, with its own config, dataset
+/// and task.
+#[derive(Clone, Debug)]
+pub struct InitOptions {
+    /// The checkpoint, or the run folder that holds it.
+    pub path: PathBuf,
+    /// Take the optimisers' state too (`--init-optimiser`).
+    pub optimiser: bool,
+    /// Keep what fits and leave the rest at its initialisation (`--init-partial`).
+    pub partial: bool,
 }
 
 /// Which evaluations write videos of their episodes, and how large: the first evaluation at or
@@ -67,11 +81,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     }
     crate::runtime::keep_freed_memory();
     let maker = EnvMaker::connect(&options.source)?.with_robot(options.robot.clone());
-    let (info, config) = prepare_run(options, &maker)?;
-    fowm_lab::run::record_invocation(
-        &options.out,
-        fowm_lab::run::Invocation::now(format!("{:?}", options.device)),
-    )?;
+    let (mut info, config) = prepare_run(options, &maker)?;
     let dataset = match (&info.dataset, info.method.uses_offline_data()) {
         (Some(path), true) => Some(Dataset::open(path)?),
         (None, true) => anyhow::bail!("--method {} needs --dataset", info.method),
@@ -96,6 +106,16 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         true => checkpoint::load(&checkpoint, &mut learner)?,
         false => Counters::default(),
     };
+    let standardised = match counters == Counters::default() {
+        true => initialise(options, &mut info, &mut learner)?,
+        false => false,
+    };
+    // The run folder is written once the run could start: a refused one leaves none behind.
+    write_run(&options.out, &info, &config)?;
+    fowm_lab::run::record_invocation(
+        &options.out,
+        fowm_lab::run::Invocation::now(format!("{:?}", options.device)),
+    )?;
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
     let (horizon, alpha) = (config.horizon, config.per_alpha);
     let offline = match &dataset {
@@ -113,8 +133,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         None => None,
     };
     // A new run takes its state standardisation from the offline data; a resumed one has its
-    // checkpoint's.
-    if counters == Counters::default() && config.normalise_state {
+    // checkpoint's, one started from another run's weights that run's.
+    if counters == Counters::default() && config.normalise_state && !standardised {
         if let Some(states) = buffers.offline.as_ref().and_then(ReplayBuffer::states) {
             learner.set_state_norm(StateNorm::of_states(&states))?;
         }
@@ -482,7 +502,7 @@ fn seed_torch(run_seed: u64, stream: Stream, index: usize) {
     tch::manual_seed((mixed >> 1) as i64);
 }
 
-/// The run's description and config: a new run's (written to its folder), or with `resume` the
+/// The run's description and config: a new run's (for its folder), or with `resume` the
 /// run's own, which must be of the same method and task.
 fn prepare_run(options: &TrainOptions, maker: &EnvMaker) -> anyhow::Result<(RunInfo, Config)> {
     let out = &options.out;
@@ -503,8 +523,62 @@ fn prepare_run(options: &TrainOptions, maker: &EnvMaker) -> anyhow::Result<(RunI
         info.method,
         info.task
     );
-    write_run(out, &info, &config)?;
     Ok((info, config))
+}
+
+/// Starts a run that has no checkpoint of its own yet from the checkpoint `--init-from` names
+/// (recording it in `info`), or from the one its run.toml recorded when it is resumed (if that
+/// file is unchanged). Returns whether the state standardisation came with the weights.
+fn initialise(
+    options: &TrainOptions,
+    info: &mut RunInfo,
+    learner: &mut Learner,
+) -> anyhow::Result<bool> {
+    if let Some(record) = &info.init_from {
+        let sha256 = fowm_data::format::file_sha256(&record.checkpoint)?;
+        anyhow::ensure!(
+            sha256 == record.sha256,
+            "cannot resume: {} changed since this run started from it (sha256 {sha256}, then {})",
+            record.checkpoint.display(),
+            record.sha256
+        );
+        let partial = !record.fresh.is_empty();
+        let got = checkpoint::init_from(&record.checkpoint, learner, record.optimiser, partial)?;
+        return Ok(got.standardisation);
+    }
+    let Some(init) = &options.init_from else { return Ok(false) };
+    anyhow::ensure!(
+        !options.resume,
+        "--init-from with --resume: a run's starting weights are chosen when it starts"
+    );
+    let path = checkpoint::resolve(&init.path).context("--init-from")?;
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let (source, _) = read_run(dir).with_context(|| {
+        format!("--init-from {}: not a checkpoint in a run folder", init.path.display())
+    })?;
+    let got = checkpoint::init_from(&path, learner, init.optimiser, init.partial)
+        .context("--init-from")?;
+    tracing::info!(
+        "started from {} ({} on {}, seed {}){}",
+        path.display(),
+        source.method,
+        source.task,
+        source.seed,
+        match got.fresh.is_empty() {
+            true => String::new(),
+            false => format!("; left at their initialisation: {}", got.fresh.join(", ")),
+        }
+    );
+    info.init_from = Some(InitFrom {
+        sha256: fowm_data::format::file_sha256(&path)?,
+        checkpoint: path,
+        task: source.task,
+        method: source.method,
+        seed: source.seed,
+        optimiser: init.optimiser,
+        fresh: got.fresh,
+    });
+    Ok(got.standardisation)
 }
 
 /// A new run's description: observations from the dataset (or `options.obs` without one).
@@ -543,6 +617,7 @@ fn new_run_info(options: &TrainOptions, maker: &EnvMaker) -> anyhow::Result<RunI
         obs_mode,
         observations,
         action_dim,
+        init_from: None,
     })
 }
 

@@ -56,6 +56,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         robot: Default::default(),
         envs: 1,
         video: None,
+        init_from: None,
     };
     let summary = train(&options).unwrap();
     let phases: Vec<(usize, Phase)> =

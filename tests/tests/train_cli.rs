@@ -203,5 +203,118 @@ fn bad_input_is_named() {
         "--checkpoint",
         dir.path().join("none/checkpoint.safetensors").to_str().unwrap(),
     ]);
-    assert!(!missing.status.success() && text(&missing).contains("run.toml"), "{}", text(&missing));
+    let expected = "no checkpoint or run folder at";
+    assert!(!missing.status.success() && text(&missing).contains(expected), "{}", text(&missing));
+}
+
+/// A TD-MPC run from scratch of `task` with `obs` observations at tiny sizes in DIR/NAME.
+fn scratch_run(
+    dir: &Path,
+    name: &str,
+    task: &str,
+    obs: &str,
+    extra: &[&str],
+) -> std::process::Output {
+    let run = dir.join(name);
+    let args = [
+        &["train", "--task", task, "--method", "tdmpc", "--obs", obs][..],
+        &["--out", run.to_str().unwrap(), "--set", "seed_steps=25", "--set", "num_channels=4"],
+        &["--set", "img_size=64", "--set", "eval_episodes=1", "--set", "eval_freq=1000"],
+        TINY,
+        extra,
+    ]
+    .concat();
+    agent(&args)
+}
+
+/// The checkpoint's tensors by name (their raw bytes).
+fn tensors(run: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let bytes = std::fs::read(run.join("checkpoint.safetensors")).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    file.tensors().into_iter().map(|(name, view)| (name, view.data().to_vec())).collect()
+}
+
+#[test]
+fn init_from_starts_a_run_from_another_runs_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    let source = scratch_run(dir, "reach", "xarm/reach", "all", &["--set", "train_steps=25"]);
+    assert!(source.status.success(), "{}", text(&source));
+    let reach = dir.join("reach");
+    let models = |run: &Path| {
+        let all = tensors(run);
+        all.into_iter().filter(|(name, _)| name.starts_with("model.")).collect::<Vec<_>>()
+    };
+
+    // The same task, another seed, no steps: the checkpoint it writes is the source's model.
+    let from = ["--init-from", reach.to_str().unwrap(), "--seed", "2", "--set", "train_steps=0"];
+    let same = scratch_run(dir, "again", "xarm/reach", "all", &from);
+    assert!(same.status.success(), "{}", text(&same));
+    assert!(!models(&reach).is_empty());
+    assert_eq!(models(&dir.join("again")), models(&reach), "started from the source's weights");
+    let info = std::fs::read_to_string(dir.join("again/run.toml")).unwrap();
+    for field in ["[init_from]", "task = \"xarm/reach\"", "method = \"tdmpc\"", "seed = 1"] {
+        assert!(info.contains(field), "{field} in {info}");
+    }
+    assert!(info.contains("sha256 = \"") && info.contains("optimiser = false"), "{info}");
+    let fresh_seed = scratch_run(dir, "fresh", "xarm/reach", "all", &from[2..]);
+    assert!(fresh_seed.status.success(), "{}", text(&fresh_seed));
+    assert_ne!(models(&dir.join("fresh")), models(&reach), "without --init-from: its own");
+
+    // Another task whose observations and actions have the same shapes (pixels and the arm's
+    // proprioception), from the checkpoint file itself, with the optimisers' state.
+    let file = reach.join("checkpoint.safetensors");
+    let from_file = ["--init-from", file.to_str().unwrap(), "--init-optimiser"];
+    let push = scratch_run(dir, "push", "xarm/push", "all", &[&from_file[..], &from[2..]].concat());
+    assert!(push.status.success(), "{}", text(&push));
+    let push_tensors = tensors(&dir.join("push"));
+    let optimiser = |t: &std::collections::BTreeMap<String, Vec<u8>>| {
+        t.iter()
+            .filter(|(n, _)| n.starts_with("optim."))
+            .map(|(_, v)| v.clone())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(optimiser(&push_tensors), optimiser(&tensors(&reach)), "the Adam moments too");
+    let info = std::fs::read_to_string(dir.join("push/run.toml")).unwrap();
+    assert!(info.contains("task = \"xarm/push\"") && info.contains("optimiser = true"), "{info}");
+
+    // States of another size (reach 14, push 35): refused, naming the tensors; with
+    // --init-partial the rest is kept and the refused ones named in run.toml.
+    let state = scratch_run(dir, "reach-state", "xarm/reach", "state", &["--set", "train_steps=0"]);
+    assert!(state.status.success(), "{}", text(&state));
+    let reach_state = dir.join("reach-state");
+    let from_state = ["--init-from", reach_state.to_str().unwrap()];
+    let refused = scratch_run(dir, "push-state", "xarm/push", "state", &from_state);
+    assert!(!refused.status.success(), "{}", text(&refused));
+    for expected in ["--init-from", "do not fit", "model.", "there, ", " here)"] {
+        assert!(text(&refused).contains(expected), "{expected:?} in {}", text(&refused));
+    }
+    let partial = [&from_state[..], &["--init-partial", "--set", "train_steps=0"]].concat();
+    let kept = scratch_run(dir, "push-partial", "xarm/push", "state", &partial);
+    assert!(kept.status.success(), "{}", text(&kept));
+    let info = std::fs::read_to_string(dir.join("push-partial/run.toml")).unwrap();
+    assert!(info.contains("fresh = [") && info.contains("there, "), "{info}");
+    let (source, partial) = (tensors(&reach_state), tensors(&dir.join("push-partial")));
+    let model: Vec<&String> = source.keys().filter(|n| n.starts_with("model.")).collect();
+    let kept: Vec<&&String> = model.iter().filter(|n| partial[**n] == source[**n]).collect();
+    // Only the encoder's first layer reads the state: every other tensor of the model is kept.
+    assert_eq!(kept.len(), model.len() - 1, "kept {kept:?} of {model:?}");
+    assert_eq!(info.matches("there, ").count(), 2, "the model's and the target's: {info}");
+
+    // What cannot be started from, by name.
+    let cases: &[(&[&str], &str)] = &[
+        (&["--init-from", "/nonexistent/run"], "no checkpoint or run folder at /nonexistent/run"),
+        (&["--init-from", dir.to_str().unwrap()], "is a folder without a checkpoint.safetensors"),
+        (&["--init-optimiser"], "--init-from"),
+        (&["--init-from", reach.to_str().unwrap(), "--resume"], "cannot be used with"),
+    ];
+    for (extra, expected) in cases {
+        let out = scratch_run(dir, "bad", "xarm/reach", "all", extra);
+        assert!(!out.status.success(), "{extra:?} succeeded");
+        assert!(text(&out).contains(expected), "{extra:?}: {expected:?} not in {}", text(&out));
+    }
+
+    // eval takes a run folder as well as its checkpoint.
+    let eval = agent(&["eval", "--checkpoint", reach.to_str().unwrap(), "--episodes", "1"]);
+    assert!(eval.status.success(), "{}", text(&eval));
 }

@@ -182,7 +182,7 @@ impl Manifest {
             hasher.update((bytes.len() as u64).to_le_bytes());
             hasher.update(&bytes);
         }
-        Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+        Ok(hex(&hasher.finalize()))
     }
 
     /// Replaces `dir/manifest.json` atomically.
@@ -190,6 +190,18 @@ impl Manifest {
         let text = serde_json::to_string_pretty(self).expect("a manifest serialises");
         write_atomically(&dir.join(MANIFEST), text.as_bytes())
     }
+}
+
+/// Bytes as lower-case hex.
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The SHA-256 of the file at `path` as hex.
+pub fn file_sha256(path: &Path) -> anyhow::Result<String> {
+    use sha2::{Digest, Sha256};
+    let bytes = fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(hex(&Sha256::digest(&bytes)))
 }
 
 /// The safetensors dtype of a wire dtype (datasets store float observations as float32).

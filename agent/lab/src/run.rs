@@ -21,6 +21,29 @@ pub struct RunInfo {
     pub obs_mode: ObsMode,
     pub observations: BTreeMap<String, FieldSpec>,
     pub action_dim: i64,
+    /// Where the run's starting weights came from (`train --init-from`; none: initialised).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<InitFrom>,
+}
+
+/// The checkpoint a run started from (`train --init-from`) and what it took of it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitFrom {
+    /// The checkpoint file.
+    pub checkpoint: PathBuf,
+    /// Its SHA-256 (hex): a run resumed before its first checkpoint starts from it again only if
+    /// the file is unchanged.
+    pub sha256: String,
+    /// The source run's task, method and seed (from its run.toml).
+    pub task: String,
+    pub method: Method,
+    pub seed: u64,
+    /// Whether the optimisers' state was taken too.
+    pub optimiser: bool,
+    /// The tensors that kept their initialisation (`--init-partial`), with why.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fresh: Vec<String>,
 }
 
 impl RunInfo {

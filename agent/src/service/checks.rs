@@ -146,6 +146,7 @@ mod tests {
             obs_mode: ObsMode::State,
             observations: Default::default(),
             action_dim: 3,
+            init_from: None,
         };
         TaskBounds::for_run(&info, &Config::default())
     }
