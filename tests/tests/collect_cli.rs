@@ -201,7 +201,7 @@ fn bad_arguments_are_named() {
         ),
         (
             &["--policy", "checkpoint:run/model.safetensors", "--episodes", "1"],
-            "cannot read run/run.toml",
+            "no checkpoint or run folder at run/model.safetensors",
         ),
         (&["--policy", "tdmpc-scratch", "--episodes", "1"], "--keep-episodes DIR"),
     ];
