@@ -203,6 +203,22 @@ fn bad_input_is_named() {
         "--checkpoint",
         dir.path().join("none/checkpoint.safetensors").to_str().unwrap(),
     ]);
+    // Nothing listens on port 1: said in plain words, without zenoh's source locations or logs.
+    let unreachable = agent(&[
+        "train",
+        "--task",
+        "xarm/reach",
+        "--dataset",
+        &data,
+        "--out",
+        run,
+        "--connect",
+        "tcp/127.0.0.1:1",
+    ]);
+    let said = text(&unreachable);
+    assert!(!unreachable.status.success(), "{said}");
+    assert!(said.contains("no fowm-server answered at tcp/127.0.0.1:1 (namespace fowm"), "{said}");
+    assert!(!said.contains(".rs:") && !said.contains("zenoh::"), "{said}");
     let expected = "no checkpoint or run folder at";
     assert!(!missing.status.success() && text(&missing).contains(expected), "{}", text(&missing));
 }

@@ -99,10 +99,12 @@ impl EnvMaker {
                     zenoh_config: zenoh_config.clone(),
                     ..fowm_client::SessionOptions::connect_to(endpoint)
                 };
-                Some(
-                    fowm_client::Client::open(&options, namespace)
-                        .with_context(|| format!("cannot reach a fowm server at {endpoint}"))?,
-                )
+                Some(fowm_client::Client::open(&options, namespace).with_context(|| {
+                    format!(
+                        "no fowm-server answered at {endpoint} (namespace {namespace}; is one \
+                         running there? `fowm-server --listen {endpoint}` starts one)"
+                    )
+                })?)
             }
             EnvSource::InProcess => None,
         };

@@ -4,8 +4,9 @@
 /// The environment variable that holds the log filter (`tracing_subscriber::EnvFilter` syntax).
 pub const LOG_ENV: &str = "FOWM_LOG";
 
-/// The filter used when [`LOG_ENV`] is unset or does not parse.
-pub const DEFAULT_FILTER: &str = "info,zenoh=warn";
+/// The filter used when [`LOG_ENV`] is unset or does not parse: zenoh's own warnings (a failed
+/// connection, with its source locations) are left to the errors fowm reports in plain words.
+pub const DEFAULT_FILTER: &str = "info,zenoh=error";
 
 /// How log lines are written (the `--log-format` flag of the fowm binaries).
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -52,7 +53,8 @@ pub fn init_logging(format: LogFormat) {
 }
 
 /// zenoh's targets that print the whole session config (its user/password among it) at debug
-/// and trace: held at info whatever [`LOG_ENV`] asks for.
+/// and trace: held at warn whatever [`LOG_ENV`] asks for (their info lines, a session opened or
+/// closed, are noise besides).
 pub const SECRET_LOGGING_TARGETS: [&str; 2] = ["zenoh::api::session", "zenoh::api::scouting"];
 
 /// The filter from [`LOG_ENV`] (or [`DEFAULT_FILTER`]), with [`SECRET_LOGGING_TARGETS`] capped.
@@ -60,7 +62,7 @@ fn filter() -> tracing_subscriber::EnvFilter {
     let filter = tracing_subscriber::EnvFilter::try_from_env(LOG_ENV)
         .unwrap_or_else(|_| DEFAULT_FILTER.into());
     SECRET_LOGGING_TARGETS.iter().fold(filter, |filter, target| {
-        filter.add_directive(format!("{target}=info").parse().expect("a valid directive"))
+        filter.add_directive(format!("{target}=warn").parse().expect("a valid directive"))
     })
 }
 

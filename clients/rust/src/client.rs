@@ -340,7 +340,9 @@ impl Client {
                 return Err(Error::new(
                     ErrorCode::Unavailable,
                     format!(
-                        "no fowm server in namespace {:?} answered within {:?}{tried}",
+                        "no fowm server in namespace {:?} answered within {:?}{tried}: is one \
+                         running, in this namespace? (`fowm-server list` shows the servers it \
+                         reaches)",
                         self.keys.namespace(),
                         self.timeout
                     ),

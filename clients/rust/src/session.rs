@@ -175,6 +175,7 @@ impl SessionOptions {
         use zenoh::Wait;
         let config = self.to_config()?;
         zenoh::open(config).wait().map_err(|e| {
+            let e = without_source_locations(&e.to_string());
             Error::new(ErrorCode::Unavailable, format!("cannot open a zenoh session ({self}): {e}"))
         })
     }
@@ -214,8 +215,55 @@ fn json(value: &impl serde::Serialize) -> String {
     serde_json::to_string(value).expect("strings and lists of strings serialise")
 }
 
+/// `text` without the source locations zenoh's errors carry (` at /…/src/x.rs:447.`): they
+/// tell a user nothing.
+pub fn without_source_locations(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    while let Some(at) = rest.find(" at ") {
+        let after = &rest[at + 4..];
+        let token_end = after.find(char::is_whitespace).unwrap_or(after.len());
+        let location = after[..token_end].find(".rs:").map(|i| {
+            let digits = after[i + 4..].bytes().take_while(u8::is_ascii_digit).count();
+            let end = i + 4 + digits;
+            end + usize::from(digits > 0 && after[end..].starts_with('.'))
+        });
+        match location {
+            Some(end) => {
+                out.push_str(&rest[..at]);
+                rest = &after[end..];
+            }
+            None => {
+                out.push_str(&rest[..at + 4]);
+                rest = after;
+            }
+        }
+    }
+    out.push_str(rest);
+    out.trim_end().to_owned()
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn zenoh_source_locations_are_taken_out_of_its_errors() {
+        let zenoh = "Unable to connect to any of [Single(tcp/127.0.0.1:7999)]!  at \
+                     /root/.cargo/registry/src/index.crates.io-1949cf8c6b5b557f/zenoh-1.10.2/src/\
+                     net/runtime/orchestrator.rs:447.";
+        assert_eq!(
+            super::without_source_locations(zenoh),
+            "Unable to connect to any of [Single(tcp/127.0.0.1:7999)]!"
+        );
+        let nested = "[127.0.0.1:7999: Connection refused (os error 111) at /x/src/tcp.rs:105.] \
+                      at /x/src/tcp.rs:133. at /y/unicast.rs:287.";
+        assert_eq!(
+            super::without_source_locations(nested),
+            "[127.0.0.1:7999: Connection refused (os error 111)]"
+        );
+        let plain = "look at the server at tcp/host:7447";
+        assert_eq!(super::without_source_locations(plain), plain, "no location: unchanged");
+    }
+
     use super::*;
 
     #[test]
