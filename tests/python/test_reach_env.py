@@ -123,9 +123,19 @@ def test_dead_server_raises_within_the_timeout(fresh_server):
     assert time.monotonic() - started < 5
 
 
-def test_no_server_is_unavailable():
-    with pytest.raises(fowm.Unavailable):
+def test_no_server_is_unavailable_in_plain_words():
+    expected = r"no fowm-server answered at tcp/127.0.0.1:9 \(namespace 'pytest/none'; is one running"
+    with pytest.raises(fowm.Unavailable, match=expected) as e:
         fowm.make("xarm/reach", connect="tcp/127.0.0.1:9", namespace="pytest/none", timeout=1.0)
+    assert ".rs:" not in str(e.value), "zenoh's source locations are taken out"
+
+
+def test_zenoh_source_locations_are_taken_out_of_errors():
+    from fowm.client import _without_source_locations
+    nested = ("[127.0.0.1:7999: Connection refused (os error 111) at /x/src/tcp.rs:105.] at /x/src/tcp.rs:133. "
+              "at /y/unicast.rs:287.")
+    assert _without_source_locations(nested) == "[127.0.0.1:7999: Connection refused (os error 111)]"
+    assert _without_source_locations("look at the server at tcp/host:7447") == "look at the server at tcp/host:7447"
 
 
 def test_wire_arrays_decode_without_copy():

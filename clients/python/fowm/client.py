@@ -24,6 +24,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import secrets
 import threading
 import time
@@ -218,7 +219,10 @@ class Client:
         try:
             self.session = zenoh.open(config)
         except Exception as e:  # zenoh raises its own ZError
-            raise errors.Unavailable(f"cannot connect to {connect}: {e}") from e
+            raise errors.Unavailable(
+                f"no fowm-server answered at {connect} (namespace {namespace!r}; is one running there? "
+                f"`fowm-server --listen {connect}` starts one): {_without_source_locations(str(e))}"
+            ) from e
         self.id = str(self.session.zid())
         self._token = self.session.liveliness().declare_token(self.keys.client(self.id))
 
@@ -306,7 +310,8 @@ class Client:
                 tried = f" (passed over: {'; '.join(passed_over)})" if passed_over else ""
                 raise errors.Unavailable(
                     f"no fowm server in namespace {self.keys.namespace!r} answered at {self.endpoint} within "
-                    f"{self.timeout:g} s{tried}"
+                    f"{self.timeout:g} s{tried}: is one running, in this namespace? (`fowm-server list` shows "
+                    "the servers it reaches)"
                 )
             time.sleep(0.05)
 
@@ -646,6 +651,11 @@ read_signing_key = signing.read_secret_key_file
 _NO_REPLY = object()
 # What `_servers_reply` returns for a reply it does not take.
 _NOT_TAKEN = object()
+
+
+def _without_source_locations(text: str) -> str:
+    """`text` without the source locations zenoh's errors carry (` at /.../src/x.rs:447.`)."""
+    return re.sub(r"\s+at \S*?\.rs:\d+\.?", "", text).rstrip()
 
 
 def _account_of(config) -> str | None:
