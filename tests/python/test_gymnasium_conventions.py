@@ -36,6 +36,27 @@ def test_the_registration_carries_the_episode_limit_and_gym_make_can_shorten_it(
         env.close()
 
 
+def test_fowm_make_gives_the_spec_gymnasium_make_would(server):
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+    env = fowm.make("xarm/push", connect=server.endpoint, namespace=server.namespace, obs="state")
+    try:
+        assert env.spec.id == "fowm/XarmPush-v0" and env.spec.max_episode_steps == 50
+        assert env.spec.kwargs["obs"] == "state" and env.spec.kwargs["connect"] == server.endpoint
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env)
+        assert not [w for w in caught if "spec" in str(w.message)], [str(w.message) for w in caught]
+    finally:
+        env.close()
+    again = gym.make(env.spec)
+    try:
+        assert again.unwrapped.task == "xarm/push" and again.spec.id == "fowm/XarmPush-v0"
+    finally:
+        again.close()
+
+
 def test_gym_make_vec_builds_fowm_vector_envs(server):
     envs = gym.make_vec("fowm/XarmReach-v0", num_envs=3, connect=server.endpoint, namespace=server.namespace)
     try:

@@ -288,8 +288,15 @@ def make(
     """
     kwargs.setdefault("image_size", native_image_size(task))
     client, options = prepare(**kwargs)
-    return FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size,
-                   channels_last=channels_last)
+    env = FowmEnv(client, task, server=server, seed=seed, options=options, render_mode=render_mode, render_size=render_size,
+                  channels_last=channels_last)
+    # The spec gymnasium.make gives its envs (it sets its own over this one): check_env and wrappers read it, and
+    # gymnasium.make(env.spec) makes the same env again.
+    from .registration import gym_id
+    made_with = {"task": task, "seed": seed, "server": server, "render_size": render_size, "channels_last": channels_last}
+    env.spec = gym.envs.registration.EnvSpec(id=gym_id(task), entry_point="fowm.env:make", kwargs={**made_with, **kwargs},
+                                             max_episode_steps=env.max_episode_steps)
+    return env
 
 
 # gymnasium.make reads the entry point's metadata to wrap render modes it lacks (rgb_array_list
