@@ -1,18 +1,19 @@
 //! The run's records: RUN/metrics.csv (update figures, per 100 offline updates and per online
 //! episode), RUN/eval.csv (every evaluation's means), RUN/eval_episodes.csv (every evaluation
-//! episode), and RUN/curve.png (success against steps, the offline phase shaded) drawn from them
-//! at the end; and `fowm-agent eval --csv`'s file of one evaluation's episodes.
+//! episode), and RUN/curve.png (success beside return against steps, the offline phase shaded)
+//! drawn at the end from every evaluation of the run, a resumed one's earlier part included; and
+//! `fowm-agent eval --csv`'s file of one evaluation's episodes.
 
 use crate::evaluate::{EpisodeRecord, Evaluation};
 use crate::learner::UpdateMetrics;
 use anyhow::Context;
 use fowm_chart::{self as chart, LineChart, Series};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
 
 /// The training phase a record belongs to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Phase {
     Offline,
@@ -20,7 +21,7 @@ pub enum Phase {
 }
 
 /// Where in the run a record was taken.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct At {
     /// Updates and agent steps so far (offline updates, then online agent steps).
     pub step: usize,
@@ -34,10 +35,44 @@ impl At {
     const COLUMNS: [&str; 3] = ["step", "env_step", "phase"];
 }
 
-/// The run's evaluations, as in RUN/eval.csv and RUN/eval_episodes.csv.
+/// The run's evaluations, as in RUN/eval.csv and RUN/eval_episodes.csv: those of a resumed run's
+/// earlier part (read back from eval.csv: their means, no episodes), then this process's.
 #[derive(Clone, Debug, Default)]
 pub struct Summary {
     pub evaluations: Vec<(At, Evaluation)>,
+}
+
+/// An RUN/eval.csv row.
+#[derive(Deserialize)]
+struct EvalRow {
+    step: usize,
+    env_step: usize,
+    phase: Phase,
+    episode_reward: f64,
+    episode_success: f64,
+}
+
+/// The evaluations RUN/eval.csv already holds (none if it does not exist), each step once (its
+/// last row: a resume may log a step again).
+fn earlier_evaluations(path: &Path) -> anyhow::Result<Vec<(At, Evaluation)>> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let mut reader =
+        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut evaluations: Vec<(At, Evaluation)> = Vec::new();
+    for row in reader.deserialize() {
+        let row: EvalRow = row.with_context(|| format!("{}: a malformed row", path.display()))?;
+        let evaluation = Evaluation {
+            episode_reward: row.episode_reward,
+            success_rate: row.episode_success,
+            episodes: Vec::new(),
+        };
+        let at = At { step: row.step, env_step: row.env_step, phase: row.phase };
+        evaluations.retain(|(earlier, _)| (earlier.step, earlier.phase) != (at.step, at.phase));
+        evaluations.push((at, evaluation));
+    }
+    Ok(evaluations)
 }
 
 /// Appends the run's CSV files (headers only when new, so a resumed run continues them).
@@ -90,12 +125,14 @@ impl Logger {
             At::COLUMNS.into_iter().chain(["episode_reward", "episode_success"]).collect();
         let episodes_header: Vec<&str> =
             At::COLUMNS.into_iter().chain(EpisodeRecord::COLUMNS).collect();
+        let evals = append_csv(&dir.join("eval.csv"), &eval_header)?;
+        let evaluations = earlier_evaluations(&dir.join("eval.csv"))?;
         Ok(Self {
             dir: dir.to_owned(),
             metrics: append_csv(&dir.join("metrics.csv"), &metrics_header)?,
-            evals: append_csv(&dir.join("eval.csv"), &eval_header)?,
+            evals,
             eval_episodes: append_csv(&dir.join("eval_episodes.csv"), &episodes_header)?,
-            summary: Summary::default(),
+            summary: Summary { evaluations },
         })
     }
 
@@ -118,39 +155,51 @@ impl Logger {
             write_row(&mut self.eval_episodes, (at, episode), "eval_episodes.csv")?;
         }
         write_row(&mut self.evals, (at, e.episode_reward, e.success_rate), "eval.csv")?;
-        self.summary.evaluations.push((at, e));
+        let evaluations = &mut self.summary.evaluations;
+        evaluations.retain(|(earlier, _)| (earlier.step, earlier.phase) != (at.step, at.phase));
+        evaluations.push((at, e));
         Ok(())
     }
 
-    /// Draws RUN/curve.png from this run's evaluations; returns the summary.
+    /// Draws RUN/curve.png from the run's evaluations (success beside return); returns the
+    /// summary.
     pub fn finish(self, title: &str) -> anyhow::Result<Summary> {
-        let points = |phase: Phase| -> Vec<(f64, f64)> {
-            let evaluations = self.summary.evaluations.iter();
-            evaluations
-                .filter(|(at, _)| at.phase == phase)
-                .map(|(at, e)| (at.step as f64, 100.0 * e.success_rate))
+        let series = |value: fn(&Evaluation) -> f64| -> Vec<Series> {
+            let points = |phase: Phase| -> Vec<(f64, f64)> {
+                let evaluations = self.summary.evaluations.iter();
+                evaluations
+                    .filter(|(at, _)| at.phase == phase)
+                    .map(|(at, e)| (at.step as f64, value(e)))
+                    .collect()
+            };
+            let (offline, mut online) = (points(Phase::Offline), points(Phase::Online));
+            if let (Some(&last), false) = (offline.last(), online.is_empty()) {
+                online.insert(0, last);
+            }
+            [("offline pretraining", offline), ("online finetuning", online)]
+                .into_iter()
+                .filter(|(_, points)| !points.is_empty())
+                .map(|(label, points)| Series { label: label.to_owned(), points, runs: Vec::new() })
                 .collect()
         };
-        let (offline, mut online) = (points(Phase::Offline), points(Phase::Online));
-        let boundary = offline.last().copied();
-        if let (Some(last), false) = (boundary, online.is_empty()) {
-            online.insert(0, last);
-        }
-        let series: Vec<Series> = [("offline pretraining", offline), ("online finetuning", online)]
-            .into_iter()
-            .filter(|(_, points)| !points.is_empty())
-            .map(|(label, points)| Series { label: label.to_owned(), points, runs: Vec::new() })
-            .collect();
-        let chart = LineChart {
+        let boundary =
+            self.summary.evaluations.iter().rev().find(|(at, _)| at.phase == Phase::Offline);
+        let boundary = boundary.map(|(at, _)| (at.step as f64, "online finetuning starts"));
+        let success = series(|e| 100.0 * e.success_rate);
+        let returns = series(|e| e.episode_reward);
+        let chart = |series, y_label, y_range| LineChart {
             title,
             x_label: "step (offline updates, then online agent steps)",
-            y_label: "evaluation success (%)",
-            series: &series,
-            y_range: Some((0.0, 100.0)),
-            phase_boundary: boundary.map(|(step, _)| (step, "online finetuning starts")),
+            y_label,
+            series,
+            y_range,
+            phase_boundary: boundary,
             shaded_label: None,
         };
-        chart::line_chart(&self.dir.join("curve.png"), &chart)?;
+        let success = chart(&success, "evaluation success (%)", Some((0.0, 100.0)));
+        let returns = chart(&returns, "evaluation return", None);
+        let panels: [(&LineChart, &[chart::Band]); 2] = [(&success, &[]), (&returns, &[])];
+        chart::line_charts_side_by_side(&self.dir.join("curve.png"), &panels)?;
         Ok(self.summary)
     }
 }
@@ -189,6 +238,30 @@ mod tests {
         let error = append_csv(&path, &["a", "b", "c"]).expect_err("refused").to_string();
         assert!(error.contains("eval_episodes.csv has the columns [\"a\", \"b\"]"), "{error}");
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "a,b\n");
+    }
+
+    #[test]
+    fn a_resumed_run_keeps_its_earlier_evaluations_each_step_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = "step,env_step,phase,episode_reward,episode_success\n0,0,offline,-9,0\n\
+                    20,0,offline,-5,0.5\n45,50,online,-2,0.25\n45,50,online,-1,0.75\n";
+        std::fs::write(dir.path().join("eval.csv"), rows).unwrap();
+        let mut logger = Logger::open(dir.path()).unwrap();
+        let at = At { step: 70, env_step: 100, phase: Phase::Online };
+        logger.evaluation(at, Evaluation::of(Vec::new())).unwrap();
+        let summary = logger.finish("a run").unwrap();
+        let seen: Vec<(usize, Phase, f64)> =
+            summary.evaluations.iter().map(|(at, e)| (at.step, at.phase, e.success_rate)).collect();
+        assert_eq!(
+            seen,
+            [
+                (0, Phase::Offline, 0.0),
+                (20, Phase::Offline, 0.5),
+                (45, Phase::Online, 0.75),
+                (70, Phase::Online, 0.0)
+            ]
+        );
+        assert!(dir.path().join("curve.png").is_file());
     }
 
     #[test]

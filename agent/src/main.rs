@@ -2,6 +2,7 @@
 //! dataset tools (`collect`, `dataset`, as in fowm-data, plus trained agents as policies),
 //! `bench`, `sweep` and `report` (experiments over many runs), and `info` (the libtorch runtime).
 
+use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use fowm_agent::{
     Checkpoints, Config, DeviceChoice, InitOptions, Method, TrainOptions, Video, VideoSchedule,
@@ -198,12 +199,12 @@ struct BenchArgs {
 
 #[derive(Debug, Args)]
 struct TrainArgs {
-    /// Task id, e.g. xarm/reach
-    #[arg(long)]
-    task: String,
-    /// The learning method
-    #[arg(long, value_enum, default_value_t = Method::Fowm)]
-    method: Method,
+    /// Task id, e.g. xarm/reach (with --resume: the run's)
+    #[arg(long, required_unless_present = "resume")]
+    task: Option<String>,
+    /// The learning method [default: fowm; with --resume: the run's]
+    #[arg(long, value_enum)]
+    method: Option<Method>,
     /// Offline dataset folder (fowm-agent collect); not used by tdmpc
     #[arg(long)]
     dataset: Option<PathBuf>,
@@ -226,7 +227,8 @@ struct TrainArgs {
     /// Observations without a dataset (tdmpc from scratch)
     #[arg(long, value_enum, default_value_t = ObsMode::State)]
     obs: ObsMode,
-    /// Continue the run in --out from its checkpoint
+    /// Continue the run in --out from its checkpoint, with its own task, method, dataset and
+    /// config.toml (edit train_steps there to extend it)
     #[arg(long)]
     resume: bool,
     /// Also write every finished online episode into a new dataset in this folder (with
@@ -459,12 +461,47 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// What `train` runs: the task, method, dataset and config given, or with `--resume` the run's
+/// own (flags that contradict them are refused).
+fn run_description(args: &TrainArgs) -> anyhow::Result<(String, Method, Option<PathBuf>, Config)> {
+    if !args.resume {
+        let task = args.task.clone().context("--task is needed to start a run")?;
+        let method = args.method.unwrap_or(Method::Fowm);
+        let config = Config::resolve(&task, method, args.config.as_deref(), &args.sets)?;
+        return Ok((task, method, args.dataset.clone(), config));
+    }
+    anyhow::ensure!(
+        args.sets.is_empty() && args.config.is_none(),
+        "--set and --config do not apply with --resume: the run keeps its {} (edit it there, \
+         e.g. train_steps to extend the run)",
+        args.out.join("config.toml").display()
+    );
+    let (info, config) = fowm_lab::run::read_run(&args.out)
+        .with_context(|| format!("cannot resume: {} holds no run", args.out.display()))?;
+    let differs = |given: Option<String>, own: String, what: &str| match given {
+        Some(given) if given != own => Err(anyhow::anyhow!(
+            "cannot resume: the run in {} has {what} {own}, not {given}",
+            args.out.display()
+        )),
+        _ => Ok(()),
+    };
+    differs(args.task.clone(), info.task.clone(), "task")?;
+    differs(args.method.map(|m| m.to_string()), info.method.to_string(), "method")?;
+    let place = |d: &PathBuf| d.canonicalize().unwrap_or(d.clone()).display().to_string();
+    differs(
+        args.dataset.as_ref().map(place),
+        info.dataset.as_ref().map_or("none".into(), place),
+        "dataset",
+    )?;
+    Ok((info.task, info.method, info.dataset, config))
+}
+
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
-    let config = Config::resolve(&args.task, args.method, args.config.as_deref(), &args.sets)?;
+    let (task, method, dataset, config) = run_description(&args)?;
     let options = TrainOptions {
-        task: args.task,
-        method: args.method,
-        dataset: args.dataset,
+        task,
+        method,
+        dataset,
         out: args.out.clone(),
         config,
         seed: args.seed,

@@ -155,9 +155,22 @@ fn resume_finishes_the_online_budget_it_was_given() {
     let text_config =
         std::fs::read_to_string(&config).unwrap().replace("train_steps = 25", "train_steps = 50");
     std::fs::write(&config, text_config).unwrap();
-    let resumed =
-        agent(&["train", "--task", "xarm/reach", "--out", run.to_str().unwrap(), "--resume"]);
+    // Flags that would contradict the run are refused; it needs none of what run.toml holds.
+    let out = run.to_str().unwrap();
+    let refused: &[(&[&str], &str)] = &[
+        (&["--set", "train_steps=60"], "--set and --config do not apply with --resume"),
+        (&["--task", "xarm/push"], "has task xarm/reach, not xarm/push"),
+        (&["--method", "iql"], "has method fowm, not iql"),
+    ];
+    for (extra, expected) in refused {
+        let out = agent(&[&["train", "--out", out, "--resume"][..], extra].concat());
+        assert!(!out.status.success(), "{extra:?} succeeded");
+        assert!(text(&out).contains(expected), "{expected:?} not in {}", text(&out));
+    }
+    let resumed = agent(&["train", "--out", out, "--resume"]);
     assert!(resumed.status.success(), "{}", text(&resumed));
+    // The closing line tells the whole run: before, end of offline, online at 25 and at 50.
+    assert!(text(&resumed).contains("(4 evaluations;"), "{}", text(&resumed));
     let metrics = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let online: Vec<&str> = metrics.lines().filter(|l| l.contains(",online,")).collect();
     assert_eq!(online.len(), 2, "one more online episode after resuming: {metrics}");
