@@ -15,7 +15,7 @@ use anyhow::Context;
 use fowm_common::progress::{Display, Progress};
 use fowm_data::collect::{new_manifest, random_action, Provenance};
 use fowm_data::source::{EnvMaker, EnvSource};
-use fowm_data::{Dataset, DatasetWriter, Episode, Manifest};
+use fowm_data::{Dataset, DatasetWriter, Episode, FieldSpec, Manifest};
 use fowm_envs::{Env, EnvOptions, EnvSpec, InfoValue, ObsMode, Observation, Space};
 use fowm_lab::config::Config;
 use fowm_lab::run::{read_run, write_run, InitFrom, RunInfo};
@@ -97,8 +97,14 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     let observed = Episode::field_specs(&first);
     anyhow::ensure!(
         observed == info.observations,
-        "the env's observations {observed:?} differ from the run's {:?}",
-        info.observations
+        "{} observes {}, the run {} ({})",
+        info.task,
+        FieldSpec::describe(&observed),
+        FieldSpec::describe(&info.observations),
+        match &dataset {
+            Some(d) => format!("from its dataset, collected on {}", d.manifest.task),
+            None => "as recorded when it started".to_owned(),
+        }
     );
     let mut learner = crate::Learner::for_run(&info, &config, options.device)?;
     let checkpoint = options.out.join(checkpoint::CHECKPOINT);

@@ -86,8 +86,10 @@ def test_server_errors_carry_code_and_message(server):
         client.request(client.keys.env_op(env.server, secrets.token_hex(16), "step"), {})
     with pytest.raises(fowm.BadRequest, match="32 lowercase hex"):
         client.request(client.keys.env_op(env.server, "7", "step"), {})
-    with pytest.raises(fowm.BadRequest):
+    with pytest.raises(fowm.BadRequest, match=r"invalid reset request body: seed: a value of the wrong type \(a string\)"):
         client.request(client.keys.env_op(env.server, env.env_id, "reset"), {"seed": "x"})
+    with pytest.raises(fowm.BadRequest, match="options.image_size: invalid value: integer `-3`"):
+        fowm.make("xarm/reach", connect=server.endpoint, namespace=server.namespace, obs="rgb", image_size=-3)
     with pytest.raises(ValueError):
         env.reset(seed=-1)
     # The env still works after all of that.

@@ -232,9 +232,15 @@ fn bad_arguments_are_named() {
     for command in ["stats", "hash"] {
         let missing = agent(&["dataset", command, dir.path().join("nowhere").to_str().unwrap()]);
         assert!(
-            !missing.status.success() && text(&missing).contains("manifest.json"),
+            !missing.status.success() && text(&missing).contains("no dataset at"),
             "{command}: {}",
             text(&missing)
+        );
+        let not_one = agent(&["dataset", command, dir.path().to_str().unwrap()]);
+        assert!(
+            text(&not_one).contains("is not a fowm dataset (no manifest.json in it)"),
+            "{command}: {}",
+            text(&not_one)
         );
     }
     // A dataset whose chunk is gone: the hash names the missing file.

@@ -200,7 +200,8 @@ fn bad_input_is_named() {
         (&["--dataset", &data], "collected with action repeat 1, the config has action_repeat = 2"),
         (&["--dataset", &data, "--device", "cuda"], "--device cuda: no CUDA device"),
         (&["--dataset", &data, "--device", "tpu"], "invalid value 'tpu' for '--device <DEVICE>'"),
-        (&["--dataset", nowhere.to_str().unwrap()], "manifest.json"),
+        (&["--dataset", nowhere.to_str().unwrap()], "no dataset at"),
+        (&["--dataset", "/tmp"], "/tmp is not a fowm dataset (no manifest.json in it)"),
         (&["--dataset", &data, "--robot", "arm=left"], "unknown robot option \"arm\""),
         (&["--dataset", &data, "--robot", "controller"], "\"controller\" is not KEY=VALUE"),
         (&["--dataset", &data, "--envs", "0"], "--envs must be at least 1"),
@@ -216,6 +217,22 @@ fn bad_input_is_named() {
         "--checkpoint",
         dir.path().join("none/checkpoint.safetensors").to_str().unwrap(),
     ]);
+    // A dataset of another task: both observation specs in words, and the dataset's task.
+    let other_task = agent(&[
+        "train",
+        "--task",
+        "xarm/push",
+        "--dataset",
+        &data,
+        "--out",
+        run,
+        "--set",
+        "action_repeat=1",
+    ]);
+    let expected = "xarm/push observes state float32[35], the run state float32[14] (from its \
+                    dataset, collected on xarm/reach)";
+    assert!(text(&other_task).contains(expected), "{}", text(&other_task));
+    assert!(!Path::new(run).exists(), "a refused run leaves no folder behind");
     // Nothing listens on port 1: said in plain words, without zenoh's source locations or logs.
     let unreachable = agent(&[
         "train",

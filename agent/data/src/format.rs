@@ -47,6 +47,19 @@ impl FieldSpec {
     pub fn row_len(&self) -> usize {
         self.shape.iter().product()
     }
+
+    /// Observation fields in words: `state float32[35], rgb uint8[3, 84, 84]`.
+    pub fn describe(fields: &std::collections::BTreeMap<String, FieldSpec>) -> String {
+        let field = |(name, spec): (&String, &FieldSpec)| format!("{name} {spec}");
+        fields.iter().map(field).collect::<Vec<_>>().join(", ")
+    }
+}
+
+impl std::fmt::Display for FieldSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let shape: Vec<String> = self.shape.iter().map(usize::to_string).collect();
+        write!(f, "{}[{}]", self.dtype, shape.join(", "))
+    }
 }
 
 /// One chunk file and what it holds.
@@ -145,6 +158,12 @@ impl Manifest {
     /// Reads and checks `dir/manifest.json`.
     pub fn read(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join(MANIFEST);
+        anyhow::ensure!(dir.exists(), "no dataset at {}: no such folder", dir.display());
+        anyhow::ensure!(
+            path.exists(),
+            "{} is not a fowm dataset (no {MANIFEST} in it)",
+            dir.display()
+        );
         let text =
             fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
         let manifest: Manifest = serde_json::from_str(&text)

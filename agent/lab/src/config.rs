@@ -235,8 +235,9 @@ impl Config {
         for set in sets {
             overlay_set(&mut table, set)?;
         }
-        let config =
-            Config::derived(toml::Value::Table(table).try_into().context("the resolved config")?);
+        let config = Config::derived(
+            toml::Value::Table(table).try_into().map_err(typed).context("the resolved config")?,
+        );
         config.validate()?;
         Ok(config)
     }
@@ -248,7 +249,10 @@ impl Config {
             toml::Table::try_from(Config::unresolved()).expect("the defaults serialise");
         overlay(&mut table, parse_table(text).with_context(|| origin.to_owned())?, origin)?;
         let config = Config::derived(
-            toml::Value::Table(table).try_into().with_context(|| origin.to_owned())?,
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(typed)
+                .with_context(|| origin.to_owned())?,
         );
         config.validate()?;
         Ok(config)
@@ -268,7 +272,9 @@ impl Config {
             );
             overlay_set(&mut table, set)?;
         }
-        let config = Config::derived(toml::Value::Table(table).try_into().context("the config")?);
+        let config = Config::derived(
+            toml::Value::Table(table).try_into().map_err(typed).context("the config")?,
+        );
         config.validate()?;
         Ok(config)
     }
@@ -479,6 +485,21 @@ fn overlay_set(table: &mut toml::Table, set: &str) -> anyhow::Result<()> {
     overlay(table, toml::Table::from_iter([(key.to_owned(), value)]), &format!("--set {set}"))
 }
 
+/// A typed conversion's error as "config key KEY: what is wrong" (toml puts the key on a line of
+/// its own, and names Rust's types).
+fn typed(e: toml::de::Error) -> anyhow::Error {
+    let text = e.to_string();
+    let mut lines = text.lines();
+    let what = lines.next().unwrap_or_default();
+    let what = ["u32", "u64", "usize"].iter().fold(what.to_owned(), |what, rust| {
+        what.replace(&format!("expected {rust}"), "expected a whole number ≥ 0")
+    });
+    match lines.find_map(|l| l.strip_prefix("in `").and_then(|l| l.strip_suffix('`'))) {
+        Some(key) => anyhow::anyhow!("config key {key}: {what}"),
+        None => anyhow::anyhow!("{text}"),
+    }
+}
+
 /// Sets each key of `over` in `base`; a key `base` lacks is an error naming it and `origin`.
 fn overlay(base: &mut toml::Table, over: toml::Table, origin: &str) -> anyhow::Result<()> {
     for (key, value) in over {
@@ -514,6 +535,18 @@ mod tests {
         let sets = ["eval_freq=250".into(), "offline_eval_freq=1000".into()];
         let c = Config::resolve("xarm/push", Method::Fowm, None, &sets).unwrap();
         assert_eq!((c.offline_eval_every(), c.eval_freq), (1000, 250));
+    }
+
+    #[test]
+    fn a_value_of_the_wrong_range_names_its_key_in_words() {
+        let err = Config::resolve("xarm/reach", Method::Fowm, None, &["img_size=-3".into()]);
+        let err = format!("{:#}", err.unwrap_err());
+        assert!(
+            err.contains(
+                "config key img_size: invalid value: integer `-3`, expected a whole number ≥ 0"
+            ),
+            "{err}"
+        );
     }
 
     #[test]

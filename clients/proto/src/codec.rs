@@ -11,20 +11,47 @@ pub fn encode<T: Serialize>(body: &T) -> Vec<u8> {
     rmp_serde::to_vec_named(body).expect("protocol bodies always encode")
 }
 
-/// Decodes a body of type `T`; `what` names the body in the error (e.g. "step request").
+/// Decodes a body of type `T`; `what` names the body in the error (e.g. "step request"), and the
+/// field that is wrong where there is one (`options.image_size`).
 ///
 /// An empty payload decodes as an empty map, so requests without arguments may send nothing.
 pub fn decode<T: DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T, Error> {
     const EMPTY_MAP: &[u8] = &[0x80];
     let bytes = if bytes.is_empty() { EMPTY_MAP } else { bytes };
     let mut de = rmp_serde::Deserializer::new(bytes);
-    let value = T::deserialize(&mut de)
-        .map_err(|e| Error::bad_request(format!("invalid {what} body: {e}")))?;
+    let value = T::deserialize(&mut de).map_err(|e| {
+        // Decoded again, tracking where it is, only to name the field: no cost when it decodes.
+        let mut again = rmp_serde::Deserializer::new(bytes);
+        let path = serde_path_to_error::deserialize::<_, T>(&mut again)
+            .err()
+            .map(|e| e.path().to_string());
+        let at = path.filter(|p| p != ".").map(|p| format!(" {p}:")).unwrap_or_default();
+        Error::bad_request(format!("invalid {what} body:{at} {}", in_words(&e)))
+    })?;
     let consumed = de.get_ref().len();
     if consumed != 0 {
         return Err(Error::bad_request(format!("invalid {what} body: {consumed} trailing bytes")));
     }
     Ok(value)
+}
+
+/// A decoding error in words: a value of the wrong type says which type it was (rmp says
+/// "wrong msgpack marker FixStr(1)").
+fn in_words(e: &rmp_serde::decode::Error) -> String {
+    use rmp::Marker::*;
+    let rmp_serde::decode::Error::TypeMismatch(marker) = e else { return e.to_string() };
+    let kind = match marker {
+        FixPos(_) | FixNeg(_) | U8 | U16 | U32 | U64 | I8 | I16 | I32 | I64 => "an integer",
+        F32 | F64 => "a float",
+        True | False => "a boolean",
+        Null => "nil",
+        FixStr(_) | Str8 | Str16 | Str32 => "a string",
+        Bin8 | Bin16 | Bin32 => "binary data",
+        FixArray(_) | Array16 | Array32 => "an array",
+        FixMap(_) | Map16 | Map32 => "a map",
+        _ => return e.to_string(),
+    };
+    format!("a value of the wrong type ({kind})")
 }
 
 /// Encodes a `batch` reply from each item's encoded reply body (spliced in as it is) or error,
@@ -164,6 +191,18 @@ mod tests {
             encode(&std::collections::BTreeMap::from([("task", "a"), ("colour", "b")]));
         let err = decode::<MakeRequest>(&unknown_field, "make request").unwrap_err();
         assert!(err.message.contains("colour"), "{}", err.message);
+        let bad_size = rmpv::Value::Map(vec![
+            ("task".into(), "xarm/reach".into()),
+            ("options".into(), rmpv::Value::Map(vec![("image_size".into(), (-3).into())])),
+        ]);
+        let mut bytes = Vec::new();
+        rmpv::encode::write_value(&mut bytes, &bad_size).unwrap();
+        let err = decode::<MakeRequest>(&bytes, "make request").unwrap_err();
+        assert!(
+            err.message.starts_with("invalid make request body: options.image_size: invalid value"),
+            "the field is named: {}",
+            err.message
+        );
         let mut trailing = encode(&StepRequest::new(Array::from_f32(vec![0.0; 3])));
         trailing.push(0xc0);
         assert!(decode::<StepRequest>(&trailing, "step request").is_err());
