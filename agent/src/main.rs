@@ -133,6 +133,7 @@ struct ServeArgs {
     /// A native zenoh config file (JSON5), e.g. with credentials
     #[arg(long, value_name = "FILE")]
     zenoh_config: Option<PathBuf>,
+    /// Where libtorch computes (cuda: a CUDA build of libtorch and a GPU)
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     /// The learner's key file, which `observe` and `save` need: whoever holds it feeds the
@@ -172,6 +173,7 @@ struct CompareArgs {
 
 #[derive(Debug, Args)]
 struct BenchArgs {
+    /// Where libtorch computes (cuda: a CUDA build of libtorch and a GPU)
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     /// Timed runs of each case
@@ -218,8 +220,10 @@ struct TrainArgs {
     /// Override one config key (repeatable), e.g. --set offline_steps=2000
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
+    /// The run's seed: its initialisation, sampling, exploration and evaluation start states
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Where libtorch computes (cuda: a CUDA build of libtorch and a GPU)
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     #[command(flatten)]
@@ -267,12 +271,14 @@ struct EvalArgs {
     /// Task to evaluate on (default: the run's)
     #[arg(long)]
     task: Option<String>,
+    /// Evaluation episodes
     #[arg(long, default_value_t = 20)]
     episodes: usize,
     /// Episode i starts from seed SEED + i (the same default for every checkpoint, so they
     /// compare on the same episodes; training's rounds use other seeds)
     #[arg(long, default_value_t = fowm_agent::FIXED_SEEDS)]
     seed: u64,
+    /// Where libtorch computes (cuda: a CUDA build of libtorch and a GPU)
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     #[command(flatten)]
@@ -687,4 +693,16 @@ fn run_compare(args: CompareArgs) -> anyhow::Result<()> {
         None => println!("  updates: this CPU has no AMX-BF16, so updates run in float32"),
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_argument_has_help_text() {
+        use clap::CommandFactory;
+        let missing = fowm_common::cli::arguments_without_help(&Cli::command());
+        assert!(missing.is_empty(), "arguments without help text: {missing:?}");
+    }
 }

@@ -434,6 +434,13 @@ pub fn label(args: &LabelArgs) -> Result<String, String> {
 mod tests {
     use super::*;
 
+    #[test]
+    fn every_argument_has_help_text() {
+        use clap::CommandFactory;
+        let missing = fowm_common::cli::arguments_without_help(&Cli::command());
+        assert!(missing.is_empty(), "arguments without help text: {missing:?}");
+    }
+
     fn parse(args: &[&str]) -> ServeArgs {
         let mut argv = vec!["fowm-server"];
         argv.extend(args);

@@ -56,11 +56,18 @@ pub struct CollectArgs {
 #[derive(Debug, clap::Subcommand)]
 pub enum DatasetCommand {
     /// Report every problem of a dataset (NaN, shapes, dtypes, action bounds, episode boundaries).
-    Check { path: PathBuf },
+    Check {
+        /// The dataset folder
+        path: PathBuf,
+    },
     /// The dataset's content hash (SHA-256 of its chunks), as experiment files pin it.
-    Hash { path: PathBuf },
+    Hash {
+        /// The dataset folder
+        path: PathBuf,
+    },
     /// Counts, success rate and the episode-return distribution.
     Stats {
+        /// The dataset folder
         path: PathBuf,
         /// Also draw the episode-return histogram (.png or .svg)
         #[arg(long)]

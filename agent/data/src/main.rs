@@ -36,3 +36,15 @@ fn main() -> ExitCode {
         ExitCode::FAILURE
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_argument_has_help_text() {
+        use clap::CommandFactory;
+        let missing = fowm_common::cli::arguments_without_help(&Cli::command());
+        assert!(missing.is_empty(), "arguments without help text: {missing:?}");
+    }
+}

@@ -8,6 +8,7 @@
 //! - [`write_atomically`]: crash-safe file replacement, used for every lasting file.
 
 mod atomic;
+pub mod cli;
 pub mod frames;
 pub mod logging;
 pub mod progress;
