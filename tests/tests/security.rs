@@ -196,8 +196,27 @@ fn a_handle_from_before_a_server_restart_reaches_no_env_of_the_new_one() {
     let mut stale = old_client.make(Some("lab"), "xarm/reach").unwrap();
     stale.reset(Some(0)).unwrap();
     first.kill();
-    let _second = start();
+    // The killed server's name is free once the router has seen its session close (at once on
+    // loopback; later under load, up to zenoh's lease): start the new one by that name when it is.
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let _second = loop {
+        let args = ["--mode", "client", "--connect", router.as_str()];
+        match ServerProcess::try_spawn_with_env(&router, &namespace, "lab", &args, &[]) {
+            Ok(server) => break server,
+            Err(log) if log.contains("already serves") && Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(200))
+            }
+            Err(log) => panic!("fowm-server exited before its ready line:\n{log}"),
+        }
+    };
     let new_client = Client::open(&SessionOptions::connect_to(&router), &namespace).unwrap();
+    // The restarted server's token reaches a new client through the router a moment later (under
+    // load, after the client's first look).
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !new_client.servers().unwrap().iter().any(|s| s == "lab") {
+        assert!(Instant::now() < deadline, "the restarted server never announced itself");
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let mut fresh = new_client.make(Some("lab"), "xarm/reach").unwrap();
     fresh.reset(Some(0)).unwrap();
     let err = stale.step(&[0.0; 3]).unwrap_err();
