@@ -101,16 +101,17 @@ fn mismatch(saved: &HashMap<String, Tensor>, key: &str, here: &[i64]) -> Option<
 }
 
 /// Copies the model's and the target's weights and state standardisations from `saved` into
-/// `learner`: every tensor, or with `partial` those of the same name and shape. Returns the
-/// tensors left as they were (with why); without `partial`, any such tensor is an error that
+/// `learner`: every tensor, or with `partial` those of the same name and shape. Returns what it
+/// took ([`Initialised`]); without `partial`, any tensor that does not fit is an error that
 /// names them and nothing is copied.
 fn load_models(
     saved: &HashMap<String, Tensor>,
     path: &Path,
     learner: &mut Learner,
     partial: bool,
-) -> anyhow::Result<Vec<String>> {
+) -> anyhow::Result<Initialised> {
     let mut left = Vec::new();
+    let mut standardisation = true;
     for (prefix, model) in [("model", &learner.model), ("target", &learner.target)] {
         for (name, t) in model.vs.variables() {
             left.extend(mismatch(saved, &format!("{prefix}.{name}"), &t.size()));
@@ -151,14 +152,17 @@ fn load_models(
             (true, _) => {
                 model.set_state_norm(norm).with_context(|| format!("{}", path.display()))?
             }
-            (false, true) => left.push(format!("{prefix}.state_norm (another state size)")),
+            (false, true) => {
+                left.push(format!("{prefix}.state_norm (another state size)"));
+                standardisation = false;
+            }
             (false, false) => anyhow::bail!(
                 "{}: {prefix}'s state standardisation is for another state size",
                 path.display()
             ),
         }
     }
-    Ok(left)
+    Ok(Initialised { standardisation, fresh: left })
 }
 
 /// What a run took from another run's checkpoint ([`init_from`]).
@@ -181,18 +185,17 @@ pub fn init_from(
     partial: bool,
 ) -> anyhow::Result<Initialised> {
     let saved = read(path)?;
-    let fresh = load_models(&saved, path, learner, partial)?;
+    let taken = load_models(&saved, path, learner, partial)?;
     if optimiser {
         anyhow::ensure!(
-            fresh.is_empty(),
+            taken.fresh.is_empty(),
             "{}: cannot take the optimisers' state when not every tensor fits ({})",
             path.display(),
-            fresh.join(", ")
+            taken.fresh.join(", ")
         );
         load_optimisers(&saved, learner)?;
     }
-    let standardisation = !fresh.iter().any(|f| f.starts_with("model.state_norm"));
-    Ok(Initialised { standardisation, fresh })
+    Ok(taken)
 }
 
 fn load_optimisers(saved: &HashMap<String, Tensor>, learner: &mut Learner) -> anyhow::Result<()> {

@@ -437,8 +437,7 @@ mod tests {
     #[test]
     fn every_argument_has_help_text() {
         use clap::CommandFactory;
-        let missing = fowm_common::cli::arguments_without_help(&Cli::command());
-        assert!(missing.is_empty(), "arguments without help text: {missing:?}");
+        fowm_common::cli::assert_every_argument_has_help(&Cli::command());
     }
 
     fn parse(args: &[&str]) -> ServeArgs {

@@ -363,9 +363,7 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
                 paired_table(&mut md, aggregates, reference)?;
             }
         }
-        let labelled: Vec<(&str, Vec<&RunCurve>)> =
-            labels.iter().map(|(l, runs)| (*l, runs.clone())).collect();
-        diagnostics_table(&mut md, &labelled)?;
+        diagnostics_table(&mut md, labels)?;
     }
     let path = options.out.join("report.md");
     fowm_common::write_atomically(&path, md.as_bytes())?;
@@ -501,7 +499,10 @@ fn paired_table(
 /// end and over the final evaluations (as the final score), the seeds' mean uncertainty penalty
 /// λ·u of the final elites, their |value|, the penalty's share of it, π's share of the elites and
 /// the model's reward error.
-fn diagnostics_table(md: &mut String, labels: &[(&str, Vec<&RunCurve>)]) -> anyhow::Result<()> {
+fn diagnostics_table(
+    md: &mut String,
+    labels: &BTreeMap<&str, Vec<&RunCurve>>,
+) -> anyhow::Result<()> {
     let metrics = [Metric::Penalty, Metric::AbsValue, Metric::PiEliteShare, Metric::RewardError];
     let mut rows = Vec::new();
     for (label, runs) in labels {

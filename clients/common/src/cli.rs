@@ -22,3 +22,9 @@ pub fn arguments_without_help(command: &clap::Command) -> Vec<String> {
     walk(command, "", &mut missing);
     missing
 }
+
+/// Panics, naming them, if any argument of `command` has no help text (each binary's test).
+pub fn assert_every_argument_has_help(command: &clap::Command) {
+    let missing = arguments_without_help(command);
+    assert!(missing.is_empty(), "arguments without help text: {missing:?}");
+}
