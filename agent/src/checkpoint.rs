@@ -28,6 +28,17 @@ pub const CHECKPOINT: &str = "checkpoint.safetensors";
 
 /// Writes `dir`'s checkpoint.
 pub fn save(dir: &Path, learner: &Learner, counters: Counters) -> anyhow::Result<()> {
+    save_as(&dir.join(CHECKPOINT), learner, counters)
+}
+
+/// The file name of a checkpoint the agent service saves after `updates` updates (beside the
+/// run's own, which it keeps).
+pub fn served_name(updates: usize) -> String {
+    format!("served-{updates:07}.safetensors")
+}
+
+/// Writes a checkpoint to `path`, atomically; refuses one that holds a non-finite value.
+pub fn save_as(path: &Path, learner: &Learner, counters: Counters) -> anyhow::Result<()> {
     let mut named: Vec<(String, Tensor)> = Vec::new();
     for (prefix, model) in [("model", &learner.model), ("target", &learner.target)] {
         named.extend(model.vs.variables().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
@@ -54,7 +65,7 @@ pub fn save(dir: &Path, learner: &Learner, counters: Counters) -> anyhow::Result
         if poisoned.len() > 3 { ", ..." } else { "" }
     );
     let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
-    fowm_common::write_atomically_with(&dir.join(CHECKPOINT), |temporary| {
+    fowm_common::write_atomically_with(path, |temporary| {
         Tensor::write_safetensors(&refs, temporary).context("cannot write the checkpoint")
     })
 }

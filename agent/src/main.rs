@@ -109,7 +109,8 @@ struct ServeArgs {
     /// The task the agent was trained on (checked against its run)
     #[arg(long)]
     task: String,
-    /// RUN/checkpoint.safetensors to serve; `save` writes there
+    /// The run folder (or a checkpoint in one) to serve; `save` writes a new checkpoint
+    /// beside it (served-UPDATES.safetensors) and keeps it
     #[arg(long)]
     checkpoint: PathBuf,
     /// Offline data to balance online batches with [default: the run's dataset]
@@ -463,7 +464,11 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     let _ = std::io::stdout().flush();
     signals.forever().next();
     let saved = service.shutdown()?;
-    println!("saved {}", saved.display());
+    if args.learn {
+        println!("saved {}", saved.display());
+    } else {
+        println!("learned nothing: {} is unchanged", saved.display());
+    }
     Ok(())
 }
 

@@ -3,6 +3,7 @@ online episodes: the agent acts, learns from what it is told, and answers bad re
 
 from __future__ import annotations
 
+import os
 import subprocess
 import uuid
 
@@ -28,9 +29,8 @@ def pretrained(tmp_path_factory):
     """A reach agent pretrained offline for a few updates on scripted data."""
     root = tmp_path_factory.mktemp("agent")
     agent_cli("collect", "--task", "xarm/reach", "--policy", "scripted:noise=mixed", "--episodes", "4",
-              "--action-repeat", "1", "--out", str(root / "data"))
-    agent_cli("train", "--task", "xarm/reach", "--dataset", str(root / "data"), "--out", str(root / "run"),
-              "--set", "action_repeat=1", *TINY)
+              "--out", str(root / "data"))
+    agent_cli("train", "--task", "xarm/reach", "--dataset", str(root / "data"), "--out", str(root / "run"), *TINY)
     return root / "run" / "checkpoint.safetensors"
 
 
@@ -53,9 +53,33 @@ def service(pretrained, tmp_path):
         proc.wait()
 
 
-def test_python_drives_an_online_episode_loop_and_the_agent_learns_from_it(service):
+def test_the_agent_states_its_contract_and_makes_the_env_it_was_trained_in(service):
+    _, agent = service
+    status = agent.status()
+    assert status["env"]["action_repeat"] == 2 and status["env"]["obs"] == "state"
+    assert status["observations"] == {"state": {"dtype": "float32", "shape": [14]}}
+    assert status["max_episode_steps"] == 25
+    env = agent.make_env()
+    try:
+        assert env.unwrapped.make_options["action_repeat"] == 2
+        agent.check_env(env)
+    finally:
+        env.close()
+    # fowm.make's default action repeat (1) is not the agent's (2): the loop would run at another rate.
+    plain = fowm.make("xarm/reach")
+    try:
+        with pytest.raises(ValueError, match="'action_repeat': 1"):
+            agent.check_env(plain)
+    finally:
+        plain.close()
+    with pytest.raises(ValueError, match="another setting"):
+        agent.make_env(action_repeat=1)
+
+
+def test_python_drives_an_online_episode_loop_and_the_agent_learns_from_it(service, pretrained):
     proc, agent = service
-    env = fowm.make("xarm/reach")
+    pretrained_bytes = pretrained.read_bytes()
+    env = agent.make_env()
     try:
         before = agent.status()
         assert before["task"] == "xarm/reach" and before["learning"] and before["steps"] == 0
@@ -88,12 +112,15 @@ def test_python_drives_an_online_episode_loop_and_the_agent_learns_from_it(servi
         assert status["success_rate"] is not None
         assert not np.allclose(agent.act(probe, eval=True), first_action), "the model changed"
         path = agent.save()
-        assert path.endswith("checkpoint.safetensors")
+        # A new checkpoint beside the pretrained one, which is kept as it was.
+        assert os.path.dirname(path) == str(pretrained.parent) and os.path.basename(path).startswith("served-")
+        assert os.path.isfile(path) and pretrained.read_bytes() == pretrained_bytes
     finally:
         env.close()
     proc.terminate()
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 0 and "saved" in out
+    assert pretrained.read_bytes() == pretrained_bytes, "the save at SIGTERM keeps the pretrained checkpoint"
 
 
 def test_bad_requests_get_error_replies_and_the_agent_keeps_serving(service):

@@ -5,8 +5,8 @@
 
 use fowm_client::{AgentClient, Client, SessionOptions};
 use fowm_proto::{
-    decode, ActRequest, AgentOp, Array, Caller, ClientKey, Error, ErrorCode, Keys, Observation,
-    ObserveRequest,
+    decode, ActRequest, AgentOp, Array, Caller, ClientKey, Error, ErrorCode, FieldSpec, Keys,
+    ObsMode, Observation, ObserveRequest,
 };
 use fowm_tests::{eventually, on_a_free_port, unique_namespace, workspace_binary, ReadyProcess};
 use std::process::Command;
@@ -69,12 +69,25 @@ fn the_rust_agent_client_acts_and_bad_requests_get_errors() {
     assert_eq!(action.len(), 3);
     let status = agent.status().unwrap();
     assert_eq!((status.task.as_str(), status.learning, status.steps), ("xarm/reach", false, 0));
+    // The loop's contract: the env it was trained in, what it observes, its episodes' length.
+    assert_eq!(
+        (status.env.obs, status.env.action_repeat, status.env.image_size),
+        (ObsMode::State, 2, 84)
+    );
+    assert_eq!(FieldSpec::describe(&status.observations), "state float32[14]");
+    assert_eq!(status.max_episode_steps, 25);
     let err = agent.save().unwrap_err();
     assert!(err.message.contains("without --learner-key-file"), "{err}");
     let wrong = fowm_proto::Observation::single("state", fowm_proto::Array::from_f32(vec![0.0; 4]));
     let err = agent.act(&wrong, false, false).unwrap_err();
     assert_eq!(err.code, ErrorCode::BadRequest);
-    assert!(err.message.contains("this agent observes"), "{err}");
+    assert!(
+        err.message.contains(
+            "the observation is state float32[4]; this agent observes state float32[14] \
+             (xarm/reach with obs=state, image_size 84, action repeat 2)"
+        ),
+        "{err}"
+    );
 
     // Raw requests: no caller attachment, an unknown operation, a body that does not decode.
     let session = SessionOptions::connect_to(&endpoint).open().unwrap();
@@ -141,11 +154,9 @@ fn step(truncated: bool) -> ObserveRequest {
 fn episodes_end_within_the_tasks_length_and_idle_callers_make_room() {
     let dir = tempfile::tempdir().unwrap();
     let checkpoint = tiny_agent(dir.path());
-    let key_text = fowm_proto::EnvId::random().to_string();
-    let learner_key: ClientKey = key_text.parse().unwrap();
-    let key_file = dir.path().join("learner.key");
-    std::fs::write(&key_file, format!("{key_text}\n")).unwrap();
-    let extra = ["--learner-key-file", key_file.to_str().unwrap(), "--caller-idle-timeout", "5"];
+    let (learner_key, key_file) = learner_key_file(dir.path());
+    let extra =
+        ["--learn", "--learner-key-file", key_file.to_str().unwrap(), "--caller-idle-timeout", "5"];
     let (endpoint, namespace, _agent) = serve(&checkpoint, &extra);
     let client = || Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
     let learner = AgentClient::new(client().with_key(learner_key), "rusty");
@@ -175,6 +186,50 @@ fn episodes_end_within_the_tasks_length_and_idle_callers_make_room() {
     }
     let served = eventually(Duration::from_secs(15), || raw_act(newcomer).is_ok());
     assert!(served, "the idle callers were never forgotten");
+}
+
+/// The learner key of a new key file in `dir`: (its text, the file).
+fn learner_key_file(dir: &std::path::Path) -> (ClientKey, std::path::PathBuf) {
+    let key_text = fowm_proto::EnvId::random().to_string();
+    let key_file = dir.join("learner.key");
+    std::fs::write(&key_file, format!("{key_text}\n")).unwrap();
+    (key_text.parse().unwrap(), key_file)
+}
+
+#[test]
+fn an_agent_that_does_not_learn_takes_no_observe_and_save_keeps_the_pretrained_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = tiny_agent(dir.path());
+    let pretrained = std::fs::read(&checkpoint).unwrap();
+    let (key, key_file) = learner_key_file(dir.path());
+    let run = checkpoint.parent().unwrap();
+    // Served without --learn (and by its run folder): observe is refused, save writes nothing.
+    let (endpoint, namespace, agent) =
+        serve(run, &["--learner-key-file", key_file.to_str().unwrap()]);
+    let client = Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
+    let learner = AgentClient::new(client.with_key(key), "rusty");
+    let err = learner.observe(&step(false)).unwrap_err();
+    assert_eq!(err.code, ErrorCode::BadRequest);
+    assert!(err.message.contains("started without --learn"), "{err}");
+    assert_eq!(learner.save().unwrap().path, checkpoint.display().to_string());
+    drop((learner, agent));
+    // With --learn, save writes a new checkpoint beside the pretrained one, which stays as it was.
+    let (endpoint, namespace, _agent) =
+        serve(&checkpoint, &["--learn", "--learner-key-file", key_file.to_str().unwrap()]);
+    let client = Client::open(&SessionOptions::connect_to(&endpoint), &namespace).unwrap();
+    let learner = AgentClient::new(client.with_key(key), "rusty");
+    for last in (0..25).map(|i| i == 24) {
+        learner.observe(&step(last)).unwrap();
+    }
+    let saved = std::path::PathBuf::from(learner.save().unwrap().path);
+    assert_eq!(saved.parent(), Some(run));
+    assert!(saved.file_name().unwrap().to_str().unwrap().starts_with("served-"), "{saved:?}");
+    assert!(saved.is_file());
+    assert_eq!(
+        std::fs::read(&checkpoint).unwrap(),
+        pretrained,
+        "the pretrained checkpoint is kept"
+    );
 }
 
 #[test]

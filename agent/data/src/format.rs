@@ -2,7 +2,6 @@
 
 use anyhow::Context;
 use fowm_common::write_atomically;
-use fowm_proto::DType;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs;
@@ -34,33 +33,8 @@ pub fn chunk_file(index: usize) -> String {
     format!("chunk-{index:05}.safetensors")
 }
 
-/// What one row of an observation key holds.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FieldSpec {
-    pub dtype: DType,
-    pub shape: Vec<usize>,
-}
-
-impl FieldSpec {
-    /// Elements per row.
-    pub fn row_len(&self) -> usize {
-        self.shape.iter().product()
-    }
-
-    /// Observation fields in words: `state float32[35], rgb uint8[3, 84, 84]`.
-    pub fn describe(fields: &std::collections::BTreeMap<String, FieldSpec>) -> String {
-        let field = |(name, spec): (&String, &FieldSpec)| format!("{name} {spec}");
-        fields.iter().map(field).collect::<Vec<_>>().join(", ")
-    }
-}
-
-impl std::fmt::Display for FieldSpec {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let shape: Vec<String> = self.shape.iter().map(usize::to_string).collect();
-        write!(f, "{}[{}]", self.dtype, shape.join(", "))
-    }
-}
+/// What one row of an observation key holds (the wire's own, [`fowm_proto::FieldSpec`]).
+pub use fowm_proto::FieldSpec;
 
 /// One chunk file and what it holds.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]

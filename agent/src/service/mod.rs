@@ -32,7 +32,7 @@ use fowm_lab::config::Config;
 use fowm_lab::run::RunInfo;
 use fowm_proto::{
     decode, encode, ActReply, ActRequest, AgentOp, AgentStatus, Array, Caller, Error, ErrorCode,
-    Identity, InfoValue, Keys, ObserveReply, ObserveRequest, SaveReply, StepOutcome,
+    FieldSpec, Identity, InfoValue, Keys, ObserveReply, ObserveRequest, SaveReply, StepOutcome,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -53,7 +53,8 @@ pub struct ServeOptions {
     pub name: String,
     pub namespace: String,
     pub session: fowm_client::SessionOptions,
-    /// A run folder's checkpoint: the agent to serve (and where `save` writes).
+    /// The agent to serve: a run folder, or a checkpoint in one (`save` writes a new checkpoint
+    /// beside it and keeps it).
     pub checkpoint: PathBuf,
     /// The offline data to balance online batches with (default: the run's own dataset).
     pub dataset: Option<PathBuf>,
@@ -111,8 +112,8 @@ pub struct AgentService {
     stop: Arc<AtomicBool>,
     threads: Vec<std::thread::JoinHandle<()>>,
     learner_jobs: Option<mpsc::Sender<LearnerJob>>,
-    shared: Arc<Shared>,
-    run_dir: PathBuf,
+    /// The checkpoint it serves (kept: saves go beside it).
+    served: PathBuf,
     _queryable: zenoh::query::Queryable<()>,
     _token: zenoh::liveliness::LivelinessToken,
     _session: zenoh::Session,
@@ -127,10 +128,10 @@ impl AgentService {
             options.name
         );
         let keys = Keys::new(&options.namespace)?;
-        let (info, config, acting) = checkpoint::load_agent(&options.checkpoint, options.device)
-            .with_context(|| format!("cannot load {}", options.checkpoint.display()))?;
-        let run_dir = options
-            .checkpoint
+        let served = checkpoint::resolve(&options.checkpoint)?;
+        let (info, config, acting) = checkpoint::load_agent(&served, options.device)
+            .with_context(|| format!("cannot load {}", served.display()))?;
+        let run_dir = served
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(std::path::Path::new("."))
@@ -147,7 +148,7 @@ impl AgentService {
         let learner_jobs = if options.learn {
             // The learner's own copy: model, target and optimisers, as the run left them.
             let mut learning = crate::Learner::for_run(&info, &config, options.device)?;
-            let counters = checkpoint::load(&options.checkpoint, &mut learning)?;
+            let counters = checkpoint::load(&served, &mut learning)?;
             let config_here = config.clone();
             let buffers = buffers_for(&info, &config_here, options.dataset.as_ref())?;
             let (send, receive) = mpsc::channel();
@@ -213,7 +214,7 @@ impl AgentService {
             session: session.clone(),
             shared: shared.clone(),
             learner_jobs: learner_jobs.clone(),
-            run_dir: run_dir.clone(),
+            served: served.clone(),
             rng: ChaCha8Rng::seed_from_u64(0xAC7),
         };
         {
@@ -232,8 +233,7 @@ impl AgentService {
             stop,
             threads,
             learner_jobs,
-            shared,
-            run_dir,
+            served,
             _queryable: queryable,
             _token: token,
             _session: session,
@@ -249,11 +249,13 @@ impl AgentService {
         &self.task
     }
 
-    /// Saves a checkpoint (the learner's, when learning) and stops both threads.
+    /// Saves the learner's checkpoint (when learning: a new file beside the served one) and
+    /// stops both threads; returns the agent's newest checkpoint (the served one when it does
+    /// not learn).
     pub fn shutdown(mut self) -> anyhow::Result<PathBuf> {
         let saved = match &self.learner_jobs {
             Some(jobs) => request_save(jobs).map(|r| PathBuf::from(r.path)),
-            None => save_acting(&self.shared, &self.run_dir).map(|r| PathBuf::from(r.path)),
+            None => Ok(self.served.clone()),
         };
         self.stop.store(true, Ordering::SeqCst);
         self.learner_jobs = None;
@@ -352,19 +354,10 @@ fn request_save(jobs: &mpsc::Sender<LearnerJob>) -> Result<SaveReply, Error> {
     result.recv().map_err(|_| Error::internal("the learner stopped while saving"))?
 }
 
-fn save_acting(shared: &Shared, run_dir: &std::path::Path) -> Result<SaveReply, Error> {
+/// `save` of an agent that does not learn: its weights are the served checkpoint's, unchanged.
+fn unchanged(shared: &Shared, served: &std::path::Path) -> SaveReply {
     let acting = shared.acting.lock().unwrap_or_else(|p| p.into_inner());
-    let progress = shared.progress.lock().unwrap_or_else(|p| p.into_inner());
-    let counters = Counters {
-        offline_updates: acting.updates,
-        online_steps: progress.steps as usize,
-        episodes: progress.episodes as usize,
-    };
-    checkpoint::save(run_dir, &acting, counters).map_err(|e| Error::internal(format!("{e:#}")))?;
-    Ok(SaveReply {
-        path: run_dir.join(checkpoint::CHECKPOINT).display().to_string(),
-        updates: acting.updates as u64,
-    })
+    SaveReply { path: served.display().to_string(), updates: acting.updates as u64 }
 }
 
 /// The service thread: answers queries one at a time.
@@ -384,7 +377,8 @@ struct Service {
     session: zenoh::Session,
     shared: Arc<Shared>,
     learner_jobs: Option<mpsc::Sender<LearnerJob>>,
-    run_dir: PathBuf,
+    /// The checkpoint it serves.
+    served: PathBuf,
     rng: ChaCha8Rng,
 }
 
@@ -420,6 +414,12 @@ impl Service {
             }
             AgentOp::Observe => {
                 let key = self.needs_learner(caller, "observe")?;
+                if self.learner_jobs.is_none() {
+                    return Err(Error::bad_request(
+                        "this agent does not learn (it was started without --learn): it takes \
+                         no observe",
+                    ));
+                }
                 let request: ObserveRequest = decode(&body, "observe request")?;
                 Ok(encode(&self.observe(key, &request)?))
             }
@@ -428,7 +428,7 @@ impl Service {
                 decode::<fowm_proto::Empty>(&body, "save request")?;
                 let reply = match &self.learner_jobs {
                     Some(jobs) => request_save(jobs)?,
-                    None => save_acting(&self.shared, &self.run_dir)?,
+                    None => unchanged(&self.shared, &self.served),
                 };
                 Ok(encode(&reply))
             }
@@ -455,8 +455,15 @@ impl Service {
         let fields = Episode::field_specs(obs);
         if fields != self.info.observations {
             return Err(Error::bad_request(format!(
-                "{what} has fields {fields:?}; this agent observes {:?}",
-                self.info.observations
+                "{what} is {}; this agent observes {} ({} with obs={}, image_size {}, action \
+                 repeat {}): make the env from its status (the Python client's \
+                 AgentClient.make_env)",
+                FieldSpec::describe(&fields),
+                FieldSpec::describe(&self.info.observations),
+                self.info.task,
+                self.info.obs_mode,
+                self.config.img_size,
+                self.config.action_repeat,
             )));
         }
         self.bounds.check_observation(obs, what)
@@ -629,6 +636,9 @@ impl Service {
             losses: progress.losses.clone(),
             skipped_updates: self.shared.skipped_updates.load(Ordering::Relaxed),
             callers: self.callers.len() as u64,
+            env: self.info.env_options(&self.config),
+            observations: self.info.observations.clone(),
+            max_episode_steps: self.bounds.max_episode_steps,
         }
     }
 }
@@ -720,12 +730,11 @@ impl LearnerThread {
         progress.losses = metrics.named().into_iter().map(|(k, v)| (k.to_owned(), v)).collect();
     }
 
+    /// Writes the learner's checkpoint beside the served one, named by its update count.
     fn save(&self) -> Result<SaveReply, Error> {
-        checkpoint::save(&self.run_dir, &self.learner, self.counters)
+        let path = self.run_dir.join(checkpoint::served_name(self.learner.updates));
+        checkpoint::save_as(&path, &self.learner, self.counters)
             .map_err(|e| Error::internal(format!("{e:#}")))?;
-        Ok(SaveReply {
-            path: self.run_dir.join(checkpoint::CHECKPOINT).display().to_string(),
-            updates: self.learner.updates as u64,
-        })
+        Ok(SaveReply { path: path.display().to_string(), updates: self.learner.updates as u64 })
     }
 }

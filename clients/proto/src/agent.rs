@@ -2,8 +2,8 @@
 //! agent for actions (`act`), reports what happened (`observe`), reads its progress (`status`) and
 //! has it save a checkpoint (`save`). Keys: `{ns}/agent/{agent}/{op}`; see docs/protocol.md.
 
-use crate::array::Array;
-use crate::message::Observation;
+use crate::array::{Array, FieldSpec};
+use crate::message::{EnvOptions, Observation};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -107,6 +107,16 @@ pub struct AgentStatus {
     /// Callers whose state (planner memory, episode in progress) the agent keeps.
     #[serde(default)]
     pub callers: u64,
+    /// The contract of its loop: the env options it was trained with (make the env it is
+    /// stepped in with these: observation mode, image size, action repeat) ...
+    #[serde(default)]
+    pub env: EnvOptions,
+    /// ... the observation fields `act` and `observe` take ...
+    #[serde(default)]
+    pub observations: BTreeMap<String, FieldSpec>,
+    /// ... and the most agent steps of an episode (its last must be reported truncated).
+    #[serde(default)]
+    pub max_episode_steps: u32,
 }
 
 /// Reply to `save`: where the checkpoint went (the agent's own run folder).

@@ -42,6 +42,34 @@ impl fmt::Display for DType {
     }
 }
 
+/// What one row of an observation key holds.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldSpec {
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+}
+
+impl FieldSpec {
+    /// Elements per row.
+    pub fn row_len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// Observation fields in words: `state float32[35], rgb uint8[3, 84, 84]`.
+    pub fn describe(fields: &std::collections::BTreeMap<String, FieldSpec>) -> String {
+        let field = |(name, spec): (&String, &FieldSpec)| format!("{name} {spec}");
+        fields.iter().map(field).collect::<Vec<_>>().join(", ")
+    }
+}
+
+impl fmt::Display for FieldSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let shape: Vec<String> = self.shape.iter().map(usize::to_string).collect();
+        write!(f, "{}[{}]", self.dtype, shape.join(", "))
+    }
+}
+
 /// The elements of an [`Array`], one variant per [`DType`].
 #[derive(Clone, Debug, PartialEq)]
 pub enum ArrayData {

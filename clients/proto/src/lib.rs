@@ -18,7 +18,7 @@ pub mod space;
 pub use agent::{
     ActReply, ActRequest, AgentOp, AgentStatus, ObserveReply, ObserveRequest, SaveReply,
 };
-pub use array::{Array, ArrayData, ArrayError, DType};
+pub use array::{Array, ArrayData, ArrayError, DType, FieldSpec};
 pub use codec::{decode, encode, encode_batch_reply};
 pub use error::{Error, ErrorCode};
 pub use ids::{ClientKey, EnvId};

@@ -336,6 +336,12 @@ fn vectors() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 losses: BTreeMap::from([("value_loss".to_owned(), 0.125)]),
                 skipped_updates: 1,
                 callers: 3,
+                env: EnvOptions { action_repeat: 2, ..EnvOptions::default() },
+                observations: BTreeMap::from([(
+                    "state".to_owned(),
+                    FieldSpec { dtype: DType::Float32, shape: vec![14] },
+                )]),
+                max_episode_steps: 25,
             }),
         ),
         (

@@ -8,9 +8,13 @@ from typing import Any
 import numpy as np
 
 from .client import DEFAULT_TIMEOUT, Client
+from .env import FowmEnv, make
 from .protocol import DEFAULT_NAMESPACE, array_from_wire, array_to_wire
 
 DEFAULT_AGENT_ENDPOINT = "tcp/127.0.0.1:7448"
+
+# The make options an agent's loop must share with its training (`status()["env"]`).
+CONTRACT = ("obs", "image_size", "action_repeat", "frame_stack")
 
 
 def obs_to_wire(obs: Any) -> dict:
@@ -67,11 +71,41 @@ class AgentClient:
 
     def status(self) -> dict:
         """Steps, episodes, updates, pending updates (how far learning lags the data), the recent
-        success rate and the last losses."""
+        success rate and the last losses; and the loop's contract: `task`, `env` (the make options
+        it was trained with: obs, image_size, action_repeat, frame_stack), `observations` (each
+        field's dtype and shape) and `max_episode_steps`."""
         return dict(self._request("status", {}))
 
+    def make_env(self, **kwargs) -> FowmEnv:
+        """An env of the agent's task made as the agent was trained (its observation mode, image size,
+        action repeat and frame stack): the env its loop must step. `kwargs` go to `fowm.make`
+        (`connect`, `seed`, `robot`, ...); one that contradicts the agent's options is a ValueError."""
+        status = self.status()
+        trained = {name: status["env"][name] for name in CONTRACT}
+        contradicted = {name: value for name, value in kwargs.items() if name in trained and value != trained[name]}
+        if contradicted:
+            raise ValueError(f"the agent was trained with {trained}; {contradicted} would step it at another setting")
+        return make(status["task"], **{**kwargs, **trained})
+
+    def check_env(self, env: Any) -> None:
+        """Raises ValueError when `env` (a `fowm.make` env, wrapped or not) is not the agent's task made
+        with the options the agent was trained with: acting in it would run at another control rate or
+        see other observations."""
+        status = self.status()
+        made = getattr(env.unwrapped, "make_options", None)
+        task = getattr(env.unwrapped, "task", None)
+        if made is None or task is None:
+            raise ValueError(f"{env!r} is not a fowm env: make it with AgentClient.make_env")
+        trained = {name: status["env"][name] for name in CONTRACT}
+        here = {name: made.get(name) for name in CONTRACT}
+        if task != status["task"] or here != trained:
+            raise ValueError(f"the agent was trained on {status['task']} with {trained}; this env is {task} with "
+                             f"{here}: make it with AgentClient.make_env")
+
     def save(self) -> str:
-        """Has the agent write a checkpoint now (into its own run folder); returns its path."""
+        """Has a learning agent write a new checkpoint now (`served-UPDATES.safetensors` in its run
+        folder, beside the one it was started from, which it keeps); returns its path. An agent that
+        does not learn writes nothing and returns the checkpoint it serves."""
         return str(self._request("save", {})["path"])
 
     def close(self) -> None:

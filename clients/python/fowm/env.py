@@ -42,6 +42,8 @@ class FowmEnv(gym.Env[Any, np.ndarray]):
         reply = client.request(client.keys.server_op(self._server, "make"), make_request(task, options, client))
         self.env_id = check_env_id(reply["env_id"])  # a 128-bit random handle, 32 hex digits
         self._closed = False
+        # What it was made with (obs, image_size, action_repeat, frame_stack, robot).
+        self.make_options = dict(options or {})
         self.spec_wire = reply["spec"]
         self.task = self.spec_wire["task"]
         self.channels_last = bool(channels_last)

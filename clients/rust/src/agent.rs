@@ -42,11 +42,14 @@ impl AgentClient {
         self.call(AgentOp::Observe, transition)
     }
 
+    /// Progress, and the loop's contract: the env options it was trained with, the observation
+    /// fields it takes and its episodes' length.
     pub fn status(&self) -> Result<AgentStatus, Error> {
         self.call(AgentOp::Status, &Empty {})
     }
 
-    /// Has the agent write a checkpoint into its run folder.
+    /// Has a learning agent write a new checkpoint beside the one it serves (which it keeps); one
+    /// that does not learn writes nothing and names the checkpoint it serves.
     pub fn save(&self) -> Result<SaveReply, Error> {
         self.call(AgentOp::Save, &Empty {})
     }
