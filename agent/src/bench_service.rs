@@ -107,6 +107,7 @@ fn full_size_agent(dir: &Path) -> anyhow::Result<PathBuf> {
         envs: 1,
         video: None,
         init_from: None,
+        tensorboard: false,
     })?;
     Ok(run.join(crate::checkpoint::CHECKPOINT))
 }

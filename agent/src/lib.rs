@@ -39,6 +39,7 @@ mod precision;
 pub mod replay;
 mod runtime;
 pub mod service;
+pub mod tensorboard;
 mod train;
 mod video;
 

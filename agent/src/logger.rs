@@ -1,16 +1,22 @@
 //! The run's records: RUN/metrics.csv (update figures, per 100 offline updates and per online
 //! episode), RUN/eval.csv (every evaluation's means), RUN/eval_episodes.csv (every evaluation
-//! episode), and RUN/curve.png (success beside return against steps, the offline phase shaded)
-//! drawn at the end from every evaluation of the run, a resumed one's earlier part included; and
-//! `fowm-agent eval --csv`'s file of one evaluation's episodes.
+//! episode), the same scalars (and the speed) as TensorBoard events in RUN/tb/, and RUN/curve.png
+//! (success beside return against steps, the offline phase shaded) drawn at the end from every
+//! evaluation of the run, a resumed one's earlier part included; and `fowm-agent eval --csv`'s
+//! file of one evaluation's episodes.
 
 use crate::evaluate::{EpisodeRecord, Evaluation};
 use crate::learner::UpdateMetrics;
+use crate::tensorboard::EventWriter;
 use anyhow::Context;
 use fowm_chart::{self as chart, LineChart, Series};
 use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The folder of a run's TensorBoard event files.
+pub const TENSORBOARD_DIR: &str = "tb";
 
 /// The training phase a record belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -81,6 +87,10 @@ pub struct Logger {
     metrics: csv::Writer<File>,
     evals: csv::Writer<File>,
     eval_episodes: csv::Writer<File>,
+    /// The run's TensorBoard events (none with `--no-tb`), and the last update row's time and
+    /// place, for the speed between rows.
+    tensorboard: Option<EventWriter>,
+    last_update: Option<(Instant, At)>,
     pub summary: Summary,
 }
 
@@ -115,7 +125,9 @@ fn append_csv(path: &Path, header: &[&str]) -> anyhow::Result<csv::Writer<File>>
 }
 
 impl Logger {
-    pub fn open(dir: &Path) -> anyhow::Result<Self> {
+    /// Opens the run's CSV files (continuing existing ones) and, with `tensorboard`, a new event
+    /// file in RUN/tb/.
+    pub fn open(dir: &Path, tensorboard: bool) -> anyhow::Result<Self> {
         let metrics_header: Vec<&str> = At::COLUMNS
             .into_iter()
             .chain(["episode_reward", "episode_success"])
@@ -132,6 +144,10 @@ impl Logger {
             metrics: append_csv(&dir.join("metrics.csv"), &metrics_header)?,
             evals,
             eval_episodes: append_csv(&dir.join("eval_episodes.csv"), &episodes_header)?,
+            tensorboard: tensorboard
+                .then(|| EventWriter::create(&dir.join(TENSORBOARD_DIR)))
+                .transpose()?,
+            last_update: None,
             summary: Summary { evaluations },
         })
     }
@@ -145,7 +161,29 @@ impl Logger {
     ) -> anyhow::Result<()> {
         let reward = episode.map(|(reward, _)| reward);
         let success = episode.map(|(_, success)| success as u8);
-        write_row(&mut self.metrics, (at, reward, success, metrics), "metrics.csv")
+        write_row(&mut self.metrics, (at, reward, success, metrics), "metrics.csv")?;
+        let now = Instant::now();
+        let speed = self.last_update.filter(|(_, last)| last.phase == at.phase).map(|(t, last)| {
+            let seconds = now.duration_since(t).as_secs_f64();
+            at.step.saturating_sub(last.step) as f64 / seconds
+        });
+        self.last_update = Some((now, at));
+        let Some(events) = &mut self.tensorboard else { return Ok(()) };
+        let phase = match at.phase {
+            Phase::Offline => "offline",
+            Phase::Online => "online",
+        };
+        let mut scalars: Vec<(String, f64)> =
+            metrics.named().into_iter().map(|(name, v)| (format!("train/{name}"), v)).collect();
+        if let Some((reward, success)) = episode {
+            scalars.push(("episode/reward".into(), reward));
+            scalars.push(("episode/success".into(), f64::from(u8::from(success))));
+        }
+        if let Some(speed) = speed {
+            let unit = if at.phase == Phase::Offline { "updates" } else { "agent_steps" };
+            scalars.push((format!("speed/{phase}_{unit}_per_second"), speed));
+        }
+        events.scalars(at.step, scalars)
     }
 
     /// The evaluation's eval_episodes.csv rows and its eval.csv row (its means), also kept in
@@ -155,6 +193,13 @@ impl Logger {
             write_row(&mut self.eval_episodes, (at, episode), "eval_episodes.csv")?;
         }
         write_row(&mut self.evals, (at, e.episode_reward, e.success_rate), "eval.csv")?;
+        if let Some(events) = &mut self.tensorboard {
+            let scalars = [
+                ("eval/episode_reward", e.episode_reward),
+                ("eval/episode_success", e.success_rate),
+            ];
+            events.scalars(at.step, scalars)?;
+        }
         let evaluations = &mut self.summary.evaluations;
         evaluations.retain(|(earlier, _)| (earlier.step, earlier.phase) != (at.step, at.phase));
         evaluations.push((at, e));
@@ -246,7 +291,7 @@ mod tests {
         let rows = "step,env_step,phase,episode_reward,episode_success\n0,0,offline,-9,0\n\
                     20,0,offline,-5,0.5\n45,50,online,-2,0.25\n45,50,online,-1,0.75\n";
         std::fs::write(dir.path().join("eval.csv"), rows).unwrap();
-        let mut logger = Logger::open(dir.path()).unwrap();
+        let mut logger = Logger::open(dir.path(), false).unwrap();
         let at = At { step: 70, env_step: 100, phase: Phase::Online };
         logger.evaluation(at, Evaluation::of(Vec::new())).unwrap();
         let summary = logger.finish("a run").unwrap();

@@ -212,7 +212,7 @@ struct TrainArgs {
     #[arg(long)]
     dataset: Option<PathBuf>,
     /// Run folder for config.toml, metrics.csv, eval.csv, eval_episodes.csv,
-    /// checkpoint.safetensors, curve.png
+    /// checkpoint.safetensors, curve.png and TensorBoard events (tb/)
     #[arg(long)]
     out: PathBuf,
     /// A TOML file of config keys over the task preset
@@ -261,6 +261,10 @@ struct TrainArgs {
     /// initialisation, naming them (with --init-from)
     #[arg(long, requires = "init_from", conflicts_with = "init_optimiser")]
     init_partial: bool,
+    /// Write no TensorBoard event files (RUN/tb/: the scalars of metrics.csv and eval.csv, and
+    /// the speed; `tensorboard --logdir RUNS` shows them)
+    #[arg(long)]
+    no_tb: bool,
 }
 
 #[derive(Debug, Args)]
@@ -530,6 +534,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
             optimiser: args.init_optimiser,
             partial: args.init_partial,
         }),
+        tensorboard: !args.no_tb,
     };
     let summary = fowm_agent::train(&options)?;
     let first = summary.evaluations.first();

@@ -50,6 +50,8 @@ pub struct TrainOptions {
     pub video: Option<VideoSchedule>,
     /// Start from another run's weights (`--init-from`).
     pub init_from: Option<InitOptions>,
+    /// Write TensorBoard event files into RUN/tb/ (`--no-tb`: not).
+    pub tensorboard: bool,
 }
 
 /// `--init-from`: a new run starts from another run's checkpoint, with its own config, dataset
@@ -152,7 +154,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         next_video,
         rng: ChaCha8Rng::seed_from_u64(info.seed ^ 0xF0F0),
         actor: Actor::new(info.method, &config),
-        logger: Logger::open(&options.out)?,
+        logger: Logger::open(&options.out, options.tensorboard)?,
         out: options.out.clone(),
         device: options.device,
         display: options.progress,

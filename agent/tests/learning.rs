@@ -57,6 +57,7 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
         envs: 1,
         video: None,
         init_from: None,
+        tensorboard: false,
     };
     let summary = train(&options).unwrap();
     let phases: Vec<(usize, Phase)> =
