@@ -326,6 +326,20 @@ def test_bad_lerobot_folders_are_named_and_leave_nothing(packages, tmp_path):
     fails(root, r"episode_000000\.mp4: missing")
 
 
+def test_the_collect_to_lerobot_example_writes_a_dataset_lerobot_reads(packages, tmp_path):
+    example = Path(__file__).resolve().parents[2] / "docs" / "examples" / "collect_to_lerobot.py"
+    out = tmp_path / "lerobot-push"
+    result = subprocess.run([sys.executable, str(example), "--task", "xarm/push", "--episodes", "2", "--image-size", "32",
+                             "--out", str(out)], capture_output=True, text=True,
+                            env={**os.environ, "PYTHONPATH": str(CACHE)}, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "2 episodes, 50 frames" in result.stdout, result.stdout
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    lerobot = LeRobotDataset("fowm/push", root=out)
+    assert lerobot.num_episodes == 2 and lerobot[0]["observation.image"].shape == (3, 32, 32)
+
+
 def test_importing_fowm_dataset_does_not_import_the_extras():
     code = ("import fowm, fowm.dataset, sys; "
             "print(sorted(m for m in ('pyarrow', 'av', 'PIL', 'minari', 'h5py') if m in sys.modules))")
