@@ -207,7 +207,7 @@ pub fn evaluate(
         actor.reset();
         let mut recording = video.map(|v| Recording::new(v.size));
         if let Some(recording) = &mut recording {
-            recording.capture(env)?;
+            recording.capture(env, 0, 0.0, false)?;
         }
         let mut record = EpisodeRecord::start(i, seed);
         let mut sums = PlanSums::default();
@@ -227,13 +227,14 @@ pub fn evaluate(
             if let Some(stats) = actor.planner.as_ref().and_then(|p| p.last_stats.as_ref()) {
                 sums.add(stats, step.reward);
             }
-            if let Some(recording) = &mut recording {
-                recording.capture(env)?;
-            }
             record.episode_reward += step.reward;
             record.episode_length += 1;
             record.episode_success |=
                 matches!(step.info.get("is_success"), Some(InfoValue::Bool(true)));
+            if let Some(recording) = &mut recording {
+                let (steps, success) = (record.episode_length, record.episode_success);
+                recording.capture(env, steps, record.episode_reward, success)?;
+            }
             obs = step.obs;
             if step.terminated || step.truncated {
                 break;
@@ -242,7 +243,7 @@ pub fn evaluate(
         sums.record(&mut record);
         record.expert_gap = gap.filter(|g| g.1 > 0).map(|(sum, steps)| sum / steps as f64);
         if let (Some(video), Some(recording)) = (video, &recording) {
-            recording.write(&video.path(i, seed), video.frame_delay)?;
+            recording.write(&video.path(i, seed, record.episode_success), video.frame_delay)?;
         }
         records.push(record);
         let successes = records.iter().filter(|e| e.episode_success).count();

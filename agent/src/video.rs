@@ -52,10 +52,11 @@ impl Video {
         Ok(())
     }
 
-    /// The video of evaluation episode `episode` with seed `seed`:
-    /// DIR/episode-000-seed-1000000.gif.
-    pub fn path(&self, episode: usize, seed: u64) -> PathBuf {
-        self.dir.join(format!("episode-{episode:03}-seed-{seed}.gif"))
+    /// The video of evaluation episode `episode` with seed `seed`, named by its outcome:
+    /// DIR/episode-000-seed-1000000-success.gif (or `-failure`).
+    pub fn path(&self, episode: usize, seed: u64, success: bool) -> PathBuf {
+        let outcome = if success { "success" } else { "failure" };
+        self.dir.join(format!("episode-{episode:03}-seed-{seed}-{outcome}.gif"))
     }
 }
 
@@ -70,8 +71,15 @@ impl Recording {
         Self { size, frames: Vec::new() }
     }
 
-    /// Renders the env's current state as the next frame.
-    pub fn capture(&mut self, env: &mut dyn Env) -> anyhow::Result<()> {
+    /// Renders the env's current state as the next frame, captioned with the episode so far:
+    /// its agent steps, return and (in green, once reached) success.
+    pub fn capture(
+        &mut self,
+        env: &mut dyn Env,
+        steps: usize,
+        episode_return: f64,
+        success: bool,
+    ) -> anyhow::Result<()> {
         let image = env.render(self.size).context("cannot render a video frame")?;
         let side = self.size as usize;
         let expected = [3, side, side];
@@ -82,7 +90,11 @@ impl Recording {
                 image.shape()
             )
         })?;
-        self.frames.push(fowm_common::frames::interleave(pixels, side));
+        let mut frame = fowm_common::frames::interleave(pixels, side);
+        let outcome = if success { "  success" } else { "" };
+        let caption = format!("step {steps}  return {episode_return:.1}{outcome}");
+        fowm_chart::caption_frame(&mut frame, self.size, self.size, &caption, success)?;
+        self.frames.push(frame);
         Ok(())
     }
 
@@ -102,7 +114,8 @@ mod tests {
     #[test]
     fn names_say_episode_and_seed() {
         let video = Video::new(PathBuf::from("v"), 64, 2);
-        assert_eq!(video.path(3, 1_000_003), Path::new("v/episode-003-seed-1000003.gif"));
+        let path = video.path(3, 1_000_003, true);
+        assert_eq!(path, Path::new("v/episode-003-seed-1000003-success.gif"));
         assert_eq!(video.frame_delay, 16, "two 0.08 s simulator steps per frame");
     }
 }

@@ -72,9 +72,14 @@ fn names(dir: &Path) -> Vec<String> {
     names
 }
 
-/// The GIFs of a two-episode evaluation whose first episode starts from `seed`.
-fn gifs(seed: u64) -> [String; 2] {
-    [0, 1].map(|i| format!("episode-00{i}-seed-{}.gif", seed + i))
+/// The GIFs of an evaluation's episodes (eval_episodes.csv rows), each named by its episode,
+/// seed and outcome.
+fn gifs<'a>(episodes: impl IntoIterator<Item = &'a HashMap<String, String>>) -> Vec<String> {
+    let name = |row: &HashMap<String, String>| {
+        let outcome = if row["episode_success"] == "1" { "success" } else { "failure" };
+        format!("episode-{:0>3}-seed-{}-{outcome}.gif", row["episode"], row["seed"])
+    };
+    episodes.into_iter().map(name).collect()
 }
 
 #[test]
@@ -87,7 +92,7 @@ fn eval_writes_a_video_and_a_row_per_episode() {
     let episodes = rows(&run.join("eval_episodes.csv"));
     assert_eq!(means.len(), 2, "evaluations at steps 0 and 20: {means:?}");
     assert_eq!(episodes.len(), 2 * means.len(), "{episodes:?}");
-    let mut first_seeds = Vec::new();
+    let (mut first_seeds, mut videos_of_rounds) = (Vec::new(), Vec::new());
     for mean in &means {
         let of_it: Vec<_> = episodes
             .iter()
@@ -97,6 +102,7 @@ fn eval_writes_a_video_and_a_row_per_episode() {
         assert_eq!(seeds[1], seeds[0] + 1, "a round's episodes start from consecutive seeds");
         assert!(seeds[0] >= 1 << 62, "apart from training's seeds: {seeds:?}");
         first_seeds.push(seeds[0]);
+        videos_of_rounds.push(gifs(of_it.iter().copied()));
         let returns: f64 = of_it.iter().map(|e| number(e, "episode_reward")).sum();
         assert!(
             (returns / 2.0 - number(mean, "episode_reward")).abs() < 1e-9,
@@ -106,8 +112,8 @@ fn eval_writes_a_video_and_a_row_per_episode() {
         assert_eq!(successes / 2.0, number(mean, "episode_success"), "{of_it:?} {mean:?}");
     }
     assert_ne!(first_seeds[0], first_seeds[1], "each round starts from other states");
-    for (step, seed) in ["step-00000", "step-00020"].iter().zip(&first_seeds) {
-        assert_eq!(names(&run.join("videos").join(step)), gifs(*seed), "train --video-every 20");
+    for (step, videos) in ["step-00000", "step-00020"].iter().zip(&videos_of_rounds) {
+        assert_eq!(&names(&run.join("videos").join(step)), videos, "train --video-every 20");
     }
 
     // `eval --video --csv --seed` on the run's checkpoint, from its last round's seeds.
@@ -131,8 +137,8 @@ fn eval_writes_a_video_and_a_row_per_episode() {
         &last.to_string(),
     ]);
     assert!(out.status.success(), "{}", text(&out));
-    assert_eq!(names(&videos), gifs(last), "one GIF per episode, no temporary files left");
     let evaluated = rows(&table);
+    assert_eq!(names(&videos), gifs(&evaluated), "one GIF per episode, no temporary files left");
     assert_eq!(evaluated.len(), 2, "{evaluated:?}");
     for (i, row) in evaluated.iter().enumerate() {
         assert_eq!(
@@ -142,9 +148,15 @@ fn eval_writes_a_video_and_a_row_per_episode() {
         assert!(["0", "1"].contains(&row["episode_success"].as_str()), "{row:?}");
         let length = number(row, "episode_length") as usize;
         assert!((1..=50).contains(&length), "{row:?}");
-        let (size, frames) = decode_gif(&videos.join(&gifs(last)[i]));
+        let (size, frames) = decode_gif(&videos.join(&gifs(&evaluated)[i]));
         assert_eq!(size, (48, 48), "--video-size 48");
         assert_eq!(frames.len(), length + 1, "the reset frame and one per step");
+        // Each frame is captioned (step, return, success) on a dark strip at its top.
+        for frame in &frames {
+            let strip = &frame[..4 * 48 * 10];
+            assert!(frame[..3].iter().all(|&c| c <= 110), "the strip darkens the frame's top");
+            assert!(strip.chunks(4).any(|p| p[..3].iter().all(|&c| c >= 150)), "caption text");
+        }
         assert!(frames.iter().any(|f| f != &frames[0]), "the arm moves in episode {i}");
     }
     // The means printed are the episodes'; and the same model scores the same whenever it is

@@ -1,7 +1,7 @@
 //! Charts as PNG or SVG, drawn with plotters in the embedded DejaVu Sans font: line charts
 //! (learning curves, alone or as panels side by side with one legend below them) and histograms
 //! (return distributions). Each chart is drawn once, generic over the plotters backend, and
-//! written crash-safely.
+//! written crash-safely. Also captions over video frames ([`caption_frame`]).
 
 use anyhow::Context;
 use fowm_common::frames::png_sized;
@@ -157,6 +157,33 @@ where
     let root = backend.into_drawing_area();
     root.fill(&WHITE)?;
     chart.draw(&root)?;
+    root.present()?;
+    Ok(())
+}
+
+/// Writes `text` over the top of an RGB frame (`width` × `height`, row-major RGB triples) on a
+/// dark strip, in green when `good`, else white: evaluation videos' step, return and success.
+pub fn caption_frame(
+    rgb: &mut [u8],
+    width: u32,
+    height: u32,
+    text: &str,
+    good: bool,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        rgb.len() == 3 * width as usize * height as usize,
+        "a {width}×{height} RGB frame has {} bytes, not {}",
+        3 * width as usize * height as usize,
+        rgb.len()
+    );
+    register_font_once()?;
+    let size = (height / 16).max(8);
+    let root = BitMapBackend::with_buffer(rgb, (width, height)).into_drawing_area();
+    let strip = Rectangle::new([(0, 0), (width as i32, size as i32 + 4)], BLACK.mix(0.6).filled());
+    root.draw(&strip)?;
+    let colour = if good { RGBColor(120, 230, 120) } else { WHITE };
+    let style = (FONT, size).into_font().color(&colour).pos(Pos::new(HPos::Left, VPos::Top));
+    root.draw(&Text::new(text.to_owned(), (4, 2), style))?;
     root.present()?;
     Ok(())
 }
@@ -411,6 +438,19 @@ fn tick(value: f64) -> String {
 mod tests {
     use super::*;
     use std::fs;
+
+    #[test]
+    fn a_caption_darkens_the_frames_top_and_writes_its_text() {
+        let (width, height) = (96u32, 64u32);
+        let mut frame = vec![200u8; 3 * (width * height) as usize];
+        caption_frame(&mut frame, width, height, "step 3  return -1.2", true).unwrap();
+        let strip = &frame[..3 * width as usize * 12];
+        assert!(strip.chunks(3).filter(|p| p[0] < 100).count() > strip.len() / 6, "dark strip");
+        assert!(strip.chunks(3).any(|p| p[1] > 150 && p[1] > p[0] + 40), "green text");
+        assert!(frame[3 * (width * (height - 1)) as usize..].iter().all(|&c| c == 200), "below");
+        let err = caption_frame(&mut frame[1..], width, height, "x", false).unwrap_err();
+        assert!(err.to_string().contains("a 96×64 RGB frame has 18432 bytes"), "{err}");
+    }
 
     fn curves() -> Vec<Series> {
         let curve = |label: &str, scale: f64| Series {

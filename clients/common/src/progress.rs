@@ -87,25 +87,48 @@ impl Progress {
         let percent = 100.0 * self.done as f64 / self.total.max(1) as f64;
         let eta = self.total.saturating_sub(self.done) as f64 / rate.max(1e-9);
         tracing::info!(
-            "{} {}/{} {} ({percent:.0} %), {rate:.1} {}/s, {seconds:.0} s elapsed, ETA {eta:.0} s{}",
+            "{} {}/{} {} ({percent:.0} %), {}, {seconds:.0} s elapsed, ETA {eta:.0} s{}",
             self.phase,
             self.done,
             self.total,
             self.unit,
-            self.unit,
+            rate_text(rate, self.unit),
             if self.message.is_empty() { String::new() } else { format!(", {}", self.message) }
         );
     }
 }
 
-fn bar(phase: &str, total: u64, unit: &str) -> ProgressBar {
+/// A rate in words, rounded as people read it: `1.7 updates/s`, `312 steps/s`.
+pub fn rate_text(per_second: f64, unit: &str) -> String {
+    let digits = if per_second.abs() >= 100.0 { 0 } else { 1 };
+    format!("{per_second:.digits$} {unit}/s")
+}
+
+fn bar(phase: &str, total: u64, unit: &'static str) -> ProgressBar {
     let template =
-        format!("{{prefix:8}} [{{bar:30}}] {{pos}}/{{len}} {unit} {{per_sec}} ETA {{eta}} {{msg}}");
+        format!("{{prefix:8}} [{{bar:30}}] {{pos}}/{{len}} {unit} {{rate}} ETA {{eta}} {{msg}}");
+    // indicatif's own {per_sec} prints four decimals (1.7234/s).
+    let rate = move |state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+        let _ = w.write_str(&rate_text(state.per_sec(), unit));
+    };
     let style = ProgressStyle::with_template(&template)
         .expect("the progress template is valid")
+        .with_key("rate", rate)
         .progress_chars("=> ");
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
     bar.set_style(style);
     bar.set_prefix(phase.to_owned());
     bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rates_are_rounded_as_people_read_them() {
+        assert_eq!(rate_text(1.723_456, "updates"), "1.7 updates/s");
+        assert_eq!(rate_text(312.49, "steps"), "312 steps/s");
+        assert_eq!(rate_text(0.0, "episodes"), "0.0 episodes/s");
+    }
 }
