@@ -25,15 +25,23 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+def source_files() -> set[Path]:
+    """Every file under clients/python but Python's own byte-code caches."""
+    return {path for path in PACKAGE.rglob("*") if "__pycache__" not in path.parts}
+
+
 def test_pip_install_in_a_clean_virtualenv(tmp_path, server):
     target = tmp_path / "venv"
     venv.EnvBuilder(with_pip=True, clear=True).create(target)
     python = target / "bin" / "python"
+    before = source_files()
     install = subprocess.run(
         [str(python), "-m", "pip", "install", "--disable-pip-version-check", "-q", str(PACKAGE)],
         capture_output=True, text=True, timeout=600,
     )
     assert install.returncode == 0, install.stdout + install.stderr
+    written = sorted(str(path.relative_to(PACKAGE)) for path in source_files() - before)
+    assert not written, f"pip install wrote into the source folder: {written}"
     run = subprocess.run([str(python), "-c", SCRIPT, server.endpoint, server.namespace], capture_output=True, text=True,
                          timeout=120, cwd=tmp_path)
     assert run.returncode == 0 and "INSTALLED OK" in run.stdout, run.stdout + run.stderr
