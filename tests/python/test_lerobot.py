@@ -326,6 +326,39 @@ def test_bad_lerobot_folders_are_named_and_leave_nothing(packages, tmp_path):
     fails(root, r"episode_000000\.mp4: missing")
 
 
+def test_ours_exported_with_video_features_hold_mp4s_lerobot_indexes(packages, reach, tmp_path):
+    """`--video`: images as a `video` feature, the episodes' frames one after another in an mp4 beside the
+    parquet file, as LeRobot's own xArm datasets hold them. LeRobot's metadata reads the folder; its frame
+    decoders cannot run here (torchvision 0.29 dropped VideoReader, torchcodec needs a system FFmpeg), so
+    the frames are read back by our importer, at LeRobot's timestamps (from_timestamp + timestamp)."""
+    out = tmp_path / "lerobot-video"
+    result = subprocess.run([sys.executable, "-m", "fowm.dataset", "export-lerobot", str(reach), "--out", str(out),
+                             "--video"], capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(CACHE)})
+    assert result.returncode == 0, result.stderr
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("fowm/reach", root=out)
+    assert meta.video_keys == ["observation.image"] and meta.total_episodes == 3
+    assert meta.features["observation.image"]["info"]["video.codec"] == "h264"
+    starts = [meta.episodes[i]["videos/observation.image/from_timestamp"] for i in range(3)]
+    assert starts == pytest.approx([0.0, 25 / 15, 50 / 15])
+    video = out / meta.get_video_file_path(0, "observation.image")
+    assert video.is_file() and video.suffix == ".mp4"
+    import pyarrow.parquet as pq
+
+    assert "observation.image" not in pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").column_names
+
+    from fowm.dataset.lerobot import import_lerobot
+
+    back = tmp_path / "back"
+    import_lerobot(out, back, task="xarm/reach")
+    for ours, theirs in zip(dataset.load(reach).episodes(), dataset.load(back).episodes()):
+        steps = len(theirs["action"])
+        error = np.abs(ours["obs"]["rgb"][:steps].astype(np.int16) - theirs["obs"]["rgb"].astype(np.int16)[:steps])
+        assert error.mean() < 4, "H.264 at crf 18 keeps frames within a few levels"
+        np.testing.assert_array_equal(ours["obs"]["state"][:steps], theirs["obs"]["state"][:steps])
+
+
 def test_the_collect_to_lerobot_example_writes_a_dataset_lerobot_reads(packages, tmp_path):
     example = Path(__file__).resolve().parents[2] / "docs" / "examples" / "collect_to_lerobot.py"
     out = tmp_path / "lerobot-push"

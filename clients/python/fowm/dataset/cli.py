@@ -28,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     lerobot_out.add_argument("source", help="the fowm dataset folder")
     lerobot_out.add_argument("--out", required=True, help="LeRobot dataset folder to write")
     lerobot_out.add_argument("--fps", type=int, default=15, help="frames per second to record (default 15)")
+    lerobot_out.add_argument("--video", action="store_true",
+                             help="write images as a video feature (H.264 mp4 files) instead of PNGs in the parquet")
     minari_in = commands.add_parser("import-minari", help="convert a Minari dataset (folder or id) into a fowm dataset")
     minari_in.add_argument("source", help="a Minari dataset folder, or a dataset id under MINARI_DATASETS_PATH")
     minari_in.add_argument("--task", required=True, help="task id to record, e.g. xarm/reach")
@@ -53,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "export-lerobot":
             from fowm.dataset.lerobot import export_lerobot
 
-            info = export_lerobot(args.source, args.out, fps=args.fps)
+            info = export_lerobot(args.source, args.out, fps=args.fps, video=args.video)
             print(f"wrote {args.out}: {info['total_episodes']} episodes, {info['total_frames']} frames (LeRobot v3.0)")
             return 0
         else:

@@ -7,7 +7,9 @@
 
 Reads format v2.0/v2.1 (one parquet file and one mp4 per episode, meta/episodes.jsonl) and v3.0 (many
 episodes per parquet/mp4 file, meta/episodes/*/*.parquet); writes v3.0 with images as `image` features
-(PNG in the parquet). Needs the `lerobot` extra (pyarrow, av, pillow), imported only when called.
+(PNG in the parquet), or with `video=True` as `video` features (H.264 mp4 beside each parquet file, as
+LeRobot's own xArm datasets hold theirs). Needs the `lerobot` extra (pyarrow, av, pillow), imported only
+when called.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import io
 import json
 import os
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +40,9 @@ WRITE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
 DATA_FILE_MB = 100
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+# H.264 in yuv420p: what every LeRobot video backend decodes (lossy: frames come back within a few levels).
+VIDEO_CODEC, VIDEO_PIX_FMT = "libx264", "yuv420p"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 # Our xArm tasks' action sizes (docs/tasks.md): lift/pick xyzw, the others xyz.
 XARM_ACTION_DIMS = {"xarm/lift": 4, "xarm/pick": 4}
@@ -389,13 +395,14 @@ def _to_chw(images: np.ndarray, size: int | None, name: str) -> np.ndarray:
 # Export
 
 
-def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: int = 15) -> dict:
+def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: int = 15, video: bool = False) -> dict:
     """Writes the fowm dataset `source` as a LeRobot v3.0 dataset in the new folder `out`; returns its info.json.
 
-    Each step becomes a frame: its observation (`observation.image` as a PNG `image` feature, HWC;
-    `observation.state`), `action`, `next.reward`, `next.done` (terminated or truncated), `next.success`
-    (when the dataset has success). LeRobot has no next observation, so each episode's final
-    observation is not written. All frames have the task `fowm <task>`.
+    Each step becomes a frame: its observation (`observation.image` as a PNG `image` feature, HWC, or with
+    `video` a `video` feature: the episodes' frames one after another in an H.264 mp4 beside each parquet
+    file; `observation.state`), `action`, `next.reward`, `next.done` (terminated or truncated),
+    `next.success` (when the dataset has success). LeRobot has no next observation, so each episode's
+    final observation is not written. All frames have the task `fowm <task>`.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -409,7 +416,15 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
     features: dict[str, dict] = {}
     if "rgb" in obs_specs:
         channels, height, width = obs_specs["rgb"]["shape"]
-        features[IMAGE_KEY] = {"dtype": "image", "shape": [height, width, channels], "names": ["height", "width", "channels"]}
+        features[IMAGE_KEY] = {"dtype": "video" if video else "image", "shape": [height, width, channels],
+                               "names": ["height", "width", "channels"]}
+        if video:
+            if height % 2 or width % 2:
+                raise DatasetError(f"{source}: {width}×{height} images cannot be {VIDEO_PIX_FMT} video (even sides only)")
+            features[IMAGE_KEY]["info"] = {
+                "video.height": height, "video.width": width, "video.codec": "h264", "video.pix_fmt": VIDEO_PIX_FMT,
+                "video.is_depth_map": False, "video.fps": fps, "video.channels": channels, "has_audio": False}
+    video = video and IMAGE_KEY in features
     if "state" in obs_specs:
         features[STATE_KEY] = {"dtype": "float32", "shape": list(obs_specs["state"]["shape"]), "names": None}
     features["action"] = {"dtype": "float32", "shape": [action_dim], "names": None}
@@ -426,7 +441,7 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
         "codebase_version": WRITE_VERSION, "robot_type": "xarm" if manifest["task"].startswith("xarm/") else None,
         "total_episodes": 0, "total_frames": 0, "total_tasks": 1, "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": 200, "fps": fps, "splits": {},
-        "data_path": DATA_PATH, "video_path": None, "features": features,
+        "data_path": DATA_PATH, "video_path": VIDEO_PATH if video else None, "features": features,
     }
 
     def write(folder: Path) -> None:
@@ -436,6 +451,7 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
         episode_rows = []
         pending: dict[str, list] = {}
         file_number, pending_bytes = 0, 0
+        videos: _VideoFiles | None = _VideoFiles(folder, fps) if video else None
 
         def flush() -> None:
             nonlocal file_number, pending_bytes
@@ -443,6 +459,8 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
             path = folder / DATA_PATH.format(chunk_index=chunk, file_index=file)
             path.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(_data_table(pending, features), path)
+            if videos is not None:
+                videos.close()
             pending.clear()
             file_number += 1
             pending_bytes = 0
@@ -454,12 +472,19 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
                 flush()
             chunk, file = divmod(file_number, CHUNKS_SIZE)
             columns: dict[str, Any] = {}
+            episode_videos: dict[str, Any] = {}
             if "rgb" in obs_specs:
                 images = episode["obs"]["rgb"][:steps]
-                columns[IMAGE_KEY] = [{"bytes": _png(Image, image.transpose(1, 2, 0)), "path": None} for image in images]
+                if videos is not None:
+                    start, end, written = videos.append(chunk, file, images.transpose(0, 2, 3, 1))
+                    episode_videos = {f"videos/{IMAGE_KEY}/chunk_index": chunk, f"videos/{IMAGE_KEY}/file_index": file,
+                                      f"videos/{IMAGE_KEY}/from_timestamp": start, f"videos/{IMAGE_KEY}/to_timestamp": end}
+                    pending_bytes += written
+                else:
+                    columns[IMAGE_KEY] = [{"bytes": _png(Image, image.transpose(1, 2, 0)), "path": None} for image in images]
+                    pending_bytes += sum(len(cell["bytes"]) for cell in columns[IMAGE_KEY])
                 sums.add(IMAGE_KEY, images.astype(np.float64).transpose(0, 2, 3, 1).reshape(-1, images.shape[1]) / 255.0,
                          image=True)
-                pending_bytes += sum(len(cell["bytes"]) for cell in columns[IMAGE_KEY])
             if "state" in obs_specs:
                 state = np.asarray(episode["obs"]["state"][:steps], dtype=np.float32)
                 columns[STATE_KEY] = state
@@ -487,7 +512,7 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
                 "episode_index": episode_index, "tasks": [task], "length": steps,
                 "data/chunk_index": chunk, "data/file_index": file,
                 "dataset_from_index": frame_total, "dataset_to_index": frame_total + steps,
-                "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **episode_videos,
             })
             frame_total += steps
         if pending:
@@ -506,6 +531,48 @@ def export_lerobot(source: str | os.PathLike, out: str | os.PathLike, *, fps: in
 
     write_dataset_folder(out, write)
     return info
+
+
+class _VideoFiles:
+    """The export's mp4 files: one beside each parquet file, its episodes' frames one after another."""
+
+    def __init__(self, folder: Path, fps: int):
+        self.folder, self.fps = folder, fps
+        self.container: Any = None
+        self.stream: Any = None
+        self.frames = 0  # in the open file
+
+    def append(self, chunk: int, file: int, frames: np.ndarray) -> tuple[float, float, int]:
+        """Encodes HWC `frames` into file (`chunk`, `file`), opened on its first episode; returns the
+        episode's first and end timestamps in it and (roughly) the bytes it adds."""
+        import av
+
+        if self.container is None:
+            path = self.folder / VIDEO_PATH.format(video_key=IMAGE_KEY, chunk_index=chunk, file_index=file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.container = av.open(str(path), mode="w")
+            self.stream = self.container.add_stream(VIDEO_CODEC, rate=self.fps)
+            self.stream.time_base = Fraction(1, self.fps)
+            self.stream.height, self.stream.width = frames.shape[1:3]
+            self.stream.pix_fmt = VIDEO_PIX_FMT
+            self.stream.options = {"crf": "18", "g": "2"}  # near-lossless, a key frame every 2 for seeking
+            self.frames = 0
+        start = self.frames / self.fps
+        for image in frames:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            frame.pts, frame.time_base = self.frames, Fraction(1, self.fps)
+            for packet in self.stream.encode(frame):
+                self.container.mux(packet)
+            self.frames += 1
+        return start, self.frames / self.fps, frames[0].nbytes * len(frames) // 20
+
+    def close(self) -> None:
+        """Finishes the open file, if any."""
+        if self.container is not None:
+            for packet in self.stream.encode():
+                self.container.mux(packet)
+            self.container.close()
+            self.container = None
 
 
 def _png(image_module, hwc: np.ndarray) -> bytes:
