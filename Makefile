@@ -1,5 +1,5 @@
 # The README's two commands: `make run` (the main job) and `make test`. Each sets up what it needs.
-.PHONY: setup build server lint run test test-rust test-python bench parity constants
+.PHONY: setup build server wheels lint run test test-rust test-python bench parity constants
 
 PY := .venv/bin/python
 
@@ -13,6 +13,12 @@ build: setup
 server:
 	@scripts/setup --server
 	cargo build --release -p fowm-server
+
+# The wheels a user installs without the repository: target/wheels/fowm-*.whl (the Python client)
+# and fowm_server-*.whl (fowm-server and fowm-data, run-time path to the mujoco wheel's library;
+# server/wheel). The agent (libtorch) stays a source build.
+wheels: build
+	$(PY) -m pip wheel --no-deps -q -w target/wheels clients/python server/wheel
 
 # Style: rustfmt (rustfmt.toml) and clippy with warnings as errors (the release profile reuses the
 # build's compiled build scripts); ruff and mypy on the Python package (clients/python/pyproject.toml).

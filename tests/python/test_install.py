@@ -1,5 +1,6 @@
 """`pip install clients/python` works in a clean virtualenv, and the installed package drives a real
-server (downloads the declared dependencies from PyPI, or takes them from pip's cache)."""
+server (downloads the declared dependencies from PyPI, or takes them from pip's cache); the wheels
+`make wheels` builds give a working embedded server with no repository and no Rust toolchain."""
 
 from __future__ import annotations
 
@@ -10,6 +11,30 @@ import venv
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[2] / "clients" / "python"
+SERVER_WHEEL = PACKAGE.parents[1] / "server" / "wheel"
+
+# The README's Python example, with no connect=: the embedded server, started from the server wheel.
+EMBEDDED = textwrap.dedent("""
+    import shutil, numpy as np, fowm
+    assert shutil.which("cargo") is None, "no Rust toolchain on PATH"
+    env = fowm.make("xarm/push", obs="all", image_size=84, action_repeat=2, render_mode="rgb_array")
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert obs["rgb"].shape == (3, 84, 84) and env.render().shape == (224, 224, 3)
+    env.close()
+    from fowm.servers.local_server import find_binary
+    assert "site-packages/fowm_server/bin" in str(find_binary("fowm-server")), find_binary("fowm-server")
+    print("EMBEDDED OK")
+""")
+
+# A client-only install names the package that has the server.
+CLIENT_ONLY = textwrap.dedent("""
+    from fowm.servers.local_server import find_binary
+    try:
+        find_binary("fowm-server")
+    except FileNotFoundError as error:
+        print(error)
+""")
 
 SCRIPT = textwrap.dedent("""
     import sys, numpy as np, gymnasium as gym, fowm
@@ -46,6 +71,35 @@ def test_pip_install_in_a_clean_virtualenv(tmp_path, server):
                          timeout=120, cwd=tmp_path)
     assert run.returncode == 0 and "INSTALLED OK" in run.stdout, run.stdout + run.stderr
     assert sys.executable != str(python)
+    bare = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
+    missing = subprocess.run([str(python), "-c", CLIENT_ONLY], capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                             env=bare, check=False)
+    assert "pip install fowm-server" in missing.stdout, missing.stdout + missing.stderr
+
+
+def test_the_wheels_run_the_embedded_server_without_the_repository(tmp_path):
+    """What `make wheels` builds (the same pip wheel command), installed into a fresh venv with a bare
+    environment: no cargo on PATH, no FOWM_SERVER_BIN, run outside the repository."""
+    wheels = tmp_path / "wheels"
+    sources = {path for path in SERVER_WHEEL.rglob("*") if "__pycache__" not in path.parts}
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(PACKAGE),
+                            str(SERVER_WHEEL)], capture_output=True, text=True, timeout=600, check=False)
+    assert build.returncode == 0, build.stdout + build.stderr
+    assert {path for path in SERVER_WHEEL.rglob("*") if "__pycache__" not in path.parts} == sources, "nothing written there"
+    target = tmp_path / "venv"
+    venv.EnvBuilder(with_pip=True, clear=True).create(target)
+    python = target / "bin" / "python"
+    install = subprocess.run([str(python), "-m", "pip", "install", "--disable-pip-version-check", "-q",
+                              *map(str, sorted(wheels.glob("*.whl")))], capture_output=True, text=True, timeout=600,
+                             check=False)
+    assert install.returncode == 0, install.stdout + install.stderr
+    bare = {"PATH": f"{target / 'bin'}:/usr/bin:/bin", "HOME": str(tmp_path)}
+    version = subprocess.run(["fowm-server", "--version"], capture_output=True, text=True, timeout=60, env=bare,
+                             check=False)
+    assert version.returncode == 0 and "fowm-server" in version.stdout, version.stdout + version.stderr
+    run = subprocess.run([str(python), "-c", EMBEDDED], capture_output=True, text=True, timeout=180, cwd=tmp_path,
+                         env=bare, check=False)
+    assert run.returncode == 0 and "EMBEDDED OK" in run.stdout, run.stdout + run.stderr
 
 
 def test_a_server_only_install_needs_no_torch():

@@ -21,10 +21,14 @@ PORT_TRIES = 5
 
 T = TypeVar("T")
 
+# The binaries the server wheel (`fowm-server`, server/wheel) installs.
+SERVER_WHEEL_BINARIES = ("fowm-server", "fowm-data")
+
 
 def find_binary(name: str) -> Path:
-    """A fowm binary (`fowm-server`, `fowm-agent`): $FOWM_SERVER_BIN / $FOWM_AGENT_BIN, else the
-    repository's release build, else PATH."""
+    """A fowm binary (`fowm-server`, `fowm-data`, `fowm-agent`): $FOWM_SERVER_BIN (etc.), else the
+    repository's release build, else the server wheel's (`pip install fowm-server`: fowm-server and
+    fowm-data), else PATH."""
     variable = name.upper().replace("-", "_") + "_BIN"
     explicit = os.environ.get(variable)
     if explicit:
@@ -32,11 +36,24 @@ def find_binary(name: str) -> Path:
     repo_build = Path(__file__).resolve().parents[4] / "target" / "release" / name
     if repo_build.exists():
         return repo_build
+    if name in SERVER_WHEEL_BINARIES:
+        try:
+            import fowm_server  # the server wheel, when installed
+
+            return fowm_server.binary(name)
+        except (ImportError, FileNotFoundError):
+            pass
     on_path = shutil.which(name)
     if on_path:
         return Path(on_path)
+    if name in SERVER_WHEEL_BINARIES:
+        raise FileNotFoundError(
+            f"{name} not found: install the server wheel (`pip install fowm-server`, the wheel `make wheels` "
+            f"builds in the repository: target/wheels/fowm_server-*.whl), set {variable} or put it on PATH"
+        )
     raise FileNotFoundError(
-        f"{name} not found: set {variable}, put it on PATH, or build it (`make build` in the repository)"
+        f"{name} not found: set {variable}, put it on PATH, or build it (`make build` in the repository; the "
+        f"agent has no wheel)"
     )
 
 
