@@ -416,10 +416,21 @@ fn cell(values: &[f64], statistic: fn(&[f64]) -> f64) -> String {
     if values.len() < CI_MIN_SEEDS {
         let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
         let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        return format!("{:.1} (range {lo:.1}–{hi:.1})", statistic(values));
+        let (value, lo, hi) = (decimal(statistic(values)), decimal(lo), decimal(hi));
+        return format!("{value} (range {lo}–{hi})");
     }
     let e = stats::estimate(values, statistic);
-    format!("{:.1} [{:.1}, {:.1}]", e.value, e.lo, e.hi)
+    format!("{} [{}, {}]", decimal(e.value), decimal(e.lo), decimal(e.hi))
+}
+
+/// `x` with one decimal, rounded before its sign is written (no `-0.0`).
+fn decimal(x: f64) -> String {
+    let text = format!("{x:.1}");
+    if text == "-0.0" {
+        "0.0".to_owned()
+    } else {
+        text
+    }
 }
 
 /// Paired comparisons of one task and metric against `reference`: per other group, the seeds
@@ -554,7 +565,7 @@ fn diagnostics_table(
 
 /// A cell with an explicit sign on its leading value.
 fn signed(cell: &str) -> String {
-    match cell.starts_with('-') {
+    match cell.starts_with('-') || cell.starts_with("0.0 ") {
         true => cell.to_owned(),
         false => format!("+{cell}"),
     }
@@ -641,6 +652,14 @@ fn figure(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cells_round_before_their_sign() {
+        assert_eq!(cell(&[-0.01, -0.02], stats::mean), "0.0 (range 0.0–0.0)");
+        assert_eq!(signed(&cell(&[-0.01, 0.02], stats::mean)), "0.0 (range 0.0–0.0)");
+        assert_eq!(signed(&cell(&[-2.0, -1.0], stats::mean)), "-1.5 (range -2.0–-1.0)");
+        assert_eq!(signed(&cell(&[1.0, 2.0], stats::mean)), "+1.5 (range 1.0–2.0)");
+    }
 
     /// A run folder of `method` in DIR/<label>/seed-<seed> with these eval.csv rows.
     fn fake_run(dir: &Path, label: &str, method: &str, seed: u64, rows: &str) -> PathBuf {
