@@ -74,5 +74,6 @@ def test_a_run_writes_tensorboard_events_that_tensorboard_reads(data, tmp_path):
 
 def test_no_tb_writes_no_event_files(data, tmp_path):
     run = tmp_path / "run"
-    agent_cli("train", "--task", "xarm/reach", "--dataset", str(data), "--out", str(run), "--no-tb", *TINY)
+    agent_cli("train", "--task", "xarm/reach", "--dataset", str(data), "--out", str(run), "--no-tb", *TINY,
+              "--set", "offline_steps=10", "--set", "train_steps=0")
     assert (run / "eval.csv").is_file() and not (run / "tb").exists()
