@@ -205,11 +205,11 @@ pub fn evaluate(
         actor.refresh(learner)?;
         tch::manual_seed(seed as i64);
         actor.reset();
+        let mut record = EpisodeRecord::start(i, seed);
         let mut recording = video.map(|v| Recording::new(v.size));
         if let Some(recording) = &mut recording {
-            recording.capture(env, 0, 0.0, false)?;
+            recording.capture(env, &record)?;
         }
-        let mut record = EpisodeRecord::start(i, seed);
         let mut sums = PlanSums::default();
         let mut gap = plan.expert_gap.then_some((0.0, 0usize));
         loop {
@@ -232,8 +232,7 @@ pub fn evaluate(
             record.episode_success |=
                 matches!(step.info.get("is_success"), Some(InfoValue::Bool(true)));
             if let Some(recording) = &mut recording {
-                let (steps, success) = (record.episode_length, record.episode_success);
-                recording.capture(env, steps, record.episode_reward, success)?;
+                recording.capture(env, &record)?;
             }
             obs = step.obs;
             if step.terminated || step.truncated {

@@ -87,8 +87,8 @@ pub struct Logger {
     metrics: csv::Writer<File>,
     evals: csv::Writer<File>,
     eval_episodes: csv::Writer<File>,
-    /// The run's TensorBoard events (none with `--no-tb`), and the last update row's time and
-    /// place, for the speed between rows.
+    /// The run's TensorBoard events (none with `--no-tb`), and (with them) the last update row's
+    /// time and place, for the speed between rows.
     tensorboard: Option<EventWriter>,
     last_update: Option<(Instant, At)>,
     pub summary: Summary,
@@ -162,27 +162,23 @@ impl Logger {
         let reward = episode.map(|(reward, _)| reward);
         let success = episode.map(|(_, success)| success as u8);
         write_row(&mut self.metrics, (at, reward, success, metrics), "metrics.csv")?;
-        let now = Instant::now();
-        let speed = self.last_update.filter(|(_, last)| last.phase == at.phase).map(|(t, last)| {
-            let seconds = now.duration_since(t).as_secs_f64();
-            at.step.saturating_sub(last.step) as f64 / seconds
-        });
-        self.last_update = Some((now, at));
         let Some(events) = &mut self.tensorboard else { return Ok(()) };
-        let phase = match at.phase {
-            Phase::Offline => "offline",
-            Phase::Online => "online",
-        };
         let mut scalars: Vec<(String, f64)> =
             metrics.named().into_iter().map(|(name, v)| (format!("train/{name}"), v)).collect();
         if let Some((reward, success)) = episode {
             scalars.push(("episode/reward".into(), reward));
             scalars.push(("episode/success".into(), f64::from(u8::from(success))));
         }
-        if let Some(speed) = speed {
-            let unit = if at.phase == Phase::Offline { "updates" } else { "agent_steps" };
-            scalars.push((format!("speed/{phase}_{unit}_per_second"), speed));
+        let now = Instant::now();
+        if let Some((then, last)) = self.last_update.filter(|(_, last)| last.phase == at.phase) {
+            let speed = at.step.saturating_sub(last.step) as f64 / (now - then).as_secs_f64();
+            let tag = match at.phase {
+                Phase::Offline => "speed/offline_updates_per_second",
+                Phase::Online => "speed/online_agent_steps_per_second",
+            };
+            scalars.push((tag.into(), speed));
         }
+        self.last_update = Some((now, at));
         events.scalars(at.step, scalars)
     }
 

@@ -2,6 +2,7 @@
 //! step) written as a looping GIF named by the episode and its seed, atomically (a crash never
 //! leaves a partial file).
 
+use crate::evaluate::EpisodeRecord;
 use anyhow::Context;
 use fowm_envs::Env;
 use std::path::{Path, PathBuf};
@@ -71,15 +72,9 @@ impl Recording {
         Self { size, frames: Vec::new() }
     }
 
-    /// Renders the env's current state as the next frame, captioned with the episode so far:
-    /// its agent steps, return and (in green, once reached) success.
-    pub fn capture(
-        &mut self,
-        env: &mut dyn Env,
-        steps: usize,
-        episode_return: f64,
-        success: bool,
-    ) -> anyhow::Result<()> {
+    /// Renders the env's current state as the next frame, captioned with the episode so far
+    /// (`record`): its agent steps, return and (in green, once reached) success.
+    pub fn capture(&mut self, env: &mut dyn Env, record: &EpisodeRecord) -> anyhow::Result<()> {
         let image = env.render(self.size).context("cannot render a video frame")?;
         let side = self.size as usize;
         let expected = [3, side, side];
@@ -91,8 +86,10 @@ impl Recording {
             )
         })?;
         let mut frame = fowm_common::frames::interleave(pixels, side);
+        let success = record.episode_success;
         let outcome = if success { "  success" } else { "" };
-        let caption = format!("step {steps}  return {episode_return:.1}{outcome}");
+        let caption =
+            format!("step {}  return {:.1}{outcome}", record.episode_length, record.episode_reward);
         fowm_chart::caption_frame(&mut frame, self.size, self.size, &caption, success)?;
         self.frames.push(frame);
         Ok(())

@@ -17,6 +17,11 @@ DEFAULT_AGENT_ENDPOINT = "tcp/127.0.0.1:7448"
 CONTRACT = ("obs", "image_size", "action_repeat", "frame_stack")
 
 
+def _trained_options(status: dict) -> dict:
+    """The make options of `status()["env"]` that the loop's env must share."""
+    return {name: status["env"][name] for name in CONTRACT}
+
+
 def obs_to_wire(obs: Any) -> dict:
     """An observation as the wire carries it: a dict of arrays stays one; a single array is `rgb`
     if it is a uint8 image, else `state`."""
@@ -81,7 +86,7 @@ class AgentClient:
         action repeat and frame stack): the env its loop must step. `kwargs` go to `fowm.make`
         (`connect`, `seed`, `robot`, ...); one that contradicts the agent's options is a ValueError."""
         status = self.status()
-        trained = {name: status["env"][name] for name in CONTRACT}
+        trained = _trained_options(status)
         contradicted = {name: value for name, value in kwargs.items() if name in trained and value != trained[name]}
         if contradicted:
             raise ValueError(f"the agent was trained with {trained}; {contradicted} would step it at another setting")
@@ -96,7 +101,7 @@ class AgentClient:
         task = getattr(env.unwrapped, "task", None)
         if made is None or task is None:
             raise ValueError(f"{env!r} is not a fowm env: make it with AgentClient.make_env")
-        trained = {name: status["env"][name] for name in CONTRACT}
+        trained = _trained_options(status)
         here = {name: made.get(name) for name in CONTRACT}
         if task != status["task"] or here != trained:
             raise ValueError(f"the agent was trained on {status['task']} with {trained}; this env is {task} with "

@@ -544,7 +544,7 @@ class _VideoFiles:
 
     def append(self, chunk: int, file: int, frames: np.ndarray) -> tuple[float, float, int]:
         """Encodes HWC `frames` into file (`chunk`, `file`), opened on its first episode; returns the
-        episode's first and end timestamps in it and (roughly) the bytes it adds."""
+        episode's first and end timestamps in it and the bytes of the packets it encoded."""
         import av
 
         if self.container is None:
@@ -557,14 +557,15 @@ class _VideoFiles:
             self.stream.pix_fmt = VIDEO_PIX_FMT
             self.stream.options = {"crf": "18", "g": "2"}  # near-lossless, a key frame every 2 for seeking
             self.frames = 0
-        start = self.frames / self.fps
+        start, written = self.frames / self.fps, 0
         for image in frames:
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
             frame.pts, frame.time_base = self.frames, Fraction(1, self.fps)
             for packet in self.stream.encode(frame):
+                written += packet.size
                 self.container.mux(packet)
             self.frames += 1
-        return start, self.frames / self.fps, frames[0].nbytes * len(frames) // 20
+        return start, self.frames / self.fps, written
 
     def close(self) -> None:
         """Finishes the open file, if any."""
