@@ -348,7 +348,7 @@ def test_ours_exported_with_video_features_hold_mp4s_lerobot_indexes(packages, r
 
     assert "observation.image" not in pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").column_names
 
-    from fowm.dataset.lerobot import import_lerobot
+    from fowm.dataset.lerobot import export_lerobot, import_lerobot
 
     back = tmp_path / "back"
     import_lerobot(out, back, task="xarm/reach")
@@ -357,6 +357,16 @@ def test_ours_exported_with_video_features_hold_mp4s_lerobot_indexes(packages, r
         error = np.abs(ours["obs"]["rgb"][:steps].astype(np.int16) - theirs["obs"]["rgb"].astype(np.int16)[:steps])
         assert error.mean() < 4, "H.264 at crf 18 keeps frames within a few levels"
         np.testing.assert_array_equal(ours["obs"]["state"][:steps], theirs["obs"]["state"][:steps])
+
+    # Odd image sides cannot be yuv420p video: refused by name, and nothing is written.
+    odd = tmp_path / "odd"
+    made = subprocess.run([str(find_binary("fowm-agent")), "collect", "--task", "xarm/reach", "--policy",
+                           "scripted:noise=0.3", "--episodes", "1", "--obs", "all", "--image-size", "33", "--out",
+                           str(odd)], capture_output=True, text=True, timeout=300, check=False)
+    assert made.returncode == 0, made.stderr
+    with pytest.raises(dataset.DatasetError, match="33×33 images cannot be yuv420p video"):
+        export_lerobot(odd, tmp_path / "odd-lerobot", video=True)
+    assert not (tmp_path / "odd-lerobot").exists()
 
 
 def test_the_collect_to_lerobot_example_writes_a_dataset_lerobot_reads(packages, tmp_path):
