@@ -6,7 +6,8 @@
 //! - [`model`]: TOLD, the world model (encoder, latent dynamics, reward, Q ensemble, V, π);
 //! - [`planner`]: MPPI with the ensemble-uncertainty penalty;
 //! - [`learner`]: the FOWM, TD-MPC and IQL updates and their losses;
-//! - [`replay`]: prioritised sequence replay and balanced offline/online batches.
+//! - [`replay`]: prioritised sequence replay and balanced offline/online batches;
+//! - [`rewards`]: the rewards' normalisers, applied as they are stored for replay.
 //!
 //! Running them (private modules; their types are exported below):
 //! - `train`: the composition root and the training loop; `logger`: its CSV files and curve;
@@ -37,6 +38,7 @@ pub mod planner;
 mod policies;
 mod precision;
 pub mod replay;
+pub mod rewards;
 mod runtime;
 pub mod service;
 pub mod tensorboard;

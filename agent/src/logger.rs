@@ -10,6 +10,7 @@ use crate::learner::UpdateMetrics;
 use crate::tensorboard::EventWriter;
 use anyhow::Context;
 use fowm_chart::{self as chart, LineChart, Series};
+use fowm_envs::d4rl::normalized_score;
 use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
@@ -46,6 +47,15 @@ impl At {
 #[derive(Clone, Debug, Default)]
 pub struct Summary {
     pub evaluations: Vec<(At, Evaluation)>,
+    /// The task, when D4RL scores it ([`Summary::score`]).
+    pub scored_task: Option<String>,
+}
+
+impl Summary {
+    /// D4RL's normalised score of an evaluation, for a task D4RL scores.
+    pub fn score(&self, evaluation: &Evaluation) -> Option<f64> {
+        normalized_score(self.scored_task.as_deref()?, evaluation.episode_reward)
+    }
 }
 
 /// An RUN/eval.csv row.
@@ -57,6 +67,9 @@ struct EvalRow {
     episode_reward: f64,
     episode_success: f64,
 }
+
+/// The column of D4RL's normalised score, in eval.csv of the tasks D4RL scores.
+const NORMALIZED_SCORE: &str = "normalized_score";
 
 /// The evaluations RUN/eval.csv already holds (none if it does not exist), each step once (its
 /// last row: a resume may log a step again).
@@ -91,6 +104,8 @@ pub struct Logger {
     /// time and place, for the speed between rows.
     tensorboard: Option<EventWriter>,
     last_update: Option<(Instant, At)>,
+    /// With the task when D4RL scores it: eval.csv then has its normalised score, and the curve
+    /// shows it instead of success.
     pub summary: Summary,
 }
 
@@ -126,15 +141,20 @@ fn append_csv(path: &Path, header: &[&str]) -> anyhow::Result<csv::Writer<File>>
 
 impl Logger {
     /// Opens the run's CSV files (continuing existing ones) and, with `tensorboard`, a new event
-    /// file in RUN/tb/.
-    pub fn open(dir: &Path, tensorboard: bool) -> anyhow::Result<Self> {
+    /// file in RUN/tb/. The evaluations of a task D4RL scores (`task`) carry its normalised score.
+    pub fn open(dir: &Path, tensorboard: bool, task: &str) -> anyhow::Result<Self> {
+        let scored_task = normalized_score(task, 0.0).map(|_| task.to_owned());
         let metrics_header: Vec<&str> = At::COLUMNS
             .into_iter()
             .chain(["episode_reward", "episode_success"])
             .chain(UpdateMetrics::NAMES.iter().copied())
             .collect();
-        let eval_header: Vec<&str> =
-            At::COLUMNS.into_iter().chain(["episode_reward", "episode_success"]).collect();
+        let score_column = scored_task.as_ref().map(|_| NORMALIZED_SCORE);
+        let eval_header: Vec<&str> = At::COLUMNS
+            .into_iter()
+            .chain(["episode_reward", "episode_success"])
+            .chain(score_column)
+            .collect();
         let episodes_header: Vec<&str> =
             At::COLUMNS.into_iter().chain(EpisodeRecord::COLUMNS).collect();
         let evals = append_csv(&dir.join("eval.csv"), &eval_header)?;
@@ -148,7 +168,7 @@ impl Logger {
                 .then(|| EventWriter::create(&dir.join(TENSORBOARD_DIR)))
                 .transpose()?,
             last_update: None,
-            summary: Summary { evaluations },
+            summary: Summary { evaluations, scored_task },
         })
     }
 
@@ -188,12 +208,21 @@ impl Logger {
         for episode in &e.episodes {
             write_row(&mut self.eval_episodes, (at, episode), "eval_episodes.csv")?;
         }
-        write_row(&mut self.evals, (at, e.episode_reward, e.success_rate), "eval.csv")?;
+        let score = self.summary.score(&e);
+        match score {
+            Some(score) => write_row(
+                &mut self.evals,
+                (at, e.episode_reward, e.success_rate, score),
+                "eval.csv",
+            )?,
+            None => write_row(&mut self.evals, (at, e.episode_reward, e.success_rate), "eval.csv")?,
+        }
         if let Some(events) = &mut self.tensorboard {
-            let scalars = [
+            let mut scalars = vec![
                 ("eval/episode_reward", e.episode_reward),
                 ("eval/episode_success", e.success_rate),
             ];
+            scalars.extend(score.map(|score| ("eval/normalized_score", score)));
             events.scalars(at.step, scalars)?;
         }
         let evaluations = &mut self.summary.evaluations;
@@ -202,10 +231,10 @@ impl Logger {
         Ok(())
     }
 
-    /// Draws RUN/curve.png from the run's evaluations (success beside return); returns the
-    /// summary.
+    /// Draws RUN/curve.png from the run's evaluations (success, or D4RL's normalised score,
+    /// beside return); returns the summary.
     pub fn finish(self, title: &str) -> anyhow::Result<Summary> {
-        let series = |value: fn(&Evaluation) -> f64| -> Vec<Series> {
+        let series = |value: &dyn Fn(&Evaluation) -> f64| -> Vec<Series> {
             let points = |phase: Phase| -> Vec<(f64, f64)> {
                 let evaluations = self.summary.evaluations.iter();
                 evaluations
@@ -226,8 +255,16 @@ impl Logger {
         let boundary =
             self.summary.evaluations.iter().rev().find(|(at, _)| at.phase == Phase::Offline);
         let boundary = boundary.map(|(at, _)| (at.step as f64, "online finetuning starts"));
-        let success = series(|e| 100.0 * e.success_rate);
-        let returns = series(|e| e.episode_reward);
+        let (success, success_label, success_range) = match &self.summary.scored_task {
+            Some(_) => {
+                let score = |e: &Evaluation| self.summary.score(e).expect("a scored task");
+                (series(&score), "normalised score (D4RL)", None)
+            }
+            None => {
+                (series(&|e| 100.0 * e.success_rate), "evaluation success (%)", Some((0.0, 100.0)))
+            }
+        };
+        let returns = series(&|e| e.episode_reward);
         let chart = |series, y_label, y_range| LineChart {
             title,
             x_label: "step (offline updates, then online agent steps)",
@@ -237,7 +274,7 @@ impl Logger {
             phase_boundary: boundary,
             shaded_label: None,
         };
-        let success = chart(&success, "evaluation success (%)", Some((0.0, 100.0)));
+        let success = chart(&success, success_label, success_range);
         let returns = chart(&returns, "evaluation return", None);
         let panels: [(&LineChart, &[chart::Band]); 2] = [(&success, &[]), (&returns, &[])];
         chart::line_charts_side_by_side(&self.dir.join("curve.png"), &panels)?;
@@ -287,7 +324,7 @@ mod tests {
         let rows = "step,env_step,phase,episode_reward,episode_success\n0,0,offline,-9,0\n\
                     20,0,offline,-5,0.5\n45,50,online,-2,0.25\n45,50,online,-1,0.75\n";
         std::fs::write(dir.path().join("eval.csv"), rows).unwrap();
-        let mut logger = Logger::open(dir.path(), false).unwrap();
+        let mut logger = Logger::open(dir.path(), false, "xarm/reach").unwrap();
         let at = At { step: 70, env_step: 100, phase: Phase::Online };
         logger.evaluation(at, Evaluation::of(Vec::new())).unwrap();
         let summary = logger.finish("a run").unwrap();

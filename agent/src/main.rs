@@ -540,6 +540,9 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     let first = summary.evaluations.first();
     let last = summary.evaluations.last();
     if let (Some((_, first)), Some((_, last))) = (first, last) {
+        if let (Some(before), Some(after)) = (summary.score(first), summary.score(last)) {
+            println!("normalised score (D4RL) {before:.1} before training, {after:.1} after");
+        }
         println!(
             "{}: success {:.0} % before training, {:.0} % after ({} evaluations; {})",
             args.out.display(),

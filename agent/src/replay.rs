@@ -2,6 +2,7 @@
 //! with prioritised replay (α, β), and balanced batches drawn from an offline and an online buffer.
 
 use crate::model::ObsBatch;
+use crate::rewards::RewardTransform;
 use fowm_data::{Dataset, FieldSpec, ObsSlice};
 use fowm_proto::DType;
 use rand::Rng;
@@ -499,6 +500,8 @@ pub struct Buffers {
     /// online episodes join the offline buffer, sampled alone (the original's
     /// `balanced_sampling: false`, TD-MPC (+offline)'s replay).
     pub balanced: bool,
+    /// Applied to each episode's rewards as it is stored.
+    rewards: RewardTransform,
 }
 
 impl Buffers {
@@ -520,12 +523,23 @@ impl Buffers {
             b.with_capacity(Some(capacity))
         });
         let online = ReplayBuffer::new(layout, horizon, alpha, Some(buffer_size));
-        Self { offline, online, balanced }
+        Self { offline, online, balanced, rewards: RewardTransform::default() }
+    }
+
+    /// These buffers storing rewards transformed by `rewards`: the offline data's now, each online
+    /// episode's as it comes.
+    pub fn with_rewards(mut self, rewards: RewardTransform) -> Self {
+        if let Some(offline) = self.offline.as_mut() {
+            offline.episodes.iter_mut().for_each(|e| rewards.apply(&mut e.rewards));
+        }
+        self.rewards = rewards;
+        self
     }
 
     /// Adds an episode collected online: to the online buffer, or (unbalanced, with offline
     /// data) to the offline one.
-    pub fn push_online(&mut self, episode: StoredEpisode) -> anyhow::Result<()> {
+    pub fn push_online(&mut self, mut episode: StoredEpisode) -> anyhow::Result<()> {
+        self.rewards.apply(&mut episode.rewards);
         match (self.balanced, self.offline.as_mut()) {
             (false, Some(offline)) => offline.push(episode),
             _ => self.online.push(episode),

@@ -10,6 +10,7 @@ use crate::learner::{Learner, Method, UpdateMetrics};
 use crate::logger::{At, Logger, Phase, Summary};
 use crate::model::StateNorm;
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
+use crate::rewards::RewardTransform;
 use crate::video::Video;
 use anyhow::Context;
 use fowm_common::progress::{Display, Progress};
@@ -130,8 +131,13 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         Some(d) => Some(ReplayBuffer::from_dataset(d, layout, horizon, alpha)?),
         None => None,
     };
+    let rewards = RewardTransform::for_run(&config, dataset.as_ref())?;
+    if !rewards.is_identity() {
+        tracing::info!("rewards are stored as {:.6} r + {}", rewards.scale, rewards.shift);
+    }
     let buffers =
-        Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling);
+        Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling)
+            .with_rewards(rewards);
     if let Some(schedule) = &options.video {
         let videos = options.out.join(VIDEOS);
         Video::new(videos, schedule.size, config.action_repeat).prepare("--video-every")?;
@@ -154,7 +160,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         next_video,
         rng: ChaCha8Rng::seed_from_u64(info.seed ^ 0xF0F0),
         actor: Actor::new(info.method, &config),
-        logger: Logger::open(&options.out, options.tensorboard)?,
+        logger: Logger::open(&options.out, options.tensorboard, &info.task)?,
         out: options.out.clone(),
         device: options.device,
         display: options.progress,

@@ -5,10 +5,13 @@
 //! - [`registry`]: task ids and `make`;
 //! - [`wrappers`]: action repeat and frame stacking for any env;
 //! - [`sim`] (feature `sim`, on by default): the MuJoCo xArm tasks;
+//! - [`d4rl`] (feature `sim`): the MuJoCo D4RL tasks and their normalised scores;
 //! - [`real`] (feature `real`): the real xArm 7 adapter, with its controller twin (feature `twin`).
 //!
 //! Without the `sim` feature the crate has no heavy dependency, so clients can use the API alone.
 
+#[cfg(feature = "sim")]
+pub mod d4rl;
 pub mod env;
 #[cfg(feature = "real")]
 pub mod real;
@@ -22,6 +25,6 @@ pub use fowm_proto::{
     Array, ArrayData, BoxSpace, DType, DictSpace, EnvOptions, EnvSpec, Error, ErrorCode, Info,
     InfoValue, ObsMode, Observation, ResetOutcome, RobotOptions, Space, StepOutcome,
 };
-pub use registry::{make, make_with, task_ids};
+pub use registry::{episode_steps, make, make_with, task_ids};
 #[cfg(feature = "sim")]
 pub use registry::{make_xarm, make_xarm_with};

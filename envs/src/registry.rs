@@ -23,23 +23,35 @@ enum MakeTask {
     PegInBox,
     /// Push with this variant (object × condition).
     Push(crate::sim::tasks::push::PushVariant),
+    /// The D4RL hopper (not an xArm task).
+    Hopper,
 }
 
 #[cfg(feature = "sim")]
 impl MakeTask {
-    fn task(self, id: &'static str) -> Box<dyn crate::sim::Task> {
+    /// The xArm task of this kind; `None` for the tasks of other robots.
+    fn xarm_task(self, id: &'static str) -> Option<Box<dyn crate::sim::Task>> {
         use crate::sim::tasks::{lift::Lift, peg_in_box::PegInBox, push::Push, reach::Reach};
-        match self {
+        Some(match self {
             Self::Reach => Box::new(Reach::new()),
             Self::Lift => Box::new(Lift::new()),
             Self::PegInBox => Box::new(PegInBox::new()),
             Self::Push(variant) => Box::new(Push::new(id, variant)),
+            Self::Hopper => return None,
+        })
+    }
+
+    /// Env steps per episode with the default options.
+    fn episode_steps(self) -> u32 {
+        match self {
+            Self::Hopper => crate::d4rl::hopper::EPISODE_STEPS,
+            _ => crate::sim::EPISODE_STEPS,
         }
     }
 }
 
-/// The registered tasks, in the order [`task_ids`] lists them: the base tasks (with `xarm/pick`
-/// an alias of `xarm/lift`), then the nine push presets.
+/// The registered tasks, in the order [`task_ids`] lists them: the base xArm tasks (with
+/// `xarm/pick` an alias of `xarm/lift`), the nine push presets, then the D4RL tasks.
 #[cfg(feature = "sim")]
 fn registered() -> Vec<Registered> {
     use crate::sim::tasks::push::PushVariant;
@@ -52,7 +64,30 @@ fn registered() -> Vec<Registered> {
     ];
     let presets =
         PushVariant::presets().into_iter().map(|(id, variant)| (id, MakeTask::Push(variant)));
-    base.into_iter().chain(presets).map(|(id, make)| Registered { id, make }).collect()
+    let d4rl = [(crate::d4rl::hopper::TASK, MakeTask::Hopper)];
+    base.into_iter().chain(presets).chain(d4rl).map(|(id, make)| Registered { id, make }).collect()
+}
+
+#[cfg(feature = "sim")]
+fn registered_task(task: &str) -> Result<Registered, Error> {
+    registered().into_iter().find(|r| r.id == task).ok_or_else(|| unknown_task(task))
+}
+
+/// Env steps per episode of a registered task with the default options (the registration's
+/// time limit in gymnasium).
+pub fn episode_steps(task: &str) -> Result<u32, Error> {
+    #[cfg(feature = "real")]
+    if crate::real::env::task_kind(task).is_some() {
+        return Ok(crate::real::RobotConfig::default().episode_steps);
+    }
+    #[cfg(feature = "sim")]
+    {
+        Ok(registered_task(task)?.make.episode_steps())
+    }
+    #[cfg(not(feature = "sim"))]
+    {
+        Err(unknown_task(task))
+    }
 }
 
 /// Every registered task id: the simulated tasks (feature `sim`), then the real ones (`real`).
@@ -91,6 +126,9 @@ fn make_unwrapped(task: &str, options: &EnvOptions) -> Result<Box<dyn Env>, Erro
     }
     #[cfg(feature = "sim")]
     {
+        if let MakeTask::Hopper = registered_task(task)?.make {
+            return Ok(Box::new(crate::d4rl::HopperEnv::new(options.obs)?));
+        }
         let mut xarm = make_xarm_with(task, options)?;
         xarm.sim_mut().expert_hold_steps = options.action_repeat;
         Ok(Box::new(xarm))
@@ -123,13 +161,12 @@ pub fn make_xarm(task: &str) -> Result<crate::sim::XarmEnv, Error> {
 /// As [`make_xarm`], observing as `options` say (action repeat and frame stack are not applied).
 #[cfg(feature = "sim")]
 pub fn make_xarm_with(task: &str, options: &EnvOptions) -> Result<crate::sim::XarmEnv, Error> {
-    let registered =
-        registered().into_iter().find(|r| r.id == task).ok_or_else(|| unknown_task(task))?;
-    crate::sim::XarmEnv::with_observations(
-        registered.make.task(registered.id),
-        options.obs,
-        options.image_size as usize,
-    )
+    let registered = registered_task(task)?;
+    let xarm_task = registered
+        .make
+        .xarm_task(registered.id)
+        .ok_or_else(|| Error::bad_request(format!("{task} is not an xArm task")))?;
+    crate::sim::XarmEnv::with_observations(xarm_task, options.obs, options.image_size as usize)
 }
 
 fn unknown_task(task: &str) -> Error {

@@ -111,10 +111,16 @@ pub fn python_constants() -> String {
     );
     line("OBS_MODES", strings(&modes), "The observation modes of make.");
     line("ERROR_CODES", strings(&codes), "The codes of error replies.");
+    let steps: String = tasks
+        .iter()
+        .map(|t| {
+            format!("    {t:?}: {},\n", fowm_envs::episode_steps(t).expect("a registered task"))
+        })
+        .collect();
     line(
         "EPISODE_STEPS",
-        fowm_envs::sim::EPISODE_STEPS.to_string(),
-        "Env steps per episode of every task with the default options.",
+        format!("{{\n{steps}}}"),
+        "Env steps per episode of each task with the default options.",
     );
     line("TASKS", strings(&tasks), "The tasks every fowm-server hosts.");
     format!(

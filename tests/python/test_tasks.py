@@ -60,3 +60,27 @@ def test_bad_options_name_the_option(server):
         make(server, "xarm/reach", frame_stack=99)
     with pytest.raises(ValueError, match="obs"):
         make(server, "xarm/reach", obs="depth")
+
+
+def test_the_d4rl_hopper_is_a_gymnasium_env_that_falls_and_terminates(server):
+    with make(server, "d4rl/hopper", render_mode="rgb_array", render_size=48) as env:
+        check_env(env)
+        assert env.observation_space.shape == (11,)
+        assert env.action_space == gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+        assert env.max_episode_steps == 1000
+        assert env.render().std() > 0
+        env.reset(seed=0)
+        rng = np.random.default_rng(0)
+        for _ in range(300):
+            obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 3).astype(np.float32))
+            if terminated or truncated:
+                break
+        assert terminated and not truncated, "a random hopper falls"
+        assert obs[0] <= 0.7 or abs(obs[1]) >= 0.2, obs
+        assert info["is_success"] is False and "x_velocity" in info
+    with pytest.raises(fowm.BadRequest, match="observes its state only"):
+        make(server, "d4rl/hopper", obs="rgb")
+    env = gym.make("fowm/D4rlHopper-v0", connect=server.endpoint, namespace=server.namespace)
+    assert env.spec.max_episode_steps == 1000
+    check_env(env.unwrapped)
+    env.close()

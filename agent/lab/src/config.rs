@@ -94,6 +94,13 @@ pub struct Config {
     /// `planner_bf16` and `update_bf16` on any CPU, AMX or not (much slower without; for
     /// precision experiments, whose bfloat16 rounding is the same on every CPU).
     pub bf16_any_cpu: bool,
+    // Rewards.
+    /// Rewards are stored for replay scaled so that the offline dataset's episode returns span
+    /// this much: r × range / (max − min episode return), the authors' normaliser for the D4RL
+    /// locomotion tasks (1000); 0: as the env gives them. Evaluation returns stay the env's.
+    pub reward_return_range: f64,
+    /// Added to every stored reward after the scaling (the authors' AntMaze normaliser r − 1).
+    pub reward_shift: f64,
     // Replay.
     /// Capacity of the online buffer, in agent steps.
     pub buffer_size: usize,
@@ -171,6 +178,8 @@ impl Config {
             planner_bf16: true,
             update_bf16: true,
             bf16_any_cpu: false,
+            reward_return_range: 0.0,
+            reward_shift: 0.0,
             buffer_size: 10_000,
             per_alpha: 0.6,
             per_beta: 0.4,
@@ -196,6 +205,7 @@ pub fn preset(task: &str) -> Option<&'static str> {
         "xarm/lift" | "xarm/pick" => Some(include_str!("../../configs/lift.toml")),
         "xarm/peg_in_box" => Some(include_str!("../../configs/peg_in_box.toml")),
         t if t.starts_with("xarm/push") => Some(include_str!("../../configs/push.toml")),
+        "d4rl/hopper" => Some(include_str!("../../configs/hopper.toml")),
         "real/xarm7-reach" | "real/xarm7-pick" => Some(include_str!("../../configs/real.toml")),
         _ => None,
     }
@@ -328,6 +338,12 @@ impl Config {
             ("eval_freq", self.eval_freq >= 1, "at least 1"),
             ("update_freq", self.update_freq >= 1, "at least 1"),
             ("buffer_size", self.buffer_size >= 1, "at least 1"),
+            (
+                "reward_return_range",
+                self.reward_return_range >= 0.0 && self.reward_return_range.is_finite(),
+                "at least 0 (0: unscaled)",
+            ),
+            ("reward_shift", self.reward_shift.is_finite(), "a finite number"),
             ("action_repeat", (1..=50).contains(&self.action_repeat), "in 1..=50"),
             ("shift_pad", self.shift_pad >= 0, "at least 0 (or -1: img_size / 21)"),
             ("mlp_dim", self.mlp_dim >= 1, "at least 1"),

@@ -1,5 +1,5 @@
-//! Every shipped xArm preset against the authors' own configuration (`cfgs/config.yaml`, overlaid
-//! with `cfgs/tasks/xarm_{task}.yaml`, and `cfgs/pixels.yaml` for the image keys), read from
+//! Every shipped xArm and D4RL preset against the authors' own configuration (`cfgs/config.yaml`,
+//! overlaid with `cfgs/tasks/{task}.yaml`, and `cfgs/pixels.yaml` for the xArm image keys), read from
 //! `../shared/reference/fowm` where it exists (the test says when it is skipped). Each key of
 //! theirs is either compared with ours (under our name and units) or listed here with the reason it
 //! has no counterpart, so a key they add or a value we change shows up.
@@ -19,7 +19,7 @@ const UNMAPPED: &[(&str, &str)] = &[
     ("task", "the run's --task"),
     ("modality", "the run's --obs"),
     ("episode_length", "the env's own"),
-    ("reward_scale", "1.0: rewards are not scaled"),
+    ("reward_scale", "1.0, read only for tasks other than xArm, D4RL locomotion and mazes"),
     ("mpc", "true: methods that plan, plan"),
     ("kappa", "read nowhere in the authors' code"),
     ("log_std_min", "read nowhere in the authors' code"),
@@ -63,16 +63,19 @@ fn number(value: &serde_yaml::Value) -> Option<f64> {
 }
 
 #[test]
-fn the_xarm_presets_hold_the_authors_values() {
+fn the_xarm_and_d4rl_presets_hold_the_authors_values() {
     let Some(cfgs) = reference() else {
         eprintln!(
             "skipped: ../shared/reference/fowm (the authors' code) is not beside this checkout"
         );
         return;
     };
-    for (ours, theirs) in [("xarm/push", "xarm_push"), ("xarm/lift", "xarm_lift")] {
+    let presets = [("xarm/push", "xarm_push", true), ("xarm/lift", "xarm_lift", true)];
+    for (ours, theirs, pixels) in presets.into_iter().chain([("d4rl/hopper", "hopper", false)]) {
         let mut authors = load(&cfgs.join("config.yaml"));
-        for overlay in [cfgs.join(format!("tasks/{theirs}.yaml")), cfgs.join("pixels.yaml")] {
+        let mut overlays = vec![cfgs.join(format!("tasks/{theirs}.yaml"))];
+        overlays.extend(pixels.then(|| cfgs.join("pixels.yaml")));
+        for overlay in overlays {
             for (k, v) in load(&overlay) {
                 authors.insert(k, v);
             }
@@ -123,13 +126,27 @@ fn the_xarm_presets_hold_the_authors_values() {
             }
         }
         // The image pad, which theirs computes from the image size.
-        let image = number(&authors["img_size"]).unwrap();
-        if get("shift_pad") != Some((image / 21.0).floor()) {
-            mismatches
-                .push(format!("shift_pad: ours {:?}, theirs int({image} / 21)", get("shift_pad")));
+        if pixels {
+            let image = number(&authors["img_size"]).unwrap();
+            if get("shift_pad") != Some((image / 21.0).floor()) {
+                mismatches.push(format!(
+                    "shift_pad: ours {:?}, theirs int({image} / 21)",
+                    get("shift_pad")
+                ));
+            }
+        }
+        // Their reward normaliser is chosen by the task's name (helper.py's
+        // get_reward_normalizer): the locomotion tasks' returns are scaled to span 1000.
+        let range = if theirs == "hopper" { 1000.0 } else { 0.0 };
+        if get("reward_return_range") != Some(range) {
+            mismatches.push(format!(
+                "reward_return_range: ours {:?}, theirs {range}",
+                get("reward_return_range")
+            ));
         }
         assert!(mismatches.is_empty(), "{ours} against {theirs}.yaml:\n{}", mismatches.join("\n"));
-        assert!(compared >= 35, "{ours}: only {compared} of the authors' keys compared");
+        let least = if pixels { 35 } else { 30 };
+        assert!(compared >= least, "{ours}: only {compared} of the authors' keys compared");
         eprintln!("{ours}: {compared} keys of {theirs}.yaml hold the authors' values");
     }
 }

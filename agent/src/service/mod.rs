@@ -24,6 +24,7 @@ use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
 use crate::learner::{Learner, UpdateMetrics};
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
+use crate::rewards::RewardTransform;
 use anyhow::Context;
 use fowm_client::freshness::Freshness;
 use fowm_client::SigningKey;
@@ -330,7 +331,8 @@ fn enqueue(
     }
 }
 
-/// The offline buffer (the dataset) and an empty online buffer.
+/// The offline buffer (the dataset) and an empty online buffer, storing rewards as the config's
+/// normaliser says.
 fn buffers_for(
     info: &RunInfo,
     config: &Config,
@@ -339,13 +341,14 @@ fn buffers_for(
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
     let (horizon, alpha) = (config.horizon, config.per_alpha);
     let path = dataset.cloned().or_else(|| info.dataset.clone());
-    let offline = match path {
-        Some(path) => {
-            Some(ReplayBuffer::from_dataset(&Dataset::open(&path)?, layout, horizon, alpha)?)
-        }
+    let dataset = path.map(|path| Dataset::open(&path)).transpose()?;
+    let offline = match &dataset {
+        Some(d) => Some(ReplayBuffer::from_dataset(d, layout, horizon, alpha)?),
         None => None,
     };
-    Ok(Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling))
+    let rewards = RewardTransform::for_run(config, dataset.as_ref())?;
+    Ok(Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling)
+        .with_rewards(rewards))
 }
 
 fn request_save(jobs: &mpsc::Sender<LearnerJob>) -> Result<SaveReply, Error> {

@@ -60,8 +60,26 @@ ERROR_CODES = (
     "timeout",
     "unavailable",
 )
-# Env steps per episode of every task with the default options.
-EPISODE_STEPS = 50
+# Env steps per episode of each task with the default options.
+EPISODE_STEPS = {
+    "xarm/reach": 50,
+    "xarm/push": 50,
+    "xarm/lift": 50,
+    "xarm/pick": 50,
+    "xarm/peg_in_box": 50,
+    "xarm/push-cube": 50,
+    "xarm/push-cube-bright": 50,
+    "xarm/push-cube-obstacle": 50,
+    "xarm/push-sphere": 50,
+    "xarm/push-sphere-bright": 50,
+    "xarm/push-sphere-obstacle": 50,
+    "xarm/push-cylinder": 50,
+    "xarm/push-cylinder-bright": 50,
+    "xarm/push-cylinder-obstacle": 50,
+    "d4rl/hopper": 1000,
+    "real/xarm7-reach": 50,
+    "real/xarm7-pick": 50,
+}
 # The tasks every fowm-server hosts.
 TASKS = (
     "xarm/reach",
@@ -78,6 +96,7 @@ TASKS = (
     "xarm/push-cylinder",
     "xarm/push-cylinder-bright",
     "xarm/push-cylinder-obstacle",
+    "d4rl/hopper",
     "real/xarm7-reach",
     "real/xarm7-pick",
 )

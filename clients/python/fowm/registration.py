@@ -8,9 +8,10 @@ import gymnasium as gym
 
 from ._wire import EPISODE_STEPS, TASKS
 
-# TASKS: the tasks every fowm-server hosts; EPISODE_STEPS: env steps per episode of every task
-# with the default options (the xArm tasks' 50; the real tasks' default robot config), the
-# registration's limit, so `env.spec.max_episode_steps` is right. Both come from the Rust side.
+# TASKS: the tasks every fowm-server hosts; EPISODE_STEPS: env steps per episode of each task
+# with the default options (the xArm tasks' 50, the hopper's 1000; the real tasks' default robot
+# config), the registration's limit, so `env.spec.max_episode_steps` is right. Both come from the
+# Rust side.
 
 
 def gym_id(task: str) -> str:
@@ -27,6 +28,6 @@ def register_all() -> None:
                 entry_point="fowm.env:make",
                 vector_entry_point="fowm.vector:make_vec",
                 kwargs={"task": task},
-                max_episode_steps=EPISODE_STEPS,
+                max_episode_steps=EPISODE_STEPS[task],
                 disable_env_checker=False,
             )
