@@ -68,6 +68,71 @@ def write_d4rl(path, episodes=((5, "terminal"), (4, "timeout"), (3, None)), obs_
     return columns
 
 
+def write_d4rl_like(path, kind, episodes):
+    """A file with the key layout, dtypes and shapes of D4RL's own: `hopper` as hopper-medium-v2.hdf5
+    (with next_observations, infos/* and metadata/*), `antmaze` as antmaze-medium-play-v2.hdf5
+    (no next_observations; infos/goal, qpos, qvel)."""
+    rng = np.random.default_rng(1)
+    obs_dim, act_dim, nq, nv = (11, 3, 6, 6) if kind == "hopper" else (29, 8, 15, 14)
+    n = sum(length for length, _ in episodes)
+    terminals, timeouts = np.zeros(n, bool), np.zeros(n, bool)
+    end = 0
+    for length, ending in episodes:
+        end += length
+        (terminals if ending == "terminal" else timeouts)[end - 1] = True
+    observations = rng.normal(size=(n, obs_dim)).astype(np.float32)
+    with h5py.File(path, "w") as handle:
+        handle["observations"] = observations
+        handle["actions"] = rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32)
+        handle["rewards"] = rng.normal(size=n).astype(np.float32)
+        handle["terminals"] = terminals
+        handle["timeouts"] = timeouts
+        handle["infos/qpos"] = rng.normal(size=(n, nq))
+        handle["infos/qvel"] = rng.normal(size=(n, nv))
+        if kind == "hopper":
+            handle["next_observations"] = rng.normal(size=(n, obs_dim)).astype(np.float32)
+            handle["infos/action_log_probs"] = rng.normal(size=n).astype(np.float32)
+            handle["metadata/algorithm"] = np.bytes_("SAC")
+            handle["metadata/policy/fc0/weight"] = rng.normal(size=(256, obs_dim)).astype(np.float32)
+        else:
+            handle["infos/goal"] = np.tile(np.float32([20.5, 20.5]), (n, 1))
+    return {key: np.asarray(h5py.File(path, "r")[key]) for key in ("observations", "actions", "rewards")}
+
+
+def test_d4rls_own_hopper_layout_imports_with_its_terminals_and_timeouts(tmp_path):
+    source = tmp_path / "hopper-medium-v2.hdf5"
+    columns = write_d4rl_like(source, "hopper", ((7, "terminal"), (1000, "timeout"), (4, "terminal")))
+    out = tmp_path / "hopper"
+    dataset.import_d4rl(source, out, task="d4rl/hopper")
+    assert agent("dataset", "check", str(out)).returncode == 0
+    data = dataset.load(out)
+    assert data.manifest["task"] == "d4rl/hopper" and data.manifest["observations"]["state"]["shape"] == [11]
+    assert data.episode_length.tolist() == [7, 1000, 4]
+    first, second, third = data.episodes()
+    assert first["terminated"][-1] and not first["truncated"].any(), "a fall is terminal"
+    assert second["truncated"][-1] and not second["terminated"].any(), "a timeout is not"
+    np.testing.assert_array_equal(second["action"], columns["actions"][7:1007])
+
+
+def test_d4rls_own_antmaze_layout_imports_as_qlearning_dataset_reads_it(tmp_path):
+    source = tmp_path / "antmaze-medium-play-v2.hdf5"
+    columns = write_d4rl_like(source, "antmaze", ((6, "timeout"), (3, "terminal"), (5, "timeout")))
+    out = tmp_path / "antmaze"
+    dataset.import_d4rl(source, out, task="d4rl/antmaze-medium")
+    assert agent("dataset", "check", str(out)).returncode == 0
+    data = dataset.load(out)
+    # No next_observations: each timeout step is dropped (its next observation is unknown), the
+    # step before it ends the episode truncated, with the timeout row's observation as its last.
+    assert data.episode_length.tolist() == [5, 3, 4]
+    first, second, third = data.episodes()
+    assert first["truncated"].tolist() == [0, 0, 0, 0, 1] and not first["terminated"].any()
+    np.testing.assert_array_equal(first["obs"]["state"], columns["observations"][0:6])
+    np.testing.assert_array_equal(first["action"], columns["actions"][0:5])
+    assert second["terminated"].tolist() == [0, 0, 1], "the terminal step is kept"
+    np.testing.assert_array_equal(second["obs"]["state"], columns["observations"][6:10])
+    np.testing.assert_array_equal(third["reward"], columns["rewards"][9:13])
+
+
 def test_d4rl_import_round_trips_and_passes_the_rust_check(tmp_path):
     source = tmp_path / "small.hdf5"
     columns = write_d4rl(source)
@@ -95,8 +160,8 @@ def test_d4rl_import_round_trips_and_passes_the_rust_check(tmp_path):
 
 def test_d4rl_import_names_what_is_wrong(tmp_path):
     source = tmp_path / "partial.hdf5"
-    write_d4rl(source, drop=("timeouts", "next_observations"))
-    with pytest.raises(dataset.DatasetError, match="missing timeouts, next_observations"):
+    write_d4rl(source, drop=("timeouts", "terminals"))
+    with pytest.raises(dataset.DatasetError, match="missing terminals, timeouts"):
         dataset.import_d4rl(source, tmp_path / "out", task="xarm/reach")
     garbage = tmp_path / "garbage.hdf5"
     garbage.write_bytes(b"not hdf5")

@@ -159,3 +159,95 @@ def test_bad_minari_datasets_are_named_and_leave_nothing(minari, tmp_path):
     with pytest.raises(dataset.DatasetError, match=r"nothing/manifest\.json"):
         export_minari(tmp_path / "nothing", "tests/y-v0", out=tmp_path / "x")
     assert not (tmp_path / "x").exists()
+
+
+class _SpacesOf(gym.Env):
+    """An env with the spaces of Minari's `mujoco/hopper/*` (gymnasium's Hopper-v5: Box(11) float64
+    observations, Box(3) actions in [-1, 1]) or `D4RL/antmaze/*` (AntMaze-v4: a Dict of achieved_goal (2),
+    desired_goal (2) and observation (27); Box(8) actions), stepping at random; the hopper falls (terminates)
+    at its 5th step."""
+
+    def __init__(self, kind):
+        self.kind = kind
+        if kind == "hopper":
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (11,), np.float64)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+        else:
+            box = lambda n: gym.spaces.Box(-np.inf, np.inf, (n,), np.float64)  # noqa: E731
+            self.observation_space = gym.spaces.Dict(
+                {"achieved_goal": box(2), "desired_goal": box(2), "observation": box(27)})
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (8,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        self.t += 1
+        terminated = self.kind == "hopper" and self.t == 5
+        reward = float(self.np_random.normal()) if self.kind == "hopper" else 0.0
+        return self.observation_space.sample(), reward, terminated, False, {}
+
+
+def make_layout_dataset(minari, kind, dataset_id):
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.wrappers.TimeLimit(_SpacesOf(kind), max_episode_steps=8)
+    buffers = []
+    for seed in range(3):
+        env.observation_space.seed(seed)
+        observation, _ = env.reset(seed=seed)
+        observations, actions, rewards, terminations, truncations = [observation], [], [], [], []
+        done = False
+        while not done:
+            action = env.action_space.sample()
+            observation, reward, terminated, truncated, _ = env.step(action)
+            observations.append(observation)
+            actions.append(action)
+            rewards.append(reward)
+            terminations.append(terminated)
+            truncations.append(truncated)
+            done = terminated or truncated
+        if kind == "hopper":
+            observations = np.stack(observations)
+        else:
+            observations = {key: np.stack([o[key] for o in observations]) for key in observations[0]}
+        buffers.append(EpisodeBuffer(id=seed, seed=seed, observations=observations, actions=np.stack(actions),
+                                     rewards=rewards, terminations=terminations, truncations=truncations, infos={}))
+    return minari.create_dataset_from_buffers(dataset_id, buffers, env=env, algorithm_name="random",
+                                              author="fowm tests", author_email="tests@example.invalid",
+                                              code_permalink="https://example.invalid", description="test")
+
+
+def test_the_hopper_and_antmaze_layouts_import_as_d4rls_tasks(minari, tmp_path):
+    from fowm.dataset.minari import D4RL_ANTMAZE_STATE_KEYS, import_minari
+
+    root = Path(os.environ["MINARI_DATASETS_PATH"])
+    hopper = make_layout_dataset(minari, "hopper", "mujoco/hopper/medium-v0")
+    manifest = import_minari(root / "mujoco/hopper/medium-v0", tmp_path / "hopper", task="d4rl/hopper")
+    assert manifest["observations"]["state"] == {"dtype": "float32", "shape": [11]} and manifest["steps"] == 15
+    data = dataset.load(tmp_path / "hopper")
+    for theirs, mine in zip(hopper.iterate_episodes(), data.episodes()):
+        np.testing.assert_array_equal(mine["obs"]["state"], theirs.observations.astype(np.float32))
+        assert mine["terminated"].tolist() == [0, 0, 0, 0, 1] and not mine["truncated"].any(), "the fall is terminal"
+
+    antmaze = make_layout_dataset(minari, "antmaze", "D4RL/antmaze/medium-play-v1")
+    source = root / "D4RL/antmaze/medium-play-v1"
+    result = subprocess.run([sys.executable, "-m", "fowm.dataset", "import-minari", str(source), "--task",
+                             "d4rl/antmaze-medium", "--out", str(tmp_path / "antmaze"), "--state-keys",
+                             ",".join(D4RL_ANTMAZE_STATE_KEYS)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    data = dataset.load(tmp_path / "antmaze")
+    assert data.manifest["observations"]["state"]["shape"] == [29], "D4RL's AntMaze state: x, y, then the rest"
+    for theirs, mine in zip(antmaze.iterate_episodes(), data.episodes()):
+        expected = np.concatenate([theirs.observations["achieved_goal"], theirs.observations["observation"]], axis=1)
+        np.testing.assert_array_equal(mine["obs"]["state"], expected.astype(np.float32))
+        assert mine["truncated"].tolist() == [0] * 7 + [1]
+    whole = import_minari(source, tmp_path / "whole", task="d4rl/antmaze-medium")
+    assert whole["observations"]["state"]["shape"] == [31], "without state_keys: every subspace, in key order"
+    with pytest.raises(dataset.DatasetError, match="'goal' not among the non-image subspaces"):
+        import_minari(source, tmp_path / "bad", task="d4rl/antmaze-medium", state_keys=["achieved_goal", "goal"])
+    with pytest.raises(dataset.DatasetError, match="state_keys pick subspaces of a Dict"):
+        import_minari(root / "mujoco/hopper/medium-v0", tmp_path / "bad", task="d4rl/hopper", state_keys=["x"])
+    assert not (tmp_path / "bad").exists()

@@ -389,7 +389,10 @@ def write_episodes(out: str | os.PathLike, manifest: dict, episodes, *, widen_ac
     return manifest
 
 
-D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+# Absent from the AntMaze (and older) files: then the next row's observation is the next one, as
+# d4rl.qlearning_dataset reads them.
+D4RL_NEXT = "next_observations"
 
 
 def import_d4rl(source: str | os.PathLike, out: str | os.PathLike, *, task: str, command: str | None = None) -> dict:
@@ -397,7 +400,11 @@ def import_d4rl(source: str | os.PathLike, out: str | os.PathLike, *, task: str,
 
     Episodes end at `terminals` or `timeouts`; a trailing unfinished episode is kept with its last
     step marked truncated. Each episode's observations are its `observations` rows plus the
-    `next_observations` row of its last step. D4RL records no success, so `success_rate` is null.
+    `next_observations` row of its last step. A file without `next_observations` (AntMaze's) is read
+    as `d4rl.qlearning_dataset` reads it: a step's next observation is the next row's, so each
+    timeout step and the file's last row, whose next observation is unknown, are dropped (the step
+    before ends the episode, truncated), and a terminal step ends on the next row. Other keys
+    (`infos/*`, `metadata/*`) are ignored. D4RL records no success, so `success_rate` is null.
     """
     import h5py
 
@@ -407,19 +414,31 @@ def import_d4rl(source: str | os.PathLike, out: str | os.PathLike, *, task: str,
             missing = [key for key in D4RL_KEYS if key not in handle]
             if missing:
                 raise DatasetError(f"{source}: not a D4RL file: missing {', '.join(missing)} (needs {', '.join(D4RL_KEYS)})")
-            data = {key: np.asarray(handle[key]) for key in D4RL_KEYS}
+            data = {key: np.asarray(handle[key]) for key in (*D4RL_KEYS, D4RL_NEXT) if key in handle}
     except OSError as error:
         raise DatasetError(f"{source}: cannot read as HDF5: {error}") from error
     steps = len(data["actions"])
-    for key in D4RL_KEYS:
+    for key in data:
         if len(data[key]) != steps:
             raise DatasetError(f"{source}: {key} has {len(data[key])} rows, actions has {steps}")
     observations = data["observations"].astype(np.float32).reshape(steps, -1)
-    next_observations = data["next_observations"].astype(np.float32).reshape(steps, -1)
     actions = data["actions"].astype(np.float32).reshape(steps, -1)
     rewards = data["rewards"].astype(np.float32).reshape(steps)
     terminated = data["terminals"].astype(bool).reshape(steps)
     truncated = data["timeouts"].astype(bool).reshape(steps) & ~terminated
+    if D4RL_NEXT in data:
+        next_observations = data[D4RL_NEXT].astype(np.float32).reshape(steps, -1)
+    else:
+        # qlearning_dataset: the next row is the next observation; steps without one are dropped.
+        keep = ~truncated
+        keep[-1] = False
+        next_observations = np.concatenate([observations[1:], observations[-1:]])
+        cut = np.zeros(steps, bool)  # kept steps followed by a dropped one: where episodes now end
+        cut[:-1] = keep[:-1] & ~keep[1:]
+        truncated = cut & ~terminated
+        observations, next_observations, actions = observations[keep], next_observations[keep], actions[keep]
+        rewards, terminated, truncated = rewards[keep], terminated[keep], truncated[keep]
+        steps = int(keep.sum())
     if steps == 0:
         raise DatasetError(f"{source}: holds no transitions")
     for name, array in (("observations", observations), ("actions", actions), ("rewards", rewards)):

@@ -34,6 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     minari_in.add_argument("source", help="a Minari dataset folder, or a dataset id under MINARI_DATASETS_PATH")
     minari_in.add_argument("--task", required=True, help="task id to record, e.g. xarm/reach")
     minari_in.add_argument("--out", required=True, help="dataset folder to write")
+    minari_in.add_argument("--state-keys", help="comma-separated Dict observation keys that make the state, in order "
+                                                "(D4RL's AntMaze state: achieved_goal,observation)")
     minari_out = commands.add_parser("export-minari", help="write a fowm dataset as a Minari dataset")
     minari_out.add_argument("source", help="the fowm dataset folder")
     minari_out.add_argument("--dataset-id", required=True, help="Minari id, e.g. fowm/reach/scripted-v0")
@@ -51,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "import-minari":
             from fowm.dataset.minari import import_minari
 
-            manifest = import_minari(args.source, args.out, task=args.task, command=command)
+            keys = args.state_keys.split(",") if args.state_keys else None
+            manifest = import_minari(args.source, args.out, task=args.task, command=command, state_keys=keys)
         elif args.command == "export-lerobot":
             from fowm.dataset.lerobot import export_lerobot
 

@@ -54,13 +54,20 @@ def resolve(source: str | os.PathLike) -> Path:
 # Import
 
 
-def import_minari(source: str | os.PathLike, out: str | os.PathLike, *, task: str, command: str | None = None) -> dict:
+# The Minari AntMaze observation keys (and their order) that make D4RL's 29-dim AntMaze state: the
+# ant's x, y (achieved_goal), then the rest of its qpos and its qvel (observation).
+D4RL_ANTMAZE_STATE_KEYS = ("achieved_goal", "observation")
+
+
+def import_minari(source: str | os.PathLike, out: str | os.PathLike, *, task: str, command: str | None = None,
+                  state_keys: tuple[str, ...] | list[str] | None = None) -> dict:
     """Converts a local Minari dataset (a folder, or a dataset id under MINARI_DATASETS_PATH) into the fowm
     dataset folder `out`; returns its manifest.
 
     Observations: a Box space becomes obs `state` (float32, flattened per row), or obs `rgb` when it is an
     image (uint8, H x W x 3 or 3 x H x W, square); a Dict space gives its image subspace as `rgb` and its
-    other Box subspaces concatenated (in the space's key order) as `state`. Success comes from the infos
+    other Box subspaces concatenated (in the space's key order, or as `state_keys` lists them, the others
+    left out: D4RL_ANTMAZE_STATE_KEYS gives D4RL's AntMaze state) as `state`. Success comes from the infos
     `success` or `is_success` when every episode has it. An episode ending with neither termination nor
     truncation is marked truncated at its last step.
     """
@@ -83,6 +90,16 @@ def import_minari(source: str | os.PathLike, out: str | os.PathLike, *, task: st
         raise DatasetError(f"{metadata_file}: action_space must be a one-dimensional Box, got {action_space.get('type')} "
                            f"{action_space.get('shape')}")
     layout = _obs_layout(observation_space, metadata_file)
+    if state_keys is not None:
+        if observation_space["type"] != "Dict":
+            raise DatasetError(f"{metadata_file}: state_keys pick subspaces of a Dict observation space, "
+                               f"this one is a {observation_space['type']}")
+        unknown = [key for key in state_keys if key not in layout["state"]]
+        if unknown or not state_keys:
+            raise DatasetError(f"{metadata_file}: state_keys {list(state_keys)}: "
+                               f"{'no key' if not state_keys else ', '.join(map(repr, unknown)) + ' not'} among the "
+                               f"non-image subspaces {layout['state']}")
+        layout["state"] = list(state_keys)
     file = data_dir / MAIN_FILE
     try:
         handle = h5py.File(file, "r")
