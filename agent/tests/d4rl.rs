@@ -14,6 +14,7 @@ use fowm_envs::d4rl::{hopper, normalized_score, HopperEnv};
 use fowm_envs::{Env, EnvOptions, ObsMode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
 use tch::Tensor;
 
 /// One hopper episode under `policy` (given the observation), as fowm-data records it.
@@ -76,13 +77,18 @@ fn a_fall_ends_bootstrapping_and_the_time_limit_does_not() {
     assert!((target[1] - (sample.rewards[0][1] + 9.9)).abs() < 1e-4, "{target:?}");
 }
 
-fn random_hopper_dataset(dir: &std::path::Path, episodes: usize) -> Dataset {
+fn random_hopper_dataset(dir: &Path, episodes: usize) -> Dataset {
+    random_dataset("d4rl/hopper", dir, Target::Episodes(episodes))
+}
+
+/// A dataset of uniform random actions on `task`.
+fn random_dataset(task: &str, dir: &Path, target: Target) -> Dataset {
     let plan = CollectPlan {
-        task: "d4rl/hopper".into(),
+        task: task.into(),
         options: EnvOptions { obs: ObsMode::State, action_repeat: 1, ..Default::default() },
         policy: "random".into(),
         seed: 0,
-        target: Target::Episodes(episodes),
+        target,
         envs: 1,
         source: EnvSource::InProcess,
         command: "test".into(),
@@ -132,17 +138,13 @@ fn rewards_are_scaled_so_that_the_datasets_returns_span_the_range() {
     assert_eq!(rewards, [-1.0, 0.0]);
 }
 
-#[test]
-fn a_short_hopper_run_logs_the_normalised_score() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    random_hopper_dataset(&data, 30);
-    let sets: Vec<String> = [
+/// A short FOWM run on `task` with tiny networks from the dataset `data`, into `out`.
+fn short_run(task: &str, data: PathBuf, out: PathBuf, eval_episodes: usize) -> fowm_agent::Summary {
+    let mut sets: Vec<String> = [
         "offline_steps=40",
         "train_steps=60",
         "eval_freq=60",
         "offline_eval_freq=40",
-        "eval_episodes=2",
         "mlp_dim=32",
         "enc_dim=32",
         "latent_dim=16",
@@ -152,13 +154,13 @@ fn a_short_hopper_run_logs_the_normalised_score() {
     ]
     .map(String::from)
     .into();
-    let config = Config::resolve("d4rl/hopper", Method::Fowm, None, &sets).unwrap();
-    let out = dir.path().join("run");
+    sets.push(format!("eval_episodes={eval_episodes}"));
+    let config = Config::resolve(task, Method::Fowm, None, &sets).unwrap();
     let options = TrainOptions {
-        task: "d4rl/hopper".into(),
+        task: task.into(),
         method: Method::Fowm,
         dataset: Some(data),
-        out: out.clone(),
+        out,
         config,
         seed: 1,
         device: tch::Device::Cpu,
@@ -173,7 +175,16 @@ fn a_short_hopper_run_logs_the_normalised_score() {
         init_from: None,
         tensorboard: false,
     };
-    let summary = train(&options).unwrap();
+    train(&options).unwrap()
+}
+
+#[test]
+fn a_short_hopper_run_logs_the_normalised_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    random_hopper_dataset(&data, 30);
+    let out = dir.path().join("run");
+    let summary = short_run("d4rl/hopper", data, out.clone(), 2);
     assert!(summary.evaluations.len() >= 3, "{:?}", summary.evaluations.len());
     let mut reader = csv::Reader::from_path(out.join("eval.csv")).unwrap();
     let header: Vec<String> = reader.headers().unwrap().iter().map(String::from).collect();
@@ -186,5 +197,23 @@ fn a_short_hopper_run_logs_the_normalised_score() {
     }
     for (_, evaluation) in &summary.evaluations {
         assert!(summary.score(evaluation).is_some());
+    }
+}
+
+#[test]
+fn a_short_antmaze_run_stores_rewards_shifted_and_scores_its_successes() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let dataset = random_dataset("d4rl/antmaze-medium", &data, Target::Steps(1200));
+    let config = Config::resolve("d4rl/antmaze-medium", Method::Fowm, None, &[]).unwrap();
+    let transform = RewardTransform::for_run(&config, Some(&dataset)).unwrap();
+    assert_eq!(transform, RewardTransform { scale: 1.0, shift: -1.0 }, "the mazes' r − 1");
+    let out = dir.path().join("run");
+    let summary = short_run("d4rl/antmaze-medium", data, out.clone(), 1);
+    let text = std::fs::read_to_string(out.join("eval.csv")).unwrap();
+    assert!(text.lines().next().unwrap().ends_with(",normalized_score"), "{text}");
+    for (_, evaluation) in &summary.evaluations {
+        // A return is 0 or 1 (reaching the goal ends the episode): the score is the success rate.
+        assert_eq!(summary.score(evaluation), Some(100.0 * evaluation.success_rate));
     }
 }

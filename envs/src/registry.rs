@@ -25,6 +25,8 @@ enum MakeTask {
     Push(crate::sim::tasks::push::PushVariant),
     /// The D4RL hopper (not an xArm task).
     Hopper,
+    /// The D4RL AntMaze, medium maze (not an xArm task).
+    AntMaze,
 }
 
 #[cfg(feature = "sim")]
@@ -37,7 +39,7 @@ impl MakeTask {
             Self::Lift => Box::new(Lift::new()),
             Self::PegInBox => Box::new(PegInBox::new()),
             Self::Push(variant) => Box::new(Push::new(id, variant)),
-            Self::Hopper => return None,
+            Self::Hopper | Self::AntMaze => return None,
         })
     }
 
@@ -45,6 +47,7 @@ impl MakeTask {
     fn episode_steps(self) -> u32 {
         match self {
             Self::Hopper => crate::d4rl::hopper::EPISODE_STEPS,
+            Self::AntMaze => crate::d4rl::antmaze::EPISODE_STEPS,
             _ => crate::sim::EPISODE_STEPS,
         }
     }
@@ -64,7 +67,10 @@ fn registered() -> Vec<Registered> {
     ];
     let presets =
         PushVariant::presets().into_iter().map(|(id, variant)| (id, MakeTask::Push(variant)));
-    let d4rl = [(crate::d4rl::hopper::TASK, MakeTask::Hopper)];
+    let d4rl = [
+        (crate::d4rl::hopper::TASK, MakeTask::Hopper),
+        (crate::d4rl::antmaze::TASK, MakeTask::AntMaze),
+    ];
     base.into_iter().chain(presets).chain(d4rl).map(|(id, make)| Registered { id, make }).collect()
 }
 
@@ -126,8 +132,10 @@ fn make_unwrapped(task: &str, options: &EnvOptions) -> Result<Box<dyn Env>, Erro
     }
     #[cfg(feature = "sim")]
     {
-        if let MakeTask::Hopper = registered_task(task)?.make {
-            return Ok(Box::new(crate::d4rl::HopperEnv::new(options.obs)?));
+        match registered_task(task)?.make {
+            MakeTask::Hopper => return Ok(Box::new(crate::d4rl::HopperEnv::new(options.obs)?)),
+            MakeTask::AntMaze => return Ok(Box::new(crate::d4rl::AntMazeEnv::new(options.obs)?)),
+            _ => {}
         }
         let mut xarm = make_xarm_with(task, options)?;
         xarm.sim_mut().expert_hold_steps = options.action_repeat;

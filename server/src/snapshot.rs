@@ -34,51 +34,44 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<String> {
     if extension != "png" && extension != "gif" {
         anyhow::bail!("--out {} must end in .png or .gif", args.out.display());
     }
+    let size = args.size as usize;
+    if extension == "png" {
+        // Any task's camera: its first frame after the seeded reset.
+        let mut env = fowm_envs::make(&args.task)?;
+        env.reset(Some(args.seed))?;
+        let frame = env.render(args.size)?;
+        write_png(&args.out, &interleave(frame.as_u8().expect("uint8 frames"), size), size)?;
+        return Ok(format!(
+            "wrote the first frame of {} (seed {}) to {}",
+            args.task,
+            args.seed,
+            args.out.display()
+        ));
+    }
     let options = EnvOptions { obs: ObsMode::Rgb, image_size: args.size, ..Default::default() };
     let mut env = make_xarm_with(&args.task, &options)?;
     let first = env.reset(Some(args.seed))?.obs;
-    let size = args.size as usize;
-    match extension.as_str() {
-        "png" => {
-            write_png(
-                &args.out,
-                &interleave(first.get("rgb").unwrap().as_u8().unwrap(), size),
-                size,
-            )?;
-            Ok(format!(
-                "wrote the first frame of {} (seed {}) to {}",
-                args.task,
-                args.seed,
-                args.out.display()
-            ))
+    // A scripted-expert episode: the xArm tasks have experts.
+    let mut frames = vec![interleave(first.get("rgb").unwrap().as_u8().unwrap(), size)];
+    let mut expert = ScriptedExpert::new(args.noise, args.seed);
+    let mut total = 0.0;
+    let success = loop {
+        let action = expert.act(&env);
+        let step = env.step(&action)?;
+        total += step.reward;
+        frames.push(interleave(step.obs.get("rgb").unwrap().as_u8().unwrap(), size));
+        if step.terminated || step.truncated {
+            break matches!(step.info.get("is_success"), Some(fowm_envs::InfoValue::Bool(true)));
         }
-        "gif" => {
-            let mut frames = vec![interleave(first.get("rgb").unwrap().as_u8().unwrap(), size)];
-            let mut expert = ScriptedExpert::new(args.noise, args.seed);
-            let mut total = 0.0;
-            let success = loop {
-                let action = expert.act(&env);
-                let step = env.step(&action)?;
-                total += step.reward;
-                frames.push(interleave(step.obs.get("rgb").unwrap().as_u8().unwrap(), size));
-                if step.terminated || step.truncated {
-                    break matches!(
-                        step.info.get("is_success"),
-                        Some(fowm_envs::InfoValue::Bool(true))
-                    );
-                }
-            };
-            write_gif(&args.out, &frames, size)?;
-            Ok(format!(
-                "wrote an expert episode of {} (seed {}, {} frames, return {total:.2}, success {success}) to {}",
-                args.task,
-                args.seed,
-                frames.len(),
-                args.out.display()
-            ))
-        }
-        _ => unreachable!("checked above"),
-    }
+    };
+    write_gif(&args.out, &frames, size)?;
+    Ok(format!(
+        "wrote an expert episode of {} (seed {}, {} frames, return {total:.2}, success {success}) to {}",
+        args.task,
+        args.seed,
+        frames.len(),
+        args.out.display()
+    ))
 }
 
 /// Writes one RGB image (row-major triples, size×size) as a PNG file, atomically.

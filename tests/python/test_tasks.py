@@ -84,3 +84,21 @@ def test_the_d4rl_hopper_is_a_gymnasium_env_that_falls_and_terminates(server):
     assert env.spec.max_episode_steps == 1000
     check_env(env.unwrapped)
     env.close()
+
+
+def test_the_d4rl_antmaze_is_a_gymnasium_env_with_a_sparse_goal(server):
+    with make(server, "d4rl/antmaze-medium", render_mode="rgb_array", render_size=48) as env:
+        check_env(env)
+        assert env.observation_space.shape == (29,)
+        assert env.action_space == gym.spaces.Box(-1.0, 1.0, (8,), np.float32)
+        assert env.max_episode_steps == 1000
+        assert env.render().std() > 0
+        obs, info = env.reset(seed=0)
+        assert abs(obs[0]) <= 0.1 and abs(obs[1]) <= 0.1, "the ant starts at the origin"
+        assert 19.0 <= info["goal_distance"] / np.sqrt(2) <= 20.5 + 0.2
+        for _ in range(20):
+            obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            assert reward == 0.0 and not terminated and info["is_success"] is False
+    env = gym.make("fowm/D4rlAntmazeMedium-v0", connect=server.endpoint, namespace=server.namespace)
+    assert env.spec.max_episode_steps == 1000
+    env.close()

@@ -206,6 +206,7 @@ pub fn preset(task: &str) -> Option<&'static str> {
         "xarm/peg_in_box" => Some(include_str!("../../configs/peg_in_box.toml")),
         t if t.starts_with("xarm/push") => Some(include_str!("../../configs/push.toml")),
         "d4rl/hopper" => Some(include_str!("../../configs/hopper.toml")),
+        "d4rl/antmaze-medium" => Some(include_str!("../../configs/antmaze.toml")),
         "real/xarm7-reach" | "real/xarm7-pick" => Some(include_str!("../../configs/real.toml")),
         _ => None,
     }

@@ -71,7 +71,8 @@ fn the_xarm_and_d4rl_presets_hold_the_authors_values() {
         return;
     };
     let presets = [("xarm/push", "xarm_push", true), ("xarm/lift", "xarm_lift", true)];
-    for (ours, theirs, pixels) in presets.into_iter().chain([("d4rl/hopper", "hopper", false)]) {
+    let d4rl = [("d4rl/hopper", "hopper", false), ("d4rl/antmaze-medium", "antmaze", false)];
+    for (ours, theirs, pixels) in presets.into_iter().chain(d4rl) {
         let mut authors = load(&cfgs.join("config.yaml"));
         let mut overlays = vec![cfgs.join(format!("tasks/{theirs}.yaml"))];
         overlays.extend(pixels.then(|| cfgs.join("pixels.yaml")));
@@ -136,13 +137,17 @@ fn the_xarm_and_d4rl_presets_hold_the_authors_values() {
             }
         }
         // Their reward normaliser is chosen by the task's name (helper.py's
-        // get_reward_normalizer): the locomotion tasks' returns are scaled to span 1000.
-        let range = if theirs == "hopper" { 1000.0 } else { 0.0 };
-        if get("reward_return_range") != Some(range) {
-            mismatches.push(format!(
-                "reward_return_range: ours {:?}, theirs {range}",
-                get("reward_return_range")
-            ));
+        // get_reward_normalizer): the locomotion tasks' returns are scaled to span 1000, the
+        // mazes' rewards shifted by −1.
+        let (range, shift) = match theirs {
+            "hopper" => (1000.0, 0.0),
+            "antmaze" => (0.0, -1.0),
+            _ => (0.0, 0.0),
+        };
+        for (key, value) in [("reward_return_range", range), ("reward_shift", shift)] {
+            if get(key) != Some(value) {
+                mismatches.push(format!("{key}: ours {:?}, theirs {value}", get(key)));
+            }
         }
         assert!(mismatches.is_empty(), "{ours} against {theirs}.yaml:\n{}", mismatches.join("\n"));
         let least = if pixels { 35 } else { 30 };

@@ -77,6 +77,7 @@ EPISODE_STEPS = {
     "xarm/push-cylinder-bright": 50,
     "xarm/push-cylinder-obstacle": 50,
     "d4rl/hopper": 1000,
+    "d4rl/antmaze-medium": 1000,
     "real/xarm7-reach": 50,
     "real/xarm7-pick": 50,
 }
@@ -97,6 +98,7 @@ TASKS = (
     "xarm/push-cylinder-bright",
     "xarm/push-cylinder-obstacle",
     "d4rl/hopper",
+    "d4rl/antmaze-medium",
     "real/xarm7-reach",
     "real/xarm7-pick",
 )

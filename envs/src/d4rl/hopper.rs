@@ -13,11 +13,12 @@
 //! D4RL records no success: `is_success` is always false; the normalised score
 //! ([`super::scores`]) measures an episode.
 
+use super::{compiled_model, no_episode};
 use crate::env::{clip_action, Env};
 use crate::sim::{physics, render::render_rgb};
 use fowm_proto::{
-    Array, BoxSpace, DType, EnvSpec, Error, ErrorCode, Info, InfoValue, ObsMode, Observation,
-    ResetOutcome, Space, StepOutcome,
+    Array, BoxSpace, DType, EnvSpec, Error, Info, InfoValue, ObsMode, Observation, ResetOutcome,
+    Space, StepOutcome,
 };
 use mujoco_rs::prelude::{MjData, MjModel};
 use rand::{Rng, SeedableRng};
@@ -51,16 +52,10 @@ pub const MAX_STATE: f64 = 100.0;
 /// The bound the observed velocities are clipped to.
 pub const MAX_OBSERVED_VELOCITY: f64 = 10.0;
 
-const XML: &str = include_str!("assets/hopper.xml");
-
 /// The compiled hopper, shared by every hopper env of the process.
 fn model() -> Result<Arc<MjModel>, Error> {
-    physics::install_error_handler();
     static MODEL: OnceLock<Result<Arc<MjModel>, String>> = OnceLock::new();
-    MODEL
-        .get_or_init(|| MjModel::from_xml_string(XML).map(Arc::new).map_err(|e| e.to_string()))
-        .clone()
-        .map_err(|e| Error::internal(format!("the hopper model failed to compile: {e}")))
+    compiled_model(&MODEL, include_str!("assets/hopper.xml"), "the hopper model")
 }
 
 /// A simulated D4RL hopper.
@@ -110,19 +105,7 @@ impl HopperEnv {
     /// Sets the full state (qpos of 6, qvel of 6) and starts an episode from it, as a reset
     /// would: for tests that need a constructed state.
     pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Observation, Error> {
-        if qpos.len() != self.data.qpos().len() || qvel.len() != self.data.qvel().len() {
-            return Err(Error::bad_request(format!(
-                "a hopper state is qpos of {} and qvel of {}, not {} and {}",
-                self.data.qpos().len(),
-                self.data.qvel().len(),
-                qpos.len(),
-                qvel.len()
-            )));
-        }
-        self.data.reset();
-        self.data.qpos_mut().copy_from_slice(qpos);
-        self.data.qvel_mut().copy_from_slice(qvel);
-        physics::forward(&mut self.data);
+        super::set_state(&mut self.data, qpos, qvel, "a hopper")?;
         self.steps = 0;
         self.in_episode = true;
         Ok(self.observation())
@@ -176,10 +159,7 @@ impl Env for HopperEnv {
 
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, Error> {
         if !self.in_episode {
-            return Err(Error::new(
-                ErrorCode::EpisodeOver,
-                "no episode in progress: call reset first",
-            ));
+            return Err(no_episode());
         }
         let action = clip_action(&self.action_space, action)?;
         for (ctrl, &a) in self.data.ctrl_mut().iter_mut().zip(&action) {

@@ -1,11 +1,58 @@
 //! The D4RL tasks in MuJoCo (feature `sim`): the planar hopper of D4RL's `hopper-*-v2` datasets,
-//! and D4RL's reference returns, by which a return becomes a normalised score.
+//! the ant in the medium maze of its `antmaze-medium-*-v2` datasets, and D4RL's reference
+//! returns, by which a return becomes a normalised score.
 
+pub mod antmaze;
 pub mod hopper;
 pub mod scores;
 
+pub use antmaze::AntMazeEnv;
 pub use hopper::HopperEnv;
 pub use scores::{normalized_score, reference_returns, ReferenceReturns};
 
-/// The D4RL task ids, in the order the registry lists them.
-pub const TASKS: [&str; 1] = [hopper::TASK];
+use crate::sim::physics;
+use fowm_proto::{Error, ErrorCode};
+use mujoco_rs::prelude::{MjData, MjModel};
+use std::sync::{Arc, OnceLock};
+
+/// The model compiled from `xml` once per process (kept in `cache`), shared by every env of it.
+fn compiled_model(
+    cache: &'static OnceLock<Result<Arc<MjModel>, String>>,
+    xml: &str,
+    what: &str,
+) -> Result<Arc<MjModel>, Error> {
+    physics::install_error_handler();
+    cache
+        .get_or_init(|| MjModel::from_xml_string(xml).map(Arc::new).map_err(|e| e.to_string()))
+        .clone()
+        .map_err(|e| Error::internal(format!("{what} failed to compile: {e}")))
+}
+
+/// Sets `data`'s whole state (checked against the model's sizes, naming `what`) and computes its
+/// positions.
+fn set_state(
+    data: &mut MjData<Arc<MjModel>>,
+    qpos: &[f64],
+    qvel: &[f64],
+    what: &str,
+) -> Result<(), Error> {
+    if qpos.len() != data.qpos().len() || qvel.len() != data.qvel().len() {
+        return Err(Error::bad_request(format!(
+            "{what} state is qpos of {} and qvel of {}, not {} and {}",
+            data.qpos().len(),
+            data.qvel().len(),
+            qpos.len(),
+            qvel.len()
+        )));
+    }
+    data.reset();
+    data.qpos_mut().copy_from_slice(qpos);
+    data.qvel_mut().copy_from_slice(qvel);
+    physics::forward(data);
+    Ok(())
+}
+
+/// The error of a step with no episode in progress.
+fn no_episode() -> Error {
+    Error::new(ErrorCode::EpisodeOver, "no episode in progress: call reset first")
+}
