@@ -233,7 +233,7 @@ impl Config {
         let origin = format!("the preset of --method {method}");
         overlay(
             &mut table,
-            parse_table(method.preset()).with_context(|| origin.clone())?,
+            parse_table(method.preset(task)).with_context(|| origin.clone())?,
             &origin,
         )?;
         if let Some(path) = file {
@@ -628,6 +628,11 @@ mod tests {
         assert_eq!((s.horizon_at(0), s.horizon_at(12_500), s.horizon_at(99_999)), (1, 3, 5));
         let iql = Config::resolve("xarm/lift", Method::Iql, None, &[]).unwrap();
         assert_eq!((iql.expectile, iql.a_scaling), (0.95, 10.0));
+        // On D4RL, IQL keeps the task presets' values (the IQL paper's).
+        let iql = Config::resolve("d4rl/hopper", Method::Iql, None, &[]).unwrap();
+        assert_eq!((iql.expectile, iql.a_scaling), (0.7, 3.0));
+        let iql = Config::resolve("d4rl/antmaze-medium", Method::Iql, None, &[]).unwrap();
+        assert_eq!((iql.expectile, iql.a_scaling), (0.9, 10.0));
         let fowm = Config::resolve("xarm/lift", Method::Fowm, None, &[]).unwrap();
         let s = fowm.schedules();
         assert_eq!((s.std_at(0), s.horizon_at(0), fowm.seed_steps), (0.05, 5, 0));

@@ -18,8 +18,8 @@ pub enum Method {
     Tdmpc,
     /// TD-MPC pretrained naively on the offline data, then finetuned unchanged.
     TdmpcOffline,
-    /// IQL, model-free, acting with its policy: expectile 0.95 and β = 10 (the paper's grid search
-    /// on xArm).
+    /// IQL, model-free, acting with its policy: expectile 0.95 and β = 10 on xArm (the paper's
+    /// grid search), the task preset's on D4RL.
     Iql,
 }
 
@@ -60,13 +60,19 @@ impl Method {
 }
 
 impl Method {
-    /// The method's config preset, layered over the task's (TOML text).
-    pub fn preset(self) -> &'static str {
+    /// The method's config preset on `task`, layered over the task's (TOML text). IQL's is the
+    /// paper's grid search on xArm, so it applies to the xArm tasks; elsewhere IQL keeps the
+    /// task preset's expectile and β (the D4RL presets' are the IQL paper's: 0.7 and 3 on the
+    /// hopper, 0.9 and 10 on AntMaze).
+    pub fn preset(self, task: &str) -> &'static str {
         match self {
             Method::Fowm => include_str!("../../configs/methods/fowm.toml"),
             Method::Tdmpc => include_str!("../../configs/methods/tdmpc.toml"),
             Method::TdmpcOffline => include_str!("../../configs/methods/tdmpc-offline.toml"),
-            Method::Iql => include_str!("../../configs/methods/iql.toml"),
+            Method::Iql if task.starts_with("xarm/") || task.starts_with("real/") => {
+                include_str!("../../configs/methods/iql.toml")
+            }
+            Method::Iql => "",
         }
     }
 }

@@ -43,8 +43,13 @@ pub struct Experiment {
 #[serde(deny_unknown_fields)]
 pub struct TaskEntry {
     /// The name of the offline dataset (in `[datasets]`) the task's runs learn from; required
-    /// when a method uses offline data.
+    /// when a method uses offline data (or `datasets`).
     pub dataset: Option<String>,
+    /// Several datasets of the task (D4RL's hopper-medium and hopper-medium-replay): the runs of
+    /// methods that use offline data go to OUT/<task>/<dataset>/<label>/seed-N, one set per
+    /// dataset; methods without offline data run once, in OUT/<task>/<label>/seed-N.
+    #[serde(default)]
+    pub datasets: Vec<String>,
     /// Config overrides of the task's runs.
     #[serde(default)]
     pub set: Vec<String>,
@@ -76,6 +81,10 @@ pub struct DatasetEntry {
     pub task: Option<String>,
     pub collect: Option<Vec<String>>,
     pub train: Option<Vec<String>>,
+    /// With `collect`: collect with the final agent of this other dataset's `train` run
+    /// (`--policy checkpoint:...`), made first: D4RL's "medium" data, the policy whose training
+    /// episodes are the "medium-replay" data.
+    pub policy_of: Option<String>,
     pub sha256: Option<String>,
 }
 
@@ -153,20 +162,36 @@ impl Experiment {
                 ),
             }
         }
+        let known = || self.datasets.keys().cloned().collect::<Vec<_>>().join(", ");
+        for (name, d) in &self.datasets {
+            let Some(source) = &d.policy_of else { continue };
+            let trained = self.datasets.get(source).is_some_and(|s| s.train.is_some());
+            anyhow::ensure!(
+                d.collect.is_some() && trained,
+                "datasets.{name}.policy_of: {source:?} must be a `train` dataset of [datasets] \
+                 and {name} a `collect` one (known: {})",
+                known()
+            );
+        }
         let offline = self.methods.iter().any(|m| m.method.uses_offline_data());
         for (task, entry) in &self.tasks {
             check_name(task, &format!("task {task:?}"))?;
-            match &entry.dataset {
-                Some(name) => anyhow::ensure!(
-                    self.datasets.contains_key(name),
-                    "tasks.{task:?}.dataset: no dataset {name:?} in [datasets] (known: {})",
-                    self.datasets.keys().cloned().collect::<Vec<_>>().join(", ")
-                ),
-                None => anyhow::ensure!(
-                    !offline,
-                    "tasks.{task:?}: `dataset` is missing (a method learns from offline data)"
-                ),
+            anyhow::ensure!(
+                entry.dataset.is_none() || entry.datasets.is_empty(),
+                "tasks.{task:?}: give `dataset` or `datasets`, not both"
+            );
+            let names: Vec<&String> = entry.dataset.iter().chain(&entry.datasets).collect();
+            for name in &names {
+                anyhow::ensure!(
+                    self.datasets.contains_key(*name),
+                    "tasks.{task:?}: no dataset {name:?} in [datasets] (known: {})",
+                    known()
+                );
             }
+            anyhow::ensure!(
+                !offline || !names.is_empty(),
+                "tasks.{task:?}: `dataset` is missing (a method learns from offline data)"
+            );
         }
         Ok(())
     }
@@ -289,30 +314,52 @@ pub fn plan(experiment: &Experiment, budget: &str, out: &Path) -> anyhow::Result
             let label = entry.label();
             Config::resolve(task, entry.method, None, &sets)
                 .with_context(|| format!("the config of {label} on {task} (budget {budget})"))?;
-            let offline = entry.method.uses_offline_data();
-            let named = task_entry.dataset.as_deref().filter(|_| offline);
-            let source = named.map(|name| (name, &experiment.datasets[name]));
-            let dataset =
-                source.map(|(name, d)| d.path.clone().unwrap_or_else(|| dataset_dir(name)));
-            let collection =
-                source.filter(|(_, d)| d.path.is_none()).map(|(name, _)| name.to_owned());
-            used.extend(collection.clone());
-            for &seed in seeds {
-                runs.push(RunSpec {
-                    task: task.clone(),
-                    method: entry.method,
-                    label: label.clone(),
-                    seed,
-                    dir: out.join(task).join(&label).join(format!("seed-{seed}")),
-                    dataset: dataset.clone(),
-                    collection: collection.clone(),
-                    obs: chosen.obs,
-                    sets: sets.clone(),
-                });
+            // The datasets this method's runs learn from (none for a method without offline
+            // data), each with the folder its runs go to.
+            let task_dir = out.join(task);
+            let sources: Vec<(Option<&str>, PathBuf)> = match entry.method.uses_offline_data() {
+                false => vec![(None, task_dir.join(&label))],
+                true if task_entry.datasets.is_empty() => {
+                    vec![(task_entry.dataset.as_deref(), task_dir.join(&label))]
+                }
+                true => task_entry
+                    .datasets
+                    .iter()
+                    .map(|name| (Some(name.as_str()), task_dir.join(name).join(&label)))
+                    .collect(),
+            };
+            for (named, dir) in sources {
+                let source = named.map(|name| (name, &experiment.datasets[name]));
+                let dataset =
+                    source.map(|(name, d)| d.path.clone().unwrap_or_else(|| dataset_dir(name)));
+                let collection =
+                    source.filter(|(_, d)| d.path.is_none()).map(|(name, _)| name.to_owned());
+                used.extend(collection.clone());
+                for &seed in seeds {
+                    runs.push(RunSpec {
+                        task: task.clone(),
+                        method: entry.method,
+                        label: label.clone(),
+                        seed,
+                        dir: dir.join(format!("seed-{seed}")),
+                        dataset: dataset.clone(),
+                        collection: collection.clone(),
+                        obs: chosen.obs,
+                        sets: sets.clone(),
+                    });
+                }
             }
         }
     }
-    let collections = used
+    // A dataset collected by another's trained agent comes after that one.
+    let sources: Vec<String> =
+        used.iter().filter_map(|name| experiment.datasets[name].policy_of.clone()).collect();
+    let mut ordered: Vec<String> = sources.iter().filter(|s| !used.contains(*s)).cloned().collect();
+    ordered.sort();
+    ordered.dedup();
+    ordered.extend(used.iter().filter(|n| experiment.datasets[*n].policy_of.is_none()).cloned());
+    ordered.extend(used.iter().filter(|n| experiment.datasets[*n].policy_of.is_some()).cloned());
+    let collections = ordered
         .into_iter()
         .map(|name| {
             let d = &experiment.datasets[&name];
@@ -339,6 +386,10 @@ pub fn plan(experiment: &Experiment, budget: &str, out: &Path) -> anyhow::Result
             let mut args: Vec<String> = ["collect", "--task", task].map(str::to_owned).into();
             args.extend(["--out".into(), path_arg(&dir), "--obs".into(), obs]);
             args.extend(d.collect.iter().flatten().cloned());
+            if let Some(source) = &d.policy_of {
+                let run = out.join("data").join(format!("{source}-run"));
+                args.extend(["--policy".into(), format!("checkpoint:{}", path_arg(&run))]);
+            }
             if dir.join(fowm_data::format::MANIFEST).exists() {
                 args.push("--resume".into());
             }
@@ -828,6 +879,62 @@ mod tests {
     }
 
     #[test]
+    fn a_task_runs_on_each_of_its_datasets_and_an_agents_data_follows_its_training() {
+        let text = r#"
+            description = "d4rl"
+            seeds = [1]
+            [tasks."d4rl/hopper"]
+            datasets = ["medium", "medium-replay"]
+            [[methods]]
+            method = "fowm"
+            [[methods]]
+            method = "tdmpc"
+            [datasets.medium-replay]
+            task = "d4rl/hopper"
+            train = ["--method", "tdmpc"]
+            [datasets.medium]
+            task = "d4rl/hopper"
+            policy_of = "medium-replay"
+            collect = ["--episodes", "5"]
+            [budgets.cpu]
+        "#;
+        let e = Experiment::parse(text).unwrap();
+        let out = Path::new("out");
+        let p = plan(&e, "cpu", out).unwrap();
+        let dirs: Vec<_> = p.runs.iter().map(|r| (r.dir.clone(), r.dataset.clone())).collect();
+        let hopper = out.join("d4rl/hopper");
+        assert_eq!(
+            dirs,
+            [
+                (hopper.join("medium/fowm/seed-1"), Some(out.join("data/medium"))),
+                (hopper.join("medium-replay/fowm/seed-1"), Some(out.join("data/medium-replay"))),
+                (hopper.join("tdmpc/seed-1"), None),
+            ],
+            "offline methods run per dataset, TD-MPC from scratch once"
+        );
+        let names: Vec<&str> = p.collections.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["medium-replay", "medium"],
+            "the trained agent's data comes after its run"
+        );
+        let medium = &p.collections[1].args;
+        let policy = format!("checkpoint:{}", path_arg(&out.join("data/medium-replay-run")));
+        assert!(medium.windows(2).any(|w| w[0] == "--policy" && w[1] == policy), "{medium:?}");
+        let bad = text.replace("policy_of = \"medium-replay\"", "policy_of = \"medium\"");
+        assert!(error_of(&bad)
+            .contains("datasets.medium.policy_of: \"medium\" must be a `train` dataset"));
+        let both = text.replace("datasets = [", "dataset = \"medium\"\ndatasets = [");
+        assert!(
+            error_of(&both).contains("give `dataset` or `datasets`, not both"),
+            "{}",
+            error_of(&both)
+        );
+        let unknown = text.replace("\"medium\", \"medium-replay\"", "\"medium\", \"expert\"");
+        assert!(error_of(&unknown).contains("no dataset \"expert\""), "{}", error_of(&unknown));
+    }
+
+    #[test]
     fn the_matrix_is_tasks_by_methods_by_seeds() {
         let e = Experiment::parse(EXPERIMENT).unwrap();
         let out = Path::new("out");
@@ -896,6 +1003,7 @@ mod tests {
                 6 * 4,
                 &["cpu", "paper"],
             ),
+            ("d4rl", include_str!("../../experiments/d4rl.toml"), 2 * 2 * 3 * 5, &["cpu", "paper"]),
             (
                 "near_expert_offline",
                 include_str!("../../experiments/near_expert_offline.toml"),
