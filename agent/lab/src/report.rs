@@ -23,6 +23,8 @@ pub struct Point {
     /// Success rate in %.
     pub success: f64,
     pub episode_reward: f64,
+    /// D4RL's normalised score, for the tasks D4RL scores.
+    pub score: Option<f64>,
     /// The planner's diagnostics of this evaluation, if RUN/eval_episodes.csv has them.
     pub diagnostics: Option<Diagnostics>,
 }
@@ -48,6 +50,8 @@ pub struct RunCurve {
     /// The method, or `<method>-<variant>` from the sweep's folder layout.
     pub label: String,
     pub seed: u64,
+    /// The name (folder) of the offline dataset it learned from, if any.
+    pub dataset: Option<String>,
     pub points: Vec<Point>,
 }
 
@@ -59,6 +63,9 @@ struct EvalRow {
     phase: String,
     episode_reward: f64,
     episode_success: f64,
+    /// Written for the tasks D4RL scores.
+    #[serde(default)]
+    normalized_score: Option<f64>,
 }
 
 /// The run folders in `paths`: each path that holds a run (RUN/run.toml and RUN/eval.csv), and the
@@ -162,7 +169,8 @@ pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
         };
         let (success, episode_reward) = (100.0 * row.episode_success, row.episode_reward);
         let diagnostics = diagnostics.get(&(row.phase, row.step)).copied();
-        points.insert(x, Point { x, offline, success, episode_reward, diagnostics });
+        let score = row.normalized_score;
+        points.insert(x, Point { x, offline, success, episode_reward, score, diagnostics });
     }
     let method = info.method.name();
     let folder = dir.parent().and_then(Path::file_name).map(|n| n.to_string_lossy().into_owned());
@@ -172,6 +180,11 @@ pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
         task: info.task,
         label,
         seed: info.seed,
+        dataset: info
+            .dataset
+            .as_deref()
+            .and_then(Path::file_name)
+            .map(|n| n.to_string_lossy().into()),
         points: points.into_values().collect(),
     })
 }
@@ -182,6 +195,8 @@ pub fn read_curve(dir: &Path) -> anyhow::Result<RunCurve> {
 pub enum Metric {
     Success,
     Return,
+    /// D4RL's normalised score.
+    Score,
     Penalty,
     AbsValue,
     PiEliteShare,
@@ -189,7 +204,12 @@ pub enum Metric {
 }
 
 impl Metric {
-    const ALL: [Metric; 2] = [Metric::Success, Metric::Return];
+    /// The two metrics charted for `runs`: D4RL's normalised score beside the return where every
+    /// run has it (D4RL's tasks), else success beside return.
+    fn charted(runs: &[&RunCurve]) -> [Metric; 2] {
+        let scored = runs.iter().all(|r| r.points.iter().all(|p| p.score.is_some()));
+        [if scored { Metric::Score } else { Metric::Success }, Metric::Return]
+    }
 
     /// The metric at `p`, if the run recorded it.
     fn of(self, p: &Point) -> Option<f64> {
@@ -197,6 +217,7 @@ impl Metric {
         match self {
             Metric::Success => Some(p.success),
             Metric::Return => Some(p.episode_reward),
+            Metric::Score => p.score,
             Metric::Penalty => d.map(|d| d.penalty),
             Metric::AbsValue => d.map(|d| d.abs_value),
             Metric::PiEliteShare => d.map(|d| d.pi_elite_share),
@@ -208,6 +229,7 @@ impl Metric {
         match self {
             Metric::Success => "success rate (%)",
             Metric::Return => "episode return",
+            Metric::Score => "normalised score (D4RL)",
             Metric::Penalty => "λ·u",
             Metric::AbsValue => "|value|",
             Metric::PiEliteShare => "π's share of elites",
@@ -299,10 +321,7 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
     let dirs = find_runs(&options.runs)?;
     anyhow::ensure!(!dirs.is_empty(), "no runs (folders with run.toml and eval.csv) found");
     let curves: Vec<RunCurve> = dirs.iter().map(|d| read_curve(d)).collect::<Result<_, _>>()?;
-    let mut groups: BTreeMap<&str, BTreeMap<&str, Vec<&RunCurve>>> = BTreeMap::new();
-    for c in &curves {
-        groups.entry(&c.task).or_default().entry(&c.label).or_default().push(c);
-    }
+    let groups = sections(&curves);
     std::fs::create_dir_all(&options.out)
         .with_context(|| format!("cannot create {}", options.out.display()))?;
     let mut written = Vec::new();
@@ -324,11 +343,13 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
     )?;
     for (task, labels) in &groups {
         writeln!(md, "## {task}\n")?;
-        let slug = task.replace('/', "-");
+        let slug = task.replace('/', "-").replace(" (", "-").replace(')', "");
+        let section: Vec<&RunCurve> = labels.values().flatten().copied().collect();
+        let charted = Metric::charted(&section);
         let by_metric = |min_seeds: usize| -> Vec<(Metric, Vec<(&str, Aggregate)>)> {
             let chosen = labels.iter().filter(|(_, runs)| runs.len() >= min_seeds);
             let groups: Vec<_> = chosen.collect();
-            Metric::ALL
+            charted
                 .map(|m| {
                     (m, groups.iter().map(|(l, runs)| (**l, Aggregate::of(runs, m))).collect())
                 })
@@ -369,6 +390,30 @@ pub fn report(options: &ReportOptions) -> anyhow::Result<Vec<PathBuf>> {
     fowm_common::write_atomically(&path, md.as_bytes())?;
     written.push(path);
     Ok(written)
+}
+
+/// The report's sections: a task's runs by group (method or variant), or, for a task whose runs
+/// learned from several datasets, one section per dataset, "TASK (DATASET)"; runs without a
+/// dataset (TD-MPC from scratch) belong to each of their task's sections.
+fn sections(curves: &[RunCurve]) -> BTreeMap<String, BTreeMap<&str, Vec<&RunCurve>>> {
+    let mut datasets: BTreeMap<&str, std::collections::BTreeSet<&str>> = BTreeMap::new();
+    for c in curves {
+        let entry = datasets.entry(&c.task).or_default();
+        entry.extend(c.dataset.as_deref());
+    }
+    let mut sections: BTreeMap<String, BTreeMap<&str, Vec<&RunCurve>>> = BTreeMap::new();
+    for c in curves {
+        let of_task = &datasets[c.task.as_str()];
+        let keys: Vec<String> = match (&c.dataset, of_task.len() > 1) {
+            (_, false) => vec![c.task.clone()],
+            (Some(d), true) => vec![format!("{} ({d})", c.task)],
+            (None, true) => of_task.iter().map(|d| format!("{} ({d})", c.task)).collect(),
+        };
+        for key in keys {
+            sections.entry(key).or_default().entry(&c.label).or_default().push(c);
+        }
+    }
+    sections
 }
 
 /// The table of one task and metric: a row per group.
@@ -819,6 +864,62 @@ mod tests {
             "{md}"
         );
         assert!(!md.contains("| iql | 1 | offline"), "no diagnostics without a planner: {md}");
+    }
+
+    #[test]
+    fn d4rl_runs_are_scored_and_reported_per_dataset() {
+        let dir = tempfile::tempdir().unwrap();
+        let runs = dir.path().join("runs");
+        let header = "step,env_step,phase,episode_reward,episode_success,normalized_score\n";
+        for (dataset, score) in [("medium", 40.0), ("medium-replay", 20.0)] {
+            for (method, offset) in [("fowm", 10.0), ("iql", 0.0)] {
+                for seed in 1..=2 {
+                    let folder = runs.join(dataset);
+                    let run = fake_run(&folder, method, method, seed, "");
+                    let info = format!(
+                        "task = \"d4rl/hopper\"\nmethod = \"{method}\"\nseed = {seed}\n\
+                         obs_mode = \"state\"\naction_dim = 3\ndataset = \"data/{dataset}\"\n\
+                         [observations.state]\ndtype = \"float32\"\nshape = [11]\n"
+                    );
+                    std::fs::write(run.join("run.toml"), info).unwrap();
+                    let s = score + offset;
+                    let rows =
+                        format!("{header}10,0,offline,1,0,{s}\n20,100,online,2,0,{}\n", s + 5.0);
+                    std::fs::write(run.join("eval.csv"), rows).unwrap();
+                }
+            }
+        }
+        // TD-MPC from scratch learned from no dataset: it joins each of the task's sections.
+        let scratch = fake_run(&runs, "tdmpc", "tdmpc", 1, "");
+        std::fs::write(
+            scratch.join("run.toml"),
+            "task = \"d4rl/hopper\"\nmethod = \"tdmpc\"\nseed = 1\nobs_mode = \"state\"\n\
+             action_dim = 3\n[observations.state]\ndtype = \"float32\"\nshape = [11]\n",
+        )
+        .unwrap();
+        std::fs::write(scratch.join("eval.csv"), format!("{header}20,100,online,2,0,3.0\n"))
+            .unwrap();
+        let curve = read_curve(&runs.join("medium/fowm/seed-1")).unwrap();
+        assert_eq!(curve.dataset.as_deref(), Some("medium"));
+        assert_eq!(curve.points[0].score, Some(50.0));
+        let out = dir.path().join("report");
+        let written = report(&ReportOptions { runs: vec![runs], out: out.clone() }).unwrap();
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        for section in ["## d4rl/hopper (medium)", "## d4rl/hopper (medium-replay)"] {
+            assert!(md.contains(section), "{md}");
+        }
+        assert!(
+            md.contains("### normalised score (D4RL)") && !md.contains("### success rate"),
+            "{md}"
+        );
+        // medium: FOWM 50 offline and 55 final, IQL 40 and 45; medium-replay 30/35 and 20/25.
+        assert!(md.contains("| fowm | 2 | 100 | 50.0 (range 50.0–50.0) |"), "{md}");
+        assert!(md.contains("| iql | 2 | 100 | 20.0 (range 20.0–20.0) |"), "{md}");
+        assert_eq!(md.matches("| tdmpc | 1 | 100 |").count(), 4, "in both sections, two metrics: {md}");
+        assert!(
+            written.iter().any(|p| p.ends_with("d4rl-hopper-medium-replay.svg")),
+            "{written:?}"
+        );
     }
 
     #[test]
