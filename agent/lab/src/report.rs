@@ -915,7 +915,11 @@ mod tests {
         // medium: FOWM 50 offline and 55 final, IQL 40 and 45; medium-replay 30/35 and 20/25.
         assert!(md.contains("| fowm | 2 | 100 | 50.0 (range 50.0–50.0) |"), "{md}");
         assert!(md.contains("| iql | 2 | 100 | 20.0 (range 20.0–20.0) |"), "{md}");
-        assert_eq!(md.matches("| tdmpc | 1 | 100 |").count(), 4, "in both sections, two metrics: {md}");
+        assert_eq!(
+            md.matches("| tdmpc | 1 | 100 |").count(),
+            4,
+            "in both sections, two metrics: {md}"
+        );
         assert!(
             written.iter().any(|p| p.ends_with("d4rl-hopper-medium-replay.svg")),
             "{written:?}"
