@@ -10,7 +10,7 @@ use crate::learner::UpdateMetrics;
 use crate::tensorboard::EventWriter;
 use anyhow::Context;
 use fowm_chart::{self as chart, LineChart, Series};
-use fowm_envs::d4rl::normalized_score;
+use fowm_envs::d4rl::{normalized_score, reference_returns};
 use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
@@ -143,7 +143,7 @@ impl Logger {
     /// Opens the run's CSV files (continuing existing ones) and, with `tensorboard`, a new event
     /// file in RUN/tb/. The evaluations of a task D4RL scores (`task`) carry its normalised score.
     pub fn open(dir: &Path, tensorboard: bool, task: &str) -> anyhow::Result<Self> {
-        let scored_task = normalized_score(task, 0.0).map(|_| task.to_owned());
+        let scored_task = reference_returns(task).map(|_| task.to_owned());
         let metrics_header: Vec<&str> = At::COLUMNS
             .into_iter()
             .chain(["episode_reward", "episode_success"])

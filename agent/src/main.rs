@@ -540,14 +540,18 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     let first = summary.evaluations.first();
     let last = summary.evaluations.last();
     if let (Some((_, first)), Some((_, last))) = (first, last) {
-        if let (Some(before), Some(after)) = (summary.score(first), summary.score(last)) {
-            println!("normalised score (D4RL) {before:.1} before training, {after:.1} after");
-        }
+        let (before, after) = match (summary.score(first), summary.score(last)) {
+            (Some(before), Some(after)) => {
+                (format!("normalised score (D4RL) {before:.1}"), format!("{after:.1}"))
+            }
+            _ => (
+                format!("success {:.0} %", 100.0 * first.success_rate),
+                format!("{:.0} %", 100.0 * last.success_rate),
+            ),
+        };
         println!(
-            "{}: success {:.0} % before training, {:.0} % after ({} evaluations; {})",
+            "{}: {before} before training, {after} after ({} evaluations; {})",
             args.out.display(),
-            100.0 * first.success_rate,
-            100.0 * last.success_rate,
             summary.evaluations.len(),
             args.out.join("eval.csv").display()
         );

@@ -10,7 +10,7 @@ use crate::checkpoint::load_agent;
 use crate::evaluate::{distance, evaluate, EvalPlan, Evaluation};
 use crate::model::ObsBatch;
 use crate::planner::Planner;
-use crate::replay::{Buffers, Layout, ReplayBuffer};
+use crate::replay::{Buffers, Layout};
 use anyhow::Context;
 use fowm_common::progress::{Display, Progress};
 use fowm_data::source::EnvMaker;
@@ -171,8 +171,10 @@ fn weights_after_updates(
     let start = flat(&learner);
     let dataset = Dataset::open(info.dataset.as_ref().context("the run has no dataset")?)?;
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
-    let offline = ReplayBuffer::from_dataset(&dataset, layout, config.horizon, config.per_alpha)?;
-    let buffers = Buffers::new(Some(offline), layout, config.horizon, config.per_alpha, 1, true);
+    // The dataset alone, sampled without replacement (a buffer as full as its data).
+    let offline_only =
+        fowm_lab::Config { buffer_size: 1, balanced_sampling: true, ..config.clone() };
+    let buffers = Buffers::for_run(Some(&dataset), layout, &offline_only)?;
     let mut rng = ChaCha8Rng::seed_from_u64(batch_seed);
     for k in 0..count {
         tch::manual_seed((batch_seed * 1_000_000 + k as u64) as i64);

@@ -526,6 +526,31 @@ impl Buffers {
         Self { offline, online, balanced, rewards: RewardTransform::default() }
     }
 
+    /// A run's buffers: `dataset`'s episodes (if any) offline and an empty online buffer, sized and
+    /// sampled as `config` says, storing rewards as its normaliser says ([`RewardTransform`]).
+    pub fn for_run(
+        dataset: Option<&Dataset>,
+        layout: Layout,
+        config: &fowm_lab::Config,
+    ) -> anyhow::Result<Self> {
+        let (horizon, alpha) = (config.horizon, config.per_alpha);
+        let offline =
+            dataset.map(|d| ReplayBuffer::from_dataset(d, layout, horizon, alpha)).transpose()?;
+        let rewards = RewardTransform::for_run(config, dataset)?;
+        if !rewards.is_identity() {
+            tracing::info!("rewards are stored as {:.6} r + {}", rewards.scale, rewards.shift);
+        }
+        let buffers = Self::new(
+            offline,
+            layout,
+            horizon,
+            alpha,
+            config.buffer_size,
+            config.balanced_sampling,
+        );
+        Ok(buffers.with_rewards(rewards))
+    }
+
     /// These buffers storing rewards transformed by `rewards`: the offline data's now, each online
     /// episode's as it comes.
     pub fn with_rewards(mut self, rewards: RewardTransform) -> Self {

@@ -10,7 +10,6 @@ use crate::learner::{Learner, Method, UpdateMetrics};
 use crate::logger::{At, Logger, Phase, Summary};
 use crate::model::StateNorm;
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
-use crate::rewards::RewardTransform;
 use crate::video::Video;
 use anyhow::Context;
 use fowm_common::progress::{Display, Progress};
@@ -126,18 +125,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         fowm_lab::run::Invocation::now(format!("{:?}", options.device)),
     )?;
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
-    let (horizon, alpha) = (config.horizon, config.per_alpha);
-    let offline = match &dataset {
-        Some(d) => Some(ReplayBuffer::from_dataset(d, layout, horizon, alpha)?),
-        None => None,
-    };
-    let rewards = RewardTransform::for_run(&config, dataset.as_ref())?;
-    if !rewards.is_identity() {
-        tracing::info!("rewards are stored as {:.6} r + {}", rewards.scale, rewards.shift);
-    }
-    let buffers =
-        Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling)
-            .with_rewards(rewards);
+    let buffers = Buffers::for_run(dataset.as_ref(), layout, &config)?;
     if let Some(schedule) = &options.video {
         let videos = options.out.join(VIDEOS);
         Video::new(videos, schedule.size, config.action_repeat).prepare("--video-every")?;

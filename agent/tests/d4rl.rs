@@ -208,6 +208,12 @@ fn a_short_antmaze_run_stores_rewards_shifted_and_scores_its_successes() {
     let config = Config::resolve("d4rl/antmaze-medium", Method::Fowm, None, &[]).unwrap();
     let transform = RewardTransform::for_run(&config, Some(&dataset)).unwrap();
     assert_eq!(transform, RewardTransform { scale: 1.0, shift: -1.0 }, "the mazes' r − 1");
+    // A random ant never reaches the goal: every stored reward is 0 − 1.
+    let layout = Layout { state_dim: 29, rgb_shape: None, action_dim: 8 };
+    let buffers = Buffers::for_run(Some(&dataset), layout, &config).unwrap();
+    let stored = buffers.offline.as_ref().unwrap().gather(&[0, 500, 999], 0.4).unwrap();
+    assert!(dataset.episodes().all(|e| e.rewards().iter().all(|&r| r == 0.0)));
+    assert_eq!(stored.rewards[0], vec![-1.0; 3]);
     let out = dir.path().join("run");
     let summary = short_run("d4rl/antmaze-medium", data, out.clone(), 1);
     let text = std::fs::read_to_string(out.join("eval.csv")).unwrap();

@@ -89,14 +89,16 @@ fn a_resting_ant_is_truncated_by_the_time_limit() {
 fn the_ant_moves_under_actuation_and_the_walls_stop_it() {
     let mut env = AntMazeEnv::new(ObsMode::State).unwrap();
     env.reset(Some(2)).unwrap();
-    // Full torque on every motor drives each joint to a limit of its range.
+    // D4RL's actuator order: actions 0 and 1 drive hip_4 and ankle_4 (qpos 13 and 14, the last
+    // leg of the body tree); full torque on them alone drives both to the top of their ranges.
     for _ in 0..20 {
-        env.step(&[1.0; 8]).unwrap();
+        env.step(&[1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
     }
     let qpos = env.data().qpos();
-    let (hip_4, ankle_4) = (qpos[7], qpos[8]);
+    let (hip_4, ankle_4, hip_1) = (qpos[13], qpos[14], qpos[7]);
     assert!(hip_4 > 25f64.to_radians(), "hip_4 at {:.1}°", hip_4.to_degrees());
     assert!(ankle_4 > 65f64.to_radians(), "ankle_4 at {:.1}°", ankle_4.to_degrees());
+    assert!(hip_1.abs() < 20f64.to_radians(), "hip_1, undriven, at {:.1}°", hip_1.to_degrees());
     // Random torques for 10 s move the torso.
     env.reset(Some(3)).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);

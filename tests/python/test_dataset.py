@@ -79,7 +79,10 @@ def write_d4rl_like(path, kind, episodes):
     end = 0
     for length, ending in episodes:
         end += length
-        (terminals if ending == "terminal" else timeouts)[end - 1] = True
+        if ending in ("terminal", "both"):
+            terminals[end - 1] = True
+        if ending in ("timeout", "both"):
+            timeouts[end - 1] = True
     observations = rng.normal(size=(n, obs_dim)).astype(np.float32)
     with h5py.File(path, "w") as handle:
         handle["observations"] = observations
@@ -116,15 +119,17 @@ def test_d4rls_own_hopper_layout_imports_with_its_terminals_and_timeouts(tmp_pat
 
 def test_d4rls_own_antmaze_layout_imports_as_qlearning_dataset_reads_it(tmp_path):
     source = tmp_path / "antmaze-medium-play-v2.hdf5"
-    columns = write_d4rl_like(source, "antmaze", ((6, "timeout"), (3, "terminal"), (5, "timeout")))
+    columns = write_d4rl_like(source, "antmaze", ((6, "timeout"), (3, "terminal"), (5, "timeout"), (4, "both")))
     out = tmp_path / "antmaze"
     dataset.import_d4rl(source, out, task="d4rl/antmaze-medium")
     assert agent("dataset", "check", str(out)).returncode == 0
     data = dataset.load(out)
     # No next_observations: each timeout step is dropped (its next observation is unknown), the
-    # step before it ends the episode truncated, with the timeout row's observation as its last.
-    assert data.episode_length.tolist() == [5, 3, 4]
-    first, second, third = data.episodes()
+    # step before it ends the episode truncated, with the timeout row's observation as its last; a
+    # row both terminal and timeout is a timeout row, dropped too (as qlearning_dataset does).
+    assert data.episode_length.tolist() == [5, 3, 4, 3]
+    first, second, third, fourth = data.episodes()
+    assert fourth["truncated"].tolist() == [0, 0, 1] and not fourth["terminated"].any()
     assert first["truncated"].tolist() == [0, 0, 0, 0, 1] and not first["terminated"].any()
     np.testing.assert_array_equal(first["obs"]["state"], columns["observations"][0:6])
     np.testing.assert_array_equal(first["action"], columns["actions"][0:5])

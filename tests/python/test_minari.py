@@ -163,9 +163,9 @@ def test_bad_minari_datasets_are_named_and_leave_nothing(minari, tmp_path):
 
 class _SpacesOf(gym.Env):
     """An env with the spaces of Minari's `mujoco/hopper/*` (gymnasium's Hopper-v5: Box(11) float64
-    observations, Box(3) actions in [-1, 1]) or `D4RL/antmaze/*` (AntMaze-v4: a Dict of achieved_goal (2),
-    desired_goal (2) and observation (27); Box(8) actions), stepping at random; the hopper falls (terminates)
-    at its 5th step."""
+    observations, Box(3) actions in [-1, 1]) or of a goal-conditioned Dict (achieved_goal (2), desired_goal (2),
+    observation (27), as Minari's `D4RL/antmaze/*`; Box(8) actions), stepping at random; the hopper falls
+    (terminates) at its 5th step."""
 
     def __init__(self, kind):
         self.kind = kind
@@ -220,8 +220,8 @@ def make_layout_dataset(minari, kind, dataset_id):
                                               code_permalink="https://example.invalid", description="test")
 
 
-def test_the_hopper_and_antmaze_layouts_import_as_d4rls_tasks(minari, tmp_path):
-    from fowm.dataset.minari import D4RL_ANTMAZE_STATE_KEYS, import_minari
+def test_the_hopper_layout_imports_as_d4rl_hopper_and_state_keys_pick_a_dicts_subspaces(minari, tmp_path):
+    from fowm.dataset.minari import import_minari
 
     root = Path(os.environ["MINARI_DATASETS_PATH"])
     hopper = make_layout_dataset(minari, "hopper", "mujoco/hopper/medium-v0")
@@ -232,22 +232,24 @@ def test_the_hopper_and_antmaze_layouts_import_as_d4rls_tasks(minari, tmp_path):
         np.testing.assert_array_equal(mine["obs"]["state"], theirs.observations.astype(np.float32))
         assert mine["terminated"].tolist() == [0, 0, 0, 0, 1] and not mine["truncated"].any(), "the fall is terminal"
 
-    antmaze = make_layout_dataset(minari, "antmaze", "D4RL/antmaze/medium-play-v1")
-    source = root / "D4RL/antmaze/medium-play-v1"
+    # Minari's AntMaze is Gymnasium-Robotics' (another frame and ant), not d4rl/antmaze-medium: only the
+    # Dict layout is tested here, under a task of its own.
+    antmaze = make_layout_dataset(minari, "antmaze", "tests/goal-dict/random-v0")
+    source = root / "tests/goal-dict/random-v0"
     result = subprocess.run([sys.executable, "-m", "fowm.dataset", "import-minari", str(source), "--task",
-                             "d4rl/antmaze-medium", "--out", str(tmp_path / "antmaze"), "--state-keys",
-                             ",".join(D4RL_ANTMAZE_STATE_KEYS)], capture_output=True, text=True)
+                             "goal-dict", "--out", str(tmp_path / "antmaze"), "--state-keys",
+                             "achieved_goal,observation"], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     data = dataset.load(tmp_path / "antmaze")
-    assert data.manifest["observations"]["state"]["shape"] == [29], "D4RL's AntMaze state: x, y, then the rest"
+    assert data.manifest["observations"]["state"]["shape"] == [29], "the two keys, in the order given"
     for theirs, mine in zip(antmaze.iterate_episodes(), data.episodes()):
         expected = np.concatenate([theirs.observations["achieved_goal"], theirs.observations["observation"]], axis=1)
         np.testing.assert_array_equal(mine["obs"]["state"], expected.astype(np.float32))
         assert mine["truncated"].tolist() == [0] * 7 + [1]
-    whole = import_minari(source, tmp_path / "whole", task="d4rl/antmaze-medium")
+    whole = import_minari(source, tmp_path / "whole", task="goal-dict")
     assert whole["observations"]["state"]["shape"] == [31], "without state_keys: every subspace, in key order"
     with pytest.raises(dataset.DatasetError, match="'goal' not among the non-image subspaces"):
-        import_minari(source, tmp_path / "bad", task="d4rl/antmaze-medium", state_keys=["achieved_goal", "goal"])
+        import_minari(source, tmp_path / "bad", task="goal-dict", state_keys=["achieved_goal", "goal"])
     with pytest.raises(dataset.DatasetError, match="state_keys pick subspaces of a Dict"):
         import_minari(root / "mujoco/hopper/medium-v0", tmp_path / "bad", task="d4rl/hopper", state_keys=["x"])
     assert not (tmp_path / "bad").exists()

@@ -236,6 +236,26 @@ pub struct Collection {
     pub fresh: Vec<PathBuf>,
     /// The content hash the dataset must have, if the experiment pins it.
     pub sha256: Option<String>,
+    /// The dataset whose training run's agent collects this one (`policy_of`): made first, and
+    /// this one fails when it does.
+    pub after: Option<String>,
+}
+
+/// `names` and, transitively, the datasets their collections come after.
+fn with_sources<'a>(names: BTreeSet<&'a str>, collections: &'a [Collection]) -> BTreeSet<&'a str> {
+    let mut all = names;
+    loop {
+        let sources: Vec<&str> = collections
+            .iter()
+            .filter(|c| all.contains(c.name.as_str()))
+            .filter_map(|c| c.after.as_deref())
+            .filter(|s| !all.contains(s))
+            .collect();
+        if sources.is_empty() {
+            return all;
+        }
+        all.extend(sources);
+    }
 }
 
 impl Collection {
@@ -381,19 +401,27 @@ pub fn plan(experiment: &Experiment, budget: &str, out: &Path) -> anyhow::Result
                     true => (Vec::new(), Vec::new()),
                     false => (args, vec![dir.clone(), run]),
                 };
-                return Collection { name, dir, args, fresh, sha256 };
+                return Collection { name, dir, args, fresh, sha256, after: None };
             }
             let mut args: Vec<String> = ["collect", "--task", task].map(str::to_owned).into();
             args.extend(["--out".into(), path_arg(&dir), "--obs".into(), obs]);
             args.extend(d.collect.iter().flatten().cloned());
+            // Collected by another dataset's trained agent: continued only while that agent is
+            // the finished run's, else made again from nothing (no episodes of two policies).
+            let mut source_done = true;
             if let Some(source) = &d.policy_of {
                 let run = out.join("data").join(format!("{source}-run"));
+                source_done = run_state(&run) == RunState::Finished;
                 args.extend(["--policy".into(), format!("checkpoint:{}", path_arg(&run))]);
             }
+            let mut fresh = Vec::new();
             if dir.join(fowm_data::format::MANIFEST).exists() {
-                args.push("--resume".into());
+                match source_done {
+                    true => args.push("--resume".into()),
+                    false => fresh.push(dir.clone()),
+                }
             }
-            Collection { name, dir, args, fresh: Vec::new(), sha256 }
+            Collection { name, dir, args, fresh, sha256, after: d.policy_of.clone() }
         })
         .collect();
     Ok(Plan { collections, runs })
@@ -555,7 +583,9 @@ pub fn select(mut plan: Plan, tasks: &[String], seeds: &[u64]) -> anyhow::Result
         (tasks.is_empty() || tasks.contains(&r.task))
             && (seeds.is_empty() || seeds.contains(&r.seed))
     });
-    let used: BTreeSet<&String> = plan.runs.iter().filter_map(|r| r.collection.as_ref()).collect();
+    let used: BTreeSet<&str> = plan.runs.iter().filter_map(|r| r.collection.as_deref()).collect();
+    let used: BTreeSet<String> =
+        with_sources(used, &plan.collections).into_iter().map(str::to_owned).collect();
     plan.collections.retain(|c| used.contains(&c.name));
     Ok(plan)
 }
@@ -588,6 +618,7 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
         (0..plan.runs.len()).filter(|&i| states[i] != RunState::Finished).collect();
     let needed: BTreeSet<&str> =
         todo.iter().filter_map(|&i| plan.runs[i].collection.as_deref()).collect();
+    let needed = with_sources(needed, &plan.collections);
     let collections: Vec<&Collection> =
         plan.collections.iter().filter(|c| needed.contains(c.name.as_str())).collect();
     println!(
@@ -626,7 +657,12 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
     for c in collections {
         println!("collecting the dataset {} into {}", c.name, c.dir.display());
         let log = options.out.join("data").join(format!("{}.log", c.name));
-        let collected = c.collect(&options.exe, &log);
+        let collected = match c.after.as_ref().filter(|a| failed_collections.contains_key(*a)) {
+            Some(source) => {
+                Err(anyhow::anyhow!("the dataset {source} it is collected from failed"))
+            }
+            None => c.collect(&options.exe, &log),
+        };
         if let Err(e) = collected {
             eprintln!("sweep: the dataset {} failed: {e:#}", c.name);
             failed_collections.insert(c.name.clone(), format!("dataset {}: {e:#}", c.name));
@@ -930,6 +966,21 @@ mod tests {
             "{}",
             error_of(&both)
         );
+        // A task learning from the agent's data alone still trains the agent first, also in a
+        // part of the sweep; a dataset left from another agent is made again, not continued.
+        let only_medium = text.replace("\"medium\", \"medium-replay\"", "\"medium\"");
+        let tmp = tempfile::tempdir().unwrap();
+        let e = Experiment::parse(&only_medium).unwrap();
+        std::fs::create_dir_all(tmp.path().join("data/medium")).unwrap();
+        std::fs::write(tmp.path().join("data/medium").join(fowm_data::format::MANIFEST), "{}")
+            .unwrap();
+        let p = select(plan(&e, "cpu", tmp.path()).unwrap(), &[], &[1]).unwrap();
+        let names: Vec<&str> = p.collections.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(names, ["medium-replay", "medium"]);
+        let medium = &p.collections[1];
+        assert_eq!(medium.after.as_deref(), Some("medium-replay"));
+        assert!(!medium.args.contains(&"--resume".to_owned()), "{:?}", medium.args);
+        assert_eq!(medium.fresh, [tmp.path().join("data/medium")]);
         let unknown = text.replace("\"medium\", \"medium-replay\"", "\"medium\", \"expert\"");
         assert!(error_of(&unknown).contains("no dataset \"expert\""), "{}", error_of(&unknown));
     }

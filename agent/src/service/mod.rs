@@ -23,8 +23,7 @@ use self::queue::FairQueue;
 use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
 use crate::learner::{Learner, UpdateMetrics};
-use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
-use crate::rewards::RewardTransform;
+use crate::replay::{Buffers, Layout, StoredEpisode};
 use anyhow::Context;
 use fowm_client::freshness::Freshness;
 use fowm_client::SigningKey;
@@ -339,16 +338,9 @@ fn buffers_for(
     dataset: Option<&PathBuf>,
 ) -> anyhow::Result<Buffers> {
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
-    let (horizon, alpha) = (config.horizon, config.per_alpha);
     let path = dataset.cloned().or_else(|| info.dataset.clone());
     let dataset = path.map(|path| Dataset::open(&path)).transpose()?;
-    let offline = match &dataset {
-        Some(d) => Some(ReplayBuffer::from_dataset(d, layout, horizon, alpha)?),
-        None => None,
-    };
-    let rewards = RewardTransform::for_run(config, dataset.as_ref())?;
-    Ok(Buffers::new(offline, layout, horizon, alpha, config.buffer_size, config.balanced_sampling)
-        .with_rewards(rewards))
+    Buffers::for_run(dataset.as_ref(), layout, config)
 }
 
 fn request_save(jobs: &mpsc::Sender<LearnerJob>) -> Result<SaveReply, Error> {

@@ -4,7 +4,8 @@
 //! - Observation (11): the root's height and pitch and the three joint angles (qpos without the
 //!   root's x), then the six velocities clipped to ±10.
 //! - Reward: forward velocity of the root (x displacement over the step's 8 ms) + 1 for being
-//!   alive − 0.001 ‖a‖².
+//!   alive − 0.001 ‖a‖², with a the action clipped to its bounds (the authors ran D4RL's envs
+//!   behind gym's `ClipAction`, so the env saw and charged clipped actions).
 //! - Termination: the episode ends (terminated, no bootstrap past it) when the body is unhealthy:
 //!   a non-finite state, any of qpos[2..] or qvel beyond ±100, the height at or below 0.7, or
 //!   the pitch at or beyond ±0.2 rad. The time limit (1000 steps) truncates.

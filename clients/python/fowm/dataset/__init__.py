@@ -430,7 +430,7 @@ def import_d4rl(source: str | os.PathLike, out: str | os.PathLike, *, task: str,
         next_observations = data[D4RL_NEXT].astype(np.float32).reshape(steps, -1)
     else:
         # qlearning_dataset: the next row is the next observation; steps without one are dropped.
-        keep = ~truncated
+        keep = ~data["timeouts"].astype(bool).reshape(steps)  # every timeout row, terminal or not
         keep[-1] = False
         next_observations = np.concatenate([observations[1:], observations[-1:]])
         cut = np.zeros(steps, bool)  # kept steps followed by a dropped one: where episodes now end

@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     minari_in.add_argument("--task", required=True, help="task id to record, e.g. xarm/reach")
     minari_in.add_argument("--out", required=True, help="dataset folder to write")
     minari_in.add_argument("--state-keys", help="comma-separated Dict observation keys that make the state, in order "
-                                                "(D4RL's AntMaze state: achieved_goal,observation)")
+                                                "(default: every non-image key, in the space's order)")
     minari_out = commands.add_parser("export-minari", help="write a fowm dataset as a Minari dataset")
     minari_out.add_argument("source", help="the fowm dataset folder")
     minari_out.add_argument("--dataset-id", required=True, help="Minari id, e.g. fowm/reach/scripted-v0")

@@ -54,11 +54,6 @@ def resolve(source: str | os.PathLike) -> Path:
 # Import
 
 
-# The Minari AntMaze observation keys (and their order) that make D4RL's 29-dim AntMaze state: the
-# ant's x, y (achieved_goal), then the rest of its qpos and its qvel (observation).
-D4RL_ANTMAZE_STATE_KEYS = ("achieved_goal", "observation")
-
-
 def import_minari(source: str | os.PathLike, out: str | os.PathLike, *, task: str, command: str | None = None,
                   state_keys: tuple[str, ...] | list[str] | None = None) -> dict:
     """Converts a local Minari dataset (a folder, or a dataset id under MINARI_DATASETS_PATH) into the fowm
@@ -67,7 +62,7 @@ def import_minari(source: str | os.PathLike, out: str | os.PathLike, *, task: st
     Observations: a Box space becomes obs `state` (float32, flattened per row), or obs `rgb` when it is an
     image (uint8, H x W x 3 or 3 x H x W, square); a Dict space gives its image subspace as `rgb` and its
     other Box subspaces concatenated (in the space's key order, or as `state_keys` lists them, the others
-    left out: D4RL_ANTMAZE_STATE_KEYS gives D4RL's AntMaze state) as `state`. Success comes from the infos
+    left out) as `state`. Success comes from the infos
     `success` or `is_success` when every episode has it. An episode ending with neither termination nor
     truncation is marked truncated at its last step.
     """
