@@ -63,9 +63,10 @@ expert_tests! {
 
 #[test]
 fn every_registered_task_has_an_expert_test() {
-    // The real tasks' expert runs on the twin (tests/twin_tasks.rs).
+    // The real tasks' expert runs on the twin (tests/twin_tasks.rs); the D4RL tasks have none
+    // (their data come from trained agents or D4RL's files).
     let mut registered: Vec<_> =
-        task_ids().into_iter().filter(|t| !t.starts_with("real/")).collect();
+        task_ids().into_iter().filter(|t| t.starts_with("xarm/")).collect();
     registered.sort();
     let mut tested = TESTED.to_vec();
     tested.sort();
