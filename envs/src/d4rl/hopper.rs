@@ -14,12 +14,12 @@
 //! D4RL records no success: `is_success` is always false; the normalised score
 //! ([`super::scores`]) measures an episode.
 
-use super::{compiled_model, no_episode};
+use super::{compiled_model, no_episode, start};
 use crate::env::{clip_action, Env};
-use crate::sim::{physics, render::render_rgb};
+use crate::sim::{physics, render::render_frame};
 use fowm_proto::{
-    Array, BoxSpace, DType, EnvSpec, Error, Info, InfoValue, ObsMode, Observation, ResetOutcome,
-    Space, StepOutcome,
+    Array, BoxSpace, EnvSpec, Error, Info, InfoValue, ObsMode, Observation, ResetOutcome,
+    StepOutcome,
 };
 use mujoco_rs::prelude::{MjData, MjModel};
 use rand::{Rng, SeedableRng};
@@ -73,27 +73,8 @@ impl HopperEnv {
     /// A hopper observing its state (the only observation D4RL defines for it); `obs` other than
     /// `state` is refused by name.
     pub fn new(obs: ObsMode) -> Result<Self, Error> {
-        if obs != ObsMode::State {
-            return Err(Error::bad_request(format!(
-                "{TASK} observes its state only, not obs={}",
-                obs.name()
-            )));
-        }
-        let data = MjData::try_new(model()?)
-            .map_err(|e| Error::internal(format!("MuJoCo data allocation failed: {e}")))?;
-        let action_space = BoxSpace::uniform(DType::Float32, vec![ACTION_DIM], -1.0, 1.0);
-        let spec = EnvSpec {
-            task: TASK.to_owned(),
-            observation_space: Space::Box(BoxSpace::uniform(
-                DType::Float32,
-                vec![OBS_DIM],
-                f64::NEG_INFINITY,
-                f64::INFINITY,
-            )),
-            action_space: Space::Box(action_space.clone()),
-            max_episode_steps: EPISODE_STEPS,
-            step_seconds: STEP_SECONDS,
-        };
+        let (data, spec, action_space) =
+            start(TASK, obs, model()?, (OBS_DIM, ACTION_DIM), (EPISODE_STEPS, STEP_SECONDS))?;
         let rng = ChaCha8Rng::seed_from_u64(rand::rng().random());
         Ok(Self { data, spec, action_space, rng, steps: 0, in_episode: false })
     }
@@ -187,8 +168,6 @@ impl Env for HopperEnv {
     }
 
     fn render(&mut self, size: u32) -> Result<Array, Error> {
-        let pixels = render_rgb(&self.data, size as usize)?;
-        Ok(Array::from_u8(vec![3, size as usize, size as usize], pixels)
-            .expect("render_rgb returns 3×size×size bytes"))
+        render_frame(&self.data, size as usize)
     }
 }

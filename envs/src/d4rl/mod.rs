@@ -11,7 +11,7 @@ pub use hopper::HopperEnv;
 pub use scores::{normalized_score, reference_returns, ReferenceReturns};
 
 use crate::sim::physics;
-use fowm_proto::{Error, ErrorCode};
+use fowm_proto::{BoxSpace, DType, EnvSpec, Error, ErrorCode, ObsMode, Space};
 use mujoco_rs::prelude::{MjData, MjModel};
 use std::sync::{Arc, OnceLock};
 
@@ -26,6 +26,36 @@ fn compiled_model(
         .get_or_init(|| MjModel::from_xml_string(xml).map(Arc::new).map_err(|e| e.to_string()))
         .clone()
         .map_err(|e| Error::internal(format!("{what} failed to compile: {e}")))
+}
+
+/// What every D4RL env starts from: fresh data of `model`, the spec of `task` (observations
+/// `state` float32[`obs_dim`], actions in [−1, 1]^`action_dim`, the time limit and step length)
+/// and its action space. Observations other than `state` are refused by name.
+fn start(
+    task: &str,
+    obs: ObsMode,
+    model: Arc<MjModel>,
+    (obs_dim, action_dim): (usize, usize),
+    (max_episode_steps, step_seconds): (u32, f64),
+) -> Result<(MjData<Arc<MjModel>>, EnvSpec, BoxSpace), Error> {
+    if obs != ObsMode::State {
+        return Err(Error::bad_request(format!(
+            "{task} observes its state only, not obs={}",
+            obs.name()
+        )));
+    }
+    let data = MjData::try_new(model)
+        .map_err(|e| Error::internal(format!("MuJoCo data allocation failed: {e}")))?;
+    let action_space = BoxSpace::uniform(DType::Float32, vec![action_dim], -1.0, 1.0);
+    let state = BoxSpace::uniform(DType::Float32, vec![obs_dim], f64::NEG_INFINITY, f64::INFINITY);
+    let spec = EnvSpec {
+        task: task.to_owned(),
+        observation_space: Space::Box(state),
+        action_space: Space::Box(action_space.clone()),
+        max_episode_steps,
+        step_seconds,
+    };
+    Ok((data, spec, action_space))
 }
 
 /// Sets `data`'s whole state (checked against the model's sizes, naming `what`) and computes its

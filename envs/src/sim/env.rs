@@ -1,7 +1,7 @@
 //! `XarmEnv`: runs an xArm [`Task`] in MuJoCo behind the [`Env`] trait.
 
 use super::physics;
-use super::render::render_rgb;
+use super::render::render_frame;
 use super::robot::{
     Robot, MOCAP_STEP, PHYSICS_STEPS_PER_ENV_STEP, RESET_NOISE, SETTLE_STEPS, STEP_SECONDS,
 };
@@ -119,9 +119,7 @@ impl XarmEnv {
 
     /// The camera image of the current state, 3×H×W.
     pub fn render(&self, size: usize) -> Result<Array, Error> {
-        let pixels = render_rgb(&self.sim.data, size)?;
-        Ok(Array::from_u8(vec![3, size, size], pixels)
-            .expect("render_rgb returns 3×size×size bytes"))
+        render_frame(&self.sim.data, size)
     }
 
     /// The current observation in this env's mode.

@@ -47,6 +47,13 @@ struct Request {
     reply: mpsc::Sender<Result<Vec<Vec<u8>>, Error>>,
 }
 
+/// [`render_rgb`] as an env's frame: a uint8 array of shape 3×`size`×`size`.
+pub fn render_frame(data: &MjData<Arc<MjModel>>, size: usize) -> Result<fowm_proto::Array, Error> {
+    let pixels = render_rgb(data, size)?;
+    Ok(fowm_proto::Array::from_u8(vec![3, size, size], pixels)
+        .expect("render_rgb returns 3×size×size bytes"))
+}
+
 /// Renders `data`'s state from the agent camera as `size`×`size` RGB, channels first (3×H×W).
 pub fn render_rgb(data: &MjData<Arc<MjModel>>, size: usize) -> Result<Vec<u8>, Error> {
     Ok(render_rgb_batch(&[data], size)?.pop().expect("one image per snapshot"))
