@@ -618,6 +618,14 @@ mod tests {
                 .unwrap_err()
         );
         assert!(err.contains("policy_steps must be at most horizon"), "{err}");
+        for bad in ["reward_return_range=-1", "reward_shift=nan"] {
+            let err = format!(
+                "{:#}",
+                Config::resolve("d4rl/hopper", Method::Fowm, None, &[bad.into()]).unwrap_err()
+            );
+            let key = bad.split('=').next().unwrap();
+            assert!(err.contains(&format!("config key {key} must be")), "{bad}: {err}");
+        }
     }
 
     #[test]
