@@ -36,6 +36,11 @@ run: build
 
 test: build test-rust test-python
 
+# Tests run two at a time (cargo's test threads, a server beside an agent): one libtorch thread
+# each, as two OpenMP teams of two on 2 cores spin-wait each other to a crawl (a test of 15 s
+# took 200 s). Set OMP_NUM_THREADS to choose otherwise.
+test-rust test-python: export OMP_NUM_THREADS ?= 1
+
 # Then the kernels once more on their portable loops (FOWM_KERNELS=portable): their own tests
 # (AVX-512 against portable) and the agent's against libtorch's ops.
 test-rust:

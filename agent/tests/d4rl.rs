@@ -138,8 +138,9 @@ fn rewards_are_scaled_so_that_the_datasets_returns_span_the_range() {
     assert_eq!(rewards, [-1.0, 0.0]);
 }
 
-/// A short FOWM run on `task` with tiny networks from the dataset `data`, into `out`.
-fn short_run(task: &str, data: PathBuf, out: PathBuf, eval_episodes: usize) -> fowm_agent::Summary {
+/// A short FOWM run on `task` with tiny networks from the dataset `data`, into `out`; `extra` are
+/// `--set`s applied last.
+fn short_run(task: &str, data: PathBuf, out: PathBuf, extra: &[&str]) -> fowm_agent::Summary {
     let mut sets: Vec<String> = [
         "offline_steps=40",
         "train_steps=60",
@@ -154,7 +155,7 @@ fn short_run(task: &str, data: PathBuf, out: PathBuf, eval_episodes: usize) -> f
     ]
     .map(String::from)
     .into();
-    sets.push(format!("eval_episodes={eval_episodes}"));
+    sets.extend(extra.iter().map(|set| set.to_string()));
     let config = Config::resolve(task, Method::Fowm, None, &sets).unwrap();
     let options = TrainOptions {
         task: task.into(),
@@ -184,7 +185,7 @@ fn a_short_hopper_run_logs_the_normalised_score() {
     let data = dir.path().join("data");
     random_hopper_dataset(&data, 30);
     let out = dir.path().join("run");
-    let summary = short_run("d4rl/hopper", data, out.clone(), 2);
+    let summary = short_run("d4rl/hopper", data, out.clone(), &["eval_episodes=2"]);
     assert!(summary.evaluations.len() >= 3, "{:?}", summary.evaluations.len());
     let mut reader = csv::Reader::from_path(out.join("eval.csv")).unwrap();
     let header: Vec<String> = reader.headers().unwrap().iter().map(String::from).collect();
@@ -215,7 +216,11 @@ fn a_short_antmaze_run_stores_rewards_shifted_and_scores_its_successes() {
     assert!(dataset.episodes().all(|e| e.rewards().iter().all(|&r| r == 0.0)));
     assert_eq!(stored.rewards[0], vec![-1.0; 3]);
     let out = dir.path().join("run");
-    let summary = short_run("d4rl/antmaze-medium", data, out.clone(), 1);
+    // Offline only, one-iteration plans: an ant's episode is 1000 planned steps, an evaluation one
+    // episode (before the updates and after them).
+    let quick = ["eval_episodes=1", "train_steps=0", "iterations=1"];
+    let summary = short_run("d4rl/antmaze-medium", data, out.clone(), &quick);
+    assert_eq!(summary.evaluations.len(), 2);
     let text = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     assert!(text.lines().next().unwrap().ends_with(",normalized_score"), "{text}");
     for (_, evaluation) in &summary.evaluations {
