@@ -109,6 +109,61 @@ pub struct Logger {
     pub summary: Summary,
 }
 
+/// What a run keeps of its folder's earlier rows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Continue {
+    /// None: a new run, or one resumed before its first checkpoint (it starts over).
+    Fresh,
+    /// Those up to the checkpoint a resumed run starts from, taken at this point: the rows
+    /// logged after it are logged again, so they are dropped and each step is logged once.
+    After(At),
+}
+
+impl Continue {
+    /// Whether a row at `step` in `phase` stays.
+    fn keeps(&self, step: usize, phase: Phase) -> bool {
+        let rank = |phase: Phase| phase == Phase::Online;
+        match self {
+            Continue::Fresh => false,
+            Continue::After(at) => (step, rank(phase)) <= (at.step, rank(at.phase)),
+        }
+    }
+}
+
+/// Rewrites the CSV at `path` (if any) without the rows `kept` drops, atomically.
+fn drop_later_rows(path: &Path, kept: Continue) -> anyhow::Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let mut reader =
+        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let header =
+        reader.headers().with_context(|| format!("cannot read {}", path.display()))?.clone();
+    let (mut rows, mut dropped) = (Vec::new(), 0usize);
+    for record in reader.records() {
+        let record = record.with_context(|| format!("{}: a malformed row", path.display()))?;
+        let at: At = record
+            .deserialize(Some(&header))
+            .with_context(|| format!("{}: a malformed row {record:?}", path.display()))?;
+        match kept.keeps(at.step, at.phase) {
+            true => rows.push(record),
+            false => dropped += 1,
+        }
+    }
+    if dropped == 0 {
+        return Ok(());
+    }
+    let mut writer = csv::Writer::from_writer(Vec::new());
+    writer.write_record(&header)?;
+    for row in &rows {
+        writer.write_record(row)?;
+    }
+    let bytes = writer.into_inner().context("cannot write a CSV")?;
+    fowm_common::write_atomically(path, &bytes)?;
+    tracing::info!("{}: dropped {dropped} rows logged after the checkpoint", path.display());
+    Ok(())
+}
+
 /// A CSV file opened for appending, with `header` written first when it is new; an existing
 /// file must have `header` (a run written by another version is not appended to).
 fn append_csv(path: &Path, header: &[&str]) -> anyhow::Result<csv::Writer<File>> {
@@ -140,9 +195,13 @@ fn append_csv(path: &Path, header: &[&str]) -> anyhow::Result<csv::Writer<File>>
 }
 
 impl Logger {
-    /// Opens the run's CSV files (continuing existing ones) and, with `tensorboard`, a new event
-    /// file in RUN/tb/. The evaluations of a task D4RL scores (`task`) carry its normalised score.
-    pub fn open(dir: &Path, tensorboard: bool, task: &str) -> anyhow::Result<Self> {
+    /// Opens the run's CSV files (continuing existing ones with the rows `kept` keeps) and, with
+    /// `tensorboard`, a new event file in RUN/tb/. The evaluations of a task D4RL scores (`task`)
+    /// carry its normalised score.
+    pub fn open(dir: &Path, tensorboard: bool, task: &str, kept: Continue) -> anyhow::Result<Self> {
+        for file in ["metrics.csv", "eval.csv", "eval_episodes.csv"] {
+            drop_later_rows(&dir.join(file), kept)?;
+        }
         let scored_task = reference_returns(task).map(|_| task.to_owned());
         let metrics_header: Vec<&str> = At::COLUMNS
             .into_iter()
@@ -324,7 +383,9 @@ mod tests {
         let rows = "step,env_step,phase,episode_reward,episode_success\n0,0,offline,-9,0\n\
                     20,0,offline,-5,0.5\n45,50,online,-2,0.25\n45,50,online,-1,0.75\n";
         std::fs::write(dir.path().join("eval.csv"), rows).unwrap();
-        let mut logger = Logger::open(dir.path(), false, "xarm/reach").unwrap();
+        let checkpoint = At { step: 45, env_step: 50, phase: Phase::Online };
+        let mut logger =
+            Logger::open(dir.path(), false, "xarm/reach", Continue::After(checkpoint)).unwrap();
         let at = At { step: 70, env_step: 100, phase: Phase::Online };
         logger.evaluation(at, Evaluation::of(Vec::new())).unwrap();
         let summary = logger.finish("a run").unwrap();
@@ -340,6 +401,35 @@ mod tests {
             ]
         );
         assert!(dir.path().join("curve.png").is_file());
+    }
+
+    #[test]
+    fn a_resume_drops_the_rows_logged_after_its_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = "step,env_step,phase,episode_reward,episode_success\n0,0,offline,-9,0\n\
+                    20,0,offline,-5,0.5\n45,50,online,-2,0.25\n70,100,online,-1,0.75\n";
+        let episodes = "step,env_step,phase,x\n20,0,offline,1\n45,50,online,2\n70,100,online,3\n";
+        std::fs::write(dir.path().join("eval.csv"), rows).unwrap();
+        std::fs::write(dir.path().join("eval_episodes.csv"), episodes).unwrap();
+        let checkpoint = At { step: 45, env_step: 50, phase: Phase::Online };
+        for file in ["eval.csv", "eval_episodes.csv"] {
+            drop_later_rows(&dir.path().join(file), Continue::After(checkpoint)).unwrap();
+        }
+        let eval = std::fs::read_to_string(dir.path().join("eval.csv")).unwrap();
+        assert_eq!(eval, rows.replace("70,100,online,-1,0.75\n", ""));
+        let kept = std::fs::read_to_string(dir.path().join("eval_episodes.csv")).unwrap();
+        assert_eq!(kept, "step,env_step,phase,x\n20,0,offline,1\n45,50,online,2\n");
+        // The end of the offline phase keeps its own rows and none of the online ones.
+        let end_of_offline = At { step: 20, env_step: 0, phase: Phase::Offline };
+        assert!(Continue::After(end_of_offline).keeps(20, Phase::Offline));
+        assert!(!Continue::After(end_of_offline).keeps(21, Phase::Online));
+        // Resumed before any checkpoint: the run starts over, its rows with it.
+        drop_later_rows(&dir.path().join("eval.csv"), Continue::Fresh).unwrap();
+        let eval = std::fs::read_to_string(dir.path().join("eval.csv")).unwrap();
+        assert_eq!(eval, "step,env_step,phase,episode_reward,episode_success\n");
+        std::fs::write(dir.path().join("bad.csv"), "step,env_step,phase\nx,0,offline\n").unwrap();
+        let error = drop_later_rows(&dir.path().join("bad.csv"), Continue::Fresh).unwrap_err();
+        assert!(format!("{error:#}").contains("bad.csv: a malformed row"), "{error:#}");
     }
 
     #[test]

@@ -7,7 +7,7 @@ use crate::actor::Actor;
 use crate::checkpoint::{self, Counters};
 use crate::evaluate::{evaluate, round_seeds, EvalPlan};
 use crate::learner::{Learner, Method, UpdateMetrics};
-use crate::logger::{At, Logger, Phase, Summary};
+use crate::logger::{At, Continue, Logger, Phase, Summary};
 use crate::model::StateNorm;
 use crate::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
 use crate::video::Video;
@@ -110,9 +110,12 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     );
     let mut learner = crate::Learner::for_run(&info, &config, options.device)?;
     let checkpoint = options.out.join(checkpoint::CHECKPOINT);
-    let counters = match options.resume && checkpoint.exists() {
-        true => checkpoint::load(&checkpoint, &mut learner)?,
-        false => Counters::default(),
+    let (counters, logs_kept) = match options.resume && checkpoint.exists() {
+        true => {
+            let counters = checkpoint::load(&checkpoint, &mut learner)?;
+            (counters, Continue::After(position(&counters, config.action_repeat)))
+        }
+        false => (Counters::default(), Continue::Fresh),
     };
     let standardised = match counters == Counters::default() {
         true => initialise(options, &mut info, &mut learner)?,
@@ -148,7 +151,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
         next_video,
         rng: ChaCha8Rng::seed_from_u64(info.seed ^ 0xF0F0),
         actor: Actor::new(info.method, &config),
-        logger: Logger::open(&options.out, options.tensorboard, &info.task)?,
+        logger: Logger::open(&options.out, options.tensorboard, &info.task, logs_kept)?,
         out: options.out.clone(),
         device: options.device,
         display: options.progress,
@@ -211,7 +214,8 @@ impl Trainer {
         if total == 0 {
             return Ok(());
         }
-        if self.counters.offline_updates == 0 && self.counters.online_steps == 0 {
+        // Before the first update, unless a resumed run's checkpoint came after it.
+        if self.logger.summary.evaluations.is_empty() {
             self.evaluate(self.at(Phase::Offline))?;
         }
         let mut progress = Progress::new(self.display, "offline", total as u64, "updates");
@@ -459,12 +463,17 @@ impl Trainer {
     }
 
     fn at(&self, phase: Phase) -> At {
-        let c = &self.counters;
-        At {
-            step: c.offline_updates + c.online_steps,
-            env_step: c.online_steps * self.config.action_repeat as usize,
-            phase,
-        }
+        At { phase, ..position(&self.counters, self.config.action_repeat) }
+    }
+}
+
+/// Where in the run `counters` stand: the step (offline updates + online steps), the env step,
+/// and the phase the last of them counted in.
+fn position(counters: &Counters, action_repeat: u32) -> At {
+    At {
+        step: counters.offline_updates + counters.online_steps,
+        env_step: counters.online_steps * action_repeat as usize,
+        phase: if counters.online_steps > 0 { Phase::Online } else { Phase::Offline },
     }
 }
 
