@@ -41,9 +41,11 @@ test: build test-rust test-python
 # took 200 s). Set OMP_NUM_THREADS to choose otherwise.
 test-rust test-python: export OMP_NUM_THREADS ?= 1
 
-# Then the kernels once more on their portable loops (FOWM_KERNELS=portable): their own tests
-# (AVX-512 against portable) and the agent's against libtorch's ops.
+# Slurm's Debian packages for the Slurm executor's test first (tests/tests/slurm.rs starts its own
+# single-node cluster). Then the kernels once more on their portable loops (FOWM_KERNELS=portable):
+# their own tests (AVX-512 against portable) and the agent's against libtorch's ops.
 test-rust:
+	@scripts/setup --slurm
 	cargo test --release --workspace
 	FOWM_KERNELS=portable cargo test --release --workspace --lib --test core
 

@@ -70,12 +70,35 @@ struct SweepArgs {
     /// runs/<experiment file name>-<budget>]
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Runs at a time (each gets cores / K libtorch threads unless OMP_NUM_THREADS is set)
-    #[arg(long, default_value_t = 1)]
-    parallel: usize,
-    /// Print the commands instead of running them
+    /// Runs at a time, here (each gets cores / K libtorch threads unless OMP_NUM_THREADS is set)
     #[arg(long)]
+    parallel: Option<usize>,
+    /// Where the runs run: here, or as one `sbatch --array` job on a Slurm cluster (its
+    /// commands on PATH; OUT, the datasets and this binary on a filesystem its nodes share)
+    #[arg(long, value_enum, default_value_t = ExecutorChoice::Local)]
+    executor: ExecutorChoice,
+    /// Slurm: the partition [default: the cluster's]
+    #[arg(long)]
+    partition: Option<String>,
+    /// Slurm: each run's time limit (e.g. 04:00:00) [default: the partition's]
+    #[arg(long)]
+    time: Option<String>,
+    /// Slurm: cores per run, and its libtorch threads
+    #[arg(long)]
+    cpus_per_run: Option<usize>,
+    /// Slurm: GPUs per run (its train then uses --device cuda)
+    #[arg(long)]
+    gpus_per_run: Option<usize>,
+    /// Print the commands instead of running them
+    #[arg(long, conflicts_with_all = ["status", "collect_only"])]
     dry_run: bool,
+    /// Report each run (finished, running, pending, failed with its log's end, started, new)
+    /// from the run folders, OUT/sweep.toml and Slurm, and run nothing
+    #[arg(long, conflicts_with = "collect_only")]
+    status: bool,
+    /// Only collect and verify the datasets the runs need (a Slurm sweep's first job)
+    #[arg(long)]
+    collect_only: bool,
     /// Only this task's runs (repeatable) [default: every task of the file]
     #[arg(long = "task")]
     tasks: Vec<String>,
@@ -371,8 +394,9 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Runs a sweep; fails (exit code 1) when a run failed.
+/// Runs, submits or reports a sweep; fails (exit code 1) when a run failed.
 fn run_sweep(args: SweepArgs) -> anyhow::Result<ExitCode> {
+    use fowm_lab::sweep::{Executor, Progress, SweepAction, SweepOptions};
     let stem = args.experiment.file_stem().map(|s| s.to_string_lossy().into_owned());
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from("runs").join(format!(
@@ -381,18 +405,73 @@ fn run_sweep(args: SweepArgs) -> anyhow::Result<ExitCode> {
             args.budget
         ))
     });
-    let options = fowm_lab::sweep::SweepOptions {
+    let slurm_flags = [
+        ("--partition", args.partition.is_some()),
+        ("--time", args.time.is_some()),
+        ("--cpus-per-run", args.cpus_per_run.is_some()),
+        ("--gpus-per-run", args.gpus_per_run.is_some()),
+    ];
+    let executor = match args.executor {
+        ExecutorChoice::Local => {
+            if let Some((flag, _)) = slurm_flags.iter().find(|(_, given)| *given) {
+                anyhow::bail!("{flag} is for --executor slurm");
+            }
+            Executor::Local { parallel: args.parallel.unwrap_or(1) }
+        }
+        ExecutorChoice::Slurm => {
+            anyhow::ensure!(
+                args.parallel.is_none(),
+                "--parallel is for the local executor (Slurm runs what the cluster has room for)"
+            );
+            let defaults = fowm_lab::slurm::SlurmOptions::default();
+            Executor::Slurm(fowm_lab::slurm::SlurmOptions {
+                partition: args.partition,
+                time: args.time,
+                cpus_per_run: args.cpus_per_run.unwrap_or(defaults.cpus_per_run),
+                gpus_per_run: args.gpus_per_run.unwrap_or(defaults.gpus_per_run),
+            })
+        }
+    };
+    let action = match (args.dry_run, args.collect_only) {
+        (true, _) => SweepAction::DryRun,
+        (_, true) => SweepAction::CollectOnly,
+        _ => SweepAction::Run,
+    };
+    let options = SweepOptions {
         experiment: args.experiment,
         budget: args.budget,
         out,
-        parallel: args.parallel,
-        dry_run: args.dry_run,
+        executor,
+        action,
         exe: std::env::current_exe()?,
         only_tasks: args.tasks,
         only_seeds: args.seeds,
     };
+    if args.status {
+        let runs = fowm_lab::sweep::status(&options)?;
+        let mut counts = std::collections::BTreeMap::new();
+        for run in &runs {
+            *counts.entry(run.progress.name()).or_insert(0usize) += 1;
+            let task = run.slurm.as_ref().map_or(String::new(), |id| format!(" [slurm {id}]"));
+            let why = match &run.progress {
+                Progress::Failed(why) => format!(": {why}"),
+                _ => String::new(),
+            };
+            println!("{:9} {}{task}{why}", run.progress.name(), run.dir.display());
+        }
+        let counts: Vec<String> = counts.iter().map(|(name, n)| format!("{n} {name}")).collect();
+        println!("{} runs: {}", runs.len(), counts.join(", "));
+        return Ok(ExitCode::SUCCESS);
+    }
     let summary = fowm_lab::sweep::sweep(&options)?;
     Ok(if summary.failed > 0 { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+}
+
+/// `sweep --executor`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum ExecutorChoice {
+    Local,
+    Slurm,
 }
 
 /// Serves until SIGINT or SIGTERM, then saves a checkpoint.

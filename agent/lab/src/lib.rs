@@ -4,13 +4,14 @@
 //! - [`config`]: every hyperparameter, the paper's defaults, presets and overrides;
 //! - [`method`]: which algorithm learns, and its preset;
 //! - [`run`]: a run folder's description (RUN/run.toml, RUN/config.toml, RUN/provenance.toml);
-//! - [`sweep`]: experiment files run as many `train` processes;
+//! - [`sweep`]: experiment files run as many `train` processes, here or on Slurm ([`slurm`]);
 //! - [`report`]: runs aggregated over seeds ([`stats`]) into figures and a table.
 
 pub mod config;
 pub mod method;
 pub mod report;
 pub mod run;
+pub mod slurm;
 pub mod stats;
 pub mod sweep;
 

@@ -1,11 +1,13 @@
 //! `fowm-agent sweep`: an experiment file (tasks × methods and their variants × seeds, the
 //! datasets, named budgets) expanded into runs, each trained by this binary's `train` as a child
-//! process in its own folder OUT/<task>/<method>[-<variant>]/seed-<n>, K at a time. Finished runs
-//! are skipped and interrupted ones resumed, so running a sweep again continues it; the state of
-//! every run is written to OUT/sweep.toml after each one ends.
+//! process in its own folder OUT/<task>/<method>[-<variant>]/seed-<n>, K at a time, or as the tasks
+//! of a Slurm array job (crate::slurm). Finished runs are skipped and interrupted ones resumed, so
+//! running a sweep again continues it; the state of every run is written to OUT/sweep.toml after
+//! each one ends (or is submitted), and `--status` reports them.
 
 use crate::config::Config;
 use crate::method::Method;
+use crate::slurm::{self, ArrayRun, SlurmOptions, TaskState};
 use anyhow::Context;
 use fowm_envs::ObsMode;
 use serde::{Deserialize, Serialize};
@@ -507,6 +509,22 @@ pub struct RunRecord {
     pub status: Status,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// The Slurm array task (`JOB_K`) the run was last submitted as.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slurm: Option<String>,
+}
+
+/// One submission of a Slurm sweep, as OUT/sweep.toml records it.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SlurmJob {
+    /// The array job's id (its tasks are `JOB_0`, `JOB_1`, ...).
+    pub job: String,
+    /// The job collecting the datasets first, if any had to be made.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_job: Option<String>,
+    pub script: PathBuf,
+    pub submitted: String,
+    pub runs: usize,
 }
 
 /// OUT/sweep.toml: the experiment, the budget, the counts and every run's status.
@@ -518,6 +536,8 @@ pub struct SweepSummary {
     pub failed: usize,
     pub pending: usize,
     pub runs: Vec<RunRecord>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub slurm_jobs: Vec<SlurmJob>,
 }
 
 impl SweepSummary {
@@ -529,9 +549,23 @@ impl SweepSummary {
             failed: 0,
             pending: 0,
             runs,
+            slurm_jobs: Vec::new(),
         };
         summary.count();
         summary
+    }
+
+    /// OUT/sweep.toml as an earlier sweep left it, if any.
+    pub fn read(out: &Path) -> anyhow::Result<Option<Self>> {
+        let path = out.join("sweep.toml");
+        if !path.exists() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        toml::from_str(&text)
+            .map(Some)
+            .with_context(|| format!("{} is not a sweep's", path.display()))
     }
 
     fn count(&mut self) {
@@ -547,15 +581,33 @@ impl SweepSummary {
     }
 }
 
+/// Where a sweep's runs run.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Executor {
+    /// Child processes of this one, `parallel` at a time.
+    Local { parallel: usize },
+    /// One `sbatch --array` job on the Slurm cluster this machine submits to.
+    Slurm(SlurmOptions),
+}
+
+/// What `fowm-agent sweep` is asked to do.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SweepAction {
+    /// Collect the datasets and run (or submit) the runs.
+    Run,
+    /// Print the commands instead of running them.
+    DryRun,
+    /// Only collect and verify the datasets the runs need (a Slurm sweep's first job).
+    CollectOnly,
+}
+
 /// `fowm-agent sweep`'s inputs.
 pub struct SweepOptions {
     pub experiment: PathBuf,
     pub budget: String,
     pub out: PathBuf,
-    /// Runs at a time.
-    pub parallel: usize,
-    /// Print the commands instead of running them.
-    pub dry_run: bool,
+    pub executor: Executor,
+    pub action: SweepAction,
     /// The `fowm-agent` binary the runs use.
     pub exe: PathBuf,
     /// Only these tasks and seeds of the experiment (all when empty): a part of a sweep, whose
@@ -590,9 +642,15 @@ pub fn select(mut plan: Plan, tasks: &[String], seeds: &[u64]) -> anyhow::Result
     Ok(plan)
 }
 
-/// Runs (or with `dry_run` prints) the sweep; returns its summary (also in OUT/sweep.toml).
-pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
-    anyhow::ensure!(options.parallel >= 1, "--parallel must be at least 1");
+/// The selected runs of a sweep, each run's folder state and record (carrying the Slurm task
+/// an earlier submission recorded).
+struct Selected {
+    plan: Plan,
+    states: Vec<RunState>,
+    summary: SweepSummary,
+}
+
+fn selected(options: &SweepOptions) -> anyhow::Result<Selected> {
     let experiment = Experiment::read(&options.experiment)?;
     let plan = select(
         plan(&experiment, &options.budget, &options.out)?,
@@ -600,64 +658,50 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
         &options.only_seeds,
     )?;
     let states: Vec<RunState> = plan.runs.iter().map(|r| run_state(&r.dir)).collect();
+    let previous = SweepSummary::read(&options.out)?;
+    let earlier = |dir: &Path| previous.as_ref()?.runs.iter().find(|r| r.dir == dir).cloned();
     let records = plan
         .runs
         .iter()
         .zip(&states)
-        .map(|(run, &state)| RunRecord {
-            task: run.task.clone(),
-            label: run.label.clone(),
-            seed: run.seed,
-            dir: run.dir.clone(),
-            status: if state == RunState::Finished { Status::Done } else { Status::Pending },
-            error: None,
+        .map(|(run, &state)| {
+            let earlier = earlier(&run.dir);
+            RunRecord {
+                task: run.task.clone(),
+                label: run.label.clone(),
+                seed: run.seed,
+                dir: run.dir.clone(),
+                status: match (state, &earlier) {
+                    (RunState::Finished, _) => Status::Done,
+                    (_, Some(e)) if e.status == Status::Failed => Status::Failed,
+                    _ => Status::Pending,
+                },
+                error: earlier.as_ref().and_then(|e| e.error.clone()),
+                slurm: earlier.and_then(|e| e.slurm),
+            }
         })
         .collect();
-    let summary = SweepSummary::new(&options.experiment, &options.budget, records);
-    let todo: Vec<usize> =
-        (0..plan.runs.len()).filter(|&i| states[i] != RunState::Finished).collect();
-    let needed: BTreeSet<&str> =
+    let mut summary = SweepSummary::new(&options.experiment, &options.budget, records);
+    summary.slurm_jobs = previous.map(|p| p.slurm_jobs).unwrap_or_default();
+    Ok(Selected { plan, states, summary })
+}
+
+/// The collections the runs `todo` need, with the datasets theirs are collected from.
+fn needed<'a>(plan: &'a Plan, todo: &[usize]) -> Vec<&'a Collection> {
+    let names: BTreeSet<&str> =
         todo.iter().filter_map(|&i| plan.runs[i].collection.as_deref()).collect();
-    let needed = with_sources(needed, &plan.collections);
-    let collections: Vec<&Collection> =
-        plan.collections.iter().filter(|c| needed.contains(c.name.as_str())).collect();
-    println!(
-        "sweep {} (budget {}): {} runs, {} finished, {} to run{}",
-        options.experiment.display(),
-        options.budget,
-        plan.runs.len(),
-        plan.runs.len() - todo.len(),
-        todo.len(),
-        if options.parallel > 1 {
-            format!(", {} at a time", options.parallel)
-        } else {
-            String::new()
-        }
-    );
-    if options.dry_run {
-        for c in &collections {
-            match c.args.is_empty() {
-                true => println!("# collected: {}", c.dir.display()),
-                false => println!("{}", shell_line(&options.exe, &c.args)),
-            }
-        }
-        for (run, &state) in plan.runs.iter().zip(&states) {
-            match run.train_args(state) {
-                Some(args) => println!("{}", shell_line(&options.exe, &args)),
-                None => println!("# finished: {}", run.dir.display()),
-            }
-        }
-        return Ok(summary);
-    }
-    std::fs::create_dir_all(&options.out)
-        .with_context(|| format!("cannot create {}", options.out.display()))?;
-    let summary = Mutex::new(summary);
-    summary.lock().unwrap().write(&options.out)?;
-    let mut failed_collections = BTreeMap::new();
+    let names = with_sources(names, &plan.collections);
+    plan.collections.iter().filter(|c| names.contains(c.name.as_str())).collect()
+}
+
+/// Collects `collections` in order; the error of each that failed, by name (one collected from
+/// a failed one fails too).
+fn collect_all(collections: &[&Collection], options: &SweepOptions) -> BTreeMap<String, String> {
+    let mut failed = BTreeMap::new();
     for c in collections {
         println!("collecting the dataset {} into {}", c.name, c.dir.display());
         let log = options.out.join("data").join(format!("{}.log", c.name));
-        let collected = match c.after.as_ref().filter(|a| failed_collections.contains_key(*a)) {
+        let collected = match c.after.as_ref().filter(|a| failed.contains_key(*a)) {
             Some(source) => {
                 Err(anyhow::anyhow!("the dataset {source} it is collected from failed"))
             }
@@ -665,21 +709,126 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
         };
         if let Err(e) = collected {
             eprintln!("sweep: the dataset {} failed: {e:#}", c.name);
-            failed_collections.insert(c.name.clone(), format!("dataset {}: {e:#}", c.name));
+            failed.insert(c.name.clone(), format!("dataset {}: {e:#}", c.name));
         }
     }
+    failed
+}
+
+/// Runs (or submits, or with a dry run prints) the sweep; returns its summary (also in
+/// OUT/sweep.toml).
+pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
+    match &options.executor {
+        Executor::Local { parallel } => {
+            anyhow::ensure!(*parallel >= 1, "--parallel must be at least 1")
+        }
+        Executor::Slurm(slurm) => slurm.check()?,
+    }
+    let Selected { plan, states, summary } = selected(options)?;
+    // A Slurm task still queued or running keeps its run: it is not submitted twice.
+    let live = match &options.executor {
+        Executor::Slurm(_) if options.action == SweepAction::Run => live_tasks(&summary)?,
+        _ => BTreeSet::new(),
+    };
+    let todo: Vec<usize> = (0..plan.runs.len())
+        .filter(|&i| states[i] != RunState::Finished)
+        .filter(|&i| summary.runs[i].slurm.as_ref().is_none_or(|id| !live.contains(id)))
+        .collect();
+    let collections = needed(&plan, &todo);
+    if options.action == SweepAction::CollectOnly {
+        let failed = collect_all(&collections, options);
+        anyhow::ensure!(
+            failed.is_empty(),
+            "{}",
+            failed.into_values().collect::<Vec<_>>().join("; ")
+        );
+        return Ok(summary);
+    }
+    let running = (0..plan.runs.len()).filter(|&i| states[i] != RunState::Finished).count();
+    println!(
+        "sweep {} (budget {}): {} runs, {} finished, {} to run{}",
+        options.experiment.display(),
+        options.budget,
+        plan.runs.len(),
+        plan.runs.len() - running,
+        todo.len(),
+        match &options.executor {
+            Executor::Local { parallel } if *parallel > 1 => format!(", {parallel} at a time"),
+            Executor::Local { .. } => String::new(),
+            Executor::Slurm(_) => format!(
+                " on Slurm{}",
+                match running - todo.len() {
+                    0 => String::new(),
+                    n => format!(" ({n} more queued or running there)"),
+                }
+            ),
+        }
+    );
+    if options.action == SweepAction::DryRun {
+        for c in &collections {
+            match c.args.is_empty() {
+                true => println!("# collected: {}", c.dir.display()),
+                false => println!("{}", shell_line(&options.exe, &c.args)),
+            }
+        }
+        for (i, (run, &state)) in plan.runs.iter().zip(&states).enumerate() {
+            match run.train_args(state) {
+                Some(_) if !todo.contains(&i) => println!("# queued: {}", run.dir.display()),
+                Some(args) => println!("{}", shell_line(&options.exe, &args)),
+                None => println!("# finished: {}", run.dir.display()),
+            }
+        }
+        return Ok(summary);
+    }
+    match &options.executor {
+        Executor::Local { parallel } => {
+            run_locally(options, *parallel, &plan, summary, &todo, &collections)
+        }
+        Executor::Slurm(slurm) => {
+            submit_to_slurm(options, slurm, &plan, summary, &todo, &collections)
+        }
+    }
+}
+
+/// The Slurm tasks of `summary`'s runs still queued or running.
+fn live_tasks(summary: &SweepSummary) -> anyhow::Result<BTreeSet<String>> {
+    let states = slurm::task_states(&submitted_jobs(summary))?;
+    Ok(states.into_iter().filter(|(_, s)| s.is_live()).map(|(id, _)| id).collect())
+}
+
+/// The array jobs `summary`'s runs were last submitted in.
+fn submitted_jobs(summary: &SweepSummary) -> Vec<&str> {
+    let jobs: BTreeSet<&str> =
+        summary.runs.iter().filter_map(|r| r.slurm.as_deref()?.split('_').next()).collect();
+    jobs.into_iter().collect()
+}
+
+/// Runs `todo` here, `parallel` at a time, after collecting their datasets.
+fn run_locally(
+    options: &SweepOptions,
+    parallel: usize,
+    plan: &Plan,
+    summary: SweepSummary,
+    todo: &[usize],
+    collections: &[&Collection],
+) -> anyhow::Result<SweepSummary> {
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("cannot create {}", options.out.display()))?;
+    let summary = Mutex::new(summary);
+    summary.lock().unwrap().write(&options.out)?;
+    let failed_collections = collect_all(collections, options);
     let queue: Mutex<VecDeque<usize>> = Mutex::new(VecDeque::new());
-    for &i in &todo {
+    for &i in todo {
         let blocked = plan.runs[i].collection.as_ref().and_then(|c| failed_collections.get(c));
         match blocked {
             Some(error) => finish(&summary, &options.out, i, Err(anyhow::anyhow!("{error}")))?,
             None => queue.lock().unwrap().push_back(i),
         }
     }
-    let threads = threads_per_run(options.parallel);
+    let threads = threads_per_run(parallel);
     let started = std::time::Instant::now();
     std::thread::scope(|scope| -> anyhow::Result<()> {
-        let workers: Vec<_> = (0..options.parallel)
+        let workers: Vec<_> = (0..parallel)
             .map(|_| {
                 scope.spawn(|| -> anyhow::Result<()> {
                     loop {
@@ -716,6 +865,98 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
     for r in summary.runs.iter().filter(|r| r.status == Status::Failed) {
         println!("  failed: {}: {}", r.dir.display(), r.error.as_deref().unwrap_or(""));
     }
+    Ok(summary)
+}
+
+/// Submits `todo` as one array job (after a job collecting the datasets they need, when some
+/// are not made yet) and records each run's task in OUT/sweep.toml.
+fn submit_to_slurm(
+    options: &SweepOptions,
+    slurm: &SlurmOptions,
+    plan: &Plan,
+    mut summary: SweepSummary,
+    todo: &[usize],
+    collections: &[&Collection],
+) -> anyhow::Result<SweepSummary> {
+    if todo.is_empty() {
+        println!("nothing to submit");
+        return Ok(summary);
+    }
+    let dir = options.out.join("slurm");
+    let cwd = std::env::current_dir().context("cannot read the working folder")?;
+    let stem = options.experiment.file_stem().map_or("sweep".into(), |s| s.to_string_lossy());
+    let name = format!("fowm-{stem}");
+    let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now())
+        .to_string()
+        .replace([':', '-'], "");
+    for c in collections.iter().filter(|c| c.args.is_empty()) {
+        c.verify()?;
+    }
+    let data_job = match collections.iter().any(|c| !c.args.is_empty()) {
+        false => None,
+        true => {
+            let mut args: Vec<String> = vec!["sweep".into(), path_arg(&options.experiment)];
+            args.extend(["--budget".into(), options.budget.clone()]);
+            args.extend(["--out".into(), path_arg(&options.out), "--collect-only".into()]);
+            for task in &options.only_tasks {
+                args.extend(["--task".into(), task.clone()]);
+            }
+            for seed in &options.only_seeds {
+                args.extend(["--seed".into(), seed.to_string()]);
+            }
+            let output = dir.join(format!("{stamp}-data.out"));
+            let script = slurm::collect_script(slurm, &name, &cwd, &output, &options.exe, &args);
+            let job = slurm::submit(&dir.join(format!("{stamp}-data.sh")), &script)?;
+            println!("submitted the datasets' collection as Slurm job {job}");
+            Some(job)
+        }
+    };
+    let device: &[String] =
+        if slurm.gpus_per_run > 0 { &["--device".into(), "cuda".into()] } else { &[] };
+    let runs: Vec<ArrayRun> = todo
+        .iter()
+        .map(|&i| {
+            let run = &plan.runs[i];
+            let with_device = |state| {
+                let mut args = run.train_args(state).expect("an unfinished run has arguments");
+                args.extend_from_slice(device);
+                args
+            };
+            ArrayRun {
+                dir: run.dir.clone(),
+                new: with_device(RunState::New),
+                resume: with_device(RunState::Started),
+            }
+        })
+        .collect();
+    let script_path = dir.join(format!("{stamp}-runs.sh"));
+    let output = dir.join("%A_%a.out");
+    let script =
+        slurm::array_script(slurm, &name, &cwd, &output, &options.exe, &runs, data_job.as_deref());
+    let job = slurm::submit(&script_path, &script).with_context(|| match &data_job {
+        Some(data) => format!("the runs were not submitted (cancel the datasets' job {data})"),
+        None => "the runs were not submitted".into(),
+    })?;
+    for (k, &i) in todo.iter().enumerate() {
+        let record = &mut summary.runs[i];
+        record.slurm = Some(format!("{job}_{k}"));
+        record.status = Status::Pending;
+        record.error = None;
+    }
+    summary.slurm_jobs.push(SlurmJob {
+        job: job.clone(),
+        data_job,
+        script: script_path,
+        submitted: stamp,
+        runs: todo.len(),
+    });
+    summary.count();
+    summary.write(&options.out)?;
+    println!(
+        "submitted {} runs as Slurm array job {job} ({}); follow them with --status",
+        todo.len(),
+        options.out.join("sweep.toml").display()
+    );
     Ok(summary)
 }
 
@@ -768,10 +1009,89 @@ fn run_logged(exe: &Path, args: &[String], log: &Path, threads: usize) -> anyhow
     if status.success() {
         return Ok(());
     }
-    let text = std::fs::read_to_string(log).unwrap_or_default();
+    anyhow::bail!("{status}; log {}: {}", log.display(), log_tail(log))
+}
+
+/// The last three lines of the file at `path`, joined by " | " (empty when unreadable).
+fn log_tail(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
     let tail: Vec<&str> = text.lines().rev().take(3).collect();
-    let tail: Vec<&str> = tail.into_iter().rev().collect();
-    anyhow::bail!("{status}; log {}: {}", log.display(), tail.join(" | "))
+    tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
+}
+
+/// Where a run stands, as `sweep --status` reports it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Progress {
+    Finished,
+    /// Its Slurm task runs.
+    Running,
+    /// Its Slurm task waits in the queue.
+    Queued,
+    /// It failed (why, and its log's last lines); the next sweep resumes it.
+    Failed(String),
+    /// Started and stopped before its end; the next sweep resumes it.
+    Started,
+    New,
+}
+
+impl Progress {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Progress::Finished => "finished",
+            Progress::Running => "running",
+            Progress::Queued => "pending",
+            Progress::Failed(_) => "failed",
+            Progress::Started => "started",
+            Progress::New => "new",
+        }
+    }
+}
+
+/// One run's line of `sweep --status`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunProgress {
+    pub dir: PathBuf,
+    /// The Slurm array task it was last submitted as.
+    pub slurm: Option<String>,
+    pub progress: Progress,
+}
+
+/// Each selected run's progress: from its folder, OUT/sweep.toml and, for runs submitted to
+/// Slurm, the cluster's accounting or queue.
+pub fn status(options: &SweepOptions) -> anyhow::Result<Vec<RunProgress>> {
+    let Selected { plan, states, summary } = selected(options)?;
+    let jobs = submitted_jobs(&summary);
+    let tasks = slurm::task_states(&jobs)?;
+    let lines = plan.runs.iter().zip(&states).zip(&summary.runs);
+    let progress = lines.map(|((run, &state), record)| {
+        let log = run.dir.join(LOG);
+        let failed = |why: String| {
+            let tail = match log.exists() {
+                true => log_tail(&log),
+                false => {
+                    let id = record.slurm.as_deref().unwrap_or("");
+                    log_tail(&options.out.join("slurm").join(format!("{id}.out")))
+                }
+            };
+            Progress::Failed(if tail.is_empty() { why } else { format!("{why}: {tail}") })
+        };
+        let progress = match (state, record.slurm.as_ref()) {
+            (RunState::Finished, _) => Progress::Finished,
+            (_, Some(id)) => match tasks.get(id) {
+                Some(TaskState::Pending) => Progress::Queued,
+                Some(TaskState::Running) => Progress::Running,
+                Some(TaskState::Ended(how)) => failed(format!("Slurm task {id} {how}")),
+                None => failed(format!("Slurm task {id} ended")),
+            },
+            (_, None) if record.status == Status::Failed => {
+                Progress::Failed(record.error.clone().unwrap_or_else(|| "failed".into()))
+            }
+            (RunState::Started, None) => Progress::Started,
+            (RunState::New, None) => Progress::New,
+        };
+        RunProgress { dir: run.dir.clone(), slurm: record.slurm.clone(), progress }
+    });
+    Ok(progress.collect())
 }
 
 /// libtorch threads per run when `parallel` runs share this machine's cores.
@@ -781,20 +1101,22 @@ fn threads_per_run(parallel: usize) -> usize {
 }
 
 /// `exe args` as a shell line (arguments with spaces or quotes single-quoted).
-fn shell_line(exe: &Path, args: &[String]) -> String {
-    let quote = |a: &str| {
-        let plain = !a.is_empty()
-            && a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@".contains(c));
-        if plain {
-            a.to_owned()
-        } else {
-            format!("'{}'", a.replace('\'', r"'\''"))
-        }
-    };
-    std::iter::once(exe.to_string_lossy().into_owned())
+pub(crate) fn shell_line(exe: &Path, args: &[String]) -> String {
+    std::iter::once(quote(&exe.to_string_lossy()))
         .chain(args.iter().map(|a| quote(a)))
         .collect::<Vec<_>>()
         .join(" ")
+}
+
+/// `word` as one shell word: as it is when plain, else single-quoted.
+pub(crate) fn quote(word: &str) -> String {
+    let plain = !word.is_empty()
+        && word.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@".contains(c));
+    if plain {
+        word.to_owned()
+    } else {
+        format!("'{}'", word.replace('\'', r"'\''"))
+    }
 }
 
 #[cfg(test)]
@@ -1118,8 +1440,8 @@ mod tests {
             experiment: file,
             budget: "cpu".into(),
             out: out.clone(),
-            parallel: 2,
-            dry_run: true,
+            executor: Executor::Local { parallel: 2 },
+            action: SweepAction::DryRun,
             exe: PathBuf::from("/nonexistent/fowm-agent"),
             only_tasks: Vec::new(),
             only_seeds: Vec::new(),
@@ -1171,8 +1493,8 @@ mod tests {
                 experiment: file.clone(),
                 budget: "cpu".into(),
                 out: out.clone(),
-                parallel: 2,
-                dry_run: false,
+                executor: Executor::Local { parallel: 2 },
+                action: SweepAction::Run,
                 exe: PathBuf::from(format!("/bin/{exe}")),
                 only_tasks: Vec::new(),
                 only_seeds: Vec::new(),
