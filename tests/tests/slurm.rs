@@ -40,18 +40,19 @@ impl Cluster {
         use std::os::unix::fs::PermissionsExt;
         std::fs::set_permissions(path("munge.key"), std::fs::Permissions::from_mode(0o400))
             .unwrap();
-        let host = String::from_utf8(Command::new("hostname").arg("-s").output().unwrap().stdout)
-            .unwrap()
-            .trim()
-            .to_owned();
+        let output_of = |program: &str, arg: &str| {
+            let out = Command::new(program).arg(arg).output().unwrap().stdout;
+            String::from_utf8(out).unwrap().trim().to_owned()
+        };
+        let (host, user) = (output_of("hostname", "-s"), output_of("id", "-un"));
         let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
         let conf = format!(
             "ClusterName=fowmtest\n\
              SlurmctldHost={host}(127.0.0.1)\n\
              SlurmctldPort={}\n\
              SlurmdPort={}\n\
-             SlurmUser=root\n\
-             SlurmdUser=root\n\
+             SlurmUser={user}\n\
+             SlurmdUser={user}\n\
              AuthType=auth/munge\n\
              AuthInfo=socket={}\n\
              CredType=cred/munge\n\
