@@ -84,6 +84,10 @@ fn a_sweep_runs_once_resumes_and_reports() {
 
     // A run without its end mark (as if interrupted) is resumed, the others skipped.
     std::fs::remove_file(runs[0].join("curve.png")).unwrap();
+    let status = sweep(&["--status"]);
+    let said = text(&status);
+    assert!(said.contains("4 runs: 3 finished, 1 started"), "{said}");
+    assert!(said.lines().any(|l| l.starts_with("started") && l.ends_with("fowm/seed-1")), "{said}");
     let dry = sweep(&["--dry-run"]);
     assert!(text(&dry).contains(" train --task xarm/reach --method fowm --out "), "{}", text(&dry));
     assert!(text(&dry).contains("seed-1 --resume"), "{}", text(&dry));
@@ -188,4 +192,39 @@ set = ["mlp_dim=32", "batch_size=16", "eval_episodes=1", "offline_steps=5", "eva
     let pinned = sweep();
     assert!(pinned.status.success(), "{}", text(&pinned));
     assert!(out.join("xarm/reach/iql/seed-1/eval.csv").is_file());
+}
+
+#[test]
+fn executor_flags_are_refused_by_name_off_their_executor() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("tiny.toml");
+    std::fs::write(&file, experiment(&dir.path().join("data"))).unwrap();
+    let sweep = |extra: &[&str]| {
+        let args = [&["sweep", file.to_str().unwrap(), "--budget", "tiny"][..], extra].concat();
+        agent(&args)
+    };
+    for (args, expected) in [
+        (&["--partition", "gpu"][..], "--partition is for --executor slurm"),
+        (&["--cpus-per-run", "2"], "--cpus-per-run is for --executor slurm"),
+        (&["--executor", "slurm", "--parallel", "2"], "--parallel is for the local executor"),
+        (&["--executor", "slurm", "--cpus-per-run", "0"], "--cpus-per-run must be at least 1"),
+        (&["--executor", "slurm", "--time", "1;reboot"], "--time \"1;reboot\": letters, digits"),
+        (&["--executor", "pbs"], "invalid value 'pbs' for '--executor"),
+    ] {
+        let out = sweep(args);
+        assert!(!out.status.success() && text(&out).contains(expected), "{args:?}: {}", text(&out));
+    }
+    // Without Slurm's commands on PATH, the submission says so (and writes no sweep.toml).
+    let out = dir.path().join("out");
+    let empty = dir.path().join("no-commands");
+    std::fs::create_dir_all(&empty).unwrap();
+    let submitted = std::process::Command::new(fowm_tests::workspace_binary("fowm-agent"))
+        .args(["sweep", file.to_str().unwrap(), "--budget", "tiny", "--executor", "slurm"])
+        .args(["--out", out.to_str().unwrap()])
+        .env("PATH", &empty)
+        .output()
+        .unwrap();
+    assert!(!submitted.status.success(), "{}", text(&submitted));
+    assert!(text(&submitted).contains("needs Slurm's commands on PATH"), "{}", text(&submitted));
+    assert!(!out.join("sweep.toml").exists());
 }
