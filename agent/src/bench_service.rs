@@ -8,10 +8,9 @@ use crate::actor::Actor;
 use crate::learner::Method;
 use crate::train::{train, TrainOptions};
 use fowm_client::{AgentClient, Client, SessionOptions};
-use fowm_common::progress::Display;
 use fowm_data::collect::{collect, CollectPlan, Target};
 use fowm_data::source::EnvSource;
-use fowm_envs::{EnvOptions, ObsMode};
+use fowm_envs::EnvOptions;
 use fowm_lab::config::Config;
 use rand::SeedableRng;
 use std::io::{BufRead, BufReader};
@@ -90,25 +89,13 @@ fn full_size_agent(dir: &Path) -> anyhow::Result<PathBuf> {
     let sets =
         ["offline_steps=1", "train_steps=0", "eval_episodes=1", "eval_freq=1000"].map(String::from);
     let run = dir.join("run");
-    train(&TrainOptions {
-        task: "xarm/reach".into(),
-        method: Method::Fowm,
-        dataset: Some(data),
-        out: run.clone(),
-        config: Config::resolve("xarm/reach", Method::Fowm, None, &sets)?,
-        seed: 1,
-        device: tch::Device::Cpu,
-        source: EnvSource::InProcess,
-        obs: ObsMode::State,
-        resume: false,
-        progress: Display::Hidden,
-        keep_episodes: None,
-        robot: Default::default(),
-        envs: 1,
-        video: None,
-        init_from: None,
-        tensorboard: false,
-    })?;
+    train(&TrainOptions::new(
+        "xarm/reach",
+        Method::Fowm,
+        Some(data),
+        run.clone(),
+        Config::resolve("xarm/reach", Method::Fowm, None, &sets)?,
+    ))?;
     Ok(run.join(crate::checkpoint::CHECKPOINT))
 }
 

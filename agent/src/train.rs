@@ -54,6 +54,39 @@ pub struct TrainOptions {
     pub tensorboard: bool,
 }
 
+impl TrainOptions {
+    /// A new run of `method` on `task` with `config` into `out`, from the offline data `dataset`:
+    /// seed 1, on the CPU, in-process envs, state observations, one env, hidden progress, and no
+    /// kept episodes, videos, starting weights or TensorBoard (each field public to change).
+    pub fn new(
+        task: &str,
+        method: Method,
+        dataset: Option<PathBuf>,
+        out: PathBuf,
+        config: Config,
+    ) -> Self {
+        Self {
+            task: task.to_owned(),
+            method,
+            dataset,
+            out,
+            config,
+            seed: 1,
+            device: Device::Cpu,
+            source: EnvSource::InProcess,
+            obs: ObsMode::State,
+            resume: false,
+            progress: Display::Hidden,
+            keep_episodes: None,
+            robot: Default::default(),
+            envs: 1,
+            video: None,
+            init_from: None,
+            tensorboard: false,
+        }
+    }
+}
+
 /// `--init-from`: a new run starts from another run's checkpoint, with its own config, dataset
 /// and task.
 #[derive(Clone, Debug)]
@@ -125,7 +158,10 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<Summary> {
     write_run(&options.out, &info, &config)?;
     fowm_lab::run::record_invocation(
         &options.out,
-        fowm_lab::run::Invocation::now(format!("{:?}", options.device)),
+        fowm_lab::run::Invocation::now(
+            format!("{:?}", options.device),
+            tch::get_num_threads().max(1) as usize,
+        ),
     )?;
     let layout = Layout::of_fields(&info.observations, info.action_dim as usize);
     let buffers = Buffers::for_run(dataset.as_ref(), layout, &config)?;

@@ -6,7 +6,6 @@ use fowm_agent::learner::losses;
 use fowm_agent::replay::{Buffers, Layout, ReplayBuffer, StoredEpisode};
 use fowm_agent::rewards::RewardTransform;
 use fowm_agent::{train, Config, Method, TrainOptions};
-use fowm_common::progress::Display;
 use fowm_data::collect::{collect, CollectPlan, Target};
 use fowm_data::source::EnvSource;
 use fowm_data::{Dataset, Episode};
@@ -157,25 +156,7 @@ fn short_run(task: &str, data: PathBuf, out: PathBuf, extra: &[&str]) -> fowm_ag
     .into();
     sets.extend(extra.iter().map(|set| set.to_string()));
     let config = Config::resolve(task, Method::Fowm, None, &sets).unwrap();
-    let options = TrainOptions {
-        task: task.into(),
-        method: Method::Fowm,
-        dataset: Some(data),
-        out,
-        config,
-        seed: 1,
-        device: tch::Device::Cpu,
-        source: EnvSource::InProcess,
-        obs: ObsMode::State,
-        resume: false,
-        progress: Display::Hidden,
-        keep_episodes: None,
-        robot: Default::default(),
-        envs: 1,
-        video: None,
-        init_from: None,
-        tensorboard: false,
-    };
+    let options = TrainOptions::new(task, Method::Fowm, Some(data), out, config);
     train(&options).unwrap()
 }
 

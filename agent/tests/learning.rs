@@ -3,7 +3,6 @@
 //! at reduced network and planner sizes so that it runs in CI on 2 CPU cores.
 
 use fowm_agent::{train, Config, Method, Phase, TrainOptions};
-use fowm_common::progress::Display;
 use fowm_data::collect::{collect, CollectPlan, Target};
 use fowm_data::source::EnvSource;
 use fowm_envs::{EnvOptions, ObsMode};
@@ -40,25 +39,8 @@ fn fowm_learns_reach_from_a_noisy_dataset() {
     sets.extend(["offline_steps=300", "train_steps=100", "eval_freq=300"].map(String::from));
     let config = Config::resolve("xarm/reach", Method::Fowm, None, &sets).unwrap();
     let out = dir.path().join("run");
-    let options = TrainOptions {
-        task: "xarm/reach".into(),
-        method: Method::Fowm,
-        dataset: Some(data.clone()),
-        out: out.clone(),
-        config,
-        seed: 1,
-        device: tch::Device::Cpu,
-        source: EnvSource::InProcess,
-        obs: ObsMode::State,
-        resume: false,
-        progress: Display::Hidden,
-        keep_episodes: None,
-        robot: Default::default(),
-        envs: 1,
-        video: None,
-        init_from: None,
-        tensorboard: false,
-    };
+    let options =
+        TrainOptions::new("xarm/reach", Method::Fowm, Some(data.clone()), out.clone(), config);
     let summary = train(&options).unwrap();
     let phases: Vec<(usize, Phase)> =
         summary.evaluations.iter().map(|(at, _)| (at.step, at.phase)).collect();
