@@ -55,7 +55,9 @@ pub use learner::{Learner, UpdateMetrics};
 pub use logger::{write_episodes, At, Phase, Summary};
 pub use policies::Checkpoints;
 pub use precision::{compare as compare_precision, PrecisionReport};
-pub use runtime::{keep_freed_memory, probe as probe_runtime, DeviceChoice, RuntimeInfo};
+pub use runtime::{
+    keep_freed_memory, probe as probe_runtime, DeviceChoice, RuntimeInfo, ThreadArgs,
+};
 pub use train::{train, InitOptions, TrainOptions, Trainer, VideoSchedule};
 pub use video::{Video, DEFAULT_SIZE as VIDEO_SIZE};
 

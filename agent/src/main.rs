@@ -160,6 +160,8 @@ struct ServeArgs {
     /// Where libtorch computes (cuda: a CUDA build of libtorch and a GPU)
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
+    #[command(flatten)]
+    threads: fowm_agent::ThreadArgs,
     /// The learner's key file, which `observe` and `save` need: whoever holds it feeds the
     /// agent's learning. A public key (`fowm-server keygen`'s FILE.pub: the learner signs), or
     /// 32 hex digits (a secret its requests carry) [default: the agent takes neither]
@@ -251,6 +253,8 @@ struct TrainArgs {
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     #[command(flatten)]
+    threads: fowm_agent::ThreadArgs,
+    #[command(flatten)]
     env: EnvArgs,
     /// Observations without a dataset (tdmpc from scratch)
     #[arg(long, value_enum, default_value_t = ObsMode::State)]
@@ -309,6 +313,8 @@ struct EvalArgs {
     /// Where libtorch computes (cuda: a CUDA build of libtorch and a GPU)
     #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
+    #[command(flatten)]
+    threads: fowm_agent::ThreadArgs,
     #[command(flatten)]
     env: EnvArgs,
     /// Write a GIF of each episode into this folder (made if missing):
@@ -476,6 +482,7 @@ enum ExecutorChoice {
 
 /// Serves until SIGINT or SIGTERM, then saves a checkpoint.
 fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
+    args.threads.apply();
     use signal_hook::consts::{SIGINT, SIGTERM};
     let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])?;
     let listen = if args.listen.is_empty() && args.connect.is_empty() && args.zenoh_config.is_none()
@@ -591,6 +598,7 @@ fn run_description(args: &TrainArgs) -> anyhow::Result<(String, Method, Option<P
 }
 
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
+    args.threads.apply();
     let (task, method, dataset, config) = run_description(&args)?;
     let options = TrainOptions {
         task,
@@ -651,6 +659,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
 }
 
 fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
+    args.threads.apply();
     let device = args.device.device()?;
     let (info, config, learner) = fowm_agent::load_agent(&args.checkpoint, device)?;
     let config = config.with_acting_sets(&args.sets)?;

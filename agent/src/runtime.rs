@@ -72,6 +72,23 @@ pub fn probe() -> RuntimeInfo {
     }
 }
 
+/// `--threads`: libtorch's CPU threads in this process.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ThreadArgs {
+    /// libtorch CPU threads [default: OMP_NUM_THREADS if set, else every core]
+    #[arg(long, value_parser = clap::value_parser!(i32).range(1..=1024))]
+    pub threads: Option<i32>,
+}
+
+impl ThreadArgs {
+    /// Sets libtorch's thread count, when given.
+    pub fn apply(&self) {
+        if let Some(threads) = self.threads {
+            tch::set_num_threads(threads);
+        }
+    }
+}
+
 /// Where tensors live (`--device`): `cuda` needs a CUDA build of libtorch and a GPU.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum DeviceChoice {

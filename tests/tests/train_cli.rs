@@ -49,7 +49,7 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
         .concat();
         agent(&args)
     };
-    let out = train(&["--set", "train_steps=25", "--log-format", "json"]);
+    let out = train(&["--set", "train_steps=25", "--log-format", "json", "--threads", "1"]);
     assert!(out.status.success(), "{}", text(&out));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains('\r'), "no carriage returns off a terminal: {stderr}");
@@ -75,6 +75,7 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
         "command = ",
         "fowm-agent train --task xarm/reach",
         "device = \"Cpu\"",
+        "threads = 1\n",
         "started = \"20",
     ] {
         assert!(provenance.contains(field), "{field} in {provenance}");
@@ -83,6 +84,13 @@ fn trains_on_remote_envs_evaluates_and_resumes() {
     assert!(commit.len() == "commit = \"\"".len() + 40 || commit.contains("unknown"), "{commit}");
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(config.contains("mlp_dim = 32") && config.contains("expectile = 0.9"), "{config}");
+
+    let zero = train(&["--threads", "0"]);
+    assert!(
+        !zero.status.success() && text(&zero).contains("--threads <THREADS>"),
+        "{}",
+        text(&zero)
+    );
 
     // Without --resume an existing run is never overwritten.
     let again = train(&["--set", "train_steps=25"]);

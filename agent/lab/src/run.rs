@@ -77,18 +77,22 @@ pub struct Invocation {
     /// The full command line.
     pub command: String,
     pub device: String,
+    /// libtorch's CPU threads (absent in runs from before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub threads: Option<usize>,
     /// Start time, RFC 3339 (UTC).
     pub started: String,
 }
 
 impl Invocation {
-    /// This process's invocation, now.
-    pub fn now(device: String) -> Self {
+    /// This process's invocation, now, on `device` with `threads` CPU threads.
+    pub fn now(device: String, threads: usize) -> Self {
         Self {
             version: env!("CARGO_PKG_VERSION").to_owned(),
             commit: env!("FOWM_SOURCE_COMMIT").to_owned(),
             command: std::env::args().collect::<Vec<_>>().join(" "),
             device,
+            threads: Some(threads),
             started: humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string(),
         }
     }
