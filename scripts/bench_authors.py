@@ -17,8 +17,10 @@ channels, 5 Q heads, horizon 5, batch 256, 512 + 51 policy samples, 6 iterations
 - plan: one `agent.act(obs, t0=False, eval_mode=False, step=...)` (encoding and planning, with
   exploration noise, as when collecting online).
 
-Each case runs once untimed, then `--runs` times; the mean ms is printed (one JSON object with
---json: `{case}_ms`, `torch`, `threads`). `--sizes tiny` shrinks everything for a quick check.
+Each case runs once untimed, its matmuls and convolutions counted by torch's FlopCounterMode, then
+`--runs` times; the mean ms and the GFLOP of one call are printed (one JSON object with --json:
+`{case}_ms`, `{case}_gflop`, `torch`, `threads`). `--sizes tiny` shrinks everything for a quick
+check.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_code import authors_config, load_reference  # noqa: E402  (scripts/reference_code.py)
@@ -79,17 +82,20 @@ def random_dataset(cfg) -> dict:
             "masks": np.ones(n, dtype=np.float32), "dones": dones}
 
 
-def time_ms(runs: int, f) -> float:
-    """Mean ms of `f(i)` over `runs` runs, after one untimed run."""
-    f(0)
+def time_ms(runs: int, f) -> tuple[float, float]:
+    """Mean ms of `f(i)` over `runs` runs, after one untimed run whose FLOPs are counted; and
+    those GFLOP."""
+    counter = FlopCounterMode(display=False)
+    with counter:
+        f(0)
     started = time.perf_counter()
     for i in range(1, runs + 1):
         f(i)
-    return (time.perf_counter() - started) * 1e3 / runs
+    return (time.perf_counter() - started) * 1e3 / runs, counter.get_total_flops() / 1e9
 
 
-def measure(tdmpc, helper, reference: Path, case: str, runs: int, sizes: str) -> float:
-    """Mean ms of one `case` with the authors' agent."""
+def measure(tdmpc, helper, reference: Path, case: str, runs: int, sizes: str) -> tuple[float, float]:
+    """Mean ms and GFLOP of one `case` with the authors' agent."""
     torch.manual_seed(0)
     np.random.seed(0)
     cfg = make_config(reference, case, sizes)
@@ -117,8 +123,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="fowm-bench-ref-") as tmp:
         tdmpc, helper, _ = load_reference(args.reference, Path(tmp))
-        figures = {f"{case}_ms": measure(tdmpc, helper, args.reference, case, max(args.runs, 1), args.sizes)
-                   for case in args.case or CASES}
+        figures = {}
+        for case in args.case or CASES:
+            ms, gflop = measure(tdmpc, helper, args.reference, case, max(args.runs, 1), args.sizes)
+            figures[f"{case}_ms"], figures[f"{case}_gflop"] = ms, gflop
     figures["torch"] = torch.__version__
     figures["threads"] = torch.get_num_threads()
     print(json.dumps(figures) if args.json else "\n".join(f"{k}: {v}" for k, v in figures.items()))

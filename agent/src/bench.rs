@@ -82,9 +82,8 @@ impl Reference {
         Ok(Self { python, script: root.join("scripts/bench_authors.py"), tree, runs })
     }
 
-    /// Mean ms of `case` (one of [`CASES`]) with as many torch threads as ours use, and which
-    /// torch ran it with how many threads.
-    fn measure(&self, case: &str) -> anyhow::Result<(f64, String)> {
+    /// `case` (one of [`CASES`]) timed with as many torch threads as ours use.
+    fn measure(&self, case: &str) -> anyhow::Result<ReferenceFigures> {
         let out = std::process::Command::new(&self.python)
             .arg(&self.script)
             .arg("--reference")
@@ -104,9 +103,19 @@ impl Reference {
     }
 }
 
-/// The ms of `case` in the reference script's output (its last line is one JSON object:
-/// `{case}_ms`, `torch`, `threads`), and which torch ran it with how many threads.
-pub fn parse_figures(stdout: &str, case: &str) -> anyhow::Result<(f64, String)> {
+/// What the reference script measured of one case.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReferenceFigures {
+    pub ms: f64,
+    /// The GFLOP of one call, as torch's FlopCounterMode counts them (matmuls and convolutions).
+    pub gflop: Option<f64>,
+    /// Which torch ran it with how many threads.
+    pub about: String,
+}
+
+/// The figures of `case` in the reference script's output (its last line is one JSON object:
+/// `{case}_ms`, `{case}_gflop`, `torch`, `threads`).
+pub fn parse_figures(stdout: &str, case: &str) -> anyhow::Result<ReferenceFigures> {
     let last = stdout.lines().last().unwrap_or_default();
     let figures: BTreeMap<String, serde_json::Value> = serde_json::from_str(last)
         .with_context(|| format!("the reference printed {last:?}, not its JSON figures"))?;
@@ -117,7 +126,9 @@ pub fn parse_figures(stdout: &str, case: &str) -> anyhow::Result<(f64, String)> 
     let field = |key: &str| {
         figures.get(key).map_or("?".to_owned(), |v| v.as_str().map_or(v.to_string(), str::to_owned))
     };
-    Ok((ms, format!("torch {}, {} threads", field("torch"), field("threads"))))
+    let gflop = figures.get(&format!("{case}_gflop")).and_then(serde_json::Value::as_f64);
+    let about = format!("torch {}, {} threads", field("torch"), field("threads"));
+    Ok(ReferenceFigures { ms, gflop, about })
 }
 
 fn median(values: &[f64]) -> f64 {
@@ -368,20 +379,24 @@ pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> a
         );
     }
     println!("fowm-agent bench: batch {}, horizon {}, {} Q heads, MLP {}, latent {}, {} libtorch threads, {device:?}", config.batch_size, config.horizon, config.num_q, config.mlp_dim, config.latent_dim, tch::get_num_threads());
+    let rates = GemmRates::measure(device, config.planner_bf16);
     println!("{}", header());
     let mut about = None;
     let mut medians = BTreeMap::new();
+    let mut floors = Vec::new();
     for &case in &plan.cases {
         let mut timed = timers(case, &config, device, plan.runs, plan.run_estimate)?;
         let mut reference_ms = Vec::new();
+        let mut reference_gflop = None;
         let mut ours = vec![Vec::new(); timed.len()];
         // In each round the reference case runs just before ours, so that the machine's drift
         // hits both alike.
         for _ in 0..plan.rounds {
             if let Some(r) = reference {
-                let (ms, what) = r.measure(case)?;
-                about.get_or_insert(what);
-                reference_ms.push(ms);
+                let figures = r.measure(case)?;
+                about.get_or_insert(figures.about);
+                reference_ms.push(figures.ms);
+                reference_gflop = reference_gflop.or(figures.gflop);
             }
             for (t, into) in timed.iter_mut().zip(&mut ours) {
                 into.push((t.timer)());
@@ -391,6 +406,13 @@ pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> a
             let authors: &[f64] = if t.same_as_authors { &reference_ms } else { &[] };
             println!("{}", row(t.label, ours, authors, t.target_ms));
             medians.insert(t.key, median(ours));
+            // The authors' count where they compute the same; the planner's own count.
+            let gflop = match (t.same_as_authors, reference_gflop, case) {
+                (true, Some(counted), _) => Some(counted),
+                (_, _, "plan") => Some(planner_flops(&config, ACTION_DIM) / 1e9),
+                _ => None,
+            };
+            floors.push((t.label, gflop, median(ours)));
             if case == "plan" {
                 let gflop = planner_flops(&config, ACTION_DIM) / 1e9;
                 let rate = |ms: &[f64]| format!("{:.1}", gflop / (median(ms) / 1e3));
@@ -419,10 +441,96 @@ pub fn run(device: Device, plan: &BenchPlan, reference: Option<&Reference>) -> a
             plan.rounds
         );
     }
+    println!();
+    println!("{}", rates.describe());
+    println!("{}", floor_header());
+    for (label, gflop, ours_ms) in floors {
+        println!("{}", floor_row(label, gflop, ours_ms, &rates));
+    }
+    println!(
+        "(GFLOP: the authors' code's, counted by torch's FlopCounterMode (with --reference), or the \
+         planner's own count; a floor is those FLOPs at the GEMM rate; share: floor / ours)"
+    );
     if plan.run_estimate {
         run_estimate(&medians, &config, plan)?;
     }
     Ok(())
+}
+
+/// GFLOP/s of a 2048³ matmul, measured in this run: float32, and bfloat16 where it pays off
+/// (`bf16`: AMX-BF16 or a GPU; elsewhere it is not used and not timed).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GemmRates {
+    pub fp32: f64,
+    pub bf16: Option<f64>,
+}
+
+impl GemmRates {
+    const SIDE: i64 = 2048;
+
+    fn measure(device: Device, bf16: bool) -> Self {
+        Self {
+            fp32: Self::rate(Kind::Float, device),
+            bf16: bf16.then(|| Self::rate(Kind::BFloat16, device)),
+        }
+    }
+
+    /// The best of 3 timed matmuls after one untimed, in GFLOP/s.
+    fn rate(kind: Kind, device: Device) -> f64 {
+        let n = Self::SIDE;
+        let a = Tensor::randn([n, n], (kind, device));
+        let b = Tensor::randn([n, n], (kind, device));
+        let _ = a.matmul(&b);
+        let best = (0..3)
+            .map(|_| {
+                let started = Instant::now();
+                let c = a.matmul(&b);
+                if device.is_cuda() {
+                    tch::Cuda::synchronize(0);
+                }
+                drop(c);
+                started.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min);
+        2.0 * (n * n * n) as f64 / best / 1e9
+    }
+
+    fn describe(&self) -> String {
+        let bf16 = self
+            .bf16
+            .map_or("not used here (no AMX-BF16)".to_owned(), |r| format!("{r:.0} GFLOP/s"));
+        format!(
+            "floor: a {n}³ matmul runs at {:.0} GFLOP/s in fp32, bf16 {bf16} (this run)",
+            self.fp32,
+            n = Self::SIDE
+        )
+    }
+}
+
+/// The floor table's column names, aligned with [`floor_row`].
+pub fn floor_header() -> String {
+    format!(
+        "{:36} {:>8} {:>14} {:>14} {:>10} {:>7}",
+        "", "GFLOP", "fp32 floor ms", "bf16 floor ms", "ours ms", "share"
+    )
+}
+
+/// One case's floor: its GFLOP (`-` when unknown), the ms those take at each GEMM rate, ours,
+/// and the share of the lowest floor that ours reaches.
+pub fn floor_row(name: &str, gflop: Option<f64>, ours_ms: f64, rates: &GemmRates) -> String {
+    let floor = |rate: Option<f64>| Some(gflop? / rate? * 1e3);
+    let (fp32, bf16) = (floor(Some(rates.fp32)), floor(rates.bf16));
+    let cell =
+        |v: Option<f64>, digits: usize| v.map_or("-".to_owned(), |v| format!("{v:.digits$}"));
+    let lowest = bf16.or(fp32);
+    let share = lowest.map(|f| format!("{:.0} %", 100.0 * f / ours_ms));
+    format!(
+        "{name:36} {:>8} {:>14} {:>14} {ours_ms:10.1} {:>7}",
+        cell(gflop, 1),
+        cell(fp32, 1),
+        cell(bf16, 1),
+        share.unwrap_or_else(|| "-".to_owned())
+    )
 }
 
 /// Mean ms of one in-process agent step of `task` (the config's action repeat: that many
@@ -600,14 +708,28 @@ mod tests {
 
     #[test]
     fn parses_the_reference_figures_from_its_last_line() {
-        let out = "Replay buffer device: cpu\n{\"plan_ms\": 512.5, \"torch\": \"2.15.0\", \"threads\": 2}\n";
-        let (ms, about) = parse_figures(out, "plan").unwrap();
-        assert_eq!(ms, 512.5);
-        assert_eq!(about, "torch 2.15.0, 2 threads");
+        let out = "Replay buffer device: cpu\n{\"plan_ms\": 512.5, \"plan_gflop\": 86.2, \"torch\": \"2.15.0\", \"threads\": 2}\n";
+        let figures = parse_figures(out, "plan").unwrap();
+        assert_eq!((figures.ms, figures.gflop), (512.5, Some(86.2)));
+        assert_eq!(figures.about, "torch 2.15.0, 2 threads");
         let missing = parse_figures(out, "update_rgb").unwrap_err();
         assert!(format!("{missing:#}").contains("update_rgb_ms"), "{missing:#}");
         let garbled = parse_figures("Traceback ...", "plan").unwrap_err();
         assert!(format!("{garbled:#}").contains("Traceback"), "{garbled:#}");
+    }
+
+    #[test]
+    fn a_floor_is_the_flops_at_the_gemm_rate() {
+        let rates = GemmRates { fp32: 200.0, bf16: Some(1000.0) };
+        let fields: Vec<String> = floor_row("update", Some(28.0), 280.0, &rates)["update".len()..]
+            .split_whitespace()
+            .map(str::to_owned)
+            .collect();
+        assert_eq!(fields, ["28.0", "140.0", "28.0", "280.0", "10", "%"]);
+        let no_bf16 = GemmRates { fp32: 200.0, bf16: None };
+        let row = floor_row("plan", Some(86.0), 860.0, &no_bf16);
+        assert!(row.ends_with(" 430.0              -      860.0    50 %"), "{row:?}");
+        assert!(floor_row("u", None, 5.0, &rates).ends_with("-"), "no FLOPs, no floor");
     }
 
     #[test]

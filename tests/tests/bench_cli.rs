@@ -26,9 +26,16 @@ fn authors_tree() -> Option<PathBuf> {
     Some(tree)
 }
 
-/// The fields of the table row starting with `label`.
+/// The fields of the (first) table's row starting with `label`.
 fn row_fields(out: &str, label: &str) -> Vec<String> {
     let row = out.lines().find(|l| l.starts_with(label));
+    let row = row.unwrap_or_else(|| panic!("no {label:?} row in {out}"));
+    row[label.len()..].split_whitespace().map(str::to_owned).collect()
+}
+
+/// The fields of the floor table's row starting with `label` (the last such row).
+fn floor_fields(out: &str, label: &str) -> Vec<String> {
+    let row = out.lines().rfind(|l| l.starts_with(label));
     let row = row.unwrap_or_else(|| panic!("no {label:?} row in {out}"));
     row[label.len()..].split_whitespace().map(str::to_owned).collect()
 }
@@ -42,6 +49,10 @@ fn bench_times_a_case_alone_against_its_target() {
     assert!(fields.len() == 5 && fields[1] == "-" && fields[3] == "40", "{fields:?}");
     assert!(["yes", "no"].contains(&fields[4].as_str()), "{fields:?}");
     assert!(!text(&out).contains("update, rgb"), "only the case asked for runs: {}", text(&out));
+    // Without the authors' code to count them, the update's FLOPs (and floor) are unknown.
+    assert!(text(&out).contains("floor: a 2048³ matmul runs at "), "{}", text(&out));
+    let floor = floor_fields(&text(&out), "update, state only (35)");
+    assert_eq!([&floor[0], &floor[1], &floor[4]], ["-", "-", "-"], "{floor:?}");
     let bad = agent(&["bench", "--case", "update_all"]);
     assert!(
         !bad.status.success()
@@ -96,6 +107,8 @@ fn the_authors_code_runs_at_tiny_sizes() {
     for case in ["update_rgb", "update_state", "plan"] {
         let ms = figures[format!("{case}_ms")].as_f64();
         assert!(ms.is_some_and(|ms| ms > 0.0), "{case}: {figures}");
+        let gflop = figures[format!("{case}_gflop")].as_f64();
+        assert!(gflop.is_some_and(|g| g > 0.0), "{case}: {figures}");
     }
     assert_eq!(figures["threads"], 1, "{figures}");
 }
@@ -152,4 +165,9 @@ fn bench_times_the_authors_code_just_before_ours() {
     assert!(fields.len() == 8 && fields[2].ends_with('x') && fields[5] == "(rounds:", "{fields:?}");
     assert!(fields[1].parse::<f64>().is_ok_and(|ms| ms > 0.0), "{fields:?}");
     assert!(text(&out).contains("bench_authors.py"), "{}", text(&out));
+    // The authors' update counts ~28 GFLOP (FlopCounterMode); its floor at the fp32 GEMM rate.
+    let floor = floor_fields(&text(&out), "update, state only (35)");
+    let gflop: f64 = floor[0].parse().unwrap();
+    assert!((20.0..40.0).contains(&gflop), "{floor:?}");
+    assert!(floor[1].parse::<f64>().is_ok_and(|ms| ms > 0.0) && floor[5] == "%", "{floor:?}");
 }
