@@ -239,18 +239,19 @@ type Timer = Box<dyn FnMut() -> f64>;
 /// Times one update on batches sampled from a buffer of 40 random episodes.
 fn update_timer(
     spec: &ObsSpec,
+    action_dim: i64,
     config: &Config,
     device: Device,
     runs: usize,
 ) -> anyhow::Result<Timer> {
-    let model = Told::new(spec, ACTION_DIM, config, device)?;
-    let target = Told::new(spec, ACTION_DIM, config, device)?;
+    let model = Told::new(spec, action_dim, config, device)?;
+    let target = Told::new(spec, action_dim, config, device)?;
     let mut learner = Learner::new(Method::Fowm, config.clone(), model, target, 0);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let layout = Layout {
         state_dim: spec.state_dim.unwrap_or(0) as usize,
         rgb_shape: spec.rgb_shape.map(|s| s.map(|x| x as usize)),
-        action_dim: ACTION_DIM as usize,
+        action_dim: action_dim as usize,
     };
     let buffer = random_buffer(layout, config.horizon, 40, &mut rng);
     let batch_size = config.batch_size;
@@ -268,12 +269,13 @@ fn update_timer(
 /// with the model in `kind` (float32, or the bfloat16 planning copy).
 fn plan_timer(
     spec: &ObsSpec,
+    action_dim: i64,
     kind: Kind,
     config: &Config,
     device: Device,
     runs: usize,
 ) -> anyhow::Result<Timer> {
-    let mut model = Told::new(spec, ACTION_DIM, config, device)?;
+    let mut model = Told::new(spec, action_dim, config, device)?;
     // fp32 is fp32 throughout (no bfloat16 matmuls), as the authors' planner.
     model.set_autocast(false);
     if kind != Kind::Float {
@@ -317,14 +319,14 @@ fn timers(
             key: "update_rgb",
             target_ms: TARGET_UPDATE_RGB_MS,
             same_as_authors: true,
-            timer: update_timer(&spec(true), config, device, runs)?,
+            timer: update_timer(&spec(true), ACTION_DIM, config, device, runs)?,
         }],
         "update_state" => vec![Timed {
             label: "update, state only (35)",
             key: "update_state",
             target_ms: TARGET_UPDATE_STATE_MS,
             same_as_authors: true,
-            timer: update_timer(&spec(false), config, device, runs)?,
+            timer: update_timer(&spec(false), ACTION_DIM, config, device, runs)?,
         }],
         "plan" => {
             let mut timed = vec![Timed {
@@ -332,7 +334,7 @@ fn timers(
                 key: "plan_fp32",
                 target_ms: TARGET_PLAN_FP32_MS,
                 same_as_authors: true,
-                timer: plan_timer(&spec(true), Kind::Float, config, device, runs)?,
+                timer: plan_timer(&spec(true), ACTION_DIM, Kind::Float, config, device, runs)?,
             }];
             // Only where training plans in bfloat16 (`run` turned it off elsewhere).
             if config.planner_bf16 {
@@ -341,7 +343,14 @@ fn timers(
                     key: "plan_bf16",
                     target_ms: TARGET_PLAN_MS,
                     same_as_authors: true,
-                    timer: plan_timer(&spec(true), Kind::BFloat16, config, device, runs)?,
+                    timer: plan_timer(
+                        &spec(true),
+                        ACTION_DIM,
+                        Kind::BFloat16,
+                        config,
+                        device,
+                        runs,
+                    )?,
                 });
             }
             timed
@@ -358,7 +367,7 @@ fn timers(
             key: "plan_state",
             target_ms,
             same_as_authors: false,
-            timer: plan_timer(&spec(false), kind, config, device, runs)?,
+            timer: plan_timer(&spec(false), ACTION_DIM, kind, config, device, runs)?,
         });
     }
     Ok(timed)
@@ -643,6 +652,48 @@ impl RunEstimate {
             h(self.total_s())
         )
     }
+}
+
+/// The parts of a run of `method` on `task` with `config` (and `obs`), measured here on `device`
+/// (`runs` times each after one untimed): one update on batches of the task's shapes, one action
+/// (a plan in the precision training plans with; IQL's π alone, timed as a plan without
+/// iterations), one env step in-process; and the agent steps of a whole episode (the time limit:
+/// evaluations are counted at full length, an upper bound where episodes end early).
+pub fn measure_run_parts(
+    task: &str,
+    obs: ObsMode,
+    method: Method,
+    config: &Config,
+    device: Device,
+    runs: usize,
+) -> anyhow::Result<(RunParts, usize)> {
+    let options = EnvOptions {
+        obs,
+        image_size: config.img_size,
+        action_repeat: config.action_repeat,
+        frame_stack: 1,
+        robot: Default::default(),
+    };
+    let (spec, action_dim, episode_steps) = {
+        let mut env =
+            fowm_envs::make_with(task, &options).with_context(|| format!("cannot make {task}"))?;
+        let first = env.reset(Some(0))?.obs;
+        let fields = fowm_data::Episode::field_specs(&first);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let action = fowm_data::collect::random_action(env.spec(), &mut rng)?;
+        let steps = env.spec().max_episode_steps as usize;
+        (ObsSpec::from_fields(&fields)?, action.len() as i64, steps)
+    };
+    let update_ms = update_timer(&spec, action_dim, config, device, runs)?();
+    let mut acting = config.clone();
+    if method == Method::Iql {
+        acting.iterations = 0;
+    }
+    let bf16 = acting.planner_bf16 && crate::runtime::bf16_pays_off(device, acting.bf16_any_cpu);
+    let kind = if bf16 { Kind::BFloat16 } else { Kind::Float };
+    let plan_ms = plan_timer(&spec, action_dim, kind, &acting, device, runs)?();
+    let (env_step_ms, _) = env_step_ms(task, obs, config, runs.max(2))?;
+    Ok((RunParts { update_ms, plan_ms, env_step_ms }, episode_steps))
 }
 
 /// Prints the wall time of a paper-budget xArm run (the preset of [`ESTIMATE_TASK`]) for rgb +

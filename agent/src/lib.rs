@@ -47,7 +47,9 @@ mod video;
 
 pub use actor::Actor;
 pub use adam::Adam;
-pub use bench::{BenchPlan, Reference, CASES as BENCH_CASES};
+pub use bench::{
+    measure_run_parts, BenchPlan, Reference, RunBudget, RunEstimate, RunParts, CASES as BENCH_CASES,
+};
 pub use checkpoint::{load_agent, Counters};
 pub use evaluate::{evaluate, round_seeds, EpisodeRecord, EvalPlan, Evaluation, FIXED_SEEDS};
 pub use fowm_lab::{Config, Method, RunInfo};

@@ -92,6 +92,13 @@ struct SweepArgs {
     /// Print the commands instead of running them
     #[arg(long, conflicts_with_all = ["status", "collect_only"])]
     dry_run: bool,
+    /// With --dry-run: each kind of run's wall time on this machine, its update, action and env
+    /// step timed here (`--device`: on a GPU machine, there), and the sweep's
+    #[arg(long, requires = "dry_run")]
+    estimate: bool,
+    /// Where --estimate times the parts
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
+    device: DeviceChoice,
     /// Report each run (finished, running, pending, failed with its log's end, started, new)
     /// from the run folders, OUT/sweep.toml and Slurm, and run nothing
     #[arg(long, conflicts_with = "collect_only")]
@@ -470,7 +477,97 @@ fn run_sweep(args: SweepArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let summary = fowm_lab::sweep::sweep(&options)?;
+    if args.estimate {
+        estimate_sweep(&options, args.device.device()?)?;
+    }
     Ok(if summary.failed > 0 { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+}
+
+/// `sweep --dry-run --estimate`: each (task, method or variant)'s run timed from its parts on
+/// `device` (one measurement per kind of run, its seeds alike) and the unfinished runs' total.
+fn estimate_sweep(
+    options: &fowm_lab::sweep::SweepOptions,
+    device: tch::Device,
+) -> anyhow::Result<()> {
+    use fowm_lab::sweep::{plan, run_state, select, Executor, Experiment, RunState};
+    let experiment = Experiment::read(&options.experiment)?;
+    let plan = select(
+        plan(&experiment, &options.budget, &options.out)?,
+        &options.only_tasks,
+        &options.only_seeds,
+    )?;
+    println!();
+    println!(
+        "estimate on {device:?} with {} libtorch threads (the parts timed here; not counted: \
+         collecting datasets, resets, logging, checkpoints):",
+        tch::get_num_threads()
+    );
+    println!(
+        "{:44} {:>4} {:>10} {:>8} {:>11} {:>9} {:>8} {:>7} {:>8}",
+        "",
+        "runs",
+        "update ms",
+        "act ms",
+        "env step ms",
+        "offline h",
+        "online h",
+        "eval h",
+        "run h"
+    );
+    let mut kinds: Vec<(String, String)> = Vec::new();
+    for run in &plan.runs {
+        let kind = (run.task.clone(), run.label.clone());
+        if !kinds.contains(&kind) {
+            kinds.push(kind);
+        }
+    }
+    let mut total_h = 0.0;
+    for (task, label) in kinds {
+        let runs: Vec<_> =
+            plan.runs.iter().filter(|r| r.task == task && r.label == label).collect();
+        let todo = runs.iter().filter(|r| run_state(&r.dir) != RunState::Finished).count();
+        let first = runs[0];
+        let mut config = Config::resolve(&first.task, first.method, None, &first.sets)?;
+        if first.dataset.is_none() {
+            config.offline_steps = 0; // no offline phase without offline data (tdmpc)
+        }
+        let (parts, episode_steps) = fowm_agent::measure_run_parts(
+            &first.task,
+            first.obs,
+            first.method,
+            &config,
+            device,
+            2,
+        )?;
+        let estimate =
+            fowm_agent::RunEstimate::new(parts, fowm_agent::RunBudget::of(&config, episode_steps));
+        total_h += todo as f64 * estimate.total_s() / 3600.0;
+        let h = |s: f64| s / 3600.0;
+        println!(
+            "{:44} {todo:>4} {:>10.1} {:>8.1} {:>11.2} {:>9.2} {:>8.2} {:>7.2} {:>8.2}",
+            format!("{task} {label}"),
+            parts.update_ms,
+            parts.plan_ms,
+            parts.env_step_ms,
+            h(estimate.offline_s),
+            h(estimate.online_s),
+            h(estimate.evaluation_s),
+            h(estimate.total_s())
+        );
+    }
+    match &options.executor {
+        Executor::Local { parallel } => println!(
+            "the {} runs left: {total_h:.1} h of runs, about {:.1} h with --parallel {parallel} \
+             (if each run keeps this speed on its share of the cores)",
+            plan.runs.iter().filter(|r| run_state(&r.dir) != RunState::Finished).count(),
+            total_h / *parallel as f64
+        ),
+        Executor::Slurm(_) => println!(
+            "the runs left: {total_h:.1} h of runs on nodes like this one, spread over as many \
+             at once as the cluster gives the array"
+        ),
+    }
+    Ok(())
 }
 
 /// `sweep --executor`.

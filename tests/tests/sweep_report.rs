@@ -34,6 +34,13 @@ set = [
     )
 }
 
+/// The fields of the row starting with `label`.
+fn row_fields(out: &str, label: &str) -> Vec<String> {
+    let row = out.lines().find(|l| l.starts_with(label));
+    let row = row.unwrap_or_else(|| panic!("no {label:?} row in {out}"));
+    row[label.len()..].split_whitespace().map(str::to_owned).collect()
+}
+
 fn headers(log: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(log).unwrap();
     text.lines().filter(|l| l.starts_with("== ")).map(String::from).collect()
@@ -81,6 +88,19 @@ fn a_sweep_runs_once_resumes_and_reports() {
     assert!(runs.iter().all(|run| headers(&run.join("train.log")).len() == 1), "no run again");
     let dry = sweep(&["--dry-run"]);
     assert_eq!(text(&dry).matches("# finished: ").count(), 4, "{}", text(&dry));
+    // The estimate times each kind of run's parts here; nothing is left to run.
+    let estimate = sweep(&["--dry-run", "--estimate"]);
+    let said = text(&estimate);
+    assert!(estimate.status.success(), "{said}");
+    for label in ["xarm/reach fowm", "xarm/reach iql"] {
+        let fields = row_fields(&said, label);
+        assert_eq!(fields.len(), 8, "{label}: {fields:?}");
+        assert_eq!(fields[0], "0", "no run of {label} left: {fields:?}");
+        assert!(fields.iter().all(|f| f.parse::<f64>().is_ok_and(|v| v >= 0.0)), "{fields:?}");
+    }
+    assert!(said.contains("the 0 runs left: 0.0 h of runs"), "{said}");
+    let alone = agent(&["sweep", file.to_str().unwrap(), "--budget", "tiny", "--estimate"]);
+    assert!(!alone.status.success() && text(&alone).contains("--dry-run"), "{}", text(&alone));
 
     // A run without its end mark (as if interrupted) is resumed, the others skipped.
     std::fs::remove_file(runs[0].join("curve.png")).unwrap();
