@@ -643,7 +643,8 @@ pub fn select(mut plan: Plan, tasks: &[String], seeds: &[u64]) -> anyhow::Result
 }
 
 /// The selected runs of a sweep, each run's folder state and record (carrying the Slurm task
-/// an earlier submission recorded).
+/// an earlier submission recorded): `summary.runs[i]` is `plan.runs[i]`'s, followed by the records
+/// of runs outside the selection.
 struct Selected {
     plan: Plan,
     states: Vec<RunState>,
@@ -660,7 +661,7 @@ fn selected(options: &SweepOptions) -> anyhow::Result<Selected> {
     let states: Vec<RunState> = plan.runs.iter().map(|r| run_state(&r.dir)).collect();
     let previous = SweepSummary::read(&options.out)?;
     let earlier = |dir: &Path| previous.as_ref()?.runs.iter().find(|r| r.dir == dir).cloned();
-    let records = plan
+    let mut records: Vec<RunRecord> = plan
         .runs
         .iter()
         .zip(&states)
@@ -681,8 +682,18 @@ fn selected(options: &SweepOptions) -> anyhow::Result<Selected> {
             }
         })
         .collect();
+    // The runs an earlier sweep recorded outside this selection (another --task or --seed) stay
+    // recorded after the selected ones, so that a part of a sweep forgets none of its tasks.
+    let (jobs, others) = match previous {
+        Some(p) => (p.slurm_jobs, p.runs),
+        None => (Vec::new(), Vec::new()),
+    };
+    let selected: BTreeSet<&Path> = plan.runs.iter().map(|r| r.dir.as_path()).collect();
+    let kept: Vec<RunRecord> =
+        others.into_iter().filter(|r| !selected.contains(r.dir.as_path())).collect();
+    records.extend(kept);
     let mut summary = SweepSummary::new(&options.experiment, &options.budget, records);
-    summary.slurm_jobs = previous.map(|p| p.slurm_jobs).unwrap_or_default();
+    summary.slurm_jobs = jobs;
     Ok(Selected { plan, states, summary })
 }
 
@@ -1511,5 +1522,25 @@ mod tests {
                 "{log}"
             );
         }
+        // A part of the sweep keeps the other runs' records in sweep.toml.
+        let task =
+            plan(&Experiment::read(&file).unwrap(), "cpu", &out).unwrap().runs[0].task.clone();
+        let part = SweepOptions {
+            experiment: file.clone(),
+            budget: "cpu".into(),
+            out: out.clone(),
+            executor: Executor::Local { parallel: 1 },
+            action: SweepAction::Run,
+            exe: PathBuf::from("/bin/true"),
+            only_tasks: vec![task],
+            only_seeds: Vec::new(),
+        };
+        let summary = sweep(&part).unwrap();
+        assert!(summary.runs.len() == 6 && summary.done == 6, "{:?}", summary.runs);
+        let status = status(&part).unwrap();
+        assert!(
+            status.len() < 6 && status.iter().all(|r| r.progress == Progress::New),
+            "{status:?}"
+        );
     }
 }
