@@ -542,6 +542,19 @@ pub fn floor_row(name: &str, gflop: Option<f64>, ours_ms: f64, rates: &GemmRates
     )
 }
 
+/// An in-process env of `task` with `obs` observations and the config's image size and action
+/// repeat.
+fn bench_env(task: &str, obs: ObsMode, config: &Config) -> anyhow::Result<Box<dyn fowm_envs::Env>> {
+    let options = EnvOptions {
+        obs,
+        image_size: config.img_size,
+        action_repeat: config.action_repeat,
+        frame_stack: 1,
+        robot: Default::default(),
+    };
+    fowm_envs::make_with(task, &options).with_context(|| format!("cannot make {task}"))
+}
+
 /// Mean ms of one in-process agent step of `task` (the config's action repeat: that many
 /// simulator steps) with `obs` observations, over `episodes` seeded episodes of random actions
 /// (resets untimed); and the agent steps of an episode.
@@ -551,15 +564,7 @@ fn env_step_ms(
     config: &Config,
     episodes: usize,
 ) -> anyhow::Result<(f64, usize)> {
-    let options = EnvOptions {
-        obs,
-        image_size: config.img_size,
-        action_repeat: config.action_repeat,
-        frame_stack: 1,
-        robot: Default::default(),
-    };
-    let mut env =
-        fowm_envs::make_with(task, &options).with_context(|| format!("cannot make {task}"))?;
+    let mut env = bench_env(task, obs, config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (mut spent, mut steps) = (Duration::ZERO, 0);
     for episode in 0..episodes {
@@ -667,16 +672,8 @@ pub fn measure_run_parts(
     device: Device,
     runs: usize,
 ) -> anyhow::Result<(RunParts, usize)> {
-    let options = EnvOptions {
-        obs,
-        image_size: config.img_size,
-        action_repeat: config.action_repeat,
-        frame_stack: 1,
-        robot: Default::default(),
-    };
     let (spec, action_dim, episode_steps) = {
-        let mut env =
-            fowm_envs::make_with(task, &options).with_context(|| format!("cannot make {task}"))?;
+        let mut env = bench_env(task, obs, config)?;
         let first = env.reset(Some(0))?.obs;
         let fields = fowm_data::Episode::field_specs(&first);
         let mut rng = ChaCha8Rng::seed_from_u64(0);

@@ -489,13 +489,8 @@ fn estimate_sweep(
     options: &fowm_lab::sweep::SweepOptions,
     device: tch::Device,
 ) -> anyhow::Result<()> {
-    use fowm_lab::sweep::{plan, run_state, select, Executor, Experiment, RunState};
-    let experiment = Experiment::read(&options.experiment)?;
-    let plan = select(
-        plan(&experiment, &options.budget, &options.out)?,
-        &options.only_tasks,
-        &options.only_seeds,
-    )?;
+    use fowm_lab::sweep::{run_state, selected_plan, Executor, RunState};
+    let plan = selected_plan(options)?;
     println!();
     println!(
         "estimate on {device:?} with {} libtorch threads (the parts timed here; not counted: \

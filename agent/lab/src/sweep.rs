@@ -651,13 +651,18 @@ struct Selected {
     summary: SweepSummary,
 }
 
-fn selected(options: &SweepOptions) -> anyhow::Result<Selected> {
+/// The plan of `options`' experiment and budget, with only its tasks and seeds.
+pub fn selected_plan(options: &SweepOptions) -> anyhow::Result<Plan> {
     let experiment = Experiment::read(&options.experiment)?;
-    let plan = select(
+    select(
         plan(&experiment, &options.budget, &options.out)?,
         &options.only_tasks,
         &options.only_seeds,
-    )?;
+    )
+}
+
+fn selected(options: &SweepOptions) -> anyhow::Result<Selected> {
+    let plan = selected_plan(options)?;
     let states: Vec<RunState> = plan.runs.iter().map(|r| run_state(&r.dir)).collect();
     let previous = SweepSummary::read(&options.out)?;
     let earlier = |dir: &Path| previous.as_ref()?.runs.iter().find(|r| r.dir == dir).cloned();
