@@ -489,14 +489,18 @@ impl GemmRates {
         let n = Self::SIDE;
         let a = Tensor::randn([n, n], (kind, device));
         let b = Tensor::randn([n, n], (kind, device));
+        let sync = || {
+            if let Device::Cuda(index) = device {
+                tch::Cuda::synchronize(index as i64);
+            }
+        };
         let _ = a.matmul(&b);
+        sync();
         let best = (0..3)
             .map(|_| {
                 let started = Instant::now();
                 let c = a.matmul(&b);
-                if device.is_cuda() {
-                    tch::Cuda::synchronize(0);
-                }
+                sync();
                 drop(c);
                 started.elapsed().as_secs_f64()
             })
@@ -564,7 +568,12 @@ fn env_step_ms(
     config: &Config,
     episodes: usize,
 ) -> anyhow::Result<(f64, usize)> {
-    let mut env = bench_env(task, obs, config)?;
+    step_ms(bench_env(task, obs, config)?.as_mut(), episodes)
+}
+
+/// Mean ms of one step of `env` over `episodes` seeded episodes of random actions (resets
+/// untimed); and the agent steps of an episode.
+fn step_ms(env: &mut dyn fowm_envs::Env, episodes: usize) -> anyhow::Result<(f64, usize)> {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (mut spent, mut steps) = (Duration::ZERO, 0);
     for episode in 0..episodes {
@@ -672,15 +681,12 @@ pub fn measure_run_parts(
     device: Device,
     runs: usize,
 ) -> anyhow::Result<(RunParts, usize)> {
-    let (spec, action_dim, episode_steps) = {
-        let mut env = bench_env(task, obs, config)?;
-        let first = env.reset(Some(0))?.obs;
-        let fields = fowm_data::Episode::field_specs(&first);
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let action = fowm_data::collect::random_action(env.spec(), &mut rng)?;
-        let steps = env.spec().max_episode_steps as usize;
-        (ObsSpec::from_fields(&fields)?, action.len() as i64, steps)
-    };
+    let mut env = bench_env(task, obs, config)?;
+    let first = env.reset(Some(0))?.obs;
+    let spec = ObsSpec::from_fields(&fowm_data::Episode::field_specs(&first))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let action_dim = fowm_data::collect::random_action(env.spec(), &mut rng)?.len() as i64;
+    let episode_steps = env.spec().max_episode_steps as usize;
     let update_ms = update_timer(&spec, action_dim, config, device, runs)?();
     let mut acting = config.clone();
     if method == Method::Iql {
@@ -689,7 +695,7 @@ pub fn measure_run_parts(
     let bf16 = acting.planner_bf16 && crate::runtime::bf16_pays_off(device, acting.bf16_any_cpu);
     let kind = if bf16 { Kind::BFloat16 } else { Kind::Float };
     let plan_ms = plan_timer(&spec, action_dim, kind, &acting, device, runs)?();
-    let (env_step_ms, _) = env_step_ms(task, obs, config, runs.max(2))?;
+    let (env_step_ms, _) = step_ms(env.as_mut(), runs.max(2))?;
     Ok((RunParts { update_ms, plan_ms, env_step_ms }, episode_steps))
 }
 

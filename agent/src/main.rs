@@ -516,7 +516,7 @@ fn estimate_sweep(
             kinds.push(kind);
         }
     }
-    let mut total_h = 0.0;
+    let (mut total_h, mut left) = (0.0, 0);
     for (task, label) in kinds {
         let runs: Vec<_> =
             plan.runs.iter().filter(|r| r.task == task && r.label == label).collect();
@@ -537,6 +537,7 @@ fn estimate_sweep(
         let estimate =
             fowm_agent::RunEstimate::new(parts, fowm_agent::RunBudget::of(&config, episode_steps));
         total_h += todo as f64 * estimate.total_s() / 3600.0;
+        left += todo;
         let h = |s: f64| s / 3600.0;
         println!(
             "{:44} {todo:>4} {:>10.1} {:>8.1} {:>11.2} {:>9.2} {:>8.2} {:>7.2} {:>8.2}",
@@ -552,9 +553,8 @@ fn estimate_sweep(
     }
     match &options.executor {
         Executor::Local { parallel } => println!(
-            "the {} runs left: {total_h:.1} h of runs, about {:.1} h with --parallel {parallel} \
+            "the {left} runs left: {total_h:.1} h of runs, about {:.1} h with --parallel {parallel} \
              (if each run keeps this speed on its share of the cores)",
-            plan.runs.iter().filter(|r| run_state(&r.dir) != RunState::Finished).count(),
             total_h / *parallel as f64
         ),
         Executor::Slurm(_) => println!(

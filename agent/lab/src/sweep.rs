@@ -760,20 +760,20 @@ pub fn sweep(options: &SweepOptions) -> anyhow::Result<SweepSummary> {
         );
         return Ok(summary);
     }
-    let running = (0..plan.runs.len()).filter(|&i| states[i] != RunState::Finished).count();
+    let unfinished = (0..plan.runs.len()).filter(|&i| states[i] != RunState::Finished).count();
     println!(
         "sweep {} (budget {}): {} runs, {} finished, {} to run{}",
         options.experiment.display(),
         options.budget,
         plan.runs.len(),
-        plan.runs.len() - running,
+        plan.runs.len() - unfinished,
         todo.len(),
         match &options.executor {
             Executor::Local { parallel } if *parallel > 1 => format!(", {parallel} at a time"),
             Executor::Local { .. } => String::new(),
             Executor::Slurm(_) => format!(
                 " on Slurm{}",
-                match running - todo.len() {
+                match unfinished - todo.len() {
                     0 => String::new(),
                     n => format!(" ({n} more queued or running there)"),
                 }
@@ -1178,6 +1178,26 @@ mod tests {
         methods.tdmpc = ["seed_steps=10"]
     "#;
 
+    /// Options of a local sweep of `experiment`'s cpu budget into `out`, every task and seed.
+    fn cpu_options(
+        experiment: PathBuf,
+        out: PathBuf,
+        parallel: usize,
+        action: SweepAction,
+        exe: PathBuf,
+    ) -> SweepOptions {
+        SweepOptions {
+            experiment,
+            budget: "cpu".into(),
+            out,
+            executor: Executor::Local { parallel },
+            action,
+            exe,
+            only_tasks: Vec::new(),
+            only_seeds: Vec::new(),
+        }
+    }
+
     fn error_of(text: &str) -> String {
         format!("{:#}", Experiment::parse(text).unwrap_err())
     }
@@ -1452,16 +1472,13 @@ mod tests {
         let file = dir.path().join("e.toml");
         std::fs::write(&file, EXPERIMENT).unwrap();
         let out = dir.path().join("out");
-        let options = SweepOptions {
-            experiment: file,
-            budget: "cpu".into(),
-            out: out.clone(),
-            executor: Executor::Local { parallel: 2 },
-            action: SweepAction::DryRun,
-            exe: PathBuf::from("/nonexistent/fowm-agent"),
-            only_tasks: Vec::new(),
-            only_seeds: Vec::new(),
-        };
+        let options = cpu_options(
+            file,
+            out.clone(),
+            2,
+            SweepAction::DryRun,
+            PathBuf::from("/nonexistent/fowm-agent"),
+        );
         let summary = sweep(&options).unwrap();
         assert_eq!((summary.done, summary.failed, summary.pending), (0, 0, 6));
         assert!(!out.exists(), "a dry run writes nothing");
@@ -1505,16 +1522,13 @@ mod tests {
         let out = dir.path().join("out");
         // `false` stands for a train that always fails, `true` for one that always succeeds.
         for (exe, status) in [("false", Status::Failed), ("true", Status::Done)] {
-            let options = SweepOptions {
-                experiment: file.clone(),
-                budget: "cpu".into(),
-                out: out.clone(),
-                executor: Executor::Local { parallel: 2 },
-                action: SweepAction::Run,
-                exe: PathBuf::from(format!("/bin/{exe}")),
-                only_tasks: Vec::new(),
-                only_seeds: Vec::new(),
-            };
+            let options = cpu_options(
+                file.clone(),
+                out.clone(),
+                2,
+                SweepAction::Run,
+                PathBuf::from(format!("/bin/{exe}")),
+            );
             let summary = sweep(&options).unwrap();
             assert!(summary.runs.iter().all(|r| r.status == status), "{:?}", summary.runs);
             let written: SweepSummary =
@@ -1531,14 +1545,14 @@ mod tests {
         let task =
             plan(&Experiment::read(&file).unwrap(), "cpu", &out).unwrap().runs[0].task.clone();
         let part = SweepOptions {
-            experiment: file.clone(),
-            budget: "cpu".into(),
-            out: out.clone(),
-            executor: Executor::Local { parallel: 1 },
-            action: SweepAction::Run,
-            exe: PathBuf::from("/bin/true"),
             only_tasks: vec![task],
-            only_seeds: Vec::new(),
+            ..cpu_options(
+                file.clone(),
+                out.clone(),
+                1,
+                SweepAction::Run,
+                PathBuf::from("/bin/true"),
+            )
         };
         let summary = sweep(&part).unwrap();
         assert!(summary.runs.len() == 6 && summary.done == 6, "{:?}", summary.runs);
