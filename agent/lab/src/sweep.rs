@@ -1482,6 +1482,12 @@ mod tests {
         let summary = sweep(&options).unwrap();
         assert_eq!((summary.done, summary.failed, summary.pending), (0, 0, 6));
         assert!(!out.exists(), "a dry run writes nothing");
+        // An OUT/sweep.toml that is not a sweep's is refused by name, and left as it is.
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join("sweep.toml"), "runs = 3\n").unwrap();
+        let error = format!("{:#}", sweep(&options).unwrap_err());
+        assert!(error.contains("sweep.toml is not a sweep's"), "{error}");
+        assert_eq!(std::fs::read_to_string(out.join("sweep.toml")).unwrap(), "runs = 3\n");
     }
 
     #[test]
